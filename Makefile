@@ -1,0 +1,24 @@
+# tca — the two commands a fresh machine needs: `make demo` and `make test`.
+# Both install what is missing first (Debian libraries, the .venv with pinned packages).
+PY      := .venv/bin/python
+STAMP   := .venv/.installed
+
+.PHONY: demo test setup clean bench
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock pyproject.toml tools/setup.sh
+	bash tools/setup.sh
+
+demo: $(STAMP)
+	$(PY) -m tools.demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
+
+bench: $(STAMP)
+	.venv/bin/tca bench route --json
+	.venv/bin/tca bench bb --json
+
+clean:
+	rm -rf .venv .tca

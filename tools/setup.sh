@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Installs what tca needs on a fresh Debian machine; idempotent.
+#   - Debian libraries the open3d wheel loads (libusb-1.0-0, libgl1, libegl1, libgomp1)
+#   - .venv at the repo root with the pinned packages of requirements.lock
+#   - tca itself, editable, so `.venv/bin/tca` is the command line
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+debs=(libusb-1.0-0 libgl1 libegl1 libgomp1)
+missing=()
+for p in "${debs[@]}"; do
+    dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+    echo "setup: installing Debian packages: ${missing[*]}"
+    SUDO=""
+    [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    export DEBIAN_FRONTEND=noninteractive
+    $SUDO apt-get update -qq
+    $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
+
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+    echo "setup: creating .venv with $($PYTHON --version)"
+    "$PYTHON" -m venv .venv
+fi
+echo "setup: installing pinned packages into .venv"
+.venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.lock
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
+touch .venv/.installed
+echo "setup: done"
