@@ -1,0 +1,120 @@
+"""The one error tree of tca.
+
+Every error tca raises on purpose is a :class:`TcaError`. The tree::
+
+    TcaError
+    ├── FormatError          a format string is malformed (.position, .text)
+    ├── DataError            a value or a byte stream does not fit its format
+    ├── MessageError         a message could not be handled (.kind, .msg, .module)
+    │   ├── UnknownMessage   nobody defined that message name
+    │   ├── NoHandler        the message is defined but no module handles it now
+    │   ├── BadData          central refused the data (does not fit the format)
+    │   ├── HandlerFailed    the handler raised or replied with an error
+    │   ├── ModuleDied       the handling module exited while the message was pending
+    │   ├── Timeout          no reply within the deadline (also a TimeoutError)
+    │   └── Refused          central refused the request (registration clash, bad op)
+    ├── NotConnected         central cannot be reached
+    └── blackboard.BlackboardError (see blackboard/errors.py)
+        ├── ParseError       a constraint expression is malformed (.position)
+        ├── Inconsistent     a write would make the hard constraints unsatisfiable (.conflict)
+        └── NotFound         no fact or constraint by that name
+
+Messages say what failed, who was involved and why, so that a log line alone is
+enough to act on.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "TcaError",
+    "FormatError",
+    "DataError",
+    "MessageError",
+    "UnknownMessage",
+    "NoHandler",
+    "BadData",
+    "HandlerFailed",
+    "ModuleDied",
+    "Timeout",
+    "Refused",
+    "NotConnected",
+    "error_from_kind",
+]
+
+
+class TcaError(Exception):
+    """Base of every error tca raises on purpose."""
+
+
+class FormatError(TcaError):
+    """A format string does not parse or refers to something undefined.
+
+    ``position`` is the 0-based character offset where the problem was found.
+    """
+
+    def __init__(self, message: str, text: str = "", position: int = -1) -> None:
+        self.text = text
+        self.position = position
+        if position >= 0 and text:
+            message = f"{message} at position {position} in format {text!r}"
+        super().__init__(message)
+
+
+class DataError(TcaError):
+    """A value does not fit a format, or bytes do not decode under it."""
+
+
+class MessageError(TcaError):
+    """A message could not be handled. ``kind`` is the wire error kind."""
+
+    kind = "error"
+
+    def __init__(self, message: str, *, msg: str = "", module: str = "", data: Any = None) -> None:
+        super().__init__(message)
+        self.msg = msg
+        self.module = module
+        self.data = data
+
+
+class UnknownMessage(MessageError):
+    kind = "unknown_message"
+
+
+class NoHandler(MessageError):
+    kind = "no_handler"
+
+
+class BadData(MessageError):
+    kind = "bad_data"
+
+
+class HandlerFailed(MessageError):
+    kind = "handler_failed"
+
+
+class ModuleDied(MessageError):
+    kind = "module_died"
+
+
+class Timeout(MessageError, TimeoutError):
+    kind = "timeout"
+
+
+class Refused(MessageError):
+    kind = "refused"
+
+
+class NotConnected(TcaError):
+    """Central could not be reached at the given address."""
+
+
+_KINDS: dict[str, type[MessageError]] = {
+    cls.kind: cls
+    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused)
+}
+
+
+def error_from_kind(kind: str, message: str, **context: Any) -> MessageError:
+    """Build the MessageError subclass for a wire error ``kind``."""
+    return _KINDS.get(kind, MessageError)(message, **context)
