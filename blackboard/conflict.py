@@ -1,0 +1,25 @@
+"""The internal signal the reasoning engines raise when a change cannot be accepted.
+
+Engines (linear, temporal) know constraint ids and variable names only; the board
+turns a :class:`Conflict` into :class:`blackboard.errors.Inconsistent` with the
+expressions, owners and fact values a person needs to read it.
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+__all__ = ["Conflict"]
+
+
+class Conflict(Exception):
+    """A minimal set of constraint ids and fixed variables that cannot hold together.
+
+    ``constraints``: ids of hard constraints (the proposed one included, if part of it).
+    ``facts``: names of variables whose fixed value (a fact) is part of the conflict.
+    """
+
+    def __init__(self, constraints: Iterable[str] = (), facts: Iterable[str] = (), reason: str = "") -> None:
+        self.constraints: list[str] = list(dict.fromkeys(constraints))
+        self.facts: list[str] = list(dict.fromkeys(facts))
+        self.reason = reason
+        super().__init__(reason or f"conflict among constraints {self.constraints} and facts {self.facts}")
