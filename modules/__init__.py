@@ -1,1 +1,22 @@
-"""tca modules: the format language, the wire protocol and the Python module SDK."""
+"""tca modules: the format language, the wire protocol and the Python module SDK.
+
+    from modules import Module            # the SDK (imports zenoh on first use)
+    from modules.formats import compile_format
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from .errors import TcaError
+
+if TYPE_CHECKING:
+    from .sdk import Context, Module, Pending
+
+__all__ = ["Module", "Context", "Pending", "TcaError"]
+
+
+def __getattr__(name: str) -> Any:  # lazy: importing the package does not open zenoh
+    if name in ("Module", "Context", "Pending"):
+        from . import sdk
+        return getattr(sdk, name)
+    raise AttributeError(name)

@@ -1,0 +1,182 @@
+"""The wire contract in code: key expressions, the binary message header, classes,
+error payloads and zenoh configuration. ``modules/PROTOCOL.md`` is the prose version
+and the authority; this file and the Rust crate follow it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+__all__ = [
+    "PROTOCOL_VERSION",
+    "DEFAULT_CENTRAL",
+    "CLASSES",
+    "CLASS_CODES",
+    "Header",
+    "pack_header",
+    "unpack_header",
+    "error_payload",
+    "parse_error_payload",
+    "central_address",
+    "client_config",
+    "router_config",
+    "key_msg",
+    "key_handle",
+    "key_alive",
+    "key_ctl",
+    "key_bb",
+    "key_change",
+    "pattern_to_keyexpr",
+]
+
+PROTOCOL_VERSION = 1
+DEFAULT_CENTRAL = "tcp/127.0.0.1:7447"
+PREFIX = "tca"
+
+# Message classes and their one-byte codes in the header.
+CLASSES: dict[str, int] = {
+    "query": 1,      # request/reply, the sender blocks until the reply
+    "inform": 2,     # one-way to the one handler
+    "broadcast": 3,  # one-way to every subscriber
+    "goal": 4,       # reserved for the task layer
+    "command": 5,
+    "monitor": 6,
+    "failure": 7,
+    "decision": 8,
+}
+CLASS_CODES: dict[int, str] = {v: k for k, v in CLASSES.items()}
+
+FLAG_LOG_DATA = 0x0001  # ask central to keep the body in the message log
+
+_FIXED = struct.Struct("<BBHQQI")  # version, class, flags, id, parent, timeout_ms
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    """The header that travels as a zenoh attachment with every message."""
+
+    cls: int
+    id: int
+    sender: str
+    name: str
+    parent: int = 0
+    timeout_ms: int = 0
+    flags: int = 0
+    version: int = PROTOCOL_VERSION
+
+
+def pack_header(cls: int, id: int, sender: bytes, name: bytes, parent: int = 0,
+                timeout_ms: int = 0, flags: int = 0) -> bytes:
+    """Header bytes: 24 fixed bytes, then sender and name, each a u8 length + UTF-8."""
+    return b"".join((_FIXED.pack(PROTOCOL_VERSION, cls, flags, id, parent, timeout_ms),
+                     bytes((len(sender),)), sender, bytes((len(name),)), name))
+
+
+def unpack_header(buf: bytes) -> Header:
+    """Decode header bytes; raises ValueError with a reason on anything malformed."""
+    if len(buf) < _FIXED.size + 2:
+        raise ValueError(f"header too short ({len(buf)} bytes, need at least {_FIXED.size + 2})")
+    version, cls, flags, mid, parent, timeout_ms = _FIXED.unpack_from(buf)
+    if version != PROTOCOL_VERSION:
+        raise ValueError(f"protocol version {version} not supported (central speaks {PROTOCOL_VERSION})")
+    at = _FIXED.size
+    slen = buf[at]
+    sender = buf[at + 1: at + 1 + slen]
+    at += 1 + slen
+    if at >= len(buf):
+        raise ValueError("header truncated in the sender name")
+    nlen = buf[at]
+    name = buf[at + 1: at + 1 + nlen]
+    if len(sender) != slen or len(name) != nlen or at + 1 + nlen != len(buf):
+        raise ValueError("header length fields do not match its size")
+    return Header(cls, mid, sender.decode("utf-8"), name.decode("utf-8"), parent, timeout_ms, flags, version)
+
+
+def error_payload(kind: str, message: str, **context: Any) -> bytes:
+    """The JSON body of an error reply: {"kind", "message", ...context}."""
+    return json.dumps({"kind": kind, "message": message, **context}).encode()
+
+
+def parse_error_payload(raw: bytes) -> dict[str, Any]:
+    """Decode an error reply; zenoh's own errors (e.g. b"Timeout") become a dict too."""
+    try:
+        doc = json.loads(raw)
+        if isinstance(doc, dict) and "kind" in doc:
+            return doc
+    except ValueError:
+        pass
+    text = raw.decode("utf-8", "replace")
+    kind = "timeout" if text.strip().lower() == "timeout" else "error"
+    return {"kind": kind, "message": text}
+
+
+# -- key expressions --------------------------------------------------------------
+
+def key_msg(name: str) -> str:
+    """Where a module sends a message to central."""
+    return f"{PREFIX}/central/msg/{name}"
+
+
+def key_handle(module: str) -> str:
+    """The queryable a module declares to receive the messages central routes to it."""
+    return f"{PREFIX}/handle/{module}"
+
+
+def key_alive(module: str, instance: str) -> str:
+    """A module's liveliness token."""
+    return f"{PREFIX}/alive/{module}/{instance}"
+
+
+def key_ctl(op: str) -> str:
+    """Central's control operations (register, describe, modules, ping, ...)."""
+    return f"{PREFIX}/central/ctl/{op}"
+
+
+def key_bb(op: str) -> str:
+    """Central's blackboard operations."""
+    return f"{PREFIX}/central/bb/{op}"
+
+
+def key_change(key: str) -> str:
+    """Where central publishes a change of blackboard key ``a.b.c``: tca/bb/change/a/b/c."""
+    return f"{PREFIX}/bb/change/" + key.replace(".", "/")
+
+
+def pattern_to_keyexpr(pattern: str) -> str:
+    """A blackboard pattern (``hero.cup.*``, ``rover.**``) as a zenoh key expression."""
+    return f"{PREFIX}/bb/change/" + pattern.replace(".", "/")
+
+
+# -- configuration ------------------------------------------------------------------
+
+def central_address(connect: str | None = None) -> str:
+    """--connect, else $TCA_CENTRAL, else the default tcp/127.0.0.1:7447."""
+    return connect or os.environ.get("TCA_CENTRAL") or DEFAULT_CENTRAL
+
+
+def _base_config(mode: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    # tca systems never find each other by multicast: central is named explicitly.
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def client_config(connect: str | None = None) -> zenoh.Config:
+    """A module's session: a zenoh client of central's router."""
+    conf = _base_config("client")
+    conf.insert_json5("connect/endpoints", json.dumps([central_address(connect)]))
+    return conf
+
+
+def router_config(listen: str) -> zenoh.Config:
+    """Central's session: a zenoh router listening at ``listen``."""
+    conf = _base_config("router")
+    conf.insert_json5("listen/endpoints", json.dumps([listen]))
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    return conf

@@ -1,0 +1,447 @@
+"""The Python module SDK: a tca module connects to central and sends and handles messages.
+
+    from modules import Module
+
+    with Module("ranger") as m:               # connects on enter, closes on exit
+        @m.handler("range", format="{x: double, y: double}", reply_format="double")
+        def range_to(p):
+            return (p["x"] ** 2 + p["y"] ** 2) ** 0.5
+        m.run()                               # serve until Ctrl-C or close()
+
+    with Module("asker").connect() as m:
+        print(m.query("range", {"x": 3.0, "y": 4.0}, timeout=2.0))   # 5.0
+
+Lifecycle: the constructor does no I/O; ``connect()`` opens the zenoh client session,
+declares the module's liveliness token and queryable and registers its messages;
+``close()`` withdraws all of it. Handlers registered after connect() are registered
+with central at once.
+
+Handlers run on worker threads of the module (as many as the module's largest
+resource capacity), never on zenoh's own threads, so a handler may itself send
+queries. A handler declared ``inline=True`` runs directly in zenoh's callback: the
+lowest latency, for short handlers that never block or send messages.
+"""
+from __future__ import annotations
+
+import inspect
+import itertools
+import json
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import zenoh
+
+from .errors import (DataError, MessageError, NotConnected, Refused, TcaError, Timeout,
+                     error_from_kind)
+from .formats import Format, FormatRegistry
+from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
+                       key_alive, key_ctl, key_handle, key_msg, pack_header, parse_error_payload,
+                       unpack_header)
+
+__all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
+
+log = logging.getLogger("tca.module")
+
+DEFAULT_TIMEOUT = 10.0
+_NONE = zenoh.ConsolidationMode.NONE
+_GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central's typed error wins
+
+
+@dataclass
+class Context:
+    """What a handler may want to know about the message it handles."""
+
+    name: str
+    sender: str
+    id: int
+    parent: int
+    deadline: float  # time.monotonic() by which the answer is due
+    module: "Module"
+
+
+@dataclass
+class _Handler:
+    name: str
+    cls: str
+    format: str
+    reply_format: str
+    fn: Callable[..., Any]
+    resource: str | None
+    inline: bool
+    wants_ctx: bool
+    fmt: Format | None = None
+    rfmt: Format | None = None
+
+
+@dataclass
+class _MsgInfo:
+    cls: str
+    fmt: Format | None
+    rfmt: Format | None
+    key: str
+    name_b: bytes
+    code: int
+
+
+class Pending:
+    """A message sent without waiting; ``result()`` waits for the answer."""
+
+    def __init__(self) -> None:
+        self._ev = threading.Event()
+        self._value: Any = None
+        self._error: BaseException | None = None
+        self._decode: Callable[[bytes], Any] | None = None
+
+    def _set(self, value: Any = None, error: BaseException | None = None) -> None:
+        if not self._ev.is_set():
+            self._value, self._error = value, error
+            self._ev.set()
+
+    def done(self) -> bool:
+        return self._ev.is_set()
+
+    def result(self, timeout: float | None = None) -> Any:
+        if not self._ev.wait(timeout):
+            raise Timeout("no answer yet")
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+class Module:
+    """A tca module: see the module docstring. Context manager (connects on enter)."""
+
+    def __init__(self, name: str, connect: str | None = None, *, capacity: int = 1,
+                 timeout: float = DEFAULT_TIMEOUT, lang: str = "python") -> None:
+        self.name = name
+        self.address = central_address(connect)
+        self.capacity = capacity
+        self.timeout = timeout
+        self.lang = lang
+        self.instance = uuid.uuid4().hex[:12]
+        self.formats = FormatRegistry()
+        self._named_formats: dict[str, str] = {}
+        self._handlers: dict[str, _Handler] = {}
+        self._defines: dict[str, dict[str, Any]] = {}
+        self._resources: dict[str, int] = {name: capacity}
+        self._info: dict[str, _MsgInfo] = {}
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._work: queue.SimpleQueue = queue.SimpleQueue()
+        self._workers: list[threading.Thread] = []
+        self._ids = itertools.count(1)
+        self._closed = threading.Event()
+        self._name_b = name.encode()
+        self._lock = threading.Lock()
+        from .bbclient import BlackboardClient
+        self.bb = BlackboardClient(self)
+
+    # -- declaring --------------------------------------------------------------------
+    def define_format(self, name: str, text: str) -> None:
+        """A named format that this module's messages may refer to."""
+        self.formats.define(name, text)
+        self._named_formats[name] = text
+        if self._session is not None:
+            self._register({"formats": {name: text}})
+
+    def resource(self, name: str, capacity: int = 1) -> None:
+        """Create (or resize) a resource of this module; handlers may be attached to it."""
+        self._resources[name] = capacity
+        if self._session is not None:
+            self._register({"resources": [{"name": name, "capacity": capacity}]})
+            self._ensure_workers()
+
+    def define(self, name: str, cls: str = "query", format: str = "", reply_format: str = "") -> None:
+        """Define a message this module sends but does not handle."""
+        if cls not in CLASSES:
+            raise Refused(f"unknown message class {cls!r}; known: {', '.join(CLASSES)}")
+        spec = {"name": name, "class": cls, "format": format, "reply_format": reply_format, "handle": False}
+        self._defines[name] = spec
+        if self._session is not None:
+            self._register({"messages": [spec]})
+
+    def handler(self, name: str, *, cls: str = "query", format: str = "", reply_format: str = "",
+                resource: str | None = None, inline: bool = False) -> Callable[[Callable], Callable]:
+        """Decorator: handle message ``name``. The function gets the decoded data (and a
+        :class:`Context` if it takes a second argument) and returns the reply value."""
+        if cls not in CLASSES:
+            raise Refused(f"unknown message class {cls!r}; known: {', '.join(CLASSES)}")
+
+        def deco(fn: Callable) -> Callable:
+            try:
+                wants_ctx = len(inspect.signature(fn).parameters) >= 2
+            except (TypeError, ValueError):
+                wants_ctx = False
+            h = _Handler(name, cls, format or "", reply_format or "", fn, resource, inline, wants_ctx)
+            h.fmt = self.formats.compile(h.format) if h.format else None
+            h.rfmt = self.formats.compile(h.reply_format) if h.reply_format else None
+            self._handlers[name] = h
+            if self._session is not None:
+                self._register({"messages": [self._spec(h)]})
+            return fn
+
+        return deco
+
+    def subscribe(self, name: str, *, format: str = "", inline: bool = False) -> Callable[[Callable], Callable]:
+        """Decorator: receive every ``broadcast`` of message ``name``."""
+        return self.handler(name, cls="broadcast", format=format, inline=inline)
+
+    @staticmethod
+    def _spec(h: _Handler) -> dict[str, Any]:
+        spec: dict[str, Any] = {"name": h.name, "class": h.cls, "format": h.format,
+                                "reply_format": h.reply_format, "handle": True}
+        if h.resource:
+            spec["resource"] = h.resource
+        return spec
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def connect(self, retry_for: float = 5.0) -> "Module":
+        """Open the session, declare presence, register. Raises NotConnected."""
+        if self._session is not None:
+            return self
+        deadline = time.monotonic() + retry_for
+        last: Exception | None = None
+        while True:
+            try:
+                self._session = zenoh.open(client_config(self.address))
+                break
+            except Exception as e:  # zenoh.ZError: nothing listens there (yet)
+                last = e
+                if time.monotonic() >= deadline:
+                    raise NotConnected(f"module {self.name!r}: cannot reach central at {self.address}: {e} "
+                                       "(is `tca central` running? set --connect or TCA_CENTRAL)") from e
+                time.sleep(0.1)
+        s = self._session
+        self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
+        self._decls.append(s.declare_queryable(key_handle(self.name), self._on_handle))
+        try:
+            self._register({
+                "formats": dict(self._named_formats),
+                "resources": [{"name": n, "capacity": c} for n, c in self._resources.items()],
+                "messages": [self._spec(h) for h in self._handlers.values()] + list(self._defines.values()),
+            })
+        except BaseException:
+            self.close()
+            raise
+        self._ensure_workers()
+        del last
+        return self
+
+    def _ensure_workers(self) -> None:
+        want = max(self._resources.values() or [1])
+        while len(self._workers) < want:
+            t = threading.Thread(target=self._worker, name=f"{self.name}-handler-{len(self._workers)}",
+                                 daemon=True)
+            t.start()
+            self._workers.append(t)
+
+    def close(self) -> None:
+        """Withdraw from central and close the session. Safe to call twice."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        for _ in self._workers:
+            self._work.put(None)
+        if self._session is not None:
+            try:
+                self._ctl("unregister", {"module": self.name, "instance": self.instance}, timeout=1.0)
+            except TcaError:
+                pass
+            for d in reversed(self._decls):
+                try:
+                    d.undeclare()
+                except Exception:
+                    pass
+            self._decls.clear()
+            for t in self._workers:
+                t.join(timeout=2.0)
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> "Module":
+        return self.connect()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def run(self, handle_signals: bool = True) -> None:
+        """Serve until close() or SIGINT/SIGTERM."""
+        if self._session is None:
+            self.connect()
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: self._closed.set())
+        while not self._closed.wait(0.2):
+            pass
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise NotConnected(f"module {self.name!r} is not connected (call connect() or use `with`)")
+        return self._session
+
+    # -- talking to central ---------------------------------------------------------------
+    def _call(self, key: str, body: bytes, timeout: float, attachment: bytes | None = None) -> bytes:
+        replies = self.session.get(key, payload=body, attachment=attachment, timeout=timeout,
+                                   consolidation=_NONE)
+        for r in replies:
+            if r.ok is not None:
+                return r.ok.payload.to_bytes()
+            err = parse_error_payload(r.err.payload.to_bytes())
+            raise error_from_kind(err.get("kind", "error"), err.get("message", ""),
+                                  msg=err.get("msg", ""), module=err.get("module", ""), data=err)
+        raise NotConnected(f"module {self.name!r}: central at {self.address} did not answer on {key}")
+
+    def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
+        return json.loads(self._call(key_ctl(op), json.dumps(req).encode(), timeout))
+
+    def _register(self, part: dict[str, Any]) -> Any:
+        req = {"protocol": PROTOCOL_VERSION, "module": self.name, "instance": self.instance,
+               "pid": os.getpid(), "lang": self.lang, **part}
+        return self._ctl("register", req)
+
+    def _msginfo(self, name: str) -> _MsgInfo:
+        info = self._info.get(name)
+        if info is not None:
+            return info
+        desc = self._ctl("describe", {"name": name})
+        for fname, text in desc.get("formats", {}).items():
+            if fname not in self.formats.names():
+                try:
+                    self.formats.define(fname, text)
+                except TcaError:
+                    pass
+        fmt = self.formats.compile(desc["format"]) if desc["format"] else None
+        rfmt = self.formats.compile(desc["reply_format"]) if desc["reply_format"] else None
+        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(name), name.encode(), CLASSES[desc["class"]])
+        self._info[name] = info
+        return info
+
+    def _send(self, name: str, data: Any, timeout: float | None, parent: int,
+              want: str | None) -> tuple[_MsgInfo, zenoh.Session, bytes, bytes, float]:
+        info = self._msginfo(name)
+        if want is not None and info.cls != want and not (want == "inform" and info.cls in ("goal", "command")):
+            raise Refused(f"message {name!r} is a {info.cls} message, not a {want}", msg=name)
+        try:
+            body = info.fmt.encode(data) if info.fmt is not None else b""
+        except DataError as e:
+            raise DataError(f"message {name!r}: {e}") from e
+        if info.fmt is None and data is not None:
+            raise DataError(f"message {name!r} carries no data (no format), got {type(data).__name__}")
+        t = self.timeout if timeout is None else timeout
+        att = pack_header(info.code, next(self._ids), self._name_b, info.name_b, parent, int(t * 1000))
+        return info, self.session, body, att, t
+
+    def query(self, name: str, data: Any = None, timeout: float | None = None, *, parent: int = 0) -> Any:
+        """Send query ``name`` and block until its reply (decoded) or a MessageError."""
+        info, s, body, att, t = self._send(name, data, timeout, parent, "query")
+        for r in s.get(info.key, payload=body, attachment=att, timeout=t + _GRACE, consolidation=_NONE):
+            if r.ok is not None:
+                raw = r.ok.payload.to_bytes()
+                return info.rfmt.decode(raw) if info.rfmt is not None else None
+            err = parse_error_payload(r.err.payload.to_bytes())
+            raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
+                                  module=err.get("module", ""), data=err.get("data"))
+        raise Timeout(f"query {name!r}: no answer from central at {self.address} within {t:.3g} s",
+                      msg=name)
+
+    def query_async(self, name: str, data: Any = None, timeout: float | None = None, *,
+                    parent: int = 0) -> Pending:
+        """Send query ``name`` without blocking; the returned Pending gives the reply."""
+        info, s, body, att, t = self._send(name, data, timeout, parent, "query")
+        p = Pending()
+
+        def on_reply(r: zenoh.Reply) -> None:
+            if r.ok is not None:
+                try:
+                    raw = r.ok.payload.to_bytes()
+                    p._set(info.rfmt.decode(raw) if info.rfmt is not None else None)
+                except DataError as e:
+                    p._set(error=e)
+            else:
+                err = parse_error_payload(r.err.payload.to_bytes())
+                p._set(error=error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
+                                             module=err.get("module", "")))
+
+        def on_done() -> None:
+            p._set(error=Timeout(f"query {name!r}: no answer from central within {t:.3g} s", msg=name))
+
+        s.get(info.key, zenoh.handlers.Callback(on_reply, on_done), payload=body, attachment=att,
+              timeout=t + _GRACE, consolidation=_NONE)
+        return p
+
+    def inform(self, name: str, data: Any = None, *, parent: int = 0) -> None:
+        """Send one-way message ``name``; returns once central accepted it."""
+        info, s, body, att, t = self._send(name, data, None, parent, "inform")
+        self._accepted(name, s, info.key, body, att)
+
+    def broadcast(self, name: str, data: Any = None) -> None:
+        """Send ``name`` to every subscriber; returns once central accepted it."""
+        info, s, body, att, t = self._send(name, data, None, 0, "broadcast")
+        self._accepted(name, s, info.key, body, att)
+
+    def _accepted(self, name: str, s: zenoh.Session, key: str, body: bytes, att: bytes) -> None:
+        for r in s.get(key, payload=body, attachment=att, timeout=5.0, consolidation=_NONE):
+            if r.ok is not None:
+                return
+            err = parse_error_payload(r.err.payload.to_bytes())
+            raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name)
+        raise NotConnected(f"message {name!r}: central at {self.address} did not answer")
+
+    # -- handling ------------------------------------------------------------------------
+    def _on_handle(self, q: zenoh.Query) -> None:
+        att = q.attachment
+        try:
+            h = unpack_header(att.to_bytes() if att is not None else b"")
+        except ValueError as e:
+            q.reply_err(error_payload("bad_request", f"module {self.name!r}: bad header: {e}"))
+            q.drop()
+            return
+        handler = self._handlers.get(h.name)
+        if handler is None:
+            q.reply_err(error_payload("no_handler", f"module {self.name!r} has no handler for {h.name!r}"))
+            q.drop()
+            return
+        if handler.inline:
+            self._dispatch(q, h, handler)
+        else:
+            self._work.put((q, h, handler))
+
+    def _worker(self) -> None:
+        while True:
+            item = self._work.get()
+            if item is None:
+                return
+            self._dispatch(*item)
+
+    def _dispatch(self, q: zenoh.Query, h: Any, handler: _Handler) -> None:
+        try:
+            pl = q.payload
+            raw = pl.to_bytes() if pl is not None else b""
+            data = handler.fmt.decode(raw) if handler.fmt is not None else None
+            if handler.wants_ctx:
+                ctx = Context(h.name, h.sender, h.id, h.parent,
+                              time.monotonic() + (h.timeout_ms or 0) / 1000.0, self)
+                out = handler.fn(data, ctx)
+            else:
+                out = handler.fn(data)
+            if handler.rfmt is not None:
+                body = handler.rfmt.encode(out)
+            else:
+                body = b""
+            q.reply(q.key_expr, body)
+        except MessageError as e:
+            q.reply_err(error_payload(e.kind, f"{e}", module=self.name))
+        except Exception as e:
+            log.exception("handler %s of module %s failed", h.name, self.name)
+            q.reply_err(error_payload("handler_failed", f"{type(e).__name__}: {e}", module=self.name))
+        finally:
+            q.drop()

@@ -1,0 +1,463 @@
+"""Central control: the zenoh router session that every message passes through.
+
+Central decides when, and by which module, each message is handled. A message from a
+module arrives as a zenoh query on ``tca/central/msg/<name>``; central checks it
+against the message's definition and format, puts it in the queue of the handler's
+resource, and forwards it (asynchronously, never blocking) as a query to the handler
+module's ``tca/handle/<module>`` queryable when the resource has capacity. The
+handler's answer goes back to the sender; every message is logged.
+
+Lifecycle: ``Central(...)`` does no I/O; ``start()`` opens the router session and the
+database; ``close()`` stops everything. It is a context manager.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import os
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from modules.errors import DataError, Refused, TcaError
+from modules.protocol import (CLASS_CODES, FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
+                              key_ctl, pack_header, parse_error_payload, router_config, unpack_header)
+
+from .msglog import MessageLog
+from .registry import MessageDef, Registry, Resource
+
+__all__ = ["Central", "DEFAULT_TIMEOUT"]
+
+log = logging.getLogger("tca.central")
+
+DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
+_NONE = zenoh.ConsolidationMode.NONE
+
+
+@dataclass(eq=False)
+class Job:
+    """One delivery of a message to one handler module."""
+
+    query: Any                 # the sender's zenoh Query, None once answered (inform/broadcast: at once)
+    mdef: MessageDef
+    header: Header
+    module: str
+    resource: Resource
+    payload: bytes
+    received: float            # time.time() at central
+    t0: float                  # perf_counter at central
+    deadline: float            # perf_counter deadline
+    id: int = 0
+    state: str = "new"         # new -> queued -> running -> done (or new/queued -> done)
+    reply_size: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Central:
+    """The central control. ``listen`` is a zenoh endpoint such as tcp/127.0.0.1:7447."""
+
+    def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
+                 log_data: bool = False) -> None:
+        self.listen = listen
+        self.db_path = db
+        self.log_data = log_data
+        self.registry = Registry()
+        self._lock = threading.RLock()
+        self._ids = itertools.count(1)
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._log: MessageLog | None = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._bb = None  # router.bbservice.BlackboardService
+        self.started_at = 0.0
+        self.stats = {"received": 0, "forwarded": 0, "errors": 0}
+
+    # -- lifecycle ------------------------------------------------------------------
+    def start(self) -> "Central":
+        from .bbservice import BlackboardService
+
+        self.started_at = time.time()
+        self._session = zenoh.open(router_config(self.listen))
+        s = self._session
+        self._bb = BlackboardService(self, self.db_path)
+        log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
+        log_conn.execute("PRAGMA journal_mode=WAL")
+        log_conn.execute("PRAGMA synchronous=NORMAL")
+        self._log = MessageLog(log_conn)
+        self._bb.start()
+        self._decls += [
+            s.declare_queryable("tca/central/msg/*", self._on_message),
+            s.declare_queryable("tca/central/ctl/*", self._on_ctl),
+            s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
+        ]
+        self._decls.append(s.declare_queryable("tca/central/bb/*", self._bb.on_query))
+        for target in (self._sweeper, self._log_writer):
+            t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("central listening on %s, db %s", self.listen, self.db_path)
+        return self
+
+    def close(self) -> None:
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with the session
+                pass
+        self._decls.clear()
+        if self._bb is not None:
+            self._bb.close()
+        if self._log is not None:
+            self._log.flush()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> "Central":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def wait(self) -> None:
+        """Block until close() is called from another thread or a signal handler."""
+        while not self._stop.wait(0.5):
+            pass
+
+    @property
+    def session(self) -> zenoh.Session:
+        assert self._session is not None, "central is not started"
+        return self._session
+
+    # -- routing: the hot path ------------------------------------------------------------
+    def _on_message(self, query: zenoh.Query) -> None:
+        t0 = time.perf_counter()
+        self.stats["received"] += 1
+        att = query.attachment
+        try:
+            header = unpack_header(att.to_bytes() if att is not None else b"")
+        except ValueError as e:
+            self._reply_error(query, "bad_request", f"central: bad message header on {query.key_expr}: {e}")
+            return
+        mdef = self.registry.messages.get(header.name)
+        if mdef is None:
+            self._reply_error(query, "unknown_message",
+                              f"unknown message {header.name!r} from {header.sender!r}: no module defined it",
+                              msg=header.name)
+            return
+        pl = query.payload
+        payload = pl.to_bytes() if pl is not None else b""
+        fmt = mdef.format
+        if fmt is not None or payload:
+            try:
+                if fmt is None:
+                    raise DataError(f"message {mdef.name!r} carries no data but {len(payload)} bytes came")
+                fmt.check(payload)
+            except DataError as e:
+                self._reply_error(query, "bad_data",
+                                  f"message {mdef.name!r} from {header.sender!r}: data does not fit "
+                                  f"format {mdef.format_text!r}: {e}", msg=mdef.name)
+                return
+        timeout = header.timeout_ms / 1000.0 if header.timeout_ms else DEFAULT_TIMEOUT
+        cls = mdef.cls
+        handlers = self.registry.handlers.get(mdef.name)
+        if not handlers:
+            self._reply_error(query, "no_handler",
+                              f"message {mdef.name!r} from {header.sender!r}: no module handles it now",
+                              msg=mdef.name)
+            return
+        received = time.time()
+        if cls == "query":
+            self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,  # type: ignore[arg-type]
+                             t0 + timeout))
+            return
+        # inform, broadcast (and the task classes until the task layer owns them): accepted now
+        query.reply(query.key_expr, b"")
+        query.drop()
+        for module in (handlers if cls == "broadcast" else handlers[:1]):
+            self._submit(Job(None, mdef, header, module, None, payload, received, t0,  # type: ignore[arg-type]
+                             t0 + timeout))
+
+    def _submit(self, job: Job) -> None:
+        with self._lock:
+            info = self.registry.modules.get(job.module)
+            if info is None:
+                res = None
+            else:
+                res = self.registry.resources.get(info.handles.get(job.mdef.name, job.module))
+            if res is None:
+                start = None
+            else:
+                job.resource = res
+                job.id = next(self._ids)
+                if res.in_use < res.capacity and not res.queue:
+                    res.in_use += 1
+                    job.state = "running"
+                    start = job
+                else:
+                    res.queue.append(job)
+                    job.state = "queued"
+                    start = None
+        if res is None:
+            self._finish(job, "no_handler", f"message {job.mdef.name!r}: module {job.module!r} is gone")
+            return
+        if start is not None:
+            self._forward(start)
+
+    def _forward(self, job: Job) -> None:
+        info = self.registry.modules.get(job.module)
+        if job.resource is None:
+            info = None
+        remaining = job.deadline - time.perf_counter()
+        if info is None or remaining <= 0:
+            if info is None:
+                self._finish(job, "module_died", f"message {job.mdef.name!r}: module {job.module!r} is gone")
+            else:
+                self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out "
+                                             "while waiting in the queue of resource "
+                                             f"{job.resource.name!r}")
+            return
+        info.in_flight.add(job)
+        h = job.header
+        att = pack_header(job.mdef.code, job.id, h.sender.encode(), h.name.encode(), h.parent,
+                          int(remaining * 1000), h.flags)
+        self.stats["forwarded"] += 1
+
+        def on_reply(reply: zenoh.Reply, job: Job = job) -> None:
+            if job.state == "done":
+                return
+            ok = reply.ok
+            if ok is not None:
+                body = ok.payload.to_bytes()
+                job.reply_size = len(body)
+                rfmt = job.mdef.reply_format
+                if job.query is not None and rfmt is not None:
+                    try:
+                        rfmt.check(body)
+                    except DataError as e:
+                        self._finish(job, "handler_failed",
+                                     f"message {job.mdef.name!r}: the reply of {job.module!r} does not fit "
+                                     f"reply format {job.mdef.reply_format_text!r}: {e}")
+                        return
+                self._finish(job, "ok", None, body)
+            else:
+                err = parse_error_payload(reply.err.payload.to_bytes())
+                kind = err.get("kind", "handler_failed")
+                if kind == "timeout":
+                    text = (f"message {job.mdef.name!r} to {job.module!r}: no answer within "
+                            f"{(job.deadline - job.t0):.3g} s")
+                else:
+                    kind = kind if kind != "error" else "handler_failed"
+                    text = f"message {job.mdef.name!r}: handler {job.module!r} failed: {err.get('message', '')}"
+                self._finish(job, kind, text, data=err.get("data"))
+
+        def on_done(job: Job = job) -> None:
+            if job.state != "done":
+                alive = job.module in self.registry.modules
+                self._finish(job, "no_handler" if alive else "module_died",
+                             f"message {job.mdef.name!r}: module {job.module!r} did not answer "
+                             + ("(its handler is not declared)" if alive else "(it is gone)"))
+
+        try:
+            self.session.get(info.key, zenoh.handlers.Callback(on_reply, on_done), payload=job.payload,
+                             attachment=att, timeout=remaining, consolidation=_NONE)
+        except Exception as e:  # zenoh refused (session closing): fail the job, never the router
+            self._finish(job, "error", f"message {job.mdef.name!r}: central could not forward to "
+                                       f"{job.module!r}: {e}")
+
+    def _finish(self, job: Job, outcome: str, error: str | None, body: bytes = b"",
+                data: Any = None) -> None:
+        """Answer the sender, free the resource, start the next waiting job, log."""
+        with self._lock:
+            if job.state == "done":
+                return
+            state, job.state = job.state, "done"
+            info = self.registry.modules.get(job.module)
+            if info is not None:
+                info.in_flight.discard(job)
+            nxt = None
+            res = job.resource
+            if res is not None and state == "queued":
+                try:
+                    res.queue.remove(job)
+                except ValueError:
+                    pass
+            elif res is not None and state == "running":
+                res.in_use -= 1
+                res.handled += 1
+                if res.queue and res.in_use < res.capacity:
+                    nxt = res.queue.popleft()
+                    nxt.state = "running"
+                    res.in_use += 1
+        q = job.query
+        if q is not None:
+            job.query = None
+            try:
+                if outcome == "ok":
+                    q.reply(q.key_expr, body)
+                else:
+                    ctx: dict[str, Any] = {"msg": job.mdef.name, "module": job.module}
+                    if data is not None:
+                        ctx["data"] = data
+                    q.reply_err(error_payload(outcome, error or outcome, **ctx))
+                q.drop()
+            except Exception:  # the sender's query is gone; nothing to answer
+                pass
+        if outcome != "ok":
+            self.stats["errors"] += 1
+            log.debug("%s", error)
+        lg = self._log
+        if lg is not None:
+            lg.append((job.received, job.mdef.cls, job.mdef.name, job.header.sender, job.module, outcome,
+                       (time.perf_counter() - job.t0) * 1000.0, len(job.payload), job.reply_size,
+                       job.header.parent, error,
+                       job.payload if (self.log_data or job.header.flags & FLAG_LOG_DATA) else None))
+        if nxt is not None:
+            self._forward(nxt)
+
+    def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
+        self.stats["errors"] += 1
+        try:
+            query.reply_err(error_payload(kind, text, **ctx))
+            query.drop()
+        except Exception:
+            pass
+        lg = self._log
+        if lg is not None:
+            lg.append((time.time(), "?", ctx.get("msg", "?"), "?", None, kind, None, 0, 0, 0, text, None))
+
+    # -- module presence --------------------------------------------------------------
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 4:
+            return
+        _, _, name, instance = parts
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.module_gone(name, instance, "its liveliness token was withdrawn (exited or killed)")
+
+    def module_gone(self, name: str, instance: str | None, why: str) -> None:
+        """Unregister a module and fail everything pending on it."""
+        with self._lock:
+            info = self.registry.modules.get(name)
+            if info is None or (instance is not None and info.instance != instance):
+                return
+            pending = list(info.in_flight)
+            queued = [j for r in self.registry.resources.values() if r.owner == name for j in r.queue]
+            for r in self.registry.resources.values():
+                if r.owner == name:
+                    r.queue.clear()
+            self.registry.remove_module(name)
+        log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending), len(queued))
+        for job in pending + queued:
+            job.resource = None  # type: ignore[assignment]  # gone with the module: nothing to release
+            self._finish(job, "module_died",
+                         f"message {job.mdef.name!r} from {job.header.sender!r}: handler module {name!r} "
+                         f"died before answering ({why})")
+
+    # -- control operations ---------------------------------------------------------------
+    def _on_ctl(self, query: zenoh.Query) -> None:
+        op = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
+            if not isinstance(req, dict):
+                raise Refused("the request body must be a JSON object")
+            fn = getattr(self, f"_ctl_{op}", None)
+            if fn is None:
+                raise Refused(f"unknown control operation {op!r}")
+            with self._lock:
+                out = fn(req)
+            query.reply(query.key_expr, json.dumps(out).encode())
+        except TcaError as e:
+            kind = getattr(e, "kind", "refused")
+            query.reply_err(error_payload(kind, str(e)))
+        except (ValueError, TypeError, KeyError) as e:
+            query.reply_err(error_payload("bad_request", f"central: bad {op} request: {e}"))
+        query.drop()
+
+    def _ctl_ping(self, req: dict[str, Any]) -> dict[str, Any]:
+        return {"ok": True, "protocol": PROTOCOL_VERSION, "pid": os.getpid(), "listen": self.listen,
+                "db": os.path.abspath(self.db_path), "started_at": self.started_at}
+
+    def _ctl_register(self, req: dict[str, Any]) -> dict[str, Any]:
+        name = req["module"]
+        if req.get("protocol", PROTOCOL_VERSION) != PROTOCOL_VERSION:
+            raise Refused(f"module {name!r} speaks protocol {req.get('protocol')}, central speaks "
+                          f"{PROTOCOL_VERSION}", module=name)
+        reg = self.registry
+        info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
+                              str(req.get("lang", "")))
+        for fname, text in (req.get("formats") or {}).items():
+            reg.define_format(fname, text, name)
+        for r in req.get("resources") or []:
+            reg.set_resource(name, r["name"], int(r.get("capacity", 1)))
+        out = []
+        for spec in req.get("messages") or []:
+            mdef = reg.define(spec, name)
+            if spec.get("handle", True):
+                reg.bind(name, mdef, spec.get("resource"))
+            out.append(mdef.name)
+        log.info("module %s registered %d message(s)", name, len(out))
+        return {"ok": True, "module": info.name, "messages": out}
+
+    def _ctl_describe(self, req: dict[str, Any]) -> dict[str, Any]:
+        mdef = self.registry.messages.get(req["name"])
+        if mdef is None:
+            from modules.errors import UnknownMessage
+            raise UnknownMessage(f"unknown message {req['name']!r}: no module defined it", msg=req["name"])
+        return dict(mdef.to_json(), handlers=list(self.registry.handlers.get(mdef.name, [])),
+                    formats={n: self.registry.formats.text(n) for n in self.registry.formats.names()})
+
+    def _ctl_modules(self, req: dict[str, Any]) -> dict[str, Any]:
+        snap = self.registry.snapshot()
+        snap["resources"] = [r.to_json() for r in self.registry.resources.values()]
+        snap["stats"] = dict(self.stats)
+        return snap
+
+    def _ctl_unregister(self, req: dict[str, Any]) -> dict[str, Any]:
+        name = req["module"]
+        threading.Thread(target=self.module_gone, args=(name, req.get("instance"), "it closed"),
+                         daemon=True).start()
+        return {"ok": True}
+
+    # -- background threads ---------------------------------------------------------------
+    def _sweeper(self) -> None:
+        """Time out messages that waited in a queue past their deadline."""
+        while not self._stop.wait(0.02):
+            now = time.perf_counter()
+            expired: list[Job] = []
+            with self._lock:
+                for res in self.registry.resources.values():
+                    if res.queue and any(j.deadline <= now for j in res.queue):
+                        keep = [j for j in res.queue if j.deadline > now]
+                        expired += [j for j in res.queue if j.deadline <= now]
+                        res.queue.clear()
+                        res.queue.extend(keep)
+                for j in expired:
+                    j.state = "expired"  # out of the queue already
+            for job in expired:
+                self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out after "
+                                             f"{job.deadline - job.t0:.3g} s waiting in the queue of "
+                                             f"resource {job.resource.name!r}")
+
+    def _log_writer(self) -> None:
+        while not self._stop.wait(0.2):
+            try:
+                if self._log is not None:
+                    self._log.flush()
+            except sqlite3.Error as e:
+                log.warning("message log write failed: %s", e)
+
+    # -- introspection used by tests and the CLI ------------------------------------------
+    def class_name(self, code: int) -> str:
+        return CLASS_CODES.get(code, "?")

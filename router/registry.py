@@ -1,0 +1,185 @@
+"""What central knows: connected modules, defined messages, named formats, resources.
+
+Pure data and bookkeeping; no zenoh here. The dispatcher (router/central.py) holds the
+one lock that guards these objects.
+"""
+from __future__ import annotations
+
+import re
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+from modules.errors import FormatError, Refused
+from modules.formats import Format, FormatRegistry
+from modules.protocol import CLASSES, key_handle
+
+__all__ = ["MessageDef", "ModuleInfo", "Resource", "Registry", "NAME_RE"]
+
+NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
+
+
+@dataclass
+class MessageDef:
+    name: str
+    cls: str
+    code: int
+    format_text: str
+    reply_format_text: str
+    format: Format | None
+    reply_format: Format | None
+    definer: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "class": self.cls, "format": self.format_text,
+                "reply_format": self.reply_format_text, "defined_by": self.definer}
+
+
+@dataclass
+class Resource:
+    """A named capacity at central; messages wait in ``queue`` (FIFO) until it is free."""
+
+    name: str
+    owner: str
+    capacity: int = 1
+    in_use: int = 0
+    queue: deque = field(default_factory=deque)
+    handled: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "owner": self.owner, "capacity": self.capacity,
+                "in_use": self.in_use, "queued": len(self.queue), "handled": self.handled}
+
+
+@dataclass
+class ModuleInfo:
+    name: str
+    instance: str
+    pid: int = 0
+    lang: str = ""
+    handles: dict[str, str] = field(default_factory=dict)  # message name -> resource name
+    connected_at: float = field(default_factory=time.time)
+    key: str = ""
+    alive: bool = True
+    in_flight: set = field(default_factory=set)             # jobs dispatched to it
+
+    def to_json(self, resources: dict[str, Resource]) -> dict[str, Any]:
+        return {"name": self.name, "instance": self.instance, "pid": self.pid, "lang": self.lang,
+                "connected_at": self.connected_at, "handles": sorted(self.handles),
+                "in_flight": len(self.in_flight),
+                "resources": [r.to_json() for r in resources.values() if r.owner == self.name]}
+
+
+class Registry:
+    """Modules, messages, formats and resources, with the rules for registering them."""
+
+    def __init__(self) -> None:
+        self.formats = FormatRegistry()
+        self.messages: dict[str, MessageDef] = {}
+        self.modules: dict[str, ModuleInfo] = {}
+        self.resources: dict[str, Resource] = {}
+        # message name -> handling module names (one for query/inform, many for broadcast)
+        self.handlers: dict[str, list[str]] = {}
+
+    # -- definitions ----------------------------------------------------------
+    def define(self, spec: dict[str, Any], definer: str) -> MessageDef:
+        name = spec.get("name", "")
+        if not isinstance(name, str) or not NAME_RE.match(name):
+            raise Refused(f"module {definer!r}: bad message name {name!r} (letters, digits, _ . -)",
+                          module=definer)
+        cls = spec.get("class", "query")
+        if cls not in CLASSES:
+            raise Refused(f"module {definer!r}: message {name!r} has unknown class {cls!r}; "
+                          f"known: {', '.join(CLASSES)}", msg=name, module=definer)
+        ftext = spec.get("format") or ""
+        rtext = spec.get("reply_format") or ""
+        try:
+            fmt = self.formats.compile(ftext) if ftext else None
+            rfmt = self.formats.compile(rtext) if rtext else None
+        except FormatError as e:
+            raise Refused(f"module {definer!r}: message {name!r}: {e}", msg=name, module=definer) from e
+        old = self.messages.get(name)
+        if old is not None:
+            same = (old.cls == cls and (old.format.text if old.format else "") == (fmt.text if fmt else "")
+                    and (old.reply_format.text if old.reply_format else "") == (rfmt.text if rfmt else ""))
+            if not same:
+                raise Refused(
+                    f"module {definer!r}: message {name!r} is already defined by {old.definer!r} as "
+                    f"{old.cls} {old.format_text!r} -> {old.reply_format_text!r}; "
+                    f"it cannot be redefined as {cls} {ftext!r} -> {rtext!r}", msg=name, module=definer)
+            return old
+        mdef = MessageDef(name, cls, CLASSES[cls], ftext, rtext, fmt, rfmt, definer)
+        self.messages[name] = mdef
+        return mdef
+
+    def define_format(self, name: str, text: str, definer: str) -> None:
+        try:
+            self.formats.define(name, text)
+        except FormatError as e:
+            raise Refused(f"module {definer!r}: named format {name!r}: {e}", module=definer) from e
+
+    # -- modules ----------------------------------------------------------------
+    def add_module(self, name: str, instance: str, pid: int = 0, lang: str = "") -> ModuleInfo:
+        if not NAME_RE.match(name):
+            raise Refused(f"bad module name {name!r} (letters, digits, _ . -)", module=name)
+        cur = self.modules.get(name)
+        if cur is not None and cur.instance == instance:
+            return cur
+        if cur is not None and cur.alive:
+            raise Refused(f"a module named {name!r} is already connected (pid {cur.pid}); "
+                          "module names must be unique", module=name)
+        info = ModuleInfo(name, instance, pid, lang, key=key_handle(name))
+        self.modules[name] = info
+        self.resources.setdefault(name, Resource(name, name))
+        return info
+
+    def set_resource(self, module: str, name: str, capacity: int) -> Resource:
+        if capacity < 1:
+            raise Refused(f"module {module!r}: resource {name!r} capacity must be >= 1, got {capacity}",
+                          module=module)
+        res = self.resources.get(name)
+        if res is not None and res.owner != module:
+            raise Refused(f"module {module!r}: resource {name!r} belongs to {res.owner!r}", module=module)
+        if res is None:
+            res = self.resources[name] = Resource(name, module, capacity)
+        res.capacity = capacity
+        return res
+
+    def bind(self, module: str, mdef: MessageDef, resource: str | None) -> None:
+        info = self.modules[module]
+        rname = resource or module
+        if rname not in self.resources:
+            raise Refused(f"module {module!r}: message {mdef.name!r} names unknown resource {rname!r}",
+                          msg=mdef.name, module=module)
+        handlers = self.handlers.setdefault(mdef.name, [])
+        if mdef.cls != "broadcast" and handlers and handlers != [module]:
+            raise Refused(f"module {module!r}: message {mdef.name!r} is already handled by "
+                          f"{handlers[0]!r}; a {mdef.cls} message has one handler",
+                          msg=mdef.name, module=module)
+        if module not in handlers:
+            handlers.append(module)
+        info.handles[mdef.name] = rname
+
+    def remove_module(self, name: str) -> ModuleInfo | None:
+        info = self.modules.pop(name, None)
+        if info is None:
+            return None
+        info.alive = False
+        for msg in info.handles:
+            hs = self.handlers.get(msg, [])
+            if name in hs:
+                hs.remove(name)
+            if not hs:
+                self.handlers.pop(msg, None)
+        for rname in [r.name for r in self.resources.values() if r.owner == name]:
+            del self.resources[rname]
+        return info
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "modules": [m.to_json(self.resources) for m in self.modules.values()],
+            "messages": [dict(m.to_json(), handlers=list(self.handlers.get(m.name, [])))
+                         for m in self.messages.values()],
+            "formats": {n: self.formats.text(n) for n in self.formats.names()},
+        }
