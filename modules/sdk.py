@@ -138,6 +138,7 @@ class Module:
         self._workers: list[threading.Thread] = []
         self._ids = itertools.count(1)
         self._closed = threading.Event()
+        self._stop = threading.Event()   # run() returns when set (close() or a signal)
         self._name_b = name.encode()
         self._lock = threading.Lock()
         from .bbclient import BlackboardClient
@@ -247,6 +248,7 @@ class Module:
         if self._closed.is_set():
             return
         self._closed.set()
+        self._stop.set()
         for _ in self._workers:
             self._work.put(None)
         if self._session is not None:
@@ -277,10 +279,14 @@ class Module:
             self.connect()
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: self._closed.set())
-        while not self._closed.wait(0.2):
+                signal.signal(sig, lambda *_: self._stop.set())
+        while not self._stop.wait(0.2):
             pass
         self.close()
+
+    def stop(self) -> None:
+        """Make run() return (from another thread or a handler)."""
+        self._stop.set()
 
     @property
     def session(self) -> zenoh.Session:

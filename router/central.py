@@ -263,11 +263,10 @@ class Central:
                 self._finish(job, kind, text, data=err.get("data"))
 
         def on_done(job: Job = job) -> None:
-            if job.state != "done":
-                alive = job.module in self.registry.modules
-                self._finish(job, "no_handler" if alive else "module_died",
-                             f"message {job.mdef.name!r}: module {job.module!r} did not answer "
-                             + ("(its handler is not declared)" if alive else "(it is gone)"))
+            if job.state != "done":  # the get ended with no reply: the module's queryable is gone
+                self._finish(job, "module_died",
+                             f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
+                             f"{job.module!r} did not answer (it exited or was killed)")
 
         try:
             self.session.get(info.key, zenoh.handlers.Callback(on_reply, on_done), payload=job.payload,

@@ -1,0 +1,71 @@
+"""Shared fixtures: a real central on a free loopback port, module processes, cleanup."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from tools import procs  # noqa: E402
+
+
+class CentralProc:
+    def __init__(self, tmp: Path) -> None:
+        self.port = procs.free_port()
+        self.address = f"tcp/127.0.0.1:{self.port}"
+        self.db = tmp / "central.db"
+        self.log = tmp / "central.log"
+        self.proc: subprocess.Popen | None = None
+        self.children: list[subprocess.Popen] = []
+
+    def start(self) -> "CentralProc":
+        self.proc = procs.start_central(self.port, self.db, log=self.log)
+        return self
+
+    def spawn(self, args: list[str], name: str = "module") -> subprocess.Popen:
+        p = procs.start_python(args, address=self.address, log=self.db.parent / f"{name}.log")
+        self.children.append(p)
+        return p
+
+    def stop(self) -> None:
+        for p in self.children:
+            procs.stop(p)
+        if self.proc is not None:
+            procs.stop(self.proc)
+        procs.close_probes()
+
+    def output(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+
+@pytest.fixture
+def central(tmp_path: Path) -> Iterator[CentralProc]:
+    c = CentralProc(tmp_path).start()
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+@pytest.fixture
+def module_factory(central: CentralProc):
+    """Make connected in-process modules that are closed at the end of the test."""
+    from modules.sdk import Module
+
+    made: list[Module] = []
+
+    def make(name: str, **kw) -> Module:
+        m = Module(name, connect=central.address, **kw)
+        made.append(m)
+        return m
+
+    yield make
+    for m in made:
+        m.close()

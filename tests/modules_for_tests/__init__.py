@@ -1,0 +1,1 @@
+"""Small module programs that integration tests start as separate processes."""

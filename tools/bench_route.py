@@ -1,0 +1,109 @@
+"""`tca bench route`: the cost of central's routing against a raw zenoh round trip.
+
+One run starts its own central and a handler process; this process is the client.
+Routed: module.query() -> central -> handler module -> central -> back. Raw: a zenoh
+get from the same client session to a queryable in the handler process, through the
+same router. Both are measured in alternating blocks so drift hits both alike.
+"""
+from __future__ import annotations
+
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from modules.sdk import Module
+from tools import procs
+
+__all__ = ["run"]
+
+
+def _pct(xs: list[float], p: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(p * len(xs)))]
+
+
+def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str = "python",
+        progress: bool = False) -> dict[str, Any]:
+    tmp = Path(tempfile.mkdtemp(prefix="tca-bench-route-"))
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    central = procs.start_central(port, tmp / "bench.db", log=tmp / "central.log")
+    procs_started = [central]
+    try:
+        if handler == "python":
+            h = procs.start_python(["-m", "tools.bench_handler"], address=address, log=tmp / "handler.log")
+        elif handler == "rust":
+            from tools.rust import rust_bench_handler
+            h = rust_bench_handler(address, tmp / "handler.log")
+        else:
+            raise ValueError(f"unknown handler {handler!r}: python or rust")
+        procs_started.append(h)
+        procs.wait_for(lambda: procs.central_has(address, "bench.echo"), 60, "the bench handler to register")
+        with Module("bench-client", connect=address, timeout=5.0) as m:
+            s = m.session
+            data = (7, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+            body = m._msginfo("bench.echo").fmt.encode(data)
+            procs.wait_for(lambda: any(r.ok for r in s.get("bench/raw", payload=body, timeout=1.0)), 10,
+                           "the raw queryable")
+            querier = s.declare_querier("bench/raw", consolidation=zenoh.ConsolidationMode.NONE)
+            for _ in range(300):  # warm up both paths
+                m.query("bench.echo", data)
+                list(querier.get(payload=body))
+            routed: list[float] = []
+            raw: list[float] = []
+            threaded: list[float] = []
+            block = 250
+            pc = time.perf_counter
+            while len(routed) < n:
+                for _ in range(block):
+                    t = pc()
+                    m.query("bench.echo", data)
+                    routed.append(pc() - t)
+                for _ in range(block):
+                    t = pc()
+                    for r in querier.get(payload=body):
+                        r.ok
+                    raw.append(pc() - t)
+                for _ in range(block // 5):
+                    t = pc()
+                    m.query("bench.echo_threaded", data)
+                    threaded.append(pc() - t)
+            # throughput with many in flight
+            done = 0
+            inflight: list[Any] = []
+            t_end = pc() + qps_seconds
+            t0 = pc()
+            while pc() < t_end:
+                while len(inflight) < window:
+                    inflight.append(m.query_async("bench.echo", data))
+                p = inflight.pop(0)
+                p.result(10.0)
+                done += 1
+            for p in inflight:
+                p.result(10.0)
+                done += 1
+            elapsed = pc() - t0
+        us = 1e6
+        out = {
+            "handler": handler,
+            "n": len(routed),
+            "routed_p50_us": round(_pct(routed, 0.5) * us, 1),
+            "routed_p99_us": round(_pct(routed, 0.99) * us, 1),
+            "raw_p50_us": round(_pct(raw, 0.5) * us, 1),
+            "raw_p99_us": round(_pct(raw, 0.99) * us, 1),
+            "ratio": round(_pct(routed, 0.5) / _pct(raw, 0.5), 3),
+            "routed_threaded_p50_us": round(_pct(threaded, 0.5) * us, 1),
+            "routed_qps": round(done / elapsed),
+            "in_flight": window,
+            "body_bytes": len(body),
+            "mean_routed_us": round(statistics.fmean(routed) * us, 1),
+        }
+        return out
+    finally:
+        for p in reversed(procs_started):
+            procs.stop(p)
+        procs.close_probes()

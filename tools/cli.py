@@ -1,0 +1,193 @@
+"""`tca`: the command line of the task control architecture.
+
+Every command that talks to central finds it by --connect or $TCA_CENTRAL
+(default tcp/127.0.0.1:7447). Reading commands take --json and then print one JSON
+document. Exit codes: 0 ok; 1 refused or failed (a blackboard rejection, an error
+reply); 2 bad usage; 3 central unreachable; 4 not found.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from typing import Any, Callable, Sequence
+
+from modules.errors import NotConnected, TcaError
+
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE",
+           "EXIT_NOT_FOUND"]
+
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND = 0, 1, 2, 3, 4
+
+
+def default_db() -> str:
+    return os.environ.get("TCA_DB") or "tca.db"
+
+
+def print_json(doc: Any) -> None:
+    print(json.dumps(doc, indent=2, default=str))
+
+
+def client(args: argparse.Namespace) -> Any:
+    """A short-lived module for a command: `tca-cli-<pid>`."""
+    from modules.sdk import Module
+
+    return Module(f"tca-cli-{os.getpid()}", connect=args.connect, timeout=args.timeout).connect(retry_for=1.0)
+
+
+# -- tca central ------------------------------------------------------------------------------
+def cmd_central(args: argparse.Namespace) -> int:
+    from router.central import Central
+
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    c = Central(args.listen, args.db, log_data=args.log_data)
+    c.start()
+    print(f"central: listening on {args.listen}, blackboard and log in {os.path.abspath(args.db)} "
+          f"(pid {os.getpid()})", flush=True)
+
+    def stop(*_: object) -> None:
+        c._stop.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        c.wait()
+    finally:
+        c._stop.clear()
+        c.close()
+    return EXIT_OK
+
+
+# -- tca modules --------------------------------------------------------------------------------
+def cmd_modules(args: argparse.Namespace) -> int:
+    with client(args) as m:
+        snap = m._ctl("modules", {})
+    me = f"tca-cli-{os.getpid()}"
+    snap["modules"] = [x for x in snap["modules"] if x["name"] != me]
+    if args.json:
+        print_json(snap)
+        return EXIT_OK
+    if not snap["modules"]:
+        print("no modules connected")
+    for mod in snap["modules"]:
+        print(f"{mod['name']}  pid {mod['pid']}  {mod['lang']}  in flight {mod['in_flight']}")
+        for r in mod["resources"]:
+            print(f"  resource {r['name']}: capacity {r['capacity']}, in use {r['in_use']}, "
+                  f"queued {r['queued']}, handled {r['handled']}")
+        for h in mod["handles"]:
+            print(f"  handles {h}")
+    return EXIT_OK
+
+
+# -- tca log ------------------------------------------------------------------------------------
+def _log_line(r: dict[str, Any]) -> str:
+    t = time.strftime("%H:%M:%S", time.localtime(r["ts"])) + f".{int((r['ts'] % 1) * 1000):03d}"
+    lat = f"{r['latency_ms']:.2f} ms" if r.get("latency_ms") is not None else "-"
+    line = (f"{t}  {r['class']:<9} {r['name']:<20} {r['sender']} -> {r['handler'] or '-'}  "
+            f"{r['outcome']}  {lat}  {r['size']} B")
+    if r.get("error") and r["outcome"] != "ok":
+        line += f"  ({r['error']})"
+    return line
+
+
+def cmd_log(args: argparse.Namespace) -> int:
+    from router.msglog import follow_log, read_log
+
+    if not os.path.exists(args.db):
+        print(f"tca log: no database at {args.db} (give --db or set TCA_DB)", file=sys.stderr)
+        return EXIT_NOT_FOUND
+    if args.follow:
+        try:
+            for r in follow_log(args.db, module=args.module, msg=args.msg, start_last=args.limit or 20):
+                print(json.dumps(r, default=str) if args.json else _log_line(r), flush=True)
+        except KeyboardInterrupt:
+            pass
+        return EXIT_OK
+    rows = read_log(args.db, module=args.module, msg=args.msg, limit=args.limit)
+    if args.json:
+        print_json(rows)
+    else:
+        for r in rows:
+            print(_log_line(r))
+    return EXIT_OK
+
+
+# -- parser ---------------------------------------------------------------------------------------
+def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="central's zenoh endpoint (default $TCA_CENTRAL or tcp/127.0.0.1:7447)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer (default 10)")
+    if json_flag:
+        p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import cli_bb, cli_bench
+
+    parser = argparse.ArgumentParser(
+        prog="tca", description="tca: a task control architecture for robots, with a global constraint "
+                                "database (the blackboard) at its hub.",
+        epilog="Exit codes: 0 ok, 1 refused/failed, 2 bad usage, 3 central unreachable, 4 not found.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("central", help="run central control (the zenoh router, dispatcher and blackboard)",
+                       description="Run central: a zenoh session in router mode that routes every message, "
+                                   "owns the blackboard and keeps the message log.")
+    p.add_argument("--listen", default=os.environ.get("TCA_LISTEN", "tcp/127.0.0.1:7447"), metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
+    p.add_argument("--db", default=default_db(), help="SQLite file for the blackboard and the log "
+                                                      "(default $TCA_DB or tca.db)")
+    p.add_argument("--log-data", action="store_true", help="keep every message body in the log")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.set_defaults(fn=cmd_central)
+
+    p = sub.add_parser("modules", help="list connected modules, their messages and queues",
+                       description="List the modules connected to central, with their resources, queues "
+                                   "and handled messages.")
+    _common(p, json_flag=True)
+    p.set_defaults(fn=cmd_modules)
+
+    p = sub.add_parser("log", help="read the message log (also when central is not running)",
+                       description="Read central's message log from the SQLite file.")
+    p.add_argument("--db", default=default_db(), help="the database file (default $TCA_DB or tca.db)")
+    p.add_argument("--follow", "-f", action="store_true", help="keep printing new records")
+    p.add_argument("--json", action="store_true", help="print JSON (one document; one line per record with -f)")
+    p.add_argument("--module", help="only messages sent or handled by this module")
+    p.add_argument("--msg", help="only messages of this name")
+    p.add_argument("--limit", type=int, default=None, help="only the newest N records")
+    p.set_defaults(fn=cmd_log)
+
+    cli_bb.add_parser(sub, _common)
+    cli_bench.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    fn: Callable[[argparse.Namespace], int] = args.fn
+    try:
+        return fn(args)
+    except NotConnected as e:
+        print(f"tca {args.command}: {e}", file=sys.stderr)
+        return EXIT_UNREACHABLE
+    except KeyError as e:  # NotFound is a KeyError too
+        print(f"tca {args.command}: {e}", file=sys.stderr)
+        return EXIT_NOT_FOUND
+    except TcaError as e:
+        print(f"tca {args.command}: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    except BrokenPipeError:
+        return EXIT_OK
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

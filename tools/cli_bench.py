@@ -1,0 +1,49 @@
+"""`tca bench ...`: benchmarks that print figures (they are commands, not tests)."""
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def cmd_route(args: argparse.Namespace) -> int:
+    from .bench_route import run
+
+    r = run(n=args.n, window=args.window, handler=args.handler)
+    _out(r, args.json, f"routed query p50 {r['routed_p50_us']} us, p99 {r['routed_p99_us']} us; raw zenoh get "
+                       f"p50 {r['raw_p50_us']} us; ratio {r['ratio']}; {r['routed_qps']} routed queries/s "
+                       f"with {r['in_flight']} in flight")
+    return 0
+
+
+def cmd_bb(args: argparse.Namespace) -> int:
+    from .bench_bb import run
+
+    r = run(quick=args.quick)
+    _out(r, args.json, "\n".join(f"{k}: {v}" for k, v in r.items()))
+    return 0
+
+
+def _out(r: dict[str, Any], as_json: bool, text: str) -> None:
+    print(json.dumps(r) if as_json else text)
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and print its figures",
+                       description="Benchmarks. Each starts what it needs on free loopback ports.")
+    b = p.add_subparsers(dest="bench", metavar="BENCH")
+    b.required = True
+    q = b.add_parser("route", help="routed query vs raw zenoh get: latency and throughput",
+                     description="Routed query round trip through central vs a raw zenoh get through the same "
+                                 "router, and routed queries per second with many in flight.")
+    q.add_argument("--n", type=int, default=5000, help="round trips per path (default 5000)")
+    q.add_argument("--window", type=int, default=64, help="queries in flight for the throughput part")
+    q.add_argument("--handler", choices=["python", "rust"], default="python", help="the handler module")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(fn=cmd_route)
+    q = b.add_parser("bb", help="blackboard: write rates, consistency-check latencies",
+                     description="Blackboard figures: API and module write rates, linear and temporal check "
+                                 "latencies beside naive rechecks.")
+    q.add_argument("--quick", action="store_true", help="fewer trials")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(fn=cmd_bb)

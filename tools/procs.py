@@ -1,0 +1,140 @@
+"""Starting and stopping tca processes: used by benchmarks, the demo and the tests.
+
+Free loopback ports only (never a fixed port); waits are on conditions with deadlines.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import zenoh
+
+from modules.protocol import client_config, key_ctl
+
+__all__ = ["free_port", "start_central", "start_python", "wait_for", "ping", "central_has", "stop",
+           "REPO"]
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def wait_for(cond: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
+    """Poll ``cond`` until true; TimeoutError naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if cond():
+                return
+        except Exception:
+            pass
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f"timed out after {timeout:.3g} s waiting for {what}")
+        time.sleep(interval)
+
+
+_probe_sessions: dict[str, zenoh.Session] = {}
+
+
+def _probe(address: str) -> zenoh.Session:
+    s = _probe_sessions.get(address)
+    if s is None:
+        s = _probe_sessions[address] = zenoh.open(client_config(address))
+    return s
+
+
+def ping(address: str, timeout: float = 0.5) -> dict | None:
+    """Central's ping answer, or None if it does not answer."""
+    try:
+        for r in _probe(address).get(key_ctl("ping"), payload=b"{}", timeout=timeout):
+            if r.ok is not None:
+                return json.loads(r.ok.payload.to_bytes())
+    except Exception:
+        _probe_sessions.pop(address, None)
+    return None
+
+
+def central_has(address: str, message: str) -> bool:
+    """True once some module handles ``message``."""
+    for r in _probe(address).get(key_ctl("describe"), payload=json.dumps({"name": message}).encode(),
+                                 timeout=0.5):
+        if r.ok is not None:
+            return bool(json.loads(r.ok.payload.to_bytes()).get("handlers"))
+    return False
+
+
+def close_probes() -> None:
+    for s in _probe_sessions.values():
+        try:
+            s.close()
+        except Exception:
+            pass
+    _probe_sessions.clear()
+
+
+def start_central(port: int, db: str | os.PathLike, *, extra: Sequence[str] = (),
+                  timeout: float = 20.0, log: str | os.PathLike | None = None) -> subprocess.Popen:
+    """Start `tca central` on 127.0.0.1:port and wait until it answers a ping."""
+    address = f"tcp/127.0.0.1:{port}"
+    out = open(log, "ab") if log else subprocess.DEVNULL
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "central", "--listen", address,
+                             "--db", str(db), *extra], env=_env(), stdout=out, stderr=subprocess.STDOUT,
+                            cwd=str(REPO), start_new_session=True)
+    try:
+        wait_for(lambda: proc.poll() is None and ping(address) is not None, timeout,
+                 f"central on {address} to answer")
+    except TimeoutError:
+        stop(proc)
+        raise
+    if proc.poll() is not None:
+        raise RuntimeError(f"central exited with {proc.returncode}")
+    return proc
+
+
+def start_python(args: Sequence[str], *, address: str, log: str | os.PathLike | None = None,
+                 env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start `python ARGS...` with TCA_CENTRAL pointing at ``address``."""
+    e = _env()
+    e["TCA_CENTRAL"] = address
+    if env:
+        e.update(env)
+    out = open(log, "ab") if log else subprocess.DEVNULL
+    return subprocess.Popen([sys.executable, *args], env=e, stdout=out, stderr=subprocess.STDOUT,
+                            cwd=str(REPO), start_new_session=True)
+
+
+def stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 5.0) -> None:
+    """Stop a process (and its group); SIGKILL if it does not exit in time."""
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait(timeout)
