@@ -19,6 +19,8 @@ __all__ = [
     "CLASS_CODES",
     "Header",
     "pack_header",
+    "pack_fixed",
+    "header_tail",
     "unpack_header",
     "error_payload",
     "parse_error_payload",
@@ -75,6 +77,16 @@ def pack_header(cls: int, id: int, sender: bytes, name: bytes, parent: int = 0,
     """Header bytes: 24 fixed bytes, then sender and name, each a u8 length + UTF-8."""
     return b"".join((_FIXED.pack(PROTOCOL_VERSION, cls, flags, id, parent, timeout_ms),
                      bytes((len(sender),)), sender, bytes((len(name),)), name))
+
+
+def header_tail(sender: bytes, name: bytes) -> bytes:
+    """The variable part of a header, constant per (sender, message): precompute it."""
+    return b"".join((bytes((len(sender),)), sender, bytes((len(name),)), name))
+
+
+def pack_fixed(cls: int, id: int, parent: int = 0, timeout_ms: int = 0, flags: int = 0) -> bytes:
+    """The 24 fixed bytes of a header; append :func:`header_tail`."""
+    return _FIXED.pack(PROTOCOL_VERSION, cls, flags, id, parent, timeout_ms)
 
 
 def unpack_header(buf: bytes) -> Header:

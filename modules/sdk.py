@@ -42,8 +42,8 @@ from .errors import (DataError, MessageError, NotConnected, Refused, TcaError, T
                      error_from_kind)
 from .formats import Format, FormatRegistry
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
-                       key_alive, key_ctl, key_handle, key_msg, pack_header, parse_error_payload,
-                       unpack_header)
+                       header_tail, key_alive, key_ctl, key_handle, key_msg, pack_fixed,
+                       parse_error_payload, unpack_header)
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
 
@@ -86,8 +86,9 @@ class _MsgInfo:
     fmt: Format | None
     rfmt: Format | None
     key: str
-    name_b: bytes
+    tail: bytes            # the header's sender+name part, constant for this module and message
     code: int
+    querier: Any = None    # a declared zenoh querier for sends with the module's default timeout
 
 
 class Pending:
@@ -221,7 +222,9 @@ class Module:
                 time.sleep(0.1)
         s = self._session
         self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
-        self._decls.append(s.declare_queryable(key_handle(self.name), self._on_handle))
+        # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
+        self._decls.append(s.declare_queryable(key_handle(self.name),
+                                               zenoh.handlers.Callback(self._on_handle, indirect=False)))
         try:
             self._register({
                 "formats": dict(self._named_formats),
@@ -327,7 +330,11 @@ class Module:
                     pass
         fmt = self.formats.compile(desc["format"]) if desc["format"] else None
         rfmt = self.formats.compile(desc["reply_format"]) if desc["reply_format"] else None
-        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(name), name.encode(), CLASSES[desc["class"]])
+        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(name), header_tail(self._name_b, name.encode()),
+                        CLASSES[desc["class"]])
+        info.querier = self.session.declare_querier(info.key, consolidation=_NONE,
+                                                    timeout=self.timeout + _GRACE)
+        self._decls.append(info.querier)
         self._info[name] = info
         return info
 
@@ -343,13 +350,17 @@ class Module:
         if info.fmt is None and data is not None:
             raise DataError(f"message {name!r} carries no data (no format), got {type(data).__name__}")
         t = self.timeout if timeout is None else timeout
-        att = pack_header(info.code, next(self._ids), self._name_b, info.name_b, parent, int(t * 1000))
+        att = pack_fixed(info.code, next(self._ids), parent, int(t * 1000)) + info.tail
         return info, self.session, body, att, t
 
     def query(self, name: str, data: Any = None, timeout: float | None = None, *, parent: int = 0) -> Any:
         """Send query ``name`` and block until its reply (decoded) or a MessageError."""
         info, s, body, att, t = self._send(name, data, timeout, parent, "query")
-        for r in s.get(info.key, payload=body, attachment=att, timeout=t + _GRACE, consolidation=_NONE):
+        if timeout is None:
+            replies = info.querier.get(payload=body, attachment=att)
+        else:
+            replies = s.get(info.key, payload=body, attachment=att, timeout=t + _GRACE, consolidation=_NONE)
+        for r in replies:
             if r.ok is not None:
                 raw = r.ok.payload.to_bytes()
                 return info.rfmt.decode(raw) if info.rfmt is not None else None
@@ -380,8 +391,11 @@ class Module:
         def on_done() -> None:
             p._set(error=Timeout(f"query {name!r}: no answer from central within {t:.3g} s", msg=name))
 
-        s.get(info.key, zenoh.handlers.Callback(on_reply, on_done), payload=body, attachment=att,
-              timeout=t + _GRACE, consolidation=_NONE)
+        cb = zenoh.handlers.Callback(on_reply, on_done, indirect=False)  # they only set an Event
+        if timeout is None:
+            info.querier.get(cb, payload=body, attachment=att)
+        else:
+            s.get(info.key, cb, payload=body, attachment=att, timeout=t + _GRACE, consolidation=_NONE)
         return p
 
     def inform(self, name: str, data: Any = None, *, parent: int = 0) -> None:

@@ -16,6 +16,7 @@ import itertools
 import json
 import logging
 import os
+import queue
 import sqlite3
 import threading
 import time
@@ -26,7 +27,7 @@ import zenoh
 
 from modules.errors import DataError, Refused, TcaError
 from modules.protocol import (CLASS_CODES, FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
-                              key_ctl, pack_header, parse_error_payload, router_config, unpack_header)
+                              key_ctl, parse_error_payload, router_config, unpack_header)
 
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
@@ -39,7 +40,13 @@ DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _NONE = zenoh.ConsolidationMode.NONE
 
 
-@dataclass(eq=False)
+def _direct(fn: Any, drop: Any = None) -> zenoh.handlers.Callback:
+    """Run ``fn`` on zenoh's own thread (no hop to a Python thread): for callbacks that
+    never block. Every callback of central is one of those."""
+    return zenoh.handlers.Callback(fn, drop, indirect=False)
+
+
+@dataclass(eq=False, slots=True)
 class Job:
     """One delivery of a message to one handler module."""
 
@@ -52,6 +59,7 @@ class Job:
     received: float            # time.time() at central
     t0: float                  # perf_counter at central
     deadline: float            # perf_counter deadline
+    attachment: bytes = b""    # the sender's header, forwarded as is
     id: int = 0
     state: str = "new"         # new -> queued -> running -> done (or new/queued -> done)
     reply_size: int = 0
@@ -73,6 +81,7 @@ class Central:
         self._decls: list[Any] = []
         self._log: MessageLog | None = None
         self._stop = threading.Event()
+        self._later: queue.SimpleQueue = queue.SimpleQueue()  # jobs whose get ended without a reply
         self._threads: list[threading.Thread] = []
         self._bb = None  # router.bbservice.BlackboardService
         self.started_at = 0.0
@@ -92,12 +101,13 @@ class Central:
         self._log = MessageLog(log_conn)
         self._bb.start()
         self._decls += [
-            s.declare_queryable("tca/central/msg/*", self._on_message),
-            s.declare_queryable("tca/central/ctl/*", self._on_ctl),
+            s.declare_queryable("tca/central/msg/*", _direct(self._on_message)),
+            s.declare_queryable("tca/central/ctl/*", _direct(self._on_ctl)),
+            # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
             s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
         ]
-        self._decls.append(s.declare_queryable("tca/central/bb/*", self._bb.on_query))
-        for target in (self._sweeper, self._log_writer):
+        self._decls.append(s.declare_queryable("tca/central/bb/*", _direct(self._bb.on_query)))
+        for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -145,8 +155,9 @@ class Central:
         t0 = time.perf_counter()
         self.stats["received"] += 1
         att = query.attachment
+        raw_att = att.to_bytes() if att is not None else b""
         try:
-            header = unpack_header(att.to_bytes() if att is not None else b"")
+            header = unpack_header(raw_att)
         except ValueError as e:
             self._reply_error(query, "bad_request", f"central: bad message header on {query.key_expr}: {e}")
             return
@@ -180,14 +191,14 @@ class Central:
         received = time.time()
         if cls == "query":
             self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,  # type: ignore[arg-type]
-                             t0 + timeout))
+                             t0 + timeout, raw_att))
             return
         # inform, broadcast (and the task classes until the task layer owns them): accepted now
         query.reply(query.key_expr, b"")
         query.drop()
         for module in (handlers if cls == "broadcast" else handlers[:1]):
             self._submit(Job(None, mdef, header, module, None, payload, received, t0,  # type: ignore[arg-type]
-                             t0 + timeout))
+                             t0 + timeout, raw_att))
 
     def _submit(self, job: Job) -> None:
         with self._lock:
@@ -229,9 +240,7 @@ class Central:
                                              f"{job.resource.name!r}")
             return
         info.in_flight.add(job)
-        h = job.header
-        att = pack_header(job.mdef.code, job.id, h.sender.encode(), h.name.encode(), h.parent,
-                          int(remaining * 1000), h.flags)
+        att = job.attachment  # the sender's header goes on unchanged (see PROTOCOL.md)
         self.stats["forwarded"] += 1
 
         def on_reply(reply: zenoh.Reply, job: Job = job) -> None:
@@ -263,13 +272,13 @@ class Central:
                 self._finish(job, kind, text, data=err.get("data"))
 
         def on_done(job: Job = job) -> None:
-            if job.state != "done":  # the get ended with no reply: the module's queryable is gone
-                self._finish(job, "module_died",
-                             f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
-                             f"{job.module!r} did not answer (it exited or was killed)")
+            # May run inside zenoh's teardown of a dead module's link: never call into zenoh
+            # from here; hand over to central's event thread.
+            if job.state != "done":
+                self._later.put(job)
 
         try:
-            self.session.get(info.key, zenoh.handlers.Callback(on_reply, on_done), payload=job.payload,
+            self.session.get(info.key, _direct(on_reply, on_done), payload=job.payload,
                              attachment=att, timeout=remaining, consolidation=_NONE)
         except Exception as e:  # zenoh refused (session closing): fail the job, never the router
             self._finish(job, "error", f"message {job.mdef.name!r}: central could not forward to "
@@ -448,6 +457,18 @@ class Central:
                 self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out after "
                                              f"{job.deadline - job.t0:.3g} s waiting in the queue of "
                                              f"resource {job.resource.name!r}")
+
+    def _event_loop(self) -> None:
+        """Fail jobs whose forward ended with no reply: the handler's queryable is gone."""
+        while not self._stop.is_set():
+            try:
+                job = self._later.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if job.state != "done":
+                self._finish(job, "module_died",
+                             f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
+                             f"{job.module!r} did not answer (it exited or was killed)")
 
     def _log_writer(self) -> None:
         while not self._stop.wait(0.2):

@@ -26,7 +26,10 @@ def main() -> int:
         q.reply(q.key_expr, q.payload)
         q.drop()
 
-    m.session.declare_queryable("bench/raw", raw)
+    import zenoh
+
+    # The baseline replies on zenoh's own thread, like the module's inline handler.
+    m.session.declare_queryable("bench/raw", zenoh.handlers.Callback(raw, indirect=False))
     m.run()
     return 0
 
