@@ -97,7 +97,6 @@ OPS: dict[str, Callable[[Blackboard, dict[str, Any], str], Any]] = {
     "constraints": _op_constraints, "solve": _op_solve, "snapshot": _op_snapshot,
     "windows": _op_windows, "sql": _op_sql,
 }
-WRITES = {"set", "delete", "constrain", "retract"}
 
 
 def error_of(e: Exception) -> bytes:
@@ -213,11 +212,9 @@ class BlackboardService:
             if not isinstance(req, dict):
                 raise TypeError("the request body must be a JSON object")
             who = str(req.pop("_module", "?"))
-            if op in WRITES:
-                with bb.atomic():  # a savepoint: a failed write leaves the batch intact
-                    out = fn(bb, req, who)
-            else:
-                out = fn(bb, req, who)
+            # A refused write changes nothing (the board checks before it writes), so the
+            # rest of the batch is unaffected and no savepoint per request is needed.
+            out = fn(bb, req, who)
             return q, json.dumps(out, default=str).encode(), None
         except Exception as e:
             return q, None, error_of(e)

@@ -1,0 +1,122 @@
+"""The `tca` command line against a real central, and offline on the file."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tools import procs
+from tools.cli import build_parser
+
+REPO = procs.REPO
+
+
+def tca(*args, central=None, check=None, timeout=60):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    if central is not None:
+        env["TCA_CENTRAL"] = central.address
+    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+                       cwd=str(REPO), timeout=timeout)
+    if check is not None:
+        assert r.returncode == check, (r.returncode, r.stdout, r.stderr)
+    return r
+
+
+def _all_commands(parser, prefix=()):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield prefix + (name,)
+                yield from _all_commands(sub, prefix + (name,))
+
+
+def test_every_command_has_help():
+    parser = build_parser()
+    cmds = list(_all_commands(parser))
+    assert ("bb", "get") in cmds and ("log",) in cmds and ("bench", "route") in cmds
+    for cmd in cmds:
+        sub = parser
+        for part in cmd:
+            sub = next(a for a in sub._actions if a.__class__.__name__ == "_SubParsersAction").choices[part]
+        assert sub.description or sub.format_help(), cmd
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args([*cmd, "--help"])
+        assert e.value.code == 0
+
+
+def test_bb_commands_end_to_end(central):
+    tca("bb", "set", "rover.speed", "0.3", central=central, check=0)
+    out = tca("bb", "constrain", "rover.speed <= 0.5", "--id", "speed_limit", central=central, check=0)
+    assert out.stdout.strip() == "speed_limit"
+    r = tca("bb", "set", "rover.speed", "0.9", central=central, check=1)
+    assert "speed_limit" in r.stderr and "rover.speed" in r.stderr and "refused" in r.stderr
+    r = tca("bb", "set", "rover.speed", "0.9", "--json", central=central, check=1)
+    doc = json.loads(r.stdout)
+    assert doc["error"] == "inconsistent" and doc["conflict"]
+    doc = json.loads(tca("bb", "get", "rover.speed", "--json", central=central, check=0).stdout)
+    assert doc["value"] == 0.3
+    assert "rover.speed = 0.3" in tca("bb", "get", "rover.speed", central=central, check=0).stdout
+    tca("bb", "set", "hero.cup.1", "0.1", central=central, check=0)
+    tca("bb", "set", "hero.cup.2", '{"x": 1, "y": 2}', central=central, check=0)
+    doc = json.loads(tca("bb", "query", "hero.cup.*", "--json", central=central, check=0).stdout)
+    assert {f["key"] for f in doc} == {"hero.cup.1", "hero.cup.2"}
+    doc = json.loads(tca("bb", "query", "hero.**", "--where", "value < 0.2", "--json", central=central,
+                         check=0).stdout)
+    assert [f["key"] for f in doc] == ["hero.cup.1"]
+    doc = json.loads(tca("bb", "constraints", "--json", central=central, check=0).stdout)
+    assert doc[0]["id"] == "speed_limit"
+    tca("bb", "constrain", "0 <= x.a <= 4", central=central, check=0)
+    doc = json.loads(tca("bb", "bounds", "x.a", "--json", central=central, check=0).stdout)
+    assert (doc["lo"], doc["hi"]) == (0, 4)
+    doc = json.loads(tca("bb", "history", "rover.speed", "--json", central=central, check=0).stdout)
+    assert len(doc) == 1
+    tca("bb", "constrain", "x.a >= 3", "--soft", "1", central=central, check=0)
+    doc = json.loads(tca("bb", "solve", "--json", central=central, check=0).stdout)
+    assert doc["status"] == "optimal" and doc["values"]["x.a"] >= 2.99
+    r = tca("bb", "constrain", "x.a <= ", central=central, check=1)
+    assert "position" in r.stderr
+    rows = json.loads(tca("bb", "sql", "SELECT key FROM facts ORDER BY key", "--json", central=central,
+                          check=0).stdout)
+    assert {"key": "rover.speed"} in rows
+    r = tca("bb", "sql", "DELETE FROM facts", central=central)
+    assert r.returncode != 0
+    tca("bb", "retract", "speed_limit", central=central, check=0)
+    tca("bb", "set", "rover.speed", "0.9", central=central, check=0)
+    r = tca("bb", "get", "nope.nope", central=central)
+    assert r.returncode == 4
+    r = tca("bb", "set", "a.b", "not json", central=central)
+    assert r.returncode == 2
+    # offline, on the file, while central runs
+    doc = json.loads(tca("bb", "get", "rover.speed", "--json", "--db", str(central.db), check=0).stdout)
+    assert doc["value"] == 0.9
+    r = tca("bb", "set", "rover.speed", "1", "--db", str(central.db))
+    assert r.returncode == 2
+    # modules and log
+    doc = json.loads(tca("modules", "--json", central=central, check=0).stdout)
+    assert "modules" in doc
+    doc = json.loads(tca("log", "--json", "--db", str(central.db), check=0).stdout)
+    assert isinstance(doc, list)
+
+
+def test_unreachable_central_exit_code(tmp_path):
+    port = procs.free_port()
+    r = tca("bb", "get", "a.b", "--connect", f"tcp/127.0.0.1:{port}", timeout=60)
+    assert r.returncode == 3 and "central" in r.stderr
+
+
+def test_log_reads_after_central_stopped(central, module_factory):
+    p = central.spawn(["-m", "tests.modules_for_tests.adder"], name="adder")
+    procs.wait_for(lambda: procs.central_has(central.address, "add"), 20, "adder")
+    with module_factory("asker") as m:
+        m.query("add", {"a": 1, "b": 2})
+    procs.stop(p)
+    procs.stop(central.proc)
+    doc = json.loads(tca("log", "--json", "--msg", "add", "--db", str(central.db), check=0).stdout)
+    assert doc and doc[-1]["handler"] == "adder" and doc[-1]["outcome"] == "ok"
+    text = tca("log", "--module", "asker", "--db", str(central.db), check=0).stdout
+    assert "add" in text and "asker -> adder" in text
