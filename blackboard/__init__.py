@@ -1,0 +1,29 @@
+"""The blackboard: tca's global database of facts under constraints.
+
+``from blackboard import Blackboard`` is the entry point (see :mod:`blackboard.board`).
+The errors are imported eagerly; the board and :class:`Fact` on first use, so that
+importing the package (or one of its engines) stays cheap.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from blackboard.board import Blackboard
+    from blackboard.facts import Fact
+
+__all__ = ["Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "Blackboard":
+        from blackboard.board import Blackboard
+
+        return Blackboard
+    if name == "Fact":
+        from blackboard.facts import Fact
+
+        return Fact
+    raise AttributeError(f"module 'blackboard' has no attribute {name!r}")

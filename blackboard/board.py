@@ -1,0 +1,992 @@
+"""The blackboard: a global database of facts under constraints.
+
+:class:`Blackboard` is the public face of the package. Facts are dotted keys with
+typed values (see :mod:`blackboard.facts`); constraints are expressions over keys
+and time points (see :mod:`blackboard.expr`). A numeric key with no fact is a free
+variable; with a fact it is fixed to the fact's value. ``start(X)``/``end(X)`` are
+time points (seconds since the Unix epoch, the origin ``@0`` being time 0) and can be
+facts too, which fixes them.
+
+Writing a fact or adding a *hard* constraint is accepted only if all hard
+constraints stay satisfiable together; otherwise :class:`Inconsistent` is raised and
+nothing changes (engines, file, watchers). *Soft* constraints (a ``soft=`` weight)
+never refuse anything; :meth:`Blackboard.solve` trades them off.
+
+The engines: :class:`blackboard.linear.LinearSystem` (linear arithmetic),
+:class:`blackboard.temporal.TemporalNetwork` (difference constraints between time
+points), and set intersection here for membership. Everything is stored in one
+SQLite file (:mod:`blackboard.store`) and rebuilt from it on open.
+
+Thread safety: every public method holds one re-entrant lock; :meth:`atomic` holds
+it for the whole block. Watch callbacks run in the writer's thread after the commit
+and may write to the board.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import heapq
+import itertools
+import logging
+import math
+import re
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator, Sequence
+
+from blackboard.conflict import Conflict
+from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+from blackboard.expr import (
+    ORIGIN,
+    Difference,
+    Linear,
+    Member,
+    difference_to_linear,
+    is_key,
+    is_timepoint,
+    parse_constraint,
+    parse_filter,
+)
+from blackboard.facts import NUMBER, STRING, Fact, normalise
+from blackboard.store import UPSERT_FACT, Store
+from blackboard.temporal import TemporalNetwork
+
+__all__ = ["Blackboard", "Watch", "compile_pattern"]
+
+log = logging.getLogger("blackboard")
+_time = time.time
+_ID_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:-]*\Z")
+_GENERATED_ID = re.compile(r"c(\d+)\Z")
+
+Event = dict[str, Any]
+
+
+# -- key patterns ---------------------------------------------------------------------
+@functools.lru_cache(maxsize=1024)
+def compile_pattern(pattern: str) -> Callable[[str], bool]:
+    """A predicate over keys for a dotted pattern.
+
+    Chunks are separated by dots; ``*`` is exactly one chunk, ``**`` any number of
+    chunks (zero included: ``rover.**`` matches ``rover`` too); a ``*`` inside a chunk
+    matches any characters but a dot (``leg*``, ``start(*)``). A pattern without
+    wildcards matches only itself. :class:`ParseError` on an empty chunk.
+    """
+    if not isinstance(pattern, str) or not pattern:
+        raise ParseError("empty key pattern", str(pattern), 0)
+    parts: list[str] = []
+    pos = 0
+    for chunk in pattern.split("."):
+        if not chunk:
+            raise ParseError("empty chunk in key pattern", pattern, pos)
+        if "*" not in chunk:
+            parts.append(r"\." + re.escape(chunk))
+        elif chunk == "**":
+            parts.append(r"(?:\.[^.]+)*")
+        elif chunk == "*":
+            parts.append(r"\.[^.]+")
+        elif "**" in chunk:
+            raise ParseError("'**' must be a whole chunk", pattern, pos + chunk.index("**"))
+        else:
+            parts.append(r"\." + r"[^.]*".join(re.escape(p) for p in chunk.split("*")))
+        pos += len(chunk) + 1
+    if "*" not in pattern:
+        return pattern.__eq__
+    rx = re.compile("".join(parts))
+    return lambda key: rx.fullmatch("." + key) is not None
+
+
+@functools.lru_cache(maxsize=256)
+def _filter(where: str) -> Callable[[Any], bool]:
+    return parse_filter(where)
+
+
+# -- records --------------------------------------------------------------------------
+class _Refusal(Conflict):
+    """A conflict the board finds itself (types, membership); its reason is for people."""
+
+
+@dataclass(slots=True)
+class _Constraint:
+    """A constraint as the board holds it (``rows`` parsed from ``expr``)."""
+
+    id: str
+    expr: str
+    kind: str
+    hard: bool
+    weight: float | None
+    owner: str
+    created: float
+    expiry: float | None
+    rows: tuple
+    vars: frozenset[str]
+    active: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "expr": self.expr,
+            "kind": self.kind,
+            "hard": self.hard,
+            "weight": self.weight,
+            "owner": self.owner,
+            "created": self.created,
+            "expiry": self.expiry,
+            "active": self.active,
+        }
+
+
+def _classify(expr: str, rows: Sequence) -> tuple[str, frozenset[str]]:
+    """The kind of a parsed constraint and the keys/time points it mentions."""
+    kinds = {type(r) for r in rows}
+    if len(kinds) != 1:
+        raise ParseError("a constraint must be all linear, all temporal or one membership", expr, 0)
+    kind = kinds.pop()
+    if kind is Linear:
+        return "linear", frozenset(v for r in rows for v in r.variables())
+    if kind is Difference:
+        return "temporal", frozenset(v for r in rows for v in (r.a, r.b) if v != ORIGIN)
+    if kind is Member:
+        return "member", frozenset(r.key for r in rows)
+    raise ParseError(f"unknown constraint row {kind.__name__}", expr, 0)
+
+
+class Watch:
+    """A subscription made by :meth:`Blackboard.watch`; :meth:`cancel` ends it."""
+
+    __slots__ = ("pattern", "callback", "match", "_board", "_id", "everything")
+
+    def __init__(self, board: "Blackboard", wid: int, pattern: str, callback: Callable[[Event], Any]) -> None:
+        self.pattern = pattern
+        self.callback = callback
+        self.match = compile_pattern(pattern)
+        self.everything = pattern == "**"
+        self._board = board
+        self._id = wid
+
+    @property
+    def active(self) -> bool:
+        return self._id in self._board._watchers
+
+    def cancel(self) -> None:
+        """Stop the callbacks (idempotent)."""
+        self._board._watchers.pop(self._id, None)
+
+    def wants(self, names: frozenset[str] | tuple[str, ...]) -> bool:
+        return self.everything or any(self.match(n) for n in names)
+
+    def __repr__(self) -> str:
+        return f"Watch({self.pattern!r}, active={self.active})"
+
+
+# -- the board ------------------------------------------------------------------------
+class Blackboard:
+    """Facts and constraints in one SQLite file (or ``":memory:"``).
+
+    ``Blackboard(path, readonly=True)`` opens an existing file read-only (offline reads
+    while central writes it); it refreshes itself when the file changes and refuses
+    writes with :class:`BlackboardError`.
+    """
+
+    def __init__(self, path: str = ":memory:", readonly: bool = False) -> None:
+        self.path = str(path)
+        self.readonly = readonly
+        self._lock = threading.RLock()
+        self._store = Store(self.path, readonly=readonly)
+        self._blocked = readonly  # writes refused (read-only or closed)
+        self._closed = False
+        self._watchers: dict[int, Watch] = {}
+        self._watch_ids = itertools.count(1)
+        self._depth = 0
+        self._undo: list[Callable[[], None]] = []
+        self._pending: list[tuple[Event, list[Watch]]] = []
+        try:
+            self._load()
+        except BaseException:
+            self._store.close()
+            raise
+
+    # -- lifecycle ---------------------------------------------------------------
+    def _reset(self) -> None:
+        self._facts: dict[str, Fact] = {}
+        self._cons: dict[str, _Constraint] = {}
+        self._hard_refs: dict[str, set[str]] = {}  # key -> hard constraint ids
+        self._lin_refs: dict[str, set[str]] = {}
+        self._tmp_refs: dict[str, set[str]] = {}
+        self._mem: dict[str, dict[str, frozenset[str]]] = {}
+        self._lin: Any = None
+        self._tmp = TemporalNetwork()
+        self._exp_heap: list[tuple[float, str]] = []
+        self._used_ids: set[str] = set()
+        self._next_cid = 1
+
+    def _load(self) -> None:
+        """(Re)build the in-memory board and the engines from the file."""
+        self._reset()
+        store = self._store
+        with store.consistent_read():  # one snapshot, even while a writer commits
+            self._marker = store.change_marker()
+            self._facts = store.load_facts()
+            self._used_ids = set(store.used_ids())
+            stored = store.load_constraints()
+        nums = [int(m.group(1)) for m in map(_GENERATED_ID.match, self._used_ids) if m]
+        self._next_cid = max(nums, default=0) + 1
+        for c in stored:
+            try:
+                rows = tuple(parse_constraint(c["expr"]))
+                kind, names = _classify(c["expr"], rows)
+            except ParseError as exc:
+                log.error("constraint %s %r in %s no longer parses (%s); ignored", c["id"], c["expr"], self.path, exc)
+                continue
+            rec = _Constraint(c["id"], c["expr"], kind, c["hard"], c["weight"], c["owner"], c["created"],
+                              c["expiry"], rows, names)
+            try:
+                self._activate(rec)
+            except Conflict as exc:
+                rec.active = False
+                log.error("constraint %s %r in %s conflicts with the board on load (%s); kept inactive",
+                          rec.id, rec.expr, self.path, exc)
+            self._cons[rec.id] = rec
+            if rec.expiry is not None:
+                heapq.heappush(self._exp_heap, (rec.expiry, rec.id))
+        self._tick()
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            if self._depth:
+                raise BlackboardError("cannot close the board inside atomic()")
+            self._closed = True
+            self._blocked = True
+            self._store.close()
+
+    def __enter__(self) -> "Blackboard":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        mode = "closed" if self._closed else "read-only" if self.readonly else "open"
+        return f"Blackboard({self.path!r}, {mode}, {len(self._facts)} facts, {len(self._cons)} constraints)"
+
+    # -- guards ------------------------------------------------------------------
+    def _refuse_write(self) -> None:
+        if self._closed:
+            raise BlackboardError(f"the blackboard {self.path} is closed")
+        raise BlackboardError(f"the blackboard {self.path} is open read-only; writes are refused")
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BlackboardError(f"the blackboard {self.path} is closed")
+
+    def _tick(self) -> None:
+        """Before each operation: drop expired constraints; refresh a read-only board."""
+        if self._closed:
+            raise BlackboardError(f"the blackboard {self.path} is closed")
+        if self.readonly:
+            marker = self._store.change_marker()
+            if marker != self._marker:
+                self._load()
+                return
+        heap = self._exp_heap
+        if heap and heap[0][0] <= _time():
+            self._expire(_time())
+
+    def _expire(self, now: float) -> None:
+        heap = self._exp_heap
+        while heap and heap[0][0] <= now:
+            expiry, cid = heapq.heappop(heap)
+            rec = self._cons.get(cid)
+            if rec is None or rec.expiry != expiry:
+                continue
+            self._drop(rec, "expire", now, rec.owner, reason="expired")
+
+    # -- facts -------------------------------------------------------------------
+    def set(self, key: str, value: Any, writer: str = "api", *, format: str | None = None,
+            ts: float | None = None) -> Fact:
+        """Write fact ``key = value``; returns the new :class:`Fact`.
+
+        Raises :class:`Inconsistent` (and changes nothing) if a hard constraint would
+        be violated, :class:`BlackboardError` for a bad key or value.
+        """
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            heap = self._exp_heap
+            now = _time()
+            if heap and heap[0][0] <= now:
+                self._expire(now)
+            prev = self._facts.get(key)
+            if prev is None:
+                self._check_key(key)
+            if type(writer) is not str or (format is not None and type(format) is not str):
+                raise BlackboardError(f"writer and format must be strings, not {writer!r} and {format!r}")
+            value, typ, text = normalise(value)
+            if typ is not NUMBER and key[-1] == ")":
+                raise BlackboardError(f"time point {key} must be a number of seconds, not {value!r}")
+            undo = self._admit_fact(key, prev, value, typ, writer) if key in self._hard_refs else None
+            version = prev.version + 1 if prev is not None else self._store.last_version(key) + 1
+            t = now if ts is None else float(ts)
+            fact = Fact(key, value, version, t, writer, format)
+            try:  # one statement (a trigger writes the history): its own commit, or part of atomic()
+                self._store.conn.execute(UPSERT_FACT, (key, text, typ, format, version, t, writer))
+            except sqlite3.Error as exc:
+                if undo is not None:
+                    undo()
+                raise BlackboardError(f"cannot store {key}: {exc}") from exc
+            self._facts[key] = fact
+            if self._depth:
+                self._undo.append(functools.partial(self._restore_fact, key, prev, undo))
+            if self._watchers:
+                self._notify(("set", key, fact), (key,))
+            return fact
+
+    def get(self, key: str, as_of: float | None = None) -> Fact:
+        """The fact at ``key`` (as it was at time ``as_of`` if given); :class:`NotFound`."""
+        with self._lock:
+            self._tick()
+            if as_of is None:
+                fact = self._facts.get(key)
+            else:
+                fact = self._store.fact_as_of(key, float(as_of))
+            if fact is None:
+                when = "" if as_of is None else f" as of {as_of}"
+                raise NotFound(f"no fact {key!r}{when}")
+            return fact
+
+    def delete(self, key: str, writer: str = "api", *, ts: float | None = None) -> None:
+        """Remove fact ``key`` (:class:`NotFound` if absent); the history keeps it and a
+        numeric key becomes a free variable again."""
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            self._tick()
+            prev = self._facts.get(key)
+            if prev is None:
+                raise NotFound(f"no fact {key!r} to delete")
+            undo = self._release_fact(key, prev) if key in self._hard_refs else None
+            t = _time() if ts is None else float(ts)
+            version = prev.version + 1
+            try:
+                self._store.delete_fact(key, version, t, writer, commit=not self._depth)
+            except sqlite3.Error as exc:
+                if undo is not None:
+                    undo()
+                raise BlackboardError(f"cannot delete {key}: {exc}") from exc
+            del self._facts[key]
+            if self._depth:
+                self._undo.append(functools.partial(self._restore_fact, key, prev, undo))
+            if self._watchers:
+                self._notify(("delete", key, Fact(key, None, version, t, writer, None, True)), (key,))
+
+    def query(self, pattern: str = "**", where: str | None = None) -> list[Fact]:
+        """Facts whose key matches ``pattern`` (see :func:`compile_pattern`) and whose
+        value passes the filter ``where`` (e.g. ``"value < 0.2 and value > 0"``),
+        sorted by key."""
+        match = compile_pattern(pattern)
+        keep = _filter(where) if where is not None else None
+        with self._lock:
+            self._tick()
+            if "*" not in pattern:
+                f = self._facts.get(pattern)
+                found = [f] if f is not None else []
+            else:
+                found = [f for k, f in self._facts.items() if match(k)]
+        if keep is not None:
+            found = [f for f in found if keep(f.value)]
+        found.sort(key=lambda f: f.key)
+        return found
+
+    def history(self, key: str) -> list[Fact]:
+        """Every version of ``key``, oldest first; a deletion appears as a tombstone
+        :class:`Fact` with ``deleted=True`` and ``value=None``. Empty if never written."""
+        with self._lock:
+            self._tick()
+            return self._store.history(key)
+
+    def snapshot(self, as_of: float | None = None) -> dict[str, Fact]:
+        """Every fact by key, now or as it was at time ``as_of``."""
+        with self._lock:
+            self._tick()
+            if as_of is None:
+                return dict(sorted(self._facts.items()))
+            return self._store.snapshot(float(as_of))
+
+    # -- constraints -------------------------------------------------------------
+    def constrain(self, expr: str, writer: str = "api", *, soft: float | None = None, id: str | None = None,
+                  expiry: float | None = None, ts: float | None = None) -> str:
+        """Add a constraint; returns its id (``c1``, ``c2``, ... unless ``id`` given).
+
+        ``soft`` (a positive weight) makes it soft: it never refuses anything and is
+        traded off by :meth:`solve`. ``expiry`` is an absolute time after which the
+        constraint is dropped. Raises :class:`ParseError` (with the position) for bad
+        text and :class:`Inconsistent` if a hard constraint cannot hold with the rest.
+        """
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            self._tick()
+            if not isinstance(expr, str):
+                raise ParseError(f"a constraint must be a string, not {type(expr).__name__}")
+            if not isinstance(writer, str):
+                raise BlackboardError(f"writer must be a string, not {writer!r}")
+            rows = tuple(parse_constraint(expr))
+            kind, names = _classify(expr, rows)
+            weight = None
+            if soft is not None:
+                if isinstance(soft, bool) or not isinstance(soft, (int, float)) or not (0 < soft < math.inf):
+                    raise BlackboardError(f"a soft weight must be a positive number, not {soft!r}")
+                weight = float(soft)
+            if expiry is not None:
+                expiry = float(expiry)
+                if not math.isfinite(expiry):
+                    raise BlackboardError(f"expiry must be a finite time, not {expiry!r}")
+            cid = self._new_id(id)
+            t = _time() if ts is None else float(ts)
+            rec = _Constraint(cid, expr, kind, weight is None, weight, writer, t, expiry, rows, names)
+            try:
+                self._activate(rec)
+            except Conflict as exc:
+                raise self._inconsistent(exc, constraint=rec) from None
+            try:
+                self._store.put_constraint(rec.to_dict(), t, writer, commit=not self._depth)
+            except sqlite3.Error as exc:
+                self._deactivate(rec)
+                raise BlackboardError(f"cannot store constraint {cid}: {exc}") from exc
+            self._cons[cid] = rec
+            self._used_ids.add(cid)
+            if expiry is not None:
+                heapq.heappush(self._exp_heap, (expiry, cid))
+            if self._depth:
+                self._undo.append(functools.partial(self._unconstrain_undo, rec))
+            if self._watchers:
+                self._notify(("constrain", rec, None), names)
+            return cid
+
+    def retract(self, cid: str, writer: str = "api", *, ts: float | None = None) -> None:
+        """Remove constraint ``cid``; :class:`NotFound` if there is none."""
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            self._tick()
+            rec = self._cons.get(cid)
+            if rec is None:
+                raise NotFound(f"no constraint {cid!r}")
+            self._drop(rec, "retract", _time() if ts is None else float(ts), writer, reason="retracted")
+
+    def constraints(self) -> list[dict[str, Any]]:
+        """Every constraint in force: ``id, expr, kind, hard, weight, owner, created,
+        expiry`` (and ``active``, False only for one that no longer fit on load)."""
+        with self._lock:
+            self._tick()
+            return [rec.to_dict() for rec in self._cons.values()]
+
+    def constraint_log(self) -> list[dict[str, Any]]:
+        """Every constraint added, retracted or expired, oldest first (``op``, ``ts``, ...)."""
+        with self._lock:
+            self._tick()
+            return self._store.constraint_log()
+
+    # -- reasoning ---------------------------------------------------------------
+    def bounds(self, key: str) -> tuple[float | None, float | None]:
+        """The feasible range of a numeric key under the hard constraints (``(v, v)`` if
+        it has a fact), or a time point's ``(earliest, latest)``; ``None`` for an
+        unbounded side. :class:`BlackboardError` if the key holds a non-number."""
+        with self._lock:
+            self._tick()
+            fact = self._facts.get(key)
+            if is_timepoint(key):
+                if key in self._tmp_refs:
+                    return self._tmp.window(key)
+                return (fact.value, fact.value) if fact is not None else (None, None)
+            if not is_key(key):
+                raise BlackboardError(f"{key!r} is neither a fact key nor a time point")
+            if fact is not None and fact.type != NUMBER:
+                raise BlackboardError(f"{key} holds a {fact.type}, not a number; it has no numeric bounds")
+            if key in self._lin_refs:
+                lo, hi = self._linear().bounds(key)
+                return (lo, hi)
+            if fact is not None:
+                return (fact.value, fact.value)
+            return (None, None)
+
+    def windows(self) -> dict[str, tuple[float | None, float | None]]:
+        """``(earliest, latest)`` of every time point (constrained or a fact)."""
+        with self._lock:
+            self._tick()
+            out = self._tmp.windows()
+            for key, fact in self._facts.items():
+                if key not in out and key[-1] == ")" and is_timepoint(key):
+                    out[key] = (fact.value, fact.value)
+            return dict(sorted(out.items()))
+
+    def solve(self) -> dict[str, Any]:
+        """Best values under all numeric and temporal constraints: hard ones hold, the
+        weighted violation of soft ones is least.
+
+        Returns ``{"status", "values": {var: value}, "violations": [{"id", "expr",
+        "weight", "amount"}], "objective"}`` (see :func:`blackboard.soft.solve`: the
+        objective is the weighted sum of squared violations; ``values`` includes the
+        keys fixed by facts). Facts are fixed. A soft constraint over a
+        key holding a non-number cannot be evaluated and is listed under ``"skipped"``;
+        a soft membership constraint counts as violated (amount 1) when its key's fact
+        is not in the set.
+        """
+        with self._lock:
+            self._tick()
+            hard: dict[str, tuple[Linear, ...]] = {}
+            soft: dict[str, tuple[tuple[Linear, ...], float]] = {}
+            names: set[str] = set()
+            skipped: list[str] = []
+            violations: list[dict[str, Any]] = []
+            for rec in self._cons.values():
+                if not rec.active:
+                    continue
+                if rec.kind == "member":
+                    if not rec.hard:
+                        for row in rec.rows:
+                            f = self._facts.get(row.key)
+                            if f is not None and not (f.type == STRING and f.value in row.values):
+                                violations.append({"id": rec.id, "expr": rec.expr, "weight": rec.weight, "amount": 1.0})
+                                break
+                    continue
+                if any((f := self._facts.get(v)) is not None and f.type != NUMBER for v in rec.vars):
+                    skipped.append(rec.id)
+                    continue
+                rows = rec.rows if rec.kind == "linear" else tuple(
+                    lin for d in rec.rows for lin in difference_to_linear(d))
+                names.update(v for lin in rows for v in lin.variables())
+                if rec.hard:
+                    hard[rec.id] = rows
+                else:
+                    soft[rec.id] = (rows, float(rec.weight or 1.0))
+            fixed: dict[str, float] = {}
+            for v in names:
+                f = self._facts.get(v)
+                if f is not None:
+                    fixed[v] = float(f.value)
+            if ORIGIN in names:
+                fixed[ORIGIN] = 0.0
+            exprs = {cid: self._cons[cid] for cid in soft}
+        if not hard and not soft:
+            result = {"status": "optimal", "values": {}, "violations": violations,
+                      "objective": sum(v["weight"] * v["amount"] for v in violations)}
+            if skipped:
+                result["skipped"] = skipped
+            return result
+        from blackboard.soft import solve as soft_solve  # cvxpy is slow to import
+
+        member_cost = sum(v["weight"] * v["amount"] for v in violations)  # squared amount 1
+
+        sol = soft_solve(hard, soft, fixed)
+        for cid, amount in sorted(sol.violations.items()):
+            if amount is not None and amount > 1e-9:
+                rec = exprs.get(cid)
+                violations.append({"id": cid, "expr": rec.expr if rec else "", "weight": rec.weight if rec else None,
+                                   "amount": float(amount)})
+        values = {v: x for v, x in fixed.items() if v != ORIGIN}
+        values.update((v, float(x)) for v, x in sol.values.items() if v != ORIGIN)
+        result = {
+            "status": sol.status,
+            "values": dict(sorted(values.items())),
+            "violations": violations,
+            "objective": sol.objective + member_cost,
+        }
+        if skipped:
+            result["skipped"] = skipped
+        return result
+
+    # -- watching, SQL, transactions -----------------------------------------------
+    def watch(self, pattern: str, callback: Callable[[Event], Any]) -> Watch:
+        """Call ``callback(event)`` after each committed change to a key matching
+        ``pattern`` (constraint events: when the constraint mentions such a key).
+
+        Events: ``{"op": "set"|"delete", "key", "fact": Fact.to_json()}`` and
+        ``{"op": "constrain"|"retract", "id", "constraint": {...}}`` (a retraction also
+        has ``"reason"``: ``"retracted"`` or ``"expired"``). No event for a refused
+        write; inside :meth:`atomic` events wait for the commit and vanish on rollback.
+        """
+        if not callable(callback):
+            raise BlackboardError("watch() needs a callable")
+        with self._lock:
+            self._check_open()
+            w = Watch(self, next(self._watch_ids), pattern, callback)
+            self._watchers[w._id] = w
+            return w
+
+    def sql(self, query: str, params: Sequence[Any] | dict[str, Any] = ()) -> list[dict[str, Any]]:
+        """Run one read-only SQL statement on the file; rows as dicts.
+
+        Read-only by construction: a separate ``mode=ro`` connection (for
+        ``":memory:"`` the main connection) with an authorizer that denies everything
+        but reading. Sees committed data only (except on ``":memory:"``).
+        """
+        with self._lock:
+            self._check_open()
+            return self._store.sql(query, params)
+
+    @contextlib.contextmanager
+    def atomic(self) -> Iterator["Blackboard"]:
+        """Group writes into one transaction: all commit together, or (if the block
+        raises) none does and the in-memory board is restored. Nests with savepoints;
+        an inner block that raises undoes only itself."""
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            depth = self._depth
+            name = f"bb_atomic_{depth}"
+            try:
+                self._store.begin() if depth == 0 else self._store.savepoint(name)
+            except sqlite3.Error as exc:
+                raise BlackboardError(f"cannot start a transaction: {exc}") from exc
+            undo_mark, event_mark = len(self._undo), len(self._pending)
+            self._depth = depth + 1
+            try:
+                yield self
+            except BaseException:
+                self._depth = depth
+                self._undo_to(undo_mark, event_mark)
+                if depth == 0:
+                    self._store.rollback()
+                else:
+                    self._store.rollback_to(name)
+                raise
+            self._depth = depth
+            if depth:
+                self._store.release(name)
+                return
+            try:
+                self._store.commit()
+            except sqlite3.Error as exc:
+                self._undo_to(0, 0)
+                self._store.rollback()
+                raise BlackboardError(f"cannot commit: {exc}") from exc
+            self._undo.clear()
+            pending, self._pending = self._pending, []
+            for event, watchers in pending:
+                self._deliver(event, watchers)
+
+    def _undo_to(self, undo_mark: int, event_mark: int) -> None:
+        while len(self._undo) > undo_mark:
+            step = self._undo.pop()
+            try:
+                step()
+            except Exception:  # pragma: no cover - restoring a state that held before
+                log.exception("blackboard: could not undo a step of a rolled-back transaction")
+        del self._pending[event_mark:]
+
+    # -- internals: ids and keys -------------------------------------------------
+    def _check_key(self, key: Any) -> None:
+        if not isinstance(key, str) or not (is_key(key) or is_timepoint(key)):
+            raise BlackboardError(
+                f"{key!r} is not a fact key (dotted names like rover.leg.3.z, or start(X)/end(X))"
+            )
+
+    def _new_id(self, wanted: str | None) -> str:
+        if wanted is not None:
+            if not isinstance(wanted, str) or not _ID_RE.match(wanted):
+                raise BlackboardError(f"{wanted!r} is not a valid constraint id")
+            if wanted in self._cons:
+                raise BlackboardError(f"constraint {wanted!r} exists already")
+            return wanted
+        # not advanced here: a refused proposal does not use up its id
+        while f"c{self._next_cid}" in self._cons or f"c{self._next_cid}" in self._used_ids:
+            self._next_cid += 1
+        return f"c{self._next_cid}"
+
+    def _linear(self) -> Any:
+        if self._lin is None:
+            from blackboard.linear import LinearSystem  # imports HiGHS; only when needed
+
+            self._lin = LinearSystem()
+        return self._lin
+
+    # -- internals: facts against the engines --------------------------------------
+    def _admit_fact(self, key: str, prev: Fact | None, value: Any, typ: str, writer: str) -> Callable[[], None] | None:
+        """Check a new value of a constrained key and fix it in its engine; returns the
+        undo. Raises :class:`Inconsistent` (nothing changed) if it does not fit."""
+        proposed = (key, value, writer)
+        mem = self._mem.get(key)
+        if mem:
+            for cid, allowed in mem.items():
+                if not (typ == STRING and value in allowed):
+                    why = f"{key} must be one of {_set_text(allowed)}"
+                    raise self._inconsistent(Conflict([cid], [key]), fact=proposed, why=why)
+        old = float(prev.value) if prev is not None and prev.type == NUMBER else None
+        if key in self._lin_refs:
+            if typ != NUMBER:
+                cid = min(self._lin_refs[key])
+                why = f"{key} is in a linear constraint and needs a number"
+                raise self._inconsistent(Conflict([cid], [key]), fact=proposed, why=why)
+            lin = self._linear()
+            try:
+                lin.fix(key, float(value))
+            except Conflict as exc:
+                raise self._inconsistent(exc, fact=proposed) from None
+            return functools.partial(lin.fix, key, old)
+        if key in self._tmp_refs:
+            try:
+                self._tmp.fix(key, float(value))
+            except Conflict as exc:
+                raise self._inconsistent(exc, fact=proposed) from None
+            return functools.partial(self._tmp.fix, key, old)
+        return None
+
+    def _release_fact(self, key: str, prev: Fact) -> Callable[[], None] | None:
+        """Unfix a deleted fact's key in its engine; returns the undo."""
+        if prev.type != NUMBER:
+            return None
+        old = float(prev.value)
+        if key in self._lin_refs:
+            lin = self._linear()
+            lin.fix(key, None)
+            return functools.partial(lin.fix, key, old)
+        if key in self._tmp_refs:
+            self._tmp.fix(key, None)
+            return functools.partial(self._tmp.fix, key, old)
+        return None
+
+    def _restore_fact(self, key: str, prev: Fact | None, engine_undo: Callable[[], None] | None) -> None:
+        if engine_undo is not None:
+            engine_undo()
+        if prev is None:
+            self._facts.pop(key, None)
+        else:
+            self._facts[key] = prev
+
+    # -- internals: constraints in the engines -------------------------------------
+    def _activate(self, rec: _Constraint) -> None:
+        """Put ``rec`` into its engine and the indexes; raises :class:`Conflict` (with
+        nothing changed) if a hard constraint does not fit."""
+        if rec.hard:
+            if rec.kind == "linear":
+                self._activate_linear(rec)
+            elif rec.kind == "temporal":
+                self._activate_temporal(rec)
+            else:
+                self._activate_member(rec)
+            for v in rec.vars:
+                self._hard_refs.setdefault(v, set()).add(rec.id)
+        rec.active = True
+
+    def _deactivate(self, rec: _Constraint) -> None:
+        """Take ``rec`` out of its engine and the indexes (never conflicts)."""
+        if not rec.active:
+            return
+        rec.active = False
+        if not rec.hard:
+            return
+        for v in rec.vars:
+            _unref(self._hard_refs, v, rec.id)
+        if rec.kind == "linear":
+            lin = self._linear()
+            lin.remove(rec.id)
+            for v in rec.vars:
+                if _unref(self._lin_refs, v, rec.id):
+                    lin.fix(v, None)
+        elif rec.kind == "temporal":
+            self._tmp.remove(rec.id)
+            for v in rec.vars:
+                if _unref(self._tmp_refs, v, rec.id):
+                    self._tmp.fix(v, None)
+        else:
+            for v in rec.vars:
+                allowed = self._mem.get(v)
+                if allowed is not None:
+                    allowed.pop(rec.id, None)
+                    if not allowed:
+                        del self._mem[v]
+
+    def _numeric_facts(self, rec: _Constraint, refs: dict[str, set[str]]) -> list[tuple[str, float]]:
+        """Facts on ``rec``'s keys that its engine does not hold yet; type-checked."""
+        out: list[tuple[str, float]] = []
+        for v in sorted(rec.vars):
+            f = self._facts.get(v)
+            if f is not None and f.type != NUMBER:
+                raise _Refusal([rec.id], [v], reason=f"{v} holds a {f.type} ({f.value!r}), not a number")
+            if rec.kind == "linear" and v in self._mem:
+                other = min(self._mem[v])
+                raise _Refusal([rec.id, other], [], reason=f"{v} cannot be a number and one of a set of names")
+            if f is not None and v not in refs:
+                out.append((v, float(f.value)))
+        return out
+
+    def _activate_linear(self, rec: _Constraint) -> None:
+        lin = self._linear()
+        newly = self._numeric_facts(rec, self._lin_refs)
+        for v, x in newly:
+            lin.fix(v, x)  # a variable in no constraint yet: never a conflict
+        try:
+            lin.add(rec.id, rec.rows)
+        except Conflict:
+            for v, _ in newly:
+                lin.fix(v, None)
+            raise
+        for v in rec.vars:
+            self._lin_refs.setdefault(v, set()).add(rec.id)
+
+    def _activate_temporal(self, rec: _Constraint) -> None:
+        newly = self._numeric_facts(rec, self._tmp_refs)
+        for v, x in newly:
+            self._tmp.fix(v, x)  # a time point in no constraint yet: never a conflict
+        try:
+            self._tmp.add(rec.id, rec.rows)
+        except Conflict:
+            for v, _ in newly:
+                self._tmp.fix(v, None)
+            raise
+        for v in rec.vars:
+            self._tmp_refs.setdefault(v, set()).add(rec.id)
+
+    def _activate_member(self, rec: _Constraint) -> None:
+        per_key: dict[str, frozenset[str]] = {}
+        for row in rec.rows:
+            per_key[row.key] = per_key.get(row.key, row.values) & row.values
+        for key, allowed in per_key.items():
+            if key in self._lin_refs:
+                raise _Refusal([rec.id, min(self._lin_refs[key])], [],
+                               reason=f"{key} cannot be a number and one of a set of names")
+            f = self._facts.get(key)
+            if f is not None and not (f.type == STRING and f.value in allowed):
+                raise _Refusal([rec.id], [key], reason=f"{key} = {f.value!r} is not one of {_set_text(allowed)}")
+            others = self._mem.get(key, {})
+            common = allowed.intersection(*others.values()) if others else allowed
+            if not common:
+                raise _Refusal(_minimal_disjoint(rec.id, allowed, others), [],
+                               reason=f"no value of {key} is allowed by all of them")
+        for key, allowed in per_key.items():
+            self._mem.setdefault(key, {})[rec.id] = allowed
+
+    def _drop(self, rec: _Constraint, op: str, ts: float, writer: str, reason: str) -> None:
+        """Retract or expire ``rec`` (file, engines, events)."""
+        was_active = rec.active
+        self._deactivate(rec)
+        if self.readonly:  # only an expiry gets here: hide it, the writer records it
+            del self._cons[rec.id]
+            return
+        try:
+            self._store.drop_constraint(rec.to_dict(), op, ts, writer, commit=not self._depth)
+        except sqlite3.Error as exc:
+            if was_active:
+                self._activate(rec)
+            raise BlackboardError(f"cannot remove constraint {rec.id}: {exc}") from exc
+        del self._cons[rec.id]
+        if self._depth:
+            self._undo.append(functools.partial(self._reconstrain_undo, rec, was_active))
+        if self._watchers:
+            self._notify(("retract", rec, reason), rec.vars)
+
+    def _unconstrain_undo(self, rec: _Constraint) -> None:
+        self._deactivate(rec)
+        self._cons.pop(rec.id, None)
+        self._used_ids.discard(rec.id)
+
+    def _reconstrain_undo(self, rec: _Constraint, was_active: bool) -> None:
+        if was_active:
+            self._activate(rec)
+        self._cons[rec.id] = rec
+        if rec.expiry is not None:
+            heapq.heappush(self._exp_heap, (rec.expiry, rec.id))
+
+    # -- internals: refusals -----------------------------------------------------
+    def _inconsistent(self, conflict: Conflict, *, fact: tuple[str, Any, str] | None = None,
+                      constraint: _Constraint | None = None, why: str = "") -> Inconsistent:
+        """Turn an engine's :class:`Conflict` into a readable :class:`Inconsistent`."""
+        items: list[dict[str, Any]] = []
+        others: list[str] = []
+        if constraint is not None:
+            items.append({"type": "constraint", "id": constraint.id, "expr": constraint.expr,
+                          "owner": constraint.owner, "proposed": True})
+        if fact is not None:
+            key, value, writer = fact
+            items.append({"type": "fact", "key": key, "value": value, "writer": writer, "proposed": True})
+        for cid in conflict.constraints:
+            if constraint is not None and cid == constraint.id:
+                continue
+            rec = self._cons.get(cid)
+            if rec is None:
+                continue
+            items.append({"type": "constraint", "id": cid, "expr": rec.expr, "owner": rec.owner})
+            others.append(f"{cid} '{rec.expr}' (owner {rec.owner})")
+        for key in conflict.facts:
+            if fact is not None and key == fact[0]:
+                continue
+            f = self._facts.get(key)
+            if f is None:
+                continue
+            items.append({"type": "fact", "key": key, "value": f.value, "writer": f.writer})
+            others.append(f"fact {key} = {f.value!r} (writer {f.writer})")
+        if fact is not None:
+            head = f"refused: setting {fact[0]} = {fact[1]!r}"
+        else:
+            assert constraint is not None
+            head = f"refused: constraint {constraint.id} '{constraint.expr}' (owner {constraint.owner})"
+        if others:
+            message = f"{head} conflicts with {_join(others)}"
+        else:
+            message = f"{head} cannot hold"
+        reason = why or (conflict.reason if isinstance(conflict, _Refusal) else "")
+        if reason:
+            message += f": {reason}"
+        return Inconsistent(message, items)
+
+    # -- internals: events -------------------------------------------------------
+    def _notify(self, change: tuple[str, Any, Any], names: frozenset[str] | tuple[str, ...]) -> None:
+        watchers = [w for w in self._watchers.values() if w.wants(names)]
+        if not watchers:
+            return
+        op, subject, extra = change
+        if op in ("set", "delete"):
+            event: Event = {"op": op, "key": subject, "fact": extra.to_json()}
+        else:
+            event = {"op": op, "id": subject.id, "constraint": subject.to_dict()}
+            if op == "retract":
+                event["reason"] = extra
+        if self._depth:
+            self._pending.append((event, watchers))
+        else:
+            self._deliver(event, watchers)
+
+    def _deliver(self, event: Event, watchers: list[Watch]) -> None:
+        for w in watchers:
+            if not w.active:
+                continue
+            try:
+                w.callback(dict(event))
+            except Exception:
+                log.exception("blackboard: watch callback for %r failed on %s", w.pattern, event.get("op"))
+
+
+# -- helpers --------------------------------------------------------------------------
+def _unref(refs: dict[str, set[str]], key: str, cid: str) -> bool:
+    """Remove ``cid`` from ``refs[key]``; True if ``key`` is now in no constraint."""
+    ids = refs.get(key)
+    if ids is None:
+        return False
+    ids.discard(cid)
+    if ids:
+        return False
+    del refs[key]
+    return True
+
+
+def _minimal_disjoint(cid: str, allowed: frozenset[str], others: dict[str, frozenset[str]]) -> list[str]:
+    """A minimal set of membership constraints (``cid`` among them) with no common value."""
+    keep = dict(others)
+    for other in sorted(others):
+        trial = {k: v for k, v in keep.items() if k != other}
+        if not allowed.intersection(*trial.values()):
+            keep = trial  # still disjoint without ``other``: it is not needed
+    return [cid] + sorted(keep)
+
+
+def _set_text(values: frozenset[str]) -> str:
+    return "{" + ", ".join(sorted(values)) + "}"
+
+
+def _join(parts: list[str]) -> str:
+    return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]

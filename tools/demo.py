@@ -1,0 +1,113 @@
+"""`make demo`: the whole system as far as it goes, on embedded defaults.
+
+A local central (on a free loopback port) with its SQLite file in .tca/demo.db, a few
+modules in their own processes talking through it, the blackboard refusing and
+explaining an inconsistent write, and the CLI reading the board and the log.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from blackboard import Inconsistent
+from modules.errors import HandlerFailed, NoHandler
+from modules.sdk import Module
+from tools import procs
+
+REPO = procs.REPO
+
+
+def say(title: str) -> None:
+    print(f"\n=== {title} ===", flush=True)
+
+
+def tca(address: str, *args: str) -> None:
+    cmd = ["tca", *args]
+    print("$ " + " ".join(a if " " not in a else repr(a) for a in cmd), flush=True)
+    env = dict(os.environ, TCA_CENTRAL=address, PYTHONPATH=str(REPO))
+    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], env=env, cwd=str(REPO), text=True,
+                       capture_output=True)
+    sys.stdout.write(r.stdout)
+    sys.stdout.write(r.stderr)
+    print(f"(exit {r.returncode})", flush=True)
+
+
+def main() -> int:
+    out = REPO / ".tca"
+    out.mkdir(exist_ok=True)
+    db = out / "demo.db"
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(db) + suffix).unlink(missing_ok=True)
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    started: list[subprocess.Popen] = []
+    try:
+        say(f"central: a zenoh router on {address}, blackboard and message log in {db.relative_to(REPO)}")
+        started.append(procs.start_central(port, db, log=out / "central.log"))
+        for name in ("ranger", "battery"):
+            started.append(procs.start_python(["-m", "tools.demo_modules", name], address=address,
+                                              log=out / f"{name}.log"))
+        procs.wait_for(lambda: procs.central_has(address, "range") and procs.central_has(address, "battery.level"),
+                       30, "the demo modules to register")
+        print("modules ranger and battery joined (separate processes)")
+
+        with Module("planner", connect=address) as m:
+            say("communication layer: query, inform, broadcast, all routed through central")
+            d = m.query("range", {"x": 3.0, "y": 4.0})
+            print(f"planner -> central -> ranger: range to (3, 4) = {d}")
+            print(f"planner -> central -> battery: battery.level = {m.query('battery.level')}")
+            m.inform("battery.drain", 0.2)
+            print("planner informs battery.drain 0.2 (one-way)")
+            m.define("tick", cls="broadcast", format="int")
+            m.broadcast("tick", 1)
+            print("planner broadcasts tick 1 to every subscriber")
+            try:
+                m.query("grasp", None)
+            except Exception as e:
+                print(f"an unknown message is a typed error: {type(e).__name__}: {e}")
+            procs.wait_for(lambda: m.bb.get("hero.battery")["value"] < 0.9, 5, "the drain to land")
+
+            say("blackboard: facts and constraints, consistency-checked at the hub")
+            m.bb.set("rover.speed", 0.3)
+            print("set rover.speed = 0.3")
+            cid = m.bb.constrain("rover.speed <= 0.5", id="speed_limit")
+            print(f"constrain rover.speed <= 0.5 (id {cid})")
+            m.bb.constrain("0 <= hero.battery <= 1", id="battery_range")
+            m.bb.constrain("end(goto_cup) + 5 <= start(goto_printer)", id="cup_before_printer")
+            m.bb.constrain("start(goto_printer) - end(goto_cup) in [5, 60]", id="printer_window")
+            print("constrain 0 <= hero.battery <= 1; end(goto_cup) + 5 <= start(goto_printer); "
+                  "start(goto_printer) - end(goto_cup) in [5, 60]")
+            try:
+                m.bb.set("rover.speed", 0.9)
+            except Inconsistent as e:
+                print(f"set rover.speed = 0.9 -> REFUSED: {e}")
+                for c in e.conflict:
+                    print(f"   in the conflict: {c}")
+            m.bb.constrain("rover.speed + rover.turn_rate <= 0.8", id="motion_budget")
+            print(f"bounds of the free variable rover.turn_rate: {m.bb.bounds('rover.turn_rate')}")
+
+        say("the CLI reads the board")
+        tca(address, "bb", "get", "hero.battery")
+        tca(address, "bb", "query", "rover.**")
+        tca(address, "bb", "constraints")
+        tca(address, "bb", "bounds", "start(goto_printer)")
+        tca(address, "bb", "set", "rover.speed", "0.7")
+        tca(address, "modules")
+        time.sleep(0.4)  # the log is written in batches every 0.2 s
+        say("the message log (tca log, read from the SQLite file)")
+        tca(address, "log", "--db", str(db), "--limit", "12")
+        say("done")
+        print(f"central's output: {(out / 'central.log').relative_to(REPO)}; the database: {db.relative_to(REPO)}")
+        print(f"try: .venv/bin/tca bb query '**' --db {db.relative_to(REPO)}")
+        return 0
+    finally:
+        for p in reversed(started):
+            procs.stop(p)
+        procs.close_probes()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
