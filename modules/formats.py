@@ -1,0 +1,437 @@
+"""The tca format language (after TCA / CMU IPC) and its marshalling.
+
+A *format* describes the data of a message, e.g. ``"{x: double, y: double}"``
+or ``"{int, <Point:1>}"``; compiling it gives a :class:`Format` that turns
+Python values into bytes and back::
+
+    reg = FormatRegistry()
+    reg.define("Point", "{x: double, y: double}")
+    path = reg.compile("{int, <Point:1>}")
+    data = path.encode((2, [{"x": 0.0, "y": 1.0}, {"x": 2.5, "y": -1.0}]))
+    path.decode(data)      # (2, [{'x': 0.0, 'y': 1.0}, {'x': 2.5, 'y': -1.0}])
+
+Language
+    primitives  char byte ubyte short ushort int uint long ulong float double boolean string
+    {a, b}      positional struct (value: tuple, list accepted on encode)
+    {x: a}      named struct (value: dict with exactly those keys)
+    [T:3,4]     fixed array, row-major (value: nested lists)
+    <T:1,n>     variable array, only directly as a struct field; its dimensions
+                are the values of earlier integer fields (1-based number or name)
+    *T          pointer (value: None or a T value)
+    {enum A, B} enumeration (value: the label; encode also accepts the index)
+    Name        a format defined with :meth:`FormatRegistry.define`; names may
+                refer to each other and recurse, but only through a pointer.
+
+The empty format ("" or None) means "no data": it encodes None as b"".
+The exact byte stream is in modules/vectors/README.md; the test vectors in
+modules/vectors/vectors.json are the cross-language contract.
+
+Errors: malformed or unresolvable formats raise :class:`FormatError` (with
+``.position``); values or bytes that do not fit raise :class:`DataError`,
+whose message names the path to the offending item.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+from modules import _format_codec as fc
+from modules._format_parse import (
+    INTEGER_PRIMITIVES,
+    PRIMITIVES,
+    Enum,
+    FixedArray,
+    Node,
+    Pointer,
+    Prim,
+    Ref,
+    Struct,
+    VarArray,
+    canonical,
+    is_identifier,
+    parse,
+)
+from modules.errors import DataError, FormatError
+
+__all__ = ["Format", "FormatRegistry", "compile_format", "FormatError", "DataError"]
+
+
+class Format:
+    """A compiled format: ``encode``, ``decode`` and ``check`` its data.
+
+    Compile through :meth:`FormatRegistry.compile` or :func:`compile_format`;
+    the work of understanding the format is done once, here. ``text`` is the
+    canonical text, ``fixed_size`` the byte size of every value when that is
+    constant (0 for the empty format), else None.
+    """
+
+    __slots__ = ("text", "fixed_size", "_codec", "_fast_encode", "_fast_decode", "_fast_check")
+
+    def __init__(self, text: str, codec: fc.Codec | None) -> None:
+        self.text = text
+        self._codec = codec
+        if codec is None:
+            self.fixed_size: int | None = 0
+            self._fast_encode, self._fast_decode, self._fast_check = _empty_encode, _empty_decode, _empty_decode
+            return
+        self.fixed_size = codec.fixed_size
+        fast = fc.build_fast(codec)
+        if fast is None:  # too large to generate code for: the reference codec does all
+            self._fast_encode, self._fast_decode, self._fast_check = (
+                self._encode_reference, self._decode_reference, self._decode_reference)
+        else:
+            self._fast_encode, self._fast_decode, self._fast_check = fast
+
+    def __repr__(self) -> str:
+        return f"Format({self.text!r})"
+
+    # -- the hot path
+
+    def encode(self, value: Any) -> bytes:
+        """The bytes of ``value``; DataError (naming the offending item) if it does not fit."""
+        try:
+            return self._fast_encode(value)  # type: ignore[misc]
+        except DataError:
+            raise
+        except Exception:
+            return self._encode_reference(value)
+
+    def decode(self, data: bytes | bytearray | memoryview) -> Any:
+        """The value encoded in ``data`` (all of it); DataError if the bytes do not fit."""
+        if data.__class__ is not bytes:
+            data = _as_bytes(data)
+        try:
+            return self._fast_decode(data)  # type: ignore[misc]
+        except DataError:
+            raise
+        except Exception:
+            return self._decode_reference(data)
+
+    def check(self, data: bytes | bytearray | memoryview) -> None:
+        """Raise DataError unless ``decode(data)`` would succeed, building no
+        values where that is cheaper (for a fixed-size format without booleans
+        or enums it is only a length comparison)."""
+        if data.__class__ is not bytes:
+            data = _as_bytes(data)
+        try:
+            self._fast_check(data)  # type: ignore[misc]
+        except DataError:
+            raise
+        except Exception:
+            self._decode_reference(data)
+
+    # -- the reference codec (precise errors)
+
+    def _encode_reference(self, value: Any) -> bytes:
+        if self._codec is None:
+            if value is not None:
+                raise DataError(f"the empty format takes no data (None), got {fc.show(value)}")
+            return b""
+        out = bytearray()
+        try:
+            self._codec.enc(value, out)
+        except DataError:
+            raise
+        except RecursionError:
+            raise DataError(f"value nests too deeply to encode as {_abbrev(self.text)}") from None
+        except Exception as e:  # a value misbehaving in an unforeseen way
+            raise DataError(f"cannot encode {fc.show(value)} as {_abbrev(self.text)}: {e!r}") from None
+        return bytes(out)
+
+    def _decode_reference(self, data: bytes) -> Any:
+        if self._codec is None:
+            if data:
+                raise DataError(f"the empty format takes no data, got {len(data)} bytes")
+            return None
+        try:
+            value, end = self._codec.dec(data, 0)
+        except DataError:
+            raise
+        except RecursionError:
+            raise DataError(f"data nests too deeply to decode as {_abbrev(self.text)}") from None
+        if end != len(data):
+            raise DataError(
+                f"{len(data) - end} trailing byte{'s' if len(data) - end != 1 else ''} after the end "
+                f"of {_abbrev(self.text)} at offset {end}"
+            )
+        return value
+
+
+def _empty_encode(value: Any) -> bytes:
+    if value is None:
+        return b""
+    raise fc.Reject
+
+
+def _empty_decode(data: bytes) -> None:
+    if data:
+        raise fc.Reject
+
+
+def _as_bytes(data: Any) -> bytes:
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        return bytes(data)
+    raise DataError(f"expected bytes to decode, got {fc.show(data)}")
+
+
+def _abbrev(text: str) -> str:
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+@dataclass(frozen=True)
+class _Definition:
+    text: str  # as given
+    canonical: str
+    tree: Node
+
+
+class FormatRegistry:
+    """Named formats, and the cache of formats compiled against them.
+
+    Names are defined once (redefining with the same canonical text is a
+    no-op, with a different one a FormatError). A definition may refer to
+    names not defined yet; they must exist by the time something using them
+    is compiled. Compiled formats are cached by text. Thread-safe.
+    """
+
+    def __init__(self) -> None:
+        self._defs: dict[str, _Definition] = {}
+        self._valid: set[str] = set()  # names whose whole closure is defined and sound
+        self._codecs: dict[str, fc.Codec] = {}
+        self._cache: dict[str, Format] = {}
+        self._lock = threading.RLock()
+
+    # -- names
+
+    def define(self, name: str, text: str) -> None:
+        """Define format ``name`` as ``text``; FormatError if the text is bad,
+        refers to itself without a pointer, or ``name`` is taken by another text."""
+        if not isinstance(name, str) or not is_identifier(name) or name in PRIMITIVES or name == "enum":
+            raise FormatError(
+                f"invalid format name {name!r}: it must be an identifier "
+                "([A-Za-z_][A-Za-z0-9_]*) and not a primitive or 'enum'"
+            )
+        tree = parse(text)
+        if tree is None:
+            raise FormatError(f"format {name!r} needs a non-empty definition")
+        canon = canonical(tree)
+        with self._lock:
+            old = self._defs.get(name)
+            if old is not None:
+                if old.canonical == canon:
+                    return
+                raise FormatError(
+                    f"format {name!r} is already defined as {old.canonical!r}; "
+                    f"cannot redefine it as {canon!r}"
+                )
+            self._defs[name] = _Definition(text, canon, tree)
+            try:
+                _Checker(self, allow_undefined=True).check_name(name)
+            except FormatError:
+                del self._defs[name]
+                raise
+
+    def names(self) -> list[str]:
+        """The defined names, in definition order."""
+        return list(self._defs)
+
+    def text(self, name: str) -> str:
+        """The canonical text of named format ``name``."""
+        d = self._defs.get(name)
+        if d is None:
+            raise FormatError(f"undefined format name {name!r}")
+        return d.canonical
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._defs
+
+    # -- compiling
+
+    def compile(self, text: str | None) -> Format:
+        """The compiled :class:`Format` of ``text`` (cached by text)."""
+        key = "" if text is None else text
+        f = self._cache.get(key)  # type: ignore[arg-type]
+        if f is not None:
+            return f
+        with self._lock:
+            tree = parse(text)
+            canon = canonical(tree)
+            f = self._cache.get(canon)
+            if f is None:
+                codec = None
+                if tree is not None:
+                    _Checker(self, allow_undefined=False).check_tree(tree, key)
+                    codec = _Builder(self).build(tree)
+                f = Format(canon, codec)
+                self._cache[canon] = f
+            if isinstance(key, str):
+                self._cache[key] = f
+            return f
+
+
+class _Checker:
+    """The checks that need the registry: names defined, no recursion except
+    through a pointer, no pointer to a (named) pointer, variable-array length
+    fields of a named integer type.
+
+    Recursion is found with a depth-first search over the references that are
+    *not* under a pointer (gray = on the current path); references under a
+    pointer start new searches, so every reachable name is checked once.
+    """
+
+    def __init__(self, reg: FormatRegistry, allow_undefined: bool) -> None:
+        self.reg = reg
+        self.allow_undefined = allow_undefined
+        self.color: dict[str, str] = {}  # "gray" on the path, "black" done
+        self.path: list[str] = []
+        self.later: list[str] = []
+
+    def check_name(self, name: str) -> None:
+        self._root(name)
+        self._drain()
+
+    def check_tree(self, tree: Node, text: str) -> None:
+        self._walk(tree, text, None, under_pointer=False)
+        self._drain()
+        if not self.allow_undefined:
+            self.reg._valid.update(self.color)
+
+    def _drain(self) -> None:
+        while self.later:
+            name = self.later.pop()
+            if name not in self.color and name not in self.reg._valid:
+                self._root(name)
+
+    def _root(self, name: str) -> None:
+        d = self.reg._defs[name]
+        self.color[name] = "gray"
+        self.path.append(name)
+        self._walk(d.tree, d.text, name, under_pointer=False)
+        self.path.pop()
+        self.color[name] = "black"
+
+    def _error(self, message: str, text: str, owner: str | None, pos: int) -> FormatError:
+        if owner is not None:
+            message = f"in format {owner!r}: {message}"
+        return FormatError(message, text, pos)
+
+    def _final(self, node: Node) -> Node | None:
+        """``node`` with named references followed; None if undefined or circular."""
+        seen: set[str] = set()
+        while isinstance(node, Ref):
+            d = self.reg._defs.get(node.name)
+            if d is None or node.name in seen:
+                return None
+            seen.add(node.name)
+            node = d.tree
+        return node
+
+    def _walk(self, node: Node, text: str, owner: str | None, under_pointer: bool) -> None:
+        if isinstance(node, Ref):
+            name = node.name
+            if name not in self.reg._defs:
+                if self.allow_undefined:
+                    return
+                raise self._error(f"undefined format name {name!r}", text, owner, node.pos)
+            if under_pointer:
+                self.later.append(name)
+                return
+            state = self.color.get(name)
+            if state == "gray":
+                cycle = " -> ".join(self.path[self.path.index(name):] + [name])
+                raise self._error(
+                    f"format {name!r} contains itself without a pointer in between ({cycle})",
+                    text, owner, node.pos,
+                )
+            if state is None and name not in self.reg._valid:
+                self._root(name)
+        elif isinstance(node, Struct):
+            for field in node.fields:
+                if isinstance(field.type, VarArray):
+                    self._check_dims(node, field.type, text, owner)
+                self._walk(field.type, text, owner, under_pointer)
+        elif isinstance(node, (FixedArray, VarArray)):
+            self._walk(node.elem, text, owner, under_pointer)
+        elif isinstance(node, Pointer):
+            target = self._final(node.target)
+            if isinstance(target, Pointer):
+                raise self._error(
+                    f"{canonical(node.target)} is a pointer; a pointer to a pointer is not "
+                    "allowed (None would be ambiguous)", text, owner, node.target.pos,
+                )
+            self._walk(node.target, text, owner, True)
+
+    def _check_dims(self, struct: Struct, array: VarArray, text: str, owner: str | None) -> None:
+        for dim in array.dims:
+            ftype = struct.fields[dim.index].type
+            if not isinstance(ftype, Ref):
+                continue  # primitives were checked by the parser
+            final = self._final(ftype)
+            if final is None:
+                continue  # undefined (reported where it is used) or circular
+            if not (isinstance(final, Prim) and final.name in INTEGER_PRIMITIVES):
+                raise self._error(
+                    f"length field {dim.ref!r} is {ftype.name} = {canonical(final)}, "
+                    "not an integer type", text, owner, dim.pos,
+                )
+
+
+class _Builder:
+    """Builds the codec tree of a checked format. Named formats are built once
+    per registry and shared; a recursive use becomes a Forward patched when
+    the named format is done."""
+
+    def __init__(self, reg: FormatRegistry) -> None:
+        self.reg = reg
+        self.open: dict[str, list[fc.Forward]] = {}
+
+    def build(self, node: Node) -> fc.Codec:
+        if isinstance(node, Prim):
+            return fc.primitive(node.name)
+        if isinstance(node, Ref):
+            return self._named(node.name)
+        text = canonical(node)
+        if isinstance(node, Struct):
+            fields = []
+            for number, f in enumerate(node.fields, 1):
+                if isinstance(f.type, VarArray):
+                    elem = self.build(f.type.elem)
+                    fields.append(fc.StructField(
+                        f.name, fc.VarArrayCodec(canonical(f.type), elem), number,
+                        tuple(d.index for d in f.type.dims),
+                        tuple(repr(d.ref) if isinstance(d.ref, str) else str(d.ref) for d in f.type.dims),
+                    ))
+                else:
+                    fields.append(fc.StructField(f.name, self.build(f.type), number))
+            return fc.StructCodec(text, fields, node.named)
+        if isinstance(node, Enum):
+            return fc.EnumCodec(text, node.labels)
+        if isinstance(node, FixedArray):
+            return fc.FixedArrayCodec(text, self.build(node.elem), node.dims)
+        if isinstance(node, Pointer):
+            return fc.PointerCodec(text, self.build(node.target))
+        raise TypeError(f"cannot build {node!r}")  # pragma: no cover - VarArray is handled above
+
+    def _named(self, name: str) -> fc.Codec:
+        codec = self.reg._codecs.get(name)
+        if codec is not None:
+            return codec
+        if name in self.open:  # recursion (through a pointer: the checker made sure)
+            forward = fc.Forward(name)
+            self.open[name].append(forward)
+            return forward
+        self.open[name] = []
+        codec = self.build(self.reg._defs[name].tree)
+        for forward in self.open.pop(name):
+            forward.target = codec
+        self.reg._codecs[name] = codec
+        return codec
+
+
+_DEFAULT_REGISTRY = FormatRegistry()
+
+
+def compile_format(text: str | None, registry: FormatRegistry | None = None) -> Format:
+    """Compile ``text`` against ``registry`` (default: a registry with no names)."""
+    return (registry or _DEFAULT_REGISTRY).compile(text)

@@ -1,0 +1,380 @@
+"""(Re)write modules/vectors/vectors.json, the cross-language format test vectors.
+
+Run ``python -m modules.vectors.generate`` (add ``--check`` to only verify the
+file is up to date). Every valid vector's bytes are assembled here by hand
+from the byte-stream rules in README.md (helpers ``i32``, ``f64``, ``s`` ...),
+independently of the codec; the script then checks that modules.formats
+agrees on every vector before writing anything.
+"""
+from __future__ import annotations
+
+import json
+import struct
+import sys
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "vectors.json"
+
+
+# ----------------------------------------------------------------------------- byte helpers
+
+
+def _p(code: str, *values: Any) -> bytes:
+    return struct.pack("<" + code, *values)
+
+
+def i8(x: int) -> bytes: return _p("b", x)
+def u8(x: int) -> bytes: return _p("B", x)
+def i16(x: int) -> bytes: return _p("h", x)
+def u16(x: int) -> bytes: return _p("H", x)
+def i32(x: int) -> bytes: return _p("i", x)
+def u32(x: int) -> bytes: return _p("I", x)
+def i64(x: int) -> bytes: return _p("q", x)
+def u64(x: int) -> bytes: return _p("Q", x)
+def f32(x: float) -> bytes: return _p("f", x)
+def f64(x: float) -> bytes: return _p("d", x)
+
+
+def s(text: str) -> bytes:
+    """string: u32 byte length + UTF-8."""
+    raw = text.encode("utf-8")
+    return u32(len(raw)) + raw
+
+
+NULL = b"\x00"  # pointer: null
+SOME = b"\x01"  # pointer: a value follows
+
+
+def cat(*parts: bytes) -> bytes:
+    return b"".join(parts)
+
+
+# ----------------------------------------------------------------------------- the vectors
+
+FORMATS: dict[str, str] = {
+    "Point": "{x: double, y: double}",
+    "Pose": "{x: double, y: double, theta: double}",
+    "Meters": "double",
+    "Count": "uint",
+    "Color": "{enum RED, GREEN, BLUE}",
+    "List": "{int, *List}",
+    "Tree": "{value: int, left: *Tree, right: *Tree}",
+    "Path": "{n: Count, points: <Point:n>}",
+    "Node": "{name: string, edges: *Edge}",
+    "Edge": "{weight: float, to: Node, next: *Edge}",
+}
+
+VALID: list[tuple[str, str, Any, bytes]] = [
+    # -- primitives
+    ("char_ascii", "char", "A", u8(65)),
+    ("char_latin1", "char", "\u00e9", u8(0xE9)),
+    ("char_nul", "char", "\u0000", u8(0)),
+    ("char_max", "char", "\u00ff", u8(255)),
+    ("byte_min", "byte", -128, i8(-128)),
+    ("byte_max", "byte", 127, i8(127)),
+    ("ubyte_min", "ubyte", 0, u8(0)),
+    ("ubyte_max", "ubyte", 255, u8(255)),
+    ("short_min", "short", -32768, i16(-32768)),
+    ("short_max", "short", 32767, i16(32767)),
+    ("ushort_min", "ushort", 0, u16(0)),
+    ("ushort_max", "ushort", 65535, u16(65535)),
+    ("int_min", "int", -(2**31), i32(-(2**31))),
+    ("int_max", "int", 2**31 - 1, i32(2**31 - 1)),
+    ("int_minus_one", "int", -1, i32(-1)),
+    ("uint_min", "uint", 0, u32(0)),
+    ("uint_max", "uint", 2**32 - 1, u32(2**32 - 1)),
+    ("long_min", "long", -(2**63), i64(-(2**63))),
+    ("long_max", "long", 2**63 - 1, i64(2**63 - 1)),
+    ("ulong_min", "ulong", 0, u64(0)),
+    ("ulong_max", "ulong", 2**64 - 1, u64(2**64 - 1)),
+    ("float_one_and_half", "float", 1.5, f32(1.5)),
+    ("float_negative", "float", -0.15625, f32(-0.15625)),
+    ("float_negative_zero", "float", -0.0, f32(-0.0)),
+    ("float_2_pow_24", "float", 16777216.0, f32(16777216.0)),
+    ("double_zero", "double", 0.0, f64(0.0)),
+    ("double_tenth", "double", 0.1, f64(0.1)),
+    ("double_negative", "double", -1024.75, f64(-1024.75)),
+    ("double_2_pow_minus_20", "double", 9.5367431640625e-07, f64(2.0**-20)),
+    ("double_large", "double", 1e15, f64(1e15)),
+    ("boolean_true", "boolean", True, u8(1)),
+    ("boolean_false", "boolean", False, u8(0)),
+    ("string_empty", "string", "", u32(0)),
+    ("string_ascii", "string", "hello", s("hello")),
+    ("string_utf8", "string", "h\u00e9llo w\u00f6rld \u2713 \U0001f916", s("h\u00e9llo w\u00f6rld \u2713 \U0001f916")),
+    ("string_escapes", "string", "tab\tnl\n\"q\"\\ nul\u0000", s("tab\tnl\n\"q\"\\ nul\u0000")),
+    ("empty_format", "", None, b""),
+    # -- structs
+    ("struct_positional", "{int, string}", [42, "answer"], cat(i32(42), s("answer"))),
+    ("struct_named", "{x: double, y: double}", {"x": 1.5, "y": -2.0}, cat(f64(1.5), f64(-2.0))),
+    ("struct_one_field", "{ubyte}", [7], u8(7)),
+    ("struct_whitespace", " {\tint ,\n string } ", [-5, ""], cat(i32(-5), u32(0))),
+    ("struct_nested", "{id: int, pose: {x: double, y: double, theta: double}, tags: [string:2]}",
+     {"id": 3, "pose": {"x": 1.0, "y": 2.0, "theta": -0.5}, "tags": ["a", "bc"]},
+     cat(i32(3), f64(1.0), f64(2.0), f64(-0.5), s("a"), s("bc"))),
+    ("struct_all_fixed", "{char, byte, short, int, long, float, double, boolean}",
+     ["z", -1, -2, -3, -4, 0.5, 0.25, True],
+     cat(u8(ord("z")), i8(-1), i16(-2), i32(-3), i64(-4), f32(0.5), f64(0.25), u8(1))),
+    ("struct_field_named_like_types", "{int: int, enum: string}", {"int": 1, "enum": "e"},
+     cat(i32(1), s("e"))),
+    # -- fixed arrays
+    ("fixed_array_double", "[double:3]", [1.0, 2.0, 3.0], cat(f64(1.0), f64(2.0), f64(3.0))),
+    ("fixed_array_2d", "[int:2,3]", [[1, 2, 3], [4, 5, 6]], cat(*map(i32, [1, 2, 3, 4, 5, 6]))),
+    ("fixed_array_3d", "[ubyte:2,2,2]", [[[1, 2], [3, 4]], [[5, 6], [7, 8]]], bytes(range(1, 9))),
+    ("fixed_array_strings", "[string:2]", ["", "x"], cat(u32(0), s("x"))),
+    ("fixed_array_structs", "[{short, char}:2]", [[1, "a"], [-1, "b"]],
+     cat(i16(1), u8(97), i16(-1), u8(98))),
+    ("fixed_array_of_arrays", "[[short:2]:2]", [[1, 2], [3, 4]], cat(*map(i16, [1, 2, 3, 4]))),
+    ("fixed_array_booleans", "[boolean:4]", [True, False, False, True], bytes([1, 0, 0, 1])),
+    ("fixed_array_chars", "[char:3]", ["a", "b", "\u00ff"], bytes([97, 98, 255])),
+    ("fixed_array_mixed_struct", "{int, double, [float:3]}", [1, 2.0, [0.5, -0.5, 8.0]],
+     cat(i32(1), f64(2.0), f32(0.5), f32(-0.5), f32(8.0))),
+    # -- variable arrays
+    ("var_array_doubles", "{int, <double:1>}", [3, [0.5, 1.5, 2.5]],
+     cat(i32(3), f64(0.5), f64(1.5), f64(2.5))),
+    ("var_array_empty", "{int, <double:1>}", [0, []], i32(0)),
+    ("var_array_by_name", "{n: uint, data: <int:n>}", {"n": 2, "data": [-1, 1]},
+     cat(u32(2), i32(-1), i32(1))),
+    ("var_array_2d", "{int, int, <int:1,2>}", [2, 3, [[1, 2, 3], [4, 5, 6]]],
+     cat(i32(2), i32(3), *map(i32, [1, 2, 3, 4, 5, 6]))),
+    ("var_array_2d_zero_columns", "{int, int, <int:1,2>}", [2, 0, [[], []]], cat(i32(2), i32(0))),
+    ("var_array_2d_zero_rows", "{int, int, <int:1,2>}", [0, 5, []], cat(i32(0), i32(5))),
+    ("var_array_strings", "{ubyte, <string:1>}", [2, ["ab", "\u00e9"]], cat(u8(2), s("ab"), s("\u00e9"))),
+    ("var_array_structs", "{int, <{x: double, y: double}:1>}", [2, [{"x": 0.0, "y": 1.0}, {"x": 2.5, "y": -1.0}]],
+     cat(i32(2), f64(0.0), f64(1.0), f64(2.5), f64(-1.0))),
+    ("var_array_shared_length", "{short, <char:1>, <boolean:1>}", [2, ["o", "k"], [False, True]],
+     cat(i16(2), b"ok", bytes([0, 1]))),
+    ("var_array_ulong_length", "{ulong, <ubyte:1>}", [3, [1, 2, 255]], cat(u64(3), bytes([1, 2, 255]))),
+    ("var_array_of_pointers", "{byte, <*int:1>}", [3, [None, 7, None]], cat(i8(3), NULL, SOME, i32(7), NULL)),
+    ("var_array_length_later_field", "{int, string, <long:1>}", [1, "s", [-(2**63)]],
+     cat(i32(1), s("s"), i64(-(2**63)))),
+    # -- pointers
+    ("pointer_null", "*int", None, NULL),
+    ("pointer_int", "*int", 5, cat(SOME, i32(5))),
+    ("pointer_in_struct_null", "{int, *string}", [1, None], cat(i32(1), NULL)),
+    ("pointer_in_struct_value", "{int, *string}", [1, "hi"], cat(i32(1), SOME, s("hi"))),
+    ("pointer_to_struct", "*{x: double}", {"x": 4.0}, cat(SOME, f64(4.0))),
+    ("pointer_array", "[*short:3]", [1, None, -1], cat(SOME, i16(1), NULL, SOME, i16(-1))),
+    # -- enums
+    ("enum_first", "{enum RED, GREEN, BLUE}", "RED", u32(0)),
+    ("enum_last", "{ enum RED , GREEN , BLUE }", "BLUE", u32(2)),
+    ("enum_array", "[{enum A, B}:3]", ["B", "A", "B"], cat(u32(1), u32(0), u32(1))),
+    # -- named formats
+    ("named_point", "Point", {"x": 1.0, "y": 2.0}, cat(f64(1.0), f64(2.0))),
+    ("named_alias", "{Meters, Meters}", [0.5, 1.5], cat(f64(0.5), f64(1.5))),
+    ("named_enum", "Color", "GREEN", u32(1)),
+    ("named_in_var_array", "{int, <Point:1>}", [1, [{"x": -1.0, "y": 1.0}]], cat(i32(1), f64(-1.0), f64(1.0))),
+    ("named_length_alias", "Path", {"n": 2, "points": [{"x": 0.0, "y": 0.0}, {"x": 1.0, "y": 0.5}]},
+     cat(u32(2), f64(0.0), f64(0.0), f64(1.0), f64(0.5))),
+    ("named_nested", "{pose: Pose, color: Color}", {"pose": {"x": 0.0, "y": 1.0, "theta": 3.0}, "color": "BLUE"},
+     cat(f64(0.0), f64(1.0), f64(3.0), u32(2))),
+    ("recursive_list_empty_tail", "List", [1, None], cat(i32(1), NULL)),
+    ("recursive_list_three", "List", [1, [2, [3, None]]],
+     cat(i32(1), SOME, i32(2), SOME, i32(3), NULL)),
+    ("recursive_pointer_to_list", "*List", [9, None], cat(SOME, i32(9), NULL)),
+    ("recursive_tree", "Tree", {"value": 2, "left": {"value": 1, "left": None, "right": None},
+                                "right": {"value": 3, "left": None, "right": None}},
+     cat(i32(2), SOME, i32(1), NULL, NULL, SOME, i32(3), NULL, NULL)),
+    ("mutual_recursion", "Node",
+     {"name": "a", "edges": {"weight": 0.5, "to": {"name": "b", "edges": None}, "next": None}},
+     cat(s("a"), SOME, f32(0.5), s("b"), NULL, NULL)),
+]
+
+INVALID_FORMATS: list[tuple[str, int]] = [
+    ("{int, string", 12),          # unexpected end
+    ("{int,, string}", 5),         # a type expected
+    ("{x: int, double}", 9),       # named and positional mixed
+    ("{int, y: double}", 6),       # positional and named mixed
+    ("{x: int, x: double}", 9),    # duplicate field name
+    ("{}", 1),                     # empty struct
+    ("[int:0]", 5),                # zero dimension
+    ("[int:2,]", 7),               # missing dimension
+    ("[int]", 4),                  # missing ':'
+    ("<int:1>", 0),                # variable array outside a struct
+    ("{int, [<int:1>:2]}", 7),     # variable array not directly a field
+    ("{<int:1>, int}", 6),         # length field not before the array
+    ("{int, <int:2>}", 11),        # length field is the array itself
+    ("{double, <int:1>}", 14),     # length field not an integer
+    ("{string, <int:1>}", 14),     # length field not an integer
+    ("{int, <int:n>}", 11),        # field name in a positional struct
+    ("{n: int, d: <double:m>}", 20),  # no such field
+    ("{enum A, B, A}", 12),        # duplicate label
+    ("{enum}", 5),                 # no labels
+    ("**int", 1),                  # pointer to pointer
+    ("int int", 4),                # trailing token
+    ("{int, $}", 6),               # bad character
+    ("{int, \u00e9}", 6),          # non-ASCII character
+    ("Undefined", 0),              # undefined name
+    ("{int, *Nope}", 7),           # undefined name under a pointer
+    ("{Point, <int:1>}", 13),      # named length field not an integer
+    ("[int:3", 6),                 # unexpected end
+    ("enum", 0),                   # enum outside braces
+    ("{int: }", 6),                # missing field type
+    ("[int:2147483648]", 5),       # dimension too large
+]
+
+INVALID_BYTES: list[tuple[str, bytes]] = [
+    ("int", bytes(3)),                                  # truncated
+    ("int", bytes(5)),                                  # trailing byte
+    ("double", b""),                                    # empty
+    ("char", b""),                                      # empty
+    ("", b"\x00"),                                      # no-data format with data
+    ("boolean", b"\x02"),                               # bad boolean
+    ("[boolean:2]", b"\x00\x03"),                       # bad boolean in an array
+    ("{enum A, B}", u32(2)),                            # enum index out of range
+    ("*int", b"\x02" + i32(1)),                         # bad pointer flag
+    ("*int", SOME + bytes(2)),                          # truncated pointee
+    ("string", b"\x01\x00"),                            # truncated length
+    ("string", u32(5) + b"abc"),                        # truncated contents
+    ("string", u32(1) + b"\xff"),                       # invalid UTF-8
+    ("string", u32(2) + b"\xc0\x80"),                   # overlong UTF-8
+    ("string", u32(3) + b"\xed\xa0\x80"),               # UTF-8 encoded surrogate
+    ("{int, string}", cat(i32(1), s("x"), b"\x00")),    # trailing byte
+    ("{int, <double:1>}", cat(i32(2), f64(1.0))),       # fewer elements than the length says
+    ("{int, <double:1>}", cat(i32(-1), f64(1.0))),      # negative length
+    ("{int, int, <int:1,2>}", cat(i32(-1), i32(-1), i32(0))),  # negative lengths (product 1)
+    ("{ulong, <ubyte:1>}", cat(u64(2**64 - 1), b"\x01")),  # huge length
+    ("List", cat(i32(1), SOME, i32(2))),                # truncated recursive list
+    ("List", cat(i32(1), b"\x05")),                     # bad flag deep inside
+    ("[{enum A, B, C}:2]", cat(u32(0), u32(3))),        # bad enum in an array
+]
+
+INVALID_VALUES: list[tuple[str, Any]] = [
+    ("int", 2**31),
+    ("int", -(2**31) - 1),
+    ("int", 1.5),
+    ("int", 1.0),
+    ("int", True),
+    ("int", "1"),
+    ("ubyte", -1),
+    ("ulong", 2**64),
+    ("long", 2**63),
+    ("double", "a"),
+    ("double", True),
+    ("double", None),
+    ("boolean", 1),
+    ("boolean", "true"),
+    ("string", 5),
+    ("string", None),
+    ("char", "ab"),
+    ("char", ""),
+    ("char", "\u20ac"),
+    ("{x: double, y: double}", {"x": 1.0}),
+    ("{x: double, y: double}", {"x": 1.0, "y": 2.0, "z": 3.0}),
+    ("{x: double, y: double}", [1.0, 2.0]),
+    ("{int, string}", [1, "a", 2]),
+    ("{int, string}", {"a": 1}),
+    ("[double:3]", [1.0, 2.0]),
+    ("[int:2,2]", [[1, 2], [3]]),
+    ("{int, <double:1>}", [2, [1.0]]),
+    ("{int, <double:1>}", [-1, []]),
+    ("{int, int, <int:1,2>}", [2, 2, [[1, 2], [3]]]),
+    ("{enum A, B}", "C"),
+    ("{enum A, B}", 2),
+    ("*int", "x"),
+    ("", 0),
+    ("List", [1, [2, "x"]]),
+]
+
+
+# ----------------------------------------------------------------------------- building
+
+
+def build() -> dict[str, Any]:
+    """The vectors document, after checking modules.formats against every vector."""
+    sys.path.insert(0, str(HERE.parent.parent))
+    from modules.errors import DataError, FormatError
+    from modules.formats import FormatRegistry
+
+    reg = FormatRegistry()
+    for name, text in FORMATS.items():
+        reg.define(name, text)
+
+    names = [v[0] for v in VALID]
+    assert len(names) == len(set(names)), "duplicate vector names"
+    for name, text, value, raw in VALID:
+        f = reg.compile(text)
+        got = f.encode(value)
+        assert got == raw, f"{name}: encode gives {got.hex()}, expected {raw.hex()}"
+        assert _normal(f.decode(raw)) == value, f"{name}: decode gives {f.decode(raw)!r}"
+    for text, pos in INVALID_FORMATS:
+        try:
+            reg.compile(text)
+        except FormatError as e:
+            assert e.position == pos, f"{text!r}: position {e.position}, expected {pos}"
+        else:
+            raise AssertionError(f"{text!r} compiled")
+    for text, raw in INVALID_BYTES:
+        try:
+            reg.compile(text).decode(raw)
+        except DataError:
+            pass
+        else:
+            raise AssertionError(f"{text!r} decoded {raw.hex()}")
+    for text, value in INVALID_VALUES:
+        try:
+            reg.compile(text).encode(value)
+        except DataError:
+            pass
+        else:
+            raise AssertionError(f"{text!r} encoded {value!r}")
+
+    return {
+        "version": 1,
+        "formats": FORMATS,
+        "valid": [{"name": n, "format": t, "value": v, "hex": r.hex()} for n, t, v, r in VALID],
+        "invalid_formats": [{"format": t, "position": p} for t, p in INVALID_FORMATS],
+        "invalid_bytes": [{"format": t, "hex": r.hex()} for t, r in INVALID_BYTES],
+        "invalid_values": [{"format": t, "value": v} for t, v in INVALID_VALUES],
+    }
+
+
+def _normal(value: Any) -> Any:
+    """A decoded value as JSON would hold it (tuples become lists)."""
+    if isinstance(value, (list, tuple)):
+        return [_normal(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _normal(v) for k, v in value.items()}
+    return value
+
+
+def render(doc: dict[str, Any]) -> str:
+    """The JSON text: one vector per line, so diffs stay readable."""
+    def dump(value: Any) -> str:
+        return json.dumps(value, ensure_ascii=False)
+
+    lines = ["{", f'  "version": {doc["version"]},', '  "formats": {']
+    items = list(doc["formats"].items())
+    for i, (name, text) in enumerate(items):
+        lines.append(f"    {dump(name)}: {dump(text)}{',' if i < len(items) - 1 else ''}")
+    lines.append("  },")
+    sections = ["valid", "invalid_formats", "invalid_bytes", "invalid_values"]
+    for k, section in enumerate(sections):
+        lines.append(f'  "{section}": [')
+        entries = doc[section]
+        for i, entry in enumerate(entries):
+            lines.append(f"    {dump(entry)}{',' if i < len(entries) - 1 else ''}")
+        lines.append("  ]" + ("," if k < len(sections) - 1 else ""))
+    lines.append("}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str]) -> int:
+    text = render(build())
+    if "--check" in argv:
+        current = OUT.read_text(encoding="utf-8") if OUT.exists() else ""
+        if current != text:
+            print(f"{OUT} is out of date; run python -m modules.vectors.generate", file=sys.stderr)
+            return 1
+        print(f"{OUT} is up to date")
+        return 0
+    OUT.write_text(text, encoding="utf-8")
+    doc = json.loads(text)
+    print(f"wrote {OUT}: {len(doc['valid'])} valid, {len(doc['invalid_formats'])} invalid formats, "
+          f"{len(doc['invalid_bytes'])} invalid byte strings, {len(doc['invalid_values'])} invalid values")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
