@@ -40,6 +40,9 @@ except ImportError:  # pragma: no cover - only while expr.py is being written
 
 #: Tolerance: a cycle must be more negative than this to count as a contradiction.
 EPS = 1e-9
+# Cycles are judged with a tolerance relative to the magnitudes involved: time points are
+# seconds since the Unix epoch (~1.8e9), where one float64 ulp is ~2.4e-7.
+REL_EPS = 1e-12
 
 _FACT = "fact"
 _CONSTRAINT = "constraint"
@@ -272,7 +275,7 @@ class TemporalNetwork:
                 nk = px + e.w - p[y]
                 if nk < 0.0 and nk < key.get(y, 0.0):
                     if y == u:
-                        if nk < -EPS:
+                        if nk < -(EPS + REL_EPS * (abs(px) + abs(e.w) + abs(p[y]))):
                             pred[y] = e
                             raise self._cycle(pred, u, kind, name)
                         continue  # a zero-weight cycle (within tolerance): u stays put

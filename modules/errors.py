@@ -12,7 +12,8 @@ Every error tca raises on purpose is a :class:`TcaError`. The tree::
     │   ├── HandlerFailed    the handler raised or replied with an error
     │   ├── ModuleDied       the handling module exited while the message was pending
     │   ├── Timeout          no reply within the deadline (also a TimeoutError)
-    │   └── Refused          central refused the request (registration clash, bad op)
+    │   ├── Refused          central refused the request (registration clash, bad op)
+    │   └── TaskFailed       a goal or command failed (.reason, .data)
     ├── NotConnected         central cannot be reached
     └── blackboard.BlackboardError (see blackboard/errors.py)
         ├── ParseError       a constraint expression is malformed (.position)
@@ -38,6 +39,7 @@ __all__ = [
     "ModuleDied",
     "Timeout",
     "Refused",
+    "TaskFailed",
     "NotConnected",
     "error_from_kind",
 ]
@@ -105,13 +107,24 @@ class Refused(MessageError):
     kind = "refused"
 
 
+class TaskFailed(MessageError):
+    """A goal or command handler reports failure (``.reason``, ``.data``); raise it from a
+    handler, or get it from ``wait()`` when a top-level goal failed."""
+
+    kind = "task_failed"
+
+    def __init__(self, reason: str, data: Any = None, **context: Any) -> None:
+        super().__init__(reason, data=data, **context)
+        self.reason = reason
+
+
 class NotConnected(TcaError):
     """Central could not be reached at the given address."""
 
 
 _KINDS: dict[str, type[MessageError]] = {
     cls.kind: cls
-    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused)
+    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused, TaskFailed)
 }
 
 

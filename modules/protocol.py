@@ -20,6 +20,9 @@ __all__ = [
     "Header",
     "pack_header",
     "pack_fixed",
+    "pack_ext",
+    "FLAG_EXT",
+    "TASK_FLAGS",
     "header_tail",
     "unpack_header",
     "error_payload",
@@ -32,6 +35,8 @@ __all__ = [
     "key_alive",
     "key_ctl",
     "key_bb",
+    "key_task",
+    "key_control",
     "key_change",
     "pattern_to_keyexpr",
 ]
@@ -53,7 +58,15 @@ CLASSES: dict[str, int] = {
 }
 CLASS_CODES: dict[int, str] = {v: k for k, v in CLASSES.items()}
 
-FLAG_LOG_DATA = 0x0001  # ask central to keep the body in the message log
+FLAG_LOG_DATA = 0x0001        # ask central to keep the body in the message log
+FLAG_EXT = 0x0002             # a JSON extension follows the header (u32 length + JSON object)
+# task-layer flags of goal and command messages
+FLAG_PLAN_FIRST = 0x0010      # plan the whole subtree before any of its commands run
+FLAG_DELAY_PLANNING = 0x0020  # do not expand until the previous siblings are achieved
+FLAG_SEQ_PLANNING = 0x0040    # (on a parent) its children are planned one after another
+FLAG_PARALLEL = 0x0080        # (on a parent) its children achieve in parallel, not in sequence
+TASK_FLAGS = {"plan_first": FLAG_PLAN_FIRST, "delay_planning": FLAG_DELAY_PLANNING,
+              "sequential_planning": FLAG_SEQ_PLANNING, "parallel": FLAG_PARALLEL}
 
 _FIXED = struct.Struct("<BBHQQI")  # version, class, flags, id, parent, timeout_ms
 
@@ -70,6 +83,7 @@ class Header:
     timeout_ms: int = 0
     flags: int = 0
     version: int = PROTOCOL_VERSION
+    ext: bytes = b""  # the JSON extension (FLAG_EXT), raw
 
 
 def pack_header(cls: int, id: int, sender: bytes, name: bytes, parent: int = 0,
@@ -104,9 +118,24 @@ def unpack_header(buf: bytes) -> Header:
         raise ValueError("header truncated in the sender name")
     nlen = buf[at]
     name = buf[at + 1: at + 1 + nlen]
-    if len(sender) != slen or len(name) != nlen or at + 1 + nlen != len(buf):
+    end = at + 1 + nlen
+    ext = b""
+    if flags & FLAG_EXT and len(buf) >= end + 4:
+        (elen,) = struct.unpack_from("<I", buf, end)
+        ext = buf[end + 4: end + 4 + elen]
+        if len(ext) != elen:
+            raise ValueError("header extension truncated")
+        end += 4 + elen
+    if len(sender) != slen or len(name) != nlen or end != len(buf):
         raise ValueError("header length fields do not match its size")
-    return Header(cls, mid, sender.decode("utf-8"), name.decode("utf-8"), parent, timeout_ms, flags, version)
+    return Header(cls, mid, sender.decode("utf-8"), name.decode("utf-8"), parent, timeout_ms, flags, version,
+                  ext)
+
+
+def pack_ext(doc: dict[str, Any]) -> bytes:
+    """The JSON extension that follows a header whose flags have FLAG_EXT."""
+    raw = json.dumps(doc).encode()
+    return struct.pack("<I", len(raw)) + raw
 
 
 def error_payload(kind: str, message: str, **context: Any) -> bytes:
@@ -147,6 +176,16 @@ def key_alive(module: str, instance: str) -> str:
 def key_ctl(op: str) -> str:
     """Central's control operations (register, describe, modules, ping, ...)."""
     return f"{PREFIX}/central/ctl/{op}"
+
+
+def key_task(op: str) -> str:
+    """Central's task-layer operations (monitor, wait, suspend, resume, kill, tree, ...)."""
+    return f"{PREFIX}/central/task/{op}"
+
+
+def key_control(module: str) -> str:
+    """Where central tells a module's running handlers to suspend, resume or stop."""
+    return f"{PREFIX}/control/{module}"
 
 
 def key_bb(op: str) -> str:

@@ -41,8 +41,9 @@ import zenoh
 from .errors import (DataError, MessageError, NotConnected, Refused, TcaError, Timeout,
                      error_from_kind)
 from .formats import Format, FormatRegistry
+from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
-                       header_tail, key_alive, key_ctl, key_handle, key_msg, pack_fixed,
+                       header_tail, key_alive, key_control, key_ctl, key_handle, key_msg, pack_fixed,
                        parse_error_payload, unpack_header)
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
@@ -51,12 +52,16 @@ log = logging.getLogger("tca.module")
 
 DEFAULT_TIMEOUT = 10.0
 _NONE = zenoh.ConsolidationMode.NONE
+_TASK_CODES = frozenset({CLASSES["goal"], CLASSES["command"]})
 _GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central's typed error wins
 
 
 @dataclass
 class Context:
-    """What a handler may want to know about the message it handles."""
+    """What a handler may want to know about the message it handles.
+
+    For goals and commands ``node`` is the task node being handled; ``suspended`` and
+    ``killed`` are set when central suspends or kills it (long handlers should look)."""
 
     name: str
     sender: str
@@ -64,6 +69,18 @@ class Context:
     parent: int
     deadline: float  # time.monotonic() by which the answer is due
     module: "Module"
+    node: int = 0
+    suspended: threading.Event = field(default_factory=threading.Event)
+    killed: threading.Event = field(default_factory=threading.Event)
+
+    def wait_while_suspended(self, timeout: float | None = None) -> bool:
+        """Block while the node is suspended; False if it was killed meanwhile."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.suspended.is_set() and not self.killed.is_set():
+            if end is not None and time.monotonic() > end:
+                break
+            time.sleep(0.02)
+        return not self.killed.is_set()
 
 
 @dataclass
@@ -116,7 +133,7 @@ class Pending:
         return self._value
 
 
-class Module:
+class Module(TaskAPI):
     """A tca module: see the module docstring. Context manager (connects on enter)."""
 
     def __init__(self, name: str, connect: str | None = None, *, capacity: int = 1,
@@ -142,6 +159,7 @@ class Module:
         self._stop = threading.Event()   # run() returns when set (close() or a signal)
         self._name_b = name.encode()
         self._lock = threading.Lock()
+        self._active: dict[int, Context] = {}  # task node -> context of its running handler
         from .bbclient import BlackboardClient
         self.bb = BlackboardClient(self)
 
@@ -225,6 +243,7 @@ class Module:
         # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
         self._decls.append(s.declare_queryable(key_handle(self.name),
                                                zenoh.handlers.Callback(self._on_handle, indirect=False)))
+        self._decls.append(s.declare_subscriber(key_control(self.name), self._on_control))
         try:
             self._register({
                 "formats": dict(self._named_formats),
@@ -443,13 +462,19 @@ class Module:
             self._dispatch(*item)
 
     def _dispatch(self, q: zenoh.Query, h: Any, handler: _Handler) -> None:
+        ctx = None
         try:
             pl = q.payload
             raw = pl.to_bytes() if pl is not None else b""
             data = handler.fmt.decode(raw) if handler.fmt is not None else None
-            if handler.wants_ctx:
+            set_current_node(h.parent)  # messages sent from the handler belong to this node
+            if handler.wants_ctx or h.cls in _TASK_CODES:
                 ctx = Context(h.name, h.sender, h.id, h.parent,
-                              time.monotonic() + (h.timeout_ms or 0) / 1000.0, self)
+                              time.monotonic() + (h.timeout_ms or 0) / 1000.0, self,
+                              node=h.parent if h.cls in _TASK_CODES else 0)
+                if ctx.node:
+                    self._active[ctx.node] = ctx
+            if handler.wants_ctx:
                 out = handler.fn(data, ctx)
             else:
                 out = handler.fn(data)
@@ -459,9 +484,30 @@ class Module:
                 body = b""
             q.reply(q.key_expr, body)
         except MessageError as e:
-            q.reply_err(error_payload(e.kind, f"{e}", module=self.name))
+            q.reply_err(error_payload(e.kind, f"{e}", module=self.name, data=e.data))
         except Exception as e:
             log.exception("handler %s of module %s failed", h.name, self.name)
             q.reply_err(error_payload("handler_failed", f"{type(e).__name__}: {e}", module=self.name))
         finally:
             q.drop()
+            set_current_node(0)
+            if ctx is not None and ctx.node:
+                self._active.pop(ctx.node, None)
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        """Central suspends, resumes or kills a node whose handler runs here."""
+        try:
+            doc = json.loads(sample.payload.to_bytes())
+        except ValueError:
+            return
+        ctx = self._active.get(int(doc.get("node", 0)))
+        if ctx is None:
+            return
+        op = doc.get("op")
+        if op == "suspend":
+            ctx.suspended.set()
+        elif op == "resume":
+            ctx.suspended.clear()
+        elif op == "kill":
+            ctx.killed.set()
+

@@ -8,10 +8,13 @@ after the commit, for watchers.
 """
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import logging
 import queue
 import threading
+import time
 from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
@@ -28,6 +31,7 @@ __all__ = ["BlackboardService", "fact_json", "OPS"]
 log = logging.getLogger("tca.central.bb")
 
 MAX_BATCH = 512
+_WAKE = object()  # a no-op item that wakes the database thread (a timer was added)
 
 
 def fact_json(fact: Any) -> dict[str, Any]:
@@ -126,6 +130,11 @@ class BlackboardService:
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="central-blackboard", daemon=True)
         self._events: list[dict[str, Any]] = []
+        self._late: list[tuple[Any, bytes | None, bytes | None]] = []
+        self._timers: list[tuple[float, int, Callable[[], Any]]] = []
+        self._timer_lock = threading.Lock()
+        self._timer_seq = itertools.count()
+        self.listeners: list[Callable[[list[dict[str, Any]]], Any]] = []  # run after each commit
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self.batches = 0
@@ -144,6 +153,21 @@ class BlackboardService:
         """zenoh callback: queue the request for the database thread (never blocks)."""
         self._q.put(query)
 
+    def submit(self, fn: Callable[[], Any]) -> None:
+        """Run ``fn()`` on the database thread, inside its next batch transaction. It may
+        return a list of (query, ok_bytes, err_bytes) to answer after the commit."""
+        self._q.put(fn)
+
+    def reply_later(self, query: Any, doc: Any) -> None:
+        """Answer a held query (JSON) after the current batch commits (database thread only)."""
+        self._late.append((query, json.dumps(doc, default=str).encode(), None))
+
+    def call_later(self, delay: float, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` on the database thread after ``delay`` seconds (for monitors, timers)."""
+        with self._timer_lock:
+            heapq.heappush(self._timers, (time.monotonic() + delay, next(self._timer_seq), fn))
+        self._q.put(_WAKE)
+
     # -- the database thread --------------------------------------------------------------
     def _run(self) -> None:
         try:
@@ -157,10 +181,21 @@ class BlackboardService:
         bb = self.bb
         session = self.central.session
         while True:
-            first = self._q.get()
+            timeout = None
+            with self._timer_lock:
+                if self._timers:
+                    timeout = max(0.0, self._timers[0][0] - time.monotonic())
+            try:
+                first = self._q.get(timeout=timeout) if timeout is None or timeout > 0 else _WAKE
+            except queue.Empty:
+                first = _WAKE
             if first is None:
                 break
             batch = [first]
+            now = time.monotonic()
+            with self._timer_lock:
+                while self._timers and self._timers[0][0] <= now:
+                    batch.append(heapq.heappop(self._timers)[2])
             while len(batch) < MAX_BATCH:
                 try:
                     nxt = self._q.get_nowait()
@@ -173,15 +208,31 @@ class BlackboardService:
             answers: list[tuple[zenoh.Query, bytes | None, bytes | None]] = []
             try:
                 with bb.atomic():
-                    for q in batch:
-                        answers.append(self._handle(bb, q))
+                    for item in batch:
+                        if item is _WAKE:
+                            continue
+                        if callable(item):
+                            try:
+                                more = item()
+                            except Exception:
+                                log.exception("task layer step failed")
+                                more = None
+                            if more:
+                                answers.extend(more)
+                        else:
+                            answers.append(self._handle(bb, item))
             except Exception as e:  # the commit itself failed: nobody may be told "ok"
                 log.error("blackboard commit failed: %s", e)
                 answers = [(q, None, error_payload("error", f"blackboard commit failed: {e}"))
-                           for q in batch]
+                           for q, _, _ in answers]
                 self._events.clear()
             self.batches += 1
+            if self._late:
+                answers.extend(self._late)
+                self._late.clear()
             for q, ok, err in answers:
+                if q is None:
+                    continue
                 try:
                     if err is None:
                         q.reply(q.key_expr, ok or b"null")
@@ -192,6 +243,8 @@ class BlackboardService:
                     pass
             if self._events:
                 events, self._events[:] = list(self._events), []
+                for listener in self.listeners:
+                    self.submit(lambda listener=listener, events=events: listener(events))
                 for ev in events:
                     key = ev.get("key") or ev.get("fact", {}).get("key")
                     if key:

@@ -107,6 +107,10 @@ class Central:
             s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
         ]
         self._decls.append(s.declare_queryable("tca/central/bb/*", _direct(self._bb.on_query)))
+        from .tasks import TaskLayer
+
+        self.tasks = TaskLayer(self)
+        self._decls.append(s.declare_queryable("tca/central/task/*", _direct(self._on_task)))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
@@ -189,6 +193,9 @@ class Central:
                               msg=mdef.name)
             return
         received = time.time()
+        if cls in ("goal", "command"):  # the task layer makes a node and answers with its id
+            self._bb.submit(lambda: self.tasks.new_message(query, mdef, header, payload))
+            return
         if cls == "query":
             self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,  # type: ignore[arg-type]
                              t0 + timeout, raw_att))
@@ -212,7 +219,8 @@ class Central:
             else:
                 job.resource = res
                 job.id = next(self._ids)
-                if res.in_use < res.capacity and not res.queue:
+                if res.in_use < res.capacity and not res.queue and (
+                        res.reserved_by is None or job.header.sender == res.reserved_by):
                     res.in_use += 1
                     job.state = "running"
                     start = job
@@ -304,10 +312,9 @@ class Central:
             elif res is not None and state == "running":
                 res.in_use -= 1
                 res.handled += 1
-                if res.queue and res.in_use < res.capacity:
-                    nxt = res.queue.popleft()
-                    nxt.state = "running"
-                    res.in_use += 1
+                if res.queue:
+                    more = self._pump(res)
+                    nxt = more[0] if more else None
         q = job.query
         if q is not None:
             job.query = None
@@ -331,8 +338,69 @@ class Central:
                        (time.perf_counter() - job.t0) * 1000.0, len(job.payload), job.reply_size,
                        job.header.parent, error,
                        job.payload if (self.log_data or job.header.flags & FLAG_LOG_DATA) else None))
+        hook = job.extra.get("hook") if job.extra else None
+        if hook is not None:
+            hook(outcome, body, error, data)
         if nxt is not None:
             self._forward(nxt)
+
+    def _on_task(self, query: zenoh.Query) -> None:
+        op = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
+            if not isinstance(req, dict):
+                raise ValueError("the request body must be a JSON object")
+        except ValueError as e:
+            query.reply_err(error_payload("bad_request", f"central: bad task request {op}: {e}"))
+            query.drop()
+            return
+        if op in ("reserve", "release"):
+            try:
+                out = self._reserve(req, op == "reserve")
+                query.reply(query.key_expr, json.dumps(out).encode())
+            except TcaError as e:
+                query.reply_err(error_payload(getattr(e, "kind", "refused"), str(e)))
+            query.drop()
+            return
+        self._bb.submit(lambda: self.tasks.task_op(query, op, req))
+
+    def _reserve(self, req: dict[str, Any], reserve: bool) -> dict[str, Any]:
+        """A module reserves a resource: messages from others wait until it releases it."""
+        who = str(req.get("_module", "?"))
+        start: list[Job] = []
+        with self._lock:
+            res = self.registry.resources.get(str(req.get("resource")))
+            if res is None:
+                raise Refused(f"{who}: no resource named {req.get('resource')!r}")
+            if reserve:
+                if res.reserved_by not in (None, who):
+                    raise Refused(f"{who}: resource {res.name!r} is reserved by {res.reserved_by!r}")
+                res.reserved_by = who
+            else:
+                if res.reserved_by not in (None, who):
+                    raise Refused(f"{who}: resource {res.name!r} is reserved by {res.reserved_by!r}, not by {who!r}")
+                res.reserved_by = None
+                start = self._pump(res)
+        for j in start:
+            self._forward(j)
+        return {"resource": res.name, "reserved_by": res.reserved_by}
+
+    def _pump(self, res: Resource) -> list[Job]:
+        """Jobs that may start on ``res`` now (lock held): FIFO, skipping others' while reserved."""
+        out: list[Job] = []
+        while res.queue and res.in_use < res.capacity:
+            pick = None
+            for j in res.queue:
+                if res.reserved_by is None or j.header.sender == res.reserved_by:
+                    pick = j
+                    break
+            if pick is None:
+                break
+            res.queue.remove(pick)
+            pick.state = "running"
+            res.in_use += 1
+            out.append(pick)
+        return out
 
     def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
         self.stats["errors"] += 1

@@ -46,10 +46,12 @@ class Resource:
     in_use: int = 0
     queue: deque = field(default_factory=deque)
     handled: int = 0
+    reserved_by: str | None = None  # while set, only this module's messages start here
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "owner": self.owner, "capacity": self.capacity,
-                "in_use": self.in_use, "queued": len(self.queue), "handled": self.handled}
+                "in_use": self.in_use, "queued": len(self.queue), "handled": self.handled,
+                "reserved_by": self.reserved_by}
 
 
 @dataclass

@@ -1,0 +1,176 @@
+"""The task layer's side of the module SDK: goals, commands, monitors, failures, tree control.
+
+:class:`TaskAPI` is a base of :class:`modules.sdk.Module`; its methods talk to central's
+task layer (PROTOCOL.md §12).
+"""
+from __future__ import annotations
+
+import json
+import threading
+from typing import Any, Callable
+
+from .errors import DataError, Refused, TaskFailed
+from .protocol import FLAG_EXT, TASK_FLAGS, key_task, pack_ext, pack_fixed
+
+__all__ = ["TaskAPI", "current_node", "set_current_node"]
+
+_current = threading.local()  # the task node whose handler runs on this thread
+
+
+def current_node() -> int:
+    """The task node whose handler is running on this thread (0 outside handlers)."""
+    return getattr(_current, "node", 0)
+
+
+def set_current_node(node: int) -> None:
+    _current.node = node
+
+
+class TaskAPI:
+    """Goals, commands, monitors and tree control (mixed into Module)."""
+
+    name: str
+    timeout: float
+
+    def _task(self, op: str, req: dict[str, Any], timeout: float | None = None) -> Any:
+        req["_module"] = self.name
+        return json.loads(self._call(key_task(op), json.dumps(req, default=str).encode(),
+                                     timeout if timeout is not None else self.timeout))
+
+    def _send_task(self, cls: str, name: str, data: Any, label: str | None, constraints: Any,
+                   parent: int | None, flags: dict[str, bool], timeout: float | None) -> int:
+        info = self._msginfo(name)
+        if info.cls != cls:
+            raise Refused(f"message {name!r} is a {info.cls} message, not a {cls}", msg=name)
+        try:
+            body = info.fmt.encode(data) if info.fmt is not None else b""
+        except DataError as e:
+            raise DataError(f"{cls} {name!r}: {e}") from e
+        bits = 0
+        for k, v in flags.items():
+            if v:
+                bits |= TASK_FLAGS[k]
+        ext = {}
+        if label:
+            ext["label"] = label
+        if constraints:
+            ext["constraints"] = list(constraints)
+        if ext:
+            bits |= FLAG_EXT
+        par = current_node() if parent is None else parent
+        t_ms = int((timeout or 0) * 1000)
+        att = pack_fixed(info.code, next(self._ids), par, t_ms, bits) + info.tail + (pack_ext(ext) if ext else b"")
+        raw = self._call(info.key, body, 10.0, attachment=att)
+        return int(json.loads(raw)["node"])
+
+    def expand_goal(self, name: str, data: Any = None, *, label: str | None = None,
+                    constraints: Any = (), parent: int | None = None, plan_first: bool = False,
+                    delay_planning: bool = False, sequential_planning: bool = False,
+                    parallel: bool = False, timeout: float | None = None) -> int:
+        """Post goal ``name`` (non-blocking); returns its task node id. Inside a handler the
+        goal becomes a child of the node being handled, else a new top-level tree."""
+        return self._send_task("goal", name, data, label, constraints, parent,
+                          {"plan_first": plan_first, "delay_planning": delay_planning,
+                           "sequential_planning": sequential_planning, "parallel": parallel}, timeout)
+
+    def execute_command(self, name: str, data: Any = None, *, label: str | None = None,
+                        constraints: Any = (), parent: int | None = None, parallel: bool = False,
+                        timeout: float | None = None) -> int:
+        """Post command ``name`` (non-blocking); central runs it when the tree allows."""
+        return self._send_task("command", name, data, label, constraints, parent, {"parallel": parallel},
+                          timeout)
+
+    def _monitor(self, kind: str, condition: dict[str, Any], action: tuple, parent: int | None,
+                 label: str | None, **opts: Any) -> int:
+        acls, aname, adata = (action + (None,))[:3] if len(action) < 3 else action
+        req = {"kind": kind, "condition": condition, "parent": current_node() if parent is None else parent,
+               "label": label, "action": {"class": acls, "name": aname, "data": adata},
+               **{k: v for k, v in opts.items() if v is not None}}
+        return int(self._task("monitor", req)["id"])
+
+    def point_monitor(self, condition: str, action: tuple, *, data: Any = None,
+                      parent: int | None = None, label: str | None = None, initial_wait: float = 0.0) -> int:
+        """Check query ``condition`` once; if its reply is true, send ``action``
+        = (class, message, data) with class goal, command or inform."""
+        return self._monitor("point", {"query": condition, "data": data}, action, parent, label,
+                        initial_wait=initial_wait)
+
+    def interval_monitor(self, condition: str, action: tuple, *, data: Any = None,
+                         period: float = 1.0, initial_wait: float = 0.0, max_fires: int | None = None,
+                         duration: float | None = None, parent: int | None = None,
+                         label: str | None = None) -> int:
+        """Poll query ``condition`` every ``period`` s; send ``action`` whenever it is true."""
+        return self._monitor("interval", {"query": condition, "data": data}, action, parent, label,
+                        period=period, initial_wait=initial_wait, max_fires=max_fires, duration=duration)
+
+    def expr_monitor(self, expr: str, action: tuple, *, max_fires: int | None = 1,
+                     duration: float | None = None, parent: int | None = None, label: str | None = None) -> int:
+        """Fire ``action`` when the blackboard expression (``hero.battery < 0.2``) becomes
+        true; central evaluates it on each change of the keys involved (no polling)."""
+        return self._monitor("expr", {"expr": expr}, action, parent, label, max_fires=max_fires,
+                        duration=duration)
+
+    def demon_monitor(self, action: tuple, *, max_fires: int | None = None,
+                      duration: float | None = None, parent: int | None = None, label: str | None = None) -> int:
+        """A monitor whose condition module fires it with ``fire(monitor_id)``."""
+        return self._monitor("demon", {}, action, parent, label, max_fires=max_fires, duration=duration)
+
+    def fire(self, monitor: int | str, data: Any = None) -> None:
+        self._task("fire", {"monitor": monitor, "data": data})
+
+    def fail(self, reason: str, data: Any = None) -> None:
+        """Inside a goal or command handler: report failure (raises TaskFailed)."""
+        raise TaskFailed(reason, data)
+
+    def fail_node(self, node: int | str, reason: str, data: Any = None) -> None:
+        """Report that ``node`` failed (e.g. after a reflex acted alone)."""
+        self._task("fail", {"node": node, "reason": reason, "data": data})
+
+    def on_failure(self, name: str) -> Callable[[Callable], Callable]:
+        """Decorator: handle failures of nodes of message ``name`` (and of their
+        descendants, unless a closer handler takes them). The function gets a dict
+        (failed, failed_label, failed_name, reason, data, context, retries) and returns an
+        action: {"action": "retry", "data"?, "constraints"?} | {"action": "replan", "node"?}
+        | {"action": "patch", "name", "class"?, "data"?} | {"action": "bypass"} | {"action": "ignore"}."""
+        def deco(fn: Callable[[dict[str, Any]], dict[str, Any]]) -> Callable:
+            def wrapper(text: str) -> str:
+                out = fn(json.loads(text))
+                return json.dumps(out if isinstance(out, dict) else {"action": str(out)})
+            self.handler(f"tca.failure.{name}", cls="failure", format="string", reply_format="string")(wrapper)
+            return fn
+        return deco
+
+    def wait(self, node: int | str, timeout: float | None = None) -> dict[str, Any]:
+        """Block until ``node`` ends; returns it, or raises TaskFailed if it failed."""
+        t = timeout if timeout is not None else 3600.0
+        doc = self._task("wait", {"node": node}, timeout=t)
+        if doc.get("state") == "failed":
+            f = doc.get("failure") or {}
+            raise TaskFailed(f.get("reason", "failed"), f.get("data"), msg=doc.get("name", ""))
+        return doc
+
+    def suspend(self, node: int | str) -> dict[str, Any]:
+        return self._task("suspend", {"node": node})
+
+    def resume(self, node: int | str) -> dict[str, Any]:
+        return self._task("resume", {"node": node})
+
+    def kill(self, node: int | str) -> dict[str, Any]:
+        return self._task("kill", {"node": node})
+
+    def constrain_nodes(self, node: int | str, expr: str) -> str:
+        """Add a point constraint between nodes' intervals after they exist."""
+        return self._task("constrain", {"node": node, "expr": expr})["id"]
+
+    def tree(self, node: int | str | None = None, all: bool = False) -> list[dict[str, Any]]:
+        return self._task("tree", {"node": node, "all": all})
+
+    def explain(self, node: int | str) -> dict[str, Any]:
+        return self._task("explain", {"node": node})
+
+    def reserve(self, resource: str) -> None:
+        """Reserve a resource: others' messages for it wait until release()."""
+        self._task("reserve", {"resource": resource})
+
+    def release(self, resource: str) -> None:
+        self._task("release", {"resource": resource})

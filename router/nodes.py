@@ -1,0 +1,86 @@
+"""Task-tree nodes: what central keeps for every goal, command and monitor message.
+
+Each node has three intervals — handling (its handler runs), planning (its whole
+subtree is expanded) and achievement (all commands of its subtree are executed) —
+whose start and end are time points in the blackboard's temporal network, named
+``start(<label>.<interval>)`` and ``end(<label>.<interval>)``. ``label`` is ``n<id>``
+unless the sender named the node.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["Node", "STATES", "FINAL", "INTERVALS", "tp"]
+
+# pending: waiting to be dispatched; active: its handler runs (or, for a monitor, it
+# watches); planned: a goal whose handler returned while its subtree still executes;
+# achieved / failed / killed: final. Suspension is a flag shown as state "suspended".
+STATES = ("pending", "active", "planned", "achieved", "failed", "suspended", "killed")
+FINAL = frozenset({"achieved", "failed", "killed"})
+INTERVALS = ("handling", "planning", "achievement")
+
+
+def tp(label: str, which: str, interval: str) -> str:
+    """The blackboard time point name, e.g. tp("n3", "end", "achievement")."""
+    return f"{which}({label}.{interval})"
+
+
+@dataclass(eq=False)
+class Node:
+    id: int
+    label: str
+    name: str                      # the message name
+    cls: str                       # goal, command, monitor
+    sender: str
+    module: str                    # the handler module ("central" for monitors)
+    parent: int                    # 0 for a top-level node
+    data: bytes = b""
+    children: list[int] = field(default_factory=list)
+    state: str = "pending"
+    handled: bool = False          # its handler returned successfully
+    suspended: bool = False
+    flags: dict[str, bool] = field(default_factory=dict)
+    constraints: list[str] = field(default_factory=list)  # blackboard constraint ids it owns
+    times: dict[str, float] = field(default_factory=dict)  # time point -> time it happened
+    created: float = field(default_factory=time.time)
+    retries: int = 0
+    failure: dict[str, Any] | None = None
+    waiting_on: str = ""           # why it is not moving, for `tca explain`
+    history: list[tuple[float, str]] = field(default_factory=list)  # (time, what happened)
+    monitor: dict[str, Any] | None = None
+    patched: bool = False          # a failure handler added a patch: counts as done for the parent
+
+    @property
+    def shown_state(self) -> str:
+        return "suspended" if self.suspended and self.state not in FINAL else self.state
+
+    @property
+    def final(self) -> bool:
+        return self.state in FINAL
+
+    def point(self, which: str, interval: str) -> str:
+        return tp(self.label, which, interval)
+
+    def note(self, what: str) -> None:
+        self.history.append((time.time(), what))
+
+    def to_json(self, nodes: dict[int, "Node"] | None = None, deep: bool = False) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "id": self.id, "label": self.label, "name": self.name, "class": self.cls,
+            "state": self.shown_state, "sender": self.sender, "module": self.module, "parent": self.parent,
+            "created": self.created, "retries": self.retries, "flags": dict(self.flags),
+            "intervals": {iv: [self.times.get(tp(self.label, "start", iv)), self.times.get(tp(self.label, "end", iv))]
+                          for iv in INTERVALS},
+            "waiting_on": self.waiting_on if not self.final else "",
+        }
+        if self.failure:
+            d["failure"] = self.failure
+        if self.monitor:
+            d["monitor"] = {k: v for k, v in self.monitor.items() if k not in ("_timer",)}
+        if deep and nodes is not None:
+            d["children"] = [nodes[c].to_json(nodes, True) for c in self.children if c in nodes]
+        else:
+            d["children"] = list(self.children)
+        return d

@@ -1,0 +1,976 @@
+"""The task layer: task trees, temporal constraints, monitors, failures, tree control.
+
+Central keeps, for every top-level goal, the tree of goal, command and monitor
+messages its handlers issue: a message sent while handling node N becomes a child of
+N. Everything here runs on central's control thread (the blackboard's database
+thread), so the task layer reads and writes the blackboard directly and needs no lock
+of its own; the dispatcher hands it handler outcomes through ``service.submit``.
+
+Temporal semantics (after TCA):
+- siblings achieve in sequence by default (a later sibling's commands wait until the
+  earlier siblings are achieved), while planning (goal expansion) runs ahead;
+- flags per message: ``sequential_planning`` (on a parent: its children are expanded
+  one after another), ``plan_first`` (the node's subtree is planned fully before any
+  of its commands run), ``delay_planning`` (not expanded until the previous siblings
+  are achieved), ``parallel`` (on a parent: its children achieve concurrently);
+- point constraints between any two nodes' interval ends, with bounds, in the
+  blackboard's syntax (``end(g1.achievement) + 5 <= start(g2.planning)``).
+All of them are constraints in the blackboard's temporal network, so inconsistent
+ones are refused with the conflict; each time point that happens is fixed there as a
+fact (``start(n3.handling) = 1765...``). A node is dispatched only when its
+constraints allow it.
+"""
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import time
+from typing import TYPE_CHECKING, Any, Callable
+
+from blackboard import Inconsistent
+from blackboard.errors import BlackboardError
+from blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
+from modules.errors import Refused, TcaError
+from modules.protocol import (CLASSES, TASK_FLAGS, Header, error_payload, header_tail, key_control,
+                              pack_fixed)
+
+from .nodes import FINAL, INTERVALS, Node, tp
+
+if TYPE_CHECKING:
+    from .central import Central, Job
+    from .registry import MessageDef
+
+__all__ = ["TaskLayer", "TASK_CLASSES", "FAILURE_PREFIX"]
+
+log = logging.getLogger("tca.tasks")
+
+TASK_CLASSES = frozenset({"goal", "command"})
+FAILURE_PREFIX = "tca.failure."          # a failure handler for message M is message "tca.failure.M"
+DEFAULT_TASK_TIMEOUT = 3600.0            # seconds a goal or command handler may run
+Answer = tuple[Any, bytes | None, bytes | None]
+
+
+def _ok(q: Any, doc: Any) -> list[Answer]:
+    return [(q, json.dumps(doc, default=str).encode(), None)]
+
+
+def _err(q: Any, kind: str, text: str, **ctx: Any) -> list[Answer]:
+    return [(q, None, error_payload(kind, text, **ctx))]
+
+
+class TaskLayer:
+    def __init__(self, central: "Central") -> None:
+        self.c = central
+        self.svc = central._bb
+        self.nodes: dict[int, Node] = {}
+        self.labels: dict[str, int] = {}
+        self.roots: list[int] = []
+        self._ids = itertools.count(1)
+        self.waiters: dict[int, list[Any]] = {}
+        self.prec: dict[str, list[tuple[str, float, str]]] = {}  # point -> [(earlier point, delay, cid)]
+        self.point_owner: dict[str, int] = {}                    # time point -> node id
+        self.expr_watch: dict[str, set[int]] = {}                 # blackboard key -> monitor node ids
+        self.stats = {"goals": 0, "commands": 0, "monitors": 0, "failures": 0}
+        self._advancing = False
+        self.live: set[int] = set()  # ids of nodes that are not final
+        self.svc.listeners.append(self.on_changes)
+
+    @property
+    def board(self) -> Any:
+        return self.svc.bb
+
+    # ------------------------------------------------------------------------------------------
+    # entry points (control thread)
+    # ------------------------------------------------------------------------------------------
+    def new_message(self, query: Any, mdef: "MessageDef", header: Header, payload: bytes) -> list[Answer]:
+        """A goal or command message arrived: make its node, answer the sender with its id."""
+        ext: dict[str, Any] = {}
+        if header.ext:
+            try:
+                ext = json.loads(header.ext)
+            except ValueError:
+                return _err(query, "bad_request", f"message {mdef.name!r}: the header extension is not JSON")
+        flags = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
+        try:
+            node = self.create(mdef.name, mdef.cls, header.sender, header.parent, payload,
+                               label=ext.get("label"), flags=flags, constraints=ext.get("constraints") or (),
+                               timeout=header.timeout_ms / 1000.0 if header.timeout_ms else None)
+        except Inconsistent as e:
+            return _err(query, "inconsistent", f"{mdef.cls} {mdef.name!r} refused: {e}", conflict=e.conflict,
+                        msg=mdef.name)
+        except TcaError as e:
+            return _err(query, getattr(e, "kind", "refused"), str(e), msg=mdef.name)
+        answers = _ok(query, {"node": node.id, "label": node.label})
+        self.advance()
+        return answers
+
+    def task_op(self, query: Any, op: str, req: dict[str, Any]) -> list[Answer]:
+        fn: Callable[[dict[str, Any]], Any] | None = getattr(self, f"op_{op}", None)
+        if fn is None:
+            return _err(query, "bad_request", f"unknown task operation {op!r}")
+        try:
+            if op == "wait":
+                return self.op_wait(req, query)
+            out = fn(req)
+        except Inconsistent as e:
+            return _err(query, "inconsistent", str(e), conflict=e.conflict)
+        except (TcaError, KeyError, ValueError, TypeError) as e:
+            kind = getattr(e, "kind", "not_found" if isinstance(e, KeyError) else "refused")
+            return _err(query, kind, str(e).strip('"'))
+        answers = _ok(query, out)
+        self.advance()
+        return answers
+
+    # ------------------------------------------------------------------------------------------
+    # nodes
+    # ------------------------------------------------------------------------------------------
+    def node(self, ref: Any) -> Node:
+        """A node by id (int or digits) or label."""
+        if isinstance(ref, int) or (isinstance(ref, str) and ref.isdigit()):
+            n = self.nodes.get(int(ref))
+        else:
+            n = self.nodes.get(self.labels.get(str(ref), -1))
+        if n is None:
+            raise KeyError(f"no task node {ref!r}")
+        return n
+
+    def create(self, name: str, cls: str, sender: str, parent_id: int, data: bytes, *,
+               label: str | None = None, flags: dict[str, bool] | None = None,
+               constraints: Any = (), timeout: float | None = None,
+               monitor: dict[str, Any] | None = None) -> Node:
+        parent = self.nodes.get(parent_id) if parent_id else None
+        if parent_id and parent is None:
+            raise Refused(f"{cls} {name!r} from {sender!r}: parent node {parent_id} is unknown")
+        if parent is not None and parent.final:
+            raise Refused(f"{cls} {name!r} from {sender!r}: node {parent.label} is {parent.state} and takes "
+                          "no new children")
+        nid = next(self._ids)
+        label = label or f"n{nid}"
+        if label in self.labels and not self.nodes[self.labels[label]].final:
+            raise Refused(f"{cls} {name!r}: label {label!r} is taken by a live node")
+        if cls == "monitor":
+            module = "central"
+        else:
+            hs = self.c.registry.handlers.get(name)
+            if not hs:
+                raise Refused(f"{cls} {name!r} from {sender!r}: no module handles it now")
+            module = hs[0]
+        node = Node(nid, label, name, cls, sender, module, parent.id if parent else 0, data,
+                    flags=dict(flags or {}), monitor=monitor)
+        node.timeout = timeout or DEFAULT_TASK_TIMEOUT  # type: ignore[attr-defined]
+        board = self.board
+        with board.atomic():  # all of the node's constraints, or none
+            prev = self._prev_sibling(parent, node) if parent else None
+            if prev is not None and cls != "monitor":
+                if not parent.flags.get("parallel"):
+                    self._constrain(node, f"{tp(prev.label, 'end', 'achievement')} <= "
+                                          f"{tp(label, 'start', 'achievement')}", structural=True)
+                if parent.flags.get("sequential_planning"):
+                    self._constrain(node, f"{tp(prev.label, 'end', 'planning')} <= {tp(label, 'start', 'planning')}",
+                                    structural=True)
+                if node.flags.get("delay_planning"):
+                    self._constrain(node, f"{tp(prev.label, 'end', 'achievement')} <= "
+                                          f"{tp(label, 'start', 'planning')}", structural=True)
+            if node.flags.get("plan_first"):
+                self._constrain(node, f"{tp(label, 'end', 'planning')} <= {tp(label, 'start', 'achievement')}",
+                                structural=True)
+            for expr in constraints:
+                self._constrain(node, str(expr))
+        self.nodes[nid] = node
+        self.live.add(nid)
+        self.labels[label] = nid
+        for iv in INTERVALS:
+            for which in ("start", "end"):
+                self.point_owner[tp(label, which, iv)] = nid
+        if parent is not None:
+            parent.children.append(nid)
+        else:
+            self.roots.append(nid)
+        self.stats["goals" if cls == "goal" else "commands" if cls == "command" else "monitors"] += 1
+        node.note(f"created by {sender}" + (f" under {parent.label}" if parent else " (top level)"))
+        if cls == "command":  # a command needs no planning: its planning interval is its creation
+            now = time.time()
+            self._fix(node, "start", "planning", now)
+            self._fix(node, "end", "planning", now)
+        return node
+
+    def _prev_sibling(self, parent: Node, node: Node) -> Node | None:
+        for cid in reversed(parent.children):
+            c = self.nodes[cid]
+            if c.cls != "monitor" and c.state != "killed":
+                return c
+        return None
+
+    def _constrain(self, node: Node, expr: str, structural: bool = False) -> str:
+        cid = self.board.constrain(expr, writer=node.sender if not structural else "central")
+        node.constraints.append(cid)
+        for row in parse_constraint(expr):
+            if isinstance(row, Difference) and row.lo is not None and (row.lo >= 0 or row.a == ORIGIN):
+                if not structural:  # structural ones are enforced by the tree walk itself
+                    self.prec.setdefault(row.b, []).append((row.a, row.lo, cid))
+            elif isinstance(row, (Linear, Member)):
+                pass
+        return cid
+
+    def _time_of(self, point: str) -> float | None:
+        if point == ORIGIN:
+            return 0.0
+        owner = self.point_owner.get(point)
+        if owner is not None:
+            return self.nodes[owner].times.get(point)
+        try:
+            v = self.board.get(point).value
+            return float(v)
+        except (BlackboardError, KeyError, TypeError, ValueError):
+            return None
+
+    def _fix(self, node: Node, which: str, interval: str, t: float) -> bool:
+        p = node.point(which, interval)
+        if p in node.times:
+            return True
+        try:
+            self.board.set(p, t, writer="central")
+        except Inconsistent as e:
+            node.times[p] = t
+            self.fail(node, f"temporal constraint violated when {p} happened: {e} {[c.get('expr') or c.get('key') for c in e.conflict]}", kind="temporal",
+                      data={"conflict": e.conflict})
+            return False
+        node.times[p] = t
+        return True
+
+    # ------------------------------------------------------------------------------------------
+    # when may a node move
+    # ------------------------------------------------------------------------------------------
+    def _blocked(self, node: Node, interval: str, now: float) -> str:
+        """Why the start of ``interval`` of ``node`` may not happen now ('' if it may)."""
+        p = node.point("start", interval)
+        if p in node.times:
+            return ""
+        anc = node
+        while anc is not None:
+            if anc.suspended:
+                return f"suspended (at {anc.label})"
+            anc = self.nodes.get(anc.parent)
+        parent = self.nodes.get(node.parent)
+        if parent is not None and node.cls != "monitor":
+            earlier = [self.nodes[c] for c in parent.children[:parent.children.index(node.id)]]
+            earlier = [c for c in earlier if c.cls != "monitor" and c.state != "killed" and not c.patched]
+            if interval == "achievement" and not parent.flags.get("parallel"):
+                for c in earlier:
+                    if c.state != "achieved":
+                        return f"sequential achievement: waits for {c.label} ({c.name}) to be achieved"
+            if interval == "planning":
+                if parent.flags.get("sequential_planning"):
+                    for c in earlier:
+                        if c.point("end", "planning") not in c.times:
+                            return f"sequential planning: waits for {c.label} ({c.name}) to be planned"
+                if node.flags.get("delay_planning"):
+                    for c in earlier:
+                        if c.state != "achieved":
+                            return f"delay planning: waits for {c.label} ({c.name}) to be achieved"
+        if interval == "achievement" and node.flags.get("plan_first") and \
+                node.point("end", "planning") not in node.times:
+            return "plan first: its subtree is not fully planned yet"
+        for (q, delay, cid) in self.prec.get(p, ()):
+            owner = self.point_owner.get(q)
+            if owner is not None and self.nodes[owner].state == "killed":
+                continue
+            tq = self._time_of(q)
+            if tq is None:
+                return f"constraint {cid}: waits for {q}"
+            if now < tq + delay:
+                self.svc.call_later(tq + delay - now + 0.001, self.advance)
+                return f"constraint {cid}: waits until {q} + {delay:g} s"
+        if parent is not None and interval == "achievement" and parent.point("start", interval) not in parent.times:
+            why = self._blocked(parent, interval, now)
+            if why:
+                return f"{why} (through {parent.label})"
+        return ""
+
+    def advance(self) -> None:
+        """Dispatch and finish whatever the constraints now allow."""
+        if self._advancing:
+            return
+        self._advancing = True
+        try:
+            for _ in range(10000):
+                if not self._step():
+                    break
+        finally:
+            self._advancing = False
+
+    def _step(self) -> bool:
+        now = time.time()
+        moved = False
+        for nid in sorted(self.live):
+            node = self.nodes[nid]
+            if node.final:
+                self.live.discard(nid)
+                continue
+            if node.state == "active":
+                continue
+            if node.state == "pending" and node.cls in TASK_CLASSES:
+                interval = "planning" if node.cls == "goal" else "achievement"
+                why = self._blocked(node, interval, now)
+                node.waiting_on = why
+                if not why:
+                    self._dispatch(node, now)
+                    moved = True
+            elif node.state == "planned":
+                moved |= self._try_finish(node, now)
+        return moved
+
+    def _dispatch(self, node: Node, now: float) -> None:
+        if node.cls == "goal":
+            if not (self._fix(node, "start", "planning", now) and self._fix(node, "start", "handling", now)):
+                return
+        else:
+            anc: list[Node] = []
+            p = self.nodes.get(node.parent)
+            while p is not None and p.point("start", "achievement") not in p.times:
+                anc.append(p)
+                p = self.nodes.get(p.parent)
+            for a in reversed(anc):
+                if not self._fix(a, "start", "achievement", now):
+                    return
+            if not (self._fix(node, "start", "achievement", now) and self._fix(node, "start", "handling", now)):
+                return
+        node.state = "active"
+        node.waiting_on = ""
+        node.note(f"dispatched to {node.module}")
+        self._send_to_handler(node)
+
+    def _send_to_handler(self, node: Node) -> None:
+        from .central import Job
+
+        reg = self.c.registry
+        mdef = reg.messages.get(node.name)
+        hs = reg.handlers.get(node.name)
+        if mdef is None or not hs:
+            self.fail(node, f"no module handles {node.name!r} now", kind="no_handler")
+            return
+        node.module = hs[0]
+        timeout = getattr(node, "timeout", DEFAULT_TASK_TIMEOUT)
+        header = Header(mdef.code, node.id, node.sender, node.name, node.id, int(min(timeout, 4e6) * 1000))
+        att = pack_fixed(mdef.code, node.id, node.id, header.timeout_ms) + header_tail(
+            node.sender.encode(), node.name.encode())
+        t0 = time.perf_counter()
+        nid, retries = node.id, node.retries
+
+        def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
+            self.svc.submit(lambda: self.handler_done(nid, retries, outcome, body, error, data))
+
+        job = Job(None, mdef, header, node.module, None, node.data, time.time(), t0,  # type: ignore[arg-type]
+                  t0 + timeout, att)
+        job.extra["hook"] = hook
+        job.extra["node"] = node.id
+        node.job = job  # type: ignore[attr-defined]
+        self.c._submit(job)
+
+    def handler_done(self, nid: int, retries: int, outcome: str, body: bytes, error: str | None,
+                     data: Any) -> list[Answer] | None:
+        node = self.nodes.get(nid)
+        if node is None or node.final or node.retries != retries or node.state != "active":
+            return None  # a stale answer (killed, retried or failed meanwhile)
+        now = time.time()
+        if outcome == "ok":
+            node.handled = True
+            node.note("handler returned")
+            if not self._fix(node, "end", "handling", now):
+                return None
+            if node.cls == "goal":
+                node.state = "planned"
+            else:
+                node.state = "planned"
+            self._try_finish(node, now)
+        else:
+            reason = error or outcome
+            fdata = data.get("data") if isinstance(data, dict) and "data" in data else data
+            self.fail(node, reason, kind=outcome, data=fdata)
+        self.advance()
+        return None
+
+    def _children(self, node: Node) -> list[Node]:
+        return [self.nodes[c] for c in node.children if c in self.nodes]
+
+    def _try_finish(self, node: Node, now: float) -> bool:
+        """Close the planning and achievement intervals of a handled node when its subtree allows."""
+        if not node.handled or node.final:
+            return False
+        moved = False
+        kids = [c for c in self._children(node) if c.state != "killed" and not c.patched]
+        real = [c for c in kids if c.cls != "monitor"]
+        if node.point("end", "planning") not in node.times:
+            if all(c.point("end", "planning") in c.times for c in real):
+                if not self._fix(node, "end", "planning", now):
+                    return True
+                moved = True
+                parent = self.nodes.get(node.parent)
+                if parent is not None:
+                    self._try_finish(parent, now)
+        busy_monitor_kids = any(not g.final for m in kids if m.cls == "monitor" for g in self._children(m))
+        if all(c.state == "achieved" for c in real) and not busy_monitor_kids:
+            if node.point("start", "achievement") not in node.times:
+                why = self._blocked(node, "achievement", now)
+                node.waiting_on = why
+                if why:
+                    return moved
+                p = self.nodes.get(node.parent)
+                anc: list[Node] = []
+                while p is not None and p.point("start", "achievement") not in p.times:
+                    anc.append(p)
+                    p = self.nodes.get(p.parent)
+                for a in reversed(anc):
+                    if not self._fix(a, "start", "achievement", now):
+                        return True
+                if not self._fix(node, "start", "achievement", now):
+                    return True
+            if not self._fix(node, "end", "achievement", now):
+                return True
+            self._finish(node, "achieved")
+            return True
+        return moved
+
+    def _finish(self, node: Node, state: str) -> None:
+        node.state = state
+        node.waiting_on = ""
+        node.note(state)
+        for m in self._children(node):
+            if m.cls == "monitor" and not m.final:
+                self._end_monitor(m, "its node ended")
+        parent = self.nodes.get(node.parent)
+        if parent is not None:
+            self._try_finish(parent, time.time())
+        else:
+            self._tree_done(node)
+        self._notify_waiters(node)
+
+    def _notify_waiters(self, node: Node) -> None:
+        for q in self.waiters.pop(node.id, []):
+            self.svc.reply_later(q, node.to_json())
+
+    def _tree_done(self, root: Node) -> None:
+        """A top-level tree ended: drop its constraints from the board (its facts stay in history)."""
+        for n in self._subtree(root):
+            for cid in n.constraints:
+                try:
+                    self.board.retract(cid, writer="central")
+                except BlackboardError:
+                    pass
+            n.constraints.clear()
+            for iv in INTERVALS:
+                for which in ("start", "end"):
+                    self.prec.pop(n.point(which, iv), None)
+
+    def _subtree(self, node: Node) -> list[Node]:
+        out, stack = [], [node]
+        while stack:
+            n = stack.pop()
+            out.append(n)
+            stack.extend(self._children(n))
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    # failures
+    # ------------------------------------------------------------------------------------------
+    def fail(self, node: Node, reason: str, *, kind: str = "failure", data: Any = None) -> None:
+        if node.final:
+            return
+        self.stats["failures"] += 1
+        node.state = "failed"
+        node.failure = {"reason": reason, "kind": kind, "data": data, "time": time.time()}
+        node.note(f"failed: {reason}")
+        for c in self._subtree(node)[1:]:
+            if not c.final:
+                self._kill_one(c, f"its ancestor {node.label} failed")
+        self._handle_failure(node, node)
+
+    def _failure_handler(self, name: str) -> str | None:
+        hs = self.c.registry.handlers.get(FAILURE_PREFIX + name)
+        return hs[0] if hs else None
+
+    def _handle_failure(self, failed: Node, at: Node | None) -> None:
+        """Look for a failure handler on ``at``, then its ancestors."""
+        while at is not None:
+            module = self._failure_handler(at.name)
+            if module is not None:
+                self._ask_failure_handler(failed, at, module)
+                return
+            at = self.nodes.get(at.parent)
+        self._unhandled(failed)
+
+    def _unhandled(self, failed: Node) -> None:
+        failed.note("no failure handler took it: the failure reaches the top")
+        n = failed
+        while True:
+            parent = self.nodes.get(n.parent)
+            if parent is None:
+                break
+            if not parent.final:
+                parent.state = "failed"
+                parent.failure = {"reason": f"child {failed.label} ({failed.name}) failed: "
+                                            f"{failed.failure['reason'] if failed.failure else ''}",
+                                  "kind": "child_failed", "data": None, "time": time.time()}
+                parent.note(parent.failure["reason"])
+                for c in self._subtree(parent)[1:]:
+                    if not c.final:
+                        self._kill_one(c, f"{parent.label} failed")
+                self._notify_waiters(parent)
+            n = parent
+        self._notify_waiters(failed)
+        root = n
+        self._tree_done(root)
+        self._notify_waiters(root)
+
+    def _ask_failure_handler(self, failed: Node, at: Node, module: str) -> None:
+        from .central import Job
+
+        name = FAILURE_PREFIX + at.name
+        mdef = self.c.registry.messages[name]
+        doc = {"failed": failed.id, "failed_label": failed.label, "failed_name": failed.name,
+               "reason": (failed.failure or {}).get("reason"), "kind": (failed.failure or {}).get("kind"),
+               "data": (failed.failure or {}).get("data"), "context": at.id, "context_label": at.label,
+               "context_name": at.name, "retries": failed.retries}
+        payload = mdef.format.encode(json.dumps(doc, default=str)) if mdef.format else b""
+        header = Header(mdef.code, failed.id, "central", name, at.id, 30000)
+        att = pack_fixed(mdef.code, failed.id, at.id, 30000) + header_tail(b"central", name.encode())
+        t0 = time.perf_counter()
+        failed.note(f"failure handed to {module} (handler for {at.name} at {at.label})")
+
+        def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
+            self.svc.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error))
+
+        job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)  # type: ignore[arg-type]
+        job.extra["hook"] = hook
+        self.c._submit(job)
+
+    def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None) -> None:
+        failed, at = self.nodes[fid], self.nodes[at_id]
+        action: dict[str, Any] = {"action": "bypass"}
+        if outcome == "ok":
+            mdef = self.c.registry.messages.get(FAILURE_PREFIX + at.name)
+            try:
+                text = mdef.reply_format.decode(body) if mdef and mdef.reply_format else "{}"
+                action = json.loads(text) if text else {"action": "bypass"}
+            except (TcaError, ValueError):
+                action = {"action": "bypass"}
+        else:
+            failed.note(f"the failure handler itself failed ({error}); passing the failure up")
+        act = action.get("action", "bypass")
+        failed.note(f"failure handler chose {act}" + (f": {action.get('reason')}" if action.get("reason") else ""))
+        if failed.failure is not None:
+            failed.failure["handled_by"] = {"context": at.label, "action": act}
+        try:
+            if act == "retry":
+                self._retry(failed, action.get("data", None), action.get("constraints") or ())
+            elif act == "replan":
+                target = self.node(action["node"]) if action.get("node") is not None else at
+                self._replan(target, f"replanned after {failed.label} failed")
+            elif act == "patch":
+                parent = self.nodes.get(failed.parent)
+                failed.patched = True
+                self.create(action["name"], action.get("class", "goal"), at.sender, parent.id if parent else 0,
+                            self._encode(action["name"], action.get("data")), label=action.get("label"))
+                if parent is not None:
+                    self._try_finish(parent, time.time())
+            elif act == "ignore":
+                failed.patched = True
+                parent = self.nodes.get(failed.parent)
+                if parent is not None:
+                    self._try_finish(parent, time.time())
+            else:  # bypass: the failure passes to the parent of the context node
+                self._handle_failure(failed, self.nodes.get(at.parent))
+        except (TcaError, KeyError) as e:
+            failed.note(f"the failure handler's action {act!r} could not be done: {e}")
+            self._handle_failure(failed, self.nodes.get(at.parent))
+        self.advance()
+
+    def _encode(self, name: str, value: Any) -> bytes:
+        mdef = self.c.registry.messages.get(name)
+        if mdef is None:
+            raise Refused(f"unknown message {name!r}")
+        if mdef.format is None:
+            return b""
+        if isinstance(value, list) and "{" in mdef.format_text and ":" not in mdef.format_text:
+            value = tuple(value)
+        return mdef.format.encode(value)
+
+    def _reset(self, node: Node, why: str) -> None:
+        """Make a node pending again: its time points freed, its subtree killed."""
+        for c in self._subtree(node)[1:]:
+            if not c.final:
+                self._kill_one(c, why)
+        for p in list(node.times):
+            try:
+                self.board.delete(p, writer="central")
+            except BlackboardError:
+                pass
+        node.times.clear()
+        node.state = "pending"
+        node.handled = False
+        node.failure = None
+        node.retries += 1
+        self.live.add(node.id)
+        node.note(why)
+        if node.cls == "command":
+            now = time.time()
+            self._fix(node, "start", "planning", now)
+            self._fix(node, "end", "planning", now)
+
+    def _retry(self, node: Node, data: Any, constraints: Any) -> None:
+        if data is not None:
+            node.data = self._encode(node.name, data)
+        for expr in constraints:
+            self._constrain(node, str(expr))
+        self._reset(node, f"retry #{node.retries + 1}")
+
+    def _replan(self, target: Node, why: str) -> None:
+        self._reset(target, why)
+        n = self.nodes.get(target.parent)
+        while n is not None:  # ancestors that had failed because of it live again
+            if n.state == "failed":
+                n.state = "planned" if n.handled else "pending"
+                n.failure = None
+                self.live.add(n.id)
+            n = self.nodes.get(n.parent)
+
+    # ------------------------------------------------------------------------------------------
+    # tree control
+    # ------------------------------------------------------------------------------------------
+    def _tell(self, node: Node, op: str) -> None:
+        if node.state == "active" and node.module != "central":
+            try:
+                self.c.session.put(key_control(node.module), json.dumps({"op": op, "node": node.id}).encode())
+            except Exception as e:
+                log.warning("could not tell %s to %s node %s: %s", node.module, op, node.id, e)
+
+    def _kill_one(self, node: Node, why: str) -> None:
+        self._tell(node, "kill")
+        if node.cls == "monitor":
+            self._end_monitor(node, why, state="killed")
+            return
+        node.state = "killed"
+        node.waiting_on = ""
+        node.note(f"killed: {why}")
+        for cid in node.constraints:
+            try:
+                self.board.retract(cid, writer="central")
+            except BlackboardError:
+                pass
+        node.constraints.clear()
+        self._notify_waiters(node)
+
+    def op_suspend(self, req: dict[str, Any]) -> Any:
+        node = self.node(req["node"])
+        for n in self._subtree(node):
+            if not n.final:
+                n.suspended = True
+                n.note("suspended")
+                self._tell(n, "suspend")
+        return node.to_json()
+
+    def op_resume(self, req: dict[str, Any]) -> Any:
+        node = self.node(req["node"])
+        for n in self._subtree(node):
+            if n.suspended:
+                n.suspended = False
+                n.note("resumed")
+                self._tell(n, "resume")
+        return node.to_json()
+
+    def op_kill(self, req: dict[str, Any]) -> Any:
+        node = self.node(req["node"])
+        for n in reversed(self._subtree(node)):
+            if not n.final:
+                self._kill_one(n, req.get("reason") or "killed on request")
+        parent = self.nodes.get(node.parent)
+        if parent is not None:
+            self._try_finish(parent, time.time())
+        else:
+            self._tree_done(node)
+        return node.to_json()
+
+    def op_fail(self, req: dict[str, Any]) -> Any:
+        """A module reports a failure of a node (a reflex acted alone, say)."""
+        node = self.node(req["node"])
+        self.fail(node, str(req.get("reason") or "failure reported"), kind="reported", data=req.get("data"))
+        return node.to_json()
+
+    def op_constrain(self, req: dict[str, Any]) -> Any:
+        """A point constraint between nodes added after they exist."""
+        node = self.node(req["node"])
+        return {"id": self._constrain(node, str(req["expr"]))}
+
+    def op_tree(self, req: dict[str, Any]) -> Any:
+        if req.get("node") is not None:
+            return [self.node(req["node"]).to_json(self.nodes, True)]
+        roots = [self.nodes[r] for r in self.roots]
+        if not req.get("all"):
+            keep = [r for r in roots if not r.final or time.time() - max(r.times.values() or [r.created]) < 600]
+            roots = keep
+        return [r.to_json(self.nodes, True) for r in roots]
+
+    def op_node(self, req: dict[str, Any]) -> Any:
+        return self.node(req["node"]).to_json()
+
+    def op_stats(self, req: dict[str, Any]) -> Any:
+        return dict(self.stats, nodes=len(self.nodes))
+
+    def op_explain(self, req: dict[str, Any]) -> Any:
+        node = self.node(req["node"])
+        lines = [f"{node.label} ({node.cls} {node.name}, handled by {node.module}) is {node.shown_state}"]
+        if node.state == "pending":
+            interval = "planning" if node.cls == "goal" else "achievement"
+            why = self._blocked(node, interval, time.time())
+            job = getattr(node, "job", None)
+            if why:
+                lines.append(f"it waits: {why}")
+            elif job is not None and job.state == "queued":
+                res = job.resource
+                pos = list(res.queue).index(job) + 1 if job in res.queue else 0
+                lines.append(f"it waits in the queue of resource {res.name!r} (position {pos} of "
+                             f"{len(res.queue)}, capacity {res.capacity}, in use {res.in_use}"
+                             + (f", reserved by {res.reserved_by}" if getattr(res, 'reserved_by', None) else "") + ")")
+            else:
+                lines.append("its constraints allow it: it will be dispatched")
+        elif node.state == "active":
+            job = getattr(node, "job", None)
+            if job is not None and job.state == "queued":
+                res = job.resource
+                lines.append(f"it waits in the queue of resource {res.name!r} ({len(res.queue)} waiting, "
+                             f"capacity {res.capacity}, in use {res.in_use}"
+                             + (f", reserved by {res.reserved_by}" if getattr(res, 'reserved_by', None) else "") + ")")
+            else:
+                lines.append(f"its handler in {node.module} is running")
+        elif node.state == "planned":
+            kids = [c for c in self._children(node) if not c.final]
+            lines.append("its handler returned; it waits for its subtree: "
+                         + ", ".join(f"{c.label} ({c.shown_state})" for c in kids) if kids else
+                         f"its handler returned; {node.waiting_on or 'it is about to be achieved'}")
+        if node.failure:
+            f = node.failure
+            lines.append(f"failure: {f.get('reason')}")
+            if f.get("handled_by"):
+                lines.append(f"handled by the failure handler at {f['handled_by']['context']}: "
+                             f"{f['handled_by']['action']}")
+        dec = getattr(node, "decision", None)
+        if dec:
+            lines.append(f"chosen by a decision: {dec}")
+        return {"node": node.to_json(), "explanation": lines,
+                "history": [{"time": t, "what": w} for t, w in node.history]}
+
+    def op_wait(self, req: dict[str, Any], query: Any) -> list[Answer]:
+        node = self.node(req["node"])
+        if node.final:
+            return _ok(query, node.to_json())
+        self.waiters.setdefault(node.id, []).append(query)
+        return []
+
+    # ------------------------------------------------------------------------------------------
+    # monitors
+    # ------------------------------------------------------------------------------------------
+    def op_monitor(self, req: dict[str, Any]) -> Any:
+        kind = req.get("kind", "point")
+        if kind not in ("point", "interval", "demon", "expr"):
+            raise Refused(f"unknown monitor kind {kind!r}: point, interval, demon or expr")
+        action = req.get("action") or {}
+        if action.get("class", "goal") not in ("goal", "command", "inform"):
+            raise Refused("a monitor's action is a goal, command or inform message")
+        if action.get("name") not in self.c.registry.messages:
+            raise Refused(f"monitor action {action.get('name')!r}: unknown message")
+        cond = req.get("condition") or {}
+        spec = {"kind": kind, "condition": cond, "action": action, "fires": 0, "checks": 0,
+                "period": float(req.get("period", 1.0)), "initial_wait": float(req.get("initial_wait", 0.0)),
+                "max_fires": req.get("max_fires"), "duration": req.get("duration"), "started": time.time(),
+                "last": None}
+        if kind == "expr":
+            rows = parse_constraint(cond["expr"])
+            spec["keys"] = sorted({v for r in rows for v in (r.variables() if isinstance(r, Linear) else
+                                                              ([r.key] if isinstance(r, Member) else []))})
+        elif kind in ("point", "interval"):
+            if cond.get("query") not in self.c.registry.messages:
+                raise Refused(f"monitor condition {cond.get('query')!r}: unknown message")
+        node = self.create(req.get("name") or f"monitor.{kind}", "monitor", req.get("_module", "?"),
+                           int(req.get("parent") or 0), b"", label=req.get("label"), monitor=spec)
+        node.state = "active"
+        node.handled = True
+        now = time.time()
+        self._fix(node, "start", "planning", now)
+        self._fix(node, "end", "planning", now)
+        self._fix(node, "start", "achievement", now)
+        if kind == "expr":
+            for k in spec["keys"]:
+                self.expr_watch.setdefault(k, set()).add(node.id)
+            self._eval_expr(node)
+        elif kind in ("point", "interval"):
+            self.svc.call_later(spec["initial_wait"], lambda: self._poll(node.id))
+        return node.to_json()
+
+    def op_fire(self, req: dict[str, Any]) -> Any:
+        """A demon monitor's condition module says the condition holds."""
+        node = self.node(req["monitor"])
+        if node.cls != "monitor" or node.final:
+            raise Refused(f"node {node.label} is not a live monitor")
+        self._fire(node, req.get("data"))
+        return node.to_json()
+
+    def _monitor_live(self, node: Node) -> bool:
+        if node.final:
+            return False
+        spec = node.monitor or {}
+        if spec.get("duration") is not None and time.time() - spec["started"] > float(spec["duration"]):
+            self._end_monitor(node, "its duration is over")
+            return False
+        if spec.get("max_fires") is not None and spec["fires"] >= int(spec["max_fires"]):
+            self._end_monitor(node, "it fired as often as allowed")
+            return False
+        return True
+
+    def _poll(self, nid: int) -> None:
+        node = self.nodes.get(nid)
+        if node is None or not self._monitor_live(node):
+            return
+        spec = node.monitor
+        if node.suspended:
+            self.svc.call_later(spec["period"], lambda: self._poll(nid))
+            return
+        from .central import Job
+
+        cond = spec["condition"]
+        name = cond["query"]
+        mdef = self.c.registry.messages.get(name)
+        hs = self.c.registry.handlers.get(name)
+        if mdef is None or not hs:
+            node.waiting_on = f"condition {name!r} has no handler now"
+            self.svc.call_later(spec["period"], lambda: self._poll(nid))
+            return
+        payload = self._encode(name, cond.get("data"))
+        header = Header(mdef.code, nid, "central", name, nid, 10000)
+        att = pack_fixed(mdef.code, nid, nid, 10000) + header_tail(b"central", name.encode())
+        t0 = time.perf_counter()
+
+        def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
+            self.svc.submit(lambda: self._polled(nid, outcome, body, error))
+
+        job = Job(None, mdef, header, hs[0], None, payload, time.time(), t0, t0 + 10.0, att)  # type: ignore[arg-type]
+        job.extra["hook"] = hook
+        self.c._submit(job)
+
+    def _polled(self, nid: int, outcome: str, body: bytes, error: str | None) -> None:
+        node = self.nodes.get(nid)
+        if node is None or node.final:
+            return
+        spec = node.monitor
+        spec["checks"] += 1
+        holds = False
+        if outcome == "ok":
+            mdef = self.c.registry.messages.get(spec["condition"]["query"])
+            try:
+                value = mdef.reply_format.decode(body) if mdef and mdef.reply_format else True
+                holds = bool(value)
+                spec["last"] = value
+            except TcaError:
+                holds = False
+        else:
+            node.note(f"condition check failed: {error}")
+        if holds:
+            self._fire(node, spec.get("last"))
+        if spec["kind"] == "point":
+            self._end_monitor(node, "a point monitor checks once")
+        elif self._monitor_live(node):
+            self.svc.call_later(spec["period"], lambda: self._poll(nid))
+        self.advance()
+
+    def on_changes(self, events: list[dict[str, Any]]) -> None:
+        """Blackboard changes: evaluate the expression monitors on the keys involved."""
+        if not self.expr_watch:
+            return
+        hit: set[int] = set()
+        for ev in events:
+            k = ev.get("key")
+            if k in self.expr_watch:
+                hit |= self.expr_watch[k]
+        for nid in sorted(hit):
+            node = self.nodes.get(nid)
+            if node is not None:
+                self._eval_expr(node)
+        if hit:
+            self.advance()
+
+    def _eval_expr(self, node: Node) -> None:
+        if not self._monitor_live(node) or node.suspended:
+            return
+        spec = node.monitor
+        values: dict[str, Any] = {}
+        for k in spec["keys"]:
+            try:
+                values[k] = self.board.get(k).value
+            except BlackboardError:
+                return  # a key without a value: the condition cannot hold yet
+        rows = parse_constraint(spec["condition"]["expr"])
+        holds = True
+        for r in rows:
+            if isinstance(r, Linear):
+                if not all(isinstance(values[v], (int, float)) and not isinstance(values[v], bool)
+                           for v in r.variables()) or not r.satisfied(values):
+                    holds = False
+            elif isinstance(r, Member):
+                holds &= str(values.get(r.key)) in r.values
+        spec["checks"] += 1
+        was = spec.get("holding", False)
+        spec["holding"] = holds
+        if holds and not was:  # fires when the condition becomes true
+            self._fire(node, values)
+
+    def _fire(self, node: Node, value: Any) -> None:
+        spec = node.monitor
+        spec["fires"] += 1
+        act = spec["action"]
+        node.note(f"condition holds ({value!r}): fires {act.get('class', 'goal')} {act['name']}")
+        data = self._encode(act["name"], act.get("data"))
+        if act.get("class", "goal") == "inform":
+            from .central import Job
+
+            mdef = self.c.registry.messages[act["name"]]
+            hs = self.c.registry.handlers.get(act["name"])
+            if hs:
+                header = Header(mdef.code, node.id, node.sender, act["name"], node.id, 10000)
+                att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(
+                    node.sender.encode(), act["name"].encode())
+                t0 = time.perf_counter()
+                self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))  # type: ignore[arg-type]
+        else:
+            try:
+                self.create(act["name"], act.get("class", "goal"), node.sender, node.id, data)
+            except TcaError as e:
+                node.note(f"could not fire: {e}")
+        self._monitor_live(node)
+
+    def _end_monitor(self, node: Node, why: str, state: str = "achieved") -> None:
+        if node.final:
+            return
+        for k in (node.monitor or {}).get("keys", []):
+            self.expr_watch.get(k, set()).discard(node.id)
+        for c in self._children(node):
+            if not c.final and state == "killed":
+                self._kill_one(c, why)
+        now = time.time()
+        try:
+            self.board.set(node.point("end", "achievement"), now, writer="central")
+            node.times[node.point("end", "achievement")] = now
+        except BlackboardError:
+            pass
+        node.state = state
+        node.note(f"monitor ended: {why}")
+        parent = self.nodes.get(node.parent)
+        if parent is not None and state != "killed":
+            self._try_finish(parent, now)
+        self._notify_waiters(node)
+
+
+def task_classes() -> set[str]:
+    return set(TASK_CLASSES) | {"monitor"}
+
+
+_ = CLASSES

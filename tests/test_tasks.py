@@ -1,0 +1,330 @@
+"""The task layer on toy modules: planning ahead, sequencing, failures, suspension, monitors."""
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from modules.errors import TaskFailed
+from tools import procs
+
+
+class Recorder:
+    def __init__(self):
+        self.events: list[tuple[float, str]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, what: str) -> None:
+        with self.lock:
+            self.events.append((time.monotonic(), what))
+
+    def index(self, what: str) -> int:
+        return [w for _, w in self.events].index(what)
+
+    def names(self) -> list[str]:
+        return [w for _, w in self.events]
+
+
+def make_robot(module_factory, rec, *, move_time=0.15, capacity=1):
+    robot = module_factory("robot", capacity=capacity)
+
+    @robot.handler("move", cls="command", format="string")
+    def move(where, ctx):
+        rec(f"move {where} start")
+        t_end = time.monotonic() + move_time
+        while time.monotonic() < t_end:
+            if ctx.killed.is_set():
+                rec(f"move {where} killed")
+                return
+            time.sleep(0.01)
+        rec(f"move {where} end")
+
+    robot.connect()
+    return robot
+
+
+def test_goals_planned_ahead_commands_in_order(central, module_factory):
+    rec = Recorder()
+    make_robot(module_factory, rec)
+    planner = module_factory("planner")
+
+    @planner.handler("mission", cls="goal")
+    def mission(_):
+        rec("plan mission")
+        planner.expand_goal("deliver", "A")
+        planner.expand_goal("deliver", "B")
+
+    @planner.handler("deliver", cls="goal", format="string")
+    def deliver(what):
+        rec(f"plan {what}")
+        planner.execute_command("move", f"{what}1")
+        planner.execute_command("move", f"{what}2")
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("mission")
+    done = user.wait(root, timeout=20)
+    assert done["state"] == "achieved"
+    n = rec.names()
+    # planning ran ahead: B was expanded before A's commands finished
+    assert n.index("plan B") < n.index("move A2 end")
+    # commands in order, one after another
+    moves = [x for x in n if x.startswith("move")]
+    assert moves == ["move A1 start", "move A1 end", "move A2 start", "move A2 end",
+                     "move B1 start", "move B1 end", "move B2 start", "move B2 end"]
+    tree = user.tree(root)[0]
+    assert tree["state"] == "achieved" and [c["name"] for c in tree["children"]] == ["deliver", "deliver"]
+    iv = tree["children"][0]["intervals"]
+    assert iv["achievement"][0] <= iv["achievement"][1]
+    # the intervals are time points in the blackboard
+    lbl = tree["children"][1]["label"]
+    assert user.bb.get(f"start({lbl}.achievement)")["value"] >= user.bb.get(
+        f"end({tree['children'][0]['label']}.achievement)")["value"]
+
+
+def test_plan_first_and_delay_planning(central, module_factory):
+    rec = Recorder()
+    make_robot(module_factory, rec, move_time=0.05)
+    planner = module_factory("planner")
+
+    @planner.handler("outer", cls="goal")
+    def outer(_):
+        planner.expand_goal("inner", "X", plan_first=True)
+        planner.expand_goal("inner", "Y", delay_planning=True)
+
+    @planner.handler("inner", cls="goal", format="string")
+    def inner(what):
+        rec(f"plan {what}")
+        planner.execute_command("move", f"{what}1")
+        planner.expand_goal("leaf", what)
+
+    @planner.handler("leaf", cls="goal", format="string")
+    def leaf(what):
+        time.sleep(0.2)
+        rec(f"plan leaf {what}")
+        planner.execute_command("move", f"{what}-leaf")
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("outer")
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    n = rec.names()
+    # plan first: X's whole subtree (its leaf) was planned before X's first command ran
+    assert n.index("plan leaf X") < n.index("move X1 start")
+    # delay planning: Y is expanded only after X is achieved
+    assert n.index("plan Y") > n.index("move X-leaf end")
+
+
+def test_point_constraints_between_nodes(central, module_factory):
+    rec = Recorder()
+    make_robot(module_factory, rec, move_time=0.05)
+    planner = module_factory("planner")
+
+    @planner.handler("pair", cls="goal")
+    def pair(_):
+        planner.execute_command("move", "first", label="c_first", parallel=True)
+        planner.execute_command("move", "second", label="c_second",
+                                constraints=["end(c_first.achievement) + 0.3 <= start(c_second.achievement)"])
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("pair")
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    t = {w: ts for ts, w in rec.events}
+    assert t["move second start"] - t["move first end"] >= 0.28
+    # an inconsistent constraint is refused with the conflict
+    from blackboard import Inconsistent
+    with pytest.raises(Inconsistent):
+        user.constrain_nodes(root, f"end(n{root}.achievement) - start(n{root}.achievement) in [-5, -1]")
+
+
+def test_failure_handler_replans_segment_then_higher_goal(central, module_factory):
+    rec = Recorder()
+    robot = module_factory("robot")
+    attempts = {"segment": 0}
+
+    @robot.handler("drive", cls="command", format="string")
+    def drive(seg):
+        rec(f"drive {seg}")
+        if seg.startswith("blocked"):
+            robot.fail(f"segment {seg} is blocked", {"segment": seg})
+
+    robot.connect()
+    planner = module_factory("planner")
+
+    @planner.handler("route", cls="goal", format="int")
+    def route(version):
+        rec(f"plan route v{version}")
+        planner.expand_goal("segment", f"s{version}")
+
+    @planner.handler("segment", cls="goal", format="string")
+    def segment(name):
+        attempts["segment"] += 1
+        rec(f"plan segment {name} #{attempts['segment']}")
+        # the first expansion and the detour are both blocked; after a higher replan it is clear
+        planner.execute_command("drive", f"blocked-{name}" if attempts["segment"] <= 2 else name)
+
+    @planner.on_failure("segment")
+    def on_segment_failure(f):
+        if f["retries"] == 0:
+            rec("detour")
+            return {"action": "replan", "node": f["context"]}  # re-expand the segment (a detour)
+        rec("bypass to route")
+        return {"action": "bypass"}
+
+    replans = {"n": 0}
+
+    @planner.on_failure("route")
+    def on_route_failure(f):
+        replans["n"] += 1
+        rec("replan route")
+        return {"action": "replan", "node": f["context"]}
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("route", 1)
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    n = rec.names()
+    assert n.index("detour") < n.index("bypass to route") < n.index("replan route")
+    assert n[-1].startswith("drive s1") and replans["n"] == 1
+    expl = user.explain(root)
+    assert any("created" in h["what"] for h in expl["history"])
+
+
+def test_unhandled_failure_reaches_the_sender(central, module_factory):
+    robot = module_factory("robot")
+
+    @robot.handler("grasp", cls="command")
+    def grasp(_):
+        raise RuntimeError("gripper jammed")
+
+    robot.connect()
+    planner = module_factory("planner")
+
+    @planner.handler("fetch", cls="goal")
+    def fetch(_):
+        planner.execute_command("grasp")
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("fetch")
+    with pytest.raises(TaskFailed, match="gripper jammed"):
+        user.wait(root, timeout=20)
+
+
+def test_suspend_resume_and_kill(central, module_factory):
+    rec = Recorder()
+    make_robot(module_factory, rec, move_time=0.1)
+    planner = module_factory("planner")
+
+    @planner.handler("tour", cls="goal", format="string")
+    def tour(name):
+        for i in range(4):
+            planner.execute_command("move", f"{name}{i}")
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("tour", "t")
+    procs.wait_for(lambda: "move t0 end" in rec.names(), 10, "the first move")
+    user.suspend(root)
+    time.sleep(0.4)
+    n_suspended = len([x for x in rec.names() if x.endswith("start")])
+    assert n_suspended <= 2  # at most the one that was already running went on
+    assert user.tree(root)[0]["state"] == "suspended"
+    expl = user.explain(user.tree(root)[0]["children"][-1]["id"])
+    assert any("suspended" in line for line in expl["explanation"])
+    user.resume(root)
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    assert [x for x in rec.names() if x.endswith("end")] == [f"move t{i} end" for i in range(4)]
+    # kill a tree in the middle
+    root2 = user.expand_goal("tour", "k")
+    procs.wait_for(lambda: "move k0 end" in rec.names(), 10, "k0")
+    user.kill(root2)
+    doc = user.tree(root2)[0]
+    assert doc["state"] == "killed"
+    time.sleep(0.3)
+    assert "move k3 start" not in rec.names()
+
+
+def test_reservation_holds_others_back(central, module_factory):
+    rec = Recorder()
+    cam = module_factory("camera")
+    cam.resource("motors", 1)
+
+    @cam.handler("drive_motors", format="string", reply_format="string", resource="motors")
+    def drive_motors(who):
+        rec(f"motors {who}")
+        return who
+
+    cam.connect()
+    with module_factory("vision") as vision, module_factory("driver") as driver:
+        vision.reserve("motors")
+        pend = driver.query_async("drive_motors", "driver", timeout=10)
+        time.sleep(0.3)
+        assert rec.names() == []  # held back while reserved
+        assert vision.query("drive_motors", "vision") == "vision"  # the reserver itself passes
+        vision.release("motors")
+        assert pend.result(10) == "driver"
+        assert rec.names() == ["motors vision", "motors driver"]
+
+
+def test_module_crash_mid_command_fails_node(central, module_factory):
+    p = central.spawn(["-m", "tests.modules_for_tests.slow_robot"], name="slow_robot")
+    procs.wait_for(lambda: procs.central_has(central.address, "slow_move"), 20, "slow robot")
+    planner = module_factory("planner")
+
+    @planner.handler("go", cls="goal")
+    def go(_):
+        planner.execute_command("slow_move", 30.0)
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("go")
+    procs.wait_for(lambda: user.tree(root)[0]["children"] and
+                   user.tree(root)[0]["children"][0]["state"] == "active", 10, "the command to run")
+    import signal
+    p.send_signal(signal.SIGKILL)
+    with pytest.raises(TaskFailed, match="slow_robot"):
+        user.wait(root, timeout=10)
+    child = user.tree(root)[0]["children"][0]
+    assert child["state"] == "failed" and child["failure"]["kind"] == "module_died"
+
+
+def test_monitors_point_interval_and_expr(central, module_factory):
+    rec = Recorder()
+    sensor = module_factory("sensor")
+    level = {"v": 0.5, "polls": 0}
+
+    @sensor.handler("battery_low", reply_format="boolean")
+    def battery_low(_):
+        level["polls"] += 1
+        return level["v"] < 0.2
+
+    @sensor.handler("recharge", cls="goal")
+    def recharge(_):
+        rec("recharge")
+
+    @sensor.handler("alarm", cls="inform", format="string")
+    def alarm(text):
+        rec(f"alarm {text}")
+
+    sensor.connect()
+    user = module_factory("user").connect()
+    m1 = user.point_monitor("battery_low", ("goal", "recharge"))
+    procs.wait_for(lambda: user.tree(m1)[0]["state"] == "achieved", 10, "the point monitor to end")
+    assert "recharge" not in rec.names()  # the condition was false at its one check
+    m2 = user.interval_monitor("battery_low", ("goal", "recharge"), period=0.05, max_fires=1)
+    time.sleep(0.3)
+    assert "recharge" not in rec.names() and level["polls"] >= 3
+    level["v"] = 0.1
+    procs.wait_for(lambda: "recharge" in rec.names(), 10, "the interval monitor to fire")
+    procs.wait_for(lambda: user.tree(m2)[0]["state"] == "achieved", 10, "max fires reached")
+    # a blackboard expression monitor: no polling, evaluated on each change of the key
+    user.bb.set("hero.battery", 0.6)
+    user.expr_monitor("hero.battery < 0.2", ("inform", "alarm", "low"))
+    user.bb.set("hero.battery", 0.4)
+    time.sleep(0.2)
+    assert "alarm low" not in rec.names()
+    user.bb.set("hero.battery", 0.15)
+    procs.wait_for(lambda: "alarm low" in rec.names(), 10, "the expression monitor")
