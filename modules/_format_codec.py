@@ -1199,7 +1199,8 @@ def _build_fast(codec: Codec) -> tuple[Any, Any, Any]:
     e = _Enc(g)
     e.emit(codec, "v")
     if e.parts is not None:
-        body = [*e.lines, f"    return {e.result()}"]
+        result = e.result()  # may still emit statements
+        body = [*e.lines, f"    return {result}"]
     else:
         e.flush()
         body = ["    _p = []", "    _a = _p.append", *e.lines, "    return b''.join(_p)"]

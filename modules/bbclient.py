@@ -39,7 +39,8 @@ def raise_bb_error(err: dict[str, Any]) -> TcaError:
         return NotFound(text)
     if kind == "blackboard":
         return BlackboardError(text)
-    return error_from_kind(kind, text)
+    return error_from_kind(kind, text, msg=err.get("msg", ""), module=err.get("module", ""),
+                           data=err.get("data"))
 
 
 class Watch:

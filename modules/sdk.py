@@ -323,9 +323,9 @@ class Module(TaskAPI):
         for r in replies:
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
-            err = parse_error_payload(r.err.payload.to_bytes())
-            raise error_from_kind(err.get("kind", "error"), err.get("message", ""),
-                                  msg=err.get("msg", ""), module=err.get("module", ""), data=err)
+            from .bbclient import raise_bb_error
+
+            raise raise_bb_error(parse_error_payload(r.err.payload.to_bytes()))
         raise NotConnected(f"module {self.name!r}: central at {self.address} did not answer on {key}")
 
     def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:

@@ -129,7 +129,7 @@ class TaskAPI:
     def on_failure(self, name: str) -> Callable[[Callable], Callable]:
         """Decorator: handle failures of nodes of message ``name`` (and of their
         descendants, unless a closer handler takes them). The function gets a dict
-        (failed, failed_label, failed_name, reason, data, context, retries) and returns an
+        (failed, failed_label, failed_name, reason, data, context, context_label, retries, context_retries) and returns an
         action: {"action": "retry", "data"?, "constraints"?} | {"action": "replan", "node"?}
         | {"action": "patch", "name", "class"?, "data"?} | {"action": "bypass"} | {"action": "ignore"}."""
         def deco(fn: Callable[[dict[str, Any]], dict[str, Any]]) -> Callable:

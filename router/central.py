@@ -223,16 +223,16 @@ class Central:
                         res.reserved_by is None or job.header.sender == res.reserved_by):
                     res.in_use += 1
                     job.state = "running"
-                    start = job
+                    start = [job]
                 else:
                     res.queue.append(job)
                     job.state = "queued"
-                    start = None
+                    start = self._pump(res) if res.in_use < res.capacity else None
         if res is None:
             self._finish(job, "no_handler", f"message {job.mdef.name!r}: module {job.module!r} is gone")
             return
-        if start is not None:
-            self._forward(start)
+        for j in start or ():
+            self._forward(j)
 
     def _forward(self, job: Job) -> None:
         info = self.registry.modules.get(job.module)

@@ -531,7 +531,7 @@ class TaskLayer:
         doc = {"failed": failed.id, "failed_label": failed.label, "failed_name": failed.name,
                "reason": (failed.failure or {}).get("reason"), "kind": (failed.failure or {}).get("kind"),
                "data": (failed.failure or {}).get("data"), "context": at.id, "context_label": at.label,
-               "context_name": at.name, "retries": failed.retries}
+               "context_name": at.name, "retries": failed.retries, "context_retries": at.retries}
         payload = mdef.format.encode(json.dumps(doc, default=str)) if mdef.format else b""
         header = Header(mdef.code, failed.id, "central", name, at.id, 30000)
         att = pack_fixed(mdef.code, failed.id, at.id, 30000) + header_tail(b"central", name.encode())
@@ -601,6 +601,8 @@ class TaskLayer:
         for c in self._subtree(node)[1:]:
             if not c.final:
                 self._kill_one(c, why)
+            elif c.state == "failed":
+                c.patched = True  # superseded: no longer holds its parent back
         for p in list(node.times):
             try:
                 self.board.delete(p, writer="central")

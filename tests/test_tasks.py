@@ -167,7 +167,7 @@ def test_failure_handler_replans_segment_then_higher_goal(central, module_factor
 
     @planner.on_failure("segment")
     def on_segment_failure(f):
-        if f["retries"] == 0:
+        if f["context_retries"] == 0:
             rec("detour")
             return {"action": "replan", "node": f["context"]}  # re-expand the segment (a detour)
         rec("bypass to route")
