@@ -140,6 +140,22 @@ class TaskAPI:
             return fn
         return deco
 
+    def decision(self, resource: str) -> Callable[[Callable], Callable]:
+        """Decorator: choose which waiting message the freed ``resource`` takes next. The
+        function gets {"resource", "candidates": [{"id", "msg", "sender", "data", "node",
+        "label", "root", "root_name", "waited_s"}, ...]} and returns (id, reason) or
+        {"choice": id, "reason": ...}. The choice and its reason are logged."""
+        def deco(fn: Callable[[dict[str, Any]], Any]) -> Callable:
+            def wrapper(text: str) -> str:
+                out = fn(json.loads(text))
+                if isinstance(out, tuple):
+                    out = {"choice": out[0], "reason": out[1] if len(out) > 1 else ""}
+                return json.dumps(out)
+            self.handler(f"tca.decide.{resource}", cls="decision", format="string",  # type: ignore[attr-defined]
+                         reply_format="string")(wrapper)
+            return fn
+        return deco
+
     def wait(self, node: int | str, timeout: float | None = None) -> dict[str, Any]:
         """Block until ``node`` ends; returns it, or raises TaskFailed if it failed."""
         t = timeout if timeout is not None else 3600.0

@@ -27,7 +27,8 @@ import zenoh
 
 from modules.errors import DataError, Refused, TcaError
 from modules.protocol import (CLASS_CODES, FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
-                              key_ctl, parse_error_payload, router_config, unpack_header)
+                              header_tail, key_ctl, pack_fixed, parse_error_payload, router_config,
+                              unpack_header)
 
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
@@ -37,6 +38,7 @@ __all__ = ["Central", "DEFAULT_TIMEOUT"]
 log = logging.getLogger("tca.central")
 
 DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
+DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 _NONE = zenoh.ConsolidationMode.NONE
 
 
@@ -84,6 +86,7 @@ class Central:
         self._later: queue.SimpleQueue = queue.SimpleQueue()  # jobs whose get ended without a reply
         self._threads: list[threading.Thread] = []
         self._bb = None  # router.bbservice.BlackboardService
+        self.tasks = None  # router.tasks.TaskLayer
         self.started_at = 0.0
         self.stats = {"received": 0, "forwarded": 0, "errors": 0}
 
@@ -232,7 +235,7 @@ class Central:
             self._finish(job, "no_handler", f"message {job.mdef.name!r}: module {job.module!r} is gone")
             return
         for j in start or ():
-            self._forward(j)
+            self._launch(j)
 
     def _forward(self, job: Job) -> None:
         info = self.registry.modules.get(job.module)
@@ -302,7 +305,7 @@ class Central:
             info = self.registry.modules.get(job.module)
             if info is not None:
                 info.in_flight.discard(job)
-            nxt = None
+            nxt: list[Job] = []
             res = job.resource
             if res is not None and state == "queued":
                 try:
@@ -313,8 +316,7 @@ class Central:
                 res.in_use -= 1
                 res.handled += 1
                 if res.queue:
-                    more = self._pump(res)
-                    nxt = more[0] if more else None
+                    nxt = self._pump(res)
         q = job.query
         if q is not None:
             job.query = None
@@ -341,8 +343,8 @@ class Central:
         hook = job.extra.get("hook") if job.extra else None
         if hook is not None:
             hook(outcome, body, error, data)
-        if nxt is not None:
-            self._forward(nxt)
+        for j in nxt or ():
+            self._launch(j)
 
     def _on_task(self, query: zenoh.Query) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
@@ -382,25 +384,107 @@ class Central:
                 res.reserved_by = None
                 start = self._pump(res)
         for j in start:
-            self._forward(j)
+            self._launch(j)
         return {"resource": res.name, "reserved_by": res.reserved_by}
 
-    def _pump(self, res: Resource) -> list[Job]:
-        """Jobs that may start on ``res`` now (lock held): FIFO, skipping others' while reserved."""
+    def _pump(self, res: Resource, chosen: Job | None = None) -> list[Job]:
+        """Jobs that may start on ``res`` now (lock held).
+
+        FIFO among the eligible ones (not held back by another module's reservation, nor
+        by the suspension of their task node) — unless a module registered a decision
+        handler for the resource (message ``tca.decide.<resource>``) and two or more
+        wait: then a decision job asks it which one, holding the slot meanwhile."""
         out: list[Job] = []
         while res.queue and res.in_use < res.capacity:
-            pick = None
-            for j in res.queue:
-                if res.reserved_by is None or j.header.sender == res.reserved_by:
-                    pick = j
-                    break
-            if pick is None:
+            eligible = [j for j in res.queue if (res.reserved_by is None or j.header.sender == res.reserved_by)
+                        and not j.extra.get("held")]
+            if not eligible:
                 break
+            if chosen is not None and chosen in eligible:
+                pick, chosen = chosen, None
+            elif len(eligible) >= 2 and not res.deciding and self.registry.handlers.get(DECIDE_PREFIX + res.name):
+                res.deciding = True
+                res.in_use += 1  # the slot waits for the decision
+                out.append(self._decision_job(res, eligible))
+                break
+            else:
+                pick = eligible[0]
             res.queue.remove(pick)
             pick.state = "running"
             res.in_use += 1
             out.append(pick)
         return out
+
+    def _decision_job(self, res: Resource, eligible: list[Job]) -> Job:
+        name = DECIDE_PREFIX + res.name
+        mdef = self.registry.messages[name]
+        now = time.perf_counter()
+        cands = []
+        for j in eligible:
+            c: dict[str, Any] = {"id": j.id, "msg": j.mdef.name, "class": j.mdef.cls, "sender": j.header.sender,
+                                 "waited_s": round(now - j.t0, 4), "node": j.extra.get("node")}
+            try:
+                c["data"] = j.mdef.format.decode(j.payload) if j.mdef.format is not None else None
+            except DataError:
+                c["data"] = None
+            if j.extra.get("node") and self.tasks is not None:
+                n = self.tasks.nodes.get(j.extra["node"])
+                if n is not None:
+                    root = n
+                    while root.parent and root.parent in self.tasks.nodes:
+                        root = self.tasks.nodes[root.parent]
+                    c.update(label=n.label, root=root.id, root_name=root.name, root_label=root.label)
+            cands.append(c)
+        payload = mdef.format.encode(json.dumps({"resource": res.name, "candidates": cands}, default=str)) \
+            if mdef.format is not None else b""
+        hdr = Header(mdef.code, 0, "central", name)
+        att = pack_fixed(mdef.code, 0, 0, 10000) + header_tail(b"central", name.encode())
+        job = Job(None, mdef, hdr, self.registry.handlers[name][0], None, payload, time.time(), now,  # type: ignore[arg-type]
+                  now + 10.0, att)
+        job.extra["hook"] = lambda outcome, body, error, data, res=res, job=job: self._decided(res, job, outcome, body, error)
+        return job
+
+    def _decided(self, res: Resource, djob: Job, outcome: str, body: bytes, error: str | None) -> None:
+        choice, reason = None, ""
+        if outcome == "ok":
+            try:
+                text = djob.mdef.reply_format.decode(body) if djob.mdef.reply_format is not None else "{}"
+                doc = json.loads(text)
+                choice, reason = doc.get("choice"), str(doc.get("reason", ""))
+            except (DataError, ValueError, AttributeError):
+                reason = "the decision could not be read; FIFO"
+        else:
+            reason = f"the decision failed ({error}); FIFO"
+        with self._lock:
+            res.deciding = False
+            res.in_use -= 1
+            chosen = next((j for j in res.queue if j.id == choice), None)
+            jobs = self._pump(res, chosen)
+        lg = self._log
+        if lg is not None:
+            lg.append((time.time(), "decision", djob.mdef.name, "central", djob.module, "chose",
+                       None, 0, 0, 0, f"resource {res.name}: chose {choice} ({reason})", None))
+        if chosen is not None and chosen.extra.get("node") and self.tasks is not None:
+            nid = chosen.extra["node"]
+            self._bb.submit(lambda: self.tasks.note_decision(nid, f"{djob.module} chose it for resource "
+                                                                  f"{res.name!r}: {reason}"))
+        for j in jobs:
+            self._launch(j)
+
+    def _launch(self, job: Job) -> None:
+        """Start a job _pump picked (forward it), or submit a decision job to its decider."""
+        if job.state == "new":
+            self._submit(job)
+        else:
+            self._forward(job)
+
+    def repump(self, resource: str) -> None:
+        """Look at a resource's queue again (after a resume released held jobs)."""
+        with self._lock:
+            res = self.registry.resources.get(resource)
+            jobs = self._pump(res) if res is not None else []
+        for j in jobs:
+            self._launch(j)
 
     def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
         self.stats["errors"] += 1

@@ -47,6 +47,7 @@ class Resource:
     queue: deque = field(default_factory=deque)
     handled: int = 0
     reserved_by: str | None = None  # while set, only this module's messages start here
+    deciding: bool = False           # a decision handler is choosing the next message
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "owner": self.owner, "capacity": self.capacity,

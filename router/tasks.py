@@ -669,17 +669,32 @@ class TaskLayer:
             if not n.final:
                 n.suspended = True
                 n.note("suspended")
+                job = getattr(n, "job", None)
+                if job is not None and job.state == "queued":
+                    job.extra["held"] = True  # stays in its resource queue, not started
                 self._tell(n, "suspend")
         return node.to_json()
 
     def op_resume(self, req: dict[str, Any]) -> Any:
         node = self.node(req["node"])
+        resources: set[str] = set()
         for n in self._subtree(node):
             if n.suspended:
                 n.suspended = False
                 n.note("resumed")
+                job = getattr(n, "job", None)
+                if job is not None and job.extra.pop("held", None) and job.resource is not None:
+                    resources.add(job.resource.name)
                 self._tell(n, "resume")
+        for r in resources:
+            self.c.repump(r)
         return node.to_json()
+
+    def note_decision(self, nid: int, reason: str) -> None:
+        node = self.nodes.get(nid)
+        if node is not None:
+            node.decision = reason  # type: ignore[attr-defined]
+            node.note(f"decision: {reason}")
 
     def op_kill(self, req: dict[str, Any]) -> Any:
         node = self.node(req["node"])

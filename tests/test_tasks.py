@@ -328,3 +328,64 @@ def test_monitors_point_interval_and_expr(central, module_factory):
     assert "alarm low" not in rec.names()
     user.bb.set("hero.battery", 0.15)
     procs.wait_for(lambda: "alarm low" in rec.names(), 10, "the expression monitor")
+
+
+def test_decision_prefers_higher_priority_and_suspends_lower(central, module_factory):
+    rec = Recorder()
+    robot = module_factory("robot")
+
+    @robot.handler("move", cls="command", format="string")
+    def move(where):
+        rec(f"move {where}")
+        time.sleep(0.4 if where == "warmup" else 0.1)
+
+    robot.connect()
+    boss = module_factory("boss")
+    roots: dict[str, int] = {}
+    decisions: list[str] = []
+
+    @boss.handler("collect_cup", cls="goal")
+    def collect_cup(_):
+        for i in range(3):
+            boss.execute_command("move", f"cup{i}")
+
+    @boss.handler("fetch_printout", cls="goal")
+    def fetch_printout(_):
+        for i in range(2):
+            boss.execute_command("move", f"printer{i}")
+
+    @boss.handler("warm", cls="goal")
+    def warm(_):
+        boss.execute_command("move", "warmup")
+
+    @boss.decision("robot")
+    def choose(req):
+        cands = req["candidates"]
+        pri = {"fetch_printout": 2, "collect_cup": 1}
+        best = max(cands, key=lambda c: pri.get(c.get("root_name"), 0))
+        for c in cands:
+            if c is not best and c.get("root_name") == "collect_cup":
+                boss.suspend(c["root"])
+                decisions.append("suspended cup")
+        decisions.append(f"chose {best['root_name']}")
+        return best["id"], f"{best['root_name']} has the higher priority"
+
+    boss.connect()
+    user = module_factory("user").connect()
+    user.expand_goal("warm")
+    procs.wait_for(lambda: "move warmup" in rec.names(), 10, "warm-up")
+    roots["cup"] = user.expand_goal("collect_cup")
+    roots["printer"] = user.expand_goal("fetch_printout")
+    assert user.wait(roots["printer"], timeout=20)["state"] == "achieved"
+    assert "chose fetch_printout" in decisions and "suspended cup" in decisions
+    assert user.tree(roots["cup"])[0]["state"] == "suspended"
+    assert not any(x.startswith("move cup") for x in rec.names())
+    expl = user.explain(user.tree(roots["printer"])[0]["children"][0]["id"])
+    assert any("decision" in line for line in expl["explanation"])
+    user.resume(roots["cup"])
+    assert user.wait(roots["cup"], timeout=20)["state"] == "achieved"
+    moves = [x for x in rec.names() if x.startswith("move")]
+    assert moves == ["move warmup", "move printer0", "move printer1", "move cup0", "move cup1", "move cup2"]
+    from router.msglog import read_log
+    procs.wait_for(lambda: any(r["class"] == "decision" and r["outcome"] == "chose"
+                               for r in read_log(str(central.db))), 5, "the decision in the log")
