@@ -43,6 +43,10 @@ EPS = 1e-9
 # Cycles are judged with a tolerance relative to the magnitudes involved: time points are
 # seconds since the Unix epoch (~1.8e9), where one float64 ulp is ~2.4e-7.
 REL_EPS = 1e-12
+# Where a point with no anchor starts: this far beyond the latest fixed value. Time points
+# of plans are fixed one after another as they happen; starting the free ones "later than
+# anything fixed" keeps each fix from repairing the potential of every future point.
+FAR_AHEAD = 1e6
 
 _FACT = "fact"
 _CONSTRAINT = "constraint"
@@ -67,6 +71,7 @@ class TemporalNetwork:
         self._out: dict[str, dict[int, _Edge]] = {ORIGIN: {}}
         self._in: dict[str, dict[int, _Edge]] = {ORIGIN: {}}
         self._p: dict[str, float] = {ORIGIN: 0.0}
+        self._far = 0.0  # see FAR_AHEAD
         self._cons: dict[str, tuple] = {}
         self._cedges: dict[str, list[int]] = {}
         self._fixed: dict[str, tuple[float, list[int]]] = {}
@@ -118,6 +123,9 @@ class TemporalNetwork:
         value = float(value)
         if not math.isfinite(value):
             raise ValueError(f"cannot fix {tp} at {value}")
+        # New unanchored points start "late" (see _ensure): fixing points at increasing
+        # times then lowers potentials instead of pushing every future point ahead.
+        self._far = max(self._far, value + FAR_AHEAD)
         if old is not None and old[0] == value:
             return
         saved = [self._edges[eid] for eid in old[1]] if old is not None else []
@@ -214,8 +222,9 @@ class TemporalNetwork:
         """Create missing end points with a potential that already satisfies the edge."""
         p = self._p
         if u not in p and v not in p:
-            self._new_node(u, p[ORIGIN])
-            self._new_node(v, p[ORIGIN] + w)
+            base = max(p[ORIGIN], self._far + p[ORIGIN])
+            self._new_node(u, base)
+            self._new_node(v, base + min(w, 0.0))
         elif v not in p:
             self._new_node(v, p[u] + w)
         elif u not in p:

@@ -1,1 +1,10 @@
-"""tca hero."""
+"""Hero: the simulated indoor testbed of tca, after Simmons' 1990 TCA paper.
+
+A Heath/Zenith Hero 2000 in a pybullet lab (always ``DIRECT``, one client per
+:class:`hero.world.World`): a wheeled base with a gripper (:mod:`hero.robot`), a
+ring of sonars and a tilting fine-scan sonar (:mod:`hero.sonar`), an overhead
+camera giving a plan view of the lab (:mod:`hero.camera`), vision on that image
+(:mod:`hero.vision`), grid and corridor planning (:mod:`hero.planner`), a battery
+(:mod:`hero.battery`), a printer (:mod:`hero.printer`) and the paper's timeline of
+events (:mod:`hero.scenario`). It is a library: the task layer drives it.
+"""

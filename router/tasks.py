@@ -74,6 +74,8 @@ class TaskLayer:
         self.stats = {"goals": 0, "commands": 0, "monitors": 0, "failures": 0}
         self._advancing = False
         self.live: set[int] = set()  # ids of nodes that are not final
+        self.dirty: set[int] = set()  # nodes to look at in the next advance()
+        self.dependents: dict[str, set[str]] = {}  # time point -> points whose constraints wait on it
         self.svc.listeners.append(self.on_changes)
 
     @property
@@ -179,6 +181,7 @@ class TaskLayer:
                 self._constrain(node, str(expr))
         self.nodes[nid] = node
         self.live.add(nid)
+        self.dirty.add(nid)
         self.labels[label] = nid
         for iv in INTERVALS:
             for which in ("start", "end"):
@@ -209,6 +212,7 @@ class TaskLayer:
             if isinstance(row, Difference) and row.lo is not None and (row.lo >= 0 or row.a == ORIGIN):
                 if not structural:  # structural ones are enforced by the tree walk itself
                     self.prec.setdefault(row.b, []).append((row.a, row.lo, cid))
+                    self.dependents.setdefault(row.a, set()).add(row.b)
             elif isinstance(row, (Linear, Member)):
                 pass
         return cid
@@ -237,6 +241,13 @@ class TaskLayer:
                       data={"conflict": e.conflict})
             return False
         node.times[p] = t
+        self.touch(node, subtree_of_next=(which == "end" and interval == "achievement"))
+        for q in self.dependents.get(p, ()):
+            owner = self.point_owner.get(q)
+            if owner is not None:
+                self.dirty.add(owner)
+        if which == "end" and interval == "planning":
+            self.dirty.update(n.id for n in self._subtree(node) if not n.final)  # plan_first may release them
         return True
 
     # ------------------------------------------------------------------------------------------
@@ -280,7 +291,8 @@ class TaskLayer:
             if tq is None:
                 return f"constraint {cid}: waits for {q}"
             if now < tq + delay:
-                self.svc.call_later(tq + delay - now + 0.001, self.advance)
+                nid = node.id
+                self.svc.call_later(tq + delay - now + 0.001, lambda: self._wake(nid))
                 return f"constraint {cid}: waits until {q} + {delay:g} s"
         if parent is not None and interval == "achievement" and parent.point("start", interval) not in parent.times:
             why = self._blocked(parent, interval, now)
@@ -289,37 +301,59 @@ class TaskLayer:
         return ""
 
     def advance(self) -> None:
-        """Dispatch and finish whatever the constraints now allow."""
+        """Dispatch and finish whatever the constraints now allow, looking only at the
+        nodes something happened near (the dirty set), until nothing moves."""
         if self._advancing:
             return
         self._advancing = True
         try:
-            for _ in range(10000):
-                if not self._step():
-                    break
+            while self.dirty:
+                batch = sorted(self.dirty)
+                self.dirty.clear()
+                now = time.time()
+                for nid in batch:
+                    node = self.nodes.get(nid)
+                    if node is not None and not node.final:
+                        self._progress(node, now)
         finally:
             self._advancing = False
 
-    def _step(self) -> bool:
-        now = time.time()
-        moved = False
-        for nid in sorted(self.live):
-            node = self.nodes[nid]
-            if node.final:
-                self.live.discard(nid)
+    def _wake(self, nid: int) -> None:
+        self.dirty.add(nid)
+        self.advance()
+
+    def _progress(self, node: Node, now: float) -> None:
+        if node.state == "pending" and node.cls in TASK_CLASSES:
+            interval = "planning" if node.cls == "goal" else "achievement"
+            why = self._blocked(node, interval, now)
+            node.waiting_on = why
+            if not why:
+                self._dispatch(node, now)
+        elif node.state == "planned":
+            self._try_finish(node, now)
+
+    def touch(self, node: Node, *, subtree_of_next: bool = False) -> None:
+        """Something happened at ``node``: it, its parent and its next sibling may move now."""
+        d = self.dirty
+        d.add(node.id)
+        parent = self.nodes.get(node.parent)
+        if parent is None:
+            return
+        d.add(parent.id)
+        kids = parent.children
+        try:
+            i = kids.index(node.id)
+        except ValueError:
+            return
+        for cid in kids[i + 1:]:
+            c = self.nodes[cid]
+            if c.final or c.cls == "monitor":
                 continue
-            if node.state == "active":
-                continue
-            if node.state == "pending" and node.cls in TASK_CLASSES:
-                interval = "planning" if node.cls == "goal" else "achievement"
-                why = self._blocked(node, interval, now)
-                node.waiting_on = why
-                if not why:
-                    self._dispatch(node, now)
-                    moved = True
-            elif node.state == "planned":
-                moved |= self._try_finish(node, now)
-        return moved
+            if subtree_of_next:
+                d.update(n.id for n in self._subtree(c) if not n.final)
+            else:
+                d.add(cid)
+            break
 
     def _dispatch(self, node: Node, now: float) -> None:
         if node.cls == "goal":
@@ -436,6 +470,7 @@ class TaskLayer:
         node.state = state
         node.waiting_on = ""
         node.note(state)
+        self.touch(node, subtree_of_next=True)
         for m in self._children(node):
             if m.cls == "monitor" and not m.final:
                 self._end_monitor(m, "its node ended")
@@ -570,12 +605,14 @@ class TaskLayer:
             elif act == "patch":
                 parent = self.nodes.get(failed.parent)
                 failed.patched = True
+                self.touch(failed, subtree_of_next=True)
                 self.create(action["name"], action.get("class", "goal"), at.sender, parent.id if parent else 0,
                             self._encode(action["name"], action.get("data")), label=action.get("label"))
                 if parent is not None:
                     self._try_finish(parent, time.time())
             elif act == "ignore":
                 failed.patched = True
+                self.touch(failed, subtree_of_next=True)
                 parent = self.nodes.get(failed.parent)
                 if parent is not None:
                     self._try_finish(parent, time.time())
@@ -614,6 +651,7 @@ class TaskLayer:
         node.failure = None
         node.retries += 1
         self.live.add(node.id)
+        self.dirty.add(node.id)
         node.note(why)
         if node.cls == "command":
             now = time.time()
@@ -635,6 +673,7 @@ class TaskLayer:
                 n.state = "planned" if n.handled else "pending"
                 n.failure = None
                 self.live.add(n.id)
+                self.dirty.add(n.id)
             n = self.nodes.get(n.parent)
 
     # ------------------------------------------------------------------------------------------
@@ -655,6 +694,7 @@ class TaskLayer:
         node.state = "killed"
         node.waiting_on = ""
         node.note(f"killed: {why}")
+        self.touch(node, subtree_of_next=True)
         for cid in node.constraints:
             try:
                 self.board.retract(cid, writer="central")
@@ -688,6 +728,7 @@ class TaskLayer:
                 self._tell(n, "resume")
         for r in resources:
             self.c.repump(r)
+        self.dirty.update(n.id for n in self._subtree(node))
         return node.to_json()
 
     def note_decision(self, nid: int, reason: str) -> None:

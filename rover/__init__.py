@@ -1,1 +1,14 @@
-"""tca rover."""
+"""tca rover: an Ambler-like walker that maps terrain from laser scans and picks footfalls.
+
+Perception side (no heavy imports here; import the submodules):
+
+* :mod:`rover.terrain`   -- seeded synthetic terrains (flat, rocky, slope, ditch, steps) with
+  an exact triangle mesh shared by the laser and the physics;
+* :mod:`rover.laser`     -- a Perceptron-like range scanner ray cast with open3d;
+* :mod:`rover.elevation` -- a world-fixed elevation map with per-cell Kalman fusion,
+  Mahalanobis gating and traversability layers;
+* :mod:`rover.bench`     -- timing and accuracy figures (``python -m rover.bench``).
+
+Locomotion side: :mod:`rover.walker`, :mod:`rover.kinematics`, :mod:`rover.footfall`,
+:mod:`rover.clearance`, :mod:`rover.stability`, :mod:`rover.gait`, :mod:`rover.run`.
+"""

@@ -48,7 +48,7 @@ def test_watch_streams_changes(central, module_factory):
 
         def on(ev):
             seen.append(ev)
-            if len(seen) >= 2:
+            if ev.get("key") == "hero.cup.2":
                 got.set()
 
         watch = r.bb.watch("hero.cup.*", on)

@@ -127,7 +127,7 @@ def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import cli_bb, cli_bench
+    from . import cli_bb, cli_bench, cli_tree
 
     parser = argparse.ArgumentParser(
         prog="tca", description="tca: a task control architecture for robots, with a global constraint "
@@ -164,6 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_log)
 
     cli_bb.add_parser(sub, _common)
+    cli_tree.add_parsers(sub, _common)
     cli_bench.add_parser(sub)
     return parser
 

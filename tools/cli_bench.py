@@ -24,6 +24,14 @@ def cmd_bb(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tree(args: argparse.Namespace) -> int:
+    from .bench_tree import run
+
+    r = run(rounds=args.rounds)
+    _out(r, args.json, "\n".join(f"{k}: {v}" for k, v in r.items()))
+    return 0
+
+
 def _out(r: dict[str, Any], as_json: bool, text: str) -> None:
     print(json.dumps(r) if as_json else text)
 
@@ -47,3 +55,9 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--quick", action="store_true", help="fewer trials")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_bb)
+    q = b.add_parser("tree", help="task layer: goals/s and commands/s on a 1,000-node tree, dispatch overhead",
+                     description="A root goal expanding 10 sub-goals of 99 commands each: goal and command rates, "
+                                 "and the latency the task layer adds per command over a plain routed query.")
+    q.add_argument("--rounds", type=int, default=3, help="trees to run (the median is reported)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(fn=cmd_tree)

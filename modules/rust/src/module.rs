@@ -1,0 +1,971 @@
+//! A tca module: connect to central, handle messages, send messages.
+//!
+//! ```no_run
+//! use serde_json::json;
+//! use tca::Module;
+//!
+//! let m = Module::builder("ranger").capacity(2).build().unwrap();
+//! m.define_format("Point", "{x: double, y: double}").unwrap();
+//! m.handle_query("range", "Point", "double", |p, _ctx| {
+//!     let (x, y) = (p["x"].as_f64().unwrap(), p["y"].as_f64().unwrap());
+//!     Ok(json!((x * x + y * y).sqrt()))
+//! }).unwrap();
+//! m.connect().unwrap();
+//! m.run().unwrap(); // serve until SIGINT/SIGTERM or stop()
+//! ```
+//!
+//! Lifecycle: [`ModuleBuilder::build`] does no I/O; [`Module::connect`] opens the
+//! zenoh client session, declares the liveliness token `tca/alive/<name>/<instance>`
+//! and the queryable `tca/handle/<name>`, and registers the module's formats,
+//! resources and messages; [`Module::close`] withdraws all of it. Handlers added after
+//! `connect()` are registered with central at once.
+//!
+//! Handlers run on the module's worker threads (as many as its largest resource
+//! capacity), never on zenoh's threads, so a handler may itself send queries. A
+//! handler registered with `inline: true` runs directly in zenoh's callback: the lowest
+//! latency, for short handlers that never block and never send messages.
+//!
+//! `Module` is a cheap handle (an `Arc`): clone it into threads. The session closes
+//! when `close()` is called or the last handle is dropped.
+
+use std::collections::{BTreeMap, HashMap};
+use std::hash::{BuildHasher, Hasher};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Condvar, Mutex, RwLock, Weak};
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Map, Value};
+use zenoh::liveliness::LivelinessToken;
+use zenoh::query::{ConsolidationMode, Query, Queryable, Reply};
+use zenoh::{Session, Wait};
+
+use crate::blackboard::Blackboard;
+use crate::error::{Remote, Result, TcaError};
+use crate::format::{Format, Registry};
+use crate::protocol::{
+    central_address, check_name, client_config, header_tail, key_alive, key_ctl, key_handle, key_msg, pack_fixed_into,
+    Class, Header, PROTOCOL_VERSION,
+};
+
+/// Seconds a sender waits for an answer when it gives no timeout.
+pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
+/// How much longer the zenoh get lives than the tca timeout, so central's typed answer wins.
+pub const GRACE: Duration = Duration::from_secs(1);
+
+/// A handler: the decoded data and the delivery's context in, the reply value out
+/// (`Value::Null` when the message has no reply format). `Err(..)` answers the sender
+/// with `handler_failed` (or, for message errors such as a nested `timeout`, that kind).
+pub type HandlerFn = dyn Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static;
+
+/// What a handler may want to know about the message it handles.
+pub struct Context {
+    /// The message name.
+    pub name: String,
+    /// The sender's module name.
+    pub sender: String,
+    /// The sender's id of the message.
+    pub id: u64,
+    /// The task-tree node the message belongs to (0: none).
+    pub parent: u64,
+    /// The message class.
+    pub class: Option<Class>,
+    /// By when the answer is due.
+    pub deadline: Instant,
+    /// The module handling it (send messages, use the blackboard).
+    pub module: Module,
+}
+
+/// How a handler is registered.
+#[derive(Debug, Clone)]
+pub struct HandlerSpec {
+    pub name: String,
+    pub class: Class,
+    pub format: String,
+    pub reply_format: String,
+    /// The resource whose capacity limits concurrent handling (default: the module's own).
+    pub resource: Option<String>,
+    /// Run on zenoh's callback thread (never block, never send messages from it).
+    pub inline: bool,
+}
+
+impl HandlerSpec {
+    pub fn new(name: &str, class: Class, format: &str, reply_format: &str) -> Self {
+        HandlerSpec {
+            name: name.into(),
+            class,
+            format: format.into(),
+            reply_format: reply_format.into(),
+            resource: None,
+            inline: false,
+        }
+    }
+
+    pub fn resource(mut self, r: &str) -> Self {
+        self.resource = Some(r.into());
+        self
+    }
+
+    pub fn inline(mut self, inline: bool) -> Self {
+        self.inline = inline;
+        self
+    }
+
+    fn to_json(&self) -> Value {
+        let mut spec = json!({"name": self.name, "class": self.class.name(), "format": self.format,
+                              "reply_format": self.reply_format, "handle": true});
+        if let Some(r) = &self.resource {
+            spec["resource"] = Value::String(r.clone());
+        }
+        spec
+    }
+}
+
+struct Handler {
+    spec: HandlerSpec,
+    fmt: Option<Arc<Format>>,
+    rfmt: Option<Arc<Format>>,
+    f: Box<HandlerFn>,
+}
+
+/// What a sender knows about a message (from `describe`, cached).
+#[derive(Debug)]
+pub struct MsgInfo {
+    pub class: Class,
+    pub format: Option<Arc<Format>>,
+    pub reply_format: Option<Arc<Format>>,
+    key: String,
+    tail: Vec<u8>,
+}
+
+enum Job {
+    Handle(Query, Header, Arc<Handler>),
+    Stop,
+}
+
+#[derive(Default)]
+struct Decls {
+    token: Option<LivelinessToken>,
+    queryables: Vec<Queryable<()>>,
+}
+
+struct State {
+    named_formats: Vec<(String, String)>,
+    defines: BTreeMap<String, Value>,
+    resources: Vec<(String, u32)>,
+}
+
+pub(crate) struct Inner {
+    pub(crate) name: String,
+    pub(crate) instance: String,
+    pub(crate) address: String,
+    pub(crate) timeout: Duration,
+    lang: String,
+    retry_for: Duration,
+    formats: Mutex<Registry>,
+    state: Mutex<State>,
+    handlers: RwLock<HashMap<String, Arc<Handler>>>,
+    info: RwLock<HashMap<String, Arc<MsgInfo>>>,
+    session: RwLock<Option<Session>>,
+    decls: Mutex<Decls>,
+    ids: AtomicU64,
+    work_tx: Mutex<mpsc::Sender<Job>>,
+    work_rx: Arc<Mutex<mpsc::Receiver<Job>>>,
+    workers: Mutex<usize>,
+    stop: (Mutex<bool>, Condvar),
+    closed: AtomicBool,
+}
+
+/// Builds a [`Module`]; no I/O until [`Module::connect`].
+pub struct ModuleBuilder {
+    name: String,
+    connect: Option<String>,
+    capacity: u32,
+    timeout: Duration,
+    lang: String,
+    retry_for: Duration,
+}
+
+impl ModuleBuilder {
+    /// Central's endpoint (default: `$TCA_CENTRAL`, else `tcp/127.0.0.1:7447`).
+    pub fn connect(mut self, endpoint: &str) -> Self {
+        self.connect = Some(endpoint.into());
+        self
+    }
+
+    /// Capacity of the module's own resource: how many messages it handles at once.
+    pub fn capacity(mut self, n: u32) -> Self {
+        self.capacity = n.max(1);
+        self
+    }
+
+    /// Default timeout of the queries this module sends (default 10 s).
+    pub fn timeout(mut self, t: Duration) -> Self {
+        self.timeout = t;
+        self
+    }
+
+    /// How long `connect()` keeps trying to reach central (default 5 s).
+    pub fn retry_for(mut self, t: Duration) -> Self {
+        self.retry_for = t;
+        self
+    }
+
+    /// The `lang` reported at registration (default `rust`).
+    pub fn lang(mut self, lang: &str) -> Self {
+        self.lang = lang.into();
+        self
+    }
+
+    pub fn build(self) -> Result<Module> {
+        check_name("module", &self.name)?;
+        let (tx, rx) = mpsc::channel();
+        let inner = Inner {
+            address: central_address(self.connect.as_deref()),
+            instance: new_instance(),
+            timeout: self.timeout,
+            lang: self.lang,
+            retry_for: self.retry_for,
+            formats: Mutex::new(Registry::new()),
+            state: Mutex::new(State {
+                named_formats: Vec::new(),
+                defines: BTreeMap::new(),
+                resources: vec![(self.name.clone(), self.capacity)],
+            }),
+            handlers: RwLock::new(HashMap::new()),
+            info: RwLock::new(HashMap::new()),
+            session: RwLock::new(None),
+            decls: Mutex::new(Decls::default()),
+            ids: AtomicU64::new(1),
+            work_tx: Mutex::new(tx),
+            work_rx: Arc::new(Mutex::new(rx)),
+            workers: Mutex::new(0),
+            stop: (Mutex::new(false), Condvar::new()),
+            closed: AtomicBool::new(false),
+            name: self.name,
+        };
+        Ok(Module { inner: Arc::new(inner) })
+    }
+}
+
+/// 12 random hex digits, unique per run.
+fn new_instance() -> String {
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(
+        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0),
+    );
+    h.write_u32(std::process::id());
+    format!("{:012x}", h.finish() & 0xffff_ffff_ffff)
+}
+
+/// A message sent without waiting; [`Pending::wait`] gives the answer.
+#[derive(Clone)]
+pub struct Pending {
+    slot: Arc<(Mutex<Option<Result<Value>>>, Condvar)>,
+}
+
+impl Pending {
+    fn new() -> Self {
+        Pending { slot: Arc::new((Mutex::new(None), Condvar::new())) }
+    }
+
+    fn set(&self, r: Result<Value>) {
+        let mut g = self.slot.0.lock().unwrap();
+        if g.is_none() {
+            *g = Some(r);
+            self.slot.1.notify_all();
+        }
+    }
+
+    /// True once the answer is in.
+    pub fn done(&self) -> bool {
+        self.slot.0.lock().unwrap().is_some()
+    }
+
+    /// Wait for the answer (at most `timeout`; `None`: as long as it takes).
+    pub fn wait(&self, timeout: Option<Duration>) -> Result<Value> {
+        let mut g = self.slot.0.lock().unwrap();
+        let end = timeout.map(|t| Instant::now() + t);
+        while g.is_none() {
+            match end {
+                None => g = self.slot.1.wait(g).unwrap(),
+                Some(end) => {
+                    let now = Instant::now();
+                    if now >= end {
+                        return Err(TcaError::Timeout(Remote::new("no answer yet")));
+                    }
+                    g = self.slot.1.wait_timeout(g, end - now).unwrap().0;
+                }
+            }
+        }
+        g.clone().unwrap()
+    }
+}
+
+/// A tca module (see the module documentation). Clone it freely: it is a handle.
+#[derive(Clone)]
+pub struct Module {
+    pub(crate) inner: Arc<Inner>,
+}
+
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_sig: libc::c_int) {
+    SIGNALLED.store(true, Ordering::SeqCst);
+}
+
+/// Make SIGINT and SIGTERM set a flag that [`Module::run`] watches.
+pub fn install_signal_handlers() {
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// True once SIGINT or SIGTERM arrived (after [`install_signal_handlers`]).
+pub fn signalled() -> bool {
+    SIGNALLED.load(Ordering::SeqCst)
+}
+
+fn decode_body(fmt: &Option<Arc<Format>>, raw: &[u8], what: &str) -> Result<Value> {
+    match fmt {
+        Some(f) => f.decode(raw).map_err(|e| TcaError::Data(crate::format::DataError(format!("{what}: {e}")))),
+        None if raw.is_empty() => Ok(Value::Null),
+        None => Err(TcaError::Data(crate::format::DataError(format!(
+            "{what} carries no data (no format), got {} bytes",
+            raw.len()
+        )))),
+    }
+}
+
+fn first_reply(rx: &zenoh::handlers::FifoChannelHandler<Reply>) -> Option<Reply> {
+    rx.recv().ok()
+}
+
+impl Module {
+    /// A builder for module `name`.
+    pub fn builder(name: &str) -> ModuleBuilder {
+        ModuleBuilder {
+            name: name.into(),
+            connect: None,
+            capacity: 1,
+            timeout: DEFAULT_TIMEOUT,
+            lang: "rust".into(),
+            retry_for: Duration::from_secs(5),
+        }
+    }
+
+    /// Module `name` with the defaults (central from `$TCA_CENTRAL`, capacity 1).
+    pub fn new(name: &str) -> Result<Module> {
+        Module::builder(name).build()
+    }
+
+    pub fn name(&self) -> &str {
+        &self.inner.name
+    }
+
+    pub fn instance(&self) -> &str {
+        &self.inner.instance
+    }
+
+    /// Central's endpoint.
+    pub fn address(&self) -> &str {
+        &self.inner.address
+    }
+
+    /// The open zenoh session (for raw zenoh use beside the module).
+    pub fn session(&self) -> Result<Session> {
+        self.inner.session.read().unwrap().clone().ok_or_else(|| {
+            TcaError::NotConnected(format!(
+                "module {:?} is not connected (call connect() first)",
+                self.inner.name
+            ))
+        })
+    }
+
+    pub fn is_connected(&self) -> bool {
+        self.inner.session.read().unwrap().is_some()
+    }
+
+    /// The blackboard, through central.
+    pub fn bb(&self) -> Blackboard<'_> {
+        Blackboard::new(self)
+    }
+
+    // -- declaring ------------------------------------------------------------------------
+
+    /// A named format that this module's messages may refer to.
+    pub fn define_format(&self, name: &str, text: &str) -> Result<()> {
+        self.inner.formats.lock().unwrap().define(name, text)?;
+        self.inner.state.lock().unwrap().named_formats.push((name.into(), text.into()));
+        if self.is_connected() {
+            let mut f = Map::new();
+            f.insert(name.into(), Value::String(text.into()));
+            self.register(json!({ "formats": f }))?;
+        }
+        Ok(())
+    }
+
+    /// Compile a format against the module's registry (its named formats, and those
+    /// learnt from central).
+    pub fn compile(&self, text: &str) -> Result<Arc<Format>> {
+        Ok(self.inner.formats.lock().unwrap().compile(text)?)
+    }
+
+    /// Create (or resize) a resource of this module; handlers may be attached to it.
+    pub fn resource(&self, name: &str, capacity: u32) -> Result<()> {
+        {
+            let mut st = self.inner.state.lock().unwrap();
+            match st.resources.iter_mut().find(|(n, _)| n == name) {
+                Some(r) => r.1 = capacity,
+                None => st.resources.push((name.into(), capacity)),
+            }
+        }
+        if self.is_connected() {
+            self.register(json!({"resources": [{"name": name, "capacity": capacity}]}))?;
+            self.ensure_workers();
+        }
+        Ok(())
+    }
+
+    /// Define a message this module sends but does not handle.
+    pub fn define(&self, name: &str, class: Class, format: &str, reply_format: &str) -> Result<()> {
+        check_name("message", name)?;
+        let spec = json!({"name": name, "class": class.name(), "format": format,
+                          "reply_format": reply_format, "handle": false});
+        self.inner.state.lock().unwrap().defines.insert(name.into(), spec.clone());
+        if self.is_connected() {
+            self.register(json!({ "messages": [spec] }))?;
+        }
+        Ok(())
+    }
+
+    /// Handle message `spec.name` with `f`.
+    pub fn handler<F>(&self, spec: HandlerSpec, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        check_name("message", &spec.name)?;
+        let (fmt, rfmt) = {
+            let mut reg = self.inner.formats.lock().unwrap();
+            let fmt = if spec.format.trim().is_empty() { None } else { Some(reg.compile(&spec.format)?) };
+            let rfmt = if spec.reply_format.trim().is_empty() { None } else { Some(reg.compile(&spec.reply_format)?) };
+            (fmt, rfmt)
+        };
+        let json_spec = spec.to_json();
+        let name = spec.name.clone();
+        let h = Arc::new(Handler { spec, fmt, rfmt, f: Box::new(f) });
+        self.inner.handlers.write().unwrap().insert(name, h);
+        if self.is_connected() {
+            self.register(json!({ "messages": [json_spec] }))?;
+        }
+        Ok(())
+    }
+
+    /// Handle query `name`: `f` returns the reply value (encoded by `reply_format`).
+    pub fn handle_query<F>(&self, name: &str, format: &str, reply_format: &str, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        self.handler(HandlerSpec::new(name, Class::Query, format, reply_format), f)
+    }
+
+    /// Handle inform `name` (one-way; `f`'s value is ignored).
+    pub fn handle_inform<F>(&self, name: &str, format: &str, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        self.handler(HandlerSpec::new(name, Class::Inform, format, ""), f)
+    }
+
+    /// Receive every broadcast of `name`.
+    pub fn subscribe<F>(&self, name: &str, format: &str, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        self.handler(HandlerSpec::new(name, Class::Broadcast, format, ""), f)
+    }
+
+    // -- lifecycle ------------------------------------------------------------------------
+
+    /// Open the session, declare presence, register. `NotConnected` if central cannot
+    /// be reached within the builder's `retry_for`.
+    pub fn connect(&self) -> Result<&Module> {
+        if self.is_connected() {
+            return Ok(self);
+        }
+        let inner = &self.inner;
+        let deadline = Instant::now() + inner.retry_for;
+        let session = loop {
+            match zenoh::open(client_config(&inner.address)?).wait() {
+                Ok(s) => break s,
+                Err(e) => {
+                    if Instant::now() >= deadline {
+                        return Err(TcaError::NotConnected(format!(
+                            "module {:?}: cannot reach central at {}: {} (is `tca central` running? set TCA_CENTRAL)",
+                            inner.name, inner.address, e
+                        )));
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+            }
+        };
+        let token = session.liveliness().declare_token(key_alive(&inner.name, &inner.instance)).wait()?;
+        let weak: Weak<Inner> = Arc::downgrade(&self.inner);
+        let queryable = session
+            .declare_queryable(key_handle(&inner.name))
+            .callback(move |q: Query| {
+                if let Some(inner) = weak.upgrade() {
+                    Module { inner }.on_handle(q);
+                }
+            })
+            .wait()?;
+        {
+            let mut d = inner.decls.lock().unwrap();
+            d.token = Some(token);
+            d.queryables.push(queryable);
+        }
+        *inner.session.write().unwrap() = Some(session);
+        inner.closed.store(false, Ordering::SeqCst);
+        *inner.stop.0.lock().unwrap() = false;
+        let full = {
+            let st = inner.state.lock().unwrap();
+            let mut formats = Map::new();
+            for (n, t) in &st.named_formats {
+                formats.insert(n.clone(), Value::String(t.clone()));
+            }
+            let resources: Vec<Value> =
+                st.resources.iter().map(|(n, c)| json!({"name": n, "capacity": c})).collect();
+            let mut messages: Vec<Value> =
+                inner.handlers.read().unwrap().values().map(|h| h.spec.to_json()).collect();
+            messages.extend(st.defines.values().cloned());
+            json!({"formats": formats, "resources": resources, "messages": messages})
+        };
+        if let Err(e) = self.register(full) {
+            self.close();
+            return Err(e);
+        }
+        self.ensure_workers();
+        Ok(self)
+    }
+
+    fn ensure_workers(&self) {
+        let want = self.inner.state.lock().unwrap().resources.iter().map(|r| r.1).max().unwrap_or(1) as usize;
+        let mut have = self.inner.workers.lock().unwrap();
+        while *have < want {
+            let rx = self.inner.work_rx.clone();
+            let weak = Arc::downgrade(&self.inner);
+            let name = format!("{}-handler-{}", self.inner.name, *have);
+            let spawned = std::thread::Builder::new().name(name).stack_size(8 << 20).spawn(move || loop {
+                let job = match rx.lock().unwrap().recv() {
+                    Ok(j) => j,
+                    Err(_) => return,
+                };
+                match job {
+                    Job::Stop => return,
+                    Job::Handle(q, h, handler) => match weak.upgrade() {
+                        Some(inner) => Module { inner }.dispatch(q, h, &handler),
+                        None => return,
+                    },
+                }
+            });
+            if spawned.is_err() {
+                break;
+            }
+            *have += 1;
+        }
+    }
+
+    /// Withdraw from central and close the session. Safe to call twice.
+    pub fn close(&self) {
+        let inner = &self.inner;
+        if inner.closed.swap(true, Ordering::SeqCst) {
+            return;
+        }
+        self.stop();
+        let session = inner.session.read().unwrap().clone();
+        if let Some(s) = session {
+            let _ = self.ctl_timeout(
+                "unregister",
+                json!({"module": inner.name, "instance": inner.instance}),
+                Duration::from_secs(1),
+            );
+            let decls = std::mem::take(&mut *inner.decls.lock().unwrap());
+            for q in decls.queryables.into_iter().rev() {
+                let _ = q.undeclare().wait();
+            }
+            if let Some(t) = decls.token {
+                let _ = t.undeclare().wait();
+            }
+            *inner.session.write().unwrap() = None;
+            let _ = s.close().wait();
+        }
+        let mut n = inner.workers.lock().unwrap();
+        let tx = inner.work_tx.lock().unwrap();
+        for _ in 0..*n {
+            let _ = tx.send(Job::Stop);
+        }
+        *n = 0;
+        inner.info.write().unwrap().clear();
+    }
+
+    /// Serve until [`Module::stop`] or SIGINT/SIGTERM, then close. Connects first if needed.
+    pub fn run(&self) -> Result<()> {
+        self.connect()?;
+        install_signal_handlers();
+        let (lock, cv) = &self.inner.stop;
+        let mut stopped = lock.lock().unwrap();
+        while !*stopped && !signalled() {
+            stopped = cv.wait_timeout(stopped, Duration::from_millis(100)).unwrap().0;
+        }
+        drop(stopped);
+        self.close();
+        Ok(())
+    }
+
+    /// Make [`Module::run`] return (from another thread or a handler).
+    pub fn stop(&self) {
+        let (lock, cv) = &self.inner.stop;
+        *lock.lock().unwrap() = true;
+        cv.notify_all();
+    }
+
+    /// Also stop when standard input reaches its end (the parent process is gone).
+    pub fn stop_on_stdin_eof(&self) {
+        let weak = Arc::downgrade(&self.inner);
+        let _ = std::thread::Builder::new().name("stdin-watch".into()).spawn(move || {
+            let mut buf = [0u8; 256];
+            loop {
+                match std::io::Read::read(&mut std::io::stdin(), &mut buf) {
+                    Ok(0) | Err(_) => break,
+                    Ok(_) => continue,
+                }
+            }
+            if let Some(inner) = weak.upgrade() {
+                Module { inner }.stop();
+            }
+        });
+    }
+
+    // -- talking to central ----------------------------------------------------------------
+
+    fn call(&self, key: &str, body: Vec<u8>, timeout: Duration) -> Result<Vec<u8>> {
+        let s = self.session()?;
+        let rx = s
+            .get(key)
+            .payload(body)
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .wait()?;
+        match first_reply(&rx) {
+            Some(r) => match r.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(e) => Err(TcaError::from_error_reply(&e.payload().to_bytes())),
+            },
+            None => Err(TcaError::NotConnected(format!(
+                "module {:?}: central at {} did not answer on {}",
+                self.inner.name, self.inner.address, key
+            ))),
+        }
+    }
+
+    /// A control operation (`register`, `describe`, `modules`, `ping`, ...): JSON in, JSON out.
+    pub fn ctl(&self, op: &str, req: Value) -> Result<Value> {
+        self.ctl_timeout(op, req, Duration::from_secs(5))
+    }
+
+    fn ctl_timeout(&self, op: &str, req: Value, timeout: Duration) -> Result<Value> {
+        let raw = self.call(&key_ctl(op), serde_json::to_vec(&req).unwrap(), timeout)?;
+        serde_json::from_slice(&raw).map_err(|e| TcaError::BadRequest(Remote::new(format!("central's {op} reply is not JSON: {e}"))))
+    }
+
+    pub(crate) fn json_call(&self, key: &str, req: &Value, timeout: Duration) -> Result<Value> {
+        let raw = self.call(key, serde_json::to_vec(req).unwrap(), timeout)?;
+        serde_json::from_slice(&raw).map_err(|e| TcaError::BadRequest(Remote::new(format!("reply on {key} is not JSON: {e}"))))
+    }
+
+    /// Send (part of) a registration; each call adds to what the module registered before.
+    pub fn register(&self, part: Value) -> Result<Value> {
+        let mut req = json!({"protocol": PROTOCOL_VERSION, "module": self.inner.name,
+                             "instance": self.inner.instance, "pid": std::process::id(),
+                             "lang": self.inner.lang});
+        if let (Value::Object(r), Value::Object(p)) = (&mut req, part) {
+            r.extend(p);
+        }
+        self.ctl("register", req)
+    }
+
+    /// What this module knows about message `name` (asks central's `describe` once).
+    pub fn msginfo(&self, name: &str) -> Result<Arc<MsgInfo>> {
+        if let Some(i) = self.inner.info.read().unwrap().get(name) {
+            return Ok(i.clone());
+        }
+        check_name("message", name)?;
+        let desc = self.ctl("describe", json!({ "name": name })).map_err(|e| e.with_msg(name))?;
+        let text = |k: &str| desc.get(k).and_then(Value::as_str).unwrap_or("").to_string();
+        let class_name = text("class");
+        let class = Class::from_name(&class_name).ok_or_else(|| {
+            TcaError::BadRequest(Remote::new(format!("central describes {name:?} with unknown class {class_name:?}")))
+        })?;
+        let (format, reply_format) = {
+            let mut reg = self.inner.formats.lock().unwrap();
+            if let Some(Value::Object(fs)) = desc.get("formats") {
+                for (fname, ftext) in fs {
+                    if !reg.contains(fname) {
+                        if let Some(t) = ftext.as_str() {
+                            let _ = reg.define(fname, t);
+                        }
+                    }
+                }
+            }
+            let (f, r) = (text("format"), text("reply_format"));
+            let f = if f.trim().is_empty() { None } else { Some(reg.compile(&f)?) };
+            let r = if r.trim().is_empty() { None } else { Some(reg.compile(&r)?) };
+            (f, r)
+        };
+        let info = Arc::new(MsgInfo {
+            class,
+            format,
+            reply_format,
+            key: key_msg(name),
+            tail: header_tail(&self.inner.name, name),
+        });
+        self.inner.info.write().unwrap().insert(name.into(), info.clone());
+        Ok(info)
+    }
+
+    fn prepare(
+        &self,
+        name: &str,
+        data: &Value,
+        timeout: Duration,
+        parent: u64,
+        want: Class,
+    ) -> Result<(Arc<MsgInfo>, Vec<u8>, Vec<u8>)> {
+        let info = self.msginfo(name)?;
+        let ok = info.class == want
+            || (want == Class::Inform && matches!(info.class, Class::Goal | Class::Command));
+        if !ok {
+            return Err(TcaError::Refused(Remote {
+                message: format!("message {name:?} is a {} message, not a {}", info.class, want),
+                msg: name.into(),
+                ..Default::default()
+            }));
+        }
+        let body = match &info.format {
+            Some(f) => f
+                .encode(data)
+                .map_err(|e| TcaError::Data(crate::format::DataError(format!("message {name:?}: {e}"))))?,
+            None if data.is_null() => Vec::new(),
+            None => {
+                return Err(TcaError::Data(crate::format::DataError(format!(
+                    "message {name:?} carries no data (no format), got {data}"
+                ))))
+            }
+        };
+        let ms = timeout.as_millis().min(u32::MAX as u128) as u32;
+        let mut att = Vec::with_capacity(24 + info.tail.len());
+        pack_fixed_into(&mut att, info.class.code(), self.inner.ids.fetch_add(1, Ordering::Relaxed), parent, ms, 0);
+        att.extend_from_slice(&info.tail);
+        Ok((info, body, att))
+    }
+
+    /// Send query `name` and block until its reply (decoded by the reply format), an
+    /// error reply, or the timeout (`None`: the module's default).
+    pub fn query(&self, name: &str, data: &Value, timeout: Option<Duration>) -> Result<Value> {
+        self.query_with_parent(name, data, timeout, 0)
+    }
+
+    /// [`Module::query`] with the task-tree node the message belongs to.
+    pub fn query_with_parent(&self, name: &str, data: &Value, timeout: Option<Duration>, parent: u64) -> Result<Value> {
+        let t = timeout.unwrap_or(self.inner.timeout);
+        let (info, body, att) = self.prepare(name, data, t, parent, Class::Query)?;
+        let s = self.session()?;
+        let started = Instant::now();
+        let rx = s
+            .get(info.key.as_str())
+            .payload(body)
+            .attachment(att)
+            .consolidation(ConsolidationMode::None)
+            .timeout(t + GRACE)
+            .wait()?;
+        match first_reply(&rx) {
+            Some(r) => Self::answer(name, &info, r),
+            None if started.elapsed() >= t => Err(TcaError::Timeout(Remote {
+                message: format!("query {name:?}: no answer from central at {} within {:?}", self.inner.address, t),
+                msg: name.into(),
+                ..Default::default()
+            })),
+            None => Err(TcaError::NotConnected(format!(
+                "query {name:?}: central at {} did not answer (is it running?)",
+                self.inner.address
+            ))),
+        }
+    }
+
+    fn answer(name: &str, info: &MsgInfo, r: Reply) -> Result<Value> {
+        match r.result() {
+            Ok(sample) => {
+                let raw = sample.payload().to_bytes();
+                match &info.reply_format {
+                    Some(f) => Ok(f.decode(&raw)?),
+                    None => Ok(Value::Null),
+                }
+            }
+            Err(e) => Err(TcaError::from_error_reply(&e.payload().to_bytes()).with_msg(name)),
+        }
+    }
+
+    /// Send query `name` without blocking; [`Pending::wait`] gives the reply.
+    pub fn query_async(&self, name: &str, data: &Value, timeout: Option<Duration>) -> Result<Pending> {
+        let t = timeout.unwrap_or(self.inner.timeout);
+        let (info, body, att) = self.prepare(name, data, t, 0, Class::Query)?;
+        let s = self.session()?;
+        let p = Pending::new();
+        let (p1, p2) = (p.clone(), p.clone());
+        let (n1, n2) = (name.to_string(), name.to_string());
+        let info1 = info.clone();
+        // The callback only fills the slot; the drop of the handler (query finished)
+        // answers a query that got no reply.
+        struct OnDone(Pending, String);
+        impl Drop for OnDone {
+            fn drop(&mut self) {
+                self.0.set(Err(TcaError::Timeout(Remote {
+                    message: format!("query {:?}: no answer from central", self.1),
+                    msg: self.1.clone(),
+                    ..Default::default()
+                })));
+            }
+        }
+        let done = OnDone(p2, n2);
+        s.get(info.key.as_str())
+            .payload(body)
+            .attachment(att)
+            .consolidation(ConsolidationMode::None)
+            .timeout(t + GRACE)
+            .callback(move |r: Reply| {
+                let _keep = &done;
+                p1.set(Self::answer(&n1, &info1, r));
+            })
+            .wait()?;
+        Ok(p)
+    }
+
+    /// Send inform `name` (one-way to its handler); returns once central accepted it.
+    pub fn inform(&self, name: &str, data: &Value) -> Result<()> {
+        self.one_way(name, data, Class::Inform, 0)
+    }
+
+    /// [`Module::inform`] with the task-tree node the message belongs to.
+    pub fn inform_with_parent(&self, name: &str, data: &Value, parent: u64) -> Result<()> {
+        self.one_way(name, data, Class::Inform, parent)
+    }
+
+    /// Send `name` to every module that registered a handler for it.
+    pub fn broadcast(&self, name: &str, data: &Value) -> Result<()> {
+        self.one_way(name, data, Class::Broadcast, 0)
+    }
+
+    fn one_way(&self, name: &str, data: &Value, class: Class, parent: u64) -> Result<()> {
+        let (info, body, att) = self.prepare(name, data, self.inner.timeout, parent, class)?;
+        let s = self.session()?;
+        let rx = s
+            .get(info.key.as_str())
+            .payload(body)
+            .attachment(att)
+            .consolidation(ConsolidationMode::None)
+            .timeout(Duration::from_secs(5))
+            .wait()?;
+        match first_reply(&rx) {
+            Some(r) => match r.result() {
+                Ok(_) => Ok(()),
+                Err(e) => Err(TcaError::from_error_reply(&e.payload().to_bytes()).with_msg(name)),
+            },
+            None => Err(TcaError::NotConnected(format!(
+                "message {name:?}: central at {} did not answer",
+                self.inner.address
+            ))),
+        }
+    }
+
+    // -- handling -----------------------------------------------------------------------------
+
+    fn on_handle(&self, q: Query) {
+        let att = q.attachment().map(|a| a.to_bytes().into_owned()).unwrap_or_default();
+        let h = match Header::unpack(&att) {
+            Ok(h) => h,
+            Err(e) => {
+                let p = json!({"kind": "bad_request", "message": format!("module {:?}: bad header: {e}", self.inner.name),
+                               "module": self.inner.name});
+                let _ = q.reply_err(serde_json::to_vec(&p).unwrap()).wait();
+                return;
+            }
+        };
+        let handler = self.inner.handlers.read().unwrap().get(&h.name).cloned();
+        let handler = match handler {
+            Some(x) => x,
+            None => {
+                let p = json!({"kind": "no_handler",
+                               "message": format!("module {:?} has no handler for {:?}", self.inner.name, h.name),
+                               "module": self.inner.name, "msg": h.name});
+                let _ = q.reply_err(serde_json::to_vec(&p).unwrap()).wait();
+                return;
+            }
+        };
+        if handler.spec.inline {
+            self.dispatch(q, h, &handler);
+        } else {
+            let tx = self.inner.work_tx.lock().unwrap();
+            if let Err(mpsc::SendError(Job::Handle(q, _, _))) = tx.send(Job::Handle(q, h, handler)) {
+                let p = json!({"kind": "handler_failed", "message": format!("module {:?} is closing", self.inner.name),
+                               "module": self.inner.name});
+                let _ = q.reply_err(serde_json::to_vec(&p).unwrap()).wait();
+            }
+        }
+    }
+
+    fn dispatch(&self, q: Query, h: Header, handler: &Handler) {
+        let timeout = if h.timeout_ms == 0 { DEFAULT_TIMEOUT } else { Duration::from_millis(h.timeout_ms as u64) };
+        let result: Result<Vec<u8>> = (|| {
+            let raw = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let data = decode_body(&handler.fmt, &raw, &format!("message {:?}", h.name))?;
+            let ctx = Context {
+                name: h.name.clone(),
+                sender: h.sender.clone(),
+                id: h.id,
+                parent: h.parent,
+                class: Class::from_code(h.class),
+                deadline: Instant::now() + timeout,
+                module: self.clone(),
+            };
+            let out = match catch_unwind(AssertUnwindSafe(|| (handler.f)(data, &ctx))) {
+                Ok(r) => r?,
+                Err(panic) => {
+                    let why = panic
+                        .downcast_ref::<&str>()
+                        .map(|s| s.to_string())
+                        .or_else(|| panic.downcast_ref::<String>().cloned())
+                        .unwrap_or_else(|| "a panic".into());
+                    return Err(TcaError::handler_failed(format!("handler {:?} panicked: {why}", h.name)));
+                }
+            };
+            match &handler.rfmt {
+                Some(f) => Ok(f.encode(&out).map_err(|e| {
+                    TcaError::Data(crate::format::DataError(format!("the reply of {:?}: {e}", h.name)))
+                })?),
+                None => Ok(Vec::new()),
+            }
+        })();
+        match result {
+            Ok(body) => {
+                let _ = q.reply(q.key_expr().clone(), body).wait();
+            }
+            Err(e) => {
+                if !e.is_message_error() {
+                    eprintln!("tca: handler {} of module {} failed: {e}", h.name, self.inner.name);
+                }
+                let _ = q.reply_err(e.to_payload(&self.inner.name)).wait();
+            }
+        }
+    }
+}

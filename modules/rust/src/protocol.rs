@@ -1,0 +1,266 @@
+//! The wire contract in code (PROTOCOL.md): key expressions, the binary message
+//! header, message classes and the zenoh client configuration.
+
+use std::fmt;
+
+use crate::error::{Result, TcaError};
+
+pub const PROTOCOL_VERSION: u8 = 1;
+pub const DEFAULT_CENTRAL: &str = "tcp/127.0.0.1:7447";
+/// Header flag bit 0: ask central to keep the body in the message log.
+pub const FLAG_LOG_DATA: u16 = 0x0001;
+/// Size of the fixed part of a header (before the sender and name).
+pub const FIXED_HEADER: usize = 24;
+
+/// Message classes and their one-byte codes (§4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Class {
+    Query = 1,
+    Inform = 2,
+    Broadcast = 3,
+    Goal = 4,
+    Command = 5,
+    Monitor = 6,
+    Failure = 7,
+    Decision = 8,
+}
+
+impl Class {
+    pub const ALL: [Class; 8] = [
+        Class::Query,
+        Class::Inform,
+        Class::Broadcast,
+        Class::Goal,
+        Class::Command,
+        Class::Monitor,
+        Class::Failure,
+        Class::Decision,
+    ];
+
+    pub fn code(self) -> u8 {
+        self as u8
+    }
+
+    pub fn from_code(c: u8) -> Option<Class> {
+        Class::ALL.iter().copied().find(|k| k.code() == c)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Class::Query => "query",
+            Class::Inform => "inform",
+            Class::Broadcast => "broadcast",
+            Class::Goal => "goal",
+            Class::Command => "command",
+            Class::Monitor => "monitor",
+            Class::Failure => "failure",
+            Class::Decision => "decision",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Class> {
+        Class::ALL.iter().copied().find(|k| k.name() == s)
+    }
+}
+
+impl fmt::Display for Class {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The header that travels as the zenoh attachment of every message (§3).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Header {
+    pub version: u8,
+    /// The class code (see [`Class`]).
+    pub class: u8,
+    pub flags: u16,
+    pub id: u64,
+    pub parent: u64,
+    pub timeout_ms: u32,
+    pub sender: String,
+    pub name: String,
+}
+
+impl Header {
+    /// The header bytes: 24 fixed bytes, then sender and name, each a u8 length + UTF-8.
+    pub fn pack(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(FIXED_HEADER + 2 + self.sender.len() + self.name.len());
+        pack_fixed_into(&mut out, self.class, self.id, self.parent, self.timeout_ms, self.flags);
+        out.extend_from_slice(&header_tail(&self.sender, &self.name));
+        out
+    }
+
+    /// Decode header bytes; an error saying why if they are malformed (anything but
+    /// exactly `26 + S + N` bytes, or another protocol version).
+    pub fn unpack(buf: &[u8]) -> std::result::Result<Header, String> {
+        if buf.len() < FIXED_HEADER + 2 {
+            return Err(format!("header too short ({} bytes, need at least {})", buf.len(), FIXED_HEADER + 2));
+        }
+        let version = buf[0];
+        if version != PROTOCOL_VERSION {
+            return Err(format!("protocol version {} not supported (this module speaks {})", version, PROTOCOL_VERSION));
+        }
+        let class = buf[1];
+        let flags = u16::from_le_bytes([buf[2], buf[3]]);
+        let id = u64::from_le_bytes(buf[4..12].try_into().unwrap());
+        let parent = u64::from_le_bytes(buf[12..20].try_into().unwrap());
+        let timeout_ms = u32::from_le_bytes(buf[20..24].try_into().unwrap());
+        let s = buf[24] as usize;
+        if 25 + s >= buf.len() {
+            return Err("header truncated in the sender name".into());
+        }
+        let n = buf[25 + s] as usize;
+        if 26 + s + n != buf.len() {
+            return Err("header length fields do not match its size".into());
+        }
+        let sender = std::str::from_utf8(&buf[25..25 + s]).map_err(|e| format!("sender name is not UTF-8: {e}"))?;
+        let name = std::str::from_utf8(&buf[26 + s..]).map_err(|e| format!("message name is not UTF-8: {e}"))?;
+        Ok(Header { version, class, flags, id, parent, timeout_ms, sender: sender.into(), name: name.into() })
+    }
+}
+
+/// Append the 24 fixed bytes of a header to `out`.
+pub fn pack_fixed_into(out: &mut Vec<u8>, class: u8, id: u64, parent: u64, timeout_ms: u32, flags: u16) {
+    out.push(PROTOCOL_VERSION);
+    out.push(class);
+    out.extend_from_slice(&flags.to_le_bytes());
+    out.extend_from_slice(&id.to_le_bytes());
+    out.extend_from_slice(&parent.to_le_bytes());
+    out.extend_from_slice(&timeout_ms.to_le_bytes());
+}
+
+/// The variable part of a header (sender, name), constant per (module, message).
+/// Names longer than 255 bytes cannot be carried; [`check_name`] refuses them.
+pub fn header_tail(sender: &str, name: &str) -> Vec<u8> {
+    let (s, n) = (sender.as_bytes(), name.as_bytes());
+    let mut out = Vec::with_capacity(2 + s.len() + n.len());
+    out.push(s.len().min(255) as u8);
+    out.extend_from_slice(&s[..s.len().min(255)]);
+    out.push(n.len().min(255) as u8);
+    out.extend_from_slice(&n[..n.len().min(255)]);
+    out
+}
+
+/// Check a module or message name: `[A-Za-z_][A-Za-z0-9_.-]{0,127}` (§1).
+pub fn check_name(what: &str, name: &str) -> Result<()> {
+    let mut cs = name.chars();
+    let ok = match cs.next() {
+        Some(c) if c.is_ascii_alphabetic() || c == '_' => {
+            name.len() <= 128 && cs.all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))
+        }
+        _ => false,
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(TcaError::Refused(crate::error::Remote::new(format!(
+            "invalid {} name {:?}: names are [A-Za-z_][A-Za-z0-9_.-]{{0,127}}",
+            what, name
+        ))))
+    }
+}
+
+// -- key expressions ---------------------------------------------------------------
+
+/// Where a module sends message `name` to central.
+pub fn key_msg(name: &str) -> String {
+    format!("tca/central/msg/{name}")
+}
+
+/// The queryable a module declares to receive the messages central routes to it.
+pub fn key_handle(module: &str) -> String {
+    format!("tca/handle/{module}")
+}
+
+/// A module's liveliness token.
+pub fn key_alive(module: &str, instance: &str) -> String {
+    format!("tca/alive/{module}/{instance}")
+}
+
+/// Central's control operations (register, describe, modules, ping, unregister).
+pub fn key_ctl(op: &str) -> String {
+    format!("tca/central/ctl/{op}")
+}
+
+/// Central's blackboard operations.
+pub fn key_bb(op: &str) -> String {
+    format!("tca/central/bb/{op}")
+}
+
+/// Where central publishes a change of blackboard key `a.b.c`: `tca/bb/change/a/b/c`;
+/// also turns a pattern (`hero.cup.*`, `rover.**`) into the key expression to watch.
+pub fn key_change(key: &str) -> String {
+    format!("tca/bb/change/{}", key.replace('.', "/"))
+}
+
+// -- configuration -------------------------------------------------------------------
+
+/// `connect`, else `$TCA_CENTRAL`, else `tcp/127.0.0.1:7447`.
+pub fn central_address(connect: Option<&str>) -> String {
+    if let Some(c) = connect {
+        if !c.is_empty() {
+            return c.to_string();
+        }
+    }
+    match std::env::var("TCA_CENTRAL") {
+        Ok(v) if !v.is_empty() => v,
+        _ => DEFAULT_CENTRAL.to_string(),
+    }
+}
+
+/// A module's session config: a zenoh client of central's router, multicast scouting off.
+pub fn client_config(address: &str) -> Result<zenoh::Config> {
+    let mut c = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| {
+        c.insert_json5(k, &v).map_err(|e| TcaError::Zenoh(format!("config {k} = {v}: {e}")))
+    };
+    set(&mut c, "mode", "\"client\"".into())?;
+    set(&mut c, "connect/endpoints", serde_json::to_string(&[address]).unwrap())?;
+    set(&mut c, "scouting/multicast/enabled", "false".into())?;
+    Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_round_trip() {
+        let h = Header {
+            version: 1,
+            class: 1,
+            flags: 1,
+            id: 0x0102030405060708,
+            parent: 9,
+            timeout_ms: 2500,
+            sender: "ranger".into(),
+            name: "range".into(),
+        };
+        let b = h.pack();
+        assert_eq!(b.len(), 26 + 6 + 5);
+        assert_eq!(&b[..4], &[1, 1, 1, 0]);
+        assert_eq!(&b[4..12], &[8, 7, 6, 5, 4, 3, 2, 1]);
+        assert_eq!(&b[20..24], &2500u32.to_le_bytes());
+        assert_eq!(b[24], 6);
+        assert_eq!(Header::unpack(&b).unwrap(), h);
+        let mut longer = b.clone();
+        longer.push(0);
+        assert!(Header::unpack(&longer).is_err());
+        assert!(Header::unpack(&b[..b.len() - 1]).is_err());
+        let mut v2 = b.clone();
+        v2[0] = 2;
+        assert!(Header::unpack(&v2).is_err());
+    }
+
+    #[test]
+    fn names() {
+        assert!(check_name("module", "battery").is_ok());
+        assert!(check_name("message", "battery.level-2_x").is_ok());
+        assert!(check_name("message", "a/b").is_err());
+        assert!(check_name("message", "1abc").is_err());
+        assert!(check_name("message", &"a".repeat(129)).is_err());
+        assert_eq!(key_change("hero.cup.1"), "tca/bb/change/hero/cup/1");
+    }
+}

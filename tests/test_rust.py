@@ -1,0 +1,137 @@
+"""The native Rust module crate (modules/rust) against the Python central.
+
+The crate is built once per session (cached in $TCA_CARGO_TARGET across runs). Nothing
+here is skipped: without cargo the build fixture fails, saying how to install it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+from modules.errors import ModuleDied, NoHandler, UnknownMessage
+from tools import procs, rust
+
+
+@pytest.fixture(scope="session")
+def rust_bin():
+    """Build the crate (binaries and test targets); fails loudly if cargo is missing."""
+    return rust.build(release=True, tests=True)
+
+
+def _start_battery(central, *args: str):
+    p = rust.rust_battery(central.address, central.db.parent / "battery.log", args)
+    central.children.append(p)  # stopped with the central fixture
+    procs.wait_for(lambda: procs.central_has(central.address, "battery.level"), 20,
+                   "the Rust battery module to register")
+    return p
+
+
+def _log(central, name: str) -> str:
+    f = central.db.parent / f"{name}.log"
+    return f.read_text(errors="replace") if f.exists() else ""
+
+
+def test_cargo_test_passes(rust_bin):
+    """`cargo test --release`: the format vectors of modules/vectors/vectors.json and unit tests."""
+    r = rust.cargo_test(release=True)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, f"cargo test failed:\n{out[-6000:]}"
+    assert "valid_vectors_encode_and_decode ... ok" in out
+    assert "invalid_formats_fail_at_their_position ... ok" in out
+    assert "invalid_bytes_fail_to_decode ... ok" in out
+    assert "invalid_values_fail_to_encode ... ok" in out
+
+
+def test_rust_and_python_modules_talk_both_ways(rust_bin, central, module_factory):
+    adder = central.spawn(["-m", "tests.modules_for_tests.adder", "adder"], name="adder")
+    procs.wait_for(lambda: procs.central_has(central.address, "add"), 20, "the Python adder to register")
+    bat = _start_battery(central)
+    m = module_factory("pyside").connect()
+
+    # Python -> Rust: a query and an inform; the Rust module writes the blackboard.
+    assert m.query("battery.level") == 1.0
+    assert m.bb.get("hero.battery")["writer"] == "battery"
+    m.inform("battery.drain", 0.25)
+    procs.wait_for(lambda: m.query("battery.level") == 0.75, 5, "the drain to be handled")
+    fact = m.bb.get("hero.battery")
+    assert fact["value"] == 0.75 and fact["writer"] == "battery"
+    mods = {x["name"]: x for x in m._ctl("modules", {})["modules"]}
+    assert mods["battery"]["lang"] == "rust" and mods["battery"]["pid"] == bat.pid
+
+    # Rust -> Python: from inside a Rust handler (no deadlock), with describe-and-cache.
+    relay = lambda msg, data: json.loads(m.query("battery.relay", {"msg": msg, "data": json.dumps(data)}))
+    assert relay("add", {"a": 2, "b": 40}) == {"ok": True, "reply": 42}
+    assert relay("add", {"a": -5, "b": 5}) == {"ok": True, "reply": 0}
+    boom = relay("boom", "x")
+    assert boom["ok"] is False and boom["kind"] == "handler_failed" and "cannot handle" in boom["message"]
+    assert relay("nosuch", None)["kind"] == "unknown_message"
+    assert relay("add", {"a": "two", "b": 1})["kind"] == "data_error"  # refused before sending
+
+    # Rust -> Rust through central (the relay asks its own module).
+    assert relay("battery.level", None) == {"ok": True, "reply": 0.75}
+
+    # The blackboard refuses a write that breaks a constraint; the Rust module reports it.
+    cid = m.bb.constrain("0 <= hero.battery <= 1")
+    out = json.loads(m.query("battery.set", 1.5))
+    assert out["ok"] is False and out["kind"] == "inconsistent", out
+    conflict = out["conflict"]
+    assert {"type": "constraint", "id": cid, "expr": "0 <= hero.battery <= 1", "owner": "pyside"} in conflict
+    proposed = [c for c in conflict if c.get("proposed")]
+    assert proposed and proposed[0]["key"] == "hero.battery" and proposed[0]["value"] == 1.5
+    assert m.bb.get("hero.battery")["value"] == 0.75  # refused: unchanged
+    assert m.query("battery.level") == 0.75
+    assert json.loads(m.query("battery.status"))["last_rejection"]["kind"] == "inconsistent"
+    assert "the blackboard refused hero.battery = 1.5" in _log(central, "battery")
+    ok = json.loads(m.query("battery.set", 0.5))
+    assert ok["ok"] is True and ok["fact"]["value"] == 0.5
+    m.inform("battery.drain", 0.75)  # would go below 0: refused, level kept
+    procs.wait_for(lambda: json.loads(m.query("battery.status"))["last_rejection"]["message"] != out["message"],
+                   5, "the second rejection")
+    assert m.query("battery.level") == 0.5
+
+    # SIGKILL while the Rust module handles a slow query: central answers module_died.
+    pending = m.query_async("battery.slow", 30.0, timeout=20.0)
+
+    def running() -> bool:
+        res = {r["name"]: r for r in m._ctl("modules", {})["resources"]}
+        return res["battery"]["in_use"] >= 1
+    procs.wait_for(running, 5, "battery.slow to be running")
+    t0 = time.monotonic()
+    os.killpg(bat.pid, signal.SIGKILL)
+    with pytest.raises(ModuleDied, match="battery"):
+        pending.result(10.0)
+    assert time.monotonic() - t0 < 5.0
+    bat.wait(5)
+    procs.wait_for(lambda: not procs.central_has(central.address, "battery.level"), 5, "battery to be gone")
+    with pytest.raises(NoHandler):
+        m.query("battery.level")
+    assert m.query("add", {"a": 1, "b": 1}) == 2  # the rest of the system lives on
+    assert adder.poll() is None
+
+
+def test_rust_bench_handler_echoes_and_stops_on_sigterm(rust_bin, central, module_factory):
+    p = rust.rust_bench_handler(central.address, central.db.parent / "bench-handler.log")
+    central.children.append(p)
+    procs.wait_for(lambda: procs.central_has(central.address, "bench.echo"), 20, "the Rust bench handler")
+    m = module_factory("bench-client").connect()
+    data = (7, [1.0, 2.0, 3.0, 4.0, 5.0, -6.5])
+    assert m.query("bench.echo", data) == data
+    assert m.query("bench.echo_threaded", data) == data
+    replies = list(m.session.get("bench/raw", payload=b"\x01\x02raw", timeout=3))
+    assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"\x01\x02raw"]
+    pend = [m.query_async("bench.echo_threaded", (i, [float(i)] * 6)) for i in range(64)]
+    assert [x.result(10.0) for x in pend] == [(i, [float(i)] * 6) for i in range(64)]
+    desc = m._ctl("describe", {"name": "bench.echo"})
+    assert desc["format"] == desc["reply_format"] == "{int, [double:6]}"
+    res = {r["name"]: r for r in m._ctl("modules", {})["resources"]}
+    assert res["bench-handler"]["capacity"] == 64
+    with pytest.raises(UnknownMessage):
+        m.query("bench.nosuch")
+    # SIGTERM: a clean exit that unregisters.
+    p.send_signal(signal.SIGTERM)
+    assert p.wait(5) == 0, _log(central, "bench-handler")
+    procs.wait_for(lambda: not procs.central_has(central.address, "bench.echo"), 5, "bench-handler to be gone")

@@ -1,0 +1,156 @@
+"""`tca tree`, `tca goal`, `tca suspend|resume|kill`, `tca explain`: the task layer from
+the command line, as a person would use it."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any, Callable
+
+__all__ = ["add_parsers", "draw"]
+
+_MARK = {"achieved": "+", "failed": "x", "killed": "-", "active": ">", "pending": ".", "planned": "~",
+         "suspended": "|"}
+
+
+def _span(iv: list[float | None], t0: float) -> str:
+    a, b = iv
+    if a is None:
+        return "-"
+    return f"{a - t0:.2f}-{'...' if b is None else f'{b - t0:.2f}'}s"
+
+
+def draw(trees: list[dict[str, Any]]) -> str:
+    """Trees as indented text with states and interval times (relative to each root)."""
+    lines: list[str] = []
+
+    def walk(n: dict[str, Any], prefix: str, last: bool, t0: float, top: bool) -> None:
+        branch = "" if top else ("`- " if last else "|- ")
+        who = f"{n['class']} -> {n['module']}"
+        iv = n["intervals"]
+        times = f"plan {_span(iv['planning'], t0)}  achieve {_span(iv['achievement'], t0)}"
+        extra = ""
+        if n.get("failure"):
+            extra = f"  !! {n['failure'].get('reason')}"
+        elif n.get("waiting_on"):
+            extra = f"  ({n['waiting_on']})"
+        lines.append(f"{prefix}{branch}[{_MARK.get(n['state'], '?')}] {n['label']} {n['name']} "
+                     f"{n['state']}  {who}  {times}{extra}")
+        kids = n.get("children") or []
+        for i, c in enumerate(kids):
+            walk(c, prefix + ("" if top else ("   " if last else "|  ")), i == len(kids) - 1, t0, False)
+
+    for t in trees:
+        walk(t, "", True, t["created"], True)
+    return "\n".join(lines) if lines else "no task trees"
+
+
+def cmd_tree(args: argparse.Namespace) -> int:
+    from .cli import client, print_json
+
+    with client(args) as m:
+        while True:
+            trees = m.tree(args.node, all=args.all)
+            if args.json:
+                print(json.dumps(trees, default=str) if args.follow else json.dumps(trees, indent=2, default=str),
+                      flush=True)
+            else:
+                if args.follow:
+                    sys.stdout.write("\x1b[2J\x1b[H" if sys.stdout.isatty() else "\n")
+                    print(time.strftime("%H:%M:%S"))
+                print(draw(trees), flush=True)
+            if not args.follow:
+                return 0
+            try:
+                time.sleep(args.interval)
+            except KeyboardInterrupt:
+                return 0
+
+
+def cmd_goal(args: argparse.Namespace) -> int:
+    from .cli import EXIT_USAGE, client, print_json
+
+    try:
+        data = json.loads(args.data) if args.data is not None else None
+    except ValueError:
+        print(f"tca goal: DATA must be JSON, got {args.data!r}", file=sys.stderr)
+        return EXIT_USAGE
+    with client(args) as m:
+        info = m._msginfo(args.name)
+        if info.fmt is not None and isinstance(data, list) and info.fmt.text.startswith("{") \
+                and ":" not in info.fmt.text.split(",")[0]:
+            data = tuple(data)
+        nid = m.expand_goal(args.name, data, label=args.label) if info.cls == "goal" else \
+            m.execute_command(args.name, data, label=args.label)
+        if args.wait:
+            doc = m.wait(nid, timeout=args.wait)
+            print_json(doc) if args.json else print(f"node {nid}: {doc['state']}")
+        else:
+            print_json({"node": nid}) if args.json else print(nid)
+    return 0
+
+
+def _control(op: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        from .cli import client, print_json
+
+        with client(args) as m:
+            doc = getattr(m, op)(args.node)
+        print_json(doc) if args.json else print(f"{doc['label']} ({doc['name']}): {doc['state']}")
+        return 0
+    return run
+
+
+def cmd_explain(args: argparse.Namespace) -> int:
+    from .cli import client, print_json
+
+    with client(args) as m:
+        doc = m.explain(args.node)
+    if args.json:
+        print_json(doc)
+        return 0
+    for line in doc["explanation"]:
+        print(line)
+    if args.history:
+        t0 = doc["node"]["created"]
+        for h in doc["history"]:
+            print(f"  {h['time'] - t0:8.3f}s  {h['what']}")
+    return 0
+
+
+def add_parsers(sub: Any, common: Callable[..., None]) -> None:
+    p = sub.add_parser("tree", help="draw the live task trees with states and times",
+                       description="Draw the task trees central keeps: each node's state, handler and its planning "
+                                   "and achievement intervals (seconds from the root's creation).")
+    common(p, json_flag=True)
+    p.add_argument("node", nargs="?", default=None, help="only the tree under this node (id or label)")
+    p.add_argument("--follow", "-f", action="store_true", help="redraw until Ctrl-C")
+    p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws with --follow")
+    p.add_argument("--all", action="store_true", help="include trees that ended long ago")
+    p.set_defaults(fn=cmd_tree)
+
+    p = sub.add_parser("goal", help="add a top-level goal (or command), as a person would",
+                       description="Post a top-level goal message NAME with DATA (JSON) to central.")
+    common(p, json_flag=True)
+    p.add_argument("name")
+    p.add_argument("data", nargs="?", default=None, help="the goal's data as JSON (per its format)")
+    p.add_argument("--label", default=None, help="a name for the node (default n<id>)")
+    p.add_argument("--wait", type=float, default=None, metavar="S", help="wait up to S seconds for the outcome")
+    p.set_defaults(fn=cmd_goal)
+
+    for op, text in (("suspend", "suspend a subtree: nothing in it is dispatched, running handlers are told"),
+                     ("resume", "resume a suspended subtree where it stopped"),
+                     ("kill", "kill a subtree: it ends, running handlers are told")):
+        p = sub.add_parser(op, help=text, description=text[0].upper() + text[1:] + ".")
+        common(p, json_flag=True)
+        p.add_argument("node", help="node id or label")
+        p.set_defaults(fn=_control(op))
+
+    p = sub.add_parser("explain", help="why a node is where it is",
+                       description="Tell why a node is where it is: the resource or constraint it waits on, the "
+                                   "decision that chose it, the failure and the handler that took it.")
+    common(p, json_flag=True)
+    p.add_argument("node", help="node id or label")
+    p.add_argument("--history", action="store_true", help="also print what happened to it, in order")
+    p.set_defaults(fn=cmd_explain)
