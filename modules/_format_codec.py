@@ -445,8 +445,19 @@ def flatten_checked(value: Any, dims: Sequence[int], text: str) -> list[Any]:
     return flat
 
 
+MAX_NESTED_LISTS = 1 << 20  # a decoded array may not describe more (empty) lists than this
+
+
 def nest(items: Sequence[Any], dims: Sequence[int]) -> list[Any]:
-    """Row-major ``items`` as nested lists of shape ``dims`` (dimensions may be 0)."""
+    """Row-major ``items`` as nested lists of shape ``dims`` (dimensions may be 0).
+
+    Dimensions like (2**64 - 1, 0) hold no element, so no byte bounds them: refuse any
+    shape that would build more than MAX_NESTED_LISTS lists."""
+    outer = 1
+    for d in dims[:-1]:
+        outer *= d
+        if outer > MAX_NESTED_LISTS:
+            raise DataError(f"array dimensions {tuple(dims)} describe more than {MAX_NESTED_LISTS} nested lists")
     if len(dims) == 1:
         return list(items)
     step = prod(dims[1:])

@@ -597,3 +597,16 @@ def test_parser_raises_only_format_error(text: str) -> None:
         return
     assert REG.compile(f.text) is f  # the canonical text means the same
 
+
+
+def test_huge_empty_dimensions_are_refused_not_built():
+    """(2**64 - 1, 0) holds no element, so no byte bounds it: decode must refuse, not hang."""
+    import struct
+
+    from modules.errors import DataError
+    from modules.formats import compile_format
+
+    f = compile_format("{ulong, ulong, <int:1,2>}")
+    with pytest.raises(DataError, match="nested lists"):
+        f.decode(struct.pack("<QQ", 2**64 - 1, 0))
+    assert f.decode(struct.pack("<QQ", 3, 0)) == (3, 0, [[], [], []])
