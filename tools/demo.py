@@ -47,23 +47,23 @@ def main() -> int:
     try:
         say(f"central: a zenoh router on {address}, blackboard and message log in {db.relative_to(REPO)}")
         started.append(procs.start_central(port, db, log=out / "central.log"))
-        for name in ("ranger", "battery"):
+        for name in ("ranger", "battery", "robot", "planner"):
             started.append(procs.start_python(["-m", "tools.demo_modules", name], address=address,
                                               log=out / f"{name}.log"))
-        procs.wait_for(lambda: procs.central_has(address, "range") and procs.central_has(address, "battery.level"),
+        procs.wait_for(lambda: all(procs.central_has(address, n) for n in ("range", "battery.level", "move", "fetch")),
                        30, "the demo modules to register")
-        print("modules ranger and battery joined (separate processes)")
+        print("modules ranger, battery, robot and planner joined (separate processes)")
 
-        with Module("planner", connect=address) as m:
+        with Module("operator", connect=address) as m:
             say("communication layer: query, inform, broadcast, all routed through central")
             d = m.query("range", {"x": 3.0, "y": 4.0})
-            print(f"planner -> central -> ranger: range to (3, 4) = {d}")
-            print(f"planner -> central -> battery: battery.level = {m.query('battery.level')}")
+            print(f"operator -> central -> ranger: range to (3, 4) = {d}")
+            print(f"operator -> central -> battery: battery.level = {m.query('battery.level')}")
             m.inform("battery.drain", 0.2)
-            print("planner informs battery.drain 0.2 (one-way)")
+            print("operator informs battery.drain 0.2 (one-way)")
             m.define("tick", cls="broadcast", format="int")
             m.broadcast("tick", 1)
-            print("planner broadcasts tick 1 to every subscriber")
+            print("operator broadcasts tick 1 to every subscriber")
             try:
                 m.query("grasp", None)
             except Exception as e:
@@ -96,6 +96,12 @@ def main() -> int:
         tca(address, "bb", "bounds", "start(goto_printer)")
         tca(address, "bb", "set", "rover.speed", "0.7")
         tca(address, "modules")
+
+        say("task layer: a goal expands into sub-goals and commands; planning runs ahead of execution")
+        tca(address, "goal", "collect_cups", "--label", "cups", "--wait", "30")
+        tca(address, "tree", "cups")
+        tca(address, "explain", "cups", "--history")
+        tca(address, "bb", "query", "demo.**")
         time.sleep(0.4)  # the log is written in batches every 0.2 s
         say("the message log (tca log, read from the SQLite file)")
         tca(address, "log", "--db", str(db), "--limit", "12")
