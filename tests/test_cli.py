@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import time
 import sys
 
 import pytest
@@ -120,3 +121,40 @@ def test_log_reads_after_central_stopped(central, module_factory):
     assert doc and doc[-1]["handler"] == "adder" and doc[-1]["outcome"] == "ok"
     text = tca("log", "--module", "asker", "--db", str(central.db), check=0).stdout
     assert "add" in text and "asker -> adder" in text
+
+
+def test_task_commands(central, module_factory):
+    robot = module_factory("robot")
+
+    @robot.handler("move", cls="command", format="double")
+    def move(d, ctx):
+        end = time.monotonic() + d
+        while time.monotonic() < end and not ctx.killed.is_set():
+            time.sleep(0.01)
+
+    @robot.handler("tour", cls="goal", format="{int, double}")
+    def tour(spec):
+        n, d = spec
+        for _ in range(n):
+            robot.execute_command("move", d)
+
+    robot.connect()
+    out = tca("goal", "tour", "[2, 0.05]", "--label", "t1", "--wait", "20", central=central, check=0)
+    assert "achieved" in out.stdout
+    text = tca("tree", "t1", central=central, check=0).stdout
+    assert "t1 tour achieved" in text and text.count("move achieved") == 2
+    doc = json.loads(tca("tree", "--json", central=central, check=0).stdout)
+    assert doc[0]["label"] == "t1" and len(doc[0]["children"]) == 2
+    nid = tca("goal", "tour", "[50, 0.05]", "--label", "t2", central=central, check=0).stdout.strip()
+    assert nid.isdigit()
+    assert "suspended" in tca("suspend", "t2", central=central, check=0).stdout
+    expl = tca("explain", "t2", central=central, check=0).stdout
+    assert "t2 (goal tour, handled by robot)" in expl
+    doc = json.loads(tca("explain", nid, "--json", central=central, check=0).stdout)
+    assert doc["node"]["state"] == "suspended"
+    tca("resume", "t2", central=central, check=0)
+    assert "killed" in tca("kill", "t2", central=central, check=0).stdout
+    r = tca("explain", "nosuch", central=central)
+    assert r.returncode == 4
+    r = tca("goal", "tour", "not json", central=central)
+    assert r.returncode == 2
