@@ -114,6 +114,8 @@ class Central:
 
         self.tasks = TaskLayer(self)
         self._decls.append(s.declare_queryable("tca/central/task/*", _direct(self._on_task)))
+        if os.environ.get("TCA_BENCH_FORWARDER"):
+            self._decls.append(s.declare_queryable("tca/central/bench/forward", _direct(self._bench_forward)))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
@@ -496,6 +498,18 @@ class Central:
         lg = self._log
         if lg is not None:
             lg.append((time.time(), "?", ctx.get("msg", "?"), "?", None, kind, None, 0, 0, 0, text, None))
+
+    def _bench_forward(self, query: zenoh.Query) -> None:
+        """`tca bench route` only: the least a Python forwarder in this session can do
+        (no header, no checks, no queue, no log), as a floor for the routed figure."""
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                query.reply(query.key_expr, reply.ok.payload)
+            else:
+                query.reply_err(reply.err.payload)
+            query.drop()
+
+        self.session.get("bench/raw", _direct(on_reply), payload=query.payload, consolidation=_NONE)
 
     # -- module presence --------------------------------------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:

@@ -8,6 +8,7 @@
 """
 from __future__ import annotations
 
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -51,6 +52,7 @@ def module_writes(n: int = 20000, window: int = 256) -> dict[str, Any]:
     finally:
         procs.stop(central)
         procs.close_probes()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def run(quick: bool = False) -> dict[str, Any]:

@@ -7,6 +7,7 @@ same router. Both are measured in alternating blocks so drift hits both alike.
 """
 from __future__ import annotations
 
+import shutil
 import statistics
 import tempfile
 import time
@@ -31,7 +32,8 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
     tmp = Path(tempfile.mkdtemp(prefix="tca-bench-route-"))
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
-    central = procs.start_central(port, tmp / "bench.db", log=tmp / "central.log")
+    central = procs.start_central(port, tmp / "bench.db", log=tmp / "central.log",
+                                  env={"TCA_BENCH_FORWARDER": "1"})
     procs_started = [central]
     try:
         if handler == "python":
@@ -50,10 +52,13 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
             procs.wait_for(lambda: any(r.ok for r in s.get("bench/raw", payload=body, timeout=1.0)), 10,
                            "the raw queryable")
             querier = s.declare_querier("bench/raw", consolidation=zenoh.ConsolidationMode.NONE)
+            floor = s.declare_querier("tca/central/bench/forward", consolidation=zenoh.ConsolidationMode.NONE)
             for _ in range(300):  # warm up both paths
                 m.query("bench.echo", data)
                 list(querier.get(payload=body))
+                list(floor.get(payload=body))
             routed: list[float] = []
+            forwarded: list[float] = []
             raw: list[float] = []
             threaded: list[float] = []
             block = 250
@@ -72,6 +77,11 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                     t = pc()
                     m.query("bench.echo_threaded", data)
                     threaded.append(pc() - t)
+                for _ in range(block // 5):
+                    t = pc()
+                    for r in floor.get(payload=body):
+                        r.ok
+                    forwarded.append(pc() - t)
             # throughput with many in flight
             done = 0
             inflight: list[Any] = []
@@ -97,6 +107,8 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
             "raw_p99_us": round(_pct(raw, 0.99) * us, 1),
             "ratio": round(_pct(routed, 0.5) / _pct(raw, 0.5), 3),
             "routed_threaded_p50_us": round(_pct(threaded, 0.5) * us, 1),
+            "bare_forwarder_p50_us": round(_pct(forwarded, 0.5) * us, 1),
+            "bare_forwarder_ratio": round(_pct(forwarded, 0.5) / _pct(raw, 0.5), 3),
             "routed_qps": round(done / elapsed),
             "in_flight": window,
             "body_bytes": len(body),
@@ -107,3 +119,4 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
         for p in reversed(procs_started):
             procs.stop(p)
         procs.close_probes()
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -13,6 +13,7 @@ Two trees of about 1,000 nodes each, in one run:
 from __future__ import annotations
 
 import statistics
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -112,6 +113,7 @@ def run(subgoals: int = 10, commands: int = 99, rounds: int = 3) -> dict[str, An
     finally:
         procs.stop(central)
         procs.close_probes()
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _count(n: dict[str, Any]) -> int:

@@ -92,12 +92,13 @@ def close_probes() -> None:
 
 
 def start_central(port: int, db: str | os.PathLike, *, extra: Sequence[str] = (),
-                  timeout: float = 20.0, log: str | os.PathLike | None = None) -> subprocess.Popen:
+                  timeout: float = 20.0, log: str | os.PathLike | None = None,
+                  env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start `tca central` on 127.0.0.1:port and wait until it answers a ping."""
     address = f"tcp/127.0.0.1:{port}"
     out = open(log, "ab") if log else subprocess.DEVNULL
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "central", "--listen", address,
-                             "--db", str(db), *extra], env=_env(), stdout=out, stderr=subprocess.STDOUT,
+                             "--db", str(db), *extra], env={**_env(), **(env or {})}, stdout=out, stderr=subprocess.STDOUT,
                             cwd=str(REPO), start_new_session=True)
     try:
         wait_for(lambda: proc.poll() is None and ping(address) is not None, timeout,
