@@ -84,7 +84,9 @@ class BlackboardClient:
         def on_done() -> None:
             p._set(error=NotConnected(f"blackboard {op}: central did not answer"))
 
-        self._m.session.get(key_bb(op), zenoh.handlers.Callback(on_reply, on_done),
+        # Direct callbacks: they only decode and set an Event. (An indirect callback would
+        # start a Python thread per request.)
+        self._m.session.get(key_bb(op), zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                             payload=json.dumps(body).encode(), timeout=self._m.timeout, consolidation=_NONE)
         return p
 
