@@ -7,8 +7,7 @@ from __future__ import annotations
 import json
 import os
 import struct
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import zenoh
 
@@ -71,9 +70,9 @@ TASK_FLAGS = {"plan_first": FLAG_PLAN_FIRST, "delay_planning": FLAG_DELAY_PLANNI
 _FIXED = struct.Struct("<BBHQQI")  # version, class, flags, id, parent, timeout_ms
 
 
-@dataclass(frozen=True, slots=True)
-class Header:
-    """The header that travels as a zenoh attachment with every message."""
+class Header(NamedTuple):
+    """The header that travels as a zenoh attachment with every message (a NamedTuple:
+    cheap to build on the per-message path)."""
 
     cls: int
     id: int

@@ -38,6 +38,7 @@ __all__ = ["Central", "DEFAULT_TIMEOUT"]
 log = logging.getLogger("tca.central")
 
 DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
+_FORWARD_TIMEOUT = 24 * 3600.0  # zenoh's own limit on a forward; the real deadline is the job's
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 _NONE = zenoh.ConsolidationMode.NONE
 
@@ -65,7 +66,7 @@ class Job:
     id: int = 0
     state: str = "new"         # new -> queued -> running -> done (or new/queued -> done)
     reply_size: int = 0
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)  # task layer: "hook", "node"; "held" while suspended
 
 
 class Central:
@@ -291,8 +292,12 @@ class Central:
                 self._later.put(job)
 
         try:
-            self.session.get(info.key, _direct(on_reply, on_done), payload=job.payload,
-                             attachment=att, timeout=remaining, consolidation=_NONE)
+            querier = info.querier
+            if querier is None:  # declared once per module: no key resolution per message
+                querier = info.querier = self.session.declare_querier(
+                    info.key, consolidation=_NONE, timeout=_FORWARD_TIMEOUT)
+            # Deadlines of running jobs are kept by the sweeper, not by a zenoh timer each.
+            querier.get(_direct(on_reply, on_done), payload=job.payload, attachment=att)
         except Exception as e:  # zenoh refused (session closing): fail the job, never the router
             self._finish(job, "error", f"message {job.mdef.name!r}: central could not forward to "
                                        f"{job.module!r}: {e}")
@@ -619,6 +624,12 @@ class Central:
                         res.queue.extend(keep)
                 for j in expired:
                     j.state = "expired"  # out of the queue already
+            with self._lock:
+                late = [j for info in self.registry.modules.values() for j in info.in_flight
+                        if j.deadline <= now]
+            for job in late:
+                self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: no answer within "
+                                             f"{job.deadline - job.t0:.3g} s")
             for job in expired:
                 self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out after "
                                              f"{job.deadline - job.t0:.3g} s waiting in the queue of "

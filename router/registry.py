@@ -64,6 +64,7 @@ class ModuleInfo:
     handles: dict[str, str] = field(default_factory=dict)  # message name -> resource name
     connected_at: float = field(default_factory=time.time)
     key: str = ""
+    querier: Any = None  # central's declared zenoh querier for tca/handle/<name>
     alive: bool = True
     in_flight: set = field(default_factory=set)             # jobs dispatched to it
 
@@ -169,6 +170,12 @@ class Registry:
         if info is None:
             return None
         info.alive = False
+        if info.querier is not None:
+            try:
+                info.querier.undeclare()
+            except Exception:  # the session is closing
+                pass
+            info.querier = None
         for msg in info.handles:
             hs = self.handlers.get(msg, [])
             if name in hs:

@@ -166,6 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
     cli_bb.add_parser(sub, _common)
     cli_tree.add_parsers(sub, _common)
     cli_bench.add_parser(sub)
+    from . import cli_hero, cli_rover
+
+    cli_rover.add_parsers(sub, _common)
+    cli_hero.add_parsers(sub, _common)
     return parser
 
 
