@@ -59,6 +59,11 @@ from blackboard.expr import Linear
 __all__ = ["TOL", "LinearSystem", "solve_lp_feasible", "bench_linear"]
 
 TOL = 1e-9
+# Bounds propagation runs before any LP on components of at most this many rows; on larger
+# ones (where pure-Python propagation costs more than HiGHS and seldom decides) the LP
+# decides directly. Propagation proves infeasibility (an empty domain) or feasibility (every
+# row entailed by the propagated box); otherwise the exact LP decides.
+PROPAGATE_MAX_ROWS = 40
 """Relative feasibility tolerance (see the module docstring)."""
 
 _INF = math.inf
@@ -369,6 +374,85 @@ def solve_lp_feasible(
 # --------------------------------------------------------------------------- system
 
 
+def _propagate(rows: Sequence[_Row], fixed: Mapping[str, float], *, sweeps: int = 3,
+               budget: int = 1500) -> tuple[str, dict[str, tuple[float, float]]]:
+    """Interval bounds propagation over ``rows`` (fixed variables as points).
+
+    Returns ("infeasible", {}) when some domain becomes empty (a proof), ("entailed",
+    box) when every row holds for every point of the box (a proof of feasibility), or
+    ("unknown", box) when it cannot decide within ``sweeps`` / ``budget`` steps."""
+    box: dict[str, list[float]] = {}
+    for r in rows:
+        for v in r.vars:
+            if v not in box:
+                x = fixed.get(v)
+                box[v] = [x, x] if x is not None else [-_INF, _INF]
+    work = 0
+    for _ in range(sweeps):
+        changed = False
+        for r in rows:
+            # min and max of the row's sum over the box, with the count of infinite parts
+            mn = mx = 0.0
+            n_mn = n_mx = 0
+            for v, a in zip(r.vars, r.coefs):
+                lo, hi = box[v]
+                lo_t, hi_t = (a * lo, a * hi) if a > 0 else (a * hi, a * lo)
+                if lo_t == -_INF:
+                    n_mn += 1
+                else:
+                    mn += lo_t
+                if hi_t == _INF:
+                    n_mx += 1
+                else:
+                    mx += hi_t
+            if n_mn == 0 and mn > r.hi + _tol(r.hi):
+                return "infeasible", {}
+            if n_mx == 0 and mx < r.lo - _tol(r.lo):
+                return "infeasible", {}
+            for v, a in zip(r.vars, r.coefs):
+                work += 1
+                lo, hi = box[v]
+                lo_t, hi_t = (a * lo, a * hi) if a > 0 else (a * hi, a * lo)
+                # bounds of the rest of the row
+                rest_mn = (mn - lo_t) if lo_t != -_INF and n_mn == 0 else (mn if lo_t == -_INF and n_mn == 1 else -_INF)
+                rest_mx = (mx - hi_t) if hi_t != _INF and n_mx == 0 else (mx if hi_t == _INF and n_mx == 1 else _INF)
+                # r.lo - rest_mx <= a*v <= r.hi - rest_mn
+                t_lo = r.lo - rest_mx if r.lo != -_INF and rest_mx != _INF else -_INF
+                t_hi = r.hi - rest_mn if r.hi != _INF and rest_mn != -_INF else _INF
+                n_lo, n_hi = (t_lo / a, t_hi / a) if a > 0 else (t_hi / a, t_lo / a)
+                if n_lo > lo + _tol(lo) * 10:
+                    box[v][0] = lo = n_lo
+                    changed = True
+                if n_hi < hi - _tol(hi) * 10:
+                    box[v][1] = hi = n_hi
+                    changed = True
+                if lo > hi + _tol(hi) * 10:
+                    return "infeasible", {}
+            if work > budget:
+                break
+        if not changed or work > budget:
+            break
+    for r in rows:
+        mn = sum(min(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs))
+        mx = sum(max(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs))
+        if not (mn >= r.lo - _tol(r.lo) and mx <= r.hi + _tol(r.hi)):
+            return "unknown", {v: (b[0], b[1]) for v, b in box.items()}
+    return "entailed", {v: (b[0], b[1]) for v, b in box.items()}
+
+
+def _tol(x: float) -> float:
+    return TOL * (1.0 + abs(x)) if math.isfinite(x) else 0.0
+
+
+def _clamp_into(box: Mapping[str, tuple[float, float]], values: Mapping[str, float]) -> dict[str, float]:
+    """The point of ``box`` nearest to ``values`` (every row entailed by the box holds there)."""
+    out = {}
+    for v, (lo, hi) in box.items():
+        x = values.get(v, 0.0) if v in values else 0.0
+        out[v] = min(max(x, lo), hi)
+    return out
+
+
 @dataclass
 class _Component:
     vars: set[str] = field(default_factory=set)
@@ -486,7 +570,13 @@ class LinearSystem:
         old_rows = [r for c in cids for r in self._prep[c]]
         fixed = {v: self._fixed[v] for v in self._vars_of(comp_ids) | new_vars if v in self._fixed}
         all_rows = old_rows + prepared
-        res = _solve(all_rows, fixed)
+        verdict, box = _propagate(all_rows, fixed) if len(all_rows) <= PROPAGATE_MAX_ROWS else ("unknown", {})
+        if verdict == "entailed":
+            self.stats["propagation"] += 1
+            self._commit_add(cid, original, prepared, comp_ids,
+                             _clamp_into(box, {v: values[v] for v in box}))
+            return
+        res = _solve(all_rows, fixed) if verdict == "unknown" else _LPResult("infeasible", {})
         if res.status != "feasible":
             groups = {c: list(self._prep[c]) for c in cids}
             groups[cid] = prepared
@@ -556,7 +646,12 @@ class LinearSystem:
         comp = self._comps[self._comp_of[var]]
         rows = [r for c in comp.cids for r in self._prep[c]]
         cfixed = {v: fixed[v] for v in comp.vars if v in fixed}
-        res = _solve(rows, cfixed)
+        verdict, box = _propagate(rows, cfixed) if len(rows) <= PROPAGATE_MAX_ROWS else ("unknown", {})
+        if verdict == "entailed":
+            self.stats["propagation"] += 1
+            self._commit_fix(var, value, _clamp_into(box, {v: values[v] for v in box}))
+            return
+        res = _solve(rows, cfixed) if verdict == "unknown" else _LPResult("infeasible", {})
         if res.status != "feasible":
             groups = {c: list(self._prep[c]) for c in comp.cids}
             conflict, values2 = self._conflict(groups, cfixed, proposed_fact=var)

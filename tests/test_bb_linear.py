@@ -494,3 +494,21 @@ def test_bench_linear_runs() -> None:
     out = bench_linear(n_vars=12, n_rows=24, trials=6, seed=1)
     for key in ("linear_check_p50_ms", "linear_check_lp_p50_ms", "linear_naive_p50_ms"):
         assert isinstance(out[key], float) and out[key] > 0
+
+
+def test_bounds_propagation_decides_small_components_without_lp():
+    from blackboard.expr import parse_constraint
+    from blackboard.linear import LinearSystem
+    from blackboard.conflict import Conflict
+
+    ls = LinearSystem()
+    ls._repair_enabled = False  # make the witness fail so propagation must decide
+    ls.add("a", parse_constraint("0 <= x <= 10"))
+    ls.add("b", parse_constraint("y - x >= 2"))
+    before = ls.stats["lp"]
+    ls.add("c", parse_constraint("x >= 9"))       # witness violates; box x in [9,10] entails all rows?
+    ls.add("d", parse_constraint("y <= 100"))
+    assert ls.stats["lp"] - before + ls.stats["propagation"] >= 1
+    with pytest.raises(Conflict):
+        ls.add("e", parse_constraint("y <= 5"))   # y >= x + 2 >= 11: propagation proves it empty
+    assert ls.bounds("y")[0] == pytest.approx(11)
