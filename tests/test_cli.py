@@ -158,3 +158,26 @@ def test_task_commands(central, module_factory):
     assert r.returncode == 4
     r = tca("goal", "tour", "not json", central=central)
     assert r.returncode == 2
+
+
+def test_bb_watch_prints_changes(central):
+    env = dict(os.environ, PYTHONPATH=str(REPO), TCA_CENTRAL=central.address)
+    w = subprocess.Popen([sys.executable, "-m", "tools.cli", "bb", "watch", "hero.cup.*", "--duration", "20"],
+                         stdout=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
+    try:
+        got: list[str] = []
+
+        def seen():
+            tca("bb", "set", "hero.cup.7", "0.5", central=central, check=0)
+            import select
+            while select.select([w.stdout], [], [], 0.2)[0]:
+                got.append(w.stdout.readline())
+                if "hero.cup.7" in got[-1]:
+                    return True
+            return False
+
+        procs.wait_for(seen, 20, "tca bb watch to print the change", interval=0.2)
+        assert any("set hero.cup.7 = 0.5" in line for line in got)
+    finally:
+        w.kill()
+        w.wait()
