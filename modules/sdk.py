@@ -240,6 +240,7 @@ class Module(TaskAPI):
                 time.sleep(0.1)
         s = self._session
         self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
+        self._handle_key = s.declare_keyexpr(key_handle(self.name))  # replies: no key parsing each
         # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
         self._decls.append(s.declare_queryable(key_handle(self.name),
                                                zenoh.handlers.Callback(self._on_handle, indirect=False)))
@@ -482,7 +483,7 @@ class Module(TaskAPI):
                 body = handler.rfmt.encode(out)
             else:
                 body = b""
-            q.reply(q.key_expr, body)
+            q.reply(self._handle_key, body)
         except MessageError as e:
             q.reply_err(error_payload(e.kind, f"{e}", module=self.name, data=e.data))
         except Exception as e:

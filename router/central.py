@@ -88,6 +88,7 @@ class Central:
         self._threads: list[threading.Thread] = []
         self._bb = None  # router.bbservice.BlackboardService
         self.tasks = None  # router.tasks.TaskLayer
+        self._reply_keys: dict[str, Any] = {}
         self.started_at = 0.0
         self.stats = {"received": 0, "forwarded": 0, "errors": 0}
 
@@ -329,7 +330,7 @@ class Central:
             job.query = None
             try:
                 if outcome == "ok":
-                    q.reply(q.key_expr, body)
+                    q.reply(self._reply_key(job.mdef), body)
                 else:
                     ctx: dict[str, Any] = {"msg": job.mdef.name, "module": job.module}
                     if data is not None:
@@ -492,6 +493,14 @@ class Central:
             jobs = self._pump(res) if res is not None else []
         for j in jobs:
             self._launch(j)
+
+    def _reply_key(self, mdef: MessageDef) -> Any:
+        """The declared key expression tca/central/msg/<name>, for replies (declared once:
+        a reply then needs no key parsing)."""
+        k = self._reply_keys.get(mdef.name)
+        if k is None:
+            k = self._reply_keys[mdef.name] = self.session.declare_keyexpr(f"tca/central/msg/{mdef.name}")
+        return k
 
     def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
         self.stats["errors"] += 1
