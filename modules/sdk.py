@@ -361,7 +361,7 @@ class Module(TaskAPI):
     def _send(self, name: str, data: Any, timeout: float | None, parent: int,
               want: str | None) -> tuple[_MsgInfo, zenoh.Session, bytes, bytes, float]:
         info = self._msginfo(name)
-        if want is not None and info.cls != want and not (want == "inform" and info.cls in ("goal", "command")):
+        if want is not None and info.cls != want:
             raise Refused(f"message {name!r} is a {info.cls} message, not a {want}", msg=name)
         try:
             body = info.fmt.encode(data) if info.fmt is not None else b""
