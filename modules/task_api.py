@@ -38,7 +38,8 @@ class TaskAPI:
                                      timeout if timeout is not None else self.timeout))
 
     def _send_task(self, cls: str, name: str, data: Any, label: str | None, constraints: Any,
-                   parent: int | None, flags: dict[str, bool], timeout: float | None) -> int:
+                   parent: int | None, flags: dict[str, bool], timeout: float | None,
+                   cleanup: tuple | None = None) -> int:
         info = self._msginfo(name)
         if info.cls != cls:
             raise Refused(f"message {name!r} is a {info.cls} message, not a {cls}", msg=name)
@@ -55,6 +56,8 @@ class TaskAPI:
             ext["label"] = label
         if constraints:
             ext["constraints"] = list(constraints)
+        if cleanup:
+            ext["cleanup"] = {"name": cleanup[0], "data": cleanup[1] if len(cleanup) > 1 else None}
         if ext:
             bits |= FLAG_EXT
         par = current_node() if parent is None else parent
@@ -66,19 +69,23 @@ class TaskAPI:
     def expand_goal(self, name: str, data: Any = None, *, label: str | None = None,
                     constraints: Any = (), parent: int | None = None, plan_first: bool = False,
                     delay_planning: bool = False, sequential_planning: bool = False,
-                    parallel: bool = False, timeout: float | None = None) -> int:
+                    parallel: bool = False, timeout: float | None = None,
+                    cleanup: tuple | None = None) -> int:
         """Post goal ``name`` (non-blocking); returns its task node id. Inside a handler the
-        goal becomes a child of the node being handled, else a new top-level tree."""
+        goal becomes a child of the node being handled, else a new top-level tree.
+        ``cleanup`` = (inform message, data) is sent if the node is killed."""
         return self._send_task("goal", name, data, label, constraints, parent,
-                          {"plan_first": plan_first, "delay_planning": delay_planning,
-                           "sequential_planning": sequential_planning, "parallel": parallel}, timeout)
+                               {"plan_first": plan_first, "delay_planning": delay_planning,
+                                "sequential_planning": sequential_planning, "parallel": parallel}, timeout,
+                               cleanup)
 
     def execute_command(self, name: str, data: Any = None, *, label: str | None = None,
                         constraints: Any = (), parent: int | None = None, parallel: bool = False,
-                        timeout: float | None = None) -> int:
-        """Post command ``name`` (non-blocking); central runs it when the tree allows."""
+                        timeout: float | None = None, cleanup: tuple | None = None) -> int:
+        """Post command ``name`` (non-blocking); central runs it when the tree allows.
+        ``cleanup`` = (inform message, data) is sent if the node is killed."""
         return self._send_task("command", name, data, label, constraints, parent, {"parallel": parallel},
-                          timeout)
+                               timeout, cleanup)
 
     def _monitor(self, kind: str, condition: dict[str, Any], action: tuple, parent: int | None,
                  label: str | None, **opts: Any) -> int:
@@ -110,10 +117,16 @@ class TaskAPI:
         return self._monitor("expr", {"expr": expr}, action, parent, label, max_fires=max_fires,
                         duration=duration)
 
-    def demon_monitor(self, action: tuple, *, max_fires: int | None = None,
-                      duration: float | None = None, parent: int | None = None, label: str | None = None) -> int:
-        """A monitor whose condition module fires it with ``fire(monitor_id)``."""
-        return self._monitor("demon", {}, action, parent, label, max_fires=max_fires, duration=duration)
+    def demon_monitor(self, action: tuple, *, setup: tuple | None = None, cancel: tuple | None = None,
+                      max_fires: int | None = None, duration: float | None = None,
+                      parent: int | None = None, label: str | None = None) -> int:
+        """A monitor whose condition module fires it with ``fire(monitor_id)``. ``setup`` and
+        ``cancel`` = (inform message, data): central sends them (format string, JSON
+        {"monitor", "label", "data"}) when the monitor starts and when it ends."""
+        hooks = {k: {"name": v[0], "data": v[1] if len(v) > 1 else None}
+                 for k, v in (("setup", setup), ("cancel", cancel)) if v}
+        return self._monitor("demon", {}, action, parent, label, max_fires=max_fires, duration=duration,
+                             **hooks)
 
     def fire(self, monitor: int | str, data: Any = None) -> None:
         self._task("fire", {"monitor": monitor, "data": data})

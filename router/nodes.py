@@ -41,7 +41,7 @@ class Node:
     state: str = "pending"
     handled: bool = False          # its handler returned successfully
     suspended: bool = False
-    flags: dict[str, bool] = field(default_factory=dict)
+    flags: dict[str, Any] = field(default_factory=dict)  # plan_first, ...; "cleanup": {name, data}
     constraints: list[str] = field(default_factory=list)  # blackboard constraint ids it owns
     times: dict[str, float] = field(default_factory=dict)  # time point -> time it happened
     created: float = field(default_factory=time.time)

@@ -94,6 +94,8 @@ class TaskLayer:
             except ValueError:
                 return _err(query, "bad_request", f"message {mdef.name!r}: the header extension is not JSON")
         flags = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
+        if isinstance(ext.get("cleanup"), dict):
+            flags["cleanup"] = ext["cleanup"]  # type: ignore[assignment]
         try:
             node = self.create(mdef.name, mdef.cls, header.sender, header.parent, payload,
                                label=ext.get("label"), flags=flags, constraints=ext.get("constraints") or (),
@@ -513,6 +515,8 @@ class TaskLayer:
         if node.final:
             return
         self.stats["failures"] += 1
+        if node.state == "active":
+            self._tell(node, "kill")  # its handler may still run (a reflex reported the failure)
         node.state = "failed"
         node.failure = {"reason": reason, "kind": kind, "data": data, "time": time.time()}
         node.note(f"failed: {reason}")
@@ -688,6 +692,13 @@ class TaskLayer:
 
     def _kill_one(self, node: Node, why: str) -> None:
         self._tell(node, "kill")
+        cleanup = node.flags.get("cleanup") if isinstance(node.flags.get("cleanup"), dict) else None
+        if cleanup:  # the clean-up message the sender attached to the node
+            try:
+                self._inform(cleanup["name"], self._encode(cleanup["name"], cleanup.get("data")), node)
+                node.note(f"clean-up: sent {cleanup['name']}")
+            except (TcaError, KeyError) as e:
+                node.note(f"clean-up {cleanup!r} failed: {e}")
         if node.cls == "monitor":
             self._end_monitor(node, why, state="killed")
             return
@@ -839,6 +850,7 @@ class TaskLayer:
             raise Refused(f"monitor action {action.get('name')!r}: unknown message")
         cond = req.get("condition") or {}
         spec = {"kind": kind, "condition": cond, "action": action, "fires": 0, "checks": 0,
+                "setup": req.get("setup"), "cancel": req.get("cancel"),
                 "period": float(req.get("period", 1.0)), "initial_wait": float(req.get("initial_wait", 0.0)),
                 "max_fires": req.get("max_fires"), "duration": req.get("duration"), "started": time.time(),
                 "last": None}
@@ -863,7 +875,18 @@ class TaskLayer:
             self._eval_expr(node)
         elif kind in ("point", "interval"):
             self.svc.call_later(spec["initial_wait"], lambda: self._poll(node.id))
+        elif kind == "demon":
+            self._demon_hook(node, "setup")
+        if spec.get("duration") is not None:  # end it on time even if nothing else happens
+            nid = node.id
+            self.svc.call_later(float(spec["duration"]) + 0.001, lambda: self._expire_monitor(nid))
         return node.to_json()
+
+    def _expire_monitor(self, nid: int) -> None:
+        node = self.nodes.get(nid)
+        if node is not None and not node.final:
+            self._monitor_live(node)
+            self.advance()
 
     def op_fire(self, req: dict[str, Any]) -> Any:
         """A demon monitor's condition module says the condition holds."""
@@ -988,16 +1011,7 @@ class TaskLayer:
         node.note(f"condition holds ({value!r}): fires {act.get('class', 'goal')} {act['name']}")
         data = self._encode(act["name"], act.get("data"))
         if act.get("class", "goal") == "inform":
-            from .central import Job
-
-            mdef = self.c.registry.messages[act["name"]]
-            hs = self.c.registry.handlers.get(act["name"])
-            if hs:
-                header = Header(mdef.code, node.id, node.sender, act["name"], node.id, 10000)
-                att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(
-                    node.sender.encode(), act["name"].encode())
-                t0 = time.perf_counter()
-                self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))  # type: ignore[arg-type]
+            self._inform(act["name"], data, node)
         else:
             try:
                 self.create(act["name"], act.get("class", "goal"), node.sender, node.id, data)
@@ -1005,9 +1019,39 @@ class TaskLayer:
                 node.note(f"could not fire: {e}")
         self._monitor_live(node)
 
+    def _inform(self, name: str, data: bytes, node: Node) -> bool:
+        """Send inform ``name`` on behalf of ``node`` (monitor actions, demon hooks, clean-ups)."""
+        from .central import Job
+
+        mdef = self.c.registry.messages.get(name)
+        hs = self.c.registry.handlers.get(name)
+        if mdef is None or not hs:
+            node.note(f"could not send {name!r}: no module handles it now")
+            return False
+        header = Header(mdef.code, node.id, node.sender, name, node.id, 10000)
+        att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(node.sender.encode(), name.encode())
+        t0 = time.perf_counter()
+        self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))  # type: ignore[arg-type]
+        return True
+
+    def _demon_hook(self, node: Node, which: str) -> None:
+        """Tell a demon monitor's condition module to set up or cancel its watch. The hook
+        message (format string) gets JSON {"monitor": id, "label", "data"}."""
+        hook = (node.monitor or {}).get(which)
+        if not hook:
+            return
+        doc = json.dumps({"monitor": node.id, "label": node.label, "data": hook.get("data")}, default=str)
+        name = hook["name"]
+        mdef = self.c.registry.messages.get(name)
+        if mdef is not None and mdef.format is not None:
+            self._inform(name, mdef.format.encode(doc), node)
+            node.note(f"demon {which}: sent {name}")
+
     def _end_monitor(self, node: Node, why: str, state: str = "achieved") -> None:
         if node.final:
             return
+        if (node.monitor or {}).get("kind") == "demon":
+            self._demon_hook(node, "cancel")
         for k in (node.monitor or {}).get("keys", []):
             self.expr_watch.get(k, set()).discard(node.id)
         for c in self._children(node):

@@ -1,6 +1,7 @@
 """The task layer on toy modules: planning ahead, sequencing, failures, suspension, monitors."""
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -389,3 +390,164 @@ def test_decision_prefers_higher_priority_and_suspends_lower(central, module_fac
     from router.msglog import read_log
     procs.wait_for(lambda: any(r["class"] == "decision" and r["outcome"] == "chose"
                                for r in read_log(str(central.db))), 5, "the decision in the log")
+
+
+def test_sequential_planning_and_monitor_ends_with_its_node(central, module_factory):
+    rec = Recorder()
+    make_robot(module_factory, rec, move_time=0.05)
+    planner = module_factory("planner", capacity=2)  # two goal handlers may run at once
+    sensor = module_factory("sensor")
+
+    @sensor.handler("never", reply_format="boolean")
+    def never(_):
+        return False
+
+    @sensor.handler("noop", cls="goal")
+    def noop(_):
+        pass
+
+    sensor.connect()
+
+    @planner.handler("trip", cls="goal")
+    def trip(_):
+        planner.interval_monitor("never", ("goal", "noop"), period=0.05, label="watch")
+        planner.expand_goal("leg", "a", sequential_planning=False)
+        planner.expand_goal("leg", "b")
+
+    @planner.handler("legs", cls="goal")
+    def legs(_):
+        planner.expand_goal("leg", "x")
+        planner.expand_goal("leg", "y")
+
+    @planner.handler("leg", cls="goal", format="string")
+    def leg(name):
+        rec(f"plan {name} start")
+        time.sleep(0.15)
+        planner.execute_command("move", name)
+        rec(f"plan {name} end")
+
+    planner.connect()
+    user = module_factory("user").connect()
+    root = user.expand_goal("trip")
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    n = rec.names()
+    assert n.index("plan b start") < n.index("plan a end")  # planning runs concurrently by default
+    mon = next(c for c in user.tree(root)[0]["children"] if c["label"] == "watch")
+    assert mon["class"] == "monitor" and mon["state"] == "achieved"  # ended with its node
+    rec.events.clear()
+    root2 = user.expand_goal("legs", sequential_planning=True)
+    assert user.wait(root2, timeout=20)["state"] == "achieved"
+    n = rec.names()
+    assert n.index("plan y start") > n.index("plan x end")  # one after another
+
+
+def test_monitor_detects_blockage_reflex_reports_failure_and_handler_patches(central, module_factory):
+    """A polling monitor under a drive goal sees the path blocked; the robot's reflex has
+    already stopped, so a module reports the failure; the failure handler patches in a
+    detour goal."""
+    rec = Recorder()
+    world = {"blocked": False}
+    robot = module_factory("robot", capacity=3)  # it answers queries while it drives
+
+    @robot.handler("path_blocked", reply_format="boolean")
+    def path_blocked(_):
+        return world["blocked"]
+
+    @robot.handler("halt_and_report", cls="inform", format="string")
+    def halt_and_report(_):
+        rec("reflex halt")  # the motors stop at once; then central hears of it
+        robot.fail_node(world["driving"], "obstacle on the path", {"at": 1.5})
+
+    @robot.handler("drive", cls="command", format="string")
+    def drive(where, ctx):
+        rec(f"drive {where} start")
+        world["driving"] = ctx.node
+        world["blocked"] = where == "straight"
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end and not ctx.killed.is_set():
+            time.sleep(0.01)
+        rec(f"drive {where} {'stopped' if ctx.killed.is_set() else 'end'}")
+
+    @robot.handler("detour", cls="goal")
+    def detour(_):
+        world["blocked"] = False
+        robot.execute_command("drive", "around")
+
+    robot.connect()
+    planner = module_factory("planner")
+
+    @planner.handler("go_to_door", cls="goal")
+    def go_to_door(_, ctx):
+        planner.interval_monitor("path_blocked", ("inform", "halt_and_report", "x"), period=0.05, max_fires=1)
+        planner.execute_command("drive", "straight")
+
+    @planner.on_failure("go_to_door")
+    def on_fail(f):
+        rec(f"failure {f['reason']}")
+        return {"action": "patch", "name": "detour", "class": "goal"}
+
+    planner.connect()
+    user = module_factory("user").connect()
+    outer = module_factory("outer")
+
+    @outer.handler("errand", cls="goal")
+    def errand(_):
+        outer.expand_goal("go_to_door")
+
+    outer.connect()
+    root = user.expand_goal("errand")
+    assert user.wait(root, timeout=20)["state"] == "achieved"
+    n = rec.names()
+    assert "reflex halt" in n and "failure obstacle on the path" in n
+    assert "drive straight stopped" in n and "drive around end" in n
+    door = user.tree(root)[0]["children"][0]
+    assert door["name"] == "go_to_door" and door["state"] == "achieved"
+    kids = {c["name"]: c for c in door["children"]}
+    assert kids["drive"]["state"] == "failed" and kids["detour"]["state"] == "achieved"  # patched in its place
+
+
+def test_demon_monitor_hooks_and_kill_cleanup(central, module_factory):
+    rec = Recorder()
+    sensor = module_factory("sensor")
+
+    @sensor.handler("bump.setup", cls="inform", format="string")
+    def setup(doc):
+        rec(f"setup {json.loads(doc)['label']}")
+        sensor_state["monitor"] = json.loads(doc)["monitor"]
+
+    @sensor.handler("bump.cancel", cls="inform", format="string")
+    def cancel(doc):
+        rec(f"cancel {json.loads(doc)['label']}")
+
+    @sensor.handler("back_off", cls="goal")
+    def back_off(_):
+        rec("back off")
+
+    @sensor.handler("tidy", cls="inform", format="string")
+    def tidy(what):
+        rec(f"tidy {what}")
+
+    @sensor.handler("work", cls="command")
+    def work(_, ctx):
+        while not ctx.killed.is_set():
+            time.sleep(0.01)
+        rec("work stopped")
+
+    sensor_state: dict = {}
+    sensor.connect()
+    user = module_factory("user").connect()
+    mon = user.demon_monitor(("goal", "back_off"), setup=("bump.setup",), cancel=("bump.cancel",),
+                             max_fires=1, label="bumper")
+    procs.wait_for(lambda: "setup bumper" in rec.names(), 10, "the demon's set-up")
+    sensor.fire(sensor_state["monitor"])
+    procs.wait_for(lambda: "back off" in rec.names() and "cancel bumper" in rec.names(), 10, "fire and cancel")
+    assert user.tree(mon)[0]["state"] == "achieved"
+    # a monitor with a duration ends by itself
+    m2 = user.demon_monitor(("goal", "back_off"), duration=0.2)
+    procs.wait_for(lambda: user.tree(m2)[0]["state"] == "achieved", 5, "the duration to end the monitor")
+    # kill runs the node's clean-up and tells its running handler
+    job = user.execute_command("work", cleanup=("tidy", "the workbench"))
+    procs.wait_for(lambda: user.tree(job)[0]["state"] == "active", 10, "work to run")
+    user.kill(job)
+    procs.wait_for(lambda: "tidy the workbench" in rec.names() and "work stopped" in rec.names(), 10,
+                   "clean-up and stop")

@@ -55,6 +55,11 @@ pub enum TcaError {
     NotFound(String),
     /// Blackboard: another refusal of the board (e.g. a bad key).
     Blackboard(String),
+    /// A goal or command failed (§13). A goal or command handler returns it to fail its
+    /// node on purpose (answered as `{"kind": "task_failed", "message": reason, "data": data}`);
+    /// [`crate::Module::wait`] returns it when the node it waits for failed (`reason` and
+    /// `data` are then the node's `failure`).
+    TaskFailed { reason: String, data: Value },
     /// An error reply of a kind this crate does not know (kept as is).
     Other { kind: String, remote: Remote },
     /// Central cannot be reached (no answer at all), or the module is not connected.
@@ -85,6 +90,7 @@ impl TcaError {
             TcaError::ParseError { .. } => "parse_error",
             TcaError::NotFound(_) => "not_found",
             TcaError::Blackboard(_) => "blackboard",
+            TcaError::TaskFailed { .. } => "task_failed",
             TcaError::Other { kind, .. } => kind,
             TcaError::NotConnected(_) => "not_connected",
             TcaError::Format(_) => "format_error",
@@ -106,6 +112,7 @@ impl TcaError {
             | TcaError::Refused(r)
             | TcaError::Other { remote: r, .. } => r.message.clone(),
             TcaError::Inconsistent { message, .. } | TcaError::ParseError { message, .. } => message.clone(),
+            TcaError::TaskFailed { reason, .. } => reason.clone(),
             TcaError::NotFound(m) | TcaError::Blackboard(m) | TcaError::NotConnected(m) | TcaError::Zenoh(m) => {
                 m.clone()
             }
@@ -125,6 +132,19 @@ impl TcaError {
     /// A handler failure with this text (what a handler returns to fail).
     pub fn handler_failed(message: impl Into<String>) -> Self {
         TcaError::HandlerFailed(Remote::new(message))
+    }
+
+    /// A deliberate failure of a goal or command: return it from the handler.
+    pub fn task_failed(reason: impl Into<String>, data: Value) -> Self {
+        TcaError::TaskFailed { reason: reason.into(), data }
+    }
+
+    /// The data of a `TaskFailed` (`Value::Null` otherwise).
+    pub fn data(&self) -> &Value {
+        match self {
+            TcaError::TaskFailed { data, .. } => data,
+            _ => &Value::Null,
+        }
     }
 
     /// True for the kinds of a message that could not be handled (§7), which a
@@ -159,6 +179,10 @@ impl TcaError {
             }
             "not_found" => return TcaError::NotFound(message),
             "blackboard" => return TcaError::Blackboard(message),
+            "task_failed" => {
+                let data = doc.get("data").cloned().unwrap_or(Value::Null);
+                return TcaError::TaskFailed { reason: message, data };
+            }
             _ => {}
         }
         let r = Remote { message, msg: s("msg"), module: s("module"), detail: doc };
@@ -189,8 +213,13 @@ impl TcaError {
     }
 
     /// The JSON error payload a handler replies with (`reply_err`, §7): message
-    /// errors keep their kind, anything else is `handler_failed`.
+    /// errors keep their kind, `TaskFailed` is `{"kind": "task_failed", "message":
+    /// reason, "data": data}` (§13), anything else is `handler_failed`.
     pub fn to_payload(&self, module: &str) -> Vec<u8> {
+        if let TcaError::TaskFailed { reason, data } = self {
+            let p = json!({"kind": "task_failed", "message": reason, "data": data, "module": module});
+            return serde_json::to_vec(&p).unwrap_or_default();
+        }
         let kind = if self.is_message_error() { self.kind() } else { "handler_failed" };
         let text = if self.is_message_error() {
             self.message()
@@ -294,5 +323,12 @@ mod tests {
         assert_eq!(p["message"], "boom");
         let p: Value = serde_json::from_slice(&e.to_payload("m")).unwrap();
         assert_eq!(p["kind"], "handler_failed");
+        let t = TcaError::task_failed("blocked", json!({"segment": "s1"}));
+        let p: Value = serde_json::from_slice(&t.to_payload("m")).unwrap();
+        assert_eq!(p, json!({"kind": "task_failed", "message": "blocked", "data": {"segment": "s1"}, "module": "m"}));
+        let back = TcaError::from_payload(p);
+        assert_eq!(back, t);
+        assert_eq!(back.kind(), "task_failed");
+        assert_eq!(back.data()["segment"], "s1");
     }
 }

@@ -9,6 +9,16 @@ pub const PROTOCOL_VERSION: u8 = 1;
 pub const DEFAULT_CENTRAL: &str = "tcp/127.0.0.1:7447";
 /// Header flag bit 0: ask central to keep the body in the message log.
 pub const FLAG_LOG_DATA: u16 = 0x0001;
+/// Header flag bit 1: a JSON extension (u32 length + JSON object) follows the name (§3).
+pub const FLAG_EXT: u16 = 0x0002;
+/// Goal/command flag: plan the whole subtree before any of its commands run.
+pub const FLAG_PLAN_FIRST: u16 = 0x0010;
+/// Goal/command flag: expand only after the previous siblings are achieved.
+pub const FLAG_DELAY_PLANNING: u16 = 0x0020;
+/// Goal/command flag (on a parent): its children are planned one after another.
+pub const FLAG_SEQUENTIAL_PLANNING: u16 = 0x0040;
+/// Goal/command flag (on a parent): its children achieve in parallel, not in sequence.
+pub const FLAG_PARALLEL: u16 = 0x0080;
 /// Size of the fixed part of a header (before the sender and name).
 pub const FIXED_HEADER: usize = 24;
 
@@ -81,19 +91,27 @@ pub struct Header {
     pub timeout_ms: u32,
     pub sender: String,
     pub name: String,
+    /// The JSON extension (flag `0x2`), e.g. `{"label", "constraints"}` of a goal.
+    /// `pack` sets or clears `FLAG_EXT` according to it.
+    pub ext: Option<serde_json::Value>,
 }
 
 impl Header {
     /// The header bytes: 24 fixed bytes, then sender and name, each a u8 length + UTF-8.
     pub fn pack(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(FIXED_HEADER + 2 + self.sender.len() + self.name.len());
-        pack_fixed_into(&mut out, self.class, self.id, self.parent, self.timeout_ms, self.flags);
+        let flags = if self.ext.is_some() { self.flags | FLAG_EXT } else { self.flags & !FLAG_EXT };
+        pack_fixed_into(&mut out, self.class, self.id, self.parent, self.timeout_ms, flags);
         out.extend_from_slice(&header_tail(&self.sender, &self.name));
+        if let Some(ext) = &self.ext {
+            out.extend_from_slice(&pack_ext(ext));
+        }
         out
     }
 
     /// Decode header bytes; an error saying why if they are malformed (anything but
-    /// exactly `26 + S + N` bytes, or another protocol version).
+    /// exactly `26 + S + N` bytes, or, with flag `0x2`, `26 + S + N + 4 + E` bytes whose
+    /// last `E` are a JSON object; or another protocol version).
     pub fn unpack(buf: &[u8]) -> std::result::Result<Header, String> {
         if buf.len() < FIXED_HEADER + 2 {
             return Err(format!("header too short ({} bytes, need at least {})", buf.len(), FIXED_HEADER + 2));
@@ -112,12 +130,29 @@ impl Header {
             return Err("header truncated in the sender name".into());
         }
         let n = buf[25 + s] as usize;
-        if 26 + s + n != buf.len() {
-            return Err("header length fields do not match its size".into());
-        }
+        let end = 26 + s + n;
+        let ext = if flags & FLAG_EXT != 0 {
+            if end + 4 > buf.len() {
+                return Err("header flag 0x2 is set but the extension length is missing".into());
+            }
+            let e = u32::from_le_bytes(buf[end..end + 4].try_into().unwrap()) as usize;
+            if end + 4 + e != buf.len() {
+                return Err("header length fields do not match its size".into());
+            }
+            match serde_json::from_slice::<serde_json::Value>(&buf[end + 4..]) {
+                Ok(v @ serde_json::Value::Object(_)) => Some(v),
+                Ok(_) => return Err("the header extension is not a JSON object".into()),
+                Err(e) => return Err(format!("the header extension is not JSON: {e}")),
+            }
+        } else {
+            if end != buf.len() {
+                return Err("header length fields do not match its size".into());
+            }
+            None
+        };
         let sender = std::str::from_utf8(&buf[25..25 + s]).map_err(|e| format!("sender name is not UTF-8: {e}"))?;
-        let name = std::str::from_utf8(&buf[26 + s..]).map_err(|e| format!("message name is not UTF-8: {e}"))?;
-        Ok(Header { version, class, flags, id, parent, timeout_ms, sender: sender.into(), name: name.into() })
+        let name = std::str::from_utf8(&buf[26 + s..end]).map_err(|e| format!("message name is not UTF-8: {e}"))?;
+        Ok(Header { version, class, flags, id, parent, timeout_ms, sender: sender.into(), name: name.into(), ext })
     }
 }
 
@@ -129,6 +164,15 @@ pub fn pack_fixed_into(out: &mut Vec<u8>, class: u8, id: u64, parent: u64, timeo
     out.extend_from_slice(&id.to_le_bytes());
     out.extend_from_slice(&parent.to_le_bytes());
     out.extend_from_slice(&timeout_ms.to_le_bytes());
+}
+
+/// The JSON extension that follows a header with `FLAG_EXT`: u32 length + JSON bytes.
+pub fn pack_ext(doc: &serde_json::Value) -> Vec<u8> {
+    let raw = serde_json::to_vec(doc).unwrap_or_default();
+    let mut out = Vec::with_capacity(4 + raw.len());
+    out.extend_from_slice(&(raw.len() as u32).to_le_bytes());
+    out.extend_from_slice(&raw);
+    out
 }
 
 /// The variable part of a header (sender, name), constant per (module, message).
@@ -189,6 +233,16 @@ pub fn key_bb(op: &str) -> String {
     format!("tca/central/bb/{op}")
 }
 
+/// Central's task-layer operations (`wait`, `tree`, `suspend`, `fail`, ...; §13).
+pub fn key_task(op: &str) -> String {
+    format!("tca/central/task/{op}")
+}
+
+/// Where central tells a module's running goal/command handlers to suspend, resume or stop.
+pub fn key_control(module: &str) -> String {
+    format!("tca/control/{module}")
+}
+
 /// Where central publishes a change of blackboard key `a.b.c`: `tca/bb/change/a/b/c`;
 /// also turns a pattern (`hero.cup.*`, `rover.**`) into the key expression to watch.
 pub fn key_change(key: &str) -> String {
@@ -237,6 +291,7 @@ mod tests {
             timeout_ms: 2500,
             sender: "ranger".into(),
             name: "range".into(),
+            ext: None,
         };
         let b = h.pack();
         assert_eq!(b.len(), 26 + 6 + 5);
@@ -252,6 +307,28 @@ mod tests {
         let mut v2 = b.clone();
         v2[0] = 2;
         assert!(Header::unpack(&v2).is_err());
+        // with the JSON extension (flag 0x2)
+        let g = Header {
+            class: Class::Goal.code(),
+            flags: FLAG_PLAN_FIRST,
+            ext: Some(serde_json::json!({"label": "g1", "constraints": ["end(g1.achievement) <= start(g2.achievement)"]})),
+            ..h.clone()
+        };
+        let b = g.pack();
+        let ext_len = serde_json::to_vec(g.ext.as_ref().unwrap()).unwrap().len();
+        assert_eq!(b.len(), 26 + 6 + 5 + 4 + ext_len);
+        assert_eq!(u16::from_le_bytes([b[2], b[3]]), FLAG_PLAN_FIRST | FLAG_EXT);
+        let back = Header::unpack(&b).unwrap();
+        assert_eq!(back.ext, g.ext);
+        assert_eq!(back.flags, FLAG_PLAN_FIRST | FLAG_EXT);
+        assert!(Header::unpack(&b[..b.len() - 1]).is_err());
+        let mut extra = b.clone();
+        extra.push(b' ');
+        assert!(Header::unpack(&extra).is_err());
+        // flag 0x2 without an extension is refused
+        let mut bad = h.pack();
+        bad[2] |= 0x2;
+        assert!(Header::unpack(&bad).is_err());
     }
 
     #[test]
