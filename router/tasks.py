@@ -421,9 +421,7 @@ class TaskLayer:
                 node.state = "planned"
             self._try_finish(node, now)
         else:
-            reason = error or outcome
-            fdata = data.get("data") if isinstance(data, dict) and "data" in data else data
-            self.fail(node, reason, kind=outcome, data=fdata)
+            self.fail(node, error or outcome, kind=outcome, data=data)  # data: the handler's, as sent
         self.advance()
         return None
 

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from modules.errors import ModuleDied, NoHandler, UnknownMessage
+from modules.errors import ModuleDied, NoHandler, TaskFailed, UnknownMessage
 from tools import procs, rust
 
 
@@ -135,3 +135,91 @@ def test_rust_bench_handler_echoes_and_stops_on_sigterm(rust_bin, central, modul
     p.send_signal(signal.SIGTERM)
     assert p.wait(5) == 0, _log(central, "bench-handler")
     procs.wait_for(lambda: not procs.central_has(central.address, "bench.echo"), 5, "bench-handler to be gone")
+
+
+def test_rust_goals_and_commands_in_python_task_trees(rust_bin, central, module_factory):
+    """The task layer across languages: a Python goal handled by Rust expands into Rust
+    commands; a Rust command fails on purpose; a Rust module posts a goal handled by
+    Python (which expands into Rust commands); suspend and kill reach a Rust handler."""
+    # 1 simulated second = 0.02 s; 0.01 of charge per simulated second
+    _start_battery(central, "--level", "0.2", "--time-scale", "0.02", "--charge-rate", "0.01")
+    procs.wait_for(lambda: procs.central_has(central.address, "battery.recharge_plan"), 10, "the task handlers")
+    planner = module_factory("pyplanner")
+
+    @planner.handler("py.top_up", cls="goal", format="double")
+    def top_up(secs, ctx):
+        assert ctx.node > 0
+        planner.execute_command("battery.charge", secs)  # a child of ctx.node, handled by Rust
+
+    planner.connect()
+    user = module_factory("pyuser").connect()
+    status = lambda: json.loads(user.query("battery.status"))
+
+    # Python -> Rust goal -> two Rust commands, in order.
+    root = user.expand_goal("battery.recharge_plan", 20.0)  # two charges of 10 simulated s
+    done = user.wait(root, timeout=15)
+    assert done["state"] == "achieved" and done["name"] == "battery.recharge_plan"
+    tree = user.tree(root)[0]
+    assert tree["class"] == "goal" and tree["module"] == "battery" and tree["sender"] == "pyuser"
+    kids = tree["children"]
+    assert [(c["name"], c["class"], c["state"], c["sender"], c["parent"]) for c in kids] == [
+        ("battery.charge", "command", "achieved", "battery", root)] * 2
+    assert [c["label"] for c in kids] == [f"charge{root}a", f"charge{root}b"]  # labels from the Rust side
+    (a0, a1), (b0, b1) = kids[0]["intervals"]["achievement"], kids[1]["intervals"]["achievement"]
+    assert a0 <= a1 <= b0 <= b1  # one after the other
+    assert tree["intervals"]["achievement"][1] >= b1
+    st = status()
+    assert st["plans"] == [{"node": root, "children": [kids[0]["id"], kids[1]["id"]]}]  # ctx.node of the goal
+    assert [(c["node"], c["outcome"]) for c in st["charges"]] == [(kids[0]["id"], "done"), (kids[1]["id"], "done")]
+    assert abs(st["level"] - 0.4) < 1e-6
+    assert abs(user.bb.get("hero.battery")["value"] - 0.4) < 1e-6
+
+    # A Rust command fails on purpose: its node fails, and so does the goal above it.
+    cmd = user.execute_command("battery.charge", -1.0)
+    with pytest.raises(TaskFailed, match="negative duration") as ei:
+        user.wait(cmd, timeout=10)
+    assert ei.value.data == {"seconds": -1.0, "level": pytest.approx(0.4)}
+    failed = user.tree(cmd)[0]
+    assert failed["state"] == "failed" and failed["failure"]["kind"] == "task_failed"
+    root2 = user.expand_goal("battery.recharge_plan", -4.0)
+    with pytest.raises(TaskFailed, match="negative duration"):
+        user.wait(root2, timeout=10)
+    t2 = user.tree(root2)[0]
+    # the first charge failed; a second one, if the goal posted it before the failure, was killed
+    states = [c["state"] for c in t2["children"]]
+    assert t2["state"] == "failed" and states[0] == "failed" and set(states[1:]) <= {"killed"}, states
+    assert abs(user.query("battery.level") - 0.4) < 1e-6  # nothing charged
+
+    # Rust -> Python goal (as a new tree) -> a Rust command; the Rust side waits for it.
+    delegate = lambda msg, data: json.loads(user.query("battery.delegate", {"msg": msg, "data": json.dumps(data)},
+                                                       timeout=15.0))
+    out = delegate("py.top_up", 10.0)
+    assert out["ok"] is True and out["state"] == "achieved", out
+    t = out["tree"]
+    assert (t["id"], t["name"], t["sender"], t["module"], t["parent"]) == (out["node"], "py.top_up", "battery",
+                                                                          "pyplanner", 0)
+    assert [(c["name"], c["module"], c["sender"], c["state"]) for c in t["children"]] == [
+        ("battery.charge", "battery", "pyplanner", "achieved")]
+    assert abs(user.query("battery.level") - 0.5) < 1e-6
+    # ... and a Python goal whose Rust command fails reaches the Rust waiter as task_failed.
+    bad = delegate("py.top_up", -3.0)
+    assert bad["ok"] is False and bad["kind"] == "task_failed" and "negative duration" in bad["message"], bad
+    assert user.tree(bad["node"])[0]["state"] == "failed"
+    assert delegate("nosuch.goal", None)["kind"] == "unknown_message"
+
+    # Suspend and kill reach the running Rust handler (tca/control/battery).
+    long = user.execute_command("battery.charge", 500.0)  # 10 s if left alone
+    procs.wait_for(lambda: status()["charging"] == [long], 5, "the long charge to run")
+    user.suspend(long)
+    time.sleep(0.15)
+    l1 = user.query("battery.level")
+    time.sleep(0.3)
+    assert user.query("battery.level") == l1  # paused while suspended
+    user.resume(long)
+    procs.wait_for(lambda: user.query("battery.level") > l1, 5, "the charge to go on after resume")
+    t0 = time.monotonic()
+    user.kill(long)
+    assert user.wait(long, timeout=5)["state"] == "killed"
+    procs.wait_for(lambda: status()["charges"][-1]["node"] == long, 3, "the Rust handler to stop")
+    assert status()["charges"][-1]["outcome"] == "killed" and status()["charging"] == []
+    assert time.monotonic() - t0 < 3.0

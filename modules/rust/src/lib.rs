@@ -7,6 +7,9 @@
 //! * [`Module`]: connect to central, register, handle and send queries, informs and
 //!   broadcasts;
 //! * [`Blackboard`]: the blackboard client (`module.bb()`);
+//! * [`task`]: the task layer — goal and command handlers ([`Module::handle_goal`],
+//!   [`Module::handle_command`]), [`Module::expand_goal`], [`Module::execute_command`],
+//!   [`Module::wait`], [`Module::tree`], suspend / resume / kill, [`Module::fail_node`];
 //! * [`TcaError`]: every error, with the wire kinds of PROTOCOL.md §7;
 //! * [`protocol`]: key expressions, the binary header, classes, zenoh config.
 
@@ -15,10 +18,12 @@ pub mod error;
 pub mod format;
 pub mod module;
 pub mod protocol;
+pub mod task;
 
 pub use blackboard::{Blackboard, ConstraintOptions, Watch};
 pub use error::{Remote, Result, TcaError};
 pub use format::{DataError, Format, FormatError, Registry};
-pub use module::{install_signal_handlers, signalled, Context, HandlerSpec, Module, ModuleBuilder, Pending};
+pub use module::{install_signal_handlers, signalled, Context, HandlerSpec, Module, ModuleBuilder, NodeFlags, Pending};
 pub use protocol::{Class, Header};
+pub use task::{current_node, CommandOptions, GoalOptions, NodeRef};
 pub use serde_json::{json, Value};

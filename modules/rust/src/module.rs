@@ -27,6 +27,12 @@
 //!
 //! `Module` is a cheap handle (an `Arc`): clone it into threads. The session closes
 //! when `close()` is called or the last handle is dropped.
+//!
+//! Goals and commands (PROTOCOL.md §13): [`Module::handle_goal`] and
+//! [`Module::handle_command`] register their handlers; the senders and the task
+//! operations are in [`crate::task`]. While a handler runs, the node it handles is the
+//! *current node* of its thread ([`crate::current_node`]): goals and commands it posts
+//! become children of that node unless told otherwise.
 
 use std::collections::{BTreeMap, HashMap};
 use std::hash::{BuildHasher, Hasher};
@@ -37,16 +43,19 @@ use std::time::{Duration, Instant};
 
 use serde_json::{json, Map, Value};
 use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Subscriber;
 use zenoh::query::{ConsolidationMode, Query, Queryable, Reply};
+use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
 use crate::blackboard::Blackboard;
 use crate::error::{Remote, Result, TcaError};
 use crate::format::{Format, Registry};
 use crate::protocol::{
-    central_address, check_name, client_config, header_tail, key_alive, key_ctl, key_handle, key_msg, pack_fixed_into,
-    Class, Header, PROTOCOL_VERSION,
+    central_address, check_name, client_config, header_tail, key_alive, key_control, key_ctl, key_handle, key_msg,
+    pack_ext, pack_fixed_into, Class, Header, FLAG_EXT, PROTOCOL_VERSION,
 };
+use crate::task::CurrentNode;
 
 /// Seconds a sender waits for an answer when it gives no timeout.
 pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(10);
@@ -58,6 +67,16 @@ pub const GRACE: Duration = Duration::from_secs(1);
 /// with `handler_failed` (or, for message errors such as a nested `timeout`, that kind).
 pub type HandlerFn = dyn Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static;
 
+/// The suspend / kill state of a goal or command being handled, set by central's
+/// notices on `tca/control/<module>` (§13).
+#[derive(Debug, Default)]
+pub struct NodeFlags {
+    /// Central suspended the node's subtree (cleared on resume).
+    pub suspended: AtomicBool,
+    /// Central killed the node's subtree: the handler should stop soon.
+    pub killed: AtomicBool,
+}
+
 /// What a handler may want to know about the message it handles.
 pub struct Context {
     /// The message name.
@@ -66,7 +85,8 @@ pub struct Context {
     pub sender: String,
     /// The sender's id of the message.
     pub id: u64,
-    /// The task-tree node the message belongs to (0: none).
+    /// The header's `parent`: the task-tree node the message belongs to (0: none). For a
+    /// goal or command it is the node being handled (= `node`).
     pub parent: u64,
     /// The message class.
     pub class: Option<Class>,
@@ -74,6 +94,37 @@ pub struct Context {
     pub deadline: Instant,
     /// The module handling it (send messages, use the blackboard).
     pub module: Module,
+    /// For a goal or command: the task node being handled (the header's `parent`, §13);
+    /// 0 for other classes.
+    pub node: u64,
+    /// Suspend / kill notices for `node` (never set for other classes).
+    pub control: Arc<NodeFlags>,
+}
+
+impl Context {
+    /// True while central holds the node suspended (a long handler should pause).
+    pub fn suspended(&self) -> bool {
+        self.control.suspended.load(Ordering::SeqCst)
+    }
+
+    /// True once central killed the node (a long handler should stop; its answer is
+    /// ignored by central).
+    pub fn killed(&self) -> bool {
+        self.control.killed.load(Ordering::SeqCst)
+    }
+
+    /// Block while the node is suspended (at most `timeout`; `None`: as long as it
+    /// takes); false if it was killed meanwhile.
+    pub fn wait_while_suspended(&self, timeout: Option<Duration>) -> bool {
+        let end = timeout.map(|t| Instant::now() + t);
+        while self.suspended() && !self.killed() {
+            if matches!(end, Some(e) if Instant::now() >= e) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        !self.killed()
+    }
 }
 
 /// How a handler is registered.
@@ -138,6 +189,13 @@ pub struct MsgInfo {
     tail: Vec<u8>,
 }
 
+impl MsgInfo {
+    /// The key expression the message is sent on (`tca/central/msg/<name>`).
+    pub fn key_expr(&self) -> &str {
+        &self.key
+    }
+}
+
 enum Job {
     Handle(Query, Header, Arc<Handler>),
     Stop,
@@ -147,6 +205,7 @@ enum Job {
 struct Decls {
     token: Option<LivelinessToken>,
     queryables: Vec<Queryable<()>>,
+    subscribers: Vec<Subscriber<()>>,
 }
 
 struct State {
@@ -174,6 +233,8 @@ pub(crate) struct Inner {
     workers: Mutex<usize>,
     stop: (Mutex<bool>, Condvar),
     closed: AtomicBool,
+    /// The goal/command nodes whose handlers run now, for central's control notices.
+    active: Mutex<HashMap<u64, Arc<NodeFlags>>>,
 }
 
 /// Builds a [`Module`]; no I/O until [`Module::connect`].
@@ -242,6 +303,7 @@ impl ModuleBuilder {
             workers: Mutex::new(0),
             stop: (Mutex::new(false), Condvar::new()),
             closed: AtomicBool::new(false),
+            active: Mutex::new(HashMap::new()),
             name: self.name,
         };
         Ok(Module { inner: Arc::new(inner) })
@@ -478,6 +540,28 @@ impl Module {
         self.handler(HandlerSpec::new(name, Class::Inform, format, ""), f)
     }
 
+    /// Handle goal `name` (§13): `f` expands it, typically by posting sub-goals and
+    /// commands with [`Module::expand_goal`] / [`Module::execute_command`] (or the same
+    /// methods of the [`Context`]), which become children of `ctx.node`. `Ok(_)` means
+    /// expanded (the value is ignored; return `Value::Null`); `Err(TcaError::task_failed(..))`
+    /// fails the node on purpose, any other `Err` fails it too (`handler_failed`).
+    pub fn handle_goal<F>(&self, name: &str, format: &str, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        self.handler(HandlerSpec::new(name, Class::Goal, format, ""), f)
+    }
+
+    /// Handle command `name` (§13): `f` executes the action; `Ok(_)` means done,
+    /// `Err(..)` fails the node (see [`Module::handle_goal`]). Long commands should
+    /// look at `ctx.suspended()` / `ctx.killed()`.
+    pub fn handle_command<F>(&self, name: &str, format: &str, f: F) -> Result<()>
+    where
+        F: Fn(Value, &Context) -> Result<Value> + Send + Sync + 'static,
+    {
+        self.handler(HandlerSpec::new(name, Class::Command, format, ""), f)
+    }
+
     /// Receive every broadcast of `name`.
     pub fn subscribe<F>(&self, name: &str, format: &str, f: F) -> Result<()>
     where
@@ -520,10 +604,20 @@ impl Module {
                 }
             })
             .wait()?;
+        let weak: Weak<Inner> = Arc::downgrade(&self.inner);
+        let control = session
+            .declare_subscriber(key_control(&inner.name))
+            .callback(move |sample: Sample| {
+                if let Some(inner) = weak.upgrade() {
+                    on_control(&inner, &sample.payload().to_bytes());
+                }
+            })
+            .wait()?;
         {
             let mut d = inner.decls.lock().unwrap();
             d.token = Some(token);
             d.queryables.push(queryable);
+            d.subscribers.push(control);
         }
         *inner.session.write().unwrap() = Some(session);
         inner.closed.store(false, Ordering::SeqCst);
@@ -591,6 +685,9 @@ impl Module {
                 Duration::from_secs(1),
             );
             let decls = std::mem::take(&mut *inner.decls.lock().unwrap());
+            for sub in decls.subscribers.into_iter().rev() {
+                let _ = sub.undeclare().wait();
+            }
             for q in decls.queryables.into_iter().rev() {
                 let _ = q.undeclare().wait();
             }
@@ -649,7 +746,7 @@ impl Module {
 
     // -- talking to central ----------------------------------------------------------------
 
-    fn call(&self, key: &str, body: Vec<u8>, timeout: Duration) -> Result<Vec<u8>> {
+    pub(crate) fn call(&self, key: &str, body: Vec<u8>, timeout: Duration) -> Result<Vec<u8>> {
         let s = self.session()?;
         let rx = s
             .get(key)
@@ -742,6 +839,23 @@ impl Module {
         parent: u64,
         want: Class,
     ) -> Result<(Arc<MsgInfo>, Vec<u8>, Vec<u8>)> {
+        let ms = timeout.as_millis().min(u32::MAX as u128) as u32;
+        self.prepare_raw(name, data, ms, parent, want, 0, None)
+    }
+
+    /// The message info, the encoded body and the header of message `name`, checked to
+    /// be of class `want`; `flags` and the JSON extension `ext` go into the header.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn prepare_raw(
+        &self,
+        name: &str,
+        data: &Value,
+        timeout_ms: u32,
+        parent: u64,
+        want: Class,
+        flags: u16,
+        ext: Option<&Value>,
+    ) -> Result<(Arc<MsgInfo>, Vec<u8>, Vec<u8>)> {
         let info = self.msginfo(name)?;
         let ok = info.class == want
             || (want == Class::Inform && matches!(info.class, Class::Goal | Class::Command));
@@ -763,10 +877,14 @@ impl Module {
                 ))))
             }
         };
-        let ms = timeout.as_millis().min(u32::MAX as u128) as u32;
+        let flags = if ext.is_some() { flags | FLAG_EXT } else { flags & !FLAG_EXT };
         let mut att = Vec::with_capacity(24 + info.tail.len());
-        pack_fixed_into(&mut att, info.class.code(), self.inner.ids.fetch_add(1, Ordering::Relaxed), parent, ms, 0);
+        let id = self.inner.ids.fetch_add(1, Ordering::Relaxed);
+        pack_fixed_into(&mut att, info.class.code(), id, parent, timeout_ms, flags);
         att.extend_from_slice(&info.tail);
+        if let Some(ext) = ext {
+            att.extend_from_slice(&pack_ext(ext));
+        }
         Ok((info, body, att))
     }
 
@@ -926,6 +1044,14 @@ impl Module {
 
     fn dispatch(&self, q: Query, h: Header, handler: &Handler) {
         let timeout = if h.timeout_ms == 0 { DEFAULT_TIMEOUT } else { Duration::from_millis(h.timeout_ms as u64) };
+        let class = Class::from_code(h.class);
+        let node = if matches!(class, Some(Class::Goal | Class::Command)) { h.parent } else { 0 };
+        let control = Arc::new(NodeFlags::default());
+        if node != 0 {
+            self.inner.active.lock().unwrap().insert(node, control.clone());
+        }
+        // What this handler sends belongs to the node of the delivery (§13).
+        let _current = CurrentNode::enter(h.parent);
         let result: Result<Vec<u8>> = (|| {
             let raw = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
             let data = decode_body(&handler.fmt, &raw, &format!("message {:?}", h.name))?;
@@ -934,9 +1060,11 @@ impl Module {
                 sender: h.sender.clone(),
                 id: h.id,
                 parent: h.parent,
-                class: Class::from_code(h.class),
+                class,
                 deadline: Instant::now() + timeout,
                 module: self.clone(),
+                node,
+                control: control.clone(),
             };
             let out = match catch_unwind(AssertUnwindSafe(|| (handler.f)(data, &ctx))) {
                 Ok(r) => r?,
@@ -956,16 +1084,47 @@ impl Module {
                 None => Ok(Vec::new()),
             }
         })();
+        if node != 0 {
+            let mut active = self.inner.active.lock().unwrap();
+            if active.get(&node).is_some_and(|f| Arc::ptr_eq(f, &control)) {
+                active.remove(&node);
+            }
+        }
         match result {
             Ok(body) => {
                 let _ = q.reply(q.key_expr().clone(), body).wait();
             }
             Err(e) => {
-                if !e.is_message_error() {
+                if !e.is_message_error() && !matches!(e, TcaError::TaskFailed { .. }) {
                     eprintln!("tca: handler {} of module {} failed: {e}", h.name, self.inner.name);
                 }
                 let _ = q.reply_err(e.to_payload(&self.inner.name)).wait();
             }
         }
+    }
+}
+
+/// Central suspends, resumes or kills a node whose handler runs here (§13):
+/// `{"op": "suspend"|"resume"|"kill", "node"}` on `tca/control/<module>`. Notices for
+/// nodes not running here are ignored.
+fn on_control(inner: &Inner, raw: &[u8]) {
+    let doc: Value = match serde_json::from_slice(raw) {
+        Ok(v) => v,
+        Err(_) => return,
+    };
+    let node = match doc.get("node") {
+        Some(Value::Number(n)) => n.as_u64().unwrap_or(0),
+        Some(Value::String(s)) => s.parse().unwrap_or(0),
+        _ => 0,
+    };
+    let flags = match inner.active.lock().unwrap().get(&node) {
+        Some(f) => f.clone(),
+        None => return,
+    };
+    match doc.get("op").and_then(Value::as_str) {
+        Some("suspend") => flags.suspended.store(true, Ordering::SeqCst),
+        Some("resume") => flags.suspended.store(false, Ordering::SeqCst),
+        Some("kill") => flags.killed.store(true, Ordering::SeqCst),
+        _ => {}
     }
 }

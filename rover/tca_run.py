@@ -1,0 +1,218 @@
+"""A rover run through tca central: the rover's modules as processes, one traverse goal.
+
+``run_on_tca("rocky", seed=1, distance=5, testbed="walker", out="out/rover", progress=True)``
+starts central on a free loopback port (unless ``connect`` names one), starts
+``rover.sim``, ``rover.mapper`` and ``rover.planner`` as separate processes
+(``python -m rover.modules NAME``), posts ``rover.traverse`` to (x0 + distance, 0) and
+waits for it.  It writes what :func:`rover.run.run` writes (metrics.json, map.png,
+report.md, with :func:`rover.run.write_outputs`) plus ``tree.json``, the task tree, and
+keeps central's database and the modules' logs in ``DIR/logs``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import threading
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Callable
+
+from modules.errors import TaskFailed
+from modules.sdk import Module
+from rover.modules import apply_window
+from rover.run import terrain_for, write_outputs
+from rover.terrain import KINDS
+from tools import procs
+
+__all__ = ["run_on_tca", "planning_overlap", "demo"]
+
+NAMES = ("sim", "mapper", "planner")
+
+
+def _walk(tree: dict[str, Any]) -> list[dict[str, Any]]:
+    out, stack = [], [tree]
+    while stack:
+        n = stack.pop()
+        out.append(n)
+        stack.extend(n.get("children") or [])
+    return out
+
+
+def planning_overlap(tree: dict[str, Any]) -> dict[str, float]:
+    """How much step planning ran while the body moved: seconds of overlap between the
+    planning intervals of ``rover.step`` goals and the achievement intervals of
+    ``rover.move_body`` commands, and how many steps planned before the previous ended."""
+    nodes = _walk(tree)
+    plans = [n["intervals"]["handling"] for n in nodes if n["name"] == "rover.step"]
+    moves = [n["intervals"]["achievement"] for n in nodes if n["name"] == "rover.move_body"]
+    total = 0.0
+    for a0, a1 in plans:
+        for b0, b1 in moves:
+            if None not in (a0, a1, b0, b1):
+                total += max(0.0, min(a1, b1) - max(a0, b0))
+    steps = sorted((n for n in tree.get("children", []) if n["name"] == "rover.step"), key=lambda n: n["id"])
+    ahead = sum(1 for p, n in zip(steps, steps[1:]) if n["intervals"]["planning"][0] is not None
+                and p["intervals"]["achievement"][1] is not None
+                and n["intervals"]["planning"][0] < p["intervals"]["achievement"][1])
+    return {"plan_overlap_s": round(total, 3), "steps_planned_ahead": ahead}
+
+
+def _start_modules(names: tuple[str, ...], address: str, args: list[str], logs: Path) -> list[subprocess.Popen]:
+    return [procs.start_python(["-m", "rover.modules", n, *args], address=address, log=logs / f"{n}.log")
+            for n in names]
+
+
+def _wait_ready(m: Module, started: dict[str, subprocess.Popen], token: str, logs: Path,
+                timeout: float = 90.0) -> None:
+    """Until every module has written its ready fact; a module that dies raises at once."""
+    deadline = time.monotonic() + timeout
+    waiting = set(started)
+    while waiting:
+        for n in list(waiting):
+            if started[n].poll() is not None:
+                tail = (logs / f"{n}.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"rover.{n} exited with {started[n].returncode}:\n{tail}")
+            try:
+                if m.bb.get(f"rover.{n}.ready")["value"] == token:
+                    waiting.discard(n)
+            except KeyError:
+                pass
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"rover modules not ready after {timeout:g} s: {sorted(waiting)} (logs in {logs})")
+        time.sleep(0.1)
+
+
+def _follow(m: Module, root: int, x0: float, distance: float, progress: bool, label: str) -> dict[str, Any]:
+    """Wait for the traverse, drawing a progress bar from the ``rover.body.pose`` fact."""
+    done: dict[str, Any] = {}
+
+    def waiter() -> None:
+        try:
+            done["doc"] = m.wait(root, timeout=24 * 3600.0)
+        except TaskFailed as e:
+            done["error"] = e
+        except Exception as e:  # central gone, say: reported by the caller
+            done["error"] = e
+
+    th = threading.Thread(target=waiter, name="traverse-wait", daemon=True)
+    th.start()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(distance, 2), unit="m", desc=label,
+                   bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
+    shown = 0.0
+    while th.is_alive():
+        th.join(0.25)
+        if bar is not None:
+            try:
+                here = min(max(m.bb.get("rover.body.pose")["value"][0] - x0, 0.0), distance)
+            except Exception:
+                continue
+            if here > shown:
+                bar.update(round(here - shown, 4))
+                shown = here
+    if bar is not None:
+        bar.close()
+    return done
+
+
+def _ended(state: str, sim: dict[str, Any], plan: dict[str, Any], err: Exception | None) -> str:
+    if state == "achieved":
+        return "distance reached"
+    if sim.get("falls"):
+        return "fall"
+    if sim.get("halted"):
+        return f"halted ({sim['halted']})"
+    return plan.get("ended") or (str(err) if err else state)
+
+
+def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, testbed: str = "walker",
+               out: str | Path = "out/rover", progress: bool = True, connect: str | None = None, *,
+               setup: Callable[[Module], None] | None = None) -> dict[str, Any]:
+    """Walk through central and write the run's outputs to ``out``; returns the metrics.
+
+    ``setup(module)`` is called once the rover's modules are ready, before the goal is
+    posted (tests use it to put an obstacle under a swing).
+    """
+    if terrain not in KINDS:
+        raise ValueError(f"unknown terrain {terrain!r}; expected one of {KINDS}")
+    if testbed not in ("walker", "single-leg"):
+        raise ValueError(f"unknown testbed {testbed!r}; expected 'walker' or 'single-leg'")
+    t_start = time.perf_counter()
+    out = Path(out)
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    token = uuid.uuid4().hex[:12]
+    started: list[subprocess.Popen] = []
+    try:
+        if connect is None:
+            db = logs / "central.db"
+            for suffix in ("", "-wal", "-shm"):
+                Path(str(db) + suffix).unlink(missing_ok=True)
+            port = procs.free_port()
+            address = f"tcp/127.0.0.1:{port}"
+            started.append(procs.start_central(port, db, log=logs / "central.log"))
+        else:
+            address = connect
+        args = ["--terrain", terrain, "--seed", str(seed), "--distance", str(distance), "--testbed", testbed,
+                "--token", token]
+        names = NAMES if testbed == "walker" else ("sim", "planner")
+        mods = _start_modules(names, address, args, logs)
+        started.extend(mods)
+        with Module(f"rover.run-{os.getpid()}", connect=address, timeout=30.0) as m:
+            _wait_ready(m, dict(zip(names, mods)), token, logs)
+            if setup is not None:
+                setup(m)
+            x0 = m.query("rover.state")["pose"][0] if testbed == "walker" else json.loads(m.query("rover.summary"))["x0"]
+            t_goal = time.perf_counter()
+            root = m.expand_goal("rover.traverse", {"x": x0 + distance, "y": 0.0}, label=f"traverse_{token}")
+            done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
+            wall = time.perf_counter() - t_goal
+            tree = m.tree(root)[0]
+            sim = json.loads(m.query("rover.summary"))
+            plan = json.loads(m.query("rover.plan_summary"))
+            mapper = json.loads(m.query("rover.map_summary")) if testbed == "walker" else {}
+            emap = apply_window(None, m.query("rover.map_since", 0))
+    finally:
+        for p in reversed(started):
+            procs.stop(p)
+        procs.close_probes()
+    (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
+    dist = float(sim["distance_m"])
+    ter = terrain_for(terrain, seed, distance)
+    metrics: dict[str, Any] = {
+        "testbed": testbed, "terrain": terrain, "seed": int(seed), "distance_goal_m": float(distance),
+        "distance_m": dist, "steps": sim["steps"], "falls": sim["falls"], "collisions": sim["collisions"],
+        "guarded_stops": sim["guarded_stops"],
+        "ended": _ended(tree["state"], sim, plan, done.get("error")),
+        "map_rmse_m": round(emap.rmse_against(ter), 5),
+        "ms_per_scan": sim["ms_per_scan"], "ms_per_map": mapper.get("ms_per_map", sim.get("ms_per_map", 0.0)),
+        "ms_per_plan": plan["ms_per_plan"] if testbed == "walker" else sim.get("ms_per_plan", 0.0),
+        "scans": sim["scans"], "sim_steps": sim["sim_steps"], "sim_s": sim["sim_s"],
+        "wall_s": round(wall, 3), "wall_s_per_m": round(wall / dist, 3) if dist > 0.05 else None,
+        "max_tilt_deg": sim["max_tilt_deg"], "final_pose": sim["final_pose"],
+        "via": "tca central", "startup_s": round(t_goal - t_start, 3), "task_nodes": len(_walk(tree)),
+        "recoveries": plan.get("recoveries", {}), "constraint_refusals": plan.get("refusals", 0),
+        **planning_overlap(tree),
+    }
+    write_outputs(out, metrics, emap, [tuple(f) for f in sim["footfalls"]], [tuple(p) for p in sim["path_xy"]],
+                  f"{'Walker' if testbed == 'walker' else 'Single-leg rig'} run through tca central")
+    with (out / "report.md").open("a") as f:
+        f.write("\nThe run went through tca central: `rover.sim`, `rover.mapper` and `rover.planner` ran as "
+                "separate processes; `tree.json` is the task tree (traverse -> step goals -> commands), "
+                "`logs/` holds central's database (`tca log --db logs/central.db`) and the modules' output.\n")
+    return metrics
+
+
+def demo(address: str | None, out: str | Path, distance: float = 1.0, terrain: str = "rocky") -> dict[str, Any]:
+    """A short run for `make demo`: prints a few figures and where the report is."""
+    m = run_on_tca(terrain, 0, distance, "walker", out, progress=False, connect=address)
+    print(f"rover: {m['distance_m']} m on {terrain} in {m['steps']} steps, {m['falls']} falls, "
+          f"{m['guarded_stops']} guarded stops, map RMSE {m['map_rmse_m']} m, {m['wall_s']} s "
+          f"({m['task_nodes']} task nodes, {m['steps_planned_ahead']} steps planned ahead)")
+    print(f"rover report: {Path(out) / 'report.md'} (map {Path(out) / 'map.png'}, tree {Path(out) / 'tree.json'})")
+    return m

@@ -1,0 +1,140 @@
+"""Headless Chromium for the viewer: ``screenshot(url, path)`` and a ``browser()`` for tests.
+
+Uses Debian's ``chromium`` and ``chromium-driver`` (``/usr/bin/chromium``,
+``/usr/bin/chromedriver``) through Python selenium; nothing is downloaded (the driver's
+path is given, so Selenium Manager never runs). Without selenium, ``screenshot`` falls
+back to ``chromium --headless --screenshot``.
+
+    from tools.view.screenshot import screenshot
+    screenshot("http://127.0.0.1:8765/", "view.png")          # the whole page, as PNG
+"""
+from __future__ import annotations
+
+import base64
+import contextlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+__all__ = ["screenshot", "browser", "capture", "find_chromium", "find_chromedriver", "missing",
+           "CHROMIUM_FLAGS"]
+
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-dev-shm-usage", "--hide-scrollbars", "--force-device-scale-factor=1"]
+
+
+def _first(paths: list[str | None]) -> str | None:
+    for p in paths:
+        if p and os.path.isfile(p) and os.access(p, os.X_OK):
+            return p
+    return None
+
+
+def find_chromium() -> str | None:
+    """The Chromium binary: $TCA_CHROMIUM, Debian's /usr/bin/chromium, or one on PATH."""
+    return _first([os.environ.get("TCA_CHROMIUM"), "/usr/bin/chromium", "/usr/lib/chromium/chromium",
+                   shutil.which("chromium"), shutil.which("chromium-browser")])
+
+
+def find_chromedriver() -> str | None:
+    """chromedriver: $TCA_CHROMEDRIVER, Debian's /usr/bin/chromedriver, or one on PATH."""
+    return _first([os.environ.get("TCA_CHROMEDRIVER"), "/usr/bin/chromedriver", shutil.which("chromedriver")])
+
+
+def missing() -> str | None:
+    """Why a selenium-driven browser cannot run here, or None when it can."""
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return "python package selenium is not installed (see tools/browser_setup.sh)"
+    if find_chromium() is None:
+        return "chromium is not installed (Debian package chromium; see tools/browser_setup.sh)"
+    if find_chromedriver() is None:
+        return "chromedriver is not installed (Debian package chromium-driver; see tools/browser_setup.sh)"
+    return None
+
+
+@contextlib.contextmanager
+def browser(width: int = 1400, height: int = 1000) -> Iterator[Any]:
+    """A headless Chromium under selenium with a fresh profile; quit on exit."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.options import Options
+    from selenium.webdriver.chrome.service import Service
+
+    why = missing()
+    if why:
+        raise RuntimeError(why)
+    profile = tempfile.mkdtemp(prefix="tca-chromium-")
+    opts = Options()
+    opts.binary_location = find_chromium() or ""
+    for f in CHROMIUM_FLAGS:
+        opts.add_argument(f)
+    opts.add_argument(f"--user-data-dir={profile}")
+    opts.add_argument(f"--window-size={width},{height}")
+    service = Service(executable_path=find_chromedriver(), log_output=subprocess.DEVNULL)
+    os.environ.setdefault("SE_AVOID_STATS", "true")
+    driver = webdriver.Chrome(service=service, options=opts)
+    try:
+        driver.set_page_load_timeout(30)
+        yield driver
+    finally:
+        try:
+            driver.quit()
+        finally:
+            shutil.rmtree(profile, ignore_errors=True)
+
+
+def capture(driver: Any, path: str | os.PathLike, full_page: bool = True) -> Path:
+    """Write what ``driver`` shows to ``path`` as PNG (the whole page, not just the window)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not full_page:
+        driver.save_screenshot(str(path))
+        return path
+    m = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})
+    size = m.get("cssContentSize") or m.get("contentSize")
+    clip = {"x": 0, "y": 0, "width": max(1, int(size["width"])), "height": max(1, int(size["height"])), "scale": 1}
+    shot = driver.execute_cdp_cmd("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True,
+                                                             "clip": clip})
+    path.write_bytes(base64.b64decode(shot["data"]))
+    return path
+
+
+def screenshot(url: str, path: str | os.PathLike, *, width: int = 1400, height: int = 1000,
+               wait_for: str = "body[data-ready='1']", settle: float = 1.5, timeout: float = 20.0,
+               full_page: bool = True) -> Path:
+    """Load ``url`` in headless Chromium and save a PNG of the page to ``path``.
+
+    Waits for the CSS selector ``wait_for`` (the viewer marks its body ready after its first
+    poll), then ``settle`` seconds more so live parts are drawn. Returns the path."""
+    path = Path(path)
+    try:
+        import selenium  # noqa: F401
+    except ImportError:
+        return _screenshot_cli(url, path, width, height, timeout)
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    with browser(width, height) as d:
+        d.get(url)
+        if wait_for:
+            WebDriverWait(d, timeout).until(lambda drv: drv.find_elements(By.CSS_SELECTOR, wait_for))
+        time.sleep(settle)
+        return capture(d, path, full_page=full_page)
+
+
+def _screenshot_cli(url: str, path: Path, width: int, height: int, timeout: float) -> Path:
+    chromium = find_chromium()
+    if chromium is None:
+        raise RuntimeError("chromium is not installed (Debian package chromium)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="tca-chromium-") as profile:
+        subprocess.run([chromium, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", f"--window-size={width},{height}",
+                        f"--screenshot={path}", "--virtual-time-budget=4000", url],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout + 30, check=True)
+    return path
