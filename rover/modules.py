@@ -73,6 +73,9 @@ WINDOW = ("{version: int, x0: double, y0: double, res: double, ny: int, nx: int,
 BODY = "{step: int, move: boolean, target: [double:6]}"
 TILT_LIMIT_DEG = 15.0
 GUARDED = ("guarded_stop", "early_contact", "no_ground")
+#: The sim refuses to lift a leg when the other feet hold the centre of mass closer than
+#: this to their polygon's edge (the planner's blackboard limit is twice as strict).
+MIN_LIFT_MARGIN = 0.02
 
 
 @dataclass(frozen=True)
@@ -154,6 +157,7 @@ class Sim:
         self.halted = ""
         self.scans: dict[int, Any] = {}
         self.next_id = 1
+        self.last_cmd_scan = 0  # the scan of the last rover.scan command (what rover.map fuses)
         self.fell = False
         self.guarded_stops = self.collisions = self.steps = 0
         self.max_tilt = 0.0
@@ -162,31 +166,44 @@ class Sim:
         self.trap: dict[str, Any] | None = None
         self.footfalls: list[tuple[float, float]] = []
         self.terrain = terrain_for(cfg.terrain, cfg.seed, cfg.distance, cfg.start_x)
+        if cfg.testbed == "single-leg":
+            self._make_rig()
+        else:
+            self._make_walker()
+        pose = self.robot.body_pose()
+        self.x0 = self._x(pose)
+        self.path: list[tuple[float, float]] = [(self.x0, float(pose.y))]
+        self._register()
+
+    def _x_range(self, behind: float) -> tuple[float, float]:
         xmin, xmax, _, _ = self.terrain.extent
+        c = self.cfg
+        return max(xmin, c.start_x - behind), min(xmax, c.start_x + c.distance + 3.0)
+
+    def _make_walker(self) -> None:
+        """The walker (as rover.run.walk sets it up) and a scanner without a map."""
         from rover.laser import LaserScanner
 
-        if cfg.testbed == "single-leg":
-            from rover.single_leg import SingleLegRig
+        self.params = GaitParams()
+        self.robot: Any = SimWalker(self.terrain, start=(self.cfg.start_x, 0.0), x_range=self._x_range(3.0))
+        self.robot.on_tick = lambda w: self._publish(w.body_pose())
+        self.perception = Perception(LaserScanner(self.terrain, seed=self.cfg.seed), None,  # type: ignore[arg-type]
+                                     self.params)
 
-            self.params = GaitParams(scanner_mount=(0.3, 0.0, 0.35))
-            self.robot: Any = SingleLegRig(self.terrain, start_x=cfg.start_x,
-                                           x_range=(max(xmin, cfg.start_x - 2.0), min(xmax, cfg.start_x + cfg.distance + 3.0)))
-            emap = ElevationMap(map_extent(self.terrain, cfg.start_x, cfg.distance), self.terrain.resolution)
-            self.perception = Perception(LaserScanner(self.terrain, seed=cfg.seed), emap, self.params)
-            self.perception.survey(self.robot.body_pose())
-            self.hazards: list[Hazard] = []
-            self.idle = 0
-            self.plan_ms: list[float] = []
-        else:
-            self.params = GaitParams()
-            self.robot = SimWalker(self.terrain, start=(cfg.start_x, 0.0),
-                                   x_range=(max(xmin, cfg.start_x - 3.0), min(xmax, cfg.start_x + cfg.distance + 3.0)))
-            self.robot.on_tick = lambda w: self._publish(w.body_pose())
-            self.perception = Perception(LaserScanner(self.terrain, seed=cfg.seed), None, self.params)  # type: ignore[arg-type]
-        pose = self.robot.body_pose()
-        self.x0 = float(self._x(pose))
-        self.path: list[tuple[float, float]] = [(self._x(pose), float(pose.y))]
-        self._register()
+    def _make_rig(self) -> None:
+        """The single-leg rig with its own perception and map (as rover.single_leg.run_rig)."""
+        from rover.laser import LaserScanner
+        from rover.single_leg import SingleLegRig
+
+        c = self.cfg
+        self.params = GaitParams(scanner_mount=(0.3, 0.0, 0.35))
+        self.robot = SingleLegRig(self.terrain, start_x=c.start_x, x_range=self._x_range(2.0))
+        emap = ElevationMap(map_extent(self.terrain, c.start_x, c.distance), self.terrain.resolution)
+        self.perception = Perception(LaserScanner(self.terrain, seed=c.seed), emap, self.params)
+        self.perception.survey(self.robot.body_pose())
+        self.hazards: list[Hazard] = []
+        self.idle = 0
+        self.plan_ms: list[float] = []
 
     def _x(self, pose: BodyPose) -> float:
         return float(self.robot.carriage_x()) if self.cfg.testbed == "single-leg" else float(pose.x)
@@ -200,13 +217,15 @@ class Sim:
         m.handler("rover.scan_points", format="int", reply_format=POINTS)(self.scan_points)
         m.handler("rover.move_leg", cls="command", format="string")(self.move_leg)
         m.handler("rover.move_body", cls="command", format=BODY)(self.move_body)
-        m.handler("rover.halt", cls="command", format="string", resource="rover.sim.reflex", inline=True)(self.halt_cmd)
+        m.handler("rover.halt", cls="command", format="string", resource="rover.sim.reflex",
+                  inline=True)(self.halt_cmd)
         m.handler("rover.summary", reply_format="string")(self.summary)
         m.handler("rover.obstacle_on_swing", format="string", reply_format="boolean")(self.obstacle_on_swing)
         if self.cfg.testbed == "single-leg":
+            ny, nx = self.perception.map.shape
             m.handler("rover.rig_cycle", cls="command", format="int")(self.rig_cycle)
             m.handler("rover.map_since", format="int", reply_format=WINDOW)(
-                lambda v: map_window(self.perception.map, 1, (0, self.perception.map.shape[0], 0, self.perception.map.shape[1])))
+                lambda v: map_window(self.perception.map, 1, (0, ny, 0, nx)))
 
     # -- facts ---------------------------------------------------------------------------
     def _publish(self, pose: BodyPose) -> None:
@@ -239,16 +258,17 @@ class Sim:
         return sid
 
     def scan_cmd(self, req: dict[str, Any]) -> None:
-        self._scan(req)
+        self.last_cmd_scan = self._scan(req)
 
     def look(self, req: dict[str, Any]) -> int:
         return self._scan(req)
 
     def scan_points(self, sid: int) -> dict[str, Any]:
-        s = self.scans[sid if sid > 0 else max(self.scans)]
+        """Scan ``sid``'s points (<= 0: the last rover.scan command's)."""
+        sid = sid if sid > 0 else self.last_cmd_scan
+        s = self.scans[sid]
         pts = s.points.astype(np.float32).ravel()
-        return {"id": sid if sid > 0 else max(self.scans), "origin": [float(v) for v in s.origin],
-                "n": int(pts.size), "pts": _b64(pts)}
+        return {"id": sid, "origin": [float(v) for v in s.origin], "n": int(pts.size), "pts": _b64(pts)}
 
     def summary(self, _: Any) -> str:
         pose = self.robot.body_pose()
@@ -312,10 +332,7 @@ class Sim:
             return "out_of_reach"
         soles = w.soles_world()
         others = [j for j in range(len(w.legs)) if j != k]
-        margin = stability_margin(soles[others, :2], w.com_xy())
-        log.info("step %s: lifting leg %d with support margin %.3f (planned %.3f)", d.get("step"), k, margin,
-                 d.get("margin", float("nan")))
-        if margin < 0.0:
+        if stability_margin(soles[others, :2], w.com_xy()) < MIN_LIFT_MARGIN:
             return "unstable"
         return ""
 
@@ -409,10 +426,11 @@ class Sim:
             self.footfalls.append((cyc.footfall.x, cyc.footfall.y))
         self.path.append((self.robot.carriage_x(), 0.0))
         self.idle = self.idle + 1 if cyc.advance < 0.01 else 0
-        self.m.bb.set("rover.body.pose", [round(self.robot.carriage_x(), 4), 0.0, 0.0, 0.0, 0.0, 0.0], wait=False)
+        self.m.bb.set("rover.body.pose", [round(self.robot.carriage_x(), 4)] + [0.0] * 5, wait=False)
         self.m.bb.set("rover.rig.idle", self.idle, wait=False)
         if self.idle >= 5:
-            self.m.fail(f"the rig made no progress: {cyc.reason}", {"reason": cyc.reason if not cyc.ok else "no progress"})
+            self.m.fail(f"the rig made no progress: {cyc.reason}",
+                        {"reason": cyc.reason if not cyc.ok else "no progress"})
 
 
 # ============================================================================ rover.mapper
@@ -504,18 +522,20 @@ class StateView:
 
 
 class RemotePerception(Perception):
-    """Perception whose scans are the sim's (query ``rover.look``), fused by the mapper,
-    read back into a local replica of the map (``rover.map_since``)."""
+    """Perception whose scans are the sim's (query ``rover.look``), fused by the mapper
+    (query ``rover.fuse``) and read back into a local replica of the map (``rover.map_since``)."""
 
     def __init__(self, m: Module, params: GaitParams) -> None:
         self.m = m
-        self.version = 0
-        super().__init__(None, apply_window(None, m.query("rover.map_since", 0)), params)  # type: ignore[arg-type]
+        w = m.query("rover.map_since", 0)
+        self.version = int(w["version"])
+        super().__init__(None, apply_window(None, w), params)  # type: ignore[arg-type]
 
     def refresh(self) -> dict[str, np.ndarray]:
+        """Bring the replica up to date; its layers."""
         w = self.m.query("rover.map_since", self.version)
         apply_window(self.map, w)
-        self.version = w["version"]
+        self.version = int(w["version"])
         return self.map.layers()
 
     def scan_and_fuse(self, pose: BodyPose, yaw_offset: float = 0.0,
@@ -535,12 +555,9 @@ class Planner:
         self.m, self.cfg = m, cfg
         self.params = GaitParams()
         self.view = StateView()
-        self.perception: RemotePerception | None = None
-        self.gait: Gait | None = None
-        self.tag = ""
-        self.root = 0
-        self.goal = (0.0, 0.0)
-        self.limit = 0
+        self._perception: RemotePerception | None = None
+        self._gait: Gait | None = None
+        self.tag, self.root, self.goal, self.limit = "", 0, (0.0, 0.0), 0
         self.pred: RoverState | None = None
         self.x_before: dict[int, float] = {}
         self.plan_ms: dict[int, float] = {}
@@ -548,24 +565,36 @@ class Planner:
         self.recoveries: Counter[str] = Counter()
         self.refusals: list[str] = []
         self.ended = ""
-        goal = {"cls": "goal"}
-        m.handler("rover.traverse", format="{x: double, y: double}", **goal)(self.traverse)
-        m.handler("rover.survey", **goal)(self.survey)
-        m.handler("rover.step", format="int", **goal)(self.step)
-        m.handler("rover.body", format="int", **goal)(self.body)
+        m.handler("rover.traverse", cls="goal", format="{x: double, y: double}")(self.traverse)
+        m.handler("rover.survey", cls="goal")(self.survey)
+        m.handler("rover.step", cls="goal", format="int")(self.step)
+        m.handler("rover.body", cls="goal", format="int")(self.body)
         m.handler("rover.plan_summary", reply_format="string")(self.summary)
         m.on_failure("rover.move_leg")(self.on_leg_failure)
 
+    @property
+    def gait(self) -> Gait:
+        """The gait state of the traverse being planned (hazards, stall, side-step, layers)."""
+        if self._gait is None:
+            raise RuntimeError("no traverse yet")
+        return self._gait
+
+    @property
+    def perception(self) -> RemotePerception:
+        if self._perception is None:
+            raise RuntimeError("no traverse yet")
+        return self._perception
+
     def constraints(self) -> dict[str, str]:
         """The rover's limits, as blackboard constraints (id -> expression)."""
-        c = {}
+        prm, c = self.params, {}
         for leg in WALKER_LEGS:
-            k = leg.index
+            k, lim = leg.index, leg.shoulder_limit
             c[f"rover_leg{k}_reach"] = f"{leg.radial_min} <= rover.leg.{k}.reach <= {leg.radial_max}"
-            c[f"rover_leg{k}_shoulder"] = f"{-leg.shoulder_limit:.6f} <= rover.leg.{k}.shoulder <= {leg.shoulder_limit:.6f}"
-        c["rover_swing_clearance"] = f"rover.swing.clearance >= {self.params.swing_clearance - 1e-3:g}"
-        c["rover_lift_margin"] = f"rover.lift.margin >= {0.5 * self.params.margin_lift:g}"
-        c["rover_step_margin"] = f"rover.step.margin >= {self.params.margin_lift - 1e-3:g}"
+            c[f"rover_leg{k}_shoulder"] = f"{-lim:.6f} <= rover.leg.{k}.shoulder <= {lim:.6f}"
+        c["rover_swing_clearance"] = f"rover.swing.clearance >= {prm.swing_clearance - 1e-3:g}"
+        c["rover_lift_margin"] = f"rover.lift.margin >= {0.5 * prm.margin_lift:g}"
+        c["rover_step_margin"] = f"rover.step.margin >= {prm.margin_lift - 1e-3:g}"
         return c
 
     def install(self) -> None:
@@ -581,12 +610,13 @@ class Planner:
 
     # -- helpers ---------------------------------------------------------------------------
     def _check(self, facts: dict[str, float]) -> bool:
-        """Write a choice's figures; False if the blackboard refused one (a limit)."""
+        """Write a choice's figures (pipelined); False if the blackboard refused one."""
         from blackboard import Inconsistent
 
-        pend = [(k, self.m.bb.set(k, round(float(max(v, -10.0)), 5), wait=False)) for k, v in facts.items()]
+        vals = {k: float(v) if math.isfinite(float(v)) else -10.0 for k, v in facts.items()}  # NaN: refused
+        pend = [self.m.bb.set(k, round(max(v, -10.0), 5), wait=False) for k, v in vals.items()]
         ok = True
-        for k, p in pend:
+        for p in pend:
             try:
                 p.result(10.0)
             except Inconsistent as e:
@@ -596,13 +626,14 @@ class Planner:
         return ok
 
     def actual(self) -> RoverState:
+        """The measured state, from the sim."""
         s = self.m.query("rover.state")
         return RoverState(BodyPose(*s["pose"]), np.array(s["soles"], dtype=float), np.array(s["com"], dtype=float))
 
     def _layers(self, state: RoverState) -> dict[str, np.ndarray]:
         self.view.s = state
-        self.gait.layers = self.perception.refresh()  # type: ignore[union-attr]
-        return self.gait.layers  # type: ignore[union-attr]
+        self.gait.layers = self.perception.refresh()
+        return self.gait.layers
 
     def _add_ms(self, step: int, ms: float) -> None:
         self.plan_ms[step] = self.plan_ms.get(step, 0.0) + ms
@@ -612,10 +643,10 @@ class Planner:
         """Walk to (x, y): monitors, a survey, then step goals (each posts the next)."""
         self.root, self.tag, self.goal = ctx.node, f"t{ctx.node}", (p["x"], p["y"])
         state = self.actual()
-        self.perception = RemotePerception(self.m, self.params)
+        self._perception = RemotePerception(self.m, self.params)
         self.view.s = state
-        self.gait = Gait(self.view, self.perception, self.params, y_ref=p["y"])  # type: ignore[arg-type]
-        self.limit = int(max(p["x"] - state.pose.x, 0.0) / 0.02) + 60
+        self._gait = Gait(self.view, self._perception, self.params, y_ref=p["y"])  # type: ignore[arg-type]
+        self.limit = int(max(p["x"] - state.pose.x, 0.0) / 0.02) + 60  # as rover.run.walk
         self.pred, self.no_progress, self.ended = None, 0, ""
         m, t = self.m, self.tag
         m.expr_monitor(f"rover.body.tilt_deg > {TILT_LIMIT_DEG:g}",
@@ -631,30 +662,30 @@ class Planner:
             self.m.execute_command("rover.map", -1)
 
     def step(self, k: int) -> None:
-        """Plan step k (leg, footfall, support shift, swing) and expand its commands."""
-        t = self.tag
+        """Plan step k (leg, footfall, support shift, swing) and expand its commands; it runs
+        while step k-1's body moves, from the pose that move will reach."""
+        t, m = self.tag, self.m
         state = self.pred if (k > 1 and self.pred is not None) else self.actual()
         if state.predicted and state.pose.x >= self.goal[0]:
-            self.m.wait(f"{t}s{k - 1}")  # arrived, unless the last body move fell short
+            m.wait(f"{t}s{k - 1}")  # arrived, unless the last body move fell short
             state = self.actual()
         if state.pose.x >= self.goal[0]:
             return
         for why, bad in (("step limit", k > self.limit), ("no progress", self.no_progress >= 30)):
             if bad:
                 self.ended = why
-                self.m.fail(why)
+                m.fail(why)
         self._layers(state)
         plan = self.plan_leg(state, k, first=True)
-        if plan is None and state.predicted:
-            self.m.wait(f"{t}s{k - 1}")
+        if plan is None and state.predicted:  # try again once the body stands where it stops
+            m.wait(f"{t}s{k - 1}")
             state = self.actual()
             self._layers(state)
             plan = self.plan_leg(state, k, first=False)
         if plan is None:
             self.ended = "stuck"
-            self.m.fail("stuck: no leg has a footfall the limits allow")
+            m.fail("stuck: no leg has a footfall the limits allow")
         self.x_before[k] = state.pose.x
-        m = self.m
         m.execute_command("rover.scan", {"yaw": 0.0, "tilt": -1.0})
         m.execute_command("rover.map", -1)
         m.execute_command("rover.move_leg", json.dumps(plan))
@@ -663,28 +694,28 @@ class Planner:
                       constraints=[f"end({t}b{k}.planning) <= start({t}s{k + 1}.planning)"])
 
     def body(self, k: int) -> None:
-        """Plan the body move of step k on the measured state (stability LP)."""
+        """Plan the body move of step k on the measured state (the stability LP)."""
         g, prm = self.gait, self.params
         state = self.actual()
         layers = self._layers(state)
-        y_ref = g.sidestep[0] if g.sidestep is not None else g.y_ref  # type: ignore[union-attr]
+        y_ref = g.sidestep[0] if g.sidestep is not None else g.y_ref
         t0 = time.perf_counter()
-        planned = plan_body(self.view, layers, self.perception.map, prm, y_ref)  # type: ignore[arg-type, union-attr]
+        planned = plan_body(self.view, layers, self.perception.map, prm, y_ref)  # type: ignore[arg-type]
         self._add_ms(k, (time.perf_counter() - t0) * 1e3)
         if planned is not None and not self._check({"rover.step.margin": planned[1]}):
             planned = None
         target = self._reachable(state, planned[0]) if planned is not None else state.pose
         self.m.execute_command("rover.move_body", {"step": k, "move": planned is not None, "target": _pose6(target)})
         dx = target.x - self.x_before.get(k, state.pose.x)
-        g.stalled = g.stalled + 1 if dx < prm.stall_dx else 0  # type: ignore[union-attr]
+        g.stalled = g.stalled + 1 if dx < prm.stall_dx else 0  # as Gait.step, on the planned advance
         self.no_progress = self.no_progress + 1 if dx < 0.005 else 0
         d = np.array([target.x - state.pose.x, target.y - state.pose.y])
         self.pred = RoverState(target, state.soles, state.com + d, predicted=True)
 
     @staticmethod
     def _reachable(state: RoverState, target: BodyPose) -> BodyPose:
-        """The part of a body move the stance legs allow, as execute_body_move shortens it
-        (so the sim runs all of the command and the prediction holds)."""
+        """The part of a body move the stance legs allow, shortened as execute_body_move
+        would (so the sim runs all of the command and the prediction holds)."""
         a0, a1 = np.array(_pose6(state.pose)), np.array(_pose6(target))
         for frac in (1.0, 0.75, 0.5, 0.25):
             cand = BodyPose(*(a0 + frac * (a1 - a0)))
@@ -693,46 +724,48 @@ class Planner:
         return state.pose
 
     # -- leg choice (Gait.step's choice, with the limits checked in the blackboard) ----------
-    def _choose(self, order: list[int], state: RoverState, cache: dict[int, Any], step: int) -> tuple[int, Footfall] | None:
-        g, prm = self.gait, self.params
-        pose, soles = state.pose, state.soles
-        choice, fallback = None, None
+    def _choose(self, order: list[int], state: RoverState, cache: dict[int, Footfall | None],
+                step: int) -> tuple[int, Footfall] | None:
+        """Gait.step's rule: the first leg whose new foothold lets the body advance at least
+        ``min_gain``, else the best of the rest."""
+        g, prm, pose, soles = self.gait, self.params, state.pose, state.soles
+        fallback: tuple[float, int, Footfall] | None = None
         for rank, k in enumerate(order):
             if k not in cache:
-                ff, ms = g._find_footfall(k, pose, soles[k], soles)  # type: ignore[union-attr]
+                cache[k], ms = g._find_footfall(k, pose, soles[k], soles)
                 self._add_ms(step, ms)
-                cache[k] = ff
             ff = cache[k]
             if ff is None:
-                g.failed_legs.add(k)  # type: ignore[union-attr]
+                g.failed_legs.add(k)
                 continue
-            g.failed_legs.discard(k)  # type: ignore[union-attr]
-            gain = g._gain(k, ff, pose, soles)  # type: ignore[union-attr]
-            if gain < prm.min_gain and rank == 0:
+            g.failed_legs.discard(k)
+            gain = g._gain(k, ff, pose, soles)
+            if gain < prm.min_gain and rank == 0:  # the bottleneck leg: look at its region
                 leg = WALKER_LEGS[k]
-                g.layers = self.perception.look_at(pose, nominal_foothold(leg, pose, prm))  # type: ignore
+                g.layers = self.perception.look_at(pose, nominal_foothold(leg, pose, prm))
                 t0 = time.perf_counter()
-                ff2 = choose_footfall(g.layers, self.perception.map, leg, pose, soles[k],  # type: ignore
-                                      g._avoid(k, soles), g._params_now())  # type: ignore[union-attr]
+                ff2 = choose_footfall(g.layers, self.perception.map, leg, pose, soles[k], g._avoid(k, soles),
+                                      g._params_now())
                 self._add_ms(step, (time.perf_counter() - t0) * 1e3)
-                if ff2 is not None and g._gain(k, ff2, pose, soles) > gain:  # type: ignore[union-attr]
-                    ff, gain = ff2, g._gain(k, ff2, pose, soles)  # type: ignore[union-attr]
+                if ff2 is not None and g._gain(k, ff2, pose, soles) > gain:
+                    ff, gain = ff2, g._gain(k, ff2, pose, soles)
                     cache[k] = ff
             if gain >= prm.min_gain:
                 return k, ff
             if fallback is None or gain > fallback[0]:
                 fallback = (gain, k, ff)
-        return (fallback[1], fallback[2]) if fallback is not None else choice
+        return (fallback[1], fallback[2]) if fallback is not None else None
 
     def plan_leg(self, state: RoverState, step: int, first: bool) -> dict[str, Any] | None:
-        """The next leg move from ``state``: leg, footfall, support shift and swing."""
+        """The next leg move from ``state`` (leg, footfall, support shift, swing) as the
+        ``rover.move_leg`` message; a leg whose plan the blackboard refuses is passed over."""
         g = self.gait
         self.view.s = state
         order = choose_leg(WALKER_LEGS, state.soles, state.pose, state.com, self.params)
         if first:
-            g._update_sidestep(state.pose, order[0] if order else 0)  # type: ignore[union-attr]
-        order = [k for k in order if k not in g.failed_legs] + [k for k in order if k in g.failed_legs]  # type: ignore
-        cache: dict[int, Any] = {}
+            g._update_sidestep(state.pose, order[0] if order else 0)
+        order = [k for k in order if k not in g.failed_legs] + [k for k in order if k in g.failed_legs]
+        cache: dict[int, Footfall | None] = {}
         while order:
             choice = self._choose(order, state, cache, step)
             if choice is None:
@@ -746,82 +779,85 @@ class Planner:
     def _finish(self, k: int, ff: Footfall, state: RoverState, step: int) -> dict[str, Any] | None:
         """Support shift (as Gait._secure_support), swing QP, limit checks; None if refused."""
         g, prm = self.gait, self.params
-        leg, pose, soles, com = WALKER_LEGS[k], state.pose, state.soles, state.com
+        pose, soles, com = state.pose, state.soles, state.com
         others = [j for j in range(len(WALKER_LEGS)) if j != k]
         t0 = time.perf_counter()
         margin = stability_margin(soles[others, :2], com)
         shift = None
         if margin < prm.margin_lift:
-            mv = plan_body_move(pose.position[:2], pose.yaw, com, {j: soles[j] for j in range(len(soles))},
-                                WALKER_LEGS, [(others, prm.margin_lift)], max_step=prm.max_body_step,
-                                y_ref=None, limits=prm.reach)
+            mv = plan_body_move(pose.position[:2], pose.yaw, com, dict(enumerate(soles)), WALKER_LEGS,
+                                [(others, prm.margin_lift)], max_step=prm.max_body_step, y_ref=None,
+                                limits=prm.reach)
             if mv is not None:
                 pose, com = pose.moved(dx=mv.dx, dy=mv.dy), com + mv.delta
                 shift = _pose6(pose)
                 margin = stability_margin(soles[others, :2], com)
                 if math.hypot(mv.dx, mv.dy) > 0.01:
-                    ff2, ms = g._find_footfall(k, pose, soles[k], soles)  # type: ignore[union-attr]
+                    ff2, ms = g._find_footfall(k, pose, soles[k], soles)
                     self._add_ms(step, ms)
                     ff = ff2 if ff2 is not None else ff
-        q = leg_ik(leg, pose.to_body(ff.xyz))
-        swing = plan_leg_swing(g.layers, self.perception.map, leg, soles[k] + np.array([0.0, 0.0, prm.lift]),  # type: ignore
-                               ff, g.hazards, prm)  # type: ignore[union-attr]
         self._add_ms(step, (time.perf_counter() - t0) * 1e3)
-        if not self._check({f"rover.leg.{k}.reach": q[1], f"rover.leg.{k}.shoulder": q[0],
-                            "rover.lift.margin": margin, "rover.swing.clearance": swing.min_clearance}):
-            return None
-        msg = self._leg_msg(step, k, ff, swing, pose, shift, soles[k])
-        msg["margin"] = float(margin)
+        msg = self._swing_msg(step, k, ff, RoverState(pose, soles, com), soles[k] + [0.0, 0.0, prm.lift],
+                              soles[k], {"rover.lift.margin": margin})
+        if msg is not None:
+            msg.update(shift=shift, margin=float(margin))
         return msg
 
-    def _leg_msg(self, step: int, k: int, ff: Footfall, swing: Any, pose: BodyPose, shift: list[float] | None,
-                 sole0: np.ndarray, put_back: bool = False) -> dict[str, Any]:
+    def _swing_msg(self, step: int, k: int, ff: Footfall, state: RoverState, here: np.ndarray,
+                   sole0: np.ndarray, extra: dict[str, float] | None = None,
+                   put_back: bool = False) -> dict[str, Any] | None:
+        """Plan the swing from ``here`` to ``ff`` (clearance QP) and check the reach and the
+        clearance in the blackboard; the ``rover.move_leg`` message, or None if refused."""
+        g, leg = self.gait, WALKER_LEGS[k]
+        t0 = time.perf_counter()
+        swing = plan_leg_swing(g.layers, self.perception.map, leg, np.asarray(here, dtype=float), ff, g.hazards,
+                               self.params)
+        q = leg_ik(leg, state.pose.to_body(ff.xyz))
+        self._add_ms(step, (time.perf_counter() - t0) * 1e3)
+        facts = {f"rover.leg.{k}.reach": q[1], f"rover.leg.{k}.shoulder": q[0],
+                 "rover.swing.clearance": swing.min_clearance, **(extra or {})}
+        if not put_back and not self._check(facts):
+            return None
         return {"step": step, "leg": k, "target": [ff.x, ff.y, ff.z], "score": ff.score, "put_back": put_back,
-                "swing": np.asarray(swing.xyz).tolist(), "shift": shift, "plan_pose": _pose6(pose),
+                "swing": np.asarray(swing.xyz).tolist(), "shift": None, "plan_pose": _pose6(state.pose),
                 "sole0": [float(v) for v in sole0], "contact_monitor": f"{self.tag}contact"}
 
     # -- failures --------------------------------------------------------------------------
     def on_leg_failure(self, f: dict[str, Any]) -> dict[str, Any]:
-        """A leg move failed: after a guarded stop mark the hazard and choose a new footfall
-        from where the foot stopped (or put it back); after a plan/pose mismatch replan."""
+        """A leg move failed.  After a guarded stop: mark the hazard (as Gait._swing_leg) and
+        retry with a new footfall chosen from where the foot stopped, or put the foot back;
+        after a plan that did not fit the real pose: replan from the measured state."""
         d = f.get("data") or {}
-        reason = d.get("reason", "")
-        step = int(d.get("step") or 0)
+        reason, step = d.get("reason", ""), int(d.get("step") or 0)
         g, prm = self.gait, self.params
         if reason in GUARDED:
             self.recoveries[reason] += 1
             cp = d.get("contact") or d["target"]
-            g.hazards.append(Hazard(float(cp[0]), float(cp[1]), float(max(cp[2], d["sole"][2]) + prm.hazard_height)))  # type: ignore
+            g.hazards.append(Hazard(float(cp[0]), float(cp[1]), float(max(cp[2], d["sole"][2]) + prm.hazard_height)))
             if reason == "no_ground":
-                g.hazards.append(Hazard(*[float(v) for v in d["target"]]))  # type: ignore[union-attr]
+                g.hazards.append(Hazard(*[float(v) for v in d["target"]]))
             if d.get("put_back"):
                 self.ended = "stuck_in_air"
                 return {"action": "bypass", "reason": "the foot cannot go back either"}
-            k = int(d["leg"])
+            k, sole0 = int(d["leg"]), np.array(d["sole0"], dtype=float)
             state = self.actual()
             self._layers(state)
-            t0 = time.perf_counter()
-            target = None
-            if f["retries"] + 1 <= prm.max_retries:
-                target = choose_footfall(g.layers, self.perception.map, WALKER_LEGS[k], state.pose,  # type: ignore
-                                         state.soles[k], g._avoid(k, state.soles), g._params_now())  # type: ignore
+            here = state.soles[k]
             msg = None
-            if target is not None:
-                swing = plan_leg_swing(g.layers, self.perception.map, WALKER_LEGS[k], state.soles[k], target,  # type: ignore
-                                       g.hazards, prm)  # type: ignore[union-attr]
-                q = leg_ik(WALKER_LEGS[k], state.pose.to_body(target.xyz))
-                if self._check({f"rover.leg.{k}.reach": q[1], f"rover.leg.{k}.shoulder": q[0],
-                                "rover.swing.clearance": swing.min_clearance}):
-                    msg = self._leg_msg(step, k, target, swing, state.pose, None, np.array(d["sole0"]))
+            if f["retries"] + 1 <= prm.max_retries:
+                t0 = time.perf_counter()
+                target = choose_footfall(g.layers, self.perception.map, WALKER_LEGS[k], state.pose, here,
+                                         g._avoid(k, state.soles), g._params_now())
+                self._add_ms(step, (time.perf_counter() - t0) * 1e3)
+                if target is not None:
+                    msg = self._swing_msg(step, k, target, state, here, sole0)
             if msg is None:  # nothing better: back to the lift-off spot, which held before
-                back = Footfall(k, *[float(v) for v in d["sole0"]], 0.0, {"put_back": 1.0})
-                swing = plan_leg_swing(g.layers, self.perception.map, WALKER_LEGS[k], state.soles[k], back,  # type: ignore
-                                       g.hazards, prm)  # type: ignore[union-attr]
-                msg = self._leg_msg(step, k, back, swing, state.pose, None, np.array(d["sole0"]), put_back=True)
+                back = Footfall(k, *[float(v) for v in sole0], 0.0, {"put_back": 1.0})
+                msg = self._swing_msg(step, k, back, state, here, sole0, put_back=True)
                 self.recoveries["put_back"] += 1
-            self._add_ms(step, (time.perf_counter() - t0) * 1e3)
-            return {"action": "retry", "data": json.dumps(msg), "reason": "new footfall after a guarded stop"
-                    if not msg["put_back"] else "foot put back"}
+            assert msg is not None
+            why = "foot put back" if msg["put_back"] else "new footfall after a guarded stop"
+            return {"action": "retry", "data": json.dumps(msg), "reason": why}
         if reason in ("pose_changed", "out_of_reach", "unstable") and f["retries"] < 3:
             self.recoveries[reason] += 1
             state = self.actual()
@@ -837,7 +873,7 @@ class Planner:
         return json.dumps({"ms_per_plan": round(float(np.mean(ms)), 3) if ms else 0.0, "steps_planned": len(ms),
                            "recoveries": dict(self.recoveries), "refusals": len(self.refusals),
                            "refused": self.refusals[-5:], "ended": self.ended,
-                           "hazards": len(self.gait.hazards) if self.gait else 0})
+                           "hazards": len(self._gait.hazards) if self._gait else 0})
 
 
 class RigPlanner:

@@ -246,15 +246,17 @@ def _browser_missing() -> str | None:
     return missing()
 
 
-@pytest.mark.skipif(_browser_missing() is not None, reason=f"no browser: {_browser_missing()}")
 def test_page_in_headless_chromium(central, module_factory, viewer, tmp_path):
+    # make test installs the browser (tools/setup.sh); a missing one is a failure, not a skip
+    missing = _browser_missing()
+    assert missing is None, f"no browser: {missing}"
     from selenium.common.exceptions import StaleElementReferenceException, WebDriverException
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
     from tools.view.screenshot import browser, capture, screenshot
 
-    make_robot(module_factory, move_time=1.5)
+    make_robot(module_factory, move_time=3.0)  # g1 (4 moves, after m0's) outlives the test's clicks
     user = module_factory("user").connect()
     asker = module_factory("asker").connect()
     user.bb.set("rover.speed", 0.3)

@@ -127,7 +127,7 @@ def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import cli_bb, cli_bench, cli_tree
+    from . import cli_bb, cli_bench, cli_tree, cli_view
 
     parser = argparse.ArgumentParser(
         prog="tca", description="tca: a task control architecture for robots, with a global constraint "
@@ -165,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cli_bb.add_parser(sub, _common)
     cli_tree.add_parsers(sub, _common)
+    cli_view.add_parsers(sub, _common)
     cli_bench.add_parser(sub)
     from . import cli_hero, cli_rover
 

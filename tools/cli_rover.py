@@ -1,8 +1,89 @@
-"""`tca rover ...`: the rover testbed from the command line (being built)."""
+"""`tca rover run ...` (the rover through central) and the `tca bench terrain` subcommand.
+
+Heavy imports (numpy, pybullet, open3d) happen only when a command runs, so building
+the `tca` parser stays cheap.
+"""
 from __future__ import annotations
 
+import argparse
+import json
+from pathlib import Path
 from typing import Any, Callable
+
+__all__ = ["add_parsers", "add_bench", "cmd_run", "cmd_bench_terrain", "TERRAINS"]
+
+TERRAINS = ("flat", "rocky", "slope", "ditch", "steps")  # rover.terrain.KINDS, without importing numpy
+BENCH_TARGETS = {"fuse_100k_p50_ms": 5.0, "footfall_p50_ms": 20.0}
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run the rover's modules through central; print the figures and where the report is."""
+    from rover.tca_run import run_on_tca
+
+    m = run_on_tca(args.terrain, args.seed, args.distance, args.testbed, args.out, progress=not args.quiet,
+                   connect=args.connect)
+    out = Path(args.out)
+    if args.json:
+        print(json.dumps(m, indent=2))
+    else:
+        print(f"{m['testbed']} on {m['terrain']} (seed {m['seed']}): {m['distance_m']} m in {m['steps']} steps, "
+              f"{m['falls']} falls, {m['collisions']} collisions, {m['guarded_stops']} guarded stops; "
+              f"ended: {m['ended']}; {m['wall_s']} s ({m['wall_s_per_m']} s/m), map RMSE {m['map_rmse_m']} m")
+    print(f"report: {out / 'report.md'}  (metrics.json, map.png, tree.json beside it; logs in {out / 'logs'})")
+    return 0 if m["falls"] == 0 and m["ended"] == "distance reached" else 1
 
 
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
-    """Add the `tca rover` subcommands (none yet)."""
+    """Add `tca rover run`."""
+    p = sub.add_parser("rover", help="the Ambler-like rover testbed, run as tca modules",
+                       description="The rover testbed: simulation, mapping and planning as tca modules "
+                                   "talking through central and the blackboard.")
+    r = p.add_subparsers(dest="rover_command", metavar="COMMAND")
+    r.required = True
+    q = r.add_parser("run", help="walk a terrain through central; writes metrics, map, report, task tree",
+                     description="Start central (on a free loopback port, unless --connect), the modules "
+                                 "rover.sim, rover.mapper and rover.planner as processes, post the goal "
+                                 "'traverse to (x0 + distance, 0)' and wait for it. Writes DIR/metrics.json, "
+                                 "DIR/map.png, DIR/report.md and DIR/tree.json.",
+                     epilog="Exit status 0 when the distance was reached without a fall, else 1.")
+    q.add_argument("--terrain", choices=TERRAINS, default="flat", help="terrain kind (default flat)")
+    q.add_argument("--seed", type=int, default=0, help="terrain and sensor noise seed (default 0)")
+    q.add_argument("--distance", type=float, default=5.0, metavar="M", help="metres to walk along +x (default 5)")
+    q.add_argument("--testbed", choices=("walker", "single-leg"), default="walker",
+                   help="the six-legged walker (default) or the single-leg rig")
+    q.add_argument("--out", default="out/rover", metavar="DIR", help="output directory (default ./out/rover)")
+    q.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="use this central instead of starting one (e.g. tcp/127.0.0.1:7447)")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    q.set_defaults(fn=cmd_run)
+
+
+def cmd_bench_terrain(args: argparse.Namespace) -> int:
+    """rover.bench.run (ray casting, fusion, map accuracy) plus the footfall decision time."""
+    from rover.bench import run
+
+    r = run(quick=args.quick)
+    if "footfall_p50_ms" not in r:
+        from rover.footfall import bench_footfall
+
+        r["footfall_p50_ms"] = float(bench_footfall())
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    for k, v in r.items():
+        goal = BENCH_TARGETS.get(k)
+        mark = "" if goal is None else f"  (target <= {goal:g}: {'ok' if v <= goal else 'MISSED'})"
+        print(f"{k}: {round(v, 4) if isinstance(v, float) else v}{mark}")
+    return 0
+
+
+def add_bench(b: Any) -> None:
+    """Add `tca bench terrain` to the `tca bench` subparsers ``b`` (called from cli_bench)."""
+    q = b.add_parser("terrain", help="rover perception: ray casting, map fusion, map accuracy, footfall choice",
+                     description="Rover benchmark: open3d ray casting of ~100k rays, fusion of a ~100k-point "
+                                 "scan into the elevation map, map RMSE on a rocky terrain and the p50 of one "
+                                 "footfall decision. Targets: fuse_100k_p50_ms <= 5, footfall_p50_ms <= 20.")
+    q.add_argument("--quick", action="store_true", help="fewer trials")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(fn=cmd_bench_terrain)

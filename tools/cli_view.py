@@ -6,7 +6,9 @@ tools/view/ask.py; a module asks with ``tools.view.ask.ask(module, "question?")`
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -26,6 +28,12 @@ def cmd_view(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_FAIL
     print(f"tca view: {srv.url}  (central {view.m.address}; Ctrl-C stops)", flush=True)
+
+    def stop(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
     try:
         srv.serve_forever(poll_interval=0.2)
     except KeyboardInterrupt:

@@ -6,7 +6,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-debs=(libusb-1.0-0 libgl1 libegl1 libgomp1)
+# libusb..libgomp1: what the open3d wheel loads; chromium(-driver): the viewer's browser test
+debs=(libusb-1.0-0 libgl1 libegl1 libgomp1 chromium chromium-driver)
 missing=()
 for p in "${debs[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

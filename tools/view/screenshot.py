@@ -51,11 +51,11 @@ def missing() -> str | None:
     try:
         import selenium  # noqa: F401
     except ImportError:
-        return "python package selenium is not installed (see tools/browser_setup.sh)"
+        return "python package selenium is not installed (make test installs it: tools/setup.sh)"
     if find_chromium() is None:
-        return "chromium is not installed (Debian package chromium; see tools/browser_setup.sh)"
+        return "chromium is not installed (Debian package chromium; tools/setup.sh installs it)"
     if find_chromedriver() is None:
-        return "chromedriver is not installed (Debian package chromium-driver; see tools/browser_setup.sh)"
+        return "chromedriver is not installed (Debian package chromium-driver; tools/setup.sh installs it)"
     return None
 
 

@@ -17,7 +17,7 @@ const IV_COLORS = { handling: "#2f6fdf", planning: "#8e44ad", achievement: "#2e9
 const S = {
   logAfter: 0, log: [], startedAt: null, html: {}, now: Date.now() / 1000,
   treeEls: new Map(), selectedNode: null, historyKey: null, historyVersion: null,
-  goalNames: null, messages: [], classes: new Set(), facts: [], polling: false,
+  goalNames: null, messages: [], classes: new Set(), facts: [], polling: false, historyPts: null,
 };
 
 // -- helpers ------------------------------------------------------------------------------------
@@ -211,14 +211,15 @@ function treeSpan(rows) {
     t0 = Math.min(t0, n.created);
     t1 = Math.max(t1, n.created);
     for (const iv of Object.values(n.intervals || {})) {
-      if (iv[0] != null) { t0 = Math.min(t0, iv[0]); t1 = Math.max(t1, iv[0]); if (iv[1] == null) open = true; }
+      if (iv[0] != null) { t0 = Math.min(t0, iv[0]); t1 = Math.max(t1, iv[0]); }
       if (iv[1] != null) t1 = Math.max(t1, iv[1]);
     }
-    if (!FINAL.has(n.state)) open = true;
+    if (!FINAL.has(n.state)) open = true;   // only live nodes run on until now
   }
+  const known = t1;                     // the last time point the tree has
   if (open) t1 = Math.max(t1, S.now);
   if (!(t1 > t0)) t1 = t0 + 0.001;
-  return [t0, t1];
+  return [t0, t1, Math.max(known, t0)];
 }
 function nodeRow(n, depth) {
   const st = n.state;
@@ -283,7 +284,7 @@ function svg(tag, attrs, text) {
 }
 function drawTimeline(box, rows) {
   const W = Math.max(240, box.clientWidth || 400), H = ROW * (rows.length + 1);
-  const [t0, t1] = treeSpan(rows);
+  const [t0, t1, known] = treeSpan(rows);
   const pad = 8, x = (t) => pad + (W - 2 * pad) * (t - t0) / (t1 - t0);
   const s = svg("svg", { width: W, height: H, viewBox: `0 0 ${W} ${H}`, role: "img", "aria-label": "node intervals" });
   const step = niceStep(t1 - t0, Math.max(2, Math.floor(W / 90)));
@@ -299,11 +300,12 @@ function drawTimeline(box, rows) {
     ["handling", "planning", "achievement"].forEach((iv, k) => {
       const [a, b] = (n.intervals || {})[iv] || [null, null];
       if (a == null) return;
-      const end = b == null ? S.now : b;
+      const end = b != null ? b : FINAL.has(n.state) ? known : S.now;   // a killed node's interval never closed
       const xa = x(a), w = Math.max(2, x(Math.max(end, a)) - xa);
       const r = svg("rect", { x: xa, y: y + 4 + k * 6.5, width: w, height: 5, rx: 1, fill: IV_COLORS[iv],
         "fill-opacity": b == null ? 0.45 : 0.95, "data-iv": iv });
-      r.append(svg("title", {}, `${n.label} ${iv}: ${fmtNum(a - t0)} s → ${b == null ? "now (open)" : fmtNum(b - t0) + " s"}`));
+      const until = b != null ? fmtNum(b - t0) + " s" : FINAL.has(n.state) ? `never ended (${n.state})` : "now (open)";
+      r.append(svg("title", {}, `${n.label} ${iv}: ${fmtNum(a - t0)} s → ${until}`));
       s.append(r);
     });
   });
@@ -332,11 +334,15 @@ async function showExplain(node, scroll) {
 
 // -- blackboard ---------------------------------------------------------------------------------
 function renderConstraints(cs) {
-  if (!cs.length) { setHtml("constraints", `<p class="muted">no constraints</p>`); return; }
+  const showTask = $("constraints-task").checked;
+  const task = cs.filter((c) => c.owner === "central");       // the task layer's ordering of intervals
+  const shown = showTask ? cs : cs.filter((c) => c.owner !== "central");
+  $("constraints-task-count").textContent = task.length ? `(${task.length})` : "";
+  if (!shown.length) { setHtml("constraints", `<p class="muted">no constraints${task.length && !showTask ? " but the task layer's" : ""}</p>`); return; }
   setHtml("constraints", `<table><tr><th>id</th><th>expression</th><th>kind</th><th>weight</th><th>owner</th><th></th></tr>` +
-    cs.map((c) => `<tr data-cid="${esc(c.id)}"><td class="mono">${esc(c.id)}</td><td class="mono">${esc(c.expr)}</td>` +
+    shown.map((c) => `<tr data-cid="${esc(c.id)}" class="${c.owner === "central" ? "muted" : ""}"><td class="mono">${esc(c.id)}</td><td class="mono">${esc(c.expr)}</td>` +
       `<td>${esc(c.kind)}</td><td>${c.hard ? "hard" : "soft " + esc(c.weight)}</td><td>${esc(c.owner)}</td>` +
-      `<td><button type="button" class="small danger" data-retract="${esc(c.id)}">retract</button></td></tr>`).join("") + `</table>`);
+      `<td>${c.owner === "central" ? "" : `<button type="button" class="small danger" data-retract="${esc(c.id)}">retract</button>`}</td></tr>`).join("") + `</table>`);
 }
 function renderFacts(doc) {
   S.facts = doc.facts || [];
@@ -361,6 +367,9 @@ function renderFacts(doc) {
   } else if (S.historyKey) {
     const f = S.facts.find((x) => x.key === S.historyKey);
     if (f && f.version !== S.historyVersion) loadHistory(S.historyKey);
+    else if (S.historyPts && S.historyPts.key === S.historyKey && S.historyPts.pts.length) {
+      drawHistory(S.historyKey, S.historyPts.pts, S.historyPts.total);   // the last value holds until now
+    }
   }
 }
 async function loadHistory(key) {
@@ -370,13 +379,14 @@ async function loadHistory(key) {
   const pts = doc.filter((f) => !f.deleted && (typeof f.value === "number" || typeof f.value === "boolean"))
     .map((f) => [f.ts, Number(f.value)]);
   S.historyVersion = doc.length ? doc[doc.length - 1].version : null;
+  S.historyPts = { key, pts, total: doc.length };
   drawHistory(key, pts, doc.length);
 }
 function drawHistory(key, pts, total) {
   const box = $("history");
   S.html.history = null;
   if (!pts.length) { box.innerHTML = `<p class="muted">${esc(key)}: no numeric values in its ${total} version(s)</p>`; return; }
-  const W = Math.max(320, box.clientWidth || 500), H = 220, L = 52, R = 12, T = 12, B = 28;
+  const W = Math.max(320, box.clientWidth || 500), H = 230, L = 52, R = 12, T = 22, B = 28;
   let t0 = pts[0][0], t1 = Math.max(pts[pts.length - 1][0], S.now);
   if (!(t1 > t0)) t1 = t0 + 1;
   let lo = Math.min(...pts.map((p) => p[1])), hi = Math.max(...pts.map((p) => p[1]));
@@ -405,8 +415,16 @@ function drawHistory(key, pts, total) {
     c.append(svg("title", {}, `${clock(t)}: ${v}`));
     s.append(c);
   }
-  s.append(svg("text", { x: L + 4, y: T + 10, "font-weight": 600 }, `${key} since ${clock(t0)} (${pts.length} value(s))`));
+  s.append(svg("text", { x: L, y: 12, "font-weight": 600 }, `${key} since ${clock(t0)} (${pts.length} value(s))`));
   box.replaceChildren(s);
+}
+
+function solvedValues(values) {
+  const keys = Object.keys(values).filter((k) => !/^(start|end)\(/.test(k)).sort();
+  const tp = Object.keys(values).length - keys.length;
+  if (!keys.length && !tp) return "";
+  return `<p class="muted mono">solution: ${esc(keys.map((k) => `${k} = ${fmtNum(values[k])}`).join(", ") || "–")}` +
+    `${tp ? ` (and ${tp} time point(s))` : ""}</p>`;
 }
 
 // -- message log --------------------------------------------------------------------------------
@@ -501,6 +519,7 @@ function wire() {
     if (ev.target.id === "explain-close") { S.selectedNode = null; $("explain").hidden = true; }
   });
   $("trees-ended").addEventListener("change", refreshSoon);
+  $("constraints-task").addEventListener("change", () => { S.html.constraints = null; refreshSoon(); });
   $("constraint-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
     const expr = $("constraint-expr").value;
@@ -525,7 +544,7 @@ function wire() {
       (v.length ? `<table id="violations"><tr><th>soft constraint</th><th>expression</th><th>weight</th><th>violated by</th></tr>` +
         v.map((x) => `<tr><td class="mono">${esc(x.id)}</td><td class="mono">${esc(x.expr)}</td><td>${esc(x.weight)}</td><td>${fmtNum(x.amount)}</td></tr>`).join("") + `</table>`
         : `<p>no soft constraint is violated</p>`) +
-      (doc.values && Object.keys(doc.values).length ? `<p class="muted mono">${esc(Object.entries(doc.values).map(([k, x]) => `${k} = ${fmtNum(x)}`).join(", "))}</p>` : ""));
+      solvedValues(doc.values || {}));
   });
   $("facts-form").addEventListener("submit", (ev) => { ev.preventDefault(); refreshSoon(); });
   $("facts-timepoints").addEventListener("change", refreshSoon);

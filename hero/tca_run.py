@@ -1,0 +1,267 @@
+"""Run the Hero 2000 scenario on tca: central, the module processes, the outputs.
+
+``run_on_tca("paper", out="out/hero")`` starts a central on a free loopback port (unless
+``connect`` names one), three module processes (see :mod:`hero.modules`), tells the task
+module to start, waits until every goal is over and the scenario has nothing pending,
+and writes into ``out``:
+
+* ``trace.jsonl`` -- one event a line, in simulated-time order: ``t`` (simulated s),
+  ``wall`` (s since the world started), ``module``, ``kind``, ``what`` was decided or seen
+  and ``why``, ``beat`` when it is one of the scenario's beats, ``data``;
+* ``tree.json`` -- the task trees from central (``trees``), with the explanations and
+  histories of the top-level goals and of the nodes chosen by decisions (``explain``);
+* ``paths.png`` -- top-down picture: lab, door, corridor, cups, obstacles, the robot's paths;
+* ``metrics.json`` -- cups_delivered, printout_delivered, collisions, battery_min, beats,
+  and more (sim and wall time, distance, decisions, priority violations ...);
+* ``logs/`` -- central's database (blackboard and message log) and each process's output.
+"""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+from modules.sdk import Module
+from tools import procs
+
+__all__ = ["run_on_tca", "write_outputs", "draw_paths", "beats_of", "priority_violations", "GROUPS"]
+
+GROUPS: tuple[tuple[str, ...], ...] = (("vision", "navigation", "door"),
+                                       ("task", "manipulation", "printer", "battery"))
+"""How the robot's modules share processes (the sim has its own)."""
+
+NEEDED = ("hero.sim.state", "hero.drive", "hero.vision.grid", "hero.goto", "hero.door.check", "hero.task.start",
+          "hero.verify", "hero.fetch_printout", "hero.recharge", "hero.trace")
+
+
+def _say(progress: bool, text: str) -> None:
+    if progress:
+        print(text, flush=True)
+
+
+def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/hero", progress: bool = True,
+               connect: str | None = None, timeout: float = 300.0) -> dict[str, Any]:
+    """Run the scenario through central; returns the metrics (also in ``out/metrics.json``)."""
+    if scenario not in ("paper", "random"):
+        raise ValueError(f"unknown scenario {scenario!r} (paper or random)")
+    out = Path(out)
+    logs = out / "logs"
+    if logs.exists():
+        shutil.rmtree(logs)
+    logs.mkdir(parents=True)
+    started: list[subprocess.Popen] = []
+    t0 = time.monotonic()
+    try:
+        if connect is None:
+            port = procs.free_port()
+            address = f"tcp/127.0.0.1:{port}"
+            started.append(procs.start_central(port, logs / "central.db", log=logs / "central.log"))
+        else:
+            address = connect
+        _say(progress, f"hero: central at {address}; starting the modules")
+        started.append(procs.start_python(["-m", "hero.modules", "sim", "--scenario", scenario, "--seed", str(seed)],
+                                          address=address, log=logs / "sim.log"))
+        for group in GROUPS:
+            started.append(procs.start_python(["-m", "hero.modules", *group], address=address,
+                                              log=logs / f"{'-'.join(group)}.log"))
+        procs.wait_for(lambda: all(procs.central_has(address, n) for n in NEEDED), 60, "the hero modules")
+        with Module("hero.run", connect=address, timeout=30.0) as m:
+            done = _drive(m, progress, t0 + timeout)
+            m.inform("hero.task.stop")
+            procs.wait_for(lambda: json.loads(m.query("hero.task.status", "{}"))["stopped"], 10, "the task to stop")
+            _kill_live(m)
+            trees = m.tree(all=True)
+            status = json.loads(m.query("hero.task.status", "{}"))
+            explain = {}
+            for n in [t["id"] for t in trees] + [c for c in status.get("chosen", []) if c]:
+                try:
+                    explain[str(n)] = m.explain(n)
+                except Exception as e:  # a node from before a restart of central
+                    explain[str(n)] = {"error": str(e)}
+            m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=30.0)
+        sim = json.loads((logs / "sim.json").read_text())
+        metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0)
+        _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
+        return metrics
+    finally:
+        for p in reversed(started):
+            procs.stop(p)
+        procs.close_probes()
+
+
+def _drive(m: Module, progress: bool, deadline: float) -> bool:
+    """Start the mission; follow the trace until the task is complete and nothing is pending."""
+    m.inform("hero.task.start")
+    seen = 0
+    while time.monotonic() < deadline:
+        time.sleep(0.25)
+        recs = json.loads(m.query("hero.sim.records", json.dumps({"since": seen})))
+        seen += len(recs)
+        for r in recs:
+            if r.get("beat"):
+                _say(progress, f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}")
+        status = json.loads(m.query("hero.task.status", "{}"))
+        pending = json.loads(m.query("hero.sim.pending", "{}"))
+        if status["complete"] and pending["pending"] == 0:
+            return True
+    _say(progress, "hero: the run did not finish in time")
+    return False
+
+
+def _kill_live(m: Module) -> None:
+    """End what still runs (the monitors) so the trees are final."""
+    for t in m.tree(all=True):
+        if t["state"] not in ("achieved", "failed", "killed"):
+            try:
+                m.kill(t["id"])
+            except Exception:
+                pass
+
+
+def beats_of(records: list[dict[str, Any]]) -> list[str]:
+    """The beats in the order they happened (the records are in simulated-time order)."""
+    return [r["beat"] for r in records if r.get("beat")]
+
+
+def priority_violations(records: list[dict[str, Any]]) -> list[str]:
+    """Times a cup goal started or resumed while the printer goal could have run, and
+    decisions that chose a cup over a waiting printer goal."""
+    bad = []
+    for r in records:
+        agenda = (r.get("data") or {}).get("agenda")
+        if r.get("module") != "hero.task" or r.get("kind") != "decision" or not agenda:
+            continue
+        what = r.get("what", "")
+        label = what.split(" ")[0]
+        if not label.startswith("cup") or not any(w in what for w in (" starts", " resumed")):
+            continue
+        if any(v["kind"] == "printer" and not v["blocked"] for v in agenda.values()):
+            bad.append(f"t={r['t']}: {what}")
+    return bad
+
+
+def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], explain: dict[str, Any], *,
+                  done: bool, wall_s: float) -> dict[str, Any]:
+    """trace.jsonl, tree.json, paths.png and metrics.json from the sim's report and central's trees."""
+    records = sim["records"]
+    with open(out / "trace.jsonl", "w") as f:
+        for r in records:
+            f.write(json.dumps(r, default=str) + "\n")
+    (out / "tree.json").write_text(json.dumps({"trees": trees, "explain": explain}, indent=1, default=str))
+    draw_paths(sim, out / "paths.png")
+    nodes = _count(trees)
+    metrics = {
+        "scenario": sim["scenario"], "seed": sim["seed"], "done": done,
+        "cups_total": sim["cups_total"], "cups_delivered": sim["cups_delivered"],
+        "printer_requested": sim["printer_requested"], "printout_delivered": sim["printout_delivered"],
+        "collisions": sim["collisions"], "battery_min": round(sim["battery_min"], 4),
+        "battery_end": round(sim["battery_end"], 4), "beats": beats_of(records),
+        "sim_time_s": round(sim["sim_time_s"], 1), "wall_s": round(wall_s, 1),
+        "distance_m": round(sim["distance_m"], 2), "task_nodes": nodes,
+        "decisions": sum(1 for r in records if r.get("kind") == "decision"),
+        "replans": sum(1 for r in records if r.get("kind") == "replan"),
+        "priority_violations": priority_violations(records), "pending_events": sim["pending_events"],
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def _count(trees: list[dict[str, Any]]) -> int:
+    stack, n = list(trees), 0
+    while stack:
+        t = stack.pop()
+        n += 1
+        stack.extend(t.get("children") or [])
+    return n
+
+
+# -- the picture ------------------------------------------------------------------------------------
+_COLORS = {"cup": (230, 120, 0), "printer": (130, 40, 170), "park": (130, 40, 170), "recharge": (20, 140, 60),
+           "idle": (20, 140, 60), "charge": (20, 140, 60)}
+
+
+def draw_paths(sim: dict[str, Any], path: Path, scale: float = 60.0) -> None:
+    """A top-down picture of the run (PIL): walls, door, fixtures, cups, obstacles, paths."""
+    from PIL import Image, ImageDraw
+
+    from .world import LAB_BOUNDS, PLACES
+
+    x0, y0, x1, y1 = -0.6, -0.6, 11.0, 10.6
+    W, H = int((x1 - x0) * scale), int((y1 - y0) * scale) + 60
+    img = Image.new("RGB", (W, H), (250, 250, 250))
+    d = ImageDraw.Draw(img)
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return ((x - x0) * scale, (y1 - y) * scale)
+
+    def box(xa: float, ya: float, xb: float, yb: float, fill: Any, outline: Any = None) -> None:
+        (u0, v0), (u1, v1) = px(xa, yb), px(xb, ya)
+        d.rectangle([u0, v0, u1, v1], fill=fill, outline=outline)
+
+    box(LAB_BOUNDS[0], LAB_BOUNDS[1], LAB_BOUNDS[2], LAB_BOUNDS[3], (225, 225, 225))
+    box(8.15, 0.0, 10.15, 10.0, (232, 232, 232))
+    wall = (70, 70, 70)
+    for a in ((-0.15, -0.15, 10.3, 0.0), (-0.15, 6.0, 8.0, 6.15), (-0.15, 0.0, 0.0, 6.0), (8.0, 0.0, 8.15, 2.5),
+              (8.0, 3.5, 8.15, 10.0), (10.15, 0.0, 10.3, 10.0), (8.0, 10.0, 10.3, 10.15)):
+        box(*a, wall)
+    door_events = [e for e in sim["applied"] if e["kind"] == "door"]
+    closed = [e["t"] for e in door_events if not e["args"].get("open")]
+    opened = [e["t"] for e in door_events if e["args"].get("open")]
+    box(8.03, 2.5, 8.12, 3.5, (170, 60, 40) if closed else (150, 110, 70))
+    label = "door"
+    if closed:
+        label += f" closed t={closed[0]:.0f}s" + (f", open t={opened[0]:.0f}s" if opened else "")
+    d.text(px(8.25, 3.35), label, fill=(120, 40, 20))
+    kinds = {"bin": (30, 140, 50), "printer": (60, 60, 90), "tray": (90, 90, 110), "dock": (20, 20, 20),
+             "desk": (140, 100, 60)}
+    for o in sim["objects"]:
+        sx, sy = o["size"][0] / 2, o["size"][1] / 2
+        if o["kind"] in kinds:
+            box(o["x"] - sx, o["y"] - sy, o["x"] + sx, o["y"] + sy, kinds[o["kind"]])
+            d.text(px(o["x"] - sx, o["y"] - sy - 0.05), o["kind"], fill=(40, 40, 40))
+    for e in sim["applied"]:
+        a = e["args"]
+        if e["kind"] == "add_obstacle":
+            s = float(a.get("size", 0.4)) / 2
+            box(a["x"] - s, a["y"] - s, a["x"] + s, a["y"] + s, (60, 90, 190))
+            if e["t"] > 0:
+                d.text(px(a["x"] + s + 0.05, a["y"]), f"appears t={e['t']:.0f}s", fill=(40, 60, 150))
+        elif e["kind"] == "add_distractor":
+            box(a["x"] - 0.12, a["y"] - 0.12, a["x"] + 0.12, a["y"] + 0.12, None, (220, 30, 30))
+            d.text(px(a["x"] + 0.15, a["y"]), "not a cup", fill=(200, 30, 30))
+        elif e["kind"] == "add_cup":
+            u, v = px(a["x"], a["y"])
+            r = 0.08 * scale
+            d.ellipse([u - r, v - r, u + r, v + r], outline=(220, 30, 30), width=2)
+    for o in sim["objects"]:
+        if o["kind"] in ("cup", "paper"):
+            u, v = px(o["x"], o["y"])
+            r = 0.06 * scale
+            d.ellipse([u - r, v - r, u + r, v + r], fill=(220, 30, 30) if o["kind"] == "cup" else (255, 255, 255),
+                      outline=(0, 0, 0))
+    pts = sim["path"]
+    for a, b in zip(pts[:-1], pts[1:]):
+        if math.dist(a[1:3], b[1:3]) > 0.5:
+            continue
+        kind = "".join(ch for ch in (b[3] or "") if ch.isalpha())
+        d.line([px(a[1], a[2]), px(b[1], b[2])], fill=_COLORS.get(kind, (90, 90, 90)), width=2)
+    for name in ("start",):
+        u, v = px(*PLACES[name])
+        d.rectangle([u - 4, v - 4, u + 4, v + 4], fill=(0, 0, 0))
+        d.text((u + 6, v - 6), name, fill=(0, 0, 0))
+    legend = [("cups", _COLORS["cup"]), ("printout", _COLORS["printer"]), ("charging", _COLORS["recharge"]),
+              ("obstacle", (60, 90, 190)), ("cup (start: ring, end: dot)", (220, 30, 30))]
+    u = 10
+    for text, col in legend:
+        d.rectangle([u, H - 40, u + 14, H - 26], fill=col)
+        d.text((u + 18, H - 40), text, fill=(0, 0, 0))
+        u += 40 + 7 * len(text)
+    d.text((10, H - 20), f"{sim['scenario']} seed {sim['seed']}: {sim['cups_delivered']}/{sim['cups_total']} cups, "
+           f"printout {'delivered' if sim['printout_delivered'] else 'not delivered'}, "
+           f"{sim['collisions']} collisions, battery min {sim['battery_min']:.0%}, "
+           f"{sim['sim_time_s']:.0f} s simulated", fill=(0, 0, 0))
+    img.save(path)
