@@ -1346,17 +1346,22 @@ class Task(Part):
             if chosen is not None:
                 self.current, chosen.started = chosen.id, True
             self.chosen.append(best.get("node"))
-            desc = [f"{r.label} ({r.kind}{'' if r.cup is None else f', {self.rank(r, pose, holding)[1]:.1f} m'})"
-                    for r in roots if r is not None]
+            ranks = {r.label: self.rank(r, pose, holding) for r in roots if r is not None}
+            desc = [f"{lb} ({self.roots[self.labels_to_id(lb)].kind}" + (f", {rk[1]:.1f} m)" if rk[1] else ")")
+                    for lb, rk in ranks.items()]
+        data = {"chosen": chosen.label if chosen else None, "ranks": ranks}
         if all(r is not None and r.kind == "cup" for r in roots):
             why = "closer cup first: " + ", ".join(desc)
-            self.trace("decision", f"cup goals ordered: {chosen.label if chosen else '?'} first; the others wait "
-                       "(suspended)", why, beat="cup_goals_prioritized", candidates=desc)
+            self.trace("decision", f"cup goals ordered: {data['chosen']} first; the others wait (suspended)", why,
+                       beat="cup_goals_prioritized", **data)
         else:
             why = "priority: park > cup in hand > recharge > printer > cups (closer first): " + ", ".join(desc)
-            self.trace("decision", f"{chosen.label if chosen else '?'} takes the base", why, candidates=desc)
+            self.trace("decision", f"{data['chosen']} takes the base", why, **data)
         self.decided.set()
         return best["id"], why
+
+    def labels_to_id(self, label: str) -> int:
+        return next(r.id for r in self.roots.values() if r.label == label)
 
     def root_failed(self, f: dict[str, Any]) -> dict[str, Any]:
         """A failure reached a top-level goal."""

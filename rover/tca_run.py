@@ -19,7 +19,7 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from modules.errors import TaskFailed
+from modules.errors import TaskFailed, TcaError
 from modules.sdk import Module
 from rover.modules import apply_window
 from rover.run import terrain_for, write_outputs
@@ -42,8 +42,9 @@ def _walk(tree: dict[str, Any]) -> list[dict[str, Any]]:
 
 def planning_overlap(tree: dict[str, Any]) -> dict[str, float]:
     """How much step planning ran while the body moved: seconds of overlap between the
-    planning intervals of ``rover.step`` goals and the achievement intervals of
-    ``rover.move_body`` commands, and how many steps planned before the previous ended."""
+    handling intervals of ``rover.step`` goals (their handlers choosing leg and footfall)
+    and the achievement intervals of ``rover.move_body`` commands; and how many steps
+    started planning before the previous step was achieved."""
     nodes = _walk(tree)
     plans = [n["intervals"]["handling"] for n in nodes if n["name"] == "rover.step"]
     moves = [n["intervals"]["achievement"] for n in nodes if n["name"] == "rover.move_body"]
@@ -173,10 +174,15 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
             done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
             wall = time.perf_counter() - t_goal
             tree = m.tree(root)[0]
-            sim = json.loads(m.query("rover.summary"))
-            plan = json.loads(m.query("rover.plan_summary"))
-            mapper = json.loads(m.query("rover.map_summary")) if testbed == "walker" else {}
-            emap = apply_window(None, m.query("rover.map_since", 0))
+            try:
+                sim = json.loads(m.query("rover.summary"))
+                plan = json.loads(m.query("rover.plan_summary"))
+                mapper = json.loads(m.query("rover.map_summary")) if testbed == "walker" else {}
+                emap = apply_window(None, m.query("rover.map_since", 0))
+            except TcaError as e:  # a module died: the tree says which node it took down
+                (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
+                raise RuntimeError(f"the rover's modules did not answer after the traverse ({e}); "
+                                   f"see {out / 'tree.json'} and the logs in {logs}") from e
     finally:
         for p in reversed(started):
             procs.stop(p)

@@ -1,0 +1,151 @@
+"""The Hero 2000 scenario run through central: the paper's beats in order (from trace.jsonl
+and the task trees), and invariants over generated variants."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hero.tca_run import run_on_tca
+
+PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplanned", "cup_verified_by_sonar",
+               "cup_picked", "cup_delivered", "printer_request", "cup_goal_suspended", "printer_monitored",
+               "workstation_path_preplanned", "printout_picked", "obstacle_detected", "path_replanned",
+               "battery_low_continue", "door_closed", "goals_reprioritized", "printout_set_down", "docked_charging"]
+AFTER_CHARGING = ["cup_goal_resumed", "printout_delivered"]
+RANDOM_SEEDS = [1, 2]
+
+
+def _load(out: Path) -> dict[str, Any]:
+    records = [json.loads(line) for line in (out / "trace.jsonl").read_text().splitlines()]
+    return {"metrics": json.loads((out / "metrics.json").read_text()), "records": records,
+            "tree": json.loads((out / "tree.json").read_text()), "out": out}
+
+
+@pytest.fixture(scope="module")
+def paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("hero-paper")
+    run_on_tca("paper", out=out, progress=False, timeout=150.0)
+    return _load(out)
+
+
+def _first(beats: list[str], name: str, start: int = 0) -> int:
+    assert name in beats[start:], f"beat {name} missing after position {start} in {beats}"
+    return beats.index(name, start)
+
+
+def _roots(tree: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Top-level nodes by label, and the first of each kind (park, recharge) by kind."""
+    out = {t["label"]: t for t in tree["trees"]}
+    for t in tree["trees"]:
+        out.setdefault(t["label"].rstrip("0123456789"), t)
+    return out
+
+
+def _history(tree: dict[str, Any], node: dict[str, Any]) -> list[str]:
+    return [h["what"] for h in tree["explain"][str(node["id"])]["history"]]
+
+
+def test_paper_beats_happen_in_order(paper: dict[str, Any]) -> None:
+    recs = paper["records"]
+    assert [r["t"] for r in recs] == sorted(r["t"] for r in recs)  # the trace is in simulated-time order
+    beats = [r["beat"] for r in recs if r.get("beat")]
+    assert beats == paper["metrics"]["beats"]
+    pos = [_first(beats, b) for b in PAPER_BEATS]
+    assert pos == sorted(pos), f"paper beats out of order: {beats}"
+    # the detour and the battery check come after the obstacle, the set-down after the re-prioritization
+    charged = pos[-1]
+    resumed, delivered = (_first(beats, b, charged) for b in AFTER_CHARGING)
+    assert beats.count("cup_delivered") == 2 and beats.index("cup_delivered", resumed) > resumed
+    # which comes first after charging depends on the door: it reopened during the charge here,
+    # so the printer goal (higher priority) is served before the suspended cup goal resumes
+    door_open = next(r["t"] for r in recs if r["kind"] == "world" and r["data"]["kind"] == "door"
+                     and r["data"]["args"]["open"])
+    charge_end = next(r["t"] for r in recs if r["what"].startswith("recharge") and "achieved" in r["what"])
+    assert door_open < charge_end and delivered < resumed
+    # every beat is a record with its module, what was decided and why
+    for r in recs:
+        if r.get("beat"):
+            assert r["module"].startswith("hero.") and r["what"] and "t" in r
+
+
+def test_paper_decisions_and_facts_behind_the_beats(paper: dict[str, Any]) -> None:
+    recs = paper["records"]
+    by_beat = {r["beat"]: r for r in reversed(recs) if r.get("beat")}
+    prio = by_beat["cup_goals_prioritized"]
+    ranks = prio["data"]["ranks"]
+    assert prio["data"]["chosen"] == min(ranks, key=lambda k: ranks[k][1]) == "cup1"  # the closer cup first
+    cont = next(r for r in recs if r.get("beat") == "battery_low_continue")
+    assert cont["data"]["suffices"] and cont["data"]["need"] + 0.1 <= cont["data"]["charge"]
+    assert cont["data"]["may_use"] == pytest.approx(cont["data"]["charge"] - 0.1, abs=1e-6)
+    rep = by_beat["goals_reprioritized"]
+    assert "door" in rep["why"] and rep["data"]["suffices"] is False  # recharge first
+    replanned = next(r for r in recs if r.get("beat") == "path_replanned")
+    assert replanned["module"] == "hero.navigation" and replanned["t"] >= by_beat["obstacle_detected"]["t"]
+
+
+def test_paper_task_trees(paper: dict[str, Any]) -> None:
+    tree = paper["tree"]
+    roots = _roots(tree)
+    for label in ("cup1", "cup2", "printer1", "recharge", "park"):
+        assert label in roots, sorted(roots)
+    assert roots["cup1"]["state"] == roots["cup2"]["state"] == roots["printer1"]["state"] == "achieved"
+    # the printer goal was formed after the first cup was in the bin, and achieved before cup 2
+    iv = {k: roots[k]["intervals"]["achievement"] for k in ("cup1", "cup2", "printer1")}
+    assert iv["cup1"][1] <= roots["printer1"]["created"] and iv["printer1"][1] <= iv["cup2"][1]
+    # cup 2: suspended first by the decision, resumed, suspended for the printer, resumed after it
+    hist = _history(tree, roots["cup2"])
+    assert hist.count("suspended") >= 2 and hist.count("resumed") >= 2
+    # the printer goal was suspended and re-expanded when the door closed
+    assert roots["printer1"]["retries"] >= 1 and "suspended" in _history(tree, roots["printer1"])
+    assert [c["name"] for c in roots["cup1"]["children"]] == ["hero.face", "hero.goto", "hero.verify", "hero.pick",
+                                                             "hero.goto", "hero.place"]
+    # the decision that ordered the cups is on record at the node central chose
+    chosen = [v for v in tree["explain"].values() if any("decision" in line for line in v.get("explanation", []))]
+    assert chosen and any("closer cup first" in line for v in chosen for line in v["explanation"])
+    # the printer was watched by an interval monitor, the battery by an expression monitor
+    names = set()
+    stack = list(tree["trees"])
+    while stack:
+        n = stack.pop()
+        names.add((n["name"], n["class"]))
+        stack.extend(n.get("children") or [])
+    assert ("monitor.interval", "monitor") in names and ("monitor.expr", "monitor") in names
+    assert ("hero.nav.check", "command") in names and ("hero.charge", "command") in names
+
+
+def test_paper_outputs_and_metrics(paper: dict[str, Any]) -> None:
+    m = paper["metrics"]
+    assert m["done"] and m["cups_delivered"] == m["cups_total"] == 2 and m["printout_delivered"]
+    assert m["collisions"] == 0 and 0.0 < m["battery_min"] < 0.25
+    assert m["priority_violations"] == []
+    png = (paper["out"] / "paths.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+@pytest.mark.parametrize("seed", RANDOM_SEEDS)
+def test_random_variants_keep_the_invariants(seed: int, tmp_path: Path) -> None:
+    m = run_on_tca("random", seed=seed, out=tmp_path, progress=False, timeout=150.0)
+    run = _load(tmp_path)
+    recs = run["records"]
+    assert m["done"], "the run did not finish"
+    assert m["cups_delivered"] == m["cups_total"]                    # every cup delivered in the end
+    assert m["battery_min"] > 0.0                                    # the battery never empty
+    assert m["collisions"] == 0                                      # no collision
+    assert m["printout_delivered"] == m["printer_requested"]
+    # a higher-priority goal is served first: no cup goal started or resumed while the
+    # printer goal could run, the closer cup chosen first, the printout before the cups it preempted
+    assert m["priority_violations"] == []
+    prio = next(r for r in recs if r.get("beat") == "cup_goals_prioritized")
+    ranks = prio["data"]["ranks"]
+    assert prio["data"]["chosen"] == min(ranks, key=lambda k: tuple(ranks[k]))
+    for r in recs:  # every time a cup goal got the robot, the printer goal (if any) could not run
+        if r["module"] == "hero.task" and r["kind"] == "decision" and r["what"].startswith("cup") \
+                and (" starts" in r["what"] or " resumed" in r["what"]):
+            printer = [v for v in r["data"]["agenda"].values() if v["kind"] == "printer"]
+            assert all(v["blocked"] for v in printer), r
+    beats = m["beats"]
+    if "cup_goal_suspended" in beats:  # the printer request preempted a cup goal
+        assert beats.index("printer_monitored") > beats.index("cup_goal_suspended")
