@@ -59,6 +59,8 @@ STAND_OFF = 0.45        # m from an object's centre to where the robot stands to
 STALE = 0.35            # m: a leg that starts farther than this from the robot is stale
 REFLEX = 0.26           # m from the base centre: the sonar stops the base before a bump
 DOOR_BOX = (8.03, 2.6, 8.12, 3.4)
+DOOR_CLOSED = "the door is closed"
+GRIPPER_BUSY = "the gripper holds a cup"
 BIN_ZONE = (0.2, 4.5, 0.3)
 
 
@@ -1375,13 +1377,13 @@ class Task(Part):
         if r.kind == "printer" and (data.get("door") == "closed" or data.get("kind") == "door"):
             self.m.suspend(rid)
             with self.lock:
-                r.suspended, r.blocked = True, "the door is closed"
+                r.suspended, r.blocked = True, DOOR_CLOSED
             self.q.put(("blocked", rid))
             return {"action": "replan", "reason": "door closed: re-expanded from the printout's state once it may run"}
         if "holding" in reason or data.get("grasp"):
             self.m.suspend(rid)
             with self.lock:
-                r.suspended = True
+                r.suspended, r.blocked = True, GRIPPER_BUSY
             self.q.put(("gripper", rid))
             return {"action": "replan", "reason": "the gripper is busy: wait, then plan again"}
         if f["context_retries"] < 3:
@@ -1467,6 +1469,9 @@ class Task(Part):
             r.final = state
             if self.current == rid:
                 self.current = None
+            for other in self.roots.values():
+                if other.blocked == GRIPPER_BUSY and r.kind == "cup":
+                    other.blocked = ""
         if r.kind == "cup":
             status = "delivered" if state == "achieved" else "rejected" if "not a cup" in reason else state
             self.cups[r.cup or 0]["status"] = status
@@ -1536,12 +1541,13 @@ class Task(Part):
         with self.lock:
             live = [r for r in self.roots.values() if not r.final]
             blocked = [r for r in live if r.blocked]
-        if blocked:
+        if any(r.blocked == DOOR_CLOSED for r in blocked):
             door = self.ask("hero.door.check")["state"]
             if door == "open":
                 for r in blocked:
-                    r.blocked = ""
-                    self.trace("goal", f"{r.label} may run again", "the door is open")
+                    if r.blocked == DOOR_CLOSED:
+                        r.blocked = ""
+                        self.trace("goal", f"{r.label} may run again", "the door is open")
         st = self.state()
         pose, holding = st["pose"], st["holding"]
         with self.lock:
