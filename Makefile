@@ -19,6 +19,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	.venv/bin/tca bench route --json
 	.venv/bin/tca bench bb --json
+	.venv/bin/tca bench tree --json
+	.venv/bin/tca bench terrain --json
 
 clean:
 	rm -rf .venv .tca

@@ -443,13 +443,15 @@ class Sim:
                 raise TaskFailed(f"not on the dock at {self.robot.xy}", {"dock": True})
 
     def charge(self, text: str, ctx: Any) -> None:
-        """Charge on the dock until ``until`` (fraction) or ``max_s`` simulated seconds."""
+        """Charge on the dock until ``until`` (fraction) or ``max_s`` simulated seconds; with
+        ``hold`` stay on the dock after that until killed (waiting for work)."""
         d = json.loads(text)
         until, t_end = float(d.get("until", 1.0)), self.world.time + float(d.get("max_s", 3600.0))
+        hold = bool(d.get("hold"))
         with self.lock:
             if not self.world.at_dock(*self.robot.xy):
                 raise TaskFailed("charge: the robot is not on the dock", {"dock": True})
-        while not ctx.killed.is_set() and self.battery.fraction < until - 1e-9 and self.world.time < t_end:
+        while not ctx.killed.is_set() and (hold or self.battery.fraction < until - 1e-9) and self.world.time < t_end:
             self.tick(IDLE_STEP, "charge")
             time.sleep(IDLE_PACE)
 
@@ -749,11 +751,11 @@ class Navigation(Part):
             st = self.gotos.get(node)
         pose = self.pose()
         grid, t_img = self.grid()
-        start, ahead = pose, False
+        start = pose
         if st is None:
             prev = self._planned_end(d.get("after"))
             if prev is not None and math.dist(prev, pose) > STALE:
-                start, ahead = prev, True
+                start = prev
             to = tuple(d["to"])
             dest = self.approach(grid, to, start, float(d["stand_off"])) if d.get("stand_off") else to
             if dest is None:
@@ -775,11 +777,11 @@ class Navigation(Part):
             st.path, st.expanded, st.legs = path, st.expanded + 1, {}
             self.planned.notify_all()
         self.m.bb.set(f"hero.plan.{st.key}.length", round(path.length, 3))
-        if ahead:
+        if self._ahead(node):
             beat = {"bin": "receptacle_path_preplanned", "workstation": "workstation_path_preplanned"}.get(st.name)
             self.trace("plan", f"path to {st.name} planned ahead: {path.length:.1f} m over "
-                       f"{' -> '.join(path.nodes)}", "planning runs ahead of execution: it starts where the "
-                       "previous goal will leave the robot", beat=beat, t=t_img, root=st.root,
+                       f"{' -> '.join(path.nodes)}", "planning runs ahead of execution: earlier steps still run, "
+                       "and the path starts where they will leave the robot", beat=beat, t=t_img, root=st.root,
                        segments=[s.kind for s in path.segments])
         else:
             self.trace("plan", f"path to {st.name}: {path.length:.1f} m over {' -> '.join(path.nodes)}",
@@ -788,6 +790,19 @@ class Navigation(Part):
                        t=t_img, root=st.root)
         for i in range(len(path.segments)):
             self.m.expand_goal("hero.segment", dumps({"goto": node, "seg": i}))
+
+    def _ahead(self, node: int) -> bool:
+        """Whether the goto is planned ahead of execution: an earlier step of its parent
+        (going somewhere, picking up) is not achieved yet."""
+        try:
+            parent = self.m.tree(node)[0]["parent"]
+            if not parent:
+                return False
+            kids = self.m.tree(parent)[0]["children"]
+        except (TcaError, IndexError):
+            return False
+        earlier = list(itertools.takewhile(lambda c: c["id"] != node, kids))
+        return any(c["state"] not in ("achieved", "killed") and c["class"] != "monitor" for c in earlier)
 
     def face(self, text: str) -> None:
         """Turn the base toward a point (a root's first motion: it waits for the base)."""
@@ -856,6 +871,8 @@ class Navigation(Part):
         if math.dist(pose, start) > STALE:
             raise TaskFailed(f"the robot is at ({pose[0]:.2f}, {pose[1]:.2f}), not where the plan expects it",
                              {"stale": True})
+        if rest.segments[0].kind == "sonar":
+            self._sonar_clear(rest.segments[0])
         grid, t_img = self.grid()
         self._write_length(st, rest.length)
         j = path_blocked(rest, grid)
@@ -874,6 +891,21 @@ class Navigation(Part):
                     st.path = new
                 info.update(detour=True, old=old, new=new.segments[i].length, t=t_img)
         raise TaskFailed(f"something blocks segment {seg.start} -> {seg.end}", info)
+
+    def _sonar_clear(self, seg: Any) -> None:
+        """Outside the camera's view: the sonar ring must show the leg's way clear."""
+        r = self.ask("hero.sim.sonar")
+        x, y, th = r["pose"]
+        a, b = seg.waypoints[0], seg.waypoints[-1]
+        bearing = math.atan2(b[1] - a[1], b[0] - a[0]) - th
+        n = len(r["readings"])
+        near = [v for k, v in enumerate(r["readings"])
+                if abs((2 * math.pi * k / n - bearing + math.pi) % (2 * math.pi) - math.pi) <= math.radians(20)]
+        ahead = min(near) if near else r["max_range"]
+        length = math.dist((x, y), b)
+        if ahead < min(length, 1.0) + 0.1:
+            raise TaskFailed(f"the sonar shows something {ahead:.2f} m ahead in the corridor",
+                             {"sonar_blocked": True, "t": r["t"]})
 
     def _write_length(self, st: GotoState, remaining: float) -> None:
         """``hero.plan.length``: what is left of the current root's planned driving."""
@@ -1062,7 +1094,8 @@ class Manipulation(Part):
             self.m.bb.set("hero.printout.y", round(rel.get("y", 0.0), 3))
             self.m.bb.set("hero.printout.where", "floor")
             self.trace("manipulation", f"printout set down at ({rel.get('x', 0):.2f}, {rel.get('y', 0):.2f})",
-                       "the gripper is needed free while the delivery waits", beat="printout_set_down")
+                       "the gripper is needed free while the delivery waits", beat="printout_set_down",
+                       x=rel.get("x"), y=rel.get("y"))
 
 
 class PrinterModule(Part):
@@ -1090,14 +1123,15 @@ class PrinterModule(Part):
         from .world import PLACES
 
         d = json.loads(text)
+        seen = self.status()
         dwell = self.m.execute_command("hero.dwell", dumps({"max_s": 900.0, "root": d.get("root")}))
         tx, ty = PLACES["printer_tray"]
         self.m.expand_goal("hero.pick", dumps({"what": "printout", "x": tx, "y": ty, "root": d.get("root")}))
         self.m.interval_monitor("hero.printer.finished", ("inform", "hero.printer.ready", dumps({"dwell": dwell})),
                                 period=0.02, max_fires=1)
-        self.trace("monitor", f"watching the printer (status {self.status()['status']})",
+        self.trace("monitor", f"watching the printer (status {seen['status']})",
                    "an interval monitor polls 'printing finished'; the robot waits by the tray",
-                   beat="printer_monitored")
+                   beat="printer_monitored", t=seen["t"])
 
     def ready(self, text: str) -> None:
         d = json.loads(text)
@@ -1188,7 +1222,8 @@ class BatteryModule(Part):
                                                "name": "dock"}), label=k, delay_planning=True)
         self.m.execute_command("hero.dock", "{}")
         self.m.execute_command("hero.battery.docked", dumps(d))
-        self.m.execute_command("hero.charge", dumps({"until": d["until"], "max_s": d.get("max_s", 3600.0)}))
+        self.m.execute_command("hero.charge", dumps({"until": d["until"], "max_s": d.get("max_s", 3600.0),
+                                                     "hold": bool(d.get("hold"))}))
 
     def docked(self, text: str) -> None:
         d = json.loads(text)
@@ -1285,7 +1320,8 @@ class Task(Part):
         self._first_goto(r, k, {"key": f"{k}_cup", "root": r.label, "to": xy, "name": f"cup {d['cup']}",
                                 "stand_off": STAND_OFF, "face": xy})
         self.m.execute_command("hero.verify", dumps({"cup": d["cup"], "x": xy[0], "y": xy[1]}))
-        self.m.expand_goal("hero.pick", dumps({"what": "cup", "cup": d["cup"], "x": xy[0], "y": xy[1], "root": r.label}))
+        self.m.expand_goal("hero.pick", dumps({"what": "cup", "cup": d["cup"], "x": xy[0], "y": xy[1],
+                                               "root": r.label}))
         self._then_goto({"key": f"{k}_bin", "root": r.label, "name": "bin", "to": list(self.places["bin_approach"]),
                          "face": list(self.places["bin"])}, f"{k}_cup", k)
         self.m.expand_goal("hero.place", dumps({"what": "cup", "cup": d["cup"], "where": "bin", "root": r.label}))
@@ -1556,7 +1592,8 @@ class Task(Part):
             cur = self.roots.get(self.current) if self.current else None
         if not elig:
             if not any(r.kind == "idle" for r in live):
-                self._make("idle", "hero.recharge", {"until": 1.0, "reason": "nothing can run now: wait on the charger"})
+                self._make("idle", "hero.recharge", {"until": 1.0, "hold": True, "max_s": 7200.0,
+                                                     "reason": "nothing can run now: wait on the charger"})
                 return self._reschedule()
             elig = [r for r in live if r.kind == "idle"]
             if not elig:

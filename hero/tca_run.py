@@ -5,7 +5,7 @@
 module to start, waits until every goal is over and the scenario has nothing pending,
 and writes into ``out``:
 
-* ``trace.jsonl`` -- one event a line, in simulated-time order: ``t`` (simulated s),
+* ``trace.jsonl`` -- one event a line, in simulated-time order: ``time`` (simulated s),
   ``wall`` (s since the world started), ``module``, ``kind``, ``what`` was decided or seen
   and ``why``, ``beat`` when it is one of the scenario's beats, ``data``;
 * ``tree.json`` -- the task trees from central (``trees``), with the explanations and
@@ -71,17 +71,7 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
         procs.wait_for(lambda: all(procs.central_has(address, n) for n in NEEDED), 60, "the hero modules")
         with Module("hero.run", connect=address, timeout=30.0) as m:
             done = _drive(m, progress, t0 + timeout)
-            m.inform("hero.task.stop")
-            procs.wait_for(lambda: json.loads(m.query("hero.task.status", "{}"))["stopped"], 10, "the task to stop")
-            _kill_live(m)
-            trees = m.tree(all=True)
-            status = json.loads(m.query("hero.task.status", "{}"))
-            explain = {}
-            for n in [t["id"] for t in trees] + [c for c in status.get("chosen", []) if c]:
-                try:
-                    explain[str(n)] = m.explain(n)
-                except Exception as e:  # a node from before a restart of central
-                    explain[str(n)] = {"error": str(e)}
+            trees, explain = _finish(m)
             m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=30.0)
         sim = json.loads((logs / "sim.json").read_text())
         metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0)
@@ -112,6 +102,26 @@ def _drive(m: Module, progress: bool, deadline: float) -> bool:
     return False
 
 
+def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Stop the task module, end what still runs, collect the trees and explanations."""
+    chosen: list[int] = []
+    try:
+        m.inform("hero.task.stop")
+        procs.wait_for(lambda: json.loads(m.query("hero.task.status", "{}"))["stopped"], 10, "the task to stop")
+        chosen = [c for c in json.loads(m.query("hero.task.status", "{}")).get("chosen", []) if c]
+    except Exception as e:  # a hung task module: the outputs are still written
+        print(f"hero: the task module did not stop cleanly: {e}", flush=True)
+    _kill_live(m)
+    trees = m.tree(all=True)
+    explain: dict[str, Any] = {}
+    for n in [t["id"] for t in trees] + chosen:
+        try:
+            explain[str(n)] = m.explain(n)
+        except Exception as e:
+            explain[str(n)] = {"error": str(e)}
+    return trees, explain
+
+
 def _kill_live(m: Module) -> None:
     """End what still runs (the monitors) so the trees are final."""
     for t in m.tree(all=True):
@@ -140,14 +150,14 @@ def priority_violations(records: list[dict[str, Any]]) -> list[str]:
         if not label.startswith("cup") or not any(w in what for w in (" starts", " resumed")):
             continue
         if any(v["kind"] == "printer" and not v["blocked"] for v in agenda.values()):
-            bad.append(f"t={r['t']}: {what}")
+            bad.append(f"t={r['time']}: {what}")
     return bad
 
 
 def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], explain: dict[str, Any], *,
                   done: bool, wall_s: float) -> dict[str, Any]:
     """trace.jsonl, tree.json, paths.png and metrics.json from the sim's report and central's trees."""
-    records = sim["records"]
+    records = [{"time": r["t"], **{k: v for k, v in r.items() if k != "t"}} for r in sim["records"]]
     with open(out / "trace.jsonl", "w") as f:
         for r in records:
             f.write(json.dumps(r, default=str) + "\n")
@@ -243,6 +253,15 @@ def draw_paths(sim: dict[str, Any], path: Path, scale: float = 60.0) -> None:
             r = 0.06 * scale
             d.ellipse([u - r, v - r, u + r, v + r], fill=(220, 30, 30) if o["kind"] == "cup" else (255, 255, 255),
                       outline=(0, 0, 0))
+    for r in sim["records"]:
+        data = r.get("data") or {}
+        if r.get("beat") == "printout_set_down" and data.get("x") is not None:
+            u, v = px(data["x"], data["y"])
+            d.rectangle([u - 7, v - 5, u + 7, v + 5], outline=_COLORS["printer"], width=2)
+            d.text((u + 9, v - 6), f"printout set down t={r['t']:.0f}s", fill=_COLORS["printer"])
+        elif r.get("beat") == "cups_spotted":
+            for c in data.get("cups", []):
+                d.text(px(c["x"] + 0.12, c["y"] + 0.12), f"cup {c['id']}", fill=(200, 30, 30))
     pts = sim["path"]
     for a, b in zip(pts[:-1], pts[1:]):
         if math.dist(a[1:3], b[1:3]) > 0.5:

@@ -54,6 +54,16 @@ DEFAULT_TIMEOUT = 10.0
 _NONE = zenoh.ConsolidationMode.NONE
 _TASK_CODES = frozenset({CLASSES["goal"], CLASSES["command"]})
 _GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central's typed error wins
+# Oversized payloads (reliability limits): central refuses bodies over its limit (bad_data);
+# the SDK refuses to send them at all (DataError). Same default and env var as central's.
+DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
+
+
+def _max_payload() -> int:
+    try:
+        return int(os.environ.get("TCA_MAX_PAYLOAD", "") or DEFAULT_MAX_PAYLOAD)
+    except ValueError:
+        return DEFAULT_MAX_PAYLOAD
 
 
 @dataclass
@@ -137,8 +147,10 @@ class Module(TaskAPI):
     """A tca module: see the module docstring. Context manager (connects on enter)."""
 
     def __init__(self, name: str, connect: str | None = None, *, capacity: int = 1,
-                 timeout: float = DEFAULT_TIMEOUT, lang: str = "python") -> None:
+                 timeout: float = DEFAULT_TIMEOUT, lang: str = "python",
+                 max_payload: int | None = None) -> None:
         self.name = name
+        self.max_payload = max_payload if max_payload is not None else _max_payload()  # reliability limits
         self.address = central_address(connect)
         self.capacity = capacity
         self.timeout = timeout
@@ -318,7 +330,15 @@ class Module(TaskAPI):
         return self._session
 
     # -- talking to central ---------------------------------------------------------------
+    def _check_size(self, what: str, body: bytes, attachment: bytes | None = None) -> None:
+        """DataError if ``body`` (or the attachment) is over the payload limit: never sent."""
+        size = max(len(body), len(attachment or b""))
+        if size > self.max_payload:
+            raise DataError(f"module {self.name!r}: {what} is {size} bytes, over the limit of "
+                            f"{self.max_payload} bytes (TCA_MAX_PAYLOAD); not sent")
+
     def _call(self, key: str, body: bytes, timeout: float, attachment: bytes | None = None) -> bytes:
+        self._check_size(f"the request on {key}", body, attachment)  # oversized: refused here
         replies = self.session.get(key, payload=body, attachment=attachment, timeout=timeout,
                                    consolidation=_NONE)
         for r in replies:
@@ -369,6 +389,7 @@ class Module(TaskAPI):
             raise DataError(f"message {name!r}: {e}") from e
         if info.fmt is None and data is not None:
             raise DataError(f"message {name!r} carries no data (no format), got {type(data).__name__}")
+        self._check_size(f"the body of message {name!r}", body)  # oversized: refused here
         t = self.timeout if timeout is None else timeout
         att = pack_fixed(info.code, next(self._ids), parent, int(t * 1000)) + info.tail
         return info, self.session, body, att, t
@@ -483,6 +504,7 @@ class Module(TaskAPI):
                 body = handler.rfmt.encode(out)
             else:
                 body = b""
+            self._check_size(f"the reply to {h.name!r}", body)  # oversized: handler_failed, not sent
             q.reply(self._handle_key, body)
         except MessageError as e:
             q.reply_err(error_payload(e.kind, f"{e}", module=self.name, data=e.data))

@@ -33,7 +33,7 @@ from modules.protocol import (CLASS_CODES, FLAG_LOG_DATA, PROTOCOL_VERSION, Head
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
 
-__all__ = ["Central", "DEFAULT_TIMEOUT"]
+__all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD"]
 
 log = logging.getLogger("tca.central")
 
@@ -41,6 +41,27 @@ DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _FORWARD_TIMEOUT = 24 * 3600.0  # zenoh's own limit on a forward; the real deadline is the job's
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 _NONE = zenoh.ConsolidationMode.NONE
+
+# -- reliability limits (bounded queues with backpressure; oversized payloads) ---------------
+# A message that would make a resource's queue longer than max_queue is refused (kind
+# "refused", "resource X queue is full (N waiting)"): the sender backs off, central's memory
+# stays bounded. The same limit bounds the blackboard/task request queue. A request whose
+# body (or attachment) is larger than max_payload is refused with bad_data before any other
+# work. Per central: Central(max_queue=, max_payload=), else $TCA_MAX_QUEUE / $TCA_MAX_PAYLOAD.
+DEFAULT_MAX_QUEUE = 10_000
+DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024  # 16 MiB
+
+
+def _limit(value: int | None, env: str, default: int) -> int:
+    if value is None:
+        raw = os.environ.get(env, "").strip()
+        try:
+            value = int(raw) if raw else default
+        except ValueError:
+            raise ValueError(f"${env} must be an integer, got {raw!r}") from None
+    if value < 1:
+        raise ValueError(f"{env.lower().removeprefix('tca_')} must be >= 1, got {value}")
+    return value
 
 
 def _direct(fn: Any, drop: Any = None) -> zenoh.handlers.Callback:
@@ -73,8 +94,11 @@ class Central:
     """The central control. ``listen`` is a zenoh endpoint such as tcp/127.0.0.1:7447."""
 
     def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
-                 log_data: bool = False) -> None:
+                 log_data: bool = False, max_queue: int | None = None,
+                 max_payload: int | None = None) -> None:
         self.listen = listen
+        self.max_queue = _limit(max_queue, "TCA_MAX_QUEUE", DEFAULT_MAX_QUEUE)        # reliability limits
+        self.max_payload = _limit(max_payload, "TCA_MAX_PAYLOAD", DEFAULT_MAX_PAYLOAD)  # (see above)
         self.db_path = db
         self.log_data = log_data
         self.registry = Registry()
@@ -90,7 +114,7 @@ class Central:
         self.tasks = None  # router.tasks.TaskLayer
         self._reply_keys: dict[str, Any] = {}
         self.started_at = 0.0
-        self.stats = {"received": 0, "forwarded": 0, "errors": 0}
+        self.stats = {"received": 0, "forwarded": 0, "errors": 0, "refused_full": 0, "refused_large": 0}
 
     # -- lifecycle ------------------------------------------------------------------
     def start(self) -> "Central":
@@ -107,15 +131,15 @@ class Central:
         self._bb.start()
         self._decls += [
             s.declare_queryable("tca/central/msg/*", _direct(self._on_message)),
-            s.declare_queryable("tca/central/ctl/*", _direct(self._on_ctl)),
+            s.declare_queryable("tca/central/ctl/*", _direct(self._gated(self._on_ctl, False))),
             # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
             s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
         ]
-        self._decls.append(s.declare_queryable("tca/central/bb/*", _direct(self._bb.on_query)))
+        self._decls.append(s.declare_queryable("tca/central/bb/*", _direct(self._gated(self._bb.on_query, True))))
         from .tasks import TaskLayer
 
         self.tasks = TaskLayer(self)
-        self._decls.append(s.declare_queryable("tca/central/task/*", _direct(self._on_task)))
+        self._decls.append(s.declare_queryable("tca/central/task/*", _direct(self._gated(self._on_task, True))))
         if os.environ.get("TCA_BENCH_FORWARDER"):
             self._decls.append(s.declare_queryable("tca/central/bench/forward", _direct(self._bench_forward)))
         for target in (self._sweeper, self._log_writer, self._event_loop):
@@ -166,6 +190,9 @@ class Central:
         t0 = time.perf_counter()
         self.stats["received"] += 1
         att = query.attachment
+        pl = query.payload
+        if self._too_big(query, pl, att):  # oversized: refused before any other work
+            return
         raw_att = att.to_bytes() if att is not None else b""
         try:
             header = unpack_header(raw_att)
@@ -178,7 +205,6 @@ class Central:
                               f"unknown message {header.name!r} from {header.sender!r}: no module defined it",
                               msg=header.name)
             return
-        pl = query.payload
         payload = pl.to_bytes() if pl is not None else b""
         fmt = mdef.format
         if fmt is not None or payload:
@@ -201,6 +227,11 @@ class Central:
             return
         received = time.time()
         if cls in ("goal", "command"):  # the task layer makes a node and answers with its id
+            full = self._bb_full()  # bounded queues: the task layer's queue too
+            if full is not None:
+                self._reply_error(query, "refused", f"message {mdef.name!r} from {header.sender!r}: {full}",
+                                  msg=mdef.name)
+                return
             self._bb.submit(lambda: self.tasks.new_message(query, mdef, header, payload))
             return
         if cls == "query":
@@ -208,13 +239,21 @@ class Central:
                              t0 + timeout, raw_att))
             return
         # inform, broadcast (and the task classes until the task layer owns them): accepted now
+        targets = handlers if cls == "broadcast" else handlers[:1]
+        fulls = [self._queue_full(m, mdef) for m in targets]  # bounded queues: refuse before accepting
+        if all(fulls):  # (a broadcast is refused only if no subscriber has room; full copies are dropped)
+            self.stats["refused_full"] += 1
+            self._reply_error(query, "refused", f"message {mdef.name!r} from {header.sender!r}: {fulls[0]}",
+                              msg=mdef.name, module=targets[0])
+            return
         query.reply(query.key_expr, b"")
         query.drop()
-        for module in (handlers if cls == "broadcast" else handlers[:1]):
+        for module in targets:
             self._submit(Job(None, mdef, header, module, None, payload, received, t0,  # type: ignore[arg-type]
                              t0 + timeout, raw_att))
 
     def _submit(self, job: Job) -> None:
+        full = None
         with self._lock:
             info = self.registry.modules.get(job.module)
             if info is None:
@@ -231,6 +270,10 @@ class Central:
                     res.in_use += 1
                     job.state = "running"
                     start = [job]
+                elif len(res.queue) >= self.max_queue:  # bounded queue: refuse instead of growing
+                    full = self._queue_full(job.module, job.mdef)
+                    res.refused += 1
+                    self.stats["refused_full"] += 1
                 else:
                     res.queue.append(job)
                     job.state = "queued"
@@ -238,8 +281,55 @@ class Central:
         if res is None:
             self._finish(job, "no_handler", f"message {job.mdef.name!r}: module {job.module!r} is gone")
             return
+        if full is not None:
+            self._finish(job, "refused", f"message {job.mdef.name!r} from {job.header.sender!r}: {full}")
+            return
         for j in start or ():
             self._launch(j)
+
+    # -- reliability limits: bounded queues, oversized payloads (see DEFAULT_MAX_QUEUE) ------------
+    def _queue_full(self, module: str, mdef: MessageDef) -> str | None:
+        """The refusal text if the queue of ``module``'s resource for ``mdef`` is full, else None."""
+        info = self.registry.modules.get(module)
+        res = self.registry.resources.get(info.handles.get(mdef.name, module)) if info is not None else None
+        n = len(res.queue) if res is not None else 0
+        if res is None or n < self.max_queue:
+            return None
+        return (f"resource {res.name!r} queue is full ({n} waiting); the limit is {self.max_queue} "
+                "(TCA_MAX_QUEUE), retry later")
+
+    def _bb_full(self) -> str | None:
+        """The refusal text if the blackboard/task request queue is full, else None."""
+        n = self._bb._q.qsize() if self._bb is not None else 0
+        if n < self.max_queue:
+            return None
+        self.stats["refused_full"] += 1
+        return f"the blackboard queue is full ({n} waiting); the limit is {self.max_queue} (TCA_MAX_QUEUE), retry later"
+
+    def _too_big(self, query: zenoh.Query, pl: Any, att: Any) -> bool:
+        """Refuse (bad_data) a request whose body or attachment exceeds max_payload; True if refused."""
+        size = max(len(pl) if pl is not None else 0, len(att) if att is not None else 0)
+        if size <= self.max_payload:
+            return False
+        self.stats["refused_large"] += 1
+        key = str(query.key_expr)
+        ctx = {"msg": key.rsplit("/", 1)[-1]} if key.startswith("tca/central/msg/") else {}
+        self._reply_error(query, "bad_data", f"central: the request on {key} is {size} bytes, over the "
+                                             f"limit of {self.max_payload} bytes (TCA_MAX_PAYLOAD); "
+                                             "refused unread", **ctx)
+        return True
+
+    def _gated(self, fn: Any, queued: bool) -> Any:
+        """``fn`` behind the payload limit (and, if ``queued``, the blackboard queue limit)."""
+        def gate(query: zenoh.Query) -> None:
+            if self._too_big(query, query.payload, query.attachment):
+                return
+            full = self._bb_full() if queued else None
+            if full is not None:
+                self._reply_error(query, "refused", f"central: {full}")
+                return
+            fn(query)
+        return gate
 
     def _forward(self, job: Job) -> None:
         info = self.registry.modules.get(job.module)
@@ -263,6 +353,12 @@ class Central:
                 return
             ok = reply.ok
             if ok is not None:
+                if len(ok.payload) > self.max_payload:  # oversized reply: refused unread (reliability limits)
+                    self.stats["refused_large"] += 1
+                    self._finish(job, "handler_failed", f"message {job.mdef.name!r}: the reply of {job.module!r} "
+                                 f"is {len(ok.payload)} bytes, over the limit of {self.max_payload} bytes "
+                                 "(TCA_MAX_PAYLOAD)")
+                    return
                 body = ok.payload.to_bytes()
                 job.reply_size = len(body)
                 rfmt = job.mdef.reply_format

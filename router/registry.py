@@ -48,11 +48,12 @@ class Resource:
     handled: int = 0
     reserved_by: str | None = None  # while set, only this module's messages start here
     deciding: bool = False           # a decision handler is choosing the next message
+    refused: int = 0                 # messages refused because the queue was full (bounded queues)
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "owner": self.owner, "capacity": self.capacity,
                 "in_use": self.in_use, "queued": len(self.queue), "handled": self.handled,
-                "reserved_by": self.reserved_by}
+                "reserved_by": self.reserved_by, "refused": self.refused}
 
 
 @dataclass

@@ -3,14 +3,15 @@
 * ``rover.sim`` -- the world and the robot's body (the only process with pybullet): the
   walker (or the single-leg rig) and the laser scanner.  Commands ``rover.scan``,
   ``rover.move_leg`` (lift, swing, touch-down with the **guarded-move reflex**),
-  ``rover.move_body``, ``rover.halt`` (inline, on its own resource, so it interrupts a
-  running move); queries ``rover.state``, ``rover.look``, ``rover.scan_points``,
-  ``rover.summary``.  It writes ``rover.body.pose`` and ``rover.body.tilt_deg`` to the
-  blackboard while it moves, and ``rover.leg.contact`` when the reflex stops a leg.
+  ``rover.move_body``, ``rover.halt`` (inline, on its own resource, so it stops a running
+  move at once); queries ``rover.state``, ``rover.look``, ``rover.scan_points``,
+  ``rover.summary``.  It writes ``rover.body.pose`` and ``rover.body.tilt_deg`` while it
+  moves, and ``rover.leg.contact`` when the reflex stops a leg, then fires the contact
+  monitor (whose id it learns from the monitor's set-up message ``rover.contact_watch``).
 * ``rover.mapper`` -- the elevation map: command ``rover.map`` (and query ``rover.fuse``)
   pull a scan from the sim and fuse it; ``rover.map_since`` ships the cells changed since
   a version (the planner keeps a replica); ``rover.map.*`` facts; inform ``rover.contact``
-  (the contact monitor's action) records where a leg met what the laser did not see.
+  (the contact monitor's action) records where a leg met what the laser did not show.
 * ``rover.planner`` -- goals ``rover.traverse`` / ``rover.survey`` / ``rover.step`` /
   ``rover.body`` and the failure handler of ``rover.move_leg``.  Leg, footfall, swing and
   body choices are :mod:`rover.gait`'s functions; reach, clearance and stability limits
@@ -22,10 +23,10 @@ Task tree of one traverse (labels ``t<root>...``)::
       monitor expr  rover.body.tilt_deg > 15  -> command rover.halt
       monitor demon leg contact (fired by the sim's reflex) -> inform rover.contact
       rover.survey -> 8 x (rover.scan, rover.map)
-      rover.step k  (planned while step k-1's body moves, from the predicted pose)
+      rover.step k  (planned while step k-1's body moves, from the pose it will reach)
         rover.scan, rover.map, rover.move_leg, rover.body k (delay planning) -> rover.move_body
 
-Step k+1 is created by step k with the constraint ``end(b_k.planning) <= start(s_k+1.planning)``:
+Step k creates step k+1 with the constraint ``end(b_k.planning) <= start(s_k+1.planning)``:
 it plans as soon as the body move of step k is planned, while that move executes.  The
 sim checks a plan against the real pose before it lifts a leg; a mismatch, or a guarded
 stop, fails ``rover.move_leg`` and the planner's failure handler retries it with a new
@@ -49,6 +50,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from modules.errors import TcaError
 from modules.sdk import Context, Module
 from rover.elevation import ElevationMap
 from rover.footfall import Footfall
@@ -164,6 +166,7 @@ class Sim:
         self.lifted: int | None = None
         self.sole0: np.ndarray | None = None
         self.trap: dict[str, Any] | None = None
+        self.contact_monitor = 0  # the demon monitor the guarded-move reflex fires
         self.footfalls: list[tuple[float, float]] = []
         self.terrain = terrain_for(cfg.terrain, cfg.seed, cfg.distance, cfg.start_x)
         if cfg.testbed == "single-leg":
@@ -221,6 +224,8 @@ class Sim:
                   inline=True)(self.halt_cmd)
         m.handler("rover.summary", reply_format="string")(self.summary)
         m.handler("rover.obstacle_on_swing", format="string", reply_format="boolean")(self.obstacle_on_swing)
+        m.handler("rover.contact_watch", cls="inform", format="string")(self.contact_watch)
+        m.handler("rover.contact_unwatch", cls="inform", format="string")(self.contact_watch)
         if self.cfg.testbed == "single-leg":
             ny, nx = self.perception.map.shape
             m.handler("rover.rig_cycle", cls="command", format="int")(self.rig_cycle)
@@ -290,6 +295,11 @@ class Sim:
         d = json.loads(text or "{}")
         self.trap = {"legs": d.get("legs", [0, 3]), "half": d.get("half", [0.08, 0.08, 0.1])}
         return True
+
+    def contact_watch(self, text: str, ctx: Context) -> None:
+        """The contact monitor's set-up (and cancel) hook: which demon to fire on a stop."""
+        doc = json.loads(text)
+        self.contact_monitor = int(doc["monitor"]) if ctx.name == "rover.contact_watch" else 0
 
     # -- commands ------------------------------------------------------------------------
     @contextmanager
@@ -381,10 +391,10 @@ class Sim:
                     "put_back": put_back, "sole0": [float(v) for v in sole0]}
             self.m.bb.set("rover.leg.contact", info)
             self.m.bb.set("rover.guarded_stops", self.guarded_stops, wait=False)
-            if d.get("contact_monitor"):
+            if self.contact_monitor:
                 try:
-                    self.m.fire(d["contact_monitor"], info)
-                except Exception as e:  # the monitor ended: the failure still tells central
+                    self.m.fire(self.contact_monitor, info)
+                except TcaError as e:  # the monitor ended: the failure still tells central
                     log.warning("could not fire the contact monitor: %s", e)
             self.m.fail(f"guarded move of leg {k} stopped: {out.reason}", info)
 
@@ -651,7 +661,8 @@ class Planner:
         m, t = self.m, self.tag
         m.expr_monitor(f"rover.body.tilt_deg > {TILT_LIMIT_DEG:g}",
                        ("command", "rover.halt", f"body tilt over {TILT_LIMIT_DEG:g} deg"), label=f"{t}tilt")
-        m.demon_monitor(("inform", "rover.contact"), label=f"{t}contact")
+        m.demon_monitor(("inform", "rover.contact"), setup=("rover.contact_watch", None),
+                        cancel=("rover.contact_unwatch", None), label=f"{t}contact")
         m.expand_goal("rover.survey", label=f"{t}survey")
         m.expand_goal("rover.step", 1, label=f"{t}s1", delay_planning=True)
 
@@ -820,7 +831,7 @@ class Planner:
             return None
         return {"step": step, "leg": k, "target": [ff.x, ff.y, ff.z], "score": ff.score, "put_back": put_back,
                 "swing": np.asarray(swing.xyz).tolist(), "shift": None, "plan_pose": _pose6(state.pose),
-                "sole0": [float(v) for v in sole0], "contact_monitor": f"{self.tag}contact"}
+                "sole0": [float(v) for v in sole0]}
 
     # -- failures --------------------------------------------------------------------------
     def on_leg_failure(self, f: dict[str, Any]) -> dict[str, Any]:

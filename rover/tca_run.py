@@ -133,7 +133,7 @@ def _ended(state: str, sim: dict[str, Any], plan: dict[str, Any], err: Exception
 
 def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, testbed: str = "walker",
                out: str | Path = "out/rover", progress: bool = True, connect: str | None = None, *,
-               setup: Callable[[Module], None] | None = None) -> dict[str, Any]:
+               setup: Callable[[Module], None] | None = None, snapshot: bool = True) -> dict[str, Any]:
     """Walk through central and write the run's outputs to ``out``; returns the metrics.
 
     ``setup(module)`` is called once the rover's modules are ready, before the goal is
@@ -168,12 +168,18 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
             _wait_ready(m, dict(zip(names, mods)), token, logs)
             if setup is not None:
                 setup(m)
-            x0 = m.query("rover.state")["pose"][0] if testbed == "walker" else json.loads(m.query("rover.summary"))["x0"]
+            x0 = float(json.loads(m.query("rover.summary"))["x0"])
             t_goal = time.perf_counter()
             root = m.expand_goal("rover.traverse", {"x": x0 + distance, "y": 0.0}, label=f"traverse_{token}")
             done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
             wall = time.perf_counter() - t_goal
             tree = m.tree(root)[0]
+            view_png = None
+            if snapshot:  # the viewer, as a person watching the run would have seen it at the end
+                from tools.view.report import snapshot_view
+
+                view_png = snapshot_view(address, out / "view.png",
+                                         db=str(logs / "central.db") if connect is None else None)
             try:
                 sim = json.loads(m.query("rover.summary"))
                 plan = json.loads(m.query("rover.plan_summary"))
@@ -207,10 +213,13 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
     }
     write_outputs(out, metrics, emap, [tuple(f) for f in sim["footfalls"]], [tuple(p) for p in sim["path_xy"]],
                   f"{'Walker' if testbed == 'walker' else 'Single-leg rig'} run through tca central")
+    where = "`logs/central.db` (`tca log --db logs/central.db`)" if connect is None else f"central's at {connect}"
     with (out / "report.md").open("a") as f:
         f.write("\nThe run went through tca central: `rover.sim`, `rover.mapper` and `rover.planner` ran as "
-                "separate processes; `tree.json` is the task tree (traverse -> step goals -> commands), "
-                "`logs/` holds central's database (`tca log --db logs/central.db`) and the modules' output.\n")
+                "separate processes; `tree.json` is the task tree (traverse -> step goals -> commands); the "
+                f"message log is in {where}; `logs/` holds the modules' output.\n")
+        if view_png is not None:
+            f.write("\nThe run in the viewer (`tca view`) at its end:\n\n![tca view](view.png)\n")
     return metrics
 
 

@@ -15,7 +15,7 @@ PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplan
                "workstation_path_preplanned", "printout_picked", "obstacle_detected", "path_replanned",
                "battery_low_continue", "door_closed", "goals_reprioritized", "printout_set_down", "docked_charging"]
 AFTER_CHARGING = ["cup_goal_resumed", "printout_delivered"]
-RANDOM_SEEDS = [1, 2]
+RANDOM_SEEDS = [1, 2, 5]  # 5: a cup-like red box the sonar rejects, and a battery drop
 
 
 def _load(out: Path) -> dict[str, Any]:
@@ -50,7 +50,7 @@ def _history(tree: dict[str, Any], node: dict[str, Any]) -> list[str]:
 
 def test_paper_beats_happen_in_order(paper: dict[str, Any]) -> None:
     recs = paper["records"]
-    assert [r["t"] for r in recs] == sorted(r["t"] for r in recs)  # the trace is in simulated-time order
+    assert [r["time"] for r in recs] == sorted(r["time"] for r in recs)  # in simulated-time order
     beats = [r["beat"] for r in recs if r.get("beat")]
     assert beats == paper["metrics"]["beats"]
     pos = [_first(beats, b) for b in PAPER_BEATS]
@@ -61,14 +61,14 @@ def test_paper_beats_happen_in_order(paper: dict[str, Any]) -> None:
     assert beats.count("cup_delivered") == 2 and beats.index("cup_delivered", resumed) > resumed
     # which comes first after charging depends on the door: it reopened during the charge here,
     # so the printer goal (higher priority) is served before the suspended cup goal resumes
-    door_open = next(r["t"] for r in recs if r["kind"] == "world" and r["data"]["kind"] == "door"
+    door_open = next(r["time"] for r in recs if r["kind"] == "world" and r["data"]["kind"] == "door"
                      and r["data"]["args"]["open"])
-    charge_end = next(r["t"] for r in recs if r["what"].startswith("recharge") and "achieved" in r["what"])
+    charge_end = next(r["time"] for r in recs if r["what"].startswith("recharge") and "achieved" in r["what"])
     assert door_open < charge_end and delivered < resumed
     # every beat is a record with its module, what was decided and why
     for r in recs:
         if r.get("beat"):
-            assert r["module"].startswith("hero.") and r["what"] and "t" in r
+            assert r["module"].startswith("hero.") and r["what"] and "time" in r and "why" in r
 
 
 def test_paper_decisions_and_facts_behind_the_beats(paper: dict[str, Any]) -> None:
@@ -83,7 +83,7 @@ def test_paper_decisions_and_facts_behind_the_beats(paper: dict[str, Any]) -> No
     rep = by_beat["goals_reprioritized"]
     assert "door" in rep["why"] and rep["data"]["suffices"] is False  # recharge first
     replanned = next(r for r in recs if r.get("beat") == "path_replanned")
-    assert replanned["module"] == "hero.navigation" and replanned["t"] >= by_beat["obstacle_detected"]["t"]
+    assert replanned["module"] == "hero.navigation" and replanned["time"] >= by_beat["obstacle_detected"]["time"]
 
 
 def test_paper_task_trees(paper: dict[str, Any]) -> None:

@@ -61,3 +61,6 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--rounds", type=int, default=3, help="trees to run (the median is reported)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_tree)
+    from . import cli_rover
+
+    cli_rover.add_bench(b)

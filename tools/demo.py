@@ -102,6 +102,11 @@ def main() -> int:
         tca(address, "tree", "cups")
         tca(address, "explain", "cups", "--history")
         tca(address, "bb", "query", "demo.**")
+
+        say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
+        from rover.tca_run import demo as rover_demo
+
+        rover_demo(address, out / "rover")
         time.sleep(0.4)  # the log is written in batches every 0.2 s
         say("the message log (tca log, read from the SQLite file)")
         tca(address, "log", "--db", str(db), "--limit", "12")
