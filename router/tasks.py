@@ -430,8 +430,8 @@ class TaskLayer:
 
     def _try_finish(self, node: Node, now: float) -> bool:
         """Close the planning and achievement intervals of a handled node when its subtree allows."""
-        if not node.handled or node.final:
-            return False
+        if not node.handled or node.final or node.cls == "monitor":
+            return False  # a monitor ends by _end_monitor only (its node ended, max fires, duration)
         moved = False
         kids = [c for c in self._children(node) if c.state != "killed" and not c.patched]
         real = [c for c in kids if c.cls != "monitor"]
@@ -475,7 +475,11 @@ class TaskLayer:
             if m.cls == "monitor" and not m.final:
                 self._end_monitor(m, "its node ended")
         parent = self.nodes.get(node.parent)
-        if parent is not None:
+        if parent is not None and parent.cls == "monitor":  # an action a monitor fired: its
+            parent = self.nodes.get(parent.parent)          # node may be waiting for it
+            if parent is not None:
+                self._try_finish(parent, time.time())
+        elif parent is not None:
             self._try_finish(parent, time.time())
         else:
             self._tree_done(node)

@@ -551,3 +551,25 @@ def test_demon_monitor_hooks_and_kill_cleanup(central, module_factory):
     user.kill(job)
     procs.wait_for(lambda: "tidy the workbench" in rec.names() and "work stopped" in rec.names(), 10,
                    "clean-up and stop")
+
+
+def test_top_level_monitor_outlives_the_goals_it_fires(central, module_factory):
+    rec = Recorder()
+    sensor = module_factory("sensor")
+
+    @sensor.handler("recharge", cls="goal")
+    def recharge(_):
+        rec("recharge")
+
+    sensor.connect()
+    user = module_factory("user").connect()
+    user.bb.set("hero.battery", 0.9)
+    mon = user.expr_monitor("hero.battery < 0.2", ("goal", "recharge"), max_fires=2)
+    user.bb.set("hero.battery", 0.1)
+    procs.wait_for(lambda: rec.names().count("recharge") == 1, 10, "the first fire")
+    procs.wait_for(lambda: user.tree(mon)[0]["children"][0]["state"] == "achieved", 10, "its goal")
+    assert user.tree(mon)[0]["state"] == "active"  # still watching
+    user.bb.set("hero.battery", 0.5)
+    user.bb.set("hero.battery", 0.05)
+    procs.wait_for(lambda: rec.names().count("recharge") == 2, 10, "the second fire")
+    procs.wait_for(lambda: user.tree(mon)[0]["state"] == "achieved", 10, "max fires reached")

@@ -107,6 +107,16 @@ def main() -> int:
         from rover.tca_run import demo as rover_demo
 
         rover_demo(address, out / "rover")
+
+        say("Hero 2000: the 1990 paper's scenario through central (task trees, decisions, monitors, blackboard)")
+        from hero.tca_run import run_on_tca as hero_run
+
+        hero_out = out / "hero"
+        hm = hero_run("paper", out=hero_out, progress=True)  # its own central: a clean board
+        print(f"hero: {hm['cups_delivered']}/{hm['cups_total']} cups delivered, printout delivered: "
+              f"{hm['printout_delivered']}, {hm['collisions']} collisions, battery min {hm['battery_min']:.0%}")
+        print("hero beats: " + ", ".join(hm["beats"]))
+        print(f"hero outputs: {hero_out.relative_to(REPO)}/trace.jsonl, tree.json, paths.png, metrics.json")
         time.sleep(0.4)  # the log is written in batches every 0.2 s
         say("the message log (tca log, read from the SQLite file)")
         tca(address, "log", "--db", str(db), "--limit", "12")
