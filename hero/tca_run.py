@@ -44,7 +44,7 @@ def _say(progress: bool, text: str) -> None:
 
 
 def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/hero", progress: bool = True,
-               connect: str | None = None, timeout: float = 300.0) -> dict[str, Any]:
+               connect: str | None = None, timeout: float = 300.0, snapshot: bool = True) -> dict[str, Any]:
     """Run the scenario through central; returns the metrics (also in ``out/metrics.json``)."""
     if scenario not in ("paper", "random"):
         raise ValueError(f"unknown scenario {scenario!r} (paper or random)")
@@ -73,14 +73,36 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
             done = _drive(m, progress, t0 + timeout)
             trees, explain = _finish(m)
             m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=30.0)
+            view_png = None
+            if snapshot:  # what a person watching in `tca view` saw at the end
+                from tools.view.report import snapshot_view
+
+                view_png = snapshot_view(address, out / "view.png",
+                                         db=str(logs / "central.db") if connect is None else None)
         sim = json.loads((logs / "sim.json").read_text())
         metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0)
+        _write_report(out, metrics, view_png is not None)
         _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
         return metrics
     finally:
         for p in reversed(started):
             procs.stop(p)
         procs.close_probes()
+
+
+def _write_report(out: Path, metrics: dict[str, Any], with_view: bool) -> None:
+    """report.md: the figures, the beats in order, the pictures."""
+    keys = ("scenario", "seed", "cups_total", "cups_delivered", "printout_delivered", "collisions",
+            "battery_min", "sim_time_s", "wall_s", "distance_m", "task_nodes", "decisions", "replans")
+    lines = [f"# Hero 2000 run: scenario {metrics.get('scenario')}", "", "| figure | value |", "|---|---|"]
+    lines += [f"| {k} | {metrics.get(k)} |" for k in keys if k in metrics]
+    lines += ["", "Beats, in the order they happened: " + ", ".join(metrics.get("beats", [])), "",
+              "`trace.jsonl` has every event with what was decided and why; `tree.json` the task trees; "
+              "`logs/` the modules' output and central's database (`tca log --db logs/central.db`).", "",
+              "![paths](paths.png)", ""]
+    if with_view:
+        lines += ["The run in the viewer (`tca view`) at its end:", "", "![tca view](view.png)", ""]
+    (out / "report.md").write_text("\n".join(lines))
 
 
 def _drive(m: Module, progress: bool, deadline: float) -> bool:

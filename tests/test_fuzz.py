@@ -46,7 +46,7 @@ from blackboard.expr import Difference, Linear, Member, parse_constraint, parse_
 from modules._format_parse import canonical, parse
 from modules.errors import BadData, DataError, FormatError, MessageError, TcaError
 from modules.formats import FormatRegistry
-from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_header, pack_ext
+from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
 from tools import procs
 
 EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "40"))
@@ -580,8 +580,14 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
                 | (json_value if STRICT else st.just([])),
                 "cleanup": st.fixed_dictionaries({"name": st.sampled_from(MSG_NAMES), "data": json_value})}))
             att += pack_ext(ext) if draw(st.integers(0, 4)) else draw(st.binary(max_size=12))
-        if hname != name and hname in CLASSES_OF and CLASSES_OF[hname] == "query":
-            known = "K5"  # header name != key name: the reply goes to the wrong key (no reply)
+        if hname != name and CLASSES_OF.get(hname) == "query":
+            known = "K5"  # header name != key name: the ok reply goes to the wrong key (no reply)
+        try:
+            ext = json.loads(unpack_header(att).ext or b"{}")
+        except ValueError:
+            ext = {}
+        if not isinstance(ext, dict):
+            known = "K6"  # a header extension that is JSON but not an object: no reply
     payload = draw(st.one_of(st.binary(max_size=48), st.sampled_from(
         [b"", struct.pack("<i", 7), struct.pack("<I", 1), b"\x01" + struct.pack("<iB", 5, 0),
          struct.pack("<i", 2) + struct.pack("<dd", 1.0, 2.0) + struct.pack("<I", 1) + b"x"])))
@@ -608,7 +614,7 @@ def test_central_msg_decoding(fuzz_central):
 
 # --- ctl -----------------------------------------------------------------------------------------
 module_name = st.from_regex(r"fz[a-z0-9]{1,4}", fullmatch=True).filter(lambda n: n not in PROTECTED)
-fmt_value = format_text if STRICT else format_text.filter(lambda t: t.count("{") + t.count("[") < 20)
+fmt_value = format_text
 
 
 @st.composite
@@ -648,8 +654,6 @@ def ctl_request(draw: Any) -> tuple[str, bytes, str | None]:
     known = None
     if op == "unregister" and any(p.encode() in body for p in PROTECTED):
         body = b"{}"
-    if op == "register" and not STRICT:
-        known = "K2"  # some wrongly typed registration fields get no answer (see test_known_*)
     return op, body, known
 
 
@@ -734,9 +738,9 @@ def task_request(draw: Any) -> tuple[str, bytes, str | None]:
         "wait": st.fixed_dictionaries(dict(mod, node=st.integers(10**6, 10**9) | st.sampled_from(["nosuch"]))),
     }.get(op, st.fixed_dictionaries(dict(mod), optional={"node": node_ref, "all": st.booleans()}))
     body = _body(draw, structured)
-    if op == "wait" and b"nosuch" not in body and not any(str(n).encode() in body for n in range(10**6, 10**6)):
-        body = json.dumps({"node": "nosuch"}).encode()
-    if op in ("reserve",) and any(p.encode() in body for p in PROTECTED):
+    if op == "wait":  # held until the node ends: only ever on nodes that do not exist
+        body = json.dumps(draw(structured)).encode()
+    if op == "reserve" and any(p.encode() in body for p in PROTECTED):
         body = b"{}"
     return op, body, None
 
@@ -824,3 +828,184 @@ def test_full_queue_refused_with_backpressure(tmp_path):
     finally:
         procs.stop(c)
         procs.close_probes()
+
+
+# =============================================================================================
+# 6. known bugs found by this file: each a strict xfail with its failing input (an XPASS
+#    means it was fixed: drop the marker, and the avoidance in the generators above)
+# =============================================================================================
+def _bug(reason: str) -> Any:
+    return pytest.mark.xfail(strict=True, reason="BUG: " + reason)
+
+
+@_bug("K1 check() accepts a variable array whose dimensions describe more than 2**20 empty lists, "
+      "decode() refuses it: central routes data its handler cannot decode (handler_failed, not bad_data)")
+def test_known_check_accepts_what_decode_refuses():
+    fmt = FormatRegistry().compile("{int, int, <byte:1,2>}")
+    data = struct.pack("<ii", 2**24, 0)  # dims (16777216, 0): no element, 2**24 empty lists
+    with pytest.raises(DataError):
+        fmt.decode(data)
+    with pytest.raises(DataError):
+        fmt.check(data)
+
+
+DEEP_FORMATS = {
+    "var arrays 22 deep (SyntaxError: too many statically nested blocks)": "{int, <" * 22 + "int" + ":1>}" * 22,
+    "pointers to structs 99 deep (IndentationError)": "*{" * 99 + "int" + "}" * 99,
+    "structs 200 deep (SyntaxError: too many nested parentheses)": "{" * 200 + "int" + "}" * 200,
+    "fixed arrays 331 deep (RecursionError)": "[" * 331 + "int" + ":1]" * 331,
+}
+
+
+@_bug("K2 compiling a legal but deeply nested format raises SyntaxError/IndentationError/RecursionError "
+      "(from the generated fast codec or the parser) instead of compiling or raising FormatError")
+def test_known_deep_format_breaks_compiler():
+    broken = []
+    for what, text in DEEP_FORMATS.items():
+        try:
+            FormatRegistry().compile(text)
+        except FormatError:
+            pass
+        except BaseException as e:  # noqa: BLE001
+            broken.append(f"{what}: {type(e).__name__}")
+    assert not broken, broken
+
+
+DEEP_EXPRESSIONS = {
+    "parse_constraint: 253 nested parentheses": (parse_constraint, "(" * 253 + "a" + ")" * 253 + " <= 1"),
+    "parse_constraint: 995 unary minus": (parse_constraint, "-" * 995 + "a <= 1"),
+    "parse_filter: 995 not": (parse_filter, "not " * 995 + "value"),
+    "parse_filter: 204 nested parentheses": (parse_filter, "(" * 204 + "value" + ")" * 204),
+}
+
+
+@_bug("K3 the constraint and filter parsers raise RecursionError, not ParseError, on deep nesting "
+      "(over the wire: bb/constrain and bb/query answer the untyped kind 'error')")
+def test_known_deep_expression_breaks_parser():
+    broken = []
+    for what, (fn, text) in DEEP_EXPRESSIONS.items():
+        try:
+            fn(text)
+        except ParseError:
+            pass
+        except BaseException as e:  # noqa: BLE001
+            broken.append(f"{what}: {type(e).__name__}")
+    assert not broken, broken
+
+
+@pytest.fixture(scope="module")
+def shared_central(tmp_path_factory):
+    """One central (and the fuzz handler) for the known-bug tests that share it."""
+    from modules.sdk import Module
+
+    tmp = tmp_path_factory.mktemp("fuzz-known")
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    proc = procs.start_central(port, tmp / "c.db", log=tmp / "c.log")
+    made: list[Any] = []
+
+    def factory(name: str, **kw: Any) -> Any:
+        m = Module(name, connect=address, **kw)
+        made.append(m)
+        return m
+
+    _fuzz_handler(factory)
+    raw = Raw(address)
+    try:
+        yield address, raw
+    finally:
+        raw.close()
+        for m in made:
+            m.close()
+        procs.stop(proc)
+        procs.close_probes()
+
+
+def _unanswered(raw: Raw, cases: dict[str, tuple[str, bytes, bytes | None]], deadline: float = 2.0) -> list[str]:
+    broken = []
+    for what, (key, payload, att) in cases.items():
+        try:
+            raw.call(key, payload, att, deadline=deadline)
+        except AssertionError as e:
+            broken.append(f"{what}: {str(e).split(':')[0]}")
+    raw.violations.clear()
+    return broken
+
+
+@_bug("K4 ctl requests whose handling raises anything but TcaError/ValueError/TypeError/KeyError get "
+      "no reply at all (the exception escapes into zenoh's callback); the module is left half registered")
+def test_known_ctl_requests_without_answer(shared_central):
+    address, raw = shared_central
+    reg = "tca/central/ctl/register"
+    broken = _unanswered(raw, {
+        "formats is not an object (AttributeError)": (reg, b'{"module": "k4a", "instance": "i", "formats": true}', None),
+        "messages is a string (AttributeError)": (reg, b'{"module": "k4b", "instance": "i", "messages": "ab"}', None),
+        "a message spec is not an object": (reg, b'{"module": "k4c", "instance": "i", "messages": [1]}', None),
+        "pid 1e400 (OverflowError)": (reg, b'{"module": "k4d", "instance": "i", "pid": 1e400}', None),
+        "capacity Infinity (OverflowError)": (reg, b'{"module": "k4e", "instance": "i", "resources": '
+                                                   b'[{"name": "k4e", "capacity": Infinity}]}', None),
+        "a format nested 200 deep (K2)": (reg, json.dumps({"module": "k4f", "instance": "i", "formats": {
+            "Deep": "{" * 200 + "int" + "}" * 200}}).encode(), None),
+        "JSON nested 2000 deep (RecursionError)": ("tca/central/ctl/ping", b'{"a":' * 2000 + b"1" + b"}" * 2000, None),
+    })
+    assert not broken, broken
+
+
+@_bug("K5 central routes a message by the header's name but answers on tca/central/msg/<header name>: "
+      "when the get's key names another message, zenoh drops the ok reply and the sender gets none")
+def test_known_header_name_differs_from_key(shared_central):
+    address, raw = shared_central
+    att = pack_header(CLASSES["query"], 1, b"fzr", b"fz.e", timeout_ms=1000)
+    out = raw.call("tca/central/msg/fz.q", b"", att, deadline=2.0)  # should be bad_request (or routed + answered)
+    assert out is not None
+
+
+@_bug("K6 task requests (and goal/command messages) whose handling raises anything but TcaError/"
+      "KeyError/ValueError/TypeError get no reply; the sender waits until its own timeout")
+def test_known_task_requests_without_answer(shared_central):
+    address, raw = shared_central
+    mon = "tca/central/task/monitor"
+
+    def goal(ext: bytes) -> tuple[str, bytes, bytes]:
+        att = pack_header(CLASSES["goal"], 1, b"fzr", b"fz.g", timeout_ms=1000, flags=FLAG_EXT)
+        return "tca/central/msg/fz.g", struct.pack("<i", 1), att + struct.pack("<I", len(ext)) + ext
+
+    broken = _unanswered(raw, {
+        "monitor action is a string": (mon, b'{"kind": "point", "action": "x"}', None),
+        "monitor condition is a string": (mon, b'{"kind": "point", "condition": "x", '
+                                               b'"action": {"name": "fz.i", "class": "inform"}}', None),
+        "JSON nested 2000 deep": ("tca/central/task/tree", b"[" * 2000 + b"]" * 2000, None),
+        "goal extension is a JSON list": goal(b"[1]"),
+        "goal label is a list": goal(b'{"label": [1]}'),
+        "goal constraints is a number": goal(b'{"constraints": 5}'),
+    })
+    assert not broken, broken
+
+
+@_bug("K7 blackboard requests that raise RecursionError (deep JSON, deep expressions K3) are answered "
+      "with the catch-all kind 'error', which PROTOCOL.md does not define")
+def test_known_bb_untyped_errors(shared_central):
+    address, raw = shared_central
+    broken = _unanswered(raw, {
+        "JSON nested 2000 deep": ("tca/central/bb/set", b"[" * 2000 + b"]" * 2000, None),
+        "a filter with 995 'not'": ("tca/central/bb/query", json.dumps(
+            {"pattern": "**", "where": "not " * 995 + "value"}).encode(), None),
+        "a constraint with 300 nested parentheses": ("tca/central/bb/constrain", json.dumps(
+            {"expr": "(" * 300 + "a" + ")" * 300 + " <= 1"}).encode(), None),
+    })
+    assert not broken, broken
+
+
+@_bug("K8 bb/sql has no time limit: a recursive CTE runs forever on central's database thread, and "
+      "every later blackboard request, task operation and goal waits behind it (denial of service)")
+def test_known_sql_without_time_limit(central):
+    raw = Raw(central.address)
+    try:
+        endless = b'{"sql": "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x+1 FROM c) SELECT count(*) FROM c"}'
+        broken = _unanswered(raw, {
+            "recursive CTE": ("tca/central/bb/sql", endless, None),
+            "a get after it": ("tca/central/bb/get", b'{"key": "a"}', None),
+        }, deadline=3.0)
+        assert not broken, broken
+    finally:
+        raw.close()
