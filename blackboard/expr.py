@@ -596,7 +596,10 @@ def parse_constraint(text: str) -> list[Row]:
     """
     if not isinstance(text, str):
         raise ParseError(f"a constraint must be a string, not {type(text).__name__}")
-    return _ConstraintParser(text).constraint()
+    try:
+        return _ConstraintParser(text).constraint()
+    except RecursionError:
+        raise ParseError("the expression is nested too deeply", text, 0) from None
 
 
 # --------------------------------------------------------------------------- filters
@@ -767,7 +770,7 @@ class _FilterParser(_Cursor):
         return lambda v: const
 
 
-def parse_filter(text: str) -> Callable[[Any], bool]:
+def _parse_filter(text: str) -> Callable[[Any], bool]:
     """Compile a filter over the fact's value into a predicate.
 
     Language: ``value``, numbers, quoted strings, ``true``/``false``/``null``,
@@ -789,3 +792,12 @@ def parse_filter(text: str) -> Callable[[Any], bool]:
             return False
 
     return predicate
+
+
+def parse_filter(text: str) -> Callable[[Any], bool]:  # noqa: F811 (the public wrapper)
+    """Compile a filter over the fact's value into a predicate (see :func:`_parse_filter`
+    for the language); ParseError on bad or too deeply nested text."""
+    try:
+        return _parse_filter(text)
+    except RecursionError:
+        raise ParseError("the filter is nested too deeply", text if isinstance(text, str) else "", 0) from None

@@ -44,6 +44,10 @@ NEW_FILE_PAGE_SIZE = 1024
 WAL_AUTOCHECKPOINT_PAGES = 10000
 
 
+SQL_TIME_LIMIT = 0.5     # seconds a read-only sql() query may run (it holds the database thread)
+SQL_MAX_ROWS = 100_000   # rows a sql() query may return
+
+
 @dataclass(frozen=True)
 class Migration:
     """One schema step: ``apply(conn)`` runs inside a transaction."""
@@ -278,15 +282,28 @@ class Store:
         own = conn is self.conn
         if own:
             conn.set_authorizer(read_only_authorizer)
+        deadline = time.monotonic() + SQL_TIME_LIMIT
+        # A runaway query (a recursive CTE, a huge join) must not hold the board: interrupt it.
+        conn.set_progress_handler(lambda: 1 if time.monotonic() > deadline else 0, 10000)
         try:
             cur = conn.execute(query, params)
             names = [d[0] for d in cur.description or ()]
-            return [dict(zip(names, row)) for row in cur.fetchall()]
+            rows = cur.fetchmany(SQL_MAX_ROWS + 1)
+            if len(rows) > SQL_MAX_ROWS:
+                raise BlackboardError(f"sql() returned more than {SQL_MAX_ROWS} rows for {query!r}; add a LIMIT")
+            return [dict(zip(names, row)) for row in rows]
+        except sqlite3.OperationalError as exc:
+            if "interrupted" in str(exc):
+                raise BlackboardError(f"sql() stopped {query!r} after {SQL_TIME_LIMIT:g} s (the limit)") from None
+            if "not authorized" in str(exc) or "readonly" in str(exc) or "read-only" in str(exc):
+                raise BlackboardError(f"sql() is read-only; refused {query!r}: {exc}") from None
+            raise BlackboardError(f"sql() failed on {query!r}: {exc}") from None
         except sqlite3.DatabaseError as exc:
             if "not authorized" in str(exc) or "readonly" in str(exc) or "read-only" in str(exc):
                 raise BlackboardError(f"sql() is read-only; refused {query!r}: {exc}") from None
             raise BlackboardError(f"sql() failed on {query!r}: {exc}") from None
         finally:
+            conn.set_progress_handler(None, 0)
             if own:
                 conn.set_authorizer(None)
 

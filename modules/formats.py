@@ -254,6 +254,13 @@ class FormatRegistry:
         f = self._cache.get(key)  # type: ignore[arg-type]
         if f is not None:
             return f
+        try:
+            return self._compile(text, key)
+        except (RecursionError, SyntaxError, MemoryError) as e:  # a legal but absurdly deep format
+            raise FormatError(f"the format is nested too deeply to compile ({type(e).__name__})",
+                              key if isinstance(key, str) else "", 0) from None
+
+    def _compile(self, text: str | None, key: str) -> Format:
         with self._lock:
             tree = parse(text)
             canon = canonical(tree)

@@ -117,7 +117,9 @@ def error_of(e: Exception) -> bytes:
         return error_payload(getattr(e, "kind", "error"), str(e))
     if isinstance(e, (KeyError, TypeError, ValueError)):
         return error_payload("bad_request", f"bad blackboard request: {e!r}")
-    return error_payload("error", f"blackboard operation failed: {e!r}")
+    if isinstance(e, RecursionError):
+        return error_payload("bad_request", "bad blackboard request: nested too deeply")
+    return error_payload("internal", f"central: the blackboard operation failed: {e!r}")
 
 
 class BlackboardService:

@@ -38,6 +38,7 @@ __all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLO
 log = logging.getLogger("tca.central")
 
 DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
+_MSG_PREFIX = "tca/central/msg/"
 _FORWARD_TIMEOUT = 24 * 3600.0  # zenoh's own limit on a forward; the real deadline is the job's
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 _NONE = zenoh.ConsolidationMode.NONE
@@ -198,6 +199,10 @@ class Central:
             header = unpack_header(raw_att)
         except ValueError as e:
             self._reply_error(query, "bad_request", f"central: bad message header on {query.key_expr}: {e}")
+            return
+        if str(query.key_expr) != _MSG_PREFIX + header.name:
+            self._reply_error(query, "bad_request", f"central: the key {query.key_expr} does not name the "
+                                                    f"message of the header ({header.name!r})")
             return
         mdef = self.registry.messages.get(header.name)
         if mdef is None:
@@ -456,8 +461,8 @@ class Central:
             req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise ValueError("the request body must be a JSON object")
-        except ValueError as e:
-            query.reply_err(error_payload("bad_request", f"central: bad task request {op}: {e}"))
+        except (ValueError, RecursionError) as e:
+            query.reply_err(error_payload("bad_request", f"central: bad task request {op}: {e!r}"[:500]))
             query.drop()
             return
         if op in ("reserve", "release"):
@@ -665,8 +670,11 @@ class Central:
         except TcaError as e:
             kind = getattr(e, "kind", "refused")
             query.reply_err(error_payload(kind, str(e)))
-        except (ValueError, TypeError, KeyError) as e:
-            query.reply_err(error_payload("bad_request", f"central: bad {op} request: {e}"))
+        except (ValueError, TypeError, KeyError, AttributeError, RecursionError, OverflowError) as e:
+            query.reply_err(error_payload("bad_request", f"central: bad {op} request: {e!r}"[:500]))
+        except Exception as e:  # a bug must still be answered
+            log.exception("control operation %s failed", op)
+            query.reply_err(error_payload("internal", f"central: control operation {op!r} failed: {e!r}"[:500]))
         query.drop()
 
     def _ctl_ping(self, req: dict[str, Any]) -> dict[str, Any]:

@@ -62,10 +62,22 @@ class MessageLog:
             return 0
         with self._lock:
             batch, self._pending = self._pending, []
-        self._conn.executemany(
-            "INSERT INTO messages (ts, class, name, sender, handler, outcome, latency_ms, size,"
-            " reply_size, parent, error, data) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)", batch)
-        self._conn.commit()
+        sql = ("INSERT INTO messages (ts, class, name, sender, handler, outcome, latency_ms, size,"
+               " reply_size, parent, error, data) VALUES (?,?,?,?,?,?,?,?,?,?,?,?)")
+        try:
+            self._conn.executemany(sql, batch)
+            self._conn.commit()
+        except (sqlite3.Error, OverflowError, ValueError):
+            # one odd record (e.g. a u64 parent >= 2**63) must not lose the rest nor leave the
+            # transaction open: retry one by one, the odd ones with their values as text
+            self._conn.rollback()
+            for rec in batch:
+                try:
+                    self._conn.execute(sql, rec)
+                except (sqlite3.Error, OverflowError, ValueError):
+                    self._conn.execute(sql, tuple(v if isinstance(v, (float, str, bytes)) or v is None
+                                                  else str(v) for v in rec))
+            self._conn.commit()
         self.written += len(batch)
         return len(batch)
 

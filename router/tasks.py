@@ -91,8 +91,12 @@ class TaskLayer:
         if header.ext:
             try:
                 ext = json.loads(header.ext)
-            except ValueError:
+            except (ValueError, RecursionError):
                 return _err(query, "bad_request", f"message {mdef.name!r}: the header extension is not JSON")
+            if not isinstance(ext, dict) or not isinstance(ext.get("label", ""), (str, type(None))) or \
+                    not isinstance(ext.get("constraints", []), list):
+                return _err(query, "bad_request", f"message {mdef.name!r}: the header extension must be an "
+                                                  "object with a string label and a list of constraints")
         flags = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
         if isinstance(ext.get("cleanup"), dict):
             flags["cleanup"] = ext["cleanup"]  # type: ignore[assignment]
@@ -105,6 +109,10 @@ class TaskLayer:
                         msg=mdef.name)
         except TcaError as e:
             return _err(query, getattr(e, "kind", "refused"), str(e), msg=mdef.name)
+        except Exception as e:  # a bug must still be answered, never leave the sender waiting
+            log.exception("task layer failed on %s %s", mdef.cls, mdef.name)
+            return _err(query, "internal", f"central: the task layer failed on {mdef.cls} {mdef.name!r}: {e!r}",
+                        msg=mdef.name)
         answers = _ok(query, {"node": node.id, "label": node.label})
         self.advance()
         return answers
@@ -122,6 +130,11 @@ class TaskLayer:
         except (TcaError, KeyError, ValueError, TypeError) as e:
             kind = getattr(e, "kind", "not_found" if isinstance(e, KeyError) else "refused")
             return _err(query, kind, str(e).strip('"'))
+        except (AttributeError, OverflowError, RecursionError) as e:  # a request of the wrong shape
+            return _err(query, "bad_request", f"central: bad task request {op}: {e!r}"[:500])
+        except Exception as e:  # a bug is still answered
+            log.exception("task operation %s failed", op)
+            return _err(query, "internal", f"central: task operation {op!r} failed: {e!r}")
         answers = _ok(query, out)
         self.advance()
         return answers

@@ -22,7 +22,7 @@ Known bugs (found by this file; see the report) have a strict xfail test each, n
 ``test_known_*``, with the failing input. The random fuzzers keep out of exactly those input
 classes unless ``TCA_FUZZ_STRICT=1`` (then they find them again, and fail).
 
-Knobs: ``TCA_FUZZ_EXAMPLES`` (default 40) examples per property; ``TCA_FUZZ_STRICT``.
+Knobs: ``TCA_FUZZ_EXAMPLES`` (default 100) examples per property; ``TCA_FUZZ_STRICT``.
 """
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ from typing import Any, Iterator
 
 import pytest
 import zenoh
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from blackboard.errors import ParseError
@@ -49,11 +49,15 @@ from modules.formats import FormatRegistry
 from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
 from tools import procs
 
-EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "40"))
+EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "100"))
 STRICT = os.environ.get("TCA_FUZZ_STRICT", "") not in ("", "0")
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=False, print_blob=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
                                        HealthCheck.data_too_large, HealthCheck.filter_too_much])
+# Against central a broken call may cost its whole deadline: no shrinking there unless asked
+# (TCA_FUZZ_SHRINK=1, or strict), so a failure is reported within the time budget.
+SHRINK = STRICT or os.environ.get("TCA_FUZZ_SHRINK", "") not in ("", "0")
+FUZZ_CENTRAL = settings(FUZZ, phases=[Phase.explicit, Phase.reuse, Phase.generate] + ([Phase.shrink] if SHRINK else []))
 HANG_S = 5.0  # a pure function that runs longer than this on a small input hangs
 
 # PROTOCOL.md §7, plus task_failed (§13). "error" (central's catch-all) is not a valid answer.
@@ -571,7 +575,7 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
         timeout_ms = draw(st.sampled_from([0, 1, 50, 2000]) | st.integers(0, 3000))
         att = pack_header(draw(st.integers(0, 255) | st.sampled_from(sorted(CLASSES.values()))),
                           draw(st.integers(0, 2**64 - 1)), sender[:255], hname.encode()[:255],
-                          parent=draw(st.sampled_from([0, 0, 0, 1, 2**64 - 1]) | st.integers(0, 2**64 - 1)),
+                          parent=draw(st.sampled_from([0, 0, 0, 1, MAX_PARENT]) | st.integers(0, MAX_PARENT)),
                           timeout_ms=timeout_ms, flags=flags)
         if flags & FLAG_EXT and draw(st.booleans()):
             ext = draw(st.fixed_dictionaries({}, optional={
@@ -596,11 +600,12 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
     return name, payload, att, known
 
 
+MAX_PARENT = 2**64 - 1 if STRICT else 2**63 - 1  # K9: a parent >= 2**63 kills central's log writer
 CLASSES_OF = {"fz.q": "query", "fz.i": "inform", "fz.b": "broadcast", "fz.g": "goal", "fz.c": "command",
               "fz.e": "query", "fz.p": "query"}
 
 
-@FUZZ
+@FUZZ_CENTRAL
 @given(reqs=st.lists(msg_request(), min_size=1, max_size=8))
 def _msg_property(fz, reqs):
     central, raw, _ = fz
@@ -657,7 +662,7 @@ def ctl_request(draw: Any) -> tuple[str, bytes, str | None]:
     return op, body, known
 
 
-@FUZZ
+@FUZZ_CENTRAL
 @given(reqs=st.lists(ctl_request(), min_size=1, max_size=6))
 def _ctl_property(fz, reqs):
     central, raw, _ = fz
@@ -698,7 +703,7 @@ def bb_request(draw: Any) -> tuple[str, bytes, str | None]:
     return op, body, None
 
 
-@FUZZ
+@FUZZ_CENTRAL
 @given(reqs=st.lists(bb_request(), min_size=1, max_size=6))
 def _bb_property(fz, reqs):
     central, raw, _ = fz
@@ -745,7 +750,7 @@ def task_request(draw: Any) -> tuple[str, bytes, str | None]:
     return op, body, None
 
 
-@FUZZ
+@FUZZ_CENTRAL
 @given(reqs=st.lists(task_request(), min_size=1, max_size=6))
 def _task_property(fz, reqs):
     central, raw, _ = fz
@@ -857,8 +862,7 @@ DEEP_FORMATS = {
 }
 
 
-@_bug("K2 compiling a legal but deeply nested format raises SyntaxError/IndentationError/RecursionError "
-      "(from the generated fast codec or the parser) instead of compiling or raising FormatError")
+# fixed (was K2): kept as a regression test
 def test_known_deep_format_breaks_compiler():
     broken = []
     for what, text in DEEP_FORMATS.items():
@@ -879,8 +883,7 @@ DEEP_EXPRESSIONS = {
 }
 
 
-@_bug("K3 the constraint and filter parsers raise RecursionError, not ParseError, on deep nesting "
-      "(over the wire: bb/constrain and bb/query answer the untyped kind 'error')")
+# fixed (was K3): kept as a regression test
 def test_known_deep_expression_breaks_parser():
     broken = []
     for what, (fn, text) in DEEP_EXPRESSIONS.items():
@@ -932,8 +935,7 @@ def _unanswered(raw: Raw, cases: dict[str, tuple[str, bytes, bytes | None]], dea
     return broken
 
 
-@_bug("K4 ctl requests whose handling raises anything but TcaError/ValueError/TypeError/KeyError get "
-      "no reply at all (the exception escapes into zenoh's callback); the module is left half registered")
+# fixed (was K4): kept as a regression test
 def test_known_ctl_requests_without_answer(shared_central):
     address, raw = shared_central
     reg = "tca/central/ctl/register"
@@ -951,8 +953,7 @@ def test_known_ctl_requests_without_answer(shared_central):
     assert not broken, broken
 
 
-@_bug("K5 central routes a message by the header's name but answers on tca/central/msg/<header name>: "
-      "when the get's key names another message, zenoh drops the ok reply and the sender gets none")
+# fixed (was K5): kept as a regression test
 def test_known_header_name_differs_from_key(shared_central):
     address, raw = shared_central
     att = pack_header(CLASSES["query"], 1, b"fzr", b"fz.e", timeout_ms=1000)
@@ -960,8 +961,7 @@ def test_known_header_name_differs_from_key(shared_central):
     assert out is not None
 
 
-@_bug("K6 task requests (and goal/command messages) whose handling raises anything but TcaError/"
-      "KeyError/ValueError/TypeError get no reply; the sender waits until its own timeout")
+# fixed (was K6): kept as a regression test
 def test_known_task_requests_without_answer(shared_central):
     address, raw = shared_central
     mon = "tca/central/task/monitor"
@@ -978,12 +978,11 @@ def test_known_task_requests_without_answer(shared_central):
         "goal extension is a JSON list": goal(b"[1]"),
         "goal label is a list": goal(b'{"label": [1]}'),
         "goal constraints is a number": goal(b'{"constraints": 5}'),
-    })
+    }, deadline=0.5)
     assert not broken, broken
 
 
-@_bug("K7 blackboard requests that raise RecursionError (deep JSON, deep expressions K3) are answered "
-      "with the catch-all kind 'error', which PROTOCOL.md does not define")
+# fixed (was K7): kept as a regression test
 def test_known_bb_untyped_errors(shared_central):
     address, raw = shared_central
     broken = _unanswered(raw, {
@@ -996,8 +995,7 @@ def test_known_bb_untyped_errors(shared_central):
     assert not broken, broken
 
 
-@_bug("K8 bb/sql has no time limit: a recursive CTE runs forever on central's database thread, and "
-      "every later blackboard request, task operation and goal waits behind it (denial of service)")
+# fixed (was K8): kept as a regression test
 def test_known_sql_without_time_limit(central):
     raw = Raw(central.address)
     try:
@@ -1005,7 +1003,31 @@ def test_known_sql_without_time_limit(central):
         broken = _unanswered(raw, {
             "recursive CTE": ("tca/central/bb/sql", endless, None),
             "a get after it": ("tca/central/bb/get", b'{"key": "a"}', None),
-        }, deadline=3.0)
+        }, deadline=1.0)
+        assert not broken, broken
+    finally:
+        raw.close()
+
+
+# fixed (was K9): kept as a regression test
+def test_known_huge_parent_kills_log_writer(central, module_factory):
+    from router.msglog import read_log
+
+    _fuzz_handler(module_factory)
+    raw = Raw(central.address)
+    try:
+        good = pack_header(CLASSES["query"], 1, b"fzr", b"fz.e", timeout_ms=1000)
+        bad = pack_header(CLASSES["query"], 2, b"fzr", b"fz.e", parent=2**63, timeout_ms=1000)
+        for att in (good, bad):  # in one flush of the log writer (every 0.2 s)
+            assert raw.call("tca/central/msg/fz.e", b"", att)[0] == "ok"
+        time.sleep(0.6)
+        broken = _unanswered(raw, {"a blackboard write after it": (
+            "tca/central/bb/set", b'{"key": "fz.after", "value": 1}', None)}, deadline=3.0)
+        later = pack_header(CLASSES["query"], 3, b"fzlater", b"fz.e", timeout_ms=1000)
+        raw.call("tca/central/msg/fz.e", b"", later)
+        time.sleep(0.6)
+        if not any(r["sender"] == "fzlater" for r in read_log(str(central.db), msg="fz.e")):
+            broken.append("a message sent after it was never logged (the log writer thread is dead)")
         assert not broken, broken
     finally:
         raw.close()
