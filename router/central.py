@@ -39,7 +39,7 @@ log = logging.getLogger("tca.central")
 
 DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _MSG_PREFIX = "tca/central/msg/"
-_FORWARD_TIMEOUT = 24 * 3600.0  # zenoh's own limit on a forward; the real deadline is the job's
+_FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handlers run up to an hour)
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 _NONE = zenoh.ConsolidationMode.NONE
 
@@ -276,7 +276,7 @@ class Central:
                     job.state = "running"
                     start = [job]
                 elif len(res.queue) >= self.max_queue:  # bounded queue: refuse instead of growing
-                    full = self._queue_full(job.module, job.mdef)
+                    full = self._full_text(res)
                     res.refused += 1
                     self.stats["refused_full"] += 1
                 else:
@@ -297,11 +297,13 @@ class Central:
         """The refusal text if the queue of ``module``'s resource for ``mdef`` is full, else None."""
         info = self.registry.modules.get(module)
         res = self.registry.resources.get(info.handles.get(mdef.name, module)) if info is not None else None
-        n = len(res.queue) if res is not None else 0
-        if res is None or n < self.max_queue:
+        if res is None or len(res.queue) < self.max_queue:
             return None
-        return (f"resource {res.name!r} queue is full ({n} waiting); the limit is {self.max_queue} "
-                "(TCA_MAX_QUEUE), retry later")
+        return self._full_text(res)
+
+    def _full_text(self, res: Resource) -> str:
+        return (f"resource {res.name!r} queue is full ({len(res.queue)} waiting); the limit is "
+                f"{self.max_queue} (TCA_MAX_QUEUE), retry later")
 
     def _bb_full(self) -> str | None:
         """The refusal text if the blackboard/task request queue is full, else None."""
@@ -394,12 +396,10 @@ class Central:
                 self._later.put(job)
 
         try:
-            querier = info.querier
-            if querier is None:  # declared once per module: no key resolution per message
-                querier = info.querier = self.session.declare_querier(
-                    info.key, consolidation=_NONE, timeout=_FORWARD_TIMEOUT)
-            # Deadlines of running jobs are kept by the sweeper, not by a zenoh timer each.
-            querier.get(_direct(on_reply, on_done), payload=job.payload, attachment=att)
+            # The zenoh timeout is the job's own deadline (plus a grace): zenoh keeps a get's
+            # state until its timeout, so a long fixed one made central grow per message (K10).
+            self.session.get(info.key, _direct(on_reply, on_done), payload=job.payload, attachment=att,
+                             timeout=min(remaining, _FORWARD_TIMEOUT) + 0.5, consolidation=_NONE)
         except Exception as e:  # zenoh refused (session closing): fail the job, never the router
             self._finish(job, "error", f"message {job.mdef.name!r}: central could not forward to "
                                        f"{job.module!r}: {e}")

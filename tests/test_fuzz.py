@@ -13,14 +13,15 @@ What is fuzzed, and the contract each must keep:
 * central's decoding of every request it serves: random attachments and payloads sent with
   a raw zenoh get to ``tca/central/msg/<name>``, ``ctl/<op>``, ``bb/<op>``, ``task/<op>``
   of a real central process. Every get is answered exactly once, within its deadline, ok or
-  with an error reply whose kind is one of PROTOCOL.md §7 (never the catch-all ``error``);
+  with an error reply whose kind is one of PROTOCOL.md §7 (never ``error`` nor ``internal``);
   central still answers a normal query afterwards and its process is alive.
 
 No call may hang: pure functions run under an alarm, gets under a zenoh timeout.
 
-Known bugs (found by this file; see the report) have a strict xfail test each, named
-``test_known_*``, with the failing input. The random fuzzers keep out of exactly those input
-classes unless ``TCA_FUZZ_STRICT=1`` (then they find them again, and fail).
+Bugs this file found have a ``test_known_*`` test each, with the failing input: a strict
+xfail while open, a plain regression test once fixed. The random fuzzers keep out of the
+input classes of the open ones only (K1), and of NaN in JSON, unless ``TCA_FUZZ_STRICT=1``.
+The catch-all kinds ``error`` and ``internal`` (central hit a bug) break the contract.
 
 Knobs: ``TCA_FUZZ_EXAMPLES`` (default 100) examples per property; ``TCA_FUZZ_STRICT``.
 """
@@ -44,9 +45,9 @@ from hypothesis import strategies as st
 from blackboard.errors import ParseError
 from blackboard.expr import Difference, Linear, Member, parse_constraint, parse_filter
 from modules._format_parse import canonical, parse
-from modules.errors import BadData, DataError, FormatError, MessageError, TcaError
+from modules.errors import BadData, DataError, FormatError, TcaError
 from modules.formats import FormatRegistry
-from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
+from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header
 from tools import procs
 
 EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "100"))
@@ -579,19 +580,11 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
                           timeout_ms=timeout_ms, flags=flags)
         if flags & FLAG_EXT and draw(st.booleans()):
             ext = draw(st.fixed_dictionaries({}, optional={
-                "label": st.text(max_size=6) | (json_value if STRICT else st.none()),
+                "label": st.text(max_size=6) | json_value,
                 "constraints": st.lists(st.sampled_from(VALID_CONSTRAINTS) | st.text(max_size=12), max_size=3)
-                | (json_value if STRICT else st.just([])),
+                | json_value,
                 "cleanup": st.fixed_dictionaries({"name": st.sampled_from(MSG_NAMES), "data": json_value})}))
             att += pack_ext(ext) if draw(st.integers(0, 4)) else draw(st.binary(max_size=12))
-        if hname != name and CLASSES_OF.get(hname) == "query":
-            known = "K5"  # header name != key name: the ok reply goes to the wrong key (no reply)
-        try:
-            ext = json.loads(unpack_header(att).ext or b"{}")
-        except ValueError:
-            ext = {}
-        if not isinstance(ext, dict):
-            known = "K6"  # a header extension that is JSON but not an object: no reply
     payload = draw(st.one_of(st.binary(max_size=48), st.sampled_from(
         [b"", struct.pack("<i", 7), struct.pack("<I", 1), b"\x01" + struct.pack("<iB", 5, 0),
          struct.pack("<i", 2) + struct.pack("<dd", 1.0, 2.0) + struct.pack("<I", 1) + b"x"])))
@@ -600,7 +593,7 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
     return name, payload, att, known
 
 
-MAX_PARENT = 2**64 - 1 if STRICT else 2**63 - 1  # K9: a parent >= 2**63 kills central's log writer
+MAX_PARENT = 2**64 - 1  # (K9, fixed: a parent >= 2**63 killed central's log writer)
 CLASSES_OF = {"fz.q": "query", "fz.i": "inform", "fz.b": "broadcast", "fz.g": "goal", "fz.c": "command",
               "fz.e": "query", "fz.p": "query"}
 
@@ -624,8 +617,8 @@ fmt_value = format_text
 
 @st.composite
 def register_body(draw: Any) -> dict[str, Any]:
-    typed_json = json_value if STRICT else st.none()
-    req: dict[str, Any] = {"module": draw(module_name | (json_value if STRICT else module_name)),
+    typed_json = json_value  # (K4, fixed: wrongly typed fields got no answer)
+    req: dict[str, Any] = {"module": draw(module_name | json_value),
                            "instance": draw(st.text(max_size=6))}
     opt = draw(st.fixed_dictionaries({}, optional={
         "protocol": st.sampled_from([1, 1, 2, "1", None]),
@@ -635,7 +628,7 @@ def register_body(draw: Any) -> dict[str, Any]:
                                    max_size=3) | typed_json,
         "resources": st.lists(st.fixed_dictionaries({"name": op_name | st.sampled_from(["fzh"])}, optional={
             "capacity": st.integers(-3, 2**70) | st.sampled_from(["2", None, 1.5]) | (
-                st.floats() if STRICT else st.integers(1, 3))}), max_size=3) | typed_json,
+                st.floats(allow_nan=STRICT))}), max_size=3) | typed_json,
         "messages": st.lists(st.fixed_dictionaries({"name": st.sampled_from(MSG_NAMES + ["fz.new", "tca.decide.fzh"])
                                                     | op_name | st.text(max_size=6)}, optional={
             "class": st.sampled_from(list(CLASSES)) | st.text(max_size=6),
@@ -729,9 +722,9 @@ def task_request(draw: Any) -> tuple[str, bytes, str | None]:
                                                  "name": st.sampled_from(MSG_NAMES + ["nosuch"]), "data": json_value})
     structured = {
         "monitor": st.fixed_dictionaries(dict(mod, kind=st.sampled_from(["point", "interval", "expr", "demon", "x"])),
-                                         optional={"condition": cond if not STRICT else cond | json_value,
-                                                   "action": action if not STRICT else action | json_value,
-                                                   "period": st.floats(0.2, 5) if not STRICT else json_value,
+                                         optional={"condition": cond | json_value,  # (K6, fixed)
+                                                   "action": action | json_value,
+                                                   "period": st.floats(0.2, 5) | json_value,
                                                    "max_fires": st.integers(1, 3), "duration": st.floats(0.1, 2),
                                                    "parent": st.integers(0, 3), "label": st.text(max_size=4)}),
         "reserve": st.fixed_dictionaries(dict(mod, resource=op_name.filter(lambda r: r not in PROTECTED))),
@@ -830,6 +823,25 @@ def test_full_queue_refused_with_backpressure(tmp_path):
             assert m.query("sp.wait", 7) == 7  # room again
             res = next(r for r in m._ctl("modules", {})["resources"] if r["name"] == "slowpoke")
             assert res["refused"] >= 1 and res["queued"] == 0
+            # the blackboard's request queue is bounded too: hold its thread with a slow read
+            # (one that sql()'s own time limit, 0.5 s, stops if it is not done by then)
+            slow = m.bb._req_async("sql", {"sql": "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x+1 "
+                                                  "FROM c LIMIT 50000000) SELECT count(*) AS n FROM c"})
+            time.sleep(0.05)
+            writes = [m.bb._req_async("set", {"key": f"bp.k{i}", "value": i}) for i in range(40)]
+            outcomes = []
+            for p in writes:
+                try:
+                    outcomes.append(p.result(20)["value"])
+                except Refused as e:
+                    assert "the blackboard queue is full" in str(e), e
+                    outcomes.append("refused")
+            with pytest.raises(TcaError, match="limit"):
+                slow.result(30)
+            assert "refused" in outcomes and any(o != "refused" for o in outcomes), outcomes
+            for i, o in enumerate(outcomes):  # what was accepted was written
+                if o != "refused":
+                    assert o == i and m.bb.get(f"bp.k{i}")["value"] == i
     finally:
         procs.stop(c)
         procs.close_probes()
@@ -1031,3 +1043,24 @@ def test_known_huge_parent_kills_log_writer(central, module_factory):
         assert not broken, broken
     finally:
         raw.close()
+
+
+@_bug("K11 the SDK packs the header without range checks: a timeout of 50 days or more (timeout_ms over "
+      "u32) or a parent outside u64 raises struct.error, not a TcaError (DataError/ValueError-like)")
+def test_known_sdk_header_fields_out_of_range():
+    from modules.protocol import header_tail, key_msg
+    from modules.sdk import Module, _MsgInfo
+
+    m = Module("fzsdk")  # never connected: the header is packed before anything is sent
+    m._info["fz.e"] = _MsgInfo("query", None, None, key_msg("fz.e"), header_tail(b"fzsdk", b"fz.e"),
+                               CLASSES["query"])
+    broken = []
+    for what, kw in {"timeout 5e6 s": {"timeout": 5e6}, "parent -1": {"parent": -1},
+                     "parent 2**64": {"parent": 2**64}}.items():
+        try:
+            m._send("fz.e", None, kw.get("timeout"), kw.get("parent", 0), "query")
+        except TcaError:
+            pass
+        except Exception as e:  # noqa: BLE001
+            broken.append(f"{what}: {type(e).__name__}: {e}")
+    assert not broken, broken

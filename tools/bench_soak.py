@@ -16,7 +16,7 @@ each with a window of requests in flight, counting every reply it gets:
   value must be the last one written and its version the number of writes (none lost or
   applied twice).
 
-Central's RSS is read (psutil) after a warm-up of 5 % of the load and at the end:
+Each query carries the module's timeout (``msg_timeout``, default 30 s). Central's RSS is read (psutil) after a warm-up of 5 % of the load and at the end:
 ``rss_growth_mb``. Then ``deaths`` (default 5) throw-away module processes are started and
 SIGKILLed one by one; ``detect_death_ms`` is the median time from the kill to central no
 longer listing the module (polling ``tca/central/ctl/modules``).
@@ -64,9 +64,9 @@ def _key(idx: int, n: int) -> str:
 class Worker:
     """One soak module: handles its echo, and sends its share when asked (``soak<I>.run``)."""
 
-    def __init__(self, idx: int, address: str | None = None) -> None:
+    def __init__(self, idx: int, address: str | None = None, timeout: float = 30.0) -> None:
         self.idx = idx
-        self.m = Module(f"soak{idx}", connect=address, capacity=4, timeout=30.0)
+        self.m = Module(f"soak{idx}", connect=address, capacity=4, timeout=timeout)
         self.seen: collections.Counter = collections.Counter()
         self._lock = threading.Lock()
         m = self.m
@@ -225,7 +225,8 @@ def _time_deaths(address: str, tmp: Path, deaths: int, probe: zenoh.Session) -> 
 
 def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, processes: int = 5,
         deaths: int = 5, warmup: float = 0.05, chunks: int = 4, timeout: float = 30.0,
-        central_env: dict[str, str] | None = None, progress: bool = False) -> dict[str, Any]:
+        msg_timeout: float = 30.0, central_env: dict[str, str] | None = None,
+        progress: bool = False) -> dict[str, Any]:
     import psutil
 
     if modules < 2 or not 0 <= processes <= modules:
@@ -241,10 +242,10 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
     try:
         cproc = psutil.Process(central.pid)
         for i in range(processes):
-            started.append(procs.start_python(["-m", "tools.bench_soak", "--worker", str(i)], address=address,
-                                              log=tmp / f"soak{i}.log"))
+            started.append(procs.start_python(["-m", "tools.bench_soak", "--worker", str(i), "--timeout",
+                                               str(msg_timeout)], address=address, log=tmp / f"soak{i}.log"))
         for i in range(processes, modules):
-            w = Worker(i, address)
+            w = Worker(i, address, msg_timeout)
             w.m.connect()
             local.append(w)
         procs.wait_for(lambda: all(procs.central_has(address, f"soak{i}.run") for i in range(modules)), 60,
@@ -381,10 +382,11 @@ def add_bench(b: Any) -> None:
 def _main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description="a soak worker or victim process (started by run())")
     p.add_argument("--worker", type=int)
+    p.add_argument("--timeout", type=float, default=30.0, help="the worker's message timeout")
     p.add_argument("--victim")
     a = p.parse_args(argv)
     if a.worker is not None:
-        Worker(a.worker).m.run()
+        Worker(a.worker, timeout=a.timeout).m.run()
     elif a.victim:
         with Module(a.victim) as m:
             @m.handler(f"{a.victim}.ping")

@@ -64,3 +64,6 @@ def add_parser(sub: Any) -> None:
     from . import cli_rover
 
     cli_rover.add_bench(b)
+    from . import bench_soak
+
+    bench_soak.add_bench(b)
