@@ -98,8 +98,15 @@ def header_tail(sender: bytes, name: bytes) -> bytes:
 
 
 def pack_fixed(cls: int, id: int, parent: int = 0, timeout_ms: int = 0, flags: int = 0) -> bytes:
-    """The 24 fixed bytes of a header; append :func:`header_tail`."""
-    return _FIXED.pack(PROTOCOL_VERSION, cls, flags, id, parent, timeout_ms)
+    """The 24 fixed bytes of a header; append :func:`header_tail`. DataError when a field
+    does not fit (a parent outside u64, a timeout over u32 milliseconds, ~49.7 days)."""
+    try:
+        return _FIXED.pack(PROTOCOL_VERSION, cls, flags, id, parent, timeout_ms)
+    except struct.error as e:
+        from .errors import DataError
+
+        raise DataError(f"message header field out of range (parent {parent}, timeout {timeout_ms} ms, "
+                        f"flags {flags}): {e}") from None
 
 
 def unpack_header(buf: bytes) -> Header:

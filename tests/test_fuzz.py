@@ -1045,8 +1045,7 @@ def test_known_huge_parent_kills_log_writer(central, module_factory):
         raw.close()
 
 
-@_bug("K11 the SDK packs the header without range checks: a timeout of 50 days or more (timeout_ms over "
-      "u32) or a parent outside u64 raises struct.error, not a TcaError (DataError/ValueError-like)")
+# fixed (was K11): kept as a regression test
 def test_known_sdk_header_fields_out_of_range():
     from modules.protocol import header_tail, key_msg
     from modules.sdk import Module, _MsgInfo
