@@ -26,7 +26,7 @@ from typing import Any
 import zenoh
 
 from modules.errors import DataError, Refused, TcaError
-from modules.protocol import (CLASS_CODES, FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
+from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_ctl, pack_fixed, parse_error_payload, router_config,
                               unpack_header)
 
@@ -768,6 +768,3 @@ class Central:
             except sqlite3.Error as e:
                 log.warning("message log write failed: %s", e)
 
-    # -- introspection used by tests and the CLI ------------------------------------------
-    def class_name(self, code: int) -> str:
-        return CLASS_CODES.get(code, "?")

@@ -32,7 +32,7 @@ from blackboard import Inconsistent
 from blackboard.errors import BlackboardError
 from blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
 from modules.errors import Refused, TcaError
-from modules.protocol import (CLASSES, TASK_FLAGS, Header, error_payload, header_tail, key_control,
+from modules.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
                               pack_fixed)
 
 from .nodes import FINAL, INTERVALS, Node, tp
@@ -1085,9 +1085,3 @@ class TaskLayer:
             self._try_finish(parent, now)
         self._notify_waiters(node)
 
-
-def task_classes() -> set[str]:
-    return set(TASK_CLASSES) | {"monitor"}
-
-
-_ = CLASSES

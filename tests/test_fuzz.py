@@ -27,15 +27,13 @@ Knobs: ``TCA_FUZZ_EXAMPLES`` (default 100) examples per property; ``TCA_FUZZ_STR
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import signal
 import string
 import struct
 import time
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 import zenoh
@@ -72,18 +70,8 @@ class Hang(BaseException):
     Exception` in the code under test may swallow it)."""
 
 
-@contextlib.contextmanager
-def no_hang(what: str, seconds: float = HANG_S) -> Iterator[None]:
-    def on_alarm(signum: int, frame: Any) -> None:
-        raise Hang(f"{what} did not return within {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+def no_hang(what: str, seconds: float = HANG_S) -> Any:
+    return procs.alarm(seconds, lambda: Hang(f"{what} did not return within {seconds} s"))
 
 
 # =============================================================================================

@@ -10,14 +10,13 @@ central's RSS growth (after a warm-up) under a bound, a SIGKILLed module noticed
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import signal
-from typing import Any, Iterator
+from typing import Any
 
 import pytest
 
+from tools import procs
 from tools.bench_soak import run
 
 _raw = os.environ.get("TCA_SOAK_SCALE", "1").strip().lower()
@@ -29,18 +28,8 @@ DEATH_BOUND_MS = 2000.0   # SIGKILL of a module -> central no longer lists it
 TIME_BOUND_S = 120.0 * max(1.0, SCALE)
 
 
-@contextlib.contextmanager
-def time_bound(seconds: float) -> Iterator[None]:
-    def on_alarm(signum: int, frame: Any) -> None:
-        raise TimeoutError(f"the soak did not finish within {seconds:.0f} s")
-
-    old = signal.signal(signal.SIGALRM, on_alarm)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
+def time_bound(seconds: float) -> Any:
+    return procs.alarm(seconds, lambda: TimeoutError(f"the soak did not finish within {seconds:.0f} s"))
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ Free loopback ports only (never a fixed port); waits are on conditions with dead
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -12,7 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import zenoh
 
@@ -36,6 +37,22 @@ def _env() -> dict[str, str]:
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("PYTHONUNBUFFERED", "1")
     return env
+
+
+@contextlib.contextmanager
+def alarm(seconds: float, error: Callable[[], BaseException]) -> Iterator[None]:
+    """Raise ``error()`` in the main thread if the block runs longer than ``seconds``
+    (SIGALRM: for tests that must never hang)."""
+    def on_alarm(signum: int, frame: Any) -> None:
+        raise error()
+
+    old = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def wait_for(cond: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
