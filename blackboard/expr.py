@@ -58,6 +58,7 @@ __all__ = [
     "Member",
     "Row",
     "parse_constraint",
+    "constraint_keys",
     "difference_to_linear",
     "is_timepoint",
     "timepoint_node",
@@ -600,6 +601,19 @@ def parse_constraint(text: str) -> list[Row]:
         return _ConstraintParser(text).constraint()
     except RecursionError:
         raise ParseError("the expression is nested too deeply", text, 0) from None
+
+
+def constraint_keys(text: str) -> frozenset[str]:
+    """The fact keys and time points a constraint mentions; :class:`ParseError` on bad text."""
+    out: set[str] = set()
+    for r in parse_constraint(text):
+        if isinstance(r, Linear):
+            out.update(r.variables())
+        elif isinstance(r, Difference):
+            out.update(v for v in (r.a, r.b) if v != ORIGIN)
+        elif isinstance(r, Member):
+            out.add(r.key)
+    return frozenset(out)
 
 
 # --------------------------------------------------------------------------- filters

@@ -61,6 +61,8 @@ class BlackboardClient:
 
     def _req(self, op: str, body: dict[str, Any], timeout: float | None = None) -> Any:
         body["_module"] = self._m.name
+        if self._m._token:
+            body["_token"] = self._m._token
         s = self._m.session
         t = timeout if timeout is not None else self._m.timeout
         for r in s.get(key_bb(op), payload=json.dumps(body).encode(), timeout=t, consolidation=_NONE):
@@ -73,6 +75,8 @@ class BlackboardClient:
         from .sdk import Pending
 
         body["_module"] = self._m.name
+        if self._m._token:
+            body["_token"] = self._m._token
         p = Pending()
 
         def on_reply(r: zenoh.Reply) -> None:

@@ -13,6 +13,7 @@ Every error tca raises on purpose is a :class:`TcaError`. The tree::
     │   ├── ModuleDied       the handling module exited while the message was pending
     │   ├── Timeout          no reply within the deadline (also a TimeoutError)
     │   ├── Refused          central refused the request (registration clash, bad op)
+    │   │   └── Denied       the access policy does not allow it (tca.toml)
     │   └── TaskFailed       a goal or command failed (.reason, .data)
     ├── NotConnected         central cannot be reached
     └── blackboard.BlackboardError (see blackboard/errors.py)
@@ -39,6 +40,7 @@ __all__ = [
     "ModuleDied",
     "Timeout",
     "Refused",
+    "Denied",
     "TaskFailed",
     "NotConnected",
     "error_from_kind",
@@ -107,6 +109,13 @@ class Refused(MessageError):
     kind = "refused"
 
 
+class Denied(Refused):
+    """The access policy (central's tca.toml) does not let this module do that: connect
+    as that name, write that blackboard key, or act for another module."""
+
+    kind = "denied"
+
+
 class TaskFailed(MessageError):
     """A goal or command handler reports failure (``.reason``, ``.data``); raise it from a
     handler, or get it from ``wait()`` when a top-level goal failed."""
@@ -124,7 +133,8 @@ class NotConnected(TcaError):
 
 _KINDS: dict[str, type[MessageError]] = {
     cls.kind: cls
-    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused, TaskFailed)
+    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused, Denied,
+                TaskFailed)
 }
 
 

@@ -33,6 +33,7 @@ __all__ = [
     "key_handle",
     "key_alive",
     "key_ctl",
+    "key_central_alive",
     "key_bb",
     "key_task",
     "key_control",
@@ -179,6 +180,12 @@ def key_alive(module: str, instance: str) -> str:
     return f"{PREFIX}/alive/{module}/{instance}"
 
 
+def key_central_alive(epoch: str) -> str:
+    """Central's liveliness token; a new ``epoch`` each time central starts, so modules
+    see it restart (and re-register)."""
+    return f"{PREFIX}/central/alive/{epoch}"
+
+
 def key_ctl(op: str) -> str:
     """Central's control operations (register, describe, modules, ping, ...)."""
     return f"{PREFIX}/central/ctl/{op}"
@@ -224,10 +231,15 @@ def _base_config(mode: str) -> zenoh.Config:
     return conf
 
 
-def client_config(connect: str | None = None) -> zenoh.Config:
-    """A module's session: a zenoh client of central's router."""
+def client_config(connect: str | None = None, user: str | None = None,
+                  password: str | None = None) -> zenoh.Config:
+    """A module's session: a zenoh client of central's router; with ``user`` and
+    ``password``, authenticated (a central with an access policy needs them)."""
     conf = _base_config("client")
     conf.insert_json5("connect/endpoints", json.dumps([central_address(connect)]))
+    if password:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user or ""))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return conf
 
 

@@ -16,6 +16,16 @@ declares the module's liveliness token and queryable and registers its messages;
 ``close()`` withdraws all of it. Handlers registered after connect() are registered
 with central at once.
 
+Reconnection: zenoh reconnects a client session by itself when central restarts or a
+link comes back, and re-declares the module's token and queryable. The module watches
+central's liveliness token (``tca/central/alive/<epoch>``); when central comes back
+(a new epoch, or the same one after it was lost) it registers everything again, in a
+background thread that retries with backoff. A query in flight when the connection
+drops is not resent: it fails at once with :class:`NotConnected` saying so.
+
+Access: a central with an access policy (tca.toml) needs credentials: ``user`` and
+``password`` (else $TCA_USER, default the module name, and $TCA_PASSWORD).
+
 Handlers run on worker threads of the module (as many as the module's largest
 resource capacity), never on zenoh's own threads, so a handler may itself send
 queries. A handler declared ``inline=True`` runs directly in zenoh's callback: the
@@ -43,8 +53,8 @@ from .errors import (DataError, MessageError, NotConnected, Refused, TcaError, T
 from .formats import Format, FormatRegistry
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
-                       header_tail, key_alive, key_control, key_ctl, key_handle, key_msg, pack_fixed,
-                       parse_error_payload, unpack_header)
+                       header_tail, key_alive, key_central_alive, key_control, key_ctl, key_handle,
+                       key_msg, pack_fixed, parse_error_payload, unpack_header)
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
 
@@ -148,8 +158,16 @@ class Module(TaskAPI):
 
     def __init__(self, name: str, connect: str | None = None, *, capacity: int = 1,
                  timeout: float = DEFAULT_TIMEOUT, lang: str = "python",
-                 max_payload: int | None = None) -> None:
+                 max_payload: int | None = None, user: str | None = None,
+                 password: str | None = None) -> None:
         self.name = name
+        self.user = user or os.environ.get("TCA_USER") or name       # access (see the module docstring)
+        self._password = password if password is not None else os.environ.get("TCA_PASSWORD") or None
+        self._token: str | None = None       # central's session token for this module (secured central)
+        self._central_epoch: str | None = None
+        self._central_lost = False
+        self.reconnects = 0                  # times this module registered again after central came back
+        self._rereg = threading.Event()
         self.max_payload = max_payload if max_payload is not None else _max_payload()  # reliability limits
         self.address = central_address(connect)
         self.capacity = capacity
@@ -242,13 +260,16 @@ class Module(TaskAPI):
         last: Exception | None = None
         while True:
             try:
-                self._session = zenoh.open(client_config(self.address))
+                self._session = zenoh.open(client_config(self.address, self.user, self._password))
                 break
-            except Exception as e:  # zenoh.ZError: nothing listens there (yet)
+            except Exception as e:  # zenoh.ZError: nothing listens there (yet), or it refused us
                 last = e
                 if time.monotonic() >= deadline:
-                    raise NotConnected(f"module {self.name!r}: cannot reach central at {self.address}: {e} "
-                                       "(is `tca central` running? set --connect or TCA_CENTRAL)") from e
+                    who = (f"as user {self.user!r}: central refused the credentials or is not there"
+                           if self._password else "is `tca central` running? set --connect or TCA_CENTRAL; "
+                           "a central with an access policy also needs TCA_USER/TCA_PASSWORD")
+                    raise NotConnected(f"module {self.name!r}: cannot reach central at {self.address} "
+                                       f"({who}): {e}") from e
                 time.sleep(0.1)
         s = self._session
         self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
@@ -257,18 +278,59 @@ class Module(TaskAPI):
         self._decls.append(s.declare_queryable(key_handle(self.name),
                                                zenoh.handlers.Callback(self._on_handle, indirect=False)))
         self._decls.append(s.declare_subscriber(key_control(self.name), self._on_control))
+        self._decls.append(s.liveliness().declare_subscriber(key_central_alive("*"), self._on_central,
+                                                             history=True))
         try:
-            self._register({
-                "formats": dict(self._named_formats),
-                "resources": [{"name": n, "capacity": c} for n, c in self._resources.items()],
-                "messages": [self._spec(h) for h in self._handlers.values()] + list(self._defines.values()),
-            })
+            self._register_all()
         except BaseException:
             self.close()
             raise
         self._ensure_workers()
+        threading.Thread(target=self._reregister_loop, name=f"{self.name}-reregister", daemon=True).start()
         del last
         return self
+
+    def _register_all(self) -> Any:
+        return self._register({
+            "formats": dict(self._named_formats),
+            "resources": [{"name": n, "capacity": c} for n, c in self._resources.items()],
+            "messages": [self._spec(h) for h in self._handlers.values()] + list(self._defines.values()),
+        })
+
+    # -- reconnection: central restarted or a link came back --------------------------------
+    def _on_central(self, sample: zenoh.Sample) -> None:
+        epoch = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.DELETE:
+            if epoch == self._central_epoch:
+                self._central_lost = True
+                log.warning("module %s: lost central at %s (epoch %s); waiting for it to come back",
+                            self.name, self.address, epoch)
+            return
+        known, lost = self._central_epoch, self._central_lost
+        self._central_epoch, self._central_lost = epoch, False
+        if known is not None and (epoch != known or lost):
+            log.warning("module %s: central at %s is back (epoch %s); registering again",
+                        self.name, self.address, epoch)
+            self._rereg.set()
+
+    def _reregister_loop(self) -> None:
+        while not self._closed.is_set():
+            if not self._rereg.wait(0.5):
+                continue
+            self._rereg.clear()
+            delay = 0.05
+            while not self._closed.is_set():
+                try:
+                    self._register_all()
+                    self.reconnects += 1
+                    log.info("module %s registered again with central", self.name)
+                    break
+                except TcaError as e:
+                    log.warning("module %s: registering again failed (%s); retrying in %.2g s",
+                                self.name, e, delay)
+                    if self._closed.wait(delay):
+                        return
+                    delay = min(delay * 2, 2.0)
 
     def _ensure_workers(self) -> None:
         want = max(self._resources.values() or [1])
@@ -288,7 +350,8 @@ class Module(TaskAPI):
             self._work.put(None)
         if self._session is not None:
             try:
-                self._ctl("unregister", {"module": self.name, "instance": self.instance}, timeout=1.0)
+                self._ctl("unregister", {"module": self.name, "instance": self.instance,
+                                         "_token": self._token}, timeout=1.0)
             except TcaError:
                 pass
             for d in reversed(self._decls):
@@ -355,7 +418,17 @@ class Module(TaskAPI):
     def _register(self, part: dict[str, Any]) -> Any:
         req = {"protocol": PROTOCOL_VERSION, "module": self.name, "instance": self.instance,
                "pid": os.getpid(), "lang": self.lang, **part}
-        return self._ctl("register", req)
+        if self._password:  # a secured central: prove the user's password (PROTOCOL.md §14)
+            from hashlib import sha256
+            import hmac
+
+            req["user"] = self.user
+            req["auth"] = hmac.new(self._password.encode(), f"{self.name}/{self.instance}".encode(),
+                                   sha256).hexdigest()
+        out = self._ctl("register", req)
+        if isinstance(out, dict) and out.get("token"):
+            self._token = out["token"]
+        return out
 
     def _msginfo(self, name: str) -> _MsgInfo:
         info = self._info.get(name)
@@ -397,6 +470,7 @@ class Module(TaskAPI):
     def query(self, name: str, data: Any = None, timeout: float | None = None, *, parent: int = 0) -> Any:
         """Send query ``name`` and block until its reply (decoded) or a MessageError."""
         info, s, body, att, t = self._send(name, data, timeout, parent, "query")
+        t0 = time.monotonic()
         if timeout is None:
             replies = info.querier.get(payload=body, attachment=att)
         else:
@@ -408,8 +482,17 @@ class Module(TaskAPI):
             err = parse_error_payload(r.err.payload.to_bytes())
             raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                   module=err.get("module", ""), data=err.get("data"))
-        raise Timeout(f"query {name!r}: no answer from central at {self.address} within {t:.3g} s",
-                      msg=name)
+        raise self._no_answer(name, t, time.monotonic() - t0)
+
+    def _no_answer(self, name: str, t: float, waited: float) -> TcaError:
+        """The error for a query that ended without any reply: central's deadline passed
+        (Timeout), or zenoh ended it early because the connection to central dropped."""
+        if waited < t:
+            return NotConnected(f"query {name!r}: the connection to central at {self.address} was lost "
+                                f"after {waited:.3g} s while the query was in flight (central restarted or "
+                                "the link failed, or central is not there); it was not resent")
+        return Timeout(f"query {name!r}: no answer from central at {self.address} within {t:.3g} s",
+                       msg=name)
 
     def query_async(self, name: str, data: Any = None, timeout: float | None = None, *,
                     parent: int = 0) -> Pending:
@@ -429,8 +512,11 @@ class Module(TaskAPI):
                 p._set(error=error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                              module=err.get("module", "")))
 
+        t0 = time.monotonic()
+
         def on_done() -> None:
-            p._set(error=Timeout(f"query {name!r}: no answer from central within {t:.3g} s", msg=name))
+            if not p.done():
+                p._set(error=self._no_answer(name, t, time.monotonic() - t0))
 
         cb = zenoh.handlers.Callback(on_reply, on_done, indirect=False)  # they only set an Event
         if timeout is None:

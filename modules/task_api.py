@@ -31,9 +31,12 @@ class TaskAPI:
 
     name: str
     timeout: float
+    _token: str | None
 
     def _task(self, op: str, req: dict[str, Any], timeout: float | None = None) -> Any:
         req["_module"] = self.name
+        if self._token:
+            req["_token"] = self._token
         return json.loads(self._call(key_task(op), json.dumps(req, default=str).encode(),
                                      timeout if timeout is not None else self.timeout))
 

@@ -20,7 +20,8 @@ from typing import TYPE_CHECKING, Any, Callable
 import zenoh
 
 from blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
-from modules.errors import TcaError
+from blackboard.expr import constraint_keys, is_timepoint
+from modules.errors import Denied, TcaError
 from modules.protocol import error_payload, key_change
 
 if TYPE_CHECKING:
@@ -101,6 +102,25 @@ OPS: dict[str, Callable[[Blackboard, dict[str, Any], str], Any]] = {
     "constraints": _op_constraints, "solve": _op_solve, "snapshot": _op_snapshot,
     "windows": _op_windows, "sql": _op_sql,
 }
+
+
+_WRITES = frozenset({"set", "delete", "constrain", "retract"})
+
+
+def _written_keys(bb: Blackboard, op: str, req: dict[str, Any]) -> list[str]:
+    """The fact keys a write request writes (for the access policy's bb_write)."""
+    if op in ("set", "delete"):
+        return [str(req["key"])]
+    if op == "constrain":
+        expr = req["expr"]
+        if not isinstance(expr, str):
+            return []  # the board refuses it with a clear error
+        return sorted(k for k in constraint_keys(expr) if not is_timepoint(k))
+    if op == "retract":
+        for c in bb.constraints():
+            if c.get("id") == req.get("id"):
+                return sorted(k for k in constraint_keys(c["expr"]) if not is_timepoint(k))
+    return []
 
 
 def error_of(e: Exception) -> bytes:
@@ -256,6 +276,23 @@ class BlackboardService:
                             log.warning("could not publish change of %s: %s", key, e)
         bb.close()
 
+    def _check_write(self, bb: Blackboard, op: str, req: dict[str, Any], who: str) -> None:
+        """Denied (and logged) unless the access policy lets ``who`` write every key the
+        request writes. Task time points (``start(..)``, ``end(..)``) in constraints are
+        the task layer's and open to every registered module."""
+        keys = _written_keys(bb, op, req)
+        user = self.central.user_of(who)
+        for key in keys:
+            if not self.central.access.may_write(user, who, key):
+                text = (f"module {who!r} may not write blackboard key {key!r} ({op}): central's access "
+                        f"policy ({self.central.access.source}) allows it "
+                        f"{', '.join(self.central.access.modules[user].bb_write) or 'no keys'}"
+                        if user in self.central.access.modules else
+                        f"module {who!r} may not write blackboard key {key!r} ({op}): it has no entry in "
+                        "central's access policy")
+                self.central._log_denied(f"bb.{op}", who, text)
+                raise Denied(text, module=who)
+
     def _handle(self, bb: Blackboard, q: zenoh.Query) -> tuple[zenoh.Query, bytes | None, bytes | None]:
         op = str(q.key_expr).rsplit("/", 1)[-1]
         fn = OPS.get(op)
@@ -266,7 +303,11 @@ class BlackboardService:
             req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
             if not isinstance(req, dict):
                 raise TypeError("the request body must be a JSON object")
-            who = str(req.pop("_module", "?"))
+            who = self.central.identify(req)  # Denied without a valid token (secured central)
+            req.pop("_module", None)
+            req.pop("_token", None)
+            if op in _WRITES and self.central.access.enabled:
+                self._check_write(bb, op, req, who)
             # A refused write changes nothing (the board checks before it writes), so the
             # rest of the batch is unaffected and no savepoint per request is needed.
             out = fn(bb, req, who)

@@ -8,7 +8,14 @@ module's ``tca/handle/<module>`` queryable when the resource has capacity. The
 handler's answer goes back to the sender; every message is logged.
 
 Lifecycle: ``Central(...)`` does no I/O; ``start()`` opens the router session and the
-database; ``close()`` stops everything. It is a context manager.
+database; ``close()`` stops everything. It is a context manager. Central declares a
+liveliness token ``tca/central/alive/<epoch>`` (a new epoch each start) once it is
+ready, so modules see it restart and register again.
+
+Access (router/access.py): with an access policy, central's router authenticates every
+session (user/password) and applies the policy's ACL; registration needs a password
+proof and yields a session token, and blackboard, task and control requests act for
+the module their token names.
 """
 from __future__ import annotations
 
@@ -20,16 +27,19 @@ import queue
 import sqlite3
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
 
-from modules.errors import DataError, Refused, TcaError
+from modules.errors import DataError, Denied, Refused, TcaError
 from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
-                              header_tail, key_ctl, pack_fixed, parse_error_payload, router_config,
-                              unpack_header)
+                              header_tail, key_central_alive, key_ctl, pack_fixed, parse_error_payload,
+                              router_config, unpack_header)
 
+from .access import OPEN, AccessPolicy
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
 
@@ -96,8 +106,12 @@ class Central:
 
     def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
                  log_data: bool = False, max_queue: int | None = None,
-                 max_payload: int | None = None) -> None:
+                 max_payload: int | None = None, access: AccessPolicy | None = None) -> None:
         self.listen = listen
+        self.access = access or OPEN
+        self.epoch = uuid.uuid4().hex[:12]
+        self._tokens: dict[str, tuple[str, str]] = {}  # session token -> (module, user); secured only
+        self._users_file: Path | None = None
         self.max_queue = _limit(max_queue, "TCA_MAX_QUEUE", DEFAULT_MAX_QUEUE)        # reliability limits
         self.max_payload = _limit(max_payload, "TCA_MAX_PAYLOAD", DEFAULT_MAX_PAYLOAD)  # (see above)
         self.db_path = db
@@ -122,7 +136,12 @@ class Central:
         from .bbservice import BlackboardService
 
         self.started_at = time.time()
-        self._session = zenoh.open(router_config(self.listen))
+        conf = router_config(self.listen)
+        self._users_file = self.access.apply(conf, Path(os.path.abspath(self.db_path)).parent)
+        try:
+            self._session = zenoh.open(conf)
+        finally:
+            self._forget_users_file()  # zenoh read it at open
         s = self._session
         self._bb = BlackboardService(self, self.db_path)
         log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
@@ -147,8 +166,39 @@ class Central:
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
             self._threads.append(t)
-        log.info("central listening on %s, db %s", self.listen, self.db_path)
+        # Last: modules that see this token register (again), so everything must be ready.
+        self._decls.append(s.liveliness().declare_token(key_central_alive(self.epoch)))
+        log.info("central listening on %s, db %s, epoch %s, access %s", self.listen, self.db_path, self.epoch,
+                 f"locked down by {self.access.source}" if self.access.enabled else "open")
         return self
+
+    def _forget_users_file(self) -> None:
+        if self._users_file is not None:
+            try:
+                self._users_file.unlink()
+            except OSError:
+                pass
+            self._users_file = None
+
+    # -- identity (access policy) ---------------------------------------------------------------
+    def identify(self, req: dict[str, Any]) -> str:
+        """The module a blackboard/task/control request acts for. Open access: the name it
+        claims (``_module``). Secured: the module its session token names (the claim is
+        overwritten); :class:`Denied` without a valid token."""
+        if not self.access.enabled:
+            return str(req.get("_module", "?"))
+        who = self._tokens.get(str(req.get("_token", "")))
+        if who is None:
+            raise Denied(f"request from {req.get('_module', '?')!r} without a valid session token: "
+                         "central's access policy needs the token it gives at registration "
+                         "(connect a Module with user and password)")
+        req["_module"] = who[0]
+        return who[0]
+
+    def user_of(self, module: str) -> str | None:
+        """The access-policy user a registered module runs under (None when open)."""
+        info = self.registry.modules.get(module)
+        return info.user if info is not None else None
 
     def close(self) -> None:
         if self._stop.is_set():
@@ -169,6 +219,7 @@ class Central:
         if self._session is not None:
             self._session.close()
             self._session = None
+        self._forget_users_file()
 
     def __enter__(self) -> "Central":
         return self.start()
@@ -461,6 +512,12 @@ class Central:
             req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise ValueError("the request body must be a JSON object")
+            self.identify(req)
+        except Denied as e:
+            self._log_denied(f"task.{op}", str(req.get("_module", "?")), str(e))
+            query.reply_err(error_payload(e.kind, str(e)))
+            query.drop()
+            return
         except (ValueError, RecursionError) as e:
             query.reply_err(error_payload("bad_request", f"central: bad task request {op}: {e!r}"[:500]))
             query.drop()
@@ -603,6 +660,13 @@ class Central:
             k = self._reply_keys[mdef.name] = self.session.declare_keyexpr(f"tca/central/msg/{mdef.name}")
         return k
 
+    def _log_denied(self, what: str, who: str, text: str) -> None:
+        """Write a refusal by the access policy to the message log (outcome ``denied``)."""
+        log.warning("denied: %s", text)
+        lg = self._log
+        if lg is not None:
+            lg.append((time.time(), "access", what, who, None, "denied", None, 0, 0, 0, text, None))
+
     def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
         self.stats["errors"] += 1
         try:
@@ -633,7 +697,7 @@ class Central:
             return
         _, _, name, instance = parts
         if sample.kind == zenoh.SampleKind.DELETE:
-            self.module_gone(name, instance, "its liveliness token was withdrawn (exited or killed)")
+            self.module_gone(name, instance, "its liveliness token was withdrawn (it exited, was killed, or its link to central was lost)")
 
     def module_gone(self, name: str, instance: str | None, why: str) -> None:
         """Unregister a module and fail everything pending on it."""
@@ -647,6 +711,7 @@ class Central:
                 if r.owner == name:
                     r.queue.clear()
             self.registry.remove_module(name)
+            self._tokens.pop(info.token, None)
         log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending), len(queued))
         for job in pending + queued:
             job.resource = None  # type: ignore[assignment]  # gone with the module: nothing to release
@@ -686,9 +751,18 @@ class Central:
         if req.get("protocol", PROTOCOL_VERSION) != PROTOCOL_VERSION:
             raise Refused(f"module {name!r} speaks protocol {req.get('protocol')}, central speaks "
                           f"{PROTOCOL_VERSION}", module=name)
+        try:
+            self.access.authenticate(req)
+        except Denied as e:
+            self._log_denied("ctl.register", str(name), str(e))
+            raise
         reg = self.registry
         info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
                               str(req.get("lang", "")))
+        if self.access.enabled and not info.token:
+            info.user = str(req.get("user") or name)
+            info.token = uuid.uuid4().hex + uuid.uuid4().hex
+            self._tokens[info.token] = (info.name, info.user)
         for fname, text in (req.get("formats") or {}).items():
             reg.define_format(fname, text, name)
         for r in req.get("resources") or []:
@@ -700,7 +774,10 @@ class Central:
                 reg.bind(name, mdef, spec.get("resource"))
             out.append(mdef.name)
         log.info("module %s registered %d message(s)", name, len(out))
-        return {"ok": True, "module": info.name, "messages": out}
+        doc: dict[str, Any] = {"ok": True, "module": info.name, "messages": out, "epoch": self.epoch}
+        if info.token:
+            doc["token"] = info.token
+        return doc
 
     def _ctl_describe(self, req: dict[str, Any]) -> dict[str, Any]:
         mdef = self.registry.messages.get(req["name"])
@@ -718,6 +795,8 @@ class Central:
 
     def _ctl_unregister(self, req: dict[str, Any]) -> dict[str, Any]:
         name = req["module"]
+        if self.access.enabled and self.identify(req) != name:
+            raise Denied(f"module {req['_module']!r} may not unregister {name!r}", module=name)
         threading.Thread(target=self.module_gone, args=(name, req.get("instance"), "it closed"),
                          daemon=True).start()
         return {"ok": True}

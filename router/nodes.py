@@ -5,6 +5,12 @@ subtree is expanded) and achievement (all commands of its subtree are executed) 
 whose start and end are time points in the blackboard's temporal network, named
 ``start(<label>.<interval>)`` and ``end(<label>.<interval>)``. ``label`` is ``n<id>``
 unless the sender named the node.
+
+Durability: :mod:`router.task_store` writes a node to central's database whenever it
+changed in a control-thread step. A node reports its changes to ``changes`` (the task
+layer's set of changed node ids): :meth:`Node.note` does so itself, and the task layer
+calls ``mark()`` for a change it does not note. Every change of a persisted field must
+go with one of the two in the same step.
 """
 from __future__ import annotations
 
@@ -51,6 +57,12 @@ class Node:
     history: list[tuple[float, str]] = field(default_factory=list)  # (time, what happened)
     monitor: dict[str, Any] | None = None
     patched: bool = False          # a failure handler added a patch: counts as done for the parent
+    timeout: float | None = None   # the handler's run deadline, seconds
+    decision: str | None = None    # why a decision handler chose it, for `tca explain`
+    user_constraints: dict[str, str] = field(default_factory=dict)  # id -> expr of the sender's own
+    # not persisted:
+    restored: bool = False         # restored pending after a restart: waits until its handler is back
+    changes: set[int] | None = field(default=None, repr=False)  # where to report a change
 
     @property
     def shown_state(self) -> str:
@@ -65,6 +77,13 @@ class Node:
 
     def note(self, what: str) -> None:
         self.history.append((time.time(), what))
+        if self.changes is not None:
+            self.changes.add(self.id)
+
+    def mark(self) -> None:
+        """Report a change of a persisted field that :meth:`note` does not report."""
+        if self.changes is not None:
+            self.changes.add(self.id)
 
     def to_json(self, nodes: dict[int, "Node"] | None = None, deep: bool = False) -> dict[str, Any]:
         d: dict[str, Any] = {

@@ -68,6 +68,8 @@ class ModuleInfo:
     querier: Any = None  # central's declared zenoh querier for tca/handle/<name>
     alive: bool = True
     in_flight: set = field(default_factory=set)             # jobs dispatched to it
+    user: str = ""                                          # access-policy user (secured central)
+    token: str = ""                                         # its session token (secured central)
 
     def to_json(self, resources: dict[str, Resource]) -> dict[str, Any]:
         return {"name": self.name, "instance": self.instance, "pid": self.pid, "lang": self.lang,

@@ -19,14 +19,50 @@ All of them are constraints in the blackboard's temporal network, so inconsisten
 ones are refused with the conflict; each time point that happens is fixed there as a
 fact (``start(n3.handling) = 1765...``). A node is dispatched only when its
 constraints allow it.
+
+Durability (the trees survive a kill -9 of central): every node that changed in a
+control-thread step is written to the ``task_nodes`` table of central's database
+(:mod:`router.task_store`) at the end of that step, inside the blackboard's batch
+transaction, so whatever central answered (a node id, a state) is committed with the
+batch, together with the node's time points and constraints. A goal or command is
+forwarded to its handler only after the batch that dispatched it committed, so the file
+never shows as pending a node whose handler may be running. When central starts on a
+file that holds trees, the first step restores them; node ids continue after the largest
+stored one, or after the largest ``n<id>`` the file's time points name (a file written
+before trees were durable), so an id is never reused:
+
+- pending nodes (waiting on sequencing or temporal constraints, on a suspended
+  ancestor, or on their turn) keep their place, suspension included; each also waits
+  until a module handling its message is registered again, then goes on as usual;
+- active goals and commands (dispatched: queued at their handler's resource or
+  running when central stopped) fail with kind ``central_restarted``; their failure
+  handling (``tca.failure.<name>`` up the tree: retry, replan, patch, ignore, bypass)
+  is the usual one, but it starts once the handlers of the failed node's message and of
+  all its ancestors' messages are registered again (plus RESTORE_SETTLE seconds, so a
+  module registering its handlers one by one is complete), or after RESTORE_GRACE
+  seconds ($TCA_RESTORE_GRACE, default 10), whichever comes first. A failure whose
+  handler was being asked when central stopped is handled again the same way;
+- planned and final nodes (achieved, failed, killed) are kept as they were, for
+  ``tree``, ``explain`` and ``wait``;
+- monitors are re-armed: point and interval monitors poll again, expression monitors
+  watch their keys again (the board did not change while central was down), a demon
+  monitor's ``setup`` is sent again once a module handles it (same monitor id, so
+  ``fire`` works), and a ``duration`` ends it on its original time;
+- time points and constraints are not written again: they are blackboard facts and
+  constraints, already in the file; restore only rebuilds the in-memory indexes.
+Waiters (``wait`` requests) and running handlers do not survive: their senders got an
+error when central stopped.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import logging
+import os
+import sqlite3
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 from blackboard import Inconsistent
 from blackboard.errors import BlackboardError
@@ -36,6 +72,7 @@ from modules.protocol import (TASK_FLAGS, Header, error_payload, header_tail, ke
                               pack_fixed)
 
 from .nodes import FINAL, INTERVALS, Node, tp
+from .task_store import TaskStore
 
 if TYPE_CHECKING:
     from .central import Central, Job
@@ -48,7 +85,58 @@ log = logging.getLogger("tca.tasks")
 TASK_CLASSES = frozenset({"goal", "command"})
 FAILURE_PREFIX = "tca.failure."          # a failure handler for message M is message "tca.failure.M"
 DEFAULT_TASK_TIMEOUT = 3600.0            # seconds a goal or command handler may run
+RESTART_KIND = "central_restarted"       # the failure kind of nodes in flight when central stopped
+RESTORE_SETTLE = 0.5                     # seconds after the modules are back before failure handling
+RESTORE_WATCH_PERIOD = 0.1               # seconds between looks at the registry after a restore
 Answer = tuple[Any, bytes | None, bytes | None]
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def restore_grace() -> float:
+    """Seconds the failure handling of restored in-flight nodes waits at most for their
+    modules to register again ($TCA_RESTORE_GRACE, default 10)."""
+    raw = os.environ.get("TCA_RESTORE_GRACE", "").strip()
+    try:
+        return max(0.0, float(raw)) if raw else 10.0
+    except ValueError:
+        raise ValueError(f"$TCA_RESTORE_GRACE must be a number of seconds, got {raw!r}") from None
+
+
+def _step(fn: F) -> F:
+    """A control-thread entry point of the task layer: restores the trees first if that has
+    not happened yet, and writes the nodes that changed when it ends (in the batch's
+    transaction, so before any answer of the batch goes out)."""
+    @functools.wraps(fn)
+    def step(self: "TaskLayer", *args: Any, **kw: Any) -> Any:
+        if not self._restored:
+            self._restore()
+        try:
+            return fn(self, *args, **kw)
+        finally:
+            self._save()
+    return step  # type: ignore[return-value]
+
+
+class _AfterCommit:
+    """Launches the task layer's handler jobs once the current batch has committed: the
+    blackboard service answers it like a held query (``reply_later``), after the commit."""
+
+    key_expr = None
+
+    def __init__(self, layer: "TaskLayer") -> None:
+        self.layer = layer
+
+    def reply(self, key: Any, payload: Any) -> None:
+        try:
+            self.layer._launch_outbox()
+        except Exception:  # never lose the rest silently: the service swallows errors here
+            log.exception("task layer: launching handler jobs after the commit failed")
+
+    def reply_err(self, payload: Any) -> None:
+        self.reply(None, payload)
+
+    def drop(self) -> None:
+        pass
 
 
 def _ok(q: Any, doc: Any) -> list[Answer]:
@@ -76,6 +164,18 @@ class TaskLayer:
         self.live: set[int] = set()  # ids of nodes that are not final
         self.dirty: set[int] = set()  # nodes to look at in the next advance()
         self.dependents: dict[str, set[str]] = {}  # time point -> points whose constraints wait on it
+        # durability (see the module docstring)
+        self.changed: set[int] = set()      # nodes to write at the end of the step
+        self.store: TaskStore | None = None
+        self._restored = False
+        self._outbox: list[Job] = []         # handler jobs to launch after the commit
+        self._after_commit = _AfterCommit(self)
+        self._awaiting: set[int] = set()     # restored pending nodes whose handler is not back yet
+        self._deferred: dict[int, dict[str, Any]] = {}  # restored failures whose handling waits
+        self._demon_setups: set[int] = set()  # restored demon monitors whose setup is to be resent
+        self._watching = False
+        self.restore_grace = restore_grace()
+        self.svc.submit(self._restore_step)  # the first step on the control thread: before any other
         self.svc.listeners.append(self.on_changes)
 
     @property
@@ -85,6 +185,7 @@ class TaskLayer:
     # ------------------------------------------------------------------------------------------
     # entry points (control thread)
     # ------------------------------------------------------------------------------------------
+    @_step
     def new_message(self, query: Any, mdef: "MessageDef", header: Header, payload: bytes) -> list[Answer]:
         """A goal or command message arrived: make its node, answer the sender with its id."""
         ext: dict[str, Any] = {}
@@ -117,6 +218,7 @@ class TaskLayer:
         self.advance()
         return answers
 
+    @_step
     def task_op(self, query: Any, op: str, req: dict[str, Any]) -> list[Answer]:
         fn: Callable[[dict[str, Any]], Any] | None = getattr(self, f"op_{op}", None)
         if fn is None:
@@ -174,8 +276,7 @@ class TaskLayer:
                 raise Refused(f"{cls} {name!r} from {sender!r}: no module handles it now")
             module = hs[0]
         node = Node(nid, label, name, cls, sender, module, parent.id if parent else 0, data,
-                    flags=dict(flags or {}), monitor=monitor)
-        node.timeout = timeout or DEFAULT_TASK_TIMEOUT  # type: ignore[attr-defined]
+                    flags=dict(flags or {}), monitor=monitor, timeout=timeout or DEFAULT_TASK_TIMEOUT)
         board = self.board
         with board.atomic():  # all of the node's constraints, or none
             prev = self._prev_sibling(parent, node) if parent else None
@@ -197,12 +298,14 @@ class TaskLayer:
         self.nodes[nid] = node
         self.live.add(nid)
         self.dirty.add(nid)
+        node.changes = self.changed
+        node.mark()
         self.labels[label] = nid
         for iv in INTERVALS:
             for which in ("start", "end"):
                 self.point_owner[tp(label, which, iv)] = nid
         if parent is not None:
-            parent.children.append(nid)
+            parent.children.append(nid)  # ids grow: children are in id order (the store relies on it)
         else:
             self.roots.append(nid)
         self.stats["goals" if cls == "goal" else "commands" if cls == "command" else "monitors"] += 1
@@ -223,14 +326,18 @@ class TaskLayer:
     def _constrain(self, node: Node, expr: str, structural: bool = False) -> str:
         cid = self.board.constrain(expr, writer=node.sender if not structural else "central")
         node.constraints.append(cid)
+        node.mark()
+        if not structural:  # structural ones are enforced by the tree walk itself
+            node.user_constraints[cid] = expr
+            self._index_constraint(cid, expr)
+        return cid
+
+    def _index_constraint(self, cid: str, expr: str) -> None:
+        """Make the tree walk wait on the lower bounds of a sender's point constraint."""
         for row in parse_constraint(expr):
             if isinstance(row, Difference) and row.lo is not None and (row.lo >= 0 or row.a == ORIGIN):
-                if not structural:  # structural ones are enforced by the tree walk itself
-                    self.prec.setdefault(row.b, []).append((row.a, row.lo, cid))
-                    self.dependents.setdefault(row.a, set()).add(row.b)
-            elif isinstance(row, (Linear, Member)):
-                pass
-        return cid
+                self.prec.setdefault(row.b, []).append((row.a, row.lo, cid))
+                self.dependents.setdefault(row.a, set()).add(row.b)
 
     def _time_of(self, point: str) -> float | None:
         if point == ORIGIN:
@@ -256,6 +363,7 @@ class TaskLayer:
                       data={"conflict": e.conflict})
             return False
         node.times[p] = t
+        node.mark()
         self.touch(node, subtree_of_next=(which == "end" and interval == "achievement"))
         for q in self.dependents.get(p, ()):
             owner = self.point_owner.get(q)
@@ -313,6 +421,8 @@ class TaskLayer:
             why = self._blocked(parent, interval, now)
             if why:
                 return f"{why} (through {parent.label})"
+        if node.restored and not self.c.registry.handlers.get(node.name):
+            return f"central restarted: waits for a module handling {node.name!r} to register again"
         return ""
 
     def advance(self) -> None:
@@ -333,6 +443,7 @@ class TaskLayer:
         finally:
             self._advancing = False
 
+    @_step
     def _wake(self, nid: int) -> None:
         self.dirty.add(nid)
         self.advance()
@@ -387,6 +498,7 @@ class TaskLayer:
                 return
         node.state = "active"
         node.waiting_on = ""
+        node.restored = False
         node.note(f"dispatched to {node.module}")
         self._send_to_handler(node)
 
@@ -400,7 +512,8 @@ class TaskLayer:
             self.fail(node, f"no module handles {node.name!r} now", kind="no_handler")
             return
         node.module = hs[0]
-        timeout = getattr(node, "timeout", DEFAULT_TASK_TIMEOUT)
+        node.mark()
+        timeout = node.timeout or DEFAULT_TASK_TIMEOUT
         header = Header(mdef.code, node.id, node.sender, node.name, node.id, int(min(timeout, 4e6) * 1000))
         att = pack_fixed(mdef.code, node.id, node.id, header.timeout_ms) + header_tail(
             node.sender.encode(), node.name.encode())
@@ -415,8 +528,29 @@ class TaskLayer:
         job.extra["hook"] = hook
         job.extra["node"] = node.id
         node.job = job  # type: ignore[attr-defined]
-        self.c._submit(job)
+        self._launch_after_commit(job)
 
+    def _launch_after_commit(self, job: "Job") -> None:
+        """Forward a handler job once the batch that dispatched its node has committed: a
+        crash before that commit leaves the node pending in the file and the handler idle."""
+        if os.environ.get("TCA_XX_DIRECT"):
+            self.c._submit(job)
+            return
+        if not self._outbox:
+            self.svc.reply_later(self._after_commit, None)
+        self._outbox.append(job)
+
+    def _launch_outbox(self) -> None:
+        jobs, self._outbox = self._outbox, []
+        for job in jobs:
+            node = self.nodes.get(job.extra.get("node", 0))
+            if node is None or node.final or getattr(node, "job", None) is not job:
+                continue  # killed, failed or retried within the batch: nothing to run
+            if node.suspended:
+                job.extra["held"] = True  # suspended within the batch: held if it has to queue
+            self.c._submit(job)
+
+    @_step
     def handler_done(self, nid: int, retries: int, outcome: str, body: bytes, error: str | None,
                      data: Any) -> list[Answer] | None:
         node = self.nodes.get(nid)
@@ -510,7 +644,9 @@ class TaskLayer:
                     self.board.retract(cid, writer="central")
                 except BlackboardError:
                     pass
-            n.constraints.clear()
+            if n.constraints:
+                n.constraints.clear()
+                n.mark()
             for iv in INTERVALS:
                 for which in ("start", "end"):
                     self.prec.pop(n.point(which, iv), None)
@@ -526,7 +662,10 @@ class TaskLayer:
     # ------------------------------------------------------------------------------------------
     # failures
     # ------------------------------------------------------------------------------------------
-    def fail(self, node: Node, reason: str, *, kind: str = "failure", data: Any = None) -> None:
+    def fail(self, node: Node, reason: str, *, kind: str = "failure", data: Any = None,
+             defer: bool = False) -> None:
+        """Fail ``node`` and kill its subtree, then hand the failure to the failure handlers
+        (``defer``: later, once the modules are back after a restart; see _defer_failure)."""
         if node.final:
             return
         self.stats["failures"] += 1
@@ -538,7 +677,10 @@ class TaskLayer:
         for c in self._subtree(node)[1:]:
             if not c.final:
                 self._kill_one(c, f"its ancestor {node.label} failed")
-        self._handle_failure(node, node)
+        if defer:
+            self._defer_failure(node, node)
+        else:
+            self._handle_failure(node, node)
 
     def _failure_handler(self, name: str) -> str | None:
         hs = self.c.registry.handlers.get(FAILURE_PREFIX + name)
@@ -555,6 +697,8 @@ class TaskLayer:
         self._unhandled(failed)
 
     def _unhandled(self, failed: Node) -> None:
+        if failed.failure is not None:
+            failed.failure.pop("handling", None)
         failed.note("no failure handler took it: the failure reaches the top")
         n = failed
         while True:
@@ -590,6 +734,8 @@ class TaskLayer:
         header = Header(mdef.code, failed.id, "central", name, at.id, 30000)
         att = pack_fixed(mdef.code, failed.id, at.id, 30000) + header_tail(b"central", name.encode())
         t0 = time.perf_counter()
+        if failed.failure is not None:  # under way: asked again if central restarts before the answer
+            failed.failure["handling"] = {"context": at.label, "context_id": at.id, "module": module}
         failed.note(f"failure handed to {module} (handler for {at.name} at {at.label})")
 
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
@@ -599,6 +745,7 @@ class TaskLayer:
         job.extra["hook"] = hook
         self.c._submit(job)
 
+    @_step
     def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None) -> None:
         failed, at = self.nodes[fid], self.nodes[at_id]
         action: dict[str, Any] = {"action": "bypass"}
@@ -614,6 +761,7 @@ class TaskLayer:
         act = action.get("action", "bypass")
         failed.note(f"failure handler chose {act}" + (f": {action.get('reason')}" if action.get("reason") else ""))
         if failed.failure is not None:
+            failed.failure.pop("handling", None)
             failed.failure["handled_by"] = {"context": at.label, "action": act}
         try:
             if act == "retry":
@@ -691,6 +839,7 @@ class TaskLayer:
             if n.state == "failed":
                 n.state = "planned" if n.handled else "pending"
                 n.failure = None
+                n.note(f"lives again: {why}")
                 self.live.add(n.id)
                 self.dirty.add(n.id)
             n = self.nodes.get(n.parent)
@@ -757,10 +906,11 @@ class TaskLayer:
         self.dirty.update(n.id for n in self._subtree(node))
         return node.to_json()
 
+    @_step
     def note_decision(self, nid: int, reason: str) -> None:
         node = self.nodes.get(nid)
         if node is not None:
-            node.decision = reason  # type: ignore[attr-defined]
+            node.decision = reason
             node.note(f"decision: {reason}")
 
     def op_kill(self, req: dict[str, Any]) -> Any:
@@ -838,7 +988,12 @@ class TaskLayer:
             if f.get("handled_by"):
                 lines.append(f"handled by the failure handler at {f['handled_by']['context']}: "
                              f"{f['handled_by']['action']}")
-        dec = getattr(node, "decision", None)
+        handling = (node.failure or {}).get("handling")
+        if handling:
+            lines.append(f"its failure handling is under way at {handling.get('context')}"
+                         + (f": {handling['waits']}" if handling.get("waits") else
+                            f" (asked {handling.get('module')})"))
+        dec = node.decision
         if dec:
             lines.append(f"chosen by a decision: {dec}")
         return {"node": node.to_json(), "explanation": lines,
@@ -897,6 +1052,7 @@ class TaskLayer:
             self.svc.call_later(float(spec["duration"]) + 0.001, lambda: self._expire_monitor(nid))
         return node.to_json()
 
+    @_step
     def _expire_monitor(self, nid: int) -> None:
         node = self.nodes.get(nid)
         if node is not None and not node.final:
@@ -923,6 +1079,7 @@ class TaskLayer:
             return False
         return True
 
+    @_step
     def _poll(self, nid: int) -> None:
         node = self.nodes.get(nid)
         if node is None or not self._monitor_live(node):
@@ -953,12 +1110,14 @@ class TaskLayer:
         job.extra["hook"] = hook
         self.c._submit(job)
 
+    @_step
     def _polled(self, nid: int, outcome: str, body: bytes, error: str | None) -> None:
         node = self.nodes.get(nid)
         if node is None or node.final:
             return
         spec = node.monitor
         spec["checks"] += 1
+        node.mark()
         holds = False
         if outcome == "ok":
             mdef = self.c.registry.messages.get(spec["condition"]["query"])
@@ -978,6 +1137,7 @@ class TaskLayer:
             self.svc.call_later(spec["period"], lambda: self._poll(nid))
         self.advance()
 
+    @_step
     def on_changes(self, events: list[dict[str, Any]]) -> None:
         """Blackboard changes: evaluate the expression monitors on the keys involved."""
         if not self.expr_watch:
@@ -1014,6 +1174,7 @@ class TaskLayer:
             elif isinstance(r, Member):
                 holds &= str(values.get(r.key)) in r.values
         spec["checks"] += 1
+        node.mark()
         was = spec.get("holding", False)
         spec["holding"] = holds
         if holds and not was:  # fires when the condition becomes true
@@ -1085,3 +1246,193 @@ class TaskLayer:
             self._try_finish(parent, now)
         self._notify_waiters(node)
 
+
+    # ------------------------------------------------------------------------------------------
+    # durability: writing the trees, restoring them after a restart (see the module docstring)
+    # ------------------------------------------------------------------------------------------
+    def _save(self) -> None:
+        """Write the nodes that changed in this step (inside the batch's transaction)."""
+        changed = self.changed
+        if not changed or self.store is None:
+            return
+        nodes = [self.nodes[i] for i in sorted(changed) if i in self.nodes]
+        try:
+            self.store.save(nodes)
+        except sqlite3.Error as e:  # kept in the set: written with the next step
+            log.error("central: could not write %d task node(s) to %s: %s", len(nodes), self.c.db_path, e)
+            return
+        changed.clear()
+
+    @_step
+    def _restore_step(self) -> None:
+        """The first step on the control thread (the decorator restores)."""
+
+    def _restore(self) -> None:
+        self._restored = True
+        try:
+            # The blackboard's own connection (Blackboard has no public accessor for it), so
+            # the rows are written in, and commit with, the batch's transaction.
+            self.store = TaskStore(self.board._store.conn)
+            nodes = self.store.load()
+            first_id = max([n.id for n in nodes] + [self.store.largest_point_id()]) + 1
+        except (sqlite3.Error, ValueError, TypeError, AttributeError) as e:
+            self.store = None
+            log.error("central: cannot restore the task trees from %s, and will not save them: %s",
+                      self.c.db_path, e)
+            return
+        self._ids = itertools.count(first_id)  # never an id the file has seen
+        if nodes:
+            self._rebuild(nodes)
+            self._resume_restored()
+
+    def _rebuild(self, nodes: list[Node]) -> None:
+        """The in-memory indexes of restored nodes (id order: parents before children)."""
+        for n in nodes:
+            n.changes = self.changed
+            self.nodes[n.id] = n
+            self.labels[n.label] = n.id
+            for iv in INTERVALS:
+                for which in ("start", "end"):
+                    self.point_owner[tp(n.label, which, iv)] = n.id
+            if n.parent not in self.nodes:
+                self.roots.append(n.id)
+            self.stats["goals" if n.cls == "goal" else "commands" if n.cls == "command" else "monitors"] += 1
+            if n.failure is not None:
+                self.stats["failures"] += 1
+            if not n.final:
+                self.live.add(n.id)
+                self.dirty.add(n.id)
+            for cid, expr in n.user_constraints.items():
+                if cid in n.constraints:  # still in force (the board has it)
+                    self._index_constraint(cid, expr)
+
+    def _resume_restored(self) -> None:
+        """Apply the restart semantics to every restored node, then let the trees move."""
+        counts = {"pending": 0, "in flight": 0, "monitors": 0, "failures": 0}
+        for nid in sorted(self.nodes):
+            n = self.nodes[nid]
+            if n.final:  # possibly just now, as part of an ancestor's failure
+                handling = (n.failure or {}).get("handling")
+                if n.state == "failed" and handling:
+                    counts["failures"] += 1
+                    self._defer_failure(n, self.nodes.get(handling.get("context_id", n.id)) or n)
+            elif n.cls == "monitor":
+                counts["monitors"] += 1
+                self._rearm_monitor(n)
+            elif n.state == "active":
+                counts["in flight"] += 1
+                self.fail(n, f"{n.cls} {n.name!r} (node {n.label}) to module {n.module!r}: central restarted "
+                             "while it was in flight (dispatched, its handler queued or running); whether "
+                             "the handler finished is unknown", kind=RESTART_KIND, defer=True)
+            elif n.state == "pending":
+                counts["pending"] += 1
+                n.restored = True
+                self._awaiting.add(n.id)
+                n.note("central restarted: restored in its place; it waits for its turn and for a module "
+                       f"handling {n.name!r}")
+            else:
+                n.note("central restarted: restored")
+        log.info("central: restored %d task node(s) from %s: %s; new node ids go on after %d",
+                 len(self.nodes), self.c.db_path, ", ".join(f"{v} {k}" for k, v in counts.items()), max(self.nodes))
+        self._watch()
+        self.advance()
+
+    def _rearm_monitor(self, node: Node) -> None:
+        spec = node.monitor or {}
+        kind, nid, now = spec.get("kind"), node.id, time.time()
+        if kind == "expr":  # the board did not change while central was down: the next change tells
+            for k in spec.get("keys", []):
+                self.expr_watch.setdefault(k, set()).add(nid)
+        elif kind in ("point", "interval"):
+            delay = float(spec.get("period", 1.0)) if spec.get("checks") else \
+                max(0.0, float(spec.get("started", now)) + float(spec.get("initial_wait", 0.0)) - now)
+            self.svc.call_later(delay, lambda: self._poll(nid))
+        elif kind == "demon" and spec.get("setup"):
+            self._demon_setups.add(nid)  # sent again once a module handles it
+        if spec.get("duration") is not None:
+            left = float(spec.get("started", now)) + float(spec["duration"]) - now
+            self.svc.call_later(max(0.0, left) + 0.001, lambda: self._expire_monitor(nid))
+        node.note(f"central restarted: the {kind} monitor is re-armed")
+
+    def _task_chain(self, node: Node) -> list[Node]:
+        """``node`` and its goal and command ancestors (the nodes whose modules a failure needs)."""
+        out: list[Node] = []
+        n: Node | None = node
+        while n is not None:
+            if n.cls in TASK_CLASSES:
+                out.append(n)
+            n = self.nodes.get(n.parent)
+        return out
+
+    def _defer_failure(self, failed: Node, at: Node) -> None:
+        """Hand a restored failure to the failure handlers once their modules are back."""
+        names = sorted({n.name for n in self._task_chain(failed)})
+        self._deferred[failed.id] = {"at": at.id, "since": time.monotonic(), "ready": None}
+        if failed.failure is not None:
+            failed.failure["handling"] = {
+                "context": at.label, "context_id": at.id,
+                "waits": f"central restarted: it starts once modules handling {', '.join(map(repr, names))} "
+                         f"are registered again, or after {self.restore_grace:g} s"}
+        failed.note(f"failure handling deferred until the modules handling {', '.join(names)} are back "
+                    f"(at most {self.restore_grace:g} s)")
+        self._watch()
+
+    def _watch(self) -> None:
+        """Look at the registry again soon, while restored nodes wait for their modules."""
+        if not self._watching and (self._awaiting or self._deferred or self._demon_setups):
+            self._watching = True
+            self.svc.call_later(RESTORE_WATCH_PERIOD, self._watch_step)
+
+    @_step
+    def _watch_step(self) -> None:
+        self._watching = False
+        with self.c._lock:  # registration binds handlers under this lock: a consistent view
+            handlers = {name for name, hs in self.c.registry.handlers.items() if hs}
+        self._wake_awaiting(handlers)
+        self._resend_demon_setups(handlers)
+        self._start_deferred_failures(handlers, time.monotonic())
+        self.advance()
+        self._watch()
+
+    def _wake_awaiting(self, handlers: set[str]) -> None:
+        for nid in sorted(self._awaiting):
+            node = self.nodes.get(nid)
+            if node is None or node.final or not node.restored:
+                self._awaiting.discard(nid)
+            elif node.name in handlers:
+                self._awaiting.discard(nid)
+                node.restored = False  # an ordinary pending node from now on
+                node.note(f"a module handles {node.name!r} again")
+                self.dirty.add(nid)
+
+    def _resend_demon_setups(self, handlers: set[str]) -> None:
+        for nid in sorted(self._demon_setups):
+            node = self.nodes.get(nid)
+            if node is None or node.final:
+                self._demon_setups.discard(nid)
+            elif ((node.monitor or {}).get("setup") or {}).get("name") in handlers:
+                self._demon_setups.discard(nid)
+                self._demon_hook(node, "setup")
+
+    def _start_deferred_failures(self, handlers: set[str], now: float) -> None:
+        for fid in sorted(self._deferred):
+            entry = self._deferred[fid]
+            failed, at = self.nodes[fid], self.nodes.get(entry["at"])
+            chain = self._task_chain(failed)
+            if failed.state != "failed" or at is None or any(a.final for a in chain[1:]):
+                del self._deferred[fid]  # retried, replanned or ended meanwhile
+                if failed.failure is not None:
+                    failed.failure.pop("handling", None)
+                failed.note("restored failure: no longer handled (its tree moved on meanwhile)")
+                continue
+            if entry["ready"] is None and all(n.name in handlers for n in chain):
+                entry["ready"] = now
+            settled = entry["ready"] is not None and now - entry["ready"] >= RESTORE_SETTLE
+            if not settled and now - entry["since"] < self.restore_grace:
+                continue
+            del self._deferred[fid]
+            if failed.failure is not None:
+                failed.failure.pop("handling", None)
+            failed.note("its modules are registered again: failure handling starts" if settled else
+                        f"failure handling starts: {self.restore_grace:g} s passed without all its modules")
+            self._handle_failure(failed, at)

@@ -45,10 +45,19 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    c = Central(args.listen, args.db, log_data=args.log_data)
+    from router.access import OPEN, AccessPolicy, ConfigError
+
+    config = args.config or os.environ.get("TCA_CONFIG")
+    try:
+        access = AccessPolicy.load(config) if config else OPEN
+    except ConfigError as e:
+        print(f"tca central: {e}", file=sys.stderr)
+        return 2
+    c = Central(args.listen, args.db, log_data=args.log_data, access=access)
     c.start()
-    print(f"central: listening on {args.listen}, blackboard and log in {os.path.abspath(args.db)} "
-          f"(pid {os.getpid()})", flush=True)
+    mode = f"access locked down by {config}" if access.enabled else "access open (no --config)"
+    print(f"central: listening on {args.listen}, blackboard and log in {os.path.abspath(args.db)}, "
+          f"{mode} (pid {os.getpid()})", flush=True)
 
     def stop(*_: object) -> None:
         c._stop.set()
@@ -144,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", default=default_db(), help="SQLite file for the blackboard and the log "
                                                       "(default $TCA_DB or tca.db)")
     p.add_argument("--log-data", action="store_true", help="keep every message body in the log")
+    p.add_argument("--config", metavar="TOML", help="access policy: users, passwords, ACL and blackboard "
+                   "write permissions (default $TCA_CONFIG; none: open access). See tca.example.toml")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(fn=cmd_central)
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what tca needs on a fresh Debian machine; idempotent.
 #   - Debian libraries the open3d wheel loads (libusb-1.0-0, libgl1, libegl1, libgomp1)
+#   - iproute2 when `ip` is missing (network namespaces for tests/test_netns.py)
 #   - .venv at the repo root with the pinned packages of requirements.lock
 #   - tca itself, editable, so `.venv/bin/tca` is the command line
 set -euo pipefail
@@ -12,6 +13,9 @@ missing=()
 for p in "${debs[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
 done
+# iproute2: `ip netns` and veth pairs for the multi-host tests (tests/test_netns.py, tools/netns.py);
+# only when no `ip` is there at all (it lives in /usr/sbin, often not on a user's PATH)
+command -v ip >/dev/null 2>&1 || [ -x /usr/sbin/ip ] || [ -x /sbin/ip ] || missing+=(iproute2)
 if [ ${#missing[@]} -gt 0 ]; then
     echo "setup: installing Debian packages: ${missing[*]}"
     SUDO=""

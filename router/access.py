@@ -1,0 +1,272 @@
+"""Who may connect to central and what each module may do: the access policy.
+
+Central reads it from a TOML file (``tca central --config tca.toml`` or
+``$TCA_CONFIG``). Without one, access is open, as suits local development: any
+module may connect, under any name, and write any blackboard key. With an
+``[access]`` table, central locks the system down at two levels:
+
+- zenoh: user/password authentication of every session (a client without the right
+  credentials cannot open one) and an access-control list built from the policy: a
+  module may query central, declare its own queryable ``tca/handle/<name>``, its own
+  liveliness token ``tca/alive/<name>/*`` and subscribe to its control key and to
+  blackboard changes, and nothing else unless its entry adds key expressions
+  (``put``, ``query``, ``declare``). So no module can take another's messages or
+  pose as present under another's name.
+- tca: registering under a name needs proof of that user's password (an HMAC of the
+  module name and instance, see PROTOCOL.md §14); central answers with a session
+  token that every later blackboard, task and control request carries, and central
+  acts for the module the token names (never for the name a request claims). A
+  blackboard write (set, delete, constrain, retract) is allowed only on keys that
+  match one of the module's ``bb_write`` patterns; a denied one is refused with
+  kind ``denied`` and written to the message log.
+
+The file::
+
+    [access]
+    bb_write = []                   # patterns for modules that set none (default: none)
+
+    [access.modules.battery]        # one table per zenoh user
+    password = "..."
+    bb_write = ["hero.battery.*"]   # blackboard keys it may write
+    names = ["battery"]             # module names it may run as (default: its own;
+                                    # a trailing * matches any suffix: "tca-cli-*")
+    put = []                        # extra zenoh key expressions it may put on,
+    query = []                      # query,
+    declare = []                    # or declare subscribers/queryables/tokens on
+
+``tca.example.toml`` at the repository root is a locked-down example.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import json
+import os
+import re
+import stat
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from blackboard.board import compile_pattern
+from blackboard.errors import ParseError
+from modules.errors import Denied, TcaError
+
+__all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "register_proof", "OPEN"]
+
+_USER_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?$")
+_ENTRY_KEYS = {"password", "bb_write", "names", "put", "query", "declare"}
+
+# zenoh ACL message kinds (zenoh 1.x)
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+class ConfigError(TcaError):
+    """central's config file (tca.toml) is missing, unreadable or wrong."""
+
+
+def register_proof(password: str, module: str, instance: str) -> str:
+    """The ``auth`` field of a register request: HMAC-SHA256 of ``module/instance``
+    keyed with the user's password, hex (PROTOCOL.md §14)."""
+    return hmac.new(password.encode(), f"{module}/{instance}".encode(), hashlib.sha256).hexdigest()
+
+
+def _name_keyexpr(name: str) -> str:
+    """A module name pattern as one zenoh key chunk: ``tca-cli-*`` -> ``tca-cli-$*``."""
+    return name[:-1] + "$*" if name.endswith("*") else name
+
+
+def _name_matches(pattern: str, name: str) -> bool:
+    return name.startswith(pattern[:-1]) if pattern.endswith("*") else name == pattern
+
+
+@dataclass
+class ModuleAccess:
+    """One zenoh user of the policy and what it may do."""
+
+    user: str
+    password: str
+    bb_write: list[str]
+    names: list[str]
+    put: list[str] = field(default_factory=list)
+    query: list[str] = field(default_factory=list)
+    declare: list[str] = field(default_factory=list)
+
+    def may_run_as(self, module: str) -> bool:
+        return any(_name_matches(p, module) for p in self.names)
+
+    def may_write(self, key: str) -> bool:
+        return any(compile_pattern(p)(key) for p in self.bb_write)
+
+
+class AccessPolicy:
+    """The access policy of one central; :data:`OPEN` (no config) allows everything."""
+
+    def __init__(self, modules: dict[str, ModuleAccess] | None = None, *, enabled: bool = False,
+                 source: str = "") -> None:
+        self.enabled = enabled
+        self.modules = modules or {}
+        self.source = source
+
+    # -- loading ----------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "AccessPolicy":
+        """Read a tca.toml; :class:`ConfigError` naming the file and the entry at fault.
+        A file without an ``[access]`` table gives the open policy."""
+        p = Path(path)
+        try:
+            with open(p, "rb") as f:
+                doc = tomllib.load(f)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"config file {p}: {e}") from None
+        return cls.from_dict(doc, source=str(p))
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "AccessPolicy":
+        access = doc.get("access")
+        if access is None:
+            return cls(source=source)
+        if not isinstance(access, dict):
+            raise ConfigError(f"{source}: [access] must be a table")
+        unknown = set(access) - {"bb_write", "modules", "enabled"}
+        if unknown:
+            raise ConfigError(f"{source}: [access] has unknown keys {sorted(unknown)}; "
+                              "known: bb_write, modules, enabled")
+        if access.get("enabled", True) is False:
+            return cls(source=source)
+        default_write = _str_list(access.get("bb_write", []), f"{source}: [access] bb_write")
+        mods = access.get("modules", {})
+        if not isinstance(mods, dict) or not mods:
+            raise ConfigError(f"{source}: [access] needs at least one [access.modules.<user>] table "
+                              "(a policy nobody may connect under is a mistake)")
+        out: dict[str, ModuleAccess] = {}
+        for user, entry in mods.items():
+            where = f"{source}: [access.modules.{user}]"
+            if not _USER_RE.match(user):
+                raise ConfigError(f"{where}: bad user name (letters, digits, _ . -)")
+            if not isinstance(entry, dict):
+                raise ConfigError(f"{where} must be a table")
+            unknown = set(entry) - _ENTRY_KEYS
+            if unknown:
+                raise ConfigError(f"{where} has unknown keys {sorted(unknown)}; known: {sorted(_ENTRY_KEYS)}")
+            pw = entry.get("password")
+            if not isinstance(pw, str) or not pw or ":" in pw or "\n" in pw:
+                raise ConfigError(f"{where}: password must be a non-empty string without ':' or newlines")
+            names = _str_list(entry.get("names", [user]), f"{where} names")
+            for n in names:
+                if not _NAME_RE.match(n):
+                    raise ConfigError(f"{where}: bad module name pattern {n!r} (a name, optionally ending in *)")
+            writes = _str_list(entry.get("bb_write", default_write), f"{where} bb_write")
+            for pat in writes:
+                try:
+                    compile_pattern(pat)
+                except ParseError as e:
+                    raise ConfigError(f"{where}: bad bb_write pattern {pat!r}: {e}") from None
+            out[user] = ModuleAccess(user, pw, writes, names,
+                                     _str_list(entry.get("put", []), f"{where} put"),
+                                     _str_list(entry.get("query", []), f"{where} query"),
+                                     _str_list(entry.get("declare", []), f"{where} declare"))
+        return cls(out, enabled=True, source=source)
+
+    # -- zenoh ------------------------------------------------------------------------
+    def apply(self, conf: Any, workdir: str | os.PathLike) -> Path | None:
+        """Add user/password authentication and the ACL to central's zenoh router config.
+        Writes the credentials file zenoh reads into ``workdir`` (mode 0600) and returns
+        its path (central deletes it on close); None when access is open."""
+        if not self.enabled:
+            return None
+        d = Path(workdir)
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / f".tca-users-{os.getpid()}"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, stat.S_IRUSR | stat.S_IWUSR)
+        with os.fdopen(fd, "w") as f:
+            for m in self.modules.values():
+                f.write(f"{m.user}:{m.password}\n")
+        conf.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(path)))
+        conf.insert_json5("access_control", json.dumps(self.acl()))
+        return path
+
+    def acl(self) -> dict[str, Any]:
+        """The zenoh ``access_control`` document: deny by default; what central sends out
+        is allowed; what each user sends in is limited to its own keys."""
+        rules: list[dict[str, Any]] = [
+            {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES,
+             "key_exprs": ["**"]},
+            {"id": "central", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+             "key_exprs": ["tca/central/**"]},
+            {"id": "watch", "permission": "allow", "flows": ["ingress"],
+             "messages": ["declare_liveliness_subscriber", "liveliness_query", "declare_subscriber"],
+             "key_exprs": ["tca/central/alive/*", "tca/bb/change/**"]},
+        ]
+        subjects: list[dict[str, Any]] = []
+        policies: list[dict[str, Any]] = []
+        for i, m in enumerate(self.modules.values()):
+            names = [_name_keyexpr(n) for n in m.names]
+            own = [
+                {"id": f"u{i}-handle", "permission": "allow", "flows": ["ingress"],
+                 "messages": ["declare_queryable", "reply"], "key_exprs": [f"tca/handle/{n}" for n in names]},
+                {"id": f"u{i}-alive", "permission": "allow", "flows": ["ingress"],
+                 "messages": ["liveliness_token"], "key_exprs": [f"tca/alive/{n}/*" for n in names]},
+                {"id": f"u{i}-control", "permission": "allow", "flows": ["ingress"],
+                 "messages": ["declare_subscriber"], "key_exprs": [f"tca/control/{n}" for n in names]},
+            ]
+            for kind, msgs in (("put", ["put", "delete"]), ("query", ["query"]),
+                               ("declare", ["declare_subscriber", "declare_queryable", "reply",
+                                            "liveliness_token", "declare_liveliness_subscriber",
+                                            "liveliness_query"])):
+                keys = getattr(m, kind)
+                if keys:
+                    own.append({"id": f"u{i}-{kind}", "permission": "allow", "flows": ["ingress"],
+                                "messages": msgs, "key_exprs": keys})
+            rules += own
+            subjects.append({"id": f"user-{i}", "usernames": [m.user]})
+            policies.append({"rules": ["egress", "central", "watch"] + [r["id"] for r in own],
+                             "subjects": [f"user-{i}"]})
+        return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                "policies": policies}
+
+    # -- tca --------------------------------------------------------------------------
+    def authenticate(self, req: dict[str, Any]) -> None:
+        """Check a register request's ``user`` and ``auth``; :class:`Denied` if wrong."""
+        if not self.enabled:
+            return
+        module, instance = str(req.get("module", "")), str(req.get("instance", ""))
+        user = str(req.get("user") or module)
+        entry = self.modules.get(user)
+        if entry is None:
+            raise Denied(f"module {module!r}: user {user!r} is not in central's access policy", module=module)
+        if not entry.may_run_as(module):
+            raise Denied(f"module {module!r}: user {user!r} may not run as {module!r} "
+                         f"(its names: {', '.join(entry.names)})", module=module)
+        proof = req.get("auth")
+        if not isinstance(proof, str) or not hmac.compare_digest(
+                proof, register_proof(entry.password, module, instance)):
+            raise Denied(f"module {module!r}: wrong or missing password proof for user {user!r} "
+                         "(set TCA_USER/TCA_PASSWORD, or Module(user=, password=))", module=module)
+
+    def user_of(self, module: str) -> ModuleAccess | None:
+        """The policy entry a module name runs under (the first that allows the name)."""
+        for m in self.modules.values():
+            if m.may_run_as(module):
+                return m
+        return None
+
+    def may_write(self, user: str | None, module: str, key: str) -> bool:
+        if not self.enabled:
+            return True
+        entry = self.modules.get(user) if user else None
+        return entry is not None and entry.may_write(key)
+
+
+def _str_list(value: Any, where: str) -> list[str]:
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise ConfigError(f"{where} must be a list of non-empty strings, got {value!r}")
+    return list(value)
+
+
+OPEN = AccessPolicy()

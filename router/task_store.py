@@ -1,0 +1,139 @@
+"""Durable task trees: the task layer's nodes in central's SQLite file.
+
+The task layer (:mod:`router.tasks`) runs on central's control thread, inside the
+blackboard's batch transaction; at the end of every step it hands the nodes that
+changed in that step to :meth:`TaskStore.save`, which writes them with the same
+connection, so they commit together with the blackboard writes of the batch (the
+node's time points and constraints) and before any answer of the batch is sent.
+:meth:`TaskStore.load` reads them back when central starts on an existing file.
+
+Tables (in the blackboard's file, next to the blackboard's own and central's
+``messages``; this module never touches those):
+
+``task_nodes(id PRIMARY KEY, parent, label, name, cls, state, module, sender, created, updated, data, doc)``
+    one row per node, upserted whenever the node changed. ``state`` is the node's own
+    state (``pending``, ``active``, ``planned``, ``achieved``, ``failed``, ``killed``;
+    suspension is ``doc.suspended``); ``data`` the message body as the handler gets it;
+    ``doc`` JSON with the rest (flags, owned constraint ids, the sender's constraint
+    expressions, time points, retries, failure, monitor, handled, suspended, patched,
+    timeout, decision, waiting_on). A node's children are the rows with its id as
+    ``parent``, in id order (the order they were created in, which is their order).
+``task_history(node, seq, time, what)``
+    a node's history (``tca explain --history``), appended to, never rewritten.
+
+The schema is recorded in ``schema_version`` as component ``'tasks'``, version 1.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sqlite3
+import time
+from typing import Any, Iterable
+
+from .nodes import Node
+
+__all__ = ["TaskStore", "COMPONENT", "SCHEMA_VERSION"]
+
+COMPONENT = "tasks"
+SCHEMA_VERSION = 1
+
+_SCHEMA = (
+    "CREATE TABLE IF NOT EXISTS task_nodes (id INTEGER PRIMARY KEY, parent INTEGER NOT NULL,"
+    " label TEXT NOT NULL, name TEXT NOT NULL, cls TEXT NOT NULL, state TEXT NOT NULL, module TEXT NOT NULL,"
+    " sender TEXT NOT NULL, created REAL NOT NULL, updated REAL NOT NULL, data BLOB NOT NULL, doc TEXT NOT NULL)",
+    "CREATE INDEX IF NOT EXISTS task_nodes_parent ON task_nodes (parent)",
+    "CREATE TABLE IF NOT EXISTS task_history (node INTEGER NOT NULL, seq INTEGER NOT NULL, time REAL NOT NULL,"
+    " what TEXT NOT NULL, PRIMARY KEY (node, seq)) WITHOUT ROWID",
+)
+
+_UPSERT = (
+    "INSERT INTO task_nodes (id, parent, label, name, cls, state, module, sender, created, updated, data, doc)"
+    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET state = excluded.state,"
+    " module = excluded.module, updated = excluded.updated, data = excluded.data, doc = excluded.doc"
+)
+_POINT_ID = re.compile(r"(?:start|end)\(n(\d+)\.")
+_HISTORY = "INSERT OR REPLACE INTO task_history (node, seq, time, what) VALUES (?, ?, ?, ?)"
+
+# The Node fields kept in ``doc`` (the rest have columns; children are derived; history
+# has its table; restored and changes are not persisted).
+_DOC_FIELDS = ("flags", "constraints", "user_constraints", "times", "retries", "failure", "waiting_on",
+               "monitor", "patched", "handled", "suspended", "timeout", "decision")
+
+
+def _doc(node: Node) -> str:
+    """The ``doc`` column: the fields in _DOC_FIELDS that differ from a new node's (a node
+    read back takes the defaults for the others)."""
+    d = node.__dict__
+    return json.dumps({f: d[f] for f in _DOC_FIELDS if d[f]}, default=str, separators=(",", ":"))
+
+
+class TaskStore:
+    """Reads and writes task nodes with ``conn``, the blackboard's own connection (so the
+    writes belong to the transaction the caller is in)."""
+
+    def __init__(self, conn: sqlite3.Connection) -> None:
+        self.conn = conn
+        self._saved: dict[int, int] = {}  # node id -> history entries written
+        for stmt in _SCHEMA:
+            conn.execute(stmt)
+        try:
+            conn.execute("INSERT OR IGNORE INTO schema_version (component, version, name, applied)"
+                         " VALUES (?, ?, ?, ?)", (COMPONENT, SCHEMA_VERSION, "task_nodes, task_history", time.time()))
+        except sqlite3.OperationalError:  # a file without the blackboard's version table
+            pass
+
+    def save(self, nodes: Iterable[Node]) -> int:
+        """Upsert ``nodes`` and append their new history entries; returns the count."""
+        now = time.time()
+        rows: list[tuple[Any, ...]] = []
+        hist: list[tuple[int, int, float, str]] = []
+        saved = self._saved
+        for n in nodes:
+            rows.append((n.id, n.parent, n.label, n.name, n.cls, n.state, n.module, n.sender, n.created, now,
+                         n.data, _doc(n)))
+            done = saved.get(n.id, 0)
+            if len(n.history) > done:
+                hist.extend((n.id, done + i, t, what) for i, (t, what) in enumerate(n.history[done:]))
+                saved[n.id] = len(n.history)
+        self.conn.executemany(_UPSERT, rows)
+        if hist:
+            self.conn.executemany(_HISTORY, hist)
+        return len(rows)
+
+    def largest_point_id(self) -> int:
+        """The largest N of a default-labelled time point ``start(nN.*)``/``end(nN.*)`` among
+        the blackboard's facts: a file written before trees were durable has no rows, but
+        its time points name the ids its trees used."""
+        best = 0
+        try:
+            for which in ("start", "end"):
+                for (key,) in self.conn.execute("SELECT key FROM facts WHERE key GLOB ?", (f"{which}(n[0-9]*",)):
+                    m = _POINT_ID.match(key)
+                    if m:
+                        best = max(best, int(m.group(1)))
+        except sqlite3.OperationalError:  # no facts table: not a blackboard file
+            return 0
+        return best
+
+    def load(self) -> list[Node]:
+        """Every stored node, in id order, with its history and its children's ids."""
+        nodes: dict[int, Node] = {}
+        cur = self.conn.execute("SELECT id, parent, label, name, cls, state, module, sender, created, data, doc"
+                                " FROM task_nodes ORDER BY id")
+        for nid, parent, label, name, cls, state, module, sender, created, data, doc in cur:
+            node = Node(nid, label, name, cls, sender, module, parent, bytes(data), state=state, created=created)
+            for k, v in json.loads(doc).items():
+                if k in _DOC_FIELDS:
+                    setattr(node, k, v)
+            nodes[nid] = node
+        for nid, t, what in self.conn.execute("SELECT node, time, what FROM task_history ORDER BY node, seq"):
+            n = nodes.get(nid)
+            if n is not None:
+                n.history.append((t, what))
+        for n in nodes.values():
+            self._saved[n.id] = len(n.history)
+            p = nodes.get(n.parent)
+            if p is not None:
+                p.children.append(n.id)
+        return list(nodes.values())
