@@ -73,9 +73,12 @@ _probe_sessions: dict[str, zenoh.Session] = {}
 
 
 def _probe(address: str) -> zenoh.Session:
+    """A plain zenoh session to ``address`` (with $TCA_USER/$TCA_PASSWORD when set, for a
+    central with an access policy)."""
     s = _probe_sessions.get(address)
     if s is None:
-        s = _probe_sessions[address] = zenoh.open(client_config(address))
+        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"))
+        s = _probe_sessions[address] = zenoh.open(conf)
     return s
 
 
