@@ -2,7 +2,9 @@
 
 A local central (on a free loopback port) with its SQLite file in .tca/demo.db, a few
 modules in their own processes talking through it, the blackboard refusing and
-explaining an inconsistent write, and the CLI reading the board and the log.
+explaining an inconsistent write, the CLI reading the board and the log, central killed
+and restarted under the modules, a locked-down central refusing what its policy does not
+allow, a task tree, a rover walk and the Hero scenario.
 """
 from __future__ import annotations
 
@@ -96,6 +98,13 @@ def main() -> int:
         tca(address, "bb", "bounds", "start(goto_printer)")
         tca(address, "bb", "set", "rover.speed", "0.7")
         tca(address, "modules")
+
+        from tools.demo_reliability import access, restart_central
+
+        say("reliability: central killed with SIGKILL and restarted; the modules come back by themselves")
+        started[0] = restart_central(address, port, db, out / "central.log", started[0])
+        say("access: a second central, locked down by tca.example.toml")
+        access(out)
 
         say("task layer: a goal expands into sub-goals and commands; planning runs ahead of execution")
         tca(address, "goal", "collect_cups", "--label", "cups", "--wait", "30")
