@@ -1160,6 +1160,8 @@ class _Dec:
             self.line(f"if {n} < 0 or {n} * {elem.min_size} > L - p: raise _F")
         else:
             self.line(f"if {' or '.join(f'{d} < 0' for d in dims)}: raise _F")
+            # no byte bounds the empty lists of (2**24, 0): the same limit as nest() (K1)
+            self.line(f"if {' * '.join(dims[:-1])} > {MAX_NESTED_LISTS}: raise _F")
             self.line(f"{n} = {' * '.join(dims)}")
             self.line(f"if {n} * {elem.min_size} > L - p: raise _F")
         shape = f"({', '.join(dims)},)"

@@ -843,8 +843,8 @@ def _bug(reason: str) -> Any:
     return pytest.mark.xfail(strict=True, reason="BUG: " + reason)
 
 
-@_bug("K1 check() accepts a variable array whose dimensions describe more than 2**20 empty lists, "
-      "decode() refuses it: central routes data its handler cannot decode (handler_failed, not bad_data)")
+# fixed (was K1: check() accepted a variable array whose dimensions describe more than 2**20
+# empty lists, which decode() refuses): kept as a regression test
 def test_known_check_accepts_what_decode_refuses():
     fmt = FormatRegistry().compile("{int, int, <byte:1,2>}")
     data = struct.pack("<ii", 2**24, 0)  # dims (16777216, 0): no element, 2**24 empty lists
