@@ -19,8 +19,8 @@ What is fuzzed, and the contract each must keep:
 No call may hang: pure functions run under an alarm, gets under a zenoh timeout.
 
 Bugs this file found have a ``test_known_*`` test each, with the failing input: a strict
-xfail while open, a plain regression test once fixed. The random fuzzers keep out of the
-input classes of the open ones only (K1), and of NaN in JSON, unless ``TCA_FUZZ_STRICT=1``.
+xfail while open, a plain regression test once fixed (none is open now). The random fuzzers
+keep out of NaN in JSON unless ``TCA_FUZZ_STRICT=1``.
 The catch-all kinds ``error`` and ``internal`` (central hit a bug) break the contract.
 
 Knobs: ``TCA_FUZZ_EXAMPLES`` (default 100) examples per property; ``TCA_FUZZ_STRICT``.
@@ -252,12 +252,6 @@ def _same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
-def _known_codec_disagreement(fmt: Any, data: bytes, err: DataError) -> bool:
-    """K1: check() accepts a variable array whose dimensions describe > 2**20 empty lists;
-    decode() refuses it (see test_known_check_accepts_what_decode_refuses)."""
-    return not STRICT and "nested lists" in str(err)
-
-
 def _decode_contract(fmt: Any, data: bytes) -> Any:
     """decode() gives a value or DataError; check() agrees; a value re-encodes to ``data``."""
     with no_hang(f"{fmt!r}.decode({data[:40]!r})"):
@@ -273,8 +267,7 @@ def _decode_contract(fmt: Any, data: bytes) -> Any:
         except DataError as e:
             cerr = e
     if derr is not None:
-        assert cerr is not None or _known_codec_disagreement(fmt, data, derr), \
-            f"check() accepts what decode() refuses: {fmt!r} {data!r}: {derr}"
+        assert cerr is not None, f"check() accepts what decode() refuses: {fmt!r} {data!r}: {derr}"
         return None
     assert cerr is None, f"check() refuses what decode() accepts: {fmt!r} {data!r}: {cerr}"
     with no_hang(f"{fmt!r}.encode(...)"):
