@@ -62,7 +62,7 @@ HANG_S = 5.0  # a pure function that runs longer than this on a small input hang
 # PROTOCOL.md §7, plus task_failed (§13). "error" (central's catch-all) is not a valid answer.
 KNOWN_KINDS = frozenset({"unknown_message", "no_handler", "bad_data", "bad_request", "handler_failed",
                          "module_died", "timeout", "refused", "inconsistent", "parse_error", "not_found",
-                         "blackboard", "task_failed"})
+                         "blackboard", "task_failed", "denied"})
 
 
 class Hang(BaseException):
