@@ -253,3 +253,33 @@ def test_open_central_needs_no_credentials(central) -> None:  # noqa: ANN001
     with Module("anyone", connect=central.address) as m:
         assert m._token is None
         assert m.bb.set("any.key", 1)["value"] == 1
+
+
+def test_the_example_config_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """tca.example.toml as shipped: central starts with it (zenoh accepts its ACL) and the
+    CLI, logged in as the operator, works under its tca-cli-* name."""
+    import tomllib
+
+    pw = {u: e["password"] for u, e in
+          tomllib.loads((REPO / "tca.example.toml").read_text())["access"]["modules"].items()}
+    monkeypatch.setenv("TCA_USER", "operator")
+    monkeypatch.setenv("TCA_PASSWORD", pw["operator"])
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    central = procs.start_central(port, tmp_path / "c.db", log=tmp_path / "c.log",
+                                  extra=["--config", str(REPO / "tca.example.toml")])
+    try:
+        env = dict(os.environ, TCA_CENTRAL=address)
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "bb", "set", "hero.battery.level", "0.5"],
+                           cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        with Module("battery", connect=address, user="battery", password=pw["battery"]) as bat:
+            with pytest.raises(Denied):
+                bat.bb.set("hero.plan.next", 1)
+        env["TCA_PASSWORD"] = "wrong"
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "modules"], cwd=REPO, env=env,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 3, r.stdout + r.stderr  # central unreachable (refused the login)
+    finally:
+        procs.stop(central)
+        procs.close_probes()
