@@ -1,7 +1,8 @@
 //! `module.bb()`: the blackboard as seen by a module, through central (PROTOCOL.md §9).
 //!
-//! Every call is a zenoh get on `tca/central/bb/<op>` with a JSON body, answered after
-//! central's commit. Rejections are [`TcaError`]s: `Inconsistent { conflict, .. }`,
+//! Every call is a zenoh get on `tca/central/bb/<op>` with a JSON body (carrying
+//! `"_module"` and, from a secured central, `"_token"`), answered after central's commit.
+//! A write outside the module's `bb_write` patterns is refused with [`TcaError::Denied`]. Rejections are [`TcaError`]s: `Inconsistent { conflict, .. }`,
 //! `ParseError { position, .. }`, `NotFound`, `Blackboard`.
 
 use std::time::Duration;
@@ -55,14 +56,10 @@ impl<'m> Blackboard<'m> {
             Value::Object(m) => m,
             _ => Map::new(),
         };
-        body.insert("_module".into(), Value::String(self.m.name().into()));
+        self.m.identify(&mut body); // "_module", and "_token" from a secured central (§14)
         let t = timeout.unwrap_or(self.m.inner.timeout);
         self.m.json_call(&key_bb(op), &Value::Object(body), t).map_err(|e| match e {
-            TcaError::NotConnected(_) => TcaError::NotConnected(format!(
-                "blackboard {op}: central at {} did not answer within {:?}",
-                self.m.address(),
-                t
-            )),
+            TcaError::NotConnected(m) => TcaError::NotConnected(format!("blackboard {op}: {m}")),
             other => other,
         })
     }

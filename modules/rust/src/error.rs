@@ -45,6 +45,9 @@ pub enum TcaError {
     Timeout(Remote),
     /// Central refused a registration or control request.
     Refused(Remote),
+    /// The access policy forbids it (§14): the login name, a blackboard write outside
+    /// the module's `bb_write`, a request without (or beyond) the module's token.
+    Denied(Remote),
     /// Blackboard: the write would make the hard constraints unsatisfiable.
     /// `conflict` is the minimal conflicting set (constraints and facts; the refused
     /// item has `"proposed": true`).
@@ -62,7 +65,8 @@ pub enum TcaError {
     TaskFailed { reason: String, data: Value },
     /// An error reply of a kind this crate does not know (kept as is).
     Other { kind: String, remote: Remote },
-    /// Central cannot be reached (no answer at all), or the module is not connected.
+    /// Central cannot be reached (no answer at all), the connection to it was lost while
+    /// a request was in flight (it is not resent, §8), or the module is not connected.
     NotConnected(String),
     /// A format text is malformed or unresolvable.
     Format(FormatError),
@@ -86,6 +90,7 @@ impl TcaError {
             TcaError::ModuleDied(_) => "module_died",
             TcaError::Timeout(_) => "timeout",
             TcaError::Refused(_) => "refused",
+            TcaError::Denied(_) => "denied",
             TcaError::Inconsistent { .. } => "inconsistent",
             TcaError::ParseError { .. } => "parse_error",
             TcaError::NotFound(_) => "not_found",
@@ -110,6 +115,7 @@ impl TcaError {
             | TcaError::ModuleDied(r)
             | TcaError::Timeout(r)
             | TcaError::Refused(r)
+            | TcaError::Denied(r)
             | TcaError::Other { remote: r, .. } => r.message.clone(),
             TcaError::Inconsistent { message, .. } | TcaError::ParseError { message, .. } => message.clone(),
             TcaError::TaskFailed { reason, .. } => reason.clone(),
@@ -160,6 +166,7 @@ impl TcaError {
                 | TcaError::ModuleDied(_)
                 | TcaError::Timeout(_)
                 | TcaError::Refused(_)
+                | TcaError::Denied(_)
         )
     }
 
@@ -195,6 +202,7 @@ impl TcaError {
             "module_died" => TcaError::ModuleDied(r),
             "timeout" => TcaError::Timeout(r),
             "refused" => TcaError::Refused(r),
+            "denied" => TcaError::Denied(r),
             _ => TcaError::Other { kind, remote: r },
         }
     }
@@ -244,6 +252,7 @@ impl TcaError {
             | TcaError::ModuleDied(r)
             | TcaError::Timeout(r)
             | TcaError::Refused(r)
+            | TcaError::Denied(r)
             | TcaError::Other { remote: r, .. } => {
                 if r.msg.is_empty() {
                     r.msg = name.to_string();
@@ -316,6 +325,9 @@ mod tests {
             _ => panic!("{e:?}"),
         }
         assert_eq!(TcaError::from_error_reply(b"Timeout").kind(), "timeout");
+        let d = TcaError::from_error_reply(br#"{"kind": "denied", "message": "may not write", "module": "battery"}"#);
+        assert!(matches!(&d, TcaError::Denied(r) if r.module == "battery"), "{d:?}");
+        assert_eq!((d.kind(), d.message().as_str()), ("denied", "may not write"));
         let e = TcaError::from_error_reply(br#"{"kind": "inconsistent", "message": "no", "conflict": [{"type": "fact"}]}"#);
         assert_eq!(e.conflict().len(), 1);
         let p: Value = serde_json::from_slice(&TcaError::from("boom").to_payload("m")).unwrap();

@@ -5,7 +5,9 @@
 //!
 //! * [`format`]: the format language parser and codec over `serde_json::Value`;
 //! * [`Module`]: connect to central, register, handle and send queries, informs and
-//!   broadcasts;
+//!   broadcasts; log in to a secured central ([`ModuleBuilder::user`] /
+//!   [`ModuleBuilder::password`], or `$TCA_USER` / `$TCA_PASSWORD`, PROTOCOL.md §14) and
+//!   register again by itself when central restarts ([`Module::reconnects`], §8);
 //! * [`Blackboard`]: the blackboard client (`module.bb()`);
 //! * [`task`]: the task layer — goal and command handlers ([`Module::handle_goal`],
 //!   [`Module::handle_command`]), [`Module::expand_goal`], [`Module::execute_command`],

@@ -25,6 +25,21 @@
 //! handler registered with `inline: true` runs directly in zenoh's callback: the lowest
 //! latency, for short handlers that never block and never send messages.
 //!
+//! Reconnection (PROTOCOL.md §8): zenoh reconnects a client session by itself when
+//! central restarts or a link comes back, and re-declares the module's token and
+//! queryable. The module watches central's liveliness token `tca/central/alive/<epoch>`;
+//! when central comes back (a new epoch, or the same one after it was lost) it registers
+//! everything again, on a background thread that retries with backoff (50 ms doubling
+//! to 2 s); [`Module::reconnects`] counts the times. A query in flight when the
+//! connection drops is not resent: it fails at once with [`TcaError::NotConnected`]
+//! saying so (not with a timeout).
+//!
+//! Access (§14): a central with an access policy needs credentials:
+//! [`ModuleBuilder::user`] and [`ModuleBuilder::password`] (else `$TCA_USER`, default the
+//! module name, and `$TCA_PASSWORD`). They log the zenoh session in; registration proves
+//! the password (`"user"`, `"auth"`), and the token central answers with is sent as
+//! `"_token"` with every blackboard, task and unregister request.
+//!
 //! `Module` is a cheap handle (an `Arc`): clone it into threads. The session closes
 //! when `close()` is called or the last handle is dropped.
 //!
@@ -45,15 +60,15 @@ use serde_json::{json, Map, Value};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
 use zenoh::query::{ConsolidationMode, Query, Queryable, Reply};
-use zenoh::sample::Sample;
+use zenoh::sample::{Sample, SampleKind};
 use zenoh::{Session, Wait};
 
 use crate::blackboard::Blackboard;
 use crate::error::{Remote, Result, TcaError};
 use crate::format::{Format, Registry};
 use crate::protocol::{
-    central_address, check_name, client_config, header_tail, key_alive, key_control, key_ctl, key_handle, key_msg,
-    pack_ext, pack_fixed_into, Class, Header, FLAG_EXT, PROTOCOL_VERSION,
+    central_address, check_name, client_config_with, header_tail, key_alive, key_central_alive, key_control, key_ctl,
+    key_handle, key_msg, pack_ext, pack_fixed_into, register_proof, Class, Header, FLAG_EXT, PROTOCOL_VERSION,
 };
 use crate::task::CurrentNode;
 
@@ -208,6 +223,46 @@ struct Decls {
     subscribers: Vec<Subscriber<()>>,
 }
 
+/// What the module saw of central's liveliness token `tca/central/alive/<epoch>` (§8).
+#[derive(Default)]
+struct CentralSeen {
+    epoch: Option<String>,
+    lost: bool,
+}
+
+/// The re-registration thread's mailbox: `pending` when central came back, `stop` on close.
+#[derive(Default)]
+struct ReReg {
+    state: Mutex<(bool, bool)>, // (pending, stop)
+    cv: Condvar,
+}
+
+impl ReReg {
+    fn signal(&self) {
+        self.state.lock().unwrap().0 = true;
+        self.cv.notify_all();
+    }
+
+    fn stop(&self) {
+        self.state.lock().unwrap().1 = true;
+        self.cv.notify_all();
+    }
+
+    /// Sleep `d` unless stopped first; true if stopped.
+    fn sleep(&self, d: Duration) -> bool {
+        let end = Instant::now() + d;
+        let mut st = self.state.lock().unwrap();
+        while !st.1 {
+            let now = Instant::now();
+            if now >= end {
+                break;
+            }
+            st = self.cv.wait_timeout(st, end - now).unwrap().0;
+        }
+        st.1
+    }
+}
+
 struct State {
     named_formats: Vec<(String, String)>,
     defines: BTreeMap<String, Value>,
@@ -219,6 +274,14 @@ pub(crate) struct Inner {
     pub(crate) instance: String,
     pub(crate) address: String,
     pub(crate) timeout: Duration,
+    /// The zenoh login (and the `user` of registration) for a secured central (§14).
+    pub(crate) user: String,
+    password: Option<String>,
+    /// Central's session token for this module instance (a secured central only).
+    token: RwLock<Option<String>>,
+    central: Mutex<CentralSeen>,
+    reconnects: AtomicU64,
+    rereg: Mutex<Option<Arc<ReReg>>>,
     lang: String,
     retry_for: Duration,
     formats: Mutex<Registry>,
@@ -245,9 +308,30 @@ pub struct ModuleBuilder {
     timeout: Duration,
     lang: String,
     retry_for: Duration,
+    user: Option<String>,
+    password: Option<String>,
 }
 
 impl ModuleBuilder {
+    /// The user to log in as at a secured central (default `$TCA_USER`, else the module
+    /// name). Only used with a password.
+    pub fn user(mut self, user: &str) -> Self {
+        self.user = Some(user.into());
+        self
+    }
+
+    /// The user's password at a secured central (default `$TCA_PASSWORD`; empty: none,
+    /// for an open central).
+    pub fn password(mut self, password: &str) -> Self {
+        self.password = Some(password.into());
+        self
+    }
+
+    /// [`ModuleBuilder::user`] and [`ModuleBuilder::password`] at once.
+    pub fn credentials(self, user: &str, password: &str) -> Self {
+        self.user(user).password(password)
+    }
+
     /// Central's endpoint (default: `$TCA_CENTRAL`, else `tcp/127.0.0.1:7447`).
     pub fn connect(mut self, endpoint: &str) -> Self {
         self.connect = Some(endpoint.into());
@@ -281,7 +365,19 @@ impl ModuleBuilder {
     pub fn build(self) -> Result<Module> {
         check_name("module", &self.name)?;
         let (tx, rx) = mpsc::channel();
+        let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+        let user = self.user.filter(|u| !u.is_empty()).or_else(|| env("TCA_USER")).unwrap_or_else(|| self.name.clone());
+        let password = match self.password {
+            Some(p) => Some(p).filter(|p| !p.is_empty()),
+            None => env("TCA_PASSWORD"),
+        };
         let inner = Inner {
+            user,
+            password,
+            token: RwLock::new(None),
+            central: Mutex::new(CentralSeen::default()),
+            reconnects: AtomicU64::new(0),
+            rereg: Mutex::new(None),
             address: central_address(self.connect.as_deref()),
             instance: new_instance(),
             timeout: self.timeout,
@@ -414,6 +510,8 @@ impl Module {
             timeout: DEFAULT_TIMEOUT,
             lang: "rust".into(),
             retry_for: Duration::from_secs(5),
+            user: None,
+            password: None,
         }
     }
 
@@ -433,6 +531,31 @@ impl Module {
     /// Central's endpoint.
     pub fn address(&self) -> &str {
         &self.inner.address
+    }
+
+    /// The user this module logs in as at a secured central (§14).
+    pub fn user(&self) -> &str {
+        &self.inner.user
+    }
+
+    /// Central's session token for this module (a secured central, §14; `None` when
+    /// central is open or the module is not registered). It changes when central restarts.
+    pub fn token(&self) -> Option<String> {
+        self.inner.token.read().unwrap().clone()
+    }
+
+    /// How many times this module registered again after central came back (§8).
+    pub fn reconnects(&self) -> u64 {
+        self.inner.reconnects.load(Ordering::SeqCst)
+    }
+
+    /// Put the module's identity into a blackboard, task or control request: `"_module"`
+    /// and, from a secured central, `"_token"` (§14).
+    pub(crate) fn identify(&self, req: &mut Map<String, Value>) {
+        req.insert("_module".into(), Value::String(self.inner.name.clone()));
+        if let Some(t) = self.token() {
+            req.insert("_token".into(), Value::String(t));
+        }
     }
 
     /// The open zenoh session (for raw zenoh use beside the module).
@@ -581,13 +704,20 @@ impl Module {
         let inner = &self.inner;
         let deadline = Instant::now() + inner.retry_for;
         let session = loop {
-            match zenoh::open(client_config(&inner.address)?).wait() {
+            match zenoh::open(client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref())?).wait() {
                 Ok(s) => break s,
                 Err(e) => {
                     if Instant::now() >= deadline {
+                        let who = if inner.password.is_some() {
+                            format!("as user {:?}: central refused the credentials or is not there", inner.user)
+                        } else {
+                            "is `tca central` running? set TCA_CENTRAL; a central with an access policy also \
+                             needs TCA_USER/TCA_PASSWORD"
+                                .to_string()
+                        };
                         return Err(TcaError::NotConnected(format!(
-                            "module {:?}: cannot reach central at {}: {} (is `tca central` running? set TCA_CENTRAL)",
-                            inner.name, inner.address, e
+                            "module {:?}: cannot reach central at {} ({who}): {e}",
+                            inner.name, inner.address
                         )));
                     }
                     std::thread::sleep(Duration::from_millis(100));
@@ -613,15 +743,46 @@ impl Module {
                 }
             })
             .wait()?;
+        // Central's liveliness token: register again when central comes back (§8).
+        *inner.central.lock().unwrap() = CentralSeen::default();
+        let rereg = Arc::new(ReReg::default());
+        let (weak, rr) = (Arc::downgrade(&self.inner), rereg.clone());
+        let central = session
+            .liveliness()
+            .declare_subscriber(key_central_alive("*"))
+            .history(true)
+            .callback(move |sample: Sample| {
+                if let Some(inner) = weak.upgrade() {
+                    on_central(&inner, &rr, &sample);
+                }
+            })
+            .wait()?;
         {
             let mut d = inner.decls.lock().unwrap();
             d.token = Some(token);
             d.queryables.push(queryable);
             d.subscribers.push(control);
+            d.subscribers.push(central);
         }
         *inner.session.write().unwrap() = Some(session);
         inner.closed.store(false, Ordering::SeqCst);
         *inner.stop.0.lock().unwrap() = false;
+        *inner.rereg.lock().unwrap() = Some(rereg.clone());
+        if let Err(e) = self.register_all() {
+            self.close();
+            return Err(e);
+        }
+        self.ensure_workers();
+        let weak = Arc::downgrade(&self.inner);
+        let _ = std::thread::Builder::new()
+            .name(format!("{}-reregister", inner.name))
+            .spawn(move || reregister_loop(weak, rereg));
+        Ok(self)
+    }
+
+    /// Register everything the module has: its formats, resources, handlers and defines.
+    fn register_all(&self) -> Result<Value> {
+        let inner = &self.inner;
         let full = {
             let st = inner.state.lock().unwrap();
             let mut formats = Map::new();
@@ -635,12 +796,7 @@ impl Module {
             messages.extend(st.defines.values().cloned());
             json!({"formats": formats, "resources": resources, "messages": messages})
         };
-        if let Err(e) = self.register(full) {
-            self.close();
-            return Err(e);
-        }
-        self.ensure_workers();
-        Ok(self)
+        self.register(full)
     }
 
     fn ensure_workers(&self) {
@@ -677,13 +833,16 @@ impl Module {
             return;
         }
         self.stop();
+        if let Some(rr) = inner.rereg.lock().unwrap().take() {
+            rr.stop();
+        }
         let session = inner.session.read().unwrap().clone();
         if let Some(s) = session {
-            let _ = self.ctl_timeout(
-                "unregister",
-                json!({"module": inner.name, "instance": inner.instance}),
-                Duration::from_secs(1),
-            );
+            let mut req = Map::new();
+            req.insert("instance".into(), Value::String(inner.instance.clone()));
+            self.identify(&mut req);
+            req.insert("module".into(), Value::String(inner.name.clone()));
+            let _ = self.ctl_timeout("unregister", Value::Object(req), Duration::from_secs(1));
             let decls = std::mem::take(&mut *inner.decls.lock().unwrap());
             for sub in decls.subscribers.into_iter().rev() {
                 let _ = sub.undeclare().wait();
@@ -704,6 +863,7 @@ impl Module {
         }
         *n = 0;
         inner.info.write().unwrap().clear();
+        *inner.token.write().unwrap() = None;
     }
 
     /// Serve until [`Module::stop`] or SIGINT/SIGTERM, then close. Connects first if needed.
@@ -748,6 +908,7 @@ impl Module {
 
     pub(crate) fn call(&self, key: &str, body: Vec<u8>, timeout: Duration) -> Result<Vec<u8>> {
         let s = self.session()?;
+        let started = Instant::now();
         let rx = s
             .get(key)
             .payload(body)
@@ -759,11 +920,32 @@ impl Module {
                 Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
                 Err(e) => Err(TcaError::from_error_reply(&e.payload().to_bytes())),
             },
-            None => Err(TcaError::NotConnected(format!(
-                "module {:?}: central at {} did not answer on {}",
-                self.inner.name, self.inner.address, key
-            ))),
+            None => {
+                let waited = started.elapsed();
+                Err(TcaError::NotConnected(if waited < timeout {
+                    format!(
+                        "module {:?}: the connection to central at {} was lost after {:.3} s while the request on {} \
+                         was in flight (central restarted or the link failed, or central is not there); it was not resent",
+                        self.inner.name,
+                        self.inner.address,
+                        waited.as_secs_f64(),
+                        key
+                    )
+                } else {
+                    format!(
+                        "module {:?}: central at {} did not answer on {} within {:?}",
+                        self.inner.name, self.inner.address, key, timeout
+                    )
+                }))
+            }
         }
+    }
+
+    /// The error for a message that ended without any reply after `waited`, sent with
+    /// the deadline `t`: zenoh ended it early because the connection to central dropped
+    /// (`NotConnected`: it is not resent, §8), or the deadline passed (`Timeout`).
+    pub(crate) fn no_answer(&self, what: &str, msg: &str, t: Duration, waited: Duration) -> TcaError {
+        no_answer(&self.inner.address, what, msg, t, waited)
     }
 
     /// A control operation (`register`, `describe`, `modules`, `ping`, ...): JSON in, JSON out.
@@ -789,7 +971,16 @@ impl Module {
         if let (Value::Object(r), Value::Object(p)) = (&mut req, part) {
             r.extend(p);
         }
-        self.ctl("register", req)
+        if let Some(pw) = &self.inner.password {
+            // a secured central: prove the user's password (§14)
+            req["user"] = Value::String(self.inner.user.clone());
+            req["auth"] = Value::String(register_proof(pw, &self.inner.name, &self.inner.instance));
+        }
+        let out = self.ctl("register", req)?;
+        if let Some(t) = out.get("token").and_then(Value::as_str).filter(|t| !t.is_empty()) {
+            *self.inner.token.write().unwrap() = Some(t.to_string());
+        }
+        Ok(out)
     }
 
     /// What this module knows about message `name` (asks central's `describe` once).
@@ -857,11 +1048,14 @@ impl Module {
         ext: Option<&Value>,
     ) -> Result<(Arc<MsgInfo>, Vec<u8>, Vec<u8>)> {
         let info = self.msginfo(name)?;
-        let ok = info.class == want
-            || (want == Class::Inform && matches!(info.class, Class::Goal | Class::Command));
-        if !ok {
+        if info.class != want {
+            let hint = match info.class {
+                Class::Goal => ": send it with expand_goal (the task API)",
+                Class::Command => ": send it with execute_command (the task API)",
+                _ => "",
+            };
             return Err(TcaError::Refused(Remote {
-                message: format!("message {name:?} is a {} message, not a {}", info.class, want),
+                message: format!("message {name:?} is {} message, not {}{hint}", a(info.class), a(want)),
                 msg: name.into(),
                 ..Default::default()
             }));
@@ -909,15 +1103,7 @@ impl Module {
             .wait()?;
         match first_reply(&rx) {
             Some(r) => Self::answer(name, &info, r),
-            None if started.elapsed() >= t => Err(TcaError::Timeout(Remote {
-                message: format!("query {name:?}: no answer from central at {} within {:?}", self.inner.address, t),
-                msg: name.into(),
-                ..Default::default()
-            })),
-            None => Err(TcaError::NotConnected(format!(
-                "query {name:?}: central at {} did not answer (is it running?)",
-                self.inner.address
-            ))),
+            None => Err(self.no_answer(&format!("query {name:?}"), name, t, started.elapsed())),
         }
     }
 
@@ -945,17 +1131,16 @@ impl Module {
         let info1 = info.clone();
         // The callback only fills the slot; the drop of the handler (query finished)
         // answers a query that got no reply.
-        struct OnDone(Pending, String);
+        struct OnDone(Pending, String, String, Duration, Instant);
         impl Drop for OnDone {
             fn drop(&mut self) {
-                self.0.set(Err(TcaError::Timeout(Remote {
-                    message: format!("query {:?}: no answer from central", self.1),
-                    msg: self.1.clone(),
-                    ..Default::default()
-                })));
+                if !self.0.done() {
+                    let what = format!("query {:?}", self.1);
+                    self.0.set(Err(no_answer(&self.2, &what, &self.1, self.3, self.4.elapsed())));
+                }
             }
         }
-        let done = OnDone(p2, n2);
+        let done = OnDone(p2, n2, self.inner.address.clone(), t, Instant::now());
         s.get(info.key.as_str())
             .payload(body)
             .attachment(att)
@@ -987,22 +1172,20 @@ impl Module {
     fn one_way(&self, name: &str, data: &Value, class: Class, parent: u64) -> Result<()> {
         let (info, body, att) = self.prepare(name, data, self.inner.timeout, parent, class)?;
         let s = self.session()?;
+        let (t, started) = (Duration::from_secs(5), Instant::now());
         let rx = s
             .get(info.key.as_str())
             .payload(body)
             .attachment(att)
             .consolidation(ConsolidationMode::None)
-            .timeout(Duration::from_secs(5))
+            .timeout(t)
             .wait()?;
         match first_reply(&rx) {
             Some(r) => match r.result() {
                 Ok(_) => Ok(()),
                 Err(e) => Err(TcaError::from_error_reply(&e.payload().to_bytes()).with_msg(name)),
             },
-            None => Err(TcaError::NotConnected(format!(
-                "message {name:?}: central at {} did not answer",
-                self.inner.address
-            ))),
+            None => Err(self.no_answer(&format!("{class} {name:?}"), name, t, started.elapsed())),
         }
     }
 
@@ -1126,5 +1309,199 @@ fn on_control(inner: &Inner, raw: &[u8]) {
         Some("resume") => flags.suspended.store(false, Ordering::SeqCst),
         Some("kill") => flags.killed.store(true, Ordering::SeqCst),
         _ => {}
+    }
+}
+
+/// "a query", "an inform": the class with its article.
+fn a(class: Class) -> String {
+    match class {
+        Class::Inform => "an inform".into(),
+        other => format!("a {other}"),
+    }
+}
+
+/// The error for a request that ended with no reply after `waited`, sent with the
+/// deadline `t` (see [`Module::no_answer`]).
+fn no_answer(address: &str, what: &str, msg: &str, t: Duration, waited: Duration) -> TcaError {
+    if waited < t {
+        TcaError::NotConnected(format!(
+            "{what}: the connection to central at {address} was lost after {:.3} s while it was in flight \
+             (central restarted or the link failed, or central is not there); it was not resent",
+            waited.as_secs_f64()
+        ))
+    } else {
+        TcaError::Timeout(Remote {
+            message: format!("{what}: no answer from central at {address} within {t:?}"),
+            msg: msg.into(),
+            ..Default::default()
+        })
+    }
+}
+
+/// Central's liveliness token `tca/central/alive/<epoch>` appeared or went (§8): a PUT
+/// with a new epoch, or the same epoch after a DELETE, means central came back and the
+/// module must register again (the first PUT seen is the central it connected to).
+fn on_central(inner: &Inner, rereg: &ReReg, sample: &Sample) {
+    let epoch = sample.key_expr().as_str().rsplit('/').next().unwrap_or("").to_string();
+    central_seen(inner, rereg, sample.kind(), epoch);
+}
+
+fn central_seen(inner: &Inner, rereg: &ReReg, kind: SampleKind, epoch: String) {
+    let mut seen = inner.central.lock().unwrap();
+    if kind == SampleKind::Delete {
+        if seen.epoch.as_deref() == Some(epoch.as_str()) {
+            seen.lost = true;
+            eprintln!(
+                "tca: module {}: lost central at {} (epoch {epoch}); waiting for it to come back",
+                inner.name, inner.address
+            );
+        }
+        return;
+    }
+    let known = seen.epoch.replace(epoch.clone());
+    let lost = std::mem::replace(&mut seen.lost, false);
+    if let Some(known) = known {
+        if known != epoch || lost {
+            eprintln!(
+                "tca: module {}: central at {} is back (epoch {epoch}); registering again",
+                inner.name, inner.address
+            );
+            rereg.signal();
+        }
+    }
+}
+
+/// The background re-registration of a connected module: waits for [`on_central`]'s
+/// signal, then registers everything again, retrying with backoff (50 ms doubling to
+/// 2 s) until it works, the module closes, or the last handle is gone.
+fn reregister_loop(weak: Weak<Inner>, rereg: Arc<ReReg>) {
+    loop {
+        {
+            let mut st = rereg.state.lock().unwrap();
+            while !st.0 && !st.1 {
+                st = rereg.cv.wait_timeout(st, Duration::from_millis(500)).unwrap().0;
+                if weak.strong_count() == 0 {
+                    return;
+                }
+            }
+            if st.1 {
+                return;
+            }
+            st.0 = false;
+        }
+        let mut delay = Duration::from_millis(50);
+        loop {
+            let m = match weak.upgrade() {
+                Some(inner) => Module { inner },
+                None => return,
+            };
+            if rereg.state.lock().unwrap().1 {
+                return;
+            }
+            match m.register_all() {
+                Ok(_) => {
+                    m.inner.reconnects.fetch_add(1, Ordering::SeqCst);
+                    eprintln!("tca: module {} registered again with central at {}", m.inner.name, m.inner.address);
+                    break;
+                }
+                Err(e) => eprintln!(
+                    "tca: module {}: registering again failed ({e}); retrying in {:?}",
+                    m.inner.name, delay
+                ),
+            }
+            drop(m);
+            if rereg.sleep(delay) {
+                return;
+            }
+            delay = (delay * 2).min(Duration::from_secs(2));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_message(m: &Module, name: &str, class: Class) {
+        let info = MsgInfo {
+            class,
+            format: None,
+            reply_format: None,
+            key: key_msg(name),
+            tail: header_tail(&m.inner.name, name),
+        };
+        m.inner.info.write().unwrap().insert(name.into(), Arc::new(info));
+    }
+
+    #[test]
+    fn goals_and_commands_are_not_sent_as_other_classes() {
+        let m = Module::builder("sender").connect("tcp/127.0.0.1:9").build().unwrap();
+        with_message(&m, "g", Class::Goal);
+        with_message(&m, "c", Class::Command);
+        with_message(&m, "q", Class::Query);
+        let e = m.inform("g", &Value::Null).unwrap_err();
+        assert!(matches!(&e, TcaError::Refused(r) if r.msg == "g"), "{e:?}");
+        assert!(e.message().contains("is a goal message, not an inform") && e.message().contains("expand_goal"), "{e}");
+        let e = m.inform_with_parent("c", &Value::Null, 3).unwrap_err();
+        assert!(e.message().contains("is a command message") && e.message().contains("execute_command"), "{e}");
+        let e = m.broadcast("g", &Value::Null).unwrap_err();
+        assert_eq!(e.kind(), "refused");
+        let e = m.query("c", &Value::Null, None).unwrap_err();
+        assert!(e.message().contains("not a query"), "{e}");
+        let e = m.inform("q", &Value::Null).unwrap_err();
+        assert_eq!(e.message(), "message \"q\" is a query message, not an inform");
+        // the class check passes: what fails next is the missing session, not the class
+        assert_eq!(m.query("q", &Value::Null, None).unwrap_err().kind(), "not_connected");
+    }
+
+    #[test]
+    fn credentials_from_the_builder() {
+        let m = Module::builder("battery").credentials("power", "s3cret").build().unwrap();
+        assert_eq!(m.user(), "power");
+        assert_eq!(m.inner.password.as_deref(), Some("s3cret"));
+        assert_eq!(m.token(), None);
+        assert_eq!(m.reconnects(), 0);
+        // an empty password means none (an open central), whatever $TCA_PASSWORD says
+        let m = Module::builder("battery").password("").build().unwrap();
+        assert_eq!(m.inner.password, None);
+        if std::env::var_os("TCA_USER").is_none() {
+            assert_eq!(m.user(), "battery"); // the default user is the module name
+        }
+        let mut req = Map::new();
+        m.identify(&mut req);
+        assert_eq!(Value::Object(req), json!({"_module": "battery"}));
+        *m.inner.token.write().unwrap() = Some("t0k".into());
+        let mut req = Map::new();
+        m.identify(&mut req);
+        assert_eq!(Value::Object(req), json!({"_module": "battery", "_token": "t0k"}));
+    }
+
+    #[test]
+    fn no_answer_tells_a_lost_connection_from_a_timeout() {
+        let t = Duration::from_secs(10);
+        let lost = no_answer("tcp/x:1", "query \"a\"", "a", t, Duration::from_millis(30));
+        assert_eq!(lost.kind(), "not_connected");
+        assert!(lost.message().contains("connection to central at tcp/x:1 was lost"), "{lost}");
+        assert!(lost.message().contains("not resent"), "{lost}");
+        let late = no_answer("tcp/x:1", "query \"a\"", "a", t, Duration::from_secs(11));
+        assert!(matches!(&late, TcaError::Timeout(r) if r.msg == "a"), "{late:?}");
+    }
+
+    #[test]
+    fn central_epochs_trigger_registration_again() {
+        // on_central's decisions, fed by hand: did it ask for registration again?
+        let m = Module::builder("watcher").build().unwrap();
+        let rr = ReReg::default();
+        let feed = |kind: SampleKind, epoch: &str| -> bool {
+            central_seen(&m.inner, &rr, kind, epoch.to_string());
+            std::mem::replace(&mut rr.state.lock().unwrap().0, false)
+        };
+        assert!(!feed(SampleKind::Put, "e1")); // the central it connected to
+        assert!(!feed(SampleKind::Put, "e1")); // the same again: nothing
+        assert!(!feed(SampleKind::Delete, "e0")); // another epoch went: nothing
+        assert!(!feed(SampleKind::Delete, "e1")); // lost
+        assert!(feed(SampleKind::Put, "e1")); // the same epoch after it was lost
+        assert!(feed(SampleKind::Put, "e2")); // a new epoch
+        assert!(!feed(SampleKind::Put, "e2"));
     }
 }

@@ -223,6 +223,12 @@ pub fn key_alive(module: &str, instance: &str) -> String {
     format!("tca/alive/{module}/{instance}")
 }
 
+/// Central's liveliness token; a new `epoch` each time central starts (§8), so modules
+/// see it restart and register again. `key_central_alive("*")` is what they watch.
+pub fn key_central_alive(epoch: &str) -> String {
+    format!("tca/central/alive/{epoch}")
+}
+
 /// Central's control operations (register, describe, modules, ping, unregister).
 pub fn key_ctl(op: &str) -> String {
     format!("tca/central/ctl/{op}")
@@ -266,14 +272,36 @@ pub fn central_address(connect: Option<&str>) -> String {
 
 /// A module's session config: a zenoh client of central's router, multicast scouting off.
 pub fn client_config(address: &str) -> Result<zenoh::Config> {
+    client_config_with(address, None, None)
+}
+
+/// [`client_config`] with credentials: with a `password`, the session logs in with
+/// zenoh user/password authentication (`transport/auth/usrpwd/user` and `.../password`),
+/// which a central with an access policy needs (§14). No password: no login.
+pub fn client_config_with(address: &str, user: Option<&str>, password: Option<&str>) -> Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
-        c.insert_json5(k, &v).map_err(|e| TcaError::Zenoh(format!("config {k} = {v}: {e}")))
+        c.insert_json5(k, &v).map_err(|e| TcaError::Zenoh(format!("config {k}: {e}")))
     };
     set(&mut c, "mode", "\"client\"".into())?;
     set(&mut c, "connect/endpoints", serde_json::to_string(&[address]).unwrap())?;
     set(&mut c, "scouting/multicast/enabled", "false".into())?;
+    if let Some(pw) = password.filter(|p| !p.is_empty()) {
+        set(&mut c, "transport/auth/usrpwd/user", serde_json::to_string(user.unwrap_or("")).unwrap())?;
+        set(&mut c, "transport/auth/usrpwd/password", serde_json::to_string(pw).unwrap())?;
+    }
     Ok(c)
+}
+
+/// The `auth` field of a register request (§14): HMAC-SHA256 of `"<module>/<instance>"`
+/// keyed with the user's password, as lowercase hex.
+pub fn register_proof(password: &str, module: &str, instance: &str) -> String {
+    use hmac::{Hmac, Mac};
+    let mut mac = <Hmac<sha2::Sha256> as Mac>::new_from_slice(password.as_bytes()).expect("HMAC takes any key length");
+    mac.update(module.as_bytes());
+    mac.update(b"/");
+    mac.update(instance.as_bytes());
+    mac.finalize().into_bytes().iter().map(|b| format!("{b:02x}")).collect()
 }
 
 #[cfg(test)]
@@ -339,5 +367,25 @@ mod tests {
         assert!(check_name("message", "1abc").is_err());
         assert!(check_name("message", &"a".repeat(129)).is_err());
         assert_eq!(key_change("hero.cup.1"), "tca/bb/change/hero/cup/1");
+        assert_eq!(key_central_alive("*"), "tca/central/alive/*");
+    }
+
+    #[test]
+    fn register_proof_is_hmac_sha256_hex() {
+        // the same as router/access.py register_proof("s3cret", "battery", "3fa2c1d09b7e")
+        assert_eq!(register_proof("s3cret", "battery", "3fa2c1d09b7e"), "d814bfc3805a696e7f052ea06d221e049b10b6c8031a60ae22f1cd206d6fa239");
+        // Python: hmac.new(b"", b"/", sha256).hexdigest()
+        assert_eq!(register_proof("", "", ""), "cdd0468f8971be28a58b677c1779d25767def10a1ea4224e82b162071d15d0a2");
+    }
+
+    #[test]
+    fn credentials_go_into_the_client_config() {
+        let c = client_config_with("tcp/127.0.0.1:7447", Some("battery"), Some("pw")).unwrap();
+        assert_eq!(c.get_json("transport/auth/usrpwd/user").unwrap(), "\"battery\"");
+        assert_eq!(c.get_json("transport/auth/usrpwd/password").unwrap(), "\"pw\"");
+        for (user, pw) in [(Some("battery"), None), (Some("battery"), Some(""))] {
+            let open = client_config_with("tcp/127.0.0.1:7447", user, pw).unwrap();
+            assert_eq!(open.get_json("transport/auth/usrpwd/user").unwrap(), "null");
+        }
     }
 }

@@ -255,21 +255,17 @@ impl Module {
         let ext = o.ext();
         let (info, body, att) = self.prepare_raw(name, data, ms, parent, class, o.flags(), ext.as_ref())?;
         let s = self.session()?;
+        let (t, started) = (self.inner.timeout + GRACE, Instant::now());
         let rx = s
             .get(info.key_expr())
             .payload(body)
             .attachment(att)
             .consolidation(ConsolidationMode::None)
-            .timeout(self.inner.timeout + GRACE)
+            .timeout(t)
             .wait()?;
         let reply = match rx.recv() {
             Ok(r) => r,
-            Err(_) => {
-                return Err(TcaError::NotConnected(format!(
-                    "{class} {name:?}: central at {} did not answer",
-                    self.inner.address
-                )))
-            }
+            Err(_) => return Err(self.no_answer(&format!("{class} {name:?}"), name, t, started.elapsed())),
         };
         match reply.result() {
             Ok(sample) => {
@@ -295,13 +291,13 @@ impl Module {
         self.post_task(Class::Command, name, data, opts)
     }
 
-    /// Any task operation (`tca/central/task/<op>`, JSON in and out; `_module` is added).
+    /// Any task operation (`tca/central/task/<op>`, JSON in and out; `_module`, and `_token` from a secured central, are added).
     pub fn task(&self, op: &str, req: Value, timeout: Option<Duration>) -> Result<Value> {
         let mut req = match req {
             Value::Object(m) => m,
             _ => Map::new(),
         };
-        req.insert("_module".into(), json!(self.inner.name));
+        self.identify(&mut req); // "_module", and "_token" from a secured central (§14)
         let t = timeout.unwrap_or(self.inner.timeout);
         let started = Instant::now();
         self.json_call(&key_task(op), &Value::Object(req), t).map_err(|e| match e {

@@ -8,10 +8,15 @@
 //!   `{"ok": false, "kind": "inconsistent", "message", "conflict": [...]}`
 //! * query  `battery.relay`  Relay                -> string  send query `msg` with JSON `data` to
 //!   whichever module handles it (e.g. a Python one); reply JSON `{"ok", "reply"}` or the error
+//!   (a failure is also logged: `tca-battery: battery.relay of MSG failed: KIND: ...`)
+//! * query  `battery.write`  Write                -> string  write any blackboard key (JSON
+//!   `value`), to show a secured central's `bb_write`; reply JSON like `battery.set`'s
+//!   (`{"ok": false, "kind": "denied", ...}` outside the module's patterns)
 //! * query  `battery.slow`   double (seconds)     -> double  sleep, then answer
 //! * query  `battery.status` ()                   -> string  JSON: level, writes, last rejection,
 //!   `charging` (nodes of the charges running now), `charges` and `plans` (what the task
-//!   handlers below did, with the task node each handled)
+//!   handlers below did, with the task node each handled), `reconnects` (times it
+//!   registered again after central came back), `user` and `has_token` (secured central)
 //!
 //! Task-layer handlers (PROTOCOL.md §13):
 //! * command `battery.charge` double: charge for that many seconds of simulated time
@@ -26,7 +31,10 @@
 //!   by whichever module, e.g. a Python one) as a new tree, wait for it, reply JSON
 //!   `{"ok": true, "node", "state", "tree"}` or `{"ok": false, "kind", "message", "data"?}`.
 //!
-//! Named format: `Relay = {msg: string, data: string}`.
+//! Named formats: `Relay = {msg: string, data: string}`, `Write = {key: string, value: string}`.
+//!
+//! Credentials for a secured central (PROTOCOL.md §14) come from `$TCA_USER` (default
+//! the module name) and `$TCA_PASSWORD`.
 //!
 //! Options: `--name NAME` (default battery), `--connect ENDPOINT` (default
 //! `$TCA_CENTRAL`), `--level X` (initial, default 1.0), `--period SECONDS` (also write
@@ -213,6 +221,7 @@ fn serve(o: Opts) -> tca::Result<()> {
     }));
     let key = Arc::new(o.key.clone());
     m.define_format("Relay", "{msg: string, data: string}")?;
+    m.define_format("Write", "{key: string, value: string}")?;
 
     let st = state.clone();
     m.handle_query("battery.level", "", "double", move |_, _| Ok(json!(st.lock().unwrap().level)))?;
@@ -245,7 +254,26 @@ fn serve(o: Opts) -> tca::Result<()> {
         let t = remaining.checked_sub(Duration::from_millis(200)).unwrap_or(Duration::from_millis(100));
         let r = match ctx.module.query(&msg, &data, Some(t)) {
             Ok(v) => json!({"ok": true, "reply": v}),
-            Err(e) => report(&e),
+            Err(e) => {
+                eprintln!("tca-battery: battery.relay of {msg} failed: {e}");
+                report(&e)
+            }
+        };
+        Ok(Value::String(r.to_string()))
+    })?;
+
+    m.handle_query("battery.write", "Write", "string", |req, ctx| {
+        let key = req["key"].as_str().unwrap_or("");
+        let value: Value = match serde_json::from_str(req["value"].as_str().unwrap_or("null")) {
+            Ok(v) => v,
+            Err(e) => return Err(format!("battery.write: value is not JSON: {e}").into()),
+        };
+        let r = match ctx.module.bb().set(key, &value) {
+            Ok(fact) => json!({"ok": true, "fact": fact}),
+            Err(e) => {
+                eprintln!("tca-battery: the blackboard refused {key} = {value}: {e}");
+                report(&e)
+            }
         };
         Ok(Value::String(r.to_string()))
     })?;
@@ -257,11 +285,13 @@ fn serve(o: Opts) -> tca::Result<()> {
     })?;
 
     let st = state.clone();
-    m.handle_query("battery.status", "", "string", move |_, _| {
+    m.handle_query("battery.status", "", "string", move |_, ctx| {
         let s = st.lock().unwrap();
+        let m = &ctx.module;
         Ok(Value::String(
             json!({"level": s.level, "writes": s.writes, "last_rejection": s.last_rejection,
-                   "charging": s.charging, "charges": s.charges, "plans": s.plans})
+                   "charging": s.charging, "charges": s.charges, "plans": s.plans,
+                   "reconnects": m.reconnects(), "user": m.user(), "has_token": m.token().is_some()})
             .to_string(),
         ))
     })?;
