@@ -7,4 +7,8 @@ camera giving a plan view of the lab (:mod:`hero.camera`), vision on that image
 (:mod:`hero.vision`), grid and corridor planning (:mod:`hero.planner`), a battery
 (:mod:`hero.battery`), a printer (:mod:`hero.printer`) and the paper's timeline of
 events (:mod:`hero.scenario`). It is a library: the task layer drives it.
+
+The task layer is :mod:`hero.modules` (a package, one file per tca module of the
+scenario: the sim, vision, door, navigation, manipulation, printer, battery, task), and
+:mod:`hero.tca_run` runs them all through central (``tca hero run``).
 """

@@ -1,0 +1,110 @@
+"""Module ``hero.battery``: a monitor on the fact ``hero.battery``, whether the charge
+suffices for a plan (as a blackboard constraint, ``hero.battery.suffices``), the charge a
+tour requires, and the goal ``hero.recharge``. The battery model is :mod:`hero.battery`."""
+from __future__ import annotations
+
+import itertools
+import json
+from typing import Any
+
+from modules.errors import TaskFailed, TcaError
+
+from .part import RESERVE, Part
+from .wire import S, dumps
+
+__all__ = ["BatteryModule", "LOW"]
+
+LOW = 0.25              # battery fraction that counts as low
+
+
+class BatteryModule(Part):
+    """``hero.battery``: a monitor on ``hero.battery``, the charge-suffices estimate as
+    blackboard constraints, and the recharge goal."""
+
+    name = "hero.battery"
+
+    def setup(self) -> None:
+        from ..battery import Battery
+
+        self.model = Battery()
+        self.n = itertools.count()
+        m = self.m
+        m.handler("hero.battery.low", cls="inform")(self.low)
+        m.handler("hero.battery.suffices", format=S, reply_format=S)(
+            lambda text: dumps(self.suffices(**json.loads(text))))
+        m.handler("hero.battery.required", format=S, reply_format=S)(self.required)
+        m.handler("hero.recharge", cls="goal", format=S)(self.recharge)
+        m.handler("hero.battery.docked", cls="command", format=S)(self.docked)
+
+    def start(self) -> None:
+        self.m.expr_monitor(f"hero.battery < {LOW}", ("inform", "hero.battery.low"), max_fires=None, parent=0,
+                            label="battery_watch")
+
+    def need(self, length: float, arm_uses: int = 2, dwell: float = 0.0) -> float:
+        return self.model.estimate_needed(max(0.0, length), arm_uses=arm_uses, dwell=dwell) / self.model.capacity
+
+    def suffices(self, length: float, arm_uses: int = 2, dwell: float = 0.0) -> dict[str, Any]:
+        """Constrain ``hero.plan.energy + RESERVE <= hero.battery``, then write the plan's
+        energy: a rejection means the charge does not suffice."""
+        from blackboard import Inconsistent
+
+        need = round(self.need(length, arm_uses, dwell), 4)
+        with self.lock:
+            try:
+                self.m.bb.delete("hero.plan.energy")
+            except (KeyError, TcaError):
+                pass
+            cid = self.m.bb.constrain(f"hero.plan.energy + {RESERVE} <= hero.battery", id=f"plan_energy_{next(self.n)}")
+            try:
+                hi = self.m.bb.bounds("hero.plan.energy")[1]
+                try:
+                    self.m.bb.set("hero.plan.energy", need)
+                    ok, conflict = True, []
+                except Inconsistent as e:
+                    ok, conflict = False, [c.get("expr") or c.get("key") for c in e.conflict]
+            finally:
+                self.m.bb.retract(cid)
+        return {"suffices": ok, "need": need, "may_use": hi, "length": length, "conflict": conflict,
+                "charge": self.fact("hero.battery")}
+
+    def low(self, _: Any = None) -> None:
+        """The battery monitor fired: does the charge still cover the current plan?"""
+        length = float(self.fact("hero.plan.length", 0.0) or 0.0)
+        t = self.fact("hero.battery.t")
+        r = self.suffices(length)
+        if r["suffices"]:
+            self.trace("battery", f"battery low ({r['charge']:.0%}): the charge suffices, continue",
+                       f"hero.plan.energy = {r['need']:.3f} for the {length:.1f} m left is accepted under "
+                       f"hero.plan.energy + {RESERVE} <= hero.battery", beat="battery_low_continue", t=t, **r)
+        else:
+            self.trace("battery", f"battery low ({r['charge']:.0%}): the charge does not suffice",
+                       f"the blackboard refused hero.plan.energy = {r['need']:.3f}: {r['conflict']}",
+                       beat="battery_low_recharge", t=t, **r)
+            self.m.inform("hero.task.battery", dumps(r))
+
+    def required(self, text: str) -> str:
+        d = json.loads(text)
+        return dumps({"fraction": min(1.0, self.need(d["length"], d.get("arm_uses", 2)) + RESERVE + 0.05)})
+
+    def recharge(self, text: str) -> None:
+        """Go to the charger, dock, charge until ``until``."""
+        from ..world import PLACES
+
+        d = json.loads(text)
+        k = f"{d.get('root', 'dock')}x{next(self.n)}_dock"
+        self.m.expand_goal("hero.face", dumps({"to": list(PLACES["dock"]), "root": d.get("root")}))
+        self.m.expand_goal("hero.goto", dumps({"key": k, "root": d.get("root", ""), "to": list(PLACES["dock"]),
+                                               "name": "dock"}), label=k, delay_planning=True)
+        self.m.execute_command("hero.dock", "{}")
+        self.m.execute_command("hero.battery.docked", dumps(d))
+        self.m.execute_command("hero.charge", dumps({"until": d["until"], "max_s": d.get("max_s", 3600.0),
+                                                     "hold": bool(d.get("hold"))}))
+
+    def docked(self, text: str) -> None:
+        d = json.loads(text)
+        st = self.state()
+        if not st["docked"]:
+            raise TaskFailed("not on the dock", {"dock": True})
+        self.trace("battery", f"docked, charging from {st['battery']:.0%} to {d['until']:.0%}", d.get("reason", ""),
+                   beat="docked_charging")
+        self.m.inform("hero.sim.milestone", "docked")

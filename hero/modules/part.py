@@ -1,0 +1,83 @@
+"""The base of the robot's software modules (:class:`Part`: a tca Module, a :class:`Tracer`
+and little helpers), and the few facts of the lab that several modules share."""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+from modules.errors import TcaError
+from modules.sdk import Module
+
+from .wire import dumps
+
+__all__ = ["log", "RESERVE", "STALE", "in_lab", "Tracer", "Part"]
+
+log = logging.getLogger("tca.hero")
+
+RESERVE = 0.1           # fraction of the charge a plan may never use
+STALE = 0.35            # m: a leg that starts farther than this from the robot is stale
+
+
+def in_lab(xy: Any) -> bool:
+    """Whether a point is on the lab's floor (where the camera sees)."""
+    return 0.0 <= xy[0] <= 8.0 and 0.0 <= xy[1] <= 6.0
+
+
+class Tracer:
+    """Sends trace records (``hero.trace``) to the recorder in the sim process."""
+
+    def __init__(self, m: Module) -> None:
+        self.m = m
+
+    def __call__(self, kind: str, what: str, why: str = "", beat: str | None = None,
+                 t: float | None = None, **data: Any) -> None:
+        rec: dict[str, Any] = {"module": self.m.name, "kind": kind, "what": what, "why": why,
+                               "wall": time.time()}
+        if beat:
+            rec["beat"] = beat
+        if t is not None:
+            rec["t"] = t
+        if data:
+            rec["data"] = data
+        try:
+            self.m.inform("hero.trace", dumps(rec))
+        except TcaError as e:
+            log.warning("trace lost: %s (%s)", what, e)
+
+
+class Part:
+    """A robot-software module: a Module, a tracer, shared little helpers."""
+
+    name = "hero.part"
+    capacity = 2
+
+    def __init__(self, connect: str | None = None) -> None:
+        self.m = Module(self.name, connect, capacity=self.capacity, timeout=20.0)
+        self.trace = Tracer(self.m)
+        self.lock = threading.RLock()
+        self.setup()
+
+    def setup(self) -> None:
+        """Declare the handlers (subclasses)."""
+
+    def start(self) -> None:
+        """Runs once the module is connected (subclasses)."""
+
+    def ask(self, name: str, data: Any = None, timeout: float | None = None) -> Any:
+        """A query with JSON text in and out."""
+        out = self.m.query(name, dumps(data if data is not None else {}), timeout=timeout)
+        return json.loads(out) if isinstance(out, str) and out else out
+
+    def state(self) -> dict[str, Any]:
+        """The robot's odometry, gripper and battery (the sim's ``hero.sim.state``)."""
+        return self.ask("hero.sim.state")
+
+    def fact(self, key: str, default: Any = None) -> Any:
+        """The blackboard's value of ``key`` (``default`` if it has none or cannot be read)."""
+        try:
+            return self.m.bb.get(key)["value"]
+        except (KeyError, TcaError):
+            return default

@@ -1,0 +1,118 @@
+"""Module ``hero.vision``: overhead vision for the robot's software -- cup-like blobs and
+free-standing obstacles as facts (``hero.cup.N.*``, ``hero.obstacle.N.*``), the occupancy
+grid for planning, and how much of a floor region shows something.
+
+The image processing itself is :mod:`hero.vision`; this module asks the sim for the image.
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import TYPE_CHECKING, Any
+
+from .part import Part
+from .wire import S, decode_image, dumps, encode_grid
+
+if TYPE_CHECKING:
+    from ..camera import PlanImage
+    from ..vision import Blob
+
+__all__ = ["Vision", "BIN_ZONE"]
+
+BIN_ZONE = (0.2, 4.5, 0.3)
+
+
+class Vision(Part):
+    """``hero.vision``: cup-like blobs and obstacles as facts, the occupancy grid, regions."""
+
+    name = "hero.vision"
+
+    def setup(self) -> None:
+        self.known: list[tuple[float, float, float]] = []   # obstacles seen so far
+        self.cups: dict[int, tuple[float, float]] = {}
+        self.looked = False
+        m = self.m
+        m.handler("hero.vision.look", format=S, reply_format=S)(self.look)
+        m.handler("hero.vision.grid", format=S, reply_format=S)(self.grid)
+        m.handler("hero.vision.region", format=S, reply_format=S)(self.region)
+
+    def image(self) -> PlanImage:
+        """The overhead camera's image now (from the sim)."""
+        return decode_image(self.ask("hero.sim.image"))
+
+    def _set_facts(self, prefix: str, values: dict[str, float]) -> None:
+        """``prefix.key = value`` on the blackboard, each rounded to the millimetre."""
+        for key, v in values.items():
+            self.m.bb.set(f"{prefix}.{key}", round(float(v), 3))
+
+    def zones(self) -> list[tuple[float, float, float]]:
+        """Floor vision leaves out: the bin (delivered cups) and a printout lying on the floor."""
+        z = [BIN_ZONE]
+        if self.fact("hero.printout.where") == "floor":
+            z.append((self.fact("hero.printout.x", 0.0), self.fact("hero.printout.y", 0.0), 0.25))
+        return z
+
+    def _obstacles(self, img: PlanImage, blobs: list[Blob]) -> list[dict[str, Any]]:
+        """Track free-standing obstacles: facts, and a trace when a new one appears."""
+        out = []
+        for b in blobs:
+            if b.kind != "obstacle" or b.size < 0.12:
+                continue
+            near = [k for k, (x, y, s) in enumerate(self.known) if math.dist((x, y), (b.x, b.y)) < max(0.45, s)]
+            if not near:
+                self.known.append((b.x, b.y, b.size))
+                k = len(self.known) - 1
+                self._set_facts(f"hero.obstacle.{k}", {"x": b.x, "y": b.y, "size": b.size, "t": img.time})
+                if self.looked:
+                    self.trace("perception", f"new obstacle {k} at ({b.x:.2f}, {b.y:.2f}), {b.size:.2f} m across",
+                               "a free-standing blob in the overhead image that was not there before",
+                               beat="obstacle_detected", t=img.time, x=b.x, y=b.y, size=b.size)
+            out.append({"x": b.x, "y": b.y, "size": b.size})
+        return out
+
+    def look(self, text: str) -> str:
+        from ..vision import find_blobs
+
+        with self.lock:
+            img = self.image()
+            blobs = find_blobs(img, ignore=self.zones())
+            obstacles = self._obstacles(img, blobs)
+            cups = []
+            for b in (b for b in blobs if b.kind == "cup"):
+                cid = next((k for k, (x, y) in self.cups.items() if math.dist((x, y), (b.x, b.y)) < 0.2), None)
+                if cid is None:
+                    cid = len(self.cups) + 1
+                    self.cups[cid] = (b.x, b.y)
+                    self._set_facts(f"hero.cup.{cid}", {"x": b.x, "y": b.y, "size": b.size})
+                cups.append({"id": cid, "x": b.x, "y": b.y, "size": b.size})
+            if not self.looked:
+                self.trace("perception", f"{len(cups)} cup-like objects and {len(obstacles)} obstacles in view: "
+                           + ", ".join(f"cup {c['id']} at ({c['x']:.2f}, {c['y']:.2f})" for c in cups),
+                           "red blobs of cup size in the overhead image (the sonar will check their shape)",
+                           beat="cups_spotted" if cups else None, t=img.time, cups=cups, obstacles=obstacles)
+            self.looked = True
+            return dumps({"t": img.time, "cups": cups, "obstacles": obstacles})
+
+    def grid(self, text: str) -> str:
+        from ..vision import find_blobs, occupancy_grid
+
+        req = json.loads(text or "{}")
+        with self.lock:
+            img = self.image()
+            zones = self.zones() + [tuple(z) for z in req.get("ignore", [])]
+            if self.looked:
+                self._obstacles(img, find_blobs(img, ignore=zones))
+            g = occupancy_grid(img, ignore=zones)
+        return dumps(encode_grid(g, img.time))
+
+    def region(self, text: str) -> str:
+        """Fraction of ``box = [x0, y0, x1, y1]`` that shows something (not floor, cup, robot)."""
+        from ..vision import classify_pixels
+
+        x0, y0, x1, y1 = json.loads(text)["box"]
+        img = self.image()
+        other = classify_pixels(img)["other"]
+        u0, v0 = img.world_to_pixel(x0, y1)
+        u1, v1 = img.world_to_pixel(x1, y0)
+        sub = other[max(0, int(v0)):int(v1) + 1, max(0, int(u0)):int(u1) + 1]
+        return dumps({"t": img.time, "fraction": float(sub.mean()) if sub.size else 0.0})
