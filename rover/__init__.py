@@ -10,5 +10,9 @@ Perception side (no heavy imports here; import the submodules):
 * :mod:`rover.bench`     -- timing and accuracy figures (``python -m rover.bench``).
 
 Locomotion side: :mod:`rover.walker`, :mod:`rover.kinematics`, :mod:`rover.footfall`,
-:mod:`rover.clearance`, :mod:`rover.stability`, :mod:`rover.gait`, :mod:`rover.run`.
+:mod:`rover.clearance`, :mod:`rover.stability`, :mod:`rover.gait` (a package: the step
+cycle's stages and the :class:`~rover.gait.Gait` state machine), :mod:`rover.run`.
+
+Through central: :mod:`rover.modules` (a package: the sim, mapper and planner modules,
+``python -m rover.modules NAME``) and :mod:`rover.tca_run` (``tca rover run``).
 """

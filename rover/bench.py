@@ -56,7 +56,7 @@ def run(quick: bool = False, seed: int = 0) -> dict[str, Any]:
     big = LaserScanner(terrain, ScannerConfig(rows=320, cols=320), seed=seed)
     poses = [_body_pose(terrain, 1.0 + 0.25 * k, 0.0) for k in range(8)]
     big.scan(poses[0])
-    rays = big._rays.copy()                       # the rays of a real scan
+    rays = big.last_rays.copy()                   # the rays of a real scan
     out["rays"] = int(rays.shape[0])
     out["raycast_100k_p50_ms"] = _p50_ms(lambda k: big.cast(rays), reps)
     scans = [big.scan(p) for p in poses]

@@ -177,7 +177,7 @@ def _reach_of(reach: Any, nominal_xy: np.ndarray) -> LegReach:
 def score_cells(
     layers: dict[str, np.ndarray],
     map: "ElevationMap",
-    nominal_xy: Sequence[float],
+    nominal_xy: Sequence[float] | np.ndarray,
     reach: LegReach | float,
     params: FootfallParams = FootfallParams(),
     avoid_xy: Sequence[Sequence[float]] = (),
@@ -274,7 +274,7 @@ def select_footfall(
     layers: dict[str, np.ndarray],
     map: "ElevationMap",
     leg: int,
-    nominal_xy: Sequence[float],
+    nominal_xy: Sequence[float] | np.ndarray,
     reach: LegReach | float,
     params: FootfallParams = FootfallParams(),
     avoid_xy: Sequence[Sequence[float]] = (),

@@ -132,6 +132,11 @@ class LaserScanner:
         """:func:`sensor_pose` with this scanner's configured tilt."""
         return sensor_pose(body_x, body_y, body_z, yaw, mount, self.config.tilt_deg)
 
+    @property
+    def last_rays(self) -> np.ndarray:
+        """The rays ``(N, 6)`` float32 origin+direction of the last scan (a buffer the next scan reuses)."""
+        return self._rays
+
     def cast(self, rays: np.ndarray) -> np.ndarray:
         """Raw open3d cast: ``rays`` (N, 6) float32 origin+direction -> t_hit (N,) float32."""
         out = self.scene.cast_rays(o3d.core.Tensor(rays))

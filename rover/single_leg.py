@@ -28,17 +28,8 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 import pybullet as p
 
-from rover.gait import (
-    GaitParams,
-    Hazard,
-    Perception,
-    advance_limit,
-    choose_footfall,
-    execute_swing,
-    lift_leg,
-    nominal_foothold,
-    plan_leg_swing,
-)
+from rover.gait import (GaitParams, Hazard, Perception, advance_limit, avoid_points, choose_footfall, execute_swing,
+                         lift_leg, nominal_foothold, plan_leg_swing)
 from rover.kinematics import BodyPose, LegGeometry, leg_fk, leg_ik
 from rover.walker import Contact, FollowResult, load_terrain_mesh
 
@@ -293,7 +284,8 @@ def rig_cycle(rig: SingleLegRig, perception: Perception, hazards: list[Hazard],
     stops = 0
     sole = rig.soles_world()[0]
     t0 = time.perf_counter()
-    ff = choose_footfall(layers, perception.map, leg, pose, sole, [(h.x, h.y, params.hazard_avoid_radius) for h in hazards], params, forward)
+    ff = choose_footfall(layers, perception.map, leg, pose, sole, avoid_points(hazards, params.hazard_avoid_radius),
+                         params, forward)
     t_plan += (time.perf_counter() - t0) * 1e3
     if ff is None:
         return RigCycle(False, "no_footfall", None, 0.0, 0, t_plan)
@@ -313,7 +305,7 @@ def rig_cycle(rig: SingleLegRig, perception: Perception, hazards: list[Hazard],
         lift_leg(rig, 0, 0.06, params)  # type: ignore[arg-type]
         t0 = time.perf_counter()
         ff = choose_footfall(layers, perception.map, leg, pose, rig.soles_world()[0],
-                             [(h.x, h.y, params.hazard_avoid_radius) for h in hazards], params, forward)
+                             avoid_points(hazards, params.hazard_avoid_radius), params, forward)
         t_plan += (time.perf_counter() - t0) * 1e3
         if ff is None:
             return RigCycle(False, "no_footfall", None, 0.0, stops, t_plan)

@@ -37,6 +37,7 @@ __all__ = [
     "support_halfplanes",
     "BodyMove",
     "ReachLimits",
+    "reach_rows",
     "plan_body_move",
 ]
 
@@ -137,7 +138,7 @@ class BodyMove:
         return np.array([self.dx, self.dy])
 
 
-def _reach_rows(
+def reach_rows(
     leg: LegGeometry,
     foot_xy: np.ndarray,
     body_xy: np.ndarray,
@@ -225,7 +226,7 @@ def plan_body_move(
     G_all: list[np.ndarray] = []
     h_all: list[np.ndarray] = []
     for k, foot in stance.items():
-        G, h = _reach_rows(legs[k], np.asarray(foot, float)[:2], body_xy, yaw, limits)
+        G, h = reach_rows(legs[k], np.asarray(foot, float)[:2], body_xy, yaw, limits)
         G_all.append(G)
         h_all.append(h)
     poly_rows: list[tuple[np.ndarray, np.ndarray]] = []

@@ -1,0 +1,58 @@
+"""The rover modules' process entry: ``python -m rover.modules sim|mapper|planner ...``.
+
+:func:`parse` reads the command line into a :class:`~rover.modules.config.RunConfig`;
+:func:`main` builds the named module, connects it to central (``$TCA_CENTRAL``) and runs
+it until SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+from modules.sdk import Module
+from rover.modules.config import RunConfig
+from rover.modules.mapper import Mapper
+from rover.modules.planner import Planner
+from rover.modules.rig_planner import RigPlanner
+from rover.modules.sim import Sim
+
+__all__ = ["DESCRIPTION", "parse", "main"]
+
+#: The command line's description (``--help``).
+DESCRIPTION = "The rover as tca modules, one process each: ``python -m rover.modules sim|mapper|planner ...``."
+
+
+def parse(argv: list[str] | None = None) -> tuple[str, RunConfig]:
+    """``NAME --terrain K --seed N --distance M --testbed T --token X``."""
+    ap = argparse.ArgumentParser(prog="python -m rover.modules", description=DESCRIPTION)
+    ap.add_argument("name", choices=("sim", "mapper", "planner"))
+    ap.add_argument("--terrain", default="flat")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--distance", type=float, default=5.0)
+    ap.add_argument("--testbed", default="walker", choices=("walker", "single-leg"))
+    ap.add_argument("--token", default="")
+    ap.add_argument("--start-x", type=float, default=1.0)
+    a = ap.parse_args(argv)
+    return a.name, RunConfig(a.terrain, a.seed, a.distance, a.testbed, a.token, a.start_x)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one rover module until SIGTERM (central from $TCA_CENTRAL)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    name, cfg = parse(argv)
+    m = Module(f"rover.{name}")
+    if name == "sim":
+        sim = Sim(m, cfg)
+        m.connect()
+        sim.publish_start()
+    elif name == "mapper":
+        Mapper(m, cfg)
+        m.connect()
+        m.bb.set("rover.mapper.ready", cfg.token)
+    else:
+        planner = RigPlanner(m, cfg) if cfg.testbed == "single-leg" else Planner(m, cfg)
+        m.connect()
+        planner.install()
+    m.run()
+    return 0

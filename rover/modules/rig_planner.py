@@ -1,0 +1,47 @@
+"""``rover.planner`` for the single-leg rig: one step goal per rig cycle.
+
+The cycle is one command, ``rover.rig_cycle`` (:func:`rover.single_leg.rig_cycle` does
+scan, footfall, guarded swing and pull at once), so the planner only posts the goals
+and watches the tilt and the distance.
+"""
+
+from __future__ import annotations
+
+import json
+
+from modules.sdk import Context, Module
+from rover.modules.config import TILT_LIMIT_DEG, RunConfig
+from rover.modules.wire import TRAVERSE
+
+__all__ = ["RigPlanner"]
+
+
+class RigPlanner:
+    """``rover.planner`` for the single-leg rig: a step goal per rig cycle (the cycle is one
+    command: rover.single_leg.rig_cycle does scan, footfall, guarded swing and pull at once)."""
+
+    def __init__(self, m: Module, cfg: RunConfig) -> None:
+        self.m, self.cfg = m, cfg
+        self.root, self.goal, self.ended = 0, 0.0, ""
+        m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
+        m.handler("rover.step", cls="goal", format="int")(self.step)
+        m.handler("rover.plan_summary", reply_format="string")(
+            lambda _: json.dumps({"ms_per_plan": 0.0, "ended": self.ended, "recoveries": {}, "refusals": 0}))
+
+    def install(self) -> None:
+        self.m.bb.set("rover.planner.ready", self.cfg.token)
+
+    def traverse(self, p: dict[str, float], ctx: Context) -> None:
+        self.root, self.goal = ctx.node, p["x"]
+        self.m.expr_monitor(f"rover.body.tilt_deg > {TILT_LIMIT_DEG:g}", ("command", "rover.halt", "tilt"))
+        self.m.expand_goal("rover.step", 1)
+
+    def step(self, k: int) -> None:
+        s = json.loads(self.m.query("rover.summary"))
+        if s["final_pose"][0] >= self.goal:
+            return
+        if k > int(self.cfg.distance / 0.05) + 20:
+            self.ended = "cycle limit"
+            self.m.fail("cycle limit")
+        self.m.execute_command("rover.rig_cycle", k)
+        self.m.expand_goal("rover.step", k + 1, parent=self.root, delay_planning=True)
