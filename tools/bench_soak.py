@@ -16,8 +16,12 @@ each with a window of requests in flight, counting every reply it gets:
   value must be the last one written and its version the number of writes (none lost or
   applied twice).
 
-Each query carries the module's timeout (``msg_timeout``, default 30 s). Central's RSS is read (psutil) after a warm-up of 5 % of the load and at the end:
-``rss_growth_mb``. Then ``deaths`` (default 5) throw-away module processes are started and
+Each query carries the module's timeout (``msg_timeout``, default 3 s: answers take
+milliseconds). zenoh keeps a get's state until its timeout, so central's memory rises for
+the first ``msg_timeout`` seconds of load and is flat after that. Central's RSS is read
+(psutil) after a warm-up (``warmup``, default 25 % of the load, a few seconds: longer than
+``msg_timeout``), after each of ``chunks`` parts of the rest, and at the end:
+``rss_growth_mb`` (end minus after warm-up), ``rss_growth_last_half_mb``. Then ``deaths`` (default 5) throw-away module processes are started and
 SIGKILLed one by one; ``detect_death_ms`` is the median time from the kill to central no
 longer listing the module (polling ``tca/central/ctl/modules``).
 """
@@ -224,8 +228,8 @@ def _time_deaths(address: str, tmp: Path, deaths: int, probe: zenoh.Session) -> 
 
 
 def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, processes: int = 5,
-        deaths: int = 5, warmup: float = 0.05, chunks: int = 4, timeout: float = 30.0,
-        msg_timeout: float = 30.0, central_env: dict[str, str] | None = None,
+        deaths: int = 5, warmup: float = 0.25, chunks: int = 4, timeout: float = 30.0,
+        msg_timeout: float = 3.0, central_env: dict[str, str] | None = None,
         progress: bool = False) -> dict[str, Any]:
     import psutil
 
@@ -357,7 +361,8 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
 
 # -- the CLI ----------------------------------------------------------------------------------
 def cmd_soak(args: argparse.Namespace) -> int:
-    r = run(messages=args.messages, writes=args.writes, progress=not args.json)
+    r = run(messages=args.messages, writes=args.writes, msg_timeout=args.msg_timeout, warmup=args.warmup,
+            progress=not args.json)
     if args.json:
         print(json.dumps(r))
     else:
@@ -375,6 +380,10 @@ def add_bench(b: Any) -> None:
                                  "time to notice a SIGKILLed module are measured. Exit 1 if anything was lost.")
     q.add_argument("--messages", type=int, default=50000, help="routed queries in all (default 50000)")
     q.add_argument("--writes", type=int, default=20000, help="blackboard writes in all (default 20000)")
+    q.add_argument("--msg-timeout", type=float, default=3.0, metavar="S",
+                   help="each query's timeout (default 3 s; central keeps a get's state this long)")
+    q.add_argument("--warmup", type=float, default=0.25, metavar="FRACTION",
+                   help="share of the load before the memory baseline is read (default 0.25)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_soak)
 
