@@ -10,14 +10,17 @@ node's time points and constraints) and before any answer of the batch is sent.
 Tables (in the blackboard's file, next to the blackboard's own and central's
 ``messages``; this module never touches those):
 
-``task_nodes(id PRIMARY KEY, parent, label, name, cls, state, module, sender, created, updated, data, doc)``
+``task_nodes(id PRIMARY KEY, parent, label, name, cls, state, module, sender, created, updated,
+handling_start, handling_end, planning_start, planning_end, achievement_start, achievement_end, data, doc)``
     one row per node, upserted whenever the node changed. ``state`` is the node's own
     state (``pending``, ``active``, ``planned``, ``achieved``, ``failed``, ``killed``;
-    suspension is ``doc.suspended``); ``data`` the message body as the handler gets it;
-    ``doc`` JSON with the rest (flags, owned constraint ids, the sender's constraint
-    expressions, time points, retries, failure, monitor, handled, suspended, patched,
-    timeout, decision, waiting_on). A node's children are the rows with its id as
-    ``parent``, in id order (the order they were created in, which is their order).
+    suspension is ``doc.suspended``); the ``<interval>_<start|end>`` columns are the
+    times its time points happened (NULL: not yet); ``data`` the message body as the
+    handler gets it; ``doc`` JSON with the rest (flags, owned constraint ids, the
+    sender's constraint expressions, retries, failure, monitor, handled, suspended,
+    patched, timeout, decision), omitting fields that have a new node's value.
+    A node's children are the rows with its id as ``parent``, in id order (the order they
+    were created in, which is their order).
 ``task_history(node, seq, time, what)``
     a node's history (``tca explain --history``), appended to, never rewritten.
 
@@ -31,41 +34,47 @@ import sqlite3
 import time
 from typing import Any, Iterable
 
-from .nodes import Node
+from .nodes import INTERVALS, Node, tp
 
 __all__ = ["TaskStore", "COMPONENT", "SCHEMA_VERSION"]
 
 COMPONENT = "tasks"
 SCHEMA_VERSION = 1
 
+_POINTS = tuple((which, iv) for iv in INTERVALS for which in ("start", "end"))
+_POINT_COLUMNS = tuple(f"{iv}_{which}" for which, iv in _POINTS)  # handling_start, handling_end, ...
+
 _SCHEMA = (
     "CREATE TABLE IF NOT EXISTS task_nodes (id INTEGER PRIMARY KEY, parent INTEGER NOT NULL,"
     " label TEXT NOT NULL, name TEXT NOT NULL, cls TEXT NOT NULL, state TEXT NOT NULL, module TEXT NOT NULL,"
-    " sender TEXT NOT NULL, created REAL NOT NULL, updated REAL NOT NULL, data BLOB NOT NULL, doc TEXT NOT NULL)",
-    "CREATE INDEX IF NOT EXISTS task_nodes_parent ON task_nodes (parent)",
+    " sender TEXT NOT NULL, created REAL NOT NULL, updated REAL NOT NULL, "
+    + ", ".join(f"{c} REAL" for c in _POINT_COLUMNS) + ", data BLOB, doc TEXT NOT NULL)",
     "CREATE TABLE IF NOT EXISTS task_history (node INTEGER NOT NULL, seq INTEGER NOT NULL, time REAL NOT NULL,"
     " what TEXT NOT NULL, PRIMARY KEY (node, seq)) WITHOUT ROWID",
 )
-
+_COLUMNS = ("id", "parent", "label", "name", "cls", "state", "module", "sender", "created", "updated",
+            *_POINT_COLUMNS, "data", "doc")
+# data is NULL in an update that does not change it (it is written when it changes: a retry's new data)
 _UPSERT = (
-    "INSERT INTO task_nodes (id, parent, label, name, cls, state, module, sender, created, updated, data, doc)"
-    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET state = excluded.state,"
-    " module = excluded.module, updated = excluded.updated, data = excluded.data, doc = excluded.doc"
+    f"INSERT INTO task_nodes ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})"
+    " ON CONFLICT (id) DO UPDATE SET state = excluded.state, module = excluded.module, updated = excluded.updated, "
+    + ", ".join(f"{c} = excluded.{c}" for c in _POINT_COLUMNS)
+    + ", data = COALESCE(excluded.data, task_nodes.data), doc = excluded.doc"
 )
-_POINT_ID = re.compile(r"(?:start|end)\(n(\d+)\.")
 _HISTORY = "INSERT OR REPLACE INTO task_history (node, seq, time, what) VALUES (?, ?, ?, ?)"
+_POINT_ID = re.compile(r"(?:start|end)\(n(\d+)\.")
 
 # The Node fields kept in ``doc`` (the rest have columns; children are derived; history
-# has its table; restored and changes are not persisted).
-_DOC_FIELDS = ("flags", "constraints", "user_constraints", "times", "retries", "failure", "waiting_on",
-               "monitor", "patched", "handled", "suspended", "timeout", "decision")
+# has its table; waiting_on is worked out again on restore; restored and changes are not
+# persisted). Only those that differ from a new node's are written (the defaults are falsy).
+_DOC_FIELDS = ("flags", "constraints", "user_constraints", "retries", "failure", "monitor", "patched",
+               "handled", "suspended", "timeout", "decision")
+_ENCODE = json.JSONEncoder(default=str, separators=(",", ":")).encode
 
 
 def _doc(node: Node) -> str:
-    """The ``doc`` column: the fields in _DOC_FIELDS that differ from a new node's (a node
-    read back takes the defaults for the others)."""
     d = node.__dict__
-    return json.dumps({f: d[f] for f in _DOC_FIELDS if d[f]}, default=str, separators=(",", ":"))
+    return _ENCODE({f: d[f] for f in _DOC_FIELDS if d[f]})
 
 
 class TaskStore:
@@ -75,6 +84,7 @@ class TaskStore:
     def __init__(self, conn: sqlite3.Connection) -> None:
         self.conn = conn
         self._saved: dict[int, int] = {}  # node id -> history entries written
+        self._data: dict[int, bytes] = {}  # node id -> the data object written (unchanged if the same)
         for stmt in _SCHEMA:
             conn.execute(stmt)
         try:
@@ -84,21 +94,28 @@ class TaskStore:
             pass
 
     def save(self, nodes: Iterable[Node]) -> int:
-        """Upsert ``nodes`` and append their new history entries; returns the count."""
+        """Upsert ``nodes`` and append their new history entries; returns the count. On a
+        database error nothing is counted as written: the same nodes may be saved again."""
         now = time.time()
         rows: list[tuple[Any, ...]] = []
         hist: list[tuple[int, int, float, str]] = []
-        saved = self._saved
+        written: list[tuple[int, int, bytes]] = []
+        saved, data_of = self._saved, self._data
         for n in nodes:
-            rows.append((n.id, n.parent, n.label, n.name, n.cls, n.state, n.module, n.sender, n.created, now,
-                         n.data, _doc(n)))
-            done = saved.get(n.id, 0)
+            nid, times, label, data = n.id, n.times, n.label, n.data
+            done = saved.get(nid, 0)
             if len(n.history) > done:
-                hist.extend((n.id, done + i, t, what) for i, (t, what) in enumerate(n.history[done:]))
-                saved[n.id] = len(n.history)
+                hist.extend((nid, done + i, t, what) for i, (t, what) in enumerate(n.history[done:]))
+            written.append((nid, len(n.history), data))
+            rows.append((nid, n.parent, label, n.name, n.cls, n.state, n.module, n.sender, n.created, now,
+                         *[times.get(f"{which}({label}.{iv})") for which, iv in _POINTS],
+                         None if data_of.get(nid) is data else data, _doc(n)))  # None: unchanged, kept
         self.conn.executemany(_UPSERT, rows)
         if hist:
             self.conn.executemany(_HISTORY, hist)
+        for nid, count, data in written:
+            saved[nid] = count
+            data_of[nid] = data
         return len(rows)
 
     def largest_point_id(self) -> int:
@@ -119,14 +136,20 @@ class TaskStore:
     def load(self) -> list[Node]:
         """Every stored node, in id order, with its history and its children's ids."""
         nodes: dict[int, Node] = {}
-        cur = self.conn.execute("SELECT id, parent, label, name, cls, state, module, sender, created, data, doc"
-                                " FROM task_nodes ORDER BY id")
-        for nid, parent, label, name, cls, state, module, sender, created, data, doc in cur:
-            node = Node(nid, label, name, cls, sender, module, parent, bytes(data), state=state, created=created)
+        cur = self.conn.execute(f"SELECT {', '.join(_COLUMNS)} FROM task_nodes ORDER BY id")
+        for row in cur:
+            nid, parent, label, name, cls, state, module, sender, created, _updated = row[:10]
+            data, doc = row[-2:]
+            node = Node(nid, label, name, cls, sender, module, parent, bytes(data or b""), state=state,
+                        created=created)
+            for (which, iv), t in zip(_POINTS, row[10:-2]):
+                if t is not None:
+                    node.times[tp(label, which, iv)] = t
             for k, v in json.loads(doc).items():
                 if k in _DOC_FIELDS:
                     setattr(node, k, v)
             nodes[nid] = node
+            self._data[nid] = node.data
         for nid, t, what in self.conn.execute("SELECT node, time, what FROM task_history ORDER BY node, seq"):
             n = nodes.get(nid)
             if n is not None:

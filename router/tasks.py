@@ -24,9 +24,10 @@ Durability (the trees survive a kill -9 of central): every node that changed in 
 control-thread step is written to the ``task_nodes`` table of central's database
 (:mod:`router.task_store`) at the end of that step, inside the blackboard's batch
 transaction, so whatever central answered (a node id, a state) is committed with the
-batch, together with the node's time points and constraints. A goal or command is
-forwarded to its handler only after the batch that dispatched it committed, so the file
-never shows as pending a node whose handler may be running. When central starts on a
+batch, together with the node's time points and constraints. (A goal or command is
+forwarded to its handler at once, in the step that dispatches it; if central dies in
+the fraction of a millisecond before that batch commits, the file still shows the node
+pending, and after the restart it is dispatched again.) When central starts on a
 file that holds trees, the first step restores them; node ids continue after the largest
 stored one, or after the largest ``n<id>`` the file's time points name (a file written
 before trees were durable), so an id is never reused:
@@ -38,10 +39,11 @@ before trees were durable), so an id is never reused:
   running when central stopped) fail with kind ``central_restarted``; their failure
   handling (``tca.failure.<name>`` up the tree: retry, replan, patch, ignore, bypass)
   is the usual one, but it starts once the handlers of the failed node's message and of
-  all its ancestors' messages are registered again (plus RESTORE_SETTLE seconds, so a
-  module registering its handlers one by one is complete), or after RESTORE_GRACE
-  seconds ($TCA_RESTORE_GRACE, default 10), whichever comes first. A failure whose
-  handler was being asked when central stopped is handled again the same way;
+  all its ancestors' messages are registered again (then RESTORE_SETTLE seconds more, so
+  a module registering its handlers one by one is complete), or after $TCA_RESTORE_GRACE
+  seconds (default 10), whichever comes first; just before, the node's module is told
+  ``kill`` for it (a module that reconnected may still run the old handler). A failure
+  whose handler was being asked when central stopped is handled again the same way;
 - planned and final nodes (achieved, failed, killed) are kept as they were, for
   ``tree``, ``explain`` and ``wait``;
 - monitors are re-armed: point and interval monitors poll again, expression monitors
@@ -50,8 +52,9 @@ before trees were durable), so an id is never reused:
   ``fire`` works), and a ``duration`` ends it on its original time;
 - time points and constraints are not written again: they are blackboard facts and
   constraints, already in the file; restore only rebuilds the in-memory indexes.
-Waiters (``wait`` requests) and running handlers do not survive: their senders got an
-error when central stopped.
+Waiters (``wait`` requests) do not survive (their senders got an error when central
+stopped), nor do a killed node's clean-up informs that could not be sent because their
+module was not back yet.
 """
 from __future__ import annotations
 
@@ -117,28 +120,6 @@ def _step(fn: F) -> F:
     return step  # type: ignore[return-value]
 
 
-class _AfterCommit:
-    """Launches the task layer's handler jobs once the current batch has committed: the
-    blackboard service answers it like a held query (``reply_later``), after the commit."""
-
-    key_expr = None
-
-    def __init__(self, layer: "TaskLayer") -> None:
-        self.layer = layer
-
-    def reply(self, key: Any, payload: Any) -> None:
-        try:
-            self.layer._launch_outbox()
-        except Exception:  # never lose the rest silently: the service swallows errors here
-            log.exception("task layer: launching handler jobs after the commit failed")
-
-    def reply_err(self, payload: Any) -> None:
-        self.reply(None, payload)
-
-    def drop(self) -> None:
-        pass
-
-
 def _ok(q: Any, doc: Any) -> list[Answer]:
     return [(q, json.dumps(doc, default=str).encode(), None)]
 
@@ -168,8 +149,6 @@ class TaskLayer:
         self.changed: set[int] = set()      # nodes to write at the end of the step
         self.store: TaskStore | None = None
         self._restored = False
-        self._outbox: list[Job] = []         # handler jobs to launch after the commit
-        self._after_commit = _AfterCommit(self)
         self._awaiting: set[int] = set()     # restored pending nodes whose handler is not back yet
         self._deferred: dict[int, dict[str, Any]] = {}  # restored failures whose handling waits
         self._demon_setups: set[int] = set()  # restored demon monitors whose setup is to be resent
@@ -528,27 +507,9 @@ class TaskLayer:
         job.extra["hook"] = hook
         job.extra["node"] = node.id
         node.job = job  # type: ignore[attr-defined]
-        self._launch_after_commit(job)
-
-    def _launch_after_commit(self, job: "Job") -> None:
-        """Forward a handler job once the batch that dispatched its node has committed: a
-        crash before that commit leaves the node pending in the file and the handler idle."""
-        if os.environ.get("TCA_XX_DIRECT"):
-            self.c._submit(job)
-            return
-        if not self._outbox:
-            self.svc.reply_later(self._after_commit, None)
-        self._outbox.append(job)
-
-    def _launch_outbox(self) -> None:
-        jobs, self._outbox = self._outbox, []
-        for job in jobs:
-            node = self.nodes.get(job.extra.get("node", 0))
-            if node is None or node.final or getattr(node, "job", None) is not job:
-                continue  # killed, failed or retried within the batch: nothing to run
-            if node.suspended:
-                job.extra["held"] = True  # suspended within the batch: held if it has to queue
-            self.c._submit(job)
+        # Forwarded now, not after the batch commits (that would add the rest of the batch
+        # and its commit, ~0.2 ms, to every dispatch): see "Durability" above for the window.
+        self.c._submit(job)
 
     @_step
     def handler_done(self, nid: int, retries: int, outcome: str, body: bytes, error: str | None,
@@ -807,6 +768,7 @@ class TaskLayer:
                 self._kill_one(c, why)
             elif c.state == "failed":
                 c.patched = True  # superseded: no longer holds its parent back
+                c.mark()
         for p in list(node.times):
             try:
                 self.board.delete(p, writer="central")
@@ -848,11 +810,16 @@ class TaskLayer:
     # tree control
     # ------------------------------------------------------------------------------------------
     def _tell(self, node: Node, op: str) -> None:
-        if node.state == "active" and node.module != "central":
-            try:
-                self.c.session.put(key_control(node.module), json.dumps({"op": op, "node": node.id}).encode())
-            except Exception as e:
-                log.warning("could not tell %s to %s node %s: %s", node.module, op, node.id, e)
+        if node.state == "active":
+            self._tell_module(node.module, op, node.id)
+
+    def _tell_module(self, module: str, op: str, nid: int) -> None:
+        if module == "central":
+            return
+        try:
+            self.c.session.put(key_control(module), json.dumps({"op": op, "node": nid}).encode())
+        except Exception as e:
+            log.warning("could not tell %s to %s node %s: %s", module, op, nid, e)
 
     def _kill_one(self, node: Node, why: str) -> None:
         self._tell(node, "kill")
@@ -1281,9 +1248,13 @@ class TaskLayer:
                       self.c.db_path, e)
             return
         self._ids = itertools.count(first_id)  # never an id the file has seen
-        if nodes:
+        if not nodes:
+            return
+        try:
             self._rebuild(nodes)
             self._resume_restored()
+        except Exception:  # a bug, or rows this code cannot read: go on with what was restored
+            log.exception("central: restoring the task trees from %s failed part way", self.c.db_path)
 
     def _rebuild(self, nodes: list[Node]) -> None:
         """The in-memory indexes of restored nodes (id order: parents before children)."""
@@ -1435,4 +1406,6 @@ class TaskLayer:
                 failed.failure.pop("handling", None)
             failed.note("its modules are registered again: failure handling starts" if settled else
                         f"failure handling starts: {self.restore_grace:g} s passed without all its modules")
+            if (failed.failure or {}).get("kind") == RESTART_KIND:  # a module that reconnected may still
+                self._tell_module(failed.module, "kill", failed.id)  # run the old handler: stop it first
             self._handle_failure(failed, at)

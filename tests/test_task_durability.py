@@ -125,6 +125,8 @@ class Cluster:
 
         u = Module(name, connect=self.address, timeout=10).connect()
         self.users.append(u)
+        # central answers pings before its task queryable is declared: wait for that too
+        procs.wait_for(lambda: isinstance(u.tree(), list), 10, "central's task layer to answer")
         return u
 
     def close(self) -> None:
@@ -177,7 +179,8 @@ def test_trees_survive_kill_9_of_central(cluster: Cluster) -> None:
     cluster.spawn("planner", "before", ("dur.trip", "tca.failure.dur.trip"))
     user = cluster.user("user1")
     root = user.expand_goal("dur.trip", label="trip")
-    procs.wait_for(lambda: _bb_value(user, "dur.block.running") is not None, 10, "the block command to run")
+    procs.wait_for(lambda: _bb_value(user, "dur.block.running") is not None and
+                   user.tree(root)[0]["state"] == "planned", 10, "the block command to run, trip expanded")
     kids = user.tree(root)[0]["children"]
     a_id, block_id, c_id = (k["id"] for k in kids)
     cons = [f"end(n{block_id}.achievement) <= start(later.planning)"]
