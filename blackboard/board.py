@@ -252,6 +252,12 @@ class Blackboard:
                 heapq.heappush(self._exp_heap, (rec.expiry, rec.id))
         self._tick()
 
+    @property
+    def connection(self) -> "sqlite3.Connection":
+        """The board's SQLite connection, for components that keep their own tables in the
+        same file and must write inside the board's transactions (central's task store)."""
+        return self._store.conn
+
     def close(self) -> None:
         """Close the file (idempotent)."""
         with self._lock:

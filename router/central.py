@@ -149,23 +149,25 @@ class Central:
         log_conn.execute("PRAGMA synchronous=NORMAL")
         self._log = MessageLog(log_conn)
         self._bb.start()
-        self._decls += [
-            s.declare_queryable("tca/central/msg/*", _direct(self._on_message)),
-            s.declare_queryable("tca/central/ctl/*", _direct(self._gated(self._on_ctl, False))),
-            # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
-            s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
-        ]
-        self._decls.append(s.declare_queryable("tca/central/bb/*", _direct(self._gated(self._bb.on_query, True))))
         from .tasks import TaskLayer
 
         self.tasks = TaskLayer(self)
-        self._decls.append(s.declare_queryable("tca/central/task/*", _direct(self._gated(self._on_task, True))))
+        # Everything a registered module may use is declared before ctl (register, ping), so
+        # that a module (or a readiness probe) that got an answer from ctl finds it all.
+        self._decls += [
+            s.declare_queryable("tca/central/bb/*", _direct(self._gated(self._bb.on_query, True))),
+            s.declare_queryable("tca/central/task/*", _direct(self._gated(self._on_task, True))),
+            s.declare_queryable("tca/central/msg/*", _direct(self._on_message)),
+            # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
+            s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
+        ]
         if os.environ.get("TCA_BENCH_FORWARDER"):
             self._decls.append(s.declare_queryable("tca/central/bench/forward", _direct(self._bench_forward)))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
             self._threads.append(t)
+        self._decls.append(s.declare_queryable("tca/central/ctl/*", _direct(self._gated(self._on_ctl, False))))
         # Last: modules that see this token register (again), so everything must be ready.
         self._decls.append(s.liveliness().declare_token(key_central_alive(self.epoch)))
         log.info("central listening on %s, db %s, epoch %s, access %s", self.listen, self.db_path, self.epoch,

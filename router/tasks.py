@@ -1239,7 +1239,7 @@ class TaskLayer:
         try:
             # The blackboard's own connection (Blackboard has no public accessor for it), so
             # the rows are written in, and commit with, the batch's transaction.
-            self.store = TaskStore(self.board._store.conn)
+            self.store = TaskStore(self.board.connection)
             nodes = self.store.load()
             first_id = max([n.id for n in nodes] + [self.store.largest_point_id()]) + 1
         except (sqlite3.Error, ValueError, TypeError, AttributeError) as e:
