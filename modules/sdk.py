@@ -33,6 +33,8 @@ lowest latency, for short handlers that never block or send messages.
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
 import inspect
 import itertools
 import json
@@ -419,12 +421,9 @@ class Module(TaskAPI):
         req = {"protocol": PROTOCOL_VERSION, "module": self.name, "instance": self.instance,
                "pid": os.getpid(), "lang": self.lang, **part}
         if self._password:  # a secured central: prove the user's password (PROTOCOL.md §14)
-            from hashlib import sha256
-            import hmac
-
             req["user"] = self.user
             req["auth"] = hmac.new(self._password.encode(), f"{self.name}/{self.instance}".encode(),
-                                   sha256).hexdigest()
+                                   hashlib.sha256).hexdigest()
         out = self._ctl("register", req)
         if isinstance(out, dict) and out.get("token"):
             self._token = out["token"]

@@ -188,13 +188,19 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
     assert bat.bb.get("hero.battery.level")["value"] == 80  # reads are open
     with pytest.raises(Exception):
         bat.bb.get("hero.robot.x")  # never written: the denied set changed nothing
-    # the message log has every denial, also when central is not asked
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(secured.db), "--json"],
-                       cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0, r.stderr
-    rows = json.loads(r.stdout)
-    denied = [x for x in rows if x.get("outcome") == "denied"]
-    assert len(denied) >= 4 and all(x["sender"] == "battery" for x in denied)
+    # the message log has every denial (read from the file, as `tca log` does without central;
+    # central writes the log in batches, so wait for it)
+    denied: list[dict] = []
+
+    def logged() -> bool:
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(secured.db), "--json"],
+                           cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        denied[:] = [x for x in json.loads(r.stdout) if x.get("outcome") == "denied"]
+        return len(denied) >= 4
+
+    procs.wait_for(logged, 10, "four denials in the message log")
+    assert all(x["sender"] == "battery" for x in denied)
 
 
 def test_requests_act_for_the_token_not_the_claimed_name(secured: Secured) -> None:
