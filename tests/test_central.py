@@ -91,7 +91,8 @@ def test_sigkill_mid_query_fails_pending(central, module_factory):
         threads = [threading.Thread(target=ask) for _ in range(3)]  # one running, two queued
         for t in threads:
             t.start()
-        procs.wait_for(lambda: _in_flight(m, "adder") >= 1, 10, "the slow query to reach adder")
+        procs.wait_for(lambda: _in_flight(m, "adder") >= 1 and _queued(m, "adder") >= 2, 10,
+                       "one slow query at adder and two queued behind it")
         t0 = time.monotonic()
         p.send_signal(signal.SIGKILL)
         for t in threads:
@@ -105,6 +106,11 @@ def test_sigkill_mid_query_fails_pending(central, module_factory):
 def _in_flight(m, name):
     snap = m._ctl("modules", {})
     return sum(x["in_flight"] for x in snap["modules"] if x["name"] == name)
+
+
+def _queued(m, name):
+    snap = m._ctl("modules", {})
+    return sum(r["queued"] for r in snap["resources"] if r["owner"] == name)
 
 
 def test_resource_capacity_one_serialises_fifo(central, module_factory):

@@ -222,8 +222,9 @@ def test_trees_survive_kill_9_of_central(cluster: Cluster) -> None:
     # new modules register the handlers: the failure handler runs, block is retried, the rest goes on
     cluster.spawn("robot", "ok", ("dur.block",))
     cluster.spawn("planner", "after", ("dur.trip", "tca.failure.dur.trip"))
-    procs.wait_for(lambda: _bb_value(user, "dur.failure.kind") == "central_restarted", 10,
-                   "the failure handler to run")
+    # the handler writes kind, reason, failed one after another: wait for the last
+    procs.wait_for(lambda: _bb_value(user, "dur.failure.failed") is not None, 10, "the failure handler to run")
+    assert _bb_value(user, "dur.failure.kind") == "central_restarted"
     assert _bb_value(user, "dur.failure.failed") == block_id
     assert user.wait(root, timeout=10)["state"] == "achieved"
     assert _bb_value(user, "dur.block.ran") is not None and _bb_value(user, "dur.done.c") is not None
