@@ -8,14 +8,12 @@ Every wait is on a condition with a deadline; every process is stopped on failur
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import secrets
 import signal
 import subprocess
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
@@ -82,8 +80,7 @@ bb_write = ["hero.battery.**"]
         if password is None and self.secured:
             password = self.pw["battery"]
         env = {"TCA_USER": user or "", "TCA_PASSWORD": password or ""}
-        with _environ(env):  # tools.rust.start passes this process's environment on
-            p = rust.rust_battery(self.address, self.tmp / f"{log}.log", args)
+        p = rust.rust_battery(self.address, self.tmp / f"{log}.log", args, env=env)
         self.procs.append(p)
         return p
 
@@ -105,20 +102,6 @@ bb_write = ["hero.battery.**"]
         if self.central is not None:
             procs.stop(self.central)
         procs.close_probes()
-
-
-@contextlib.contextmanager
-def _environ(values: dict[str, str]) -> Iterator[None]:
-    old = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @pytest.fixture

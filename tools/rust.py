@@ -95,15 +95,18 @@ def cargo_test(release: bool = True, timeout: float = 1800.0) -> subprocess.Comp
 
 
 def start(binary: str, address: str, log: str | os.PathLike | None = None, args: Sequence[str] = (),
-          *, release: bool = True) -> subprocess.Popen:
-    """Build, then start ``binary`` of the crate with TCA_CENTRAL=address in a new session
-    (process group), output appended to ``log``. Its stdin is a pipe from this process
-    and it is started with ``--stdin-eof``, so it also exits when this process dies."""
+          *, release: bool = True, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Build, then start ``binary`` of the crate with TCA_CENTRAL=address (and ``env`` on top
+    of this process's environment) in a new session (process group), output appended to
+    ``log``. Its stdin is a pipe from this process and it is started with ``--stdin-eof``,
+    so it also exits when this process dies."""
+    extra = env
     exe = build(release) / binary
     if not exe.is_file():
         raise FileNotFoundError(f"{exe} was not built: no binary {binary!r} in {CRATE}")
     env = dict(os.environ)
     env["TCA_CENTRAL"] = address
+    env.update(extra or {})
     out = open(log, "ab") if log else subprocess.DEVNULL
     try:
         return subprocess.Popen([str(exe), "--stdin-eof", *args], env=env, stdin=subprocess.PIPE,
@@ -119,9 +122,10 @@ def rust_bench_handler(address: str, log: str | os.PathLike | None) -> subproces
     return start("tca-bench-handler", address, log)
 
 
-def rust_battery(address: str, log: str | os.PathLike | None = None, args: Sequence[str] = ()) -> subprocess.Popen:
+def rust_battery(address: str, log: str | os.PathLike | None = None, args: Sequence[str] = (),
+                 env: dict[str, str] | None = None) -> subprocess.Popen:
     """Start the example Rust module `tca-battery` (see modules/rust/src/bin/tca-battery.rs)."""
-    return start("tca-battery", address, log, args)
+    return start("tca-battery", address, log, args, env=env)
 
 
 if __name__ == "__main__":  # python -m tools.rust: build and print the bin dir
