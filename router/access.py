@@ -249,14 +249,8 @@ class AccessPolicy:
             raise Denied(f"module {module!r}: wrong or missing password proof for user {user!r} "
                          "(set TCA_USER/TCA_PASSWORD, or Module(user=, password=))", module=module)
 
-    def user_of(self, module: str) -> ModuleAccess | None:
-        """The policy entry a module name runs under (the first that allows the name)."""
-        for m in self.modules.values():
-            if m.may_run_as(module):
-                return m
-        return None
-
-    def may_write(self, user: str | None, module: str, key: str) -> bool:
+    def may_write(self, user: str | None, key: str) -> bool:
+        """Whether the policy lets ``user`` write blackboard key ``key`` (always, when open)."""
         if not self.enabled:
             return True
         entry = self.modules.get(user) if user else None

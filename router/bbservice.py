@@ -283,14 +283,14 @@ class BlackboardService:
         keys = _written_keys(bb, op, req)
         user = self.central.user_of(who)
         for key in keys:
-            if not self.central.access.may_write(user, who, key):
+            if not self.central.access.may_write(user, key):
                 text = (f"module {who!r} may not write blackboard key {key!r} ({op}): central's access "
                         f"policy ({self.central.access.source}) allows it "
                         f"{', '.join(self.central.access.modules[user].bb_write) or 'no keys'}"
                         if user in self.central.access.modules else
                         f"module {who!r} may not write blackboard key {key!r} ({op}): it has no entry in "
                         "central's access policy")
-                self.central._log_denied(f"bb.{op}", who, text)
+                self.central.log_denied(f"bb.{op}", who, text)
                 raise Denied(text, module=who)
 
     def _handle(self, bb: Blackboard, q: zenoh.Query) -> tuple[zenoh.Query, bytes | None, bytes | None]:

@@ -516,7 +516,7 @@ class Central:
                 raise ValueError("the request body must be a JSON object")
             self.identify(req)
         except Denied as e:
-            self._log_denied(f"task.{op}", str(req.get("_module", "?")), str(e))
+            self.log_denied(f"task.{op}", str(req.get("_module", "?")), str(e))
             query.reply_err(error_payload(e.kind, str(e)))
             query.drop()
             return
@@ -662,7 +662,7 @@ class Central:
             k = self._reply_keys[mdef.name] = self.session.declare_keyexpr(f"tca/central/msg/{mdef.name}")
         return k
 
-    def _log_denied(self, what: str, who: str, text: str) -> None:
+    def log_denied(self, what: str, who: str, text: str) -> None:
         """Write a refusal by the access policy to the message log (outcome ``denied``)."""
         log.warning("denied: %s", text)
         lg = self._log
@@ -756,7 +756,7 @@ class Central:
         try:
             self.access.authenticate(req)
         except Denied as e:
-            self._log_denied("ctl.register", str(name), str(e))
+            self.log_denied("ctl.register", str(name), str(e))
             raise
         reg = self.registry
         info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
