@@ -33,6 +33,7 @@ lowest latency, for short handlers that never block or send messages.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
 import hmac
 import inspect
@@ -45,6 +46,7 @@ import signal
 import threading
 import time
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -69,6 +71,20 @@ _GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central'
 # Oversized payloads (reliability limits): central refuses bodies over its limit (bad_data);
 # the SDK refuses to send them at all (DataError). Same default and env var as central's.
 DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
+
+
+# Modules still connected when the interpreter exits are closed first (atexit): a zenoh
+# callback into Python that arrives after finalization began aborts the whole process.
+_connected: "weakref.WeakSet[Module]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_connected() -> None:
+    for m in list(_connected):
+        try:
+            m.close()
+        except Exception:  # exiting anyway
+            pass
 
 
 def _max_payload() -> int:
@@ -279,9 +295,12 @@ class Module(TaskAPI):
         # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
         self._decls.append(s.declare_queryable(key_handle(self.name),
                                                zenoh.handlers.Callback(self._on_handle, indirect=False)))
-        self._decls.append(s.declare_subscriber(key_control(self.name), self._on_control))
-        self._decls.append(s.liveliness().declare_subscriber(key_central_alive("*"), self._on_central,
-                                                             history=True))
+        # Direct callbacks (they only set flags): an indirect one is a non-daemon thread that
+        # would keep the interpreter from exiting while the module is not closed.
+        self._decls.append(s.declare_subscriber(key_control(self.name),
+                                                zenoh.handlers.Callback(self._on_control, indirect=False)))
+        self._decls.append(s.liveliness().declare_subscriber(
+            key_central_alive("*"), zenoh.handlers.Callback(self._on_central, indirect=False), history=True))
         try:
             self._register_all()
         except BaseException:
@@ -289,6 +308,7 @@ class Module(TaskAPI):
             raise
         self._ensure_workers()
         threading.Thread(target=self._reregister_loop, name=f"{self.name}-reregister", daemon=True).start()
+        _connected.add(self)
         del last
         return self
 
@@ -348,6 +368,7 @@ class Module(TaskAPI):
             return
         self._closed.set()
         self._stop.set()
+        _connected.discard(self)
         for _ in self._workers:
             self._work.put(None)
         if self._session is not None:

@@ -4,6 +4,7 @@ Free loopback ports only (never a fixed port); waits are on conditions with dead
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
@@ -102,6 +103,7 @@ def central_has(address: str, message: str) -> bool:
     return False
 
 
+@atexit.register
 def close_probes() -> None:
     for s in _probe_sessions.values():
         try:
