@@ -110,10 +110,6 @@ def pack_fixed(cls: int, id: int, parent: int = 0, timeout_ms: int = 0, flags: i
                         f"flags {flags}): {e}") from None
 
 
-_TAILS: dict[bytes, tuple[str, str]] = {}  # header tail (sender + name) -> the decoded names
-_MAX_TAILS = 4096
-
-
 def unpack_header(buf: bytes) -> Header:
     """Decode header bytes; raises ValueError with a reason on anything malformed."""
     if len(buf) < _FIXED.size + 2:
@@ -121,20 +117,6 @@ def unpack_header(buf: bytes) -> Header:
     version, cls, flags, mid, parent, timeout_ms = _FIXED.unpack_from(buf)
     if version != PROTOCOL_VERSION:
         raise ValueError(f"protocol version {version} not supported (central speaks {PROTOCOL_VERSION})")
-    if not flags & FLAG_EXT:  # the common case: the tail is one of a few, already checked
-        names = _TAILS.get(buf[_FIXED.size:])
-        if names is not None:
-            return Header(cls, mid, names[0], names[1], parent, timeout_ms, flags, version, b"")
-    h = _unpack_tail(buf, cls, mid, parent, timeout_ms, flags, version)
-    if not flags & FLAG_EXT:
-        if len(_TAILS) >= _MAX_TAILS:
-            _TAILS.clear()
-        _TAILS[bytes(buf[_FIXED.size:])] = (h.sender, h.name)
-    return h
-
-
-def _unpack_tail(buf: bytes, cls: int, mid: int, parent: int, timeout_ms: int, flags: int,
-                 version: int) -> Header:
     at = _FIXED.size
     slen = buf[at]
     sender = buf[at + 1: at + 1 + slen]
