@@ -2,6 +2,8 @@
 # Both install what is missing first (Debian libraries, the .venv with pinned packages).
 PY      := .venv/bin/python
 STAMP   := .venv/.installed
+NATIVE  := router/_native.abi3.so
+NATIVE_SRC := $(wildcard router/native/Cargo.* router/native/src/*.rs modules/rust/Cargo.toml modules/rust/src/*.rs)
 
 .PHONY: demo test setup clean bench
 
@@ -10,17 +12,21 @@ setup: $(STAMP)
 $(STAMP): requirements.lock pyproject.toml tools/setup.sh
 	bash tools/setup.sh
 
-demo: $(STAMP)
+# central's native session (Rust, router/native); without cargo central runs on zenoh-python
+$(NATIVE): $(STAMP) $(NATIVE_SRC)
+	$(PY) -m tools.native
+
+demo: $(STAMP) $(NATIVE)
 	$(PY) -m tools.demo
 
-test: $(STAMP)
+test: $(STAMP) $(NATIVE)
 	$(PY) -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
-bench: $(STAMP)
+bench: $(STAMP) $(NATIVE)
 	.venv/bin/tca bench route --json
 	.venv/bin/tca bench bb --json
 	.venv/bin/tca bench tree --json
 	.venv/bin/tca bench terrain --json
 
 clean:
-	rm -rf .venv .tca
+	rm -rf .venv .tca $(NATIVE)

@@ -223,8 +223,8 @@ def central_address(connect: str | None = None) -> str:
     return connect or os.environ.get("TCA_CENTRAL") or DEFAULT_CENTRAL
 
 
-def _base_config(mode: str) -> zenoh.Config:
-    conf = zenoh.Config()
+def _base_config(mode: str, conf: Any = None) -> Any:
+    conf = zenoh.Config() if conf is None else conf
     conf.insert_json5("mode", json.dumps(mode))
     # tca systems never find each other by multicast: central is named explicitly.
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -243,9 +243,10 @@ def client_config(connect: str | None = None, user: str | None = None,
     return conf
 
 
-def router_config(listen: str) -> zenoh.Config:
-    """Central's session: a zenoh router listening at ``listen``."""
-    conf = _base_config("router")
+def router_config(listen: str, conf: Any = None) -> Any:
+    """Central's session: a zenoh router listening at ``listen``. Fills ``conf`` (anything
+    with ``insert_json5``, such as router.transport.ConfigPairs), else a new zenoh.Config."""
+    conf = _base_config("router", conf)
     conf.insert_json5("listen/endpoints", json.dumps([listen]))
     conf.insert_json5("scouting/gossip/enabled", "false")
     return conf

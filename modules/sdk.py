@@ -33,6 +33,7 @@ lowest latency, for short handlers that never block or send messages.
 """
 from __future__ import annotations
 
+import _thread
 import atexit
 import hashlib
 import hmac
@@ -147,25 +148,38 @@ class _MsgInfo:
 
 
 class Pending:
-    """A message sent without waiting; ``result()`` waits for the answer."""
+    """A message sent without waiting; ``result()`` waits for the answer.
+
+    A bare lock (held until the answer is set) instead of a threading.Event: setting and
+    waiting are one release and one acquire, which matters with many in flight."""
+
+    __slots__ = ("_lock", "_done", "_value", "_error", "_decode")
 
     def __init__(self) -> None:
-        self._ev = threading.Event()
+        self._lock = _thread.allocate_lock()
+        self._lock.acquire()
+        self._done = False
         self._value: Any = None
         self._error: BaseException | None = None
         self._decode: Callable[[bytes], Any] | None = None
 
     def _set(self, value: Any = None, error: BaseException | None = None) -> None:
-        if not self._ev.is_set():
-            self._value, self._error = value, error
-            self._ev.set()
+        if self._done:
+            return
+        self._value, self._error, self._done = value, error, True
+        try:
+            self._lock.release()
+        except RuntimeError:  # set twice at once (reply and end of query): the first won
+            pass
 
     def done(self) -> bool:
-        return self._ev.is_set()
+        return self._done
 
     def result(self, timeout: float | None = None) -> Any:
-        if not self._ev.wait(timeout):
-            raise Timeout("no answer yet")
+        if not self._done:
+            if not self._lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
+                raise Timeout("no answer yet")
+            self._lock.release()  # others may wait too
         if self._error is not None:
             raise self._error
         return self._value

@@ -17,8 +17,6 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any, Callable
 
-import zenoh
-
 from blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
 from blackboard.expr import constraint_keys, is_timepoint
 from modules.errors import Denied, TcaError
@@ -171,7 +169,7 @@ class BlackboardService:
         self._q.put(None)
         self._thread.join(timeout=5)
 
-    def on_query(self, query: zenoh.Query) -> None:
+    def on_query(self, query: Any) -> None:
         """zenoh callback: queue the request for the database thread (never blocks)."""
         self._q.put(query)
 
@@ -227,7 +225,7 @@ class BlackboardService:
                     self._q.put(None)
                     break
                 batch.append(nxt)
-            answers: list[tuple[zenoh.Query, bytes | None, bytes | None]] = []
+            answers: list[tuple[Any, bytes | None, bytes | None]] = []
             try:
                 with bb.atomic():
                     for item in batch:
@@ -293,14 +291,14 @@ class BlackboardService:
                 self.central.log_denied(f"bb.{op}", who, text)
                 raise Denied(text, module=who)
 
-    def _handle(self, bb: Blackboard, q: zenoh.Query) -> tuple[zenoh.Query, bytes | None, bytes | None]:
+    def _handle(self, bb: Blackboard, q: Any) -> tuple[Any, bytes | None, bytes | None]:
         op = str(q.key_expr).rsplit("/", 1)[-1]
         fn = OPS.get(op)
         if fn is None:
             return q, None, error_payload("bad_request", f"unknown blackboard operation {op!r}; "
                                                          f"known: {', '.join(sorted(OPS))}")
         try:
-            req = json.loads(q.payload.to_bytes()) if q.payload is not None else {}
+            req = json.loads(bytes(q.payload)) if q.payload is not None else {}
             if not isinstance(req, dict):
                 raise TypeError("the request body must be a JSON object")
             who = self.central.identify(req)  # Denied without a valid token (secured central)

@@ -12,6 +12,12 @@ database; ``close()`` stops everything. It is a context manager. Central declare
 liveliness token ``tca/central/alive/<epoch>`` (a new epoch each start) once it is
 ready, so modules see it restart and register again.
 
+The session (router/transport.py) is native when the Rust extension router/_native is
+built: then the plain case of a query, inform or broadcast (a handler with a free slot,
+nobody queued, data that fits) is routed in Rust without entering Python, and every
+other message comes to ``_on_message`` here. Python keeps the rules; the lane shares
+each resource's slot counter (``Resource.cell``) and writes the same log rows.
+
 Access (router/access.py): with an access policy, central's router authenticates every
 session (user/password) and applies the policy's ACL; registration needs a password
 proof and yields a session token, and blackboard, task and control requests act for
@@ -32,8 +38,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import zenoh
-
 from modules.errors import DataError, Denied, Refused, TcaError
 from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, key_ctl, pack_fixed, parse_error_payload,
@@ -42,6 +46,7 @@ from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_pay
 from .access import OPEN, AccessPolicy
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
+from .transport import ConfigPairs, open_router
 
 __all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD"]
 
@@ -51,7 +56,6 @@ DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _MSG_PREFIX = "tca/central/msg/"
 _FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handlers run up to an hour)
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
-_NONE = zenoh.ConsolidationMode.NONE
 
 # -- reliability limits (bounded queues with backpressure; oversized payloads) ---------------
 # A message that would make a resource's queue longer than max_queue is refused (kind
@@ -73,12 +77,6 @@ def _limit(value: int | None, env: str, default: int) -> int:
     if value < 1:
         raise ValueError(f"{env.lower().removeprefix('tca_')} must be >= 1, got {value}")
     return value
-
-
-def _direct(fn: Any, drop: Any = None) -> zenoh.handlers.Callback:
-    """Run ``fn`` on zenoh's own thread (no hop to a Python thread): for callbacks that
-    never block. Every callback of central is one of those."""
-    return zenoh.handlers.Callback(fn, drop, indirect=False)
 
 
 @dataclass(eq=False, slots=True)
@@ -106,8 +104,10 @@ class Central:
 
     def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
                  log_data: bool = False, max_queue: int | None = None,
-                 max_payload: int | None = None, access: AccessPolicy | None = None) -> None:
+                 max_payload: int | None = None, access: AccessPolicy | None = None,
+                 native: bool | None = None) -> None:
         self.listen = listen
+        self.native = native  # None: $TCA_NATIVE, else native when built (router/transport.py)
         self.access = access or OPEN
         self.epoch = uuid.uuid4().hex[:12]
         self._tokens: dict[str, tuple[str, str]] = {}  # session token -> (module, user); secured only
@@ -119,7 +119,7 @@ class Central:
         self.registry = Registry()
         self._lock = threading.RLock()
         self._ids = itertools.count(1)
-        self._session: zenoh.Session | None = None
+        self._session: Any = None  # router/transport.py: the native or the zenoh-python session
         self._decls: list[Any] = []
         self._log: MessageLog | None = None
         self._stop = threading.Event()
@@ -127,7 +127,6 @@ class Central:
         self._threads: list[threading.Thread] = []
         self._bb = None  # router.bbservice.BlackboardService
         self.tasks = None  # router.tasks.TaskLayer
-        self._reply_keys: dict[str, Any] = {}
         self.started_at = 0.0
         self.stats = {"received": 0, "forwarded": 0, "errors": 0, "refused_full": 0, "refused_large": 0}
 
@@ -136,13 +135,14 @@ class Central:
         from .bbservice import BlackboardService
 
         self.started_at = time.time()
-        conf = router_config(self.listen)
+        conf = router_config(self.listen, ConfigPairs())
         self._users_file = self.access.apply(conf, Path(os.path.abspath(self.db_path)).parent)
         try:
-            self._session = zenoh.open(conf)
+            self._session = open_router(conf, self.native)
         finally:
             self._forget_users_file()  # zenoh read it at open
         s = self._session
+        self.registry.new_cell = s.new_cell
         self._bb = BlackboardService(self, self.db_path)
         log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
         log_conn.execute("PRAGMA journal_mode=WAL")
@@ -155,23 +155,24 @@ class Central:
         # Everything a registered module may use is declared before ctl (register, ping), so
         # that a module (or a readiness probe) that got an answer from ctl finds it all.
         self._decls += [
-            s.declare_queryable("tca/central/bb/*", _direct(self._gated(self._bb.on_query, True))),
-            s.declare_queryable("tca/central/task/*", _direct(self._gated(self._on_task, True))),
-            s.declare_queryable("tca/central/msg/*", _direct(self._on_message)),
-            # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
-            s.liveliness().declare_subscriber("tca/alive/**", self._on_alive, history=True),
+            s.declare_queryable("tca/central/bb/*", self._gated(self._bb.on_query, True)),
+            s.declare_queryable("tca/central/task/*", self._gated(self._on_task, True)),
+            s.declare_queryable("tca/central/msg/*", self._on_message) if s.lane is None else
+            s.lane.lane_start(self._on_message, self.repump, DEFAULT_TIMEOUT, self.max_payload, self.max_queue,
+                              self.log_data),
+            s.alive_subscriber("tca/alive/**", self._on_alive),
         ]
         if os.environ.get("TCA_BENCH_FORWARDER"):
-            self._decls.append(s.declare_queryable("tca/central/bench/forward", _direct(self._bench_forward)))
+            self._decls.append(s.declare_queryable("tca/central/bench/forward", self._bench_forward))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
             self._threads.append(t)
-        self._decls.append(s.declare_queryable("tca/central/ctl/*", _direct(self._gated(self._on_ctl, False))))
+        self._decls.append(s.declare_queryable("tca/central/ctl/*", self._gated(self._on_ctl, False)))
         # Last: modules that see this token register (again), so everything must be ready.
-        self._decls.append(s.liveliness().declare_token(key_central_alive(self.epoch)))
-        log.info("central listening on %s, db %s, epoch %s, access %s", self.listen, self.db_path, self.epoch,
-                 f"locked down by {self.access.source}" if self.access.enabled else "open")
+        self._decls.append(s.token(key_central_alive(self.epoch)))
+        log.info("central listening on %s, db %s, epoch %s, access %s, %s session", self.listen, self.db_path,
+                 self.epoch, f"locked down by {self.access.source}" if self.access.enabled else "open", s.backend)
         return self
 
     def _forget_users_file(self) -> None:
@@ -216,11 +217,12 @@ class Central:
         self._decls.clear()
         if self._bb is not None:
             self._bb.close()
-        if self._log is not None:
-            self._log.flush()
         if self._session is not None:
             self._session.close()
+            self._drain_lane_log()
             self._session = None
+        if self._log is not None:
+            self._log.flush()
         self._forget_users_file()
 
     def __enter__(self) -> "Central":
@@ -235,19 +237,25 @@ class Central:
             pass
 
     @property
-    def session(self) -> zenoh.Session:
+    def session(self) -> Any:
+        """Central's router session (router/transport.py): ``put``, ``get``, ..."""
         assert self._session is not None, "central is not started"
         return self._session
 
+    @property
+    def backend(self) -> str:
+        """``native`` (the Rust session and fast lane) or ``python`` (zenoh-python)."""
+        return self._session.backend if self._session is not None else "none"
+
     # -- routing: the hot path ------------------------------------------------------------
-    def _on_message(self, query: zenoh.Query) -> None:
+    def _on_message(self, query: Any) -> None:
         t0 = time.perf_counter()
         self.stats["received"] += 1
         att = query.attachment
         pl = query.payload
         if self._too_big(query, pl, att):  # oversized: refused before any other work
             return
-        raw_att = att.to_bytes() if att is not None else b""
+        raw_att = bytes(att) if att is not None else b""
         try:
             header = unpack_header(raw_att)
         except ValueError as e:
@@ -263,7 +271,7 @@ class Central:
                               f"unknown message {header.name!r} from {header.sender!r}: no module defined it",
                               msg=header.name)
             return
-        payload = pl.to_bytes() if pl is not None else b""
+        payload = bytes(pl) if pl is not None else b""
         fmt = mdef.format
         if fmt is not None or payload:
             try:
@@ -323,9 +331,7 @@ class Central:
             else:
                 job.resource = res
                 job.id = next(self._ids)
-                if res.in_use < res.capacity and not res.queue and (
-                        res.reserved_by is None or job.header.sender == res.reserved_by):
-                    res.in_use += 1
+                if (res.reserved_by is None or job.header.sender == res.reserved_by) and res.cell.take_if_free():
                     job.state = "running"
                     start = [job]
                 elif len(res.queue) >= self.max_queue:  # bounded queue: refuse instead of growing
@@ -333,7 +339,7 @@ class Central:
                     res.refused += 1
                     self.stats["refused_full"] += 1
                 else:
-                    res.queue.append(job)
+                    res.enqueue(job)
                     job.state = "queued"
                     start = self._pump(res) if res.in_use < res.capacity else None
         if res is None:
@@ -366,7 +372,7 @@ class Central:
         self.stats["refused_full"] += 1
         return f"the blackboard queue is full ({n} waiting); the limit is {self.max_queue} (TCA_MAX_QUEUE), retry later"
 
-    def _too_big(self, query: zenoh.Query, pl: Any, att: Any) -> bool:
+    def _too_big(self, query: Any, pl: Any, att: Any) -> bool:
         """Refuse (bad_data) a request whose body or attachment exceeds max_payload; True if refused."""
         size = max(len(pl) if pl is not None else 0, len(att) if att is not None else 0)
         if size <= self.max_payload:
@@ -381,7 +387,7 @@ class Central:
 
     def _gated(self, fn: Any, queued: bool) -> Any:
         """``fn`` behind the payload limit (and, if ``queued``, the blackboard queue limit)."""
-        def gate(query: zenoh.Query) -> None:
+        def gate(query: Any) -> None:
             if self._too_big(query, query.payload, query.attachment):
                 return
             full = self._bb_full() if queued else None
@@ -408,7 +414,7 @@ class Central:
         att = job.attachment  # the sender's header goes on unchanged (see PROTOCOL.md)
         self.stats["forwarded"] += 1
 
-        def on_reply(reply: zenoh.Reply, job: Job = job) -> None:
+        def on_reply(reply: Any, job: Job = job) -> None:
             if job.state == "done":
                 return
             ok = reply.ok
@@ -419,7 +425,7 @@ class Central:
                                  f"is {len(ok.payload)} bytes, over the limit of {self.max_payload} bytes "
                                  "(TCA_MAX_PAYLOAD)")
                     return
-                body = ok.payload.to_bytes()
+                body = bytes(ok.payload)
                 job.reply_size = len(body)
                 rfmt = job.mdef.reply_format
                 if job.query is not None and rfmt is not None:
@@ -432,7 +438,7 @@ class Central:
                         return
                 self._finish(job, "ok", None, body)
             else:
-                err = parse_error_payload(reply.err.payload.to_bytes())
+                err = parse_error_payload(bytes(reply.err.payload))
                 kind = err.get("kind", "handler_failed")
                 if kind == "timeout":
                     text = (f"message {job.mdef.name!r} to {job.module!r}: no answer within "
@@ -451,8 +457,8 @@ class Central:
         try:
             # The zenoh timeout is the job's own deadline (plus a grace): zenoh keeps a get's
             # state until its timeout, so a long fixed one made central grow per message (K10).
-            self.session.get(info.key, _direct(on_reply, on_done), payload=job.payload, attachment=att,
-                             timeout=min(remaining, _FORWARD_TIMEOUT) + 0.5, consolidation=_NONE)
+            self.session.get(info.key, on_reply, on_done, payload=job.payload, attachment=att,
+                             timeout=min(remaining, _FORWARD_TIMEOUT) + 0.5)
         except Exception as e:  # zenoh refused (session closing): fail the job, never the router
             self._finish(job, "error", f"message {job.mdef.name!r}: central could not forward to "
                                        f"{job.module!r}: {e}")
@@ -470,13 +476,9 @@ class Central:
             nxt: list[Job] = []
             res = job.resource
             if res is not None and state == "queued":
-                try:
-                    res.queue.remove(job)
-                except ValueError:
-                    pass
+                res.dequeue(job)
             elif res is not None and state == "running":
-                res.in_use -= 1
-                res.handled += 1
+                res.cell.release(True)
                 if res.queue:
                     nxt = self._pump(res)
         q = job.query
@@ -508,10 +510,10 @@ class Central:
         for j in nxt or ():
             self._launch(j)
 
-    def _on_task(self, query: zenoh.Query) -> None:
+    def _on_task(self, query: Any) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
         try:
-            req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
+            req = json.loads(bytes(query.payload)) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise ValueError("the request body must be a JSON object")
             self.identify(req)
@@ -571,15 +573,17 @@ class Central:
             if chosen is not None and chosen in eligible:
                 pick, chosen = chosen, None
             elif len(eligible) >= 2 and not res.deciding and self.registry.handlers.get(DECIDE_PREFIX + res.name):
+                if not res.cell.try_acquire():  # the slot waits for the decision
+                    break
                 res.deciding = True
-                res.in_use += 1  # the slot waits for the decision
                 out.append(self._decision_job(res, eligible))
                 break
             else:
                 pick = eligible[0]
-            res.queue.remove(pick)
+            if not res.cell.try_acquire():  # the fast lane took the free slot meanwhile
+                break
+            res.dequeue(pick)
             pick.state = "running"
-            res.in_use += 1
             out.append(pick)
         return out
 
@@ -625,7 +629,7 @@ class Central:
             reason = f"the decision failed ({error}); FIFO"
         with self._lock:
             res.deciding = False
-            res.in_use -= 1
+            res.cell.release(False)
             chosen = next((j for j in res.queue if j.id == choice), None)
             jobs = self._pump(res, chosen)
         lg = self._log
@@ -657,10 +661,7 @@ class Central:
     def _reply_key(self, mdef: MessageDef) -> Any:
         """The declared key expression tca/central/msg/<name>, for replies (declared once:
         a reply then needs no key parsing)."""
-        k = self._reply_keys.get(mdef.name)
-        if k is None:
-            k = self._reply_keys[mdef.name] = self.session.declare_keyexpr(f"tca/central/msg/{mdef.name}")
-        return k
+        return self.session.reply_key(mdef.name)
 
     def log_denied(self, what: str, who: str, text: str) -> None:
         """Write a refusal by the access policy to the message log (outcome ``denied``)."""
@@ -669,7 +670,7 @@ class Central:
         if lg is not None:
             lg.append((time.time(), "access", what, who, None, "denied", None, 0, 0, 0, text, None))
 
-    def _reply_error(self, query: zenoh.Query, kind: str, text: str, **ctx: Any) -> None:
+    def _reply_error(self, query: Any, kind: str, text: str, **ctx: Any) -> None:
         self.stats["errors"] += 1
         try:
             query.reply_err(error_payload(kind, text, **ctx))
@@ -680,25 +681,26 @@ class Central:
         if lg is not None:
             lg.append((time.time(), "?", ctx.get("msg", "?"), "?", None, kind, None, 0, 0, 0, text, None))
 
-    def _bench_forward(self, query: zenoh.Query) -> None:
+    def _bench_forward(self, query: Any) -> None:
         """`tca bench route` only: the least a Python forwarder in this session can do
         (no header, no checks, no queue, no log), as a floor for the routed figure."""
-        def on_reply(reply: zenoh.Reply) -> None:
+        def on_reply(reply: Any) -> None:
             if reply.ok is not None:
-                query.reply(query.key_expr, reply.ok.payload)
+                query.reply(query.key_expr, bytes(reply.ok.payload))
             else:
-                query.reply_err(reply.err.payload)
+                query.reply_err(bytes(reply.err.payload))
             query.drop()
 
-        self.session.get("bench/raw", _direct(on_reply), payload=query.payload, consolidation=_NONE)
+        pl = query.payload
+        self.session.get("bench/raw", on_reply, payload=bytes(pl) if pl is not None else None)
 
     # -- module presence --------------------------------------------------------------
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        parts = str(sample.key_expr).split("/")
+    def _on_alive(self, key: str, gone: bool) -> None:
+        parts = key.split("/")
         if len(parts) != 4:
             return
         _, _, name, instance = parts
-        if sample.kind == zenoh.SampleKind.DELETE:
+        if gone:
             self.module_gone(name, instance, "its liveliness token was withdrawn (it exited, was killed, or its link to central was lost)")
 
     def module_gone(self, name: str, instance: str | None, why: str) -> None:
@@ -711,10 +713,13 @@ class Central:
             queued = [j for r in self.registry.resources.values() if r.owner == name for j in r.queue]
             for r in self.registry.resources.values():
                 if r.owner == name:
-                    r.queue.clear()
+                    r.set_queue([])
             self.registry.remove_module(name)
             self._tokens.pop(info.token, None)
-        log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending), len(queued))
+            self._sync_routes()
+        lane = self._session.lane if self._session is not None else None
+        fast = lane.module_gone(name, why) if lane is not None else 0
+        log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending) + fast, len(queued))
         for job in pending + queued:
             job.resource = None  # type: ignore[assignment]  # gone with the module: nothing to release
             self._finish(job, "module_died",
@@ -722,10 +727,10 @@ class Central:
                          f"died before answering ({why})")
 
     # -- control operations ---------------------------------------------------------------
-    def _on_ctl(self, query: zenoh.Query) -> None:
+    def _on_ctl(self, query: Any) -> None:
         op = str(query.key_expr).rsplit("/", 1)[-1]
         try:
-            req = json.loads(query.payload.to_bytes()) if query.payload is not None else {}
+            req = json.loads(bytes(query.payload)) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise Refused("the request body must be a JSON object")
             fn = getattr(self, f"_ctl_{op}", None)
@@ -775,6 +780,7 @@ class Central:
             if spec.get("handle", True):
                 reg.bind(name, mdef, spec.get("resource"))
             out.append(mdef.name)
+        self._sync_routes()
         log.info("module %s registered %d message(s)", name, len(out))
         doc: dict[str, Any] = {"ok": True, "module": info.name, "messages": out, "epoch": self.epoch}
         if info.token:
@@ -792,8 +798,42 @@ class Central:
     def _ctl_modules(self, req: dict[str, Any]) -> dict[str, Any]:
         snap = self.registry.snapshot()
         snap["resources"] = [r.to_json() for r in self.registry.resources.values()]
-        snap["stats"] = dict(self.stats)
+        stats: dict[str, Any] = dict(self.stats, backend=self.backend)
+        lane = self._session.lane if self._session is not None else None
+        if lane is not None:  # the fast lane's messages too
+            fast = lane.lane_stats()
+            stats.update(received=fast["received"], forwarded=stats["forwarded"] + fast["forwarded"],
+                         errors=stats["errors"] + fast["errors"], fast=fast["fast"])
+            for m in snap["modules"]:
+                m["in_flight"] += lane.inflight(m["name"])
+        snap["stats"] = stats
         return snap
+
+    def _sync_routes(self) -> None:
+        """Give the fast lane the messages it may route (lock held): each query, inform and
+        broadcast with handlers, their formats, and their handlers' resource cells."""
+        lane = self._session.lane if self._session is not None else None
+        if lane is None:
+            return
+        reg = self.registry
+        routes = []
+        for name, mdef in reg.messages.items():
+            if mdef.cls not in ("query", "inform", "broadcast"):
+                continue
+            targets = []
+            for module in reg.handlers.get(name, []):
+                info = reg.modules.get(module)
+                res = reg.resources.get(info.handles.get(name, module)) if info is not None else None
+                if res is None:
+                    break
+                targets.append((module, info.key, res.cell))
+            else:
+                if targets:
+                    routes.append((name, mdef.cls, mdef.format.text if mdef.format else "",
+                                   mdef.reply_format.text if mdef.reply_format else "", targets))
+        left = lane.set_routes(routes, [(n, reg.formats.text(n)) for n in reg.formats.names()])
+        if left:
+            log.debug("the fast lane leaves %s to Python (formats it does not compile)", ", ".join(left))
 
     def _ctl_unregister(self, req: dict[str, Any]) -> dict[str, Any]:
         name = req["module"]
@@ -814,8 +854,7 @@ class Central:
                     if res.queue and any(j.deadline <= now for j in res.queue):
                         keep = [j for j in res.queue if j.deadline > now]
                         expired += [j for j in res.queue if j.deadline <= now]
-                        res.queue.clear()
-                        res.queue.extend(keep)
+                        res.set_queue(keep)
                 for j in expired:
                     j.state = "expired"  # out of the queue already
             with self._lock:
@@ -844,8 +883,16 @@ class Central:
     def _log_writer(self) -> None:
         while not self._stop.wait(0.2):
             try:
+                self._drain_lane_log()
                 if self._log is not None:
                     self._log.flush()
             except sqlite3.Error as e:
                 log.warning("message log write failed: %s", e)
+
+    def _drain_lane_log(self) -> None:
+        """Move the fast lane's log rows into the message log's buffer."""
+        lane = self._session.lane if self._session is not None else None
+        if lane is not None and self._log is not None:
+            for row in lane.drain_log():
+                self._log.append(row)
 

@@ -9,11 +9,13 @@ import re
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 from modules.errors import FormatError, Refused
 from modules.formats import Format, FormatRegistry
 from modules.protocol import CLASSES, key_handle
+
+from .transport import SlotCell
 
 __all__ = ["MessageDef", "ModuleInfo", "Resource", "Registry", "NAME_RE"]
 
@@ -36,19 +38,68 @@ class MessageDef:
                 "reply_format": self.reply_format_text, "defined_by": self.definer}
 
 
-@dataclass
 class Resource:
-    """A named capacity at central; messages wait in ``queue`` (FIFO) until it is free."""
+    """A named capacity at central; messages wait in ``queue`` (FIFO) until it is free.
 
-    name: str
-    owner: str
-    capacity: int = 1
-    in_use: int = 0
-    queue: deque = field(default_factory=deque)
-    handled: int = 0
-    reserved_by: str | None = None  # while set, only this module's messages start here
-    deciding: bool = False           # a decision handler is choosing the next message
-    refused: int = 0                 # messages refused because the queue was full (bounded queues)
+    ``cell`` counts its slots: capacity, in use, handled, how many wait. The native fast
+    lane (router/native) shares it, so change the queue only through :meth:`enqueue`,
+    :meth:`dequeue` and :meth:`set_queue`, which tell the cell, and take slots through
+    the cell's ``take_if_free`` / ``try_acquire`` / ``release``."""
+
+    __slots__ = ("name", "owner", "cell", "queue", "_reserved_by", "deciding", "refused")
+
+    def __init__(self, name: str, owner: str, capacity: int = 1, cell: Any = None) -> None:
+        self.name = name
+        self.owner = owner
+        self.cell = cell if cell is not None else SlotCell(name, capacity)
+        self.cell.capacity = capacity
+        self.queue: deque = deque()
+        self._reserved_by: str | None = None  # while set, only this module's messages start here
+        self.deciding = False                 # a decision handler is choosing the next message
+        self.refused = 0                      # messages refused because the queue was full
+
+    @property
+    def capacity(self) -> int:
+        return self.cell.capacity
+
+    @capacity.setter
+    def capacity(self, n: int) -> None:
+        self.cell.capacity = n
+
+    @property
+    def in_use(self) -> int:
+        return self.cell.in_use
+
+    @property
+    def handled(self) -> int:
+        return self.cell.handled
+
+    @property
+    def reserved_by(self) -> str | None:
+        return self._reserved_by
+
+    @reserved_by.setter
+    def reserved_by(self, who: str | None) -> None:
+        self._reserved_by = who
+        self.cell.set_reserved(who is not None)
+
+    def enqueue(self, job: Any) -> None:
+        self.queue.append(job)
+        self.cell.set_queued(len(self.queue))
+
+    def dequeue(self, job: Any) -> bool:
+        """Take ``job`` out of the queue; False if it was not in it."""
+        try:
+            self.queue.remove(job)
+        except ValueError:
+            return False
+        self.cell.set_queued(len(self.queue))
+        return True
+
+    def set_queue(self, jobs: list) -> None:
+        self.queue.clear()
+        self.queue.extend(jobs)
+        self.cell.set_queued(len(self.queue))
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "owner": self.owner, "capacity": self.capacity,
@@ -81,7 +132,8 @@ class ModuleInfo:
 class Registry:
     """Modules, messages, formats and resources, with the rules for registering them."""
 
-    def __init__(self) -> None:
+    def __init__(self, new_cell: Callable[[str, int], Any] = SlotCell) -> None:
+        self.new_cell = new_cell  # a resource's slot counter (router/transport.py)
         self.formats = FormatRegistry()
         self.messages: dict[str, MessageDef] = {}
         self.modules: dict[str, ModuleInfo] = {}
@@ -138,7 +190,8 @@ class Registry:
                           "module names must be unique", module=name)
         info = ModuleInfo(name, instance, pid, lang, key=key_handle(name))
         self.modules[name] = info
-        self.resources.setdefault(name, Resource(name, name))
+        if name not in self.resources:
+            self.resources[name] = Resource(name, name, 1, self.new_cell(name, 1))
         return info
 
     def set_resource(self, module: str, name: str, capacity: int) -> Resource:
@@ -149,7 +202,7 @@ class Registry:
         if res is not None and res.owner != module:
             raise Refused(f"module {module!r}: resource {name!r} belongs to {res.owner!r}", module=module)
         if res is None:
-            res = self.resources[name] = Resource(name, module, capacity)
+            res = self.resources[name] = Resource(name, module, capacity, self.new_cell(name, capacity))
         res.capacity = capacity
         return res
 

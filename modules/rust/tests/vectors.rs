@@ -6,7 +6,10 @@ use serde_json::Value;
 use tca::format::Registry;
 
 fn load() -> Value {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../vectors/vectors.json");
+    // The crate's directory as cargo gives it when the test runs, not as it was at
+    // compile time: one target dir serves several checkouts (tools/rust.py).
+    let dir = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string());
+    let path = PathBuf::from(dir).join("../vectors/vectors.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     serde_json::from_str(&text).expect("vectors.json is JSON")
 }

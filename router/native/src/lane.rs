@@ -1,0 +1,638 @@
+//! The fast lane: central's routing of the plain case, natively.
+//!
+//! A message on `tca/central/msg/<name>` is routed here when all of this holds: its
+//! header parses and names the key's message; the routing table (set by Python from
+//! its registry) has the message as a query, inform or broadcast with a handler; its
+//! body fits the message's format; it is within the payload limit; and the resource of
+//! each handler has a free slot with nobody queued and no reservation. Then it goes to
+//! the handler's `tca/handle/<module>` at once, and the handler's answer goes back to
+//! the sender, checked against the reply format, with the same error texts and the same
+//! message-log rows as router/central.py writes. Anything else is handed, untouched, to
+//! Python's `Central._on_message`, which applies the full rules (queues, decisions,
+//! reservations, the task layer, every error reply).
+//!
+//! Slots: a [`Cell`] per resource counts the slots in use and how many messages wait
+//! in Python's queue. The lane takes a slot only when nobody waits; when a fast message
+//! frees a slot and someone waits, it asks Python to pump that queue. Lock order: no
+//! lane lock is ever held while the GIL is taken.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex, OnceLock, RwLock};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use pyo3::exceptions::PyRuntimeError;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyTuple};
+use serde_json::Value;
+use tca::format::{Format, Registry};
+use tca::protocol::{Header, FLAG_LOG_DATA};
+use zenoh::bytes::ZBytes;
+use zenoh::key_expr::KeyExpr;
+use zenoh::query::{ConsolidationMode, Query as ZQuery, Reply as ZReply};
+use zenoh::Wait;
+
+use crate::session::{call_py, empty, Query};
+use crate::text::{error_payload, g3, pyrepr};
+
+pub const MSG_KEYS: &str = "tca/central/msg/*";
+const MSG_PREFIX: &str = "tca/central/msg/";
+
+// -- slots ----------------------------------------------------------------------------
+
+#[derive(Default)]
+struct Slots {
+    capacity: u32,
+    in_use: u32,
+    queued: u32,
+    reserved: bool,
+    handled: u64,
+}
+
+/// A resource's slots: capacity, in use, how many wait in Python's queue.
+pub struct Cell {
+    name: String,
+    s: Mutex<Slots>,
+}
+
+impl Cell {
+    /// The fast lane's claim: a slot when one is free, nobody waits and nobody reserved it.
+    fn take_fast(&self) -> bool {
+        let mut s = self.s.lock().unwrap();
+        if !s.reserved && s.queued == 0 && s.in_use < s.capacity {
+            s.in_use += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Give a slot back; true if messages wait in Python's queue.
+    fn release(&self, handled: bool) -> bool {
+        let mut s = self.s.lock().unwrap();
+        s.in_use = s.in_use.saturating_sub(1);
+        if handled {
+            s.handled += 1;
+        }
+        s.queued > 0
+    }
+
+    fn queued(&self) -> u32 {
+        self.s.lock().unwrap().queued
+    }
+}
+
+/// Python's handle on a [`Cell`] (router/registry.py `Resource.cell`).
+#[pyclass(module = "router._native", frozen)]
+pub struct ResourceCell(pub Arc<Cell>);
+
+impl ResourceCell {
+    pub fn new(name: String, capacity: u32) -> Self {
+        ResourceCell(Arc::new(Cell { name, s: Mutex::new(Slots { capacity, ..Slots::default() }) }))
+    }
+}
+
+#[pymethods]
+impl ResourceCell {
+    /// Take a slot if one is free and nobody waits (the reservation is Python's to check).
+    fn take_if_free(&self) -> bool {
+        let mut s = self.0.s.lock().unwrap();
+        if s.queued == 0 && s.in_use < s.capacity {
+            s.in_use += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Take a slot if one is free (for a message leaving the queue).
+    fn try_acquire(&self) -> bool {
+        let mut s = self.0.s.lock().unwrap();
+        if s.in_use < s.capacity {
+            s.in_use += 1;
+            true
+        } else {
+            false
+        }
+    }
+
+    /// Give a slot back (`handled`: a message finished on it); true if any wait.
+    #[pyo3(signature = (handled=true))]
+    fn release(&self, handled: bool) -> bool {
+        self.0.release(handled)
+    }
+
+    /// How many messages wait in Python's queue of this resource.
+    fn set_queued(&self, n: u32) {
+        self.0.s.lock().unwrap().queued = n;
+    }
+
+    /// Whether a module reserved the resource (the fast lane then stays off it).
+    fn set_reserved(&self, on: bool) {
+        self.0.s.lock().unwrap().reserved = on;
+    }
+
+    #[getter]
+    fn name(&self) -> &str {
+        &self.0.name
+    }
+
+    #[getter]
+    fn in_use(&self) -> u32 {
+        self.0.s.lock().unwrap().in_use
+    }
+
+    #[getter]
+    fn queued(&self) -> u32 {
+        self.0.queued()
+    }
+
+    #[getter]
+    fn handled(&self) -> u64 {
+        self.0.s.lock().unwrap().handled
+    }
+
+    #[getter]
+    fn get_capacity(&self) -> u32 {
+        self.0.s.lock().unwrap().capacity
+    }
+
+    #[setter]
+    fn set_capacity(&self, n: u32) {
+        self.0.s.lock().unwrap().capacity = n;
+    }
+}
+
+// -- the routing table ------------------------------------------------------------------
+
+struct Target {
+    module: String,
+    key: KeyExpr<'static>,
+    cell: Arc<Cell>,
+}
+
+struct Route {
+    name: String,
+    cls: String,
+    fmt: Option<Arc<Format>>,
+    rfmt: Option<Arc<Format>>,
+    rfmt_text: String,
+    reply_key: KeyExpr<'static>,
+    targets: Vec<Target>,
+}
+
+// -- jobs ---------------------------------------------------------------------------------
+
+/// One delivery of a fast message to one handler.
+struct Job {
+    id: u64,
+    route: Arc<Route>,
+    target: usize,
+    query: Mutex<Option<ZQuery>>,
+    sender: String,
+    parent: u64,
+    keep_data: bool,
+    payload: ZBytes,
+    attachment: ZBytes,
+    received: f64,
+    t0: Instant,
+    timeout: Duration,
+    done: AtomicBool,
+}
+
+impl Job {
+    fn target(&self) -> &Target {
+        &self.route.targets[self.target]
+    }
+}
+
+enum Work {
+    NoReply(Arc<Job>),
+    Repump(String),
+}
+
+pub struct LaneConfig {
+    pub fallback: PyObject,
+    pub repump: PyObject,
+    pub default_timeout: Duration,
+    pub max_payload: usize,
+    pub max_queue: usize,
+    pub log_data: bool,
+}
+
+type Row = (f64, String, String, String, String, String, f64, usize, usize, u64, Option<String>, Option<Vec<u8>>);
+
+#[derive(Default)]
+struct Stats {
+    received: AtomicU64,
+    fast: AtomicU64,
+    slow: AtomicU64,
+    forwarded: AtomicU64,
+    errors: AtomicU64,
+}
+
+pub struct Lane {
+    pub open: Arc<AtomicBool>,
+    session: zenoh::Session,
+    cfg: OnceLock<LaneConfig>,
+    routes: RwLock<Arc<HashMap<String, Arc<Route>>>>,
+    inflight: Mutex<HashMap<String, HashMap<u64, Arc<Job>>>>,
+    ids: AtomicU64,
+    log: Mutex<Vec<Row>>,
+    stats: Stats,
+    work: Mutex<Option<mpsc::Sender<Work>>>,
+}
+
+fn now_unix() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+impl Lane {
+    pub fn new(session: zenoh::Session) -> Arc<Lane> {
+        Arc::new(Lane {
+            open: Arc::new(AtomicBool::new(true)),
+            session,
+            cfg: OnceLock::new(),
+            routes: RwLock::new(Arc::new(HashMap::new())),
+            inflight: Mutex::new(HashMap::new()),
+            ids: AtomicU64::new(1),
+            log: Mutex::new(Vec::new()),
+            stats: Stats::default(),
+            work: Mutex::new(None),
+        })
+    }
+
+    pub fn configure(self: &Arc<Self>, cfg: LaneConfig) -> PyResult<()> {
+        self.cfg.set(cfg).map_err(|_| PyRuntimeError::new_err("the fast lane is already started"))?;
+        // The worker: finishing a message whose get ended without a reply (that may
+        // happen inside zenoh's teardown of a dead link, where calling zenoh is unsafe),
+        // and asking Python to pump a queue (never from zenoh's thread with a lock held).
+        let (tx, rx) = mpsc::channel::<Work>();
+        *self.work.lock().unwrap() = Some(tx);
+        let lane = Arc::downgrade(self);
+        std::thread::Builder::new()
+            .name("tca-lane".into())
+            .spawn(move || {
+                while let Ok(w) = rx.recv() {
+                    let Some(lane) = lane.upgrade() else { break };
+                    match w {
+                        Work::NoReply(job) => lane.no_reply(&job),
+                        Work::Repump(res) => {
+                            if let Some(cfg) = lane.cfg.get() {
+                                call_py(&lane.open, |py| cfg.repump.call1(py, (res,)).map(|_| ()));
+                            }
+                        }
+                    }
+                }
+            })
+            .map_err(|e| PyRuntimeError::new_err(format!("the fast lane could not start its thread: {e}")))?;
+        Ok(())
+    }
+
+    pub fn close(&self) {
+        self.open.store(false, Ordering::Release);
+        self.work.lock().unwrap().take(); // ends the worker
+    }
+
+    fn post(&self, w: Work) {
+        if let Some(tx) = self.work.lock().unwrap().as_ref() {
+            let _ = tx.send(w);
+        }
+    }
+
+    pub fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
+                      formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
+        let mut reg = Registry::new();
+        for (name, text) in &formats {
+            let _ = reg.define(name, text); // one that fails leaves its users to Python
+        }
+        let mut table = HashMap::new();
+        let mut left = Vec::new();
+        for (name, cls, ftext, rtext, targets) in routes {
+            let mut compile = |t: &str| -> Result<Option<Arc<Format>>, ()> {
+                if t.trim().is_empty() { Ok(None) } else { reg.compile(t).map(Some).map_err(|_| ()) }
+            };
+            let (Ok(fmt), Ok(rfmt)) = (compile(&ftext), compile(&rtext)) else {
+                left.push(name);
+                continue;
+            };
+            let reply_key = KeyExpr::try_from(format!("{MSG_PREFIX}{name}"))
+                .map_err(|e| PyRuntimeError::new_err(format!("message {name:?}: bad key: {e}")))?;
+            let mut ts = Vec::with_capacity(targets.len());
+            for (module, key, cell) in targets {
+                let key = KeyExpr::try_from(key).map_err(|e| PyRuntimeError::new_err(format!("module {module:?}: bad key: {e}")))?;
+                ts.push(Target { module, key, cell: cell.get().0.clone() });
+            }
+            if ts.is_empty() {
+                continue;
+            }
+            table.insert(name.clone(), Arc::new(Route { name, cls, fmt, rfmt, rfmt_text: rtext, reply_key, targets: ts }));
+        }
+        *self.routes.write().unwrap() = Arc::new(table);
+        Ok(left)
+    }
+
+    // -- the way in ---------------------------------------------------------------------
+
+    pub fn on_msg(self: &Arc<Self>, q: ZQuery) {
+        self.stats.received.fetch_add(1, Ordering::Relaxed);
+        if let Some(q) = self.route_fast(q) {
+            self.stats.slow.fetch_add(1, Ordering::Relaxed);
+            if let Some(cfg) = self.cfg.get() {
+                call_py(&self.open, |py| {
+                    let obj = Py::new(py, Query::new(q))?;
+                    cfg.fallback.call1(py, (obj,)).map(|_| ())
+                });
+            }
+        } else {
+            self.stats.fast.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
+    /// Route `q` natively; gives it back (Some) when Python must handle it.
+    fn route_fast(self: &Arc<Self>, q: ZQuery) -> Option<ZQuery> {
+        let Some(cfg) = self.cfg.get() else { return Some(q) };
+        let Some(attachment) = q.attachment().cloned() else { return Some(q) };
+        let payload = q.payload().cloned().unwrap_or_else(empty);
+        if attachment.len() > cfg.max_payload || payload.len() > cfg.max_payload {
+            return Some(q);
+        }
+        let header = match Header::unpack(&attachment.to_bytes()) {
+            Ok(h) => h,
+            Err(_) => return Some(q),
+        };
+        if q.key_expr().as_str().strip_prefix(MSG_PREFIX) != Some(header.name.as_str()) {
+            return Some(q);
+        }
+        let route = {
+            let table = self.routes.read().unwrap();
+            match table.get(&header.name) {
+                Some(r) => r.clone(),
+                None => return Some(q),
+            }
+        };
+        let fits = match &route.fmt {
+            None => payload.is_empty(),
+            Some(f) => f.decode(&payload.to_bytes()).is_ok(),
+        };
+        if !fits {
+            return Some(q);
+        }
+        let broadcast = match route.cls.as_str() {
+            "query" | "inform" => false,
+            "broadcast" => true,
+            _ => return Some(q),
+        };
+        let n = if broadcast { route.targets.len() } else { 1 };
+        if route.cls != "query" && route.targets[..n].iter().any(|t| t.cell.queued() as usize >= cfg.max_queue) {
+            return Some(q); // a full queue: Python refuses (or drops the full copies)
+        }
+        let mut taken = 0;
+        while taken < n && route.targets[taken].cell.take_fast() {
+            taken += 1;
+        }
+        if taken < n {
+            for t in &route.targets[..taken] {
+                if t.cell.release(false) {
+                    self.post(Work::Repump(t.cell.name.clone()));
+                }
+            }
+            return Some(q);
+        }
+        let timeout = if header.timeout_ms > 0 { Duration::from_millis(header.timeout_ms as u64) } else { cfg.default_timeout };
+        let (received, t0) = (now_unix(), Instant::now());
+        let keep_data = cfg.log_data || header.flags & FLAG_LOG_DATA != 0;
+        let query = if route.cls == "query" {
+            Some(q)
+        } else {
+            // inform, broadcast: accepted now
+            let _ = q.reply(q.key_expr().clone(), empty()).wait();
+            drop(q);
+            None
+        };
+        let mut query = query;
+        for target in 0..n {
+            let job = Arc::new(Job {
+                id: self.ids.fetch_add(1, Ordering::Relaxed),
+                route: route.clone(),
+                target,
+                query: Mutex::new(query.take()),
+                sender: header.sender.clone(),
+                parent: header.parent,
+                keep_data,
+                payload: payload.clone(),
+                attachment: attachment.clone(),
+                received,
+                t0,
+                timeout,
+                done: AtomicBool::new(false),
+            });
+            self.forward(job);
+        }
+        None
+    }
+
+    fn forward(self: &Arc<Self>, job: Arc<Job>) {
+        let t = job.target();
+        self.inflight.lock().unwrap().entry(t.module.clone()).or_default().insert(job.id, job.clone());
+        self.stats.forwarded.fetch_add(1, Ordering::Relaxed);
+        struct Done(Arc<Lane>, Arc<Job>);
+        impl Drop for Done {
+            fn drop(&mut self) {
+                if !self.1.done.load(Ordering::Acquire) {
+                    self.0.post(Work::NoReply(self.1.clone()));
+                }
+            }
+        }
+        let done = Done(self.clone(), job.clone());
+        let (lane, j) = (self.clone(), job.clone());
+        let r = self
+            .session
+            .get(&t.key)
+            .payload(job.payload.clone())
+            .attachment(job.attachment.clone())
+            .consolidation(ConsolidationMode::None)
+            .timeout(job.timeout)
+            .callback(move |r: ZReply| {
+                let _keep = &done;
+                lane.on_reply(&j, r);
+            })
+            .wait();
+        if let Err(e) = r {
+            let text = format!("message {}: central could not forward to {}: {e}", pyrepr(&job.route.name), pyrepr(&t.module));
+            self.finish(&job, "error", Some(text), None, None);
+        }
+    }
+
+    // -- the way back -------------------------------------------------------------------
+
+    fn on_reply(self: &Arc<Self>, job: &Arc<Job>, r: ZReply) {
+        if job.done.load(Ordering::Acquire) {
+            return;
+        }
+        let Some(cfg) = self.cfg.get() else { return };
+        let (name, module) = (pyrepr(&job.route.name), pyrepr(&job.target().module));
+        match r.result() {
+            Ok(sample) => {
+                let body = sample.payload();
+                if body.len() > cfg.max_payload {
+                    let text = format!("message {name}: the reply of {module} is {} bytes, over the limit of {} bytes \
+                                        (TCA_MAX_PAYLOAD)", body.len(), cfg.max_payload);
+                    self.finish(job, "handler_failed", Some(text), None, None);
+                    return;
+                }
+                let wants = job.query.lock().unwrap().is_some();
+                if let (true, Some(rf)) = (wants, &job.route.rfmt) {
+                    if let Err(e) = rf.decode(&body.to_bytes()) {
+                        let text = format!("message {name}: the reply of {module} does not fit reply format {}: {e}",
+                                           pyrepr(&job.route.rfmt_text));
+                        self.finish(job, "handler_failed", Some(text), None, None);
+                        return;
+                    }
+                }
+                self.finish(job, "ok", None, Some(body.clone()), None);
+            }
+            Err(e) => {
+                let raw = e.payload().to_bytes();
+                let (mut kind, message, data) = parse_error(&raw);
+                let text = if kind == "timeout" {
+                    format!("message {name} to {module}: no answer within {} s", g3(job.timeout.as_secs_f64()))
+                } else {
+                    if kind == "error" {
+                        kind = "handler_failed".into();
+                    }
+                    format!("message {name}: handler {module} failed: {message}")
+                };
+                self.finish(job, &kind, Some(text), None, data);
+            }
+        }
+    }
+
+    /// The get ended without a reply: the deadline passed, or the handler went away.
+    fn no_reply(self: &Arc<Self>, job: &Arc<Job>) {
+        if job.done.load(Ordering::Acquire) {
+            return;
+        }
+        let (name, module) = (pyrepr(&job.route.name), pyrepr(&job.target().module));
+        if job.t0.elapsed() + Duration::from_millis(20) >= job.timeout {
+            let text = format!("message {name} to {module}: no answer within {} s", g3(job.timeout.as_secs_f64()));
+            self.finish(job, "timeout", Some(text), None, None);
+        } else {
+            let text = format!("message {name} from {}: handler module {module} did not answer (it exited or was killed)",
+                               pyrepr(&job.sender));
+            self.finish(job, "module_died", Some(text), None, None);
+        }
+    }
+
+    /// Answer the sender, free the slot, log; once per job.
+    fn finish(self: &Arc<Self>, job: &Arc<Job>, outcome: &str, error: Option<String>, body: Option<ZBytes>,
+              data: Option<Value>) {
+        if job.done.swap(true, Ordering::AcqRel) {
+            return;
+        }
+        let t = job.target();
+        if let Some(m) = self.inflight.lock().unwrap().get_mut(&t.module) {
+            m.remove(&job.id);
+        }
+        let waiting = t.cell.release(true);
+        let reply_size = body.as_ref().map_or(0, |b| b.len());
+        if let Some(q) = job.query.lock().unwrap().take() {
+            let _ = if outcome == "ok" {
+                q.reply(job.route.reply_key.clone(), body.unwrap_or_else(empty)).wait()
+            } else {
+                let text = error.as_deref().unwrap_or(outcome);
+                q.reply_err(error_payload(outcome, text, &job.route.name, &t.module, data.as_ref())).wait()
+            };
+        }
+        if outcome != "ok" {
+            self.stats.errors.fetch_add(1, Ordering::Relaxed);
+        }
+        let data_bytes = if job.keep_data { Some(job.payload.to_bytes().into_owned()) } else { None };
+        self.log.lock().unwrap().push((
+            job.received,
+            job.route.cls.clone(),
+            job.route.name.clone(),
+            job.sender.clone(),
+            t.module.clone(),
+            outcome.to_string(),
+            job.t0.elapsed().as_secs_f64() * 1000.0,
+            job.payload.len(),
+            reply_size,
+            job.parent,
+            error,
+            data_bytes,
+        ));
+        if waiting {
+            self.post(Work::Repump(t.cell.name.clone()));
+        }
+    }
+
+    // -- for Python ----------------------------------------------------------------------
+
+    pub fn module_gone(self: &Arc<Self>, module: &str, why: &str) -> usize {
+        let jobs: Vec<Arc<Job>> = self.inflight.lock().unwrap().remove(module).map(|m| m.into_values().collect()).unwrap_or_default();
+        for job in &jobs {
+            let text = format!("message {} from {}: handler module {} died before answering ({why})",
+                               pyrepr(&job.route.name), pyrepr(&job.sender), pyrepr(module));
+            self.finish(job, "module_died", Some(text), None, None);
+        }
+        jobs.len()
+    }
+
+    pub fn inflight(&self, module: &str) -> usize {
+        self.inflight.lock().unwrap().get(module).map_or(0, |m| m.len())
+    }
+
+    pub fn drain_log<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, PyTuple>>> {
+        let rows = std::mem::take(&mut *self.log.lock().unwrap());
+        rows.into_iter()
+            .map(|(ts, cls, name, sender, module, outcome, ms, size, rsize, parent, error, data)| {
+                let data = data.map(|d| PyBytes::new(py, &d));
+                PyTuple::new(py, [
+                    ts.into_pyobject(py)?.into_any(),
+                    cls.into_pyobject(py)?.into_any(),
+                    name.into_pyobject(py)?.into_any(),
+                    sender.into_pyobject(py)?.into_any(),
+                    module.into_pyobject(py)?.into_any(),
+                    outcome.into_pyobject(py)?.into_any(),
+                    ms.into_pyobject(py)?.into_any(),
+                    size.into_pyobject(py)?.into_any(),
+                    rsize.into_pyobject(py)?.into_any(),
+                    parent.into_pyobject(py)?.into_any(),
+                    error.into_pyobject(py)?.into_any(),
+                    data.into_pyobject(py)?.into_any(),
+                ])
+            })
+            .collect()
+    }
+
+    pub fn stats(&self) -> HashMap<&'static str, u64> {
+        let s = &self.stats;
+        HashMap::from([
+            ("received", s.received.load(Ordering::Relaxed)),
+            ("fast", s.fast.load(Ordering::Relaxed)),
+            ("slow", s.slow.load(Ordering::Relaxed)),
+            ("forwarded", s.forwarded.load(Ordering::Relaxed)),
+            ("errors", s.errors.load(Ordering::Relaxed)),
+        ])
+    }
+}
+
+/// An error reply's kind, message and data, as modules.protocol.parse_error_payload.
+fn parse_error(raw: &[u8]) -> (String, String, Option<Value>) {
+    if let Ok(Value::Object(doc)) = serde_json::from_slice::<Value>(raw) {
+        if let Some(kind) = doc.get("kind") {
+            let kind = kind.as_str().map(str::to_string).unwrap_or_else(|| kind.to_string());
+            let message = match doc.get("message") {
+                Some(Value::String(s)) => s.clone(),
+                Some(v) => v.to_string(),
+                None => String::new(),
+            };
+            return (kind, message, doc.get("data").cloned());
+        }
+    }
+    let text = String::from_utf8_lossy(raw).to_string();
+    let kind = if text.trim().eq_ignore_ascii_case("timeout") { "timeout" } else { "error" };
+    (kind.into(), text, None)
+}

@@ -1,0 +1,358 @@
+//! The zenoh operations central's Python code uses, on the one router session.
+//!
+//! The names follow zenoh-python (`declare_queryable`, `get`, `put`, `reply`,
+//! `reply_err`, `drop`, `undeclare`) so that router/transport.py can offer either this
+//! session or a zenoh-python one behind the same methods. Every call that may wait on
+//! zenoh releases the GIL; every callback into Python checks first that the session is
+//! still open (a callback into a finalizing interpreter aborts the process).
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use pyo3::exceptions::PyRuntimeError;
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+use zenoh::bytes::ZBytes;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Subscriber;
+use zenoh::query::{ConsolidationMode, Query as ZQuery, Queryable, Reply as ZReply};
+use zenoh::sample::{Sample as ZSample, SampleKind};
+use zenoh::Wait;
+
+use crate::lane::{Lane, LaneConfig, ResourceCell};
+
+pub(crate) fn zerr(what: &str, e: impl std::fmt::Display) -> PyErr {
+    PyRuntimeError::new_err(format!("central's native zenoh session: {what}: {e}"))
+}
+
+/// Run `f` with the GIL from a zenoh thread, unless the session is closed (or Python is
+/// gone). An exception in `f` is printed, never propagated into zenoh.
+pub(crate) fn call_py(open: &AtomicBool, f: impl FnOnce(Python<'_>) -> PyResult<()>) {
+    if !open.load(Ordering::Acquire) || unsafe { pyo3::ffi::Py_IsInitialized() } == 0 {
+        return;
+    }
+    Python::with_gil(|py| {
+        if let Err(e) = f(py) {
+            e.print(py);
+        }
+    });
+}
+
+/// A query that arrived at one of central's queryables (zenoh-python's `Query`).
+#[pyclass(module = "router._native", frozen)]
+pub struct Query {
+    q: Mutex<Option<ZQuery>>,
+    key: String,
+    payload: Option<Vec<u8>>,
+    attachment: Option<Vec<u8>>,
+}
+
+impl Query {
+    pub(crate) fn new(q: ZQuery) -> Self {
+        let key = q.key_expr().as_str().to_string();
+        let payload = q.payload().map(|p| p.to_bytes().into_owned());
+        let attachment = q.attachment().map(|a| a.to_bytes().into_owned());
+        Query { q: Mutex::new(Some(q)), key, payload, attachment }
+    }
+}
+
+#[pymethods]
+impl Query {
+    #[getter]
+    fn key_expr(&self) -> &str {
+        &self.key
+    }
+
+    #[getter]
+    fn payload<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyBytes>> {
+        self.payload.as_ref().map(|p| PyBytes::new(py, p))
+    }
+
+    #[getter]
+    fn attachment<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyBytes>> {
+        self.attachment.as_ref().map(|a| PyBytes::new(py, a))
+    }
+
+    /// Answer with `payload` on `key`.
+    fn reply(&self, py: Python<'_>, key: &str, payload: &[u8]) -> PyResult<()> {
+        let (key, body) = (key.to_string(), payload.to_vec());
+        py.allow_threads(|| match self.q.lock().unwrap().as_ref() {
+            Some(q) => q.reply(key, body).wait().map_err(|e| zerr("reply", e)),
+            None => Err(PyRuntimeError::new_err("the query was already finished (drop() was called)")),
+        })
+    }
+
+    /// Answer with an error whose body is `payload`.
+    fn reply_err(&self, py: Python<'_>, payload: &[u8]) -> PyResult<()> {
+        let body = payload.to_vec();
+        py.allow_threads(|| match self.q.lock().unwrap().as_ref() {
+            Some(q) => q.reply_err(body).wait().map_err(|e| zerr("reply_err", e)),
+            None => Err(PyRuntimeError::new_err("the query was already finished (drop() was called)")),
+        })
+    }
+
+    /// Finish the query: the sender sees no further replies.
+    fn drop(&self, py: Python<'_>) {
+        let q = self.q.lock().unwrap().take();
+        py.allow_threads(move || drop(q));
+    }
+}
+
+/// One reply to a `get` (zenoh-python's `Reply`): `ok` or `err`, each with `payload`.
+#[pyclass(module = "router._native", frozen)]
+pub struct Reply {
+    ok: Option<(String, Vec<u8>)>,
+    err: Option<Vec<u8>>,
+}
+
+/// A sample: `payload` bytes and its `key_expr`.
+#[pyclass(module = "router._native", frozen)]
+pub struct Sample {
+    #[pyo3(get)]
+    key_expr: String,
+    body: Vec<u8>,
+}
+
+#[pymethods]
+impl Sample {
+    #[getter]
+    fn payload<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        PyBytes::new(py, &self.body)
+    }
+}
+
+#[pymethods]
+impl Reply {
+    #[getter]
+    fn ok(&self) -> Option<Sample> {
+        self.ok.as_ref().map(|(k, b)| Sample { key_expr: k.clone(), body: b.clone() })
+    }
+
+    #[getter]
+    fn err(&self) -> Option<Sample> {
+        self.err.as_ref().map(|b| Sample { key_expr: String::new(), body: b.clone() })
+    }
+}
+
+impl Reply {
+    fn new(r: ZReply) -> Self {
+        match r.result() {
+            Ok(s) => Reply { ok: Some((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())), err: None },
+            Err(e) => Reply { ok: None, err: Some(e.payload().to_bytes().into_owned()) },
+        }
+    }
+}
+
+enum Decl {
+    Queryable(Queryable<()>),
+    Token(LivelinessToken),
+    Subscriber(Subscriber<()>),
+}
+
+/// Something declared on the session; `undeclare()` withdraws it.
+#[pyclass(module = "router._native", frozen)]
+pub struct Declared(Mutex<Option<Decl>>);
+
+#[pymethods]
+impl Declared {
+    fn undeclare(&self, py: Python<'_>) -> PyResult<()> {
+        let d = self.0.lock().unwrap().take();
+        py.allow_threads(move || match d {
+            Some(Decl::Queryable(q)) => q.undeclare().wait(),
+            Some(Decl::Token(t)) => t.undeclare().wait(),
+            Some(Decl::Subscriber(s)) => s.undeclare().wait(),
+            None => Ok(()),
+        })
+        .map_err(|e| zerr("undeclare", e))
+    }
+}
+
+/// Central's router session (see the module docs).
+#[pyclass(module = "router._native", frozen)]
+pub struct Session {
+    s: zenoh::Session,
+    lane: Arc<Lane>,
+}
+
+#[pymethods]
+impl Session {
+    /// Open a session from zenoh config `(path, json5 value)` pairs, as
+    /// `zenoh.Config.insert_json5` takes them.
+    #[staticmethod]
+    fn open(py: Python<'_>, pairs: Vec<(String, String)>) -> PyResult<Session> {
+        let mut conf = zenoh::Config::default();
+        for (k, v) in &pairs {
+            conf.insert_json5(k, v).map_err(|e| zerr(&format!("config {k} = {v}"), e))?;
+        }
+        let s = py.allow_threads(|| zenoh::open(conf).wait()).map_err(|e| zerr("open", e))?;
+        let lane = Lane::new(s.clone());
+        Ok(Session { s, lane })
+    }
+
+    /// Declare a queryable on `key`; `callback(query)` runs on zenoh's thread.
+    fn declare_queryable(&self, py: Python<'_>, key: String, callback: PyObject) -> PyResult<Declared> {
+        let open = self.lane.open.clone();
+        let q = py
+            .allow_threads(|| {
+                self.s
+                    .declare_queryable(key)
+                    .callback(move |q: ZQuery| {
+                        call_py(&open, |py| {
+                            let obj = Py::new(py, Query::new(q))?;
+                            callback.call1(py, (obj,))?;
+                            Ok(())
+                        })
+                    })
+                    .wait()
+            })
+            .map_err(|e| zerr("declare_queryable", e))?;
+        Ok(Declared(Mutex::new(Some(Decl::Queryable(q)))))
+    }
+
+    /// Send a query: `on_reply(reply)` for each reply, then `on_done()` when it ends.
+    #[pyo3(signature = (key, on_reply, on_done=None, payload=None, attachment=None, timeout=10.0))]
+    #[allow(clippy::too_many_arguments)]
+    fn get(&self, py: Python<'_>, key: String, on_reply: PyObject, on_done: Option<PyObject>,
+           payload: Option<&[u8]>, attachment: Option<&[u8]>, timeout: f64) -> PyResult<()> {
+        struct Done(Option<PyObject>, Arc<AtomicBool>);
+        impl Drop for Done {
+            fn drop(&mut self) {
+                if let Some(cb) = self.0.take() {
+                    call_py(&self.1, |py| cb.call0(py).map(|_| ()));
+                }
+            }
+        }
+        let open = self.lane.open.clone();
+        let done = Done(on_done, open.clone());
+        let body = payload.map(|p| p.to_vec());
+        let att = attachment.map(|a| a.to_vec());
+        let timeout = Duration::from_secs_f64(timeout.clamp(0.001, 86_400.0));
+        py.allow_threads(|| {
+            let mut g = self.s.get(key).consolidation(ConsolidationMode::None).timeout(timeout);
+            if let Some(b) = body {
+                g = g.payload(b);
+            }
+            if let Some(a) = att {
+                g = g.attachment(a);
+            }
+            g.callback(move |r: ZReply| {
+                let _keep = &done;
+                call_py(&open, |py| {
+                    let obj = Py::new(py, Reply::new(r))?;
+                    on_reply.call1(py, (obj,))?;
+                    Ok(())
+                })
+            })
+            .wait()
+        })
+        .map_err(|e| zerr("get", e))
+    }
+
+    /// Publish `payload` on `key`.
+    fn put(&self, py: Python<'_>, key: String, payload: &[u8]) -> PyResult<()> {
+        let body = payload.to_vec();
+        py.allow_threads(|| self.s.put(key, body).wait()).map_err(|e| zerr("put", e))
+    }
+
+    /// Watch liveliness tokens under `key`: `callback(key_expr, gone)`.
+    #[pyo3(signature = (key, callback, history=true))]
+    fn liveliness_subscriber(&self, py: Python<'_>, key: String, callback: PyObject, history: bool) -> PyResult<Declared> {
+        let open = self.lane.open.clone();
+        let sub = py
+            .allow_threads(|| {
+                self.s
+                    .liveliness()
+                    .declare_subscriber(key)
+                    .history(history)
+                    .callback(move |s: ZSample| {
+                        let gone = s.kind() == SampleKind::Delete;
+                        let key = s.key_expr().as_str().to_string();
+                        call_py(&open, |py| callback.call1(py, (key, gone)).map(|_| ()))
+                    })
+                    .wait()
+            })
+            .map_err(|e| zerr("liveliness subscriber", e))?;
+        Ok(Declared(Mutex::new(Some(Decl::Subscriber(sub)))))
+    }
+
+    /// Declare liveliness token `key`.
+    fn liveliness_token(&self, py: Python<'_>, key: String) -> PyResult<Declared> {
+        let t = py
+            .allow_threads(|| self.s.liveliness().declare_token(key).wait())
+            .map_err(|e| zerr("liveliness token", e))?;
+        Ok(Declared(Mutex::new(Some(Decl::Token(t)))))
+    }
+
+    /// Close the session; no callback reaches Python after this returns.
+    fn close(&self, py: Python<'_>) -> PyResult<()> {
+        self.lane.close();
+        py.allow_threads(|| self.s.close().wait()).map_err(|e| zerr("close", e))
+    }
+
+    // -- the fast lane ---------------------------------------------------------------
+
+    /// Route `tca/central/msg/*` natively where that is the plain case; `fallback(query)`
+    /// gets every other message, `repump(resource)` is called when a fast message freed
+    /// a slot that Python-queued messages wait for.
+    #[pyo3(signature = (fallback, repump, default_timeout, max_payload, max_queue, log_data=false))]
+    fn lane_start(&self, py: Python<'_>, fallback: PyObject, repump: PyObject, default_timeout: f64,
+                  max_payload: usize, max_queue: usize, log_data: bool) -> PyResult<Declared> {
+        self.lane.configure(LaneConfig {
+            fallback,
+            repump,
+            default_timeout: Duration::from_secs_f64(default_timeout.max(0.001)),
+            max_payload,
+            max_queue,
+            log_data,
+        })?;
+        let lane = self.lane.clone();
+        let q = py
+            .allow_threads(|| {
+                self.s
+                    .declare_queryable(crate::lane::MSG_KEYS)
+                    .callback(move |q: ZQuery| lane.on_msg(q))
+                    .wait()
+            })
+            .map_err(|e| zerr("declare the message queryable", e))?;
+        Ok(Declared(Mutex::new(Some(Decl::Queryable(q)))))
+    }
+
+    /// Replace the routing table: `(name, class, format, reply_format, [(module, key, cell)])`
+    /// per routable message, `formats` the named formats in definition order. Returns
+    /// the names left to Python because their formats did not compile here.
+    fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
+                  formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
+        self.lane.set_routes(routes, formats)
+    }
+
+    /// A resource's slot counter, shared by Python's queue and the fast lane.
+    fn new_cell(&self, name: String, capacity: u32) -> ResourceCell {
+        ResourceCell::new(name, capacity)
+    }
+
+    /// Fail the fast messages in flight to `module` (it is gone); returns how many.
+    fn module_gone(&self, py: Python<'_>, module: String, why: String) -> usize {
+        py.allow_threads(|| self.lane.module_gone(&module, &why))
+    }
+
+    /// How many fast messages are in flight to `module`.
+    fn inflight(&self, module: &str) -> usize {
+        self.lane.inflight(module)
+    }
+
+    /// Take the message-log rows the fast lane wrote since the last call, as the tuples
+    /// router.msglog.MessageLog.append takes.
+    fn drain_log<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, pyo3::types::PyTuple>>> {
+        self.lane.drain_log(py)
+    }
+
+    /// The fast lane's counters.
+    fn lane_stats(&self) -> std::collections::HashMap<&'static str, u64> {
+        self.lane.stats()
+    }
+}
+
+pub(crate) fn empty() -> ZBytes {
+    ZBytes::new()
+}
