@@ -803,7 +803,7 @@ class Central:
         if lane is not None:  # the fast lane's messages too
             fast = lane.lane_stats()
             stats.update(received=fast["received"], forwarded=stats["forwarded"] + fast["forwarded"],
-                         errors=stats["errors"] + fast["errors"], fast=fast["fast"])
+                         errors=stats["errors"] + fast["errors"], fast=fast["fast"], lane=fast)
             for m in snap["modules"]:
                 m["in_flight"] += lane.inflight(m["name"])
         snap["stats"] = stats

@@ -31,6 +31,7 @@ __all__ = ["open_router", "native_available", "ConfigPairs", "SlotCell", "Native
 
 _NONE = zenoh.ConsolidationMode.NONE
 log = logging.getLogger("tca.central")
+DEFAULT_WORKERS = 1  # measured: 2 workers wake each other per message (3x the lane's time)
 
 
 class NativeMissing(RuntimeError):
@@ -142,13 +143,26 @@ class _PySession:
         self._s.close()
 
 
+def _workers() -> int:
+    """$TCA_CENTRAL_WORKERS: the threads of the native session's zenoh runtime (default 1;
+    $ZENOH_RUNTIME, when set, decides instead)."""
+    raw = os.environ.get("TCA_CENTRAL_WORKERS", "").strip()
+    try:
+        n = int(raw) if raw else DEFAULT_WORKERS
+    except ValueError:
+        raise ValueError(f"$TCA_CENTRAL_WORKERS must be an integer, got {raw!r}") from None
+    if not 1 <= n <= 64:
+        raise ValueError(f"$TCA_CENTRAL_WORKERS must be 1..64, got {n}")
+    return n
+
+
 class _NativeSession:
     """The native router session (router/_native) and its fast lane."""
 
     backend = "native"
 
     def __init__(self, native: Any, pairs: ConfigPairs) -> None:
-        self._s = native.Session.open(list(pairs))
+        self._s = native.Session.open(list(pairs), _workers())
         self.lane = self._s  # lane_start, set_routes, module_gone, inflight, drain_log, lane_stats
         self._closed = False
         self._stoppers: list[Callable[[], None]] = []

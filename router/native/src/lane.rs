@@ -230,6 +230,8 @@ struct Stats {
     slow: AtomicU64,
     forwarded: AtomicU64,
     errors: AtomicU64,
+    ns_in: AtomicU64,
+    ns_out: AtomicU64,
 }
 
 pub struct Lane {
@@ -242,6 +244,7 @@ pub struct Lane {
     log: Mutex<Vec<Row>>,
     stats: Stats,
     work: Mutex<Option<mpsc::Sender<Work>>>,
+    keys: Mutex<HashMap<String, KeyExpr<'static>>>,
 }
 
 fn now_unix() -> f64 {
@@ -260,6 +263,7 @@ impl Lane {
             log: Mutex::new(Vec::new()),
             stats: Stats::default(),
             work: Mutex::new(None),
+            keys: Mutex::new(HashMap::new()),
         })
     }
 
@@ -301,7 +305,7 @@ impl Lane {
         }
     }
 
-    pub fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
+    pub fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Arc<Cell>)>)>,
                       formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
         let mut reg = Registry::new();
         for (name, text) in &formats {
@@ -317,12 +321,11 @@ impl Lane {
                 left.push(name);
                 continue;
             };
-            let reply_key = KeyExpr::try_from(format!("{MSG_PREFIX}{name}"))
-                .map_err(|e| PyRuntimeError::new_err(format!("message {name:?}: bad key: {e}")))?;
+            let reply_key = self.declared(format!("{MSG_PREFIX}{name}"))?;
             let mut ts = Vec::with_capacity(targets.len());
             for (module, key, cell) in targets {
-                let key = KeyExpr::try_from(key).map_err(|e| PyRuntimeError::new_err(format!("module {module:?}: bad key: {e}")))?;
-                ts.push(Target { module, key, cell: cell.get().0.clone() });
+                let key = self.declared(key)?;
+                ts.push(Target { module, key, cell });
             }
             if ts.is_empty() {
                 continue;
@@ -333,9 +336,24 @@ impl Lane {
         Ok(left)
     }
 
+    /// `key` declared on the session (once): zenoh then sends a number, not the text.
+    fn declared(&self, key: String) -> PyResult<KeyExpr<'static>> {
+        if let Some(k) = self.keys.lock().unwrap().get(&key) {
+            return Ok(k.clone());
+        }
+        let k = self
+            .session
+            .declare_keyexpr(key.clone())
+            .wait()
+            .map_err(|e| PyRuntimeError::new_err(format!("bad key expression {key:?}: {e}")))?;
+        self.keys.lock().unwrap().insert(key, k.clone());
+        Ok(k)
+    }
+
     // -- the way in ---------------------------------------------------------------------
 
     pub fn on_msg(self: &Arc<Self>, q: ZQuery) {
+        let t = Instant::now();
         self.stats.received.fetch_add(1, Ordering::Relaxed);
         if let Some(q) = self.route_fast(q) {
             self.stats.slow.fetch_add(1, Ordering::Relaxed);
@@ -347,6 +365,7 @@ impl Lane {
             }
         } else {
             self.stats.fast.fetch_add(1, Ordering::Relaxed);
+            self.stats.ns_in.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
         }
     }
 
@@ -471,6 +490,12 @@ impl Lane {
         if job.done.load(Ordering::Acquire) {
             return;
         }
+        let t = Instant::now();
+        self.on_reply_inner(job, r);
+        self.stats.ns_out.fetch_add(t.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+
+    fn on_reply_inner(self: &Arc<Self>, job: &Arc<Job>, r: ZReply) {
         let Some(cfg) = self.cfg.get() else { return };
         let (name, module) = (pyrepr(&job.route.name), pyrepr(&job.target().module));
         match r.result() {
@@ -615,6 +640,8 @@ impl Lane {
             ("slow", s.slow.load(Ordering::Relaxed)),
             ("forwarded", s.forwarded.load(Ordering::Relaxed)),
             ("errors", s.errors.load(Ordering::Relaxed)),
+            ("ns_in", s.ns_in.load(Ordering::Relaxed)),
+            ("ns_out", s.ns_out.load(Ordering::Relaxed)),
         ])
     }
 }

@@ -22,6 +22,8 @@ use zenoh::Wait;
 
 use crate::lane::{Lane, LaneConfig, ResourceCell};
 
+const RUNTIME_ENV: &str = "ZENOH_RUNTIME";
+
 pub(crate) fn zerr(what: &str, e: impl std::fmt::Display) -> PyErr {
     PyRuntimeError::new_err(format!("central's native zenoh session: {what}: {e}"))
 }
@@ -180,12 +182,30 @@ impl Session {
     /// Open a session from zenoh config `(path, json5 value)` pairs, as
     /// `zenoh.Config.insert_json5` takes them.
     #[staticmethod]
-    fn open(py: Python<'_>, pairs: Vec<(String, String)>) -> PyResult<Session> {
+    #[pyo3(signature = (pairs, workers=1))]
+    fn open(py: Python<'_>, pairs: Vec<(String, String)>, workers: usize) -> PyResult<Session> {
         let mut conf = zenoh::Config::default();
         for (k, v) in &pairs {
             conf.insert_json5(k, v).map_err(|e| zerr(&format!("config {k} = {v}"), e))?;
         }
-        let s = py.allow_threads(|| zenoh::open(conf).wait()).map_err(|e| zerr("open", e))?;
+        // zenoh's runtimes start with the first session and read $ZENOH_RUNTIME then. Unless
+        // that is set, central runs them all on one pool of `workers` threads: fewer
+        // threads handing each message over. Measured on 2 cores: zenoh's default pools
+        // cost ~140 us of CPU per routed message, one pool of 2 workers ~80, of 1 ~50
+        // (with 2, each get and each query's end wakes the other worker: ~45 us in the
+        // lane against ~16 with 1). The variable is set only while this session opens, so that a
+        // zenoh-python session in the same process keeps zenoh's defaults.
+        let ours = std::env::var_os(RUNTIME_ENV).is_none_or(|v| v.is_empty());
+        if ours {
+            let spec = format!("(rx: (handover: app), tx: (handover: app), net: (handover: app), \
+                                acc: (handover: app), app: (worker_threads: {}))", workers.clamp(1, 64));
+            std::env::set_var(RUNTIME_ENV, spec);
+        }
+        let s = py.allow_threads(|| zenoh::open(conf).wait());
+        if ours {
+            std::env::remove_var(RUNTIME_ENV);
+        }
+        let s = s.map_err(|e| zerr("open", e))?;
         let lane = Lane::new(s.clone());
         Ok(Session { s, lane })
     }
@@ -321,9 +341,14 @@ impl Session {
     /// Replace the routing table: `(name, class, format, reply_format, [(module, key, cell)])`
     /// per routable message, `formats` the named formats in definition order. Returns
     /// the names left to Python because their formats did not compile here.
-    fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
+    fn set_routes(&self, py: Python<'_>, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
                   formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
-        self.lane.set_routes(routes, formats)
+        let routes: Vec<_> = routes
+            .into_iter()
+            .map(|(n, c, f, r, ts)| (n, c, f, r, ts.into_iter().map(|(m, k, cell)| (m, k, cell.get().0.clone())).collect()))
+            .collect();
+        // Declaring key expressions may wait on zenoh's thread, which may wait for the GIL.
+        py.allow_threads(|| self.lane.set_routes(routes, formats))
     }
 
     /// A resource's slot counter, shared by Python's queue and the fast lane.
