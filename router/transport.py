@@ -21,6 +21,7 @@ import atexit
 import logging
 import os
 import queue
+import sys
 import threading
 import weakref
 from typing import Any, Callable
@@ -31,7 +32,9 @@ __all__ = ["open_router", "native_available", "ConfigPairs", "SlotCell", "Native
 
 _NONE = zenoh.ConsolidationMode.NONE
 log = logging.getLogger("tca.central")
-DEFAULT_WORKERS = 1  # measured: 2 workers wake each other per message (3x the lane's time)
+# Two, not one: a dead link's close blocks its receiving task (the socket's linger, up to
+# seconds); with one worker that stalls all of central (tests/test_netns.py long cut).
+DEFAULT_WORKERS = 2
 
 
 class NativeMissing(RuntimeError):
@@ -144,7 +147,7 @@ class _PySession:
 
 
 def _workers() -> int:
-    """$TCA_CENTRAL_WORKERS: the threads of the native session's zenoh runtime (default 1;
+    """$TCA_CENTRAL_WORKERS: the threads of the native session's zenoh runtime (default 2;
     $ZENOH_RUNTIME, when set, decides instead)."""
     raw = os.environ.get("TCA_CENTRAL_WORKERS", "").strip()
     try:
@@ -222,13 +225,16 @@ _open_native: "weakref.WeakSet[_NativeSession]" = weakref.WeakSet()
 
 @atexit.register
 def _close_native() -> None:
-    """A native session still open at exit is closed first: no zenoh callback may reach
-    a finalizing interpreter."""
+    """A native session still open at exit is closed first, and the extension told: no
+    zenoh callback may reach a finalizing interpreter."""
     for s in list(_open_native):
         try:
             s.close()
         except Exception:
             pass
+    native = _load_native() if "router._native" in sys.modules else None
+    if native is not None:
+        native.python_exiting()
 
 
 def open_router(pairs: ConfigPairs, native: bool | None = None) -> _PySession | _NativeSession:

@@ -17,7 +17,8 @@ from tools import procs  # noqa: E402
 
 
 class CentralProc:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, env: dict[str, str] | None = None) -> None:
+        self.env = env or {}
         self.port = procs.free_port()
         self.address = f"tcp/127.0.0.1:{self.port}"
         self.db = tmp / "central.db"
@@ -26,7 +27,7 @@ class CentralProc:
         self.children: list[subprocess.Popen] = []
 
     def start(self) -> "CentralProc":
-        self.proc = procs.start_central(self.port, self.db, log=self.log)
+        self.proc = procs.start_central(self.port, self.db, log=self.log, env=self.env)
         return self
 
     def spawn(self, args: list[str], name: str = "module") -> subprocess.Popen:
@@ -48,6 +49,28 @@ class CentralProc:
 @pytest.fixture
 def central(tmp_path: Path) -> Iterator[CentralProc]:
     c = CentralProc(tmp_path).start()
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+def backend_env(backend: str) -> dict[str, str]:
+    """The environment that makes central run on ``backend``: ``native`` (router/_native,
+    the fast lane; skipped when not built) or ``python`` (zenoh-python only)."""
+    if backend == "native":
+        from router.transport import native_available
+        if not native_available():
+            pytest.skip("router/_native is not built (python -m tools.native needs cargo)")
+        return {"TCA_NATIVE": "1"}
+    return {"TCA_NATIVE": "0"}
+
+
+@pytest.fixture(params=["native", "python"])
+def central_each(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[CentralProc]:
+    """A central on each session backend in turn (router/transport.py)."""
+    c = CentralProc(tmp_path, backend_env(request.param)).start()
+    c.backend = request.param
     try:
         yield c
     finally:

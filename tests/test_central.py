@@ -14,6 +14,13 @@ from router.msglog import read_log
 from tools import procs
 
 
+@pytest.fixture
+def central(central_each):
+    """Every test here runs against both session backends: the native fast lane, and
+    zenoh-python, where every message goes through Central._on_message."""
+    return central_each
+
+
 def start_adder(central, name="adder", capacity=1):
     p = central.spawn(["-m", "tests.modules_for_tests.adder", name, str(capacity)], name=name)
     procs.wait_for(lambda: procs.central_has(central.address, "add"), 20, f"{name} to register")

@@ -4,6 +4,11 @@ One run starts its own central and a handler process; this process is the client
 Routed: module.query() -> central -> handler module -> central -> back. Raw: a zenoh
 get from the same client session to a queryable in the handler process, through the
 same router. Both are measured in alternating blocks so drift hits both alike.
+
+``backend``: central's session (router/transport.py): ``native`` (the Rust fast lane),
+``python`` (zenoh-python), or ``auto``. The result says which ran (``central``), the
+share of routed messages the lane took (``fast_share``) and the lane's own time per
+message (``lane_us``, on the way in plus on the way back).
 """
 from __future__ import annotations
 
@@ -28,12 +33,14 @@ def _pct(xs: list[float], p: float) -> float:
 
 
 def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str = "python",
-        progress: bool = False) -> dict[str, Any]:
+        progress: bool = False, backend: str = "auto") -> dict[str, Any]:
     tmp = Path(tempfile.mkdtemp(prefix="tca-bench-route-"))
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
-    central = procs.start_central(port, tmp / "bench.db", log=tmp / "central.log",
-                                  env={"TCA_BENCH_FORWARDER": "1"})
+    env = {"TCA_BENCH_FORWARDER": "1"}
+    if backend != "auto":
+        env["TCA_NATIVE"] = "1" if backend == "native" else "0"
+    central = procs.start_central(port, tmp / "bench.db", log=tmp / "central.log", env=env)
     procs_started = [central]
     try:
         if handler == "python":
@@ -57,6 +64,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                 m.query("bench.echo", data)
                 list(querier.get(payload=body))
                 list(floor.get(payload=body))
+            s0 = m._ctl("modules", {})["stats"]
             routed: list[float] = []
             forwarded: list[float] = []
             raw: list[float] = []
@@ -97,8 +105,13 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                 p.result(10.0)
                 done += 1
             elapsed = pc() - t0
+            s1 = m._ctl("modules", {})["stats"]
         us = 1e6
+        lane0, lane1 = s0.get("lane"), s1.get("lane")
+        fast = (lane1["fast"] - lane0["fast"]) if lane0 and lane1 else 0
+        msgs = s1["received"] - s0["received"]
         out = {
+            "central": s1.get("backend", "python"),
             "handler": handler,
             "n": len(routed),
             "routed_p50_us": round(_pct(routed, 0.5) * us, 1),
@@ -113,6 +126,10 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
             "in_flight": window,
             "body_bytes": len(body),
             "mean_routed_us": round(statistics.fmean(routed) * us, 1),
+            # the share of routed messages the native lane took, and its own time per message
+            "fast_share": round(fast / msgs, 3) if msgs else 0.0,
+            "lane_us": round((lane1["ns_in"] - lane0["ns_in"] + lane1["ns_out"] - lane0["ns_out"]) / fast / 1000, 2)
+            if fast else None,
         }
         return out
     finally:

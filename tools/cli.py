@@ -81,6 +81,11 @@ def cmd_modules(args: argparse.Namespace) -> int:
     if args.json:
         print_json(snap)
         return EXIT_OK
+    st = snap.get("stats", {})
+    if st.get("backend") == "native":
+        print(f"central: native session; {st.get('fast', 0)} of {st.get('received', 0)} messages took the fast lane")
+    elif st:
+        print(f"central: zenoh-python session; {st.get('received', 0)} messages")
     if not snap["modules"]:
         print("no modules connected")
     for mod in snap["modules"]:

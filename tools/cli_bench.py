@@ -9,10 +9,10 @@ from typing import Any
 def cmd_route(args: argparse.Namespace) -> int:
     from .bench_route import run
 
-    r = run(n=args.n, window=args.window, handler=args.handler)
-    _out(r, args.json, f"routed query p50 {r['routed_p50_us']} us, p99 {r['routed_p99_us']} us; raw zenoh get "
-                       f"p50 {r['raw_p50_us']} us; ratio {r['ratio']}; {r['routed_qps']} routed queries/s "
-                       f"with {r['in_flight']} in flight")
+    r = run(n=args.n, window=args.window, handler=args.handler, backend=args.backend)
+    _out(r, args.json, f"central {r['central']}: routed query p50 {r['routed_p50_us']} us, p99 "
+                       f"{r['routed_p99_us']} us; raw zenoh get p50 {r['raw_p50_us']} us; ratio {r['ratio']}; "
+                       f"{r['routed_qps']} routed queries/s with {r['in_flight']} in flight")
     return 0
 
 
@@ -47,6 +47,9 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--n", type=int, default=5000, help="round trips per path (default 5000)")
     q.add_argument("--window", type=int, default=64, help="queries in flight for the throughput part")
     q.add_argument("--handler", choices=["python", "rust"], default="python", help="the handler module")
+    q.add_argument("--backend", choices=["auto", "native", "python"], default="auto",
+                   help="central's session: native (the Rust fast lane), python (zenoh-python), or auto: "
+                        "native when built, as $TCA_NATIVE says (default)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_route)
     q = b.add_parser("bb", help="blackboard: write rates, consistency-check latencies",

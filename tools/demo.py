@@ -71,6 +71,12 @@ def main() -> int:
             except Exception as e:
                 print(f"an unknown message is a typed error: {type(e).__name__}: {e}")
             procs.wait_for(lambda: m.bb.get("hero.battery")["value"] < 0.9, 5, "the drain to land")
+            st = m._ctl("modules", {})["stats"]
+            if st.get("backend") == "native":
+                print(f"central's native session routed {st['fast']} of these {st['received']} messages in its "
+                      "fast lane (Rust); the rest went through its Python rules")
+            else:
+                print("central runs on zenoh-python (router/_native is not built): every message through Python")
 
             say("blackboard: facts and constraints, consistency-checked at the hub")
             m.bb.set("rover.speed", 0.3)

@@ -23,6 +23,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<session::Sample>()?;
     m.add_class::<session::Declared>()?;
     m.add_class::<lane::ResourceCell>()?;
+    m.add_function(wrap_pyfunction!(session::python_exiting, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

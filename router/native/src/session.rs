@@ -28,10 +28,23 @@ pub(crate) fn zerr(what: &str, e: impl std::fmt::Display) -> PyErr {
     PyRuntimeError::new_err(format!("central's native zenoh session: {what}: {e}"))
 }
 
+/// Set once the interpreter is exiting (router/transport.py calls `python_exiting()` at
+/// exit): from then on no zenoh thread calls into Python. A thread that takes the GIL
+/// while the interpreter finalizes is ended by Python from under Rust, which aborts the
+/// process ("FATAL: exception not rethrown").
+static PYTHON_EXITING: AtomicBool = AtomicBool::new(false);
+
+/// Tell the extension that the interpreter is exiting (see [`PYTHON_EXITING`]).
+#[pyfunction]
+pub fn python_exiting() {
+    PYTHON_EXITING.store(true, Ordering::Release);
+}
+
 /// Run `f` with the GIL from a zenoh thread, unless the session is closed (or Python is
-/// gone). An exception in `f` is printed, never propagated into zenoh.
+/// exiting). An exception in `f` is printed, never propagated into zenoh.
 pub(crate) fn call_py(open: &AtomicBool, f: impl FnOnce(Python<'_>) -> PyResult<()>) {
-    if !open.load(Ordering::Acquire) || unsafe { pyo3::ffi::Py_IsInitialized() } == 0 {
+    if !open.load(Ordering::Acquire) || PYTHON_EXITING.load(Ordering::Acquire)
+        || unsafe { pyo3::ffi::Py_IsInitialized() } == 0 {
         return;
     }
     Python::with_gil(|py| {
@@ -182,23 +195,27 @@ impl Session {
     /// Open a session from zenoh config `(path, json5 value)` pairs, as
     /// `zenoh.Config.insert_json5` takes them.
     #[staticmethod]
-    #[pyo3(signature = (pairs, workers=1))]
+    #[pyo3(signature = (pairs, workers=2))]
     fn open(py: Python<'_>, pairs: Vec<(String, String)>, workers: usize) -> PyResult<Session> {
         let mut conf = zenoh::Config::default();
         for (k, v) in &pairs {
             conf.insert_json5(k, v).map_err(|e| zerr(&format!("config {k} = {v}"), e))?;
         }
         // zenoh's runtimes start with the first session and read $ZENOH_RUNTIME then. Unless
-        // that is set, central runs them all on one pool of `workers` threads: fewer
-        // threads handing each message over. Measured on 2 cores: zenoh's default pools
-        // cost ~140 us of CPU per routed message, one pool of 2 workers ~80, of 1 ~50
-        // (with 2, each get and each query's end wakes the other worker: ~45 us in the
-        // lane against ~16 with 1). The variable is set only while this session opens, so that a
-        // zenoh-python session in the same process keeps zenoh's defaults.
+        // that is set, central runs receiving, timers and accepting on one pool of `workers`
+        // threads, and transmitting on a thread of its own. Fewer threads hand each message
+        // over: measured on 2 cores, zenoh's default pools cost ~140 us of CPU per routed
+        // message, this ~50-80. Transmitting stays apart because a callback that sends a
+        // large reply waits for the transmitter to drain the link's queue: on the same
+        // single thread that wait never ends (zenoh closes the link after 5 s). And more
+        // than one worker (router/transport.py): closing a dead link blocks its task for
+        // the socket's linger time. The
+        // variable is set only while this session opens, so that a zenoh-python session
+        // in the same process keeps zenoh's defaults.
         let ours = std::env::var_os(RUNTIME_ENV).is_none_or(|v| v.is_empty());
         if ours {
-            let spec = format!("(rx: (handover: app), tx: (handover: app), net: (handover: app), \
-                                acc: (handover: app), app: (worker_threads: {}))", workers.clamp(1, 64));
+            let spec = format!("(rx: (handover: app), net: (handover: app), acc: (handover: app), \
+                                app: (worker_threads: {}), tx: (worker_threads: 1))", workers.clamp(1, 64));
             std::env::set_var(RUNTIME_ENV, spec);
         }
         let s = py.allow_threads(|| zenoh::open(conf).wait());
