@@ -92,3 +92,31 @@ def module_factory(central: CentralProc):
     yield make
     for m in made:
         m.close()
+
+
+# -- leaving the test process ----------------------------------------------------------------
+# zenoh (zenoh-python, and router/_native) runs native threads. A thread that comes back
+# from zenoh into Python while the interpreter finalizes is ended by Python from under
+# Rust frames, which aborts the process ("FATAL: exception not rethrown", exit 134) after
+# every test has passed. The suite leaves a great many sessions and threads behind over a
+# run, so the test process skips interpreter finalization: it runs the exit handlers
+# (modules closed, probes closed, native sessions closed) and then exits with pytest's
+# status. TCA_TEST_FINALIZE=1 keeps the normal exit (to hunt such a thread down).
+_exit_status: int | None = None
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _exit_status is None or os.environ.get("TCA_TEST_FINALIZE"):
+        return
+    import atexit
+
+    atexit._run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_exit_status)
