@@ -496,7 +496,8 @@ class Module(TaskAPI):
             raise DataError(f"message {name!r}: {e}") from e
         if info.fmt is None and data is not None:
             raise DataError(f"message {name!r} carries no data (no format), got {type(data).__name__}")
-        self._check_size(f"the body of message {name!r}", body)  # oversized: refused here
+        if len(body) > self.max_payload:  # oversized: refused here
+            self._check_size(f"the body of message {name!r}", body)
         t = self.timeout if timeout is None else timeout
         att = pack_fixed(info.code, next(self._ids), parent, int(t * 1000)) + info.tail
         return info, self.session, body, att, t
@@ -609,7 +610,8 @@ class Module(TaskAPI):
             pl = q.payload
             raw = pl.to_bytes() if pl is not None else b""
             data = handler.fmt.decode(raw) if handler.fmt is not None else None
-            set_current_node(h.parent)  # messages sent from the handler belong to this node
+            if h.parent:
+                set_current_node(h.parent)  # messages sent from the handler belong to this node
             if handler.wants_ctx or h.cls in _TASK_CODES:
                 ctx = Context(h.name, h.sender, h.id, h.parent,
                               time.monotonic() + (h.timeout_ms or 0) / 1000.0, self,
@@ -624,7 +626,8 @@ class Module(TaskAPI):
                 body = handler.rfmt.encode(out)
             else:
                 body = b""
-            self._check_size(f"the reply to {h.name!r}", body)  # oversized: handler_failed, not sent
+            if len(body) > self.max_payload:  # oversized: handler_failed, not sent
+                self._check_size(f"the reply to {h.name!r}", body)
             q.reply(self._handle_key, body)
         except MessageError as e:
             q.reply_err(error_payload(e.kind, f"{e}", module=self.name, data=e.data))
@@ -633,7 +636,8 @@ class Module(TaskAPI):
             q.reply_err(error_payload("handler_failed", f"{type(e).__name__}: {e}", module=self.name))
         finally:
             q.drop()
-            set_current_node(0)
+            if h.parent:
+                set_current_node(0)
             if ctx is not None and ctx.node:
                 self._active.pop(ctx.node, None)
 

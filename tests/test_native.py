@@ -178,3 +178,18 @@ def test_cells_count_slots():
             assert cell.capacity == 5
     finally:
         s.close()
+
+
+def test_session_flag_picks_the_backend(tmp_path):
+    from modules.sdk import Module
+
+    port = procs.free_port()
+    p = procs.start_central(port, tmp_path / "c.db", extra=["--session", "python"], log=tmp_path / "c.log",
+                            env={"TCA_NATIVE": ""})
+    try:
+        with Module("asker", connect=f"tcp/127.0.0.1:{port}") as m:
+            assert stats(m)["backend"] == "python" and "fast" not in stats(m)
+        assert "python session" in (tmp_path / "c.log").read_text()
+    finally:
+        procs.stop(p)
+        procs.close_probes()

@@ -53,11 +53,18 @@ def cmd_central(args: argparse.Namespace) -> int:
     except ConfigError as e:
         print(f"tca central: {e}", file=sys.stderr)
         return 2
-    c = Central(args.listen, args.db, log_data=args.log_data, access=access)
-    c.start()
+    from router.transport import NativeMissing
+
+    native = {"auto": None, "native": True, "python": False}[args.session]
+    c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native)
+    try:
+        c.start()
+    except NativeMissing as e:
+        print(f"tca central: {e}", file=sys.stderr)
+        return 2
     mode = f"access locked down by {config}" if access.enabled else "access open (no --config)"
     print(f"central: listening on {args.listen}, blackboard and log in {os.path.abspath(args.db)}, "
-          f"{mode} (pid {os.getpid()})", flush=True)
+          f"{mode}, {c.backend} session (pid {os.getpid()})", flush=True)
 
     def stop(*_: object) -> None:
         c._stop.set()
@@ -160,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-data", action="store_true", help="keep every message body in the log")
     p.add_argument("--config", metavar="TOML", help="access policy: users, passwords, ACL and blackboard "
                    "write permissions (default $TCA_CONFIG; none: open access). See tca.example.toml")
+    p.add_argument("--session", choices=["auto", "native", "python"], default="auto",
+                   help="the router session: native (Rust, with the fast lane; built by make, or "
+                        "`python -m tools.native`), python (zenoh-python), or auto: native when built, "
+                        "unless $TCA_NATIVE=0 (default)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(fn=cmd_central)
 
