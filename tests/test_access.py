@@ -250,7 +250,8 @@ def test_no_module_can_take_another_modules_messages(secured: Secured) -> None:
     op.bb.set("hero.marker", 1)
     procs.wait_for(lambda: "tca/bb/change/hero/marker" in seen, 5, "the change of hero.marker")
     assert "tca/bb/change/hero/robot/x" not in seen
-    assert "tca/bb/change/hero/marker" in got  # battery may watch changes
+    # battery may watch changes (its own session's subscriber may see the put a moment later)
+    procs.wait_for(lambda: "tca/bb/change/hero/marker" in got, 5, "battery to see the change")
     hijack.undeclare()
     token.undeclare()
 
