@@ -2,9 +2,11 @@
 //!
 //! The names follow zenoh-python (`declare_queryable`, `get`, `put`, `reply`,
 //! `reply_err`, `drop`, `undeclare`) so that router/transport.py can offer either this
-//! session or a zenoh-python one behind the same methods. Every call that may wait on
-//! zenoh releases the GIL; every callback into Python checks first that the session is
-//! still open (a callback into a finalizing interpreter aborts the process).
+//! session or a zenoh-python one behind the same methods. Calls that wait on zenoh's
+//! runtime (open, declare, undeclare, close) release the GIL; those that only queue a
+//! message for the transmitting thread (reply, get, put) keep it. Every callback into
+//! Python checks first that the session is still open (a callback into a finalizing
+//! interpreter aborts the process).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -91,26 +93,29 @@ impl Query {
 
     /// Answer with `payload` on `key`.
     fn reply(&self, py: Python<'_>, key: &str, payload: &[u8]) -> PyResult<()> {
-        let (key, body) = (key.to_string(), payload.to_vec());
-        py.allow_threads(|| match self.q.lock().unwrap().as_ref() {
-            Some(q) => q.reply(key, body).wait().map_err(|e| zerr("reply", e)),
+        // With the GIL held: a reply only queues the message for the transmitting thread,
+        // which never needs Python; releasing the GIL here would hand it to a waiting
+        // callback thread at every answer (measured: the task layer's commands ~15% slower).
+        let _ = py;
+        match self.q.lock().unwrap().as_ref() {
+            Some(q) => q.reply(key, payload.to_vec()).wait().map_err(|e| zerr("reply", e)),
             None => Err(PyRuntimeError::new_err("the query was already finished (drop() was called)")),
-        })
+        }
     }
 
     /// Answer with an error whose body is `payload`.
     fn reply_err(&self, py: Python<'_>, payload: &[u8]) -> PyResult<()> {
-        let body = payload.to_vec();
-        py.allow_threads(|| match self.q.lock().unwrap().as_ref() {
-            Some(q) => q.reply_err(body).wait().map_err(|e| zerr("reply_err", e)),
+        let _ = py; // with the GIL held, as reply()
+        match self.q.lock().unwrap().as_ref() {
+            Some(q) => q.reply_err(payload.to_vec()).wait().map_err(|e| zerr("reply_err", e)),
             None => Err(PyRuntimeError::new_err("the query was already finished (drop() was called)")),
-        })
+        }
     }
 
     /// Finish the query: the sender sees no further replies.
     fn drop(&self, py: Python<'_>) {
-        let q = self.q.lock().unwrap().take();
-        py.allow_threads(move || drop(q));
+        let _ = py; // with the GIL held, as reply()
+        drop(self.q.lock().unwrap().take());
     }
 }
 
@@ -265,7 +270,10 @@ impl Session {
         let body = payload.map(|p| p.to_vec());
         let att = attachment.map(|a| a.to_vec());
         let timeout = Duration::from_secs_f64(timeout.clamp(0.001, 86_400.0));
-        py.allow_threads(|| {
+        // With the GIL held, as Query.reply(): a get queues the request (and a queryable of
+        // this session that matches runs in this thread, which holds the GIL already).
+        let _ = py;
+        {
             let mut g = self.s.get(key).consolidation(ConsolidationMode::None).timeout(timeout);
             if let Some(b) = body {
                 g = g.payload(b);
@@ -282,14 +290,15 @@ impl Session {
                 })
             })
             .wait()
-        })
+        }
         .map_err(|e| zerr("get", e))
     }
 
     /// Publish `payload` on `key`.
     fn put(&self, py: Python<'_>, key: String, payload: &[u8]) -> PyResult<()> {
         let body = payload.to_vec();
-        py.allow_threads(|| self.s.put(key, body).wait()).map_err(|e| zerr("put", e))
+        let _ = py; // with the GIL held, as Query.reply()
+        self.s.put(key, body).wait().map_err(|e| zerr("put", e))
     }
 
     /// Watch liveliness tokens under `key`: `callback(key_expr, gone)`.
