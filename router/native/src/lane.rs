@@ -359,7 +359,7 @@ impl Lane {
             self.stats.slow.fetch_add(1, Ordering::Relaxed);
             if let Some(cfg) = self.cfg.get() {
                 call_py(&self.open, |py| {
-                    let obj = Py::new(py, Query::new(q))?;
+                    let obj = Py::new(py, Query::new(py, q))?;
                     cfg.fallback.call1(py, (obj,)).map(|_| ())
                 });
             }

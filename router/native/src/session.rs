@@ -61,15 +61,16 @@ pub(crate) fn call_py(open: &AtomicBool, f: impl FnOnce(Python<'_>) -> PyResult<
 pub struct Query {
     q: Mutex<Option<ZQuery>>,
     key: String,
-    payload: Option<Vec<u8>>,
-    attachment: Option<Vec<u8>>,
+    // made once (central reads a request's body more than once: the size gate, the handler)
+    payload: Option<Py<PyBytes>>,
+    attachment: Option<Py<PyBytes>>,
 }
 
 impl Query {
-    pub(crate) fn new(q: ZQuery) -> Self {
+    pub(crate) fn new(py: Python<'_>, q: ZQuery) -> Self {
         let key = q.key_expr().as_str().to_string();
-        let payload = q.payload().map(|p| p.to_bytes().into_owned());
-        let attachment = q.attachment().map(|a| a.to_bytes().into_owned());
+        let payload = q.payload().map(|p| PyBytes::new(py, &p.to_bytes()).unbind());
+        let attachment = q.attachment().map(|a| PyBytes::new(py, &a.to_bytes()).unbind());
         Query { q: Mutex::new(Some(q)), key, payload, attachment }
     }
 }
@@ -82,13 +83,13 @@ impl Query {
     }
 
     #[getter]
-    fn payload<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyBytes>> {
-        self.payload.as_ref().map(|p| PyBytes::new(py, p))
+    fn payload(&self, py: Python<'_>) -> Option<Py<PyBytes>> {
+        self.payload.as_ref().map(|p| p.clone_ref(py))
     }
 
     #[getter]
-    fn attachment<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyBytes>> {
-        self.attachment.as_ref().map(|a| PyBytes::new(py, a))
+    fn attachment(&self, py: Python<'_>) -> Option<Py<PyBytes>> {
+        self.attachment.as_ref().map(|a| a.clone_ref(py))
     }
 
     /// Answer with `payload` on `key`.
@@ -241,7 +242,7 @@ impl Session {
                     .declare_queryable(key)
                     .callback(move |q: ZQuery| {
                         call_py(&open, |py| {
-                            let obj = Py::new(py, Query::new(q))?;
+                            let obj = Py::new(py, Query::new(py, q))?;
                             callback.call1(py, (obj,))?;
                             Ok(())
                         })
