@@ -243,6 +243,11 @@ class Central:
         return self._session
 
     @property
+    def _lane(self) -> Any:
+        """The native session's fast lane, or None (zenoh-python, or not started)."""
+        return self._session.lane if self._session is not None else None
+
+    @property
     def backend(self) -> str:
         """``native`` (the Rust session and fast lane) or ``python`` (zenoh-python)."""
         return self._session.backend if self._session is not None else "none"
@@ -321,11 +326,7 @@ class Central:
     def _submit(self, job: Job) -> None:
         full = None
         with self._lock:
-            info = self.registry.modules.get(job.module)
-            if info is None:
-                res = None
-            else:
-                res = self.registry.resources.get(info.handles.get(job.mdef.name, job.module))
+            res = self.registry.resource_of(job.module, job.mdef.name)
             if res is None:
                 start = None
             else:
@@ -354,8 +355,7 @@ class Central:
     # -- reliability limits: bounded queues, oversized payloads (see DEFAULT_MAX_QUEUE) ------------
     def _queue_full(self, module: str, mdef: MessageDef) -> str | None:
         """The refusal text if the queue of ``module``'s resource for ``mdef`` is full, else None."""
-        info = self.registry.modules.get(module)
-        res = self.registry.resources.get(info.handles.get(mdef.name, module)) if info is not None else None
+        res = self.registry.resource_of(module, mdef.name)
         if res is None or len(res.queue) < self.max_queue:
             return None
         return self._full_text(res)
@@ -717,7 +717,7 @@ class Central:
             self.registry.remove_module(name)
             self._tokens.pop(info.token, None)
             self._sync_routes()
-        lane = self._session.lane if self._session is not None else None
+        lane = self._lane
         fast = lane.module_gone(name, why) if lane is not None else 0
         log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending) + fast, len(queued))
         for job in pending + queued:
@@ -799,7 +799,7 @@ class Central:
         snap = self.registry.snapshot()
         snap["resources"] = [r.to_json() for r in self.registry.resources.values()]
         stats: dict[str, Any] = dict(self.stats, backend=self.backend)
-        lane = self._session.lane if self._session is not None else None
+        lane = self._lane
         if lane is not None:  # the fast lane's messages too
             fast = lane.lane_stats()
             stats.update(received=fast["received"], forwarded=stats["forwarded"] + fast["forwarded"],
@@ -812,7 +812,7 @@ class Central:
     def _sync_routes(self) -> None:
         """Give the fast lane the messages it may route (lock held): each query, inform and
         broadcast with handlers, their formats, and their handlers' resource cells."""
-        lane = self._session.lane if self._session is not None else None
+        lane = self._lane
         if lane is None:
             return
         reg = self.registry
@@ -822,11 +822,10 @@ class Central:
                 continue
             targets = []
             for module in reg.handlers.get(name, []):
-                info = reg.modules.get(module)
-                res = reg.resources.get(info.handles.get(name, module)) if info is not None else None
+                res = reg.resource_of(module, name)
                 if res is None:
                     break
-                targets.append((module, info.key, res.cell))
+                targets.append((module, reg.modules[module].key, res.cell))
             else:
                 if targets:
                     routes.append((name, mdef.cls, mdef.format.text if mdef.format else "",
@@ -891,7 +890,7 @@ class Central:
 
     def _drain_lane_log(self) -> None:
         """Move the fast lane's log rows into the message log's buffer."""
-        lane = self._session.lane if self._session is not None else None
+        lane = self._lane
         if lane is not None and self._log is not None:
             for row in lane.drain_log():
                 self._log.append(row)

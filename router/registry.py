@@ -52,7 +52,6 @@ class Resource:
         self.name = name
         self.owner = owner
         self.cell = cell if cell is not None else SlotCell(name, capacity)
-        self.cell.capacity = capacity
         self.queue: deque = deque()
         self._reserved_by: str | None = None  # while set, only this module's messages start here
         self.deciding = False                 # a decision handler is choosing the next message
@@ -241,6 +240,11 @@ class Registry:
         for rname in [r.name for r in self.resources.values() if r.owner == name]:
             del self.resources[rname]
         return info
+
+    def resource_of(self, module: str, msg: str) -> Resource | None:
+        """The resource on which ``module`` handles message ``msg`` (None if it is gone)."""
+        info = self.modules.get(module)
+        return self.resources.get(info.handles.get(msg, module)) if info is not None else None
 
     def snapshot(self) -> dict[str, Any]:
         return {

@@ -41,7 +41,7 @@ def build() -> Path:
     exe = rust.cargo()
     tdir = rust.target_dir()
     tdir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, CARGO_TARGET_DIR=str(tdir), PYO3_PYTHON=sys.executable)
+    env = dict(rust.cargo_env(), PYO3_PYTHON=sys.executable)
     first = not (tdir / "release" / "libtca_central_native.so").exists()
     print(f"tca: building central's native session ({CRATE.relative_to(ROOT)}) into {tdir}"
           + (" (first build: compiles zenoh, several minutes)" if first else ""), file=sys.stderr, flush=True)

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["CRATE", "CargoMissing", "target_dir", "cargo", "build", "cargo_test", "start",
+__all__ = ["CRATE", "CargoMissing", "target_dir", "cargo", "cargo_env", "build", "cargo_test", "start",
            "rust_bench_handler", "rust_battery"]
 
 REPO = Path(__file__).resolve().parent.parent
@@ -52,7 +52,8 @@ def cargo() -> str:
         "`curl --proto '=https' --tlsv1.2 -sSf https://sh.rustup.rs | sh`), then retry.")
 
 
-def _env() -> dict[str, str]:
+def cargo_env() -> dict[str, str]:
+    """This process's environment with cargo pointed at the shared target directory."""
     env = dict(os.environ)
     env["CARGO_TARGET_DIR"] = str(target_dir())
     return env
@@ -78,7 +79,7 @@ def build(release: bool = True, tests: bool = False) -> Path:
     if tests:
         cmds.append([exe, "test", "--locked", *profile, "--no-run"])
     for cmd in cmds:
-        r = subprocess.run(cmd, cwd=CRATE, env=_env(), stdout=sys.stderr, stderr=sys.stderr)
+        r = subprocess.run(cmd, cwd=CRATE, env=cargo_env(), stdout=sys.stderr, stderr=sys.stderr)
         if r.returncode != 0:
             raise RuntimeError(f"`{' '.join(cmd[1:])}` in {CRATE} failed with exit code {r.returncode} "
                                "(see cargo's messages above)")
@@ -91,7 +92,7 @@ def build(release: bool = True, tests: bool = False) -> Path:
 def cargo_test(release: bool = True, timeout: float = 1800.0) -> subprocess.CompletedProcess:
     """Run ``cargo test`` of the crate (format vectors included); output captured."""
     cmd = [cargo(), "test", "--locked", *(["--release"] if release else [])]
-    return subprocess.run(cmd, cwd=CRATE, env=_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, cwd=CRATE, env=cargo_env(), capture_output=True, text=True, timeout=timeout)
 
 
 def start(binary: str, address: str, log: str | os.PathLike | None = None, args: Sequence[str] = (),

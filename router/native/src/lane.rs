@@ -33,7 +33,7 @@ use zenoh::key_expr::KeyExpr;
 use zenoh::query::{ConsolidationMode, Query as ZQuery, Reply as ZReply};
 use zenoh::Wait;
 
-use crate::session::{call_py, empty, Query};
+use crate::session::{call_py, Query};
 use crate::text::{error_payload, g3, pyrepr};
 
 pub const MSG_KEYS: &str = "tca/central/msg/*";
@@ -373,7 +373,7 @@ impl Lane {
     fn route_fast(self: &Arc<Self>, q: ZQuery) -> Option<ZQuery> {
         let Some(cfg) = self.cfg.get() else { return Some(q) };
         let Some(attachment) = q.attachment().cloned() else { return Some(q) };
-        let payload = q.payload().cloned().unwrap_or_else(empty);
+        let payload = q.payload().cloned().unwrap_or_default();
         if attachment.len() > cfg.max_payload || payload.len() > cfg.max_payload {
             return Some(q);
         }
@@ -422,15 +422,14 @@ impl Lane {
         let timeout = if header.timeout_ms > 0 { Duration::from_millis(header.timeout_ms as u64) } else { cfg.default_timeout };
         let (received, t0) = (now_unix(), Instant::now());
         let keep_data = cfg.log_data || header.flags & FLAG_LOG_DATA != 0;
-        let query = if route.cls == "query" {
+        let mut query = if route.cls == "query" {
             Some(q)
         } else {
             // inform, broadcast: accepted now
-            let _ = q.reply(q.key_expr().clone(), empty()).wait();
+            let _ = q.reply(q.key_expr().clone(), ZBytes::new()).wait();
             drop(q);
             None
         };
-        let mut query = query;
         for target in 0..n {
             let job = Arc::new(Job {
                 id: self.ids.fetch_add(1, Ordering::Relaxed),
@@ -564,7 +563,7 @@ impl Lane {
         let reply_size = body.as_ref().map_or(0, |b| b.len());
         if let Some(q) = job.query.lock().unwrap().take() {
             let _ = if outcome == "ok" {
-                q.reply(job.route.reply_key.clone(), body.unwrap_or_else(empty)).wait()
+                q.reply(job.route.reply_key.clone(), body.unwrap_or_default()).wait()
             } else {
                 let text = error.as_deref().unwrap_or(outcome);
                 q.reply_err(error_payload(outcome, text, &job.route.name, &t.module, data.as_ref())).wait()
@@ -613,21 +612,8 @@ impl Lane {
         let rows = std::mem::take(&mut *self.log.lock().unwrap());
         rows.into_iter()
             .map(|(ts, cls, name, sender, module, outcome, ms, size, rsize, parent, error, data)| {
-                let data = data.map(|d| PyBytes::new(py, &d));
-                PyTuple::new(py, [
-                    ts.into_pyobject(py)?.into_any(),
-                    cls.into_pyobject(py)?.into_any(),
-                    name.into_pyobject(py)?.into_any(),
-                    sender.into_pyobject(py)?.into_any(),
-                    module.into_pyobject(py)?.into_any(),
-                    outcome.into_pyobject(py)?.into_any(),
-                    ms.into_pyobject(py)?.into_any(),
-                    size.into_pyobject(py)?.into_any(),
-                    rsize.into_pyobject(py)?.into_any(),
-                    parent.into_pyobject(py)?.into_any(),
-                    error.into_pyobject(py)?.into_any(),
-                    data.into_pyobject(py)?.into_any(),
-                ])
+                let data = data.map(|d| PyBytes::new(py, &d)); // bytes, not a list of ints
+                (ts, cls, name, sender, module, outcome, ms, size, rsize, parent, error, data).into_pyobject(py)
             })
             .collect()
     }

@@ -15,7 +15,6 @@ use std::time::Duration;
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
-use zenoh::bytes::ZBytes;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
 use zenoh::query::{ConsolidationMode, Query as ZQuery, Queryable, Reply as ZReply};
@@ -121,10 +120,13 @@ impl Query {
 }
 
 /// One reply to a `get` (zenoh-python's `Reply`): `ok` or `err`, each with `payload`.
+/// Its objects are made once (central reads a reply's payload more than once).
 #[pyclass(module = "router._native", frozen)]
 pub struct Reply {
-    ok: Option<(String, Vec<u8>)>,
-    err: Option<Vec<u8>>,
+    #[pyo3(get)]
+    ok: Option<Py<Sample>>,
+    #[pyo3(get)]
+    err: Option<Py<Sample>>,
 }
 
 /// A sample: `payload` bytes and its `key_expr`.
@@ -132,36 +134,19 @@ pub struct Reply {
 pub struct Sample {
     #[pyo3(get)]
     key_expr: String,
-    body: Vec<u8>,
-}
-
-#[pymethods]
-impl Sample {
-    #[getter]
-    fn payload<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
-        PyBytes::new(py, &self.body)
-    }
-}
-
-#[pymethods]
-impl Reply {
-    #[getter]
-    fn ok(&self) -> Option<Sample> {
-        self.ok.as_ref().map(|(k, b)| Sample { key_expr: k.clone(), body: b.clone() })
-    }
-
-    #[getter]
-    fn err(&self) -> Option<Sample> {
-        self.err.as_ref().map(|b| Sample { key_expr: String::new(), body: b.clone() })
-    }
+    #[pyo3(get)]
+    payload: Py<PyBytes>,
 }
 
 impl Reply {
-    fn new(r: ZReply) -> Self {
-        match r.result() {
-            Ok(s) => Reply { ok: Some((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())), err: None },
-            Err(e) => Reply { ok: None, err: Some(e.payload().to_bytes().into_owned()) },
-        }
+    fn new(py: Python<'_>, r: ZReply) -> PyResult<Self> {
+        let sample = |key: &str, body: &[u8]| {
+            Py::new(py, Sample { key_expr: key.to_string(), payload: PyBytes::new(py, body).unbind() })
+        };
+        Ok(match r.result() {
+            Ok(s) => Reply { ok: Some(sample(s.key_expr().as_str(), &s.payload().to_bytes())?), err: None },
+            Err(e) => Reply { ok: None, err: Some(sample("", &e.payload().to_bytes())?) },
+        })
     }
 }
 
@@ -285,7 +270,7 @@ impl Session {
             g.callback(move |r: ZReply| {
                 let _keep = &done;
                 call_py(&open, |py| {
-                    let obj = Py::new(py, Reply::new(r))?;
+                    let obj = Py::new(py, Reply::new(py, r)?)?;
                     on_reply.call1(py, (obj,))?;
                     Ok(())
                 })
@@ -403,8 +388,4 @@ impl Session {
     fn lane_stats(&self) -> std::collections::HashMap<&'static str, u64> {
         self.lane.stats()
     }
-}
-
-pub(crate) fn empty() -> ZBytes {
-    ZBytes::new()
 }
