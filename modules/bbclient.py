@@ -65,7 +65,7 @@ class BlackboardClient:
             body["_token"] = self._m._token
         s = self._m.session
         t = timeout if timeout is not None else self._m.timeout
-        for r in s.get(key_bb(op), payload=json.dumps(body).encode(), timeout=t, consolidation=_NONE):
+        for r in s.get(key_bb(op, self._m.name), payload=json.dumps(body).encode(), timeout=t, consolidation=_NONE):
             if r.ok is not None:
                 return json.loads(r.ok.payload.to_bytes())
             raise raise_bb_error(parse_error_payload(r.err.payload.to_bytes()))
@@ -90,7 +90,7 @@ class BlackboardClient:
 
         # Direct callbacks: they only decode and set an Event. (An indirect callback would
         # start a Python thread per request.)
-        self._m.session.get(key_bb(op), zenoh.handlers.Callback(on_reply, on_done, indirect=False),
+        self._m.session.get(key_bb(op, self._m.name), zenoh.handlers.Callback(on_reply, on_done, indirect=False),
                             payload=json.dumps(body).encode(), timeout=self._m.timeout, consolidation=_NONE)
         return p
 

@@ -4,6 +4,8 @@ and the authority; this file and the Rust crate follow it.
 """
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import os
 import struct
@@ -30,6 +32,9 @@ __all__ = [
     "client_config",
     "router_config",
     "key_msg",
+    "key_by",
+    "module_of_key",
+    "register_proof",
     "key_handle",
     "key_alive",
     "key_ctl",
@@ -41,7 +46,7 @@ __all__ = [
     "pattern_to_keyexpr",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 DEFAULT_CENTRAL = "tcp/127.0.0.1:7447"
 PREFIX = "tca"
 
@@ -165,9 +170,32 @@ def parse_error_payload(raw: bytes) -> dict[str, Any]:
 
 # -- key expressions --------------------------------------------------------------
 
-def key_msg(name: str) -> str:
-    """Where a module sends a message to central."""
-    return f"{PREFIX}/central/msg/{name}"
+def key_by(module: str) -> str:
+    """The prefix under which module ``module`` talks to central as itself (PROTOCOL.md §2):
+    central takes the acting module from this key chunk, and a secured central's ACL lets
+    a login use only the chunks of the names it may run as."""
+    return f"{PREFIX}/central/by/{module}"
+
+
+def key_msg(sender: str, name: str) -> str:
+    """Where module ``sender`` sends message ``name`` to central."""
+    return f"{PREFIX}/central/by/{sender}/msg/{name}"
+
+
+def module_of_key(key: str) -> str | None:
+    """The acting module of a key ``tca/central/by/<module>/...``; None for any other key."""
+    parts = key.split("/", 4)
+    if len(parts) >= 5 and parts[0] == PREFIX and parts[1] == "central" and parts[2] == "by" and parts[3]:
+        return parts[3]
+    return None
+
+
+def register_proof(password: str, module: str, instance: str, nonce: str, epoch: str) -> str:
+    """The ``auth`` field of a register request to a secured central (PROTOCOL.md §14):
+    HMAC-SHA256 of ``module/instance/nonce/epoch`` keyed with the user's password, hex.
+    ``nonce`` and ``epoch`` come from central's ``challenge``, so a proof is good once."""
+    msg = f"{module}/{instance}/{nonce}/{epoch}".encode()
+    return hmac.new(password.encode(), msg, hashlib.sha256).hexdigest()
 
 
 def key_handle(module: str) -> str:
@@ -186,14 +214,15 @@ def key_central_alive(epoch: str) -> str:
     return f"{PREFIX}/central/alive/{epoch}"
 
 
-def key_ctl(op: str) -> str:
-    """Central's control operations (register, describe, modules, ping, ...)."""
-    return f"{PREFIX}/central/ctl/{op}"
+def key_ctl(op: str, module: str | None = None) -> str:
+    """Central's control operations as ``module`` (challenge, register, unregister, and the
+    reads); with no module, the anonymous read-only ones (ping, describe, modules)."""
+    return f"{PREFIX}/central/by/{module}/ctl/{op}" if module else f"{PREFIX}/central/ctl/{op}"
 
 
-def key_task(op: str) -> str:
-    """Central's task-layer operations (monitor, wait, suspend, resume, kill, tree, ...)."""
-    return f"{PREFIX}/central/task/{op}"
+def key_task(op: str, module: str) -> str:
+    """Central's task-layer operations as ``module`` (monitor, wait, suspend, resume, kill, tree, ...)."""
+    return f"{PREFIX}/central/by/{module}/task/{op}"
 
 
 def key_control(module: str) -> str:
@@ -201,9 +230,9 @@ def key_control(module: str) -> str:
     return f"{PREFIX}/control/{module}"
 
 
-def key_bb(op: str) -> str:
-    """Central's blackboard operations."""
-    return f"{PREFIX}/central/bb/{op}"
+def key_bb(op: str, module: str) -> str:
+    """Central's blackboard operations as ``module``."""
+    return f"{PREFIX}/central/by/{module}/bb/{op}"
 
 
 def key_change(key: str) -> str:

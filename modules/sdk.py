@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import _thread
 import atexit
-import hashlib
-import hmac
 import inspect
 import itertools
 import json
@@ -53,13 +51,13 @@ from typing import Any, Callable
 
 import zenoh
 
-from .errors import (DataError, MessageError, NotConnected, Refused, TcaError, Timeout,
+from .errors import (DataError, Denied, MessageError, NotConnected, Refused, TcaError, Timeout,
                      error_from_kind)
 from .formats import Format, FormatRegistry
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, key_alive, key_central_alive, key_control, key_ctl, key_handle,
-                       key_msg, pack_fixed, parse_error_payload, unpack_header)
+                       key_msg, pack_fixed, parse_error_payload, register_proof, unpack_header)
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
 
@@ -450,15 +448,24 @@ class Module(TaskAPI):
         raise NotConnected(f"module {self.name!r}: central at {self.address} did not answer on {key}")
 
     def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
-        return json.loads(self._call(key_ctl(op), json.dumps(req).encode(), timeout))
+        return json.loads(self._call(key_ctl(op, self.name), json.dumps(req).encode(), timeout))
 
     def _register(self, part: dict[str, Any]) -> Any:
         req = {"protocol": PROTOCOL_VERSION, "module": self.name, "instance": self.instance,
                "pid": os.getpid(), "lang": self.lang, **part}
-        if self._password:  # a secured central: prove the user's password (PROTOCOL.md §14)
+        if self._password:  # a secured central: prove the user's password on a fresh nonce (§14)
+            try:
+                ch = self._ctl("challenge", {})
+            except NotConnected:
+                if self._call(key_ctl("ping"), b"{}", 2.0):  # central is there: its ACL dropped our key
+                    raise Denied(f"module {self.name!r}: central's access policy does not let user {self.user!r} "
+                                 f"run as {self.name!r} (zenoh's ACL dropped the request on "
+                                 f"tca/central/by/{self.name}/ctl/challenge); check TCA_USER and the names of "
+                                 "the user's entry in central's config", module=self.name) from None
+                raise
             req["user"] = self.user
-            req["auth"] = hmac.new(self._password.encode(), f"{self.name}/{self.instance}".encode(),
-                                   hashlib.sha256).hexdigest()
+            req["nonce"] = str(ch["nonce"])
+            req["auth"] = register_proof(self._password, self.name, self.instance, req["nonce"], str(ch["epoch"]))
         out = self._ctl("register", req)
         if isinstance(out, dict) and out.get("token"):
             self._token = out["token"]
@@ -477,7 +484,7 @@ class Module(TaskAPI):
                     pass
         fmt = self.formats.compile(desc["format"]) if desc["format"] else None
         rfmt = self.formats.compile(desc["reply_format"]) if desc["reply_format"] else None
-        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(name), header_tail(self._name_b, name.encode()),
+        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(self.name, name), header_tail(self._name_b, name.encode()),
                         CLASSES[desc["class"]])
         info.querier = self.session.declare_querier(info.key, consolidation=_NONE,
                                                     timeout=self.timeout + _GRACE)

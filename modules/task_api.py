@@ -37,7 +37,7 @@ class TaskAPI:
         req["_module"] = self.name
         if self._token:
             req["_token"] = self._token
-        return json.loads(self._call(key_task(op), json.dumps(req, default=str).encode(),
+        return json.loads(self._call(key_task(op, self.name), json.dumps(req, default=str).encode(),
                                      timeout if timeout is not None else self.timeout))
 
     def _send_task(self, cls: str, name: str, data: Any, label: str | None, constraints: Any,

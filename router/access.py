@@ -38,13 +38,16 @@ The file::
 """
 from __future__ import annotations
 
-import hashlib
 import hmac
 import json
 import os
 import re
+import secrets
 import stat
+import threading
+import time
 import tomllib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,8 +55,9 @@ from typing import Any
 from blackboard.board import compile_pattern
 from blackboard.errors import ParseError
 from modules.errors import Denied, TcaError
+from modules.protocol import register_proof
 
-__all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "register_proof", "OPEN"]
+__all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "Nonces", "NONCE_TTL", "register_proof", "OPEN"]
 
 _USER_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?$")
@@ -68,10 +72,41 @@ class ConfigError(TcaError):
     """central's config file (tca.toml) is missing, unreadable or wrong."""
 
 
-def register_proof(password: str, module: str, instance: str) -> str:
-    """The ``auth`` field of a register request: HMAC-SHA256 of ``module/instance``
-    keyed with the user's password, hex (PROTOCOL.md §14)."""
-    return hmac.new(password.encode(), f"{module}/{instance}".encode(), hashlib.sha256).hexdigest()
+NONCE_TTL = 30          # seconds a registration nonce stays good (PROTOCOL.md §14)
+NONCES_PER_NAME = 16    # outstanding nonces per module name; an older one is forgotten
+NONCE_NAMES = 4096      # module names with outstanding nonces; the stalest name is forgotten
+
+
+class Nonces:
+    """Single-use registration nonces, each kept for one module name only, for at most
+    ``ttl`` seconds. Bounded: at most ``per_name`` per name and ``names`` names, so a
+    flood of challenges costs central a fixed amount of memory. Thread-safe."""
+
+    def __init__(self, ttl: float = NONCE_TTL, per_name: int = NONCES_PER_NAME, names: int = NONCE_NAMES) -> None:
+        self.ttl, self.per_name, self.names = ttl, per_name, names
+        self._by_name: "OrderedDict[str, OrderedDict[str, float]]" = OrderedDict()
+        self._lock = threading.Lock()
+
+    def issue(self, name: str) -> str:
+        nonce = secrets.token_hex(16)
+        with self._lock:
+            mine = self._by_name.pop(name, None) or OrderedDict()
+            self._by_name[name] = mine  # most recently used name last
+            mine[nonce] = time.monotonic() + self.ttl
+            while len(mine) > self.per_name:
+                mine.popitem(last=False)
+            while len(self._by_name) > self.names:
+                self._by_name.popitem(last=False)
+        return nonce
+
+    def take(self, name: str, nonce: str) -> bool:
+        """True (and the nonce is used up) if ``nonce`` was issued for ``name`` and is fresh."""
+        with self._lock:
+            mine = self._by_name.get(name)
+            expiry = mine.pop(nonce, None) if mine is not None else None
+            if mine is not None and not mine:
+                del self._by_name[name]
+        return expiry is not None and expiry >= time.monotonic()
 
 
 def _name_keyexpr(name: str) -> str:
@@ -198,7 +233,7 @@ class AccessPolicy:
             {"id": "egress", "permission": "allow", "flows": ["egress"], "messages": _ALL_MESSAGES,
              "key_exprs": ["**"]},
             {"id": "central", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
-             "key_exprs": ["tca/central/**"]},
+             "key_exprs": ["tca/central/ctl/*"]},  # the anonymous reads; each user's own chunks below
             {"id": "watch", "permission": "allow", "flows": ["ingress"],
              "messages": ["declare_liveliness_subscriber", "liveliness_query", "declare_subscriber"],
              "key_exprs": ["tca/central/alive/*", "tca/bb/change/**"]},
@@ -208,6 +243,8 @@ class AccessPolicy:
         for i, m in enumerate(self.modules.values()):
             names = [_name_keyexpr(n) for n in m.names]
             own = [
+                {"id": f"u{i}-by", "permission": "allow", "flows": ["ingress"],
+                 "messages": ["query"], "key_exprs": [f"tca/central/by/{n}/**" for n in names]},
                 {"id": f"u{i}-handle", "permission": "allow", "flows": ["ingress"],
                  "messages": ["declare_queryable", "reply"], "key_exprs": [f"tca/handle/{n}" for n in names]},
                 {"id": f"u{i}-alive", "permission": "allow", "flows": ["ingress"],
@@ -231,8 +268,9 @@ class AccessPolicy:
                 "policies": policies}
 
     # -- tca --------------------------------------------------------------------------
-    def authenticate(self, req: dict[str, Any]) -> None:
-        """Check a register request's ``user`` and ``auth``; :class:`Denied` if wrong."""
+    def authenticate(self, req: dict[str, Any], nonce: str, epoch: str) -> None:
+        """Check a register request's ``user`` and ``auth`` (the proof over ``nonce``, which
+        central has already used up, and central's ``epoch``); :class:`Denied` if wrong."""
         if not self.enabled:
             return
         module, instance = str(req.get("module", "")), str(req.get("instance", ""))
@@ -245,7 +283,7 @@ class AccessPolicy:
                          f"(its names: {', '.join(entry.names)})", module=module)
         proof = req.get("auth")
         if not isinstance(proof, str) or not hmac.compare_digest(
-                proof, register_proof(entry.password, module, instance)):
+                proof, register_proof(entry.password, module, instance, nonce, epoch)):
             raise Denied(f"module {module!r}: wrong or missing password proof for user {user!r} "
                          "(set TCA_USER/TCA_PASSWORD, or Module(user=, password=))", module=module)
 

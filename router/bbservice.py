@@ -1,6 +1,7 @@
 """The blackboard at the hub: central owns the one Blackboard and serves it over zenoh.
 
-Requests arrive on ``tca/central/bb/<op>`` with a JSON body. They are handled by one
+Requests arrive on ``tca/central/by/<module>/bb/<op>`` with a JSON body; the module of
+the key is the writer of every fact and the owner of every constraint it writes. They are handled by one
 database thread, in batches: each batch runs in one transaction (group commit), and
 every request in it is answered only after that commit, so an acknowledged write
 survives a kill -9 of central. Changes are published on ``tca/bb/change/<key path>``
@@ -20,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Callable
 from blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
 from blackboard.expr import constraint_keys, is_timepoint
 from modules.errors import Denied, TcaError
-from modules.protocol import error_payload, key_change
+from modules.protocol import error_payload, key_change, module_of_key
 
 if TYPE_CHECKING:
     from .central import Central
@@ -38,7 +39,7 @@ def fact_json(fact: Any) -> dict[str, Any]:
 
 
 def _op_set(bb: Blackboard, r: dict[str, Any], who: str) -> Any:
-    return fact_json(bb.set(r["key"], r["value"], writer=r.get("writer") or who, format=r.get("format")))
+    return fact_json(bb.set(r["key"], r["value"], writer=who, format=r.get("format")))
 
 
 def _op_get(bb: Blackboard, r: dict[str, Any], who: str) -> Any:
@@ -51,7 +52,7 @@ def _op_delete(bb: Blackboard, r: dict[str, Any], who: str) -> Any:
 
 
 def _op_constrain(bb: Blackboard, r: dict[str, Any], who: str) -> Any:
-    cid = bb.constrain(r["expr"], writer=r.get("writer") or who, soft=r.get("soft"), id=r.get("id"),
+    cid = bb.constrain(r["expr"], writer=who, soft=r.get("soft"), id=r.get("id"),
                        expiry=r.get("expiry"))
     return {"id": cid}
 
@@ -288,7 +289,6 @@ class BlackboardService:
                         if user in self.central.access.modules else
                         f"module {who!r} may not write blackboard key {key!r} ({op}): it has no entry in "
                         "central's access policy")
-                self.central.log_denied(f"bb.{op}", who, text)
                 raise Denied(text, module=who)
 
     def _handle(self, bb: Blackboard, q: Any) -> tuple[Any, bytes | None, bytes | None]:
@@ -301,7 +301,7 @@ class BlackboardService:
             req = json.loads(bytes(q.payload)) if q.payload is not None else {}
             if not isinstance(req, dict):
                 raise TypeError("the request body must be a JSON object")
-            who = self.central.identify(req)  # Denied without a valid token (secured central)
+            who = self.central.identify(str(q.key_expr), req)  # the key's module; Denied without its token
             req.pop("_module", None)
             req.pop("_token", None)
             if op in _WRITES and self.central.access.enabled:
@@ -310,5 +310,8 @@ class BlackboardService:
             # rest of the batch is unaffected and no savepoint per request is needed.
             out = fn(bb, req, who)
             return q, json.dumps(out, default=str).encode(), None
+        except Denied as e:  # logged once, under the key's module
+            self.central.log_denied(f"bb.{op}", module_of_key(str(q.key_expr)) or "unauthenticated", str(e))
+            return q, None, error_of(e)
         except Exception as e:
             return q, None, error_of(e)

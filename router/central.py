@@ -40,10 +40,10 @@ from typing import Any
 
 from modules.errors import DataError, Denied, Refused, TcaError
 from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
-                              header_tail, key_central_alive, key_ctl, pack_fixed, parse_error_payload,
+                              header_tail, key_central_alive, module_of_key, pack_fixed, parse_error_payload,
                               router_config, unpack_header)
 
-from .access import OPEN, AccessPolicy
+from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
 from .transport import ConfigPairs, open_router
@@ -53,7 +53,8 @@ __all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLO
 log = logging.getLogger("tca.central")
 
 DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
-_MSG_PREFIX = "tca/central/msg/"
+_BY = "tca/central/by/"          # + <module>/msg/<name>, /ctl/<op>, /bb/<op>, /task/<op> (PROTOCOL.md §2)
+_ANONYMOUS_CTL = frozenset({"ping", "describe", "modules"})  # tca/central/ctl/<op>: no identity needed
 _FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handlers run up to an hour)
 DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 
@@ -111,6 +112,7 @@ class Central:
         self.access = access or OPEN
         self.epoch = uuid.uuid4().hex[:12]
         self._tokens: dict[str, tuple[str, str]] = {}  # session token -> (module, user); secured only
+        self._nonces = Nonces()                         # registration challenges (secured only)
         self._users_file: Path | None = None
         self.max_queue = _limit(max_queue, "TCA_MAX_QUEUE", DEFAULT_MAX_QUEUE)        # reliability limits
         self.max_payload = _limit(max_payload, "TCA_MAX_PAYLOAD", DEFAULT_MAX_PAYLOAD)  # (see above)
@@ -155,19 +157,22 @@ class Central:
         # Everything a registered module may use is declared before ctl (register, ping), so
         # that a module (or a readiness probe) that got an answer from ctl finds it all.
         self._decls += [
-            s.declare_queryable("tca/central/bb/*", self._gated(self._bb.on_query, True)),
-            s.declare_queryable("tca/central/task/*", self._gated(self._on_task, True)),
-            s.declare_queryable("tca/central/msg/*", self._on_message) if s.lane is None else
+            s.declare_queryable(_BY + "*/bb/*", self._gated(self._bb.on_query, True)),
+            s.declare_queryable(_BY + "*/task/*", self._gated(self._on_task, True)),
+            s.declare_queryable(_BY + "*/msg/*", self._on_message) if s.lane is None else
             s.lane.lane_start(self._on_message, self.repump, DEFAULT_TIMEOUT, self.max_payload, self.max_queue,
                               self.log_data),
             s.alive_subscriber("tca/alive/**", self._on_alive),
         ]
+        # Protocol-1 keys: answered with the version-2 key to use, never served.
+        self._decls += [s.declare_queryable(f"tca/central/{k}/*", self._on_v1) for k in ("msg", "bb", "task")]
         if os.environ.get("TCA_BENCH_FORWARDER"):
             self._decls.append(s.declare_queryable("tca/central/bench/forward", self._bench_forward))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)
             t.start()
             self._threads.append(t)
+        self._decls.append(s.declare_queryable(_BY + "*/ctl/*", self._gated(self._on_ctl, False)))
         self._decls.append(s.declare_queryable("tca/central/ctl/*", self._gated(self._on_ctl, False)))
         # Last: modules that see this token register (again), so everything must be ready.
         self._decls.append(s.token(key_central_alive(self.epoch)))
@@ -184,19 +189,24 @@ class Central:
             self._users_file = None
 
     # -- identity (access policy) ---------------------------------------------------------------
-    def identify(self, req: dict[str, Any]) -> str:
-        """The module a blackboard/task/control request acts for. Open access: the name it
-        claims (``_module``). Secured: the module its session token names (the claim is
-        overwritten); :class:`Denied` without a valid token."""
-        if not self.access.enabled:
-            return str(req.get("_module", "?"))
-        who = self._tokens.get(str(req.get("_token", "")))
+    def identify(self, key: str, req: dict[str, Any]) -> str:
+        """The module a blackboard/task/control request acts for: the ``<module>`` of its
+        key ``tca/central/by/<module>/...`` (PROTOCOL.md §2), never a field of the request;
+        it is written into ``req["_module"]`` for the layers below. Secured: the request's
+        session token must be the one that module earned at registration; :class:`Denied`
+        otherwise."""
+        who = module_of_key(key)
         if who is None:
-            raise Denied(f"request from {req.get('_module', '?')!r} without a valid session token: "
-                         "central's access policy needs the token it gives at registration "
-                         "(connect a Module with user and password)")
-        req["_module"] = who[0]
-        return who[0]
+            raise Denied(f"central: a request on {key} names no module (send on tca/central/by/<module>/...)")
+        if self.access.enabled:
+            owner = self._tokens.get(str(req.get("_token", "")))
+            if owner is None or owner[0] != who:
+                why = "a token of another module" if owner is not None else "no valid session token"
+                raise Denied(f"request as {who!r} with {why}: central's access policy needs the token it "
+                             "gave that module at registration (connect a Module with user and password)",
+                             module=who)
+        req["_module"] = who
+        return who
 
     def user_of(self, module: str) -> str | None:
         """The access-policy user a registered module runs under (None when open)."""
@@ -266,9 +276,17 @@ class Central:
         except ValueError as e:
             self._reply_error(query, "bad_request", f"central: bad message header on {query.key_expr}: {e}")
             return
-        if str(query.key_expr) != _MSG_PREFIX + header.name:
-            self._reply_error(query, "bad_request", f"central: the key {query.key_expr} does not name the "
-                                                    f"message of the header ({header.name!r})")
+        key = str(query.key_expr)
+        if key != f"{_BY}{header.sender}/msg/{header.name}":
+            who = module_of_key(key) or "unauthenticated"
+            if key.endswith("/msg/" + header.name) and who != header.sender:
+                text = (f"central: message {header.name!r} came on {who!r}'s key {key} but its header names "
+                        f"sender {header.sender!r}: a module sends only as itself")
+                self.log_denied(f"msg.{header.name}", who, text)
+                self._reply_error(query, "denied", text, msg=header.name, to_log=False)
+            else:
+                self._reply_error(query, "bad_request", f"central: the key {key} does not name the message of "
+                                                        f"the header ({header.name!r})")
             return
         mdef = self.registry.messages.get(header.name)
         if mdef is None:
@@ -379,7 +397,7 @@ class Central:
             return False
         self.stats["refused_large"] += 1
         key = str(query.key_expr)
-        ctx = {"msg": key.rsplit("/", 1)[-1]} if key.startswith("tca/central/msg/") else {}
+        ctx = {"msg": key.rsplit("/", 1)[-1]} if key.startswith(_BY) and "/msg/" in key else {}
         self._reply_error(query, "bad_data", f"central: the request on {key} is {size} bytes, over the "
                                              f"limit of {self.max_payload} bytes (TCA_MAX_PAYLOAD); "
                                              "refused unread", **ctx)
@@ -486,7 +504,7 @@ class Central:
             job.query = None
             try:
                 if outcome == "ok":
-                    q.reply(self._reply_key(job.mdef), body)
+                    q.reply(self.session.reply_key(job.header.sender, job.mdef.name), body)
                 else:
                     ctx: dict[str, Any] = {"msg": job.mdef.name, "module": job.module}
                     if data is not None:
@@ -511,14 +529,15 @@ class Central:
             self._launch(j)
 
     def _on_task(self, query: Any) -> None:
-        op = str(query.key_expr).rsplit("/", 1)[-1]
+        key = str(query.key_expr)
+        op = key.rsplit("/", 1)[-1]
         try:
             req = json.loads(bytes(query.payload)) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise ValueError("the request body must be a JSON object")
-            self.identify(req)
+            self.identify(key, req)
         except Denied as e:
-            self.log_denied(f"task.{op}", str(req.get("_module", "?")), str(e))
+            self.log_denied(f"task.{op}", module_of_key(key) or "unauthenticated", str(e))
             query.reply_err(error_payload(e.kind, str(e)))
             query.drop()
             return
@@ -538,7 +557,7 @@ class Central:
 
     def _reserve(self, req: dict[str, Any], reserve: bool) -> dict[str, Any]:
         """A module reserves a resource: messages from others wait until it releases it."""
-        who = str(req.get("_module", "?"))
+        who = str(req["_module"])  # set by identify() from the key
         start: list[Job] = []
         with self._lock:
             res = self.registry.resources.get(str(req.get("resource")))
@@ -658,11 +677,6 @@ class Central:
         for j in jobs:
             self._launch(j)
 
-    def _reply_key(self, mdef: MessageDef) -> Any:
-        """The declared key expression tca/central/msg/<name>, for replies (declared once:
-        a reply then needs no key parsing)."""
-        return self.session.reply_key(mdef.name)
-
     def log_denied(self, what: str, who: str, text: str) -> None:
         """Write a refusal by the access policy to the message log (outcome ``denied``)."""
         log.warning("denied: %s", text)
@@ -670,7 +684,7 @@ class Central:
         if lg is not None:
             lg.append((time.time(), "access", what, who, None, "denied", None, 0, 0, 0, text, None))
 
-    def _reply_error(self, query: Any, kind: str, text: str, **ctx: Any) -> None:
+    def _reply_error(self, query: Any, kind: str, text: str, to_log: bool = True, **ctx: Any) -> None:
         self.stats["errors"] += 1
         try:
             query.reply_err(error_payload(kind, text, **ctx))
@@ -678,7 +692,7 @@ class Central:
         except Exception:
             pass
         lg = self._log
-        if lg is not None:
+        if lg is not None and to_log:
             lg.append((time.time(), "?", ctx.get("msg", "?"), "?", None, kind, None, 0, 0, 0, text, None))
 
     def _bench_forward(self, query: Any) -> None:
@@ -728,17 +742,29 @@ class Central:
 
     # -- control operations ---------------------------------------------------------------
     def _on_ctl(self, query: Any) -> None:
-        op = str(query.key_expr).rsplit("/", 1)[-1]
+        key = str(query.key_expr)
+        op = key.rsplit("/", 1)[-1]
+        who = module_of_key(key)  # None on the anonymous tca/central/ctl/<op>
         try:
             req = json.loads(bytes(query.payload)) if query.payload is not None else {}
             if not isinstance(req, dict):
                 raise Refused("the request body must be a JSON object")
             fn = getattr(self, f"_ctl_{op}", None)
             if fn is None:
-                raise Refused(f"unknown control operation {op!r}")
-            with self._lock:
-                out = fn(req)
+                raise Refused(f"unknown control operation {op!r}; known: "
+                              f"{', '.join(sorted(n[5:] for n in dir(self) if n.startswith('_ctl_')))}")
+            if who is None and op not in _ANONYMOUS_CTL:
+                raise Refused(f"control operation {op!r} acts as a module: send it on "
+                              f"tca/central/by/<module>/ctl/{op} (protocol {PROTOCOL_VERSION}, PROTOCOL.md §2)")
+            if op == "challenge":  # no lock: nonces have their own
+                out = self._ctl_challenge(req, who)
+            else:
+                with self._lock:
+                    out = fn(req, who)
             query.reply(query.key_expr, json.dumps(out).encode())
+        except Denied as e:
+            self.log_denied(f"ctl.{op}", who or "unauthenticated", str(e))
+            query.reply_err(error_payload(e.kind, str(e)))
         except TcaError as e:
             kind = getattr(e, "kind", "refused")
             query.reply_err(error_payload(kind, str(e)))
@@ -749,20 +775,36 @@ class Central:
             query.reply_err(error_payload("internal", f"central: control operation {op!r} failed: {e!r}"[:500]))
         query.drop()
 
-    def _ctl_ping(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _on_v1(self, query: Any) -> None:
+        """A request on a protocol-1 key: say which key protocol 2 uses instead."""
+        key = str(query.key_expr)
+        kind, op = key.split("/")[2:4] if key.count("/") >= 3 else ("?", "?")
+        self._reply_error(query, "refused", f"central speaks protocol {PROTOCOL_VERSION}: {key} is a protocol-1 key; "
+                                            f"send on tca/central/by/<module>/{kind}/{op} (PROTOCOL.md §2)")
+
+    def _ctl_challenge(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
+        """A fresh single-use registration nonce for ``who`` (PROTOCOL.md §14)."""
+        assert who is not None
+        return {"nonce": self._nonces.issue(who), "epoch": self.epoch, "expires_in": NONCE_TTL}
+
+    def _ctl_ping(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         return {"ok": True, "protocol": PROTOCOL_VERSION, "pid": os.getpid(), "listen": self.listen,
                 "db": os.path.abspath(self.db_path), "started_at": self.started_at}
 
-    def _ctl_register(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _ctl_register(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         name = req["module"]
         if req.get("protocol", PROTOCOL_VERSION) != PROTOCOL_VERSION:
             raise Refused(f"module {name!r} speaks protocol {req.get('protocol')}, central speaks "
                           f"{PROTOCOL_VERSION}", module=name)
-        try:
-            self.access.authenticate(req)
-        except Denied as e:
-            self.log_denied("ctl.register", str(name), str(e))
-            raise
+        if name != who:
+            raise Denied(f"module {who!r} may not register as {name!r}: a module registers on its own key "
+                         f"tca/central/by/{name}/ctl/register", module=str(who))
+        if self.access.enabled:
+            nonce = req.get("nonce")
+            if not isinstance(nonce, str) or not self._nonces.take(name, nonce):
+                raise Denied(f"module {name!r}: the registration's nonce is unknown, used or expired; get a fresh "
+                             f"one from tca/central/by/{name}/ctl/challenge first (PROTOCOL.md §14)", module=name)
+            self.access.authenticate(req, nonce, self.epoch)
         reg = self.registry
         info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
                               str(req.get("lang", "")))
@@ -787,7 +829,7 @@ class Central:
             doc["token"] = info.token
         return doc
 
-    def _ctl_describe(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _ctl_describe(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         mdef = self.registry.messages.get(req["name"])
         if mdef is None:
             from modules.errors import UnknownMessage
@@ -795,7 +837,7 @@ class Central:
         return dict(mdef.to_json(), handlers=list(self.registry.handlers.get(mdef.name, [])),
                     formats={n: self.registry.formats.text(n) for n in self.registry.formats.names()})
 
-    def _ctl_modules(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _ctl_modules(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         snap = self.registry.snapshot()
         snap["resources"] = [r.to_json() for r in self.registry.resources.values()]
         stats: dict[str, Any] = dict(self.stats, backend=self.backend)
@@ -834,10 +876,10 @@ class Central:
         if left:
             log.debug("the fast lane leaves %s to Python (formats it does not compile)", ", ".join(left))
 
-    def _ctl_unregister(self, req: dict[str, Any]) -> dict[str, Any]:
+    def _ctl_unregister(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         name = req["module"]
-        if self.access.enabled and self.identify(req) != name:
-            raise Denied(f"module {req['_module']!r} may not unregister {name!r}", module=name)
+        if self.identify(f"{_BY}{who}/ctl/unregister", req) != name:
+            raise Denied(f"module {who!r} may not unregister {name!r}", module=str(who))
         threading.Thread(target=self.module_gone, args=(name, req.get("instance"), "it closed"),
                          daemon=True).start()
         return {"ok": True}

@@ -3,15 +3,17 @@ or zenoh-python's, behind the same few methods.
 
 Central uses only these: ``declare_queryable(key, fn)``, ``get(key, on_reply, on_done,
 payload=, attachment=, timeout=)``, ``put(key, payload)``, ``alive_subscriber(key,
-fn(key, gone))``, ``token(key)``, ``reply_key(name)``, ``new_cell(name, capacity)`` and
-``close()``. Queries and replies have the zenoh-python attributes (``key_expr``,
+fn(key, gone))``, ``token(key)``, ``reply_key(sender, name)`` (the key a routed message's
+answer goes back on, ``tca/central/by/<sender>/msg/<name>``), ``new_cell(name, capacity)``
+and ``close()``. Queries and replies have the zenoh-python attributes (``key_expr``,
 ``payload``, ``attachment``, ``reply``, ``reply_err``, ``drop``; ``reply.ok.payload``,
 ``reply.err.payload``); read a payload with ``bytes(...)``, which both backends accept.
 
 The native session (a Rust extension built by ``tools/native.py``, on by default when
 built) owns the router in Rust and routes the plain case of a message without Python:
 see router/native/src/lane.rs. ``lane`` is None on the zenoh-python backend, where
-every message goes through ``Central._on_message``. ``$TCA_NATIVE=0`` picks
+every message goes through ``Central._on_message``; router/routes.py keeps the lane's
+routing table in step with central's registry. ``$TCA_NATIVE=0`` picks
 zenoh-python even when the extension is there; ``$TCA_NATIVE=1`` makes its absence an
 error.
 """
@@ -23,7 +25,9 @@ import os
 import queue
 import sys
 import threading
+import time
 import weakref
+from collections import OrderedDict, deque
 from typing import Any, Callable
 
 import zenoh
@@ -35,6 +39,10 @@ log = logging.getLogger("tca.central")
 # Two, not one: a dead link's close blocks its receiving task (the socket's linger, up to
 # seconds); with one worker that stalls all of central (tests/test_netns.py long cut).
 DEFAULT_WORKERS = 2
+# zenoh-python: declared reply keys kept (one per sender and message), and how long one
+# pushed out waits before it is undeclared (a reply may be using it that moment).
+REPLY_KEYS = 4096
+KEY_GRACE = 5.0
 
 
 class NativeMissing(RuntimeError):
@@ -112,7 +120,9 @@ class _PySession:
 
     def __init__(self, pairs: ConfigPairs) -> None:
         self._s = zenoh.open(pairs.to_zenoh())
-        self._keys: dict[str, Any] = {}
+        self._keys: OrderedDict[tuple[str, str], Any] = OrderedDict()  # (sender, name) -> declared reply key
+        self._retired: deque[tuple[float, Any]] = deque()  # pushed out of _keys: (when, key), to undeclare
+        self._keys_lock = threading.Lock()
 
     def declare_queryable(self, key: str, fn: Callable[[Any], None]) -> Any:
         return self._s.declare_queryable(key, zenoh.handlers.Callback(fn, None, indirect=False))
@@ -133,10 +143,35 @@ class _PySession:
     def token(self, key: str) -> Any:
         return self._s.liveliness().declare_token(key)
 
-    def reply_key(self, name: str) -> Any:
-        k = self._keys.get(name)
-        if k is None:
-            k = self._keys[name] = self._s.declare_keyexpr(f"tca/central/msg/{name}")
+    def reply_key(self, sender: str, name: str) -> Any:
+        """The declared key ``tca/central/by/<sender>/msg/<name>`` (a reply must be on the
+        query's key): declared once and kept in an LRU of REPLY_KEYS, since senders are
+        unbounded. One pushed out is undeclared only after KEY_GRACE s, so that a reply
+        that took it just before still goes out on a declared key."""
+        ck = (sender, name)
+        with self._keys_lock:
+            k = self._keys.get(ck)
+            if k is not None:
+                self._keys.move_to_end(ck)
+                return k
+        k = self._s.declare_keyexpr(f"tca/central/by/{sender}/msg/{name}")
+        now = time.monotonic()
+        with self._keys_lock:
+            had = self._keys.get(ck)
+            if had is not None:  # another thread declared it meanwhile
+                self._retired.append((now, k))
+                return had
+            self._keys[ck] = k
+            while len(self._keys) > REPLY_KEYS:
+                self._retired.append((now, self._keys.popitem(last=False)[1]))
+            done = []
+            while self._retired and now - self._retired[0][0] >= KEY_GRACE:
+                done.append(self._retired.popleft()[1])
+        for old in done:
+            try:
+                self._s.undeclare(old)
+            except Exception:  # the session is closing
+                pass
         return k
 
     def new_cell(self, name: str, capacity: int) -> SlotCell:
@@ -205,8 +240,11 @@ class _NativeSession:
     def token(self, key: str) -> Any:
         return self._s.liveliness_token(key)
 
-    def reply_key(self, name: str) -> str:
-        return f"tca/central/msg/{name}"
+    def reply_key(self, sender: str, name: str) -> str:
+        # A str: the native Query.reply takes the text (its router resolves a reply's key
+        # to text anyway), and nothing is declared per sender. The lane replies on the
+        # query's own key.
+        return f"tca/central/by/{sender}/msg/{name}"
 
     def new_cell(self, name: str, capacity: int) -> Any:
         return self._s.new_cell(name, capacity)

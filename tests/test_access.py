@@ -164,7 +164,7 @@ def test_only_listed_users_with_their_password_connect(secured: Secured) -> None
 
 
 def test_a_user_runs_only_under_its_own_names(secured: Secured) -> None:
-    with pytest.raises(Denied, match="may not run as 'robot'"):
+    with pytest.raises(Denied, match="does not let user .battery. run as .robot."):
         secured.module("robot", user="battery").connect()
     cli = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()  # names = ["tca-cli-*"]
     assert cli._token
@@ -203,20 +203,24 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
     assert all(x["sender"] == "battery" for x in denied)
 
 
-def test_requests_act_for_the_token_not_the_claimed_name(secured: Secured) -> None:
+def test_requests_act_for_the_key_and_token_not_the_claimed_name(secured: Secured) -> None:
     secured.module("robot").connect()
     s = secured.raw("battery")
     # no token: denied, whatever name it claims
-    out = _get(s, key_bb("set"), {"key": "hero.robot.x", "value": 9, "_module": "operator"})
+    out = _get(s, key_bb("set", "battery"), {"key": "hero.robot.x", "value": 9, "_module": "operator"})
     assert out["err"]["kind"] == "denied" and "token" in out["err"]["message"]
-    out = _get(s, key_ctl("unregister"), {"module": "robot"})
+    out = _get(s, key_ctl("unregister", "battery"), {"module": "robot"})
     assert out["err"]["kind"] == "denied"
     # the battery's own token with a lie about the name: it still acts as battery
     bat = secured.module("battery").connect()
-    out = _get(s, key_bb("set"), {"key": "hero.robot.x", "value": 9, "_module": "operator", "_token": bat._token})
+    out = _get(s, key_bb("set", "battery"), {"key": "hero.robot.x", "value": 9, "_module": "operator",
+                                             "_token": bat._token})
     assert out["err"]["kind"] == "denied" and "'battery'" in out["err"]["message"]
-    out = _get(s, key_ctl("unregister"), {"module": "robot", "_token": bat._token})
+    out = _get(s, key_ctl("unregister", "battery"), {"module": "robot", "_token": bat._token})
     assert out["err"]["kind"] == "denied"
+    # another module's key: zenoh's ACL does not even let the battery's login ask there
+    out = _get(s, key_bb("set", "robot"), {"key": "hero.robot.x", "value": 9, "_token": bat._token})
+    assert out == {}  # zenoh's ACL drops the query: no answer at all
     op = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()
     assert "robot" in [m["name"] for m in op._ctl("modules", {})["modules"]]  # robot is still there
 

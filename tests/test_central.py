@@ -60,14 +60,14 @@ def test_central_refuses_bad_bytes(central, module_factory):
     with module_factory("raw") as m:
         for body in (b"\x01\x02", b"", b"\x00" * 9):
             att = pack_header(CLASSES["query"], 1, b"raw", b"add", timeout_ms=2000)
-            replies = list(m.session.get(key_msg("add"), payload=body, attachment=att, timeout=3))
+            replies = list(m.session.get(key_msg("raw", "add"), payload=body, attachment=att, timeout=3))
             assert len(replies) == 1 and replies[0].err is not None
             err = json.loads(replies[0].err.payload.to_bytes())
             assert err["kind"] == "bad_data" and "add" in err["message"]
         # a garbage header
-        replies = list(m.session.get(key_msg("add"), payload=b"", attachment=b"\xff\x00", timeout=3))
+        replies = list(m.session.get(key_msg("raw", "add"), payload=b"", attachment=b"\xff\x00", timeout=3))
         assert json.loads(replies[0].err.payload.to_bytes())["kind"] == "bad_request"
-        replies = list(m.session.get(key_msg("add"), payload=b""))
+        replies = list(m.session.get(key_msg("raw", "add"), payload=b""))
         assert json.loads(replies[0].err.payload.to_bytes())["kind"] == "bad_request"
         assert m.query("add", {"a": 3, "b": 4}) == 7
 

@@ -11,7 +11,7 @@ What is fuzzed, and the contract each must keep:
   mutations of valid expressions): rows or a ParseError whose position lies in the text;
   a compiled filter never raises;
 * central's decoding of every request it serves: random attachments and payloads sent with
-  a raw zenoh get to ``tca/central/msg/<name>``, ``ctl/<op>``, ``bb/<op>``, ``task/<op>``
+  a raw zenoh get to ``tca/central/by/<module>/msg/<name>``, ``ctl/<op>``, ``bb/<op>``, ``task/<op>``
   of a real central process. Every get is answered exactly once, within its deadline, ok or
   with an error reply whose kind is one of PROTOCOL.md §7 (never ``error`` nor ``internal``);
   central still answers a normal query afterwards and its process is alive.
@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import string
 import struct
 import time
@@ -45,7 +46,7 @@ from blackboard.expr import Difference, Linear, Member, parse_constraint, parse_
 from modules._format_parse import canonical, parse
 from modules.errors import BadData, DataError, FormatError, TcaError
 from modules.formats import FormatRegistry
-from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header
+from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
 from tools import procs
 
 EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "100"))
@@ -574,6 +575,26 @@ def msg_request(draw: Any) -> tuple[str, bytes, bytes | None, str | None]:
     return name, payload, att, known
 
 
+def _sender_of(att: bytes | None) -> str:
+    """The key chunk to send a fuzzed message under: its header's sender when that is a
+    usable key chunk (else central answers the mismatch as denied, also a typed answer)."""
+    try:
+        sender = unpack_header(att or b"").sender
+    except (ValueError, UnicodeDecodeError):
+        return "fzr"
+    return sender if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}", sender) else "fzr"
+
+
+def _module_of(body: bytes) -> str:
+    """The key chunk for a fuzzed control request: the module it names, when usable."""
+    try:
+        doc = json.loads(body)
+    except (ValueError, RecursionError):
+        return "fzr"
+    name = doc.get("module") if isinstance(doc, dict) else None
+    return name if isinstance(name, str) and re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}", name) else "fzr"
+
+
 MAX_PARENT = 2**64 - 1  # (K9, fixed: a parent >= 2**63 killed central's log writer)
 CLASSES_OF = {"fz.q": "query", "fz.i": "inform", "fz.b": "broadcast", "fz.g": "goal", "fz.c": "command",
               "fz.e": "query", "fz.p": "query"}
@@ -584,7 +605,7 @@ CLASSES_OF = {"fz.q": "query", "fz.i": "inform", "fz.b": "broadcast", "fz.g": "g
 def _msg_property(fz, reqs):
     central, raw, _ = fz
     for name, payload, att, known in reqs:
-        raw.call(f"tca/central/msg/{name}", payload, att, deadline=4.0, known=known)
+        raw.call(f"tca/central/by/{_sender_of(att)}/msg/{name}", payload, att, deadline=4.0, known=known)
 
 
 def test_central_msg_decoding(fuzz_central):
@@ -641,7 +662,7 @@ def ctl_request(draw: Any) -> tuple[str, bytes, str | None]:
 def _ctl_property(fz, reqs):
     central, raw, _ = fz
     for op, body, known in reqs:
-        raw.call(f"tca/central/ctl/{op}", body, deadline=3.0, known=known)
+        raw.call(f"tca/central/by/{_module_of(body)}/ctl/{op}", body, deadline=3.0, known=known)
 
 
 def test_central_ctl_decoding(fuzz_central):
@@ -682,7 +703,7 @@ def bb_request(draw: Any) -> tuple[str, bytes, str | None]:
 def _bb_property(fz, reqs):
     central, raw, _ = fz
     for op, body, known in reqs:
-        raw.call(f"tca/central/bb/{op}", body, deadline=10.0 if op == "solve" else 4.0, known=known)
+        raw.call(f"tca/central/by/fzr/bb/{op}", body, deadline=10.0 if op == "solve" else 4.0, known=known)
 
 
 def test_central_bb_decoding(fuzz_central):
@@ -729,7 +750,7 @@ def task_request(draw: Any) -> tuple[str, bytes, str | None]:
 def _task_property(fz, reqs):
     central, raw, _ = fz
     for op, body, known in reqs:
-        raw.call(f"tca/central/task/{op}", body, deadline=4.0, known=known)
+        raw.call(f"tca/central/by/fzr/task/{op}", body, deadline=4.0, known=known)
 
 
 def test_central_task_decoding(fuzz_central):
@@ -754,8 +775,8 @@ def test_oversized_payload_refused_by_central_and_sdk(tmp_path):
             assert m.query("big.echo", "x" * 3000) == "x" * 3000
             with pytest.raises(BadData, match=r"over the limit of 4096 bytes"):
                 m.query("big.echo", "x" * 5000)
-            for key in ("tca/central/ctl/ping", "tca/central/bb/set", "tca/central/task/tree",
-                        "tca/central/msg/big.echo"):
+            for key in ("tca/central/ctl/ping", "tca/central/by/fzr/bb/set", "tca/central/by/fzr/task/tree",
+                        "tca/central/by/fzr/msg/big.echo"):
                 out = raw.call(key, b"{" + b" " * 5000 + b"}")
                 assert out[0] == "err" and out[1]["kind"] == "bad_data" and "4096" in out[1]["message"], (key, out)
             m.max_payload = 4096  # the SDK's own limit: refused before sending
@@ -931,15 +952,15 @@ def _unanswered(raw: Raw, cases: dict[str, tuple[str, bytes, bytes | None]], dea
 # fixed (was K4): kept as a regression test
 def test_known_ctl_requests_without_answer(shared_central):
     address, raw = shared_central
-    reg = "tca/central/ctl/register"
+    reg = "tca/central/by/{}/ctl/register"
     broken = _unanswered(raw, {
-        "formats is not an object (AttributeError)": (reg, b'{"module": "k4a", "instance": "i", "formats": true}', None),
-        "messages is a string (AttributeError)": (reg, b'{"module": "k4b", "instance": "i", "messages": "ab"}', None),
-        "a message spec is not an object": (reg, b'{"module": "k4c", "instance": "i", "messages": [1]}', None),
-        "pid 1e400 (OverflowError)": (reg, b'{"module": "k4d", "instance": "i", "pid": 1e400}', None),
-        "capacity Infinity (OverflowError)": (reg, b'{"module": "k4e", "instance": "i", "resources": '
+        "formats is not an object (AttributeError)": (reg.format("k4a"), b'{"module": "k4a", "instance": "i", "formats": true}', None),
+        "messages is a string (AttributeError)": (reg.format("k4b"), b'{"module": "k4b", "instance": "i", "messages": "ab"}', None),
+        "a message spec is not an object": (reg.format("k4c"), b'{"module": "k4c", "instance": "i", "messages": [1]}', None),
+        "pid 1e400 (OverflowError)": (reg.format("k4d"), b'{"module": "k4d", "instance": "i", "pid": 1e400}', None),
+        "capacity Infinity (OverflowError)": (reg.format("k4e"), b'{"module": "k4e", "instance": "i", "resources": '
                                                    b'[{"name": "k4e", "capacity": Infinity}]}', None),
-        "a format nested 200 deep (K2)": (reg, json.dumps({"module": "k4f", "instance": "i", "formats": {
+        "a format nested 200 deep (K2)": (reg.format("k4f"), json.dumps({"module": "k4f", "instance": "i", "formats": {
             "Deep": "{" * 200 + "int" + "}" * 200}}).encode(), None),
         "JSON nested 2000 deep (RecursionError)": ("tca/central/ctl/ping", b'{"a":' * 2000 + b"1" + b"}" * 2000, None),
     })
@@ -950,24 +971,24 @@ def test_known_ctl_requests_without_answer(shared_central):
 def test_known_header_name_differs_from_key(shared_central):
     address, raw = shared_central
     att = pack_header(CLASSES["query"], 1, b"fzr", b"fz.e", timeout_ms=1000)
-    out = raw.call("tca/central/msg/fz.q", b"", att, deadline=2.0)  # should be bad_request (or routed + answered)
+    out = raw.call("tca/central/by/fzr/msg/fz.q", b"", att, deadline=2.0)  # should be bad_request (or routed + answered)
     assert out is not None
 
 
 # fixed (was K6): kept as a regression test
 def test_known_task_requests_without_answer(shared_central):
     address, raw = shared_central
-    mon = "tca/central/task/monitor"
+    mon = "tca/central/by/fzr/task/monitor"
 
     def goal(ext: bytes) -> tuple[str, bytes, bytes]:
         att = pack_header(CLASSES["goal"], 1, b"fzr", b"fz.g", timeout_ms=1000, flags=FLAG_EXT)
-        return "tca/central/msg/fz.g", struct.pack("<i", 1), att + struct.pack("<I", len(ext)) + ext
+        return "tca/central/by/fzr/msg/fz.g", struct.pack("<i", 1), att + struct.pack("<I", len(ext)) + ext
 
     broken = _unanswered(raw, {
         "monitor action is a string": (mon, b'{"kind": "point", "action": "x"}', None),
         "monitor condition is a string": (mon, b'{"kind": "point", "condition": "x", '
                                                b'"action": {"name": "fz.i", "class": "inform"}}', None),
-        "JSON nested 2000 deep": ("tca/central/task/tree", b"[" * 2000 + b"]" * 2000, None),
+        "JSON nested 2000 deep": ("tca/central/by/fzr/task/tree", b"[" * 2000 + b"]" * 2000, None),
         "goal extension is a JSON list": goal(b"[1]"),
         "goal label is a list": goal(b'{"label": [1]}'),
         "goal constraints is a number": goal(b'{"constraints": 5}'),
@@ -979,10 +1000,10 @@ def test_known_task_requests_without_answer(shared_central):
 def test_known_bb_untyped_errors(shared_central):
     address, raw = shared_central
     broken = _unanswered(raw, {
-        "JSON nested 2000 deep": ("tca/central/bb/set", b"[" * 2000 + b"]" * 2000, None),
-        "a filter with 995 'not'": ("tca/central/bb/query", json.dumps(
+        "JSON nested 2000 deep": ("tca/central/by/fzr/bb/set", b"[" * 2000 + b"]" * 2000, None),
+        "a filter with 995 'not'": ("tca/central/by/fzr/bb/query", json.dumps(
             {"pattern": "**", "where": "not " * 995 + "value"}).encode(), None),
-        "a constraint with 300 nested parentheses": ("tca/central/bb/constrain", json.dumps(
+        "a constraint with 300 nested parentheses": ("tca/central/by/fzr/bb/constrain", json.dumps(
             {"expr": "(" * 300 + "a" + ")" * 300 + " <= 1"}).encode(), None),
     })
     assert not broken, broken
@@ -994,8 +1015,8 @@ def test_known_sql_without_time_limit(central):
     try:
         endless = b'{"sql": "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x+1 FROM c) SELECT count(*) FROM c"}'
         broken = _unanswered(raw, {
-            "recursive CTE": ("tca/central/bb/sql", endless, None),
-            "a get after it": ("tca/central/bb/get", b'{"key": "a"}', None),
+            "recursive CTE": ("tca/central/by/fzr/bb/sql", endless, None),
+            "a get after it": ("tca/central/by/fzr/bb/get", b'{"key": "a"}', None),
         }, deadline=1.0)
         assert not broken, broken
     finally:
@@ -1012,12 +1033,12 @@ def test_known_huge_parent_kills_log_writer(central, module_factory):
         good = pack_header(CLASSES["query"], 1, b"fzr", b"fz.e", timeout_ms=1000)
         bad = pack_header(CLASSES["query"], 2, b"fzr", b"fz.e", parent=2**63, timeout_ms=1000)
         for att in (good, bad):  # in one flush of the log writer (every 0.2 s)
-            assert raw.call("tca/central/msg/fz.e", b"", att)[0] == "ok"
+            assert raw.call("tca/central/by/fzr/msg/fz.e", b"", att)[0] == "ok"
         time.sleep(0.6)
         broken = _unanswered(raw, {"a blackboard write after it": (
-            "tca/central/bb/set", b'{"key": "fz.after", "value": 1}', None)}, deadline=3.0)
+            "tca/central/by/fzr/bb/set", b'{"key": "fz.after", "value": 1}', None)}, deadline=3.0)
         later = pack_header(CLASSES["query"], 3, b"fzlater", b"fz.e", timeout_ms=1000)
-        raw.call("tca/central/msg/fz.e", b"", later)
+        raw.call("tca/central/by/fzlater/msg/fz.e", b"", later)
         time.sleep(0.6)
         if not any(r["sender"] == "fzlater" for r in read_log(str(central.db), msg="fz.e")):
             broken.append("a message sent after it was never logged (the log writer thread is dead)")

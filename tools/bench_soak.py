@@ -165,13 +165,13 @@ class Worker:
         errors: collections.Counter = collections.Counter()
         last: dict[str, int] = {}
         count: collections.Counter = collections.Counter()
-        key_set = key_bb("set")
+        key_set = key_bb("set", self.m.name)
         for i in range(n):
             wseq = wseq0 + i
             key = _key(idx, wseq)
             last[key] = wseq
             count[key] += 1
-            body = json.dumps({"key": key, "value": wseq, "_module": self.m.name}).encode()
+            body = json.dumps({"key": key, "value": wseq}).encode()
             window.acquire()
 
             def on_reply(r: zenoh.Reply, wseq: int = wseq) -> None:
