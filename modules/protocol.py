@@ -261,7 +261,7 @@ def _base_config(mode: str, conf: Any = None) -> Any:
 
 
 def client_config(connect: str | None = None, user: str | None = None,
-                  password: str | None = None) -> zenoh.Config:
+                  password: str | None = None, tls_ca: str | None = None) -> zenoh.Config:
     """A module's session: a zenoh client of central's router; with ``user`` and
     ``password``, authenticated (a central with an access policy needs them)."""
     conf = _base_config("client")

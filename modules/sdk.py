@@ -189,8 +189,9 @@ class Module(TaskAPI):
     def __init__(self, name: str, connect: str | None = None, *, capacity: int = 1,
                  timeout: float = DEFAULT_TIMEOUT, lang: str = "python",
                  max_payload: int | None = None, user: str | None = None,
-                 password: str | None = None) -> None:
+                 password: str | None = None, tls_ca: str | None = None) -> None:
         self.name = name
+        self.tls_ca = tls_ca  # a CA file for a tls/ endpoint (else $TCA_TLS_CA), PROTOCOL.md §14
         self.user = user or os.environ.get("TCA_USER") or name       # access (see the module docstring)
         self._password = password if password is not None else os.environ.get("TCA_PASSWORD") or None
         self._token: str | None = None       # central's session token for this module (secured central)
@@ -290,7 +291,8 @@ class Module(TaskAPI):
         last: Exception | None = None
         while True:
             try:
-                self._session = zenoh.open(client_config(self.address, self.user, self._password))
+                self._session = zenoh.open(client_config(self.address, self.user, self._password,
+                                                         tls_ca=self.tls_ca))
                 break
             except Exception as e:  # zenoh.ZError: nothing listens there (yet), or it refused us
                 last = e

@@ -106,8 +106,9 @@ class Central:
     def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
                  log_data: bool = False, max_queue: int | None = None,
                  max_payload: int | None = None, access: AccessPolicy | None = None,
-                 native: bool | None = None) -> None:
+                 native: bool | None = None, tls: Any = None) -> None:
         self.listen = listen
+        self.tls = tls  # router.tls.TlsConfig: certificates for a tls/ listen endpoint (PROTOCOL.md §14)
         self.native = native  # None: $TCA_NATIVE, else native when built (router/transport.py)
         self.access = access or OPEN
         self.epoch = uuid.uuid4().hex[:12]
@@ -138,6 +139,8 @@ class Central:
 
         self.started_at = time.time()
         conf = router_config(self.listen, ConfigPairs())
+        if self.tls is not None:
+            self.tls.apply_router(conf)
         self._users_file = self.access.apply(conf, Path(os.path.abspath(self.db_path)).parent)
         try:
             self._session = open_router(conf, self.native)
