@@ -61,7 +61,9 @@ __all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "Nonces", "NONCE_TTL",
 
 _USER_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?$")
-_ENTRY_KEYS = {"password", "bb_write", "names", "put", "query", "declare"}
+_ENTRY_KEYS = {"password", "bb_write", "names", "put", "query", "declare", "role", "reserve", "messages",
+               "resources"}
+ROLES = ("", "operator")
 
 # zenoh ACL message kinds (zenoh 1.x)
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -129,6 +131,10 @@ class ModuleAccess:
     put: list[str] = field(default_factory=list)
     query: list[str] = field(default_factory=list)
     declare: list[str] = field(default_factory=list)
+    role: str = ""                                         # "operator": acts on every tree and resource
+    reserve: list[str] = field(default_factory=list)       # others' resources it may reserve
+    messages: list[str] = field(default_factory=list)      # message names beyond its own namespace
+    resources: list[str] = field(default_factory=list)     # resource names beyond its own namespace
 
     def may_run_as(self, module: str) -> bool:
         return any(_name_matches(p, module) for p in self.names)
@@ -202,10 +208,20 @@ class AccessPolicy:
                     compile_pattern(pat)
                 except ParseError as e:
                     raise ConfigError(f"{where}: bad bb_write pattern {pat!r}: {e}") from None
+            role = entry.get("role", "")
+            if role not in ROLES:
+                raise ConfigError(f"{where}: role must be \"operator\" or absent, got {role!r}")
+            grants = {}
+            for k in ("reserve", "messages", "resources"):
+                grants[k] = _str_list(entry.get(k, []), f"{where} {k}")
+                for n in grants[k]:
+                    if not _NAME_RE.match(n):
+                        raise ConfigError(f"{where}: bad {k} name pattern {n!r} (a name, optionally ending in *)")
             out[user] = ModuleAccess(user, pw, writes, names,
                                      _str_list(entry.get("put", []), f"{where} put"),
                                      _str_list(entry.get("query", []), f"{where} query"),
-                                     _str_list(entry.get("declare", []), f"{where} declare"))
+                                     _str_list(entry.get("declare", []), f"{where} declare"),
+                                     role, grants["reserve"], grants["messages"], grants["resources"])
         return cls(out, enabled=True, source=source)
 
     # -- zenoh ------------------------------------------------------------------------

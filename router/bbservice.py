@@ -292,6 +292,7 @@ class BlackboardService:
                 raise Denied(text, module=who)
 
     def _handle(self, bb: Blackboard, q: Any) -> tuple[Any, bytes | None, bytes | None]:
+        self.central.bb_done(q)  # its bytes leave the queue (router/limits.py)
         op = str(q.key_expr).rsplit("/", 1)[-1]
         fn = OPS.get(op)
         if fn is None:

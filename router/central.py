@@ -44,6 +44,10 @@ from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_pay
                               router_config, unpack_header)
 
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
+from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, DEFAULT_MAX_QUEUE,
+                     DEFAULT_MAX_QUEUE_BYTES, DEFAULT_MAX_REQUEST, MAX_DEFINITIONS, MAX_FORMATS_PER_MODULE,
+                     MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, ByteBudget, env_limit)
+from .authority import DECIDE_PREFIX, Authority
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
 from .transport import ConfigPairs, open_router
@@ -56,28 +60,17 @@ DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _BY = "tca/central/by/"          # + <module>/msg/<name>, /ctl/<op>, /bb/<op>, /task/<op> (PROTOCOL.md §2)
 _ANONYMOUS_CTL = frozenset({"ping", "describe", "modules"})  # tca/central/ctl/<op>: no identity needed
 _FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handlers run up to an hour)
-DECIDE_PREFIX = "tca.decide."  # a decision handler for resource R handles message "tca.decide.R"
 
-# -- reliability limits (bounded queues with backpressure; oversized payloads) ---------------
-# A message that would make a resource's queue longer than max_queue is refused (kind
-# "refused", "resource X queue is full (N waiting)"): the sender backs off, central's memory
-# stays bounded. The same limit bounds the blackboard/task request queue. A request whose
-# body (or attachment) is larger than max_payload is refused with bad_data before any other
-# work. Per central: Central(max_queue=, max_payload=), else $TCA_MAX_QUEUE / $TCA_MAX_PAYLOAD.
-DEFAULT_MAX_QUEUE = 10_000
-DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024  # 16 MiB
-
-
-def _limit(value: int | None, env: str, default: int) -> int:
-    if value is None:
-        raw = os.environ.get(env, "").strip()
-        try:
-            value = int(raw) if raw else default
-        except ValueError:
-            raise ValueError(f"${env} must be an integer, got {raw!r}") from None
-    if value < 1:
-        raise ValueError(f"{env.lower().removeprefix('tca_')} must be >= 1, got {value}")
-    return value
+# -- limits: every request does bounded work, memory stays bounded (router/limits.py) ----------
+# A message that would make a resource's queue longer than max_queue, or the bytes waiting
+# in all queues more than max_queue_bytes, is refused (kind "refused", "... queue is full"):
+# the sender backs off, central's memory stays bounded. The same limits bound the
+# blackboard/task request queue. A request whose body (or attachment) is larger than
+# max_payload (a JSON request: max_request) is refused with bad_data before any other work.
+# Per central: Central(max_queue=, ...), else $TCA_MAX_QUEUE, $TCA_MAX_QUEUE_BYTES,
+# $TCA_MAX_PAYLOAD, $TCA_MAX_REQUEST, $TCA_MAX_MODULES.
+_limit = env_limit
+MAX_ALIVE_TOKENS = 100_000  # liveliness tokens remembered before their module registers
 
 
 @dataclass(eq=False, slots=True)
@@ -106,7 +99,8 @@ class Central:
     def __init__(self, listen: str = "tcp/127.0.0.1:7447", db: str = "tca.db", *,
                  log_data: bool = False, max_queue: int | None = None,
                  max_payload: int | None = None, access: AccessPolicy | None = None,
-                 native: bool | None = None, tls: Any = None) -> None:
+                 native: bool | None = None, tls: Any = None, max_queue_bytes: int | None = None,
+                 max_request: int | None = None, max_modules: int | None = None) -> None:
         self.listen = listen
         self.tls = tls  # router.tls.TlsConfig: certificates for a tls/ listen endpoint (PROTOCOL.md §14)
         self.native = native  # None: $TCA_NATIVE, else native when built (router/transport.py)
@@ -114,12 +108,18 @@ class Central:
         self.epoch = uuid.uuid4().hex[:12]
         self._tokens: dict[str, tuple[str, str]] = {}  # session token -> (module, user); secured only
         self._nonces = Nonces()                         # registration challenges (secured only)
+        self._alive: set[tuple[str, str]] = set()       # (module, instance) with a live token (§14.5)
         self._users_file: Path | None = None
         self.max_queue = _limit(max_queue, "TCA_MAX_QUEUE", DEFAULT_MAX_QUEUE)        # reliability limits
         self.max_payload = _limit(max_payload, "TCA_MAX_PAYLOAD", DEFAULT_MAX_PAYLOAD)  # (see above)
+        self.max_request = min(self.max_payload, _limit(max_request, "TCA_MAX_REQUEST", DEFAULT_MAX_REQUEST))
+        self.max_queue_bytes = _limit(max_queue_bytes, "TCA_MAX_QUEUE_BYTES", DEFAULT_MAX_QUEUE_BYTES)
+        self.max_modules = _limit(max_modules, "TCA_MAX_MODULES", DEFAULT_MAX_MODULES)
+        self.bb_bytes = ByteBudget(self.max_queue_bytes)  # bytes of blackboard/task requests waiting
         self.db_path = db
         self.log_data = log_data
-        self.registry = Registry()
+        self.registry = Registry(queue_budget=ByteBudget(self.max_queue_bytes))
+        self.authority = Authority(self)  # who may act on what (router/authority.py)
         self._lock = threading.RLock()
         self._ids = itertools.count(1)
         self._session: Any = None  # router/transport.py: the native or the zenoh-python session
@@ -332,7 +332,7 @@ class Central:
             return
         # inform, broadcast (and the task classes until the task layer owns them): accepted now
         targets = handlers if cls == "broadcast" else handlers[:1]
-        fulls = [self._queue_full(m, mdef) for m in targets]  # bounded queues: refuse before accepting
+        fulls = [self._queue_full(m, mdef, len(payload)) for m in targets]  # bounded queues: refuse before accepting
         if all(fulls):  # (a broadcast is refused only if no subscriber has room; full copies are dropped)
             self.stats["refused_full"] += 1
             self._reply_error(query, "refused", f"message {mdef.name!r} from {header.sender!r}: {fulls[0]}",
@@ -356,12 +356,11 @@ class Central:
                 if (res.reserved_by is None or job.header.sender == res.reserved_by) and res.cell.take_if_free():
                     job.state = "running"
                     start = [job]
-                elif len(res.queue) >= self.max_queue:  # bounded queue: refuse instead of growing
+                elif len(res.queue) >= self.max_queue or not res.enqueue(job):  # bounded: refuse, not grow
                     full = self._full_text(res)
                     res.refused += 1
                     self.stats["refused_full"] += 1
                 else:
-                    res.enqueue(job)
                     job.state = "queued"
                     start = self._pump(res) if res.in_use < res.capacity else None
         if res is None:
@@ -374,14 +373,20 @@ class Central:
             self._launch(j)
 
     # -- reliability limits: bounded queues, oversized payloads (see DEFAULT_MAX_QUEUE) ------------
-    def _queue_full(self, module: str, mdef: MessageDef) -> str | None:
+    def _queue_full(self, module: str, mdef: MessageDef, size: int = 0) -> str | None:
         """The refusal text if the queue of ``module``'s resource for ``mdef`` is full, else None."""
         res = self.registry.resource_of(module, mdef.name)
-        if res is None or len(res.queue) < self.max_queue:
+        budget = self.registry.queue_budget
+        if res is None or (len(res.queue) < self.max_queue and (budget.used == 0 or
+                                                               budget.used + size <= budget.limit)):
             return None
         return self._full_text(res)
 
     def _full_text(self, res: Resource) -> str:
+        budget = self.registry.queue_budget
+        if len(res.queue) < self.max_queue:
+            return (f"resource {res.name!r} cannot queue more: {budget.used} bytes wait in central's queues; the "
+                    f"limit is {budget.limit} bytes (TCA_MAX_QUEUE_BYTES), retry later")
         return (f"resource {res.name!r} queue is full ({len(res.queue)} waiting); the limit is "
                 f"{self.max_queue} (TCA_MAX_QUEUE), retry later")
 
@@ -393,30 +398,44 @@ class Central:
         self.stats["refused_full"] += 1
         return f"the blackboard queue is full ({n} waiting); the limit is {self.max_queue} (TCA_MAX_QUEUE), retry later"
 
-    def _too_big(self, query: Any, pl: Any, att: Any) -> bool:
-        """Refuse (bad_data) a request whose body or attachment exceeds max_payload; True if refused."""
+    def _too_big(self, query: Any, pl: Any, att: Any, limit: int | None = None) -> bool:
+        """Refuse (bad_data) a request whose body or attachment exceeds ``limit`` (default
+        max_payload); True if refused."""
         size = max(len(pl) if pl is not None else 0, len(att) if att is not None else 0)
-        if size <= self.max_payload:
+        limit = self.max_payload if limit is None else limit
+        if size <= limit:
             return False
         self.stats["refused_large"] += 1
         key = str(query.key_expr)
         ctx = {"msg": key.rsplit("/", 1)[-1]} if key.startswith(_BY) and "/msg/" in key else {}
+        setting = "TCA_MAX_PAYLOAD" if limit == self.max_payload else "TCA_MAX_REQUEST"
         self._reply_error(query, "bad_data", f"central: the request on {key} is {size} bytes, over the "
-                                             f"limit of {self.max_payload} bytes (TCA_MAX_PAYLOAD); "
-                                             "refused unread", **ctx)
+                                             f"limit of {limit} bytes ({setting}); refused unread", **ctx)
         return True
 
     def _gated(self, fn: Any, queued: bool) -> Any:
-        """``fn`` behind the payload limit (and, if ``queued``, the blackboard queue limit)."""
+        """``fn`` behind the JSON request limit (and, if ``queued``, the blackboard queue's
+        length and byte limits: the bytes are taken here and given back by whoever handles
+        the request, ``bb_done``)."""
         def gate(query: Any) -> None:
-            if self._too_big(query, query.payload, query.attachment):
+            pl = query.payload
+            if self._too_big(query, pl, query.attachment, self.max_request):
                 return
-            full = self._bb_full() if queued else None
-            if full is not None:
-                self._reply_error(query, "refused", f"central: {full}")
-                return
+            if queued:
+                full = self._bb_full()
+                if full is None and not self.bb_bytes.take(len(pl) if pl is not None else 0):
+                    full = (f"the blackboard queue holds {self.bb_bytes.used} bytes of requests; the limit is "
+                            f"{self.bb_bytes.limit} (TCA_MAX_QUEUE_BYTES), retry later")
+                if full is not None:
+                    self._reply_error(query, "refused", f"central: {full}")
+                    return
             fn(query)
         return gate
+
+    def bb_done(self, query: Any) -> None:
+        """A queued blackboard/task request was handled: its bytes leave the queue."""
+        pl = query.payload
+        self.bb_bytes.give(len(pl) if pl is not None else 0)
 
     def _forward(self, job: Job) -> None:
         info = self.registry.modules.get(job.module)
@@ -540,23 +559,34 @@ class Central:
                 raise ValueError("the request body must be a JSON object")
             self.identify(key, req)
         except Denied as e:
+            self.bb_done(query)
             self.log_denied(f"task.{op}", module_of_key(key) or "unauthenticated", str(e))
             query.reply_err(error_payload(e.kind, str(e)))
             query.drop()
             return
         except (ValueError, RecursionError) as e:
+            self.bb_done(query)
             query.reply_err(error_payload("bad_request", f"central: bad task request {op}: {e!r}"[:500]))
             query.drop()
             return
         if op in ("reserve", "release"):
+            self.bb_done(query)
             try:
                 out = self._reserve(req, op == "reserve")
                 query.reply(query.key_expr, json.dumps(out).encode())
+            except Denied as e:
+                self.log_denied(f"task.{op}", str(req["_module"]), str(e))
+                query.reply_err(error_payload(e.kind, str(e)))
             except TcaError as e:
                 query.reply_err(error_payload(getattr(e, "kind", "refused"), str(e)))
             query.drop()
             return
-        self._bb.submit(lambda: self.tasks.task_op(query, op, req))
+
+        def run() -> Any:
+            self.bb_done(query)
+            return self.tasks.task_op(query, op, req)
+
+        self._bb.submit(run)
 
     def _reserve(self, req: dict[str, Any], reserve: bool) -> dict[str, Any]:
         """A module reserves a resource: messages from others wait until it releases it."""
@@ -566,12 +596,13 @@ class Central:
             res = self.registry.resources.get(str(req.get("resource")))
             if res is None:
                 raise Refused(f"{who}: no resource named {req.get('resource')!r}")
+            self.authority.check_reserve(who, res, reserve)
             if reserve:
                 if res.reserved_by not in (None, who):
                     raise Refused(f"{who}: resource {res.name!r} is reserved by {res.reserved_by!r}")
                 res.reserved_by = who
             else:
-                if res.reserved_by not in (None, who):
+                if res.reserved_by not in (None, who) and not self.authority.is_operator(who):
                     raise Refused(f"{who}: resource {res.name!r} is reserved by {res.reserved_by!r}, not by {who!r}")
                 res.reserved_by = None
                 start = self._pump(res)
@@ -718,7 +749,15 @@ class Central:
             return
         _, _, name, instance = parts
         if gone:
+            self._alive.discard((name, instance))
             self.module_gone(name, instance, "its liveliness token was withdrawn (it exited, was killed, or its link to central was lost)")
+            return
+        with self._lock:
+            if len(self._alive) < MAX_ALIVE_TOKENS:
+                self._alive.add((name, instance))
+            info = self.registry.modules.get(name)
+            if info is not None and info.instance == instance:
+                info.seen_alive = True
 
     def module_gone(self, name: str, instance: str | None, why: str) -> None:
         """Unregister a module and fail everything pending on it."""
@@ -808,13 +847,19 @@ class Central:
                 raise Denied(f"module {name!r}: the registration's nonce is unknown, used or expired; get a fresh "
                              f"one from tca/central/by/{name}/ctl/challenge first (PROTOCOL.md §14)", module=name)
             self.access.authenticate(req, nonce, self.epoch)
+            self.authority.check_names(name, str(req.get("user") or name), req, self.registry)
         reg = self.registry
+        self._check_registration_limits(name, req)
         info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
                               str(req.get("lang", "")))
+        info.seen_alive = info.seen_alive or (info.name, info.instance) in self._alive
         if self.access.enabled and not info.token:
             info.user = str(req.get("user") or name)
             info.token = uuid.uuid4().hex + uuid.uuid4().hex
             self._tokens[info.token] = (info.name, info.user)
+        d = info.defined
+        info.defined = (d[0] + len(req.get("messages") or []), d[1] + len(req.get("formats") or {}),
+                        d[2] + len(req.get("resources") or []))
         for fname, text in (req.get("formats") or {}).items():
             reg.define_format(fname, text, name)
         for r in req.get("resources") or []:
@@ -831,6 +876,29 @@ class Central:
         if info.token:
             doc["token"] = info.token
         return doc
+
+    def _check_registration_limits(self, name: str, req: dict[str, Any]) -> None:
+        """Refused, before anything is registered, if the request would pass a registration
+        limit (router/limits.py): modules, and what one module or everyone defines."""
+        reg = self.registry
+        msgs, fmts, ress = req.get("messages") or [], req.get("formats") or {}, req.get("resources") or []
+        if not isinstance(msgs, list) or not isinstance(fmts, dict) or not isinstance(ress, list):
+            raise Refused(f"module {name!r}: messages and resources must be lists and formats an object",
+                          module=name)
+        cur = reg.modules.get(name)
+        if (cur is None or cur.instance != str(req.get("instance", ""))) and len(reg.modules) >= self.max_modules:
+            raise Refused(f"module {name!r}: central has {len(reg.modules)} modules connected, its limit "
+                          f"(TCA_MAX_MODULES); retry when one has left", module=name)
+        have = cur.defined if cur is not None and cur.instance == str(req.get("instance", "")) else (0, 0, 0)
+        for what, n, old, limit in (("messages", len(msgs), have[0], MAX_MESSAGES_PER_MODULE),
+                                    ("named formats", len(fmts), have[1], MAX_FORMATS_PER_MODULE),
+                                    ("resources", len(ress), have[2], MAX_RESOURCES_PER_MODULE)):
+            if n + old > limit:
+                raise Refused(f"module {name!r}: {n + old} {what} is over central's limit of {limit} per "
+                              "module", module=name)
+        if len(reg.messages) + len(msgs) > MAX_DEFINITIONS or len(reg.formats.names()) + len(fmts) > MAX_DEFINITIONS:
+            raise Refused(f"module {name!r}: central holds its limit of {MAX_DEFINITIONS} message or format "
+                          "definitions", module=name)
 
     def _ctl_describe(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         mdef = self.registry.messages.get(req["name"])
@@ -889,9 +957,20 @@ class Central:
 
     # -- background threads ---------------------------------------------------------------
     def _sweeper(self) -> None:
-        """Time out messages that waited in a queue past their deadline."""
+        """Time out messages that waited in a queue past their deadline; drop registrations
+        whose liveliness token never came (PROTOCOL.md §14.5)."""
+        next_reap = 0.0
         while not self._stop.wait(0.02):
             now = time.perf_counter()
+            if now >= next_reap:
+                next_reap = now + 0.25
+                wall = time.time()
+                with self._lock:
+                    stale = [(m.name, m.instance) for m in self.registry.modules.values()
+                             if not m.seen_alive and wall - m.connected_at > ALIVE_DEADLINE]
+                for name, instance in stale:
+                    self.module_gone(name, instance, f"no liveliness token tca/alive/{name}/{instance} within "
+                                                     f"{ALIVE_DEADLINE:g} s of its registration")
             expired: list[Job] = []
             with self._lock:
                 for res in self.registry.resources.values():

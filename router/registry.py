@@ -46,9 +46,10 @@ class Resource:
     :meth:`dequeue` and :meth:`set_queue`, which tell the cell, and take slots through
     the cell's ``take_if_free`` / ``try_acquire`` / ``release``."""
 
-    __slots__ = ("name", "owner", "cell", "queue", "_reserved_by", "deciding", "refused")
+    __slots__ = ("name", "owner", "cell", "queue", "_reserved_by", "deciding", "refused", "budget")
 
-    def __init__(self, name: str, owner: str, capacity: int = 1, cell: Any = None) -> None:
+    def __init__(self, name: str, owner: str, capacity: int = 1, cell: Any = None, budget: Any = None) -> None:
+        self.budget = budget  # router.limits.ByteBudget shared by all queues (bytes waiting), or None
         self.name = name
         self.owner = owner
         self.cell = cell if cell is not None else SlotCell(name, capacity)
@@ -82,9 +83,13 @@ class Resource:
         self._reserved_by = who
         self.cell.set_reserved(who is not None)
 
-    def enqueue(self, job: Any) -> None:
+    def enqueue(self, job: Any) -> bool:
+        """Queue ``job``; False (nothing queued) if its bytes do not fit the byte budget."""
+        if self.budget is not None and not self.budget.take(len(job.payload)):
+            return False
         self.queue.append(job)
         self.cell.set_queued(len(self.queue))
+        return True
 
     def dequeue(self, job: Any) -> bool:
         """Take ``job`` out of the queue; False if it was not in it."""
@@ -92,10 +97,15 @@ class Resource:
             self.queue.remove(job)
         except ValueError:
             return False
+        if self.budget is not None:
+            self.budget.give(len(job.payload))
         self.cell.set_queued(len(self.queue))
         return True
 
     def set_queue(self, jobs: list) -> None:
+        """Keep only ``jobs`` (a subset of the queue, in order)."""
+        if self.budget is not None:
+            self.budget.give(sum(len(j.payload) for j in self.queue) - sum(len(j.payload) for j in jobs))
         self.queue.clear()
         self.queue.extend(jobs)
         self.cell.set_queued(len(self.queue))
@@ -120,19 +130,21 @@ class ModuleInfo:
     in_flight: set = field(default_factory=set)             # jobs dispatched to it
     user: str = ""                                          # access-policy user (secured central)
     token: str = ""                                         # its session token (secured central)
+    seen_alive: bool = False                                # its liveliness token is there (§14.5)
+    defined: tuple[int, int, int] = (0, 0, 0)               # messages, formats, resources it registered
 
-    def to_json(self, resources: dict[str, Resource]) -> dict[str, Any]:
+    def to_json(self, owned: list[Resource]) -> dict[str, Any]:
         return {"name": self.name, "instance": self.instance, "pid": self.pid, "lang": self.lang,
                 "connected_at": self.connected_at, "handles": sorted(self.handles),
-                "in_flight": len(self.in_flight),
-                "resources": [r.to_json() for r in resources.values() if r.owner == self.name]}
+                "in_flight": len(self.in_flight), "resources": [r.to_json() for r in owned]}
 
 
 class Registry:
     """Modules, messages, formats and resources, with the rules for registering them."""
 
-    def __init__(self, new_cell: Callable[[str, int], Any] = SlotCell) -> None:
+    def __init__(self, new_cell: Callable[[str, int], Any] = SlotCell, queue_budget: Any = None) -> None:
         self.new_cell = new_cell  # a resource's slot counter (router/transport.py)
+        self.queue_budget = queue_budget  # bytes waiting in all resource queues (router.limits.ByteBudget)
         self.formats = FormatRegistry()
         self.messages: dict[str, MessageDef] = {}
         self.modules: dict[str, ModuleInfo] = {}
@@ -187,10 +199,16 @@ class Registry:
         if cur is not None and cur.alive:
             raise Refused(f"a module named {name!r} is already connected (pid {cur.pid}); "
                           "module names must be unique", module=name)
+        squat = self.resources.get(name)
+        if squat is not None and squat.owner != name:  # another module's resource took this name
+            if squat.queue or squat.in_use:
+                raise Refused(f"module {name!r} cannot connect now: resource {name!r} of module {squat.owner!r} "
+                              "has its name and is busy; it is released when idle", module=name)
+            self._evict_resource(squat)
         info = ModuleInfo(name, instance, pid, lang, key=key_handle(name))
         self.modules[name] = info
         if name not in self.resources:
-            self.resources[name] = Resource(name, name, 1, self.new_cell(name, 1))
+            self.resources[name] = Resource(name, name, 1, self.new_cell(name, 1), self.queue_budget)
         return info
 
     def set_resource(self, module: str, name: str, capacity: int) -> Resource:
@@ -200,10 +218,24 @@ class Registry:
         res = self.resources.get(name)
         if res is not None and res.owner != module:
             raise Refused(f"module {module!r}: resource {name!r} belongs to {res.owner!r}", module=module)
+        if name != module and name in self.modules:
+            raise Refused(f"module {module!r}: resource {name!r} would take the name of module {name!r} "
+                          "(a module's own resource has its name)", module=module)
         if res is None:
-            res = self.resources[name] = Resource(name, module, capacity, self.new_cell(name, capacity))
+            res = self.resources[name] = Resource(name, module, capacity, self.new_cell(name, capacity),
+                                                  self.queue_budget)
         res.capacity = capacity
         return res
+
+    def _evict_resource(self, res: Resource) -> None:
+        """Take an idle resource away from its owner (its name belongs to a module that has
+        come): the owner's messages bound to it move to the owner's own resource."""
+        del self.resources[res.name]
+        owner = self.modules.get(res.owner)
+        if owner is not None:
+            for msg, rname in list(owner.handles.items()):
+                if rname == res.name:
+                    owner.handles[msg] = owner.name
 
     def bind(self, module: str, mdef: MessageDef, resource: str | None) -> None:
         info = self.modules[module]
@@ -246,9 +278,17 @@ class Registry:
         info = self.modules.get(module)
         return self.resources.get(info.handles.get(msg, module)) if info is not None else None
 
+    def owned_resources(self) -> dict[str, list[Resource]]:
+        """Resources by owner, in one pass (not one pass per module: 10k modules)."""
+        out: dict[str, list[Resource]] = {}
+        for r in self.resources.values():
+            out.setdefault(r.owner, []).append(r)
+        return out
+
     def snapshot(self) -> dict[str, Any]:
+        owned = self.owned_resources()
         return {
-            "modules": [m.to_json(self.resources) for m in self.modules.values()],
+            "modules": [m.to_json(owned.get(m.name, [])) for m in self.modules.values()],
             "messages": [dict(m.to_json(), handlers=list(self.handlers.get(m.name, [])))
                          for m in self.messages.values()],
             "formats": {n: self.formats.text(n) for n in self.formats.names()},

@@ -70,7 +70,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 from blackboard import Inconsistent
 from blackboard.errors import BlackboardError
 from blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
-from modules.errors import Refused, TcaError
+from modules.errors import Denied, Refused, TcaError
 from modules.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
                               pack_fixed)
 
@@ -181,6 +181,18 @@ class TaskLayer:
         if isinstance(ext.get("cleanup"), dict):
             flags["cleanup"] = ext["cleanup"]  # type: ignore[assignment]
         try:
+            # the sender (checked against its key by central) must own the parent and what it constrains
+            auth = self.c.authority
+            parent = self.nodes.get(header.parent) if header.parent else None
+            if parent is not None:
+                auth.check_node(header.sender, parent, self.nodes, f"add {mdef.cls} {mdef.name!r} under")
+            label = ext.get("label")
+            for expr in ext.get("constraints") or ():
+                auth.check_constraint(header.sender, str(expr), self, own_labels=[label] if label else [])
+        except Denied as e:
+            self.c.log_denied(f"{mdef.cls}.{mdef.name}", header.sender, str(e))
+            return _err(query, "denied", str(e), msg=mdef.name)
+        try:
             node = self.create(mdef.name, mdef.cls, header.sender, header.parent, payload,
                                label=ext.get("label"), flags=flags, constraints=ext.get("constraints") or (),
                                timeout=header.timeout_ms / 1000.0 if header.timeout_ms else None)
@@ -206,6 +218,9 @@ class TaskLayer:
             if op == "wait":
                 return self.op_wait(req, query)
             out = fn(req)
+        except Denied as e:  # logged once, under the key's module
+            self.c.log_denied(f"task.{op}", str(req.get("_module")), str(e))
+            return _err(query, "denied", str(e))
         except Inconsistent as e:
             return _err(query, "inconsistent", str(e), conflict=e.conflict)
         except (TcaError, KeyError, ValueError, TypeError) as e:
@@ -700,14 +715,15 @@ class TaskLayer:
         failed.note(f"failure handed to {module} (handler for {at.name} at {at.label})")
 
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
-            self.svc.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error))
+            self.svc.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error, module))
 
         job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)  # type: ignore[arg-type]
         job.extra["hook"] = hook
         self.c._submit(job)
 
     @_step
-    def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None) -> None:
+    def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None,
+                        module: str = "central") -> None:
         failed, at = self.nodes[fid], self.nodes[at_id]
         action: dict[str, Any] = {"action": "bypass"}
         if outcome == "ok":
@@ -726,6 +742,12 @@ class TaskLayer:
             failed.failure["handled_by"] = {"context": at.label, "action": act}
         try:
             if act == "retry":
+                for expr in action.get("constraints") or ():  # the handler's bb_write and ownership
+                    try:
+                        self.c.authority.check_constraint(module, str(expr), self)
+                    except Denied as e:
+                        self.c.log_denied(f"{FAILURE_PREFIX}{at.name}", module, str(e))
+                        raise
                 self._retry(failed, action.get("data", None), action.get("constraints") or ())
             elif act == "replan":
                 target = self.node(action["node"]) if action.get("node") is not None else at
@@ -845,8 +867,14 @@ class TaskLayer:
         node.constraints.clear()
         self._notify_waiters(node)
 
+    def _owned(self, req: dict[str, Any], action: str, key: str = "node") -> Node:
+        """The node a request names, if its module may ``action`` it (router/authority.py)."""
+        node = self.node(req[key])
+        self.c.authority.check_node(str(req.get("_module")), node, self.nodes, action)
+        return node
+
     def op_suspend(self, req: dict[str, Any]) -> Any:
-        node = self.node(req["node"])
+        node = self._owned(req, "suspend")
         for n in self._subtree(node):
             if not n.final:
                 n.suspended = True
@@ -858,7 +886,7 @@ class TaskLayer:
         return node.to_json()
 
     def op_resume(self, req: dict[str, Any]) -> Any:
-        node = self.node(req["node"])
+        node = self._owned(req, "resume")
         resources: set[str] = set()
         for n in self._subtree(node):
             if n.suspended:
@@ -881,7 +909,7 @@ class TaskLayer:
             node.note(f"decision: {reason}")
 
     def op_kill(self, req: dict[str, Any]) -> Any:
-        node = self.node(req["node"])
+        node = self._owned(req, "kill")
         for n in reversed(self._subtree(node)):
             if not n.final:
                 self._kill_one(n, req.get("reason") or "killed on request")
@@ -894,13 +922,14 @@ class TaskLayer:
 
     def op_fail(self, req: dict[str, Any]) -> Any:
         """A module reports a failure of a node (a reflex acted alone, say)."""
-        node = self.node(req["node"])
+        node = self._owned(req, "report a failure of")
         self.fail(node, str(req.get("reason") or "failure reported"), kind="reported", data=req.get("data"))
         return node.to_json()
 
     def op_constrain(self, req: dict[str, Any]) -> Any:
         """A point constraint between nodes added after they exist."""
-        node = self.node(req["node"])
+        node = self._owned(req, "constrain")
+        self.c.authority.check_constraint(str(req.get("_module")), str(req["expr"]), self)
         return {"id": self._constrain(node, str(req["expr"]))}
 
     def op_tree(self, req: dict[str, Any]) -> Any:
@@ -998,6 +1027,8 @@ class TaskLayer:
         elif kind in ("point", "interval"):
             if cond.get("query") not in self.c.registry.messages:
                 raise Refused(f"monitor condition {cond.get('query')!r}: unknown message")
+        if req.get("parent"):
+            self._owned(req, "add a monitor under", key="parent")
         node = self.create(req.get("name") or f"monitor.{kind}", "monitor", req.get("_module", "?"),
                            int(req.get("parent") or 0), b"", label=req.get("label"), monitor=spec)
         node.state = "active"
@@ -1028,7 +1059,7 @@ class TaskLayer:
 
     def op_fire(self, req: dict[str, Any]) -> Any:
         """A demon monitor's condition module says the condition holds."""
-        node = self.node(req["monitor"])
+        node = self._owned(req, "fire", key="monitor")
         if node.cls != "monitor" or node.final:
             raise Refused(f"node {node.label} is not a live monitor")
         self._fire(node, req.get("data"))

@@ -229,7 +229,7 @@ def test_requests_act_for_the_key_and_token_not_the_claimed_name(secured: Secure
 def test_no_module_can_take_another_modules_messages(secured: Secured) -> None:
     robot = secured.module("robot")
 
-    @robot.handler("move", format="double", reply_format="string")
+    @robot.handler("robot.move", format="double", reply_format="string")
     def move(x):  # noqa: ANN001
         return "robot moved"
 
@@ -243,7 +243,7 @@ def test_no_module_can_take_another_modules_messages(secured: Secured) -> None:
     time.sleep(0.3)  # give the (refused) declarations the time they would need to take effect
     op = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()
     for _ in range(20):
-        assert op.query("move", 1.0) == "robot moved"
+        assert op.query("robot.move", 1.0) == "robot moved"
     alive = [str(r.ok.key_expr) for r in op.session.liveliness().get("tca/alive/robot/**", timeout=1.0) if r.ok]
     assert "tca/alive/robot/fake" not in alive
     # a put on keys the policy does not give battery never reaches anyone

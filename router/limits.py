@@ -1,0 +1,80 @@
+"""Central's limits: how much one request, one module and everyone together may ask of it.
+
+Central is the one process every module depends on, so every request does bounded work
+and central's memory stays bounded, whatever modules send (PROTOCOL.md §15). Each limit
+is refused with a typed error before the work or the allocation it guards:
+
+| limit | default | setting | refused as |
+|---|---|---|---|
+| body or header of one message | 16 MiB | `TCA_MAX_PAYLOAD` | `bad_data`, unread |
+| one JSON request (`ctl`, `bb`, `task`) | 1 MiB | `TCA_MAX_REQUEST` | `bad_data`, unread |
+| messages waiting for one resource | 10,000 | `TCA_MAX_QUEUE` | `refused` |
+| bytes waiting in all resource queues | 64 MiB | `TCA_MAX_QUEUE_BYTES` | `refused` |
+| blackboard/task requests waiting | 10,000 | `TCA_MAX_QUEUE` | `refused` |
+| bytes of blackboard/task requests waiting | 64 MiB | `TCA_MAX_QUEUE_BYTES` | `refused` |
+| connected modules | 10,000 | `TCA_MAX_MODULES` | `refused` |
+| messages one module defines | 1,000 | — | `refused` |
+| named formats one module defines | 1,000 | — | `refused` |
+| resources one module creates | 100 | — | `refused` |
+| messages, named formats defined in all | 100,000 | — | `refused` |
+| a registration's liveliness token seen | 5 s | — | the registration is dropped |
+
+Formats (modules/format_limits.py) and the blackboard (blackboard/limits.py) have their
+own limits on what one format or one constraint may cost.
+"""
+from __future__ import annotations
+
+import os
+import threading
+
+__all__ = ["DEFAULT_MAX_PAYLOAD", "DEFAULT_MAX_REQUEST", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_QUEUE_BYTES",
+           "DEFAULT_MAX_MODULES", "MAX_MESSAGES_PER_MODULE", "MAX_FORMATS_PER_MODULE",
+           "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "env_limit", "ByteBudget"]
+
+DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
+DEFAULT_MAX_REQUEST = 1024 * 1024
+DEFAULT_MAX_QUEUE = 10_000
+DEFAULT_MAX_QUEUE_BYTES = 64 * 1024 * 1024
+DEFAULT_MAX_MODULES = 10_000
+MAX_MESSAGES_PER_MODULE = 1_000
+MAX_FORMATS_PER_MODULE = 1_000
+MAX_RESOURCES_PER_MODULE = 100
+MAX_DEFINITIONS = 100_000
+ALIVE_DEADLINE = 5.0
+
+
+def env_limit(value: int | None, env: str, default: int) -> int:
+    """``value``, else ``$env``, else ``default``; ValueError naming the setting if it is
+    not an integer >= 1."""
+    if value is None:
+        raw = os.environ.get(env, "").strip()
+        try:
+            value = int(raw) if raw else default
+        except ValueError:
+            raise ValueError(f"${env} must be an integer, got {raw!r}") from None
+    if value < 1:
+        raise ValueError(f"{env.lower().removeprefix('tca_')} must be >= 1, got {value}")
+    return value
+
+
+class ByteBudget:
+    """Bytes held by queued work, against a limit. ``take`` before queueing (False: over
+    the limit, refuse); ``give`` back when the work leaves the queue. Thread-safe."""
+
+    __slots__ = ("limit", "used", "_lock")
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.used = 0
+        self._lock = threading.Lock()
+
+    def take(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.limit and self.used > 0:  # one item alone always fits
+                return False
+            self.used += n
+            return True
+
+    def give(self, n: int) -> None:
+        with self._lock:
+            self.used = max(0, self.used - n)
