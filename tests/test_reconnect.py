@@ -34,7 +34,7 @@ def test_central_restart_modules_come_back_by_themselves(tmp_path: Path, monkeyp
     if secured:
         pw = secrets.token_hex(8)
         config = tmp_path / "tca.toml"
-        config.write_text(f'[access.modules.adder]\npassword = "{pw}"\n'
+        config.write_text(f'[access.modules.adder]\npassword = "{pw}"\nmessages = ["add", "slow", "boom", "note", "notes", "bad_reply"]\n'
                           f'[access.modules.user]\npassword = "{pw}"\nbb_write = ["**"]\n')
         monkeypatch.setenv("TCA_USER", "user")  # the ping probe's login
         monkeypatch.setenv("TCA_PASSWORD", pw)
