@@ -7,15 +7,17 @@ module may connect, under any name, and write any blackboard key. With an
 
 - zenoh: user/password authentication of every session (a client without the right
   credentials cannot open one) and an access-control list built from the policy: a
-  module may query central, declare its own queryable ``tca/handle/<name>``, its own
+  module may query central under its own names (``tca/central/by/<name>/**``, and the
+  anonymous reads ``tca/central/ctl/*``), declare its own queryable ``tca/handle/<name>``, its own
   liveliness token ``tca/alive/<name>/*`` and subscribe to its control key and to
   blackboard changes, and nothing else unless its entry adds key expressions
   (``put``, ``query``, ``declare``). So no module can take another's messages or
   pose as present under another's name.
-- tca: registering under a name needs proof of that user's password (an HMAC of the
-  module name and instance, see PROTOCOL.md §14); central answers with a session
-  token that every later blackboard, task and control request carries, and central
-  acts for the module the token names (never for the name a request claims). A
+- tca: registering under a name needs proof of that user's password (an HMAC over the
+  module name, instance and a single-use nonce from central's ``challenge``, see
+  PROTOCOL.md §14); central answers with a session token that every later blackboard,
+  task and control request carries, and that only the module's own key
+  ``tca/central/by/<name>/...`` accepts (the ACL keeps other logins off it). A
   blackboard write (set, delete, constrain, retract) is allowed only on keys that
   match one of the module's ``bb_write`` patterns; a denied one is refused with
   kind ``denied`` and written to the message log.

@@ -1,7 +1,8 @@
 """Central control: the zenoh router session that every message passes through.
 
 Central decides when, and by which module, each message is handled. A message from a
-module arrives as a zenoh query on ``tca/central/msg/<name>``; central checks it
+module arrives as a zenoh query on ``tca/central/by/<module>/msg/<name>`` (the key names
+who sends it: its header must agree, PROTOCOL.md §2); central checks it
 against the message's definition and format, puts it in the queue of the handler's
 resource, and forwards it (asynchronously, never blocking) as a query to the handler
 module's ``tca/handle/<module>`` queryable when the resource has capacity. The
@@ -19,9 +20,11 @@ other message comes to ``_on_message`` here. Python keeps the rules; the lane sh
 each resource's slot counter (``Resource.cell``) and writes the same log rows.
 
 Access (router/access.py): with an access policy, central's router authenticates every
-session (user/password) and applies the policy's ACL; registration needs a password
-proof and yields a session token, and blackboard, task and control requests act for
-the module their token names.
+session (user/password) and applies the policy's ACL, which lets a login use only the
+``by/<name>`` keys of the names it may run as; registration is a challenge-response and
+yields a session token that only that module's key accepts; router/authority.py decides
+what the module may do (task nodes, resources, names, blackboard writes). Limits on
+every request and on queued memory: router/limits.py.
 """
 from __future__ import annotations
 
