@@ -43,6 +43,42 @@ def restart_central(address: str, port: int, db: Path, log: Path, central: subpr
     return new
 
 
+def identity(address: str, pw: dict[str, str], bat: Module) -> None:
+    """The battery, logged in with the least privileges, tries to act as someone else."""
+    from modules.formats import FormatRegistry
+    from modules.protocol import CLASSES, key_msg, pack_header, parse_error_payload
+
+    robot = Module("robot", connect=address, password=pw["robot"])
+
+    @robot.handler("robot.drive", cls="goal", format="string")
+    def drive(where: str) -> None:
+        time.sleep(1.0)
+
+    robot.connect()
+    op = Module(f"tca-cli-{os.getpid()}", connect=address, user="operator", password=pw["operator"]).connect()
+    try:
+        op.expand_goal("robot.drive", "dock", label="drive")
+        for what, act in (("kills the operator's goal 'drive'", lambda: bat.kill("drive")),
+                          ("reserves the robot's resource", lambda: bat.reserve("robot")),
+                          ("constrains the goal's time points", lambda: bat.constrain_nodes(
+                              "drive", "end(drive.achievement) <= start(drive.achievement)"))):
+            try:
+                act()
+                print(f"battery {what}: allowed (unexpected)")
+            except Denied as e:
+                print(f"battery {what} -> DENIED: {str(e)[:96]}...")
+        # a message whose header says it is from the operator, sent on the battery's own key
+        att = pack_header(CLASSES["goal"], 1, b"operator", b"robot.drive", timeout_ms=2000)
+        body = FormatRegistry().compile("string").encode("dock")
+        for r in bat.session.get(key_msg("battery", "robot.drive"), payload=body, attachment=att, timeout=3.0):
+            err = parse_error_payload(r.err.payload.to_bytes()) if r.err is not None else {"kind": "ok"}
+            print(f"battery sends robot.drive with sender 'operator' in its header -> {err['kind'].upper()}: "
+                  f"{str(err.get('message', ''))[:80]}...")
+    finally:
+        op.close()
+        robot.close()
+
+
 def access(out: Path) -> None:
     """A second central, locked down by tca.example.toml, for a few refusals."""
     import tomllib
@@ -78,10 +114,11 @@ def access(out: Path) -> None:
                 Module("robot", connect=address, user="battery", password=pw["battery"]).connect()
             except Denied as e:
                 print(f"battery tries to run as robot -> DENIED: {e}")
+            identity(address, pw, bat)
         time.sleep(0.3)  # the log is written in batches
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(db), "--limit", "3"],
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(db), "--limit", "5"],
                            cwd=str(REPO), text=True, capture_output=True)
-        print("$ tca log --db " + str(db.relative_to(REPO)) + " --limit 3")
+        print("$ tca log --db " + str(db.relative_to(REPO)) + " --limit 5")
         print(r.stdout, end="")
     finally:
         procs.stop(central)
