@@ -263,9 +263,25 @@ def _base_config(mode: str, conf: Any = None) -> Any:
 def client_config(connect: str | None = None, user: str | None = None,
                   password: str | None = None, tls_ca: str | None = None) -> zenoh.Config:
     """A module's session: a zenoh client of central's router; with ``user`` and
-    ``password``, authenticated (a central with an access policy needs them)."""
+    ``password``, authenticated (a central with an access policy needs them). A ``tls/``
+    endpoint checks central's certificate against the CA file ``tls_ca``, else
+    ``$TCA_TLS_CA`` (PROTOCOL.md §14); NotConnected if neither names a readable file."""
+    address = central_address(connect)
     conf = _base_config("client")
-    conf.insert_json5("connect/endpoints", json.dumps([central_address(connect)]))
+    conf.insert_json5("connect/endpoints", json.dumps([address]))
+    if address.strip().lower().startswith("tls/"):
+        ca = tls_ca or os.environ.get("TCA_TLS_CA")
+        from .errors import NotConnected
+
+        if not ca:
+            raise NotConnected(f"central at {address} speaks TLS: give the CA certificate that signed its "
+                               "certificate (set TCA_TLS_CA=<ca.pem>, or Module(tls_ca=<ca.pem>); "
+                               "`tca` commands take --tls-ca)")
+        ca = os.path.abspath(os.path.expanduser(ca))
+        if not os.path.isfile(ca) or not os.access(ca, os.R_OK):
+            raise NotConnected(f"central at {address} speaks TLS, but the CA file {ca} (from "
+                               f"{'tls_ca' if tls_ca else 'TCA_TLS_CA'}) does not exist or is not readable")
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(ca))
     if password:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user or ""))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))

@@ -36,7 +36,8 @@ def client(args: argparse.Namespace) -> Any:
     """A short-lived module for a command: `tca-cli-<pid>`."""
     from modules.sdk import Module
 
-    return Module(f"tca-cli-{os.getpid()}", connect=args.connect, timeout=args.timeout).connect(retry_for=1.0)
+    return Module(f"tca-cli-{os.getpid()}", connect=args.connect, timeout=args.timeout,
+                  tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=1.0)
 
 
 # -- tca central ------------------------------------------------------------------------------
@@ -46,25 +47,37 @@ def cmd_central(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from router.access import OPEN, AccessPolicy, ConfigError
+    from router.tls import TlsConfig, check_listen
 
     config = args.config or os.environ.get("TCA_CONFIG")
     try:
         access = AccessPolicy.load(config) if config else OPEN
+        tls = TlsConfig.load(config) if config else None
+        check_listen(tls, args.listen, config or "")
     except ConfigError as e:
         print(f"tca central: {e}", file=sys.stderr)
         return 2
     from router.transport import NativeMissing
 
     native = {"auto": None, "native": True, "python": False}[args.session]
-    c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native)
+    c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls)
     try:
         c.start()
     except NativeMissing as e:
         print(f"tca central: {e}", file=sys.stderr)
         return 2
-    mode = f"access locked down by {config}" if access.enabled else "access open (no --config)"
+    except Exception as e:  # zenoh could not open the router (port taken, TLS files zenoh refuses, ...)
+        if tls is None:
+            raise
+        print(f"tca central: cannot listen on {args.listen} with {tls.describe()}: {e}",
+              file=sys.stderr)
+        return 2
+    mode = (f"access locked down by {config}" if access.enabled
+            else f"access open (no [access] in {config})" if config else "access open (no --config)")
+    link = (f"links encrypted by {tls.describe()}" if tls is not None
+            else "links NOT encrypted (plain tcp; add [tls] to the config)")
     print(f"central: listening on {args.listen}, blackboard and log in {os.path.abspath(args.db)}, "
-          f"{mode}, {c.backend} session (pid {os.getpid()})", flush=True)
+          f"{mode}, {link}, {c.backend} session (pid {os.getpid()})", flush=True)
 
     def stop(*_: object) -> None:
         c._stop.set()
@@ -143,6 +156,8 @@ def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="central's zenoh endpoint (default $TCA_CENTRAL or tcp/127.0.0.1:7447)")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer (default 10)")
+    p.add_argument("--tls-ca", default=None, metavar="PEM",
+                   help="for a tls/ endpoint: the CA certificate that signed central's (default $TCA_TLS_CA)")
     if json_flag:
         p.add_argument("--json", action="store_true", help="print one JSON document")
 
@@ -161,12 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run central: a zenoh session in router mode that routes every message, "
                                    "owns the blackboard and keeps the message log.")
     p.add_argument("--listen", default=os.environ.get("TCA_LISTEN", "tcp/127.0.0.1:7447"), metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (default tcp/127.0.0.1:7447)")
+                   help="zenoh endpoint to listen on (default $TCA_LISTEN or tcp/127.0.0.1:7447); "
+                        "tls/<host>:<port> when the config has a [tls] table (it must then)")
     p.add_argument("--db", default=default_db(), help="SQLite file for the blackboard and the log "
                                                       "(default $TCA_DB or tca.db)")
     p.add_argument("--log-data", action="store_true", help="keep every message body in the log")
     p.add_argument("--config", metavar="TOML", help="access policy: users, passwords, ACL and blackboard "
-                   "write permissions (default $TCA_CONFIG; none: open access). See tca.example.toml")
+                   "write permissions ([access]), and TLS certificates ([tls]) (default $TCA_CONFIG; "
+                   "none: open access, plain tcp). See tca.example.toml")
     p.add_argument("--session", choices=["auto", "native", "python"], default="auto",
                    help="the router session: native (Rust, with the fast lane; built by make, or "
                         "`python -m tools.native`), python (zenoh-python), or auto: native when built, "

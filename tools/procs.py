@@ -73,20 +73,20 @@ def wait_for(cond: Callable[[], bool], timeout: float, what: str, interval: floa
 _probe_sessions: dict[str, zenoh.Session] = {}
 
 
-def _probe(address: str) -> zenoh.Session:
+def _probe(address: str, tls_ca: str | None = None) -> zenoh.Session:
     """A plain zenoh session to ``address`` (with $TCA_USER/$TCA_PASSWORD when set, for a
-    central with an access policy)."""
+    central with an access policy; for a tls/ address, the CA ``tls_ca`` or $TCA_TLS_CA)."""
     s = _probe_sessions.get(address)
     if s is None:
-        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"))
+        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"), tls_ca=tls_ca)
         s = _probe_sessions[address] = zenoh.open(conf)
     return s
 
 
-def ping(address: str, timeout: float = 0.5) -> dict | None:
+def ping(address: str, timeout: float = 0.5, tls_ca: str | None = None) -> dict | None:
     """Central's ping answer, or None if it does not answer."""
     try:
-        for r in _probe(address).get(key_ctl("ping"), payload=b"{}", timeout=timeout):
+        for r in _probe(address, tls_ca).get(key_ctl("ping"), payload=b"{}", timeout=timeout):
             if r.ok is not None:
                 return json.loads(r.ok.payload.to_bytes())
     except Exception:
@@ -94,9 +94,9 @@ def ping(address: str, timeout: float = 0.5) -> dict | None:
     return None
 
 
-def central_has(address: str, message: str) -> bool:
+def central_has(address: str, message: str, tls_ca: str | None = None) -> bool:
     """True once some module handles ``message``."""
-    for r in _probe(address).get(key_ctl("describe"), payload=json.dumps({"name": message}).encode(),
+    for r in _probe(address, tls_ca).get(key_ctl("describe"), payload=json.dumps({"name": message}).encode(),
                                  timeout=0.5):
         if r.ok is not None:
             return bool(json.loads(r.ok.payload.to_bytes()).get("handlers"))
@@ -115,15 +115,19 @@ def close_probes() -> None:
 
 def start_central(port: int, db: str | os.PathLike, *, extra: Sequence[str] = (),
                   timeout: float = 20.0, log: str | os.PathLike | None = None,
-                  env: dict[str, str] | None = None) -> subprocess.Popen:
-    """Start `tca central` on 127.0.0.1:port and wait until it answers a ping."""
-    address = f"tcp/127.0.0.1:{port}"
+                  env: dict[str, str] | None = None, scheme: str = "tcp",
+                  tls_ca: str | os.PathLike | None = None) -> subprocess.Popen:
+    """Start `tca central` on 127.0.0.1:port and wait until it answers a ping. ``scheme``
+    "tls" listens on tls/127.0.0.1:port (the config in ``extra`` needs a [tls] table);
+    the ping then checks central's certificate against ``tls_ca`` (else $TCA_TLS_CA)."""
+    address = f"{scheme}/127.0.0.1:{port}"
+    ca = str(tls_ca) if tls_ca is not None else None
     out = open(log, "ab") if log else subprocess.DEVNULL
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "central", "--listen", address,
                              "--db", str(db), *extra], env={**_env(), **(env or {})}, stdout=out, stderr=subprocess.STDOUT,
                             cwd=str(REPO), start_new_session=True)
     try:
-        wait_for(lambda: proc.poll() is None and ping(address) is not None, timeout,
+        wait_for(lambda: proc.poll() is None and ping(address, tls_ca=ca) is not None, timeout,
                  f"central on {address} to answer")
     except TimeoutError:
         stop(proc)

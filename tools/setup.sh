@@ -2,6 +2,7 @@
 # Installs what tca needs on a fresh Debian machine; idempotent.
 #   - Debian libraries the open3d wheel loads (libusb-1.0-0, libgl1, libegl1, libgomp1)
 #   - iproute2 when `ip` is missing (network namespaces for tests/test_netns.py)
+#   - openssl when missing (test certificates for tests/test_tls.py)
 #   - .venv at the repo root with the pinned packages of requirements.lock
 #   - tca itself, editable, so `.venv/bin/tca` is the command line
 set -euo pipefail
@@ -16,6 +17,8 @@ done
 # iproute2: `ip netns` and veth pairs for the multi-host tests (tests/test_netns.py, tools/netns.py);
 # only when no `ip` is there at all (it lives in /usr/sbin, often not on a user's PATH)
 command -v ip >/dev/null 2>&1 || [ -x /usr/sbin/ip ] || [ -x /sbin/ip ] || missing+=(iproute2)
+# openssl: the command line tests/test_tls.py makes its throw-away CA and certificates with
+command -v openssl >/dev/null 2>&1 || missing+=(openssl)
 if [ ${#missing[@]} -gt 0 ]; then
     echo "setup: installing Debian packages: ${missing[*]}"
     SUDO=""
