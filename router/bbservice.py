@@ -276,9 +276,17 @@ class BlackboardService:
         bb.close()
 
     def _check_write(self, bb: Blackboard, op: str, req: dict[str, Any], who: str) -> None:
-        """Denied (and logged) unless the access policy lets ``who`` write every key the
-        request writes. Task time points (``start(..)``, ``end(..)``) in constraints are
-        the task layer's and open to every registered module."""
+        """Denied unless the access policy lets ``who`` write every key the request writes.
+        Task time points (``start(..)``, ``end(..)``) in a constraint need ownership of their
+        node (router/authority.py); a retract needs the constraint's owner (or an operator)."""
+        auth = self.central.authority
+        if op == "constrain" and isinstance(req.get("expr"), str):
+            auth.check_constraint(who, req["expr"], self.central.tasks)
+        if op == "retract" and not auth.is_operator(who):
+            owner = next((c.get("owner") for c in bb.constraints() if c.get("id") == req.get("id")), None)
+            if owner is not None and owner != who:
+                raise Denied(f"module {who!r} may not retract constraint {req.get('id')!r} of {owner!r}: only "
+                             "its owner or an operator may", module=who)
         keys = _written_keys(bb, op, req)
         user = self.central.user_of(who)
         for key in keys:
