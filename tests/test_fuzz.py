@@ -15,6 +15,13 @@ What is fuzzed, and the contract each must keep:
   of a real central process. Every get is answered exactly once, within its deadline, ok or
   with an error reply whose kind is one of PROTOCOL.md §7 (never ``error`` nor ``internal``);
   central still answers a normal query afterwards and its process is alive.
+* the identity paths of a secured central (PROTOCOL.md §2, §14; section 7): random
+  ``by/<module>`` key chunks against header senders, random, foreign, stale and misplaced
+  session tokens, registrations with fresh, foreign, used, made-up and missing nonces and
+  right or wrong proofs, challenge floods (and a nonce past ``expires_in``). Beyond the
+  contract above: a key the login may not use gets no answer (zenoh's ACL) or ``denied``; a
+  header sender other than the key's module, a request without the key's module's live
+  token, a registration without a fresh nonce and the login's proof: ``denied``.
 
 No call may hang: pure functions run under an alarm, gets under a zenoh timeout.
 
@@ -33,6 +40,7 @@ import os
 import re
 import string
 import struct
+import threading
 import time
 from typing import Any
 
@@ -464,10 +472,11 @@ def _fuzz_handler(module_factory: Any) -> Any:
 
 
 class Raw:
-    """A bare zenoh client of central: sends what the SDK would never send."""
+    """A bare zenoh client of central: sends what the SDK would never send (logged in as
+    ``user`` for a secured central)."""
 
-    def __init__(self, address: str) -> None:
-        self.session = zenoh.open(client_config(address))
+    def __init__(self, address: str, user: str | None = None, password: str | None = None) -> None:
+        self.session = zenoh.open(client_config(address, user, password))
         self.violations: list[str] = []
         self.calls = 0
 
@@ -475,15 +484,19 @@ class Raw:
         self.session.close()
 
     def call(self, key: str, payload: bytes, attachment: bytes | None = None,
-             deadline: float = 3.0, known: str | None = None) -> Any:
+             deadline: float = 3.0, known: str | None = None, may_drop: bool = False) -> Any:
         """One get: ("ok", body) or ("err", error doc); AssertionError if it breaks the
-        contract (see the module docstring), unless ``known`` names a known bug."""
+        contract (see the module docstring), unless ``known`` names a known bug. With
+        ``may_drop`` (a key zenoh's ACL keeps this login off) no reply at all is allowed
+        too: then None."""
         self.calls += 1
         t0 = time.monotonic()
         replies = list(self.session.get(key, payload=payload, attachment=attachment, timeout=deadline + 1.0,
                                         consolidation=zenoh.ConsolidationMode.NONE))
         elapsed = time.monotonic() - t0
         problem = None
+        if not replies and may_drop:
+            return None
         if len(replies) != 1:
             problem = f"{len(replies)} replies"
         elif elapsed > deadline:
@@ -1053,7 +1066,7 @@ def test_known_sdk_header_fields_out_of_range():
     from modules.sdk import Module, _MsgInfo
 
     m = Module("fzsdk")  # never connected: the header is packed before anything is sent
-    m._info["fz.e"] = _MsgInfo("query", None, None, key_msg("fz.e"), header_tail(b"fzsdk", b"fz.e"),
+    m._info["fz.e"] = _MsgInfo("query", None, None, key_msg("fzsdk", "fz.e"), header_tail(b"fzsdk", b"fz.e"),
                                CLASSES["query"])
     broken = []
     for what, kw in {"timeout 5e6 s": {"timeout": 5e6}, "parent -1": {"parent": -1},
@@ -1065,3 +1078,361 @@ def test_known_sdk_header_fields_out_of_range():
         except Exception as e:  # noqa: BLE001
             broken.append(f"{what}: {type(e).__name__}: {e}")
     assert not broken, broken
+
+
+# =============================================================================================
+# 7. identity paths, against a secured central (PROTOCOL.md §2, §14): by/<module> key chunks
+#    against header senders, session tokens, registration nonces and proofs, challenge floods.
+#    On top of the contract of section 4 (one typed answer, in time): a get on a key the
+#    login may not use gets no answer (zenoh's ACL) or ``denied``; a message whose header
+#    names another sender than its key is ``denied``; a bb/task/unregister request without
+#    the key's module's own live token is ``denied``; a registration is ok only with a fresh
+#    nonce of that name and the login's proof, else ``denied``.
+# =============================================================================================
+ID_NAMES = {"fuzz": "fz*", "other": "ot*"}  # login -> the module names it may run as
+ID_PROTECTED = {"fzh", "fzc", "otm"}        # registered by the fixture: never unregistered by the fuzz
+ID_MSGS = {"fz.q": struct.pack("<i", 1) + struct.pack("<d", 1.5) + struct.pack("<I", 1) + b"x",
+           "fz.i": struct.pack("<I", 2) + b"hi", "fz.b": struct.pack("<i", 7), "fz.e": b"",
+           "fz.g": struct.pack("<i", 1)}
+
+
+def _permitted(chunk: str) -> bool:
+    """Whether login ``fuzz`` may use the key chunk ``by/<chunk>`` (its names: fz*)."""
+    return chunk.startswith("fz")
+
+
+class SecuredFuzz:
+    """A secured central for the identity fuzz. Login ``fuzz`` runs as ``fz*`` (``raw`` is
+    logged in as fuzz), login ``other`` as ``ot*``. Tokens: the fuzz handler ``fzh``'s (good
+    on by/fzh only), ``otm``'s (login other), ``fzgone``'s (registered, then left: stale)."""
+
+    def __init__(self, tmp: Any) -> None:
+        import secrets
+
+        self.pw = {u: secrets.token_hex(8) for u in ID_NAMES}
+        self.config = tmp / "tca.toml"
+        self.config.write_text("[access]\n" + "".join(
+            f'[access.modules.{u}]\npassword = "{self.pw[u]}"\nnames = ["{n}"]\nbb_write = ["{n[:2]}.**"]\n'
+            f'messages = ["{n}"]\nresources = ["{n}"]\n' for u, n in ID_NAMES.items()))
+        self.port = procs.free_port()
+        self.address = f"tcp/127.0.0.1:{self.port}"
+        self.db = tmp / "c.db"
+        self.log = tmp / "c.log"
+        self.proc: Any = None
+        self.made: list[Any] = []
+        self.tokens: dict[str, str] = {}
+        self.raw: Raw | None = None
+
+    def module(self, name: str, user: str = "fuzz", **kw: Any) -> Any:
+        from modules.sdk import Module
+
+        m = Module(name, connect=self.address, user=user, password=self.pw[user], timeout=5.0, **kw)
+        self.made.append(m)
+        return m
+
+    def start(self) -> "SecuredFuzz":
+        old = {k: os.environ.get(k) for k in ("TCA_USER", "TCA_PASSWORD")}
+        os.environ["TCA_USER"], os.environ["TCA_PASSWORD"] = "fuzz", self.pw["fuzz"]  # start_central's ping
+        try:
+            self.proc = procs.start_central(self.port, self.db, log=self.log, extra=["--config", str(self.config)])
+        finally:
+            procs.close_probes()
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+        self.handler = _fuzz_handler(lambda name, **kw: self.module(name, **kw))
+        self.tokens["fzh"] = self.handler._token
+        self.tokens["otm"] = self.module("otm", user="other").connect()._token
+        gone = self.module("fzgone").connect()
+        self.tokens["fzgone"] = gone._token
+        gone.close()
+        self.raw = Raw(self.address, "fuzz", self.pw["fuzz"])
+        procs.wait_for(lambda: not self._listed("fzgone"), 10, "fzgone to be gone")
+        return self
+
+    def _listed(self, name: str) -> bool:
+        out = self.raw.call("tca/central/ctl/modules", b"{}")
+        return any(m["name"] == name for m in json.loads(out[1])["modules"])
+
+    def stop(self) -> None:
+        if self.raw is not None:
+            self.raw.close()
+        for m in self.made:
+            m.close()
+        if self.proc is not None:
+            procs.stop(self.proc)
+        procs.close_probes()
+
+
+@pytest.fixture
+def secured_fuzz(tmp_path):
+    """The secured central, and at the end the check that it still routes a normal query
+    (from a module logged in as fuzz), answers a ping and is alive."""
+    fz = SecuredFuzz(tmp_path)
+    try:
+        fz.start()
+        yield fz
+        client = fz.module("fzc").connect()
+        x = {"n": 2, "xs": [1.5, -2.0], "s": "still here"}
+        assert client.query("fz.q", x) == x
+        assert client.bb.set("fz.after", 1)["writer"] == "fzc"
+        out = fz.raw.call("tca/central/ctl/ping", b"{}", deadline=2.0)
+        assert out[0] == "ok", out
+        assert fz.proc.poll() is None, "central exited"
+        fz.raw.assert_clean()
+    finally:
+        fz.stop()
+
+
+@st.composite
+def id_chunk(draw: Any) -> str:
+    """A key chunk: mostly one the fuzz login may use (fz*), sometimes one it may not."""
+    if draw(st.integers(0, 4)):
+        return draw(st.sampled_from(["fzh", "fzr", "fzc", "fzgone", "fz"]) |
+                    st.from_regex(r"fz[a-z0-9_-]{1,6}", fullmatch=True))
+    return draw(st.sampled_from(["otm", "otx", "operator", "battery", "f"]) | op_name)
+
+
+def _utf8(b: bytes) -> bool:
+    try:
+        b.decode("utf-8")
+        return True
+    except UnicodeDecodeError:
+        return False
+
+
+@st.composite
+def id_msg_request(draw: Any) -> tuple[str, str, bytes, str, bytes, bytes]:
+    chunk = draw(id_chunk())
+    name = draw(st.sampled_from(sorted(ID_MSGS)))
+    how = draw(st.sampled_from(["same", "same", "chunk", "chunk", "text", "bytes"]))
+    sender = {"same": lambda: chunk.encode(), "chunk": lambda: draw(id_chunk()).encode(),
+              "text": lambda: draw(st.text(max_size=8)).encode()[:255],
+              "bytes": lambda: draw(st.binary(max_size=12))}[how]()
+    hname = name if draw(st.integers(0, 5)) else draw(st.sampled_from(MSG_NAMES))
+    att = pack_header(CLASSES[CLASSES_OF[name]], draw(st.integers(0, 2**64 - 1)), sender, hname.encode(),
+                      timeout_ms=draw(st.sampled_from([0, 1, 2000])))
+    payload = ID_MSGS[name] if draw(st.integers(0, 4)) else draw(st.binary(max_size=16))
+    return chunk, name, sender, hname, att, payload
+
+
+@FUZZ_CENTRAL
+@given(reqs=st.lists(id_msg_request(), min_size=1, max_size=8))
+def _id_msg_property(fz, reqs):
+    raw = fz.raw
+    for chunk, name, sender, hname, att, payload in reqs:
+        key = f"tca/central/by/{chunk}/msg/{name}"
+        out = raw.call(key, payload, att, deadline=4.0, may_drop=not _permitted(chunk))
+        what = f"message {name} on by/{chunk} with header sender {sender!r}, name {hname!r}: {out!r}"
+        if not _permitted(chunk):
+            assert out is None or (out[0] == "err" and out[1]["kind"] == "denied"), what
+        elif hname == name and sender != chunk.encode() and _utf8(sender):
+            assert out[0] == "err" and out[1]["kind"] == "denied", what
+        elif hname != name and sender == chunk.encode():
+            assert out[0] == "err" and out[1]["kind"] == "bad_request", what
+
+
+def test_identity_key_chunk_vs_header_sender(secured_fuzz):
+    _id_msg_property(secured_fuzz)
+
+
+TOKEN_KINDS = ["none", "random", "empty", "number", "list", "foreign", "stale", "own", "own", "own_elsewhere"]
+TOKEN_OPS = ["bb/get", "bb/set", "bb/query", "bb/constraints", "bb/constrain", "bb/delete", "task/tree",
+             "task/stats", "task/node", "task/kill", "task/suspend", "ctl/unregister"]
+
+
+@st.composite
+def id_token_request(draw: Any) -> tuple[str, str, str, dict[str, Any]]:
+    chunk = draw(id_chunk())
+    what = draw(st.sampled_from(TOKEN_OPS))
+    key = draw(st.from_regex(r"fz(\.[a-z0-9]{1,3}){1,2}", fullmatch=True) | bb_key)
+    body = {"bb/get": {"key": key}, "bb/set": {"key": key, "value": draw(json_value)}, "bb/delete": {"key": key},
+            "bb/query": {"pattern": draw(st.sampled_from(["**", "fz.*"]))}, "bb/constraints": {},
+            "bb/constrain": {"expr": f"{key} <= 5" if draw(st.booleans()) else draw(expr_text)},
+            "task/tree": {}, "task/stats": {}, "task/node": {"node": draw(node_ref)},
+            "task/kill": {"node": draw(node_ref)}, "task/suspend": {"node": draw(node_ref)},
+            "ctl/unregister": {"module": draw(st.sampled_from([chunk, "fzh", "fzr"]) | id_chunk()),
+                               "instance": draw(st.text(max_size=6))}}[what]
+    if draw(st.integers(0, 3)) == 0:
+        body["_module"] = draw(st.sampled_from(["fzh", "otm", "operator"]))  # ignored (§2)
+    return chunk, draw(st.sampled_from(TOKEN_KINDS)), what, body
+
+
+def _token(fz: SecuredFuzz, kind: str, chunk: str) -> tuple[Any, bool]:
+    """The ``_token`` to send on by/<chunk> (``...`` = none) and whether it is that module's own live one."""
+    import secrets
+
+    own = fz.tokens["fzh"]
+    token = {"none": ..., "random": secrets.token_hex(32), "empty": "", "number": 12345, "list": [own],
+             "foreign": fz.tokens["otm"], "stale": fz.tokens["fzgone"],
+             "own": own if chunk == "fzh" else secrets.token_hex(32), "own_elsewhere": own}[kind]
+    return token, chunk == "fzh" and isinstance(token, str) and token == own
+
+
+@FUZZ_CENTRAL
+@given(reqs=st.lists(id_token_request(), min_size=1, max_size=6))
+def _id_token_property(fz, reqs):
+    raw = fz.raw
+    for chunk, kind, what, body in reqs:
+        token, valid = _token(fz, kind, chunk)
+        if valid and what == "ctl/unregister" and body.get("module") in ID_PROTECTED | {chunk}:
+            body["module"] = "fzr"  # never unregister the fuzz handler itself
+        if token is not ...:
+            body["_token"] = token
+        key = f"tca/central/by/{chunk}/{what}"
+        out = raw.call(key, json.dumps(body).encode(), deadline=4.0, may_drop=not _permitted(chunk))
+        said = f"{what} on by/{chunk} with token {kind}: {out!r}"
+        if not _permitted(chunk) or not valid:
+            assert out is None or (out[0] == "err" and out[1]["kind"] == "denied"), said
+
+
+def test_identity_session_tokens(secured_fuzz):
+    _id_token_property(secured_fuzz)
+
+
+NONCE_KINDS = ["fresh", "fresh", "fresh", "foreign", "used", "random", "missing", "number"]
+AUTH_KINDS = ["right", "right", "right", "wrong", "missing", "other_password", "other_instance", "other_epoch"]
+
+
+@st.composite
+def id_register_request(draw: Any) -> dict[str, Any]:
+    chunk = draw(id_chunk().filter(lambda c: c not in ID_PROTECTED))
+    return {"chunk": chunk, "nonce": draw(st.sampled_from(NONCE_KINDS)), "auth": draw(st.sampled_from(AUTH_KINDS)),
+            "user": draw(st.sampled_from(["fuzz", "fuzz", "fuzz", "other", "nosuch", None])),
+            "module": chunk if draw(st.integers(0, 5)) else draw(id_chunk()),
+            "instance": draw(st.text(alphabet="0123456789abcdef", min_size=1, max_size=12)),
+            "extra": draw(st.fixed_dictionaries({}, optional={
+                "messages": st.just([{"name": "fz.fuzzed", "class": "inform", "format": "int"}]),
+                "resources": st.just([{"name": chunk + ".r", "capacity": 2}])}))}
+
+
+def _challenge(raw: Raw, chunk: str) -> tuple[str | None, str | None]:
+    out = raw.call(f"tca/central/by/{chunk}/ctl/challenge", b"{}", may_drop=not _permitted(chunk))
+    if out is None or out[0] != "ok":
+        return None, None
+    doc = json.loads(out[1])
+    assert re.fullmatch(r"[0-9a-f]{32}", doc["nonce"]) and doc["expires_in"] > 0, doc
+    return doc["nonce"], doc["epoch"]
+
+
+@FUZZ_CENTRAL
+@given(reqs=st.lists(id_register_request(), min_size=1, max_size=4))
+def _id_register_property(fz, reqs):
+    import secrets
+
+    from modules.protocol import register_proof
+
+    raw = fz.raw
+    for r in reqs:
+        chunk, module = r["chunk"], r["module"]
+        nonce, epoch = _challenge(raw, chunk)
+        epoch = epoch or _challenge(raw, "fzr")[1]
+        if r["nonce"] == "foreign":
+            nonce = _challenge(raw, "fzforeign")[0]
+        elif r["nonce"] == "used" and nonce is not None:  # a registration that used it already
+            first = {"protocol": 2, "module": chunk, "instance": r["instance"], "user": "fuzz", "nonce": nonce,
+                     "auth": register_proof(fz.pw["fuzz"], chunk, r["instance"], nonce, epoch)}
+            raw.call(f"tca/central/by/{chunk}/ctl/register", json.dumps(first).encode())
+        elif r["nonce"] == "random" or (r["nonce"] == "fresh" and nonce is None):
+            nonce = secrets.token_hex(16)
+        body: dict[str, Any] = {"protocol": 2, "module": module, "instance": r["instance"], **r["extra"]}
+        if r["user"] is not None:
+            body["user"] = r["user"]
+        if r["nonce"] == "number":
+            body["nonce"] = 12345
+        elif r["nonce"] != "missing":
+            body["nonce"] = nonce
+        pw = fz.pw.get(r["user"] or "", "x")
+        proof = {"right": lambda: register_proof(pw, module, r["instance"], str(nonce), str(epoch)),
+                 "wrong": lambda: secrets.token_hex(32),
+                 "other_password": lambda: register_proof(fz.pw["other"] if r["user"] != "other" else fz.pw["fuzz"],
+                                                          module, r["instance"], str(nonce), str(epoch)),
+                 "other_instance": lambda: register_proof(pw, module, r["instance"] + "0", str(nonce), str(epoch)),
+                 "other_epoch": lambda: register_proof(pw, module, r["instance"], str(nonce), "0" * 12),
+                 "missing": lambda: None}[r["auth"]]()
+        if proof is not None:
+            body["auth"] = proof
+        out = raw.call(f"tca/central/by/{chunk}/ctl/register", json.dumps(body).encode(), deadline=4.0,
+                       may_drop=not _permitted(chunk))
+        said = f"register on by/{chunk} {r} : {out!r}"
+        good = (_permitted(chunk) and module == chunk and r["user"] == "fuzz" and r["nonce"] == "fresh"
+                and r["auth"] == "right")
+        if not _permitted(chunk):
+            assert out is None or (out[0] == "err" and out[1]["kind"] == "denied"), said
+        elif good:  # ok, or refused when an earlier example holds the name with another instance
+            assert out[0] == "ok" or out[1]["kind"] == "refused", said
+            if out[0] == "ok":
+                doc = json.loads(out[1])
+                assert doc["module"] == chunk and isinstance(doc.get("token"), str) and doc["token"], said
+        elif module == chunk:
+            assert out[0] == "err" and out[1]["kind"] == "denied", said
+        else:  # the body names another module than the key: never registered as that one
+            assert out[0] == "err" and out[1]["kind"] in ("denied", "refused", "bad_request"), said
+
+
+def test_identity_registration_nonces_and_proofs(secured_fuzz):
+    _id_register_property(secured_fuzz)
+
+
+def test_identity_challenge_flood(secured_fuzz):
+    """4,000 challenges at once over 200 names: each answered with a fresh nonce, central keeps
+    answering; at most 16 nonces outstanding per name (an older one is forgotten: denied), the
+    newest works; foreign names get no answer or denied; a nonce past ``expires_in``: denied."""
+    from modules.protocol import register_proof
+
+    fz = secured_fuzz
+    raw = fz.raw
+    early, epoch = _challenge(raw, "fzexp")
+    t_issued = time.monotonic()
+    expires_in = json.loads(raw.call("tca/central/by/fzexp/ctl/challenge", b"{}")[1])["expires_in"]
+    got: list[Any] = []
+    lock = threading.Lock()
+    done = threading.Semaphore(0)
+    n = 4000
+
+    def on_reply(r: Any) -> None:
+        with lock:
+            got.append(r.ok.payload.to_bytes() if r.ok is not None else ("err", r.err.payload.to_bytes()))
+
+    t0 = time.monotonic()
+    for i in range(n):
+        raw.session.get(f"tca/central/by/fzflood{i % 200}/ctl/challenge",
+                        zenoh.handlers.Callback(on_reply, done.release, indirect=False), payload=b"{}",
+                        timeout=30.0, consolidation=zenoh.ConsolidationMode.NONE)
+    ping = raw.call("tca/central/ctl/ping", b"{}", deadline=10.0)  # answered while the flood is on
+    assert ping[0] == "ok", ping
+    for _ in range(n):
+        assert done.acquire(timeout=60), f"only {len(got)} of {n} challenges answered within 60 s"
+    flood_s = time.monotonic() - t0
+    bad = [g for g in got if not isinstance(g, bytes)]
+    assert not bad and len(got) == n, f"{len(bad)} errors, {len(got)} answers of {n}: {bad[:3]}"
+    nonces = [json.loads(g)["nonce"] for g in got]
+    assert len(set(nonces)) == n and all(re.fullmatch(r"[0-9a-f]{32}", x) for x in nonces)
+    # foreign names: nothing
+    for chunk in ("otm", "operator", "otflood"):
+        out = raw.call(f"tca/central/by/{chunk}/ctl/challenge", b"{}", may_drop=True)
+        assert out is None or out[1]["kind"] == "denied", (chunk, out)
+    # 20 more for one name, one after the other: the 4 oldest are forgotten, the newest is good
+    mine = [_challenge(raw, "fzbound") for _ in range(20)]
+
+    def reg(nonce: str, ep: str, inst: str, name: str = "fzbound") -> Any:
+        body = {"protocol": 2, "module": name, "instance": inst, "user": "fuzz", "nonce": nonce,
+                "auth": register_proof(fz.pw["fuzz"], name, inst, nonce, ep)}
+        return raw.call(f"tca/central/by/{name}/ctl/register", json.dumps(body).encode())
+
+    out = reg(*mine[0], "i0")
+    assert out[0] == "err" and out[1]["kind"] == "denied", ("the oldest of 20 nonces", out)
+    out = reg(*mine[-1], "i0")
+    assert out[0] == "ok", ("the newest of 20 nonces", out)
+    # the flood did not cost the fuzz handler its answers
+    client = fz.module("fzflooder").connect()
+    x = {"n": 1, "xs": [0.5], "s": "after the flood"}
+    assert client.query("fz.q", x) == x
+    # a nonce past expires_in
+    procs.wait_for(lambda: time.monotonic() > t_issued + expires_in + 1.0, expires_in + 5.0,
+                   f"the first nonce to expire ({expires_in} s, the flood took {flood_s:.1f} s)", interval=0.5)
+    out = reg(early, epoch, "i1", "fzexp")
+    assert out[0] == "err" and out[1]["kind"] == "denied", ("a nonce past expires_in", out)
+    raw.assert_clean()

@@ -70,3 +70,6 @@ def add_parser(sub: Any) -> None:
     from . import bench_soak
 
     bench_soak.add_bench(b)
+    from . import bench_attack
+
+    bench_attack.add_bench(b)
