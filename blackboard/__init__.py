@@ -2,19 +2,30 @@
 
 ``from blackboard import Blackboard`` is the entry point (see :mod:`blackboard.board`).
 The errors are imported eagerly; the board and :class:`Fact` on first use, so that
-importing the package (or one of its engines) stays cheap.
+importing the package (or one of its engines) stays cheap. The limits every request
+is held to are in :mod:`blackboard.limits`.
 """
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+from blackboard.errors import (
+    BlackboardError,
+    ExpressionLimit,
+    Inconsistent,
+    InvalidArgument,
+    LimitExceeded,
+    NotFound,
+    ParseError,
+    SolverFailed,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from blackboard.board import Blackboard
     from blackboard.facts import Fact
 
-__all__ = ["Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError"]
+__all__ = ["Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError", "LimitExceeded",
+           "ExpressionLimit", "InvalidArgument", "SolverFailed"]
 
 
 def __getattr__(name: str) -> Any:

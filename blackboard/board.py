@@ -17,6 +17,13 @@ The engines: :class:`blackboard.linear.LinearSystem` (linear arithmetic),
 points), and set intersection here for membership. Everything is stored in one
 SQLite file (:mod:`blackboard.store`) and rebuilt from it on open.
 
+Bounded work: every request is held to the limits of :mod:`blackboard.limits` (sizes of
+keys, patterns, expressions and answers, how many constraints, which magnitudes the
+solvers can take exactly) and refused over them with a typed error that names the limit
+(:class:`LimitExceeded`, :class:`ExpressionLimit`); arguments of the wrong type are
+:class:`InvalidArgument`, and a solver that raises is :class:`SolverFailed` for that
+request only. Every refusal comes before anything changes.
+
 Thread safety: every public method holds one re-entrant lock; :meth:`atomic` holds
 it for the whole block. Watch callbacks run in the writer's thread after the commit
 and may write to the board.
@@ -28,16 +35,25 @@ import functools
 import heapq
 import itertools
 import logging
-import math
+import numbers
 import re
 import sqlite3
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 from blackboard.conflict import Conflict
-from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+from blackboard.errors import (
+    BlackboardError,
+    ExpressionLimit,
+    Inconsistent,
+    InvalidArgument,
+    NotFound,
+    ParseError,
+    SolverFailed,
+)
 from blackboard.expr import (
     ORIGIN,
     Difference,
@@ -50,6 +66,23 @@ from blackboard.expr import (
     parse_filter,
 )
 from blackboard.facts import NUMBER, STRING, Fact, normalise
+from blackboard.limits import (
+    MAX_CONSTRAINTS,
+    MAX_CONSTRAINTS_PER_OWNER,
+    MAX_KEY_LENGTH,
+    MAX_MAGNITUDE,
+    MAX_NAME_LENGTH,
+    MAX_PATTERN_CHUNKS,
+    MAX_PATTERN_LENGTH,
+    MAX_SOFT_WEIGHT,
+    MAX_SOLVE_TERMS,
+    MIN_SOFT_WEIGHT,
+    check_magnitude,
+    check_text,
+    finite_number,
+    over,
+    short,
+)
 from blackboard.store import UPSERT_FACT, Store
 from blackboard.temporal import TemporalNetwork
 
@@ -57,6 +90,7 @@ __all__ = ["Blackboard", "Watch", "compile_pattern"]
 
 log = logging.getLogger("blackboard")
 _time = time.time
+_LISTED = 20  # items of a conflict a refusal's message names
 _ID_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:-]*\Z")
 _GENERATED_ID = re.compile(r"c(\d+)\Z")
 
@@ -64,42 +98,201 @@ Event = dict[str, Any]
 
 
 # -- key patterns ---------------------------------------------------------------------
-@functools.lru_cache(maxsize=1024)
+ChunkTest = Callable[[str], bool]
+
+
 def compile_pattern(pattern: str) -> Callable[[str], bool]:
     """A predicate over keys for a dotted pattern.
 
     Chunks are separated by dots; ``*`` is exactly one chunk, ``**`` any number of
     chunks (zero included: ``rover.**`` matches ``rover`` too); a ``*`` inside a chunk
     matches any characters but a dot (``leg*``, ``start(*)``). A pattern without
-    wildcards matches only itself. :class:`ParseError` on an empty chunk.
+    wildcards matches only itself. :class:`ParseError` on an empty chunk,
+    :class:`ExpressionLimit` over MAX_PATTERN_LENGTH characters or MAX_PATTERN_CHUNKS
+    chunks, :class:`InvalidArgument` if ``pattern`` is not a string.
+
+    The predicate does no backtracking: a chunk is matched by ``str.find`` of its pieces
+    in order, ``**`` by placing each run of chunks between two ``**`` at its leftmost
+    fit, so a key costs O(chunks of key x chunks of pattern) chunk tests at worst. A
+    wildcard pattern never matches a key longer than MAX_KEY_LENGTH (none can be written).
     """
-    if not isinstance(pattern, str) or not pattern:
-        raise ParseError("empty key pattern", str(pattern), 0)
-    parts: list[str] = []
+    if not isinstance(pattern, str):
+        raise InvalidArgument(f"a key pattern must be a string, not {type(pattern).__name__}")
+    return _compile_pattern(pattern)
+
+
+@functools.lru_cache(maxsize=1024)
+def _compile_pattern(pattern: str) -> Callable[[str], bool]:
+    if not pattern:
+        raise ParseError("empty key pattern", pattern, 0)
+    if len(pattern) > MAX_PATTERN_LENGTH:
+        raise ExpressionLimit(f"the key pattern is {len(pattern):,} characters, over the limit "
+                              f"MAX_PATTERN_LENGTH = {MAX_PATTERN_LENGTH}; use a shorter pattern",
+                              pattern, MAX_PATTERN_LENGTH, limit="MAX_PATTERN_LENGTH",
+                              maximum=MAX_PATTERN_LENGTH, value=len(pattern))
+    chunks = pattern.split(".")
+    if len(chunks) > MAX_PATTERN_CHUNKS:
+        raise ExpressionLimit(f"the key pattern has {len(chunks)} chunks, over the limit MAX_PATTERN_CHUNKS = "
+                              f"{MAX_PATTERN_CHUNKS}; use fewer chunks (one '**' stands for any number)",
+                              pattern, 0, limit="MAX_PATTERN_CHUNKS", maximum=MAX_PATTERN_CHUNKS,
+                              value=len(chunks))
+    # None stands for '**'; consecutive ones are one
+    parts: list[ChunkTest | None] = []
     pos = 0
-    for chunk in pattern.split("."):
+    for chunk in chunks:
         if not chunk:
             raise ParseError("empty chunk in key pattern", pattern, pos)
-        if "*" not in chunk:
-            parts.append(r"\." + re.escape(chunk))
-        elif chunk == "**":
-            parts.append(r"(?:\.[^.]+)*")
-        elif chunk == "*":
-            parts.append(r"\.[^.]+")
-        elif "**" in chunk:
+        if "**" in chunk and chunk != "**":
             raise ParseError("'**' must be a whole chunk", pattern, pos + chunk.index("**"))
-        else:
-            parts.append(r"\." + r"[^.]*".join(re.escape(p) for p in chunk.split("*")))
+        if chunk != "**":
+            parts.append(_chunk_test(chunk))
+        elif not parts or parts[-1] is not None:
+            parts.append(None)
         pos += len(chunk) + 1
     if "*" not in pattern:
         return pattern.__eq__
-    rx = re.compile("".join(parts))
-    return lambda key: rx.fullmatch("." + key) is not None
+    return _key_matcher(parts)
+
+
+def _any_chunk(chunk: str) -> bool:
+    return True  # key chunks are never empty (keys with an empty chunk are refused first)
+
+
+def _chunk_test(chunk: str) -> ChunkTest:
+    """The test of one key chunk against a pattern chunk without '**'."""
+    if "*" not in chunk:
+        return chunk.__eq__
+    if chunk == "*":
+        return _any_chunk
+    pieces = chunk.split("*")
+    first, middles, last = pieces[0], [p for p in pieces[1:-1] if p], pieces[-1]
+    least = len(first) + len(last) + sum(map(len, middles))
+
+    def test(c: str) -> bool:
+        if len(c) < least or not c.startswith(first) or not c.endswith(last):
+            return False
+        at, end = len(first), len(c) - len(last)
+        for piece in middles:  # leftmost occurrence of each piece in order: greedy is exact here
+            at = c.find(piece, at, end)
+            if at < 0:
+                return False
+            at += len(piece)
+        return True
+
+    return test
+
+
+def _key_matcher(parts: list[ChunkTest | None]) -> Callable[[str], bool]:
+    """The predicate of a pattern's chunk tests, ``None`` standing for ``**``."""
+    if None not in parts:
+        tests = tuple(t for t in parts if t is not None)
+
+        def fixed(key: str) -> bool:
+            if len(key) > MAX_KEY_LENGTH:
+                return False
+            cs = key.split(".")
+            return len(cs) == len(tests) and "" not in cs and all(t(c) for t, c in zip(tests, cs))
+
+        return fixed
+    runs: list[tuple[ChunkTest, ...]] = [()]
+    for t in parts:
+        if t is None:
+            runs.append(())
+        else:
+            runs[-1] = runs[-1] + (t,)
+    head, middle, tail = runs[0], runs[1:-1], runs[-1]
+    least = sum(map(len, runs))
+
+    def spread(key: str) -> bool:
+        if len(key) > MAX_KEY_LENGTH:
+            return False
+        cs = key.split(".")
+        n = len(cs)
+        if n < least or "" in cs or not _run_at(head, cs, 0):
+            return False
+        end = n - len(tail)
+        if not _run_at(tail, cs, end):
+            return False
+        at = len(head)
+        for run in middle:  # each run between two '**' at its leftmost fit: greedy is exact
+            while at + len(run) <= end and not _run_at(run, cs, at):
+                at += 1
+            if at + len(run) > end:
+                return False
+            at += len(run)
+        return True
+
+    return spread
+
+
+def _run_at(run: tuple[ChunkTest, ...], cs: list[str], at: int) -> bool:
+    """Whether the chunk tests of ``run`` hold for ``cs[at:]`` one by one."""
+    for i, t in enumerate(run):
+        if not t(cs[at + i]):
+            return False
+    return True
 
 
 @functools.lru_cache(maxsize=256)
 def _filter(where: str) -> Callable[[Any], bool]:
     return parse_filter(where)
+
+
+def _where(where: Any) -> Callable[[Any], bool] | None:
+    """The compiled filter (None for none); the type is checked before the cache sees it."""
+    if where is None:
+        return None
+    if not isinstance(where, str):
+        raise InvalidArgument(f"a filter (where) must be a string, not {type(where).__name__} {short(where)}")
+    return _filter(where)
+
+
+@contextlib.contextmanager
+def _solver_guard(what: str) -> Iterator[None]:
+    """Contain a solver's unexpected exception: the request that needed the solver gets
+    :class:`SolverFailed`; the engines undo their own partial work, so the board stays as
+    it was for everyone else. Conflicts and the board's own errors pass through."""
+    try:
+        yield
+    except (Conflict, BlackboardError):
+        raise
+    except Exception as exc:
+        log.warning("blackboard: a solver failed on %s", what, exc_info=True)
+        raise SolverFailed(f"{what}: a solver failed ({type(exc).__name__}: {str(exc)[:200]}); the request is "
+                           "refused and the board is unchanged") from exc
+
+
+def _str_arg(name: str, value: Any) -> str:
+    """``value`` if it is a string, else :class:`InvalidArgument` (a dict as a key must
+    not reach a dict lookup or SQLite as an 'internal' error)."""
+    if type(value) is not str and not isinstance(value, str):
+        raise InvalidArgument(f"{name} must be a string, not {type(value).__name__} {short(value)}")
+    return value
+
+
+def _time_arg(name: str, value: Any) -> float:
+    """A time argument (``ts``, ``expiry``, ``as_of``): a finite number within MAX_MAGNITUDE."""
+    return check_magnitude(name, value)
+
+
+def _weight_arg(soft: Any) -> float:
+    """A soft constraint's weight, within MIN_SOFT_WEIGHT .. MAX_SOFT_WEIGHT (OSQP's
+    solutions degrade with weights far apart; 1e308 overflowed the objective)."""
+    if isinstance(soft, bool) or not isinstance(soft, numbers.Real):
+        raise InvalidArgument(f"a soft weight must be a positive number, not {short(soft)}")
+    if isinstance(soft, numbers.Integral) and abs(int(soft)) > MAX_SOFT_WEIGHT:
+        raise over(f"the soft weight {short(soft)} is too large", soft, "MAX_SOFT_WEIGHT",
+                   "scale the weights of your soft constraints down together")
+    w = finite_number("a soft weight", soft)
+    if not w > 0:
+        raise InvalidArgument(f"a soft weight must be a positive number, not {short(soft)}")
+    if w > MAX_SOFT_WEIGHT:
+        raise over(f"the soft weight {w:g} is too large", w, "MAX_SOFT_WEIGHT",
+                   "scale the weights of your soft constraints down together")
+    if w < MIN_SOFT_WEIGHT:
+        raise over(f"the soft weight {w:g} is too small", w, "MIN_SOFT_WEIGHT",
+                   "scale the weights of your soft constraints up together")
+    return w
 
 
 # -- records --------------------------------------------------------------------------
@@ -214,6 +407,8 @@ class Blackboard:
         self._hard_refs: dict[str, set[str]] = {}  # key -> hard constraint ids
         self._lin_refs: dict[str, set[str]] = {}
         self._tmp_refs: dict[str, set[str]] = {}
+        self._soft_refs: dict[str, set[str]] = {}  # key -> soft linear/temporal constraint ids
+        self._owned: Counter[str] = Counter()  # owner -> constraints in force (a limit)
         self._mem: dict[str, dict[str, frozenset[str]]] = {}
         self._lin: Any = None
         self._tmp = TemporalNetwork()
@@ -242,12 +437,13 @@ class Blackboard:
             rec = _Constraint(c["id"], c["expr"], kind, c["hard"], c["weight"], c["owner"], c["created"],
                               c["expiry"], rows, names)
             try:
-                self._activate(rec)
-            except Conflict as exc:
+                with _solver_guard(f"loading constraint {rec.id}"):
+                    self._activate(rec)
+            except (Conflict, BlackboardError) as exc:
                 rec.active = False
                 log.error("constraint %s %r in %s conflicts with the board on load (%s); kept inactive",
                           rec.id, rec.expr, self.path, exc)
-            self._cons[rec.id] = rec
+            self._keep(rec)
             if rec.expiry is not None:
                 heapq.heappush(self._exp_heap, (rec.expiry, rec.id))
         self._tick()
@@ -326,17 +522,28 @@ class Blackboard:
             now = _time()
             if heap and heap[0][0] <= now:
                 self._expire(now)
+            if type(key) is not str:
+                self._check_key(key)
             prev = self._facts.get(key)
             if prev is None:
                 self._check_key(key)
             if type(writer) is not str or (format is not None and type(format) is not str):
-                raise BlackboardError(f"writer and format must be strings, not {writer!r} and {format!r}")
+                raise InvalidArgument(f"writer and format must be strings, not {short(writer)} and {short(format)}")
+            if len(writer) > MAX_NAME_LENGTH or (format is not None and len(format) > MAX_NAME_LENGTH):
+                check_text("writer", writer, "MAX_NAME_LENGTH")
+                check_text("format", format, "MAX_NAME_LENGTH", optional=True)
+            t = now if ts is None else _time_arg("ts", ts)
             value, typ, text = normalise(value)
             if typ is not NUMBER and key[-1] == ")":
-                raise BlackboardError(f"time point {key} must be a number of seconds, not {value!r}")
-            undo = self._admit_fact(key, prev, value, typ, writer) if key in self._hard_refs else None
+                raise InvalidArgument(f"time point {key} must be a number of seconds, not {short(value)}")
+            undo = None
+            if key in self._hard_refs or key in self._soft_refs:
+                if typ is NUMBER:
+                    self._check_engine_value(key, value)
+                if key in self._hard_refs:
+                    with _solver_guard(f"setting {key}"):
+                        undo = self._admit_fact(key, prev, value, typ, writer)
             version = prev.version + 1 if prev is not None else self._store.last_version(key) + 1
-            t = now if ts is None else float(ts)
             fact = Fact(key, value, version, t, writer, format)
             try:  # one statement (a trigger writes the history): its own commit, or part of atomic()
                 self._store.conn.execute(UPSERT_FACT, (key, text, typ, format, version, t, writer))
@@ -353,12 +560,14 @@ class Blackboard:
 
     def get(self, key: str, as_of: float | None = None) -> Fact:
         """The fact at ``key`` (as it was at time ``as_of`` if given); :class:`NotFound`."""
+        _str_arg("a fact key", key)
+        when_ts = None if as_of is None else _time_arg("as_of", as_of)
         with self._lock:
             self._tick()
-            if as_of is None:
+            if when_ts is None:
                 fact = self._facts.get(key)
             else:
-                fact = self._store.fact_as_of(key, float(as_of))
+                fact = self._store.fact_as_of(key, when_ts)
             if fact is None:
                 when = "" if as_of is None else f" as of {as_of}"
                 raise NotFound(f"no fact {key!r}{when}")
@@ -371,11 +580,13 @@ class Blackboard:
             if self._blocked:
                 self._refuse_write()
             self._tick()
+            _str_arg("a fact key", key)
+            _str_arg("writer", writer)
+            t = _time() if ts is None else _time_arg("ts", ts)
             prev = self._facts.get(key)
             if prev is None:
                 raise NotFound(f"no fact {key!r} to delete")
             undo = self._release_fact(key, prev) if key in self._hard_refs else None
-            t = _time() if ts is None else float(ts)
             version = prev.version + 1
             try:
                 self._store.delete_fact(key, version, t, writer, commit=not self._depth)
@@ -394,7 +605,7 @@ class Blackboard:
         value passes the filter ``where`` (e.g. ``"value < 0.2 and value > 0"``),
         sorted by key."""
         match = compile_pattern(pattern)
-        keep = _filter(where) if where is not None else None
+        keep = _where(where)
         with self._lock:
             self._tick()
             if "*" not in pattern:
@@ -410,17 +621,19 @@ class Blackboard:
     def history(self, key: str) -> list[Fact]:
         """Every version of ``key``, oldest first; a deletion appears as a tombstone
         :class:`Fact` with ``deleted=True`` and ``value=None``. Empty if never written."""
+        _str_arg("a fact key", key)
         with self._lock:
             self._tick()
             return self._store.history(key)
 
     def snapshot(self, as_of: float | None = None) -> dict[str, Fact]:
         """Every fact by key, now or as it was at time ``as_of``."""
+        when_ts = None if as_of is None else _time_arg("as_of", as_of)
         with self._lock:
             self._tick()
-            if as_of is None:
+            if when_ts is None:
                 return dict(sorted(self._facts.items()))
-            return self._store.snapshot(float(as_of))
+            return self._store.snapshot(when_ts)
 
     # -- constraints -------------------------------------------------------------
     def constrain(self, expr: str, writer: str = "api", *, soft: float | None = None, id: str | None = None,
@@ -430,7 +643,9 @@ class Blackboard:
         ``soft`` (a positive weight) makes it soft: it never refuses anything and is
         traded off by :meth:`solve`. ``expiry`` is an absolute time after which the
         constraint is dropped. Raises :class:`ParseError` (with the position) for bad
-        text and :class:`Inconsistent` if a hard constraint cannot hold with the rest.
+        text, :class:`Inconsistent` if a hard constraint cannot hold with the rest, and
+        :class:`LimitExceeded` / :class:`ExpressionLimit` over a limit of
+        :mod:`blackboard.limits` (size, count, magnitudes).
         """
         with self._lock:
             if self._blocked:
@@ -438,24 +653,21 @@ class Blackboard:
             self._tick()
             if not isinstance(expr, str):
                 raise ParseError(f"a constraint must be a string, not {type(expr).__name__}")
-            if not isinstance(writer, str):
-                raise BlackboardError(f"writer must be a string, not {writer!r}")
+            check_text("writer", writer, "MAX_NAME_LENGTH")
+            weight = None if soft is None else _weight_arg(soft)
+            if expiry is not None:
+                expiry = _time_arg("expiry", expiry)
+            t = _time() if ts is None else _time_arg("ts", ts)
+            cid = self._new_id(id)
+            self._check_room(writer)
             rows = tuple(parse_constraint(expr))
             kind, names = _classify(expr, rows)
-            weight = None
-            if soft is not None:
-                if isinstance(soft, bool) or not isinstance(soft, (int, float)) or not (0 < soft < math.inf):
-                    raise BlackboardError(f"a soft weight must be a positive number, not {soft!r}")
-                weight = float(soft)
-            if expiry is not None:
-                expiry = float(expiry)
-                if not math.isfinite(expiry):
-                    raise BlackboardError(f"expiry must be a finite time, not {expiry!r}")
-            cid = self._new_id(id)
-            t = _time() if ts is None else float(ts)
+            if kind != "member":
+                self._check_fact_values(cid, names)
             rec = _Constraint(cid, expr, kind, weight is None, weight, writer, t, expiry, rows, names)
             try:
-                self._activate(rec)
+                with _solver_guard(f"checking constraint {cid} '{short(expr)}'"):
+                    self._activate(rec)
             except Conflict as exc:
                 raise self._inconsistent(exc, constraint=rec) from None
             try:
@@ -463,7 +675,7 @@ class Blackboard:
             except sqlite3.Error as exc:
                 self._deactivate(rec)
                 raise BlackboardError(f"cannot store constraint {cid}: {exc}") from exc
-            self._cons[cid] = rec
+            self._keep(rec)
             self._used_ids.add(cid)
             if expiry is not None:
                 heapq.heappush(self._exp_heap, (expiry, cid))
@@ -479,10 +691,13 @@ class Blackboard:
             if self._blocked:
                 self._refuse_write()
             self._tick()
+            _str_arg("a constraint id", cid)
+            _str_arg("writer", writer)
+            t = _time() if ts is None else _time_arg("ts", ts)
             rec = self._cons.get(cid)
             if rec is None:
                 raise NotFound(f"no constraint {cid!r}")
-            self._drop(rec, "retract", _time() if ts is None else float(ts), writer, reason="retracted")
+            self._drop(rec, "retract", t, writer, reason="retracted")
 
     def constraints(self) -> list[dict[str, Any]]:
         """Every constraint in force: ``id, expr, kind, hard, weight, owner, created,
@@ -502,6 +717,7 @@ class Blackboard:
         """The feasible range of a numeric key under the hard constraints (``(v, v)`` if
         it has a fact), or a time point's ``(earliest, latest)``; ``None`` for an
         unbounded side. :class:`BlackboardError` if the key holds a non-number."""
+        _str_arg("a fact key", key)
         with self._lock:
             self._tick()
             fact = self._facts.get(key)
@@ -514,7 +730,8 @@ class Blackboard:
             if fact is not None and fact.type != NUMBER:
                 raise BlackboardError(f"{key} holds a {fact.type}, not a number; it has no numeric bounds")
             if key in self._lin_refs:
-                lo, hi = self._linear().bounds(key)
+                with _solver_guard(f"bounding {key}"):
+                    lo, hi = self._linear().bounds(key)
                 return (lo, hi)
             if fact is not None:
                 return (fact.value, fact.value)
@@ -540,10 +757,13 @@ class Blackboard:
         keys fixed by facts). Facts are fixed. A soft constraint over a
         key holding a non-number cannot be evaluated and is listed under ``"skipped"``;
         a soft membership constraint counts as violated (amount 1) when its key's fact
-        is not in the set.
+        is not in the set. :class:`LimitExceeded` if the rows together have more than
+        MAX_SOLVE_TERMS terms (the QP's cost grows with them), :class:`SolverFailed` if
+        the solvers raise.
         """
         with self._lock:
             self._tick()
+            self._check_solve_size()
             hard: dict[str, tuple[Linear, ...]] = {}
             soft: dict[str, tuple[tuple[Linear, ...], float]] = {}
             names: set[str] = set()
@@ -560,7 +780,7 @@ class Blackboard:
                                 violations.append({"id": rec.id, "expr": rec.expr, "weight": rec.weight, "amount": 1.0})
                                 break
                     continue
-                if any((f := self._facts.get(v)) is not None and f.type != NUMBER for v in rec.vars):
+                if any((f := self._facts.get(v)) is not None and not _solvable(f) for v in rec.vars):
                     skipped.append(rec.id)
                     continue
                 rows = rec.rows if rec.kind == "linear" else tuple(
@@ -588,7 +808,8 @@ class Blackboard:
 
         member_cost = sum(v["weight"] * v["amount"] for v in violations)  # squared amount 1
 
-        sol = soft_solve(hard, soft, fixed)
+        with _solver_guard("solve()"):
+            sol = soft_solve(hard, soft, fixed)
         for cid, amount in sorted(sol.violations.items()):
             if amount is not None and amount > 1e-9:
                 rec = exprs.get(cid)
@@ -606,6 +827,19 @@ class Blackboard:
             result["skipped"] = skipped
         return result
 
+    def _check_solve_size(self) -> None:
+        """Refuse a solve() over more than MAX_SOLVE_TERMS terms, counted from the parsed
+        rows before any is converted (converting 10,000 constraints alone took 0.3 s)."""
+        terms = n = 0
+        for rec in self._cons.values():
+            if rec.active and rec.kind != "member":
+                n += 1
+                terms += _terms_of(rec)
+        if terms > MAX_SOLVE_TERMS:
+            raise over(f"solve() would take {n:,} numeric and temporal constraints of {terms:,} terms in all",
+                       terms, "MAX_SOLVE_TERMS", "retract constraints that are no longer needed (bounds() and "
+                       "windows() answer single keys and time points without solve())")
+
     # -- watching, SQL, transactions -----------------------------------------------
     def watch(self, pattern: str, callback: Callable[[Event], Any]) -> Watch:
         """Call ``callback(event)`` after each committed change to a key matching
@@ -617,7 +851,8 @@ class Blackboard:
         write; inside :meth:`atomic` events wait for the commit and vanish on rollback.
         """
         if not callable(callback):
-            raise BlackboardError("watch() needs a callable")
+            raise InvalidArgument("watch() needs a callable")
+        compile_pattern(pattern)  # a typed refusal of a bad pattern, before anything is registered
         with self._lock:
             self._check_open()
             w = Watch(self, next(self._watch_ids), pattern, callback)
@@ -631,6 +866,7 @@ class Blackboard:
         ``":memory:"`` the main connection) with an authorizer that denies everything
         but reading. Sees committed data only (except on ``":memory:"``).
         """
+        check_text("a sql() query", query, "SQL_MAX_LENGTH")
         with self._lock:
             self._check_open()
             return self._store.sql(query, params)
@@ -687,15 +923,60 @@ class Blackboard:
 
     # -- internals: ids and keys -------------------------------------------------
     def _check_key(self, key: Any) -> None:
-        if not isinstance(key, str) or not (is_key(key) or is_timepoint(key)):
-            raise BlackboardError(
+        """A key a fact may be written at: a string of at most MAX_KEY_LENGTH characters,
+        dotted (``rover.leg.3.z``) or a time point (``start(X)``/``end(X)``)."""
+        if not isinstance(key, str):
+            raise InvalidArgument(f"a fact key must be a string, not {type(key).__name__} {short(key)}")
+        if len(key) > MAX_KEY_LENGTH:
+            raise over(f"the key {key[:40]!r}... is {len(key):,} characters", len(key), "MAX_KEY_LENGTH",
+                       "use a shorter key")
+        if not (is_key(key) or is_timepoint(key)):
+            raise InvalidArgument(
                 f"{key!r} is not a fact key (dotted names like rover.leg.3.z, or start(X)/end(X))"
             )
 
+    def _check_room(self, owner: str) -> None:
+        """Room for one more constraint on the board and for ``owner`` (the limits keep
+        every check, expiry sweep and solve() over a bounded number of constraints)."""
+        if len(self._cons) >= MAX_CONSTRAINTS:
+            raise over(f"the board holds {len(self._cons):,} constraints", len(self._cons), "MAX_CONSTRAINTS",
+                       "retract constraints that are no longer needed, or give them an expiry")
+        if self._owned[owner] >= MAX_CONSTRAINTS_PER_OWNER:
+            raise over(f"{owner} owns {self._owned[owner]:,} constraints", self._owned[owner],
+                       "MAX_CONSTRAINTS_PER_OWNER", "retract constraints that are no longer needed, or give "
+                       "them an expiry")
+
+    def _check_fact_values(self, cid: str, names: frozenset[str]) -> None:
+        """Facts on the keys of a new numeric constraint within MAX_MAGNITUDE."""
+        for v in sorted(names):
+            f = self._facts.get(v)
+            if f is not None and f.type == NUMBER and not abs(f.value) <= MAX_MAGNITUDE:
+                raise over(f"constraint {cid}: fact {v} = {short(f.value)} is too large for the solvers",
+                           f.value, "MAX_MAGNITUDE", f"set {v} to a smaller number (or use other units) first")
+
+    def _check_engine_value(self, key: str, value: float | int) -> None:
+        """A number on a key in a numeric constraint within MAX_MAGNITUDE (HiGHS takes
+        1e20 as infinity; 10**400 does not even convert to a float)."""
+        if not abs(value) <= MAX_MAGNITUDE:
+            raise over(f"{key} = {short(value)} is too large for the solvers ({key} is in a numeric constraint)",
+                       value, "MAX_MAGNITUDE", "use a smaller number (or other units)")
+
+    def _keep(self, rec: _Constraint) -> None:
+        self._cons[rec.id] = rec
+        self._owned[rec.owner] += 1
+
+    def _forget(self, cid: str) -> None:
+        rec = self._cons.pop(cid, None)
+        if rec is not None:
+            self._owned[rec.owner] -= 1
+            if self._owned[rec.owner] <= 0:
+                del self._owned[rec.owner]
+
     def _new_id(self, wanted: str | None) -> str:
         if wanted is not None:
-            if not isinstance(wanted, str) or not _ID_RE.match(wanted):
-                raise BlackboardError(f"{wanted!r} is not a valid constraint id")
+            check_text("a constraint id", wanted, "MAX_NAME_LENGTH")
+            if not _ID_RE.match(wanted):
+                raise InvalidArgument(f"{wanted!r} is not a valid constraint id")
             if wanted in self._cons:
                 raise BlackboardError(f"constraint {wanted!r} exists already")
             return wanted
@@ -777,6 +1058,9 @@ class Blackboard:
                 self._activate_member(rec)
             for v in rec.vars:
                 self._hard_refs.setdefault(v, set()).add(rec.id)
+        elif rec.kind != "member":
+            for v in rec.vars:
+                self._soft_refs.setdefault(v, set()).add(rec.id)
         rec.active = True
 
     def _deactivate(self, rec: _Constraint) -> None:
@@ -785,6 +1069,9 @@ class Blackboard:
             return
         rec.active = False
         if not rec.hard:
+            if rec.kind != "member":
+                for v in rec.vars:
+                    _unref(self._soft_refs, v, rec.id)
             return
         for v in rec.vars:
             _unref(self._hard_refs, v, rec.id)
@@ -817,6 +1104,8 @@ class Blackboard:
             if rec.kind == "linear" and v in self._mem:
                 other = min(self._mem[v])
                 raise _Refusal([rec.id, other], [], reason=f"{v} cannot be a number and one of a set of names")
+            if f is not None and not abs(f.value) <= MAX_MAGNITUDE:
+                self._check_fact_values(rec.id, frozenset([v]))
             if f is not None and v not in refs:
                 out.append((v, float(f.value)))
         return out
@@ -828,7 +1117,7 @@ class Blackboard:
             lin.fix(v, x)  # a variable in no constraint yet: never a conflict
         try:
             lin.add(rec.id, rec.rows)
-        except Conflict:
+        except BaseException:  # a conflict, a limit or a solver failure: nothing stays fixed
             for v, _ in newly:
                 lin.fix(v, None)
             raise
@@ -841,7 +1130,7 @@ class Blackboard:
             self._tmp.fix(v, x)  # a time point in no constraint yet: never a conflict
         try:
             self._tmp.add(rec.id, rec.rows)
-        except Conflict:
+        except BaseException:
             for v, _ in newly:
                 self._tmp.fix(v, None)
             raise
@@ -872,7 +1161,7 @@ class Blackboard:
         was_active = rec.active
         self._deactivate(rec)
         if self.readonly:  # only an expiry gets here: hide it, the writer records it
-            del self._cons[rec.id]
+            self._forget(rec.id)
             return
         try:
             self._store.drop_constraint(rec.to_dict(), op, ts, writer, commit=not self._depth)
@@ -880,7 +1169,7 @@ class Blackboard:
             if was_active:
                 self._activate(rec)
             raise BlackboardError(f"cannot remove constraint {rec.id}: {exc}") from exc
-        del self._cons[rec.id]
+        self._forget(rec.id)
         if self._depth:
             self._undo.append(functools.partial(self._reconstrain_undo, rec, was_active))
         if self._watchers:
@@ -888,13 +1177,13 @@ class Blackboard:
 
     def _unconstrain_undo(self, rec: _Constraint) -> None:
         self._deactivate(rec)
-        self._cons.pop(rec.id, None)
+        self._forget(rec.id)
         self._used_ids.discard(rec.id)
 
     def _reconstrain_undo(self, rec: _Constraint, was_active: bool) -> None:
         if was_active:
             self._activate(rec)
-        self._cons[rec.id] = rec
+        self._keep(rec)
         if rec.expiry is not None:
             heapq.heappush(self._exp_heap, (rec.expiry, rec.id))
 
@@ -931,6 +1220,8 @@ class Blackboard:
         else:
             assert constraint is not None
             head = f"refused: constraint {constraint.id} '{constraint.expr}' (owner {constraint.owner})"
+        if len(others) > _LISTED:  # the conflict keeps every item; the sentence names the first ones
+            others = others[:_LISTED] + [f"{len(others) - _LISTED:,} more (see the conflict list)"]
         if others:
             message = f"{head} conflicts with {_join(others)}"
         else:
@@ -938,6 +1229,9 @@ class Blackboard:
         reason = why or (conflict.reason if isinstance(conflict, _Refusal) else "")
         if reason:
             message += f": {reason}"
+        if not conflict.minimal:
+            message += (" (the search for a minimal conflicting set stopped at its budget, "
+                        "CONFLICT_WORK_BUDGET: some of these may not be needed)")
         return Inconsistent(message, items)
 
     # -- internals: events -------------------------------------------------------
@@ -968,6 +1262,19 @@ class Blackboard:
 
 
 # -- helpers --------------------------------------------------------------------------
+def _terms_of(rec: _Constraint) -> int:
+    """The terms ``rec`` gives solve(): its coefficients, or two per temporal row."""
+    if rec.kind == "linear":
+        return sum(len(r.coeffs) for r in rec.rows)
+    return sum(2 if d.lo is not None and d.lo == d.hi else 2 * ((d.lo is not None) + (d.hi is not None))
+               for d in rec.rows)
+
+
+def _solvable(f: Fact) -> bool:
+    """Whether the solvers can take ``f``'s value as a fixed number."""
+    return f.type == NUMBER and abs(f.value) <= MAX_MAGNITUDE
+
+
 def _unref(refs: dict[str, set[str]], key: str, cid: str) -> bool:
     """Remove ``cid`` from ``refs[key]``; True if ``key`` is now in no constraint."""
     ids = refs.get(key)

@@ -39,17 +39,41 @@ be part of a name, write subtraction with a space before the minus sign
 Every malformed text raises :class:`blackboard.errors.ParseError` with the 0-based
 position of the offending token (``len(text)`` for an unexpected end).
 
+Parsing does bounded work (:mod:`blackboard.limits`): a constraint is at most
+MAX_EXPR_LENGTH characters and MAX_EXPR_TOKENS tokens, nests at most MAX_EXPR_DEPTH
+deep, mentions at most MAX_CONSTRAINT_VARS keys (each at most MAX_KEY_LENGTH
+characters) in at most MAX_CONSTRAINT_ROWS comparisons, and folding its arithmetic may
+touch at most MAX_EXPR_TERMS terms (sums are built in place, so that is linear in the
+text). Its numbers must fold to coefficients of magnitude MIN_COEFFICIENT ..
+MAX_COEFFICIENT and constants within MAX_MAGNITUDE, which the solvers handle exactly;
+an overflow (``1e308*x + 1e308*x``) is refused, never taken as infinity. Every limit
+is an :class:`blackboard.errors.ExpressionLimit` (a ParseError) with the position.
+
 :func:`parse_filter` compiles a small boolean language over the name ``value``.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import re
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping, NamedTuple
 
-from blackboard.errors import ParseError
+from blackboard.errors import ExpressionLimit, ParseError
+from blackboard.limits import (
+    MAX_COEFFICIENT,
+    MAX_CONSTRAINT_ROWS,
+    MAX_CONSTRAINT_VARS,
+    MAX_EXPR_DEPTH,
+    MAX_EXPR_LENGTH,
+    MAX_EXPR_TERMS,
+    MAX_EXPR_TOKENS,
+    MAX_FILTER_LENGTH,
+    MAX_KEY_LENGTH,
+    MAX_MAGNITUDE,
+    MIN_COEFFICIENT,
+)
 
 __all__ = [
     "ORIGIN",
@@ -214,24 +238,26 @@ def timepoint_node(name: str) -> tuple[str, str]:
 # --------------------------------------------------------------------------- tokens
 
 
-@dataclass(frozen=True)
-class _Tok:
+class _Tok(NamedTuple):  # a tuple: made thousands of times per expression, cheaply
     kind: str  # "num", "name", "str", "op", "end"
     text: str
     pos: int
     value: Any = None
 
 
+# one match per token, the whitespace after it included
 _TOKEN_RE = re.compile(
     rf"""
-    (?P<ws>\s+)
-  | (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
-  | (?P<name>{_KEY})
-  | (?P<op><=|>=|==|!=|[<>+\-*/()\[\]{{}},])
-  | (?P<str>["'])
+    (?:
+      (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
+    | (?P<name>{_KEY})
+    | (?P<op><=|>=|==|!=|[<>+\-*/()\[\]{{}},])
+    | (?P<str>["'])
+    )\s*
     """,
     re.VERBOSE,
 )
+_SPACE_RE = re.compile(r"\s*")
 _ESCAPES = {"n": "\n", "t": "\t", "\\": "\\", '"': '"', "'": "'"}
 
 
@@ -253,42 +279,70 @@ def _read_string(text: str, start: int) -> tuple[str, int]:
     raise ParseError("unterminated string", text, start)
 
 
-def _tokenize(text: str) -> list[_Tok]:
-    """Split ``text`` into tokens, ending with an ``end`` token at ``len(text)``."""
+def _limit(text: str, position: int, what: str, limit: str, maximum: float, advice: str,
+           value: Any = None) -> ExpressionLimit:
+    """The refusal of ``text`` over ``limit`` (a constant of :mod:`blackboard.limits`)."""
+    shown = f"{maximum:g}" if isinstance(maximum, float) else f"{maximum:,}"
+    return ExpressionLimit(f"{what}, over the blackboard's limit {limit} = {shown}; {advice}", text, position,
+                           limit=limit, maximum=maximum, value=value)
+
+
+def _tokenize(text: str, max_tokens: int = MAX_EXPR_TOKENS) -> list[_Tok]:
+    """Split ``text`` into tokens, ending with an ``end`` token at ``len(text)``.
+    :class:`ExpressionLimit` past ``max_tokens`` tokens (checked as they are read)."""
     toks: list[_Tok] = []
-    i = 0
-    while i < len(text):
-        m = _TOKEN_RE.match(text, i)
+    append, match, n = toks.append, _TOKEN_RE.match, len(text)
+    i = _SPACE_RE.match(text).end()
+    while i < n:
+        if len(toks) >= max_tokens:
+            raise _limit(text, i, f"the expression has more than {max_tokens:,} tokens", "MAX_EXPR_TOKENS",
+                         max_tokens, "split it into several constraints")
+        m = match(text, i)
         if m is None:
             raise ParseError(f"unexpected character {text[i]!r}", text, i)
         kind = m.lastgroup or ""
-        if kind == "ws":
-            i = m.end()
-            continue
         if kind == "str":
             value, end = _read_string(text, i)
-            toks.append(_Tok("str", text[i:end], i, value))
-            i = end
+            append(_Tok("str", text[i:end], i, value))
+            i = _SPACE_RE.match(text, end).end()
             continue
+        word = m.group(kind)
         if kind == "num":
-            value = float(m.group())
+            value = float(word)
             if math.isinf(value):
                 raise ParseError("number out of range", text, i)
-            toks.append(_Tok("num", m.group(), i, value))
+            append(_Tok("num", word, i, value))
         else:
-            toks.append(_Tok(kind, m.group(), i))
+            append(_Tok(kind, word, i))
         i = m.end()
-    toks.append(_Tok("end", "", len(text)))
+    append(_Tok("end", "", n))
     return toks
 
 
 class _Cursor:
     """A position in a token list, with the error helpers of both parsers."""
 
-    def __init__(self, text: str) -> None:
+    def __init__(self, text: str, max_length: int = MAX_EXPR_LENGTH, length_limit: str = "MAX_EXPR_LENGTH") -> None:
+        if len(text) > max_length:
+            raise _limit(text, max_length, f"the expression is {len(text):,} characters", length_limit, max_length,
+                         "write a shorter one (or split it into several constraints)", len(text))
         self.text = text
         self.toks = _tokenize(text)
         self.i = 0
+        self.depth = 0
+
+    @contextlib.contextmanager
+    def nested(self, tok: _Tok) -> Iterator[None]:
+        """One level deeper (a parenthesis, a sign, a ``not``); refused past MAX_EXPR_DEPTH,
+        long before Python's recursion limit."""
+        if self.depth >= MAX_EXPR_DEPTH:
+            raise _limit(self.text, tok.pos, f"the expression nests more than {MAX_EXPR_DEPTH} levels deep",
+                         "MAX_EXPR_DEPTH", MAX_EXPR_DEPTH, "flatten it (fewer parentheses or signs)")
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
 
     @property
     def tok(self) -> _Tok:
@@ -304,8 +358,8 @@ class _Cursor:
         return t
 
     def at(self, *texts: str) -> bool:
-        t = self.tok
-        return t.kind in ("op", "name") and t.text in texts
+        t = self.toks[self.i]
+        return t.text in texts and t.kind in ("op", "name")
 
     def error(self, message: str, tok: _Tok | None = None) -> ParseError:
         t = tok or self.tok
@@ -367,20 +421,59 @@ class _Affine:
             pos.setdefault(v, other.pos[v])
         return _Affine(coeffs, self.const + sign * other.const, mags, pos)
 
+    def add(self, other: "_Affine", sign: float = 1.0) -> "_Affine":
+        """``self += sign * other`` in place (``self`` is the parser's own, fresh sum): a
+        sum of n terms costs O(n), where copying at each ``+`` cost O(n^2)."""
+        coeffs, mags, pos = self.coeffs, self.mags, self.pos
+        for v, c in other.coeffs.items():
+            coeffs[v] = coeffs.get(v, 0.0) + sign * c
+            mags[v] = mags.get(v, 0.0) + other.mags[v]
+            pos.setdefault(v, other.pos[v])
+        self.const += sign * other.const
+        return self
+
+    def scale(self, k: float) -> "_Affine":
+        """``self *= k`` in place."""
+        coeffs, mags, ak = self.coeffs, self.mags, abs(k)
+        for v in coeffs:
+            coeffs[v] *= k
+            mags[v] *= ak
+        self.const *= k
+        return self
+
     def cleaned(self) -> dict[str, float]:
         """Coefficients with exact and round-off zeros (relative 1e-12) dropped."""
         return {v: c for v, c in self.coeffs.items() if abs(c) > 1e-12 * self.mags[v]}
 
 
 class _ConstraintParser(_Cursor):
-    """Recursive-descent parser of one constraint."""
+    """Recursive-descent parser of one constraint.
+
+    Every sum it builds is its own (fresh from a sub-parser), so sums and products are
+    folded in place; ``work`` counts the terms each step touches (MAX_EXPR_TERMS) and
+    ``names`` the keys seen (MAX_CONSTRAINT_VARS), both checked as parsing goes.
+    """
+
+    def __init__(self, text: str) -> None:
+        super().__init__(text)
+        self.work = 0
+        self.names: set[str] = set()
+
+    def spend(self, terms: int, tok: _Tok) -> None:
+        self.work += terms + 1
+        if self.work > MAX_EXPR_TERMS:
+            raise _limit(self.text, tok.pos, f"folding the expression touches more than {MAX_EXPR_TERMS:,} terms",
+                         "MAX_EXPR_TERMS", MAX_EXPR_TERMS, "write it with fewer terms, or expanded (a*x + a*y)")
 
     # expr := term (('+' | '-') term)*
     def expr(self) -> _Affine:
         left = self.term()
         while self.at("+", "-"):
-            sign = 1.0 if self.next().text == "+" else -1.0
-            left = left.plus(self.term(), sign)
+            op = self.next()
+            sign = 1.0 if op.text == "+" else -1.0
+            right = self.term()
+            self.spend(len(right.coeffs), op)
+            left.add(right, sign)
         return left
 
     # term := unary (('*' | '/') unary)*
@@ -392,20 +485,28 @@ class _ConstraintParser(_Cursor):
             if op.text == "*":
                 if not left.is_const and not right.is_const:
                     raise self.error("not linear: product of two variables", op)
-                left = right.scaled(left.const) if left.is_const else left.scaled(right.const)
+                k, left = (left.const, right) if left.is_const else (right.const, left)
+                self.spend(len(left.coeffs), op)
+                left.scale(k)
             else:
                 if not right.is_const:
                     raise self.error("not linear: division by a variable", op)
                 if right.const == 0:
                     raise self.error("division by zero", op)
-                left = left.scaled(1.0 / right.const)
+                self.spend(len(left.coeffs), op)
+                left.scale(1.0 / right.const)
         return left
 
     # unary := ('-' | '+') unary | primary
     def unary(self) -> _Affine:
         if self.at("-", "+"):
-            sign = -1.0 if self.next().text == "-" else 1.0
-            return self.unary().scaled(sign)
+            op = self.next()
+            with self.nested(op):
+                inner = self.unary()
+            if op.text == "-":
+                self.spend(len(inner.coeffs), op)
+                inner.scale(-1.0)
+            return inner
         return self.primary()
 
     # primary := NUMBER | KEY | ('start' | 'end') '(' KEY ')' | '(' expr ')'
@@ -427,14 +528,26 @@ class _ConstraintParser(_Cursor):
                     raise self.error(f"expected a name inside {t.text}(...), found {_describe(name)}")
                 self.next()
                 self.expect(")")
-                return _Affine.var(f"{t.text}({name.text})", t.pos)
-            return _Affine.var(t.text, t.pos)
+                return self.var(f"{t.text}({name.text})", t)
+            return self.var(t.text, t)
         if self.at("("):
-            self.next()
-            inner = self.expr()
+            with self.nested(self.next()):
+                inner = self.expr()
             self.expect(")")
             return inner
         raise self.error(f"expected a number, a key or a time point, found {_describe(t)}")
+
+    def var(self, name: str, tok: _Tok) -> _Affine:
+        """A key or time point as a sum, within MAX_KEY_LENGTH and MAX_CONSTRAINT_VARS."""
+        if len(name) > MAX_KEY_LENGTH:
+            raise _limit(self.text, tok.pos, f"the key {name[:40]!r}... is {len(name):,} characters", "MAX_KEY_LENGTH",
+                         MAX_KEY_LENGTH, "use a shorter key", len(name))
+        if name not in self.names:
+            self.names.add(name)
+            if len(self.names) > MAX_CONSTRAINT_VARS:
+                raise _limit(self.text, tok.pos, f"the constraint mentions more than {MAX_CONSTRAINT_VARS} keys",
+                             "MAX_CONSTRAINT_VARS", MAX_CONSTRAINT_VARS, "split it into several constraints")
+        return _Affine.var(name, tok.pos)
 
     def bound(self) -> float:
         """One interval bound: a constant expression, or ``inf`` / ``-inf``."""
@@ -506,7 +619,11 @@ class _ConstraintParser(_Cursor):
             self.expect_end()
         while self.at("<=", ">=", "==", "<", ">"):
             op = self.next()
+            if len(comparisons) >= MAX_CONSTRAINT_ROWS:
+                raise _limit(self.text, op.pos, f"the constraint has more than {MAX_CONSTRAINT_ROWS} comparisons",
+                             "MAX_CONSTRAINT_ROWS", MAX_CONSTRAINT_ROWS, "split the chain into several constraints")
             right = self.expr()
+            self.spend(len(left.coeffs) + len(right.coeffs), op)
             diff = left.plus(right, -1.0)
             lo = 0.0 if op.text in (">=", ">", "==") else None
             hi = 0.0 if op.text in ("<=", "<", "==") else None
@@ -525,21 +642,59 @@ def _rows_of(
     rows: list[Row] = []
     kinds: set[str] = set()
     for expr, lo, hi, tok in comparisons:
+        _check_finite(expr, tok, p)
         coeffs = expr.cleaned()
         timepoints = [v for v in coeffs if is_timepoint(v)]
         if timepoints or any(is_timepoint(v) for v in expr.coeffs):
             kinds.add("temporal")
-            rows.append(_difference(expr, coeffs, lo, hi, tok, p))
+            new: list[Row] = [_difference(expr, coeffs, lo, hi, tok, p)]
         else:
             kinds.add("linear")
-            rows.extend(_linear_rows(coeffs, -expr.const, lo, hi))
+            _check_coefficients(expr, coeffs, p)
+            new = _linear_rows(coeffs, -expr.const, lo, hi)
         if len(kinds) > 1:
             raise p.error(
                 "temporal constraints must be differences of two time points "
                 "(a chain cannot mix time points and numeric keys)",
                 tok,
             )
+        for row in new:
+            _check_constants(row, tok, p)
+        rows.extend(new)
     return rows
+
+
+def _check_finite(expr: _Affine, tok: _Tok, p: _Cursor) -> None:
+    """Refuse a sum whose folding overflowed (``1e308*x + 1e308*x``): an infinite or NaN
+    coefficient would otherwise be dropped as "zero" or reach a solver as infinity."""
+    for v, c in expr.coeffs.items():
+        if not (math.isfinite(c) and math.isfinite(expr.mags[v])):
+            raise _limit(p.text, expr.pos[v], f"the coefficient of {v} overflows", "MAX_COEFFICIENT",
+                         MAX_COEFFICIENT, "use smaller numbers (or other units)")
+    if not math.isfinite(expr.const):
+        raise _limit(p.text, tok.pos, "a constant of the comparison overflows", "MAX_MAGNITUDE", MAX_MAGNITUDE,
+                     "use smaller numbers (or other units)")
+
+
+def _check_coefficients(expr: _Affine, coeffs: Mapping[str, float], p: _Cursor) -> None:
+    """Coefficients within MIN_COEFFICIENT .. MAX_COEFFICIENT (what the solvers take exactly)."""
+    for v, c in coeffs.items():
+        if abs(c) > MAX_COEFFICIENT:
+            raise _limit(p.text, expr.pos[v], f"the coefficient {c:g} of {v} is too large", "MAX_COEFFICIENT",
+                         MAX_COEFFICIENT, "use other units for the key", c)
+        if abs(c) < MIN_COEFFICIENT:
+            raise _limit(p.text, expr.pos[v], f"the coefficient {c:g} of {v} is too small", "MIN_COEFFICIENT",
+                         MIN_COEFFICIENT, "use other units for the key (or leave the term out)", c)
+
+
+def _check_constants(row: Row, tok: _Tok, p: _Cursor) -> None:
+    """The constant side of a row within MAX_MAGNITUDE."""
+    values = [row.rhs] if isinstance(row, Linear) else [b for b in (row.lo, row.hi) if b is not None] \
+        if isinstance(row, Difference) else []
+    for x in values:
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise _limit(p.text, tok.pos, f"the constant {x:g} of the comparison is too large", "MAX_MAGNITUDE",
+                         MAX_MAGNITUDE, "use smaller numbers (or other units)", x)
 
 
 def _linear_rows(coeffs: dict[str, float], shift: float, lo: float | None, hi: float | None) -> list[Row]:
@@ -700,8 +855,8 @@ class _FilterParser(_Cursor):
 
     def not_(self) -> Fn:
         if self.at("not"):
-            self.next()
-            inner = self.not_()
+            with self.nested(self.next()):
+                inner = self.not_()
             return lambda v: not _truthy(inner(v))
         return self.comparison()
 
@@ -774,8 +929,8 @@ class _FilterParser(_Cursor):
             self.next()
             return lambda v: v
         if self.at("("):
-            self.next()
-            inner = self.or_()
+            with self.nested(self.next()):
+                inner = self.or_()
             self.expect(")")
             return inner
         if t.kind == "name" and t.text not in _CONSTS:
@@ -797,7 +952,7 @@ def _parse_filter(text: str) -> Callable[[Any], bool]:
     """
     if not isinstance(text, str):
         raise ParseError(f"a filter must be a string, not {type(text).__name__}")
-    fn = _FilterParser(text).filter()
+    fn = _FilterParser(text, MAX_FILTER_LENGTH, "MAX_FILTER_LENGTH").filter()
 
     def predicate(value: Any) -> bool:
         try:

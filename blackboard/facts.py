@@ -23,7 +23,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
-from blackboard.errors import BlackboardError
+from blackboard.errors import BlackboardError, InvalidArgument
 
 __all__ = ["Fact", "NUMBER", "BOOLEAN", "STRING", "STRUCTURED", "value_type", "normalise", "encode", "decode"]
 
@@ -107,7 +107,10 @@ def normalise(value: Any) -> tuple[Any, str, str]:
             return value, NUMBER, float.__repr__(value)
         raise BlackboardError(f"a fact value must be finite, not {value!r}")
     if tv is int:
-        return value, NUMBER, int.__repr__(value)
+        try:
+            return value, NUMBER, int.__repr__(value)
+        except ValueError:  # over Python's int-to-text digit limit
+            raise InvalidArgument(f"an integer fact value of {value.bit_length():,} bits is too large to store") from None
     t = value_type(value)
     if t is NUMBER:
         if type(value) not in (int, float):
@@ -116,8 +119,8 @@ def normalise(value: Any) -> tuple[Any, str, str]:
     if t is STRUCTURED:
         try:
             text = _dumps(value)
-        except (TypeError, ValueError) as exc:
-            raise BlackboardError(f"a structured fact value must be JSON-serialisable: {exc}") from None
+        except (TypeError, ValueError, RecursionError) as exc:
+            raise InvalidArgument(f"a structured fact value must be JSON-serialisable: {exc}") from None
         return json.loads(text), t, text
     return value, t, _dumps(value)
 

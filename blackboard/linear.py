@@ -27,6 +27,16 @@ How a change is checked (cheapest first):
    constraint ids and fixed variables, each test an LP, seeded and accelerated with
    the support of HiGHS's Farkas dual ray. The result is irreducible.
 
+Bounded work (:mod:`blackboard.limits`): a component may hold at most
+MAX_COMPONENT_TERMS terms (a constraint that would make one larger is refused with
+:class:`~blackboard.errors.LimitExceeded`), every LP runs under HiGHS's time limit
+LP_TIME_LIMIT (past it: :class:`~blackboard.errors.SolverFailed`, nothing changed), and
+the conflict search stops once its LPs have taken CONFLICT_WORK_BUDGET terms in all, with
+the smallest set it has proved infeasible so far (then not necessarily irreducible; a
+budget in terms rather than seconds gives the same answer on a busy machine). LPs with an objective (bounds, the
+centring LP) run primal simplex: HiGHS's dual simplex took seconds, even minutes, to
+bound one variable of a few thousand rows that primal simplex bounds in milliseconds.
+
 Interval propagation is not used: it can only prove infeasibility, and a rejection
 needs the LPs of the conflict extraction anyway; a small HiGHS solve costs about
 as much as a few Python propagation sweeps.
@@ -54,7 +64,9 @@ import highspy
 import numpy as np
 
 from blackboard.conflict import Conflict
+from blackboard.errors import SolverFailed
 from blackboard.expr import Linear
+from blackboard.limits import CONFLICT_WORK_BUDGET, LP_TIME_LIMIT, MAX_COMPONENT_TERMS, over
 
 __all__ = ["TOL", "LinearSystem", "solve_lp_feasible", "bench_linear"]
 
@@ -295,18 +307,28 @@ def _with_margin(
     return np.array(starts, dtype=np.int32), np.array(index, dtype=np.int32), np.array(value, dtype=float)
 
 
+_PRIMAL, _DUAL = 4, 1  # HiGHS simplex_strategy values
+
+
 def _run(h: highspy.Highs, lp: highspy.HighsLp) -> str:
-    """Pass and run ``lp``; "feasible", "infeasible" or "unbounded"."""
+    """Pass and run ``lp``; "feasible", "infeasible" or "unbounded".
+
+    On numerical trouble it retries with presolve, then with the other simplex; all the
+    attempts share one LP_TIME_LIMIT. :class:`SolverFailed` if none decides.
+    """
     ms = highspy.HighsModelStatus
     st = ms.kNotset
-    for presolve in ("off", "on"):
+    first = _PRIMAL if np.any(lp.col_cost_) else _DUAL
+    # HiGHS compares time_limit with the instance's run time summed over every run
+    h.setOptionValue("time_limit", h.getRunTime() + LP_TIME_LIMIT)
+    for strategy, presolve in ((first, "off"), (first, "on"), (_DUAL + _PRIMAL - first, "on")):
+        h.setOptionValue("simplex_strategy", strategy)
         h.setOptionValue("presolve", presolve)
         h.clearModel()
         h.passModel(lp)
         h.run()
         st = h.getModelStatus()
-        if presolve == "on":
-            h.setOptionValue("presolve", "off")
+        h.setOptionValue("presolve", "off")
         if st == ms.kOptimal or st == ms.kModelEmpty:
             return "feasible"
         if st == ms.kInfeasible:
@@ -318,8 +340,11 @@ def _run(h: highspy.Highs, lp: highspy.HighsLp) -> str:
                 return "infeasible"  # with a zero objective, unbounded is impossible
             lp.col_cost_ = np.zeros(lp.num_col_)  # feasible then means unbounded
             return "unbounded" if _run(h, lp) == "feasible" else "infeasible"
-        # numerical trouble: retry once with presolve
-    raise RuntimeError(f"HiGHS could not decide a linear program: {h.modelStatusToString(st)}")
+        if st in (ms.kTimeLimit, ms.kIterationLimit):
+            break  # a retry would take as long again
+    raise SolverFailed(f"HiGHS could not decide a linear program of {lp.num_row_} rows and {lp.num_col_} "
+                       f"columns ({h.modelStatusToString(st)}; its time limit is LP_TIME_LIMIT = {LP_TIME_LIMIT:g} s); "
+                       "nothing changed")
 
 
 def _fill_ray(h: highspy.Highs, res: _LPResult, rows: Sequence[_Row], fixed: Mapping[str, float]) -> None:
@@ -457,6 +482,7 @@ def _clamp_into(box: Mapping[str, tuple[float, float]], values: Mapping[str, flo
 class _Component:
     vars: set[str] = field(default_factory=set)
     cids: set[str] = field(default_factory=set)
+    terms: int = 0  # nonzero coefficients of its rows (MAX_COMPONENT_TERMS)
 
 
 class LinearSystem:
@@ -468,7 +494,8 @@ class LinearSystem:
     "rejected", "free" (fix of a variable in no constraint).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, max_component_terms: int = MAX_COMPONENT_TERMS) -> None:
+        self.max_component_terms = max_component_terms
         self._rows: dict[str, tuple[Linear, ...]] = {}
         self._prep: dict[str, tuple[_Row, ...]] = {}
         self._var_rows: dict[str, list[_Row]] = {}
@@ -547,6 +574,7 @@ class LinearSystem:
             return
         new_vars = {v for r in prepared for v in r.vars}
         comp_ids = {self._comp_of[v] for v in new_vars if v in self._comp_of}
+        self._check_size(cid, prepared, comp_ids)
         changes: dict[str, float] = {
             v: self._fixed.get(v, 0.0) for v in new_vars if v not in self._witness
         }
@@ -664,6 +692,15 @@ class LinearSystem:
 
     # ------------------------------------------------------------------ internals
 
+    def _check_size(self, cid: str, prepared: Sequence[_Row], comp_ids: Iterable[int]) -> None:
+        """Refuse a constraint that would make a component larger than the limit: every
+        later change in it is checked by LPs over the whole component."""
+        terms = sum(len(r.vars) for r in prepared) + sum(self._comps[k].terms for k in comp_ids)
+        if terms > self.max_component_terms:
+            raise over(f"constraint {cid} would join linear constraints of {terms:,} terms in all (they share "
+                       "keys, so each change among them is checked together)", terms, "MAX_COMPONENT_TERMS",
+                       "use separate keys for unrelated constraints, or retract ones no longer needed")
+
     def _vars_of(self, comp_ids: Iterable[int]) -> set[str]:
         return {v for k in comp_ids for v in self._comps[k].vars}
 
@@ -686,10 +723,12 @@ class LinearSystem:
             other_id = self._comp_of[next(iter(other.vars))]
             target.vars |= other.vars
             target.cids |= other.cids
+            target.terms += other.terms
             for v in other.vars:
                 self._comp_of[v] = target_id
             del self._comps[other_id]
         target.cids.add(cid)
+        target.terms += sum(len(r.vars) for r in prepared)
         for r in prepared:
             for v in r.vars:
                 if v not in target.vars:
@@ -729,6 +768,7 @@ class LinearSystem:
                 self._comp_of[v] = k
                 for cid in {r.cid for r in self._var_rows[v]} - new.cids:
                     new.cids.add(cid)
+                    new.terms += sum(len(r.vars) for r in self._prep[cid])
                     for r in self._prep[cid]:  # all rows of a constraint connect
                         for u in r.vars:
                             if u not in new.vars:
@@ -806,9 +846,12 @@ class LinearSystem:
 
         Sets = tuple[set[str], set[str]]
 
+        spent = [0]  # terms of the LPs solved (CONFLICT_WORK_BUDGET)
+
         def test(cids: set[str], fvars: set[str]) -> tuple[bool, Sets | None, dict[str, float]]:
             """(infeasible?, the Farkas ray's support if any, the witness if feasible)."""
             rows = [r for c in sorted(cids) for r in groups[c]]
+            spent[0] += max(50, sum(len(r.vars) for r in rows))  # a tiny LP still costs its set-up
             res = _solve(rows, {v: facts[v] for v in fvars}, ray=True)
             if res.status != "infeasible":
                 return False, None, res.values
@@ -828,13 +871,19 @@ class LinearSystem:
         # Deletion filter. A member stays when the set without it is feasible; the
         # first pass also shrinks to each infeasible LP's ray support (unverified,
         # so the result is checked and the filter rerun without rays if needed).
+        # Past CONFLICT_WORK_BUDGET the filter stops with the last set proved infeasible.
         verified: Sets = (s_c, s_f)
         sc, sf = ray or verified
+        cut = False
         for use_rays in (True, False):
             if not use_rays:
                 sc, sf = verified
             members = [("c", c) for c in sorted(sc - keep_c)] + [("f", v) for v in sorted(sf - keep_f)]
             for kind, m in members:
+                if spent[0] > CONFLICT_WORK_BUDGET:
+                    sc, sf = verified
+                    cut = True
+                    break
                 if m not in (sc if kind == "c" else sf):
                     continue
                 tc, tf = (sc - {m}, sf) if kind == "c" else (sc, sf - {m})
@@ -842,12 +891,17 @@ class LinearSystem:
                 if infeasible:
                     verified = (tc, tf)
                     sc, sf = (ray or verified) if use_rays else verified
-            if (sc, sf) == verified or test(sc, sf)[0]:
+            if cut or (sc, sf) == verified or test(sc, sf)[0]:
                 break
         cids = ([proposed_cid] if proposed_cid in sc else []) + sorted(sc - keep_c)
         fvars = ([proposed_fact] if proposed_fact in sf else []) + sorted(sf - keep_f)
         what = f"constraint {proposed_cid!r}" if proposed_cid else f"fixing {proposed_fact!r}"
-        return Conflict(cids, fvars, reason=f"{what} conflicts with constraints {cids} and fixed {fvars}"), None
+        reason = f"{what} conflicts with constraints {cids} and fixed {fvars}"
+        if cut:
+            self.stats["conflict_cut"] += 1
+            reason += (f" (perhaps not a minimal set: the search stopped at CONFLICT_WORK_BUDGET = "
+                       f"{CONFLICT_WORK_BUDGET:,} terms)")
+        return Conflict(cids, fvars, reason=reason, minimal=not cut), None
 
 
 def _blend(

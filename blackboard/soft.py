@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -169,9 +169,14 @@ def _harden(
     return status2, dict(zip(free, map(float, x2)))
 
 
-def _matrix(rows: Sequence[Linear], col: Mapping[str, int], fixed: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
-    """Dense ``A`` over the free columns and the rhs with fixed terms moved over."""
-    a = np.zeros((len(rows), len(col)))
+def _matrix(rows: Sequence[Linear], col: Mapping[str, int], fixed: Mapping[str, float]) -> tuple[Any, np.ndarray]:
+    """Sparse ``A`` over the free columns and the rhs with fixed terms moved over (a dense
+    one of thousands of rows by thousands of time points took gigabytes)."""
+    import scipy.sparse as sp
+
+    data: list[float] = []
+    ri: list[int] = []
+    ci: list[int] = []
     b = np.zeros(len(rows))
     for i, r in enumerate(rows):
         rhs = r.rhs
@@ -179,9 +184,11 @@ def _matrix(rows: Sequence[Linear], col: Mapping[str, int], fixed: Mapping[str, 
             if v in fixed:
                 rhs -= c * fixed[v]
             else:
-                a[i, col[v]] += c
+                data.append(c)
+                ri.append(i)
+                ci.append(col[v])
         b[i] = rhs
-    return a, b
+    return sp.csr_matrix((data, (ri, ci)), shape=(len(rows), len(col))), b
 
 
 def _qp(

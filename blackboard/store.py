@@ -25,14 +25,31 @@ missing ones in order, each in its own transaction, and records them.
 from __future__ import annotations
 
 import contextlib
+import marshal
+import numbers
+import os
 import pathlib
+import select
 import sqlite3
+import struct
+import subprocess
+import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
-from blackboard.errors import BlackboardError, NotFound
+from blackboard import sqlworker
+from blackboard.errors import BlackboardError, InvalidArgument, LimitExceeded, NotFound
 from blackboard.facts import Fact, decode
+from blackboard.limits import (
+    SQL_MAX_ANSWER_BYTES,
+    SQL_MAX_LIKE_PATTERN,
+    SQL_MAX_ROWS,
+    SQL_TIME_LIMIT,
+    short,
+)
+from blackboard.sqlworker import Refused, read_only_authorizer
 
 __all__ = ["Store", "migration", "migrate", "MIGRATIONS", "COMPONENT", "read_only_authorizer"]
 
@@ -42,10 +59,11 @@ BUSY_TIMEOUT_MS = 5000
 NEW_FILE_PAGE_SIZE = 1024
 #: Checkpoint the WAL (the only fsync under synchronous=NORMAL) every this many pages.
 WAL_AUTOCHECKPOINT_PAGES = 10000
-
-
-SQL_TIME_LIMIT = 0.5     # seconds a read-only sql() query may run (it holds the database thread)
-SQL_MAX_ROWS = 100_000   # rows a sql() query may return
+#: How long the board waits for a new sql() helper process to start (not part of a query's time).
+SQL_HELPER_START_TIMEOUT = 10.0
+#: The helper stops a query itself at SQL_TIME_LIMIT; the board kills it this much later.
+SQL_KILL_GRACE = 0.1
+_SQLWORKER = str(pathlib.Path(sqlworker.__file__).resolve())
 
 
 @dataclass(frozen=True)
@@ -155,38 +173,6 @@ def migrate(conn: sqlite3.Connection) -> list[int]:
     return done
 
 
-# -- the read-only guard ------------------------------------------------------------
-#: pragmas that only describe the schema, whatever their argument (a table name)
-_SCHEMA_PRAGMAS = frozenset(
-    {"table_info", "table_xinfo", "table_list", "index_list", "index_info", "index_xinfo", "foreign_key_list"}
-)
-#: pragmas that are reads when called without an argument (with one, they set)
-_READ_PRAGMAS = _SCHEMA_PRAGMAS | frozenset(
-    {
-        "database_list", "collation_list", "function_list", "pragma_list", "user_version",
-        "schema_version", "data_version", "page_count", "page_size", "freelist_count",
-        "journal_mode", "encoding", "compile_options",
-    }
-)
-_ALLOWED = {
-    sqlite3.SQLITE_SELECT,
-    sqlite3.SQLITE_READ,
-    sqlite3.SQLITE_FUNCTION,
-    getattr(sqlite3, "SQLITE_RECURSIVE", 33),
-}
-
-
-def read_only_authorizer(action: int, arg1: str | None, arg2: str | None, db: str | None, trigger: str | None) -> int:
-    """sqlite3 authorizer that allows reading only (SELECT, and argument-less read pragmas)."""
-    if action in _ALLOWED:
-        return sqlite3.SQLITE_OK
-    if action == sqlite3.SQLITE_PRAGMA:
-        name = (arg1 or "").lower()
-        if name in _SCHEMA_PRAGMAS or (arg2 is None and name in _READ_PRAGMAS):
-            return sqlite3.SQLITE_OK
-    return sqlite3.SQLITE_DENY
-
-
 # -- statements ---------------------------------------------------------------------
 #: The one statement that writes a fact (parameters: key, value, type, format,
 #: version, ts, writer); exported for the board's hot path.
@@ -224,7 +210,7 @@ class Store:
         self.path = str(path)
         self.readonly = readonly
         self.memory = self.path == ":memory:" or self.path.startswith("file::memory:")
-        self._reader: sqlite3.Connection | None = None
+        self._helper: _SqlHelper | None = None
         if readonly:
             if self.memory:
                 raise BlackboardError("a read-only board needs a file, not ':memory:'")
@@ -263,59 +249,62 @@ class Store:
             conn.execute(f"PRAGMA wal_autocheckpoint = {WAL_AUTOCHECKPOINT_PAGES}")
         return conn
 
-    def reader(self) -> sqlite3.Connection:
-        """The connection for ad-hoc SQL: a separate ``mode=ro`` connection for a file
-        (for ``":memory:"`` the main one; callers add :func:`read_only_authorizer`)."""
-        if self.memory:
-            return self.conn
-        if self._reader is None:
-            conn = sqlite3.connect(self._uri("ro"), uri=True, isolation_level=None, check_same_thread=False)
-            conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
-            conn.execute("PRAGMA query_only = ON")
-            conn.set_authorizer(read_only_authorizer)
-            self._reader = conn
-        return self._reader
-
     def sql(self, query: str, params: Any = ()) -> list[dict[str, Any]]:
-        """Run one read-only statement; rows as dicts. Writes are refused."""
-        conn = self.reader()
-        own = conn is self.conn
-        if own:
-            conn.set_authorizer(read_only_authorizer)
-        deadline = time.monotonic() + SQL_TIME_LIMIT
-        # A runaway query (a recursive CTE, a huge join) must not hold the board: interrupt it.
-        conn.set_progress_handler(lambda: 1 if time.monotonic() > deadline else 0, 10000)
+        """Run one read-only statement; rows as dicts. Writes are refused; so is an answer
+        over SQL_MAX_ROWS rows or SQL_MAX_ANSWER_BYTES, and a query past SQL_TIME_LIMIT
+        (see :mod:`blackboard.sqlworker`: for a file it runs in a helper process killed at
+        the limit, so even one long SQLite step cannot hold the board)."""
+        params = _sql_params(params)
+        limits = {"rows": SQL_MAX_ROWS, "bytes": SQL_MAX_ANSWER_BYTES, "time": SQL_TIME_LIMIT}
         try:
-            cur = conn.execute(query, params)
-            names = [d[0] for d in cur.description or ()]
-            rows = cur.fetchmany(SQL_MAX_ROWS + 1)
-            if len(rows) > SQL_MAX_ROWS:
-                raise BlackboardError(f"sql() returned more than {SQL_MAX_ROWS} rows for {query!r}; add a LIMIT")
-            return [dict(zip(names, row)) for row in rows]
-        except sqlite3.OperationalError as exc:
-            if "interrupted" in str(exc):
-                raise BlackboardError(f"sql() stopped {query!r} after {SQL_TIME_LIMIT:g} s (the limit)") from None
-            if "not authorized" in str(exc) or "readonly" in str(exc) or "read-only" in str(exc):
-                raise BlackboardError(f"sql() is read-only; refused {query!r}: {exc}") from None
-            raise BlackboardError(f"sql() failed on {query!r}: {exc}") from None
-        except sqlite3.DatabaseError as exc:
-            if "not authorized" in str(exc) or "readonly" in str(exc) or "read-only" in str(exc):
-                raise BlackboardError(f"sql() is read-only; refused {query!r}: {exc}") from None
-            raise BlackboardError(f"sql() failed on {query!r}: {exc}") from None
+            if self.memory:
+                names, rows = self._sql_here(query, params, limits)
+            else:
+                if self._helper is None:
+                    self._helper = _SqlHelper(self._uri("ro"))
+                names, rows = self._helper.query(query, params, limits)
+        except Refused as exc:
+            raise _sql_refusal(exc, query) from None
+        return [dict(zip(names, row)) for row in rows]
+
+    def _sql_here(self, query: str, params: Any, limits: dict[str, Any]) -> tuple[list[str], list[tuple]]:
+        """A ``":memory:"`` board's query, on its own connection: the progress handler and a
+        timer's ``interrupt()`` stop it past the limit (between SQLite steps only)."""
+        conn = self.conn
+        deadline = time.monotonic() + SQL_TIME_LIMIT
+        running = threading.Lock()  # the timer interrupts only while the query runs
+        live = [True]
+
+        def interrupt() -> None:
+            with running:
+                if live[0]:
+                    conn.interrupt()
+
+        timer = threading.Timer(SQL_TIME_LIMIT, interrupt)
+        timer.daemon = True
+        conn.set_authorizer(read_only_authorizer)
+        old = sqlworker.configure(conn, SQL_MAX_ANSWER_BYTES, SQL_MAX_LIKE_PATTERN)
+        timer.start()
+        try:
+            return sqlworker.run_query(conn, query, params, limits, lambda: time.monotonic() > deadline)
         finally:
-            conn.set_progress_handler(None, 0)
-            if own:
-                conn.set_authorizer(None)
+            with running:
+                live[0] = False
+            timer.cancel()
+            sqlworker.configure(conn, *old)
+            conn.set_authorizer(None)
 
     def close(self) -> None:
-        """Close the connections (idempotent)."""
-        for conn in (self._reader, getattr(self, "conn", None)):
-            if conn is not None:
-                try:
-                    conn.close()
-                except sqlite3.Error:
-                    pass
-        self._reader = None
+        """Close the connection and end the sql() helper process (idempotent)."""
+        if self._helper is not None:
+            self._helper.close()
+            self._helper = None
+        conn = getattr(self, "conn", None)
+        if conn is not None:
+            try:
+                conn.close()
+            except sqlite3.Error:
+                pass
 
     # -- transactions ------------------------------------------------------------
     @contextlib.contextmanager
@@ -474,3 +463,157 @@ class Store:
         except BaseException:
             self.rollback()
             raise
+
+
+# -- sql() --------------------------------------------------------------------------------
+def _sql_params(params: Any) -> Any:
+    """``params`` if sqlite3 can bind it (a list/tuple, or a dict by name, of None, int,
+    float, str or bytes); else :class:`InvalidArgument`."""
+    if isinstance(params, (list, tuple)):
+        values = list(params)
+    elif isinstance(params, dict):
+        if not all(isinstance(k, str) for k in params):
+            raise InvalidArgument("sql() parameters by name need string names")
+        values = list(params.values())
+    else:
+        raise InvalidArgument(f"sql() parameters must be a list or a dict, not {type(params).__name__}")
+    for v in values:
+        if v is None or type(v) in (str, bytes, float):
+            continue
+        if isinstance(v, numbers.Integral) and not isinstance(v, bool) and -(2 ** 63) <= int(v) < 2 ** 63:
+            continue
+        raise InvalidArgument(f"a sql() parameter must be null, a number (64-bit if whole), a string or bytes, "
+                              f"not {short(v)}")
+    return tuple(params) if isinstance(params, list) else params
+
+
+_REFUSALS = {
+    "rows": ("SQL_MAX_ROWS", SQL_MAX_ROWS),
+    "bytes": ("SQL_MAX_ANSWER_BYTES", SQL_MAX_ANSWER_BYTES),
+    "value": ("SQL_MAX_ANSWER_BYTES", SQL_MAX_ANSWER_BYTES),
+    "like": ("SQL_MAX_LIKE_PATTERN", SQL_MAX_LIKE_PATTERN),
+    "time": ("SQL_TIME_LIMIT", SQL_TIME_LIMIT),
+}
+
+
+def _sql_refusal(exc: Refused, query: str) -> BlackboardError:
+    """The typed error for a refused query; the message names the limit and what to do."""
+    q = short(query)
+    if exc.kind == "time":
+        return LimitExceeded(f"sql() stopped {q} after {SQL_TIME_LIMIT:g} s (the limit SQL_TIME_LIMIT); "
+                             "make it cheaper: add a WHERE on an indexed column or a LIMIT",
+                             limit="SQL_TIME_LIMIT", maximum=SQL_TIME_LIMIT)
+    if exc.kind == "value":
+        return LimitExceeded(f"sql() refused {q}: a value would be longer than {SQL_MAX_ANSWER_BYTES:,} bytes "
+                             "(the limit SQL_MAX_ANSWER_BYTES); select a part of it (substr)",
+                             limit="SQL_MAX_ANSWER_BYTES", maximum=SQL_MAX_ANSWER_BYTES)
+    if exc.kind == "like":
+        return LimitExceeded(f"sql() refused {q}: a LIKE or GLOB pattern is longer than {SQL_MAX_LIKE_PATTERN:,} "
+                             "bytes (the limit SQL_MAX_LIKE_PATTERN); use a shorter pattern",
+                             limit="SQL_MAX_LIKE_PATTERN", maximum=SQL_MAX_LIKE_PATTERN)
+    if exc.kind in _REFUSALS:
+        limit, maximum = _REFUSALS[exc.kind]
+        return LimitExceeded(f"sql() refused {q}: it would return {exc}", limit=limit, maximum=maximum)
+    if exc.kind == "read_only":
+        return BlackboardError(f"sql() is read-only; refused {q}: {exc}")
+    return BlackboardError(f"sql() failed on {q}: {exc}")
+
+
+class _SqlHelper:
+    """The helper process that runs a file board's sql() queries (see
+    :mod:`blackboard.sqlworker`); killed at a query's time limit and started again."""
+
+    def __init__(self, uri: str) -> None:
+        self.uri = uri
+        self.proc: subprocess.Popen | None = None
+        self.ready = False
+
+    def query(self, query: str, params: Any, limits: dict[str, Any]) -> tuple[list[str], list[tuple]]:
+        self._ensure()
+        assert self.proc is not None and self.proc.stdin is not None
+        body = marshal.dumps((query, params, limits))
+        try:
+            self.proc.stdin.write(struct.pack(">I", len(body)) + body)
+        except OSError:
+            self._kill()
+            raise Refused("failed", "the sql() helper process exited; try again") from None
+        answer = self._read(time.monotonic() + float(limits["time"]) + SQL_KILL_GRACE)
+        if answer is None:
+            self._kill(restart=True)
+            raise Refused("time", "the time limit")
+        if answer[0] == "ok":
+            return answer[1], answer[2]
+        raise Refused(answer[1], answer[2])
+
+    def _ensure(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            self._start()
+        if not self.ready:
+            answer = self._read(time.monotonic() + SQL_HELPER_START_TIMEOUT)
+            if answer is None or answer[0] != "ready":
+                self._kill()
+                why = answer[2] if answer is not None and len(answer) > 2 else "it did not start"
+                raise Refused("failed", f"cannot start the sql() helper process: {why}")
+            self.ready = True
+
+    def _start(self) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-I", "-S", _SQLWORKER, self.uri, str(SQL_MAX_ANSWER_BYTES), str(SQL_MAX_LIKE_PATTERN),
+             str(BUSY_TIMEOUT_MS)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, bufsize=0, close_fds=True,
+        )
+        self.ready = False
+
+    def _read(self, deadline: float) -> Any | None:
+        """One frame from the helper, or None at the deadline or if it exited."""
+        assert self.proc is not None and self.proc.stdout is not None
+        fd = self.proc.stdout.fileno()
+        buf = bytearray()
+        need = 4
+        body_len: int | None = None
+        while len(buf) < need:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                return None
+            chunk = os.read(fd, max(need - len(buf), 65536))
+            if not chunk:
+                return None
+            buf += chunk
+            if body_len is None and len(buf) >= 4:
+                (body_len,) = struct.unpack(">I", bytes(buf[:4]))
+                if body_len > 4 * SQL_MAX_ANSWER_BYTES + (1 << 20):
+                    return None  # never sent by a sound helper
+                need = 4 + body_len
+        return marshal.loads(bytes(buf[4:need]))
+
+    def _kill(self, restart: bool = False) -> None:
+        proc, self.proc, self.ready = self.proc, None, False
+        if proc is not None:
+            with contextlib.suppress(OSError):
+                proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(1.0)
+            for f in (proc.stdin, proc.stdout):
+                with contextlib.suppress(OSError):
+                    if f is not None:
+                        f.close()
+        if restart:  # the next query finds it started (Python's start-up overlaps the wait)
+            with contextlib.suppress(OSError):
+                self._start()
+
+    def close(self) -> None:
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return
+        with contextlib.suppress(OSError):
+            if proc.stdin is not None:
+                proc.stdin.close()  # the helper exits at the end of its input
+        try:
+            proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(1.0)
+        with contextlib.suppress(OSError):
+            if proc.stdout is not None:
+                proc.stdout.close()

@@ -427,4 +427,5 @@ def test_package_import_is_light() -> None:
     assert out.stdout.strip() == "[]"
     import blackboard
 
-    assert set(blackboard.__all__) == {"Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError"}
+    assert set(blackboard.__all__) == {"Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError",
+                                       "LimitExceeded", "ExpressionLimit", "InvalidArgument", "SolverFailed"}
