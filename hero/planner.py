@@ -46,6 +46,7 @@ __all__ = [
     "replan_segment",
     "remaining_nodes",
     "nearest_free",
+    "escape_cells",
     "route_to_workstation",
     "route_from_workstation",
     "WallFollower",
@@ -133,19 +134,39 @@ class Path:
 # -- grid search ---------------------------------------------------------------------------
 
 
+def escape_cells(grid: OccupancyGrid, start: XY | None, layer: str = "inflated") -> np.ndarray:
+    """Cells a robot standing at ``start`` inside ``layer`` may use to get out of it.
+
+    A robot can stand where the grid's layer is not free: next to what it has just
+    handled (a cup, a rejected box kept with a margin) or after something appeared.
+    It may then move only so as not to get nearer anything: the cells within
+    ``robot_radius + margin`` of ``start`` whose clearance is at least ``start``'s
+    (less half a cell for the grid's rounding), never an occupied one. Empty when
+    ``start`` is free or off the grid.
+    """
+    out = np.zeros(grid.shape, dtype=bool)
+    if start is None or not grid.in_bounds(*start):
+        return out
+    iy, ix = grid.to_cell(*start)
+    if not getattr(grid, layer)[iy, ix]:
+        return out
+    c0 = grid.clearance(*start)
+    r = (grid.robot_radius + grid.margin) / grid.resolution
+    ny, nx = grid.shape
+    y0, y1 = max(0, int(iy - r) - 1), min(ny, int(iy + r) + 2)
+    x0, x1 = max(0, int(ix - r) - 1), min(nx, int(ix + r) + 2)
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    disc = (yy - iy) ** 2 + (xx - ix) ** 2 <= r * r
+    ok = disc & (grid.clearances[y0:y1, x0:x1] >= c0 - grid.resolution / 2.0) & ~grid.occupied[y0:y1, x0:x1]
+    out[y0:y1, x0:x1] = ok
+    out[iy, ix] = not grid.occupied[iy, ix]
+    return out
+
+
 def _allowed(grid: OccupancyGrid, start: XY | None, layer: str = "inflated") -> np.ndarray:
-    """Free cells of ``layer``; if ``start`` is not free, a disc round it is freed
-    (except what is really occupied) so the robot can leave a tight spot."""
-    free = ~getattr(grid, layer)
-    if start is not None and grid.in_bounds(*start):
-        iy, ix = grid.to_cell(*start)
-        if not free[iy, ix]:
-            r = (grid.robot_radius + grid.margin) / grid.resolution
-            ny, nx = grid.shape
-            yy, xx = np.mgrid[0:ny, 0:nx]
-            disc = (yy - iy) ** 2 + (xx - ix) ** 2 <= r * r
-            free = free | (disc & ~grid.occupied)
-    return free
+    """Free cells of ``layer``; if ``start`` is not free, the cells by which the robot may
+    leave without getting nearer anything are added (:func:`escape_cells`)."""
+    return ~getattr(grid, layer) | escape_cells(grid, start, layer)
 
 
 def line_free(grid: OccupancyGrid, a: XY, b: XY, free: np.ndarray) -> bool:
@@ -323,12 +344,14 @@ def route_from_workstation(grid: OccupancyGrid, goal: XY, goal_name: str = "goal
 def path_blocked(path: Path, grid: OccupancyGrid, start_segment: int = 0,
                  layer: str = "collision") -> int | None:
     """Index of the first segment (from ``start_segment``) crossing occupied ``layer``
-    cells; None if the path is clear where the grid sees it."""
+    cells; None if the path is clear where the grid sees it. The first segment starts
+    where the robot is: its way out of a tight spot (:func:`escape_cells`) is allowed."""
     free = ~getattr(grid, layer)
     for i in range(start_segment, len(path.segments)):
         w = path.segments[i].waypoints
+        ok = free | escape_cells(grid, w[0], layer) if i == start_segment and w else free
         for a, b in zip(w[:-1], w[1:]):
-            if not line_free(grid, a, b, free):
+            if not line_free(grid, a, b, ok):
                 return i
     return None
 

@@ -63,6 +63,13 @@ class Robot:
         self.max_turn = float(max_turn)
         self.drive_cone = float(drive_cone)
         self.collisions = 0
+        self.contacts: list[dict[str, object]] = []
+        """Every contact, in order: a step undone by the bumper (``collision`` True for the
+        first of a blocked spell, the one counted in :attr:`collisions`), or something found
+        on the base that it was let out of (``cause`` ``"appeared"``). Each: ``t`` (the
+        world's time), ``body``, ``kind``, ``x``, ``y`` (the nearest point on the body),
+        ``distance`` (negative: penetration), ``pose`` (where the base would have been) and
+        ``from`` (where it was)."""
         self.odometer = 0.0
         self.arm_uses = 0
         self.holding: int | None = None
@@ -125,6 +132,33 @@ class Robot:
                 out[body] = min(q[8] for q in pts)
         return out
 
+    def _contact_points(self, bodies: Iterable[int], margin: float = 0.0) -> dict[int, tuple[float, float, float]]:
+        """Body -> (distance, x, y) of its point nearest the base, for ``bodies``."""
+        c = self.world.client
+        out: dict[int, tuple[float, float, float]] = {}
+        for body in bodies:
+            pts = p.getClosestPoints(self.body, body, margin, physicsClientId=c)
+            if pts:
+                q = min(pts, key=lambda r: r[8])
+                out[body] = (float(q[8]), float(q[6][0]), float(q[6][1]))
+        return out
+
+    def _log_contacts(self, bodies: dict[int, float], pts: dict[int, tuple[float, float, float]],
+                      new: tuple[float, float, float], old: tuple[float, float, float], collision: bool,
+                      cause: str) -> None:
+        first = collision
+        for body, dist in sorted(bodies.items()):
+            d, x, y = pts.get(body, (dist, math.nan, math.nan))
+            try:
+                kind = self.world.kind(body)
+            except Exception:
+                kind = "?"
+            self.contacts.append({"t": round(self.world.time, 3), "body": int(body), "kind": kind,
+                                  "x": round(x, 4), "y": round(y, 4), "distance": round(d, 5),
+                                  "pose": [round(v, 4) for v in new], "from": [round(v, 4) for v in old],
+                                  "collision": first, "cause": cause})
+            first = False
+
     def in_collision(self) -> bool:
         """Whether the base touches anything now."""
         return bool(self.touching())
@@ -144,13 +178,16 @@ class Robot:
         if (x, y) != old[:2]:
             after = self._contacts()
             if after:
+                pts = self._contact_points(after)  # where it touches, at the new pose
                 self._pose = old
                 self._place(*old)
                 before = self._contacts()
                 if all(b in before and d > before[b] + 1e-6 for b, d in after.items()):
                     self._pose = new  # getting out of a contact it did not make
                     self._place(*new)
+                    self._log_contacts(after, pts, new, old, False, "appeared")
                 else:
+                    self._log_contacts(after, pts, new, old, not self._blocked, "bumper")
                     if not self._blocked:
                         self.collisions += 1
                     self._blocked = True

@@ -3,20 +3,30 @@
 ``run_on_tca("paper", out="out/hero")`` starts a central on a free loopback port (unless
 ``connect`` names one), three module processes (see :mod:`hero.modules`), tells the task
 module to start, waits until every goal is over and the scenario has nothing pending,
-and writes into ``out``:
+and writes into ``out``. The run gives up when nothing moves on -- no new trace record
+and no simulated time passing -- for ``stall`` wall seconds, or past ``max_sim`` simulated
+seconds (or, if given, after ``timeout`` wall seconds in all): limits from progress, so a
+slow machine takes longer but comes to the same end. It writes:
 
-* ``trace.jsonl`` -- one event a line, in simulated-time order: ``time`` (simulated s),
+* ``trace.jsonl`` -- one record a line, in simulated-time order: ``time`` (simulated s),
   ``wall`` (s since the world started), ``module``, ``kind``, ``what`` was decided or seen
-  and ``why``, ``beat`` when it is one of the scenario's beats, ``data``;
+  and ``why``, ``beat`` when it is one of the scenario's beats, ``data``. Besides the
+  modules' decisions and perceptions it holds what a run is audited by
+  (:func:`hero.audit.audit`): the lab's ``layout``, every scenario event (``world``), the
+  robot's ``pose`` and charge at 10 Hz of simulated time, every ``contact`` of the base, each
+  grasp and release (``arm``), the clock's ``hold`` s, the task nodes when the mission was
+  over (``tasks``), the world at the end (``final``) and how the run ended (``end``);
 * ``tree.json`` -- the task trees from central (``trees``), with the explanations and
   histories of the top-level goals and of the nodes chosen by decisions (``explain``);
 * ``paths.png`` -- top-down picture: lab, door, corridor, cups, obstacles, the robot's paths;
 * ``metrics.json`` -- cups_delivered, printout_delivered, collisions, battery_min, beats,
-  and more (sim and wall time, distance, decisions, priority violations ...);
+  and more (sim and wall time, distance, decisions, priority violations ...), and ``audit``:
+  the invariants recomputed from ``trace.jsonl`` alone;
 * ``logs/`` -- central's database (blackboard and message log) and each process's output.
 """
 from __future__ import annotations
 
+import heapq
 import json
 import math
 import shutil
@@ -28,11 +38,19 @@ from typing import Any
 from modules.sdk import Module
 from tools import procs
 
-__all__ = ["run_on_tca", "write_outputs", "draw_paths", "beats_of", "priority_violations", "GROUPS"]
+from .audit import beats_of, priority_violations
+
+__all__ = ["run_on_tca", "write_outputs", "trace_records", "draw_paths", "beats_of", "priority_violations", "GROUPS",
+           "STALL", "MAX_SIM"]
 
 GROUPS: tuple[tuple[str, ...], ...] = (("vision", "navigation", "door"),
                                        ("task", "manipulation", "printer", "battery"))
 """How the robot's modules share processes (the sim has its own)."""
+
+STALL = 120.0
+"""Wall seconds without progress (no new trace record, no simulated time passing) before a run gives up."""
+MAX_SIM = 7200.0
+"""Simulated seconds after which a run gives up."""
 
 NEEDED = ("hero.sim.state", "hero.drive", "hero.vision.grid", "hero.goto", "hero.door.check", "hero.task.start",
           "hero.verify", "hero.fetch_printout", "hero.recharge", "hero.trace")
@@ -44,8 +62,12 @@ def _say(progress: bool, text: str) -> None:
 
 
 def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/hero", progress: bool = True,
-               connect: str | None = None, timeout: float = 300.0, snapshot: bool = True) -> dict[str, Any]:
-    """Run the scenario through central; returns the metrics (also in ``out/metrics.json``)."""
+               connect: str | None = None, timeout: float | None = None, snapshot: bool = True,
+               stall: float | None = None, max_sim: float | None = None) -> dict[str, Any]:
+    """Run the scenario through central; returns the metrics (also in ``out/metrics.json``).
+    ``stall`` defaults to :data:`STALL`, ``max_sim`` to :data:`MAX_SIM`."""
+    stall = STALL if stall is None else float(stall)
+    max_sim = MAX_SIM if max_sim is None else float(max_sim)
     if scenario not in ("paper", "random"):
         raise ValueError(f"unknown scenario {scenario!r} (paper or random)")
     out = Path(out)
@@ -59,7 +81,7 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
         if connect is None:
             port = procs.free_port()
             address = f"tcp/127.0.0.1:{port}"
-            started.append(procs.start_central(port, logs / "central.db", log=logs / "central.log"))
+            started.append(procs.start_central(port, logs / "central.db", log=logs / "central.log", timeout=120.0))
         else:
             address = connect
         _say(progress, f"hero: central at {address}; starting the modules")
@@ -68,11 +90,13 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
         for group in GROUPS:
             started.append(procs.start_python(["-m", "hero.modules", *group], address=address,
                                               log=logs / f"{'-'.join(group)}.log"))
-        procs.wait_for(lambda: all(procs.central_has(address, n) for n in NEEDED), 60, "the hero modules")
-        with Module("hero.run", connect=address, timeout=30.0) as m:
-            done = _drive(m, progress, t0 + timeout)
+        procs.wait_for(lambda: all(procs.central_has(address, n) for n in NEEDED), 180, "the hero modules")
+        with Module("hero.run", connect=address, timeout=60.0) as m:
+            deadline = None if timeout is None else t0 + timeout
+            done, reason = _drive(m, progress, deadline, stall, max_sim)
+            extra = [_tasks_record(m)]
             trees, explain = _finish(m)
-            m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=30.0)
+            m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0)
             view_png = None
             if snapshot:  # what a person watching in `tca view` saw at the end
                 from tools.view.report import snapshot_view
@@ -80,7 +104,12 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
                 view_png = snapshot_view(address, out / "view.png",
                                          db=str(logs / "central.db") if connect is None else None)
         sim = json.loads((logs / "sim.json").read_text())
-        metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0)
+        extra.append({"module": "hero.run", "kind": "end", "what": "the run " + ("finished" if done else
+                                                                              f"gave up: {reason}"),
+                      "why": reason, "data": {"done": done, "reason": reason,
+                                               "wall_s": round(time.monotonic() - t0, 1)}})
+        metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0, extra=extra,
+                                reason=reason)
         _write_report(out, metrics, view_png is not None)
         _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
         return metrics
@@ -92,12 +121,17 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
 
 def _write_report(out: Path, metrics: dict[str, Any], with_view: bool) -> None:
     """report.md: the figures, the beats in order, the pictures."""
-    keys = ("scenario", "seed", "cups_total", "cups_delivered", "printout_delivered", "collisions",
-            "battery_min", "sim_time_s", "wall_s", "distance_m", "task_nodes", "decisions", "replans")
+    keys = ("scenario", "seed", "done", "end", "cups_total", "cups_delivered", "printout_delivered", "collisions",
+            "contacts", "min_clearance_m", "battery_min", "sim_time_s", "wall_s", "clock_held_wall_s", "distance_m",
+            "task_nodes", "decisions", "replans")
     lines = [f"# Hero 2000 run: scenario {metrics.get('scenario')}", "", "| figure | value |", "|---|---|"]
     lines += [f"| {k} | {metrics.get(k)} |" for k in keys if k in metrics]
+    a = metrics.get("audit") or {}
+    lines += ["", "Audit of trace.jsonl (`tca hero audit`): " + ("every invariant holds" if a.get("ok") else
+                                                               "FAILED: " + "; ".join(a.get("failures", [])))]
+    lines += [f"- warning: {w}" for w in a.get("warnings", [])]
     lines += ["", "Beats, in the order they happened: " + ", ".join(metrics.get("beats", [])), "",
-              "`trace.jsonl` has every event with what was decided and why; `tree.json` the task trees; "
+              "`trace.jsonl` has every event with what was decided and why, the robot's pose at 10 Hz and every contact; `tree.json` the task trees; "
               "`logs/` the modules' output and central's database (`tca log --db logs/central.db`).", "",
               "![paths](paths.png)", ""]
     if with_view:
@@ -105,11 +139,15 @@ def _write_report(out: Path, metrics: dict[str, Any], with_view: bool) -> None:
     (out / "report.md").write_text("\n".join(lines))
 
 
-def _drive(m: Module, progress: bool, deadline: float) -> bool:
-    """Start the mission; follow the trace until the task is complete and nothing is pending."""
+def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STALL,
+           max_sim: float = MAX_SIM) -> tuple[bool, str]:
+    """Start the mission; follow the trace until the task is complete and nothing is pending.
+    Returns whether it was, and why the run ended: ``"complete"``, ``"stalled"`` (no new
+    record and no simulated time for ``stall`` wall s), ``"simulated time limit"``, ``"timeout"``."""
     m.inform("hero.task.start")
-    seen = 0
-    while time.monotonic() < deadline:
+    seen, last_t = 0, -1.0
+    moved = time.monotonic()
+    while True:
         time.sleep(0.25)
         recs = json.loads(m.query("hero.sim.records", json.dumps({"since": seen})))
         seen += len(recs)
@@ -119,9 +157,35 @@ def _drive(m: Module, progress: bool, deadline: float) -> bool:
         status = json.loads(m.query("hero.task.status", "{}"))
         pending = json.loads(m.query("hero.sim.pending", "{}"))
         if status["complete"] and pending["pending"] == 0:
-            return True
-    _say(progress, "hero: the run did not finish in time")
-    return False
+            return True, "complete"
+        now = time.monotonic()
+        if recs or pending["t"] != last_t:
+            moved, last_t = now, pending["t"]
+        reason = ("stalled" if now - moved > stall else "simulated time limit" if pending["t"] > max_sim
+                  else "timeout" if deadline is not None and now > deadline else "")
+        if reason:
+            _say(progress, f"hero: the run did not finish ({reason}, at t={pending['t']:.1f} s)")
+            return False, reason
+
+
+def _tasks_record(m: Module) -> dict[str, Any]:
+    """The task nodes as they are when the mission is over (before the run ends what still runs):
+    a trace record, so that an audit finds a node left unfinished from the trace alone."""
+    try:
+        trees = m.tree(all=True)
+    except Exception as e:
+        return {"module": "hero.run", "kind": "tasks", "what": f"task trees not read: {e}", "why": "",
+                "data": {"error": str(e), "nodes": []}}
+    rows: list[list[Any]] = []
+    stack = [(t, 0) for t in trees]
+    while stack:
+        n, parent = stack.pop()
+        rows.append([n["id"], parent, n.get("label"), n.get("name"), n.get("class"), n.get("state")])
+        stack.extend((c, n["id"]) for c in n.get("children") or [])
+    rows.sort(key=lambda r: r[0])
+    return {"module": "hero.run", "kind": "tasks", "what": f"{len(rows)} task nodes when the mission was over",
+            "why": "each node: id, parent, label, message, class, state",
+            "data": {"columns": ["id", "parent", "label", "name", "class", "state"], "nodes": rows}}
 
 
 def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -154,49 +218,53 @@ def _kill_live(m: Module) -> None:
                 pass
 
 
-def beats_of(records: list[dict[str, Any]]) -> list[str]:
-    """The beats in the order they happened (the records are in simulated-time order)."""
-    return [r["beat"] for r in records if r.get("beat")]
-
-
-def priority_violations(records: list[dict[str, Any]]) -> list[str]:
-    """Times a cup goal started or resumed while the printer goal could have run, and
-    decisions that chose a cup over a waiting printer goal."""
-    bad = []
-    for r in records:
-        agenda = (r.get("data") or {}).get("agenda")
-        if r.get("module") != "hero.task" or r.get("kind") != "decision" or not agenda:
-            continue
-        what = r.get("what", "")
-        label = what.split(" ")[0]
-        if not label.startswith("cup") or not any(w in what for w in (" starts", " resumed")):
-            continue
-        if any(v["kind"] == "printer" and not v["blocked"] for v in agenda.values()):
-            bad.append(f"t={r['time']}: {what}")
-    return bad
+def trace_records(sim: dict[str, Any], extra: list[dict[str, Any]] = ()) -> list[dict[str, Any]]:
+    """The run's trace: the sim's records and the robot's poses, in simulated-time order, then
+    the world at the end and ``extra`` (the run's own records: task nodes, how it ended)."""
+    recs = [{"time": r["t"], **{k: v for k, v in r.items() if k != "t"}} for r in sim["records"]]
+    poses = [{"time": q[0], "module": "hero.sim", "kind": "pose", "what": "", "why": "",
+              "data": {"x": q[1], "y": q[2], "theta": q[3], "battery": q[4], "holding": q[5]}}
+             for q in sim.get("poses", [])]
+    out = list(heapq.merge(recs, poses, key=lambda r: r["time"]))
+    t_end = max([sim.get("sim_time_s", 0.0)] + [r["time"] for r in out])
+    tail = []
+    if sim.get("final") is not None:
+        tail.append({"module": "hero.sim", "kind": "final", "what": "the world at the end",
+                     "why": "ground truth, for the audit", "data": sim["final"]})
+    tail += list(extra)
+    for r in tail:
+        r["time"] = round(t_end, 3)
+    return out + tail
 
 
 def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], explain: dict[str, Any], *,
-                  done: bool, wall_s: float) -> dict[str, Any]:
+                  done: bool, wall_s: float, extra: list[dict[str, Any]] = (), reason: str = "") -> dict[str, Any]:
     """trace.jsonl, tree.json, paths.png and metrics.json from the sim's report and central's trees."""
-    records = [{"time": r["t"], **{k: v for k, v in r.items() if k != "t"}} for r in sim["records"]]
+    from .audit import audit
+
+    records = trace_records(sim, extra)
     with open(out / "trace.jsonl", "w") as f:
         for r in records:
             f.write(json.dumps(r, default=str) + "\n")
     (out / "tree.json").write_text(json.dumps({"trees": trees, "explain": explain}, indent=1, default=str))
     draw_paths(sim, out / "paths.png")
     nodes = _count(trees)
+    report = audit(records)
+    fig = report["figures"]
     metrics = {
-        "scenario": sim["scenario"], "seed": sim["seed"], "done": done,
+        "scenario": sim["scenario"], "seed": sim["seed"], "done": done, "end": reason,
         "cups_total": sim["cups_total"], "cups_delivered": sim["cups_delivered"],
         "printer_requested": sim["printer_requested"], "printout_delivered": sim["printout_delivered"],
-        "collisions": sim["collisions"], "battery_min": round(sim["battery_min"], 4),
+        "collisions": sim["collisions"], "contacts": len(sim.get("contacts", [])),
+        "min_clearance_m": fig.get("min_clearance_m"), "battery_min": round(sim["battery_min"], 4),
         "battery_end": round(sim["battery_end"], 4), "beats": beats_of(records),
         "sim_time_s": round(sim["sim_time_s"], 1), "wall_s": round(wall_s, 1),
         "distance_m": round(sim["distance_m"], 2), "task_nodes": nodes,
         "decisions": sum(1 for r in records if r.get("kind") == "decision"),
         "replans": sum(1 for r in records if r.get("kind") == "replan"),
         "priority_violations": priority_violations(records), "pending_events": sim["pending_events"],
+        "clock_held_wall_s": sim.get("held_s", 0.0),
+        "audit": {"ok": report["ok"], "failures": report["failures"], "warnings": report["warnings"]},
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics

@@ -15,7 +15,8 @@ heading mark) and *other* (walls, furniture, obstacles). Connected components
 
 :func:`occupancy_grid` turns the non-floor pixels (less the robot and anything
 near it, which includes what it carries) into an :class:`OccupancyGrid` inflated
-by the robot's radius for planning.
+by the robot's radius for planning; :class:`SeenMap` keeps, image after image, what
+the robot hides from the camera, and the footprints of what the sonar cannot see.
 """
 from __future__ import annotations
 
@@ -31,6 +32,8 @@ from .camera import PlanImage
 __all__ = [
     "Blob",
     "OccupancyGrid",
+    "SeenMap",
+    "Footprint",
     "RobotSighting",
     "classify_pixels",
     "find_blobs",
@@ -235,6 +238,11 @@ class OccupancyGrid:
         ``radius`` of an occupied cell's centre)."""
         return self._clearance <= max(0.0, radius) + 1e-9
 
+    @property
+    def clearances(self) -> np.ndarray:
+        """Distance (m) from each cell to the nearest occupied cell (inf if there is none)."""
+        return self._clearance
+
     def clearance(self, x: float, y: float) -> float:
         """Distance (m) from the cell at ``(x, y)`` to the nearest occupied cell."""
         if not self.in_bounds(x, y):
@@ -276,6 +284,28 @@ class OccupancyGrid:
         return OccupancyGrid(occ, self.x0, self.y0, self.resolution, self.robot_radius, self.margin)
 
 
+def _cell_masks(image: PlanImage, resolution: float, include_cups: bool, ignore: Sequence[Zone],
+                robot_margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Per grid cell (row 0 = south edge): whether it shows something, whether the robot
+    (plus ``robot_margin``) hides part of it, whether an ``ignore`` zone covers part of it;
+    and the pixels per cell side."""
+    factor = resolution / image.resolution
+    k = int(round(factor))
+    if k < 1 or abs(factor - k) > 1e-6:
+        raise ValueError(f"grid resolution {resolution} is not a whole multiple of {image.resolution}")
+    masks = classify_pixels(image)
+    occ = masks["other"] | (masks["red"] if include_cups else np.zeros_like(masks["red"]))
+    ignored = _zone_mask(image, ignore)
+    hidden = _robot_mask(image, masks, robot_margin)
+    rows, cols = occ.shape
+    ny, nx = rows // k, cols // k
+
+    def cells(m: np.ndarray) -> np.ndarray:
+        return m[::-1][: ny * k, : nx * k].reshape(ny, k, nx, k).any(axis=(1, 3))
+
+    return cells(occ & ~(ignored | hidden)), cells(hidden), cells(ignored), k
+
+
 def occupancy_grid(image: PlanImage, resolution: float = 0.05, robot_radius: float = 0.2,
                    margin: float = 0.08, include_cups: bool = True, ignore: Sequence[Zone] = (),
                    robot_margin: float = ROBOT_MARGIN) -> OccupancyGrid:
@@ -283,18 +313,93 @@ def occupancy_grid(image: PlanImage, resolution: float = 0.05, robot_radius: flo
 
     A cell is occupied when any of its pixels is non-floor (red ones too, unless
     ``include_cups`` is False), leaving out the robot (plus ``robot_margin``) and the
-    ``ignore`` zones. ``resolution`` must be a whole multiple of the image's.
+    ``ignore`` zones. ``resolution`` must be a whole multiple of the image's. What the
+    robot hides is simply not there in this one image: :class:`SeenMap` remembers it.
     """
-    factor = resolution / image.resolution
-    k = int(round(factor))
-    if k < 1 or abs(factor - k) > 1e-6:
-        raise ValueError(f"grid resolution {resolution} is not a whole multiple of {image.resolution}")
-    masks = classify_pixels(image)
-    occ = masks["other"] | (masks["red"] if include_cups else np.zeros_like(masks["red"]))
-    occ &= ~(_zone_mask(image, ignore) | _robot_mask(image, masks, robot_margin))
-    occ = occ[::-1]  # row 0 = south edge
-    rows, cols = occ.shape
-    ny, nx = rows // k, cols // k
-    occ = occ[: ny * k, : nx * k].reshape(ny, k, nx, k).any(axis=(1, 3))
+    occ, _, _, _ = _cell_masks(image, resolution, include_cups, ignore, robot_margin)
     x_min, y_min, _, _ = image.bounds
     return OccupancyGrid(occ, x_min, y_min, resolution, robot_radius, margin)
+
+
+@dataclass
+class Footprint:
+    """An object's floor footprint kept in the grid whatever the image shows: the box
+    ``(x0, y0, x1, y1)`` grown by ``margin`` on every side."""
+
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+    margin: float
+    why: str = ""
+
+
+class SeenMap:
+    """Everything the overhead camera has seen, as an occupancy grid for planning.
+
+    Each image's grid leaves out the robot and a margin round it (:data:`ROBOT_MARGIN`:
+    its gripper and what it carries), and with them whatever stands right next to it: a
+    box the robot has just measured, the cup it faces. Cell by cell, this map keeps what
+    the camera saw last where the robot hides the floor now, and takes the new image
+    everywhere else (so a cup that was picked up is gone once the robot has left its
+    spot). ``ignore`` zones are never occupied (the bin with its cups, a printout lying
+    on the floor).
+
+    :meth:`keep` adds a footprint that stays occupied, grown by a margin, whatever
+    later images show there: an object the sonar ring cannot see (a low box the sonar
+    rejected as a cup lies below its beams), which only planning can keep the robot
+    clear of.
+    """
+
+    def __init__(self, resolution: float = 0.05, robot_radius: float = 0.2, margin: float = 0.08,
+                 include_cups: bool = True, robot_margin: float = ROBOT_MARGIN) -> None:
+        self.resolution = float(resolution)
+        self.robot_radius = float(robot_radius)
+        self.margin = float(margin)
+        self.include_cups = include_cups
+        self.robot_margin = float(robot_margin)
+        self.seen: np.ndarray | None = None
+        self.kept: dict[str, Footprint] = {}
+        self._origin: tuple[float, float] | None = None
+
+    def keep(self, key: str, box: tuple[float, float, float, float], margin: float, why: str = "") -> None:
+        """Keep the footprint ``box = (x0, y0, x1, y1)`` plus ``margin`` occupied (under ``key``)."""
+        x0, y0, x1, y1 = (float(v) for v in box)
+        self.kept[key] = Footprint(min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1), float(margin), why)
+
+    def forget(self, key: str) -> None:
+        """Stop keeping the footprint ``key``."""
+        self.kept.pop(key, None)
+
+    def _kept_cells(self, shape: tuple[int, int]) -> np.ndarray:
+        out = np.zeros(shape, dtype=bool)
+        if not self.kept or self._origin is None:
+            return out
+        x0, y0 = self._origin
+        res = self.resolution
+        ny, nx = shape
+        for f in self.kept.values():  # the cells the grown box overlaps
+            ix0 = max(0, int(math.floor((f.x0 - f.margin - x0) / res)))
+            ix1 = min(nx, int(math.ceil((f.x1 + f.margin - x0) / res)))
+            iy0 = max(0, int(math.floor((f.y0 - f.margin - y0) / res)))
+            iy1 = min(ny, int(math.ceil((f.y1 + f.margin - y0) / res)))
+            if ix0 < ix1 and iy0 < iy1:
+                out[iy0:iy1, ix0:ix1] = True
+        return out
+
+    def update(self, image: PlanImage, ignore: Sequence[Zone] = (), transient: Sequence[Zone] = ()) -> OccupancyGrid:
+        """Take in ``image``; the grid of everything seen so far (see the class).
+        ``transient`` zones are left out of this grid only (not forgotten)."""
+        occ, hidden, ignored, _ = _cell_masks(image, self.resolution, self.include_cups, ignore,
+                                              self.robot_margin)
+        x_min, y_min, _, _ = image.bounds
+        if self.seen is None or self.seen.shape != occ.shape or self._origin != (x_min, y_min):
+            self.seen = np.zeros_like(occ)
+            self._origin = (x_min, y_min)
+        seen = np.where(hidden, self.seen | occ, occ) & ~ignored
+        self.seen = seen
+        out = seen | self._kept_cells(seen.shape)
+        if transient:
+            _, _, skip, _ = _cell_masks(image, self.resolution, self.include_cups, transient, self.robot_margin)
+            out = out & ~skip
+        return OccupancyGrid(out, x_min, y_min, self.resolution, self.robot_radius, self.margin)

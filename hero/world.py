@@ -304,6 +304,16 @@ class World:
             out.append(ObjectInfo(body, info.kind, pos[0], pos[1], pos[2], info.size))
         return out
 
+    def bodies(self) -> list[ObjectInfo]:
+        """Ground truth of every body but the floor, walls included, as they are now."""
+        out = []
+        for body, info in sorted(self._info.items()):
+            if info.kind == "floor":
+                continue
+            pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=self.client)
+            out.append(ObjectInfo(body, info.kind, pos[0], pos[1], pos[2], info.size))
+        return out
+
     def info(self, obj_id: int) -> ObjectInfo:
         """Ground truth of one body (its current position)."""
         info = self._info.get(obj_id)

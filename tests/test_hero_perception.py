@@ -11,7 +11,7 @@ from hero.camera import OverheadCamera
 from hero.robot import Robot
 from hero.scenario import PAPER_CUPS, apply, paper_events
 from hero.sonar import SonarRing, matches_cup_model, measure_object
-from hero.vision import classify_pixels, find_blobs, find_cups, find_robot, occupancy_grid
+from hero.vision import SeenMap, classify_pixels, find_blobs, find_cups, find_robot, occupancy_grid
 from hero.world import PLACES, World
 
 
@@ -132,3 +132,37 @@ def test_sonar_measures_cup_and_rejects_low_wide_box(paper_world: World, heading
     # Nothing there: no echo, no match.
     robot.set_pose(4.0, 3.0, 0.0)
     assert measure_object(robot, (4.5, 3.0)) == (0.0, 0.0)
+
+
+def test_seen_map_keeps_what_the_robot_hides_and_what_the_sonar_cannot_see(paper_world: World) -> None:
+    box = paper_world.add_distractor(5.0, 1.5)
+    robot = Robot(paper_world, *PLACES["start"], 0.0)
+    cam = OverheadCamera(paper_world)
+    seen = SeenMap()
+    first = seen.update(cam.capture())
+    assert not first.is_free(5.0, 1.5, "occupied") and not first.is_free(4.9, 1.5, "occupied")
+    # the robot stands where it measured the box: one image alone loses the near half of it
+    robot.set_pose(5.0 - 0.45, 1.5, 0.0)
+    img = cam.capture()
+    assert occupancy_grid(img).is_free(4.9, 1.5, "occupied")
+    grid = seen.update(img)
+    assert not grid.is_free(4.9, 1.5, "occupied") and not grid.is_free(5.0, 1.5, "occupied")
+    # a footprint kept with a margin is occupied beyond the box, whatever the images show
+    x0, y0, x1, y1 = 5.0 - 0.12, 1.5 - 0.12, 5.0 + 0.12, 1.5 + 0.12
+    seen.keep("box", (x0, y0, x1, y1), 0.1)
+    grid = seen.update(img)
+    assert not grid.is_free(x1 + 0.08, 1.5, "occupied") and grid.is_free(x1 + 0.2, 1.5, "occupied")
+    seen.forget("box")
+    assert seen.update(img).is_free(x1 + 0.08, 1.5, "occupied")
+    # a cup picked up is gone once the robot has left its spot (until then it stays)
+    cup = min((o for o in paper_world.objects() if o.kind == "cup"),
+              key=lambda o: math.hypot(o.x - PAPER_CUPS[0][0], o.y - PAPER_CUPS[0][1]))
+    robot.set_pose(PAPER_CUPS[0][0] - 0.45, PAPER_CUPS[0][1], 0.0)
+    assert not seen.update(cam.capture()).is_free(*PAPER_CUPS[0], "occupied")
+    robot.grasp(cup.id)
+    assert not seen.update(cam.capture()).is_free(*PAPER_CUPS[0], "occupied")
+    robot.set_pose(2.0, 3.5, 0.0)
+    gone = seen.update(cam.capture())
+    assert gone.is_free(*PAPER_CUPS[0], "occupied")
+    assert not gone.is_free(5.0, 1.5, "occupied")  # the box, in view again
+    assert paper_world.kind(box) == "distractor"

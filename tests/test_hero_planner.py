@@ -12,8 +12,10 @@ from hero.camera import OverheadCamera
 from hero.planner import (
     Node,
     Path,
+    Segment,
     WallFollower,
     astar,
+    escape_cells,
     line_free,
     nearest_free,
     path_blocked,
@@ -351,3 +353,23 @@ def test_paper_scenario_runs_end_to_end_on_the_library() -> None:
     (px, py, pz), = final["paper"]
     assert math.dist((px, py), PLACES["workstation"]) < 0.05 and pz > DESK_Z
     w.close()
+
+
+def test_a_robot_inside_the_margin_leaves_without_getting_nearer(world: World) -> None:
+    world.add_distractor(4.0, 2.0)
+    grid = _grid(world).with_obstacle(4.0, 2.0, 0.27)  # the box plus a margin, as kept for a rejected "cup"
+    start = (4.0 - 0.45, 2.0)  # where the robot measured it
+    assert not grid.is_free(*start, "collision")
+    c0 = grid.clearance(*start)
+    esc = escape_cells(grid, start, "collision")
+    assert esc.any() and not (esc & grid.occupied).any()
+    pts = astar(grid, start, (5.5, 2.0))  # the other side: round the box, never nearer it than at the start
+    assert pts is not None
+    for a, b in zip(pts[:-1], pts[1:]):
+        for t in np.linspace(0.0, 1.0, 40):
+            p = (a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t)
+            assert grid.clearance(*p) >= c0 - 0.05
+    path = plan_path(grid, start, (5.5, 2.0))
+    assert path is not None and path_blocked(path, grid) is None  # its way out is not "blocked"
+    into = Path((Segment("robot", "goal", (start, (4.0, 2.0))),))
+    assert path_blocked(into, grid) == 0                         # but straight at the box is

@@ -1,21 +1,28 @@
 """The Hero 2000 scenario run through central: the paper's beats in order (from trace.jsonl
-and the task trees), and invariants over generated variants."""
+and the task trees), invariants over a few generated variants, and the audit of a run from
+its trace alone. (The sweep over many seeds is a command, `tca hero sweep`, not a test.)"""
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from hero.audit import INVARIANTS, audit, audit_file
 from hero.tca_run import run_on_tca
+from tools.cli import main as tca_main
 
 PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplanned", "cup_verified_by_sonar",
                "cup_picked", "cup_delivered", "printer_request", "cup_goal_suspended", "printer_monitored",
                "workstation_path_preplanned", "printout_picked", "obstacle_detected", "path_replanned",
                "battery_low_continue", "door_closed", "goals_reprioritized", "printout_set_down", "docked_charging"]
 AFTER_CHARGING = ["cup_goal_resumed", "printout_delivered"]
-RANDOM_SEEDS = [1, 2, 5]  # 5: a cup-like red box the sonar rejects, and a battery drop
+RANDOM_SEEDS = [17, 5, 36]
+# 17: the cup-like red box the sonar rejects is the closest "cup", low under the sonar ring, and on
+#     the way to both cups (it used to be driven into again and again: issue #15); 5 and 36: the same
+#     kind of box, passed within millimetres before it was kept in the planning grid with a margin
 
 
 def _load(out: Path) -> dict[str, Any]:
@@ -27,7 +34,7 @@ def _load(out: Path) -> dict[str, Any]:
 @pytest.fixture(scope="module")
 def paper(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = tmp_path_factory.mktemp("hero-paper")
-    run_on_tca("paper", out=out, progress=False, timeout=150.0)
+    run_on_tca("paper", out=out, progress=False)  # limits from progress (stall, simulated time), not wall time
     return _load(out)
 
 
@@ -119,17 +126,69 @@ def test_paper_task_trees(paper: dict[str, Any]) -> None:
 def test_paper_outputs_and_metrics(paper: dict[str, Any]) -> None:
     m = paper["metrics"]
     assert m["done"] and m["cups_delivered"] == m["cups_total"] == 2 and m["printout_delivered"]
-    assert m["collisions"] == 0 and 0.0 < m["battery_min"] < 0.25
+    assert m["collisions"] == 0 and m["contacts"] == 0 and 0.0 < m["battery_min"] < 0.25
     assert m["priority_violations"] == []
+    assert m["audit"]["ok"], m["audit"]
     png = (paper["out"] / "paths.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
 
+def test_paper_trace_audits_from_the_trace_alone(paper: dict[str, Any]) -> None:
+    recs = paper["records"]
+    r = audit_file(paper["out"] / "trace.jsonl")
+    assert r["ok"] and set(r["invariants"]) == set(INVARIANTS), r["failures"]
+    f = r["figures"]
+    assert f["cups_delivered"] == f["cups_total"] == 2 and f["printout_delivered"] and f["collisions"] == 0
+    assert f["unfinished_nodes"] == [] and f["task_nodes"] > 50 and f["pose_gap_max_s"] == pytest.approx(0.1)
+    assert 0.0 < f["min_clearance_m"] < 0.5 and f["battery_min"] == pytest.approx(paper["metrics"]["battery_min"],
+                                                                                  abs=1e-3)
+    # the robot's pose at 10 Hz of simulated time, from t = 0 to the end
+    poses = [q for q in recs if q["kind"] == "pose"]
+    assert poses[0]["time"] == 0.0 and len(poses) == pytest.approx(paper["metrics"]["sim_time_s"] * 10, abs=2)
+    assert {"x", "y", "theta", "battery", "holding"} <= set(poses[0]["data"])
+    assert any(q["data"]["holding"] == "paper" for q in poses) and any(q["data"]["holding"] == "cup" for q in poses)
+    assert tca_main(["hero", "audit", str(paper["out"])]) == 0
+
+    def tampered(change: Any) -> dict[str, Any]:
+        rs = copy.deepcopy(recs)
+        change(rs)
+        return audit(rs)
+
+    def move_cup(rs: list[dict[str, Any]]) -> None:
+        final = next(q for q in rs if q["kind"] == "final")["data"]
+        next(o for o in final["objects"] if o["kind"] == "cup").update(x=3.0, y=3.0)
+
+    def collide(rs: list[dict[str, Any]]) -> None:
+        rs.insert(50, {"time": 5.0, "module": "hero.sim", "kind": "contact", "what": "", "why": "", "data": {
+            "t": 5.0, "body": 3, "kind": "wall", "x": 0.0, "y": 1.0, "distance": -0.01, "collision": True}})
+
+    def into_the_wall(rs: list[dict[str, Any]]) -> None:
+        next(q for q in rs if q["kind"] == "pose" and q["time"] > 30)["data"].update(x=0.1, y=3.0)
+
+    def pending_node(rs: list[dict[str, Any]]) -> None:
+        nodes = next(q for q in rs if q["kind"] == "tasks")["data"]["nodes"]
+        next(n for n in nodes if n[4] == "command")[5] = "pending"
+
+    def gap(rs: list[dict[str, Any]]) -> None:
+        k = next(i for i, q in enumerate(rs) if q["kind"] == "pose" and q["time"] > 40)
+        del rs[k:k + 3]
+
+    def not_done(rs: list[dict[str, Any]]) -> None:
+        next(q for q in rs if q["kind"] == "end")["data"].update(done=False, reason="stalled")
+
+    for change, name in ((move_cup, "cups_delivered"), (collide, "no_collision"), (into_the_wall, "no_collision"),
+                         (pending_node, "no_unfinished_nodes"), (gap, "poses_complete"), (not_done, "finished")):
+        bad = tampered(change)
+        assert not bad["ok"] and not bad["invariants"][name], (name, bad["failures"])
+        assert [k for k, v in bad["invariants"].items() if not v] == [name]
+
+
 @pytest.mark.parametrize("seed", RANDOM_SEEDS)
 def test_random_variants_keep_the_invariants(seed: int, tmp_path: Path) -> None:
-    m = run_on_tca("random", seed=seed, out=tmp_path, progress=False, timeout=150.0)
+    m = run_on_tca("random", seed=seed, out=tmp_path, progress=False)
     run = _load(tmp_path)
     recs = run["records"]
+    assert m["audit"]["ok"], m["audit"]["failures"]                 # recomputed from trace.jsonl alone
     assert m["done"], "the run did not finish"
     assert m["cups_delivered"] == m["cups_total"]                    # every cup delivered in the end
     assert m["battery_min"] > 0.0                                    # the battery never empty
@@ -149,3 +208,9 @@ def test_random_variants_keep_the_invariants(seed: int, tmp_path: Path) -> None:
     beats = m["beats"]
     if "cup_goal_suspended" in beats:  # the printer request preempted a cup goal
         assert beats.index("printer_monitored") > beats.index("cup_goal_suspended")
+    # what the sonar rejected stayed an obstacle for planning, with a margin: never near it again
+    rejected = [r for r in recs if r["module"] == "hero.vision" and "kept as obstacle" in r["what"]]
+    boxes = [r for r in recs if r["kind"] == "world" and r["data"]["kind"] == "add_distractor"]
+    assert len(rejected) == len(boxes)
+    if boxes:
+        assert m["contacts"] == 0 and audit(recs)["figures"]["min_clearance_below_sonar_m"] >= 0.05

@@ -71,6 +71,26 @@ def test_door_blocks_when_closed(world: World) -> None:
     assert robot.collisions == 1
 
 
+def test_robot_records_every_contact(world: World) -> None:
+    box = world.add_obstacle(3.0, 3.0, 0.4)
+    robot = Robot(world, 2.0, 3.0, 0.0)
+    assert not robot.drive_to(4.0, 3.0, max_time=10.0)
+    assert robot.collisions == 1
+    first = robot.contacts[0]
+    assert first["collision"] and first["cause"] == "bumper" and first["body"] == box
+    assert first["kind"] == "obstacle" and first["distance"] < 0.0
+    assert first["x"] == pytest.approx(2.8, abs=0.01) and first["y"] == pytest.approx(3.0, abs=0.05)
+    assert first["t"] == pytest.approx(world.time, abs=1.5) and len(first["pose"]) == 3
+    assert all(not c["collision"] for c in robot.contacts[1:])  # one collision, several blocked steps
+    # something appearing on the base is a contact, not a collision, and the base may leave it
+    robot.set_pose(5.0, 1.0, 0.0)
+    other = world.add_obstacle(5.3, 1.0, 0.3)
+    n = len(robot.contacts)
+    assert robot.drive_to(4.0, 1.0, max_time=10.0)
+    assert robot.collisions == 1
+    assert [c["cause"] for c in robot.contacts[n:]] == ["appeared"] and robot.contacts[n]["body"] == other
+
+
 def test_robot_grasp_carry_release(world: World) -> None:
     cup = world.add_cup(2.0, 4.5)
     robot = Robot(world, 1.55, 4.5, 0.0)

@@ -18,10 +18,14 @@ Every module is a :class:`modules.Module` talking only through central. Processe
 
 Simulated time runs in lockstep with the robot's work: it advances only while the base
 executes a command (as fast as the computer can simulate while driving; paced at
-``IDLE_PACE`` wall seconds per simulated second while dwelling or charging, so that
-central's wall-clock monitors see the printer finish or the door open). Between two
+``IDLE_PACE`` wall seconds per simulated second while dwelling or charging). Between two
 commands the world waits for the robot's software: a drive is cut into legs of at most
-``LEG`` metres, each preceded by a look of the camera (command ``hero.nav.check``).
+``LEG`` metres, each preceded by a look of the camera (command ``hero.nav.check``). Nor does
+the clock race the software's wall-clock monitors: an event they must notice (a printer
+request, the door closing or opening, the charge falling below the low mark) holds it until
+the module that reacts has (``hero.sim.ack``), and a dwell at the printer stops it once the
+printout is on the tray until the monitor ends the dwell; milestones are queries, stamped
+with the time the task layer reached them. So a run unfolds the same on a slow machine.
 
 The files, one tca module each, and what they share:
 

@@ -114,6 +114,25 @@ class Agenda(Part):
                     self._reschedule()
             except Exception:
                 log.exception("task loop: %s failed", kind)
+            self._ack(kind)
+
+    def _ack(self, kind: str) -> None:
+        """Tell the sim an event that holds its clock has been dealt with (see hero.modules.sim)."""
+        ack: dict[str, Any] | None = None
+        if kind == "printer":
+            ack = {"kind": "printer"}
+        elif kind == "battery":
+            ack = {"kind": "battery"}
+        elif kind == "door":
+            try:
+                ack = {"kind": "door", "value": self.ask("hero.door.check")["state"]}
+            except TcaError:
+                ack = {"kind": "door"}
+        if ack is not None:
+            try:
+                self.m.inform("hero.sim.ack", dumps(ack))
+            except TcaError as e:
+                log.warning("could not acknowledge %s: %s", kind, e)
 
     def _make(self, kind: str, msg: str, data: dict[str, Any], cup: int | None = None) -> Root:
         label = f"{kind}{cup if cup is not None else next(self.labels)}"
@@ -143,11 +162,13 @@ class Agenda(Part):
             for c in look["cups"]:
                 self.cups[c["id"]] = c
                 self._make("cup", "hero.collect_cup", {"cup": c["id"]}, cup=c["id"])
-            procs_wait(lambda: all(self._queued(rid) for rid in list(self.roots)), 15.0)
+            # the first drives of all cup goals wait at the base before it is released, so that
+            # central asks for a decision among them (a safety limit only: it is a matter of messages)
+            procs_wait(lambda: all(self._queued(rid) for rid in list(self.roots)), 120.0)
         finally:
             self.m.release("hero.base")
         if len(self.roots) > 1:
-            self.decided.wait(10.0)
+            self.decided.wait(120.0)
 
     def _queued(self, rid: int) -> bool:
         """Whether the root's first drive waits at the base (or the root is over)."""

@@ -76,11 +76,12 @@ class BatteryModule(Part):
             self.trace("battery", f"battery low ({r['charge']:.0%}): the charge suffices, continue",
                        f"hero.plan.energy = {r['need']:.3f} for the {length:.1f} m left is accepted under "
                        f"hero.plan.energy + {RESERVE} <= hero.battery", beat="battery_low_continue", t=t, **r)
+            self.m.inform("hero.sim.ack", dumps({"kind": "battery"}))  # the clock may go on
         else:
             self.trace("battery", f"battery low ({r['charge']:.0%}): the charge does not suffice",
                        f"the blackboard refused hero.plan.energy = {r['need']:.3f}: {r['conflict']}",
                        beat="battery_low_recharge", t=t, **r)
-            self.m.inform("hero.task.battery", dumps(r))
+            self.m.inform("hero.task.battery", dumps(r))  # the task acknowledges once it re-prioritized
 
     def required(self, text: str) -> str:
         d = json.loads(text)
@@ -107,4 +108,4 @@ class BatteryModule(Part):
             raise TaskFailed("not on the dock", {"dock": True})
         self.trace("battery", f"docked, charging from {st['battery']:.0%} to {d['until']:.0%}", d.get("reason", ""),
                    beat="docked_charging")
-        self.m.inform("hero.sim.milestone", "docked")
+        self.ask("hero.sim.milestone", {"name": "docked", "t": st["t"]})

@@ -37,6 +37,11 @@ class Manipulation(Part):
         if not matches_cup_model(h, w):
             self.trace("perception", f"object {d['cup']} is not a cup: {h:.3f} m high, {w:.3f} m wide",
                        f"the cup model is {CUP_MODEL.height} x {CUP_MODEL.width} m", t=r["t"], cup=d["cup"])
+            try:  # what the sonar rejects stays an obstacle for planning (before the next goal plans)
+                self.ask("hero.vision.reject", {"cup": d["cup"], "x": d["x"], "y": d["y"], "height": h,
+                                                "width": w, "t": r["t"]})
+            except TcaError as e:
+                self.trace("perception", f"object {d['cup']} could not be kept as an obstacle: {e}", "")
             raise TaskFailed(f"object {d['cup']} is not a cup ({h:.3f} x {w:.3f} m)", {"not_cup": True})
         self.trace("perception", f"cup {d['cup']} verified: {h:.3f} m high, {w:.3f} m wide",
                    "the head sonar's measure matches the cup model", beat="cup_verified_by_sonar", t=r["t"],
@@ -92,7 +97,7 @@ class Manipulation(Part):
             if what == "printout":
                 self.m.bb.set("hero.printout.where", "held")
                 self.trace("manipulation", "printout picked up", "the gripper holds it", beat="printout_picked")
-                self.m.inform("hero.sim.milestone", "paper_picked")
+                self.ask("hero.sim.milestone", {"name": "paper_picked", "t": st["t"]})
             else:
                 self.m.bb.set(f"hero.cup.{d['cup']}.status", "held")
                 self.trace("manipulation", f"cup {d['cup']} picked up", "grasp planned at the measured position",
@@ -106,7 +111,7 @@ class Manipulation(Part):
             self.trace("manipulation", f"cup {d['cup']} dropped into the bin", "", beat="cup_delivered", cup=d["cup"])
             if not self.dropped:
                 self.dropped = True
-                self.m.inform("hero.sim.milestone", "first_cup_dropped")
+                self.ask("hero.sim.milestone", {"name": "first_cup_dropped", "t": st["t"]})
         elif d["where"] == "workstation":
             self.m.bb.set("hero.printout.where", "delivered")
             self.trace("manipulation", "printout put on the workstation's desk", "", beat="printout_delivered")

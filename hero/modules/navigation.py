@@ -99,6 +99,7 @@ class Navigation(Part):
         self.roots: dict[str, list[str]] = {}
         self.seg_of: dict[int, tuple[int, int]] = {}   # segment node -> (goto node, index)
         self.planned = threading.Condition(self.lock)
+        self.felt: list[tuple[float, float, float]] = []   # obstacles found by the sonar reflex or the bumper
         m = self.m
         m.handler("hero.goto", cls="goal", format=S)(self.goto)
         m.handler("hero.segment", cls="goal", format=S)(self.segment)
@@ -109,9 +110,22 @@ class Navigation(Part):
         m.on_failure("hero.goto")(self.goto_failed)
 
     def grid(self, ignore: list[Any] | None = None) -> tuple[OccupancyGrid, float]:
-        """The occupancy grid from vision now, and the time of its image."""
+        """The occupancy grid from vision now, with what the base has felt (sonar echoes that
+        stopped it, bumps), and the time of its image."""
         r = self.ask("hero.vision.grid", {"ignore": ignore or []})
-        return decode_grid(r), r["t"]
+        g = decode_grid(r)
+        with self.lock:
+            felt = list(self.felt)
+        for x, y, radius in felt:
+            g = g.with_obstacle(x, y, radius)
+        return g, r["t"]
+
+    def feel(self, xy: Any, radius: float, why: str, t: Any = None) -> None:
+        """Remember an obstacle the base found itself (the camera may not show it)."""
+        with self.lock:
+            self.felt.append((float(xy[0]), float(xy[1]), float(radius)))
+        self.trace("perception", f"obstacle felt at ({xy[0]:.2f}, {xy[1]:.2f}): kept in the planning grid", why,
+                   t=t, x=float(xy[0]), y=float(xy[1]), radius=radius)
 
     def pose(self) -> tuple[float, float]:
         p = self.state()["pose"]
@@ -198,8 +212,8 @@ class Navigation(Part):
     def _planned_end(self, key: str | None) -> tuple[float, float] | None:
         if not key:
             return None
-        with self.lock:
-            end = time.monotonic() + 5.0
+        with self.lock:  # the earlier goto plans as soon as it may: a safety limit only
+            end = time.monotonic() + 60.0
             while True:
                 st = self.by_key.get(key)
                 if st is not None and st.path is not None:
@@ -314,20 +328,22 @@ class Navigation(Part):
                        "an obstacle is on this segment and A* finds a way round it",
                        beat="path_replanned", t=data.get("t"))
             return {"action": "replan", "reason": "detour round the obstacle"}
-        if data.get("sonar") and data.get("echo"):
+        if (data.get("sonar") or data.get("bumped")) and data.get("echo"):
+            what = "the sonar" if data.get("sonar") else "the bumper"
+            self.feel(data["echo"], 0.15 if data.get("sonar") else 0.1,
+                      f"{what} stopped the base short of an obstacle the planning grid did not show")
             with self.lock:
                 owner = self.seg_of.get(f["context"])
                 st = self.gotos.get(owner[0]) if owner else None
             if st is not None and owner is not None:
                 grid, t_img = self.grid()
-                grid = grid.with_obstacle(data["echo"][0], data["echo"][1], 0.15)
                 new = replan_segment(st.path, owner[1], grid, start=self.pose())
                 if new is not None:
                     with self.lock:
                         st.path = new
-                    self.trace("replan", "detour round what the sonar found", "the sonar stopped the base short "
+                    self.trace("replan", f"detour round what {what} found", f"{what} stopped the base short "
                                "of an obstacle the camera had not shown", beat="path_replanned", t=t_img)
-                    return {"action": "replan", "reason": "detour round the sonar echo"}
+                    return {"action": "replan", "reason": f"detour round what {what} found"}
         return {"action": "bypass"}
 
     def goto_failed(self, f: dict[str, Any]) -> dict[str, Any]:
@@ -337,7 +353,13 @@ class Navigation(Part):
         data = f.get("data") or {}
         with self.lock:
             st = self.gotos.get(f["context"])
-        if st is None or f["context_retries"] >= 6 or data.get("no_path") or data.get("no_place"):
+        if st is None or data.get("no_path") or data.get("no_place"):
+            return {"action": "bypass"}
+        if data.get("preempted"):  # a higher-priority goal took the base: not a failure of the route
+            self.trace("replan", f"the way to {st.name} was cut short (its goal was suspended): planned again "
+                       "from where the robot will be when it goes on", "preempted")
+            return {"action": "replan"}
+        if f["context_retries"] >= 6:
             return {"action": "bypass"}
         pose = self.pose()
         if data.get("stale"):

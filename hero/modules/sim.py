@@ -8,9 +8,23 @@ release, dock, charge, dwell) on its resource ``hero.base`` (capacity 1), publis
 battery meter as the facts ``hero.battery`` / ``hero.battery.t`` and records the trace
 (inform ``hero.trace``, stamped with simulated time). Simulated time advances only while
 the base executes a command (see :mod:`hero.modules`).
+
+The trace is meant to audit a run from alone (:mod:`hero.audit`): the fixed layout at the
+start (``layout``), every scenario event with the body it made (``world``), the robot's pose
+and charge at :data:`POSE_RATE` Hz of simulated time (``pose``), every contact of the base
+(``contact``: with what, where, when), every grasp and release (``arm``), and the world as it
+is at the end (``final``).
+
+The clock does not race the robot's software. An event the software must notice before the
+world goes on -- a printer request, the door closing or opening, the charge falling below
+the low mark -- holds simulated time until the module that reacts to it says it has
+(``hero.sim.ack``; at most :data:`HOLD_WALL` wall seconds); a dwell stops the clock once the
+printout is on the tray until its monitor ends it. So what happens does not depend on how
+fast the machine is, only the wall time it takes.
 """
 from __future__ import annotations
 
+import bisect
 import itertools
 import json
 import math
@@ -26,12 +40,14 @@ from modules.sdk import Module
 from .part import STALE, log
 from .wire import S, dumps, encode_image, plain
 
-__all__ = ["Sim", "DT", "IDLE_STEP", "IDLE_PACE", "REFLEX"]
+__all__ = ["Sim", "DT", "IDLE_STEP", "IDLE_PACE", "REFLEX", "POSE_RATE", "HOLD_WALL"]
 
 DT = 0.1                # simulated s per motion step
 IDLE_STEP = 1.0         # simulated s per step while dwelling or charging
 IDLE_PACE = 0.004       # wall s per idle step
 REFLEX = 0.26           # m from the base centre: the sonar stops the base before a bump
+POSE_RATE = 10.0        # Hz of simulated time: the robot's pose in the trace
+HOLD_WALL = 30.0        # wall s the clock waits at most for the robot's software to see an event
 
 
 class Sim:
@@ -69,6 +85,14 @@ class Sim:
         self._arm = 0
         self._published = -1.0
         self.wall0 = time.time()
+        self.poses: list[list[Any]] = []     # [t, x, y, theta, battery, holding] at POSE_RATE
+        self._pose_k = 0
+        self._contacts_seen = 0
+        self._paper: int | None = None
+        self._clock: tuple[list[float], list[float]] = ([], [])   # wall times and the sim time then
+        self.holds: dict[str, Any] = {}
+        self.held_s = 0.0
+        self._hold_cv = threading.Condition()
         self.m = Module(self.name, connect, capacity=4, timeout=20.0)
         self.m.resource("hero.base", 1)
         self.m.resource("hero.trace", 1)
@@ -76,19 +100,71 @@ class Sim:
 
     # -- time ------------------------------------------------------------------------------
     def record(self, rec: dict[str, Any]) -> None:
-        """Add a trace record, stamped with simulated time (unless it brings its own)."""
+        """Add a trace record, stamped with simulated time unless it brings its own: the
+        time the world had when the sender made it (its ``wall``), not when it arrived."""
         with self.lock:
-            rec.setdefault("t", round(self.world.time, 3))
             rec.setdefault("wall", time.time())
+            rec["t"] = round(float(self._sim_time_at(rec["wall"]) if rec.get("t") is None else rec["t"]), 3)
             rec["wall"] = round(rec["wall"] - self.wall0, 4)
             rec["seq"] = next(self.seq)
             self.records.append(rec)
 
+    def _sim_time_at(self, wall: float) -> float:
+        """The simulated time at wall time ``wall`` (now's, for a time not seen yet)."""
+        walls, sims = self._clock
+        k = bisect.bisect_right(walls, wall)
+        return sims[k - 1] if k > 0 else (sims[0] if sims else self.world.time)
+
+    def _sample(self) -> None:
+        """Pose records up to now, at POSE_RATE Hz of simulated time (under the lock)."""
+        now = self.world.time
+        x, y, th = self.robot.pose
+        held = self.world.kind(self.robot.holding) if self.robot.holding is not None else None
+        frac = round(self.battery.fraction, 5)
+        while self._pose_k / POSE_RATE <= now + 1e-9:
+            self.poses.append([round(self._pose_k / POSE_RATE, 3), round(x, 4), round(y, 4), round(th, 4),
+                               frac, held])
+            self._pose_k += 1
+        walls, sims = self._clock
+        if not sims or sims[-1] != now:
+            walls.append(time.time())
+            sims.append(now)
+
+    def _contact_records(self, root: str | None) -> None:
+        """A trace record for every contact of the base since the last look (under the lock)."""
+        new = self.robot.contacts[self._contacts_seen:]
+        self._contacts_seen = len(self.robot.contacts)
+        for c in new:
+            what = ("collision" if c["collision"] else "contact") + f" with {c['kind']} {c['body']} at " \
+                   f"({c['x']:.3f}, {c['y']:.3f})"
+            why = ("the bumper stopped the base: the step was undone" if c["cause"] == "bumper"
+                   else "something appeared on the base; it moved out of it")
+            self.record({"module": self.name, "kind": "contact", "what": what, "why": why, "t": c["t"],
+                         "data": {**c, "root": root, "collisions": self.robot.collisions}})
+
+    def layout(self) -> dict[str, Any]:
+        """The fixed lab and what an auditor needs to know of the robot (the trace's first record)."""
+        from ..robot import CLEARANCE, HEIGHT, RADIUS, REACH
+        from ..world import DESK_Z, LAB_BOUNDS, PLACES
+
+        return {"bodies": [self._body(o) for o in self.world.bodies()],
+                "robot": {"radius": RADIUS, "height": HEIGHT, "clearance": CLEARANCE, "reach": REACH,
+                          "body": self.robot.body},
+                "places": {k: list(v) for k, v in PLACES.items()}, "lab": list(LAB_BOUNDS), "desk_z": DESK_Z,
+                "pose_rate": POSE_RATE, "scenario": self.scenario, "seed": self.seed}
+
+    @staticmethod
+    def _body(o: Any) -> dict[str, Any]:
+        return {"id": o.id, "kind": o.kind, "x": round(o.x, 4), "y": round(o.y, 4), "z": round(o.z, 4),
+                "size": [round(v, 4) for v in o.size]}
+
     def tick(self, dt: float, root: str | None = None) -> None:
-        """Advance the world ``dt`` s: physics, battery, scenario events, printer."""
+        """Advance the world ``dt`` s: physics, battery, scenario events, printer; then wait
+        while an event the robot's software must see holds the clock (see the module doc)."""
         from ..scenario import apply
 
         informs: list[tuple[str, Any]] = []
+        holds: dict[str, Any] = {}
         forced = False
         with self.lock:
             if dt > 0:
@@ -96,43 +172,96 @@ class Sim:
             moved, self._odo = self.robot.odometer - self._odo, self.robot.odometer
             arm, self._arm = self.robot.arm_uses - self._arm, self.robot.arm_uses
             self.battery.update(dt, moved, arm, self.world.at_dock(*self.robot.xy))
+            self._contact_records(root)
             for e in self.timeline.due(self.world.time):
                 body = apply(self.world, e, printer=self.printer, battery=self.battery)
                 self.version += 1
                 ev = {"t": round(self.world.time, 3), "kind": e.kind, "args": dict(e.args), "note": e.note,
                       "body": body}
+                if body is not None:
+                    ev["object"] = self._body(self.world.info(body))
+                elif e.kind == "door":
+                    ev["object"] = self._body(self.world.info(self.world.door))
                 self.applied.append(ev)
                 self.record({"module": self.name, "kind": "world", "what": f"scenario: {e.kind} {e.args}",
                              "why": e.note or "the scenario's timeline", "data": ev})
                 if e.kind == "printer_request":
+                    holds["printer"] = str(e.args.get("job", "job"))
                     informs.append(("hero.task.printer_request", {**e.args, "t": self.world.time}))
+                if e.kind == "door":
+                    holds["door"] = "open" if e.args.get("open") else "closed"
                 if e.kind == "battery":
                     forced = True
             self.printer.update()
+            if self.printer.paper_id is not None and self.printer.paper_id != self._paper:
+                self._paper = self.printer.paper_id
+                self.record({"module": self.name, "kind": "world", "what": "printout on the tray",
+                             "why": "the printer finished its job",
+                             "data": {"kind": "paper", "object": self._body(self.world.info(self._paper))}})
             self.battery_min = min(self.battery_min, self.battery.fraction)
             if moved > 0 or not self.path:
                 x, y, _ = self.robot.pose
                 self.path.append([round(self.world.time, 2), round(x, 3), round(y, 3), root])
+            self._sample()
             if dt > 0:
                 self.version += 1
             frac, now = self.battery.fraction, self.world.time
-        self._publish(frac, now, forced)
+        if self._publish(frac, now, forced):
+            holds["battery"] = None
+        if holds:
+            with self._hold_cv:
+                self.holds.update(holds)
         for name, data in informs:
             try:
                 self.m.inform(name, dumps(data))
             except TcaError as e:
                 log.warning("could not tell %s: %s", name, e)
+        if holds:
+            self._wait_holds()
 
-    def _publish(self, frac: float, now: float, forced: bool) -> None:
-        """The battery meter, as facts: on a change of 0.5 % or a sudden drop."""
+    def _publish(self, frac: float, now: float, forced: bool) -> bool:
+        """The battery meter, as facts: on a change of 0.5 % or a sudden drop. True when the
+        published charge fell below the low mark (the battery's monitor will fire)."""
+        from .battery import LOW
+
         if not forced and abs(frac - self._published) < 0.005:
-            return
+            return False
         try:
             self.m.bb.set("hero.battery.t", round(now, 3))
             self.m.bb.set("hero.battery", round(frac, 4))
+            crossed = self._published >= LOW > round(frac, 4)
             self._published = frac
+            return crossed
         except TcaError as e:  # a plan's constraint may hold it for a moment: next time
             log.info("battery fact not written now: %s", e)
+            return False
+
+    def ack(self, text: str) -> None:
+        """A module has seen an event that holds the clock (``{kind, value}``)."""
+        d = json.loads(text or "{}")
+        with self._hold_cv:
+            k = d.get("kind")
+            if k in self.holds and (self.holds[k] is None or d.get("value") in (None, self.holds[k])):
+                del self.holds[k]
+                self._hold_cv.notify_all()
+
+    def _wait_holds(self) -> None:
+        """Wait (the clock stands still) until every hold is acknowledged; HOLD_WALL at most."""
+        t0 = time.monotonic()
+        with self._hold_cv:
+            kinds = sorted(self.holds)
+            while self.holds and time.monotonic() - t0 < HOLD_WALL:
+                self._hold_cv.wait(0.05)
+            left = sorted(self.holds)
+            self.holds.clear()
+        waited = time.monotonic() - t0
+        self.held_s += waited
+        self.record({"module": self.name, "kind": "hold",
+                     "what": f"clock held {waited:.2f} s (wall) for {', '.join(kinds)}",
+                     "why": ("no acknowledgement came in time: the clock goes on" if left else
+                             "the robot's software has seen the event"),
+                     "data": {"kinds": kinds, "wall_s": round(waited, 3), "unacknowledged": left},
+                     "t": round(self.world.time, 3)})
 
     # -- handlers ----------------------------------------------------------------------------
     def _setup(self) -> None:
@@ -146,7 +275,8 @@ class Sim:
             lambda _: dumps({"pending": len(self.timeline.pending), "t": self.world.time}))
         m.handler("hero.sim.records", format=S, reply_format=S)(self.records_since)
         m.handler("hero.sim.report", format=S, reply_format=S)(self.report)
-        m.handler("hero.sim.milestone", cls="inform", format=S)(self.milestone)
+        m.handler("hero.sim.milestone", format=S, reply_format=S)(self.milestone)
+        m.handler("hero.sim.ack", cls="inform", format=S)(self.ack)
         m.handler("hero.trace", cls="inform", format=S, resource="hero.trace")(
             lambda text: self.record(json.loads(text)))
         for name, fn in (("hero.drive", self.drive), ("hero.arm.grasp", self.grasp),
@@ -189,11 +319,22 @@ class Sim:
             job = self.printer.job
             return dumps({"status": self.printer.status, "job": job.name if job else None, "t": self.world.time})
 
-    def milestone(self, name: str) -> None:
+    def milestone(self, text: str) -> str:
+        """The task layer reached a milestone (``{name, t}``, or the bare name): the time it
+        gives (else now) is when the events tied to it count from. A query, so that the
+        base does not move on before the milestone is down."""
+        try:
+            d = json.loads(text)
+        except ValueError:
+            d = text
+        if not isinstance(d, dict):
+            d = {"name": str(d)}
         with self.lock:
-            self.timeline.milestone(name, self.world.time)
-        self.record({"module": self.name, "kind": "milestone", "what": f"milestone {name}",
-                     "why": "reported by the task layer"})
+            t = float(d["t"]) if d.get("t") is not None else self.world.time
+            self.timeline.milestone(d["name"], t)
+        self.record({"module": self.name, "kind": "milestone", "what": f"milestone {d['name']}",
+                     "why": "reported by the task layer", "t": round(t, 3)})
+        return dumps({"t": t})
 
     def records_since(self, text: str) -> str:
         n = int(json.loads(text).get("since", 0))
@@ -220,6 +361,9 @@ class Sim:
             status, info = self._grid_leg(d, ctx, root)
         if status == "ok" and d.get("face") is not None:
             status = self._face(d["face"], ctx, root)
+        if status == "preempted":  # the leg is not done: its goal plans again when it may go on
+            raise TaskFailed(f"leg preempted at ({self.robot.xy[0]:.2f}, {self.robot.xy[1]:.2f}): its goal was "
+                             "suspended", {"preempted": True, "stale": True})
         if status in ("blocked", "bumped", "timeout"):
             raise TaskFailed(f"leg {status} at ({self.robot.xy[0]:.2f}, {self.robot.xy[1]:.2f}): "
                              f"{info.get('why', '')}", {status: True, **info})
@@ -266,7 +410,12 @@ class Sim:
                 self.tick(DT, root)
                 stuck = stuck + DT if blocked else 0.0
                 if stuck >= 0.3:
-                    return "bumped", {"why": "the bumper stopped the base"}
+                    with self.lock:
+                        c = self.robot.contacts[-1] if self.robot.contacts else None
+                    info: dict[str, Any] = {"why": "the bumper stopped the base"}
+                    if c is not None and math.isfinite(c["x"]):
+                        info.update(echo=[c["x"], c["y"]], contact_with=c["kind"])
+                    return "bumped", info
                 if self.world.time > t_end:
                     return "timeout", {"why": "the leg took too long"}
         return "ok", {}
@@ -312,6 +461,8 @@ class Sim:
                 raise TaskFailed(str(e), {"grasp": True}) from None
             if self.printer.paper_id == body.id:
                 self.printer.collected()
+            self.record({"module": self.name, "kind": "arm", "what": f"grasped {body.kind} {body.id}",
+                         "why": "hero.arm.grasp", "data": {"op": "grasp", **self._body(body)}})
         self.tick(1.5, d.get("root"))
 
     def release(self, text: str) -> None:
@@ -328,14 +479,27 @@ class Sim:
         with self.lock:
             o = self.world.info(obj)
             self.last_release = {"id": obj, "kind": o.kind, "x": o.x, "y": o.y, "z": o.z, "t": self.world.time}
+            self.record({"module": self.name, "kind": "arm", "what": f"released {o.kind} {o.id}",
+                         "why": "hero.arm.release", "data": {"op": "release", **self._body(o)}})
 
     def dock(self, text: str, ctx: Any) -> None:
         """Settle onto the charger, facing the wall."""
         from ..world import DOCK_HEADING, PLACES
 
         dx, dy = PLACES["dock"]
-        with self.lock:
-            ok = self.robot.drive_to(dx, dy, dt=DT, tol=0.03, max_time=5.0, step_world=False)
+        ok = False
+        for _ in range(50):  # 5 s of simulated time at most
+            if ctx.killed.is_set():
+                return
+            with self.lock:
+                if math.hypot(dx - self.robot.xy[0], dy - self.robot.xy[1]) <= 0.03:
+                    ok = True
+                    break
+                self.robot.step_towards((dx, dy), DT)
+                blocked = self.robot.blocked
+            self.tick(DT, "dock")
+            if blocked:
+                break
         self._face((dx + 10 * math.cos(DOCK_HEADING), dy + 10 * math.sin(DOCK_HEADING)), ctx, None)
         with self.lock:
             if not (ok and self.world.at_dock(*self.robot.xy)):
@@ -359,6 +523,16 @@ class Sim:
         d = json.loads(text)
         t_end = self.world.time + float(d.get("max_s", 600.0))
         while not ctx.killed.is_set() and self.world.time < t_end:
+            if self.printer.done:  # what it waits for: the clock stops until its monitor ends it
+                t0 = time.monotonic()
+                while not ctx.killed.is_set() and time.monotonic() - t0 < HOLD_WALL:
+                    ctx.killed.wait(0.02)
+                self.held_s += time.monotonic() - t0
+                if ctx.killed.is_set():
+                    return
+                self.record({"module": self.name, "kind": "hold", "what": "dwell: the printout waits, "
+                             "its monitor did not end the dwell in time", "why": "the clock goes on",
+                             "data": {"kinds": ["printer_done"], "unacknowledged": ["printer_done"]}})
             self.tick(IDLE_STEP, d.get("root"))
             time.sleep(IDLE_PACE)
 
@@ -383,12 +557,23 @@ class Sim:
                    "printer_requested": any(e["kind"] == "printer_request" for e in self.applied),
                    "collisions": self.robot.collisions, "battery_min": self.battery_min,
                    "battery_end": self.battery.fraction, "sim_time_s": self.world.time,
-                   "distance_m": self.robot.odometer, "pending_events": len(self.timeline.pending)}
+                   "distance_m": self.robot.odometer, "pending_events": len(self.timeline.pending),
+                   "poses": self.poses, "contacts": self.robot.contacts, "held_s": round(self.held_s, 3),
+                   "pose_rate": POSE_RATE}
+            doc["final"] = {"objects": objs, "cups_total": doc["cups_total"], "cups_in_bin": cups_in_bin,
+                            "printout_on_desk": printout, "collisions": self.robot.collisions,
+                            "contacts": len(self.robot.contacts), "battery": self.battery.fraction,
+                            "pending_events": doc["pending_events"], "t": self.world.time,
+                            "pose": [round(v, 4) for v in self.robot.pose]}
         with open(path, "w") as f:
             json.dump(doc, f, default=plain)
         return path
 
     def start(self) -> None:
+        with self.lock:
+            self.record({"module": self.name, "kind": "layout", "what": "the lab, its fixed bodies and the robot",
+                         "why": "what the trace's poses and events are measured against", "data": self.layout(),
+                         "t": 0.0})
         self.tick(0.0)  # the events at t = 0 (the cups)
 
     def close(self) -> None:

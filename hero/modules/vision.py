@@ -17,9 +17,12 @@ if TYPE_CHECKING:
     from ..camera import PlanImage
     from ..vision import Blob
 
-__all__ = ["Vision", "BIN_ZONE"]
+__all__ = ["Vision", "BIN_ZONE", "REJECT_MARGIN"]
 
 BIN_ZONE = (0.2, 4.5, 0.3)
+REJECT_MARGIN = 0.1
+"""m added round the footprint of an object the sonar rejected as a cup: it is low (below
+the sonar ring), so nothing but planning keeps the base off it."""
 
 
 class Vision(Part):
@@ -28,13 +31,18 @@ class Vision(Part):
     name = "hero.vision"
 
     def setup(self) -> None:
+        from ..vision import SeenMap
+
         self.known: list[tuple[float, float, float]] = []   # obstacles seen so far
         self.cups: dict[int, tuple[float, float]] = {}
+        self.extents: dict[int, tuple[float, float]] = {}    # each cup-like blob's extent (m)
+        self.map = SeenMap()                                 # what the camera has seen, for planning
         self.looked = False
         m = self.m
         m.handler("hero.vision.look", format=S, reply_format=S)(self.look)
         m.handler("hero.vision.grid", format=S, reply_format=S)(self.grid)
         m.handler("hero.vision.region", format=S, reply_format=S)(self.region)
+        m.handler("hero.vision.reject", format=S, reply_format=S)(self.reject)
 
     def image(self) -> PlanImage:
         """The overhead camera's image now (from the sim)."""
@@ -83,6 +91,7 @@ class Vision(Part):
                 if cid is None:
                     cid = len(self.cups) + 1
                     self.cups[cid] = (b.x, b.y)
+                    self.extents[cid] = b.extent
                     self._set_facts(f"hero.cup.{cid}", {"x": b.x, "y": b.y, "size": b.size})
                 cups.append({"id": cid, "x": b.x, "y": b.y, "size": b.size})
             if not self.looked:
@@ -94,16 +103,40 @@ class Vision(Part):
             return dumps({"t": img.time, "cups": cups, "obstacles": obstacles})
 
     def grid(self, text: str) -> str:
-        from ..vision import find_blobs, occupancy_grid
+        """The planning grid: everything the camera has seen (:class:`hero.vision.SeenMap`:
+        what the robot hides now as it was last seen, the footprints the sonar cannot see)."""
+        from ..vision import find_blobs
 
         req = json.loads(text or "{}")
         with self.lock:
             img = self.image()
-            zones = self.zones() + [tuple(z) for z in req.get("ignore", [])]
+            zones = self.zones()
             if self.looked:
                 self._obstacles(img, find_blobs(img, ignore=zones))
-            g = occupancy_grid(img, ignore=zones)
+            g = self.map.update(img, ignore=zones, transient=[tuple(z) for z in req.get("ignore", [])])
         return dumps(encode_grid(g, img.time))
+
+    def reject(self, text: str) -> str:
+        """The sonar says cup-like object ``cup`` is not a cup: from now on its footprint (as
+        the camera saw it) plus :data:`REJECT_MARGIN` is an obstacle in every planning grid.
+        It is below the sonar ring (``height``), so the base's sonar reflex would not stop
+        it short of the object."""
+        d = json.loads(text)
+        cid = int(d["cup"])
+        with self.lock:
+            x, y = self.cups.get(cid, (float(d["x"]), float(d["y"])))
+            ex, ey = self.extents.get(cid, (float(d.get("width", 0.3)),) * 2)
+            box = (x - ex / 2, y - ey / 2, x + ex / 2, y + ey / 2)
+            self.map.keep(f"rejected{cid}", box, REJECT_MARGIN, "not a cup, below the sonar ring")
+            self.known.append((x, y, max(ex, ey)))
+            k = len(self.known) - 1
+        self._set_facts(f"hero.obstacle.{k}", {"x": x, "y": y, "size": max(ex, ey), "t": float(d.get("t", 0.0))})
+        self.trace("perception", f"object {cid} kept as obstacle {k} for planning: its footprint "
+                   f"{ex:.2f} x {ey:.2f} m at ({x:.2f}, {y:.2f}) plus {REJECT_MARGIN:.2f} m",
+                   f"the sonar rejected it as a cup ({float(d.get('height', 0.0)):.3f} m high): too low for the "
+                   "sonar ring to see, so only the planning grid keeps the base clear of it", t=d.get("t"),
+                   cup=cid, box=list(box), margin=REJECT_MARGIN)
+        return dumps({"obstacle": k, "box": list(box), "margin": REJECT_MARGIN})
 
     def region(self, text: str) -> str:
         """Fraction of ``box = [x0, y0, x1, y1]`` that shows something (not floor, cup, robot)."""
