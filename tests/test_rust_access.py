@@ -1,8 +1,10 @@
 """The Rust module crate against a secured central (PROTOCOL.md §14) and across a
 SIGKILL + restart of central (§8): the Rust battery module logs in with its
-credentials, registers with its password proof, handles queries from Python, is held
-to its ``bb_write`` patterns by its session token, and registers again by itself when
-central comes back (a query of its own in flight at the kill fails at once, clearly).
+credentials, registers with its password proof on a fresh challenge nonce, handles
+queries from Python, is held to its ``bb_write`` patterns by its session token, cannot
+act as a name its login does not grant, connects over TLS with the CA from
+``$TCA_TLS_CA``, and registers again by itself (a new challenge) when central comes back
+(a query of its own in flight at the kill fails at once, clearly).
 
 Every wait is on a condition with a deadline; every process is stopped on failure.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 from pathlib import Path
@@ -20,6 +23,8 @@ import pytest
 from modules.errors import NotConnected, TcaError
 from modules.sdk import Module
 from tools import procs, rust
+
+from test_tls import make_ca, make_server  # a throw-away openssl PKI
 
 
 @pytest.fixture(scope="session")
@@ -31,10 +36,23 @@ def rust_bin():
 class System:
     """A central (secured or open) on a free port, the Rust battery and Python modules."""
 
-    def __init__(self, tmp: Path, monkeypatch: pytest.MonkeyPatch, secured: bool) -> None:
-        self.tmp, self.secured = tmp, secured
+    def __init__(self, tmp: Path, monkeypatch: pytest.MonkeyPatch, secured: bool, tls: bool = False) -> None:
+        self.tmp, self.secured, self.tls = tmp, secured, tls
         self.pw = {u: secrets.token_hex(8) for u in ("operator", "battery")}
         self.config: Path | None = None
+        self.ca: str | None = None
+        tls_table = ""
+        if tls:  # central listens on tls/ with a certificate of a throw-away CA (§14 item 8)
+            certs = tmp / "certs"
+            ca = make_ca(certs, "ca")
+            cert, key = make_server(certs, "central", ca)
+            make_ca(certs, "other-ca")
+            self.ca = str(ca[0])
+            tls_table = f'[tls]\ncertificate = "{cert}"\nprivate_key = "{key}"\nroot_ca = "{ca[0]}"\n'
+            # the probes of tools/procs, the Python modules and (inherited) the Rust battery
+            monkeypatch.setenv("TCA_TLS_CA", self.ca)
+        else:
+            monkeypatch.delenv("TCA_TLS_CA", raising=False)
         if secured:
             self.config = tmp / "tca.toml"
             self.config.write_text(f"""
@@ -47,7 +65,8 @@ bb_write = ["**"]
 password = "{self.pw['battery']}"
 names = ["battery", "battery-*"]
 bb_write = ["hero.battery.**"]
-""")
+
+{tls_table}""")
             # the ping probe of tools/procs logs in with these
             monkeypatch.setenv("TCA_USER", "operator")
             monkeypatch.setenv("TCA_PASSWORD", self.pw["operator"])
@@ -55,7 +74,8 @@ bb_write = ["hero.battery.**"]
             monkeypatch.delenv("TCA_USER", raising=False)
             monkeypatch.delenv("TCA_PASSWORD", raising=False)
         self.port = procs.free_port()
-        self.address = f"tcp/127.0.0.1:{self.port}"
+        self.scheme = "tls" if tls else "tcp"
+        self.address = f"{self.scheme}/127.0.0.1:{self.port}"
         self.db = tmp / "central.db"
         self.central: subprocess.Popen | None = None
         self.procs: list[subprocess.Popen] = []
@@ -63,8 +83,11 @@ bb_write = ["hero.battery.**"]
 
     def start_central(self) -> None:
         extra = ["--config", str(self.config)] if self.config else []
+        # TLS on zenoh-python's session: router/_native may be built without transport_tls
+        env = {"TCA_NATIVE": "0"} if self.tls else None
         try:
-            self.central = procs.start_central(self.port, self.db, log=self.tmp / "central.log", extra=extra)
+            self.central = procs.start_central(self.port, self.db, log=self.tmp / "central.log", extra=extra,
+                                               env=env, scheme=self.scheme, tls_ca=self.ca)
         finally:
             procs.close_probes()  # a probe session of a dead central is no use
 
@@ -74,12 +97,15 @@ bb_write = ["hero.battery.**"]
         self.central.wait(10)
 
     def battery(self, *args: str, user: str | None = None, password: str | None = None,
-                log: str = "battery") -> subprocess.Popen:
+                log: str = "battery", tls_ca: str | None = None) -> subprocess.Popen:
         """Start the Rust battery with these credentials in its environment (default: the
-        battery's own when secured, none when open)."""
+        battery's own when secured, none when open) and ``tls_ca`` as $TCA_TLS_CA (default:
+        the system's CA when it has TLS; "" for none)."""
         if password is None and self.secured:
             password = self.pw["battery"]
         env = {"TCA_USER": user or "", "TCA_PASSWORD": password or ""}
+        if self.tls:
+            env["TCA_TLS_CA"] = self.ca if tls_ca is None else tls_ca
         p = rust.rust_battery(self.address, self.tmp / f"{log}.log", args, env=env)
         self.procs.append(p)
         return p
@@ -108,8 +134,8 @@ bb_write = ["hero.battery.**"]
 def system_factory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
     made: list[System] = []
 
-    def make(secured: bool) -> System:
-        s = System(tmp_path, monkeypatch, secured)
+    def make(secured: bool, tls: bool = False) -> System:
+        s = System(tmp_path, monkeypatch, secured, tls)
         made.append(s)
         s.start_central()
         return s
@@ -121,6 +147,16 @@ def system_factory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
 
 def _status(m: Module) -> dict:
     return json.loads(m.query("battery.status"))
+
+
+def _gives_up(s: System, p: subprocess.Popen, log: str) -> str:
+    """Wait for a battery that cannot get in to exit non-zero; its log."""
+    try:
+        code = p.wait(30)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"the battery ({log}) did not give up: {s.log(log)[-2000:]}")
+    assert code != 0, s.log(log)
+    return s.log(log)
 
 
 def test_rust_module_logs_in_and_is_held_to_its_bb_write(rust_bin, system_factory) -> None:
@@ -214,3 +250,41 @@ def test_rust_module_survives_a_central_restart(rust_bin, system_factory, secure
     assert op.bb.get("hero.battery")["value"] == 0.25
     assert "registered again with central" in s.log("battery")
     assert bat.poll() is None
+
+
+def test_rust_module_cannot_run_as_a_name_its_login_does_not_grant(rust_bin, system_factory) -> None:
+    """A valid login (battery) under a name outside its entry's names: the ACL drops the
+    challenge on tca/central/by/robot/ctl/challenge, and the module says so (denied)."""
+    s = system_factory(secured=True)
+    p = s.battery("--name", "robot", user="battery", log="robot")
+    out = _gives_up(s, p, "robot")
+    assert "denied" in out and "does not let user \"battery\" run as \"robot\"" in out, out
+    assert "tca/central/by/robot/ctl/challenge" in out, out
+    op = s.operator()
+    assert "robot" not in {x["name"] for x in op._ctl("modules", {})["modules"]}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command line (tools/setup.sh)")
+def test_rust_module_over_tls(rust_bin, system_factory) -> None:
+    """A secured central on tls/: the Rust battery with the CA ($TCA_TLS_CA) logs in,
+    registers and writes; without a CA, or with a CA that did not sign central's
+    certificate, it gives up saying why."""
+    s = system_factory(secured=True, tls=True)
+    none = s.battery("--name", "battery-noca", tls_ca="", log="noca")
+    other = s.battery("--name", "battery-otherca", tls_ca=str(s.tmp / "certs" / "other-ca.pem"), log="otherca")
+    s.battery()
+    procs.wait_for(lambda: procs.central_has(s.address, "battery.level"), 30, "the Rust battery to register over TLS")
+    op = s.operator()
+    assert op.query("battery.level") == 1.0
+    st = _status(op)
+    assert st["user"] == "battery" and st["has_token"] is True
+    out = json.loads(op.query("battery.set", 0.5))
+    assert out["ok"] is True and out["fact"]["writer"] == "battery", out
+    assert op.bb.get("hero.battery")["value"] == 0.5
+
+    out = _gives_up(s, none, "noca")
+    assert "speaks TLS" in out and "TCA_TLS_CA" in out, out
+    out = _gives_up(s, other, "otherca")
+    assert "cannot reach central" in out and "other-ca.pem" in out, out
+    names = {x["name"] for x in op._ctl("modules", {})["modules"]}
+    assert "battery-noca" not in names and "battery-otherca" not in names

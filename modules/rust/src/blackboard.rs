@@ -1,7 +1,8 @@
 //! `module.bb()`: the blackboard as seen by a module, through central (PROTOCOL.md §9).
 //!
-//! Every call is a zenoh get on `tca/central/bb/<op>` with a JSON body (carrying
-//! `"_module"` and, from a secured central, `"_token"`), answered after central's commit.
+//! Every call is a zenoh get on `tca/central/by/<module>/bb/<op>` with a JSON body
+//! (carrying `"_token"` from a secured central), answered after central's commit. The
+//! writer of a fact, and the owner of a constraint, is the module of the key.
 //! A write outside the module's `bb_write` patterns is refused with [`TcaError::Denied`]. Rejections are [`TcaError`]s: `Inconsistent { conflict, .. }`,
 //! `ParseError { position, .. }`, `NotFound`, `Blackboard`.
 
@@ -50,15 +51,16 @@ impl<'m> Blackboard<'m> {
         Blackboard { m }
     }
 
-    /// Any blackboard operation: `op` with a JSON object body (`_module` is filled in).
+    /// Any blackboard operation: `op` with a JSON object body, on
+    /// `tca/central/by/<module>/bb/<op>` (`_token` is filled in from a secured central).
     pub fn request(&self, op: &str, body: Value, timeout: Option<Duration>) -> Result<Value> {
         let mut body = match body {
             Value::Object(m) => m,
             _ => Map::new(),
         };
-        self.m.identify(&mut body); // "_module", and "_token" from a secured central (§14)
+        self.m.identify(&mut body); // "_token" from a secured central (§14)
         let t = timeout.unwrap_or(self.m.inner.timeout);
-        self.m.json_call(&key_bb(op), &Value::Object(body), t).map_err(|e| match e {
+        self.m.json_call(&key_bb(self.m.name(), op), &Value::Object(body), t).map_err(|e| match e {
             TcaError::NotConnected(m) => TcaError::NotConnected(format!("blackboard {op}: {m}")),
             other => other,
         })

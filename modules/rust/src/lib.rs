@@ -7,13 +7,19 @@
 //! * [`Module`]: connect to central, register, handle and send queries, informs and
 //!   broadcasts; log in to a secured central ([`ModuleBuilder::user`] /
 //!   [`ModuleBuilder::password`], or `$TCA_USER` / `$TCA_PASSWORD`, PROTOCOL.md §14) and
-//!   register again by itself when central restarts ([`Module::reconnects`], §8);
+//!   prove the password on central's challenge at every registration; connect over TLS
+//!   (`tls/<host>:<port>` with [`ModuleBuilder::tls_ca`] or `$TCA_TLS_CA`); register again
+//!   by itself when central restarts ([`Module::reconnects`], §8);
 //! * [`Blackboard`]: the blackboard client (`module.bb()`);
 //! * [`task`]: the task layer — goal and command handlers ([`Module::handle_goal`],
 //!   [`Module::handle_command`]), [`Module::expand_goal`], [`Module::execute_command`],
 //!   [`Module::wait`], [`Module::tree`], suspend / resume / kill, [`Module::fail_node`];
 //! * [`TcaError`]: every error, with the wire kinds of PROTOCOL.md §7;
 //! * [`protocol`]: key expressions, the binary header, classes, zenoh config.
+//!
+//! It speaks protocol version 2 ([`protocol::PROTOCOL_VERSION`]): everything a module
+//! sends as itself goes under `tca/central/by/<module>/` (`msg/<name>`, `ctl/<op>`,
+//! `bb/<op>`, `task/<op>`); the anonymous `tca/central/ctl/{ping,describe,modules}` stay.
 
 pub mod blackboard;
 pub mod error;

@@ -34,11 +34,20 @@
 //! connection drops is not resent: it fails at once with [`TcaError::NotConnected`]
 //! saying so (not with a timeout).
 //!
+//! Keys (PROTOCOL.md §2, protocol version 2): everything the module sends as itself goes
+//! under `tca/central/by/<name>/`: messages on `msg/<message>`, control on `ctl/<op>`
+//! (`challenge`, `register`, `unregister`, `describe`, ...), the blackboard on `bb/<op>`
+//! and the task layer on `task/<op>`. Central takes the acting module from that key.
+//!
 //! Access (§14): a central with an access policy needs credentials:
 //! [`ModuleBuilder::user`] and [`ModuleBuilder::password`] (else `$TCA_USER`, default the
-//! module name, and `$TCA_PASSWORD`). They log the zenoh session in; registration proves
-//! the password (`"user"`, `"auth"`), and the token central answers with is sent as
-//! `"_token"` with every blackboard, task and unregister request.
+//! module name, and `$TCA_PASSWORD`). They log the zenoh session in; every registration
+//! (the first, each later addition, and the one after central restarts) first gets a
+//! fresh nonce from `ctl/challenge` and proves the password on it (`"user"`, `"nonce"`,
+//! `"auth"`: [`crate::protocol::register_proof`]), and the token central answers with is
+//! sent as `"_token"` with every blackboard, task and unregister request. On a `tls/`
+//! endpoint the session checks central's certificate against the CA file of
+//! [`ModuleBuilder::tls_ca`] (else `$TCA_TLS_CA`).
 //!
 //! `Module` is a cheap handle (an `Arc`): clone it into threads. The session closes
 //! when `close()` is called or the last handle is dropped.
@@ -67,8 +76,9 @@ use crate::blackboard::Blackboard;
 use crate::error::{Remote, Result, TcaError};
 use crate::format::{Format, Registry};
 use crate::protocol::{
-    central_address, check_name, client_config_with, header_tail, key_alive, key_central_alive, key_control, key_ctl,
-    key_handle, key_msg, pack_ext, pack_fixed_into, register_proof, Class, Header, FLAG_EXT, PROTOCOL_VERSION,
+    central_address, check_name, client_config_with, header_tail, is_tls, key_alive, key_central_alive, key_central_ctl,
+    key_control, key_ctl, key_handle, key_msg, pack_ext, pack_fixed_into, register_proof, tls_ca_file, Class, Header,
+    FLAG_EXT, PROTOCOL_VERSION,
 };
 use crate::task::CurrentNode;
 
@@ -205,7 +215,7 @@ pub struct MsgInfo {
 }
 
 impl MsgInfo {
-    /// The key expression the message is sent on (`tca/central/msg/<name>`).
+    /// The key expression the message is sent on (`tca/central/by/<sender>/msg/<name>`).
     pub fn key_expr(&self) -> &str {
         &self.key
     }
@@ -277,6 +287,8 @@ pub(crate) struct Inner {
     /// The zenoh login (and the `user` of registration) for a secured central (§14).
     pub(crate) user: String,
     password: Option<String>,
+    /// The root CA file for a `tls/` endpoint (§14), an absolute path.
+    tls_ca: Option<String>,
     /// Central's session token for this module instance (a secured central only).
     token: RwLock<Option<String>>,
     central: Mutex<CentralSeen>,
@@ -310,6 +322,7 @@ pub struct ModuleBuilder {
     retry_for: Duration,
     user: Option<String>,
     password: Option<String>,
+    tls_ca: Option<String>,
 }
 
 impl ModuleBuilder {
@@ -324,6 +337,14 @@ impl ModuleBuilder {
     /// for an open central).
     pub fn password(mut self, password: &str) -> Self {
         self.password = Some(password.into());
+        self
+    }
+
+    /// The root CA (a PEM file) to check central's certificate against on a `tls/`
+    /// endpoint (default `$TCA_TLS_CA`; §14). A relative path is taken from the current
+    /// directory at `build()`. Ignored on other endpoints.
+    pub fn tls_ca(mut self, path: &str) -> Self {
+        self.tls_ca = Some(path.into());
         self
     }
 
@@ -371,9 +392,21 @@ impl ModuleBuilder {
             Some(p) => Some(p).filter(|p| !p.is_empty()),
             None => env("TCA_PASSWORD"),
         };
+        let tls_ca = tls_ca_file(self.tls_ca.as_deref()).map(|p| {
+            let p = match (p.strip_prefix("~/"), std::env::var_os("HOME")) {
+                (Some(rest), Some(home)) => std::path::Path::new(&home).join(rest).to_string_lossy().into_owned(),
+                _ => p,
+            };
+            let path = std::path::Path::new(&p);
+            match std::env::current_dir() {
+                Ok(cwd) if path.is_relative() => cwd.join(path).to_string_lossy().into_owned(),
+                _ => p,
+            }
+        });
         let inner = Inner {
             user,
             password,
+            tls_ca,
             token: RwLock::new(None),
             central: Mutex::new(CentralSeen::default()),
             reconnects: AtomicU64::new(0),
@@ -512,6 +545,7 @@ impl Module {
             retry_for: Duration::from_secs(5),
             user: None,
             password: None,
+            tls_ca: None,
         }
     }
 
@@ -544,15 +578,20 @@ impl Module {
         self.inner.token.read().unwrap().clone()
     }
 
+    /// The root CA file used on a `tls/` endpoint ([`ModuleBuilder::tls_ca`] or `$TCA_TLS_CA`).
+    pub fn tls_ca(&self) -> Option<&str> {
+        self.inner.tls_ca.as_deref()
+    }
+
     /// How many times this module registered again after central came back (§8).
     pub fn reconnects(&self) -> u64 {
         self.inner.reconnects.load(Ordering::SeqCst)
     }
 
-    /// Put the module's identity into a blackboard, task or control request: `"_module"`
-    /// and, from a secured central, `"_token"` (§14).
+    /// Put the module's session token into a blackboard, task or unregister request:
+    /// `"_token"`, from a secured central (§14). The acting module is the key's
+    /// (`tca/central/by/<name>/...`), so no `"_module"` is needed.
     pub(crate) fn identify(&self, req: &mut Map<String, Value>) {
-        req.insert("_module".into(), Value::String(self.inner.name.clone()));
         if let Some(t) = self.token() {
             req.insert("_token".into(), Value::String(t));
         }
@@ -703,18 +742,49 @@ impl Module {
         }
         let inner = &self.inner;
         let deadline = Instant::now() + inner.retry_for;
+        let tls_ca = if is_tls(&inner.address) {
+            // a tls/ endpoint: central's certificate is checked against this CA (§14)
+            let ca = inner.tls_ca.as_deref().ok_or_else(|| {
+                TcaError::NotConnected(format!(
+                    "module {:?}: central at {} speaks TLS: give the CA certificate that signed its certificate \
+                     (set TCA_TLS_CA=<ca.pem>, or the builder's .tls_ca(<ca.pem>))",
+                    inner.name, inner.address
+                ))
+            })?;
+            let why = match std::fs::File::open(ca).and_then(|f| f.metadata()) {
+                Ok(md) if md.is_file() => None,
+                Ok(_) => Some("it is not a file".to_string()),
+                Err(e) => Some(e.to_string()),
+            };
+            if let Some(why) = why {
+                return Err(TcaError::NotConnected(format!(
+                    "module {:?}: central at {} speaks TLS, but the CA file {ca} (from TCA_TLS_CA or .tls_ca()) \
+                     cannot be read: {why}",
+                    inner.name, inner.address
+                )));
+            }
+            Some(ca)
+        } else {
+            None
+        };
+        let config = client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref(), tls_ca)?;
         let session = loop {
-            match zenoh::open(client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref())?).wait() {
+            match zenoh::open(config.clone()).wait() {
                 Ok(s) => break s,
                 Err(e) => {
                     if Instant::now() >= deadline {
-                        let who = if inner.password.is_some() {
+                        let mut who = if inner.password.is_some() {
                             format!("as user {:?}: central refused the credentials or is not there", inner.user)
                         } else {
                             "is `tca central` running? set TCA_CENTRAL; a central with an access policy also \
                              needs TCA_USER/TCA_PASSWORD"
                                 .to_string()
                         };
+                        if let Some(ca) = tls_ca {
+                            who.push_str(&format!(
+                                "; over TLS, central's certificate must be signed by the CA {ca} and name the host"
+                            ));
+                        }
                         return Err(TcaError::NotConnected(format!(
                             "module {:?}: cannot reach central at {} ({who}): {e}",
                             inner.name, inner.address
@@ -948,13 +1018,24 @@ impl Module {
         no_answer(&self.inner.address, what, msg, t, waited)
     }
 
-    /// A control operation (`register`, `describe`, `modules`, `ping`, ...): JSON in, JSON out.
+    /// A control operation as this module (`challenge`, `register`, `describe`, `modules`,
+    /// `ping`, ...) on `tca/central/by/<name>/ctl/<op>`: JSON in, JSON out.
     pub fn ctl(&self, op: &str, req: Value) -> Result<Value> {
         self.ctl_timeout(op, req, Duration::from_secs(5))
     }
 
     fn ctl_timeout(&self, op: &str, req: Value, timeout: Duration) -> Result<Value> {
-        let raw = self.call(&key_ctl(op), serde_json::to_vec(&req).unwrap(), timeout)?;
+        self.ctl_on(&key_ctl(&self.inner.name, op), op, req, timeout)
+    }
+
+    /// An anonymous, read-only control operation (`ping`, `describe`, `modules`) on
+    /// `tca/central/ctl/<op>`, which any login may query.
+    pub fn ctl_anonymous(&self, op: &str, req: Value) -> Result<Value> {
+        self.ctl_on(&key_central_ctl(op), op, req, Duration::from_secs(5))
+    }
+
+    fn ctl_on(&self, key: &str, op: &str, req: Value, timeout: Duration) -> Result<Value> {
+        let raw = self.call(key, serde_json::to_vec(&req).unwrap(), timeout)?;
         serde_json::from_slice(&raw).map_err(|e| TcaError::BadRequest(Remote::new(format!("central's {op} reply is not JSON: {e}"))))
     }
 
@@ -972,15 +1053,57 @@ impl Module {
             r.extend(p);
         }
         if let Some(pw) = &self.inner.password {
-            // a secured central: prove the user's password (§14)
+            // a secured central: prove the user's password on a fresh, single-use nonce (§14)
+            let (nonce, epoch) = self.challenge()?;
             req["user"] = Value::String(self.inner.user.clone());
-            req["auth"] = Value::String(register_proof(pw, &self.inner.name, &self.inner.instance));
+            req["auth"] = Value::String(register_proof(pw, &self.inner.name, &self.inner.instance, &nonce, &epoch));
+            req["nonce"] = Value::String(nonce);
         }
         let out = self.ctl("register", req)?;
         if let Some(t) = out.get("token").and_then(Value::as_str).filter(|t| !t.is_empty()) {
             *self.inner.token.write().unwrap() = Some(t.to_string());
         }
         Ok(out)
+    }
+
+    /// Central's registration challenge (§14): `(nonce, epoch)` from
+    /// `tca/central/by/<name>/ctl/challenge`, good once, for this module name only.
+    fn challenge(&self) -> Result<(String, String)> {
+        let ch = match self.ctl("challenge", json!({})) {
+            Ok(ch) => ch,
+            Err(TcaError::NotConnected(why)) => {
+                // No answer on our own key while the anonymous ping answers: central's ACL
+                // dropped the request, so this login may not run as this module name.
+                if self.ctl_on(&key_central_ctl("ping"), "ping", json!({}), Duration::from_secs(2)).is_ok() {
+                    return Err(TcaError::Denied(Remote {
+                        message: format!(
+                            "module {:?}: central's access policy does not let user {:?} run as {:?} (zenoh's ACL \
+                             dropped the request on {}); check TCA_USER and the names of the user's entry in \
+                             central's config",
+                            self.inner.name,
+                            self.inner.user,
+                            self.inner.name,
+                            key_ctl(&self.inner.name, "challenge")
+                        ),
+                        module: self.inner.name.clone(),
+                        ..Default::default()
+                    }));
+                }
+                return Err(TcaError::NotConnected(why));
+            }
+            Err(e) => return Err(e),
+        };
+        let text = |k: &str| match ch.get(k) {
+            Some(Value::String(s)) => Some(s.clone()),
+            Some(Value::Number(n)) => Some(n.to_string()),
+            _ => None,
+        };
+        match (text("nonce"), text("epoch")) {
+            (Some(n), Some(e)) if !n.is_empty() => Ok((n, e)),
+            _ => Err(TcaError::BadRequest(Remote::new(format!(
+                "central's challenge reply has no nonce and epoch: {ch}"
+            )))),
+        }
     }
 
     /// What this module knows about message `name` (asks central's `describe` once).
@@ -1015,7 +1138,7 @@ impl Module {
             class,
             format,
             reply_format,
-            key: key_msg(name),
+            key: key_msg(&self.inner.name, name),
             tail: header_tail(&self.inner.name, name),
         });
         self.inner.info.write().unwrap().insert(name.into(), info.clone());
@@ -1427,7 +1550,7 @@ mod tests {
             class,
             format: None,
             reply_format: None,
-            key: key_msg(name),
+            key: key_msg(&m.inner.name, name),
             tail: header_tail(&m.inner.name, name),
         };
         m.inner.info.write().unwrap().insert(name.into(), Arc::new(info));
@@ -1469,11 +1592,43 @@ mod tests {
         }
         let mut req = Map::new();
         m.identify(&mut req);
-        assert_eq!(Value::Object(req), json!({"_module": "battery"}));
+        assert_eq!(Value::Object(req), json!({})); // the key names the module (§2)
         *m.inner.token.write().unwrap() = Some("t0k".into());
         let mut req = Map::new();
         m.identify(&mut req);
-        assert_eq!(Value::Object(req), json!({"_module": "battery", "_token": "t0k"}));
+        assert_eq!(Value::Object(req), json!({"_token": "t0k"}));
+    }
+
+    #[test]
+    fn messages_and_requests_go_under_the_modules_own_key() {
+        let m = Module::builder("sender").connect("tcp/127.0.0.1:9").build().unwrap();
+        with_message(&m, "q", Class::Query);
+        let info = m.msginfo("q").unwrap();
+        assert_eq!(info.key_expr(), "tca/central/by/sender/msg/q");
+        // the header names the same sender as the key (else central answers denied)
+        let (_, _, att) = m.prepare("q", &Value::Null, Duration::from_secs(1), 0, Class::Query).unwrap();
+        let h = Header::unpack(&att).unwrap();
+        assert_eq!((h.version, h.sender.as_str(), h.name.as_str()), (2, "sender", "q"));
+    }
+
+    #[test]
+    fn tls_ca_from_the_builder_is_made_absolute() {
+        let m = Module::builder("battery").connect("tls/localhost:7447").tls_ca("certs/ca.pem").build().unwrap();
+        let ca = m.tls_ca().unwrap();
+        assert!(std::path::Path::new(ca).is_absolute() && ca.ends_with("certs/ca.pem"), "{ca}");
+        let m = Module::builder("battery").tls_ca("/etc/tca/ca.pem").build().unwrap();
+        assert_eq!(m.tls_ca(), Some("/etc/tca/ca.pem"));
+        // a CA that cannot be read is said at connect, before any zenoh session
+        let m = Module::builder("battery").connect("tls/localhost:9").tls_ca("/nonexistent/ca.pem").build().unwrap();
+        let e = m.connect().map(|_| ()).unwrap_err();
+        assert!(e.kind() == "not_connected" && e.message().contains("/nonexistent/ca.pem"), "{e}");
+        // and so is a tls/ endpoint without any CA
+        if std::env::var_os("TCA_TLS_CA").is_none() {
+            let m = Module::builder("battery").connect("tls/localhost:9").build().unwrap();
+            let e = m.connect().map(|_| ()).unwrap_err();
+            assert!(e.message().contains("speaks TLS") && e.message().contains("TCA_TLS_CA"), "{e}");
+            assert!(e.message().contains(".tls_ca("), "{e}");
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::fmt;
 
 use crate::error::{Result, TcaError};
 
-pub const PROTOCOL_VERSION: u8 = 1;
+pub const PROTOCOL_VERSION: u8 = 2;
 pub const DEFAULT_CENTRAL: &str = "tcp/127.0.0.1:7447";
 /// Header flag bit 0: ask central to keep the body in the message log.
 pub const FLAG_LOG_DATA: u16 = 0x0001;
@@ -207,10 +207,21 @@ pub fn check_name(what: &str, name: &str) -> Result<()> {
 }
 
 // -- key expressions ---------------------------------------------------------------
+//
+// Everything a module sends as itself goes under `tca/central/by/<module>/` (§2): central
+// takes the acting module from that key chunk, and a secured central's zenoh ACL lets a
+// login use only the chunks of the names it may run as.
 
-/// Where a module sends message `name` to central.
-pub fn key_msg(name: &str) -> String {
-    format!("tca/central/msg/{name}")
+/// The prefix under which module `module` talks to central as itself:
+/// `tca/central/by/<module>`.
+pub fn key_by(module: &str) -> String {
+    format!("tca/central/by/{module}")
+}
+
+/// Where module `sender` sends message `name` to central:
+/// `tca/central/by/<sender>/msg/<name>`.
+pub fn key_msg(sender: &str, name: &str) -> String {
+    format!("tca/central/by/{sender}/msg/{name}")
 }
 
 /// The queryable a module declares to receive the messages central routes to it.
@@ -229,19 +240,27 @@ pub fn key_central_alive(epoch: &str) -> String {
     format!("tca/central/alive/{epoch}")
 }
 
-/// Central's control operations (register, describe, modules, ping, unregister).
-pub fn key_ctl(op: &str) -> String {
+/// Central's control operations as `module`: `challenge`, `register`, `unregister`, and
+/// the read-only ones (`describe`, `modules`, `ping`): `tca/central/by/<module>/ctl/<op>`.
+pub fn key_ctl(module: &str, op: &str) -> String {
+    format!("tca/central/by/{module}/ctl/{op}")
+}
+
+/// Central's anonymous, read-only control operations (`ping`, `describe`, `modules`):
+/// `tca/central/ctl/<op>`.
+pub fn key_central_ctl(op: &str) -> String {
     format!("tca/central/ctl/{op}")
 }
 
-/// Central's blackboard operations.
-pub fn key_bb(op: &str) -> String {
-    format!("tca/central/bb/{op}")
+/// Central's blackboard operations as `module`: `tca/central/by/<module>/bb/<op>`.
+pub fn key_bb(module: &str, op: &str) -> String {
+    format!("tca/central/by/{module}/bb/{op}")
 }
 
-/// Central's task-layer operations (`wait`, `tree`, `suspend`, `fail`, ...; §13).
-pub fn key_task(op: &str) -> String {
-    format!("tca/central/task/{op}")
+/// Central's task-layer operations as `module` (`wait`, `tree`, `suspend`, `fail`, ...;
+/// §13): `tca/central/by/<module>/task/<op>`.
+pub fn key_task(module: &str, op: &str) -> String {
+    format!("tca/central/by/{module}/task/{op}")
 }
 
 /// Where central tells a module's running goal/command handlers to suspend, resume or stop.
@@ -270,15 +289,38 @@ pub fn central_address(connect: Option<&str>) -> String {
     }
 }
 
-/// A module's session config: a zenoh client of central's router, multicast scouting off.
-pub fn client_config(address: &str) -> Result<zenoh::Config> {
-    client_config_with(address, None, None)
+/// `tls_ca`, else `$TCA_TLS_CA`: the root CA (a PEM file) a module trusts for central's
+/// certificate on a `tls/` endpoint (§14). `None` when neither is set.
+pub fn tls_ca_file(tls_ca: Option<&str>) -> Option<String> {
+    if let Some(c) = tls_ca.filter(|c| !c.is_empty()) {
+        return Some(c.to_string());
+    }
+    std::env::var("TCA_TLS_CA").ok().filter(|v| !v.is_empty())
 }
 
-/// [`client_config`] with credentials: with a `password`, the session logs in with
-/// zenoh user/password authentication (`transport/auth/usrpwd/user` and `.../password`),
-/// which a central with an access policy needs (§14). No password: no login.
-pub fn client_config_with(address: &str, user: Option<&str>, password: Option<&str>) -> Result<zenoh::Config> {
+/// True for a TLS endpoint (`tls/<host>:<port>`).
+pub fn is_tls(address: &str) -> bool {
+    address.trim().get(..4).is_some_and(|p| p.eq_ignore_ascii_case("tls/"))
+}
+
+/// A module's session config: a zenoh client of central's router, multicast scouting off.
+pub fn client_config(address: &str) -> Result<zenoh::Config> {
+    client_config_with(address, None, None, None)
+}
+
+/// [`client_config`] with credentials and TLS: with a `password`, the session logs in
+/// with zenoh user/password authentication (`transport/auth/usrpwd/user` and
+/// `.../password`), which a central with an access policy needs (§14); no password: no
+/// login. On a `tls/` endpoint, `tls_ca` (a PEM file) becomes the root CA the session
+/// checks central's certificate against (`transport/link/tls/root_ca_certificate`); the
+/// certificate's name must match the host. Resolve `$TCA_TLS_CA` with [`tls_ca_file`];
+/// [`crate::Module::connect`] refuses a `tls/` endpoint without a readable CA file.
+pub fn client_config_with(
+    address: &str,
+    user: Option<&str>,
+    password: Option<&str>,
+    tls_ca: Option<&str>,
+) -> Result<zenoh::Config> {
     let mut c = zenoh::Config::default();
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| TcaError::Zenoh(format!("config {k}: {e}")))
@@ -290,17 +332,24 @@ pub fn client_config_with(address: &str, user: Option<&str>, password: Option<&s
         set(&mut c, "transport/auth/usrpwd/user", serde_json::to_string(user.unwrap_or("")).unwrap())?;
         set(&mut c, "transport/auth/usrpwd/password", serde_json::to_string(pw).unwrap())?;
     }
+    if let (true, Some(ca)) = (is_tls(address), tls_ca.filter(|c| !c.is_empty())) {
+        set(&mut c, "transport/link/tls/root_ca_certificate", serde_json::to_string(ca).unwrap())?;
+    }
     Ok(c)
 }
 
-/// The `auth` field of a register request (§14): HMAC-SHA256 of `"<module>/<instance>"`
-/// keyed with the user's password, as lowercase hex.
-pub fn register_proof(password: &str, module: &str, instance: &str) -> String {
+/// The `auth` field of a register request to a secured central (§14): HMAC-SHA256 of
+/// `"<module>/<instance>/<nonce>/<epoch>"` keyed with the user's password, as lowercase
+/// hex. `nonce` and `epoch` come from central's `challenge` reply, so a proof is good once.
+pub fn register_proof(password: &str, module: &str, instance: &str, nonce: &str, epoch: &str) -> String {
     use hmac::{Hmac, Mac};
     let mut mac = <Hmac<sha2::Sha256> as Mac>::new_from_slice(password.as_bytes()).expect("HMAC takes any key length");
-    mac.update(module.as_bytes());
-    mac.update(b"/");
-    mac.update(instance.as_bytes());
+    for (i, part) in [module, instance, nonce, epoch].iter().enumerate() {
+        if i > 0 {
+            mac.update(b"/");
+        }
+        mac.update(part.as_bytes());
+    }
     mac.finalize().into_bytes().iter().map(|b| format!("{b:02x}")).collect()
 }
 
@@ -311,7 +360,7 @@ mod tests {
     #[test]
     fn header_round_trip() {
         let h = Header {
-            version: 1,
+            version: 2,
             class: 1,
             flags: 1,
             id: 0x0102030405060708,
@@ -323,7 +372,7 @@ mod tests {
         };
         let b = h.pack();
         assert_eq!(b.len(), 26 + 6 + 5);
-        assert_eq!(&b[..4], &[1, 1, 1, 0]);
+        assert_eq!(&b[..4], &[2, 1, 1, 0]);
         assert_eq!(&b[4..12], &[8, 7, 6, 5, 4, 3, 2, 1]);
         assert_eq!(&b[20..24], &2500u32.to_le_bytes());
         assert_eq!(b[24], 6);
@@ -332,9 +381,10 @@ mod tests {
         longer.push(0);
         assert!(Header::unpack(&longer).is_err());
         assert!(Header::unpack(&b[..b.len() - 1]).is_err());
-        let mut v2 = b.clone();
-        v2[0] = 2;
-        assert!(Header::unpack(&v2).is_err());
+        let mut v1 = b.clone();
+        v1[0] = 1; // protocol 1 is no longer spoken
+        let e = Header::unpack(&v1).unwrap_err();
+        assert!(e.contains("version 1 not supported") && e.contains("speaks 2"), "{e}");
         // with the JSON extension (flag 0x2)
         let g = Header {
             class: Class::Goal.code(),
@@ -371,21 +421,58 @@ mod tests {
     }
 
     #[test]
+    fn keys_of_version_2() {
+        assert_eq!(PROTOCOL_VERSION, 2);
+        assert_eq!(key_by("ranger"), "tca/central/by/ranger");
+        assert_eq!(key_msg("ranger", "range"), "tca/central/by/ranger/msg/range");
+        assert_eq!(key_ctl("ranger", "challenge"), "tca/central/by/ranger/ctl/challenge");
+        assert_eq!(key_ctl("ranger", "register"), "tca/central/by/ranger/ctl/register");
+        assert_eq!(key_central_ctl("ping"), "tca/central/ctl/ping");
+        assert_eq!(key_bb("ranger", "set"), "tca/central/by/ranger/bb/set");
+        assert_eq!(key_task("ranger", "wait"), "tca/central/by/ranger/task/wait");
+        assert_eq!(key_handle("ranger"), "tca/handle/ranger");
+        assert_eq!(key_alive("ranger", "3fa2c1d09b7e"), "tca/alive/ranger/3fa2c1d09b7e");
+        assert_eq!(key_control("ranger"), "tca/control/ranger");
+    }
+
+    #[test]
     fn register_proof_is_hmac_sha256_hex() {
-        // the same as router/access.py register_proof("s3cret", "battery", "3fa2c1d09b7e")
-        assert_eq!(register_proof("s3cret", "battery", "3fa2c1d09b7e"), "d814bfc3805a696e7f052ea06d221e049b10b6c8031a60ae22f1cd206d6fa239");
-        // Python: hmac.new(b"", b"/", sha256).hexdigest()
-        assert_eq!(register_proof("", "", ""), "cdd0468f8971be28a58b677c1779d25767def10a1ea4224e82b162071d15d0a2");
+        // Python: hmac.new(b"s3cret", b"battery/3fa2c1d09b7e/00112233445566778899aabbccddeeff/5f3c9a1b2d4e",
+        //                  hashlib.sha256).hexdigest()  (modules/protocol.py register_proof)
+        assert_eq!(
+            register_proof("s3cret", "battery", "3fa2c1d09b7e", "00112233445566778899aabbccddeeff", "5f3c9a1b2d4e"),
+            "69d759cee0c04828b36e0871a7ca95b957f17bffb3037890e9e95cb871ae8736"
+        );
+        // Python: hmac.new(b"", b"///", hashlib.sha256).hexdigest()
+        assert_eq!(register_proof("", "", "", "", ""), "e15e05137bd1e6022f991ae02d542bebd123acebc5c0a45bde4b8f4b98fd85b5");
+        // another nonce or epoch: another proof (a recorded one cannot be replayed)
+        let p = register_proof("s3cret", "battery", "3fa2c1d09b7e", "00112233445566778899aabbccddeeff", "e2");
+        assert_ne!(p, "69d759cee0c04828b36e0871a7ca95b957f17bffb3037890e9e95cb871ae8736");
     }
 
     #[test]
     fn credentials_go_into_the_client_config() {
-        let c = client_config_with("tcp/127.0.0.1:7447", Some("battery"), Some("pw")).unwrap();
+        let c = client_config_with("tcp/127.0.0.1:7447", Some("battery"), Some("pw"), None).unwrap();
         assert_eq!(c.get_json("transport/auth/usrpwd/user").unwrap(), "\"battery\"");
         assert_eq!(c.get_json("transport/auth/usrpwd/password").unwrap(), "\"pw\"");
         for (user, pw) in [(Some("battery"), None), (Some("battery"), Some(""))] {
-            let open = client_config_with("tcp/127.0.0.1:7447", user, pw).unwrap();
+            let open = client_config_with("tcp/127.0.0.1:7447", user, pw, None).unwrap();
             assert_eq!(open.get_json("transport/auth/usrpwd/user").unwrap(), "null");
         }
+    }
+
+    #[test]
+    fn a_tls_endpoint_gets_the_root_ca() {
+        let c = client_config_with("tls/localhost:7447", None, None, Some("/etc/tca/ca.pem")).unwrap();
+        assert_eq!(c.get_json("transport/link/tls/root_ca_certificate").unwrap(), "\"/etc/tca/ca.pem\"");
+        assert_eq!(c.get_json("connect/endpoints").unwrap(), "[\"tls/localhost:7447\"]");
+        // a tcp/ endpoint ignores the CA; a tls/ one without a CA leaves zenoh's default
+        let c = client_config_with("tcp/127.0.0.1:7447", None, None, Some("/etc/tca/ca.pem")).unwrap();
+        assert_eq!(c.get_json("transport/link/tls/root_ca_certificate").unwrap(), "null");
+        let c = client_config_with("tls/localhost:7447", None, None, None).unwrap();
+        assert_eq!(c.get_json("transport/link/tls/root_ca_certificate").unwrap(), "null");
+        assert!(is_tls("tls/localhost:7447") && is_tls(" TLS/localhost:7447") && !is_tls("tcp/127.0.0.1:7447"));
+        assert!(!is_tls("tls") && !is_tls(""));
+        assert_eq!(tls_ca_file(Some("ca.pem")).as_deref(), Some("ca.pem"));
     }
 }

@@ -291,16 +291,17 @@ impl Module {
         self.post_task(Class::Command, name, data, opts)
     }
 
-    /// Any task operation (`tca/central/task/<op>`, JSON in and out; `_module`, and `_token` from a secured central, are added).
+    /// Any task operation (`tca/central/by/<module>/task/<op>`, JSON in and out; `_token`
+    /// from a secured central is added).
     pub fn task(&self, op: &str, req: Value, timeout: Option<Duration>) -> Result<Value> {
         let mut req = match req {
             Value::Object(m) => m,
             _ => Map::new(),
         };
-        self.identify(&mut req); // "_module", and "_token" from a secured central (§14)
+        self.identify(&mut req); // "_token" from a secured central (§14)
         let t = timeout.unwrap_or(self.inner.timeout);
         let started = Instant::now();
-        self.json_call(&key_task(op), &Value::Object(req), t).map_err(|e| match e {
+        self.json_call(&key_task(self.name(), op), &Value::Object(req), t).map_err(|e| match e {
             TcaError::NotConnected(_) if started.elapsed() >= t => {
                 TcaError::Timeout(Remote::new(format!("task {op}: no answer from central within {t:?}")))
             }
