@@ -69,6 +69,8 @@ from blackboard.facts import NUMBER, STRING, Fact, normalise
 from blackboard.limits import (
     MAX_CONSTRAINTS,
     MAX_CONSTRAINTS_PER_OWNER,
+    MAX_EXPIRIES_PER_REQUEST,
+    MAX_HISTORY_VERSIONS,
     MAX_KEY_LENGTH,
     MAX_MAGNITUDE,
     MAX_NAME_LENGTH,
@@ -499,8 +501,20 @@ class Blackboard:
             self._expire(_time())
 
     def _expire(self, now: float) -> None:
+        """Drop the constraints whose expiry has passed, earliest first, at most
+        MAX_EXPIRIES_PER_REQUEST of them (5,000 expiring at once took 0.5 s; the rest go at
+        the next requests), in one transaction; on a read-only board they are only hidden."""
+        if not self.readonly and not self._depth:
+            with self.atomic():
+                self._expire_due(now)
+        else:
+            self._expire_due(now)
+
+    def _expire_due(self, now: float) -> None:
         heap = self._exp_heap
-        while heap and heap[0][0] <= now:
+        budget = MAX_EXPIRIES_PER_REQUEST
+        while heap and heap[0][0] <= now and budget > 0:
+            budget -= 1
             expiry, cid = heapq.heappop(heap)
             rec = self._cons.get(cid)
             if rec is None or rec.expiry != expiry:
@@ -618,13 +632,21 @@ class Blackboard:
         found.sort(key=lambda f: f.key)
         return found
 
-    def history(self, key: str) -> list[Fact]:
-        """Every version of ``key``, oldest first; a deletion appears as a tombstone
+    def history(self, key: str, limit: int | None = None) -> list[Fact]:
+        """The versions of ``key``, oldest first: all of them, or the newest ``limit`` (at
+        most MAX_HISTORY_VERSIONS, also the default); a deletion appears as a tombstone
         :class:`Fact` with ``deleted=True`` and ``value=None``. Empty if never written."""
         _str_arg("a fact key", key)
+        if limit is None:
+            limit = MAX_HISTORY_VERSIONS
+        elif isinstance(limit, bool) or not isinstance(limit, int) or limit < 1:
+            raise InvalidArgument(f"a history limit must be a positive whole number, not {short(limit)}")
+        elif limit > MAX_HISTORY_VERSIONS:
+            raise over(f"history({key!r}, limit={limit:,})", limit, "MAX_HISTORY_VERSIONS",
+                       "read older versions with get(key, as_of=...) or sql() with a LIMIT")
         with self._lock:
             self._tick()
-            return self._store.history(key)
+            return self._store.history(key, limit)
 
     def snapshot(self, as_of: float | None = None) -> dict[str, Fact]:
         """Every fact by key, now or as it was at time ``as_of``."""

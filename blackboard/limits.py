@@ -28,6 +28,8 @@ MAX_CONSTRAINT_ROWS             32           comparisons (rows) in one constrain
 MAX_FILTER_LENGTH               1,024        characters of a ``where`` filter
 MAX_CONSTRAINTS                 10,000       constraints in force on the board
 MAX_CONSTRAINTS_PER_OWNER       5,000        constraints in force of one owner
+MAX_EXPIRIES_PER_REQUEST        500          expired constraints one request drops (earliest
+                                             first; the rest at the next requests)
 MAX_COMPONENT_TERMS             2,000        terms (nonzero coefficients) of the hard linear
                                              constraints connected to each other through
                                              their keys (one LP of the consistency check)
@@ -44,6 +46,8 @@ CONFLICT_WORK_BUDGET            10,000       terms of all the LPs one search for
                                              conflict solves (at least 50 each); past it the
                                              refusal names a conflicting set that may not be
                                              minimal
+MAX_HISTORY_VERSIONS            10,000       versions ``history(key)`` returns (the newest)
+READ_TIME_LIMIT                 0.5 s        ``snapshot(as_of)`` and ``history()`` in SQLite
 SQL_TIME_LIMIT                  0.5 s        one ``sql()`` query (the query runs in a
                                              helper process, killed at the limit)
 SQL_MAX_ROWS                    100,000      rows of one ``sql()`` answer
@@ -72,9 +76,9 @@ __all__ = [
     "MAX_KEY_LENGTH", "MAX_NAME_LENGTH", "MAX_PATTERN_LENGTH", "MAX_PATTERN_CHUNKS",
     "MAX_EXPR_LENGTH", "MAX_EXPR_TOKENS", "MAX_EXPR_TERMS", "MAX_EXPR_DEPTH",
     "MAX_CONSTRAINT_VARS", "MAX_CONSTRAINT_ROWS", "MAX_FILTER_LENGTH",
-    "MAX_CONSTRAINTS", "MAX_CONSTRAINTS_PER_OWNER", "MAX_COMPONENT_TERMS", "MAX_SOLVE_TERMS",
+    "MAX_CONSTRAINTS", "MAX_CONSTRAINTS_PER_OWNER", "MAX_EXPIRIES_PER_REQUEST", "MAX_COMPONENT_TERMS", "MAX_SOLVE_TERMS",
     "MAX_MAGNITUDE", "MAX_COEFFICIENT", "MIN_COEFFICIENT", "MIN_SOFT_WEIGHT", "MAX_SOFT_WEIGHT",
-    "LP_TIME_LIMIT", "CONFLICT_WORK_BUDGET",
+    "LP_TIME_LIMIT", "CONFLICT_WORK_BUDGET", "MAX_HISTORY_VERSIONS", "READ_TIME_LIMIT",
     "SQL_TIME_LIMIT", "SQL_MAX_ROWS", "SQL_MAX_ANSWER_BYTES", "SQL_MAX_LENGTH", "SQL_MAX_LIKE_PATTERN",
     "over", "finite_number", "check_magnitude", "check_text", "short",
 ]
@@ -97,6 +101,7 @@ MAX_FILTER_LENGTH = 1_024
 # -- the board as a whole ---------------------------------------------------------------
 MAX_CONSTRAINTS = 10_000
 MAX_CONSTRAINTS_PER_OWNER = 5_000
+MAX_EXPIRIES_PER_REQUEST = 500
 MAX_COMPONENT_TERMS = 2_000
 MAX_SOLVE_TERMS = 5_000
 
@@ -110,6 +115,10 @@ MAX_SOFT_WEIGHT = 1e3
 # -- solver time --------------------------------------------------------------------------
 LP_TIME_LIMIT = 0.25
 CONFLICT_WORK_BUDGET = 10_000
+
+# -- reading the past ----------------------------------------------------------------------
+MAX_HISTORY_VERSIONS = 10_000
+READ_TIME_LIMIT = 0.5
 
 # -- sql() ------------------------------------------------------------------------------
 SQL_TIME_LIMIT = 0.5

@@ -43,6 +43,8 @@ from blackboard import sqlworker
 from blackboard.errors import BlackboardError, InvalidArgument, LimitExceeded, NotFound
 from blackboard.facts import Fact, decode
 from blackboard.limits import (
+    MAX_HISTORY_VERSIONS,
+    READ_TIME_LIMIT,
     SQL_MAX_ANSWER_BYTES,
     SQL_MAX_LIKE_PATTERN,
     SQL_MAX_ROWS,
@@ -373,12 +375,17 @@ class Store:
         row = self.conn.execute("SELECT MAX(version) FROM history WHERE key = ?", (key,)).fetchone()
         return int(row[0] or 0)
 
-    def history(self, key: str) -> list[Fact]:
-        """Every version of ``key``, oldest first; deletions as tombstones."""
-        rows = self.conn.execute(
-            f"SELECT {_HIST_FIELDS} FROM history WHERE key = ? ORDER BY seq", (key,)
-        ).fetchall()
-        return [_fact_of(r) for r in rows]
+    def history(self, key: str, limit: int = MAX_HISTORY_VERSIONS) -> list[Fact]:
+        """The newest ``limit`` versions of ``key`` (by time, through the (key, ts) index),
+        in the order they were written; deletions as tombstones. A key written at 10 Hz for
+        a day has 864,000 versions: all of them took seconds."""
+        with self._bounded(f"history({key!r})"):
+            rows = self.conn.execute(
+                f"SELECT seq, {_HIST_FIELDS} FROM history WHERE key = ? ORDER BY ts DESC, seq DESC LIMIT ?",
+                (key, limit),
+            ).fetchall()
+        rows.sort()
+        return [_fact_of(r[1:]) for r in rows]
 
     def fact_as_of(self, key: str, ts: float) -> Fact | None:
         """The version of ``key`` in force at time ``ts`` (``None`` if absent or deleted)."""
@@ -391,14 +398,35 @@ class Store:
         return _fact_of(row)
 
     def snapshot(self, ts: float) -> dict[str, Fact]:
-        """Every fact in force at time ``ts``, by key."""
-        rows = self.conn.execute(
-            f"SELECT {_HIST_FIELDS} FROM (SELECT {_HIST_FIELDS}, ROW_NUMBER() OVER"
-            " (PARTITION BY key ORDER BY ts DESC, seq DESC) AS rn FROM history WHERE ts <= ?)"
-            " WHERE rn = 1 AND op = 'set' ORDER BY key",
-            (ts,),
-        ).fetchall()
+        """Every fact in force at time ``ts``, by key: per key ever written, its last
+        version at ``ts`` through the (key, ts) index (a window over the whole history took
+        20 times as long), within READ_TIME_LIMIT."""
+        with self._bounded(f"snapshot(as_of={ts!r})"):
+            rows = self.conn.execute(
+                "SELECT h.key, h.value, h.format, h.version, h.ts, h.writer, h.op"
+                " FROM (SELECT DISTINCT key FROM history) AS k JOIN history AS h ON h.seq ="
+                " (SELECT seq FROM history WHERE key = k.key AND ts <= ? ORDER BY ts DESC, seq DESC LIMIT 1)"
+                " WHERE h.op = 'set' ORDER BY h.key",
+                (ts,),
+            ).fetchall()
         return {r[0]: _fact_of(r) for r in rows}
+
+    @contextlib.contextmanager
+    def _bounded(self, what: str) -> Iterator[None]:
+        """A read on the main connection stopped by a progress handler past READ_TIME_LIMIT
+        (a read only: an interrupted SELECT leaves the transaction it is in as it was)."""
+        deadline = time.monotonic() + READ_TIME_LIMIT
+        self.conn.set_progress_handler(lambda: 1 if time.monotonic() > deadline else 0, 10000)
+        try:
+            yield
+        except sqlite3.OperationalError as exc:
+            if "interrupted" not in str(exc):
+                raise
+            raise LimitExceeded(f"{what} stopped after {READ_TIME_LIMIT:g} s (the limit READ_TIME_LIMIT); read "
+                                "less at once (get(key, as_of=...) per key, or sql() with a LIMIT)",
+                                limit="READ_TIME_LIMIT", maximum=READ_TIME_LIMIT) from None
+        finally:
+            self.conn.set_progress_handler(None, 0)
 
     # -- constraints -------------------------------------------------------------
     def put_constraint(self, c: dict[str, Any], ts: float, writer: str, commit: bool) -> None:

@@ -484,6 +484,47 @@ def test_sql_time_limit_holds_for_one_long_step(tmp_path: Path) -> None:
     assert proc.poll() is not None  # closing the board ends its helper
 
 
+# -- reading the past, expiries ---------------------------------------------------------------------
+def test_history_and_snapshot_are_bounded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with Blackboard(str(tmp_path / "h.db")) as b:
+        with b.atomic():
+            for i in range(3000):
+                b.set("h.k", i, ts=1000.0 + i)
+            b.delete("h.k", ts=5000.0)
+            b.set("h.other", "x", ts=1500.0)
+        hist = b.history("h.k")
+        assert len(hist) == 3001 and hist[0].value == 0 and hist[-1].deleted
+        assert [f.value for f in b.history("h.k", limit=3)] == [2998, 2999, None]
+        monkeypatch.setattr(board_mod, "MAX_HISTORY_VERSIONS", 100)
+        out, dt = timed(lambda: b.history("h.k"))
+        assert len(out) == 100 and out[-1].deleted and dt < QUICK
+        refused(lambda: b.history("h.k", limit=101), LimitExceeded, limit="MAX_HISTORY_VERSIONS")
+        refused(lambda: b.history("h.k", limit=0), InvalidArgument)
+        snap = b.snapshot(as_of=2000.0)
+        assert snap["h.k"].value == 1000 and snap["h.other"].value == "x"
+        assert set(b.snapshot(as_of=6000.0)) == {"h.other"}
+        assert b.snapshot(as_of=10.0) == {}
+        assert b.get("h.k", as_of=1500.5).value == 500
+
+
+def test_many_expiries_at_once_are_spread_over_requests(bb: Blackboard, monkeypatch: pytest.MonkeyPatch) -> None:
+    now = time.time()
+    with bb.atomic():
+        for i in range(30):
+            bb.constrain(f"e.x{i} <= 1", expiry=now + 0.3 + i * 1e-3)
+    monkeypatch.setattr(board_mod, "MAX_EXPIRIES_PER_REQUEST", 10)
+    time.sleep(0.4)
+    events: list[dict[str, Any]] = []
+    bb.watch("e.**", events.append)
+    bb.set("e.y", 1)
+    dropped = [e for e in events if e["op"] == "retract"]
+    assert len(dropped) == 10 and all(e["reason"] == "expired" for e in dropped)
+    assert [e["id"] for e in dropped] == [f"c{i}" for i in range(1, 11)]  # the earliest first
+    assert len(bb.constraints()) == 10  # this request dropped 10 more
+    assert bb.constraints() == []
+    assert [r["op"] for r in bb.constraint_log()].count("expire") == 30
+
+
 # -- 6. the limits module ----------------------------------------------------------------------------
 def test_every_limit_is_in_the_table() -> None:
     doc = limits.__doc__ or ""
