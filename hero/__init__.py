@@ -10,5 +10,7 @@ events (:mod:`hero.scenario`). It is a library: the task layer drives it.
 
 The task layer is :mod:`hero.modules` (a package, one file per tca module of the
 scenario: the sim, vision, door, navigation, manipulation, printer, battery, task), and
-:mod:`hero.tca_run` runs them all through central (``tca hero run``).
+:mod:`hero.tca_run` runs them all through central (``tca hero run``); :mod:`hero.audit`
+recomputes a run's invariants from its ``trace.jsonl`` alone (``tca hero audit``, and
+``tca hero sweep`` over many seeds).
 """
