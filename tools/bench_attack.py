@@ -522,6 +522,7 @@ class Obs:
 
     def summary(self) -> dict[str, Any]:
         kinds = collections.Counter(a.kind for a in self.answers.values())
+        kinds.update(self.figures.get("kinds", {}))  # answers counted in bulk (queued messages, registrations)
         return {"attack": self.name, "held": not self.problems(), "kinds": dict(kinds),
                 "answers": {k: {"kind": a.kind, "ms": round(a.elapsed * 1000, 1), "want": sorted(self.allowed[k])}
                             for k, a in self.answers.items()},
@@ -964,7 +965,7 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
         a = h.ctl("modules", timeout=10.0)
         lat.append(a.elapsed if a.kind == "ok" else float("inf"))
     listed = len(a.doc.get("modules", [])) if a.kind == "ok" else None
-    o.figures.update(registrations=n, first_tenth_per_s=round(first, 1), last_tenth_per_s=round(last, 1),
+    o.figures.update(kinds=dict(kinds), registrations=n, first_tenth_per_s=round(first, 1), last_tenth_per_s=round(last, 1),
                      modules_ms=round(statistics.median(lat) * 1000, 1), listed=listed,
                      total_s=round(sum(times), 2))
     o.fact("every registration ok", dict(kinds), kinds["ok"] == n, f"{dict(kinds)}; e.g. {bad}")
