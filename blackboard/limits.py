@@ -42,6 +42,8 @@ MIN_COEFFICIENT                 1e-4         least absolute value of a nonzero c
 MIN_SOFT_WEIGHT                 1e-3         least weight of a soft constraint
 MAX_SOFT_WEIGHT                 1e3          largest weight of a soft constraint
 LP_TIME_LIMIT                   0.25 s       HiGHS time limit of one linear program
+QP_TIME_LIMIT                   0.5 s        OSQP's time for the QPs of one ``solve()`` (past
+                                             it the status is "user_limit")
 CONFLICT_WORK_BUDGET            10,000       terms of all the LPs one search for a minimal
                                              conflict solves (at least 50 each); past it the
                                              refusal names a conflicting set that may not be
@@ -78,7 +80,7 @@ __all__ = [
     "MAX_CONSTRAINT_VARS", "MAX_CONSTRAINT_ROWS", "MAX_FILTER_LENGTH",
     "MAX_CONSTRAINTS", "MAX_CONSTRAINTS_PER_OWNER", "MAX_EXPIRIES_PER_REQUEST", "MAX_COMPONENT_TERMS", "MAX_SOLVE_TERMS",
     "MAX_MAGNITUDE", "MAX_COEFFICIENT", "MIN_COEFFICIENT", "MIN_SOFT_WEIGHT", "MAX_SOFT_WEIGHT",
-    "LP_TIME_LIMIT", "CONFLICT_WORK_BUDGET", "MAX_HISTORY_VERSIONS", "READ_TIME_LIMIT",
+    "LP_TIME_LIMIT", "QP_TIME_LIMIT", "CONFLICT_WORK_BUDGET", "MAX_HISTORY_VERSIONS", "READ_TIME_LIMIT",
     "SQL_TIME_LIMIT", "SQL_MAX_ROWS", "SQL_MAX_ANSWER_BYTES", "SQL_MAX_LENGTH", "SQL_MAX_LIKE_PATTERN",
     "over", "finite_number", "check_magnitude", "check_text", "short",
 ]
@@ -114,6 +116,7 @@ MAX_SOFT_WEIGHT = 1e3
 
 # -- solver time --------------------------------------------------------------------------
 LP_TIME_LIMIT = 0.25
+QP_TIME_LIMIT = 0.5
 CONFLICT_WORK_BUDGET = 10_000
 
 # -- reading the past ----------------------------------------------------------------------

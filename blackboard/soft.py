@@ -9,6 +9,10 @@ The regularisation would leave every active, satisfiable soft row violated by
 about ``1e-6 * |x| / weight``; such nearly-held rows are made hard (when an exact
 LP allows it) and the QP is solved once more, so they are reported as held.
 
+The QPs of one :func:`solve` share QP_TIME_LIMIT (OSQP's own ``time_limit``; a chain of
+2,000 temporal constraints took OSQP 8 s): past it the status is ``"user_limit"`` and the
+values are OSQP's last iterate, approximate.
+
 OSQP is approximate, so it never judges hard feasibility: that is decided first
 by an exact LP (HiGHS, :func:`blackboard.linear.solve_lp_feasible`). Rows may be
 :class:`~blackboard.expr.Linear` or :class:`~blackboard.expr.Difference` (converted
@@ -19,12 +23,15 @@ otherwise.
 from __future__ import annotations
 
 import math
+import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from blackboard.expr import ORIGIN, Difference, Linear, difference_to_linear
+from blackboard.limits import QP_TIME_LIMIT
 from blackboard.linear import solve_lp_feasible
 
 __all__ = ["SoftSolution", "solve", "REGULARISATION", "VIOLATION_EPS"]
@@ -124,11 +131,13 @@ def solve(
         violations, objective = _evaluate(soft_rows, {**values, **fixed_values})
         return SoftSolution("optimal", values, violations, objective)
 
-    status, x = _qp(hard_rows, active, fixed_values, free)
+    deadline = time.monotonic() + QP_TIME_LIMIT
+    status, x = _qp(hard_rows, active, fixed_values, free, deadline)
     if x is None:
         return SoftSolution(status, {}, {}, math.nan)
     values = dict(zip(free, map(float, x)))
-    status, values = _harden(hard_rows, active, fixed_values, free, status, values)
+    if status == "optimal":
+        status, values = _harden(hard_rows, active, fixed_values, free, status, values, deadline)
     violations, objective = _evaluate(soft_rows, {**values, **fixed_values})
     return SoftSolution(status, values, violations, objective)
 
@@ -140,6 +149,7 @@ def _harden(
     free: list[str],
     status: str,
     values: dict[str, float],
+    deadline: float,
 ) -> tuple[str, dict[str, float]]:
     """Remove the regularisation's bias on soft rows that can hold exactly.
 
@@ -163,7 +173,9 @@ def _harden(
     hardened = {**hard, "\0soft-tight": tight}
     if solve_lp_feasible(hardened, fixed) is None:
         return status, values
-    status2, x2 = _qp(hardened, soft, fixed, free)
+    if time.monotonic() >= deadline:
+        return status, values
+    status2, x2 = _qp(hardened, soft, fixed, free, deadline)
     if x2 is None or status2 != "optimal":
         return status, values
     return status2, dict(zip(free, map(float, x2)))
@@ -196,8 +208,10 @@ def _qp(
     soft: Mapping[str, tuple[list[Linear], float]],
     fixed: Mapping[str, float],
     free: list[str],
+    deadline: float,
 ) -> tuple[str, np.ndarray | None]:
-    """Solve the QP with cvxpy + OSQP; (cvxpy status, free variable values)."""
+    """Solve the QP with cvxpy + OSQP, by ``deadline`` (monotonic); (cvxpy status, free
+    variable values)."""
     import cvxpy as cp
     import osqp
 
@@ -231,9 +245,12 @@ def _qp(
     problem = cp.Problem(cp.Minimize(objective), constraints)
     polish = "polish" if int(osqp.__version__.split(".")[0]) < 1 else "polishing"
     try:
-        problem.solve(
-            solver=cp.OSQP, eps_abs=1e-7, eps_rel=1e-7, max_iter=200_000, **{polish: True}
-        )
+        with warnings.catch_warnings():  # an inaccurate or time-limited status says it already
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(
+                solver=cp.OSQP, eps_abs=1e-7, eps_rel=1e-7, max_iter=200_000, **{polish: True},
+                time_limit=max(1e-3, deadline - time.monotonic()),
+            )
     except cp.SolverError as exc:
         return f"solver_error: {exc}", None
     status = str(problem.status)

@@ -279,7 +279,7 @@ def test_refusal_in_a_large_component_is_bounded(bb: Blackboard) -> None:
     still_works(bb)
 
 
-def test_solve_is_bounded(bb: Blackboard) -> None:
+def test_solve_is_bounded(bb: Blackboard, monkeypatch: pytest.MonkeyPatch) -> None:
     n = limits.MAX_SOLVE_TERMS // 4 + 10  # two rows of two terms per constraint
     with bb.atomic():
         for i in range(n):
@@ -288,8 +288,13 @@ def test_solve_is_bounded(bb: Blackboard) -> None:
     refused(lambda: bb.solve(), LimitExceeded, limit="MAX_SOLVE_TERMS")
     for i in range(20):
         bb.retract(f"c{i + 1}")
+    monkeypatch.setattr(soft_mod, "QP_TIME_LIMIT", 0.0)
     out, dt = timed(bb.solve)
-    assert isinstance(out, dict) and out["status"].startswith("optimal") and dt < 30, (out, dt)
+    assert isinstance(out, dict) and out["status"] == "user_limit" and dt < 5.0, (out, dt)
+    monkeypatch.undo()
+    out, dt = timed(bb.solve)  # the QP has QP_TIME_LIMIT; past it the status says so
+    assert isinstance(out, dict) and out["status"] in ("optimal", "optimal_inaccurate", "user_limit"), out
+    assert dt < 5.0, dt
 
 
 # -- 3. numbers ----------------------------------------------------------------------------------
