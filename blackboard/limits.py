@@ -58,13 +58,24 @@ SQL_MAX_LENGTH                  16,384       characters of one ``sql()`` query
 SQL_MAX_LIKE_PATTERN            1,000        bytes of a LIKE or GLOB pattern in ``sql()``
 ==============================  ===========  ==============================================
 
-Why these numbers. Magnitudes: HiGHS takes 1e20 as infinity and works with absolute
-tolerances near 1e-9, OSQP is slower to converge with badly scaled data; time points are
-seconds since the Unix epoch (about 1.8e9), well inside 1e12, and a coefficient range of
-1e-6..1e6 leaves float64 nine digits beyond the solvers' tolerance. Sizes: parsing and
-checking a constraint at the expression limits takes a few milliseconds; an LP over
-MAX_COMPONENT_TERMS terms about 5-15 ms; a temporal check (a Dijkstra search over the
-network) at MAX_CONSTRAINTS about 30 ms at worst.
+Why these numbers.
+
+*Magnitudes.* HiGHS takes 1e20 as infinity (a fact of 1e300 became a free variable and
+then an IndexError) and works with absolute tolerances near 1e-9; with coefficients
+spread over 1e-6..1e6 about 2% of random writes in a badly mixed component left HiGHS
+undecided, with 1e-4..1e4 about 0.3% (those are refused as SolverFailed, nothing changed).
+Time points are seconds since the Unix epoch (about 1.8e9), well inside 1e12. Soft
+weights: solve() removes its regularisation's bias on rows within about 1e-5 |x| / weight
+of holding, so weights far below 1e-3 were treated as hard; 1e308 overflowed the QP.
+
+*Sizes*, measured at the limits on the shared 2-core machine these tests run on (wall
+time; CPU time is often half of it there): parsing the largest accepted constraint
+(2,048 tokens, 256 keys) 7 ms, constraining it 12 ms; a 179 KiB expression is refused in
+3 ms; bounds() in a full component (1,936 terms, two LPs) 11 ms; a write refused in a full
+component, conflict search included, 160 ms (the worst case, from CONFLICT_WORK_BUDGET); a
+temporal refusal over a 10,000-constraint chain 50 ms and windows() over it 30 ms; a
+wildcard query over 10,000 keys of 39 chunks 20-30 ms; solve() near MAX_SOLVE_TERMS up to
+QP_TIME_LIMIT plus about 0.3 s; sql() is answered or refused within SQL_TIME_LIMIT + 0.1 s.
 """
 from __future__ import annotations
 

@@ -585,12 +585,16 @@ class _SqlHelper:
             self.ready = True
 
     def _start(self) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, "-I", "-S", _SQLWORKER, self.uri, str(SQL_MAX_ANSWER_BYTES), str(SQL_MAX_LIKE_PATTERN),
-             str(BUSY_TIMEOUT_MS)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, bufsize=0, close_fds=True,
-        )
         self.ready = False
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-I", "-S", _SQLWORKER, self.uri, str(SQL_MAX_ANSWER_BYTES),
+                 str(SQL_MAX_LIKE_PATTERN), str(BUSY_TIMEOUT_MS)],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, bufsize=0, close_fds=True,
+            )
+        except OSError as exc:
+            self.proc = None
+            raise Refused("failed", f"cannot start the sql() helper process ({sys.executable}): {exc}") from None
 
     def _read(self, deadline: float) -> Any | None:
         """One frame from the helper, or None at the deadline or if it exited."""
@@ -626,7 +630,7 @@ class _SqlHelper:
                     if f is not None:
                         f.close()
         if restart:  # the next query finds it started (Python's start-up overlaps the wait)
-            with contextlib.suppress(OSError):
+            with contextlib.suppress(Refused):
                 self._start()
 
     def close(self) -> None:
