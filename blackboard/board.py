@@ -267,7 +267,7 @@ def _solver_guard(what: str) -> Iterator[None]:
 def _str_arg(name: str, value: Any) -> str:
     """``value`` if it is a string, else :class:`InvalidArgument` (a dict as a key must
     not reach a dict lookup or SQLite as an 'internal' error)."""
-    if type(value) is not str and not isinstance(value, str):
+    if not isinstance(value, str):
         raise InvalidArgument(f"{name} must be a string, not {type(value).__name__} {short(value)}")
     return value
 

@@ -275,7 +275,7 @@ def test_refusal_in_a_large_component_is_bounded(bb: Blackboard) -> None:
     e = refused(lambda: bb.set("w.v7", 1e6), Inconsistent, within=5.0)
     assert any(c.get("proposed") for c in e.conflict)
     assert len(str(e)) < 10_000  # the sentence names the first items only
-    assert bb.get("w.v7") if "w.v7" in bb.snapshot() else True
+    assert "w.v7" not in bb.snapshot()  # nothing changed
     still_works(bb)
 
 
