@@ -16,13 +16,16 @@ from __future__ import annotations
 import array
 import itertools
 import operator
+import re
 import struct
 import sys
+import threading
 from collections.abc import Mapping
 from math import prod
 from typing import Any, Sequence
 
 from modules.errors import DataError
+from modules.format_limits import EMPTY_LISTS_FREE
 
 __all__ = [
     "Codec",
@@ -44,6 +47,8 @@ __all__ = [
     "flatten_checked",
     "build_fast",
     "Reject",
+    "BUDGET",
+    "empty_lists",
 ]
 
 #: struct code, low, high of every integer primitive
@@ -108,13 +113,14 @@ class Codec:
     invalid (it contains a boolean or an enum).
     """
 
-    __slots__ = ("text", "fixed_size", "min_size", "constrained")
+    __slots__ = ("text", "fixed_size", "min_size", "constrained", "cols")
 
     def __init__(self, text: str, fixed_size: int | None, min_size: int, constrained: bool) -> None:
         self.text = text
         self.fixed_size = fixed_size
         self.min_size = min_size
         self.constrained = constrained
+        self.cols: Any = None  # see _columns
 
     def enc(self, value: Any, out: bytearray) -> None:
         """Append the encoding of ``value`` to ``out``; DataError if it does not fit."""
@@ -123,6 +129,11 @@ class Codec:
     def dec(self, data: bytes, pos: int) -> tuple[Any, int]:
         """Decode one value at ``pos``; return it and the offset after it."""
         raise NotImplementedError
+
+    def skip(self, data: bytes, pos: int) -> int:
+        """Check one value at ``pos`` as ``dec`` does (the same errors), building as
+        little as it can; return the offset after it."""
+        return self.dec(data, pos)[1]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.text!r})"
@@ -350,7 +361,7 @@ class StructField:
 class StructCodec(Codec):
     """{a, b} (tuple/list value, decoded as tuple) or {x: a, y: b} (dict value)."""
 
-    __slots__ = ("fields", "named", "names")
+    __slots__ = ("fields", "named", "names", "length_fields")
 
     def __init__(self, text: str, fields: Sequence[StructField], named: bool) -> None:
         sizes = [f.codec.fixed_size for f in fields]
@@ -360,6 +371,7 @@ class StructCodec(Codec):
         self.fields = tuple(fields)
         self.named = named
         self.names = tuple(f.name for f in fields) if named else ()
+        self.length_fields = frozenset(j for f in fields if f.dims is not None for j in f.dims)
 
     def _values(self, value: Any) -> Sequence[Any]:
         """The field values of ``value`` in field order, after checking its shape."""
@@ -410,6 +422,22 @@ class StructCodec(Codec):
             return dict(zip(self.names, values)), pos
         return tuple(values), pos
 
+    def skip(self, data: bytes, pos: int) -> int:
+        values: list[Any] = [None] * len(self.fields)  # the length fields only
+        lengths = self.length_fields
+        for i, field in enumerate(self.fields):
+            try:
+                if field.dims is not None:
+                    pos = field.codec.skip_dims(  # type: ignore[attr-defined]
+                        data, pos, [values[j] for j in field.dims], field.dim_labels)
+                elif i in lengths:
+                    values[i], pos = field.codec.dec(data, pos)
+                else:
+                    pos = field.codec.skip(data, pos)
+            except DataError as e:
+                raise DataError(f"field {field.label} of {_short(self.text)}: {e}") from None
+        return pos
+
 
 def _index_text(flat_index: int, dims: Sequence[int]) -> str:
     """'[1][2]' for the element at ``flat_index`` of a row-major array."""
@@ -445,19 +473,44 @@ def flatten_checked(value: Any, dims: Sequence[int], text: str) -> list[Any]:
     return flat
 
 
-MAX_NESTED_LISTS = 1 << 20  # a decoded array may not describe more (empty) lists than this
+def empty_lists(dims: Sequence[int]) -> int:
+    """The lists a variable array of shape ``dims`` with no element builds: itself,
+    and the rows up to the first zero length. (5, 0) -> 6, (0, 5) -> 1, (2, 3, 0) -> 9."""
+    lists = level = 1
+    for d in dims[:-1]:
+        level *= d
+        if not level:
+            break
+        lists += level
+    return lists
+
+
+class _Budget(threading.local):
+    """How many more lists without elements the decode running in this thread may
+    build (EMPTY_LISTS_FREE + 1 per byte of its data): they cost no input bytes,
+    so without a budget 16 bytes could ask for 2**64 of them."""
+
+    left = 1 << 62
+
+
+BUDGET = _Budget()
+
+
+def spend_empty_lists(dims: Sequence[int]) -> None:
+    """Charge the lists of an empty variable array of shape ``dims`` to BUDGET."""
+    lists = empty_lists(dims)
+    left = BUDGET.left - lists
+    if left < 0:
+        raise DataError(
+            f"array dimensions {tuple(dims)} describe {lists} nested lists without elements, more "
+            f"than this decode may still build (at most {EMPTY_LISTS_FREE} + 1 per byte of data: "
+            "EMPTY_LISTS_FREE)")
+    BUDGET.left = left
 
 
 def nest(items: Sequence[Any], dims: Sequence[int]) -> list[Any]:
-    """Row-major ``items`` as nested lists of shape ``dims`` (dimensions may be 0).
-
-    Dimensions like (2**64 - 1, 0) hold no element, so no byte bounds them: refuse any
-    shape that would build more than MAX_NESTED_LISTS lists."""
-    outer = 1
-    for d in dims[:-1]:
-        outer *= d
-        if outer > MAX_NESTED_LISTS:
-            raise DataError(f"array dimensions {tuple(dims)} describe more than {MAX_NESTED_LISTS} nested lists")
+    """Row-major ``items`` as nested lists of shape ``dims`` (dimensions may be 0;
+    the caller charged the lists of an empty shape to BUDGET)."""
     if len(dims) == 1:
         return list(items)
     step = prod(dims[1:])
@@ -485,6 +538,9 @@ class FixedArrayCodec(Codec):
         items, pos = _dec_elements(self.elem, self.count, self.dims, self.text, data, pos)
         return nest(items, self.dims), pos
 
+    def skip(self, data: bytes, pos: int) -> int:
+        return _dec_elements(self.elem, self.count, self.dims, self.text, data, pos, False)[1]
+
 
 def _enc_elements(elem: Codec, items: Sequence[Any], dims: Sequence[int], text: str, out: bytearray) -> None:
     for i, item in enumerate(items):
@@ -495,16 +551,101 @@ def _enc_elements(elem: Codec, items: Sequence[Any], dims: Sequence[int], text: 
 
 
 def _dec_elements(
-    elem: Codec, count: int, dims: Sequence[int], text: str, data: bytes, pos: int
+    elem: Codec, count: int, dims: Sequence[int], text: str, data: bytes, pos: int, build: bool = True
 ) -> tuple[list[Any], int]:
+    """The ``count`` elements at ``pos`` (``build`` False: only checked, no list).
+
+    Many fixed-size elements are checked at once, at C speed: their booleans and
+    enums column by column (so that 16 MiB of bad data is refused as quickly as
+    good data is accepted), leaf elements also read at once."""
+    size = elem.fixed_size
+    if count > 16 and size is not None and pos + count * size <= len(data) and _items(elem, {}) <= _FLAT_ITEMS:
+        if elem.constrained:
+            bad = _first_bad(elem, data, pos, count)
+            if bad is not None:
+                try:
+                    elem.dec(data, pos + bad * size)
+                except DataError as e:
+                    raise DataError(f"element {_index_text(bad, dims)} of {_short(text)}: {e}") from None
+                raise AssertionError(f"element {bad} of {text} is valid")  # pragma: no cover
+        if not build:
+            return [], pos + count * size
+        if elem.__class__ in _BULK:
+            return _bulk_values(elem, data, pos, count), pos + count * size
     items = []
     for i in range(count):
         try:
-            item, pos = elem.dec(data, pos)
+            if build:
+                item, pos = elem.dec(data, pos)
+                items.append(item)
+            else:
+                pos = elem.skip(data, pos)
         except DataError as e:
             raise DataError(f"element {_index_text(i, dims)} of {_short(text)}: {e}") from None
-        items.append(item)
     return items, pos
+
+
+_BOOLEANS = (False, True)
+_CHARS = tuple(chr(i) for i in range(256))
+_NOT_01 = re.compile(rb"[^\x00\x01]")
+
+
+def _bulk_values(elem: Codec, data: bytes, pos: int, count: int) -> list[Any]:
+    """``count`` valid leaf elements at ``pos``, read at once."""
+    kind = elem.__class__
+    if kind is BoolCodec:
+        return list(map(_BOOLEANS.__getitem__, data[pos : pos + count]))
+    if kind is CharCodec:
+        return list(map(_CHARS.__getitem__, data[pos : pos + count]))
+    if kind is EnumCodec:
+        return list(map(elem.labels.__getitem__, _READERS["I"](data, pos, count)))  # type: ignore[attr-defined]
+    return _READERS[elem.code](data, pos, count)  # type: ignore[attr-defined,no-any-return]
+
+
+def _columns(codec: Codec) -> tuple[tuple[int, int, int, int], ...]:
+    """(item index, byte offset, largest valid value, width) of every boolean (width 1)
+    and enum (width 4) of fixed-size ``codec``, computed once."""
+    cols = codec.cols
+    if cols is None:
+        found: list[tuple[int, int, int, int]] = []
+        _constrained_items(codec, 0, 0, found)
+        codec.cols = cols = tuple(found)
+    return cols  # type: ignore[no-any-return]
+
+
+def _first_bad(elem: Codec, data: bytes, pos: int, count: int) -> int | None:
+    """The index of the first of ``count`` fixed-size elements at ``pos`` with a bad
+    boolean or enum, or None. Column by column, each at C speed."""
+    size = elem.fixed_size
+    end = pos + count * size  # type: ignore[operator]
+    first: int | None = None
+    for _, byte, top, width in _columns(elem):
+        if width == 1:
+            m = _NOT_01.search(data[pos + byte : end : size])
+            at = m.start() if m else None
+        else:
+            raw = bytearray(4 * count)
+            for j in range(4):
+                raw[j::4] = data[pos + byte + j : end : size]
+            values = array.array("I")
+            values.frombytes(raw)
+            if not _LITTLE_ENDIAN:
+                values.byteswap()
+            at = _first_above(values, top)
+        if at is not None and (first is None or at < first):
+            first = at
+    return first
+
+
+def _first_above(values: Any, top: int) -> int | None:
+    """The index of the first of ``values`` above ``top``, or None (C speed, mostly)."""
+    for start in range(0, len(values), 4096):
+        chunk = values[start : start + 4096]
+        if max(chunk) > top:
+            for i, x in enumerate(chunk):
+                if x > top:
+                    return start + i
+    return None
 
 
 class VarArrayCodec(Codec):
@@ -545,8 +686,20 @@ class VarArrayCodec(Codec):
         need = count * self.elem.min_size
         if need > len(data) - pos:
             raise _truncated(f"{_short(self.text)} of {count} elements", need, data, pos)
+        if not count:
+            spend_empty_lists(dims)
         items, pos = _dec_elements(self.elem, count, dims, self.text, data, pos)
         return nest(items, dims), pos
+
+    def skip_dims(self, data: bytes, pos: int, lengths: Sequence[Any], labels: Sequence[str]) -> int:
+        dims = self._dims(lengths, labels)
+        count = prod(dims)
+        need = count * self.elem.min_size
+        if need > len(data) - pos:
+            raise _truncated(f"{_short(self.text)} of {count} elements", need, data, pos)
+        if not count:
+            spend_empty_lists(dims)
+        return _dec_elements(self.elem, count, dims, self.text, data, pos, False)[1]
 
 
 class PointerCodec(Codec):
@@ -581,6 +734,19 @@ class PointerCodec(Codec):
         except DataError as e:
             raise DataError(f"pointee of {_short(self.text)}: {e}") from None
 
+    def skip(self, data: bytes, pos: int) -> int:
+        if pos >= len(data):
+            raise _truncated("pointer flag", 1, data, pos)
+        flag = data[pos]
+        if flag == 0:
+            return pos + 1
+        if flag != 1:
+            raise DataError(f"invalid pointer flag 0x{flag:02x} at offset {pos} (must be 0 or 1)")
+        try:
+            return self.target.skip(data, pos + 1)
+        except DataError as e:
+            raise DataError(f"pointee of {_short(self.text)}: {e}") from None
+
 
 class Forward(Codec):
     """A recursive use of named format ``text`` (always under a pointer); its
@@ -597,6 +763,9 @@ class Forward(Codec):
 
     def dec(self, data: bytes, pos: int) -> tuple[Any, int]:
         return self.target.dec(data, pos)  # type: ignore[union-attr]
+
+    def skip(self, data: bytes, pos: int) -> int:
+        return self.target.skip(data, pos)  # type: ignore[union-attr]
 
 
 # ============================================================================= fast path
@@ -624,6 +793,10 @@ class TooBig(Exception):
 
 _MAX_LINES = 5000  # generated lines per format
 _MAX_CHARS = 1 << 16  # struct format characters per inline run
+_RUN_CODES = 2048  # struct codes (items, or "<n>d" runs) of one generated Struct
+_INLINE_ITEMS = 256  # a longer fixed array of numbers is read whole (array module), not unpacked
+_FLAT_ITEMS = 4096  # a fixed-size value of at most this many items is unpacked flat, at once
+_SEQ_CODES = 1024  # struct codes of one Struct that packs/unpacks repeated multi-item elements
 
 _LITTLE_ENDIAN = sys.byteorder == "little"
 
@@ -637,7 +810,9 @@ class _StructCache(dict):  # type: ignore[type-arg]
 
     def __missing__(self, key: tuple[str, int]) -> Any:
         chars, n = key
-        fn = getattr(struct.Struct("<" + chars * n), self.method)
+        # one item: a single struct code "<nd" however large n is; several: n copies,
+        # which callers keep to _SEQ_CODES codes (_pack_seq, _unpack_seq)
+        fn = getattr(struct.Struct(f"<{n}{chars}" if len(chars) == 1 else "<" + chars * n), self.method)
         if len(self) >= 512:
             self.clear()
         self[key] = fn
@@ -678,6 +853,101 @@ def _fast_flatten(value: Any, dims: tuple[Any, ...]) -> Any:
 
 _PACK_N = _StructCache("pack")
 _UNPACK_N = _StructCache("unpack_from")
+_READERS = {code: _array_reader(code, struct.calcsize("<" + code)) for code in "bBhHiIqQfd"}
+_BULK = frozenset({IntCodec, FloatCodec, BoolCodec, CharCodec, EnumCodec})
+
+
+def _codes(chars: str) -> int:
+    """The struct codes of format ``chars`` ("i200d?" has 3)."""
+    return sum(1 for c in chars if not c.isdigit())
+
+
+def _pack_seq(chars: str, n: int, args: Any) -> bytes:
+    """Pack ``n`` repetitions of ``chars`` from the flat iterable ``args``, with
+    Structs of at most _SEQ_CODES codes (a Struct costs memory per code)."""
+    if len(chars) == 1 or len(chars) * n <= _SEQ_CODES:
+        return _PACK_N[chars, n](*args)  # type: ignore[no-any-return]
+    if args.__class__ is not list and args.__class__ is not tuple:
+        args = list(args)
+    k = len(chars)
+    if len(args) != n * k:
+        raise Reject
+    per = max(1, _SEQ_CODES // k)  # elements per chunk
+    pack = _PACK_N[chars, per]
+    full = n - n % per
+    parts = [pack(*args[i : i + per * k]) for i in range(0, full * k, per * k)]
+    if full < n:
+        parts.append(_PACK_N[chars, n - full](*args[full * k :]))
+    return b"".join(parts)
+
+
+def _unpack_seq(chars: str, n: int, data: bytes, pos: int) -> Any:
+    """The flat items of ``n`` repetitions of ``chars`` at ``pos`` (see _pack_seq)."""
+    if len(chars) == 1 or len(chars) * n <= _SEQ_CODES:
+        return _UNPACK_N[chars, n](data, pos)
+    per = max(1, _SEQ_CODES // len(chars))
+    unpack = _UNPACK_N[chars, per]
+    step = unpack.__self__.size
+    full = n - n % per
+    out: list[Any] = []
+    for at in range(pos, pos + (full // per) * step, step):
+        out += unpack(data, at)
+    if full < n:
+        out += _UNPACK_N[chars, n - full](data, pos + (full // per) * step)
+    return out
+
+
+def _constrained_items(codec: Codec, at: int, byte: int, out: list[tuple[int, int, int, int]]) -> tuple[int, int]:
+    """Append (item index, byte offset, largest valid value, width) of each boolean
+    (width 1) and enum (width 4) item of a fixed-size ``codec`` whose flat items start
+    at index ``at`` and byte ``byte``; return the index and byte after it."""
+    if isinstance(codec, StructCodec):
+        for f in codec.fields:
+            at, byte = _constrained_items(f.codec, at, byte, out)
+        return at, byte
+    if isinstance(codec, FixedArrayCodec):
+        if not codec.elem.constrained:  # no need to go through its elements
+            return at + codec.count * _items(codec.elem, {}), byte + codec.fixed_size  # type: ignore[operator]
+        for _ in range(codec.count):
+            at, byte = _constrained_items(codec.elem, at, byte, out)
+        return at, byte
+    if isinstance(codec, BoolCodec):
+        out.append((at, byte, 1, 1))
+    elif isinstance(codec, EnumCodec):
+        out.append((at, byte, len(codec.labels) - 1, 4))
+    return at + 1, byte + codec.fixed_size  # type: ignore[operator]
+
+
+def _check_columns(items: Sequence[int], width: int, columns: Sequence[tuple[int, int, int, int]]) -> None:
+    """Reject unless every item at ``index + k * width`` is at most its largest valid value."""
+    for index, _, top, _ in columns:
+        column = items[index::width]
+        if column and max(column) > top:
+            raise Reject
+
+
+def _check_booleans(data: bytes, pos: int, n: int, size: int, columns: Sequence[tuple[int, int, int, int]]) -> None:
+    """Reject unless the boolean bytes of ``n`` elements of ``size`` bytes at ``pos``
+    (at the byte offsets of ``columns``) are all 0 or 1: strided slices, no numbers built."""
+    end = pos + n * size
+    for _, byte, _, _ in columns:
+        if data[pos + byte : end : size].translate(None, b"\x00\x01"):
+            raise Reject
+
+
+def _items(codec: Codec, memo: dict[int, int]) -> int:
+    """How many struct items a fixed-size ``codec`` unpacks to."""
+    key = id(codec)
+    got = memo.get(key)
+    if got is None:
+        if isinstance(codec, StructCodec):
+            got = sum(_items(f.codec, memo) for f in codec.fields)
+        elif isinstance(codec, FixedArrayCodec):
+            got = codec.count * _items(codec.elem, memo)
+        else:
+            got = 1
+        memo[key] = got
+    return got
 _NUMBER_CODECS = (IntCodec, FloatCodec)
 _LEAF_CODECS = (IntCodec, FloatCodec, CharCodec, BoolCodec, EnumCodec)
 
@@ -694,7 +964,14 @@ _BASE_NAMESPACE: dict[str, Any] = {
     "_nest": nest,
     "_VP": _PACK_N,
     "_VU": _UNPACK_N,
-    **{f"_R{code}": _array_reader(code, struct.calcsize("<" + code)) for code in "bBhHiIqQfd"},
+    "_VPS": _pack_seq,
+    "_VUS": _unpack_seq,
+    "_EF": EMPTY_LISTS_FREE,
+    "_01": b"\x00\x01",
+    "_CK": _check_columns,
+    "_CB": _check_booleans,
+    "_EL": empty_lists,
+    **{f"_R{code}": reader for code, reader in _READERS.items()},
 }
 
 
@@ -714,8 +991,33 @@ class _Gen:
         self.ns: dict[str, Any] = dict(_BASE_NAMESPACE)
         self.sources: list[str] = []
         self.lines = 0
+        self.emitted = 0  # statements emitted so far (stops runaway generation early)
         self.counter = 0
         self.memo: dict[tuple[Any, ...], Any] = {}
+        self.item_counts: dict[int, int] = {}
+
+    def emit_line(self) -> None:
+        self.emitted += 1
+        if self.emitted > 2 * _MAX_LINES:
+            raise TooBig
+
+    def columns(self, codec: Codec) -> str:
+        """A constant: the (item index, byte offset, largest valid value) of every
+        boolean and enum item of small fixed-size ``codec`` (see _check_columns)."""
+        key = ("K", id(codec))
+        if key not in self.memo:
+            self.memo[key] = name = self.name("K")
+            self.ns[name] = _columns(codec)
+        return self.memo[key]  # type: ignore[no-any-return]
+
+    def only_booleans(self, codec: Codec) -> bool:
+        """True when the constrained items of small ``codec`` are all booleans."""
+        name = self.columns(codec)
+        return all(width == 1 for _, _, _, width in self.ns[name])
+
+    def small(self, codec: Codec) -> bool:
+        """True for a fixed-size codec of at most _FLAT_ITEMS items (unpacked flat)."""
+        return codec.fixed_size is not None and _items(codec, self.item_counts) <= _FLAT_ITEMS
 
     def name(self, prefix: str) -> str:
         self.counter += 1
@@ -799,7 +1101,7 @@ class _Gen:
             expr = d.value(codec)
             d.flush()
             tail = "    return p" if check else f"    return {expr}, p"
-            self.add([f"def {fn}(b, p):", "    L = len(b)", *d.lines, tail])
+            self.add([f"def {fn}(b, p, E):", "    L = len(b)", *d.lines, tail])
         return self.memo[key]  # type: ignore[no-any-return]
 
 
@@ -818,11 +1120,21 @@ class _Enc:
         self.lines: list[str] = []
         self.indent = 1
         self.pending: list[tuple[str, str]] = []
+        self.pending_codes = 0
         self.numbers: list[str] = []  # pending number variables still to check for bools
         self.parts: list[str] | None = [] if straight else None
 
     def line(self, text: str) -> None:
+        self.g.emit_line()
         self.lines.append("    " * self.indent + text)
+
+    def pend(self, chars: str, expr: str, codes: int = 1) -> None:
+        """Add a fixed-size item to the pending pack call (packing what is pending
+        first if the call would get more than _RUN_CODES codes)."""
+        if self.pending_codes + codes > _RUN_CODES and self.pending and not self.flat:
+            self.flush()
+        self.pending.append((chars, expr))
+        self.pending_codes += codes
 
     def put(self, expr: str) -> None:
         """Output the bytes object ``expr`` (after everything pending)."""
@@ -861,6 +1173,7 @@ class _Enc:
                 raise TooBig
             call = self.pack_call()
             self.pending = []
+            self.pending_codes = 0
             self._put(call)
 
     def result(self) -> str:
@@ -872,33 +1185,34 @@ class _Enc:
         return "b''.join((" + ", ".join(self.parts) + ",))"
 
     def chunk(self, chars: str, arg: str, count: int | None, seq: str) -> None:
-        """``count`` fixed items of ``chars`` (None: ``len(seq)`` items) from star-arg ``arg``."""
-        total = len(chars) * (count or 0)
-        if count is not None and total <= _MAX_CHARS:
-            self.pending.append((f"{count}{chars}" if len(chars) == 1 else chars * count, arg))
+        """``count`` fixed items of ``chars`` (None: ``len(seq)`` items) from the
+        flat iterable ``arg``."""
+        codes = 1 if len(chars) == 1 else _codes(chars) * (count or 0)
+        if count is not None and codes <= _RUN_CODES:
+            self.pend(f"{count}{chars}" if len(chars) == 1 else chars * count, f"*{arg}", codes)
         elif self.flat:
             raise TooBig
         else:
             n = str(count) if count is not None else f"len({seq})"
-            self.put(f"_VP[{chars!r}, {n}]({arg})")
+            self.put(f"_VPS({chars!r}, {n}, {arg})")
 
     def emit(self, c: Codec, x: str) -> None:
         """Statements encoding the value in variable ``x`` with codec ``c``."""
         if isinstance(c, _NUMBER_CODECS):
             self.numbers.append(x)
-            self.pending.append((c.code, x))
+            self.pend(c.code, x)
         elif isinstance(c, BoolCodec):
             self.line(f"if {x} is not True and {x} is not False: raise _F")
-            self.pending.append(("?", x))
+            self.pend("?", x)
         elif isinstance(c, CharCodec):
-            self.pending.append(("B", f"_CH[{x}]"))
+            self.pend("B", f"_CH[{x}]")
         elif isinstance(c, EnumCodec):
-            self.pending.append(("I", f"{self.g.enum_index(c)}[{x}]"))
+            self.pend("I", f"{self.g.enum_index(c)}[{x}]")
         elif isinstance(c, StringCodec):
             s = self.g.name("s")
             self.line(f"if {x}.__class__ is not str: raise _F")
             self.line(f"{s} = {x}.encode()")
-            self.pending.append(("I", f"len({s})"))
+            self.pend("I", f"len({s})")
             self.put(s)
         elif isinstance(c, StructCodec):
             self.struct(c, x)
@@ -917,7 +1231,7 @@ class _Enc:
             self.line("    _a(b'\\x00')")
             self.line("else:")
             self.indent += 1
-            self.pending.append(("B", "1"))
+            self.pend("B", "1")
             self.emit(c.target, x)
             self.flush()
             self.indent -= 1
@@ -956,17 +1270,17 @@ class _Enc:
         """The elements in sequence ``items``: ``count`` of them, or len(items)."""
         if isinstance(elem, _NUMBER_CODECS):
             self.line(f"if not _NB(map(_type, {items})): raise _F")
-            self.chunk(elem.code, f"*{items}", count, items)
+            self.chunk(elem.code, items, count, items)
         elif isinstance(elem, BoolCodec):
             self.line(f"if not _AB(map(_type, {items})): raise _F")
-            self.chunk("?", f"*{items}", count, items)
+            self.chunk("?", items, count, items)
         elif isinstance(elem, CharCodec):
-            self.chunk("B", f"*map(_CH.__getitem__, {items})", count, items)
+            self.chunk("B", f"map(_CH.__getitem__, {items})", count, items)
         elif isinstance(elem, EnumCodec):
-            self.chunk("I", f"*map({self.g.enum_index(elem)}.__getitem__, {items})", count, items)
-        elif elem.fixed_size is not None:
+            self.chunk("I", f"map({self.g.enum_index(elem)}.__getitem__, {items})", count, items)
+        elif self.g.small(elem):
             fn, chars = self.g.flat_encoder(elem)
-            self.chunk(chars, f"*_chain(map({fn}, {items}))", count, items)
+            self.chunk(chars, f"_chain(map({fn}, {items}))", count, items)
         else:
             self.list_mode()
             e = self.g.name("e")
@@ -994,19 +1308,25 @@ class _Dec:
         self.run_var = flat[0] if flat else ""
         self.run_n = 0
         self.run_size = 0
+        self.run_codes = 0
         self.post: list[str] = []
 
     def line(self, text: str) -> None:
+        self.g.emit_line()
         self.lines.append("    " * self.indent + text)
 
-    def leaf(self, chars: str, n: int, size: int) -> tuple[str, str]:
-        """Add ``n`` items to the run; return (tuple name, index expression of the first)."""
+    def leaf(self, chars: str, n: int, size: int, codes: int = 1) -> tuple[str, str]:
+        """Add ``n`` items to the run; return (tuple name, index expression of the first).
+        A run grows to _RUN_CODES struct codes at most: then it is read and a new one starts."""
+        if not self.flat and self.run and self.run_codes + codes > _RUN_CODES:
+            self.flush()
         if not self.flat and not self.run:
             self.run_var = self.g.name("t")
         i = self.run_n
         self.run.append(chars)
         self.run_n += n
         self.run_size += size
+        self.run_codes += codes
         if self.flat and self.flat[1]:
             return self.run_var, f"{self.flat[1]} + {i}"
         return self.run_var, str(i)
@@ -1021,7 +1341,7 @@ class _Dec:
             self.line(f"p += {self.run_size}")
             for text in self.post:
                 self.line(text)
-            self.run, self.run_n, self.run_size, self.post = [], 0, 0, []
+            self.run, self.run_n, self.run_size, self.run_codes, self.post = [], 0, 0, 0, []
 
     def value(self, c: Codec) -> str:
         """Statements decoding one ``c`` value; returns an expression for it
@@ -1081,7 +1401,7 @@ class _Dec:
             self.flush()
             fn = self.g.named_decoder(c.target, self.check)  # type: ignore[arg-type]
             v = self.g.name("v")
-            self.line(f"p = {fn}(b, p)" if self.check else f"{v}, p = {fn}(b, p)")
+            self.line(f"p = {fn}(b, p, E)" if self.check else f"{v}, p = {fn}(b, p, E)")
             return v
         raise TypeError(f"no decoder for {c!r}")  # pragma: no cover
 
@@ -1114,6 +1434,10 @@ class _Dec:
         elem, n = c.elem, c.count
         one = len(c.dims) == 1
         if isinstance(elem, _LEAF_CODECS):
+            if not self.flat and n > _INLINE_ITEMS:
+                self.flush()
+                self.line(f"if {n * elem.fixed_size} > L - p: raise _F")  # type: ignore[operator]
+                return self._bulk(elem, str(n), repr(c.dims), one)
             code = _unpack_code(elem)
             t, i = self.leaf(f"{n}{code}", n, n * elem.fixed_size)  # type: ignore[operator]
             raw = f"{t}[{i}:{i} + {n}]"
@@ -1123,21 +1447,26 @@ class _Dec:
                     self.post.append(test)
                 return "None"
             return self._shape(self._leaf_items(elem, raw), repr(c.dims), one, False)
-        if elem.fixed_size is not None:
+        if self.g.small(elem):
             fn, chars, w = self.g.flat_decoder(elem)
-            if len(chars) * n > _MAX_CHARS:
-                raise TooBig
-            t, i = self.leaf(chars * n, n * w, n * elem.fixed_size)
-            items = f"[{fn}({t}, _o) for _o in range({i}, {i} + {n * w}, {w})]"
-            if self.check:
-                if elem.constrained:
-                    self.post.append(items)
-                return "None"
-            return self._shape(items, repr(c.dims), one, True)
+            codes = _codes(chars) * n
+            if self.flat or codes <= _RUN_CODES:
+                if len(chars) * n > _MAX_CHARS:  # pragma: no cover - flat values are small
+                    raise TooBig
+                t, i = self.leaf(chars * n, n * w, n * elem.fixed_size, codes)  # type: ignore[operator]
+                items = f"[{fn}({t}, _o) for _o in range({i}, {i} + {n * w}, {w})]"
+                if self.check:
+                    if elem.constrained:
+                        self.post.append(f"_CK({t}[{i}:{i} + {n * w}], {w}, {self.g.columns(elem)})")
+                    return "None"
+                return self._shape(items, repr(c.dims), one, True)
+            self.flush()
+            self.line(f"if {n * elem.fixed_size} > L - p: raise _F")  # type: ignore[operator]
+            return self._sequence(elem, str(n), repr(c.dims), one)
         return self._loop(elem, str(n), repr(c.dims), one)
 
     def _loop(self, elem: Codec, count: str, dims: str, one: bool) -> str:
-        """Decode ``count`` variable-size elements one by one."""
+        """Decode ``count`` elements one by one."""
         self.flush()
         lst = self.g.name("a")
         if not self.check:
@@ -1151,6 +1480,46 @@ class _Dec:
         self.indent -= 1
         return self._shape(lst, dims, one, True)
 
+    def _bulk(self, elem: Codec, n: str, shape: str, one: bool) -> str:
+        """``n`` leaf elements read whole at ``p`` (bounds already checked)."""
+        out = self.g.name("a")
+        size = elem.fixed_size
+        if isinstance(elem, _NUMBER_CODECS):
+            raw = f"_R{elem.code}(b, p, {n})"
+        elif isinstance(elem, EnumCodec):
+            raw = f"_RI(b, p, {n})"
+        else:
+            raw = f"b[p:p + {n}]"
+        if self.check:
+            if isinstance(elem, BoolCodec):  # any byte but 0 and 1 left after deleting them
+                self.line(f"if b[p:p + {n}].translate(None, _01): raise _F")
+            else:
+                test = self._leaf_check(elem, raw, nonempty=n)
+                if test:
+                    self.line(test)
+        else:  # the readers of numbers return lists already
+            is_list = isinstance(elem, _NUMBER_CODECS)
+            self.line(f"{out} = {self._shape(self._leaf_items(elem, raw), shape, one, is_list)}")
+        self.line(f"p += {n} * {size}")
+        return out
+
+    def _sequence(self, elem: Codec, n: str, shape: str, one: bool) -> str:
+        """``n`` small fixed-size elements unpacked at ``p`` (bounds already checked)."""
+        out = self.g.name("a")
+        fn, chars, w = self.g.flat_decoder(elem)
+        if self.check and elem.constrained and self.g.only_booleans(elem):
+            self.line(f"_CB(b, p, {n}, {elem.fixed_size}, {self.g.columns(elem)})")
+        elif not self.check or elem.constrained:
+            tt = self.g.name("t")
+            self.line(f"{tt} = _VUS({chars!r}, {n}, b, p)")
+            if self.check:
+                self.line(f"_CK({tt}, {w}, {self.g.columns(elem)})")
+            else:
+                items = f"[{fn}({tt}, _o) for _o in range(0, {n} * {w}, {w})]"
+                self.line(f"{out} = {self._shape(items, shape, one, True)}")
+        self.line(f"p += {n} * {elem.fixed_size}")
+        return out
+
     def var_array(self, elem: Codec, dims: list[str]) -> str:
         """A variable array whose dimensions are the expressions ``dims``."""
         n = self.g.name("n")
@@ -1160,38 +1529,17 @@ class _Dec:
             self.line(f"if {n} < 0 or {n} * {elem.min_size} > L - p: raise _F")
         else:
             self.line(f"if {' or '.join(f'{d} < 0' for d in dims)}: raise _F")
-            # no byte bounds the empty lists of (2**24, 0): the same limit as nest() (K1)
-            self.line(f"if {' * '.join(dims[:-1])} > {MAX_NESTED_LISTS}: raise _F")
             self.line(f"{n} = {' * '.join(dims)}")
             self.line(f"if {n} * {elem.min_size} > L - p: raise _F")
+        # no byte bounds the lists of an empty array, (2**64 - 1, 0): charge them to E
+        self.line(f"if not {n}:")
+        self.line("    E[0] -= " + ("1" if one else f"_EL(({', '.join(dims)},))"))
+        self.line("    if E[0] < 0: raise _F")
         shape = f"({', '.join(dims)},)"
-        out = self.g.name("a")
         if isinstance(elem, _LEAF_CODECS):
-            size = elem.fixed_size
-            if isinstance(elem, _NUMBER_CODECS):
-                raw = f"_R{elem.code}(b, p, {n})"
-            elif isinstance(elem, EnumCodec):
-                raw = f"_RI(b, p, {n})"
-            else:
-                raw = f"b[p:p + {n}]"
-            if self.check:
-                test = self._leaf_check(elem, raw, nonempty=n)
-                if test:
-                    self.line(test)
-            else:  # the readers of numbers return lists already
-                is_list = isinstance(elem, _NUMBER_CODECS)
-                self.line(f"{out} = {self._shape(self._leaf_items(elem, raw), shape, one, is_list)}")
-            self.line(f"p += {n} * {size}")
-            return out
-        if elem.fixed_size is not None:
-            fn, chars, w = self.g.flat_decoder(elem)
-            if not self.check or elem.constrained:
-                tt = self.g.name("t")
-                self.line(f"{tt} = _VU[{chars!r}, {n}](b, p)")
-                items = f"[{fn}({tt}, _o) for _o in range(0, {n} * {w}, {w})]"
-                self.line(f"{out} = {self._shape(items, shape, one, True)}" if not self.check else items)
-            self.line(f"p += {n} * {elem.fixed_size}")
-            return out
+            return self._bulk(elem, n, shape, one)
+        if self.g.small(elem):
+            return self._sequence(elem, n, shape, one)
         return self._loop(elem, n, shape, one)
 
 
@@ -1202,7 +1550,9 @@ def build_fast(codec: Codec) -> tuple[Any, Any, Any] | None:
     necessarily DataError) on input they do not accept."""
     try:
         return _build_fast(codec)
-    except TooBig:
+    except (TooBig, SyntaxError, RecursionError, MemoryError, OverflowError, struct.error):
+        # too large or too deeply nested for generated code (Python's compiler allows
+        # 20 nested blocks): the reference codec does all
         return None
 
 
@@ -1219,7 +1569,7 @@ def _build_fast(codec: Codec) -> tuple[Any, Any, Any]:
         body = ["    _p = []", "    _a = _p.append", *e.lines, "    return b''.join(_p)"]
     g.add(["def _encode(v):", *body])
 
-    if codec.fixed_size is not None:
+    if g.small(codec):  # fixed size, few items: one unpack of the whole value
         d = _Dec(g, check=False, flat=("t", None))
         expr = d.value(codec)
         chars = "".join(d.run)
@@ -1235,10 +1585,14 @@ def _build_fast(codec: Codec) -> tuple[Any, Any, Any]:
             g.add(["def _check(b):", f"    if len(b) != {codec.fixed_size}: raise _F"])
     else:
         for check, fn in ((False, "_decode"), (True, "_check")):
+            if check and codec.fixed_size is not None and not codec.constrained:
+                g.add(["def _check(b):", f"    if len(b) != {codec.fixed_size}: raise _F"])
+                continue
             d = _Dec(g, check=check)
             expr = d.value(codec)
             d.flush()
-            g.add([f"def {fn}(b):", "    L = len(b)", "    p = 0", *d.lines,
+            # E: how many more lists without elements this decode may build
+            g.add([f"def {fn}(b):", "    L = len(b)", "    p = 0", "    E = [L + _EF]", *d.lines,
                    "    if p != L: raise _F", f"    return {'None' if check else expr}"])
     enc, dec, chk = g.finish("_encode", "_decode", "_check")
     return enc, dec, chk

@@ -26,10 +26,19 @@ an error at its offset. Every error is a :class:`FormatError` whose
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import Union
 
 from modules.errors import FormatError
+from modules.format_limits import (
+    MAX_ARRAY_ELEMENTS,
+    MAX_DIMENSIONS,
+    MAX_FIELDS,
+    MAX_LABELS,
+    MAX_NESTING,
+    MAX_TEXT_LENGTH,
+)
 
 __all__ = [
     "PRIMITIVES",
@@ -55,14 +64,16 @@ INTEGER_PRIMITIVES: frozenset[str] = frozenset(
 )
 PRIMITIVES: frozenset[str] = INTEGER_PRIMITIVES | {"char", "float", "double", "boolean", "string"}
 
-#: Largest fixed-array dimension, and largest element count of one fixed array.
-MAX_DIMENSION = 2**31 - 1
+#: Largest element count of one fixed array (kept for old users; see modules.format_limits).
+MAX_DIMENSION = MAX_ARRAY_ELEMENTS
 
-_PUNCT = frozenset("{}[]<>*:,")
-_SPACE = frozenset(" \t\r\n")
 _IDENT_START = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz_")
 _IDENT_REST = _IDENT_START | frozenset("0123456789")
-_DIGITS = frozenset("0123456789")
+# one token after optional whitespace: punctuation, identifier, integer, or any other
+# character but whitespace (a "bad" token); only trailing whitespace would match nothing
+_TOKEN_RE = re.compile(r"[ \t\r\n]*(?:([{}\[\]<>*:,])|([A-Za-z_][A-Za-z0-9_]*)|([0-9]+)|([^ \t\r\n]))")
+_KINDS = (None, "punct", "ident", "int", "bad")
+_SPACE = " \t\r\n"
 
 
 # ----------------------------------------------------------------------------- tree
@@ -160,7 +171,7 @@ def is_identifier(name: str) -> bool:
 # ----------------------------------------------------------------------------- tokens
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class _Token:
     kind: str  # "punct", "ident", "int", "bad" (a character no token starts with), "end"
     value: str
@@ -171,31 +182,25 @@ def _tokenize(text: str) -> list[_Token]:
     """Split ``text`` into tokens. A bad character becomes a "bad" token so that
     the parser reports it only when it gets there (errors come left to right)."""
     tokens: list[_Token] = []
-    i, n = 0, len(text)
-    while i < n:
-        c = text[i]
-        if c in _SPACE:
-            i += 1
-        elif c in _PUNCT:
-            tokens.append(_Token("punct", c, i))
-            i += 1
-        elif c in _IDENT_START:
-            j = i + 1
-            while j < n and text[j] in _IDENT_REST:
-                j += 1
-            tokens.append(_Token("ident", text[i:j], i))
-            i = j
-        elif c in _DIGITS:
-            j = i + 1
-            while j < n and text[j] in _DIGITS:
-                j += 1
-            tokens.append(_Token("int", text[i:j], i))
-            i = j
-        else:
-            tokens.append(_Token("bad", c, i))
+    append = tokens.append
+    # without trailing whitespace every match starts where the last one ended (with
+    # it, each position would rescan the rest: quadratic)
+    for m in _TOKEN_RE.finditer(text.rstrip(_SPACE)):
+        group = m.lastindex
+        kind = _KINDS[group]  # type: ignore[index]
+        append(_Token(kind, m.group(group), m.start(group)))  # type: ignore[arg-type]
+        if group == 4:
             break  # nothing after a bad character matters
-    tokens.append(_Token("end", "", n))
+    end = _Token("end", "", len(text))
+    tokens += (end, end, end)  # so that looking ahead never runs off the list
     return tokens
+
+
+def _small_int(digits: str) -> int:
+    """The value of a decimal token, capped (a 10,000-digit dimension is simply too
+    large; Python refuses to convert more than 4300 digits)."""
+    digits = digits.lstrip("0") or "0"
+    return int(digits) if len(digits) <= 18 else 10**18
 
 
 def _describe(tok: _Token) -> str:
@@ -207,8 +212,22 @@ def _describe(tok: _Token) -> str:
 # ----------------------------------------------------------------------------- parser
 
 
+class _Scope:
+    """The fields of the struct being parsed, for the dimensions of its variable arrays."""
+
+    __slots__ = ("fields", "index")
+
+    def __init__(self) -> None:
+        self.fields: list[Field] = []
+        self.index: dict[str, int] = {}  # field name -> 0-based index
+
+
 class _Parser:
-    """Recursive-descent parser over the token list of one format text."""
+    """Recursive-descent parser over the token list of one format text.
+
+    ``level`` is the nesting depth of the type being parsed (see MAX_NESTING):
+    every struct, array, pointer and name counts one, so the recursion is as
+    deep as MAX_NESTING at most."""
 
     def __init__(self, text: str) -> None:
         self.text = text
@@ -218,7 +237,7 @@ class _Parser:
     # -- token helpers
 
     def peek(self, ahead: int = 0) -> _Token:
-        tok = self.tokens[min(self.i + ahead, len(self.tokens) - 1)]
+        tok = self.tokens[self.i + ahead]  # the parser stops at the first "end"
         if tok.kind == "bad":
             raise self.error(f"unexpected character {tok.value!r}", tok.pos)
         return tok
@@ -241,59 +260,79 @@ class _Parser:
     def error(self, message: str, pos: int) -> FormatError:
         return FormatError(message, self.text, pos)
 
+    def enter(self, level: int, what: str, pos: int) -> int:
+        """The level of a struct, array, pointer or name at ``level``; FormatError
+        if that is deeper than MAX_NESTING."""
+        if level > MAX_NESTING:
+            raise self.error(
+                f"{what} is nested {level} levels deep, deeper than the limit of "
+                f"{MAX_NESTING} levels (MAX_NESTING)", pos)
+        return level
+
     # -- grammar
 
     def parse(self) -> Node:
-        node = self.type(None)
+        node = self.type(None, 1)
         tok = self.peek()
         if tok.kind != "end":
             raise self.error(f"unexpected {_describe(tok)} after the end of the format", tok.pos)
         return node
 
-    def type(self, fields: list[Field] | None) -> Node:
-        """Parse one type. ``fields`` is the list of earlier fields of the
-        enclosing struct when this type is directly a struct field (the only
-        place a variable array may appear), else None."""
+    def type(self, scope: _Scope | None, level: int) -> Node:
+        """Parse one type at nesting ``level`` (1 at the top). ``scope`` holds the
+        earlier fields of the enclosing struct when this type is directly a struct
+        field (the only place a variable array may appear), else None."""
         tok = self.peek()
         if tok.kind == "ident":
-            self.next()
             if tok.value in PRIMITIVES:
+                self.next()
                 return Prim(tok.value, tok.pos)
             if tok.value == "enum":
                 raise self.error("'enum' must come right after '{'", tok.pos)
+            self.enter(level, f"name {tok.value!r}", tok.pos)
+            self.next()
             return Ref(tok.value, tok.pos)
         if tok.kind == "punct":
             if tok.value == "{":
-                return self.struct()
+                return self.struct(level)
             if tok.value == "[":
-                return self.fixed_array()
+                return self.fixed_array(level)
             if tok.value == "*":
+                self.enter(level, "a pointer", tok.pos)
                 self.next()
                 if self.is_punct("*"):
                     raise self.error(
                         "a pointer to a pointer is not allowed (None would be ambiguous)",
                         self.peek().pos,
                     )
-                return Pointer(self.type(None), tok.pos)
+                return Pointer(self.type(None, level + 1), tok.pos)
             if tok.value == "<":
-                if fields is None:
+                if scope is None:
                     raise self.error(
                         "a variable array must be directly a field of a struct", tok.pos
                     )
-                return self.var_array(fields)
+                return self.var_array(scope, level)
         raise self.error(f"expected a type, found {_describe(tok)}", tok.pos)
 
-    def struct(self) -> Struct | Enum:
-        open_tok = self.next()  # "{"
-        first = self.peek()
-        if first.kind == "ident" and first.value == "enum" and not self.is_punct(":", 1):
+    def struct(self, level: int) -> Struct | Enum:
+        open_tok = self.peek()  # "{"
+        first = self.peek(1)
+        if first.kind == "ident" and first.value == "enum" and not self.is_punct(":", 2):
+            self.next()
             return self.enum(open_tok.pos)
+        self.enter(level, "a struct", open_tok.pos)
+        self.next()
         if self.is_punct("}"):
             raise self.error("a struct needs at least one field", self.peek().pos)
-        fields: list[Field] = []
+        scope = _Scope()
+        fields = scope.fields
         named: bool | None = None
         while True:
             start = self.peek()
+            if len(fields) == MAX_FIELDS:
+                raise self.error(
+                    f"a struct with more than {MAX_FIELDS} fields: field {MAX_FIELDS + 1} exceeds "
+                    f"the limit of {MAX_FIELDS} fields per struct (MAX_FIELDS)", start.pos)
             is_named = start.kind == "ident" and self.is_punct(":", 1)
             if named is None:
                 named = is_named
@@ -304,11 +343,13 @@ class _Parser:
             name: str | None = None
             if is_named:
                 name = start.value
-                if any(f.name == name for f in fields):
+                if name in scope.index:
                     raise self.error(f"duplicate field name {name!r}", start.pos)
                 self.next()
                 self.next()  # ":"
-            ftype = self.type(fields)
+            ftype = self.type(scope, level + 1)
+            if name is not None:
+                scope.index[name] = len(fields)
             fields.append(Field(name, ftype, start.pos))
             if self.is_punct(","):
                 self.next()
@@ -319,13 +360,19 @@ class _Parser:
     def enum(self, pos: int) -> Enum:
         self.next()  # "enum"
         labels: list[str] = []
+        seen: set[str] = set()
         while True:
             tok = self.peek()
             if tok.kind != "ident":
                 raise self.error(f"expected an enum label, found {_describe(tok)}", tok.pos)
-            if tok.value in labels:
+            if len(labels) == MAX_LABELS:
+                raise self.error(
+                    f"an enum with more than {MAX_LABELS} labels: label {MAX_LABELS + 1} exceeds "
+                    f"the limit of {MAX_LABELS} labels per enum (MAX_LABELS)", tok.pos)
+            if tok.value in seen:
                 raise self.error(f"duplicate enum label {tok.value!r}", tok.pos)
             labels.append(tok.value)
+            seen.add(tok.value)
             self.next()
             if self.is_punct(","):
                 self.next()
@@ -333,9 +380,16 @@ class _Parser:
             self.expect_punct("}", "',' or '}'")
             return Enum(tuple(labels), pos)
 
-    def fixed_array(self) -> FixedArray:
-        open_tok = self.next()  # "["
-        elem = self.type(None)
+    def too_many_dimensions(self, tok: _Token) -> FormatError:
+        return self.error(
+            f"an array with more than {MAX_DIMENSIONS} dimensions: dimension {MAX_DIMENSIONS + 1} "
+            f"exceeds the limit of {MAX_DIMENSIONS} dimensions per array (MAX_DIMENSIONS)", tok.pos)
+
+    def fixed_array(self, level: int) -> FixedArray:
+        open_tok = self.peek()  # "["
+        self.enter(level, "an array", open_tok.pos)
+        self.next()
+        elem = self.type(None, level + 1)
         self.expect_punct(":", "':' and the array dimensions")
         dims: list[int] = []
         total = 1
@@ -343,14 +397,17 @@ class _Parser:
             tok = self.peek()
             if tok.kind != "int":
                 raise self.error(f"expected an array dimension, found {_describe(tok)}", tok.pos)
-            value = int(tok.value)
+            if len(dims) == MAX_DIMENSIONS:
+                raise self.too_many_dimensions(tok)
+            value = _small_int(tok.value)
             if value < 1:
                 raise self.error("an array dimension must be at least 1", tok.pos)
             total *= value
-            if total > MAX_DIMENSION:
+            if total > MAX_ARRAY_ELEMENTS:
+                shown = total if value < 10**18 else "more than 10**18"
                 raise self.error(
-                    f"the array has more than {MAX_DIMENSION} elements", tok.pos
-                )
+                    f"a fixed array of {shown} elements exceeds the limit of {MAX_ARRAY_ELEMENTS} "
+                    "elements per fixed array (MAX_ARRAY_ELEMENTS)", tok.pos)
             dims.append(value)
             self.next()
             if self.is_punct(","):
@@ -359,14 +416,18 @@ class _Parser:
             self.expect_punct("]", "',' or ']'")
             return FixedArray(elem, tuple(dims), open_tok.pos)
 
-    def var_array(self, fields: list[Field]) -> VarArray:
-        open_tok = self.next()  # "<"
-        elem = self.type(None)
+    def var_array(self, scope: _Scope, level: int) -> VarArray:
+        open_tok = self.peek()  # "<"
+        self.enter(level, "an array", open_tok.pos)
+        self.next()
+        elem = self.type(None, level + 1)
         self.expect_punct(":", "':' and the length field(s)")
         dims: list[Dim] = []
         while True:
             tok = self.peek()
-            dims.append(self.dim(tok, fields))
+            if len(dims) == MAX_DIMENSIONS and tok.kind in ("int", "ident"):
+                raise self.too_many_dimensions(tok)
+            dims.append(self.dim(tok, scope))
             self.next()
             if self.is_punct(","):
                 self.next()
@@ -374,11 +435,12 @@ class _Parser:
             self.expect_punct(">", "',' or '>'")
             return VarArray(elem, tuple(dims), open_tok.pos)
 
-    def dim(self, tok: _Token, fields: list[Field]) -> Dim:
+    def dim(self, tok: _Token, scope: _Scope) -> Dim:
         """Resolve one dimension of a variable array to an earlier field."""
+        fields = scope.fields
         ref: int | str
         if tok.kind == "int":
-            ref = int(tok.value)
+            ref = _small_int(tok.value)
             if not 1 <= ref <= len(fields):
                 raise self.error(
                     f"length field {ref} must be one of the fields before the array "
@@ -394,10 +456,10 @@ class _Parser:
                     f"length field {ref!r} given by name, but the struct's fields have no names",
                     tok.pos,
                 )
-            names = [f.name for f in fields]
-            if ref not in names:
+            found = scope.index.get(ref)
+            if found is None:
                 raise self.error(f"no field named {ref!r} comes before the array", tok.pos)
-            index = names.index(ref)
+            index = found
         else:
             raise self.error(
                 f"expected a length field (number or name), found {_describe(tok)}", tok.pos
@@ -415,13 +477,28 @@ class _Parser:
         return Dim(ref, index, tok.pos)
 
 
+def text_too_long(text: str) -> FormatError:
+    """The error for a format text longer than MAX_TEXT_LENGTH. Its message shows only
+    the start of the text (``.text`` is all of it), so that it stays short."""
+    shown = text[:40] + "..."
+    e = FormatError(
+        f"a format text of {len(text)} characters is longer than the limit of "
+        f"{MAX_TEXT_LENGTH} characters (MAX_TEXT_LENGTH), at position {MAX_TEXT_LENGTH} "
+        f"in format {shown!r}")
+    e.text = text
+    e.position = MAX_TEXT_LENGTH
+    return e
+
+
 def parse(text: str | None) -> Node | None:
     """Parse format ``text``; None for the empty format ("no data")."""
     if text is None:
         return None
     if not isinstance(text, str):
         raise FormatError(f"a format must be a string, got {type(text).__name__}")
-    if not text.strip(" \t\r\n"):
+    if len(text) > MAX_TEXT_LENGTH:
+        raise text_too_long(text)
+    if not text.strip(_SPACE):
         return None
     return _Parser(text).parse()
 

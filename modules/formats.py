@@ -29,8 +29,15 @@ modules/vectors/vectors.json are the cross-language contract.
 Errors: malformed or unresolvable formats raise :class:`FormatError` (with
 ``.position``); values or bytes that do not fit raise :class:`DataError`,
 whose message names the path to the offending item.
+
+Limits: a format must do bounded work (central compiles every format a module
+registers). Texts, nesting, fields, labels, dimensions, fixed-array elements,
+the expanded size through named formats and the minimum encoded size are
+limited; see :mod:`modules.format_limits` and modules/vectors/README.md.
 """
 from __future__ import annotations
+
+import itertools
 
 import threading
 from dataclasses import dataclass
@@ -53,8 +60,23 @@ from modules._format_parse import (
     parse,
 )
 from modules.errors import DataError, FormatError
+from modules.format_limits import (
+    EMPTY_LISTS_FREE,
+    MAX_ARRAY_ELEMENTS,
+    MAX_DIMENSIONS,
+    MAX_FIELDS,
+    MAX_LABELS,
+    MAX_MIN_SIZE,
+    MAX_NESTING,
+    MAX_NODES,
+    MAX_TEXT_LENGTH,
+)
 
-__all__ = ["Format", "FormatRegistry", "compile_format", "FormatError", "DataError"]
+__all__ = [
+    "Format", "FormatRegistry", "compile_format", "FormatError", "DataError",
+    "MAX_TEXT_LENGTH", "MAX_NESTING", "MAX_FIELDS", "MAX_LABELS", "MAX_DIMENSIONS",
+    "MAX_ARRAY_ELEMENTS", "MAX_NODES", "MAX_MIN_SIZE", "EMPTY_LISTS_FREE",
+]
 
 
 class Format:
@@ -79,7 +101,7 @@ class Format:
         fast = fc.build_fast(codec)
         if fast is None:  # too large to generate code for: the reference codec does all
             self._fast_encode, self._fast_decode, self._fast_check = (
-                self._encode_reference, self._decode_reference, self._decode_reference)
+                self._encode_reference, self._decode_reference, self._check_reference)
         else:
             self._fast_encode, self._fast_decode, self._fast_check = fast
 
@@ -119,7 +141,7 @@ class Format:
         except DataError:
             raise
         except Exception:
-            self._decode_reference(data)
+            self._check_reference(data)
 
     # -- the reference codec (precise errors)
 
@@ -144,18 +166,37 @@ class Format:
             if data:
                 raise DataError(f"the empty format takes no data, got {len(data)} bytes")
             return None
+        fc.BUDGET.left = len(data) + EMPTY_LISTS_FREE
         try:
             value, end = self._codec.dec(data, 0)
         except DataError:
             raise
         except RecursionError:
             raise DataError(f"data nests too deeply to decode as {_abbrev(self.text)}") from None
+        self._trailing(data, end)
+        return value
+
+    def _check_reference(self, data: bytes) -> None:
+        """What ``_decode_reference`` does, with the same errors, building no values
+        where it can (arrays of numbers, booleans, chars and enums are checked whole)."""
+        if self._codec is None:
+            self._decode_reference(data)
+            return
+        fc.BUDGET.left = len(data) + EMPTY_LISTS_FREE
+        try:
+            end = self._codec.skip(data, 0)
+        except DataError:
+            raise
+        except RecursionError:
+            raise DataError(f"data nests too deeply to decode as {_abbrev(self.text)}") from None
+        self._trailing(data, end)
+
+    def _trailing(self, data: bytes, end: int) -> None:
         if end != len(data):
             raise DataError(
                 f"{len(data) - end} trailing byte{'s' if len(data) - end != 1 else ''} after the end "
                 f"of {_abbrev(self.text)} at offset {end}"
             )
-        return value
 
 
 def _empty_encode(value: Any) -> bytes:
@@ -199,6 +240,7 @@ class FormatRegistry:
         self._defs: dict[str, _Definition] = {}
         self._valid: set[str] = set()  # names whose whole closure is defined and sound
         self._codecs: dict[str, fc.Codec] = {}
+        self._expanded: dict[str, tuple[int, int, int]] = {}  # name -> (nodes, depth, min size)
         self._cache: dict[str, Format] = {}
         self._lock = threading.RLock()
 
@@ -227,14 +269,20 @@ class FormatRegistry:
                 )
             self._defs[name] = _Definition(text, canon, tree)
             try:
+                # as if compiled by its name: the name itself is one node and one level
+                _Expansion(self, text, name).walk(tree, 1, 1, name)
                 _Checker(self, allow_undefined=True).check_name(name)
             except FormatError:
                 del self._defs[name]
                 raise
 
-    def names(self) -> list[str]:
-        """The defined names, in definition order."""
-        return list(self._defs)
+    def names(self, start: int = 0) -> list[str]:
+        """The defined names, in definition order (from the ``start``-th on: names are never
+        removed, so a caller that remembers ``len()`` gets only those defined since)."""
+        return list(self._defs) if start == 0 else list(itertools.islice(self._defs, start, None))
+
+    def __len__(self) -> int:
+        return len(self._defs)
 
     def text(self, name: str) -> str:
         """The canonical text of named format ``name``."""
@@ -268,6 +316,7 @@ class FormatRegistry:
             if f is None:
                 codec = None
                 if tree is not None:
+                    _Expansion(self, key, None).walk(tree, 0, 0)
                     _Checker(self, allow_undefined=False).check_tree(tree, key)
                     codec = _Builder(self).build(tree)
                 f = Format(canon, codec)
@@ -275,6 +324,150 @@ class FormatRegistry:
             if isinstance(key, str):
                 self._cache[key] = f
             return f
+
+
+_PRIM_SIZES: dict[str, int] = {name: fc.primitive(name).min_size for name in PRIMITIVES}
+
+
+class _Expansion:
+    """The limits that need the registry, checked on the format with every name
+    replaced by its definition, before anything else looks at it: the number of
+    types (MAX_NODES), the nesting depth through names (MAX_NESTING), and the
+    minimum encoded size of every type (MAX_MIN_SIZE).
+
+    The rule is a depth-first walk, left to right, over the expanded tree: a name
+    already under expansion (recursion, under a pointer) and an undefined name
+    (allowed while defining) count one node and one level and are not expanded.
+    The first node past a limit is the error. The walk stops there, so its work
+    is bounded however names multiply, and its recursion by MAX_NESTING.
+
+    The same walk, faster: the result of expanding a name (its nodes, its depth,
+    its minimum size) is remembered in the registry when the expansion met no
+    undefined name and no recursion to the name itself or to a name opened
+    before it; such an expansion is the same wherever the name is used. A
+    remembered name that would not fit where it is used is walked again, so the
+    error is the same as without remembering.
+
+    Errors are located in ``text`` (the compiled format, or the definition being
+    defined): at the offending type when it is written there, else at the name in
+    ``text`` through which it was reached.
+    """
+
+    __slots__ = ("defs", "memo", "text", "owner", "count", "deepest", "open", "via")
+
+    _NONE = 1 << 62  # "no cut": above every index of ``open``
+
+    def __init__(self, reg: FormatRegistry, text: str, owner: str | None) -> None:
+        self.defs = reg._defs
+        self.memo = reg._expanded
+        self.text = text
+        self.owner = owner
+        self.count = 0
+        self.deepest = 0
+        self.open: dict[str, int] = {}  # names being expanded -> their index on the path
+        self.via: Ref | None = None  # the name in ``text`` being expanded, if any
+
+    def _error(self, message: str, node: Node) -> FormatError:
+        if self.via is not None:
+            pos = self.via.pos
+            message += f" (through format {self.via.name!r})"
+        else:
+            pos = node.pos
+        if self.owner is not None:
+            message = f"in format {self.owner!r}: {message}"
+        return FormatError(message, self.text, pos)
+
+    def walk(self, node: Node, count: int, level: int, name: str | None = None) -> None:
+        """Walk the tree of ``node``, a root with ``count`` nodes and ``level`` levels
+        above it already (the definition of ``name``, if given); FormatError at the
+        first limit passed."""
+        self.count = count
+        if name is not None:
+            self.open[name] = 0
+        self.visit(node, level)
+
+    def visit(self, node: Node, level: int) -> tuple[int, int]:
+        """(minimum encoded size of ``node``, whose parent is at nesting ``level``;
+        the lowest index in ``open`` of a name a recursion was cut at, -1 for an
+        undefined name, else _NONE)."""
+        self.count += 1
+        if self.count > MAX_NODES:
+            raise self._error(
+                f"the format has {self.count} types with its names expanded, more than the "
+                f"limit of {MAX_NODES} (MAX_NODES)", node)
+        kind = node.__class__
+        if kind is Prim:
+            return _PRIM_SIZES[node.name], self._NONE  # type: ignore[union-attr]
+        if kind is Enum:
+            return 4, self._NONE
+        here = level + 1
+        if here > MAX_NESTING:
+            raise self._error(
+                f"the format is nested {here} levels deep with its names expanded, deeper than "
+                f"the limit of {MAX_NESTING} levels (MAX_NESTING)", node)
+        if here > self.deepest:
+            self.deepest = here
+        if kind is Ref:
+            return self._name(node, level)  # type: ignore[arg-type]
+        cut = self._NONE
+        if kind is Struct:
+            size = 0
+            for f in node.fields:  # type: ignore[union-attr]
+                m, c = self.visit(f.type, here)
+                if c < cut:
+                    cut = c
+                if f.type.__class__ is not VarArray:
+                    size += m
+        elif kind is FixedArray:
+            n = 1
+            for d in node.dims:  # type: ignore[union-attr]
+                n *= d
+            m, cut = self.visit(node.elem, here)  # type: ignore[union-attr]
+            size = n * m
+        elif kind is VarArray:
+            return 0, self.visit(node.elem, here)[1]  # type: ignore[union-attr]
+        else:  # Pointer
+            return 1, self.visit(node.target, here)[1]  # type: ignore[union-attr]
+        if size > MAX_MIN_SIZE:
+            raise self._error(
+                f"{_abbrev(canonical(node))} takes at least {size} bytes, more than the limit of "
+                f"{MAX_MIN_SIZE} bytes (MAX_MIN_SIZE: central's largest payload; it could never "
+                "be sent)", node)
+        return size, cut
+
+    def _name(self, node: Ref, level: int) -> tuple[int, int]:
+        """A name at nesting ``level + 1``, already counted: expand it (or not)."""
+        name = node.name
+        d = self.defs.get(name)
+        if d is None:
+            return 0, -1
+        index = self.open.get(name)
+        if index is not None:
+            return 0, index
+        known = self.memo.get(name)
+        if known is not None:
+            nodes, depth, size = known
+            if self.count - 1 + nodes <= MAX_NODES and level + depth <= MAX_NESTING:
+                self.count += nodes - 1
+                if level + depth > self.deepest:
+                    self.deepest = level + depth
+                return size, self._NONE
+        top = self.via is None
+        if top:
+            self.via = node
+        index = len(self.open)
+        self.open[name] = index
+        start, deepest = self.count - 1, self.deepest
+        self.deepest = level + 1
+        size, cut = self.visit(d.tree, level + 1)
+        del self.open[name]
+        if cut > index:
+            self.memo[name] = (self.count - start, self.deepest - level, size)
+        if deepest > self.deepest:
+            self.deepest = deepest
+        if top:
+            self.via = None
+        return size, (cut if cut < index else self._NONE)
 
 
 class _Checker:

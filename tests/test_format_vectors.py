@@ -83,14 +83,20 @@ def test_valid(reg: FormatRegistry, vec: dict[str, Any]) -> None:
         assert f.fixed_size == len(raw)
 
 
-@pytest.mark.parametrize("vec", DOC["invalid_formats"], ids=[v["format"] for v in DOC["invalid_formats"]])
+def short(text: str) -> str:
+    """A test id for a format text (some are 64 KiB long)."""
+    return text if len(text) <= 40 else f"{text[:30]}...({len(text)} chars)"
+
+
+@pytest.mark.parametrize("vec", DOC["invalid_formats"], ids=[short(v["format"]) for v in DOC["invalid_formats"]])
 def test_invalid_format(reg: FormatRegistry, vec: dict[str, Any]) -> None:
     with pytest.raises(FormatError) as info:
         reg.compile(vec["format"])
-    assert info.value.position == vec["position"], str(info.value)
+    assert info.value.position == vec["position"], str(info.value)[:300]
+    assert len(str(info.value)) < 2 * len(vec["format"]) + 400  # the message is not the text many times
 
 
-@pytest.mark.parametrize("vec", DOC["invalid_bytes"], ids=[f"{v['format']}:{v['hex']}" for v in DOC["invalid_bytes"]])
+@pytest.mark.parametrize("vec", DOC["invalid_bytes"], ids=[f"{short(v['format'])}:{v['hex'][:40]}" for v in DOC["invalid_bytes"]])
 def test_invalid_bytes(reg: FormatRegistry, vec: dict[str, Any]) -> None:
     f = reg.compile(vec["format"])
     raw = bytes.fromhex(vec["hex"])
@@ -102,7 +108,7 @@ def test_invalid_bytes(reg: FormatRegistry, vec: dict[str, Any]) -> None:
         f._decode_reference(raw)
 
 
-@pytest.mark.parametrize("vec", DOC["invalid_values"], ids=[f"{v['format']}:{v['value']!r}" for v in DOC["invalid_values"]])
+@pytest.mark.parametrize("vec", DOC["invalid_values"], ids=[f"{short(v['format'])}:{v['value']!r}" for v in DOC["invalid_values"]])
 def test_invalid_value(reg: FormatRegistry, vec: dict[str, Any]) -> None:
     f = reg.compile(vec["format"])
     with pytest.raises(DataError):

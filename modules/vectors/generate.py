@@ -53,6 +53,41 @@ def cat(*parts: bytes) -> bytes:
 
 # ----------------------------------------------------------------------------- the vectors
 
+# The limits of README.md §5 (the same values as modules/format_limits.py, written
+# here again so that the vectors do not depend on the code under test).
+MAX_TEXT_LENGTH = 65536
+MAX_NESTING = 32
+MAX_FIELDS = 1024
+MAX_LABELS = 4096
+MAX_DIMENSIONS = 16
+MAX_ARRAY_ELEMENTS = 2**24
+MAX_NODES = 65536
+MAX_MIN_SIZE = 16 * 2**20
+EMPTY_LISTS_FREE = 65536
+
+
+def nested(levels: int, inner: str) -> str:
+    """``{a: {a: ... inner}}``: ``levels`` named structs around ``inner``."""
+    return "{a: " * levels + inner + "}" * levels
+
+
+def nested_value(levels: int, inner: Any) -> Any:
+    for _ in range(levels):
+        inner = {"a": inner}
+    return inner
+
+
+def lists(levels: int, inner: Any) -> Any:
+    for _ in range(levels):
+        inner = [inner]
+    return inner
+
+
+# Twice<k> = {a: Twice<k-1>, b: Twice<k-1>}: a name, a struct and twice the one below,
+# so 2**(k+2) - 2 nodes (Twice0 = double: 2); Twice14 = 65534 <= MAX_NODES.
+TWICE = {"Twice0": "double", **{f"Twice{k}": f"{{a: Twice{k - 1}, b: Twice{k - 1}}}" for k in range(1, 15)}}
+assert 2**(14 + 2) - 2 <= MAX_NODES < 1 + 2 * (2**(14 + 2) - 2)
+
 FORMATS: dict[str, str] = {
     "Point": "{x: double, y: double}",
     "Pose": "{x: double, y: double, theta: double}",
@@ -64,6 +99,10 @@ FORMATS: dict[str, str] = {
     "Path": "{n: Count, points: <Point:n>}",
     "Node": "{name: string, edges: *Edge}",
     "Edge": "{weight: float, to: Node, next: *Edge}",
+    # -- at the limits (README.md §5); each is within them in any order of definition
+    "Deep": nested(MAX_NESTING - 1, "int"),  # compiled as "Deep": the name + 31 structs = 32
+    "Half": f"[double:{MAX_MIN_SIZE // 16}]",  # 8 MiB
+    **TWICE,
 }
 
 VALID: list[tuple[str, str, Any, bytes]] = [
@@ -179,6 +218,18 @@ VALID: list[tuple[str, str, Any, bytes]] = [
     ("mutual_recursion", "Node",
      {"name": "a", "edges": {"weight": 0.5, "to": {"name": "b", "edges": None}, "next": None}},
      cat(s("a"), SOME, f32(0.5), s("b"), NULL, NULL)),
+    # -- the largest accepted (README.md §5)
+    ("limit_text_length", "int" + " " * (MAX_TEXT_LENGTH - 3), 7, i32(7)),
+    ("limit_nesting", "{" * MAX_NESTING + "int" + "}" * MAX_NESTING, lists(MAX_NESTING, 1), i32(1)),
+    ("limit_nesting_through_names", "Deep", nested_value(MAX_NESTING - 1, -1), i32(-1)),
+    ("limit_fields", "{" + ", ".join(["ubyte"] * MAX_FIELDS) + "}", list(range(256)) * (MAX_FIELDS // 256),
+     bytes(range(256)) * (MAX_FIELDS // 256)),
+    ("limit_labels", "{enum " + ", ".join(f"L{i}" for i in range(MAX_LABELS)) + "}", f"L{MAX_LABELS - 1}",
+     u32(MAX_LABELS - 1)),
+    ("limit_dimensions", f"[ubyte:{','.join(['1'] * MAX_DIMENSIONS)}]", lists(MAX_DIMENSIONS, 7), u8(7)),
+    ("limit_var_dimensions", f"{{ubyte, <ubyte:{','.join(['1'] * MAX_DIMENSIONS)}>}}",
+     [1, lists(MAX_DIMENSIONS, 5)], bytes([1, 5])),
+    ("limit_size_pointer", "{int, *Half}", [3, None], cat(i32(3), NULL)),
 ]
 
 INVALID_FORMATS: list[tuple[str, int]] = [
@@ -212,6 +263,30 @@ INVALID_FORMATS: list[tuple[str, int]] = [
     ("enum", 0),                   # enum outside braces
     ("{int: }", 6),                # missing field type
     ("[int:2147483648]", 5),       # dimension too large
+    # -- limits (README.md §5)
+    ("int" + " " * (MAX_TEXT_LENGTH - 2), MAX_TEXT_LENGTH),        # text too long
+    ("{" * (MAX_NESTING + 1) + "int" + "}" * (MAX_NESTING + 1), MAX_NESTING),  # structs too deep
+    ("[" * (MAX_NESTING + 1) + "int" + ":1]" * (MAX_NESTING + 1), MAX_NESTING),  # arrays too deep
+    ("*{int, " * (MAX_NESTING // 2) + "*int" + "}" * (MAX_NESTING // 2), 7 * (MAX_NESTING // 2)),  # pointers
+    ("{x: " * MAX_NESTING + "Point" + "}" * MAX_NESTING, 4 * MAX_NESTING),  # a name too deep
+    ("{Deep}", 1),                 # too deep through a name
+    ("*Deep", 1),                  # too deep through a name
+    ("{" + ", ".join(["int"] * (MAX_FIELDS + 1)) + "}", 1 + 5 * MAX_FIELDS),  # too many fields
+    ("{enum " + ", ".join(f"L{i}" for i in range(MAX_LABELS + 1)) + "}",
+     len("{enum " + ", ".join(f"L{i}" for i in range(MAX_LABELS))) + 2),  # too many labels
+    (f"[int:{','.join(['1'] * (MAX_DIMENSIONS + 1))}]", 5 + 2 * MAX_DIMENSIONS),  # too many dimensions
+    (f"{{int, <int:{','.join(['1'] * (MAX_DIMENSIONS + 1))}>}}", 11 + 2 * MAX_DIMENSIONS),
+    (f"[int:{MAX_ARRAY_ELEMENTS + 1}]", 5),                       # too many elements
+    ("[int:4096,4097]", 10),                                     # too many elements (product)
+    ("{Twice14, Twice14}", 10),    # too many nodes through names
+    (f"[double:{MAX_MIN_SIZE // 8 + 1}]", 0),                     # a value would take > 16 MiB
+    (f"{{int, [double:{MAX_MIN_SIZE // 8}]}}", 0),                # the struct, not the array
+    (f"{{int, [double:{MAX_MIN_SIZE // 8 + 1}]}}", 6),            # the array
+    (f"*[double:{MAX_MIN_SIZE // 8 + 1}]", 1),                    # under a pointer too
+    (f"{{int, <[double:{MAX_MIN_SIZE // 8 + 1}]:1>}}", 7),        # a variable array's element
+    ("[[int:4096]:4097]", 0),                                    # nested arrays
+    ("{Half, Half, byte}", 0),                                   # through names
+    ("[Half:3]", 0),                                             # through names
 ]
 
 INVALID_BYTES: list[tuple[str, bytes]] = [
@@ -238,6 +313,9 @@ INVALID_BYTES: list[tuple[str, bytes]] = [
     ("List", cat(i32(1), SOME, i32(2))),                # truncated recursive list
     ("List", cat(i32(1), b"\x05")),                     # bad flag deep inside
     ("[{enum A, B, C}:2]", cat(u32(0), u32(3))),        # bad enum in an array
+    # more lists without elements than one decode may build (README.md §5)
+    ("{uint, uint, <int:1,2>}", cat(u32(EMPTY_LISTS_FREE + 100), u32(0))),
+    ("{uint, uint, <int:1,2>, <int:1,2>}", cat(u32(EMPTY_LISTS_FREE // 2 + 100), u32(0))),  # together
 ]
 
 INVALID_VALUES: list[tuple[str, Any]] = [

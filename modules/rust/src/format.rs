@@ -23,19 +23,57 @@
 
 use std::collections::{HashMap, HashSet};
 use std::fmt;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use serde_json::{Map, Number, Value};
 
-/// Largest fixed-array dimension, and largest element count of one fixed array.
-pub const MAX_DIMENSION: u64 = (1 << 31) - 1;
+// ------------------------------------------------------------------------- limits
+//
+// A format must do bounded work: central compiles every format a module registers and
+// checks every message body against it. The same limits, with the same values, are in
+// modules/format_limits.py; modules/vectors/README.md ("Limits") is the contract and
+// vectors.json holds formats every implementation refuses. Each is checked before
+// anything proportional to the limited quantity is allocated.
+
+/// Characters (code points) of one format text, whitespace included.
+pub const MAX_TEXT_LENGTH: usize = 65536;
+
+/// Nesting depth: the structs, arrays, pointers and names on the path from the top of a
+/// format to any of its types, inclusive, with names replaced by their definitions (a
+/// name and the root of its definition both count; primitives and enums do not).
+pub const MAX_NESTING: usize = 32;
+
+/// Fields of one struct.
+pub const MAX_FIELDS: usize = 1024;
+
+/// Labels of one enum.
+pub const MAX_LABELS: usize = 4096;
+
+/// Dimensions of one array (fixed or variable).
+pub const MAX_DIMENSIONS: usize = 16;
+
+/// Elements of one fixed array (the product of its dimensions).
+pub const MAX_ARRAY_ELEMENTS: u64 = 1 << 24;
+
+/// Types of a format once every name is replaced by its definition (each primitive,
+/// enum, struct, array, pointer and name counts one; a name used recursively counts one
+/// and is not expanded again): no exponential expansion through names.
+pub const MAX_NODES: usize = 65536;
+
+/// The fewest bytes a value of any type of a format may take (16 MiB, central's default
+/// payload limit: a type that needs more could never be sent).
+pub const MAX_MIN_SIZE: u64 = 16 << 20;
+
+/// Lists without elements (an empty variable array, or the rows of a multi-dimensional
+/// one with a zero length) cost no input bytes: one decode may build at most
+/// `EMPTY_LISTS_FREE + data.len()` of them.
+pub const EMPTY_LISTS_FREE: u64 = 65536;
+
+/// Largest element count of one fixed array (kept for old users: [`MAX_ARRAY_ELEMENTS`]).
+pub const MAX_DIMENSION: u64 = MAX_ARRAY_ELEMENTS;
 
 /// Deepest nesting of values the codec follows (recursive formats such as lists).
 pub const MAX_DEPTH: usize = 1000;
-
-/// Most empty lists a multi-dimensional variable array with no elements may decode to
-/// (lengths `(2^64-1, 0)` are refused instead of building 2^64 empty lists).
-pub const MAX_EMPTY_LISTS: usize = 1 << 20;
 
 // ------------------------------------------------------------------------- errors
 
@@ -59,6 +97,14 @@ impl FormatError {
 impl fmt::Display for FormatError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.position {
+            // a text over the length limit is shown by its start only
+            Some(p) if self.text.len() > MAX_TEXT_LENGTH => write!(
+                f,
+                "{} at position {} in format {:?}",
+                self.message,
+                p,
+                format!("{}...", self.text.chars().take(40).collect::<String>())
+            ),
             Some(p) => write!(f, "{} at position {} in format {:?}", self.message, p, self.text),
             None => f.write_str(&self.message),
         }
@@ -205,22 +251,27 @@ struct Field {
     pos: usize,
 }
 
+/// A parsed type; `pos` is the offset of its first character in its text.
 #[derive(Debug, Clone)]
 enum Node {
     Prim(Prim, usize),
     Ref(String, usize),
-    Struct { fields: Vec<Field>, named: bool },
-    Enum { labels: Vec<String> },
-    Fixed { elem: Box<Node>, dims: Vec<u64> },
-    Var { elem: Box<Node>, dims: Vec<Dim> },
-    Pointer { target: Box<Node> },
+    Struct { fields: Vec<Field>, named: bool, pos: usize },
+    Enum { labels: Vec<String>, pos: usize },
+    Fixed { elem: Box<Node>, dims: Vec<u64>, pos: usize },
+    Var { elem: Box<Node>, dims: Vec<Dim>, pos: usize },
+    Pointer { target: Box<Node>, pos: usize },
 }
 
 impl Node {
     fn pos(&self) -> usize {
         match self {
             Node::Prim(_, p) | Node::Ref(_, p) => *p,
-            _ => 0,
+            Node::Struct { pos, .. }
+            | Node::Enum { pos, .. }
+            | Node::Fixed { pos, .. }
+            | Node::Var { pos, .. }
+            | Node::Pointer { pos, .. } => *pos,
         }
     }
 }
@@ -252,19 +303,19 @@ fn write_canonical(node: &Node, out: &mut String) {
             }
             out.push('}');
         }
-        Node::Enum { labels } => {
+        Node::Enum { labels, .. } => {
             out.push_str("{enum ");
             out.push_str(&labels.join(", "));
             out.push('}');
         }
-        Node::Fixed { elem, dims } => {
+        Node::Fixed { elem, dims, .. } => {
             out.push('[');
             write_canonical(elem, out);
             out.push(':');
             out.push_str(&dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(","));
             out.push(']');
         }
-        Node::Var { elem, dims } => {
+        Node::Var { elem, dims, .. } => {
             out.push('<');
             write_canonical(elem, out);
             out.push(':');
@@ -278,7 +329,7 @@ fn write_canonical(node: &Node, out: &mut String) {
             out.push_str(&ds.join(","));
             out.push('>');
         }
-        Node::Pointer { target } => {
+        Node::Pointer { target, .. } => {
             out.push('*');
             write_canonical(target, out);
         }
@@ -357,6 +408,12 @@ struct Parser<'a> {
     i: usize,
 }
 
+/// The fields of the struct being parsed, for the dimensions of its variable arrays.
+struct Scope {
+    fields: Vec<Field>,
+    index: HashMap<String, usize>, // field name -> 0-based index
+}
+
 type PResult<T> = Result<T, FormatError>;
 
 impl<'a> Parser<'a> {
@@ -390,8 +447,23 @@ impl<'a> Parser<'a> {
         self.next()
     }
 
+    /// A struct, array, pointer or name at nesting `level`: error if deeper than
+    /// MAX_NESTING (so the recursion of the parser is that deep at most).
+    fn enter(&self, level: usize, what: &str, pos: usize) -> PResult<()> {
+        if level > MAX_NESTING {
+            return Err(self.error(
+                format!(
+                    "{} is nested {} levels deep, deeper than the limit of {} levels (MAX_NESTING)",
+                    what, level, MAX_NESTING
+                ),
+                pos,
+            ));
+        }
+        Ok(())
+    }
+
     fn parse(&mut self) -> PResult<Node> {
-        let node = self.ty(None)?;
+        let node = self.ty(None, 1)?;
         let t = self.peek(0)?;
         if t.tok != Tok::End {
             return Err(self.error(format!("unexpected {} after the end of the format", describe(&t.tok)), t.pos));
@@ -399,54 +471,72 @@ impl<'a> Parser<'a> {
         Ok(node)
     }
 
-    /// One type; `fields` are the earlier fields of the enclosing struct when this
-    /// type is directly a struct field (the only place a variable array may be).
-    fn ty(&mut self, fields: Option<&[Field]>) -> PResult<Node> {
+    /// One type at nesting `level` (1 at the top); `scope` holds the earlier fields of
+    /// the enclosing struct when this type is directly a struct field (the only place a
+    /// variable array may be).
+    fn ty(&mut self, scope: Option<&Scope>, level: usize) -> PResult<Node> {
         let t = self.peek(0)?.clone();
         match &t.tok {
             Tok::Ident(name) => {
-                self.next()?;
                 if let Some(p) = Prim::from_name(name) {
+                    self.next()?;
                     return Ok(Node::Prim(p, t.pos));
                 }
                 if name == "enum" {
                     return Err(self.error("'enum' must come right after '{'", t.pos));
                 }
+                self.enter(level, &format!("name {:?}", name), t.pos)?;
+                self.next()?;
                 Ok(Node::Ref(name.clone(), t.pos))
             }
-            Tok::Punct('{') => self.structure(),
-            Tok::Punct('[') => self.fixed_array(),
+            Tok::Punct('{') => self.structure(level),
+            Tok::Punct('[') => self.fixed_array(level),
             Tok::Punct('*') => {
+                self.enter(level, "a pointer", t.pos)?;
                 self.next()?;
                 if self.is_punct('*', 0)? {
                     let p = self.peek(0)?.pos;
                     return Err(self.error("a pointer to a pointer is not allowed (None would be ambiguous)", p));
                 }
-                let target = self.ty(None)?;
-                Ok(Node::Pointer { target: Box::new(target) })
+                let target = self.ty(None, level + 1)?;
+                Ok(Node::Pointer { target: Box::new(target), pos: t.pos })
             }
-            Tok::Punct('<') => match fields {
+            Tok::Punct('<') => match scope {
                 None => Err(self.error("a variable array must be directly a field of a struct", t.pos)),
-                Some(f) => self.var_array(f),
+                Some(s) => self.var_array(s, level),
             },
             other => Err(self.error(format!("expected a type, found {}", describe(other)), t.pos)),
         }
     }
 
-    fn structure(&mut self) -> PResult<Node> {
-        self.next()?; // "{"
-        let first = self.peek(0)?.clone();
-        if first.tok == Tok::Ident("enum".into()) && !self.is_punct(':', 1)? {
-            return self.enumeration();
+    fn structure(&mut self, level: usize) -> PResult<Node> {
+        let open = self.peek(0)?.pos; // "{"
+        let first = self.peek(1)?.clone();
+        if first.tok == Tok::Ident("enum".into()) && !self.is_punct(':', 2)? {
+            self.next()?;
+            return self.enumeration(open);
         }
+        self.enter(level, "a struct", open)?;
+        self.next()?;
         if self.is_punct('}', 0)? {
             let p = self.peek(0)?.pos;
             return Err(self.error("a struct needs at least one field", p));
         }
-        let mut fields: Vec<Field> = Vec::new();
+        let mut scope = Scope { fields: Vec::new(), index: HashMap::new() };
         let mut named: Option<bool> = None;
         loop {
             let start = self.peek(0)?.clone();
+            if scope.fields.len() == MAX_FIELDS {
+                return Err(self.error(
+                    format!(
+                        "a struct with more than {} fields: field {} exceeds the limit of {} fields per struct (MAX_FIELDS)",
+                        MAX_FIELDS,
+                        MAX_FIELDS + 1,
+                        MAX_FIELDS
+                    ),
+                    start.pos,
+                ));
+            }
             let is_named = matches!(start.tok, Tok::Ident(_)) && self.is_punct(':', 1)?;
             match named {
                 None => named = Some(is_named),
@@ -458,7 +548,7 @@ impl<'a> Parser<'a> {
             let mut name = None;
             if is_named {
                 if let Tok::Ident(n) = &start.tok {
-                    if fields.iter().any(|f| f.name.as_deref() == Some(n.as_str())) {
+                    if scope.index.contains_key(n) {
                         return Err(self.error(format!("duplicate field name {:?}", n), start.pos));
                     }
                     name = Some(n.clone());
@@ -466,27 +556,42 @@ impl<'a> Parser<'a> {
                 self.next()?;
                 self.next()?; // ":"
             }
-            let ty = self.ty(Some(&fields))?;
-            fields.push(Field { name, ty, pos: start.pos });
+            let ty = self.ty(Some(&scope), level + 1)?;
+            if let Some(n) = &name {
+                scope.index.insert(n.clone(), scope.fields.len());
+            }
+            scope.fields.push(Field { name, ty, pos: start.pos });
             if self.is_punct(',', 0)? {
                 self.next()?;
                 continue;
             }
             self.expect_punct('}', "',' or '}'")?;
-            return Ok(Node::Struct { fields, named: named.unwrap_or(false) });
+            return Ok(Node::Struct { fields: scope.fields, named: named.unwrap_or(false), pos: open });
         }
     }
 
-    fn enumeration(&mut self) -> PResult<Node> {
+    fn enumeration(&mut self, pos: usize) -> PResult<Node> {
         self.next()?; // "enum"
         let mut labels: Vec<String> = Vec::new();
+        let mut seen: HashSet<String> = HashSet::new();
         loop {
             let t = self.peek(0)?.clone();
             let label = match &t.tok {
                 Tok::Ident(s) => s.clone(),
                 other => return Err(self.error(format!("expected an enum label, found {}", describe(other)), t.pos)),
             };
-            if labels.contains(&label) {
+            if labels.len() == MAX_LABELS {
+                return Err(self.error(
+                    format!(
+                        "an enum with more than {} labels: label {} exceeds the limit of {} labels per enum (MAX_LABELS)",
+                        MAX_LABELS,
+                        MAX_LABELS + 1,
+                        MAX_LABELS
+                    ),
+                    t.pos,
+                ));
+            }
+            if !seen.insert(label.clone()) {
                 return Err(self.error(format!("duplicate enum label {:?}", label), t.pos));
             }
             labels.push(label);
@@ -496,13 +601,27 @@ impl<'a> Parser<'a> {
                 continue;
             }
             self.expect_punct('}', "',' or '}'")?;
-            return Ok(Node::Enum { labels });
+            return Ok(Node::Enum { labels, pos });
         }
     }
 
-    fn fixed_array(&mut self) -> PResult<Node> {
-        self.next()?; // "["
-        let elem = self.ty(None)?;
+    fn too_many_dimensions(&self, pos: usize) -> FormatError {
+        self.error(
+            format!(
+                "an array with more than {} dimensions: dimension {} exceeds the limit of {} dimensions per array (MAX_DIMENSIONS)",
+                MAX_DIMENSIONS,
+                MAX_DIMENSIONS + 1,
+                MAX_DIMENSIONS
+            ),
+            pos,
+        )
+    }
+
+    fn fixed_array(&mut self, level: usize) -> PResult<Node> {
+        let open = self.peek(0)?.pos; // "["
+        self.enter(level, "an array", open)?;
+        self.next()?;
+        let elem = self.ty(None, level + 1)?;
         self.expect_punct(':', "':' and the array dimensions")?;
         let mut dims = Vec::new();
         let mut total: u64 = 1;
@@ -514,12 +633,22 @@ impl<'a> Parser<'a> {
                     return Err(self.error(format!("expected an array dimension, found {}", describe(other)), t.pos))
                 }
             };
+            if dims.len() == MAX_DIMENSIONS {
+                return Err(self.too_many_dimensions(t.pos));
+            }
             if value < 1 {
                 return Err(self.error("an array dimension must be at least 1", t.pos));
             }
             total = total.saturating_mul(value);
-            if total > MAX_DIMENSION {
-                return Err(self.error(format!("the array has more than {} elements", MAX_DIMENSION), t.pos));
+            if total > MAX_ARRAY_ELEMENTS {
+                let shown = if total == u64::MAX { "more than 10**18".to_string() } else { total.to_string() };
+                return Err(self.error(
+                    format!(
+                        "a fixed array of {} elements exceeds the limit of {} elements per fixed array (MAX_ARRAY_ELEMENTS)",
+                        shown, MAX_ARRAY_ELEMENTS
+                    ),
+                    t.pos,
+                ));
             }
             dims.push(value);
             self.next()?;
@@ -528,29 +657,35 @@ impl<'a> Parser<'a> {
                 continue;
             }
             self.expect_punct(']', "',' or ']'")?;
-            return Ok(Node::Fixed { elem: Box::new(elem), dims });
+            return Ok(Node::Fixed { elem: Box::new(elem), dims, pos: open });
         }
     }
 
-    fn var_array(&mut self, fields: &[Field]) -> PResult<Node> {
-        self.next()?; // "<"
-        let elem = self.ty(None)?;
+    fn var_array(&mut self, scope: &Scope, level: usize) -> PResult<Node> {
+        let open = self.peek(0)?.pos; // "<"
+        self.enter(level, "an array", open)?;
+        self.next()?;
+        let elem = self.ty(None, level + 1)?;
         self.expect_punct(':', "':' and the length field(s)")?;
         let mut dims = Vec::new();
         loop {
             let t = self.peek(0)?.clone();
-            dims.push(self.dim(&t, fields)?);
+            if dims.len() == MAX_DIMENSIONS && matches!(t.tok, Tok::Int(_) | Tok::Ident(_)) {
+                return Err(self.too_many_dimensions(t.pos));
+            }
+            dims.push(self.dim(&t, scope)?);
             self.next()?;
             if self.is_punct(',', 0)? {
                 self.next()?;
                 continue;
             }
             self.expect_punct('>', "',' or '>'")?;
-            return Ok(Node::Var { elem: Box::new(elem), dims });
+            return Ok(Node::Var { elem: Box::new(elem), dims, pos: open });
         }
     }
 
-    fn dim(&self, t: &Token, fields: &[Field]) -> PResult<Dim> {
+    fn dim(&self, t: &Token, scope: &Scope) -> PResult<Dim> {
+        let fields = &scope.fields;
         let (dref, index) = match &t.tok {
             Tok::Int(s) => {
                 let r = parse_u64_saturating(s);
@@ -571,8 +706,8 @@ impl<'a> Parser<'a> {
                         t.pos,
                     ));
                 }
-                match fields.iter().position(|f| f.name.as_deref() == Some(name.as_str())) {
-                    Some(i) => (DimRef::Name(name.clone()), i),
+                match scope.index.get(name) {
+                    Some(&i) => (DimRef::Name(name.clone()), i),
                     None => {
                         return Err(self.error(format!("no field named {:?} comes before the array", name), t.pos))
                     }
@@ -603,7 +738,26 @@ impl<'a> Parser<'a> {
     }
 }
 
+/// The error for a format text longer than MAX_TEXT_LENGTH (its Display shows only the
+/// start of the text).
+fn text_too_long(text: &str, chars: usize) -> FormatError {
+    FormatError {
+        message: format!(
+            "a format text of {} characters is longer than the limit of {} characters (MAX_TEXT_LENGTH)",
+            chars, MAX_TEXT_LENGTH
+        ),
+        text: text.to_string(),
+        position: Some(MAX_TEXT_LENGTH),
+    }
+}
+
 fn parse(text: &str) -> PResult<Option<Node>> {
+    if text.len() > MAX_TEXT_LENGTH {
+        let chars = text.chars().count();
+        if chars > MAX_TEXT_LENGTH {
+            return Err(text_too_long(text, chars));
+        }
+    }
     if text.chars().all(|c| matches!(c, ' ' | '\t' | '\r' | '\n')) {
         return Ok(None);
     }
@@ -638,6 +792,8 @@ pub struct Registry {
     order: Vec<String>,
     valid: HashSet<String>,
     cache: HashMap<String, Arc<Format>>,
+    /// Remembered expansions of names (see `Expansion`).
+    expanded: HashMap<String, Expanded>,
 }
 
 impl Registry {
@@ -668,8 +824,15 @@ impl Registry {
             )));
         }
         self.defs.insert(name.to_string(), Definition { text: text.to_string(), canonical: canon, tree });
-        let mut ck = Checker::new(self, true);
-        if let Err(e) = ck.check_name(name) {
+        // as if compiled by its name: the name itself is one node and one level
+        let walked = Expansion::new(&self.defs, &mut self.expanded, text, Some(name)).walk(
+            &self.defs[name].tree,
+            1,
+            1,
+            Some(name),
+        );
+        let checked = walked.and_then(|_| Checker::new(self, true).check_name(name));
+        if let Err(e) = checked {
             self.defs.remove(name);
             return Err(e);
         }
@@ -703,8 +866,15 @@ impl Registry {
             return Ok(f);
         }
         let f = match tree {
-            None => Arc::new(Format { text: canon.clone(), arena: Vec::new(), root: None, min: Vec::new() }),
+            None => Arc::new(Format {
+                text: canon.clone(),
+                arena: Vec::new(),
+                root: None,
+                min: Vec::new(),
+                columns: Vec::new(),
+            }),
             Some(tree) => {
+                Expansion::new(&self.defs, &mut self.expanded, text, None).walk(&tree, 0, 0, None)?;
                 let mut ck = Checker::new(self, false);
                 ck.check_tree(&tree, text)?;
                 let done: Vec<String> = ck.color.keys().cloned().collect();
@@ -713,12 +883,186 @@ impl Registry {
                 let root = b.build(&tree);
                 let arena = b.arena;
                 let min = min_sizes(&arena);
-                Arc::new(Format { text: canon.clone(), arena, root: Some(root), min })
+                let columns = (0..arena.len()).map(|_| OnceLock::new()).collect();
+                Arc::new(Format { text: canon.clone(), arena, root: Some(root), min, columns })
             }
         };
         self.cache.insert(canon, f.clone());
         self.cache.insert(text.to_string(), f.clone());
         Ok(f)
+    }
+}
+
+/// What expanding a name gave: (nodes, depth, minimum size); see `Expansion`.
+type Expanded = (usize, usize, u64);
+
+/// "No recursion was cut": above every index of `Expansion::open`.
+const NO_CUT: i64 = i64::MAX;
+
+/// The limits that need the registry, checked on the format with every name replaced by
+/// its definition, before anything else looks at it: the number of types (MAX_NODES),
+/// the nesting depth through names (MAX_NESTING), and the minimum encoded size of every
+/// type (MAX_MIN_SIZE).
+///
+/// The rule is a depth-first walk, left to right, over the expanded tree: a name already
+/// under expansion (recursion, under a pointer) and an undefined name (allowed while
+/// defining) count one node and one level and are not expanded. The first node past a
+/// limit is the error. The walk stops there, so its work is bounded however names
+/// multiply, and its recursion by MAX_NESTING.
+///
+/// The same walk, faster: the result of expanding a name is remembered in the registry
+/// when the expansion met no undefined name and no recursion to the name itself or to a
+/// name opened before it (such an expansion is the same wherever the name is used). A
+/// remembered name that would not fit where it is used is walked again, so the error is
+/// the same as without remembering. Exactly the walk of modules/formats.py.
+///
+/// Errors are located in `text` (the compiled format or the definition being defined):
+/// at the offending type when it is written there, else at the name in `text` through
+/// which it was reached.
+struct Expansion<'r> {
+    defs: &'r HashMap<String, Definition>,
+    memo: &'r mut HashMap<String, Expanded>,
+    text: &'r str,
+    owner: Option<&'r str>,
+    count: usize,
+    deepest: usize,
+    open: HashMap<String, usize>, // names being expanded -> their index on the path
+    via: Option<(String, usize)>, // the name in `text` being expanded, and its position
+}
+
+impl<'r> Expansion<'r> {
+    fn new(
+        defs: &'r HashMap<String, Definition>,
+        memo: &'r mut HashMap<String, Expanded>,
+        text: &'r str,
+        owner: Option<&'r str>,
+    ) -> Self {
+        Expansion { defs, memo, text, owner, count: 0, deepest: 0, open: HashMap::new(), via: None }
+    }
+
+    fn error(&self, message: String, node: &Node) -> FormatError {
+        let (pos, message) = match &self.via {
+            Some((name, pos)) => (*pos, format!("{} (through format {:?})", message, name)),
+            None => (node.pos(), message),
+        };
+        let message = match self.owner {
+            Some(o) => format!("in format {:?}: {}", o, message),
+            None => message,
+        };
+        FormatError { message, text: self.text.to_string(), position: Some(pos) }
+    }
+
+    /// Walk the tree of `node`, a root with `count` nodes and `level` levels above it
+    /// already (the definition of `name`, if given).
+    fn walk(mut self, node: &Node, count: usize, level: usize, name: Option<&str>) -> PResult<()> {
+        self.count = count;
+        if let Some(n) = name {
+            self.open.insert(n.to_string(), 0);
+        }
+        self.visit(node, level).map(|_| ())
+    }
+
+    /// (minimum encoded size of `node`, whose parent is at nesting `level`; the lowest
+    /// index in `open` of a name a recursion was cut at, -1 for an undefined name, else
+    /// NO_CUT).
+    fn visit(&mut self, node: &Node, level: usize) -> PResult<(u64, i64)> {
+        self.count += 1;
+        if self.count > MAX_NODES {
+            return Err(self.error(
+                format!(
+                    "the format has {} types with its names expanded, more than the limit of {} (MAX_NODES)",
+                    self.count, MAX_NODES
+                ),
+                node,
+            ));
+        }
+        match node {
+            Node::Prim(p, _) => return Ok((p.size() as u64, NO_CUT)),
+            Node::Enum { .. } => return Ok((4, NO_CUT)),
+            _ => {}
+        }
+        let here = level + 1;
+        if here > MAX_NESTING {
+            return Err(self.error(
+                format!(
+                    "the format is nested {} levels deep with its names expanded, deeper than the limit of {} levels (MAX_NESTING)",
+                    here, MAX_NESTING
+                ),
+                node,
+            ));
+        }
+        self.deepest = self.deepest.max(here);
+        let (size, cut) = match node {
+            Node::Ref(name, pos) => return self.name(name, *pos, level),
+            Node::Struct { fields, .. } => {
+                let (mut size, mut cut) = (0u64, NO_CUT);
+                for f in fields {
+                    let (m, c) = self.visit(&f.ty, here)?;
+                    cut = cut.min(c);
+                    if !matches!(f.ty, Node::Var { .. }) {
+                        size = size.saturating_add(m);
+                    }
+                }
+                (size, cut)
+            }
+            Node::Fixed { elem, dims, .. } => {
+                let n = dims.iter().fold(1u64, |a, d| a.saturating_mul(*d));
+                let (m, cut) = self.visit(elem, here)?;
+                (n.saturating_mul(m), cut)
+            }
+            Node::Var { elem, .. } => return Ok((0, self.visit(elem, here)?.1)),
+            Node::Pointer { target, .. } => return Ok((1, self.visit(target, here)?.1)),
+            Node::Prim(..) | Node::Enum { .. } => unreachable!(),
+        };
+        if size > MAX_MIN_SIZE {
+            return Err(self.error(
+                format!(
+                    "{} takes at least {} bytes, more than the limit of {} bytes (MAX_MIN_SIZE: central's largest payload; it could never be sent)",
+                    abbrev(&canonical(Some(node))),
+                    size,
+                    MAX_MIN_SIZE
+                ),
+                node,
+            ));
+        }
+        Ok((size, cut))
+    }
+
+    /// A name at nesting `level + 1`, already counted: expand it (or not).
+    fn name(&mut self, name: &str, pos: usize, level: usize) -> PResult<(u64, i64)> {
+        let defs = self.defs;
+        let d = match defs.get(name) {
+            None => return Ok((0, -1)),
+            Some(d) => d,
+        };
+        if let Some(&i) = self.open.get(name) {
+            return Ok((0, i as i64));
+        }
+        if let Some(&(nodes, depth, size)) = self.memo.get(name) {
+            if self.count - 1 + nodes <= MAX_NODES && level + depth <= MAX_NESTING {
+                self.count += nodes - 1;
+                self.deepest = self.deepest.max(level + depth);
+                return Ok((size, NO_CUT));
+            }
+        }
+        let top = self.via.is_none();
+        if top {
+            self.via = Some((name.to_string(), pos));
+        }
+        let index = self.open.len();
+        self.open.insert(name.to_string(), index);
+        let (start, deepest) = (self.count - 1, self.deepest);
+        self.deepest = level + 1;
+        let (size, cut) = self.visit(&d.tree, level + 1)?;
+        self.open.remove(name);
+        if cut > index as i64 {
+            self.memo.insert(name.to_string(), (self.count - start, self.deepest - level, size));
+        }
+        self.deepest = self.deepest.max(deepest);
+        if top {
+            self.via = None;
+        }
+        Ok((size, if cut < index as i64 { cut } else { NO_CUT }))
     }
 }
 
@@ -859,7 +1203,7 @@ impl<'r> Checker<'r> {
                 }
             }
             Node::Fixed { elem, .. } | Node::Var { elem, .. } => self.walk(elem, text, owner, under_pointer)?,
-            Node::Pointer { target } => {
+            Node::Pointer { target, .. } => {
                 if let Some(Node::Pointer { .. }) = self.finalize(target) {
                     return Err(self.error(
                         format!(
@@ -916,11 +1260,11 @@ impl<'r> Builder<'r> {
         match node {
             Node::Prim(p, _) => self.push(C::Prim(*p)),
             Node::Ref(name, _) => self.named(name),
-            Node::Struct { fields, named } => {
+            Node::Struct { fields, named, .. } => {
                 let mut cf = Vec::with_capacity(fields.len());
                 for f in fields {
                     match &f.ty {
-                        Node::Var { elem, dims } => {
+                        Node::Var { elem, dims, .. } => {
                             let e = self.build(elem);
                             cf.push(CField {
                                 name: f.name.clone(),
@@ -936,12 +1280,12 @@ impl<'r> Builder<'r> {
                 }
                 self.push(C::Struct { fields: cf, named: *named })
             }
-            Node::Enum { labels } => self.push(C::Enum(labels.clone())),
-            Node::Fixed { elem, dims } => {
+            Node::Enum { labels, .. } => self.push(C::Enum(labels.clone())),
+            Node::Fixed { elem, dims, .. } => {
                 let e = self.build(elem);
                 self.push(C::Fixed { elem: e, dims: dims.iter().map(|d| *d as usize).collect() })
             }
-            Node::Pointer { target } => {
+            Node::Pointer { target, .. } => {
                 let t = self.build(target);
                 self.push(C::Pointer(t))
             }
@@ -1003,7 +1347,22 @@ pub struct Format {
     arena: Vec<C>,
     root: Option<usize>,
     min: Vec<usize>,
+    /// Per arena node, made when first needed: the booleans, floats and enums of a
+    /// small fixed-size type, for checking many of them at once (`check_columns`).
+    columns: Vec<OnceLock<Option<Vec<Col>>>>,
 }
+
+/// A byte offset in a fixed-size value whose bytes are not all valid.
+#[derive(Debug, Clone, Copy)]
+enum Col {
+    Bool(usize),
+    F32(usize),
+    F64(usize),
+    Enum(usize, usize), // offset, labels
+}
+
+/// Most items (primitives and enums) of a fixed-size element checked column by column.
+const COLUMN_ITEMS: usize = 4096;
 
 /// An error inside the codec, with the path to the offending item.
 struct Fail {
@@ -1094,6 +1453,17 @@ impl Format {
 
     /// The value encoded in `data` (all of it).
     pub fn decode(&self, data: &[u8]) -> Result<Value, DataError> {
+        self.decode_with(data, true)
+    }
+
+    /// `Ok` exactly when [`decode`](Self::decode) would succeed, with the same error
+    /// otherwise, but building no values: it allocates nothing in proportion to `data`
+    /// (a 16 MiB array of bytes decodes to 16 Mi `Value`s, 512 MiB).
+    pub fn check(&self, data: &[u8]) -> Result<(), DataError> {
+        self.decode_with(data, false).map(|_| ())
+    }
+
+    fn decode_with(&self, data: &[u8], build: bool) -> Result<Value, DataError> {
         match self.root {
             None => {
                 if data.is_empty() {
@@ -1104,7 +1474,8 @@ impl Format {
             }
             Some(r) => {
                 let mut at = 0usize;
-                let v = self.dec(r, data, &mut at, 0).map_err(|f| self.finish_error(f))?;
+                let mut cx = Ctx { lists_left: EMPTY_LISTS_FREE as u128 + data.len() as u128, build };
+                let v = self.dec(r, data, &mut at, 0, &mut cx).map_err(|f| self.finish_error(f))?;
                 if at != data.len() {
                     let n = data.len() - at;
                     return Err(DataError(format!(
@@ -1271,100 +1642,111 @@ impl Format {
 
     // -- decoding
 
-    fn dec(&self, i: usize, data: &[u8], at_: &mut usize, depth: usize) -> CResult<Value> {
+    // Every level of the value is a call: the error texts live in the helpers below, so
+    // that this frame stays small (a debug build follows MAX_DEPTH levels on 2 MiB).
+    fn dec(&self, i: usize, data: &[u8], at_: &mut usize, depth: usize, cx: &mut Ctx) -> CResult<Value> {
         if depth > MAX_DEPTH {
-            return fail(format!("the data nests deeper than {} levels", MAX_DEPTH));
+            return too_deep();
         }
         match &self.arena[i] {
             C::Placeholder => fail("internal error: unresolved format"),
-            C::Prim(p) => dec_prim(*p, data, at_),
-            C::Enum(labels) => {
-                let b = take(data, at_, 4, "enum")?;
-                let idx = u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize;
-                match labels.get(idx) {
-                    Some(l) => Ok(Value::String(l.clone())),
-                    None => fail(format!(
-                        "enum index {} at offset {} out of range (the enum has {} labels)",
-                        idx,
-                        *at_ - 4,
-                        labels.len()
-                    )),
-                }
-            }
-            C::Pointer(t) => {
-                let b = take(data, at_, 1, "pointer flag")?[0];
-                match b {
-                    0 => Ok(Value::Null),
-                    1 => self.dec(*t, data, at_, depth + 1),
-                    x => fail(format!("pointer flag {} at offset {} is neither 0 nor 1", x, *at_ - 1)),
-                }
-            }
+            C::Prim(p) => dec_prim(*p, data, at_, cx.build),
+            C::Enum(labels) => dec_enum(labels, data, at_, cx.build),
+            C::Pointer(t) => match take(data, at_, 1, "pointer flag")?[0] {
+                0 => Ok(Value::Null),
+                1 => self.dec(*t, data, at_, depth + 1, cx),
+                x => bad_flag(x, *at_ - 1),
+            },
             C::Fixed { elem, dims } => {
-                let total: usize = dims.iter().product();
-                self.check_room(*elem, total as u128, data, *at_)?;
-                self.dec_array(*elem, dims, data, at_, depth)
+                self.check_room(*elem, dims.iter().product::<usize>() as u128, data, *at_)?;
+                self.dec_array(*elem, dims, data, at_, depth, cx)
             }
-            C::Struct { fields, named } => {
-                let mut vals: Vec<Value> = Vec::with_capacity(fields.len());
-                for (k, f) in fields.iter().enumerate() {
-                    let seg = || match &f.name {
-                        Some(n) => format!(".{}", n),
-                        None => format!("[{}]", k),
-                    };
-                    let v = match &f.var_dims {
-                        None => at(self.dec(f.ty, data, at_, depth + 1), seg)?,
-                        Some(dims) => {
-                            let mut counts = Vec::with_capacity(dims.len());
-                            let mut total: u128 = 1;
-                            for &d in dims {
-                                let c: i128 = match &vals[d] {
-                                    Value::Number(n) => {
-                                        n.as_i64().map(|x| x as i128).or(n.as_u64().map(|x| x as i128)).unwrap_or(-1)
-                                    }
-                                    _ => -1,
-                                };
-                                if c < 0 {
-                                    return at(fail(format!("negative length {} in field {}", c, d + 1)), seg);
-                                }
-                                total = total.saturating_mul(c as u128);
-                                counts.push(c as u128);
-                            }
-                            at(self.check_room(f.ty, total, data, *at_), seg)?;
-                            if total == 0 {
-                                // No elements, but the leading dimensions still build lists:
-                                // refuse (2^64-1, 0) instead of building 2^64 empty lists.
-                                let mut lists: u128 = 1;
-                                for c in counts.iter().take_while(|c| **c > 0) {
-                                    lists = lists.saturating_mul(*c);
-                                }
-                                if counts.len() > 1 && lists > MAX_EMPTY_LISTS as u128 {
-                                    return at(
-                                        fail(format!(
-                                            "lengths {:?} make {} empty lists, more than {} this decoder builds",
-                                            counts, lists, MAX_EMPTY_LISTS
-                                        )),
-                                        seg,
-                                    );
-                                }
-                            }
-                            // Fits in the input, so every count fits a usize.
-                            let counts: Vec<usize> = counts.iter().map(|c| *c as usize).collect();
-                            at(self.dec_array(f.ty, &counts, data, at_, depth + 1), seg)?
-                        }
-                    };
-                    vals.push(v);
-                }
-                if *named {
-                    let mut m = Map::with_capacity(fields.len());
-                    for (f, v) in fields.iter().zip(vals) {
-                        m.insert(f.name.clone().unwrap_or_default(), v);
-                    }
-                    Ok(Value::Object(m))
-                } else {
-                    Ok(Value::Array(vals))
-                }
-            }
+            C::Struct { fields, named } => self.dec_struct(fields, *named, data, at_, depth, cx),
         }
+    }
+
+    // Kept out of `dec` so that its frame, one per level of recursion, stays small.
+    #[inline(never)]
+    fn dec_struct(
+        &self,
+        fields: &[CField],
+        named: bool,
+        data: &[u8],
+        at_: &mut usize,
+        depth: usize,
+        cx: &mut Ctx,
+    ) -> CResult<Value> {
+        // the values of the fields (when only checking: the integers, which variable
+        // arrays take their lengths from, and nulls)
+        let mut vals: Vec<Value> = Vec::with_capacity(fields.len());
+        for (k, f) in fields.iter().enumerate() {
+            let seg = || match &f.name {
+                Some(n) => format!(".{}", n),
+                None => format!("[{}]", k),
+            };
+            let v = match &f.var_dims {
+                None => at(self.dec(f.ty, data, at_, depth + 1, cx), seg)?,
+                Some(dims) => {
+                    let counts = at(self.var_counts(f.ty, dims, &vals, data, *at_, cx), seg)?;
+                    at(self.dec_array(f.ty, &counts, data, at_, depth + 1, cx), seg)?
+                }
+            };
+            vals.push(v);
+        }
+        if !cx.build {
+            Ok(Value::Null)
+        } else if named {
+            let mut m = Map::with_capacity(fields.len());
+            for (f, v) in fields.iter().zip(vals) {
+                m.insert(f.name.clone().unwrap_or_default(), v);
+            }
+            Ok(Value::Object(m))
+        } else {
+            Ok(Value::Array(vals))
+        }
+    }
+
+    /// The lengths of a variable array of `elem` from the values of its length fields
+    /// `dims`, after checking that they fit the bytes left (and, with no element, the
+    /// budget of empty lists).
+    #[inline(never)]
+    fn var_counts(
+        &self,
+        elem: usize,
+        dims: &[usize],
+        vals: &[Value],
+        data: &[u8],
+        at_: usize,
+        cx: &mut Ctx,
+    ) -> CResult<Vec<usize>> {
+        let mut counts = Vec::with_capacity(dims.len());
+        let mut total: u128 = 1;
+        for &d in dims {
+            let c: i128 = match &vals[d] {
+                Value::Number(n) => n.as_i64().map(|x| x as i128).or(n.as_u64().map(|x| x as i128)).unwrap_or(-1),
+                _ => -1,
+            };
+            if c < 0 {
+                return fail(format!("negative length {} in field {}", c, d + 1));
+            }
+            total = total.saturating_mul(c as u128);
+            counts.push(c as u128);
+        }
+        self.check_room(elem, total, data, at_)?;
+        if total == 0 {
+            // No elements, so no bytes, but lists: (2^64-1, 0) would be 2^64 of them.
+            // They are charged to the decode's budget.
+            let lists = empty_lists(&counts);
+            if lists > cx.lists_left {
+                return fail(format!(
+                    "lengths {:?} make {} empty lists, more than the {} this decode may still build (at most {} + 1 per byte of data: EMPTY_LISTS_FREE)",
+                    counts, lists, cx.lists_left, EMPTY_LISTS_FREE
+                ));
+            }
+            cx.lists_left -= lists;
+        }
+        // Fits in the input or the budget, so every count fits a usize.
+        Ok(counts.iter().map(|c| *c as usize).collect())
     }
 
     /// Refuse element counts whose minimum encoded size exceeds the bytes left
@@ -1381,18 +1763,220 @@ impl Format {
         Ok(())
     }
 
-    fn dec_array(&self, elem: usize, dims: &[usize], data: &[u8], at_: &mut usize, depth: usize) -> CResult<Value> {
-        let mut items = Vec::with_capacity(dims[0]);
+    fn dec_array(
+        &self,
+        elem: usize,
+        dims: &[usize],
+        data: &[u8],
+        at_: &mut usize,
+        depth: usize,
+        cx: &mut Ctx,
+    ) -> CResult<Value> {
+        if dims.len() == 1 && !cx.build {
+            if let Some(done) = self.check_leaves(elem, dims[0], data, at_) {
+                return done;
+            }
+            if dims[0] > 16 {
+                if let Some(done) = self.check_columns(elem, dims[0], data, at_) {
+                    return done;
+                }
+            }
+        }
+        let mut items = Vec::with_capacity(if cx.build { dims[0] } else { 0 });
         for k in 0..dims[0] {
             let r = if dims.len() > 1 {
-                self.dec_array(elem, &dims[1..], data, at_, depth + 1)
+                self.dec_array(elem, &dims[1..], data, at_, depth + 1, cx)
             } else {
-                self.dec(elem, data, at_, depth + 1)
+                self.dec(elem, data, at_, depth + 1, cx)
             };
-            items.push(at(r, || format!("[{}]", k))?);
+            let v = at(r, || format!("[{}]", k))?;
+            if cx.build {
+                items.push(v);
+            }
         }
-        Ok(Value::Array(items))
+        Ok(if cx.build { Value::Array(items) } else { Value::Null })
     }
+}
+
+#[cold]
+#[inline(never)]
+fn too_deep<T>() -> CResult<T> {
+    fail(format!("the data nests deeper than {} levels", MAX_DEPTH))
+}
+
+#[cold]
+#[inline(never)]
+fn bad_flag<T>(x: u8, at_: usize) -> CResult<T> {
+    fail(format!("pointer flag {} at offset {} is neither 0 nor 1", x, at_))
+}
+
+#[inline(never)]
+fn dec_enum(labels: &[String], data: &[u8], at_: &mut usize, build: bool) -> CResult<Value> {
+    let b = take(data, at_, 4, "enum")?;
+    let idx = u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize;
+    match labels.get(idx) {
+        Some(l) if build => Ok(Value::String(l.clone())),
+        Some(_) => Ok(Value::Null),
+        None => fail(format!(
+            "enum index {} at offset {} out of range (the enum has {} labels)",
+            idx,
+            *at_ - 4,
+            labels.len()
+        )),
+    }
+}
+
+impl Format {
+    /// Check `count` primitive or enum elements at `at_` at once, when only checking
+    /// (their room is already checked): skip numbers, look at booleans, enums and
+    /// floats (which may not be NaN or infinite) in a tight loop. None for other
+    /// elements; a bad element is decoded as usual, for the same error.
+    fn check_leaves(&self, elem: usize, count: usize, data: &[u8], at_: &mut usize) -> Option<CResult<Value>> {
+        let start = *at_;
+        let bad = |k: usize, at_: &mut usize| -> Option<CResult<Value>> {
+            *at_ = start + k * self.min[elem];
+            let mut cx = Ctx { lists_left: 0, build: false };
+            Some(at(self.dec(elem, data, at_, 0, &mut cx), || format!("[{}]", k)))
+        };
+        let size = self.min[elem];
+        let bytes = data.get(start..start + count * size)?;
+        let found = match &self.arena[elem] {
+            C::Prim(Prim::Boolean) => bytes.iter().position(|b| *b > 1),
+            C::Prim(Prim::Float) => {
+                bytes.chunks_exact(4).position(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+            }
+            C::Prim(Prim::Double) => {
+                bytes.chunks_exact(8).position(|c| !f64::from_le_bytes(c.try_into().unwrap()).is_finite())
+            }
+            C::Prim(Prim::String) => return None,
+            C::Prim(_) => None, // integers and chars: every byte pattern is valid
+            C::Enum(labels) => bytes
+                .chunks_exact(4)
+                .position(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize >= labels.len()),
+            _ => return None,
+        };
+        match found {
+            Some(k) => bad(k, at_),
+            None => {
+                *at_ = start + count * size;
+                Some(Ok(Value::Null))
+            }
+        }
+    }
+}
+
+impl Format {
+    /// The columns of arena node `i` if it is fixed-size with at most COLUMN_ITEMS items.
+    fn columns_of(&self, i: usize) -> Option<&[Col]> {
+        self.columns[i]
+            .get_or_init(|| {
+                let mut cols = Vec::new();
+                let mut items = 0;
+                self.layout(i, 0, &mut cols, &mut items).map(|_| cols)
+            })
+            .as_deref()
+    }
+
+    /// Append the columns of node `i` at byte `off`; its size, or None if it is not
+    /// fixed-size or too large.
+    fn layout(&self, i: usize, off: usize, cols: &mut Vec<Col>, items: &mut usize) -> Option<usize> {
+        *items += 1;
+        if *items > COLUMN_ITEMS {
+            return None;
+        }
+        match &self.arena[i] {
+            C::Prim(Prim::String) | C::Pointer(_) | C::Placeholder => None,
+            C::Prim(p) => {
+                match p {
+                    Prim::Boolean => cols.push(Col::Bool(off)),
+                    Prim::Float => cols.push(Col::F32(off)),
+                    Prim::Double => cols.push(Col::F64(off)),
+                    _ => {}
+                }
+                Some(p.size())
+            }
+            C::Enum(labels) => {
+                cols.push(Col::Enum(off, labels.len()));
+                Some(4)
+            }
+            C::Fixed { elem, dims } => {
+                let n: usize = dims.iter().product();
+                let mut size = 0;
+                for _ in 0..n {
+                    size += self.layout(*elem, off + size, cols, items)?;
+                }
+                Some(size)
+            }
+            C::Struct { fields, .. } => {
+                let mut size = 0;
+                for f in fields {
+                    if f.var_dims.is_some() {
+                        return None;
+                    }
+                    size += self.layout(f.ty, off + size, cols, items)?;
+                }
+                Some(size)
+            }
+        }
+    }
+
+    /// Check `count` small fixed-size elements at `at_` column by column, when only
+    /// checking (their room is already checked). None for other elements; the first
+    /// bad element is decoded as usual, for the same error.
+    fn check_columns(&self, elem: usize, count: usize, data: &[u8], at_: &mut usize) -> Option<CResult<Value>> {
+        let cols = self.columns_of(elem)?;
+        let size = self.min[elem];
+        let start = *at_;
+        let bytes = data.get(start..start + count * size)?;
+        let first_bad = |ok: &dyn Fn(&[u8]) -> bool, off: usize, width: usize| -> Option<usize> {
+            (0..count).find(|k| !ok(&bytes[k * size + off..k * size + off + width]))
+        };
+        let mut first: Option<usize> = None;
+        for col in cols {
+            let found = match *col {
+                Col::Bool(o) => first_bad(&|b| b[0] <= 1, o, 1),
+                Col::F32(o) => first_bad(&|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite(), o, 4),
+                Col::F64(o) => first_bad(&|b| f64::from_le_bytes(b.try_into().unwrap()).is_finite(), o, 8),
+                Col::Enum(o, n) => first_bad(&|b| (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) < n, o, 4),
+            };
+            if let Some(k) = found {
+                first = Some(first.map_or(k, |f| f.min(k)));
+            }
+        }
+        match first {
+            Some(k) => {
+                *at_ = start + k * size;
+                let mut cx = Ctx { lists_left: 0, build: false };
+                Some(at(self.dec(elem, data, at_, 0, &mut cx), || format!("[{}]", k)))
+            }
+            None => {
+                *at_ = start + count * size;
+                Some(Ok(Value::Null))
+            }
+        }
+    }
+}
+
+/// The state of one decode (or check).
+struct Ctx {
+    /// How many more lists without elements it may build (EMPTY_LISTS_FREE + 1 per byte).
+    lists_left: u128,
+    /// False when only checking: no values are built.
+    build: bool,
+}
+
+/// The lists a variable array of shape `counts` with no element builds: itself, and the
+/// rows up to the first zero length. (5, 0) -> 6, (0, 5) -> 1, (2, 3, 0) -> 9.
+fn empty_lists(counts: &[u128]) -> u128 {
+    let (mut lists, mut level) = (1u128, 1u128);
+    for c in &counts[..counts.len() - 1] {
+        level = level.saturating_mul(*c);
+        if level == 0 {
+            break;
+        }
+        lists = lists.saturating_add(level);
+    }
+    lists
 }
 
 fn take<'d>(data: &'d [u8], at_: &mut usize, n: usize, what: &str) -> CResult<&'d [u8]> {
@@ -1504,10 +2088,11 @@ fn float_value(x: f64, at_: usize) -> CResult<Value> {
     }
 }
 
-fn dec_prim(p: Prim, data: &[u8], at_: &mut usize) -> CResult<Value> {
+fn dec_prim(p: Prim, data: &[u8], at_: &mut usize, build: bool) -> CResult<Value> {
     let start = *at_;
     let b = take(data, at_, p.size(), p.name())?;
     Ok(match p {
+        Prim::Char if !build => Value::Null,
         Prim::Char => Value::String(char::from(b[0]).to_string()),
         Prim::Byte => Value::from(b[0] as i8 as i64),
         Prim::UByte => Value::from(b[0] as u64),
@@ -1528,6 +2113,7 @@ fn dec_prim(p: Prim, data: &[u8], at_: &mut usize) -> CResult<Value> {
             let n = u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize;
             let s = take(data, at_, n, "string")?;
             match std::str::from_utf8(s) {
+                Ok(_) if !build => Value::Null,
                 Ok(s) => Value::String(s.to_string()),
                 Err(e) => return fail(format!("string at offset {} is not valid UTF-8: {}", start, e)),
             }
@@ -1616,15 +2202,306 @@ mod tests {
 
     #[test]
     fn deep_recursion_is_an_error() {
+        // MAX_DEPTH levels take about 1 MiB of stack in a release build, but 2-4 MiB in a
+        // debug one: more than a test thread has.
+        std::thread::Builder::new()
+            .stack_size(16 << 20)
+            .spawn(|| {
+                let mut r = Registry::new();
+                r.define("List", "{int, *List}").unwrap();
+                let f = r.compile("List").unwrap();
+                let mut b = Vec::new();
+                for _ in 0..100_000 {
+                    b.extend_from_slice(&[1, 0, 0, 0, 1]);
+                }
+                b.extend_from_slice(&[1, 0, 0, 0, 0]);
+                let e = f.decode(&b).unwrap_err();
+                assert!(e.0.contains("deeper"), "{e}");
+                assert_eq!(f.check(&b).unwrap_err(), e);
+            })
+            .unwrap()
+            .join()
+            .unwrap();
+    }
+
+    // ---------------------------------------------------------------- limits (issue #14)
+
+    use std::time::{Duration, Instant};
+
+    /// Generous: the machine is shared and this may be a debug build.
+    const QUICK: Duration = Duration::from_secs(2);
+
+    /// `text` is refused at `position` with a message naming `limit`, quickly.
+    fn refused(reg: &mut Registry, text: &str, position: usize, limit: &str) -> FormatError {
+        let t = Instant::now();
+        let e = reg.compile(text).expect_err("over a limit: refused");
+        assert!(t.elapsed() < QUICK, "{limit}: refusing took {:?}", t.elapsed());
+        assert_eq!(e.position, Some(position), "{limit}: {e}");
+        assert!(e.message.contains(limit), "{e}");
+        assert!(e.to_string().len() < 2 * text.len().min(MAX_TEXT_LENGTH) + 500, "a short message");
+        e
+    }
+
+    fn repeat(item: &str, n: usize, sep: &str) -> String {
+        vec![item; n].join(sep)
+    }
+
+    #[test]
+    fn the_attacks_of_issue_14_are_refused_quickly() {
         let mut r = Registry::new();
-        r.define("List", "{int, *List}").unwrap();
-        let f = r.compile("List").unwrap();
-        let mut b = Vec::new();
-        for _ in 0..100_000 {
-            b.extend_from_slice(&[1, 0, 0, 0, 1]);
+        // 14 bytes that asked for 1.6 GiB
+        let e = refused(&mut r, "[int:20000000]", 5, "MAX_ARRAY_ELEMENTS");
+        assert!(e.message.contains("20000000") && e.message.contains("16777216"), "{e}");
+        refused(&mut r, "[int:2147483647]", 5, "MAX_ARRAY_ELEMENTS");
+        refused(&mut r, &format!("[int:{}]", "9".repeat(5000)), 5, "MAX_ARRAY_ELEMENTS");
+        refused(&mut r, "[int:4096,4097]", 10, "MAX_ARRAY_ELEMENTS");
+        // a 20k-field struct is longer than MAX_TEXT_LENGTH; 13k fields are not
+        let text = format!("{{{}}}", repeat("int", 20_000, ", "));
+        refused(&mut r, &text, MAX_TEXT_LENGTH, "MAX_TEXT_LENGTH");
+        let text = format!("{{{}}}", repeat("int", 13_000, ", "));
+        refused(&mut r, &text, 1 + 5 * MAX_FIELDS, "MAX_FIELDS");
+        // a long text, even of spaces, and one that is long only in bytes
+        let text = format!("int{}", " ".repeat(10 << 20));
+        let e = refused(&mut r, &text, MAX_TEXT_LENGTH, "MAX_TEXT_LENGTH");
+        assert!(e.to_string().len() < 400, "{e}");
+        let ok = format!("{}{}", "int", " ".repeat(MAX_TEXT_LENGTH - 3));
+        r.compile(&ok).unwrap();
+        let e = r.compile(&format!("int {}", "é".repeat(30_000))).unwrap_err(); // 60 kB, 30k characters
+        assert_eq!(e.position, Some(4), "a bad character, not too long: {e}");
+    }
+
+    #[test]
+    fn every_limit_is_refused_at_its_position() {
+        let mut r = Registry::new();
+        r.define("Point", "{x: double, y: double}").unwrap();
+        let n = MAX_NESTING;
+        refused(&mut r, &format!("{}int{}", "{".repeat(n + 1), "}".repeat(n + 1)), n, "MAX_NESTING");
+        refused(&mut r, &format!("{}int{}", "[".repeat(n + 1), ":1]".repeat(n + 1)), n, "MAX_NESTING");
+        refused(&mut r, &format!("{}*int{}", "*{int, ".repeat(n / 2), "}".repeat(n / 2)), 7 * (n / 2), "MAX_NESTING");
+        refused(&mut r, &format!("{}Point{}", "{x: ".repeat(n), "}".repeat(n)), 4 * n, "MAX_NESTING");
+        // through names: Point is a name and a struct, 2 levels
+        let e = refused(&mut r, &format!("{}Point{}", "{x: ".repeat(n - 1), "}".repeat(n - 1)), 4 * (n - 1), "MAX_NESTING");
+        assert!(e.message.contains("through format"), "{e}");
+        r.compile(&format!("{}Point{}", "{x: ".repeat(n - 2), "}".repeat(n - 2))).unwrap();
+        let labels: Vec<String> = (0..=MAX_LABELS).map(|i| format!("L{i}")).collect();
+        let text = format!("{{enum {}}}", labels.join(", "));
+        let at = text.rfind("L4096").unwrap();
+        refused(&mut r, &text, at, "MAX_LABELS");
+        refused(&mut r, &format!("[int:{}]", repeat("1", MAX_DIMENSIONS + 1, ",")), 5 + 2 * MAX_DIMENSIONS, "MAX_DIMENSIONS");
+        refused(&mut r, &format!("{{int, <int:{}>}}", repeat("1", MAX_DIMENSIONS + 1, ",")), 11 + 2 * MAX_DIMENSIONS, "MAX_DIMENSIONS");
+        refused(&mut r, "[double:2097153]", 0, "MAX_MIN_SIZE");
+        refused(&mut r, "{int, [double:2097152]}", 0, "MAX_MIN_SIZE");
+        refused(&mut r, "*{int, [double:2097153]}", 7, "MAX_MIN_SIZE");
+        refused(&mut r, "{int, <[[int:4096]:4097]:1>}", 7, "MAX_MIN_SIZE");
+        r.compile("{int, *[double:2097152]}").unwrap();
+    }
+
+    #[test]
+    fn names_cannot_multiply_work() {
+        // A0 = double, A<k> = {a: A<k-1>, b: A<k-1>}: 2^(k+2) nodes. Defined from the top
+        // down, nothing is known when each is defined; compiling A60 meets them all.
+        let mut r = Registry::new();
+        for k in (1..=60).rev() {
+            r.define(&format!("A{k}"), &format!("{{a: A{}, b: A{}}}", k - 1, k - 1)).unwrap();
         }
-        b.extend_from_slice(&[1, 0, 0, 0, 0]);
-        let e = f.decode(&b).unwrap_err();
-        assert!(e.0.contains("deeper"), "{e}");
+        r.define("A0", "double").unwrap();
+        let t = Instant::now();
+        let e = r.compile("A60").unwrap_err();
+        assert!(t.elapsed() < QUICK, "{:?}", t.elapsed());
+        assert!(e.message.contains("MAX_NESTING"), "{e}"); // 121 levels deep: that comes first
+        let t = Instant::now();
+        let e = r.compile("A15").unwrap_err(); // 31 levels, 2^17 - 2 nodes
+        assert!(t.elapsed() < QUICK, "{:?}", t.elapsed());
+        assert!(e.message.contains("MAX_NODES") && e.message.contains("65537"), "{e}");
+        assert_eq!(e.position, Some(0));
+        let f = r.compile("A14").unwrap(); // 65534 nodes: the largest accepted
+        assert_eq!(f.min[f.root.unwrap()], 8 << 14);
+        let e = r.compile("{A14, A14}").unwrap_err();
+        assert_eq!(e.position, Some(6), "{e}");
+        // once defined bottom up, a definition over a limit is refused when it is defined
+        let mut r = Registry::new();
+        r.define("A0", "double").unwrap();
+        for k in 1..=14 {
+            r.define(&format!("A{k}"), &format!("{{a: A{}, b: A{}}}", k - 1, k - 1)).unwrap();
+        }
+        let e = r.define("A15", "{a: A14, b: A14}").unwrap_err();
+        assert_eq!(e.position, Some(12), "{e}");
+        assert!(e.message.contains("in format \"A15\"") && e.message.contains("MAX_NODES"), "{e}");
+        assert!(!r.contains("A15"));
+        // a long chain of names is deep, not a long recursion
+        let mut r = Registry::new();
+        for k in 0..100_000 {
+            r.define(&format!("C{k}"), &format!("C{}", k + 1)).unwrap();
+        }
+        r.define("C100000", "int").unwrap();
+        let t = Instant::now();
+        assert!(r.compile("C0").unwrap_err().message.contains("MAX_NESTING"));
+        assert!(t.elapsed() < QUICK);
+        // recursion through pointers still works, and counts once
+        r.define("Tree", "{value: int, left: *Tree, right: *Tree}").unwrap();
+        r.compile("{a: Tree, b: Tree}").unwrap();
+    }
+
+    #[test]
+    fn the_largest_accepted_formats_work() {
+        let t = Instant::now();
+        let f = compile("[double:1000000]").unwrap(); // 8 MB: fine
+        let g = compile("[ubyte:16777216]").unwrap(); // 16 MiB: the largest fixed array
+        let h = compile(&format!("{{{}}}", repeat("[double:2048]", MAX_FIELDS, ", "))).unwrap(); // 16 MiB
+        let labels: Vec<String> = (0..MAX_LABELS).map(|i| format!("L{i}")).collect();
+        let e = compile(&format!("{{enum {}}}", labels.join(", "))).unwrap();
+        let d = compile(&format!("{}int{}", "{".repeat(MAX_NESTING), "}".repeat(MAX_NESTING))).unwrap();
+        let m = compile(&format!("[ubyte:{}]", repeat("1", MAX_DIMENSIONS, ","))).unwrap();
+        assert!(t.elapsed() < QUICK, "compiling took {:?}", t.elapsed());
+        assert_eq!(e.decode(&4095u32.to_le_bytes()).unwrap(), json!("L4095"));
+        assert_eq!(d.decode(&7i32.to_le_bytes()).unwrap().to_string(), format!("{}7{}", "[".repeat(32), "]".repeat(32)));
+        assert_eq!(m.decode(&[9]).unwrap().to_string(), format!("{}9{}", "[".repeat(16), "]".repeat(16)));
+        let v = json!((0..1_000_000).map(|i| i as f64).collect::<Vec<_>>());
+        let b = f.encode(&v).unwrap();
+        assert_eq!(b.len(), 8_000_000);
+        assert_eq!(f.decode(&b).unwrap(), v);
+        let t = Instant::now();
+        g.check(&vec![0u8; 16 << 20]).unwrap();
+        h.check(&vec![0u8; 16 << 20]).unwrap();
+        assert!(t.elapsed() < QUICK * 5, "checking 32 MiB took {:?}", t.elapsed());
+        assert!(g.check(&vec![0u8; (16 << 20) - 1]).is_err());
+    }
+
+    #[test]
+    fn lists_without_elements_are_budgeted() {
+        let f = compile("{uint, uint, <int:1,2>}").unwrap();
+        let b = |rows: u32, cols: u32| [rows.to_le_bytes(), cols.to_le_bytes()].concat();
+        assert_eq!(f.decode(&b(3, 0)).unwrap(), json!([3, 0, [[], [], []]]));
+        let ok = EMPTY_LISTS_FREE as u32 - 1 + 8; // 1 + rows lists <= 65536 + 8 bytes
+        assert_eq!(f.decode(&b(ok, 0)).unwrap()[2].as_array().unwrap().len(), ok as usize);
+        f.check(&b(ok, 0)).unwrap();
+        let e = f.decode(&b(ok + 1, 0)).unwrap_err();
+        assert!(e.0.contains("empty lists") && e.0.contains("EMPTY_LISTS_FREE"), "{e}");
+        assert_eq!(f.check(&b(ok + 1, 0)).unwrap_err(), e);
+        // the budget is the decode's, not the array's
+        let g = compile("{uint, uint, <int:1,2>, <int:1,2>}").unwrap();
+        assert!(g.decode(&b(40_000, 0)).is_err());
+        assert!(g.check(&b(40_000, 0)).is_err());
+        g.decode(&b(30_000, 0)).unwrap();
+        // many empty arrays, one byte each: refused once past the budget
+        let h = compile(&format!("{{uint, <{{ubyte, {}}}:1>}}", repeat("<int:1>", 100, ", "))).unwrap();
+        let mut data = 700u32.to_le_bytes().to_vec();
+        data.extend(vec![0u8; 700]); // 70,000 empty lists from 704 bytes
+        assert!(h.decode(&data).unwrap_err().0.contains("empty lists"));
+        let mut data = 600u32.to_le_bytes().to_vec();
+        data.extend(vec![0u8; 600]); // 60,000
+        h.decode(&data).unwrap();
+        h.check(&data).unwrap();
+    }
+
+    #[test]
+    fn check_and_decode_agree_on_big_arrays() {
+        // the checks at once (leaves, columns) against decode, element by element
+        let mut seed: u64 = 14;
+        let mut rnd = move |n: usize| -> usize {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 33) as usize) % n.max(1)
+        };
+        let texts = [
+            "[boolean:300]",
+            "[{enum A, B, C}:300]",
+            "[float:300]",
+            "[double:2,150]",
+            "[{int, boolean}:300]",
+            "[{boolean, [boolean:3], {enum X, Y}, double}:300]",
+            "{uint, <boolean:1>}",
+            "{uint, <{enum A, B}:1>}",
+            "{uint, <{boolean, int}:1>}",
+            "{uint, uint, <{boolean, float}:1,2>}",
+            "{uint, <[{boolean, ubyte}:3]:1>}",
+            "{ubyte, [{boolean, *int}:40]}",
+        ];
+        for text in texts {
+            let f = compile(text).unwrap();
+            for _ in 0..60 {
+                // a body of zeros (valid) with a few bytes set to 1, 2, 0x80 or 0xff
+                let mut data = match text {
+                    t if t.starts_with("{uint, uint,") => [7u32.to_le_bytes(), 30u32.to_le_bytes()].concat(),
+                    t if t.starts_with("{uint,") => (rnd(400) as u32).to_le_bytes().to_vec(),
+                    t if t.starts_with("{ubyte,") => vec![1],
+                    _ => vec![],
+                };
+                let room = f.min[f.root.unwrap()].max(1) * 2 + 3000;
+                data.extend(vec![0u8; room]);
+                for _ in 0..rnd(4) {
+                    let i = rnd(data.len());
+                    data[i] = [1, 2, 0x80, 0xff][rnd(4)];
+                }
+                for len in [data.len(), rnd(data.len())] {
+                    let d = &data[..len];
+                    assert_eq!(f.check(d), f.decode(d).map(|_| ()), "{text}");
+                }
+            }
+        }
+    }
+
+    /// `cargo test --release --lib format::tests::timings -- --ignored --nocapture`
+    #[test]
+    #[ignore]
+    fn timings() {
+        fn time<T>(what: &str, f: impl FnOnce() -> T) -> T {
+            let t = Instant::now();
+            let r = f();
+            eprintln!("{what}: {:.3} ms", t.elapsed().as_secs_f64() * 1000.0);
+            r
+        }
+        let labels: Vec<String> = (0..MAX_LABELS).map(|i| format!("L{i}")).collect();
+        for text in [
+            "[int:20000000]".to_string(),
+            format!("{{{}}}", repeat("int", 13_000, ", ")),
+            format!("int{}", " ".repeat(MAX_TEXT_LENGTH - 3)),
+            format!("{{{}}}", repeat("ubyte", MAX_FIELDS, ", ")),
+            format!("{{enum {}}}", labels.join(", ")),
+            format!("{{{}}}", repeat("[double:2048]", MAX_FIELDS, ", ")),
+            "[ubyte:16777216]".to_string(),
+        ] {
+            let r = time(&format!("compile {}", abbrev(&text)), || compile(&text));
+            eprintln!("    {}", r.map(|_| "ok".to_string()).unwrap_or_else(|e| e.message));
+        }
+        let mut r = Registry::new();
+        for k in (1..=60).rev() {
+            r.define(&format!("A{k}"), &format!("{{a: A{}, b: A{}}}", k - 1, k - 1)).unwrap();
+        }
+        r.define("A0", "double").unwrap();
+        time("compile A14 (65534 nodes, first time)", || r.compile("A14").unwrap());
+        time("compile {A14, A14} (refused)", || r.compile("{A14, A14}").unwrap_err());
+        let g = compile("[ubyte:16777216]").unwrap();
+        let zeros = vec![0u8; 16 << 20];
+        time("check 16 MiB [ubyte:16777216]", || g.check(&zeros).unwrap());
+        time("decode 16 MiB [ubyte:16777216]", || g.decode(&zeros).unwrap());
+        let h = compile("{uint, <{boolean, int}:1>}").unwrap();
+        let n = ((16u32 << 20) - 4) / 5;
+        let mut body = n.to_le_bytes().to_vec();
+        body.extend(vec![0u8; 5 * n as usize]);
+        time("check 16 MiB {uint, <{boolean, int}:1>}", || h.check(&body).unwrap());
+        time("decode 16 MiB {uint, <{boolean, int}:1>}", || h.decode(&body).unwrap());
+    }
+
+    #[test]
+    fn check_agrees_with_decode_on_the_vectors() {
+        let dir = std::env::var("CARGO_MANIFEST_DIR").unwrap_or_else(|_| env!("CARGO_MANIFEST_DIR").to_string());
+        let text = std::fs::read_to_string(std::path::Path::new(&dir).join("../vectors/vectors.json")).unwrap();
+        let doc: Value = serde_json::from_str(&text).unwrap();
+        let mut reg = Registry::new();
+        for (name, t) in doc["formats"].as_object().unwrap() {
+            reg.define(name, t.as_str().unwrap()).unwrap();
+        }
+        let unhex = |s: &str| -> Vec<u8> {
+            (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
+        };
+        for v in doc["valid"].as_array().unwrap() {
+            let f = reg.compile(v["format"].as_str().unwrap()).unwrap();
+            f.check(&unhex(v["hex"].as_str().unwrap())).unwrap_or_else(|e| panic!("{}: {e}", v["name"]));
+        }
+        for v in doc["invalid_bytes"].as_array().unwrap() {
+            let f = reg.compile(v["format"].as_str().unwrap()).unwrap();
+            let data = unhex(v["hex"].as_str().unwrap());
+            assert_eq!(f.check(&data).unwrap_err(), f.decode(&data).unwrap_err());
+        }
     }
 }
