@@ -53,6 +53,7 @@ from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, D
 from .authority import DECIDE_PREFIX, Authority
 from .msglog import MessageLog
 from .registry import MessageDef, Registry, Resource
+from .routes import RouteSync
 from .transport import ConfigPairs, open_router
 
 __all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD"]
@@ -151,6 +152,7 @@ class Central:
             self._forget_users_file()  # zenoh read it at open
         s = self._session
         self.registry.new_cell = s.new_cell
+        self._routes = RouteSync(self.registry, s.lane)  # the fast lane's table, kept in step
         self._bb = BlackboardService(self, self.db_path)
         log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
         log_conn.execute("PRAGMA journal_mode=WAL")
@@ -775,7 +777,7 @@ class Central:
                     r.set_queue([])
             self.registry.remove_module(name)
             self._tokens.pop(info.token, None)
-            self._sync_routes()
+            self._routes.touch_module(name)
         lane = self._lane
         fast = lane.module_gone(name, why) if lane is not None else 0
         log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending) + fast, len(queued))
@@ -863,17 +865,20 @@ class Central:
         d = info.defined
         info.defined = (d[0] + len(req.get("messages") or []), d[1] + len(req.get("formats") or {}),
                         d[2] + len(req.get("resources") or []))
-        for fname, text in (req.get("formats") or {}).items():
-            reg.define_format(fname, text, name)
-        for r in req.get("resources") or []:
-            reg.set_resource(name, r["name"], int(r.get("capacity", 1)))
         out = []
-        for spec in req.get("messages") or []:
-            mdef = reg.define(spec, name)
-            if spec.get("handle", True):
-                reg.bind(name, mdef, spec.get("resource"))
-            out.append(mdef.name)
-        self._sync_routes()
+        try:
+            for fname, text in (req.get("formats") or {}).items():
+                reg.define_format(fname, text, name)
+            for r in req.get("resources") or []:
+                reg.set_resource(name, r["name"], int(r.get("capacity", 1)))
+            for spec in req.get("messages") or []:
+                mdef = reg.define(spec, name)
+                if spec.get("handle", True):
+                    reg.bind(name, mdef, spec.get("resource"))
+                out.append(mdef.name)
+        finally:  # also after a refusal half-way: what was registered before it stays
+            self._routes.touch_module(name, (m.get("name") for m in req.get("messages") or [] if isinstance(m, dict)),
+                                      (r.get("name") for r in req.get("resources") or [] if isinstance(r, dict)))
         log.info("module %s registered %d message(s)", name, len(out))
         doc: dict[str, Any] = {"ok": True, "module": info.name, "messages": out, "epoch": self.epoch}
         if info.token:
@@ -899,7 +904,7 @@ class Central:
             if n + old > limit:
                 raise Refused(f"module {name!r}: {n + old} {what} is over central's limit of {limit} per "
                               "module", module=name)
-        if len(reg.messages) + len(msgs) > MAX_DEFINITIONS or len(reg.formats.names()) + len(fmts) > MAX_DEFINITIONS:
+        if len(reg.messages) + len(msgs) > MAX_DEFINITIONS or len(reg.formats) + len(fmts) > MAX_DEFINITIONS:
             raise Refused(f"module {name!r}: central holds its limit of {MAX_DEFINITIONS} message or format "
                           "definitions", module=name)
 
@@ -924,31 +929,6 @@ class Central:
                 m["in_flight"] += lane.inflight(m["name"])
         snap["stats"] = stats
         return snap
-
-    def _sync_routes(self) -> None:
-        """Give the fast lane the messages it may route (lock held): each query, inform and
-        broadcast with handlers, their formats, and their handlers' resource cells."""
-        lane = self._lane
-        if lane is None:
-            return
-        reg = self.registry
-        routes = []
-        for name, mdef in reg.messages.items():
-            if mdef.cls not in ("query", "inform", "broadcast"):
-                continue
-            targets = []
-            for module in reg.handlers.get(name, []):
-                res = reg.resource_of(module, name)
-                if res is None:
-                    break
-                targets.append((module, reg.modules[module].key, res.cell))
-            else:
-                if targets:
-                    routes.append((name, mdef.cls, mdef.format.text if mdef.format else "",
-                                   mdef.reply_format.text if mdef.reply_format else "", targets))
-        left = lane.set_routes(routes, [(n, reg.formats.text(n)) for n in reg.formats.names()])
-        if left:
-            log.debug("the fast lane leaves %s to Python (formats it does not compile)", ", ".join(left))
 
     def _ctl_unregister(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         name = req["module"]

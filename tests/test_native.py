@@ -61,13 +61,8 @@ def test_busy_resource_queues_in_python_in_order(central, module_factory):
     with module_factory("asker") as m:
         first = m.query_async("slow", 0.3)
         procs.wait_for(lambda: resource(m, "adder")["in_use"] == 1, 5, "the slow message to run")
-        order: list[int] = []
-        lock = threading.Lock()
-
         def send(i: int) -> None:
             assert m.query("add", {"a": i, "b": 0}, timeout=10) == i
-            with lock:
-                order.append(i)
 
         threads = []
         for i in range(5):  # one at a time, so that their arrival order is known
@@ -78,7 +73,14 @@ def test_busy_resource_queues_in_python_in_order(central, module_factory):
         assert first.result(10) == 0.3
         for t in threads:
             t.join(10)
-        assert order == list(range(5))
+        # The order they ran in: central's log rows (written as each finished, all five by
+        # Python here) against the times they came (not the order the asking threads woke
+        # up in, which a loaded machine shuffles).
+        def adds():
+            return [r for r in read_log(str(central.db), msg="add") if r["sender"] == "asker"]
+        procs.wait_for(lambda: len(adds()) >= 5, 10, "the log rows to be written")
+        came = [r["ts"] for r in adds()]
+        assert came == sorted(came) and all(r["outcome"] == "ok" for r in adds())
         s = stats(m)
         assert s["lane"]["slow"] >= 5  # the queued ones went through Python
         r = resource(m, "adder")
@@ -178,6 +180,171 @@ def test_cells_count_slots():
             assert cell.capacity == 5
     finally:
         s.close()
+
+
+def raw_query(address, key, header, payload):
+    """One query on ``key`` from a bare zenoh session (no SDK): ``(ok, body)``."""
+    import zenoh
+
+    from modules.protocol import client_config, parse_error_payload
+
+    with zenoh.open(client_config(address)) as s:
+        replies = list(s.get(key, payload=payload, attachment=header, timeout=10))
+    assert len(replies) == 1, replies
+    r = replies[0]
+    if r.ok is not None:
+        assert str(r.ok.key_expr) == key  # the answer comes back on the query's key
+        return True, bytes(r.ok.payload)
+    return False, parse_error_payload(bytes(r.err.payload))
+
+
+def test_sender_other_than_the_key_goes_to_python(central, module_factory):
+    """Identity is the key: a header whose sender is not the key's module is not the
+    lane's (it hands the query over untouched; Python denies it)."""
+    import struct
+
+    from modules.protocol import CLASSES, key_msg, pack_header
+
+    start_adder(central)
+    body = struct.pack("<ii", 2, 3)
+    with module_factory("asker") as m:
+        s0 = stats(m)
+        ok, out = raw_query(central.address, key_msg("asker", "add"),
+                            pack_header(CLASSES["query"], 1, b"asker", b"add"), body)
+        assert ok and struct.unpack("<i", out) == (5,)
+        s1 = stats(m)
+        assert s1["fast"] - s0["fast"] == 1 and s1["lane"]["slow"] == s0["lane"]["slow"]
+        for key, sender in ((key_msg("asker", "add"), b"mallory"), (key_msg("mallory", "add"), b"asker")):
+            ok, err = raw_query(central.address, key, pack_header(CLASSES["query"], 2, sender, b"add"), body)
+            assert not ok and err["kind"] == "denied", err
+        s2 = stats(m)
+        assert s2["fast"] == s1["fast"] and s2["lane"]["slow"] - s1["lane"]["slow"] == 2
+        assert resource(m, "adder")["handled"] == 1  # neither reached the handler
+
+
+def test_routes_follow_registrations(central, module_factory):
+    """The lane's table changes at each registration and departure (incrementally)."""
+    with module_factory("asker") as m:
+        assert stats(m)["lane"]["routes"] == 0
+        p = start_adder(central)
+        routed = stats(m)["lane"]["routes"]
+        assert routed >= 5  # add, slow, boom, note, notes, ... (no goals or commands)
+        assert m.query("add", {"a": 1, "b": 2}) == 3
+        p.send_signal(signal.SIGKILL)
+        procs.wait_for(lambda: stats(m)["lane"]["routes"] == 0, 20, "the adder's routes to go")
+        start_adder(central, name="adder")
+        procs.wait_for(lambda: stats(m)["lane"]["routes"] == routed, 20, "the routes to come back")
+        fast0 = stats(m)["fast"]
+        assert m.query("add", {"a": 2, "b": 2}) == 4
+        assert stats(m)["fast"] == fast0 + 1
+
+
+def test_route_sync_touch_matches_a_full_rebuild():
+    """RouteSync.touch_module after each registration and departure leaves the lane with
+    the table a full rebuild (RouteSync.all) makes: broadcasts with several handlers, a
+    message handled on another module's resource (gone with it, back with it), one whose
+    resource is taken by a newcomer of that name, a registration refused half-way."""
+    from modules.errors import Refused
+    from router import transport
+    from router.registry import Registry
+    from router.routes import RouteSync
+
+    if not transport.native_available():
+        pytest.skip("router/_native is not built")
+    from modules.protocol import router_config
+
+    port = procs.free_port()
+    s = transport.open_router(router_config(f"tcp/127.0.0.1:{port}", transport.ConfigPairs()), native=True)
+    try:
+        reg = Registry(s.new_cell)
+        sync = RouteSync(reg, s.lane)
+        assert sync.all() == []
+        n = iter(range(1000))
+
+        def register(module, specs, formats=(), resources=()):
+            try:
+                reg.add_module(module, f"i{next(n)}")
+                for name, text in formats:
+                    reg.define_format(name, text, module)
+                for r in resources:
+                    reg.set_resource(module, r, 1)
+                for spec in specs:
+                    mdef = reg.define(spec, module)
+                    if spec.get("handle", True):
+                        reg.bind(module, mdef, spec.get("resource"))
+            finally:  # as central does: what registered before a refusal stays
+                sync.touch_module(module, [sp.get("name") for sp in specs], resources)
+
+        def gone(module):
+            reg.remove_module(module)
+            sync.touch_module(module)
+
+        def table():
+            """The lane's table, checked against a full rebuild's."""
+            got = s.lane.lane_routes()
+            RouteSync(reg, s.lane).all()
+            assert s.lane.lane_routes() == got
+            return got
+
+        register("a", [{"name": "a.add", "format": "P", "reply_format": "int"}, {"name": "a.go", "class": "goal"}],
+                 formats=[("P", "{x: int, y: int}")])
+        register("b", [{"name": "tick", "class": "broadcast", "format": "P"},
+                       {"name": "b.ask", "resource": "a"},  # on a's resource
+                       {"name": "b.slow", "resource": "e"}], resources=["e"])
+        register("c", [{"name": "tick", "class": "broadcast", "format": "P"}])
+        register("d", [{"name": "d.ref", "format": "P", "handle": False}])  # defined, not handled
+        t = table()
+        assert set(t) == {"a.add", "tick", "b.ask", "b.slow"}
+        assert t["tick"][0] == "broadcast" and t["tick"][3] == [("b", "b"), ("c", "c")]
+        assert t["b.ask"][3] == [("b", "a")] and t["b.slow"][3] == [("b", "e")]
+        assert t["a.add"][:3] == ("query", reg.messages["a.add"].format.text, "int")
+        gone("a")  # b.ask loses its resource: Python answers it
+        assert set(table()) == {"tick", "b.slow"}
+        register("a", [{"name": "a.add", "format": "P", "reply_format": "int"}])  # and back
+        assert set(table()) == {"a.add", "tick", "b.ask", "b.slow"}
+        register("e", [])  # takes its name back: b.slow moves to b's own resource
+        assert table()["b.slow"][3] == [("b", "b")]
+        with pytest.raises(Refused):  # refused half-way: the first message stays registered
+            register("f", [{"name": "f.one"}, {"name": "tick", "class": "query"}])
+        assert set(table()) == {"a.add", "tick", "b.ask", "b.slow", "f.one"}
+        gone("b")
+        t = table()
+        assert set(t) == {"a.add", "tick", "f.one"} and t["tick"][3] == [("c", "c")]
+        gone("c")
+        assert set(table()) == {"a.add", "f.one"} and s.lane.lane_stats()["routes"] == 2
+    finally:
+        s.close()
+
+
+def test_reply_keys_are_the_senders_and_bounded(monkeypatch):
+    """reply_key(sender, name) is tca/central/by/<sender>/msg/<name> on both backends; the
+    zenoh-python one keeps its declared keys in a bounded LRU and undeclares those
+    pushed out once their grace has passed."""
+    from modules.protocol import router_config
+    from router import transport
+
+    monkeypatch.setattr(transport, "REPLY_KEYS", 2)
+    monkeypatch.setattr(transport, "KEY_GRACE", 0.0)
+    s = transport.open_router(router_config(f"tcp/127.0.0.1:{procs.free_port()}", transport.ConfigPairs()),
+                              native=False)
+    try:
+        k = s.reply_key("asker", "add")
+        assert str(k) == "tca/central/by/asker/msg/add" and s.reply_key("asker", "add") is k
+        s.reply_key("b", "add")
+        s.reply_key("asker", "add")  # used again: the newest
+        s.reply_key("c", "add")  # pushes out b's
+        assert list(s._keys) == [("asker", "add"), ("c", "add")]
+        s.reply_key("d", "add")  # pushes out asker's (with no grace, each is undeclared at once)
+        assert list(s._keys) == [("c", "add"), ("d", "add")] and len(s._retired) == 0
+    finally:
+        s.close()
+    if transport.native_available():
+        n = transport.open_router(router_config(f"tcp/127.0.0.1:{procs.free_port()}", transport.ConfigPairs()),
+                                  native=True)
+        try:
+            assert n.reply_key("asker", "add") == "tca/central/by/asker/msg/add"
+        finally:
+            n.close()
 
 
 def test_session_flag_picks_the_backend(tmp_path):

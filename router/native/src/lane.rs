@@ -1,15 +1,23 @@
 //! The fast lane: central's routing of the plain case, natively.
 //!
-//! A message on `tca/central/msg/<name>` is routed here when all of this holds: its
-//! header parses and names the key's message; the routing table (set by Python from
-//! its registry) has the message as a query, inform or broadcast with a handler; its
-//! body fits the message's format; it is within the payload limit; and the resource of
-//! each handler has a free slot with nobody queued and no reservation. Then it goes to
-//! the handler's `tca/handle/<module>` at once, and the handler's answer goes back to
-//! the sender, checked against the reply format, with the same error texts and the same
-//! message-log rows as router/central.py writes. Anything else is handed, untouched, to
-//! Python's `Central._on_message`, which applies the full rules (queues, decisions,
-//! reservations, the task layer, every error reply).
+//! A message on `tca/central/by/<module>/msg/<name>` is routed here when all of this
+//! holds: its header parses and names the key's module as its sender and the key's
+//! message (identity is the key, PROTOCOL.md §2); the routing table (kept by Python
+//! from its registry, router/routes.py) has the message as a query, inform or
+//! broadcast with a handler; its body fits the message's format; it is within the
+//! payload limit; and the resource of each handler has a free slot with nobody queued
+//! and no reservation. Then it goes to the handler's `tca/handle/<module>` at once, and
+//! the handler's answer goes back to the sender on the query's own key, checked against
+//! the reply format, with the same error texts and the same message-log rows as
+//! router/central.py writes. Anything else is handed, untouched, to Python's
+//! `Central._on_message`, which applies the full rules (queues, decisions,
+//! reservations, the task layer, every error reply; a header whose sender is not the
+//! key's module is Python's to deny).
+//!
+//! Routes: `set_routes` replaces the table, `update_routes` changes the named routes
+//! only (a registration touches its own messages, not every message). Named formats
+//! are defined once in the lane's format registry, which keeps every format it compiled
+//! (a named format never changes once defined), so a text is compiled once.
 //!
 //! Slots: a [`Cell`] per resource counts the slots in use and how many messages wait
 //! in Python's queue. The lane takes a slot only when nobody waits; when a fast message
@@ -36,8 +44,18 @@ use zenoh::Wait;
 use crate::session::{call_py, Query};
 use crate::text::{error_payload, g3, pyrepr};
 
-pub const MSG_KEYS: &str = "tca/central/msg/*";
-const MSG_PREFIX: &str = "tca/central/msg/";
+pub const MSG_KEYS: &str = "tca/central/by/*/msg/*";
+const BY_PREFIX: &str = "tca/central/by/";
+
+/// `(module, name)` of `tca/central/by/<module>/msg/<name>`, or None.
+fn parse_msg_key(key: &str) -> Option<(&str, &str)> {
+    let (module, rest) = key.strip_prefix(BY_PREFIX)?.split_once('/')?;
+    let name = rest.strip_prefix("msg/")?;
+    if module.is_empty() || name.is_empty() || name.contains('/') {
+        return None;
+    }
+    Some((module, name))
+}
 
 // -- slots ----------------------------------------------------------------------------
 
@@ -178,9 +196,11 @@ struct Route {
     fmt: Option<Arc<Format>>,
     rfmt: Option<Arc<Format>>,
     rfmt_text: String,
-    reply_key: KeyExpr<'static>,
     targets: Vec<Target>,
 }
+
+/// A route as Python gives it: `(name, class, format, reply_format, [(module, key, cell)])`.
+pub type RouteSpec = (String, String, String, String, Vec<(String, String, Arc<Cell>)>);
 
 // -- jobs ---------------------------------------------------------------------------------
 
@@ -238,13 +258,13 @@ pub struct Lane {
     pub open: Arc<AtomicBool>,
     session: zenoh::Session,
     cfg: OnceLock<LaneConfig>,
-    routes: RwLock<Arc<HashMap<String, Arc<Route>>>>,
+    routes: RwLock<HashMap<String, Arc<Route>>>,
+    formats: Mutex<Registry>,
     inflight: Mutex<HashMap<String, HashMap<u64, Arc<Job>>>>,
     ids: AtomicU64,
     log: Mutex<Vec<Row>>,
     stats: Stats,
     work: Mutex<Option<mpsc::Sender<Work>>>,
-    keys: Mutex<HashMap<String, KeyExpr<'static>>>,
 }
 
 fn now_unix() -> f64 {
@@ -257,13 +277,13 @@ impl Lane {
             open: Arc::new(AtomicBool::new(true)),
             session,
             cfg: OnceLock::new(),
-            routes: RwLock::new(Arc::new(HashMap::new())),
+            routes: RwLock::new(HashMap::new()),
+            formats: Mutex::new(Registry::new()),
             inflight: Mutex::new(HashMap::new()),
             ids: AtomicU64::new(1),
             log: Mutex::new(Vec::new()),
             stats: Stats::default(),
             work: Mutex::new(None),
-            keys: Mutex::new(HashMap::new()),
         })
     }
 
@@ -305,49 +325,100 @@ impl Lane {
         }
     }
 
-    pub fn set_routes(&self, routes: Vec<(String, String, String, String, Vec<(String, String, Arc<Cell>)>)>,
-                      formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
-        let mut reg = Registry::new();
-        for (name, text) in &formats {
-            let _ = reg.define(name, text); // one that fails leaves its users to Python
+    /// Replace the routing table (see [`RouteSpec`]); `formats`: named formats in
+    /// definition order. Returns the names left to Python (a format that does not
+    /// compile here, a handler key that does not parse). Callers serialize the calls
+    /// that change the table (central makes them with its lock held).
+    pub fn set_routes(&self, routes: Vec<RouteSpec>, formats: Vec<(String, String)>) -> Vec<String> {
+        let (built, left) = self.build(routes, formats);
+        let table: HashMap<String, Arc<Route>> = built.into_iter().filter_map(|(n, r)| Some((n, r?))).collect();
+        *self.routes.write().unwrap() = table;
+        left
+    }
+
+    /// Change the named routes only: each of `upserts` replaces (or adds) its route,
+    /// `removed` go; `formats`: named formats new since the last call (defining one
+    /// again with the same text is a no-op). Returns the names left to Python.
+    pub fn update_routes(&self, upserts: Vec<RouteSpec>, removed: Vec<String>, formats: Vec<(String, String)>)
+                         -> Vec<String> {
+        let (built, left) = self.build(upserts, formats);
+        let mut table = self.routes.write().unwrap();
+        for name in &removed {
+            table.remove(name);
         }
-        let mut table = HashMap::new();
-        let mut left = Vec::new();
-        for (name, cls, ftext, rtext, targets) in routes {
+        for (name, route) in built {
+            match route {
+                Some(r) => table.insert(name, r),
+                None => table.remove(&name),
+            };
+        }
+        left
+    }
+
+    /// The routes of `specs` (None: not routable here), and the names left to Python.
+    fn build(&self, specs: Vec<RouteSpec>, formats: Vec<(String, String)>)
+             -> (Vec<(String, Option<Arc<Route>>)>, Vec<String>) {
+        type Compiled = (Option<Arc<Format>>, Option<Arc<Format>>);
+        let compiled: Vec<Option<Compiled>> = {
+            let mut reg = self.formats.lock().unwrap();
+            for (name, text) in &formats {
+                let _ = reg.define(name, text); // one that fails leaves its users to Python
+            }
             let mut compile = |t: &str| -> Result<Option<Arc<Format>>, ()> {
                 if t.trim().is_empty() { Ok(None) } else { reg.compile(t).map(Some).map_err(|_| ()) }
             };
-            let (Ok(fmt), Ok(rfmt)) = (compile(&ftext), compile(&rtext)) else {
-                left.push(name);
+            specs.iter().map(|(_, _, f, r, _)| Some((compile(f).ok()?, compile(r).ok()?))).collect()
+        };
+        let mut out = Vec::with_capacity(specs.len());
+        let mut left = Vec::new();
+        for ((name, cls, _, rtext, targets), c) in specs.into_iter().zip(compiled) {
+            let Some((fmt, rfmt)) = c else {
+                left.push(name.clone());
+                out.push((name, None));
                 continue;
             };
-            let reply_key = self.declared(format!("{MSG_PREFIX}{name}"))?;
-            let mut ts = Vec::with_capacity(targets.len());
-            for (module, key, cell) in targets {
-                let key = self.declared(key)?;
-                ts.push(Target { module, key, cell });
-            }
-            if ts.is_empty() {
-                continue;
-            }
-            table.insert(name.clone(), Arc::new(Route { name, cls, fmt, rfmt, rfmt_text: rtext, reply_key, targets: ts }));
+            let ts: Result<Vec<Target>, ()> = targets
+                .into_iter()
+                .map(|(module, key, cell)| Ok(Target { module, key: Self::handler_key(key).ok_or(())?, cell }))
+                .collect();
+            let route = match ts {
+                Err(()) => {
+                    left.push(name.clone());
+                    None
+                }
+                Ok(ts) if ts.is_empty() => None,
+                Ok(ts) => Some(Arc::new(Route { name: name.clone(), cls, fmt, rfmt, rfmt_text: rtext, targets: ts })),
+            };
+            out.push((name, route));
         }
-        *self.routes.write().unwrap() = Arc::new(table);
-        Ok(left)
+        (out, left)
     }
 
-    /// `key` declared on the session (once): zenoh then sends a number, not the text.
-    fn declared(&self, key: String) -> PyResult<KeyExpr<'static>> {
-        if let Some(k) = self.keys.lock().unwrap().get(&key) {
-            return Ok(k.clone());
-        }
-        let k = self
-            .session
-            .declare_keyexpr(key.clone())
-            .wait()
-            .map_err(|e| PyRuntimeError::new_err(format!("bad key expression {key:?}: {e}")))?;
-        self.keys.lock().unwrap().insert(key, k.clone());
-        Ok(k)
+    /// How many messages the lane routes now.
+    pub fn route_count(&self) -> usize {
+        self.routes.read().unwrap().len()
+    }
+
+    /// The table, for tests and inspection: name -> (class, format, reply format,
+    /// [(handler, resource)]).
+    pub fn route_table(&self) -> HashMap<String, (String, String, String, Vec<(String, String)>)> {
+        let table = self.routes.read().unwrap();
+        table
+            .values()
+            .map(|r| {
+                let text = |f: &Option<Arc<Format>>| f.as_ref().map_or(String::new(), |f| f.text().to_string());
+                let modules = r.targets.iter().map(|t| (t.module.clone(), t.cell.name.clone())).collect();
+                (r.name.clone(), (r.cls.clone(), text(&r.fmt), text(&r.rfmt), modules))
+            })
+            .collect()
+    }
+
+    /// A handler's key. Not declared on the session: zenoh 1.10's `declare_keyexpr`
+    /// scans every key the session declared (measured: 4,900 declarations/s at 2k keys,
+    /// 420/s at 8k), which made each registration cost more than the last, while a get
+    /// on a declared key measured no cheaper than on its text (13.8 us CPU either way).
+    fn handler_key(key: String) -> Option<KeyExpr<'static>> {
+        KeyExpr::try_from(key).ok()
     }
 
     // -- the way in ---------------------------------------------------------------------
@@ -381,7 +452,10 @@ impl Lane {
             Ok(h) => h,
             Err(_) => return Some(q),
         };
-        if q.key_expr().as_str().strip_prefix(MSG_PREFIX) != Some(header.name.as_str()) {
+        // Identity is the key: a sender other than the key's module is Python's to deny.
+        let names_match = parse_msg_key(q.key_expr().as_str())
+            .is_some_and(|(module, name)| module == header.sender && name == header.name);
+        if !names_match {
             return Some(q);
         }
         let route = {
@@ -563,7 +637,8 @@ impl Lane {
         let reply_size = body.as_ref().map_or(0, |b| b.len());
         if let Some(q) = job.query.lock().unwrap().take() {
             let _ = if outcome == "ok" {
-                q.reply(job.route.reply_key.clone(), body.unwrap_or_default()).wait()
+                // On the query's own key: tca/central/by/<sender>/msg/<name> (checked on the way in).
+                q.reply(q.key_expr().clone(), body.unwrap_or_default()).wait()
             } else {
                 let text = error.as_deref().unwrap_or(outcome);
                 q.reply_err(error_payload(outcome, text, &job.route.name, &t.module, data.as_ref())).wait()
@@ -628,6 +703,7 @@ impl Lane {
             ("errors", s.errors.load(Ordering::Relaxed)),
             ("ns_in", s.ns_in.load(Ordering::Relaxed)),
             ("ns_out", s.ns_out.load(Ordering::Relaxed)),
+            ("routes", self.route_count() as u64),
         ])
     }
 }

@@ -21,7 +21,17 @@ use zenoh::query::{ConsolidationMode, Query as ZQuery, Queryable, Reply as ZRepl
 use zenoh::sample::{Sample as ZSample, SampleKind};
 use zenoh::Wait;
 
-use crate::lane::{Lane, LaneConfig, ResourceCell};
+use crate::lane::{Lane, LaneConfig, ResourceCell, RouteSpec};
+
+/// A route as Python passes it (see `Session.set_routes`).
+type PyRouteSpec = (String, String, String, String, Vec<(String, String, Py<ResourceCell>)>);
+
+fn unwrap_cells(routes: Vec<PyRouteSpec>) -> Vec<RouteSpec> {
+    routes
+        .into_iter()
+        .map(|(n, c, f, r, ts)| (n, c, f, r, ts.into_iter().map(|(m, k, cell)| (m, k, cell.get().0.clone())).collect()))
+        .collect()
+}
 
 const RUNTIME_ENV: &str = "ZENOH_RUNTIME";
 
@@ -324,7 +334,7 @@ impl Session {
 
     // -- the fast lane ---------------------------------------------------------------
 
-    /// Route `tca/central/msg/*` natively where that is the plain case; `fallback(query)`
+    /// Route `tca/central/by/*/msg/*` natively where that is the plain case; `fallback(query)`
     /// gets every other message, `repump(resource)` is called when a fast message freed
     /// a slot that Python-queued messages wait for.
     #[pyo3(signature = (fallback, repump, default_timeout, max_payload, max_queue, log_data=false))]
@@ -352,15 +362,24 @@ impl Session {
 
     /// Replace the routing table: `(name, class, format, reply_format, [(module, key, cell)])`
     /// per routable message, `formats` the named formats in definition order. Returns
-    /// the names left to Python because their formats did not compile here.
-    fn set_routes(&self, py: Python<'_>, routes: Vec<(String, String, String, String, Vec<(String, String, Py<ResourceCell>)>)>,
-                  formats: Vec<(String, String)>) -> PyResult<Vec<String>> {
-        let routes: Vec<_> = routes
-            .into_iter()
-            .map(|(n, c, f, r, ts)| (n, c, f, r, ts.into_iter().map(|(m, k, cell)| (m, k, cell.get().0.clone())).collect()))
-            .collect();
-        // Declaring key expressions may wait on zenoh's thread, which may wait for the GIL.
+    /// the names left to Python (their formats did not compile here).
+    fn set_routes(&self, py: Python<'_>, routes: Vec<PyRouteSpec>, formats: Vec<(String, String)>) -> Vec<String> {
+        let routes = unwrap_cells(routes);
+        // Compiling formats of a large table takes a while: other threads may run.
         py.allow_threads(|| self.lane.set_routes(routes, formats))
+    }
+
+    /// Change only the named routes: each of `upserts` (tuples as `set_routes` takes)
+    /// replaces or adds its message's route, the messages in `removed` are no longer
+    /// routed here, `formats` are the named formats defined since the last call (in
+    /// definition order; one already known with the same text is a no-op). Compiled
+    /// formats are kept, so an unchanged format is not compiled again. Returns the names
+    /// left to Python (their formats did not compile here).
+    #[pyo3(signature = (upserts, removed=Vec::new(), formats=Vec::new()))]
+    fn update_routes(&self, py: Python<'_>, upserts: Vec<PyRouteSpec>, removed: Vec<String>,
+                     formats: Vec<(String, String)>) -> Vec<String> {
+        let upserts = unwrap_cells(upserts);
+        py.allow_threads(|| self.lane.update_routes(upserts, removed, formats))
     }
 
     /// A resource's slot counter, shared by Python's queue and the fast lane.
@@ -382,6 +401,13 @@ impl Session {
     /// router.msglog.MessageLog.append takes.
     fn drain_log<'py>(&self, py: Python<'py>) -> PyResult<Vec<Bound<'py, pyo3::types::PyTuple>>> {
         self.lane.drain_log(py)
+    }
+
+    /// The fast lane's routing table: `{name: (class, format, reply_format, [(handler,
+    /// resource)])}` (formats in canonical text).
+    #[allow(clippy::type_complexity)]
+    fn lane_routes(&self) -> std::collections::HashMap<String, (String, String, String, Vec<(String, String)>)> {
+        self.lane.route_table()
     }
 
     /// The fast lane's counters.
