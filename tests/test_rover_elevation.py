@@ -1,4 +1,6 @@
-"""Tests for rover.elevation: Kalman fusion, gating, unknown cells, layers, accuracy."""
+"""Tests for rover.elevation: Kalman fusion, gating, unknown cells, layers, accuracy, and
+calibration (sigma means what it says: noise along the ray, spilled points, correlated
+errors of repeated scans, real changes learned)."""
 
 from __future__ import annotations
 
@@ -18,6 +20,19 @@ def _plane_points(rng: np.random.Generator, n: int, z_of, region=(0.5, 3.5, -0.5
     x = rng.uniform(region[0], region[1], n)
     y = rng.uniform(region[2], region[3], n)
     return np.stack([x, y, z_of(x, y) + sigma * rng.standard_normal(n)], axis=1)
+
+
+def _ray_points(rng: np.random.Generator, n: int, z_of, sensor: np.ndarray = SENSOR,
+                region=(0.5, 3.5, -0.5, 0.5)) -> np.ndarray:
+    """``n`` points of the surface z = z_of(x, y) seen from ``sensor``, with the map's
+    default range noise (``sigma_r = 0.005 + 0.0008 r^2``) along each ray."""
+    x = rng.uniform(region[0], region[1], n)
+    y = rng.uniform(region[2], region[3], n)
+    p = np.stack([x, y, z_of(x, y)], axis=1)
+    d = p - sensor
+    r = np.linalg.norm(d, axis=1)
+    r_noisy = r + (0.005 + 0.0008 * r * r) * rng.standard_normal(n)
+    return sensor + d * (r_noisy / r)[:, None]
 
 
 def _inner(m: ElevationMap, region=(0.6, 3.4, -0.4, 0.4)) -> tuple[slice, slice]:
@@ -96,16 +111,19 @@ def test_box_step_edge() -> None:
 
 
 def test_variance_shrinks_with_repeated_scans() -> None:
+    """Independent noise (range noise as modelled, from changing viewpoints) averages out."""
     rng = np.random.default_rng(1)
     m = ElevationMap(EXTENT)
     sl = _inner(m)
     means = []
-    for _ in range(5):
-        m.fuse(_plane_points(rng, 20000, lambda x, y: np.zeros_like(x), sigma=0.01), SENSOR)
-        means.append(float(np.mean(m.variance[sl])))
+    for k in range(6):
+        sensor = np.array([0.0, 0.3 * (k % 3 - 1), 1.0])
+        m.fuse(_ray_points(rng, 4000, lambda x, y: np.zeros_like(x), sensor), sensor)
+        means.append(float(np.nanmean(np.where(np.isfinite(m.variance[sl]), m.variance[sl], np.nan))))
     assert all(b < a for a, b in zip(means, means[1:]))
-    assert means[-1] < 0.3 * means[0]
-    assert np.abs(m.height[sl]).max() < 0.01
+    assert means[-1] < 0.4 * means[0]
+    assert np.nanmin(m.variance) >= m.min_variance * (1 - 1e-6)
+    assert np.nanmax(np.abs(m.height[sl])) < 0.01
 
 
 def test_spikes_are_gated_and_persistent_change_accepted() -> None:
@@ -113,22 +131,25 @@ def test_spikes_are_gated_and_persistent_change_accepted() -> None:
     h = 0.1
     m = ElevationMap(EXTENT)
     flat = lambda x, y: np.full_like(x, h)  # noqa: E731
-    m.fuse(_plane_points(rng, 20000, flat), SENSOR)
-    m.fuse(_plane_points(rng, 20000, flat), SENSOR)
-    pts = _plane_points(rng, 20000, flat)
+    m.fuse(_ray_points(rng, 20000, flat), SENSOR)
+    m.fuse(_ray_points(rng, 20000, flat), SENSOR)
+    sl = _inner(m)
+    before = m.height[sl].copy()
+    pts = _ray_points(rng, 20000, flat)
     spikes = rng.choice(len(pts), 400, replace=False)
     pts[spikes, 2] += rng.uniform(0.3, 1.0, spikes.size) * rng.choice([-1.0, 1.0], spikes.size)
     info = m.fuse(pts, SENSOR)
-    assert info["gated"] >= 400
-    assert info["gated"] < 400 + 100          # the good points are (nearly all) kept
-    sl = _inner(m)
+    assert info["gated"] >= 400 - info["dropped"]
+    assert info["gated"] < 400 + 0.03 * 20000   # the good points are (nearly all) kept
+    assert np.nanmax(np.abs(m.height[sl] - before)) < 0.003   # the spikes moved nothing
     assert np.abs(m.height[sl] - h).max() < 0.01
     assert np.nanmax(m.max_height[sl]) < h + 0.05     # spikes stay out of the max layer
     # the ground really rises by 0.3 m: after a few scans the map follows
     raised = lambda x, y: np.full_like(x, h + 0.3)  # noqa: E731
-    for _ in range(8):
-        m.fuse(_plane_points(rng, 20000, raised), SENSOR)
+    for _ in range(m.reinit_after):
+        m.fuse(_ray_points(rng, 20000, raised), SENSOR)
     assert np.nanmedian(np.abs(m.height[sl] - (h + 0.3))) < 0.01
+    assert np.nanmax(m.max_height[sl]) < h + 0.3 + 0.05       # the max layer starts afresh
 
 
 def test_first_observation_without_prior_is_not_gated() -> None:
@@ -199,3 +220,149 @@ def test_to_png(tmp_path) -> None:
     px = np.asarray(img.convert("RGB"))
     assert (px == 128).all(axis=-1).any()               # unknown cells are grey
     assert ((px[..., 0] > 200) & (px[..., 1] < 60)).any()  # a red footfall marker
+
+
+# ---------------------------------------------------------------------- calibration
+def _errors(m: ElevationMap, terrain: Terrain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Error (map - truth), sigma and (x, y) of the known cells."""
+    j, i = np.nonzero(np.isfinite(m.height))
+    cx, cy = m.center_of(j, i)
+    err = m.height[j, i].astype(np.float64) - np.asarray(terrain.height_at(cx, cy))
+    sd = np.sqrt(m.variance[j, i].astype(np.float64))
+    return err, sd, np.stack([cx, cy], axis=1)
+
+
+def test_noise_is_projected_along_the_ray() -> None:
+    """Height variance = (sigma_r |u_z|)^2 on flat ground; a step riser seen head-on adds
+    the horizontal error through the slope."""
+    m = ElevationMap(EXTENT)
+    sensor = np.array([0.0, 0.0, 1.0])
+    x = np.array([1.0, 3.0])
+    pts = np.stack([x, np.zeros(2), np.zeros(2)], axis=1)
+    var = m.point_variance(pts, sensor)
+    r = np.hypot(x, 1.0)
+    sigma_r = 0.005 + 0.0008 * r * r
+    expect = (sigma_r / r) ** 2 + m.cell_sigma ** 2          # |u_z| = 1 / r here
+    assert var == pytest.approx(expect, rel=0.05)
+    assert var[1] < 0.2 * sigma_r[1] ** 2                     # a shallow beam: far below sigma_r^2
+    # a known 0.2 m step at x = 2: the cell at its foot, seen from the sensor, is uncertain
+    xs, _ = m.cell_centers()
+    m.height[:, :] = np.where(xs[None, :] >= 2.0, 0.2, 0.0)
+    m.variance[:, :] = 1e-6
+    foot = m.point_variance(np.array([[1.95, 0.0, 0.0], [1.0, 0.0, 0.0]]), sensor)
+    assert foot[0] > 20 * foot[1]
+
+
+def test_point_variance_matches_the_laser_on_flat_ground() -> None:
+    """The laser's height scatter on level ground, point by point, is what the map assumes."""
+    pytest.importorskip("open3d")
+    from rover.laser import LaserScanner, sensor_pose
+
+    t = make_terrain("flat", seed=0, length=12.0, width=6.0)
+    sc = LaserScanner(t, seed=2)
+    m = ElevationMap(t.extent, resolution=t.resolution, cell_sigma=0.0)
+    s = sc.scan(sensor_pose(1.0, 0.0, 0.6))
+    var = m.point_variance(s.points, s.origin)
+    ok = np.isfinite(var)
+    zn = s.points[ok, 2] / np.sqrt(var[ok])               # truth is z = 0
+    r = np.linalg.norm(s.points[ok] - s.origin, axis=1)
+    for band in (r < 2.0, (r >= 2.0) & (r < 3.0), r >= 3.0):
+        assert band.sum() > 5000
+        assert np.std(zn[band]) == pytest.approx(1.0, abs=0.1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_calibrated_on_noisy_steps(seed: int) -> None:
+    """On noisy scans of a terrain with steps, >= 90 % of known cells are within 2 sigma."""
+    pytest.importorskip("open3d")
+    from rover.laser import LaserScanner, sensor_pose
+
+    t = make_terrain("steps", seed=seed, length=12.0, width=6.0)
+    sc = LaserScanner(t, seed=seed + 1)
+    m = ElevationMap(t.extent, resolution=t.resolution)
+    for bx in (1.0, 1.6, 2.2, 2.8):
+        s = sc.scan(sensor_pose(bx, 0.0, float(t.height_at(bx, 0.0)) + 0.6))
+        m.fuse(s.points, s.origin)
+    err, sd, _ = _errors(m, t)
+    assert err.size > 3000
+    assert np.mean(np.abs(err) <= 2.0 * sd) >= 0.9
+    assert np.percentile(np.abs(err) / sd, 99) < 4.0          # no tail of confident blunders
+    assert np.sqrt(np.mean(err * err)) < 0.02
+
+
+@pytest.mark.parametrize("kind", ["flat", "steps"])
+def test_sigma_keeps_up_with_the_error_on_repeated_scans(kind: str) -> None:
+    """16 scans from ONE pose: the same sampling and the same smearing each time, so sigma
+    must not shrink below the error (near the sensor, and anywhere)."""
+    pytest.importorskip("open3d")
+    from rover.laser import LaserScanner, sensor_pose
+
+    t = make_terrain(kind, seed=0, length=12.0, width=6.0)
+    sc = LaserScanner(t, seed=5)
+    m = ElevationMap(t.extent, resolution=t.resolution)
+    pose = sensor_pose(1.0, 0.0, float(t.height_at(1.0, 0.0)) + 0.6)
+    first_sigma = None
+    for k in range(16):
+        s = sc.scan(pose)
+        m.fuse(s.points, s.origin)
+        if k not in (0, 3, 15):
+            continue
+        err, sd, xy = _errors(m, t)
+        near = np.hypot(xy[:, 0] - s.origin[0], xy[:, 1] - s.origin[1]) < 1.5
+        assert near.sum() > 300
+        assert np.mean(np.abs(err) <= 2.0 * sd) >= 0.95
+        assert np.percentile(np.abs(err) / sd, 99) < 3.0
+        rms_err_near = np.sqrt(np.mean(err[near] ** 2))
+        rms_sd_near = np.sqrt(np.mean(sd[near] ** 2))
+        assert rms_sd_near >= 0.7 * rms_err_near
+        first_sigma = rms_sd_near if first_sigma is None else first_sigma
+    if kind == "steps":
+        # the error near the first step edge does not average away: neither does sigma
+        assert rms_sd_near > 0.5 * first_sigma
+
+
+def _box(x0: float, x1: float, y0: float, y1: float, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed box (no bottom) from the ground to height ``h``: vertices, triangles."""
+    v = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0],
+                  [x0, y0, h], [x1, y0, h], [x1, y1, h], [x0, y1, h]], dtype=np.float32)
+    f = np.array([[4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4], [1, 2, 6], [1, 6, 5],
+                  [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]], dtype=np.uint32)
+    return v, f
+
+
+def test_rock_placed_later_is_learned_and_so_is_its_removal() -> None:
+    """A rock that appears is gated at first (the map does not jump on one scan), reported
+    in doubt, and learned after ``reinit_after`` consistent scans; so is its removal."""
+    pytest.importorskip("open3d")
+    from rover.laser import LaserScanner, sensor_pose
+
+    t = make_terrain("flat", seed=0, length=12.0, width=6.0)
+    sc = LaserScanner(t, seed=3)
+    m = ElevationMap(t.extent, resolution=t.resolution)
+    pose = sensor_pose(1.0, 0.0, 0.6)
+    for _ in range(3):
+        s = sc.scan(pose)
+        m.fuse(s.points, s.origin)
+    j0, i0 = m.cell_of(2.9, -0.1)
+    j1, i1 = m.cell_of(3.1, 0.1)
+    top = np.s_[j0:j1 + 1, i0:i1 + 1]                      # inside the rock's 0.4 m top
+    assert np.abs(m.height[top]).max() < 0.005
+    rock = 0.15
+    sc.add_obstacle_mesh(*_box(2.8, 3.2, -0.2, 0.2, rock))
+    for k in range(m.reinit_after):
+        s = sc.scan(pose)
+        info = m.fuse(s.points, s.origin)
+        if k == 0:
+            assert info["gated"] > 0
+            assert np.abs(m.height[top]).max() < 0.005        # one scan does not move it ...
+            assert np.all(np.sqrt(m.variance[top]) > rock / 2)  # ... but sigma admits the doubt
+    assert np.abs(m.height[top] - rock).max() < 0.01
+    assert np.all(np.sqrt(m.variance[top]) < 0.01)
+    assert np.abs(m.max_height[top] - rock).max() < 0.03
+    # the rock goes away (a scanner of the bare terrain)
+    sc2 = LaserScanner(t, seed=4)
+    for _ in range(m.reinit_after):
+        s = sc2.scan(pose)
+        m.fuse(s.points, s.origin)
+    assert np.abs(m.height[top]).max() < 0.01
+    assert np.nanmax(m.max_height[top]) < 0.03               # the max layer starts afresh
