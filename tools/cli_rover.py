@@ -1,4 +1,5 @@
-"""`tca rover run ...` (the rover through central) and the `tca bench terrain` subcommand.
+"""`tca rover run ...` (the rover through central), `tca rover sweep ...` (standalone walks
+over many seeds) and the `tca bench terrain` and `tca bench rover-sweep` subcommands.
 
 Heavy imports (numpy, pybullet, open3d) happen only when a command runs, so building
 the `tca` parser stays cheap.
@@ -10,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["add_parsers", "add_bench", "cmd_run", "cmd_bench_terrain", "TERRAINS"]
+__all__ = ["add_parsers", "add_bench", "cmd_run", "cmd_sweep", "cmd_bench_terrain", "TERRAINS"]
 
 TERRAINS = ("flat", "rocky", "slope", "ditch", "steps")  # rover.terrain.KINDS, without importing numpy
 BENCH_TARGETS = {"fuse_100k_p50_ms": 5.0, "footfall_p50_ms": 20.0}
@@ -33,8 +34,85 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if m["falls"] == 0 and m["ended"] == "distance reached" else 1
 
 
+def _seed_list(args: argparse.Namespace) -> list[int]:
+    return list(range(args.first_seed, args.first_seed + args.seeds))
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Walk each terrain over ``--seeds`` seeds; print the falls and failures per terrain."""
+    import sys
+
+    from rover.sweep import failed, sweep
+
+    if args.seeds < 1 or args.distance <= 0 or args.jobs < 1:
+        print("tca: --seeds and --jobs must be >= 1 and --distance > 0", file=sys.stderr)
+        return 2
+    terrains = list(dict.fromkeys(args.terrain or ["rocky", "steps"]))
+    seeds = _seed_list(args)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(terrains) * len(seeds), unit="run", desc=f"sweep {'+'.join(terrains)}",
+                   file=sys.stderr)
+
+    def done(m: dict[str, Any]) -> None:
+        if bar is not None:
+            bar.update(1)
+            if failed(m):
+                bar.write(f"  {m['terrain']} seed {m['seed']}: {m.get('ended')} at {m.get('distance_m')} m",
+                          file=sys.stderr)
+
+    try:
+        r = sweep(terrains, seeds, args.distance, jobs=args.jobs, on_done=done)
+    finally:
+        if bar is not None:
+            bar.close()
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(r, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(r))
+    else:
+        for t, s in r["terrains"].items():
+            print(f"{t}: {s['runs']} seeds x {r['distance_goal_m']:g} m: {s['falls']} falls, "
+                  f"{s['reached']}/{s['runs']} reached, min {s['min_distance_m']} m, "
+                  f"{s['collisions']} collisions, {s['guarded_stops']} guarded stops, "
+                  f"max tilt {s['max_tilt_deg']} deg, {s['wall_s_per_m']} s/m")
+            for f in s["failed_seeds"]:
+                print(f"  seed {f['seed']}: {f['ended']} at {f['distance_m']} m")
+        print(f"wall {r['wall_s']} s; {'ok' if r['ok'] else 'FAILED'}")
+        if args.out:
+            print(f"sweep: {Path(args.out) / 'sweep.json'}")
+    return 0 if r["ok"] else 1
+
+
+def _sweep_args(q: Any, seeds: int, distance: float, terrain_default: str) -> None:
+    q.add_argument("--terrain", choices=TERRAINS, action="append", default=None, metavar="KIND",
+                   help=f"terrain kind, repeatable (one of {', '.join(TERRAINS)}; default {terrain_default})")
+    q.add_argument("--seeds", type=int, default=seeds, metavar="N", help=f"seeds per terrain (default {seeds})")
+    q.add_argument("--first-seed", type=int, default=0, metavar="S",
+                   help="seeds are S .. S+N-1 (default 0)")
+    q.add_argument("--distance", type=float, default=distance, metavar="M",
+                   help=f"metres to walk along +x (default {distance:g})")
+    q.add_argument("--jobs", type=int, default=1, metavar="J",
+                   help="walks run at once, each in its own process (default 1)")
+    q.add_argument("--out", default=None, metavar="DIR", help="also write DIR/sweep.json")
+    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.add_argument("--json", action="store_true", help="print one JSON object (summary and every run)")
+    q.set_defaults(fn=cmd_sweep)
+
+
+SWEEP_DESCRIPTION = ("Walk the six-legged walker (standalone: no central) DISTANCE metres along +x on "
+                     "each terrain for each seed (terrain and sensor noise seed), every walk in its own "
+                     "process, and report per terrain the falls, the runs that reached the distance, "
+                     "the failed seeds and why they ended.")
+SWEEP_EPILOG = "Exit status 0 when every run reached the distance without a fall, else 1."
+
+
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
-    """Add `tca rover run`."""
+    """Add `tca rover run` and `tca rover sweep`."""
     p = sub.add_parser("rover", help="the Ambler-like rover testbed, run as tca modules",
                        description="The rover testbed: simulation, mapping and planning as tca modules "
                                    "talking through central and the blackboard.")
@@ -57,6 +135,9 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.add_argument("--json", action="store_true", help="print the metrics as JSON")
     q.set_defaults(fn=cmd_run)
+    q = r.add_parser("sweep", help="walk terrains over many seeds; falls and failures per terrain",
+                     description=SWEEP_DESCRIPTION, epilog=SWEEP_EPILOG)
+    _sweep_args(q, seeds=20, distance=20.0, terrain_default="rocky and steps")
 
 
 def cmd_bench_terrain(args: argparse.Namespace) -> int:
@@ -87,3 +168,6 @@ def add_bench(b: Any) -> None:
     q.add_argument("--quick", action="store_true", help="fewer trials")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_bench_terrain)
+    q = b.add_parser("rover-sweep", help="rover: 20 m on rocky and steps over 20 seeds each, falls per terrain",
+                     description=SWEEP_DESCRIPTION + " The same as `tca rover sweep`.", epilog=SWEEP_EPILOG)
+    _sweep_args(q, seeds=20, distance=20.0, terrain_default="rocky and steps")
