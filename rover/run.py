@@ -4,6 +4,7 @@
 along +x with the deliberate gait (:mod:`rover.gait`) and writes into ``out``:
 
 * ``metrics.json`` -- distance_m, steps, falls, collisions, guarded_stops, map_rmse_m,
+  map_2sigma_share (known cells with |error| <= 2 sigma),
   ms_per_scan, ms_per_map, ms_per_plan, wall_s, wall_s_per_m, terrain, seed, ...
 * ``map.png`` -- the elevation map with the footfalls and the body path;
 * ``report.md`` -- a short human report with those figures and the picture.
@@ -45,6 +46,15 @@ def terrain_for(kind: str, seed: int, distance: float, start_x: float = 1.0) -> 
     """The standard terrain of a run: the default 30 m strip, longer if the walk needs it."""
     length = max(30.0, float(np.ceil(start_x + distance + 5.0)))
     return make_terrain(kind, seed=seed, length=length)
+
+
+def _two_sigma_share(emap: ElevationMap, terrain: Terrain) -> float:
+    """Share of the map's known cells whose error is within 2 sigma (NaN if none)."""
+    err = emap.errors_against(terrain)
+    if not err.size:
+        return float("nan")
+    var = emap.variance[np.isfinite(emap.height)].astype(np.float64)
+    return float(np.mean(np.abs(err) <= 2.0 * np.sqrt(var)))
 
 
 def map_extent(terrain: Terrain, start_x: float, distance: float,
@@ -136,6 +146,7 @@ def walk(
             "guarded_stops": int(gait.guarded_stops),
             "ended": ended,
             "map_rmse_m": round(emap.rmse_against(terrain), 5),
+            "map_2sigma_share": round(_two_sigma_share(emap, terrain), 4),
             "ms_per_scan": round(float(np.mean(perception.scan_ms)), 3) if perception.scan_ms else 0.0,
             "ms_per_map": round(float(np.mean(perception.map_ms)), 3) if perception.map_ms else 0.0,
             "ms_per_plan": round(float(np.mean(gait.plan_ms)), 3) if gait.plan_ms else 0.0,
