@@ -614,6 +614,34 @@ class Blackboard:
             if self._watchers:
                 self._notify(("delete", key, Fact(key, None, version, t, writer, None, True)), (key,))
 
+    def purge(self, keys: Any = (), constraint_ids: Any = ()) -> int:
+        """Forget entirely (retention, e.g. central pruning ended task trees): the facts at
+        ``keys`` with every version in their history, and the log entries of
+        ``constraint_ids``. Keys some constraint in force mentions, and constraints still in
+        force, are kept. Not a change of the board: watchers are not told. Returns how many
+        keys went; inside :meth:`atomic` it is undone with the block."""
+        with self._lock:
+            if self._blocked:
+                self._refuse_write()
+            refs = (self._hard_refs, self._soft_refs)
+            gone = sorted({k for k in keys if isinstance(k, str) and not any(k in r for r in refs)})
+            cids = sorted({c for c in constraint_ids if isinstance(c, str) and c not in self._cons})
+            if not gone and not cids:
+                return 0
+            try:
+                self._store.purge(gone, cids, commit=not self._depth)
+            except sqlite3.Error as exc:
+                raise BlackboardError(f"cannot purge {len(gone)} key(s): {exc}") from exc
+            removed = {k: self._facts.pop(k) for k in gone if k in self._facts}
+            used = self._used_ids.intersection(cids)
+            self._used_ids.difference_update(used)
+            if self._depth:
+                def undo() -> None:
+                    self._facts.update(removed)
+                    self._used_ids.update(used)
+                self._undo.append(undo)
+            return len(gone)
+
     def query(self, pattern: str = "**", where: str | None = None) -> list[Fact]:
         """Facts whose key matches ``pattern`` (see :func:`compile_pattern`) and whose
         value passes the filter ``where`` (e.g. ``"value < 0.2 and value > 0"``),

@@ -213,6 +213,7 @@ class Store:
         self.readonly = readonly
         self.memory = self.path == ":memory:" or self.path.startswith("file::memory:")
         self._helper: _SqlHelper | None = None
+        self._purge_index = False  # the index purge() deletes constraint_history rows by
         if readonly:
             if self.memory:
                 raise BlackboardError("a read-only board needs a file, not ':memory:'")
@@ -427,6 +428,21 @@ class Store:
                                 limit="READ_TIME_LIMIT", maximum=READ_TIME_LIMIT) from None
         finally:
             self.conn.set_progress_handler(None, 0)
+
+    def purge(self, keys: list[str], constraint_ids: list[str], commit: bool) -> None:
+        """Delete ``keys``' current rows and every version in their history, and the log
+        entries of ``constraint_ids`` (retention: see :meth:`Blackboard.purge`)."""
+        statements: list[tuple[str, tuple]] = []
+        if constraint_ids and not self._purge_index:
+            statements.append(("CREATE INDEX IF NOT EXISTS constraint_history_id ON constraint_history (id)", ()))
+        for what, col, values in (("facts", "key", keys), ("history", "key", keys),
+                                  ("constraint_history", "id", constraint_ids)):
+            for i in range(0, len(values), 500):
+                part = tuple(values[i:i + 500])
+                statements.append((f"DELETE FROM {what} WHERE {col} IN ({', '.join('?' * len(part))})", part))
+        if statements:
+            self._run(commit, *statements)
+            self._purge_index = self._purge_index or bool(constraint_ids)
 
     # -- constraints -------------------------------------------------------------
     def put_constraint(self, c: dict[str, Any], ts: float, writer: str, commit: bool) -> None:

@@ -3,8 +3,11 @@
 Each node has three intervals — handling (its handler runs), planning (its whole
 subtree is expanded) and achievement (all commands of its subtree are executed) —
 whose start and end are time points in the blackboard's temporal network, named
-``start(<label>.<interval>)`` and ``end(<label>.<interval>)``. ``label`` is ``n<id>``
-unless the sender named the node.
+``start(<key>.<interval>)`` and ``end(<key>.<interval>)``. ``label`` is ``n<id>``
+unless the sender named the node; ``key`` is the label for a top-level node and for a
+default label, and ``n<parent id>.<label>`` for a child the sender labelled: labels are
+scoped to their parent node's instance, so the same goal with the same labels runs any
+number of times, concurrently too, and its time points never meet an earlier run's.
 
 Durability: :mod:`router.task_store` writes a node to central's database whenever it
 changed in a control-thread step. A node reports its changes to ``changes`` (the task
@@ -60,9 +63,15 @@ class Node:
     timeout: float | None = None   # the handler's run deadline, seconds
     decision: str | None = None    # why a decision handler chose it, for `tca explain`
     user_constraints: dict[str, str] = field(default_factory=dict)  # id -> expr of the sender's own
+    key: str = ""                  # the name its time points use (see the module docstring); "" = label
+    spent: list[str] = field(default_factory=list)  # constraint ids it owned, retracted (purged on pruning)
     # not persisted:
     restored: bool = False         # restored pending after a restart: waits until its handler is back
     changes: set[int] | None = field(default=None, repr=False)  # where to report a change
+
+    def __post_init__(self) -> None:
+        if not self.key:
+            self.key = self.label
 
     @property
     def shown_state(self) -> str:
@@ -73,7 +82,7 @@ class Node:
         return self.state in FINAL
 
     def point(self, which: str, interval: str) -> str:
-        return tp(self.label, which, interval)
+        return tp(self.key, which, interval)
 
     def note(self, what: str) -> None:
         self.history.append((time.time(), what))
@@ -87,10 +96,10 @@ class Node:
 
     def to_json(self, nodes: dict[int, "Node"] | None = None, deep: bool = False) -> dict[str, Any]:
         d: dict[str, Any] = {
-            "id": self.id, "label": self.label, "name": self.name, "class": self.cls,
+            "id": self.id, "label": self.label, "key": self.key, "name": self.name, "class": self.cls,
             "state": self.shown_state, "sender": self.sender, "module": self.module, "parent": self.parent,
             "created": self.created, "retries": self.retries, "flags": dict(self.flags),
-            "intervals": {iv: [self.times.get(tp(self.label, "start", iv)), self.times.get(tp(self.label, "end", iv))]
+            "intervals": {iv: [self.times.get(tp(self.key, "start", iv)), self.times.get(tp(self.key, "end", iv))]
                           for iv in INTERVALS},
             "waiting_on": self.waiting_on if not self.final else "",
         }

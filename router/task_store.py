@@ -23,8 +23,17 @@ handling_start, handling_end, planning_start, planning_end, achievement_start, a
     were created in, which is their order).
 ``task_history(node, seq, time, what)``
     a node's history (``tca explain --history``), appended to, never rewritten.
+``task_pruned(id PRIMARY KEY, root, label, key, name, cls, state, ended, pruned)``
+    a tombstone for each pruned node (retention: :meth:`TaskStore.prune`), so that
+    ``tca explain`` can say when it went; only the newest PRUNED_KEEP are kept, and
+    ``task_meta`` (``pruned_max_id``, ``pruned_last``, ``pruned_nodes``, ``pruned_trees``)
+    says what went before them.
 
-The schema is recorded in ``schema_version`` as component ``'tasks'``, version 1.
+The doc of version 2 has ``key`` (the time points' name, when it is not the label) and
+``spent`` (constraint ids the node owned and that were retracted). Version 1 rows have
+neither: their key is their label, as it was then.
+
+The schema is recorded in ``schema_version`` as component ``'tasks'``, version 2.
 """
 from __future__ import annotations
 
@@ -39,7 +48,11 @@ from .nodes import INTERVALS, Node, tp
 __all__ = ["TaskStore", "COMPONENT", "SCHEMA_VERSION"]
 
 COMPONENT = "tasks"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Tombstones of pruned nodes kept (newest first); older ones are summed up in task_meta.
+PRUNED_KEEP = 10000
+#: Ids per DELETE statement (SQLite's default limit of host parameters is 32766).
+_CHUNK = 500
 
 _POINTS = tuple((which, iv) for iv in INTERVALS for which in ("start", "end"))
 _POINT_COLUMNS = tuple(f"{iv}_{which}" for which, iv in _POINTS)  # handling_start, handling_end, ...
@@ -51,6 +64,11 @@ _SCHEMA = (
     + ", ".join(f"{c} REAL" for c in _POINT_COLUMNS) + ", data BLOB, doc TEXT NOT NULL)",
     "CREATE TABLE IF NOT EXISTS task_history (node INTEGER NOT NULL, seq INTEGER NOT NULL, time REAL NOT NULL,"
     " what TEXT NOT NULL, PRIMARY KEY (node, seq)) WITHOUT ROWID",
+    "CREATE TABLE IF NOT EXISTS task_pruned (id INTEGER PRIMARY KEY, root INTEGER NOT NULL, label TEXT NOT NULL,"
+    " key TEXT NOT NULL, name TEXT NOT NULL, cls TEXT NOT NULL, state TEXT NOT NULL, ended REAL, pruned REAL NOT NULL)",
+    "CREATE INDEX IF NOT EXISTS task_pruned_label ON task_pruned (label)",
+    "CREATE INDEX IF NOT EXISTS task_pruned_key ON task_pruned (key)",
+    "CREATE TABLE IF NOT EXISTS task_meta (name TEXT PRIMARY KEY, value) WITHOUT ROWID",
 )
 _COLUMNS = ("id", "parent", "label", "name", "cls", "state", "module", "sender", "created", "updated",
             *_POINT_COLUMNS, "data", "doc")
@@ -68,13 +86,16 @@ _POINT_ID = re.compile(r"(?:start|end)\(n(\d+)\.")
 # has its table; waiting_on is worked out again on restore; restored and changes are not
 # persisted). Only those that differ from a new node's are written (the defaults are falsy).
 _DOC_FIELDS = ("flags", "constraints", "user_constraints", "retries", "failure", "monitor", "patched",
-               "handled", "suspended", "timeout", "decision")
+               "handled", "suspended", "timeout", "decision", "spent")
 _ENCODE = json.JSONEncoder(default=str, separators=(",", ":")).encode
 
 
 def _doc(node: Node) -> str:
     d = node.__dict__
-    return _ENCODE({f: d[f] for f in _DOC_FIELDS if d[f]})
+    doc = {f: d[f] for f in _DOC_FIELDS if d[f]}
+    if node.key != node.label:
+        doc["key"] = node.key
+    return _ENCODE(doc)
 
 
 class TaskStore:
@@ -85,11 +106,16 @@ class TaskStore:
         self.conn = conn
         self._saved: dict[int, int] = {}  # node id -> history entries written
         self._data: dict[int, bytes] = {}  # node id -> the data object written (unchanged if the same)
+        self._tombs: int | None = None  # rows in task_pruned (counted once, then kept up to date)
         for stmt in _SCHEMA:
             conn.execute(stmt)
         try:
             conn.execute("INSERT OR IGNORE INTO schema_version (component, version, name, applied)"
-                         " VALUES (?, ?, ?, ?)", (COMPONENT, SCHEMA_VERSION, "task_nodes, task_history", time.time()))
+                         " VALUES (?, ?, ?, ?)", (COMPONENT, 1, "task_nodes, task_history", time.time()))
+            conn.execute("INSERT OR IGNORE INTO schema_version (component, version, name, applied)"
+                         " VALUES (?, ?, ?, ?)", (COMPONENT, SCHEMA_VERSION,
+                                                  "scoped keys, spent constraints, task_pruned, task_meta",
+                                                  time.time()))
         except sqlite3.OperationalError:  # a file without the blackboard's version table
             pass
 
@@ -102,13 +128,13 @@ class TaskStore:
         written: list[tuple[int, int, bytes]] = []
         saved, data_of = self._saved, self._data
         for n in nodes:
-            nid, times, label, data = n.id, n.times, n.label, n.data
+            nid, times, key, data = n.id, n.times, n.key, n.data
             done = saved.get(nid, 0)
             if len(n.history) > done:
                 hist.extend((nid, done + i, t, what) for i, (t, what) in enumerate(n.history[done:]))
             written.append((nid, len(n.history), data))
-            rows.append((nid, n.parent, label, n.name, n.cls, n.state, n.module, n.sender, n.created, now,
-                         *[times.get(f"{which}({label}.{iv})") for which, iv in _POINTS],
+            rows.append((nid, n.parent, n.label, n.name, n.cls, n.state, n.module, n.sender, n.created, now,
+                         *[times.get(f"{which}({key}.{iv})") for which, iv in _POINTS],
                          None if data_of.get(nid) is data else data, _doc(n)))  # None: unchanged, kept
         self.conn.executemany(_UPSERT, rows)
         if hist:
@@ -140,12 +166,13 @@ class TaskStore:
         for row in cur:
             nid, parent, label, name, cls, state, module, sender, created, _updated = row[:10]
             data, doc = row[-2:]
+            fields = json.loads(doc)
             node = Node(nid, label, name, cls, sender, module, parent, bytes(data or b""), state=state,
-                        created=created)
+                        created=created, key=str(fields.get("key") or label))
             for (which, iv), t in zip(_POINTS, row[10:-2]):
                 if t is not None:
-                    node.times[tp(label, which, iv)] = t
-            for k, v in json.loads(doc).items():
+                    node.times[tp(node.key, which, iv)] = t
+            for k, v in fields.items():
                 if k in _DOC_FIELDS:
                     setattr(node, k, v)
             nodes[nid] = node
@@ -160,3 +187,54 @@ class TaskStore:
             if p is not None:
                 p.children.append(n.id)
         return list(nodes.values())
+
+    # -- retention ------------------------------------------------------------------------------
+    def prune(self, nodes: list[Node], roots: dict[int, int], ended: dict[int, float], now: float) -> None:
+        """Delete ``nodes`` (whole ended trees: ``roots`` maps each node id to its root's
+        id, ``ended`` each root to the time its tree ended) and their history, leaving a
+        tombstone each (the newest PRUNED_KEEP are kept) and the totals in ``task_meta``."""
+        if not nodes:
+            return
+        ex = self.conn.execute
+        ids = [n.id for n in nodes]
+        for i in range(0, len(ids), _CHUNK):
+            part = ids[i:i + _CHUNK]
+            marks = ", ".join("?" * len(part))
+            ex(f"DELETE FROM task_nodes WHERE id IN ({marks})", part)
+            ex(f"DELETE FROM task_history WHERE node IN ({marks})", part)
+        self.conn.executemany(
+            "INSERT OR REPLACE INTO task_pruned (id, root, label, key, name, cls, state, ended, pruned)"
+            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            [(n.id, roots[n.id], n.label, n.key, n.name, n.cls, n.state, ended.get(roots[n.id]), now) for n in nodes])
+        if self._tombs is None:
+            self._tombs = int(ex("SELECT COUNT(*) FROM task_pruned").fetchone()[0])
+        else:
+            self._tombs += len(nodes)
+        if self._tombs > PRUNED_KEEP + PRUNED_KEEP // 10:  # trimmed now and then, not on every prune
+            row = ex("SELECT id FROM task_pruned ORDER BY id DESC LIMIT 1 OFFSET ?", (PRUNED_KEEP,)).fetchone()
+            if row is not None:
+                ex("DELETE FROM task_pruned WHERE id <= ?", (row[0],))
+            self._tombs = PRUNED_KEEP
+        meta = self.meta()
+        new = {"pruned_max_id": max(int(meta.get("pruned_max_id") or 0), max(ids)), "pruned_last": now,
+               "pruned_nodes": int(meta.get("pruned_nodes") or 0) + len(ids),
+               "pruned_trees": int(meta.get("pruned_trees") or 0) + len(set(roots[i] for i in ids))}
+        self.conn.executemany("INSERT OR REPLACE INTO task_meta (name, value) VALUES (?, ?)", list(new.items()))
+        for nid in ids:
+            self._saved.pop(nid, None)
+            self._data.pop(nid, None)
+
+    def meta(self) -> dict[str, Any]:
+        """The retention totals: ``pruned_max_id``, ``pruned_last``, ``pruned_nodes``, ``pruned_trees``."""
+        return dict(self.conn.execute("SELECT name, value FROM task_meta").fetchall())
+
+    def tombstone(self, ref: Any) -> dict[str, Any] | None:
+        """The tombstone of a pruned node, by id or by label or key (the newest), or None."""
+        cols = ("id", "root", "label", "key", "name", "cls", "state", "ended", "pruned")
+        q = f"SELECT {', '.join(cols)} FROM task_pruned"
+        if isinstance(ref, int) or (isinstance(ref, str) and ref.isdigit()):
+            row = self.conn.execute(q + " WHERE id = ?", (int(ref),)).fetchone()
+        else:
+            row = self.conn.execute(q + " WHERE key = ? ORDER BY id DESC LIMIT 1", (str(ref),)).fetchone() or \
+                self.conn.execute(q + " WHERE label = ? ORDER BY id DESC LIMIT 1", (str(ref),)).fetchone()
+        return dict(zip(cols, row)) if row is not None else None

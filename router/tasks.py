@@ -63,8 +63,11 @@ import itertools
 import json
 import logging
 import os
+import re
 import sqlite3
 import time
+import tomllib
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
 from blackboard import Inconsistent
@@ -81,7 +84,7 @@ if TYPE_CHECKING:
     from .central import Central, Job
     from .registry import MessageDef
 
-__all__ = ["TaskLayer", "TASK_CLASSES", "FAILURE_PREFIX"]
+__all__ = ["TaskLayer", "TASK_CLASSES", "FAILURE_PREFIX", "Retention"]
 
 log = logging.getLogger("tca.tasks")
 
@@ -93,6 +96,65 @@ RESTORE_SETTLE = 0.5                     # seconds after the modules are back be
 RESTORE_WATCH_PERIOD = 0.1               # seconds between looks at the registry after a restore
 Answer = tuple[Any, bytes | None, bytes | None]
 F = TypeVar("F", bound=Callable[..., Any])
+# a time point a constraint names: start(X.interval) / end(X.interval), X a label or key
+_POINT_REF = re.compile(r"\b(start|end)\(\s*([A-Za-z_][A-Za-z0-9_-]*(?:\.[A-Za-z0-9_-]+)*)\s*\)")
+_DEFAULT_LABEL = re.compile(r"n\d+\Z")
+
+
+@dataclass(frozen=True)
+class Retention:
+    """How long central keeps ended task trees (``[tasks.retention]`` in tca.toml).
+
+    An ended top-level tree (its root achieved, failed or killed) is pruned — from memory
+    and from the database, its time points and its constraints' log included, a tombstone
+    left for ``tca explain`` — once more than ``keep_trees`` ended trees are kept (the
+    oldest ended first), or ``max_age`` seconds after it ended (0: no age limit)."""
+
+    keep_trees: int = 1000
+    max_age: float = 86400.0
+    source: str = "defaults"
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "Retention":
+        """The ``[tasks.retention]`` table of a TOML file (defaults without one);
+        :class:`router.access.ConfigError` if it is unreadable or wrong."""
+        from .access import ConfigError
+
+        try:
+            with open(path, "rb") as f:
+                doc = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"cannot read central's config {path}: {e}") from None
+        return cls.from_dict(doc, str(path))
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Retention":
+        """From a parsed config document (its ``tasks.retention`` table)."""
+        from .access import ConfigError
+
+        tasks = doc.get("tasks", {})
+        if not isinstance(tasks, dict) or set(tasks) - {"retention"}:
+            raise ConfigError(f"{source}: [tasks] may have only a [tasks.retention] table")
+        r = tasks.get("retention", {})
+        if not isinstance(r, dict) or set(r) - {"keep_trees", "max_age"}:
+            raise ConfigError(f"{source}: [tasks.retention] takes keep_trees and max_age, got {sorted(r)}")
+        keep, age = r.get("keep_trees", cls.keep_trees), r.get("max_age", cls.max_age)
+        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 0:
+            raise ConfigError(f"{source}: [tasks.retention] keep_trees must be a whole number >= 0, got {keep!r}")
+        if isinstance(age, bool) or not isinstance(age, (int, float)) or not 0 <= age < 1e10:
+            raise ConfigError(f"{source}: [tasks.retention] max_age must be seconds >= 0 (0: no limit), got {age!r}")
+        return cls(int(keep), float(age), source if "retention" in tasks else "defaults")
+
+    def describe(self) -> str:
+        age = f"{self.max_age:g} s after it ended" if self.max_age else "no age limit"
+        return f"an ended tree is kept while among the newest {self.keep_trees} ended, {age} ({self.source})"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"keep_trees": self.keep_trees, "max_age": self.max_age, "source": self.source}
+
+
+def _utc(t: float | None) -> str:
+    return "?" if t is None else time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d} UTC"
 
 
 def restore_grace() -> float:
@@ -113,10 +175,15 @@ def _step(fn: F) -> F:
     def step(self: "TaskLayer", *args: Any, **kw: Any) -> Any:
         if not self._restored:
             self._restore()
+        self._depth += 1
         try:
             return fn(self, *args, **kw)
         finally:
-            self._save()
+            self._depth -= 1
+            if not self._depth:
+                if self._prune_due:
+                    self._auto_prune()
+                self._save()
     return step  # type: ignore[return-value]
 
 
@@ -133,8 +200,10 @@ class TaskLayer:
         self.c = central
         self.svc = central._bb
         self.nodes: dict[int, Node] = {}
-        self.labels: dict[str, int] = {}
-        self.roots: list[int] = []
+        self.keys: dict[str, int] = {}          # time point name (Node.key) -> the newest node with it
+        self.labels: dict[str, set[int]] = {}   # label -> the nodes that have it (labels are scoped)
+        self.roots: dict[int, None] = {}        # top-level node ids, in creation order
+        self.ended: dict[int, float] = {}       # ended top-level trees, in the order they ended -> when
         self._ids = itertools.count(1)
         self.waiters: dict[int, list[Any]] = {}
         self.prec: dict[str, list[tuple[str, float, str]]] = {}  # point -> [(earlier point, delay, cid)]
@@ -154,6 +223,11 @@ class TaskLayer:
         self._demon_setups: set[int] = set()  # restored demon monitors whose setup is to be resent
         self._watching = False
         self.restore_grace = restore_grace()
+        # retention (see Retention): ended trees pruned by count at the end of a step, by age on a timer
+        self.retention: Retention = getattr(central, "task_retention", None) or Retention()
+        self._depth = 0
+        self._prune_due = False
+        self.pruned = {"trees": 0, "nodes": 0}
         self.svc.submit(self._restore_step)  # the first step on the control thread: before any other
         self.svc.listeners.append(self.on_changes)
 
@@ -187,8 +261,10 @@ class TaskLayer:
             if parent is not None:
                 auth.check_node(header.sender, parent, self.nodes, f"add {mdef.cls} {mdef.name!r} under")
             label = ext.get("label")
-            for expr in ext.get("constraints") or ():
-                auth.check_constraint(header.sender, str(expr), self, own_labels=[label] if label else [])
+            key = self._key_for(parent, label, 0) if label else ""
+            for expr in ext.get("constraints") or ():  # as the node will hold it: labels resolved
+                auth.check_constraint(header.sender, self._scoped(str(expr), parent, label, key), self,
+                                      own_labels=[key] if label else [])
         except Denied as e:
             self.c.log_denied(f"{mdef.cls}.{mdef.name}", header.sender, str(e))
             return _err(query, "denied", str(e), msg=mdef.name)
@@ -205,7 +281,7 @@ class TaskLayer:
             log.exception("task layer failed on %s %s", mdef.cls, mdef.name)
             return _err(query, "internal", f"central: the task layer failed on {mdef.cls} {mdef.name!r}: {e!r}",
                         msg=mdef.name)
-        answers = _ok(query, {"node": node.id, "label": node.label})
+        answers = _ok(query, {"node": node.id, "label": node.label, "key": node.key})
         self.advance()
         return answers
 
@@ -239,14 +315,76 @@ class TaskLayer:
     # nodes
     # ------------------------------------------------------------------------------------------
     def node(self, ref: Any) -> Node:
-        """A node by id (int or digits) or label."""
+        """A node by id (int or digits), key (``n12.a``) or label. A label several live nodes
+        have (labels are scoped to their parent) is refused as ambiguous; a label only ended
+        nodes have names the newest of them."""
+        n: Node | None
         if isinstance(ref, int) or (isinstance(ref, str) and ref.isdigit()):
             n = self.nodes.get(int(ref))
         else:
-            n = self.nodes.get(self.labels.get(str(ref), -1))
+            ref = str(ref)
+            n = self.nodes.get(self.keys.get(ref, -1))
+            if n is None and ref in self.labels:
+                ids = self.labels[ref]
+                live = sorted(i for i in ids if not self.nodes[i].final)
+                if len(live) > 1:
+                    raise Refused(f"label {ref!r} names {len(live)} live nodes ("
+                                  + ", ".join(f"{i} = {self.nodes[i].key}" for i in live[:10])
+                                  + "): name one by id or by key")
+                n = self.nodes[live[0] if live else max(ids)]
         if n is None:
-            raise KeyError(f"no task node {ref!r}")
+            raise KeyError(f"no task node {ref!r}" + self._gone(ref))
         return n
+
+    # -- labels and keys: scoped to the parent node's instance -------------------------------------
+    @staticmethod
+    def _key_for(parent: Node | None, label: str | None, nid: int) -> str:
+        """The name a new node's time points use: ``n<id>`` for a default label, the label
+        for a top-level node, ``n<parent id>.<label>`` for a labelled child."""
+        if not label:
+            return f"n{nid}"
+        return label if parent is None else f"n{parent.id}.{label}"
+
+    def _resolve(self, x: str, parent: Node | None, label: str | None, key: str) -> str:
+        """The key a label ``x`` in a constraint of a node (``label``/``key``, under
+        ``parent``) means: the node itself; else, lexically, a labelled child of the parent
+        (a sibling) or the parent itself, then the same one level up, and so on to the top;
+        else a top-level label, a default label ``n<id>`` or a key as it is; else, under a
+        parent, a sibling still to come; else ``x`` itself."""
+        if label and x == label:
+            return key
+        s = parent
+        while s is not None:
+            k = f"n{s.id}.{x}"
+            if k in self.keys:
+                return k
+            if s.label == x:
+                return s.key
+            s = self.nodes.get(s.parent) if s.parent else None
+        if x in self.keys or parent is None or "." in x or _DEFAULT_LABEL.match(x):
+            return x
+        return f"n{parent.id}.{x}"
+
+    def _scoped(self, expr: str, parent: Node | None, label: str | None, key: str) -> str:
+        """``expr`` with the labels of its time points ``start(L.interval)``/``end(L.interval)``
+        replaced by the keys they mean (see _resolve)."""
+        def sub(m: re.Match[str]) -> str:
+            x, dot, iv = m.group(2).rpartition(".")
+            if not dot or iv not in INTERVALS:
+                return m.group(0)
+            k = self._resolve(x, parent, label, key)
+            return m.group(0) if k == x else f"{m.group(1)}({k}.{iv})"
+        return _POINT_REF.sub(sub, expr)
+
+    def _clear_points(self, key: str) -> None:
+        """Delete the facts of an earlier node's time points under ``key`` (the board's
+        history keeps them), so that a node reusing the name starts with free points."""
+        for iv in INTERVALS:
+            for which in ("start", "end"):
+                try:
+                    self.board.delete(tp(key, which, iv), writer="central")
+                except BlackboardError:
+                    pass
 
     def create(self, name: str, cls: str, sender: str, parent_id: int, data: bytes, *,
                label: str | None = None, flags: dict[str, bool] | None = None,
@@ -259,9 +397,14 @@ class TaskLayer:
             raise Refused(f"{cls} {name!r} from {sender!r}: node {parent.label} is {parent.state} and takes "
                           "no new children")
         nid = next(self._ids)
+        key = self._key_for(parent, label, nid)
         label = label or f"n{nid}"
-        if label in self.labels and not self.nodes[self.labels[label]].final:
-            raise Refused(f"{cls} {name!r}: label {label!r} is taken by a live node")
+        old = self.nodes.get(self.keys.get(key, -1))
+        if old is not None and not old.final:
+            raise Refused(f"{cls} {name!r}: label {label!r} is taken by a live node ({old.id}, {old.name}"
+                          + (f", under {parent.label}" if parent is not None else ", top level") + ")")
+        if parent is None and key != f"n{nid}" and _DEFAULT_LABEL.match(key):
+            raise Refused(f"{cls} {name!r}: label {label!r} has the form of a default label (n<id>); choose another")
         if cls == "monitor":
             module = "central"
         else:
@@ -270,19 +413,24 @@ class TaskLayer:
                 raise Refused(f"{cls} {name!r} from {sender!r}: no module handles it now")
             module = hs[0]
         node = Node(nid, label, name, cls, sender, module, parent.id if parent else 0, data,
-                    flags=dict(flags or {}), monitor=monitor, timeout=timeout or DEFAULT_TASK_TIMEOUT)
+                    flags=dict(flags or {}), monitor=monitor, timeout=timeout or DEFAULT_TASK_TIMEOUT, key=key)
         board = self.board
+        label = key  # the time points below are named by the key
         with board.atomic():  # all of the node's constraints, or none
+            if old is not None:  # the name is reused (the earlier node ended): its points go
+                self._retract_all(old)
+            if old is not None or (parent is None and key != f"n{nid}"):
+                self._clear_points(key)  # (a top-level label: an earlier tree may have used it)
             prev = self._prev_sibling(parent, node) if parent else None
             if prev is not None and cls != "monitor":
                 if not parent.flags.get("parallel"):
-                    self._constrain(node, f"{tp(prev.label, 'end', 'achievement')} <= "
+                    self._constrain(node, f"{tp(prev.key, 'end', 'achievement')} <= "
                                           f"{tp(label, 'start', 'achievement')}", structural=True)
                 if parent.flags.get("sequential_planning"):
-                    self._constrain(node, f"{tp(prev.label, 'end', 'planning')} <= {tp(label, 'start', 'planning')}",
+                    self._constrain(node, f"{tp(prev.key, 'end', 'planning')} <= {tp(label, 'start', 'planning')}",
                                     structural=True)
                 if node.flags.get("delay_planning"):
-                    self._constrain(node, f"{tp(prev.label, 'end', 'achievement')} <= "
+                    self._constrain(node, f"{tp(prev.key, 'end', 'achievement')} <= "
                                           f"{tp(label, 'start', 'planning')}", structural=True)
             if node.flags.get("plan_first"):
                 self._constrain(node, f"{tp(label, 'end', 'planning')} <= {tp(label, 'start', 'achievement')}",
@@ -294,14 +442,11 @@ class TaskLayer:
         self.dirty.add(nid)
         node.changes = self.changed
         node.mark()
-        self.labels[label] = nid
-        for iv in INTERVALS:
-            for which in ("start", "end"):
-                self.point_owner[tp(label, which, iv)] = nid
+        self._index(node)
         if parent is not None:
             parent.children.append(nid)  # ids grow: children are in id order (the store relies on it)
         else:
-            self.roots.append(nid)
+            self.roots[nid] = None
         self.stats["goals" if cls == "goal" else "commands" if cls == "command" else "monitors"] += 1
         node.note(f"created by {sender}" + (f" under {parent.label}" if parent else " (top level)"))
         if cls == "command":  # a command needs no planning: its planning interval is its creation
@@ -309,6 +454,27 @@ class TaskLayer:
             self._fix(node, "start", "planning", now)
             self._fix(node, "end", "planning", now)
         return node
+
+    def _index(self, node: Node) -> None:
+        """Make ``node`` findable by key, label and time point."""
+        nid = node.id
+        self.keys[node.key] = nid
+        self.labels.setdefault(node.label, set()).add(nid)
+        for iv in INTERVALS:
+            for which in ("start", "end"):
+                self.point_owner[tp(node.key, which, iv)] = nid
+
+    def _retract_all(self, node: Node) -> None:
+        """Retract the constraints ``node`` still owns (they become ``spent``)."""
+        for cid in node.constraints:
+            try:
+                self.board.retract(cid, writer="central")
+            except BlackboardError:
+                pass
+        if node.constraints:
+            node.spent.extend(node.constraints)
+            node.constraints.clear()
+            node.mark()
 
     def _prev_sibling(self, parent: Node, node: Node) -> Node | None:
         for cid in reversed(parent.children):
@@ -318,6 +484,8 @@ class TaskLayer:
         return None
 
     def _constrain(self, node: Node, expr: str, structural: bool = False) -> str:
+        if not structural:  # the sender's labels, resolved to keys from the node's place
+            expr = self._scoped(expr, self.nodes.get(node.parent) if node.parent else None, node.label, node.key)
         cid = self.board.constrain(expr, writer=node.sender if not structural else "central")
         node.constraints.append(cid)
         node.mark()
@@ -613,19 +781,20 @@ class TaskLayer:
             self.svc.reply_later(q, node.to_json())
 
     def _tree_done(self, root: Node) -> None:
-        """A top-level tree ended: drop its constraints from the board (its facts stay in history)."""
+        """A top-level tree ended: drop its constraints from the board, so its time points
+        leave the temporal network (their facts stay, in the board's history too, until the
+        tree is pruned); it is now among the ended trees retention counts."""
         for n in self._subtree(root):
-            for cid in n.constraints:
-                try:
-                    self.board.retract(cid, writer="central")
-                except BlackboardError:
-                    pass
-            if n.constraints:
-                n.constraints.clear()
-                n.mark()
+            self._retract_all(n)
             for iv in INTERVALS:
                 for which in ("start", "end"):
-                    self.prec.pop(n.point(which, iv), None)
+                    p = n.point(which, iv)
+                    self.prec.pop(p, None)
+                    self.dependents.pop(p, None)
+        if root.final and root.parent == 0:
+            self.ended.pop(root.id, None)
+            self.ended[root.id] = time.time()
+            self._prune_due = True
 
     def _subtree(self, node: Node) -> list[Node]:
         out, stack = [], [node]
@@ -859,12 +1028,7 @@ class TaskLayer:
         node.waiting_on = ""
         node.note(f"killed: {why}")
         self.touch(node, subtree_of_next=True)
-        for cid in node.constraints:
-            try:
-                self.board.retract(cid, writer="central")
-            except BlackboardError:
-                pass
-        node.constraints.clear()
+        self._retract_all(node)
         self._notify_waiters(node)
 
     def _owned(self, req: dict[str, Any], action: str, key: str = "node") -> Node:
@@ -929,7 +1093,9 @@ class TaskLayer:
     def op_constrain(self, req: dict[str, Any]) -> Any:
         """A point constraint between nodes added after they exist."""
         node = self._owned(req, "constrain")
-        self.c.authority.check_constraint(str(req.get("_module")), str(req["expr"]), self)
+        parent = self.nodes.get(node.parent) if node.parent else None
+        self.c.authority.check_constraint(str(req.get("_module")),
+                                          self._scoped(str(req["expr"]), parent, node.label, node.key), self)
         return {"id": self._constrain(node, str(req["expr"]))}
 
     def op_tree(self, req: dict[str, Any]) -> Any:
@@ -945,10 +1111,20 @@ class TaskLayer:
         return self.node(req["node"]).to_json()
 
     def op_stats(self, req: dict[str, Any]) -> Any:
-        return dict(self.stats, nodes=len(self.nodes))
+        return dict(self.stats, nodes=len(self.nodes), live=sum(1 for n in self.nodes.values() if not n.final),
+                    trees=len(self.roots),
+                    ended_trees=len(self.ended), pruned_trees=self.pruned["trees"],
+                    pruned_nodes=self.pruned["nodes"], temporal_points=len(self.board._tmp),
+                    facts=len(self.board._facts), retention=self.retention.to_json())
 
     def op_explain(self, req: dict[str, Any]) -> Any:
-        node = self.node(req["node"])
+        try:
+            node = self.node(req["node"])
+        except KeyError:
+            gone = self._tombstone(req["node"])
+            if gone is None:
+                raise
+            return gone
         lines = [f"{node.label} ({node.cls} {node.name}, handled by {node.module}) is {node.shown_state}"]
         if node.state == "pending":
             interval = "planning" if node.cls == "goal" else "achievement"
@@ -1246,6 +1422,191 @@ class TaskLayer:
 
 
     # ------------------------------------------------------------------------------------------
+    # retention: pruning ended trees (see Retention)
+    # ------------------------------------------------------------------------------------------
+    def _auto_prune(self) -> None:
+        """At the end of a step: prune the ended trees beyond the configured count and age,
+        and keep a timer for the age limit while ended trees are kept."""
+        self._prune_due = False
+        r = self.retention
+        self._prune(self._due(r.keep_trees, r.max_age or None, time.time()))
+        if r.max_age and self.ended and not self._age_timer:
+            self._age_timer = True
+            self.svc.call_later(min(60.0, max(0.25, r.max_age / 4)), self._age_tick)
+
+    _age_timer = False
+
+    @_step
+    def _age_tick(self) -> None:
+        self._age_timer = False
+        self._prune_due = True  # the decorator prunes, and sets the timer again
+
+    def _due(self, keep: int | None, older_than: float | None, now: float) -> list[int]:
+        """Ended roots to prune: beyond the newest ``keep`` ended ones, or ended more than
+        ``older_than`` seconds ago (oldest first)."""
+        out: list[int] = []
+        excess = len(self.ended) - keep if keep is not None else 0
+        for rid, t in self.ended.items():
+            if excess > 0:
+                excess -= 1
+            elif older_than is None or now - t <= older_than:
+                break
+            out.append(rid)
+        return out
+
+    def _prunable(self, root: Node) -> str:
+        """Why the tree of ``root`` may not be pruned now ('' if it may)."""
+        for n in self._subtree(root):
+            if not n.final:
+                return f"{n.label} ({n.name}) is {n.shown_state}"
+            if (n.failure or {}).get("handling") or n.id in self._deferred:
+                return f"the failure of {n.label} ({n.name}) is being handled"
+            if n.id in self.waiters:
+                return f"someone waits on {n.label}"
+        return ""
+
+    def _prune(self, roots: list[int]) -> tuple[int, int]:
+        """Forget the trees of ``roots``: from memory, the task tables (a tombstone each
+        node) and the blackboard (their time points' facts and history, and the log of
+        their constraints). Returns (trees, nodes) pruned; a tree that cannot go yet
+        (it lives again, or a failure in it is being handled) is skipped."""
+        gone: list[Node] = []
+        root_of: dict[int, int] = {}
+        ended: dict[int, float] = {}
+        points: list[str] = []
+        cids: list[str] = []
+        trees = 0
+        for rid in roots:
+            root = self.nodes.get(rid)
+            if root is None:
+                self.ended.pop(rid, None)
+                continue
+            why = self._prunable(root)
+            if why:
+                if not root.final:
+                    self.ended.pop(rid, None)  # it lives again; counted when it ends again
+                continue
+            trees += 1
+            ended[rid] = self.ended.pop(rid, time.time())
+            sub = self._subtree(root)
+            for n in sub:
+                self._retract_all(n)
+                root_of[n.id] = rid
+                nid = n.id
+                for iv in INTERVALS:
+                    for which in ("start", "end"):
+                        p = n.point(which, iv)
+                        if self.point_owner.get(p) == nid:
+                            del self.point_owner[p]
+                            points.append(p)
+                        self.prec.pop(p, None)
+                        self.dependents.pop(p, None)
+                cids.extend(n.spent)
+                if self.keys.get(n.key) == nid:
+                    del self.keys[n.key]
+                ids = self.labels.get(n.label)
+                if ids is not None:
+                    ids.discard(nid)
+                    if not ids:
+                        del self.labels[n.label]
+                for k in (n.monitor or {}).get("keys", []):
+                    w = self.expr_watch.get(k)
+                    if w is not None:
+                        w.discard(nid)
+                        if not w:
+                            del self.expr_watch[k]
+                del self.nodes[nid]
+                self.live.discard(nid)
+                self.dirty.discard(nid)
+                self.changed.discard(nid)
+                self._awaiting.discard(nid)
+                self._demon_setups.discard(nid)
+                n.changes = None
+                gone.append(n)
+            self.roots.pop(rid, None)
+        if not gone:
+            return 0, 0
+        now = time.time()
+        if self.store is not None:
+            self.store.prune(gone, root_of, ended, now)
+        self.board.purge(points, cids)
+        self.pruned["trees"] += trees
+        self.pruned["nodes"] += len(gone)
+        log.debug("central: pruned %d ended task tree(s), %d node(s)", trees, len(gone))
+        return trees, len(gone)
+
+    def op_prune(self, req: dict[str, Any]) -> Any:
+        """Prune ended trees now: ``node`` (its tree), or those ended more than
+        ``older_than`` seconds ago and/or beyond the newest ``keep`` ended ones, or (with
+        neither) as the retention says; ``dry_run`` only lists them."""
+        who = str(req.get("_module"))
+        keep, older = req.get("keep"), req.get("older_than")
+        for name, v in (("keep", keep), ("older_than", older)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0):
+                raise ValueError(f"prune: {name} must be a number >= 0, got {v!r}")
+        if req.get("node") is not None:
+            node = self.node(req["node"])
+            root = node
+            while root.parent and root.parent in self.nodes:
+                root = self.nodes[root.parent]
+            self.c.authority.check_node(who, root, self.nodes, "prune")
+            why = self._prunable(root) if root.final else f"its tree's root {root.label} is {root.shown_state}"
+            if why:
+                raise Refused(f"cannot prune the tree of {node.label} (root {root.label}): {why}")
+            if root.id not in self.ended:
+                self.ended[root.id] = time.time()
+            due = [root.id]
+        else:
+            auth = self.c.authority
+            if auth.enforced and not auth.is_operator(who):
+                raise Denied(f"module {who!r} may not prune task trees: only operators may", module=who)
+            if keep is None and older is None:
+                keep, older = self.retention.keep_trees, self.retention.max_age or None
+            due = self._due(int(keep) if keep is not None else None,
+                            float(older) if older is not None else None, time.time())
+        if req.get("dry_run"):
+            due = [rid for rid in due if rid in self.nodes and not self._prunable(self.nodes[rid])]
+            return {"dry_run": True, "trees": len(due), "nodes": sum(len(self._subtree(self.nodes[r])) for r in due),
+                    "roots": [{"id": r, "label": self.nodes[r].label, "name": self.nodes[r].name,
+                               "state": self.nodes[r].state, "ended": self.ended.get(r)} for r in due[:100]],
+                    "ended_trees": len(self.ended), "retention": self.retention.to_json()}
+        docs = [{"id": r, "label": self.nodes[r].label, "name": self.nodes[r].name, "state": self.nodes[r].state,
+                 "ended": self.ended.get(r)} for r in due[:100] if r in self.nodes]
+        trees, nodes = self._prune(due)
+        return {"dry_run": False, "trees": trees, "nodes": nodes, "roots": docs[:trees],
+                "ended_trees": len(self.ended), "retention": self.retention.to_json()}
+
+    def _gone(self, ref: Any) -> str:
+        """For a 'no task node' error: when it was pruned, if it was ('' otherwise)."""
+        doc = self._tombstone(ref)
+        return f": {doc['explanation'][0]}" if doc is not None else ""
+
+    def _tombstone(self, ref: Any) -> dict[str, Any] | None:
+        """An explain answer for a pruned node (its tombstone), or None if none is known."""
+        if self.store is None:
+            return None
+        try:
+            t = self.store.tombstone(ref)
+            meta = self.store.meta() if t is None else {}
+        except sqlite3.Error:
+            return None
+        if t is None:
+            top = int(meta.get("pruned_max_id") or 0)
+            if not (isinstance(ref, int) or (isinstance(ref, str) and ref.isdigit())) or not 0 < int(ref) <= top:
+                return None
+            line = (f"node {int(ref)} is no longer kept: ended trees were pruned, nodes up to id {top} among them "
+                    f"(the last at {_utc(meta.get('pruned_last'))}); tombstones are kept for the newest pruned nodes only")
+            return {"node": {"id": int(ref), "state": "pruned", "created": meta.get("pruned_last"), "children": []},
+                    "explanation": [line], "history": [], "pruned": {"time": meta.get("pruned_last")}}
+        line = (f"{t['label']} ({t['cls']} {t['name']}) was {t['state']}; its tree (root {t['root']}) ended at "
+                f"{_utc(t['ended'])} and was pruned at {_utc(t['pruned'])}, as the retention says: "
+                f"{self.retention.describe()}")
+        return {"node": {"id": t["id"], "label": t["label"], "key": t["key"], "name": t["name"], "class": t["cls"],
+                         "state": t["state"], "root": t["root"], "created": t["ended"], "children": []},
+                "explanation": [line], "history": [],
+                "pruned": {"time": t["pruned"], "ended": t["ended"], "root": t["root"]}}
+
+    # ------------------------------------------------------------------------------------------
     # durability: writing the trees, restoring them after a restart (see the module docstring)
     # ------------------------------------------------------------------------------------------
     def _save(self) -> None:
@@ -1272,7 +1633,8 @@ class TaskLayer:
             # the rows are written in, and commit with, the batch's transaction.
             self.store = TaskStore(self.board.connection)
             nodes = self.store.load()
-            first_id = max([n.id for n in nodes] + [self.store.largest_point_id()]) + 1
+            pruned = int(self.store.meta().get("pruned_max_id") or 0)
+            first_id = max([n.id for n in nodes] + [self.store.largest_point_id(), pruned]) + 1
         except (sqlite3.Error, ValueError, TypeError, AttributeError) as e:
             self.store = None
             log.error("central: cannot restore the task trees from %s, and will not save them: %s",
@@ -1292,12 +1654,9 @@ class TaskLayer:
         for n in nodes:
             n.changes = self.changed
             self.nodes[n.id] = n
-            self.labels[n.label] = n.id
-            for iv in INTERVALS:
-                for which in ("start", "end"):
-                    self.point_owner[tp(n.label, which, iv)] = n.id
+            self._index(n)
             if n.parent not in self.nodes:
-                self.roots.append(n.id)
+                self.roots[n.id] = None
             self.stats["goals" if n.cls == "goal" else "commands" if n.cls == "command" else "monitors"] += 1
             if n.failure is not None:
                 self.stats["failures"] += 1
@@ -1307,6 +1666,14 @@ class TaskLayer:
             for cid, expr in n.user_constraints.items():
                 if cid in n.constraints:  # still in force (the board has it)
                     self._index_constraint(cid, expr)
+        ended = []
+        for rid in self.roots:  # ended trees, for retention: in the order they ended
+            r = self.nodes[rid]
+            if r.final:
+                ended.append((r.history[-1][0] if r.history else max(r.times.values() or [r.created]), rid))
+        for t, rid in sorted(ended):
+            self.ended[rid] = t
+        self._prune_due = bool(ended)
 
     def _resume_restored(self) -> None:
         """Apply the restart semantics to every restored node, then let the trees move."""

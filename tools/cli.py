@@ -49,11 +49,14 @@ def cmd_central(args: argparse.Namespace) -> int:
     from router.access import OPEN, AccessPolicy, ConfigError
     from router.tls import TlsConfig, check_listen
 
+    from router.tasks import Retention
+
     config = args.config or os.environ.get("TCA_CONFIG")
     try:
         access = AccessPolicy.load(config) if config else OPEN
         tls = TlsConfig.load(config) if config else None
         check_listen(tls, args.listen, config or "")
+        retention = Retention.load(config) if config else Retention()
     except ConfigError as e:
         print(f"tca central: {e}", file=sys.stderr)
         return 2
@@ -61,6 +64,7 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     native = {"auto": None, "native": True, "python": False}[args.session]
     c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls)
+    c.task_retention = retention  # read by the task layer (router/tasks.py) when central starts
     try:
         c.start()
     except NativeMissing as e:
@@ -182,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "(default $TCA_DB or tca.db)")
     p.add_argument("--log-data", action="store_true", help="keep every message body in the log")
     p.add_argument("--config", metavar="TOML", help="access policy: users, passwords, ACL and blackboard "
-                   "write permissions ([access]), and TLS certificates ([tls]) (default $TCA_CONFIG; "
+                   "write permissions ([access]), TLS certificates ([tls]) and the retention of ended task trees "
+                   "([tasks.retention]) (default $TCA_CONFIG; "
                    "none: open access, plain tcp). See tca.example.toml")
     p.add_argument("--session", choices=["auto", "native", "python"], default="auto",
                    help="the router session: native (Rust, with the fast lane; built by make, or "
@@ -219,8 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .cli_tree import rewrite_argv
+
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(rewrite_argv(list(sys.argv[1:] if argv is None else argv)))
     fn: Callable[[argparse.Namespace], int] = args.fn
     try:
         return fn(args)

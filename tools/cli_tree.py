@@ -1,5 +1,5 @@
-"""`tca tree`, `tca goal`, `tca suspend|resume|kill`, `tca explain`: the task layer from
-the command line, as a person would use it."""
+"""`tca tree`, `tca tree prune`, `tca goal`, `tca suspend|resume|kill`, `tca explain`: the
+task layer from the command line, as a person would use it."""
 from __future__ import annotations
 
 import argparse
@@ -8,7 +8,15 @@ import sys
 import time
 from typing import Any, Callable
 
-__all__ = ["add_parsers", "draw"]
+__all__ = ["add_parsers", "draw", "PRUNE_COMMAND", "rewrite_argv"]
+
+#: `tca tree prune ...` is parsed as this hidden command (`tca tree NODE` takes a node).
+PRUNE_COMMAND = "tree-prune"
+
+
+def rewrite_argv(argv: list[str]) -> list[str]:
+    """``tree prune ...`` -> ``tree-prune ...`` (a node labelled "prune" is named by id)."""
+    return [PRUNE_COMMAND, *argv[2:]] if argv[:2] == ["tree", "prune"] else argv
 
 _MARK = {"achieved": "+", "failed": "x", "killed": "-", "active": ">", "pending": ".", "planned": "~",
          "suspended": "|"}
@@ -102,6 +110,38 @@ def _control(op: str) -> Callable[[argparse.Namespace], int]:
     return run
 
 
+def cmd_prune(args: argparse.Namespace) -> int:
+    from .cli import EXIT_USAGE, client, print_json
+
+    for name in ("keep", "older_than"):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            print(f"tca tree prune: --{name.replace('_', '-')} must be >= 0, got {v:g}", file=sys.stderr)
+            return EXIT_USAGE
+    if args.node is not None and (args.keep is not None or args.older_than is not None):
+        print("tca tree prune: give a NODE or --keep/--older-than, not both", file=sys.stderr)
+        return EXIT_USAGE
+    req: dict[str, Any] = {"dry_run": args.dry_run}
+    if args.node is not None:
+        req["node"] = args.node
+    if args.keep is not None:
+        req["keep"] = args.keep
+    if args.older_than is not None:
+        req["older_than"] = args.older_than
+    with client(args) as m:
+        doc = m._task("prune", req)
+    if args.json:
+        print_json(doc)
+        return 0
+    verb = "would prune" if doc["dry_run"] else "pruned"
+    print(f"{verb} {doc['trees']} ended tree(s), {doc['nodes']} node(s); {doc['ended_trees']} ended tree(s) "
+          f"kept; retention: keep {doc['retention']['keep_trees']} ended trees, max age "
+          f"{doc['retention']['max_age']:g} s ({doc['retention']['source']})")
+    for r in doc["roots"]:
+        print(f"  {r['id']} {r['label']} {r['name']} {r['state']}")
+    return 0
+
+
 def cmd_explain(args: argparse.Namespace) -> int:
     from .cli import client, print_json
 
@@ -112,7 +152,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
         return 0
     for line in doc["explanation"]:
         print(line)
-    if args.history:
+    if args.history and doc["history"]:
         t0 = doc["node"]["created"]
         for h in doc["history"]:
             print(f"  {h['time'] - t0:8.3f}s  {h['what']}")
@@ -120,15 +160,32 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
-    p = sub.add_parser("tree", help="draw the live task trees with states and times",
+    p = sub.add_parser("tree", help="draw the live task trees with states and times (also: tca tree prune)",
                        description="Draw the task trees central keeps: each node's state, handler and its planning "
-                                   "and achievement intervals (seconds from the root's creation).")
+                                   "and achievement intervals (seconds from the root's creation). "
+                                   "`tca tree prune --help`: forget ended trees now.")
     common(p, json_flag=True)
     p.add_argument("node", nargs="?", default=None, help="only the tree under this node (id or label)")
     p.add_argument("--follow", "-f", action="store_true", help="redraw until Ctrl-C")
     p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws with --follow")
     p.add_argument("--all", action="store_true", help="include trees that ended long ago")
     p.set_defaults(fn=cmd_tree)
+
+    p = sub.add_parser(PRUNE_COMMAND, prog="tca tree prune", help=argparse.SUPPRESS,
+                       description="Prune ended task trees now: forget them in central's memory and database (their "
+                                   "nodes, history, time points and constraint log), leaving a tombstone per node so "
+                                   "that `tca explain` says when it went. Without options, as central's retention "
+                                   "says ([tasks.retention] in its config: keep_trees, max_age); with NODE, that "
+                                   "node's whole tree (it must have ended). Exit 0 ok, 1 refused (the tree has not "
+                                   "ended, or not allowed), 2 bad usage, 3 central unreachable, 4 no such node.",
+                       epilog="Live trees are never pruned.")
+    common(p, json_flag=True)
+    p.add_argument("node", nargs="?", default=None, help="prune this node's tree (id, key or label)")
+    p.add_argument("--keep", type=int, default=None, metavar="N", help="keep the newest N ended trees, prune the rest")
+    p.add_argument("--older-than", type=float, default=None, metavar="S",
+                   help="prune the trees that ended more than S seconds ago")
+    p.add_argument("--dry-run", action="store_true", help="only list what would be pruned")
+    p.set_defaults(fn=cmd_prune)
 
     p = sub.add_parser("goal", help="add a top-level goal (or command), as a person would",
                        description="Post a top-level goal message NAME with DATA (JSON) to central.")
