@@ -29,12 +29,14 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import os
 import shutil
 import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
+from modules.errors import Timeout
 from modules.sdk import Module
 from tools import procs
 
@@ -78,25 +80,32 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
     started: list[subprocess.Popen] = []
     t0 = time.monotonic()
     try:
-        if connect is None:
-            port = procs.free_port()
-            address = f"tcp/127.0.0.1:{port}"
-            started.append(procs.start_central(port, logs / "central.db", log=logs / "central.log", timeout=120.0))
-        else:
-            address = connect
-        _say(progress, f"hero: central at {address}; starting the modules")
-        started.append(procs.start_python(["-m", "hero.modules", "sim", "--scenario", scenario, "--seed", str(seed)],
-                                          address=address, log=logs / "sim.log"))
-        for group in GROUPS:
-            started.append(procs.start_python(["-m", "hero.modules", *group], address=address,
-                                              log=logs / f"{'-'.join(group)}.log"))
-        procs.wait_for(lambda: all(procs.central_has(address, n) for n in NEEDED), 180, "the hero modules")
+        try:
+            if connect is None:
+                address = f"tcp/127.0.0.1:{procs.free_port()}"
+                started.append(procs.start_python(["-m", "tools.cli", "central", "--listen", address, "--db",
+                                                   str(logs / "central.db")], address=address,
+                                                  log=logs / "central.log"))
+                _wait_started(lambda: procs.ping(address) is not None, started, stall, "central to answer")
+            else:
+                address = connect
+            _say(progress, f"hero: central at {address}; starting the modules")
+            started.append(procs.start_python(["-m", "hero.modules", "sim", "--scenario", scenario, "--seed",
+                                               str(seed)], address=address, log=logs / "sim.log"))
+            for group in GROUPS:
+                started.append(procs.start_python(["-m", "hero.modules", *group], address=address,
+                                                  log=logs / f"{'-'.join(group)}.log"))
+            _wait_started(lambda: all(procs.central_has(address, n) for n in NEEDED), started, stall,
+                          "the hero modules to register")
+        except NotStarted as e:
+            _say(progress, f"hero: the run could not start: {e}")
+            return _not_started(out, scenario, seed, str(e), time.monotonic() - t0)
         with Module("hero.run", connect=address, timeout=60.0) as m:
             deadline = None if timeout is None else t0 + timeout
             done, reason = _drive(m, progress, deadline, stall, max_sim)
             extra = [_tasks_record(m)]
             trees, explain = _finish(m)
-            m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0)
+            _patient(lambda: m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0))
             view_png = None
             if snapshot:  # what a person watching in `tca view` saw at the end
                 from tools.view.report import snapshot_view
@@ -117,6 +126,58 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
         for p in reversed(started):
             procs.stop(p)
         procs.close_probes()
+
+
+class NotStarted(Exception):
+    """The processes of a run did not come up (one exited, or none made progress)."""
+
+
+def _cpu_s(ps: list[subprocess.Popen]) -> float:
+    """CPU seconds the processes have used so far (Linux /proc; 0 where it cannot be read)."""
+    total = 0.0
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    for p in ps:
+        try:
+            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
+def _wait_started(cond: Any, ps: list[subprocess.Popen], stall: float, what: str) -> None:
+    """Wait until ``cond()`` holds. Not a wall-clock limit: a loaded machine only makes it
+    slower. Gives up (:class:`NotStarted`) when a process has exited, or when the processes
+    used no CPU time for ``stall`` wall seconds (they are hung, not slow)."""
+    cpu, moved = _cpu_s(ps), time.monotonic()
+    while True:
+        try:
+            if cond():
+                return
+        except Exception:  # not up yet: a probe that could not connect
+            pass
+        dead = [p for p in ps if p.poll() is not None]
+        if dead:
+            raise NotStarted(f"waiting for {what}: {' '.join(str(a) for a in dead[0].args[1:4])} exited with "
+                             f"{dead[0].returncode} (see its log)")
+        now, c = time.monotonic(), _cpu_s(ps)
+        if c > cpu + 0.01:
+            cpu, moved = c, now
+        elif now - moved > stall:
+            raise NotStarted(f"waiting for {what}: no progress (no CPU time used) for {stall:.0f} s")
+        time.sleep(0.25)
+
+
+def _not_started(out: Path, scenario: str, seed: int, why: str, wall_s: float) -> dict[str, Any]:
+    """The metrics of a run that could not start (also in ``out/metrics.json``): it failed."""
+    metrics = {"scenario": scenario, "seed": seed, "done": False, "end": f"not started: {why}", "cups_total": 0,
+               "cups_delivered": 0, "printer_requested": False, "printout_delivered": False, "collisions": 0,
+               "contacts": 0, "min_clearance_m": None, "battery_min": 1.0, "battery_end": 1.0, "beats": [],
+               "sim_time_s": 0.0, "wall_s": round(wall_s, 1), "distance_m": 0.0, "task_nodes": 0, "decisions": 0,
+               "replans": 0, "priority_violations": [], "pending_events": None, "clock_held_wall_s": 0.0,
+               "audit": {"ok": False, "failures": [f"finished: the run did not start: {why}"], "warnings": []}}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
 
 
 def _write_report(out: Path, metrics: dict[str, Any], with_view: bool) -> None:
@@ -147,17 +208,22 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
     m.inform("hero.task.start")
     seen, last_t = 0, -1.0
     moved = time.monotonic()
+    pending: dict[str, Any] = {"t": 0.0, "pending": -1}
     while True:
         time.sleep(0.25)
-        recs = json.loads(m.query("hero.sim.records", json.dumps({"since": seen})))
-        seen += len(recs)
-        for r in recs:
-            if r.get("beat"):
-                _say(progress, f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}")
-        status = json.loads(m.query("hero.task.status", "{}"))
-        pending = json.loads(m.query("hero.sim.pending", "{}"))
-        if status["complete"] and pending["pending"] == 0:
-            return True, "complete"
+        recs: list[dict[str, Any]] = []
+        try:  # a query that times out on a loaded machine is asked again: only progress ends a run
+            recs = json.loads(m.query("hero.sim.records", json.dumps({"since": seen})))
+            seen += len(recs)
+            for r in recs:
+                if r.get("beat"):
+                    _say(progress, f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}")
+            status = json.loads(m.query("hero.task.status", "{}"))
+            pending = json.loads(m.query("hero.sim.pending", "{}"))
+            if status["complete"] and pending["pending"] == 0:
+                return True, "complete"
+        except Timeout:
+            pass
         now = time.monotonic()
         if recs or pending["t"] != last_t:
             moved, last_t = now, pending["t"]
@@ -168,11 +234,21 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
             return False, reason
 
 
+def _patient(call: Any, tries: int = 10) -> Any:
+    """``call()``, asked again when it times out (a loaded machine), ``tries`` times at most."""
+    for k in range(tries):
+        try:
+            return call()
+        except Timeout:
+            if k == tries - 1:
+                raise
+
+
 def _tasks_record(m: Module) -> dict[str, Any]:
     """The task nodes as they are when the mission is over (before the run ends what still runs):
     a trace record, so that an audit finds a node left unfinished from the trace alone."""
     try:
-        trees = m.tree(all=True)
+        trees = _patient(lambda: m.tree(all=True))
     except Exception as e:
         return {"module": "hero.run", "kind": "tasks", "what": f"task trees not read: {e}", "why": "",
                 "data": {"error": str(e), "nodes": []}}
@@ -198,7 +274,7 @@ def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     except Exception as e:  # a hung task module: the outputs are still written
         print(f"hero: the task module did not stop cleanly: {e}", flush=True)
     _kill_live(m)
-    trees = m.tree(all=True)
+    trees = _patient(lambda: m.tree(all=True))
     explain: dict[str, Any] = {}
     for n in [t["id"] for t in trees] + chosen:
         try:
@@ -210,7 +286,7 @@ def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
 
 def _kill_live(m: Module) -> None:
     """End what still runs (the monitors) so the trees are final."""
-    for t in m.tree(all=True):
+    for t in _patient(lambda: m.tree(all=True)):
         if t["state"] not in ("achieved", "failed", "killed"):
             try:
                 m.kill(t["id"])
