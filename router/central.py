@@ -996,9 +996,34 @@ class Central:
                 log.warning("message log write failed: %s", e)
 
     def _drain_lane_log(self) -> None:
-        """Move the fast lane's log rows into the message log's buffer."""
+        """Move the fast lane's log rows into the message log's buffer, and zenoh's own
+        refusals (failed logins and TLS handshakes, ACL denials) into denied rows."""
         lane = self._lane
         if lane is not None and self._log is not None:
             for row in lane.drain_log():
                 self._log.append(row)
+            drain = getattr(lane, "drain_zenoh_denials", None)
+            if drain is not None:
+                rows, dropped = drain()
+                for _t, kind, text, repeats in rows:
+                    user, _, text = text.partition("\x1f")
+                    who, what = self._zenoh_denial(kind, user, text)
+                    if repeats:
+                        what += f" (and {repeats} more like it since the last such row)"
+                    self.log_denied(f"zenoh.{kind}", who, what)
+                if dropped:
+                    self.log_denied("zenoh", "unauthenticated", f"{dropped} more zenoh refusals were not kept "
+                                    "(more than 1000 waiting at once)")
+
+    def _zenoh_denial(self, kind: str, user: str, text: str) -> tuple[str, str]:
+        """Who a zenoh refusal is logged under (the zenoh user it names, if the policy has
+        it, else ``unauthenticated``) and what to log of it."""
+        if kind == "acl":
+            who = user if user and user in {m.user for m in self.access.modules.values()} else "unauthenticated"
+            return who, f"zenoh's ACL denied user {who!r}: {text} (PROTOCOL.md §14: a user may use only its " \
+                        f"own keys, and those its policy entry lists)"
+        if kind == "login":
+            why = "unknown user" if "Invalid user" in text else "wrong password"
+            return "unauthenticated", f"zenoh refused a login: {why} (zenoh names neither the user nor the link)"
+        return "unauthenticated", f"a TLS handshake failed: {text}"
 

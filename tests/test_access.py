@@ -203,6 +203,41 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
     assert all(x["sender"] == "battery" for x in denied)
 
 
+def _denied_rows(db: Path) -> list[dict]:
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(db), "--json"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return [x for x in json.loads(r.stdout) if x.get("outcome") == "denied"]
+
+
+def test_zenohs_own_refusals_reach_the_message_log(secured: Secured) -> None:
+    """A failed zenoh login and a put zenoh's ACL drops never reach central's Python code;
+    on the native session they are logged all the same (router/native/src/zlog.rs)."""
+    from router.transport import native_available
+
+    if not native_available():
+        pytest.skip("zenoh's own refusals are surfaced only by the native session")
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(client_config(secured.address, "battery", "wrong-password"))
+    s = secured.raw("battery")
+    for _ in range(50):  # a flood of the same denied put: one row, with a repeat count
+        s.put("tca/handle/robot", b"x")
+    rows: list[dict] = []
+
+    def logged() -> bool:
+        rows[:] = [x for x in _denied_rows(secured.db) if x["name"].startswith("zenoh.")]
+        return {"zenoh.login", "zenoh.acl"} <= {x["name"] for x in rows}
+
+    procs.wait_for(logged, 15, "zenoh's login and ACL refusals in the message log")
+    login = next(x for x in rows if x["name"] == "zenoh.login")
+    assert login["sender"] == "unauthenticated" and "wrong password" in login["error"]
+    acl = [x for x in rows if x["name"] == "zenoh.acl"]
+    # only the puts: not the ACL's evaluation of every action on each key a module declares
+    assert acl and all(x["sender"] == "battery" and "Put (ingress) on tca/handle/robot" in x["error"]
+                       for x in acl), [(x["sender"], x["error"]) for x in acl]
+    assert len(acl) <= 2, acl  # folded, not one row per put
+
+
 def test_requests_act_for_the_key_and_token_not_the_claimed_name(secured: Secured) -> None:
     secured.module("robot").connect()
     s = secured.raw("battery")

@@ -936,22 +936,32 @@ def scenario_sql_slow(h: Harness, slack: float = 1.0) -> Obs:
 
 
 def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progress: Callable[[str], Any] | None = None) -> Obs:
-    """``n`` distinct module names register through raw sessions (each with its token)."""
+    """``n`` distinct module names register through raw sessions (each with its token).
+
+    The liveliness tokens are declared first, all of them, and timed apart: zenoh's own
+    cost per token grows with the number of tokens (measured on a bare zenoh router with
+    no tca code: ~450/s for the first 2,000 tokens, ~80/s at 8,000), which is not
+    central's doing. The registrations are then timed alone, with every token live."""
     o = Obs("registrations")
     ss = [h.raw("swarm") for _ in range(sessions)]
     user, pw = h.creds("swarm")
     times: list[float] = []
+    tok_times: list[float] = []
     kinds: collections.Counter = collections.Counter()
     bad: list[str] = []
     tokens: list[Any] = []  # kept: a dropped token is undeclared, and its module with it
     h.cleanups.append(tokens.clear)
-    with h.window(f"{n} registrations", o):
-        for i in range(n):
-            s = ss[i % sessions]
-            name, inst = f"swarm-{i}", uuid.uuid4().hex[:12]
-            tokens.append(s.liveliness().declare_token(key_alive(name, inst)))
+    names = [(f"swarm-{i}", uuid.uuid4().hex[:12]) for i in range(n)]
+    with h.window(f"{n} liveliness tokens and registrations", o):
+        for i, (name, inst) in enumerate(names):
             t0 = time.perf_counter()
-            a, _ = register(s, name, user, pw, instance=inst, timeout=10.0)
+            tokens.append(ss[i % sessions].liveliness().declare_token(key_alive(name, inst)))
+            tok_times.append(time.perf_counter() - t0)
+            if progress is not None and (i + 1) % max(1, n // 10) == 0:
+                progress(f"registrations: {i + 1}/{n} tokens")
+        for i, (name, inst) in enumerate(names):
+            t0 = time.perf_counter()
+            a, _ = register(ss[i % sessions], name, user, pw, instance=inst, timeout=10.0)
             times.append(time.perf_counter() - t0)
             kinds[a.kind] += 1
             if a.kind != "ok" and len(bad) < 3:
@@ -960,14 +970,16 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
                 progress(f"registrations: {i + 1}/{n}")
     tenth = max(1, n // 10)
     first, last = tenth / sum(times[:tenth]), tenth / sum(times[-tenth:])
+    tfirst, tlast = tenth / sum(tok_times[:tenth]), tenth / sum(tok_times[-tenth:])
     lat = []
     for _ in range(3):
         a = h.ctl("modules", timeout=10.0)
         lat.append(a.elapsed if a.kind == "ok" else float("inf"))
     listed = len(a.doc.get("modules", [])) if a.kind == "ok" else None
     o.figures.update(kinds=dict(kinds), registrations=n, first_tenth_per_s=round(first, 1), last_tenth_per_s=round(last, 1),
+                     tokens_first_tenth_per_s=round(tfirst, 1), tokens_last_tenth_per_s=round(tlast, 1),
                      modules_ms=round(statistics.median(lat) * 1000, 1), listed=listed,
-                     total_s=round(sum(times), 2))
+                     total_s=round(sum(times), 2), tokens_s=round(sum(tok_times), 2))
     o.fact("every registration ok", dict(kinds), kinds["ok"] == n, f"{dict(kinds)}; e.g. {bad}")
     o.fact("last tenth's rate / first tenth's", round(last / first, 2), last >= 0.5 * first,
            f"{first:.0f}/s at first, {last:.0f}/s at the end: registering slows down as modules accumulate")
@@ -1426,7 +1438,8 @@ def _text(r: dict[str, Any]) -> str:
     if reg:
         lines.append(f"registrations: {reg.get('registrations')}: first tenth {reg.get('first_tenth_per_s')}/s, "
                      f"last tenth {reg.get('last_tenth_per_s')}/s; ctl/modules {reg.get('modules_ms')} ms with "
-                     f"{reg.get('listed')} listed")
+                     f"{reg.get('listed')} listed; zenoh's liveliness tokens before them (not central's work): "
+                     f"first tenth {reg.get('tokens_first_tenth_per_s')}/s, last tenth {reg.get('tokens_last_tenth_per_s')}/s")
     lines.append("all attacks held" if r["held"] else "some attacks did not hold")
     return "\n".join(lines)
 

@@ -63,7 +63,11 @@ def cmd_central(args: argparse.Namespace) -> int:
     from router.transport import NativeMissing
 
     native = {"auto": None, "native": True, "python": False}[args.session]
-    c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls)
+    try:
+        c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls)
+    except ValueError as e:  # a limit from the environment ($TCA_MAX_*) that is not a number >= 1
+        print(f"tca central: {e} (PROTOCOL.md §15)", file=sys.stderr)
+        return 2
     c.task_retention = retention  # read by the task layer (router/tasks.py) when central starts
     try:
         c.start()

@@ -77,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tca: {e}\ntca: central runs on zenoh-python without its native session (slower routing)",
               file=sys.stderr)
         return 1 if args.require else 0
+    except (RuntimeError, OSError) as e:
+        print(f"tca: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

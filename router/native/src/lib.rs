@@ -12,6 +12,7 @@
 mod lane;
 mod session;
 mod text;
+mod zlog;
 
 use pyo3::prelude::*;
 

@@ -219,6 +219,7 @@ impl Session {
                                 app: (worker_threads: {}), tx: (worker_threads: 1))", workers.clamp(1, 64));
             std::env::set_var(RUNTIME_ENV, spec);
         }
+        crate::zlog::install(); // zenoh's own refusals (logins, TLS, ACL) into central's log
         let s = py.allow_threads(|| zenoh::open(conf).wait());
         if ours {
             std::env::remove_var(RUNTIME_ENV);
@@ -408,6 +409,14 @@ impl Session {
     #[allow(clippy::type_complexity)]
     fn lane_routes(&self) -> std::collections::HashMap<String, (String, String, String, Vec<(String, String)>)> {
         self.lane.route_table()
+    }
+
+    /// zenoh's refusals (failed logins and TLS handshakes, ACL denials) since the last
+    /// call: `([(unix time, kind, text, repeats)], rows not kept)`; see router/native/src/zlog.rs.
+    #[allow(clippy::type_complexity)]
+    fn drain_zenoh_denials(&self) -> (Vec<(f64, String, String, u64)>, u64) {
+        let (rows, dropped) = crate::zlog::drain();
+        (rows.into_iter().map(|(t, k, s, n)| (t, k.to_owned(), s, n)).collect(), dropped)
     }
 
     /// The fast lane's counters.
