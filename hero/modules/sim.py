@@ -18,9 +18,10 @@ is at the end (``final``).
 The clock does not race the robot's software. An event the software must notice before the
 world goes on -- a printer request, the door closing or opening, the charge falling below
 the low mark -- holds simulated time until the module that reacts to it says it has
-(``hero.sim.ack``; at most :data:`HOLD_WALL` wall seconds); a dwell stops the clock once the
-printout is on the tray until its monitor ends it. So what happens does not depend on how
-fast the machine is, only the wall time it takes.
+(``hero.sim.ack``); a dwell stops the clock once the printout is on the tray until its
+monitor ends it. Neither has a wall-clock limit: so what happens does not depend on how fast
+the machine is, only the wall time it takes. (A run whose software never answers stalls, and
+the runner gives it up as failed: :mod:`hero.tca_run`.)
 """
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ IDLE_STEP = 1.0         # simulated s per step while dwelling or charging
 IDLE_PACE = 0.004       # wall s per idle step
 REFLEX = 0.26           # m from the base centre: the sonar stops the base before a bump
 POSE_RATE = 10.0        # Hz of simulated time: the robot's pose in the trace
-HOLD_WALL = 30.0        # wall s the clock waits at most for the robot's software to see an event
+HOLD_WALL = 30.0        # wall s between two log lines while the clock waits for the robot's software
 
 
 class Sim:
@@ -245,20 +246,26 @@ class Sim:
                 del self.holds[k]
                 self._hold_cv.notify_all()
 
-    def _wait_holds(self) -> None:
-        """Wait (the clock stands still) until every hold is acknowledged; HOLD_WALL at most."""
+    def _wait_holds(self, ctx: Any = None) -> None:
+        """Wait (the clock stands still) until every hold is acknowledged, however long that
+        takes on a loaded machine (a line in the log every HOLD_WALL s); a kill of the
+        command that drives the clock ends the wait (the run is being stopped)."""
         t0 = time.monotonic()
+        said = t0
         with self._hold_cv:
             kinds = sorted(self.holds)
-            while self.holds and time.monotonic() - t0 < HOLD_WALL:
+            while self.holds and not (ctx is not None and ctx.killed.is_set()):
                 self._hold_cv.wait(0.05)
+                if time.monotonic() - said > HOLD_WALL:
+                    said = time.monotonic()
+                    log.info("the clock still waits for %s (%.0f s)", ", ".join(sorted(self.holds)), said - t0)
             left = sorted(self.holds)
             self.holds.clear()
         waited = time.monotonic() - t0
         self.held_s += waited
         self.record({"module": self.name, "kind": "hold",
                      "what": f"clock held {waited:.2f} s (wall) for {', '.join(kinds)}",
-                     "why": ("no acknowledgement came in time: the clock goes on" if left else
+                     "why": ("the command was killed while the clock waited" if left else
                              "the robot's software has seen the event"),
                      "data": {"kinds": kinds, "wall_s": round(waited, 3), "unacknowledged": left},
                      "t": round(self.world.time, 3)})
@@ -525,14 +532,10 @@ class Sim:
         while not ctx.killed.is_set() and self.world.time < t_end:
             if self.printer.done:  # what it waits for: the clock stops until its monitor ends it
                 t0 = time.monotonic()
-                while not ctx.killed.is_set() and time.monotonic() - t0 < HOLD_WALL:
+                while not ctx.killed.is_set():
                     ctx.killed.wait(0.02)
                 self.held_s += time.monotonic() - t0
-                if ctx.killed.is_set():
-                    return
-                self.record({"module": self.name, "kind": "hold", "what": "dwell: the printout waits, "
-                             "its monitor did not end the dwell in time", "why": "the clock goes on",
-                             "data": {"kinds": ["printer_done"], "unacknowledged": ["printer_done"]}})
+                return
             self.tick(IDLE_STEP, d.get("root"))
             time.sleep(IDLE_PACE)
 
