@@ -959,6 +959,12 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
             tok_times.append(time.perf_counter() - t0)
             if progress is not None and (i + 1) % max(1, n // 10) == 0:
                 progress(f"registrations: {i + 1}/{n} tokens")
+        # declare_token returns at once; zenoh handles the declarations after. A ping from
+        # each session is answered only after its declarations (one link, in order).
+        t0 = time.perf_counter()
+        for s in ss:
+            call(s, key_ctl("ping"), {}, timeout=120.0)
+        tok_times.append(time.perf_counter() - t0)
         for i, (name, inst) in enumerate(names):
             t0 = time.perf_counter()
             a, _ = register(ss[i % sessions], name, user, pw, instance=inst, timeout=10.0)
@@ -970,7 +976,7 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
                 progress(f"registrations: {i + 1}/{n}")
     tenth = max(1, n // 10)
     first, last = tenth / sum(times[:tenth]), tenth / sum(times[-tenth:])
-    tfirst, tlast = tenth / sum(tok_times[:tenth]), tenth / sum(tok_times[-tenth:])
+    tfirst, tlast = tenth / sum(tok_times[:tenth]), tenth / sum(tok_times[-tenth - 1:])  # with the settling
     lat = []
     for _ in range(3):
         a = h.ctl("modules", timeout=10.0)
