@@ -42,9 +42,9 @@ class Root:
     expansions: int = 0
 
 
-def procs_wait(cond: Callable[[], Any], timeout: float) -> bool:
-    """Poll ``cond`` until true or ``timeout`` s; whether it became true."""
-    end = time.monotonic() + timeout
+def procs_wait(cond: Callable[[], Any], timeout: float | None) -> bool:
+    """Poll ``cond`` until true or ``timeout`` s (None: no limit); whether it became true."""
+    end = math.inf if timeout is None else time.monotonic() + timeout
     while time.monotonic() < end:
         try:
             if cond():
@@ -163,8 +163,9 @@ class Agenda(Part):
                 self.cups[c["id"]] = c
                 self._make("cup", "hero.collect_cup", {"cup": c["id"]}, cup=c["id"])
             # the first drives of all cup goals wait at the base before it is released, so that
-            # central asks for a decision among them (a safety limit only: it is a matter of messages)
-            procs_wait(lambda: all(self._queued(rid) for rid in list(self.roots)), 120.0)
+            # central asks for a decision among them: a matter of messages, however slow the
+            # machine (no wall limit; each root gets there or ends)
+            procs_wait(lambda: self.stopped or all(self._queued(rid) for rid in list(self.roots)), None)
         finally:
             self.m.release("hero.base")
         if len(self.roots) > 1:

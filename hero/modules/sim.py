@@ -51,6 +51,16 @@ POSE_RATE = 10.0        # Hz of simulated time: the robot's pose in the trace
 HOLD_WALL = 30.0        # wall s between two log lines while the clock waits for the robot's software
 
 
+def _grasp_failure(robot: Any, e: Exception) -> dict[str, Any]:
+    """What a failed grasp or release tells the failure handlers: ``reach`` when the object or
+    the place point is beyond the gripper's reach (the robot is elsewhere: its goal waited,
+    suspended, and the robot left; the goal must plan again from where the robot is), else
+    ``grasp`` with whether the hand is full."""
+    if "beyond reach" in str(e):
+        return {"reach": True}
+    return {"grasp": True, "holding": robot.holding is not None}
+
+
 class Sim:
     """Module ``hero.sim``: the pybullet world, the robot's hardware and the scenario."""
 
@@ -464,8 +474,8 @@ class Sim:
             body = min(cands, key=lambda o: math.dist((o.x, o.y), (d["x"], d["y"])))
             try:
                 self.robot.grasp(body.id)
-            except GraspError as e:
-                raise TaskFailed(str(e), {"grasp": True}) from None
+            except GraspError as e:  # out of reach (the robot is not where its plan put it) or a full hand
+                raise TaskFailed(str(e), _grasp_failure(self.robot, e)) from None
             if self.printer.paper_id == body.id:
                 self.printer.collected()
             self.record({"module": self.name, "kind": "arm", "what": f"grasped {body.kind} {body.id}",
@@ -481,7 +491,7 @@ class Sim:
             try:
                 obj = self.robot.release(d.get("xy"), float(d.get("z", 0.0)))
             except GraspError as e:
-                raise TaskFailed(str(e), {"grasp": True}) from None
+                raise TaskFailed(str(e), _grasp_failure(self.robot, e)) from None
         self.tick(1.5, d.get("root"))
         with self.lock:
             o = self.world.info(obj)

@@ -155,6 +155,9 @@ class Task(Agenda):
         if r.kind == "printer" and (data.get("door") == "closed" or data.get("kind") == "door"):
             self._block(r, DOOR_CLOSED, "blocked")
             return {"action": "replan", "reason": "door closed: re-expanded from the printout's state once it may run"}
+        if data.get("reach") and f["context_retries"] < 6:  # the robot is not where the plan left it (it waited)
+            self.trace("replan", f"{r.label} planned again from where the robot is", f"failure: {reason}")
+            return {"action": "replan", "reason": "out of reach: planned again from where the robot is"}
         if "holding" in reason or data.get("grasp"):
             self._block(r, GRIPPER_BUSY, "gripper")
             return {"action": "replan", "reason": "the gripper is busy: wait, then plan again"}
