@@ -73,3 +73,6 @@ def add_parser(sub: Any) -> None:
     from . import bench_attack
 
     bench_attack.add_bench(b)
+    from . import bench_lifecycle
+
+    bench_lifecycle.add_bench(b)
