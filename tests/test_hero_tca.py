@@ -19,10 +19,13 @@ PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplan
                "workstation_path_preplanned", "printout_picked", "obstacle_detected", "path_replanned",
                "battery_low_continue", "door_closed", "goals_reprioritized", "printout_set_down", "docked_charging"]
 AFTER_CHARGING = ["cup_goal_resumed", "printout_delivered"]
-RANDOM_SEEDS = [17, 5, 36]
+RANDOM_SEEDS = [17, 5, 36, 18]
 # 17: the cup-like red box the sonar rejects is the closest "cup", low under the sonar ring, and on
 #     the way to both cups (it used to be driven into again and again: issue #15); 5 and 36: the same
-#     kind of box, passed within millimetres before it was kept in the planning grid with a margin
+#     kind of box, passed within millimetres before it was kept in the planning grid with a margin;
+# 18: the printer request preempts cup 2 after its check, before its grasp; the grasp ran when the
+#     goal resumed, with the robot on the charger (out of reach), and used to leave the goal blocked
+#     as if the gripper were busy until the time limit
 
 
 def _load(out: Path) -> dict[str, Any]:
@@ -214,3 +217,25 @@ def test_random_variants_keep_the_invariants(seed: int, tmp_path: Path) -> None:
     assert len(rejected) == len(boxes)
     if boxes:
         assert m["contacts"] == 0 and audit(recs)["figures"]["min_clearance_below_sonar_m"] >= 0.05
+
+
+def test_a_grasp_out_of_reach_plans_the_goal_again() -> None:
+    """Out of reach (the goal waited and the robot left) is not a busy gripper: the cup goal
+    plans again from where the robot is, and only a full hand blocks it."""
+    from types import SimpleNamespace
+
+    from hero.modules.sim import _grasp_failure
+    from hero.modules.task import Task
+    from hero.robot import GraspError
+
+    far = _grasp_failure(SimpleNamespace(holding=None), GraspError("robot: body 15 is 3.96 m away, beyond reach 0.6 m"))
+    full = _grasp_failure(SimpleNamespace(holding=7), GraspError("robot: already holding body 7, cannot grasp 9"))
+    assert far == {"reach": True} and full == {"grasp": True, "holding": True}
+
+    blocked: list[str] = []
+    task = SimpleNamespace(roots={1: SimpleNamespace(kind="cup", label="cup2")}, trace=lambda *a, **k: None,
+                           _block=lambda r, why, event: blocked.append(why))
+    f = {"context": 1, "context_retries": 0, "reason": "robot: body 15 is 3.96 m away, beyond reach 0.6 m", "data": far}
+    assert Task.root_failed(task, f)["action"] == "replan" and not blocked
+    f = {**f, "reason": "robot: already holding body 7, cannot grasp 9", "data": full}
+    assert Task.root_failed(task, f)["action"] == "replan" and blocked == ["the gripper holds a cup"]
