@@ -239,3 +239,18 @@ def test_a_grasp_out_of_reach_plans_the_goal_again() -> None:
     assert Task.root_failed(task, f)["action"] == "replan" and not blocked
     f = {**f, "reason": "robot: already holding body 7, cannot grasp 9", "data": full}
     assert Task.root_failed(task, f)["action"] == "replan" and blocked == ["the gripper holds a cup"]
+
+
+def test_the_sonar_check_is_not_made_from_afar() -> None:
+    """A cup check whose goal waited while the robot left is not a measure of the cup: it
+    fails as out of reach (the goal plans again), not as 'not a cup'."""
+    from types import SimpleNamespace
+
+    from hero.modules.manipulation import Manipulation
+    from modules.errors import TaskFailed
+
+    asked: list[str] = []
+    part = SimpleNamespace(state=lambda: {"pose": [0.6, 4.5, 0.0]}, ask=lambda name, data=None: asked.append(name))
+    with pytest.raises(TaskFailed) as e:
+        Manipulation.verify(part, json.dumps({"cup": 2, "x": 5.0, "y": 1.2}))
+    assert e.value.data == {"reach": True} and asked == []

@@ -11,7 +11,11 @@ from modules.errors import TaskFailed, TcaError
 from .part import Part, in_lab
 from .wire import S, decode_grid, dumps
 
-__all__ = ["Manipulation"]
+__all__ = ["Manipulation", "MEASURE_RANGE"]
+
+MEASURE_RANGE = 1.0
+"""m from the base centre: farther than this the head sonar's check of a cup is not made
+(the robot stands :data:`hero.modules.task.STAND_OFF` from it to measure)."""
 
 
 class Manipulation(Part):
@@ -32,6 +36,11 @@ class Manipulation(Part):
         from ..sonar import CUP_MODEL, matches_cup_model
 
         d = json.loads(text)
+        x, y, _ = self.state()["pose"]
+        far = math.dist((x, y), (d["x"], d["y"]))
+        if far > MEASURE_RANGE:  # the goal waited (suspended) and the robot left: not a measure of the cup
+            raise TaskFailed(f"object {d['cup']} is {far:.2f} m away, beyond the head sonar's {MEASURE_RANGE} m: "
+                             "the robot is not where the plan left it", {"reach": True})
         r = self.ask("hero.sim.measure", {"x": d["x"], "y": d["y"]})
         h, w = r["height"], r["width"]
         if not matches_cup_model(h, w):
