@@ -540,12 +540,15 @@ class Sim:
         d = json.loads(text)
         t_end = self.world.time + float(d.get("max_s", 600.0))
         while not ctx.killed.is_set() and self.world.time < t_end:
-            if self.printer.done:  # what it waits for: the clock stops until its monitor ends it
+            if self.printer.done and not ctx.suspended.is_set():
+                # what it waits for: the clock stops until its monitor ends it (unless the goal
+                # is suspended: its monitor may be too, and the world goes on)
                 t0 = time.monotonic()
-                while not ctx.killed.is_set():
+                while not ctx.killed.is_set() and not ctx.suspended.is_set():
                     ctx.killed.wait(0.02)
                 self.held_s += time.monotonic() - t0
-                return
+                if ctx.killed.is_set():
+                    return
             self.tick(IDLE_STEP, d.get("root"))
             time.sleep(IDLE_PACE)
 
