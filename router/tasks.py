@@ -761,20 +761,46 @@ class TaskLayer:
         node.state = state
         node.waiting_on = ""
         node.note(state)
+        if state == "achieved":
+            self._settle(node)
         self.touch(node, subtree_of_next=True)
         for m in self._children(node):
             if m.cls == "monitor" and not m.final:
                 self._end_monitor(m, "its node ended")
         parent = self.nodes.get(node.parent)
         if parent is not None and parent.cls == "monitor":  # an action a monitor fired: its
+            mon = parent
             parent = self.nodes.get(parent.parent)          # node may be waiting for it
             if parent is not None:
                 self._try_finish(parent, time.time())
+            elif mon.final and all(n.final for n in self._subtree(mon)):
+                self._tree_done(mon)  # the last action of an ended top-level monitor
         elif parent is not None:
             self._try_finish(parent, time.time())
         else:
             self._tree_done(node)
         self._notify_waiters(node)
+
+    def _settle(self, node: Node) -> None:
+        """An achieved node's constraints that can no longer matter leave the temporal
+        network now, not when its tree ends (a long-lived tree's network then holds its live
+        part only): the structural ones (its points and its earlier sibling's have all
+        happened), and the sender's whose time points have all happened."""
+        keep: list[str] = []
+        for cid in node.constraints:
+            expr = node.user_constraints.get(cid)
+            if expr is not None and any(self._time_of(f"{m.group(1)}({m.group(2)})") is None
+                                        for m in _POINT_REF.finditer(expr)):
+                keep.append(cid)
+                continue
+            try:
+                self.board.retract(cid, writer="central")
+            except BlackboardError:
+                pass
+            node.spent.append(cid)
+        if len(keep) != len(node.constraints):
+            node.constraints[:] = keep
+            node.mark()
 
     def _notify_waiters(self, node: Node) -> None:
         for q in self.waiters.pop(node.id, []):
@@ -940,6 +966,8 @@ class TaskLayer:
         except (TcaError, KeyError) as e:
             failed.note(f"the failure handler's action {act!r} could not be done: {e}")
             self._handle_failure(failed, self.nodes.get(at.parent))
+        if failed.parent == 0 and failed.final and failed.id not in self.ended:
+            self._tree_done(failed)  # a top-level node's failure ignored or patched: its tree ended
         self.advance()
 
     def _encode(self, name: str, value: Any) -> bytes:
@@ -1418,6 +1446,8 @@ class TaskLayer:
         parent = self.nodes.get(node.parent)
         if parent is not None and state != "killed":
             self._try_finish(parent, now)
+        if node.parent == 0 and all(n.final for n in self._subtree(node)):
+            self._tree_done(node)  # a top-level monitor is a tree of its own
         self._notify_waiters(node)
 
 
