@@ -171,7 +171,7 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     p.add_argument("--all", action="store_true", help="include trees that ended long ago")
     p.set_defaults(fn=cmd_tree)
 
-    p = sub.add_parser(PRUNE_COMMAND, prog="tca tree prune", help=argparse.SUPPRESS,
+    p = sub.add_parser(PRUNE_COMMAND, prog="tca tree prune",  # no help=: not listed as a command of its own
                        description="Prune ended task trees now: forget them in central's memory and database (their "
                                    "nodes, history, time points and constraint log), leaving a tombstone per node so "
                                    "that `tca explain` says when it went. Without options, as central's retention "
