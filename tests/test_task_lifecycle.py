@@ -349,3 +349,32 @@ def test_tree_prune_command(central: Central) -> None:
     assert "pruned at" in r.stdout
     r = tca(central, "explain", str(trees[0]["id"]), "--json", check=0)
     assert json.loads(r.stdout)["pruned"]["root"] == trees[0]["id"]
+
+
+def test_board_purge_forgets_facts_and_constraint_log() -> None:
+    """Blackboard.purge (retention): facts and their history go, a constrained key and a
+    constraint in force stay; inside atomic() it is undone with the block."""
+    from blackboard import Blackboard
+    from blackboard.errors import NotFound
+
+    bb = Blackboard(":memory:")
+    bb.set("start(x.handling)", 10.0)
+    bb.set("start(x.handling)", 11.0)
+    bb.set("end(y.handling)", 12.0)
+    kept = bb.constrain("end(y.handling) >= 5", writer="t")
+    gone = bb.constrain("start(x.handling) <= 100", writer="t")
+    bb.retract(gone, writer="t")
+    try:
+        with bb.atomic():
+            assert bb.purge(["start(x.handling)"], [gone]) == 1
+            raise RuntimeError("roll back")
+    except RuntimeError:
+        pass
+    assert bb.get("start(x.handling)").value == 11.0 and len(bb.history("start(x.handling)")) == 2
+    assert bb.purge(["start(x.handling)", "end(y.handling)"], [gone, kept]) == 1
+    with pytest.raises(NotFound):
+        bb.get("start(x.handling)")
+    assert bb.history("start(x.handling)") == []
+    assert bb.get("end(y.handling)").value == 12.0  # a constraint in force mentions it
+    assert {c["id"] for c in bb.constraint_log()} == {kept}
+    bb.close()

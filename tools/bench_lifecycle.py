@@ -18,10 +18,10 @@ Figures, for the first and the last tenth of the goals (``*_first``, ``*_last``,
   checked against the temporal network and b dispatched), median over the tenth;
 * ``goal_ms``: from posting the goal to its ``wait`` answering, median over the tenth;
 * ``rss_mb``: central's resident memory at the end of the tenth (psutil);
-* ``db_mb``: the database file with its WAL at the end of the tenth, and ``task_db_mb``
-  the pages of the task and blackboard tables in it (SQLite's dbstat) — beside it
-  ``log_db_mb``, central's message log (``messages``), which keeps every message and
-  is not the task layer's to prune;
+* ``db_mb``: the database file at the end of the tenth (``wal_mb``: its write-ahead log,
+  which SQLite reuses and does not shrink, beside it), ``task_db_mb`` the pages of the
+  task and blackboard tables in it (SQLite's dbstat), and ``log_db_mb`` central's message
+  log (``messages``), which keeps every message and is not the task layer's to prune;
 * ``nodes``, ``facts``, ``temporal_points``: what central holds then (task ``stats``).
 """
 from __future__ import annotations
@@ -48,9 +48,11 @@ _TASK_TABLES = ("task_nodes", "task_history", "task_pruned", "task_meta", "facts
                 "constraint_history")
 
 
-def _db_sizes(db: Path) -> tuple[float, float, float]:
-    """(file + WAL, task and blackboard tables, message log) in MB."""
-    total = sum(p.stat().st_size for p in (db, Path(f"{db}-wal")) if p.exists())
+def _db_sizes(db: Path) -> tuple[float, float, float, float]:
+    """(file, WAL, task and blackboard tables, message log) in MB."""
+    wal = Path(f"{db}-wal")
+    total = db.stat().st_size
+    wal_size = wal.stat().st_size if wal.exists() else 0
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=10)
     try:
         rows = dict(con.execute("SELECT name, SUM(pgsize) FROM dbstat GROUP BY name").fetchall())
@@ -60,7 +62,7 @@ def _db_sizes(db: Path) -> tuple[float, float, float]:
     table_of = {name: tbl for name, tbl in idx}
     task = sum(v for k, v in rows.items() if table_of.get(k, k) in _TASK_TABLES)
     logb = sum(v for k, v in rows.items() if table_of.get(k, k) == "messages" or k == "sqlite_autoindex_messages_1")
-    return total / 2**20, task / 2**20, logb / 2**20
+    return total / 2**20, wal_size / 2**20, task / 2**20, logb / 2**20
 
 
 def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: float = 0.0,
@@ -114,9 +116,10 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 
         def sample(k: int) -> None:
             st = user._task("stats", {})
-            total, task_mb, log_mb = _db_sizes(db)
+            total, wal_mb, task_mb, log_mb = _db_sizes(db)
             samples.append({"tenth": k, "goals_done": done[0], "t": time.perf_counter(),
-                            "rss_mb": cproc.memory_info().rss / 2**20, "db_mb": total, "task_db_mb": task_mb,
+                            "rss_mb": cproc.memory_info().rss / 2**20, "db_mb": total, "wal_mb": wal_mb,
+                            "task_db_mb": task_mb,
                             "log_db_mb": log_mb, "nodes": st["nodes"], "facts": st["facts"],
                             "temporal_points": st["temporal_points"], "pruned_trees": st["pruned_trees"]})
 
@@ -153,6 +156,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
             if progress:
                 s = samples[-1]
                 print(f"  {s['goals_done']} goals: central {s['rss_mb']:.1f} MB, db {s['db_mb']:.2f} MB "
+                      f"+ WAL {s['wal_mb']:.2f} MB "
                       f"(tasks+board {s['task_db_mb']:.2f}, message log {s['log_db_mb']:.2f}), "
                       f"{s['nodes']} nodes, {s['facts']} facts", file=sys.stderr, flush=True)
         for t in threads:
@@ -175,7 +179,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
             a, b = med(d, first, scale), med(d, last, scale)
             out.update({f"{name}_first": a, f"{name}_last": b, f"{name}_ratio": ratio(a, b)})
         s1, s10 = samples[0], samples[-1]
-        for name in ("rss_mb", "db_mb", "task_db_mb", "log_db_mb"):
+        for name in ("rss_mb", "db_mb", "wal_mb", "task_db_mb", "log_db_mb"):
             out.update({f"{name}_first": round(s1[name], 2), f"{name}_last": round(s10[name], 2),
                         f"{name}_ratio": ratio(s1[name], s10[name])})
         for name in ("nodes", "facts", "temporal_points"):
