@@ -11,7 +11,8 @@ Perception side (no heavy imports here; import the submodules):
 
 Locomotion side: :mod:`rover.walker`, :mod:`rover.kinematics`, :mod:`rover.footfall`,
 :mod:`rover.clearance`, :mod:`rover.stability`, :mod:`rover.gait` (a package: the step
-cycle's stages and the :class:`~rover.gait.Gait` state machine), :mod:`rover.run`.
+cycle's stages and the :class:`~rover.gait.Gait` state machine), :mod:`rover.run`, and
+:mod:`rover.sweep` (many seeds per terrain, one process per walk: ``tca rover sweep``).
 
 Through central: :mod:`rover.modules` (a package: the sim, mapper and planner modules,
 ``python -m rover.modules NAME``) and :mod:`rover.tca_run` (``tca rover run``).

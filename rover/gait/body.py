@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from rover.gait.params import GaitParams
+from rover.gait.swing import seat_feet
 from rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, rotation_rpy
 from rover.stability import BodyMove, plan_body_move, stability_margin
 
@@ -190,7 +191,10 @@ def clip_body_target(legs: Sequence[LegGeometry], start: BodyPose, target: BodyP
 
 def execute_body_move(walker: "Walker", target: BodyPose, params: GaitParams = GaitParams()) -> BodyOutcome:
     """Move the body to ``target`` with every foot planted (quasi-static: the stance legs'
-    joints follow inverse kinematics of the interpolated body pose)."""
+    joints follow inverse kinematics of the interpolated body pose).  Feet that lost their
+    contact are seated first (:func:`~rover.gait.swing.seat_feet`): a foot held in the air
+    by the move would not carry the body the plan puts over it."""
+    seat_feet(walker, range(len(walker.legs)), params)
     start = walker.body_pose()
     soles = walker.soles_world()
     dt = walker.cfg.dt

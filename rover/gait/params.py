@@ -35,6 +35,10 @@ class GaitParams:
     #: A touch-down higher than expected by more than this is an unexpected contact.
     touchdown_tolerance: float = 0.045
     preload: float = 0.006
+    #: A stance foot that lost its contact is lowered at most this far to find the ground
+    #: again (:func:`rover.gait.swing.seat_feet`), and preloaded by seat_preload.
+    seat_depth: float = 0.1
+    seat_preload: float = 0.003
     body_speed: float = 0.5
     body_vz: float = 0.2
     max_body_step: float = 0.16

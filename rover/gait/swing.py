@@ -2,7 +2,9 @@
 
 * :func:`swing_profile` + :func:`plan_leg_swing` -- the terrain profile under the swing
   path and the clearance QP (:mod:`rover.clearance`);
-* :func:`lift_leg` -- the unguarded vertical lift-off;
+* :func:`seat_feet` -- lower every stance foot that has lost its contact back onto the
+  ground (guarded), so the body never stands on fewer feet than the planner counts;
+* :func:`lift_leg` -- the unguarded vertical lift-off (after seating the other feet);
 * :func:`execute_swing` -- transfer and lower the leg in pybullet with the **guarded-move
   reflex**: any contact before touch-down, or a touch-down well above the map's height,
   stops the leg and is reported as a failure (no ground where the map said there was
@@ -26,7 +28,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from rover.elevation import ElevationMap
     from rover.walker import Walker
 
-__all__ = ["swing_profile", "plan_leg_swing", "SwingOutcome", "lift_leg", "execute_swing"]
+__all__ = ["swing_profile", "plan_leg_swing", "SwingOutcome", "seat_feet", "lift_leg", "execute_swing"]
 
 
 def swing_profile(
@@ -130,9 +132,45 @@ def _leg_path(leg: LegGeometry, pose: BodyPose, soles_world: np.ndarray) -> np.n
     return q[:, None, :]
 
 
+def seat_feet(walker: "Walker", legs: Sequence[int], params: GaitParams = GaitParams()) -> list[int]:
+    """Lower each of ``legs`` whose foot has no contact onto the ground; the legs seated.
+
+    Every plan (support polygons, body moves) counts the stance feet as planted where
+    forward kinematics puts them.  But with position control the load among six rigid
+    legs is indeterminate: a small body tilt (a leg's swing, a body move) lifts a far
+    foot a few centimetres off the ground, the body then stands on three or four feet,
+    and lifting the next leg can tip it (the body pitches, the swinging foot meets the
+    ground, the walker falls).  So a foot without contact is lowered vertically, guarded,
+    at touch-down speed, by at most ``seat_depth`` below where it is, and preloaded by
+    ``seat_preload`` on contact; the other legs hold.  Feet with contact are left alone,
+    so on a well-seated stance this costs one contact query per leg.
+    """
+    seated: list[int] = []
+    dt = walker.cfg.dt
+    for k in legs:
+        if walker.leg_contact(k) is not None:
+            continue
+        leg = walker.legs[k]
+        pose = walker.body_pose()
+        here = walker.soles_world()[k]
+        bottom = here - np.array([0.0, 0.0, params.seat_depth])
+        down = _dense(np.array([here, bottom]), params.touchdown_speed, dt)
+        res = walker.follow([k], _leg_path(leg, pose, down), guard=[k])
+        if res.fell or res.contact is None:
+            continue
+        q = walker.joint_positions()[k].copy()
+        pre = np.linspace(q, q + np.array([0.0, 0.0, params.seat_preload]), 6)[:, None, :]
+        walker.follow([k], pre, settle=4)
+        seated.append(k)
+    return seated
+
+
 def lift_leg(walker: "Walker", k: int, height: float, params: GaitParams = GaitParams()) -> SwingOutcome:
-    """Raise leg ``k``'s foot vertically by ``height`` (not guarded: it leaves the ground)."""
+    """Raise leg ``k``'s foot vertically by ``height`` (not guarded: it leaves the ground),
+    after :func:`seat_feet` of the other legs (lifting a leg must not leave the body on
+    fewer feet than its support polygon counts)."""
     leg = walker.legs[k]
+    seat_feet(walker, [j for j in range(len(walker.legs)) if j != k], params)
     pose = walker.body_pose()
     sole = walker.soles_world()[k]
     top = sole + np.array([0.0, 0.0, height])
