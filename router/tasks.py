@@ -349,8 +349,9 @@ class TaskLayer:
         """The key a label ``x`` in a constraint of a node (``label``/``key``, under
         ``parent``) means: the node itself; else, lexically, a labelled child of the parent
         (a sibling) or the parent itself, then the same one level up, and so on to the top;
-        else a top-level label, a default label ``n<id>`` or a key as it is; else, under a
-        parent, a sibling still to come; else ``x`` itself."""
+        else a top-level label, a default label ``n<id>`` or a key as it is; else the newest
+        node with that label elsewhere in the same tree; else, under a parent, a sibling
+        still to come; else ``x`` itself."""
         if label and x == label:
             return key
         s = parent
@@ -363,7 +364,23 @@ class TaskLayer:
             s = self.nodes.get(s.parent) if s.parent else None
         if x in self.keys or parent is None or "." in x or _DEFAULT_LABEL.match(x):
             return x
+        # elsewhere in the same tree (a nephew: step k+1 waiting for step k's body goal),
+        # the newest node with that label
+        root = self._root_of(parent)
+        near = [n for i in self.labels.get(x, ()) if (n := self.nodes.get(i)) is not None
+                and n.parent and self._root_of(n) is root]
+        if near:
+            return max(near, key=lambda n: n.id).key
         return f"n{parent.id}.{x}"
+
+    def _root_of(self, node: Node) -> Node:
+        """The top-level node of ``node``'s tree."""
+        for _ in range(10_000):  # (trees are far shallower; a bound, not a loop for ever)
+            up = self.nodes.get(node.parent) if node.parent else None
+            if up is None:
+                return node
+            node = up
+        return node
 
     def _scoped(self, expr: str, parent: Node | None, label: str | None, key: str) -> str:
         """``expr`` with the labels of its time points ``start(L.interval)``/``end(L.interval)``
