@@ -23,6 +23,13 @@ Figures, for the first and the last tenth of the goals (``*_first``, ``*_last``,
   task and blackboard tables in it (SQLite's dbstat), and ``log_db_mb`` central's message
   log (``messages``), which keeps every message and is not the task layer's to prune;
 * ``nodes``, ``facts``, ``temporal_points``: what central holds then (task ``stats``).
+
+Every request, goal and command carries a ``timeout`` (default 10 s: each takes
+milliseconds). zenoh keeps a get's state until its timeout, and a goal's or command's
+delivery to its handler waits as long as the handler's deadline (3600 s unless the sender
+says), so with the defaults central's RSS rises for an hour of load, by about 1 KB per
+message, before it is flat; measured in one process, 1,500 goals: 2.6 KB per goal with
+the defaults, 0.09 KB per goal with 3 s timeouts. The run shows the task layer, not that.
 """
 from __future__ import annotations
 
@@ -30,6 +37,7 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import sqlite3
 import statistics
 import sys
@@ -66,12 +74,14 @@ def _db_sizes(db: Path) -> tuple[float, float, float, float]:
 
 
 def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: float = 0.0,
-        progress: bool = False) -> dict[str, Any]:
+        timeout: float = 10.0, progress: bool = False) -> dict[str, Any]:
     """Run the soak (see the module docstring); returns the figures."""
     import psutil
 
     if goals < 10:
         raise ValueError("the lifecycle bench needs at least 10 goals (it compares tenths)")
+    if threading.current_thread() is threading.main_thread():  # SIGTERM: stop central too (finally below)
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     tmp = Path(tempfile.mkdtemp(prefix="tca-bench-lifecycle-"))
     conf = tmp / "tca.toml"
     conf.write_text(f"[tasks.retention]\nkeep_trees = {int(keep_trees)}\nmax_age = {float(max_age)}\n")
@@ -82,14 +92,14 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
     worker = user = None
     try:
         cproc = psutil.Process(central.pid)
-        worker = Module("life-worker", connect=address, capacity=max(4, window * 2), timeout=60)
+        worker = Module("life-worker", connect=address, capacity=max(4, window * 2), timeout=timeout)
         a_end: dict[int, float] = {}
         gaps: dict[int, float] = {}
 
         @worker.handler("life.pair", cls="goal", format="int")
         def pair(i: int) -> None:
-            worker.execute_command("life.step", 2 * i, label="a")
-            worker.execute_command("life.step", 2 * i + 1, label="b",
+            worker.execute_command("life.step", 2 * i, label="a", timeout=timeout)
+            worker.execute_command("life.step", 2 * i + 1, label="b", timeout=timeout,
                                    constraints=["end(a.achievement) <= start(b.achievement)"])
 
         @worker.handler("life.step", cls="command", format="int", inline=True)
@@ -104,7 +114,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 
         worker.connect()
         procs.wait_for(lambda: procs.central_has(address, "life.step"), 20, "the bench module to register")
-        user = Module("life-user", connect=address, timeout=60).connect()
+        user = Module("life-user", connect=address, timeout=timeout).connect()
         tenth = goals // 10
         lock = threading.Lock()
         nxt = [0]
@@ -132,8 +142,8 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
                     nxt[0] += 1
                 t0 = time.perf_counter()
                 try:
-                    nid = user.expand_goal("life.pair", i)
-                    state = user.wait(nid, timeout=60)["state"]
+                    nid = user.expand_goal("life.pair", i, timeout=timeout)
+                    state = user.wait(nid, timeout=timeout)["state"]
                 except Exception as e:  # counted, the run goes on
                     state = f"{type(e).__name__}: {e}"
                 with lock:
@@ -171,7 +181,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         def ratio(a: float | None, b: float | None) -> float | None:
             return round(b / a, 3) if a and b is not None else None
 
-        out: dict[str, Any] = {"goals": goals, "window": window, "commands": 2 * goals,
+        out: dict[str, Any] = {"goals": goals, "window": window, "commands": 2 * goals, "timeout_s": timeout,
                                "retention": {"keep_trees": keep_trees, "max_age": max_age},
                                "achieved": goals - len(failed), "failed": len(failed), "failures": failed[:5],
                                "wall_s": round(wall, 1), "goals_per_s": round(goals / wall, 1)}
@@ -204,12 +214,12 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 def cmd_lifecycle(args: argparse.Namespace) -> int:
     from .cli import EXIT_USAGE
 
-    if args.goals < 10 or args.window < 1 or args.keep_trees < 0 or args.max_age < 0:
-        print("tca bench lifecycle: --goals >= 10, --window >= 1, --keep-trees >= 0 and --max-age >= 0",
-              file=sys.stderr)
+    if args.goals < 10 or args.window < 1 or args.keep_trees < 0 or args.max_age < 0 or not args.timeout > 0:
+        print("tca bench lifecycle: --goals >= 10, --window >= 1, --keep-trees >= 0, --max-age >= 0 and "
+              "--timeout > 0", file=sys.stderr)
         return EXIT_USAGE
     r = run(goals=args.goals, window=args.window, keep_trees=args.keep_trees, max_age=args.max_age,
-            progress=not args.json)
+            timeout=args.timeout, progress=not args.json)
     if args.json:
         print(json.dumps(r))
     else:
@@ -235,5 +245,8 @@ def add_bench(b: Any) -> None:
                    help="central's [tasks.retention] keep_trees for the run (default 200)")
     q.add_argument("--max-age", type=float, default=0.0, metavar="S",
                    help="central's [tasks.retention] max_age for the run (default 0: count only)")
+    q.add_argument("--timeout", type=float, default=10.0, metavar="S",
+                   help="each request's, goal's and command's timeout (default 10 s; zenoh keeps a get's state "
+                        "this long, so central's memory rises for that long first)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_lifecycle)
