@@ -6,7 +6,9 @@ module to start, waits until every goal is over and the scenario has nothing pen
 and writes into ``out``. The run gives up when nothing moves on -- no new trace record
 and no simulated time passing -- for ``stall`` wall seconds, or past ``max_sim`` simulated
 seconds (or, if given, after ``timeout`` wall seconds in all): limits from progress, so a
-slow machine takes longer but comes to the same end. It writes:
+slow machine takes longer but comes to the same end. Starting up has no wall limit either:
+it fails when a process exits, or when the processes use no CPU time for ``stall`` s (then
+the run is a failure with its ``metrics.json``, not an exception). It writes:
 
 * ``trace.jsonl`` -- one record a line, in simulated-time order: ``time`` (simulated s),
   ``wall`` (s since the world started), ``module``, ``kind``, ``what`` was decided or seen
