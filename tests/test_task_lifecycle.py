@@ -378,3 +378,36 @@ def test_board_purge_forgets_facts_and_constraint_log() -> None:
     assert bb.get("end(y.handling)").value == 12.0  # a constraint in force mentions it
     assert {c["id"] for c in bb.constraint_log()} == {kept}
     bb.close()
+
+
+def test_prune_on_a_secured_central(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With tca.example.toml: an operator (the CLI) may prune every ended tree, another
+    module may not (Denied); the retention block of the example is read."""
+    import tomllib
+
+    from modules.errors import Denied
+    from modules.sdk import Module
+
+    doc = tomllib.loads((REPO / "tca.example.toml").read_text())
+    pw = {u: e["password"] for u, e in doc["access"]["modules"].items()}
+    assert doc["tasks"]["retention"] == {"keep_trees": 1000, "max_age": 86400}
+    monkeypatch.setenv("TCA_USER", "operator")  # central's readiness probe logs in as the operator
+    monkeypatch.setenv("TCA_PASSWORD", pw["operator"])
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    central = procs.start_central(port, tmp_path / "c.db", log=tmp_path / "c.log",
+                                  extra=["--config", str(REPO / "tca.example.toml")])
+    try:
+        with Module("planner", connect=address, user="planner", password=pw["planner"]) as planner:
+            with pytest.raises(Denied):
+                planner._task("prune", {"keep": 0})
+            assert planner._task("stats", {})["retention"]["source"].endswith("tca.example.toml")
+        env = dict(os.environ, PYTHONPATH=str(REPO), TCA_CENTRAL=address, TCA_USER="operator",
+                   TCA_PASSWORD=pw["operator"])
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "tree", "prune", "--keep", "0", "--json"],
+                           cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert json.loads(r.stdout)["trees"] == 0
+    finally:
+        procs.stop(central)
+        procs.close_probes()
