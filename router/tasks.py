@@ -20,6 +20,17 @@ ones are refused with the conflict; each time point that happens is fixed there 
 fact (``start(n3.handling) = 1765...``). A node is dispatched only when its
 constraints allow it.
 
+Labels are scoped to their parent node's instance: a labelled child's time points are
+named by its key ``n<parent id>.<label>`` (see router/nodes.py), and the labels in a
+sender's constraints are resolved to keys from the node's place (:meth:`TaskLayer._resolve`),
+so one goal with the same labels runs any number of times, concurrently too, and its time
+points never meet an earlier run's. An achieved node's settled constraints, and an ended
+tree's remaining ones, are retracted, so the temporal network holds the live part of the
+trees only. Ended trees are pruned (memory, task tables, their time points' facts and
+history, their constraints' log; a tombstone stays for ``explain``) by count and by age as
+:class:`Retention` says (``[tasks.retention]`` in central's config), or on request
+(task op ``prune``, ``tca tree prune``).
+
 Durability (the trees survive a kill -9 of central): every node that changed in a
 control-thread step is written to the ``task_nodes`` table of central's database
 (:mod:`router.task_store`) at the end of that step, inside the blackboard's batch
