@@ -411,3 +411,21 @@ def test_prune_on_a_secured_central(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     finally:
         procs.stop(central)
         procs.close_probes()
+
+
+def test_top_level_label_reused(central: Central) -> None:
+    """A top-level label may name a new tree once the earlier one ended; the new tree's
+    time points do not meet the earlier one's (their facts were deleted, the history keeps
+    them), and a live top-level label is refused."""
+    make_planner(central)
+    user = central.module("user").connect()
+    firsts = []
+    for tag in ("one", "two"):
+        root = user.expand_goal("pair", tag, label="job", plan_first=True)
+        assert user.wait(root, timeout=20)["state"] == "achieved"
+        firsts.append(root)
+        check_order(user, user.tree(root)[0])
+    assert firsts[0] != firsts[1] and user.explain("job")["node"]["id"] == firsts[1]
+    assert len(user.bb.history("end(job.planning)")) >= 3  # set, deleted, set again
+    r = tca(central, "goal", "pair", '"cli"', "--label", "job", "--wait", "10", check=0)
+    assert r.stdout.strip().endswith("achieved"), r.stdout
