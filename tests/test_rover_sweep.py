@@ -36,6 +36,8 @@ def test_sweep_two_seeds_short_walk_json(tmp_path: Path) -> None:
         assert m["ended"] == "distance reached" and m["falls"] == 0
         assert 0.0 <= m["map_2sigma_share"] <= 1.0
     assert json.loads((tmp_path / "sweep.json").read_text())["ok"] is True
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["seed"] for x in lines) == [3, 4]
 
 
 def test_sweep_failure_is_exit_1_and_listed(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:

@@ -56,7 +56,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         bar = tqdm(total=len(terrains) * len(seeds), unit="run", desc=f"sweep {'+'.join(terrains)}",
                    file=sys.stderr)
 
+    runs_file = None
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        runs_file = Path(args.out) / "runs.jsonl"
+        runs_file.write_text("")
+
     def done(m: dict[str, Any]) -> None:
+        if runs_file is not None:  # each run as it ends: a long sweep cut short keeps its figures
+            with runs_file.open("a") as f:
+                f.write(json.dumps(m) + "\n")
         if bar is not None:
             bar.update(1)
             if failed(m):
@@ -98,7 +107,8 @@ def _sweep_args(q: Any, seeds: int, distance: float, terrain_default: str) -> No
                    help=f"metres to walk along +x (default {distance:g})")
     q.add_argument("--jobs", type=int, default=1, metavar="J",
                    help="walks run at once, each in its own process (default 1)")
-    q.add_argument("--out", default=None, metavar="DIR", help="also write DIR/sweep.json")
+    q.add_argument("--out", default=None, metavar="DIR",
+                   help="also write DIR/sweep.json at the end and DIR/runs.jsonl as each run ends")
     q.add_argument("--quiet", action="store_true", help="no progress bar")
     q.add_argument("--json", action="store_true", help="print one JSON object (summary and every run)")
     q.set_defaults(fn=cmd_sweep)
