@@ -145,7 +145,7 @@ def test_task_commands(central, module_factory):
     assert "t1 tour achieved" in text and text.count("move achieved") == 2
     doc = json.loads(tca("tree", "--json", central=central, check=0).stdout)
     assert doc[0]["label"] == "t1" and len(doc[0]["children"]) == 2
-    nid = tca("goal", "tour", "[50, 0.05]", "--label", "t2", central=central, check=0).stdout.strip()
+    nid = tca("goal", "tour", "[200, 0.05]", "--label", "t2", central=central, check=0).stdout.strip()  # 10 s of moves: outlives the commands below on a loaded machine
     assert nid.isdigit()
     assert "suspended" in tca("suspend", "t2", central=central, check=0).stdout
     expl = tca("explain", "t2", central=central, check=0).stdout

@@ -975,7 +975,8 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
             if progress is not None and (i + 1) % max(1, n // 10) == 0:
                 progress(f"registrations: {i + 1}/{n}")
     tenth = max(1, n // 10)
-    first, last = tenth / sum(times[:tenth]), tenth / sum(times[-tenth:])
+    # per-registration medians (a noisy machine stalls single calls; the sum would count them)
+    first, last = 1 / statistics.median(times[:tenth]), 1 / statistics.median(times[-tenth:])
     tfirst, tlast = tenth / sum(tok_times[:tenth]), tenth / sum(tok_times[-tenth - 1:])  # with the settling
     lat = []
     for _ in range(3):
