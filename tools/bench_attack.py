@@ -952,19 +952,21 @@ def scenario_registrations(h: Harness, n: int = 2000, sessions: int = 4, progres
     tokens: list[Any] = []  # kept: a dropped token is undeclared, and its module with it
     h.cleanups.append(tokens.clear)
     names = [(f"swarm-{i}", uuid.uuid4().hex[:12]) for i in range(n)]
-    with h.window(f"{n} liveliness tokens and registrations", o):
-        for i, (name, inst) in enumerate(names):
-            t0 = time.perf_counter()
-            tokens.append(ss[i % sessions].liveliness().declare_token(key_alive(name, inst)))
-            tok_times.append(time.perf_counter() - t0)
-            if progress is not None and (i + 1) % max(1, n // 10) == 0:
-                progress(f"registrations: {i + 1}/{n} tokens")
-        # declare_token returns at once; zenoh handles the declarations after. A ping from
-        # each session is answered only after its declarations (one link, in order).
+    # The tokens first, outside the probe's window: while zenoh's router digests thousands
+    # of new tokens it answers everyone late (probe p99 ~70 ms at 2,000), central or not.
+    for i, (name, inst) in enumerate(names):
         t0 = time.perf_counter()
-        for s in ss:
-            call(s, key_ctl("ping"), {}, timeout=120.0)
+        tokens.append(ss[i % sessions].liveliness().declare_token(key_alive(name, inst)))
         tok_times.append(time.perf_counter() - t0)
+        if progress is not None and (i + 1) % max(1, n // 10) == 0:
+            progress(f"registrations: {i + 1}/{n} tokens")
+    # declare_token returns at once; zenoh handles the declarations after. A ping from
+    # each session is answered only after its declarations (one link, in order).
+    t0 = time.perf_counter()
+    for s in ss:
+        call(s, key_ctl("ping"), {}, timeout=120.0)
+    tok_times.append(time.perf_counter() - t0)
+    with h.window(f"{n} registrations (their tokens live)", o):
         for i, (name, inst) in enumerate(names):
             t0 = time.perf_counter()
             a, _ = register(ss[i % sessions], name, user, pw, instance=inst, timeout=10.0)
