@@ -678,9 +678,10 @@ class VarArrayCodec(Codec):
             raise DataError(f"{e} (the length comes from {said})") from None
         _enc_elements(self.elem, items, dims, self.text, out)
 
-    def dec_dims(
-        self, data: bytes, pos: int, lengths: Sequence[Any], labels: Sequence[str]
-    ) -> tuple[Any, int]:
+    def _checked_dims(self, data: bytes, pos: int, lengths: Sequence[Any],
+                      labels: Sequence[str]) -> tuple[list[int], int]:
+        """The dimensions and element count, refused before any allocation if the data
+        left cannot hold them (or they are too many empty lists)."""
         dims = self._dims(lengths, labels)
         count = prod(dims)
         need = count * self.elem.min_size
@@ -688,17 +689,17 @@ class VarArrayCodec(Codec):
             raise _truncated(f"{_short(self.text)} of {count} elements", need, data, pos)
         if not count:
             spend_empty_lists(dims)
+        return dims, count
+
+    def dec_dims(
+        self, data: bytes, pos: int, lengths: Sequence[Any], labels: Sequence[str]
+    ) -> tuple[Any, int]:
+        dims, count = self._checked_dims(data, pos, lengths, labels)
         items, pos = _dec_elements(self.elem, count, dims, self.text, data, pos)
         return nest(items, dims), pos
 
     def skip_dims(self, data: bytes, pos: int, lengths: Sequence[Any], labels: Sequence[str]) -> int:
-        dims = self._dims(lengths, labels)
-        count = prod(dims)
-        need = count * self.elem.min_size
-        if need > len(data) - pos:
-            raise _truncated(f"{_short(self.text)} of {count} elements", need, data, pos)
-        if not count:
-            spend_empty_lists(dims)
+        dims, count = self._checked_dims(data, pos, lengths, labels)
         return _dec_elements(self.elem, count, dims, self.text, data, pos, False)[1]
 
 
