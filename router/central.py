@@ -51,7 +51,7 @@ from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, D
                      DEFAULT_MAX_QUEUE_BYTES, DEFAULT_MAX_REQUEST, MAX_DEFINITIONS, MAX_FORMATS_PER_MODULE,
                      MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, ByteBudget, env_limit)
 from .authority import DECIDE_PREFIX, Authority
-from .msglog import MessageLog
+from .msglog import LogRetention, MessageLog
 from .registry import MessageDef, Registry, Resource
 from .routes import RouteSync
 from .transport import ConfigPairs, open_router
@@ -104,8 +104,10 @@ class Central:
                  log_data: bool = False, max_queue: int | None = None,
                  max_payload: int | None = None, access: AccessPolicy | None = None,
                  native: bool | None = None, tls: Any = None, max_queue_bytes: int | None = None,
-                 max_request: int | None = None, max_modules: int | None = None) -> None:
+                 max_request: int | None = None, max_modules: int | None = None,
+                 log_retention: LogRetention | None = None) -> None:
         self.listen = listen
+        self.log_retention = log_retention or LogRetention()  # [log.retention]: the message log's size
         self.tls = tls  # router.tls.TlsConfig: certificates for a tls/ listen endpoint (PROTOCOL.md §14)
         self.native = native  # None: $TCA_NATIVE, else native when built (router/transport.py)
         self.access = access or OPEN
@@ -157,7 +159,7 @@ class Central:
         log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
         log_conn.execute("PRAGMA journal_mode=WAL")
         log_conn.execute("PRAGMA synchronous=NORMAL")
-        self._log = MessageLog(log_conn)
+        self._log = MessageLog(log_conn, self.log_retention)
         self._bb.start()
         from .tasks import TaskLayer
 
@@ -927,6 +929,9 @@ class Central:
                          errors=stats["errors"] + fast["errors"], fast=fast["fast"], lane=fast)
             for m in snap["modules"]:
                 m["in_flight"] += lane.inflight(m["name"])
+        if self._log is not None:
+            stats["log"] = {"written": self._log.written, "trimmed": self._log.trimmed,
+                            "retention": self.log_retention.to_json()}
         snap["stats"] = stats
         return snap
 

@@ -2,17 +2,24 @@
 the same SQLite file the blackboard uses.
 
 Central appends records to an in-memory list from the routing path (no I/O there);
-the database thread writes them in batches with :meth:`MessageLog.flush`. Readers
-(`tca log`) open the file read-only, also when central is not running.
+the database thread writes them in batches with :meth:`MessageLog.flush`, which also
+trims the oldest records as :class:`LogRetention` says (``[log.retention]`` in
+tca.toml), so that the file stops growing once the log is full. Readers (`tca log`)
+open the file read-only, also when central is not running.
 """
 from __future__ import annotations
 
+import os
 import sqlite3
 import threading
 import time
+import tomllib
+from dataclasses import dataclass
 from typing import Any, Iterator
 
-__all__ = ["MessageLog", "LogRecord", "read_log", "COLUMNS"]
+__all__ = ["MessageLog", "LogRecord", "LogRetention", "read_log", "COLUMNS"]
+
+TRIM_CHUNK = 5000  # rows one DELETE removes at most (the write lock is held for milliseconds)
 
 COLUMNS = ("seq", "ts", "class", "name", "sender", "handler", "outcome", "latency_ms",
            "size", "reply_size", "parent", "error", "data")
@@ -42,16 +49,70 @@ CREATE INDEX IF NOT EXISTS messages_handler ON messages(handler);
 LogRecord = tuple[float, str, str, str, str | None, str, float | None, int, int, int, str | None, bytes | None]
 
 
+@dataclass(frozen=True)
+class LogRetention:
+    """How much of the message log central keeps (``[log.retention]`` in tca.toml).
+
+    After each batch it writes, central deletes the oldest records beyond the newest
+    ``keep_rows`` and those older than ``max_age`` seconds (0: no age limit). SQLite reuses
+    the freed pages, so the file stops growing once the log holds ``keep_rows`` records
+    (about 150-400 bytes each without ``--log-data``)."""
+
+    keep_rows: int = 1_000_000
+    max_age: float = 7 * 86400.0
+    source: str = "defaults"
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "LogRetention":
+        """The ``[log.retention]`` table of a TOML file (defaults without one);
+        :class:`router.access.ConfigError` if it is unreadable or wrong."""
+        from .access import ConfigError
+
+        try:
+            with open(path, "rb") as f:
+                doc = tomllib.load(f)
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ConfigError(f"cannot read central's config {path}: {e}") from None
+        return cls.from_dict(doc, str(path))
+
+    @classmethod
+    def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "LogRetention":
+        """From a parsed config document (its ``log.retention`` table)."""
+        from .access import ConfigError
+
+        section = doc.get("log", {})
+        if not isinstance(section, dict) or set(section) - {"retention"}:
+            raise ConfigError(f"{source}: [log] may have only a [log.retention] table")
+        r = section.get("retention", {})
+        if not isinstance(r, dict) or set(r) - {"keep_rows", "max_age"}:
+            raise ConfigError(f"{source}: [log.retention] takes keep_rows and max_age, got {sorted(r)}")
+        keep, age = r.get("keep_rows", cls.keep_rows), r.get("max_age", cls.max_age)
+        if isinstance(keep, bool) or not isinstance(keep, int) or not 1 <= keep < 2**62:
+            raise ConfigError(f"{source}: [log.retention] keep_rows must be a whole number >= 1, got {keep!r}")
+        if isinstance(age, bool) or not isinstance(age, (int, float)) or not 0 <= age < 1e10:
+            raise ConfigError(f"{source}: [log.retention] max_age must be seconds >= 0 (0: no limit), got {age!r}")
+        return cls(int(keep), float(age), source if "retention" in section else "defaults")
+
+    def describe(self) -> str:
+        age = f"none older than {self.max_age:g} s" if self.max_age else "no age limit"
+        return f"the newest {self.keep_rows} records, {age} ({self.source})"
+
+    def to_json(self) -> dict[str, Any]:
+        return {"keep_rows": self.keep_rows, "max_age": self.max_age, "source": self.source}
+
+
 class MessageLog:
     """Buffered writer of message records. ``append`` is safe from any thread."""
 
-    def __init__(self, conn: sqlite3.Connection) -> None:
+    def __init__(self, conn: sqlite3.Connection, retention: LogRetention | None = None) -> None:
         self._conn = conn
         self._conn.executescript(SCHEMA)
         self._conn.commit()
         self._pending: list[LogRecord] = []
         self._lock = threading.Lock()
+        self.retention = retention or LogRetention()
         self.written = 0
+        self.trimmed = 0  # records deleted by retention since central started
 
     def append(self, record: LogRecord) -> None:
         self._pending.append(record)  # list.append is atomic under the GIL
@@ -79,7 +140,36 @@ class MessageLog:
                                                   else str(v) for v in rec))
             self._conn.commit()
         self.written += len(batch)
+        self.trim(budget=max(TRIM_CHUNK, 2 * len(batch)))
         return len(batch)
+
+    def trim(self, *, budget: int = TRIM_CHUNK, now: float | None = None) -> int:
+        """Delete the oldest records beyond the retention, at most ``budget`` of them (in
+        chunks of :data:`TRIM_CHUNK`); returns how many. After a flush the budget is at
+        least twice the batch, so trimming keeps pace with any write rate, and a log that
+        was over its limit (a smaller ``keep_rows`` than last run) shrinks over a few flushes
+        without one long lock."""
+        r, conn, done = self.retention, self._conn, 0
+        cutoff_ts = (time.time() if now is None else now) - r.max_age if r.max_age else None
+        while done < budget:
+            lo, hi = conn.execute("SELECT min(seq), max(seq) FROM messages").fetchone()
+            if lo is None:
+                break
+            upto = min(hi - r.keep_rows, lo + min(TRIM_CHUNK, budget - done) - 1)  # by count
+            if cutoff_ts is not None:  # by age: among the oldest chunk (seq follows receipt)
+                old = conn.execute("SELECT max(seq) FROM (SELECT seq, ts FROM messages ORDER BY seq LIMIT ?) "
+                                   "WHERE ts < ?", (min(TRIM_CHUNK, budget - done), cutoff_ts)).fetchone()[0]
+                if old is not None:
+                    upto = max(upto, old)
+            if upto < lo:
+                break
+            n = conn.execute("DELETE FROM messages WHERE seq <= ?", (upto,)).rowcount
+            conn.commit()
+            if n <= 0:
+                break
+            done += n
+        self.trimmed += done
+        return done
 
 
 def _ro_connect(path: str) -> sqlite3.Connection:

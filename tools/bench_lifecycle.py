@@ -3,7 +3,8 @@ another and several at once, for a long run; central's memory, its database and 
 dispatch time per command must stay flat from the first tenth of the run to the last.
 
 One run starts its own central on a free loopback port (a fresh database in a temporary
-folder; retention ``[tasks.retention] keep_trees`` / ``max_age`` from the options) and one
+folder; retention ``[tasks.retention] keep_trees`` / ``max_age`` and the message log's
+``[log.retention] keep_rows`` from the options) and one
 module that handles goal ``life.pair`` — it runs command ``life.step`` labelled ``a``,
 then ``life.step`` labelled ``b`` with the constraint ``end(a.achievement) <=
 start(b.achievement)`` (every goal uses the same labels) — and ``life.step`` (inline). ``window``
@@ -21,7 +22,7 @@ Figures, for the first and the last tenth of the goals (``*_first``, ``*_last``,
 * ``db_mb``: the database file at the end of the tenth (``wal_mb``: its write-ahead log,
   which SQLite reuses and does not shrink, beside it), ``task_db_mb`` the pages of the
   task and blackboard tables in it (SQLite's dbstat), and ``log_db_mb`` central's message
-  log (``messages``), which keeps every message and is not the task layer's to prune;
+  log (``messages``, ``log_rows`` records), which ``[log.retention] keep_rows`` bounds;
 * ``nodes``, ``facts``, ``temporal_points``: what central holds then (task ``stats``).
 
 Every request, goal and command carries a ``timeout`` (default 10 s: each takes
@@ -56,8 +57,8 @@ _TASK_TABLES = ("task_nodes", "task_history", "task_pruned", "task_meta", "facts
                 "constraint_history")
 
 
-def _db_sizes(db: Path) -> tuple[float, float, float, float]:
-    """(file, WAL, task and blackboard tables, message log) in MB."""
+def _db_sizes(db: Path) -> tuple[float, float, float, float, int]:
+    """(file, WAL, task and blackboard tables, message log) in MB, and the log's records."""
     wal = Path(f"{db}-wal")
     total = db.stat().st_size
     wal_size = wal.stat().st_size if wal.exists() else 0
@@ -65,16 +66,17 @@ def _db_sizes(db: Path) -> tuple[float, float, float, float]:
     try:
         rows = dict(con.execute("SELECT name, SUM(pgsize) FROM dbstat GROUP BY name").fetchall())
         idx = con.execute("SELECT name, tbl_name FROM sqlite_schema WHERE type = 'index'").fetchall()
+        log_rows = con.execute("SELECT count(*) FROM messages").fetchone()[0]
     finally:
         con.close()
     table_of = {name: tbl for name, tbl in idx}
     task = sum(v for k, v in rows.items() if table_of.get(k, k) in _TASK_TABLES)
     logb = sum(v for k, v in rows.items() if table_of.get(k, k) == "messages" or k == "sqlite_autoindex_messages_1")
-    return total / 2**20, wal_size / 2**20, task / 2**20, logb / 2**20
+    return total / 2**20, wal_size / 2**20, task / 2**20, logb / 2**20, log_rows
 
 
 def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: float = 0.0,
-        timeout: float = 10.0, progress: bool = False) -> dict[str, Any]:
+        timeout: float = 10.0, progress: bool = False, log_keep_rows: int = 20_000) -> dict[str, Any]:
     """Run the soak (see the module docstring); returns the figures."""
     import psutil
 
@@ -84,7 +86,8 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     tmp = Path(tempfile.mkdtemp(prefix="tca-bench-lifecycle-"))
     conf = tmp / "tca.toml"
-    conf.write_text(f"[tasks.retention]\nkeep_trees = {int(keep_trees)}\nmax_age = {float(max_age)}\n")
+    conf.write_text(f"[tasks.retention]\nkeep_trees = {int(keep_trees)}\nmax_age = {float(max_age)}\n"
+                    f"[log.retention]\nkeep_rows = {int(log_keep_rows)}\nmax_age = 0\n")
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
     db = tmp / "bench.db"
@@ -126,11 +129,11 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 
         def sample(k: int) -> None:
             st = user._task("stats", {})
-            total, wal_mb, task_mb, log_mb = _db_sizes(db)
+            total, wal_mb, task_mb, log_mb, log_rows = _db_sizes(db)
             samples.append({"tenth": k, "goals_done": done[0], "t": time.perf_counter(),
                             "rss_mb": cproc.memory_info().rss / 2**20, "db_mb": total, "wal_mb": wal_mb,
                             "task_db_mb": task_mb,
-                            "log_db_mb": log_mb, "nodes": st["nodes"], "facts": st["facts"],
+                            "log_db_mb": log_mb, "log_rows": log_rows, "nodes": st["nodes"], "facts": st["facts"],
                             "temporal_points": st["temporal_points"], "pruned_trees": st["pruned_trees"]})
 
         def poster() -> None:
@@ -183,6 +186,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 
         out: dict[str, Any] = {"goals": goals, "window": window, "commands": 2 * goals, "timeout_s": timeout,
                                "retention": {"keep_trees": keep_trees, "max_age": max_age},
+                               "log_retention": {"keep_rows": log_keep_rows, "max_age": 0},
                                "achieved": goals - len(failed), "failed": len(failed), "failures": failed[:5],
                                "wall_s": round(wall, 1), "goals_per_s": round(goals / wall, 1)}
         for name, d, scale in (("dispatch_us", gaps, 1e6), ("goal_ms", goal_s, 1e3)):
@@ -192,7 +196,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         for name in ("rss_mb", "db_mb", "wal_mb", "task_db_mb", "log_db_mb"):
             out.update({f"{name}_first": round(s1[name], 2), f"{name}_last": round(s10[name], 2),
                         f"{name}_ratio": ratio(s1[name], s10[name])})
-        for name in ("nodes", "facts", "temporal_points"):
+        for name in ("nodes", "facts", "temporal_points", "log_rows"):
             out.update({f"{name}_first": s1[name], f"{name}_last": s10[name]})
         out["pruned_trees"] = s10["pruned_trees"]
         out["by_tenth"] = [{k: (round(v, 2) if isinstance(v, float) else v) for k, v in s.items() if k != "t"}
@@ -214,12 +218,13 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 def cmd_lifecycle(args: argparse.Namespace) -> int:
     from .cli import EXIT_USAGE
 
-    if args.goals < 10 or args.window < 1 or args.keep_trees < 0 or args.max_age < 0 or not args.timeout > 0:
-        print("tca bench lifecycle: --goals >= 10, --window >= 1, --keep-trees >= 0, --max-age >= 0 and "
-              "--timeout > 0", file=sys.stderr)
+    if (args.goals < 10 or args.window < 1 or args.keep_trees < 0 or args.max_age < 0 or not args.timeout > 0
+            or args.log_keep_rows < 1):
+        print("tca bench lifecycle: --goals >= 10, --window >= 1, --keep-trees >= 0, --max-age >= 0, "
+              "--log-keep-rows >= 1 and --timeout > 0", file=sys.stderr)
         return EXIT_USAGE
     r = run(goals=args.goals, window=args.window, keep_trees=args.keep_trees, max_age=args.max_age,
-            timeout=args.timeout, progress=not args.json)
+            timeout=args.timeout, progress=not args.json, log_keep_rows=args.log_keep_rows)
     if args.json:
         print(json.dumps(r))
     else:
@@ -245,6 +250,9 @@ def add_bench(b: Any) -> None:
                    help="central's [tasks.retention] keep_trees for the run (default 200)")
     q.add_argument("--max-age", type=float, default=0.0, metavar="S",
                    help="central's [tasks.retention] max_age for the run (default 0: count only)")
+    q.add_argument("--log-keep-rows", type=int, default=20_000, metavar="N",
+                   help="central's [log.retention] keep_rows for the run (default 20000: the log is full "
+                        "within the first tenth of a long soak)")
     q.add_argument("--timeout", type=float, default=10.0, metavar="S",
                    help="each request's, goal's and command's timeout (default 10 s; zenoh keeps a get's state "
                         "this long, so central's memory rises for that long first)")

@@ -49,6 +49,7 @@ def cmd_central(args: argparse.Namespace) -> int:
     from router.access import OPEN, AccessPolicy, ConfigError
     from router.tls import TlsConfig, check_listen
 
+    from router.msglog import LogRetention
     from router.tasks import Retention
 
     config = args.config or os.environ.get("TCA_CONFIG")
@@ -57,6 +58,7 @@ def cmd_central(args: argparse.Namespace) -> int:
         tls = TlsConfig.load(config) if config else None
         check_listen(tls, args.listen, config or "")
         retention = Retention.load(config) if config else Retention()
+        log_retention = LogRetention.load(config) if config else LogRetention()
     except ConfigError as e:
         print(f"tca central: {e}", file=sys.stderr)
         return 2
@@ -64,7 +66,8 @@ def cmd_central(args: argparse.Namespace) -> int:
 
     native = {"auto": None, "native": True, "python": False}[args.session]
     try:
-        c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls)
+        c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls,
+                    log_retention=log_retention)
     except ValueError as e:  # a limit from the environment ($TCA_MAX_*) that is not a number >= 1
         print(f"tca central: {e} (PROTOCOL.md §15)", file=sys.stderr)
         return 2
