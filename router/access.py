@@ -9,7 +9,8 @@ module may connect, under any name, and write any blackboard key. With an
   credentials cannot open one) and an access-control list built from the policy: a
   module may query central under its own names (``tca/central/by/<name>/**``, and the
   anonymous reads ``tca/central/ctl/*``), declare its own queryable ``tca/handle/<name>``, its own
-  liveliness token ``tca/alive/<name>/*`` and subscribe to its control key and to
+  liveliness token ``tca/alive/<name>/*`` and subscribe to its control key, its taps'
+  keys ``tca/tap/<name>/*`` (PROTOCOL.md §16; only operators may tap) and to
   blackboard changes, and nothing else unless its entry adds key expressions
   (``put``, ``query``, ``declare``). So no module can take another's messages or
   pose as present under another's name.
@@ -268,7 +269,8 @@ class AccessPolicy:
                 {"id": f"u{i}-alive", "permission": "allow", "flows": ["ingress"],
                  "messages": ["liveliness_token"], "key_exprs": [f"tca/alive/{n}/*" for n in names]},
                 {"id": f"u{i}-control", "permission": "allow", "flows": ["ingress"],
-                 "messages": ["declare_subscriber"], "key_exprs": [f"tca/control/{n}" for n in names]},
+                 "messages": ["declare_subscriber"],
+                 "key_exprs": [f"tca/control/{n}" for n in names] + [f"tca/tap/{n}/*" for n in names]},
             ]
             for kind, msgs in (("put", ["put", "delete"]), ("query", ["query"]),
                                ("declare", ["declare_subscriber", "declare_queryable", "reply",

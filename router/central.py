@@ -39,17 +39,21 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
+from blackboard.board import compile_pattern
+from blackboard.errors import BlackboardError
 from modules.errors import DataError, Denied, Refused, TcaError
 from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, module_of_key, pack_fixed, parse_error_payload,
                               router_config, unpack_header)
+from modules.tap import key_tap, pack_record
 
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
 from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, DEFAULT_MAX_QUEUE,
                      DEFAULT_MAX_QUEUE_BYTES, DEFAULT_MAX_REQUEST, MAX_DEFINITIONS, MAX_FORMATS_PER_MODULE,
-                     MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, ByteBudget, env_limit)
+                     MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, MAX_TAPS, MAX_TAPS_PER_MODULE, ByteBudget,
+                     env_limit)
 from .authority import DECIDE_PREFIX, Authority
 from .msglog import LogRetention, MessageLog
 from .registry import MessageDef, Registry, Resource
@@ -97,6 +101,24 @@ class Job:
     extra: dict = field(default_factory=dict)  # task layer: "hook", "node"; "held" while suspended
 
 
+@dataclass(eq=False, slots=True)
+class Tap:
+    """A module's tap (PROTOCOL.md §16): copies of routed messages whose name matches
+    ``pattern`` go to ``key``."""
+
+    id: int
+    module: str
+    instance: str
+    pattern: str
+    match: Callable[[str], bool]
+    replies: bool
+    key: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {"tap": self.id, "key": self.key, "module": self.module, "pattern": self.pattern,
+                "replies": self.replies}
+
+
 class Central:
     """The central control. ``listen`` is a zenoh endpoint such as tcp/127.0.0.1:7447."""
 
@@ -138,6 +160,11 @@ class Central:
         self.tasks = None  # router.tasks.TaskLayer
         self.started_at = 0.0
         self.stats = {"received": 0, "forwarded": 0, "errors": 0, "refused_full": 0, "refused_large": 0}
+        # taps (PROTOCOL.md §16): the hot path reads only _tapping while there is none
+        self._taps: dict[int, Tap] = {}
+        self._tap_ids = itertools.count(1)
+        self._tapping = False
+        self._tapmap: dict[str, tuple[Tap, ...]] = {}  # message name -> matching taps (a cache)
 
     # -- lifecycle ------------------------------------------------------------------
     def start(self) -> "Central":
@@ -376,6 +403,8 @@ class Central:
         if full is not None:
             self._finish(job, "refused", f"message {job.mdef.name!r} from {job.header.sender!r}: {full}")
             return
+        if self._tapping:
+            self._tap_sent(job)
         for j in start or ():
             self._launch(j)
 
@@ -545,6 +574,8 @@ class Central:
         if outcome != "ok":
             self.stats["errors"] += 1
             log.debug("%s", error)
+        if self._tapping:
+            self._tap_done(job, outcome, error, body)
         lg = self._log
         if lg is not None:
             lg.append((job.received, job.mdef.cls, job.mdef.name, job.header.sender, job.module, outcome,
@@ -780,6 +811,9 @@ class Central:
             self.registry.remove_module(name)
             self._tokens.pop(info.token, None)
             self._routes.touch_module(name)
+            if any(t.module == name for t in self._taps.values()):
+                self._taps = {i: t for i, t in self._taps.items() if t.module != name}
+                self._taps_changed()
         lane = self._lane
         fast = lane.module_gone(name, why) if lane is not None else 0
         log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending) + fast, len(queued))
@@ -933,6 +967,7 @@ class Central:
             stats["log"] = {"written": self._log.written, "trimmed": self._log.trimmed,
                             "retention": self.log_retention.to_json()}
         snap["stats"] = stats
+        snap["taps"] = [t.to_json() for t in self._taps.values()]
         return snap
 
     def _ctl_unregister(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
@@ -942,6 +977,104 @@ class Central:
         threading.Thread(target=self.module_gone, args=(name, req.get("instance"), "it closed"),
                          daemon=True).start()
         return {"ok": True}
+
+    # -- taps (PROTOCOL.md §16) -------------------------------------------------------------
+    def _ctl_tap(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
+        """Start a tap for module ``who``: copies of routed messages whose name matches
+        ``pattern`` are put on ``tca/tap/<who>/<id>`` while ``who`` stays registered."""
+        who = self.identify(f"{_BY}{who}/ctl/tap", req)
+        info = self.registry.modules.get(who)
+        if info is None:
+            raise Refused(f"module {who!r} may not tap: it is not registered (a tap lives as long as its "
+                          "module's registration; register first)", module=who)
+        if self.access.enabled and not self.authority.is_operator(who):
+            raise Denied(f"module {who!r} may not tap messages: central's access policy lets only modules whose "
+                         "entry has role = \"operator\" tap (a tap sees every sender's data)", module=who)
+        pattern, replies = req.get("pattern", "**"), req.get("replies", True)
+        if not isinstance(replies, bool):
+            raise ValueError(f"replies must be true or false, got {replies!r}")
+        try:
+            match = compile_pattern(pattern)
+        except BlackboardError as e:
+            raise Refused(f"module {who!r}: bad tap pattern {pattern!r}: {e}", module=who) from None
+        mine = sum(1 for t in self._taps.values() if t.module == who)
+        if mine >= MAX_TAPS_PER_MODULE:
+            raise Refused(f"module {who!r} holds {mine} taps, central's limit MAX_TAPS_PER_MODULE = "
+                          f"{MAX_TAPS_PER_MODULE}; untap one first", module=who)
+        if len(self._taps) >= MAX_TAPS:
+            raise Refused(f"module {who!r}: central holds {len(self._taps)} taps, its limit MAX_TAPS = "
+                          f"{MAX_TAPS}; retry when one has ended", module=who)
+        tid = next(self._tap_ids)
+        tap = Tap(tid, who, info.instance, pattern, match, replies, key_tap(who, tid))
+        self._taps[tid] = tap
+        self._taps_changed()
+        log.info("module %s taps %r (replies %s) on %s", who, pattern, replies, tap.key)
+        return tap.to_json()
+
+    def _ctl_untap(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
+        """End a tap of module ``who`` (``{"tap": id}``)."""
+        who = self.identify(f"{_BY}{who}/ctl/untap", req)
+        tid = req.get("tap")
+        tap = self._taps.get(tid) if isinstance(tid, int) else None
+        if tap is None or tap.module != who:
+            raise Refused(f"module {who!r} has no tap {tid!r}", module=who)
+        del self._taps[tap.id]
+        self._taps_changed()
+        return {"ok": True, "tap": tap.id}
+
+    def _taps_changed(self) -> None:
+        """After a tap came or went (lock held): the cache, the hot path's flag, the lane."""
+        self._tapmap = {}
+        self._tapping = bool(self._taps)
+        lane = self._lane
+        if lane is not None:
+            lane.set_taps([(t.id, t.key, t.pattern, t.replies) for t in self._taps.values()])
+
+    def _taps_for(self, name: str) -> tuple[Tap, ...]:
+        got = self._tapmap.get(name)
+        if got is None:
+            got = tuple(t for t in self._taps.values() if t.match(name))
+            tapmap = self._tapmap
+            if len(tapmap) < MAX_DEFINITIONS:
+                tapmap[name] = got
+        return got
+
+    def _tap_meta(self, job: Job, event: str) -> dict[str, Any]:
+        return {"event": event, "ts": job.received, "class": job.mdef.cls, "name": job.mdef.name,
+                "sender": job.header.sender, "handler": job.module, "id": job.header.id,
+                "parent": job.header.parent}
+
+    def _tap_sent(self, job: Job) -> None:
+        taps = [t for t in self._taps_for(job.mdef.name) if not t.replies]
+        if taps:
+            payload, att = pack_record(job.attachment, self._tap_meta(job, "sent"), job.payload)
+            for t in taps:
+                self._tap_put(t.key, payload, att)
+
+    def _tap_done(self, job: Job, outcome: str, error: str | None, body: bytes) -> None:
+        taps = [t for t in self._taps_for(job.mdef.name) if t.replies]
+        if taps:
+            meta = self._tap_meta(job, "done")
+            meta.update(outcome=outcome, latency_ms=(time.perf_counter() - job.t0) * 1000.0, error=error)
+            reply = body if outcome == "ok" and job.mdef.cls == "query" else None
+            payload, att = pack_record(job.attachment, meta, job.payload, reply)
+            for t in taps:
+                self._tap_put(t.key, payload, att)
+
+    def _tap_put(self, key: str, payload: bytes, attachment: bytes) -> None:
+        """Publish a tap record: a zenoh put with congestion control drop, which never
+        blocks routing (a slow subscriber loses records)."""
+        try:
+            lane = self._lane
+            if lane is not None:
+                lane.tap_put(key, payload, attachment)
+            else:
+                import zenoh
+
+                self._session._s.put(key, payload, attachment=attachment,
+                                     congestion_control=zenoh.CongestionControl.DROP)
+        except Exception as e:  # the session is closing: a record lost, never the routing
+            log.debug("tap record on %s not published: %s", key, e)
 
     # -- background threads ---------------------------------------------------------------
     def _sweeper(self) -> None:

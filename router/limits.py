@@ -18,6 +18,8 @@ is refused with a typed error before the work or the allocation it guards:
 | resources one module creates | 100 | — | `refused` |
 | messages, named formats defined in all | 100,000 | — | `refused` |
 | a registration's liveliness token seen | 5 s | — | the registration is dropped |
+| taps of one module (`ctl/tap`) | 8 | — | `refused` |
+| taps in all | 64 | — | `refused` |
 
 Formats (modules/format_limits.py) and the blackboard (blackboard/limits.py) have their
 own limits on what one format or one constraint may cost.
@@ -29,7 +31,8 @@ import threading
 
 __all__ = ["DEFAULT_MAX_PAYLOAD", "DEFAULT_MAX_REQUEST", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_QUEUE_BYTES",
            "DEFAULT_MAX_MODULES", "MAX_MESSAGES_PER_MODULE", "MAX_FORMATS_PER_MODULE",
-           "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "env_limit", "ByteBudget"]
+           "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "MAX_TAPS_PER_MODULE", "MAX_TAPS",
+           "env_limit", "ByteBudget"]
 
 DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
 DEFAULT_MAX_REQUEST = 1024 * 1024
@@ -41,6 +44,8 @@ MAX_FORMATS_PER_MODULE = 1_000
 MAX_RESOURCES_PER_MODULE = 100
 MAX_DEFINITIONS = 100_000
 ALIVE_DEADLINE = 5.0
+MAX_TAPS_PER_MODULE = 8   # ctl/tap: taps one module holds (PROTOCOL.md §16)
+MAX_TAPS = 64             # taps in all: each tapped message costs one put per matching tap
 
 
 def env_limit(value: int | None, env: str, default: int) -> int:

@@ -1,0 +1,270 @@
+"""Central's tap (PROTOCOL.md §16): ctl/tap publishes a copy of each routed message whose
+name matches on tca/tap/<module>/<id>, on both sessions (the native one's fast lane
+too); nothing is published without a tap; a tapper's taps go with its registration;
+limits; a secured central lets only operators tap."""
+from __future__ import annotations
+
+import json
+import secrets
+import sys
+import threading
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+import zenoh
+
+from modules.errors import Denied, Refused
+from modules.protocol import client_config, unpack_header
+from modules.sdk import Module
+from modules.tap import Tap, TapRecord, pack_record, unpack_record
+from router.limits import MAX_TAPS, MAX_TAPS_PER_MODULE
+from router.transport import native_available
+from tools import procs
+
+SESSIONS = ["python"] + (["native"] if native_available() else [])
+
+
+class Central:
+    def __init__(self, tmp: Path, session: str, extra: tuple[str, ...] = ()) -> None:
+        self.port = procs.free_port()
+        self.address = f"tcp/127.0.0.1:{self.port}"
+        self.db = tmp / "central.db"
+        self.proc = procs.start_central(self.port, self.db, log=tmp / "central.log",
+                                        extra=["--session", session, *extra])
+        self.modules: list[Module] = []
+
+    def module(self, name: str, **kw: object) -> Module:
+        m = Module(name, connect=self.address, timeout=10, **kw)  # type: ignore[arg-type]
+        self.modules.append(m)
+        return m
+
+    def stop(self) -> None:
+        for m in reversed(self.modules):
+            m.close()
+        procs.stop(self.proc)
+        procs.close_probes()
+
+
+@pytest.fixture(params=SESSIONS)
+def central(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Central]:
+    c = Central(tmp_path, request.param)
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+def _serve(c: Central) -> Module:
+    srv = c.module("tapsrv")
+
+    @srv.handler("tp.echo", cls="query", format="{x: int, s: string}", reply_format="int")
+    def echo(v: dict) -> int:
+        return v["x"] + 1
+
+    @srv.handler("tp.note", cls="inform", format="double")
+    def note(v: float) -> None:
+        return None
+
+    @srv.handler("other.q", cls="query", format="int", reply_format="int")
+    def other(v: int) -> int:
+        return v
+
+    srv.connect()
+    procs.wait_for(lambda: procs.central_has(c.address, "other.q"), 20, "tapsrv to register")
+    return srv
+
+
+def _records(tap: Tap, n: int, timeout: float = 10.0) -> list[TapRecord]:
+    out: list[TapRecord] = []
+    procs.wait_for(lambda: (lambda r: r is not None and out.append(r) is None)(tap.get(0.05)) and len(out) >= n,
+                   timeout, f"{n} tap records")
+    return out
+
+
+def test_record_codec_round_trips() -> None:
+    payload, att = pack_record(b"\x02hdr", {"event": "done", "ts": 1.5, "name": "a"}, b"data", b"rep")
+    header, meta, data, reply = unpack_record(payload, att)
+    assert (header, data, reply) == (b"\x02hdr", b"data", b"rep")
+    assert meta["size"] == 4 and meta["reply_size"] == 3
+    payload, att = pack_record(b"", {"event": "sent"}, b"")
+    assert unpack_record(payload, att)[3] is None
+    with pytest.raises(ValueError, match="not a tap record"):
+        unpack_record(b"", b"\x07")
+
+
+def test_tap_sees_queries_and_informs_with_replies(central: Central) -> None:
+    _serve(central)
+    cli = central.module("tapcli").connect()
+    watcher = central.module("tapwatch").connect()
+    with Tap(watcher, "tp.*") as tap:
+        assert tap.key == f"tca/tap/tapwatch/{tap.id}"
+        assert cli.query("tp.echo", {"x": 41, "s": "hi"}) == 42
+        cli.inform("tp.note", 2.5)
+        assert cli.query("other.q", 7) == 7  # not matched
+        recs = _records(tap, 2)
+        by = {r.name: r for r in recs}
+        q = by["tp.echo"]
+        assert (q.cls, q.sender, q.handler, q.outcome, q.event) == ("query", "tapcli", "tapsrv", "ok", "done")
+        assert q.decoded() == {"x": 41, "s": "hi"} and q.decoded_reply() == 42
+        assert q.format == "{x: int, s: string}" and q.reply_format == "int"
+        h = q.parsed_header()
+        assert (h.sender, h.name, h.cls) == ("tapcli", "tp.echo", 1)
+        assert q.latency_ms is not None and q.latency_ms >= 0 and q.ts > 0
+        n = by["tp.note"]
+        assert n.cls == "inform" and n.decoded() == 2.5 and n.reply is None and n.outcome == "ok"
+        assert tap.get(0.5) is None  # other.q never came
+        # many: all of them arrive (nothing lost on loopback at this rate), through the fast lane too
+        for i in range(50):
+            cli.query("tp.echo", {"x": i, "s": ""})
+        got = _records(tap, 50)
+        assert sorted(r.decoded()["x"] for r in got) == list(range(50))
+    stats = cli._ctl("modules", {})
+    assert stats["taps"] == []  # untapped on exit
+    if central.proc.args and "native" in central.proc.args:
+        assert stats["stats"]["lane"]["fast"] >= 50  # those went through the fast lane
+
+
+def test_no_replies_tap_publishes_when_sent(central: Central) -> None:
+    _serve(central)
+    cli = central.module("tapcli").connect()
+    watcher = central.module("tapwatch").connect()
+    with Tap(watcher, "tp.**", replies=False) as tap:
+        cli.query("tp.echo", {"x": 1, "s": "a"})
+        (r,) = _records(tap, 1)
+        assert r.event == "sent" and r.outcome is None and r.reply is None and r.decoded() == {"x": 1, "s": "a"}
+
+
+def test_nothing_is_published_without_a_tap(central: Central) -> None:
+    _serve(central)
+    cli = central.module("tapcli").connect()
+    watcher = central.module("tapwatch").connect()
+    seen: list[str] = []
+    s = zenoh.open(client_config(central.address))
+    try:
+        sub = s.declare_subscriber("tca/tap/**", lambda sample: seen.append(str(sample.key_expr)))
+        for i in range(20):
+            cli.query("tp.echo", {"x": i, "s": ""})
+        with Tap(watcher, "tp.echo") as tap:
+            cli.query("tp.echo", {"x": 1, "s": ""})
+            _records(tap, 1)
+        procs.wait_for(lambda: len(seen) >= 1, 5, "the raw subscriber to see the one record")
+        for i in range(20):  # untapped again
+            cli.query("tp.echo", {"x": i, "s": ""})
+        threading.Event().wait(0.5)
+        assert len(seen) == 1, seen
+        sub.undeclare()
+    finally:
+        s.close()
+
+
+def test_a_dead_tappers_taps_are_dropped(central: Central) -> None:
+    _serve(central)
+    cli = central.module("tapcli").connect()
+    script = ("import sys, time; from modules.sdk import Module; from modules.tap import Tap\n"
+              f"m = Module('deadtap', connect={central.address!r}).connect()\n"
+              "t = Tap(m, '**').open(); print('tapping', flush=True); time.sleep(60)\n")
+    proc = procs.start_python(["-c", script], address=central.address)
+    try:
+        procs.wait_for(lambda: len(cli._ctl("modules", {})["taps"]) == 1, 20, "the subprocess to tap")
+        assert cli._ctl("modules", {})["taps"][0]["module"] == "deadtap"
+        procs.stop(proc, sig=9)
+        procs.wait_for(lambda: cli._ctl("modules", {})["taps"] == [], 10, "the dead tapper's tap to go")
+    finally:
+        procs.stop(proc, sig=9)
+    # and one that unregisters (closes) takes its taps with it
+    w = central.module("tapwatch").connect()
+    Tap(w, "**").open()
+    assert len(cli._ctl("modules", {})["taps"]) == 1
+    w.close()
+    procs.wait_for(lambda: cli._ctl("modules", {})["taps"] == [], 10, "the closed tapper's tap to go")
+
+
+def test_tap_limits_and_errors(central: Central) -> None:
+    w = central.module("tapwatch").connect()
+    taps = [Tap(w, f"a{i}.**").open() for i in range(MAX_TAPS_PER_MODULE)]
+    with pytest.raises(Refused, match="MAX_TAPS_PER_MODULE"):
+        Tap(w, "b.**").open()
+    taps.pop().close()
+    Tap(w, "b.**").open()  # room again
+    with pytest.raises(Refused, match="bad tap pattern"):
+        Tap(w, "a..b").open()
+    with pytest.raises(Refused, match="has no tap"):
+        w._ctl("untap", {"tap": 10**6})
+    # the tapper must be registered: a bare session's tap is refused
+    s = zenoh.open(client_config(central.address))
+    try:
+        (r,) = list(s.get("tca/central/by/ghost/ctl/tap", payload=json.dumps({"pattern": "**"}).encode(),
+                          timeout=5))
+        assert r.err is not None and json.loads(r.err.payload.to_bytes())["kind"] == "refused"
+    finally:
+        s.close()
+    # in all: MAX_TAPS
+    others = [central.module(f"tapw{i}").connect() for i in range(MAX_TAPS // MAX_TAPS_PER_MODULE)]
+    held = MAX_TAPS_PER_MODULE
+    try:
+        for m in others:
+            for i in range(MAX_TAPS_PER_MODULE):
+                if held >= MAX_TAPS:
+                    break
+                Tap(m, f"x{i}").open()
+                held += 1
+        with pytest.raises(Refused, match="MAX_TAPS ="):
+            Tap(others[-1], "y").open()
+    finally:
+        for m in others:
+            m.close()
+
+
+def test_secured_central_lets_only_operators_tap(tmp_path: Path) -> None:
+    import os
+
+    pw = {u: secrets.token_hex(8) for u in ("operator", "battery")}
+    conf = tmp_path / "tca.toml"
+    conf.write_text(f"""
+[access]
+[access.modules.operator]
+password = "{pw['operator']}"
+names = ["operator", "tca-cli-*"]
+bb_write = ["**"]
+role = "operator"
+[access.modules.battery]
+password = "{pw['battery']}"
+bb_write = ["hero.battery.*"]
+""")
+    old = {k: os.environ.get(k) for k in ("TCA_USER", "TCA_PASSWORD")}
+    os.environ["TCA_USER"], os.environ["TCA_PASSWORD"] = "operator", pw["operator"]
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    try:
+        proc = procs.start_central(port, tmp_path / "c.db", log=tmp_path / "c.log", extra=["--config", str(conf)])
+    finally:
+        procs.close_probes()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    mods: list[Module] = []
+    try:
+        bat = Module("battery", connect=address, user="battery", password=pw["battery"], timeout=5)
+        mods.append(bat)
+
+        @bat.handler("battery.level", cls="query", reply_format="double")
+        def level(_: None) -> float:
+            return 0.5
+
+        bat.connect()
+        with pytest.raises(Denied, match="operator"):
+            Tap(bat, "**").open()
+        op = Module("operator", connect=address, user="operator", password=pw["operator"], timeout=5)
+        mods.append(op)
+        op.connect()
+        with Tap(op, "battery.*") as tap:
+            assert op.query("battery.level") == 0.5
+            (r,) = _records(tap, 1)
+            assert r.sender == "operator" and r.decoded_reply() == 0.5
+    finally:
+        for m in mods:
+            m.close()
+        procs.stop(proc)
