@@ -49,6 +49,12 @@ __all__ = [
     "Reject",
     "BUDGET",
     "empty_lists",
+    "NP_DTYPES",
+    "np_code",
+    "is_ndarray",
+    "ndarray_bytes",
+    "ndarray_view",
+    "MODE",
 ]
 
 #: struct code, low, high of every integer primitive
@@ -333,6 +339,108 @@ def primitive(name: str) -> Codec:
     return _PRIMITIVE_CODECS[name]
 
 
+# ----------------------------------------------------------------------------- NumPy arrays
+#
+# Arrays of numbers (byte .. ulong, float, double) and of booleans encode from NumPy arrays
+# and, on request (decode with arrays="numpy"), decode to them. The byte stream is the same
+# as for lists: little-endian, no padding, row-major, which is exactly a C-ordered NumPy
+# array of a little-endian dtype. So encoding an array of the format's own dtype is
+# ``a.tobytes()``, and decoding is ``np.frombuffer(data, dtype, count, offset)``: a
+# read-only view into the message's bytes, no copy. NumPy is imported only when a NumPy
+# decode is asked for: a value can only be an ndarray if its caller imported NumPy.
+
+#: the NumPy dtype of the elements of each leaf codec that has one (by struct code; "?" boolean)
+NP_DTYPES: dict[str, str] = {
+    "b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4",
+    "q": "<i8", "Q": "<u8", "f": "<f4", "d": "<f8", "?": "?",
+}
+
+
+def np_code(elem: Codec) -> str | None:
+    """The struct code ("f", "?", ...) of ``elem`` if arrays of it map to NumPy arrays."""
+    if isinstance(elem, (IntCodec, FloatCodec)):
+        return elem.code
+    if isinstance(elem, BoolCodec):
+        return "?"
+    return None
+
+
+def is_ndarray(value: Any) -> bool:
+    """True if ``value`` is a NumPy array (without importing NumPy)."""
+    np = sys.modules.get("numpy")
+    return np is not None and isinstance(value, np.ndarray)
+
+
+def _np_kind(dtype: Any) -> str:
+    return f"a{'n' if dtype.name[0] in 'aeiou' else ''} {dtype.name} array"
+
+
+def ndarray_bytes(elem: Codec, value: Any, dims: Sequence[int], text: str) -> bytes | None:
+    """The encoding of NumPy array ``value`` as ``prod(dims)`` elements of ``elem``, or None
+    if ``elem`` has no NumPy dtype or ``value`` holds Python objects (the caller then
+    encodes ``value.tolist()``). DataError, naming the element, for a wrong shape, a
+    dtype that does not fit (floats for integers, booleans for numbers, numbers for
+    booleans) or a value out of range; an array of the format's own dtype is only
+    copied out (``tobytes``), another numeric dtype is converted (``astype``) after a
+    range check."""
+    code = np_code(elem)
+    if code is None or value.dtype.kind == "O":
+        return None
+    import numpy as np
+
+    shape = tuple(operator.index(d) for d in dims)
+    if value.shape != shape:
+        raise DataError(f"expected an array of shape {shape} for {_short(text)}, got shape {value.shape}")
+    target = np.dtype(NP_DTYPES[code])
+    dtype = value.dtype
+    if dtype == target:
+        return value.tobytes()  # type: ignore[no-any-return]
+    kind = dtype.kind
+    if code == "?":
+        raise DataError(f"expected booleans for {_short(text)}, got {_np_kind(dtype)}")
+    if kind not in "iuf" or (kind == "f" and isinstance(elem, IntCodec)):
+        what = "integers" if isinstance(elem, IntCodec) else "numbers"
+        raise DataError(f"expected {what} ({elem.text}) for {_short(text)}, got {_np_kind(dtype)}")
+    if isinstance(elem, IntCodec):
+        info = np.iinfo(dtype)
+        if value.size and (info.min < elem.lo or info.max > elem.hi):
+            lo, hi = int(value.min()), int(value.max())
+            if lo < elem.lo or hi > elem.hi:
+                bad = lo if lo < elem.lo else hi
+                at = int(np.argmax(value.reshape(-1) == bad))
+                raise DataError(f"element {_index_text(at, shape)} of {_short(text)}: {bad} is out of "
+                                f"range for {elem.text} ({elem.lo}..{elem.hi})")
+        return value.astype(target).tobytes()  # type: ignore[no-any-return]
+    with np.errstate(over="ignore"):
+        out = value.astype(target)
+    if kind == "f" and target.itemsize < dtype.itemsize and value.size:
+        over = np.isinf(out) & ~np.isinf(value)
+        if over.any():
+            at = int(np.argmax(over.reshape(-1)))
+            raise DataError(f"element {_index_text(at, shape)} of {_short(text)}: "
+                            f"{float(value.reshape(-1)[at])!r} is out of range for {elem.text}")
+    return out.tobytes()  # type: ignore[no-any-return]
+
+
+def ndarray_view(code: str, data: bytes, pos: int, count: int, dims: Sequence[int]) -> Any:
+    """``count`` valid elements of struct code ``code`` at ``pos`` as a NumPy array of shape
+    ``dims``: a read-only view into ``data`` (no copy)."""
+    import numpy as np
+
+    a = np.frombuffer(data, NP_DTYPES[code], count, pos)
+    return a if len(dims) == 1 else a.reshape(dims)
+
+
+class _Mode(threading.local):
+    """How the decode running in this thread returns arrays of numbers: as lists, or
+    (``numpy``) as NumPy arrays."""
+
+    numpy = False
+
+
+MODE = _Mode()
+
+
 # ----------------------------------------------------------------------------- composites
 
 
@@ -531,10 +639,21 @@ class FixedArrayCodec(Codec):
         super().__init__(text, size, elem.min_size * self.count, elem.constrained)
 
     def enc(self, value: Any, out: bytearray) -> None:
+        if is_ndarray(value):
+            raw = ndarray_bytes(self.elem, value, self.dims, self.text)
+            if raw is not None:
+                out += raw
+                return
+            value = value.tolist()
         items = flatten_checked(value, self.dims, self.text)
         _enc_elements(self.elem, items, self.dims, self.text, out)
 
     def dec(self, data: bytes, pos: int) -> tuple[Any, int]:
+        if MODE.numpy:
+            code = np_code(self.elem)
+            if code is not None:
+                end = _dec_elements(self.elem, self.count, self.dims, self.text, data, pos, False)[1]
+                return ndarray_view(code, data, pos, self.count, self.dims), end
         items, pos = _dec_elements(self.elem, self.count, self.dims, self.text, data, pos)
         return nest(items, self.dims), pos
 
@@ -672,8 +791,16 @@ class VarArrayCodec(Codec):
     def enc_dims(self, value: Any, out: bytearray, lengths: Sequence[Any], labels: Sequence[str]) -> None:
         dims = self._dims(lengths, labels)
         try:
+            if is_ndarray(value):
+                raw = ndarray_bytes(self.elem, value, dims, self.text)
+                if raw is not None:
+                    out += raw
+                    return
+                value = value.tolist()
             items = flatten_checked(value, dims, self.text)
         except DataError as e:
+            if str(e).startswith("element "):
+                raise
             said = ", ".join(f"field {label} = {n}" for label, n in zip(labels, dims))
             raise DataError(f"{e} (the length comes from {said})") from None
         _enc_elements(self.elem, items, dims, self.text, out)
@@ -695,6 +822,11 @@ class VarArrayCodec(Codec):
         self, data: bytes, pos: int, lengths: Sequence[Any], labels: Sequence[str]
     ) -> tuple[Any, int]:
         dims, count = self._checked_dims(data, pos, lengths, labels)
+        if MODE.numpy:
+            code = np_code(self.elem)
+            if code is not None:
+                end = _dec_elements(self.elem, count, dims, self.text, data, pos, False)[1]
+                return ndarray_view(code, data, pos, count, dims), end
         items, pos = _dec_elements(self.elem, count, dims, self.text, data, pos)
         return nest(items, dims), pos
 
@@ -936,6 +1068,15 @@ def _check_booleans(data: bytes, pos: int, n: int, size: int, columns: Sequence[
             raise Reject
 
 
+def _has_np_array(codec: Codec) -> bool:
+    """True if fixed-size ``codec`` contains an array that decodes to a NumPy array."""
+    if isinstance(codec, StructCodec):
+        return any(_has_np_array(f.codec) for f in codec.fields)
+    if isinstance(codec, FixedArrayCodec):
+        return np_code(codec.elem) is not None or _has_np_array(codec.elem)
+    return False
+
+
 def _items(codec: Codec, memo: dict[int, int]) -> int:
     """How many struct items a fixed-size ``codec`` unpacks to."""
     key = id(codec)
@@ -951,6 +1092,45 @@ def _items(codec: Codec, memo: dict[int, int]) -> int:
     return got
 _NUMBER_CODECS = (IntCodec, FloatCodec)
 _LEAF_CODECS = (IntCodec, FloatCodec, CharCodec, BoolCodec, EnumCodec)
+_NOT_BOOL = frozenset({bool}).isdisjoint
+_ALL_BOOL = frozenset({bool}).issuperset
+
+
+def _leaf_array(value: Any, code: str, dims: tuple[Any, ...]) -> bytes:
+    """The bytes of an array of numbers (or booleans, code "?") of shape ``dims``: from
+    (nested) lists or tuples, or from a NumPy array. Reject if anything is off."""
+    if value.__class__ is list or value.__class__ is tuple:
+        if len(dims) == 1:
+            if len(value) != dims[0]:
+                raise Reject
+            items = value
+        else:
+            if min(dims) < 0:
+                raise Reject
+            items = _fast_flatten(value, dims)
+        if not (_ALL_BOOL if code == "?" else _NOT_BOOL)(map(type, items)):
+            raise Reject
+        return _PACK_N[code, len(items)](*items)  # type: ignore[no-any-return]
+    np = sys.modules.get("numpy")
+    if np is None or value.__class__ is not np.ndarray:
+        raise Reject
+    if value.shape != dims:
+        raise Reject
+    if value.dtype == NP_DTYPES[code]:
+        return value.tobytes()  # type: ignore[no-any-return]
+    try:
+        raw = ndarray_bytes(_CODE_CODECS[code], value, dims, "")
+    except DataError:
+        raise Reject from None
+    if raw is None:
+        raise Reject
+    return raw
+
+
+_CODE_CODECS: dict[str, Codec] = {
+    **{c.code: c for c in _PRIMITIVE_CODECS.values() if isinstance(c, (IntCodec, FloatCodec))},  # type: ignore[attr-defined]
+    "?": _PRIMITIVE_CODECS["boolean"],
+}
 
 _BASE_NAMESPACE: dict[str, Any] = {
     "_F": Reject,
@@ -972,6 +1152,8 @@ _BASE_NAMESPACE: dict[str, Any] = {
     "_CK": _check_columns,
     "_CB": _check_booleans,
     "_EL": empty_lists,
+    "_AE": _leaf_array,
+    "_NV": ndarray_view,
     **{f"_R{code}": reader for code, reader in _READERS.items()},
 }
 
@@ -988,7 +1170,8 @@ def _unpack_code(codec: Codec) -> str:
 class _Gen:
     """Collects the generated functions of one format and their constants."""
 
-    def __init__(self) -> None:
+    def __init__(self, numpy: bool = False) -> None:
+        self.numpy = numpy  # decode arrays of numbers to NumPy arrays
         self.ns: dict[str, Any] = dict(_BASE_NAMESPACE)
         self.sources: list[str] = []
         self.lines = 0
@@ -1018,7 +1201,8 @@ class _Gen:
 
     def small(self, codec: Codec) -> bool:
         """True for a fixed-size codec of at most _FLAT_ITEMS items (unpacked flat)."""
-        return codec.fixed_size is not None and _items(codec, self.item_counts) <= _FLAT_ITEMS
+        return (codec.fixed_size is not None and _items(codec, self.item_counts) <= _FLAT_ITEMS
+                and not (self.numpy and _has_np_array(codec)))
 
     def name(self, prefix: str) -> str:
         self.counter += 1
@@ -1217,6 +1401,8 @@ class _Enc:
             self.put(s)
         elif isinstance(c, StructCodec):
             self.struct(c, x)
+        elif isinstance(c, FixedArrayCodec) and not self.flat and c.count > _INLINE_ITEMS and np_code(c.elem):
+            self.put(f"_AE({x}, {np_code(c.elem)!r}, {c.dims!r})")  # lists or a NumPy array
         elif isinstance(c, FixedArrayCodec):
             if len(c.dims) == 1:
                 self.line(f"if {x}.__class__ is not list and {x}.__class__ is not tuple "
@@ -1257,6 +1443,10 @@ class _Enc:
                 self.emit(field.codec, v)
                 continue
             dims = [names[j] for j in field.dims]
+            code = np_code(field.codec.elem)  # type: ignore[attr-defined]
+            if code is not None and not self.flat:  # lists or a NumPy array
+                self.put(f"_AE({v}, {code!r}, ({', '.join(dims)},))")
+                continue
             if len(dims) == 1:
                 self.line(f"if {v}.__class__ is not list and {v}.__class__ is not tuple "
                           f"or len({v}) != {dims[0]}: raise _F")
@@ -1431,9 +1621,23 @@ class _Dec:
             return items if is_list else f"list({items})"
         return f"_nest({items if is_list else f'list({items})'}, {dims})"
 
+    def numpy_leaf(self, elem: Codec, n: str, shape: str) -> str:
+        """``n`` numbers or booleans at ``p`` as a NumPy array (room already checked)."""
+        out = self.g.name("a")
+        code = np_code(elem)
+        if code == "?":
+            self.line(f"if b[p:p + {n}].translate(None, _01): raise _F")
+        self.line(f"{out} = _NV({code!r}, b, p, {n}, {shape})")
+        self.line(f"p += {n} * {elem.fixed_size}")
+        return out
+
     def fixed_array(self, c: FixedArrayCodec) -> str:
         elem, n = c.elem, c.count
         one = len(c.dims) == 1
+        if self.g.numpy and not self.check and np_code(elem) is not None:
+            self.flush()
+            self.line(f"if {n * elem.fixed_size} > L - p: raise _F")  # type: ignore[operator]
+            return self.numpy_leaf(elem, str(n), repr(c.dims))
         if isinstance(elem, _LEAF_CODECS):
             if not self.flat and n > _INLINE_ITEMS:
                 self.flush()
@@ -1537,6 +1741,8 @@ class _Dec:
         self.line("    E[0] -= " + ("1" if one else f"_EL(({', '.join(dims)},))"))
         self.line("    if E[0] < 0: raise _F")
         shape = f"({', '.join(dims)},)"
+        if self.g.numpy and not self.check and np_code(elem) is not None:
+            return self.numpy_leaf(elem, n, shape)
         if isinstance(elem, _LEAF_CODECS):
             return self._bulk(elem, n, shape, one)
         if self.g.small(elem):
@@ -1554,6 +1760,24 @@ def build_fast(codec: Codec) -> tuple[Any, Any, Any] | None:
     except (TooBig, SyntaxError, RecursionError, MemoryError, OverflowError, struct.error):
         # too large or too deeply nested for generated code (Python's compiler allows
         # 20 nested blocks): the reference codec does all
+        return None
+
+
+def build_numpy_decoder(codec: Codec) -> Any:
+    """A generated ``decode(data) -> value`` for ``codec`` that returns its arrays of numbers
+    and booleans as NumPy arrays (views into ``data``), or None when the format is too large
+    for generated code. Like build_fast's, it raises anything on input it does not accept."""
+    try:
+        g = _Gen(numpy=True)
+        if g.small(codec):
+            return build_fast(codec)[1]  # type: ignore[index]  # no array of numbers in it
+        d = _Dec(g, check=False)
+        expr = d.value(codec)
+        d.flush()
+        g.add(["def _decode(b):", "    L = len(b)", "    p = 0", "    E = [L + _EF]", *d.lines,
+               "    if p != L: raise _F", f"    return {expr}"])
+        return g.finish("_decode")[0]
+    except (TooBig, SyntaxError, RecursionError, MemoryError, OverflowError, struct.error, TypeError):
         return None
 
 

@@ -41,7 +41,7 @@ import itertools
 
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from modules import _format_codec as fc
 from modules._format_parse import (
@@ -72,8 +72,11 @@ from modules.format_limits import (
     MAX_TEXT_LENGTH,
 )
 
+#: how :meth:`Format.decode` returns arrays of numbers: "list" (nested lists) or "numpy"
+Arrays = Literal["list", "numpy"]
+
 __all__ = [
-    "Format", "FormatRegistry", "compile_format", "FormatError", "DataError",
+    "Arrays", "Format", "FormatRegistry", "compile_format", "FormatError", "DataError",
     "MAX_TEXT_LENGTH", "MAX_NESTING", "MAX_FIELDS", "MAX_LABELS", "MAX_DIMENSIONS",
     "MAX_ARRAY_ELEMENTS", "MAX_NODES", "MAX_MIN_SIZE", "EMPTY_LISTS_FREE",
 ]
@@ -88,11 +91,12 @@ class Format:
     constant (0 for the empty format), else None.
     """
 
-    __slots__ = ("text", "fixed_size", "_codec", "_fast_encode", "_fast_decode", "_fast_check")
+    __slots__ = ("text", "fixed_size", "_codec", "_fast_encode", "_fast_decode", "_fast_check", "_numpy_decode")
 
     def __init__(self, text: str, codec: fc.Codec | None) -> None:
         self.text = text
         self._codec = codec
+        self._numpy_decode: Any = None  # made on the first decode(arrays="numpy")
         if codec is None:
             self.fixed_size: int | None = 0
             self._fast_encode, self._fast_decode, self._fast_check = _empty_encode, _empty_decode, _empty_decode
@@ -111,7 +115,15 @@ class Format:
     # -- the hot path
 
     def encode(self, value: Any) -> bytes:
-        """The bytes of ``value``; DataError (naming the offending item) if it does not fit."""
+        """The bytes of ``value``; DataError (naming the offending item) if it does not fit.
+
+        An array of numbers or booleans may be given as a NumPy array of its shape (the
+        format's dimensions; for a variable array, the values of its length fields):
+        of the format's own dtype it is copied out whole (``tobytes``); another integer
+        dtype is range-checked and converted, an integer or float one into float/double
+        converted (a float too large for ``float`` is an error); floats for integers,
+        booleans for numbers and numbers for booleans are refused. The bytes are those
+        of the same value as lists."""
         try:
             return self._fast_encode(value)  # type: ignore[misc]
         except DataError:
@@ -119,16 +131,53 @@ class Format:
         except Exception:
             return self._encode_reference(value)
 
-    def decode(self, data: bytes | bytearray | memoryview) -> Any:
-        """The value encoded in ``data`` (all of it); DataError if the bytes do not fit."""
+    def decode(self, data: bytes | bytearray | memoryview, arrays: Arrays = "list") -> Any:
+        """The value encoded in ``data`` (all of it); DataError if the bytes do not fit.
+
+        ``arrays="numpy"``: every array of numbers (byte .. ulong, float, double) or
+        booleans, fixed or variable, decodes to a NumPy array of its little-endian dtype
+        (``<f4`` for float, ``u1`` for ubyte, ``?`` for boolean, ...) and shape (its
+        dimensions), not to (nested) lists: a read-only view into ``data``, made with
+        ``np.frombuffer``, no copy (``data`` that is not ``bytes`` is copied to bytes
+        first). The view keeps the whole message alive; ``.copy()`` it to keep a small
+        part of a big one. Arrays of other elements (structs, strings, chars, enums)
+        stay lists. Exactly the data the list decode accepts is accepted.
+        """
         if data.__class__ is not bytes:
             data = _as_bytes(data)
+        if arrays != "list":
+            return self._decode_numpy(data, arrays)
         try:
             return self._fast_decode(data)  # type: ignore[misc]
         except DataError:
             raise
         except Exception:
             return self._decode_reference(data)
+
+    def _decode_numpy(self, data: bytes, arrays: str) -> Any:
+        if arrays != "numpy":
+            raise ValueError(f"arrays must be 'list' or 'numpy', not {arrays!r}")
+        fn = self._numpy_decode
+        if fn is None:
+            if self._codec is None:
+                fn = _empty_decode
+            else:
+                fn = fc.build_numpy_decoder(self._codec) or self._decode_reference_numpy
+            self._numpy_decode = fn
+        try:
+            return fn(data)
+        except DataError:
+            raise
+        except Exception:
+            return self._decode_reference_numpy(data)
+
+    def _decode_reference_numpy(self, data: bytes) -> Any:
+        mode = fc.MODE
+        mode.numpy = True
+        try:
+            return self._decode_reference(data)
+        finally:
+            mode.numpy = False
 
     def check(self, data: bytes | bytearray | memoryview) -> None:
         """Raise DataError unless ``decode(data)`` would succeed, building no
