@@ -227,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     cli_rover.add_parsers(sub, _common)
     cli_hero.add_parsers(sub, _common)
+    from . import cli_shell
+
+    cli_shell.add_parsers(sub, _common)
     return parser
 
 
