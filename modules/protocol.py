@@ -18,6 +18,8 @@ __all__ = [
     "DEFAULT_CENTRAL",
     "CLASSES",
     "CLASS_CODES",
+    "ERROR_KINDS",
+    "HANDLER_KINDS",
     "Header",
     "pack_header",
     "pack_fixed",
@@ -62,6 +64,17 @@ CLASSES: dict[str, int] = {
     "decision": 8,
 }
 CLASS_CODES: dict[int, str] = {v: k for k, v in CLASSES.items()}
+
+# The error kinds of PROTOCOL.md §7 (and task_failed, central_restarted of §13).
+ERROR_KINDS = frozenset({"unknown_message", "no_handler", "bad_data", "bad_request", "handler_failed",
+                         "module_died", "timeout", "refused", "denied", "inconsistent", "parse_error",
+                         "not_found", "blackboard", "internal", "task_failed", "central_restarted"})
+# The kinds a handler may answer a delivery with (PROTOCOL.md §7, §12): handler_failed,
+# task_failed, and the kind of a message error it met itself while handling; central
+# turns any other (a blackboard kind, internal, an unknown or empty one) into
+# handler_failed, keeping the handler's text.
+HANDLER_KINDS = frozenset({"handler_failed", "task_failed", "unknown_message", "no_handler", "bad_data",
+                           "bad_request", "module_died", "timeout", "refused", "denied"})
 
 FLAG_LOG_DATA = 0x0001        # ask central to keep the body in the message log
 FLAG_EXT = 0x0002             # a JSON extension follows the header (u32 length + JSON object)

@@ -33,6 +33,7 @@ import json
 import logging
 import os
 import queue
+import re
 import sqlite3
 import threading
 import time
@@ -44,7 +45,7 @@ from typing import Any, Callable
 from blackboard.board import compile_pattern
 from blackboard.errors import BlackboardError
 from modules.errors import DataError, Denied, Refused, TcaError
-from modules.protocol import (FLAG_LOG_DATA, PROTOCOL_VERSION, Header, error_payload,
+from modules.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, module_of_key, pack_fixed, parse_error_payload,
                               router_config, unpack_header)
 from modules.tap import key_tap, pack_record
@@ -79,6 +80,8 @@ _FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handle
 # $TCA_MAX_PAYLOAD, $TCA_MAX_REQUEST, $TCA_MAX_MODULES.
 _limit = env_limit
 MAX_ALIVE_TOKENS = 100_000  # liveliness tokens remembered before their module registers
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # names a format text may refer to
+NO_REPLY_GRACE = 1.0  # s a delivery that ended without a reply waits for its module's token to go (§8)
 
 
 @dataclass(eq=False, slots=True)
@@ -514,14 +517,24 @@ class Central:
                         return
                 self._finish(job, "ok", None, body)
             else:
-                err = parse_error_payload(bytes(reply.err.payload))
-                kind = err.get("kind", "handler_failed")
-                if kind == "timeout":
+                raw = bytes(reply.err.payload)
+                err = parse_error_payload(raw)
+                kind, said = err.get("kind", "handler_failed"), err.get("message", "")
+                if not isinstance(kind, str):
+                    kind = json.dumps(kind)
+                if not isinstance(said, str):
+                    said = json.dumps(said)
+                if kind == "timeout" and not raw.lstrip().startswith(b"{"):  # zenoh's own bare "Timeout"
                     text = (f"message {job.mdef.name!r} to {job.module!r}: no answer within "
                             f"{(job.deadline - job.t0):.3g} s")
-                else:
-                    kind = kind if kind != "error" else "handler_failed"
-                    text = f"message {job.mdef.name!r}: handler {job.module!r} failed: {err.get('message', '')}"
+                elif kind == "timeout":  # the handler's own: its text goes on (PROTOCOL.md §12)
+                    text = f"message {job.mdef.name!r}: handler {job.module!r} answered timeout: {said}"
+                elif kind in HANDLER_KINDS:
+                    text = f"message {job.mdef.name!r}: handler {job.module!r} failed: {said}"
+                else:  # a kind a handler may not send (§7): handler_failed, its text kept
+                    why = "" if kind == "error" else (f" (it answered kind {kind!r}, which a handler may not "
+                                                      "send: PROTOCOL.md §7)")
+                    kind, text = "handler_failed", f"message {job.mdef.name!r}: handler {job.module!r} failed: {said}{why}"
                 self._finish(job, kind, text, data=err.get("data"))
 
         def on_done(job: Job = job) -> None:
@@ -908,7 +921,10 @@ class Central:
             for r in req.get("resources") or []:
                 reg.set_resource(name, r["name"], int(r.get("capacity", 1)))
             for spec in req.get("messages") or []:
+                known = isinstance(spec, dict) and spec.get("name") in reg.messages
                 mdef = reg.define(spec, name)
+                if not known:
+                    self._log_definition(mdef)
                 if spec.get("handle", True):
                     reg.bind(name, mdef, spec.get("resource"))
                 out.append(mdef.name)
@@ -920,6 +936,24 @@ class Central:
         if info.token:
             doc["token"] = info.token
         return doc
+
+    def _log_definition(self, mdef: MessageDef) -> None:
+        """Write a message definition central accepted to the log's message_formats table
+        (router/msglog.py; written by the log thread), with the named formats it uses."""
+        lg = self._log
+        if lg is None:
+            return
+        fr = self.registry.formats
+        fmt = mdef.format.text if mdef.format is not None else ""
+        rfmt = mdef.reply_format.text if mdef.reply_format is not None else ""
+        named: dict[str, str] = {}
+        todo = _IDENT.findall(fmt) + _IDENT.findall(rfmt)
+        while todo and len(named) < MAX_FORMATS_PER_MODULE:
+            n = todo.pop()
+            if n not in named and n in fr:
+                named[n] = fr.text(n)
+                todo += _IDENT.findall(named[n])
+        lg.append_format((time.time(), mdef.name, mdef.cls, fmt, rfmt, named, mdef.definer))
 
     def _check_registration_limits(self, name: str, req: dict[str, Any]) -> None:
         """Refused, before anything is registered, if the request would pass a registration
@@ -1113,16 +1147,36 @@ class Central:
                                              f"resource {job.resource.name!r}")
 
     def _event_loop(self) -> None:
-        """Fail jobs whose forward ended with no reply: the handler's queryable is gone."""
+        """Fail jobs whose forward ended with no reply (PROTOCOL.md §8). A handler module
+        that died is failed by module_gone (module_died) when its token goes, within
+        NO_REPLY_GRACE; one still registered after that ended the delivery itself:
+        handler_failed, and it stays registered."""
+        late: list[tuple[float, Job]] = []
         while not self._stop.is_set():
+            wait = 0.2 if not late else max(0.0, min(0.2, late[0][0] - time.perf_counter()))
             try:
-                job = self._later.get(timeout=0.2)
+                job = self._later.get(timeout=wait)
+                if job.state != "done":
+                    late.append((time.perf_counter() + NO_REPLY_GRACE, job))
             except queue.Empty:
-                continue
-            if job.state != "done":
-                self._finish(job, "module_died",
-                             f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
-                             f"{job.module!r} did not answer (it exited or was killed)")
+                pass
+            now = time.perf_counter()
+            while late and late[0][0] <= now:
+                _, job = late.pop(0)
+                if job.state == "done":
+                    continue
+                if now >= job.deadline:
+                    self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: no answer within "
+                                                 f"{job.deadline - job.t0:.3g} s")
+                elif job.module in self.registry.modules:
+                    self._finish(job, "handler_failed",
+                                 f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
+                                 f"{job.module!r} ended the delivery without a reply (its liveliness token is "
+                                 "still there: it stays registered)")
+                else:
+                    self._finish(job, "module_died",
+                                 f"message {job.mdef.name!r} from {job.header.sender!r}: handler module "
+                                 f"{job.module!r} did not answer (it exited or was killed)")
 
     def _log_writer(self) -> None:
         while not self._stop.wait(0.2):

@@ -6,9 +6,19 @@ the database thread writes them in batches with :meth:`MessageLog.flush`, which 
 trims the oldest records as :class:`LogRetention` says (``[log.retention]`` in
 tca.toml), so that the file stops growing once the log is full. Readers (`tca log`)
 open the file read-only, also when central is not running.
+
+The ``message_formats`` table beside it holds every message definition central
+accepted (name, class, format and reply format in canonical text, the named formats they
+refer to, the defining module, the time): a definition that differs from the last row of
+its name (central restarted and a module defined it anew) is a new row, so
+:func:`read_formats` and :func:`format_at` give the format in force when a logged
+message was sent, also for the ``data`` of ``--log-data`` rows. Written by the same
+writer thread, never on the routing path; not trimmed by the retention (one row per
+distinct definition).
 """
 from __future__ import annotations
 
+import json
 import os
 import sqlite3
 import threading
@@ -17,7 +27,8 @@ import tomllib
 from dataclasses import dataclass
 from typing import Any, Iterator
 
-__all__ = ["MessageLog", "LogRecord", "LogRetention", "read_log", "COLUMNS"]
+__all__ = ["MessageLog", "LogRecord", "FormatRecord", "LogRetention", "read_log", "read_formats", "format_at",
+           "COLUMNS", "FORMAT_COLUMNS"]
 
 TRIM_CHUNK = 5000  # rows one DELETE removes at most (the write lock is held for milliseconds)
 
@@ -43,10 +54,25 @@ CREATE TABLE IF NOT EXISTS messages (
 CREATE INDEX IF NOT EXISTS messages_name ON messages(name);
 CREATE INDEX IF NOT EXISTS messages_sender ON messages(sender);
 CREATE INDEX IF NOT EXISTS messages_handler ON messages(handler);
+CREATE TABLE IF NOT EXISTS message_formats (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    ts REAL NOT NULL,            -- wall-clock time central accepted the definition
+    name TEXT NOT NULL,          -- the message name
+    class TEXT NOT NULL,
+    format TEXT NOT NULL,        -- canonical text ('' = no data)
+    reply_format TEXT NOT NULL,  -- canonical text ('' = no reply data)
+    named TEXT NOT NULL,         -- JSON object: the named formats the two refer to (transitively)
+    defined_by TEXT NOT NULL     -- the module whose registration defined it
+);
+CREATE INDEX IF NOT EXISTS message_formats_name ON message_formats(name, ts);
 """
+
+FORMAT_COLUMNS = ("seq", "ts", "name", "class", "format", "reply_format", "named", "defined_by")
 
 # ts, class, name, sender, handler, outcome, latency_ms, size, reply_size, parent, error, data
 LogRecord = tuple[float, str, str, str, str | None, str, float | None, int, int, int, str | None, bytes | None]
+# ts, name, class, format, reply_format, named formats {name: canonical text}, defined_by
+FormatRecord = tuple[float, str, str, str, str, dict[str, str], str]
 
 
 @dataclass(frozen=True)
@@ -109,6 +135,14 @@ class MessageLog:
         self._conn.executescript(SCHEMA)
         self._conn.commit()
         self._pending: list[LogRecord] = []
+        self._pending_formats: list[FormatRecord] = []
+        # name -> (class, format, reply_format, named JSON) of its newest row: a definition
+        # central accepts again after a restart is written only if it differs
+        self._last_formats: dict[str, tuple[str, str, str, str]] = {}
+        for name, cls, fmt, rfmt, named in conn.execute(
+                "SELECT name, class, format, reply_format, named FROM message_formats WHERE seq IN "
+                "(SELECT max(seq) FROM message_formats GROUP BY name)"):
+            self._last_formats[name] = (cls, fmt, rfmt, named)
         self._lock = threading.Lock()
         self.retention = retention or LogRetention()
         self.written = 0
@@ -117,8 +151,33 @@ class MessageLog:
     def append(self, record: LogRecord) -> None:
         self._pending.append(record)  # list.append is atomic under the GIL
 
+    def append_format(self, record: FormatRecord) -> None:
+        """A message definition central accepted (written at the next flush, if it differs
+        from the newest row of its name)."""
+        self._pending_formats.append(record)
+
+    def _flush_formats(self) -> None:
+        if not self._pending_formats:
+            return
+        with self._lock:
+            batch, self._pending_formats = self._pending_formats, []
+        rows = []
+        for ts, name, cls, fmt, rfmt, named, by in batch:
+            named_json = json.dumps(named, sort_keys=True)
+            key = (cls, fmt, rfmt, named_json)
+            if self._last_formats.get(name) == key:
+                continue
+            self._last_formats[name] = key
+            rows.append((ts, name, cls, fmt, rfmt, named_json, by))
+        if rows:
+            self._conn.executemany("INSERT INTO message_formats (ts, name, class, format, reply_format, named,"
+                                   " defined_by) VALUES (?,?,?,?,?,?,?)", rows)
+            self._conn.commit()
+
     def flush(self) -> int:
-        """Write what is buffered, in one transaction; returns the number written."""
+        """Write what is buffered, in one transaction; returns the number of message
+        records written (definitions are written first, so a record's format is there)."""
+        self._flush_formats()
         if not self._pending:
             return 0
         with self._lock:
@@ -207,6 +266,44 @@ def read_log(path: str, *, module: str | None = None, msg: str | None = None,
         if r.get("data") is not None:
             r["data"] = bytes(r["data"]).hex()
     return rows
+
+
+def read_formats(path: str) -> dict[str, list[dict[str, Any]]]:
+    """The message definitions in the file at ``path``: ``{name: [row, ...]}``, each
+    name's rows oldest first; a row is a dict of :data:`FORMAT_COLUMNS` (``named`` as a
+    dict). Read-only, central need not run; ``{}`` for a file without the table."""
+    conn = _ro_connect(path)
+    try:
+        has = conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='message_formats'").fetchone()
+        if not has:
+            return {}
+        out: dict[str, list[dict[str, Any]]] = {}
+        for r in conn.execute("SELECT * FROM message_formats ORDER BY seq"):
+            row = dict(r)
+            try:
+                row["named"] = json.loads(row["named"] or "{}")
+            except ValueError:
+                row["named"] = {}
+            out.setdefault(row["name"], []).append(row)
+    finally:
+        conn.close()
+    return out
+
+
+def format_at(formats: dict[str, list[dict[str, Any]]], name: str, ts: float) -> dict[str, Any] | None:
+    """The definition of message ``name`` in force at time ``ts`` (the newest row not
+    after ``ts``; before the first row, the first), from :func:`read_formats`; None if
+    the file has none for that name."""
+    rows = formats.get(name)
+    if not rows:
+        return None
+    best = rows[0]
+    for r in rows:
+        if r["ts"] <= ts:
+            best = r
+        else:
+            break
+    return best
 
 
 def follow_log(path: str, *, module: str | None = None, msg: str | None = None,

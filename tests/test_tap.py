@@ -268,3 +268,63 @@ bb_write = ["hero.battery.*"]
         for m in mods:
             m.close()
         procs.stop(proc)
+
+
+# -- formats stored with the message log (issue #16, router/msglog.py) -------------------------
+
+def test_message_formats_keep_history_and_dedupe(tmp_path: Path) -> None:
+    import sqlite3
+
+    from router.msglog import MessageLog, format_at, read_formats
+
+    db = tmp_path / "log.db"
+    conn = sqlite3.connect(db)
+    log = MessageLog(conn)
+    log.append_format((100.0, "p", "query", "Pt", "double", {"Pt": "{x: double}"}, "a"))
+    log.append_format((101.0, "p", "query", "Pt", "double", {"Pt": "{x: double}"}, "b"))  # same: no row
+    log.flush()
+    conn.close()
+    conn = sqlite3.connect(db)  # central restarted: the same definition again, then a new one
+    log = MessageLog(conn)
+    log.append_format((200.0, "p", "query", "Pt", "double", {"Pt": "{x: double}"}, "a"))
+    log.append_format((300.0, "p", "query", "int", "", {}, "c"))
+    log.flush()
+    rows = read_formats(str(db))["p"]
+    assert [(r["ts"], r["format"], r["defined_by"]) for r in rows] == [(100.0, "Pt", "a"), (300.0, "int", "c")]
+    assert rows[0]["named"] == {"Pt": "{x: double}"}
+    fm = read_formats(str(db))
+    assert format_at(fm, "p", 50.0)["format"] == "Pt" and format_at(fm, "p", 299.0)["format"] == "Pt"
+    assert format_at(fm, "p", 300.0)["format"] == "int" and format_at(fm, "q", 1.0) is None
+    assert read_formats(str(tmp_path / "nothing.db")) == {} if (tmp_path / "nothing.db").touch() is None else False
+
+
+def test_central_writes_definitions_to_the_log(tmp_path: Path) -> None:
+    from router.msglog import read_formats, read_log
+
+    c = Central(tmp_path, "python", ("--log-data",))
+    try:
+        srv = c.module("fmtsrv")
+        srv.define_format("Pt", "{x:double,y:double}")
+
+        @srv.handler("fmt.range", cls="query", format="Pt", reply_format="double")
+        def rng(p: dict) -> float:
+            return p["x"]
+
+        srv.connect()
+        cli = c.module("fmtcli").connect()
+        assert cli.query("fmt.range", {"x": 3.0, "y": 4.0}) == 3.0
+        procs.wait_for(lambda: any(r["name"] == "fmt.range" for r in read_log(str(c.db))), 10, "the log row")
+    finally:
+        c.stop()
+    (row,) = read_formats(str(c.db))["fmt.range"]
+    assert (row["class"], row["format"], row["reply_format"], row["defined_by"]) == \
+        ("query", "Pt", "double", "fmtsrv")
+    assert row["named"] == {"Pt": "{x: double, y: double}"}
+    (logged,) = [r for r in read_log(str(c.db)) if r["name"] == "fmt.range"]
+    from modules.formats import FormatRegistry
+
+    reg = FormatRegistry()
+    for n, t in row["named"].items():
+        reg.define(n, t)
+    assert reg.compile(row["format"]).decode(bytes.fromhex(logged["data"])) == {"x": 3.0, "y": 4.0}
+    assert row["ts"] <= logged["ts"]
