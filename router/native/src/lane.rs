@@ -38,6 +38,7 @@ use tca::format::{Format, Registry};
 use tca::protocol::{Header, FLAG_LOG_DATA};
 use zenoh::bytes::ZBytes;
 use zenoh::key_expr::KeyExpr;
+use zenoh::qos::CongestionControl;
 use zenoh::query::{ConsolidationMode, Query as ZQuery, Reply as ZReply};
 use zenoh::Wait;
 
@@ -202,6 +203,67 @@ struct Route {
 /// A route as Python gives it: `(name, class, format, reply_format, [(module, key, cell)])`.
 pub type RouteSpec = (String, String, String, String, Vec<(String, String, Arc<Cell>)>);
 
+// -- taps (PROTOCOL.md §16) ---------------------------------------------------------------
+
+/// A module's tap, as Python gives it: `(id, key, pattern, replies)`.
+pub type TapSpec = (u64, String, String, bool);
+
+/// A tap: records of messages whose name matches `pattern` go to `key`.
+pub struct LaneTap {
+    key: KeyExpr<'static>,
+    chunks: Vec<String>,
+    replies: bool,
+}
+
+/// Whether one chunk of a name matches one chunk of a pattern: `*` inside a chunk stands
+/// for any characters (the chunk has no dots), as blackboard/board.py compile_pattern.
+fn chunk_matches(pat: &str, s: &str) -> bool {
+    if !pat.contains('*') {
+        return pat == s;
+    }
+    let pieces: Vec<&str> = pat.split('*').collect();
+    let (first, last) = (pieces[0], pieces[pieces.len() - 1]);
+    if s.len() < first.len() + last.len() || !s.starts_with(first) || !s.ends_with(last) {
+        return false;
+    }
+    let mut at = first.len();
+    let end = s.len() - last.len();
+    for piece in &pieces[1..pieces.len() - 1] {
+        match s[at..end].find(piece) {
+            Some(i) => at += i + piece.len(),
+            None => return false,
+        }
+    }
+    true
+}
+
+/// A dotted name against a dotted pattern: `*` one chunk, `**` any number of chunks (none
+/// too). Dynamic programming over (pattern chunk, name chunk): no backtracking blow-up.
+fn name_matches(chunks: &[String], name: &str) -> bool {
+    let parts: Vec<&str> = name.split('.').collect();
+    let (n, m) = (chunks.len(), parts.len());
+    // ok[j]: pattern chunks [..i] match name chunks [..j]
+    let mut ok = vec![false; m + 1];
+    ok[0] = true;
+    for c in chunks {
+        let mut next = vec![false; m + 1];
+        if c == "**" {
+            let mut any = false;
+            for j in 0..=m {
+                any |= ok[j];
+                next[j] = any;
+            }
+        } else {
+            for j in 1..=m {
+                next[j] = ok[j - 1] && chunk_matches(c, parts[j - 1]);
+            }
+        }
+        ok = next;
+    }
+    let _ = n;
+    ok[m]
+}
+
 // -- jobs ---------------------------------------------------------------------------------
 
 /// One delivery of a fast message to one handler.
@@ -219,6 +281,8 @@ struct Job {
     t0: Instant,
     timeout: Duration,
     done: AtomicBool,
+    taps: Vec<Arc<LaneTap>>, // the taps that match (empty unless someone taps)
+    header_id: u64,
 }
 
 impl Job {
@@ -231,6 +295,16 @@ enum Work {
     NoReply(Arc<Job>),
     Repump(String),
 }
+
+/// How long after a delivery ended without a reply central waits for the handler's
+/// liveliness token to go before it calls it the handler's failure (PROTOCOL.md §8): a
+/// module that died is failed by `module_gone` (`module_died`) within this time.
+pub const NO_REPLY_GRACE: Duration = Duration::from_millis(1000);
+
+/// The kinds a handler may answer with (PROTOCOL.md §7, §12); any other becomes
+/// `handler_failed`, as router/central.py HANDLER_KINDS.
+const HANDLER_KINDS: &[&str] = &["handler_failed", "task_failed", "unknown_message", "no_handler", "bad_data",
+                                  "bad_request", "module_died", "timeout", "refused", "denied"];
 
 pub struct LaneConfig {
     pub fallback: PyObject,
@@ -265,6 +339,8 @@ pub struct Lane {
     log: Mutex<Vec<Row>>,
     stats: Stats,
     work: Mutex<Option<mpsc::Sender<Work>>>,
+    tapping: AtomicBool,
+    taps: RwLock<Vec<Arc<LaneTap>>>,
 }
 
 fn now_unix() -> f64 {
@@ -284,6 +360,8 @@ impl Lane {
             log: Mutex::new(Vec::new()),
             stats: Stats::default(),
             work: Mutex::new(None),
+            tapping: AtomicBool::new(false),
+            taps: RwLock::new(Vec::new()),
         })
     }
 
@@ -298,15 +376,32 @@ impl Lane {
         std::thread::Builder::new()
             .name("tca-lane".into())
             .spawn(move || {
-                while let Ok(w) = rx.recv() {
+                // deliveries that ended without a reply, checked again after NO_REPLY_GRACE
+                let mut late: std::collections::VecDeque<(Instant, Arc<Job>)> = Default::default();
+                loop {
+                    let got = match late.front() {
+                        None => rx.recv().map_err(|_| mpsc::RecvTimeoutError::Disconnected),
+                        Some((due, _)) => rx.recv_timeout(due.saturating_duration_since(Instant::now())),
+                    };
                     let Some(lane) = lane.upgrade() else { break };
-                    match w {
-                        Work::NoReply(job) => lane.no_reply(&job),
-                        Work::Repump(res) => {
+                    match got {
+                        Ok(Work::NoReply(job)) => {
+                            if lane.no_reply(&job) {
+                                late.push_back((Instant::now() + NO_REPLY_GRACE, job));
+                            }
+                        }
+                        Ok(Work::Repump(res)) => {
                             if let Some(cfg) = lane.cfg.get() {
                                 call_py(&lane.open, |py| cfg.repump.call1(py, (res,)).map(|_| ()));
                             }
                         }
+                        Err(mpsc::RecvTimeoutError::Timeout) => {}
+                        Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                    }
+                    let now = Instant::now();
+                    while late.front().is_some_and(|(due, _)| *due <= now) {
+                        let (_, job) = late.pop_front().unwrap();
+                        lane.no_reply_late(&job);
                     }
                 }
             })
@@ -504,6 +599,7 @@ impl Lane {
             drop(q);
             None
         };
+        let taps = if self.tapping.load(Ordering::Acquire) { self.taps_for(&route.name) } else { Vec::new() };
         for target in 0..n {
             let job = Arc::new(Job {
                 id: self.ids.fetch_add(1, Ordering::Relaxed),
@@ -519,7 +615,12 @@ impl Lane {
                 t0,
                 timeout,
                 done: AtomicBool::new(false),
+                taps: taps.clone(),
+                header_id: header.id,
             });
+            if !job.taps.is_empty() {
+                self.tap_sent(&job);
+            }
             self.forward(job);
         }
         None
@@ -593,33 +694,58 @@ impl Lane {
             }
             Err(e) => {
                 let raw = e.payload().to_bytes();
-                let (mut kind, message, data) = parse_error(&raw);
-                let text = if kind == "timeout" {
+                let (mut kind, message, data, json) = parse_error(&raw);
+                let text = if kind == "timeout" && !json {
+                    // zenoh's own bare "Timeout", not the handler's answer
                     format!("message {name} to {module}: no answer within {} s", g3(job.timeout.as_secs_f64()))
-                } else {
-                    if kind == "error" {
-                        kind = "handler_failed".into();
-                    }
+                } else if kind == "timeout" {
+                    format!("message {name}: handler {module} answered timeout: {message}")
+                } else if HANDLER_KINDS.contains(&kind.as_str()) {
                     format!("message {name}: handler {module} failed: {message}")
+                } else {
+                    let said = if kind == "error" {
+                        String::new()
+                    } else {
+                        format!(" (it answered kind {}, which a handler may not send: PROTOCOL.md §7)", pyrepr(&kind))
+                    };
+                    kind = "handler_failed".into();
+                    format!("message {name}: handler {module} failed: {message}{said}")
                 };
                 self.finish(job, &kind, Some(text), None, data);
             }
         }
     }
 
-    /// The get ended without a reply: the deadline passed, or the handler went away.
-    fn no_reply(self: &Arc<Self>, job: &Arc<Job>) {
+    /// The get ended without a reply: the deadline passed (`timeout` now), or the handler
+    /// went away or dropped the delivery: true to check again after [`NO_REPLY_GRACE`].
+    fn no_reply(self: &Arc<Self>, job: &Arc<Job>) -> bool {
+        if job.done.load(Ordering::Acquire) {
+            return false;
+        }
+        if job.t0.elapsed() + Duration::from_millis(20) >= job.timeout {
+            let (name, module) = (pyrepr(&job.route.name), pyrepr(&job.target().module));
+            let text = format!("message {name} to {module}: no answer within {} s", g3(job.timeout.as_secs_f64()));
+            self.finish(job, "timeout", Some(text), None, None);
+            return false;
+        }
+        true
+    }
+
+    /// [`NO_REPLY_GRACE`] after a delivery ended without a reply: a handler module whose
+    /// token went is failed by `module_gone` meanwhile (`module_died`); one still there
+    /// ended the delivery itself (PROTOCOL.md §8): `handler_failed`, and it stays registered.
+    fn no_reply_late(self: &Arc<Self>, job: &Arc<Job>) {
         if job.done.load(Ordering::Acquire) {
             return;
         }
         let (name, module) = (pyrepr(&job.route.name), pyrepr(&job.target().module));
-        if job.t0.elapsed() + Duration::from_millis(20) >= job.timeout {
+        if job.t0.elapsed() >= job.timeout {
             let text = format!("message {name} to {module}: no answer within {} s", g3(job.timeout.as_secs_f64()));
             self.finish(job, "timeout", Some(text), None, None);
         } else {
-            let text = format!("message {name} from {}: handler module {module} did not answer (it exited or was killed)",
-                               pyrepr(&job.sender));
-            self.finish(job, "module_died", Some(text), None, None);
+            let text = format!("message {name} from {}: handler module {module} ended the delivery without a reply \
+                                (its liveliness token is still there: it stays registered)", pyrepr(&job.sender));
+            self.finish(job, "handler_failed", Some(text), None, None);
         }
     }
 
@@ -635,6 +761,9 @@ impl Lane {
         }
         let waiting = t.cell.release(true);
         let reply_size = body.as_ref().map_or(0, |b| b.len());
+        if !job.taps.is_empty() {
+            self.tap_done(job, outcome, error.as_deref(), body.as_ref());
+        }
         if let Some(q) = job.query.lock().unwrap().take() {
             let _ = if outcome == "ok" {
                 // On the query's own key: tca/central/by/<sender>/msg/<name> (checked on the way in).
@@ -664,6 +793,91 @@ impl Lane {
         ));
         if waiting {
             self.post(Work::Repump(t.cell.name.clone()));
+        }
+    }
+
+    // -- taps ----------------------------------------------------------------------------
+
+    /// Replace the taps (Python keeps them, router/central.py); none: the hot path costs
+    /// one atomic load.
+    pub fn set_taps(&self, specs: Vec<TapSpec>) -> Result<(), String> {
+        let mut taps = Vec::with_capacity(specs.len());
+        for (_id, key, pattern, replies) in specs {
+            let key = KeyExpr::try_from(key).map_err(|e| format!("bad tap key: {e}"))?;
+            taps.push(Arc::new(LaneTap { key, chunks: pattern.split('.').map(str::to_string).collect(), replies }));
+        }
+        let on = !taps.is_empty();
+        *self.taps.write().unwrap() = taps;
+        self.tapping.store(on, Ordering::Release);
+        Ok(())
+    }
+
+    fn taps_for(&self, name: &str) -> Vec<Arc<LaneTap>> {
+        self.taps.read().unwrap().iter().filter(|t| name_matches(&t.chunks, name)).cloned().collect()
+    }
+
+    /// Publish a tap record: congestion control drop, so a slow or absent subscriber
+    /// never holds routing up (the record is lost instead).
+    fn tap_put(&self, key: &KeyExpr<'static>, payload: ZBytes, attachment: Vec<u8>) {
+        let _ = self.session.put(key, payload).attachment(attachment).congestion_control(CongestionControl::Drop).wait();
+    }
+
+    /// The record's attachment: `u8 1 | u32 H | header | u32 J | JSON` (modules/tap.py).
+    fn tap_attachment(job: &Job, meta: &Value) -> Vec<u8> {
+        let header = job.attachment.to_bytes();
+        let json = serde_json::to_vec(meta).unwrap_or_default();
+        let mut att = Vec::with_capacity(9 + header.len() + json.len());
+        att.push(1u8);
+        att.extend_from_slice(&(header.len() as u32).to_le_bytes());
+        att.extend_from_slice(&header);
+        att.extend_from_slice(&(json.len() as u32).to_le_bytes());
+        att.extend_from_slice(&json);
+        att
+    }
+
+    fn tap_meta(job: &Job, event: &str) -> serde_json::Map<String, Value> {
+        let mut m = serde_json::Map::new();
+        m.insert("event".into(), event.into());
+        m.insert("ts".into(), job.received.into());
+        m.insert("class".into(), job.route.cls.clone().into());
+        m.insert("name".into(), job.route.name.clone().into());
+        m.insert("sender".into(), job.sender.clone().into());
+        m.insert("handler".into(), job.target().module.clone().into());
+        m.insert("id".into(), job.header_id.into());
+        m.insert("parent".into(), job.parent.into());
+        m.insert("size".into(), job.payload.len().into());
+        m
+    }
+
+    fn tap_sent(&self, job: &Job) {
+        let mut att = None;
+        for t in job.taps.iter().filter(|t| !t.replies) {
+            let a = att.get_or_insert_with(|| Self::tap_attachment(job, &Value::Object(Self::tap_meta(job, "sent"))));
+            self.tap_put(&t.key, job.payload.clone(), a.clone());
+        }
+    }
+
+    fn tap_done(&self, job: &Job, outcome: &str, error: Option<&str>, body: Option<&ZBytes>) {
+        if !job.taps.iter().any(|t| t.replies) {
+            return;
+        }
+        let mut m = Self::tap_meta(job, "done");
+        m.insert("outcome".into(), outcome.into());
+        m.insert("latency_ms".into(), (job.t0.elapsed().as_secs_f64() * 1000.0).into());
+        m.insert("error".into(), error.map_or(Value::Null, |e| e.into()));
+        let reply = if outcome == "ok" && job.route.cls == "query" { body } else { None };
+        let payload = match reply {
+            Some(r) => {
+                m.insert("reply_size".into(), r.len().into());
+                let mut v = job.payload.to_bytes().into_owned();
+                v.extend_from_slice(&r.to_bytes());
+                ZBytes::from(v)
+            }
+            None => job.payload.clone(),
+        };
+        let att = Self::tap_attachment(job, &Value::Object(m));
+        for t in job.taps.iter().filter(|t| t.replies) {
+            self.tap_put(&t.key, payload.clone(), att.clone());
         }
     }
 
@@ -708,8 +922,9 @@ impl Lane {
     }
 }
 
-/// An error reply's kind, message and data, as modules.protocol.parse_error_payload.
-fn parse_error(raw: &[u8]) -> (String, String, Option<Value>) {
+/// An error reply's kind, message and data, as modules.protocol.parse_error_payload, and
+/// whether it was a JSON error payload (false: a bare text, such as zenoh's "Timeout").
+fn parse_error(raw: &[u8]) -> (String, String, Option<Value>, bool) {
     if let Ok(Value::Object(doc)) = serde_json::from_slice::<Value>(raw) {
         if let Some(kind) = doc.get("kind") {
             let kind = kind.as_str().map(str::to_string).unwrap_or_else(|| kind.to_string());
@@ -718,10 +933,28 @@ fn parse_error(raw: &[u8]) -> (String, String, Option<Value>) {
                 Some(v) => v.to_string(),
                 None => String::new(),
             };
-            return (kind, message, doc.get("data").cloned());
+            return (kind, message, doc.get("data").cloned(), true);
         }
     }
     let text = String::from_utf8_lossy(raw).to_string();
     let kind = if text.trim().eq_ignore_ascii_case("timeout") { "timeout" } else { "error" };
-    (kind.into(), text, None)
+    (kind.into(), text, None, false)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::name_matches;
+
+    fn m(p: &str, n: &str) -> bool {
+        name_matches(&p.split('.').map(str::to_string).collect::<Vec<_>>(), n)
+    }
+
+    #[test]
+    fn patterns_match_as_the_blackboards() {
+        assert!(m("a.*", "a.b") && !m("a.*", "a.b.c") && !m("a.*", "a"));
+        assert!(m("a.**", "a") && m("a.**", "a.b.c") && m("**", "x") && m("**.c", "a.b.c"));
+        assert!(m("a*b", "axxb") && m("a*b", "ab") && !m("a*b", "axc") && m("*", "x") && !m("*", "x.y"));
+        assert!(m("a.**.c.**.e", "a.b.c.d.e") && !m("a.**.c", "a.b.d"));
+        assert!(m("exact", "exact") && !m("exact", "exactly"));
+    }
 }

@@ -419,6 +419,24 @@ impl Session {
         (rows.into_iter().map(|(t, k, s, n)| (t, k.to_owned(), s, n)).collect(), dropped)
     }
 
+    /// Replace the taps (PROTOCOL.md §16): `[(id, key, pattern, replies)]`; the fast lane
+    /// puts a record of each message it routes whose name matches on the tap's key.
+    fn set_taps(&self, taps: Vec<crate::lane::TapSpec>) -> PyResult<()> {
+        self.lane.set_taps(taps).map_err(PyRuntimeError::new_err)
+    }
+
+    /// Publish a tap record (Python's path): `payload` with `attachment` on `key`, with
+    /// congestion control drop, so that a slow subscriber never holds central up.
+    fn tap_put(&self, py: Python<'_>, key: String, payload: &[u8], attachment: &[u8]) -> PyResult<()> {
+        let _ = py; // with the GIL held, as put()
+        self.s
+            .put(key, payload.to_vec())
+            .attachment(attachment.to_vec())
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(|e| zerr("tap put", e))
+    }
+
     /// The fast lane's counters.
     fn lane_stats(&self) -> std::collections::HashMap<&'static str, u64> {
         self.lane.stats()
