@@ -137,7 +137,76 @@ def _log_line(r: dict[str, Any]) -> str:
             f"{r['outcome']}  {lat}  {r['size']} B")
     if r.get("error") and r["outcome"] != "ok":
         line += f"  ({r['error']})"
+    if "value" in r:
+        v = r["value"] if isinstance(r["value"], str) else json.dumps(r["value"], default=str)
+        line += "  " + (v if len(v) <= 300 else v[:297] + "...")
+    elif r.get("data"):
+        line += f"  0x{r['data'][:64]}{'...' if len(r['data']) > 64 else ''}"
     return line
+
+
+class _LogDecoder:
+    """Adds ``value`` to log rows with data: the body decoded by the message's format in
+    force at the row's time (router.msglog.read_formats, the ``message_formats`` table).
+    Rows keep only their hex ``data`` when no format is known or decoding fails."""
+
+    def __init__(self, db: str) -> None:
+        self.db = db
+        self._formats: dict[str, list[dict[str, Any]]] = {}
+        self._loaded = 0.0
+        self._cache: dict[tuple[str, str], Any] = {}
+        self._ok = True
+        self._load()
+
+    def _load(self) -> None:
+        self._loaded = time.monotonic()
+        try:
+            from router.msglog import read_formats
+        except ImportError:  # an older router: no message_formats table
+            self._ok = False
+            return
+        try:
+            self._formats = read_formats(self.db)
+        except Exception:  # an unreadable or locked file: no decoding, the rows still print
+            self._formats = {}
+
+    def _row(self, name: str, ts: float) -> dict[str, Any] | None:
+        rows = self._formats.get(name)
+        if not rows:
+            return None
+        best = rows[0]
+        for f in rows:
+            if f["ts"] <= ts:
+                best = f
+            else:
+                break
+        return best
+
+    def __call__(self, r: dict[str, Any]) -> dict[str, Any]:
+        if not self._ok or r.get("data") is None:
+            return r
+        f = self._row(r["name"], r["ts"])
+        if (f is None or f["ts"] > r["ts"]) and time.monotonic() - self._loaded > 1.0:
+            self._load()  # following: a definition newer than the last read
+            f = self._row(r["name"], r["ts"])
+        if f is None:
+            return r
+        text = f.get("format") or ""
+        named = f.get("named") or {}
+        key = (text, json.dumps(named, sort_keys=True))
+        try:
+            fmt = self._cache.get(key)
+            if fmt is None and text:
+                from modules.formats import FormatRegistry
+
+                reg = FormatRegistry()
+                for n, t in named.items():
+                    reg.define(n, t)
+                fmt = self._cache[key] = reg.compile(text)
+            r["value"] = fmt.decode(bytes.fromhex(r["data"])) if fmt is not None else None
+        except (TcaError, ValueError):
+            pass
+        return r
 
 
 def cmd_log(args: argparse.Namespace) -> int:
@@ -146,14 +215,16 @@ def cmd_log(args: argparse.Namespace) -> int:
     if not os.path.exists(args.db):
         print(f"tca log: no database at {args.db} (give --db or set TCA_DB)", file=sys.stderr)
         return EXIT_NOT_FOUND
+    decode = _LogDecoder(args.db)
     if args.follow:
         try:
             for r in follow_log(args.db, module=args.module, msg=args.msg, start_last=args.limit or 20):
+                r = decode(r)
                 print(json.dumps(r, default=str) if args.json else _log_line(r), flush=True)
         except KeyboardInterrupt:
             pass
         return EXIT_OK
-    rows = read_log(args.db, module=args.module, msg=args.msg, limit=args.limit)
+    rows = [decode(r) for r in read_log(args.db, module=args.module, msg=args.msg, limit=args.limit)]
     if args.json:
         print_json(rows)
     else:
@@ -210,7 +281,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_modules)
 
     p = sub.add_parser("log", help="read the message log (also when central is not running)",
-                       description="Read central's message log from the SQLite file.")
+                       description="Read central's message log from the SQLite file. Rows with data (central "
+                                   "run with --log-data, or a sender that asked for it) show it decoded by the "
+                                   "message's format in force at the row's time; --json gives it as \"value\" "
+                                   "beside the raw \"data\" (hex), which alone stays when no format is known "
+                                   "or the bytes do not decode.")
     p.add_argument("--db", default=default_db(), help="the database file (default $TCA_DB or tca.db)")
     p.add_argument("--follow", "-f", action="store_true", help="keep printing new records")
     p.add_argument("--json", action="store_true", help="print JSON (one document; one line per record with -f)")

@@ -8,7 +8,7 @@ Layout of a file written by :class:`Recorder` (``tca record``):
 - a **schema** per (message name, format text): encoding :data:`SCHEMA_ENCODING`
   (``tca-format``), name = the message name, data = the format text (UTF-8). A message with
   no format (an empty body) has no schema (schema id 0);
-- a **channel** per (message name, class, sender, role): topic = the message name
+- a **channel** per (message name, class, sender, handler, role, formats): topic = the message name
   (``NAME/reply`` for replies), message encoding :data:`MESSAGE_ENCODING` (``tca``), metadata
   ``class``, ``sender``, ``handler``, ``role`` (``request`` or ``reply``), ``format`` and
   ``reply_format``;
@@ -44,7 +44,7 @@ class Recorder:
         self._w = Writer(self._f, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library="tca record (mcap-python)")
         self._schemas: dict[tuple[str, str], int] = {}
-        self._channels: dict[tuple[str, str, str, str, str], int] = {}
+        self._channels: dict[tuple[str, ...], int] = {}
         self.formats: dict[str, str] = {}
         self.count = 0
         self.replies = 0
@@ -63,7 +63,7 @@ class Recorder:
 
     def _channel(self, topic: str, cls: str, sender: str, handler: str, role: str, fmt: str | None,
                  reply_format: str | None) -> int:
-        key = (topic, cls, sender, handler, role)
+        key = (topic, cls, sender, handler, role, fmt or "", reply_format or "")
         cid = self._channels.get(key)
         if cid is None:
             schema = self._schema(topic, reply_format if role == "reply" else fmt)
