@@ -145,12 +145,21 @@ def unpack_header(buf: bytes) -> Header:
     name = buf[at + 1: at + 1 + nlen]
     end = at + 1 + nlen
     ext = b""
-    if flags & FLAG_EXT and len(buf) >= end + 4:
+    if flags & FLAG_EXT:  # then exactly 26 + S + N + 4 + E bytes, the last E a JSON object (§3)
+        if len(buf) < end + 4:
+            raise ValueError("header flag 0x2 is set but the extension length is missing")
         (elen,) = struct.unpack_from("<I", buf, end)
         ext = buf[end + 4: end + 4 + elen]
         if len(ext) != elen:
             raise ValueError("header extension truncated")
         end += 4 + elen
+        if end == len(buf):
+            try:
+                doc = json.loads(ext)
+            except ValueError as e:
+                raise ValueError(f"the header extension is not JSON: {e}") from None
+            if not isinstance(doc, dict):
+                raise ValueError("the header extension is not a JSON object")
     if len(sender) != slen or len(name) != nlen or end != len(buf):
         raise ValueError("header length fields do not match its size")
     return Header(cls, mid, sender.decode("utf-8"), name.decode("utf-8"), parent, timeout_ms, flags, version,

@@ -846,9 +846,12 @@ class Central:
             if not isinstance(req, dict):
                 raise Refused("the request body must be a JSON object")
             fn = getattr(self, f"_ctl_{op}", None)
-            if fn is None:
-                raise Refused(f"unknown control operation {op!r}; known: "
-                              f"{', '.join(sorted(n[5:] for n in dir(self) if n.startswith('_ctl_')))}")
+            if fn is None:  # bad_request, as an unknown bb/* or task/* operation (PROTOCOL.md §5)
+                known = ", ".join(sorted(n[5:] for n in dir(self) if n.startswith("_ctl_")))
+                query.reply_err(error_payload("bad_request", f"central: unknown control operation {op!r}; "
+                                                             f"known: {known}"))
+                query.drop()
+                return
             if who is None and op not in _ANONYMOUS_CTL:
                 raise Refused(f"control operation {op!r} acts as a module: send it on "
                               f"tca/central/by/<module>/ctl/{op} (protocol {PROTOCOL_VERSION}, PROTOCOL.md §2)")

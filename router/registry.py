@@ -179,7 +179,9 @@ class Registry:
                     f"{old.cls} {old.format_text!r} -> {old.reply_format_text!r}; "
                     f"it cannot be redefined as {cls} {ftext!r} -> {rtext!r}", msg=name, module=definer)
             return old
-        mdef = MessageDef(name, cls, CLASSES[cls], ftext, rtext, fmt, rfmt, definer)
+        # canonical texts (PROTOCOL.md §5): describe, modules and error texts show one form
+        mdef = MessageDef(name, cls, CLASSES[cls], fmt.text if fmt else "", rfmt.text if rfmt else "", fmt, rfmt,
+                          definer)
         self.messages[name] = mdef
         return mdef
 

@@ -48,7 +48,9 @@ def reg() -> FormatRegistry:
 
 def test_document_shape() -> None:
     assert DOC["version"] == 1
-    assert set(DOC) == {"version", "formats", "valid", "invalid_formats", "invalid_bytes", "invalid_values"}
+    # the format sections, and the protocol sections (header, error payloads: tests/test_protocol_vectors.py)
+    assert set(DOC) == {"version", "formats", "valid", "invalid_formats", "invalid_bytes", "invalid_values",
+                        "headers", "invalid_headers", "errors", "handler_kinds", "not_handler_kinds"}
     assert len(DOC["valid"]) >= 40
     assert len(DOC["invalid_formats"]) >= 15
     assert len(DOC["invalid_bytes"]) >= 15

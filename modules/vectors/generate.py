@@ -359,6 +359,126 @@ INVALID_VALUES: list[tuple[str, Any]] = [
 # ----------------------------------------------------------------------------- building
 
 
+# ----------------------------------------------------------------------------- protocol vectors
+# The message header (PROTOCOL.md §3) and error payloads (§7), assembled by hand here too.
+
+def header(version: int, cls: int, flags: int, id: int, parent: int, timeout_ms: int, sender: str, name: str,
+           ext: bytes | None = None) -> bytes:
+    sb, nb = sender.encode(), name.encode()
+    out = cat(u8(version), u8(cls), u16(flags), u64(id), u64(parent), u32(timeout_ms), u8(len(sb)), sb,
+              u8(len(nb)), nb)
+    return out + (u32(len(ext)) + ext if ext is not None else b"")
+
+
+def _fields(cls: int, flags: int, id: int, parent: int, timeout_ms: int, sender: str, name: str,
+            ext: Any = None) -> dict[str, Any]:
+    return {"version": 2, "class": cls, "flags": flags, "id": id, "parent": parent, "timeout_ms": timeout_ms,
+            "sender": sender, "name": name, "ext": ext}
+
+
+_EXT = b'{"label":"g1","constraints":["end(g1.achievement) <= start(g2.achievement)"]}'
+_EXT_DOC = {"label": "g1", "constraints": ["end(g1.achievement) <= start(g2.achievement)"]}
+
+# (name, bytes, fields): decode(bytes) == fields; without an extension also encode(fields) == bytes
+HEADERS: list[tuple[str, bytes, dict[str, Any]]] = [
+    ("query", header(2, 1, 0, 1, 0, 0, "asker", "range"), _fields(1, 0, 1, 0, 0, "asker", "range")),
+    ("inform_log_data", header(2, 2, 0x1, 7, 0, 2500, "a", "b.c"), _fields(2, 0x1, 7, 0, 2500, "a", "b.c")),
+    ("broadcast_max_ids", header(2, 3, 0, 2**64 - 1, 2**64 - 1, 2**32 - 1, "tick.src", "tick"),
+     _fields(3, 0, 2**64 - 1, 2**64 - 1, 2**32 - 1, "tick.src", "tick")),
+    ("goal_task_flags", header(2, 4, 0x10 | 0x80, 42, 12, 0, "planner", "fetch"),
+     _fields(4, 0x90, 42, 12, 0, "planner", "fetch")),
+    ("utf8_names", header(2, 1, 0, 3, 0, 0, "mödule", "nämé"), _fields(1, 0, 3, 0, 0, "mödule", "nämé")),
+    ("long_names", header(2, 5, 0, 9, 0, 0, "m" * 128, "n" * 128), _fields(5, 0, 9, 0, 0, "m" * 128, "n" * 128)),
+    ("goal_with_extension", header(2, 4, 0x2, 5, 0, 0, "planner", "fetch", _EXT),
+     _fields(4, 0x2, 5, 0, 0, "planner", "fetch", _EXT_DOC)),
+]
+
+_OK = header(2, 1, 0, 1, 0, 0, "asker", "range")
+# (name, bytes): decoding fails (central answers bad_request)
+INVALID_HEADERS: list[tuple[str, bytes]] = [
+    ("empty", b""),
+    ("too_short", _OK[:25]),
+    ("version_1", b"\x01" + _OK[1:]),
+    ("version_3", b"\x03" + _OK[1:]),
+    ("truncated_sender", header(2, 1, 0, 1, 0, 0, "asker", "")[:27]),
+    ("truncated_name", _OK[:-1]),
+    ("trailing_byte", _OK + b"\x00"),
+    ("ext_flag_without_length", header(2, 4, 0x2, 5, 0, 0, "planner", "fetch")),
+    ("ext_length_too_long", header(2, 4, 0x2, 5, 0, 0, "planner", "fetch")[:] + u32(10) + b"{}"),
+    ("ext_not_an_object", header(2, 4, 0x2, 5, 0, 0, "planner", "fetch", b"[1]")),
+    ("ext_not_json", header(2, 4, 0x2, 5, 0, 0, "planner", "fetch", b"{x")),
+    ("sender_not_utf8", header(2, 1, 0, 1, 0, 0, "ab", "range").replace(b"ab", b"\xff\xfe")),
+]
+
+# (name, payload bytes, kind, message, context): parsing the payload gives them
+ERRORS: list[tuple[str, bytes, str, str, dict[str, Any]]] = [
+    ("no_handler", b'{"kind": "no_handler", "message": "message \'range\' from \'asker\': no module handles it now", '
+                   b'"msg": "range"}', "no_handler", "message 'range' from 'asker': no module handles it now",
+     {"msg": "range"}),
+    ("handler_failed_with_module", b'{"kind":"handler_failed","message":"ZeroDivisionError: division by zero",'
+                                   b'"msg":"div","module":"calc"}', "handler_failed",
+     "ZeroDivisionError: division by zero", {"msg": "div", "module": "calc"}),
+    ("task_failed_with_data", b'{"kind": "task_failed", "message": "cup not found", "data": {"tried": [1, 2]}}',
+     "task_failed", "cup not found", {"data": {"tried": [1, 2]}}),
+    ("inconsistent_conflict", b'{"kind": "inconsistent", "message": "refused", "conflict": [{"type": "constraint", '
+                              b'"id": "c1", "expr": "x <= 1", "owner": "m"}]}', "inconsistent", "refused",
+     {"conflict": [{"type": "constraint", "id": "c1", "expr": "x <= 1", "owner": "m"}]}),
+    ("parse_error_position", b'{"kind": "parse_error", "message": "bad", "position": 4}', "parse_error", "bad",
+     {"position": 4}),
+    ("zenoh_bare_timeout", b"Timeout", "timeout", "Timeout", {}),
+    ("zenoh_bare_text", b"link closed", "error", "link closed", {}),
+    ("json_without_kind", b'{"message": "x"}', "error", '{"message": "x"}', {}),
+]
+
+# The kinds central passes on from a handler (PROTOCOL.md §7); any other becomes handler_failed.
+HANDLER_KINDS = ["bad_data", "bad_request", "denied", "handler_failed", "module_died", "no_handler", "refused",
+                 "task_failed", "timeout", "unknown_message"]
+# Kinds a handler may not send: central answers the sender handler_failed instead.
+NOT_HANDLER_KINDS = ["not_found", "inconsistent", "parse_error", "blackboard", "internal", "no_such_kind", ""]
+
+
+def build_protocol() -> dict[str, Any]:
+    """The protocol sections, after checking modules.protocol against them."""
+    from modules.protocol import HANDLER_KINDS as PY_KINDS
+    from modules.protocol import pack_ext, pack_header, parse_error_payload, unpack_header
+
+    assert sorted(PY_KINDS) == HANDLER_KINDS, sorted(PY_KINDS)
+    for name, raw, f in HEADERS:
+        h = unpack_header(raw)
+        got = {"version": h.version, "class": h.cls, "flags": h.flags, "id": h.id, "parent": h.parent,
+               "timeout_ms": h.timeout_ms, "sender": h.sender, "name": h.name,
+               "ext": json.loads(h.ext) if h.ext else None}
+        assert got == f, f"header {name}: {got}"
+        if f["ext"] is None:
+            again = pack_header(f["class"], f["id"], f["sender"].encode(), f["name"].encode(), f["parent"],
+                                f["timeout_ms"], f["flags"])
+            assert again == raw, f"header {name}: packs as {again.hex()}"
+        else:
+            again = pack_header(f["class"], f["id"], f["sender"].encode(), f["name"].encode(), f["parent"],
+                                f["timeout_ms"], f["flags"]) + pack_ext(f["ext"])
+            assert json.loads(unpack_header(again).ext) == f["ext"]
+    for name, raw in INVALID_HEADERS:
+        try:
+            unpack_header(raw)
+        except ValueError:
+            pass
+        else:
+            raise AssertionError(f"invalid header {name} decoded")
+    for name, raw, kind, message, ctx in ERRORS:
+        doc = parse_error_payload(raw)
+        assert doc.get("kind") == kind and doc.get("message") == message, f"error {name}: {doc}"
+        for k, v in ctx.items():
+            assert doc.get(k) == v, f"error {name}: {k} = {doc.get(k)!r}"
+    return {
+        "headers": [{"name": n, "hex": r.hex(), "fields": f} for n, r, f in HEADERS],
+        "invalid_headers": [{"name": n, "hex": r.hex()} for n, r in INVALID_HEADERS],
+        "errors": [{"name": n, "payload_hex": r.hex(), "kind": k, "message": m, "context": c}
+                   for n, r, k, m, c in ERRORS],
+        "handler_kinds": HANDLER_KINDS,
+        "not_handler_kinds": NOT_HANDLER_KINDS,
+    }
+
+
 def build() -> dict[str, Any]:
     """The vectors document, after checking modules.formats against every vector."""
     sys.path.insert(0, str(HERE.parent.parent))
@@ -405,6 +525,7 @@ def build() -> dict[str, Any]:
         "invalid_formats": [{"format": t, "position": p} for t, p in INVALID_FORMATS],
         "invalid_bytes": [{"format": t, "hex": r.hex()} for t, r in INVALID_BYTES],
         "invalid_values": [{"format": t, "value": v} for t, v in INVALID_VALUES],
+        **build_protocol(),
     }
 
 
@@ -427,8 +548,12 @@ def render(doc: dict[str, Any]) -> str:
     for i, (name, text) in enumerate(items):
         lines.append(f"    {dump(name)}: {dump(text)}{',' if i < len(items) - 1 else ''}")
     lines.append("  },")
-    sections = ["valid", "invalid_formats", "invalid_bytes", "invalid_values"]
+    sections = ["valid", "invalid_formats", "invalid_bytes", "invalid_values", "headers", "invalid_headers",
+                "errors", "handler_kinds", "not_handler_kinds"]
     for k, section in enumerate(sections):
+        if isinstance(doc[section], list) and doc[section] and isinstance(doc[section][0], str):
+            lines.append(f'  "{section}": {dump(doc[section])}' + ("," if k < len(sections) - 1 else ""))
+            continue
         lines.append(f'  "{section}": [')
         entries = doc[section]
         for i, entry in enumerate(entries):
