@@ -23,7 +23,9 @@ Figures, for the first and the last tenth of the goals (``*_first``, ``*_last``,
   which SQLite reuses and does not shrink, beside it), ``task_db_mb`` the pages of the
   task and blackboard tables in it (SQLite's dbstat), and ``log_db_mb`` central's message
   log (``messages``, ``log_rows`` records), which ``[log.retention] keep_rows`` bounds;
-* ``nodes``, ``facts``, ``temporal_points``: what central holds then (task ``stats``).
+* ``nodes``, ``facts``, ``temporal_points``: what central holds then (task ``stats``);
+* ``by_tenth``: all of these for every tenth, with its dispatch and goal medians and the
+  machine's load average, so that a rise on a machine that got busy is told from growth.
 
 Every request, goal and command carries a ``timeout`` (default 10 s: each takes
 milliseconds). zenoh keeps a get's state until its timeout, and a goal's or command's
@@ -125,11 +127,13 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         failed: list[str] = []
         goal_s: dict[int, float] = {}
         samples: list[dict[str, Any]] = []
+        s_load: list[float] = []  # the machine's 1-minute load average at each sample
         marks = threading.Condition(lock)
 
         def sample(k: int) -> None:
             st = user._task("stats", {})
             total, wal_mb, task_mb, log_mb, log_rows = _db_sizes(db)
+            s_load.append(os.getloadavg()[0])
             samples.append({"tenth": k, "goals_done": done[0], "t": time.perf_counter(),
                             "rss_mb": cproc.memory_info().rss / 2**20, "db_mb": total, "wal_mb": wal_mb,
                             "task_db_mb": task_mb,
@@ -201,6 +205,10 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         out["pruned_trees"] = s10["pruned_trees"]
         out["by_tenth"] = [{k: (round(v, 2) if isinstance(v, float) else v) for k, v in s.items() if k != "t"}
                            for s in samples]
+        for k, row in enumerate(out["by_tenth"]):  # the medians of every tenth: growth or a noisy machine?
+            r = range(k * tenth, (k + 1) * tenth if k < 9 else goals)
+            row.update(dispatch_us=med(gaps, r, 1e6), goal_ms=med(goal_s, r, 1e3),
+                       load_1min=round(s_load[k], 2) if k < len(s_load) else None)
         return out
     finally:
         for m in (user, worker):

@@ -118,6 +118,11 @@ def main() -> int:
         tca(address, "explain", "cups", "--history")
         tca(address, "bb", "query", "demo.**")
 
+        say("task-tree lifecycle: the same goal with the same labels again; ended trees pruned")
+        tca(address, "goal", "collect_cups", "--label", "cups", "--wait", "30")
+        tca(address, "tree", "prune", "--keep", "1", "--dry-run")
+        tca(address, "tree", "prune", "--keep", "1")
+
         say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
         from rover.tca_run import demo as rover_demo
 
