@@ -9,6 +9,7 @@ Every error tca raises on purpose is a :class:`TcaError`. The tree::
     │   ├── UnknownMessage   nobody defined that message name
     │   ├── NoHandler        the message is defined but no module handles it now
     │   ├── BadData          central refused the data (does not fit the format)
+    │   ├── BadRequest       a malformed header or JSON request, an unknown operation
     │   ├── HandlerFailed    the handler raised or replied with an error
     │   ├── ModuleDied       the handling module exited while the message was pending
     │   ├── Timeout          no reply within the deadline (also a TimeoutError)
@@ -36,6 +37,7 @@ __all__ = [
     "UnknownMessage",
     "NoHandler",
     "BadData",
+    "BadRequest",
     "HandlerFailed",
     "ModuleDied",
     "Timeout",
@@ -93,6 +95,12 @@ class BadData(MessageError):
     kind = "bad_data"
 
 
+class BadRequest(MessageError):
+    """A malformed header or JSON request, or an unknown operation (PROTOCOL.md §7)."""
+
+    kind = "bad_request"
+
+
 class HandlerFailed(MessageError):
     kind = "handler_failed"
 
@@ -133,7 +141,7 @@ class NotConnected(TcaError):
 
 _KINDS: dict[str, type[MessageError]] = {
     cls.kind: cls
-    for cls in (UnknownMessage, NoHandler, BadData, HandlerFailed, ModuleDied, Timeout, Refused, Denied,
+    for cls in (UnknownMessage, NoHandler, BadData, BadRequest, HandlerFailed, ModuleDied, Timeout, Refused, Denied,
                 TaskFailed)
 }
 
