@@ -80,7 +80,7 @@ fn error_payloads_parse() {
                     other => panic!("error {name}: {other:?} is not a parse error"),
                 },
                 "msg" | "module" => {
-                    let TcaError::HandlerFailed(r) | TcaError::NoHandler(r) = &e else {
+                    let (TcaError::HandlerFailed(r) | TcaError::NoHandler(r)) = &e else {
                         panic!("error {name}: {e:?} carries no msg/module")
                     };
                     let got = if k == "msg" { &r.msg } else { &r.module };
