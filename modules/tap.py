@@ -32,6 +32,7 @@ import json
 import queue
 import struct
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Iterator
 
@@ -197,6 +198,9 @@ class Tap:
         self._lock = threading.Lock()
         self._described: dict[str, tuple[str | None, str | None]] = {}
         self._formats = FormatRegistry()
+        self._epoch: str | None = None  # central's epoch the tap was made in
+        self._watch: Any = None         # central's liveliness: tap again after a restart
+        self.retaps = 0                 # times the tap was made again after central restarted
 
     # -- lifecycle --------------------------------------------------------------------
     def open(self) -> "Tap":
@@ -205,24 +209,67 @@ class Tap:
 
         if self._sub is not None:
             return self
+        self._tap()
+        from .protocol import key_central_alive
+
+        self._watch = self.module.session.liveliness().declare_subscriber(
+            key_central_alive("*"), zenoh.handlers.Callback(self._on_central, indirect=False), history=True)
+        return self
+
+    def _tap(self) -> None:
+        """Ask central for the tap and subscribe to its key (again, after a restart)."""
+        import zenoh
+
         req: dict[str, Any] = {"pattern": self.pattern, "replies": bool(self.replies)}
         if getattr(self.module, "_token", None):
             req["_token"] = self.module._token
         out = self.module._ctl("tap", req, timeout=self.timeout)
-        self.id, self.key = int(out["tap"]), str(out["key"])
-        self._sub = self.module.session.declare_subscriber(
-            self.key, zenoh.handlers.Callback(self._on_sample, indirect=False))
-        return self
+        sub = self.module.session.declare_subscriber(
+            str(out["key"]), zenoh.handlers.Callback(self._on_sample, indirect=False))
+        old, self._sub = self._sub, sub
+        self.id, self.key, self._epoch = int(out["tap"]), str(out["key"]), out.get("epoch")
+        if old is not None:
+            try:
+                old.undeclare()
+            except Exception:
+                pass
+
+    def _on_central(self, sample: Any) -> None:
+        """Central's liveliness token: a new epoch means central restarted and the tap
+        is gone with it; make it again once the module has registered again."""
+        import zenoh
+
+        if sample.kind != zenoh.SampleKind.PUT or self._sub is None:
+            return
+        epoch = str(sample.key_expr).rsplit("/", 1)[-1]
+        if self._epoch is not None and epoch != self._epoch:
+            self._epoch = epoch
+            threading.Thread(target=self._retap, name="tap-retap", daemon=True).start()
+
+    def _retap(self, patience: float = 60.0) -> None:
+        deadline = time.monotonic() + patience
+        while self._sub is not None and time.monotonic() < deadline:
+            try:
+                self._tap()
+                self.retaps += 1
+                return
+            except TcaError:  # the module has not registered again yet
+                time.sleep(0.2)
+            except Exception:  # the session is closing
+                return
 
     def close(self) -> None:
         """Stop the tap at central (``ctl/untap``) and end the iteration."""
         sub, self._sub = self._sub, None
         if sub is None:
             return
-        try:
-            sub.undeclare()
-        except Exception:  # the session is already closed
-            pass
+        for d in (sub, self._watch):
+            try:
+                if d is not None:
+                    d.undeclare()
+            except Exception:  # the session is already closed
+                pass
+        self._watch = None
         if self.id is not None:
             req: dict[str, Any] = {"tap": self.id}
             if getattr(self.module, "_token", None):

@@ -1046,7 +1046,7 @@ class Central:
         self._taps[tid] = tap
         self._taps_changed()
         log.info("module %s taps %r (replies %s) on %s", who, pattern, replies, tap.key)
-        return tap.to_json()
+        return dict(tap.to_json(), epoch=self.epoch)
 
     def _ctl_untap(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         """End a tap of module ``who`` (``{"tap": id}``)."""

@@ -328,3 +328,25 @@ def test_central_writes_definitions_to_the_log(tmp_path: Path) -> None:
         reg.define(n, t)
     assert reg.compile(row["format"]).decode(bytes.fromhex(logged["data"])) == {"x": 3.0, "y": 4.0}
     assert row["ts"] <= logged["ts"]
+
+
+def test_a_tap_is_made_again_after_central_restarts(tmp_path: Path) -> None:
+    c = Central(tmp_path, "auto")
+    try:
+        _serve(c)
+        cli = c.module("tapcli").connect()
+        watcher = c.module("tapwatch").connect()
+        with Tap(watcher, "tp.echo") as tap:
+            cli.query("tp.echo", {"x": 1, "s": ""})
+            _records(tap, 1)
+            first = tap.id
+            procs.stop(c.proc)
+            c.proc = procs.start_central(c.port, c.db, log=tmp_path / "central2.log")
+            procs.wait_for(lambda: tap.retaps == 1, 30, "the tap to be made again")
+            procs.wait_for(lambda: procs.central_has(c.address, "tp.echo"), 20, "tapsrv to register again")
+            procs.wait_for(lambda: cli.query("tp.echo", {"x": 2, "s": ""}) == 3, 20, "a query to pass")
+            recs = _records(tap, 1)
+            assert recs[0].decoded()["x"] == 2 and tap.key == f"tca/tap/tapwatch/{tap.id}"
+            del first
+    finally:
+        c.stop()
