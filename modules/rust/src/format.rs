@@ -1453,17 +1453,29 @@ impl Format {
 
     /// The value encoded in `data` (all of it).
     pub fn decode(&self, data: &[u8]) -> Result<Value, DataError> {
-        self.decode_with(data, true)
+        self.decode_with(data, true, true)
     }
 
     /// `Ok` exactly when [`decode`](Self::decode) would succeed, with the same error
     /// otherwise, but building no values: it allocates nothing in proportion to `data`
     /// (a 16 MiB array of bytes decodes to 16 Mi `Value`s, 512 MiB).
     pub fn check(&self, data: &[u8]) -> Result<(), DataError> {
-        self.decode_with(data, false).map(|_| ())
+        self.decode_with(data, false, true).map(|_| ())
     }
 
-    fn decode_with(&self, data: &[u8], build: bool) -> Result<Value, DataError> {
+    /// `Ok` exactly when `data` is a valid byte stream of this format by the rules of
+    /// modules/vectors/README.md §2 (what Python's `Format.check` and central accept),
+    /// building no values: unlike [`check`](Self::check), a NaN or infinite `float` or
+    /// `double` is valid (it is only [`decode`](Self::decode) to JSON that cannot hold
+    /// one; [`decode_typed`](Self::decode_typed) can). An array of integers, floats or
+    /// chars, of any dimensions, costs a bounds check only, however long it is; arrays
+    /// of booleans and enums are checked element by element, in a tight loop. This is
+    /// the check for a relay such as central's fast lane.
+    pub fn validate(&self, data: &[u8]) -> Result<(), DataError> {
+        self.decode_with(data, false, false).map(|_| ())
+    }
+
+    fn decode_with(&self, data: &[u8], build: bool, json: bool) -> Result<Value, DataError> {
         match self.root {
             None => {
                 if data.is_empty() {
@@ -1474,21 +1486,26 @@ impl Format {
             }
             Some(r) => {
                 let mut at = 0usize;
-                let mut cx = Ctx { lists_left: EMPTY_LISTS_FREE as u128 + data.len() as u128, build };
+                let mut cx = Ctx { lists_left: EMPTY_LISTS_FREE as u128 + data.len() as u128, build, json };
                 let v = self.dec(r, data, &mut at, 0, &mut cx).map_err(|f| self.finish_error(f))?;
-                if at != data.len() {
-                    let n = data.len() - at;
-                    return Err(DataError(format!(
-                        "{} trailing byte{} after the end of {} at offset {}",
-                        n,
-                        if n == 1 { "" } else { "s" },
-                        abbrev(&self.text),
-                        at
-                    )));
-                }
+                self.trailing(data, at)?;
                 Ok(v)
             }
         }
+    }
+
+    fn trailing(&self, data: &[u8], at: usize) -> Result<(), DataError> {
+        if at != data.len() {
+            let n = data.len() - at;
+            return Err(DataError(format!(
+                "{} trailing byte{} after the end of {} at offset {}",
+                n,
+                if n == 1 { "" } else { "s" },
+                abbrev(&self.text),
+                at
+            )));
+        }
+        Ok(())
     }
 
     // -- encoding
@@ -1650,7 +1667,7 @@ impl Format {
         }
         match &self.arena[i] {
             C::Placeholder => fail("internal error: unresolved format"),
-            C::Prim(p) => dec_prim(*p, data, at_, cx.build),
+            C::Prim(p) => dec_prim(*p, data, at_, cx.build, cx.json),
             C::Enum(labels) => dec_enum(labels, data, at_, cx.build),
             C::Pointer(t) => match take(data, at_, 1, "pointer flag")?[0] {
                 0 => Ok(Value::Null),
@@ -1772,12 +1789,17 @@ impl Format {
         depth: usize,
         cx: &mut Ctx,
     ) -> CResult<Value> {
-        if dims.len() == 1 && !cx.build {
-            if let Some(done) = self.check_leaves(elem, dims[0], data, at_) {
+        if !cx.build {
+            // row-major: an array of any dimensions is its elements one after the other
+            let count = dims.iter().fold(1usize, |a, &d| a.saturating_mul(d));
+            if count == 0 {
+                return Ok(Value::Null); // its lists were charged to the budget already
+            }
+            if let Some(done) = self.check_leaves(elem, count, dims, data, at_, cx.json) {
                 return done;
             }
-            if dims[0] > 16 {
-                if let Some(done) = self.check_columns(elem, dims[0], data, at_) {
+            if count > 16 {
+                if let Some(done) = self.check_columns(elem, count, dims, data, at_, cx.json) {
                     return done;
                 }
             }
@@ -1831,25 +1853,33 @@ impl Format {
     /// (their room is already checked): skip numbers, look at booleans, enums and
     /// floats (which may not be NaN or infinite) in a tight loop. None for other
     /// elements; a bad element is decoded as usual, for the same error.
-    fn check_leaves(&self, elem: usize, count: usize, data: &[u8], at_: &mut usize) -> Option<CResult<Value>> {
+    fn check_leaves(
+        &self,
+        elem: usize,
+        count: usize,
+        dims: &[usize],
+        data: &[u8],
+        at_: &mut usize,
+        json: bool,
+    ) -> Option<CResult<Value>> {
         let start = *at_;
         let bad = |k: usize, at_: &mut usize| -> Option<CResult<Value>> {
             *at_ = start + k * self.min[elem];
-            let mut cx = Ctx { lists_left: 0, build: false };
-            Some(at(self.dec(elem, data, at_, 0, &mut cx), || format!("[{}]", k)))
+            let mut cx = Ctx { lists_left: 0, build: false, json };
+            Some(at_index(self.dec(elem, data, at_, 0, &mut cx), k, dims))
         };
         let size = self.min[elem];
         let bytes = data.get(start..start + count * size)?;
         let found = match &self.arena[elem] {
             C::Prim(Prim::Boolean) => bytes.iter().position(|b| *b > 1),
-            C::Prim(Prim::Float) => {
+            C::Prim(Prim::Float) if json => {
                 bytes.chunks_exact(4).position(|c| !f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
             }
-            C::Prim(Prim::Double) => {
+            C::Prim(Prim::Double) if json => {
                 bytes.chunks_exact(8).position(|c| !f64::from_le_bytes(c.try_into().unwrap()).is_finite())
             }
             C::Prim(Prim::String) => return None,
-            C::Prim(_) => None, // integers and chars: every byte pattern is valid
+            C::Prim(_) => None, // integers, chars (and, not for JSON, floats): every byte pattern is valid
             C::Enum(labels) => bytes
                 .chunks_exact(4)
                 .position(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]) as usize >= labels.len()),
@@ -1923,7 +1953,15 @@ impl Format {
     /// Check `count` small fixed-size elements at `at_` column by column, when only
     /// checking (their room is already checked). None for other elements; the first
     /// bad element is decoded as usual, for the same error.
-    fn check_columns(&self, elem: usize, count: usize, data: &[u8], at_: &mut usize) -> Option<CResult<Value>> {
+    fn check_columns(
+        &self,
+        elem: usize,
+        count: usize,
+        dims: &[usize],
+        data: &[u8],
+        at_: &mut usize,
+        json: bool,
+    ) -> Option<CResult<Value>> {
         let cols = self.columns_of(elem)?;
         let size = self.min[elem];
         let start = *at_;
@@ -1935,6 +1973,7 @@ impl Format {
         for col in cols {
             let found = match *col {
                 Col::Bool(o) => first_bad(&|b| b[0] <= 1, o, 1),
+                Col::F32(_) | Col::F64(_) if !json => None,
                 Col::F32(o) => first_bad(&|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite(), o, 4),
                 Col::F64(o) => first_bad(&|b| f64::from_le_bytes(b.try_into().unwrap()).is_finite(), o, 8),
                 Col::Enum(o, n) => first_bad(&|b| (u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize) < n, o, 4),
@@ -1946,8 +1985,8 @@ impl Format {
         match first {
             Some(k) => {
                 *at_ = start + k * size;
-                let mut cx = Ctx { lists_left: 0, build: false };
-                Some(at(self.dec(elem, data, at_, 0, &mut cx), || format!("[{}]", k)))
+                let mut cx = Ctx { lists_left: 0, build: false, json };
+                Some(at_index(self.dec(elem, data, at_, 0, &mut cx), k, dims))
             }
             None => {
                 *at_ = start + count * size;
@@ -1957,12 +1996,27 @@ impl Format {
     }
 }
 
+/// `r` with the path of element `k` (row-major) of an array of shape `dims`: `[i][j]`.
+fn at_index<T>(r: CResult<T>, k: usize, dims: &[usize]) -> CResult<T> {
+    r.map_err(|mut f| {
+        let mut k = k;
+        for &d in dims.iter().rev() {
+            f.path.push(format!("[{}]", k % d.max(1)));
+            k /= d.max(1);
+        }
+        f
+    })
+}
+
 /// The state of one decode (or check).
 struct Ctx {
     /// How many more lists without elements it may build (EMPTY_LISTS_FREE + 1 per byte).
     lists_left: u128,
     /// False when only checking: no values are built.
     build: bool,
+    /// True when the values are JSON ones, so a float must be finite (NaN and the
+    /// infinities are valid on the wire, but a `serde_json::Value` cannot hold them).
+    json: bool,
 }
 
 /// The lists a variable array of shape `counts` with no element builds: itself, and the
@@ -2088,10 +2142,11 @@ fn float_value(x: f64, at_: usize) -> CResult<Value> {
     }
 }
 
-fn dec_prim(p: Prim, data: &[u8], at_: &mut usize, build: bool) -> CResult<Value> {
+fn dec_prim(p: Prim, data: &[u8], at_: &mut usize, build: bool, json: bool) -> CResult<Value> {
     let start = *at_;
     let b = take(data, at_, p.size(), p.name())?;
     Ok(match p {
+        Prim::Float | Prim::Double if !build && !json => Value::Null,
         Prim::Char if !build => Value::Null,
         Prim::Char => Value::String(char::from(b[0]).to_string()),
         Prim::Byte => Value::from(b[0] as i8 as i64),
@@ -2119,6 +2174,379 @@ fn dec_prim(p: Prim, data: &[u8], at_: &mut usize, build: bool) -> CResult<Value
             }
         }
     })
+}
+
+// ------------------------------------------------------------------------- typed arrays
+
+/// A number type of the format language, as a Rust type: the little-endian bytes of a
+/// slice of it are an array of that primitive on the wire (no padding, row-major).
+pub trait LeNum: Copy {
+    /// The format primitive (`Prim::Float` for `f32`, ...).
+    const PRIM: Prim;
+    /// Its size in bytes.
+    const SIZE: usize;
+    /// The value of `SIZE` little-endian bytes.
+    fn from_le(b: &[u8]) -> Self;
+    /// Append its little-endian bytes.
+    fn put_le(self, out: &mut Vec<u8>);
+}
+
+macro_rules! le_num {
+    ($($t:ty => $p:ident),*) => {$(
+        impl LeNum for $t {
+            const PRIM: Prim = Prim::$p;
+            const SIZE: usize = std::mem::size_of::<$t>();
+            #[inline]
+            fn from_le(b: &[u8]) -> Self {
+                <$t>::from_le_bytes(b.try_into().unwrap())
+            }
+            #[inline]
+            fn put_le(self, out: &mut Vec<u8>) {
+                out.extend_from_slice(&self.to_le_bytes());
+            }
+        }
+    )*};
+}
+le_num!(i8 => Byte, u8 => UByte, i16 => Short, u16 => UShort, i32 => Int, u32 => UInt,
+        i64 => Long, u64 => ULong, f32 => Float, f64 => Double);
+
+/// Append the wire bytes of `xs` (an array of `T::PRIM`, row-major) to `out`.
+pub fn write_le<T: LeNum>(xs: &[T], out: &mut Vec<u8>) {
+    out.reserve(xs.len() * T::SIZE);
+    for &x in xs {
+        x.put_le(out);
+    }
+}
+
+/// The numbers whose wire bytes are `bytes` (its length a multiple of `T::SIZE`; a
+/// remainder is ignored). A copy: the bytes of a message are not aligned for `T`.
+pub fn read_le<T: LeNum>(bytes: &[u8]) -> Vec<T> {
+    bytes.chunks_exact(T::SIZE).map(T::from_le).collect()
+}
+
+/// The elements of an array of numbers, row-major, in their Rust type.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Nums {
+    I8(Vec<i8>),
+    U8(Vec<u8>),
+    I16(Vec<i16>),
+    U16(Vec<u16>),
+    I32(Vec<i32>),
+    U32(Vec<u32>),
+    I64(Vec<i64>),
+    U64(Vec<u64>),
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+macro_rules! nums_dispatch {
+    ($self:expr, $v:ident => $e:expr) => {
+        match $self {
+            Nums::I8($v) => $e,
+            Nums::U8($v) => $e,
+            Nums::I16($v) => $e,
+            Nums::U16($v) => $e,
+            Nums::I32($v) => $e,
+            Nums::U32($v) => $e,
+            Nums::I64($v) => $e,
+            Nums::U64($v) => $e,
+            Nums::F32($v) => $e,
+            Nums::F64($v) => $e,
+        }
+    };
+}
+
+macro_rules! nums_from {
+    ($($t:ty => $var:ident, $get:ident),*) => {
+        $(impl From<Vec<$t>> for Nums {
+            fn from(v: Vec<$t>) -> Self {
+                Nums::$var(v)
+            }
+        })*
+        impl Nums {
+            $(
+            /// The elements if they are of this type.
+            pub fn $get(&self) -> Option<&[$t]> {
+                match self {
+                    Nums::$var(v) => Some(v),
+                    _ => None,
+                }
+            }
+            )*
+        }
+    };
+}
+nums_from!(i8 => I8, as_i8, u8 => U8, as_u8, i16 => I16, as_i16, u16 => U16, as_u16, i32 => I32, as_i32,
+           u32 => U32, as_u32, i64 => I64, as_i64, u64 => U64, as_u64, f32 => F32, as_f32, f64 => F64, as_f64);
+
+impl Nums {
+    /// The number of elements.
+    pub fn len(&self) -> usize {
+        nums_dispatch!(self, v => v.len())
+    }
+
+    /// True when there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The format primitive of the elements.
+    pub fn prim(&self) -> Prim {
+        match self {
+            Nums::I8(_) => Prim::Byte,
+            Nums::U8(_) => Prim::UByte,
+            Nums::I16(_) => Prim::Short,
+            Nums::U16(_) => Prim::UShort,
+            Nums::I32(_) => Prim::Int,
+            Nums::U32(_) => Prim::UInt,
+            Nums::I64(_) => Prim::Long,
+            Nums::U64(_) => Prim::ULong,
+            Nums::F32(_) => Prim::Float,
+            Nums::F64(_) => Prim::Double,
+        }
+    }
+
+    /// Append the wire bytes of the elements.
+    pub fn write_le(&self, out: &mut Vec<u8>) {
+        nums_dispatch!(self, v => write_le(v, out))
+    }
+
+    /// The elements of primitive `p` (a number type) whose wire bytes are `bytes`.
+    pub fn read_le(p: Prim, bytes: &[u8]) -> Option<Nums> {
+        Some(match p {
+            Prim::Byte => Nums::I8(read_le(bytes)),
+            Prim::UByte => Nums::U8(bytes.to_vec()),
+            Prim::Short => Nums::I16(read_le(bytes)),
+            Prim::UShort => Nums::U16(read_le(bytes)),
+            Prim::Int => Nums::I32(read_le(bytes)),
+            Prim::UInt => Nums::U32(read_le(bytes)),
+            Prim::Long => Nums::I64(read_le(bytes)),
+            Prim::ULong => Nums::U64(read_le(bytes)),
+            Prim::Float => Nums::F32(read_le(bytes)),
+            Prim::Double => Nums::F64(read_le(bytes)),
+            _ => return None,
+        })
+    }
+}
+
+/// An array of numbers of shape `dims` (a fixed array's dimensions, or a variable
+/// array's lengths), its elements row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NumArray {
+    pub dims: Vec<usize>,
+    pub nums: Nums,
+}
+
+impl NumArray {
+    /// An array of shape `dims` of `nums` (`Vec<f32>`, `Vec<u8>`, ...).
+    pub fn new(dims: impl Into<Vec<usize>>, nums: impl Into<Nums>) -> Self {
+        NumArray { dims: dims.into(), nums: nums.into() }
+    }
+}
+
+/// A value whose arrays of numbers are typed ([`Format::decode_typed`],
+/// [`Format::encode_typed`]): a struct is its fields in format order, an array of a
+/// number primitive (fixed or variable, any dimensions) directly in a struct or at the
+/// top is a [`NumArray`], and everything else (scalars, strings, pointers, arrays of
+/// other elements, and what is inside them) a JSON [`Value`] as in [`Format::decode`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Typed {
+    Value(Value),
+    Array(NumArray),
+    /// The fields in format order, with their names (None in a positional struct).
+    Struct(Vec<(Option<String>, Typed)>),
+}
+
+impl Typed {
+    /// The field `name` of a named struct.
+    pub fn get(&self, name: &str) -> Option<&Typed> {
+        match self {
+            Typed::Struct(fields) => fields.iter().find(|(n, _)| n.as_deref() == Some(name)).map(|(_, t)| t),
+            _ => None,
+        }
+    }
+
+    /// The array, if this is one.
+    pub fn array(&self) -> Option<&NumArray> {
+        match self {
+            Typed::Array(a) => Some(a),
+            _ => None,
+        }
+    }
+
+    /// The JSON value, if this is one.
+    pub fn value(&self) -> Option<&Value> {
+        match self {
+            Typed::Value(v) => Some(v),
+            _ => None,
+        }
+    }
+}
+
+impl From<Value> for Typed {
+    fn from(v: Value) -> Self {
+        Typed::Value(v)
+    }
+}
+
+impl From<NumArray> for Typed {
+    fn from(a: NumArray) -> Self {
+        Typed::Array(a)
+    }
+}
+
+impl Format {
+    /// Like [`decode`](Self::decode), with its arrays of numbers as [`NumArray`]s (see
+    /// [`Typed`]): each is one copy of its bytes (`from_le_bytes`), no JSON value per
+    /// element; NaN and infinite floats in them are fine (in a [`Typed::Value`] they
+    /// are an error, as for `decode`). So it accepts what `decode` accepts, and more.
+    pub fn decode_typed(&self, data: &[u8]) -> Result<Typed, DataError> {
+        match self.root {
+            None => self.decode(data).map(Typed::Value),
+            Some(r) => {
+                let mut at = 0usize;
+                let mut cx = Ctx { lists_left: EMPTY_LISTS_FREE as u128 + data.len() as u128, build: true, json: true };
+                let t = self.dec_t(r, data, &mut at, 0, &mut cx).map_err(|f| self.finish_error(f))?;
+                self.trailing(data, at)?;
+                Ok(t)
+            }
+        }
+    }
+
+    /// The bytes of `value` (see [`Typed`]): a [`NumArray`] must have the element type
+    /// and the shape of its array (for a variable array, the values of its length
+    /// fields); its elements are written whole. A [`Typed::Value`] anywhere is encoded
+    /// as by [`encode`](Self::encode), so a plain JSON value works too.
+    pub fn encode_typed(&self, value: &Typed) -> Result<Vec<u8>, DataError> {
+        let mut out = Vec::new();
+        match (self.root, value) {
+            (None, Typed::Value(v)) => self.encode_into(v, &mut out)?,
+            (None, _) => return Err(DataError("the empty format takes no data (null)".into())),
+            (Some(r), _) => self.enc_t(r, value, &mut out).map_err(|f| self.finish_error(f))?,
+        }
+        Ok(out)
+    }
+
+    /// The number primitive of arena node `i`, if it is one.
+    fn num_prim(&self, i: usize) -> Option<Prim> {
+        match &self.arena[i] {
+            C::Prim(p) if !matches!(p, Prim::Boolean | Prim::Char | Prim::String) => Some(*p),
+            _ => None,
+        }
+    }
+
+    /// The `counts` numbers `p` at `at_` (their room is already checked).
+    fn take_nums(&self, p: Prim, counts: &[usize], data: &[u8], at_: &mut usize) -> Typed {
+        let n = counts.iter().fold(1usize, |a, &d| a.saturating_mul(d));
+        let bytes = &data[*at_..*at_ + n * p.size()];
+        *at_ += n * p.size();
+        Typed::Array(NumArray { dims: counts.to_vec(), nums: Nums::read_le(p, bytes).expect("a number primitive") })
+    }
+
+    fn dec_t(&self, i: usize, data: &[u8], at_: &mut usize, depth: usize, cx: &mut Ctx) -> CResult<Typed> {
+        match &self.arena[i] {
+            C::Fixed { elem, dims } => match self.num_prim(*elem) {
+                Some(p) => {
+                    self.check_room(*elem, dims.iter().product::<usize>() as u128, data, *at_)?;
+                    Ok(self.take_nums(p, dims, data, at_))
+                }
+                None => self.dec(i, data, at_, depth, cx).map(Typed::Value),
+            },
+            C::Struct { fields, .. } => {
+                let mut lengths: Vec<Value> = Vec::with_capacity(fields.len());
+                let mut out = Vec::with_capacity(fields.len());
+                for (k, f) in fields.iter().enumerate() {
+                    let seg = || match &f.name {
+                        Some(n) => format!(".{}", n),
+                        None => format!("[{}]", k),
+                    };
+                    let t = match &f.var_dims {
+                        None => at(self.dec_t(f.ty, data, at_, depth + 1, cx), seg)?,
+                        Some(dims) => {
+                            let counts = at(self.var_counts(f.ty, dims, &lengths, data, *at_, cx), seg)?;
+                            match self.num_prim(f.ty) {
+                                Some(p) => self.take_nums(p, &counts, data, at_),
+                                None => Typed::Value(at(self.dec_array(f.ty, &counts, data, at_, depth + 1, cx), seg)?),
+                            }
+                        }
+                    };
+                    lengths.push(match &t {
+                        Typed::Value(v @ Value::Number(_)) => v.clone(),
+                        _ => Value::Null,
+                    });
+                    out.push((f.name.clone(), t));
+                }
+                Ok(Typed::Struct(out))
+            }
+            _ => self.dec(i, data, at_, depth, cx).map(Typed::Value),
+        }
+    }
+
+    fn enc_t(&self, i: usize, t: &Typed, out: &mut Vec<u8>) -> CResult<()> {
+        match t {
+            Typed::Value(v) => self.enc(i, v, out, 0),
+            Typed::Array(a) => match &self.arena[i] {
+                C::Fixed { elem, dims } => self.enc_nums(*elem, dims, a, out),
+                _ => fail("a NumArray is given where the format has no array of numbers"),
+            },
+            Typed::Struct(items) => {
+                let fields = match &self.arena[i] {
+                    C::Struct { fields, .. } => fields,
+                    _ => return fail("a Typed::Struct is given where the format has no struct"),
+                };
+                if items.len() != fields.len() {
+                    return fail(format!("expected {} field value(s), got {}", fields.len(), items.len()));
+                }
+                for (k, (f, (name, item))) in fields.iter().zip(items).enumerate() {
+                    let seg = || match &f.name {
+                        Some(n) => format!(".{}", n),
+                        None => format!("[{}]", k),
+                    };
+                    if name.is_some() && name != &f.name {
+                        return at(fail(format!("field {} is given as {:?}", k + 1, name.as_deref().unwrap_or(""))), seg);
+                    }
+                    match &f.var_dims {
+                        None => at(self.enc_t(f.ty, item, out), seg)?,
+                        Some(dims) => {
+                            let mut counts = Vec::with_capacity(dims.len());
+                            for &d in dims {
+                                match items[d].1.value().and_then(int_of) {
+                                    Some(c) if c >= 0 && c <= usize::MAX as i128 => counts.push(c as usize),
+                                    _ => return at(fail(format!("length field {} is not a count", d + 1)), seg),
+                                }
+                            }
+                            let r = match item {
+                                Typed::Array(a) => self.enc_nums(f.ty, &counts, a, out),
+                                Typed::Value(v) => self.enc_var(f.ty, &counts, v, out, 1),
+                                Typed::Struct(_) => fail("expected an array, got a Typed::Struct"),
+                            };
+                            at(r, seg)?
+                        }
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn enc_nums(&self, elem: usize, dims: &[usize], a: &NumArray, out: &mut Vec<u8>) -> CResult<()> {
+        let p = match self.num_prim(elem) {
+            Some(p) => p,
+            None => return fail("a NumArray is given for an array whose elements are not numbers"),
+        };
+        if a.nums.prim() != p {
+            return fail(format!("expected an array of {}, got one of {}", p.name(), a.nums.prim().name()));
+        }
+        if a.dims != dims {
+            return fail(format!("expected an array of shape {:?}, got shape {:?}", dims, a.dims));
+        }
+        let n = dims.iter().fold(1usize, |x, &d| x.saturating_mul(d));
+        if a.nums.len() != n {
+            return fail(format!("an array of shape {:?} has {} elements, got {}", dims, n, a.nums.len()));
+        }
+        a.nums.write_le(out);
+        Ok(())
+    }
 }
 
 /// Compile `text` against an empty registry (no named formats).
@@ -2415,6 +2843,10 @@ mod tests {
             "{uint, uint, <{boolean, float}:1,2>}",
             "{uint, <[{boolean, ubyte}:3]:1>}",
             "{ubyte, [{boolean, *int}:40]}",
+            "[boolean:3,100]",
+            "[{enum A, B}:4,5,6]",
+            "{uint, uint, <boolean:1,2>}",
+            "{uint, uint, <{enum A, B, C}:1,2>}",
         ];
         for text in texts {
             let f = compile(text).unwrap();
@@ -2435,6 +2867,11 @@ mod tests {
                 for len in [data.len(), rnd(data.len())] {
                     let d = &data[..len];
                     assert_eq!(f.check(d), f.decode(d).map(|_| ()), "{text}");
+                    // validate accepts all that decode_typed does (and NaNs anywhere)
+                    match f.validate(d) {
+                        Ok(()) => assert!(f.decode(d).is_ok() || f.check(d).is_err(), "{text}"),
+                        Err(e) => assert_eq!(Err(e), f.decode_typed(d).map(|_| ()), "{text}"),
+                    }
                 }
             }
         }

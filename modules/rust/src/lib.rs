@@ -3,7 +3,9 @@
 //! Written from `modules/PROTOCOL.md` (the wire contract) and
 //! `modules/vectors/README.md` (the format language and byte stream):
 //!
-//! * [`format`]: the format language parser and codec over `serde_json::Value`;
+//! * [`format`]: the format language parser and codec over `serde_json::Value`, with typed
+//!   arrays of numbers ([`Format::decode_typed`], [`Format::encode_typed`], [`NumArray`]) and
+//!   [`Format::validate`], the check of a byte stream that builds nothing;
 //! * [`Module`]: connect to central, register, handle and send queries, informs and
 //!   broadcasts; log in to a secured central ([`ModuleBuilder::user`] /
 //!   [`ModuleBuilder::password`], or `$TCA_USER` / `$TCA_PASSWORD`, PROTOCOL.md §14) and
@@ -30,7 +32,7 @@ pub mod task;
 
 pub use blackboard::{Blackboard, ConstraintOptions, Watch};
 pub use error::{Remote, Result, TcaError};
-pub use format::{DataError, Format, FormatError, Registry};
+pub use format::{DataError, Format, FormatError, NumArray, Nums, Registry, Typed};
 pub use module::{install_signal_handlers, signalled, Context, HandlerSpec, Module, ModuleBuilder, NodeFlags, Pending};
 pub use protocol::{Class, Header};
 pub use task::{current_node, CommandOptions, GoalOptions, NodeRef};
