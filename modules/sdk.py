@@ -53,7 +53,7 @@ import zenoh
 
 from .errors import (DataError, Denied, MessageError, NotConnected, Refused, TcaError, Timeout,
                      error_from_kind)
-from .formats import Format, FormatRegistry
+from .formats import Arrays, Format, FormatRegistry
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, key_alive, key_central_alive, key_control, key_ctl, key_handle,
@@ -132,6 +132,7 @@ class _Handler:
     wants_ctx: bool
     fmt: Format | None = None
     rfmt: Format | None = None
+    arrays: Arrays = "list"  # how the data's arrays of numbers are decoded (Format.decode)
 
 
 @dataclass
@@ -249,18 +250,25 @@ class Module(TaskAPI):
             self._register({"messages": [spec]})
 
     def handler(self, name: str, *, cls: str = "query", format: str = "", reply_format: str = "",
-                resource: str | None = None, inline: bool = False) -> Callable[[Callable], Callable]:
+                resource: str | None = None, inline: bool = False,
+                arrays: Arrays = "list") -> Callable[[Callable], Callable]:
         """Decorator: handle message ``name``. The function gets the decoded data (and a
-        :class:`Context` if it takes a second argument) and returns the reply value."""
+        :class:`Context` if it takes a second argument) and returns the reply value.
+        ``arrays="numpy"``: the data's arrays of numbers and booleans arrive as read-only
+        NumPy arrays (``Format.decode(data, arrays="numpy")``); the reply may hold NumPy
+        arrays whatever ``arrays`` says."""
         if cls not in CLASSES:
             raise Refused(f"unknown message class {cls!r}; known: {', '.join(CLASSES)}")
+        if arrays not in ("list", "numpy"):
+            raise ValueError(f"arrays must be 'list' or 'numpy', not {arrays!r}")
 
         def deco(fn: Callable) -> Callable:
             try:
                 wants_ctx = len(inspect.signature(fn).parameters) >= 2
             except (TypeError, ValueError):
                 wants_ctx = False
-            h = _Handler(name, cls, format or "", reply_format or "", fn, resource, inline, wants_ctx)
+            h = _Handler(name, cls, format or "", reply_format or "", fn, resource, inline, wants_ctx,
+                         arrays=arrays)
             h.fmt = self.formats.compile(h.format) if h.format else None
             h.rfmt = self.formats.compile(h.reply_format) if h.reply_format else None
             self._handlers[name] = h
@@ -270,9 +278,11 @@ class Module(TaskAPI):
 
         return deco
 
-    def subscribe(self, name: str, *, format: str = "", inline: bool = False) -> Callable[[Callable], Callable]:
-        """Decorator: receive every ``broadcast`` of message ``name``."""
-        return self.handler(name, cls="broadcast", format=format, inline=inline)
+    def subscribe(self, name: str, *, format: str = "", inline: bool = False,
+                  arrays: Arrays = "list") -> Callable[[Callable], Callable]:
+        """Decorator: receive every ``broadcast`` of message ``name`` (``arrays``: as for
+        :meth:`handler`)."""
+        return self.handler(name, cls="broadcast", format=format, inline=inline, arrays=arrays)
 
     @staticmethod
     def _spec(h: _Handler) -> dict[str, Any]:
@@ -511,8 +521,11 @@ class Module(TaskAPI):
         att = pack_fixed(info.code, next(self._ids), parent, int(t * 1000)) + info.tail
         return info, self.session, body, att, t
 
-    def query(self, name: str, data: Any = None, timeout: float | None = None, *, parent: int = 0) -> Any:
-        """Send query ``name`` and block until its reply (decoded) or a MessageError."""
+    def query(self, name: str, data: Any = None, timeout: float | None = None, *, parent: int = 0,
+              arrays: Arrays = "list") -> Any:
+        """Send query ``name`` and block until its reply (decoded) or a MessageError.
+        ``arrays="numpy"``: the reply's arrays of numbers and booleans as read-only NumPy
+        arrays (``Format.decode(data, arrays="numpy")``). ``data`` may hold NumPy arrays."""
         info, s, body, att, t = self._send(name, data, timeout, parent, "query")
         t0 = time.monotonic()
         if timeout is None:
@@ -522,7 +535,7 @@ class Module(TaskAPI):
         for r in replies:
             if r.ok is not None:
                 raw = r.ok.payload.to_bytes()
-                return info.rfmt.decode(raw) if info.rfmt is not None else None
+                return info.rfmt.decode(raw, arrays) if info.rfmt is not None else None
             err = parse_error_payload(r.err.payload.to_bytes())
             raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                   module=err.get("module", ""), data=err.get("data"))
@@ -539,8 +552,9 @@ class Module(TaskAPI):
                        msg=name)
 
     def query_async(self, name: str, data: Any = None, timeout: float | None = None, *,
-                    parent: int = 0) -> Pending:
-        """Send query ``name`` without blocking; the returned Pending gives the reply."""
+                    parent: int = 0, arrays: Arrays = "list") -> Pending:
+        """Send query ``name`` without blocking; the returned Pending gives the reply
+        (``arrays``: as for :meth:`query`)."""
         info, s, body, att, t = self._send(name, data, timeout, parent, "query")
         p = Pending()
 
@@ -548,7 +562,7 @@ class Module(TaskAPI):
             if r.ok is not None:
                 try:
                     raw = r.ok.payload.to_bytes()
-                    p._set(info.rfmt.decode(raw) if info.rfmt is not None else None)
+                    p._set(info.rfmt.decode(raw, arrays) if info.rfmt is not None else None)
                 except DataError as e:
                     p._set(error=e)
             else:
@@ -618,7 +632,7 @@ class Module(TaskAPI):
         try:
             pl = q.payload
             raw = pl.to_bytes() if pl is not None else b""
-            data = handler.fmt.decode(raw) if handler.fmt is not None else None
+            data = handler.fmt.decode(raw, handler.arrays) if handler.fmt is not None else None
             if h.parent:
                 set_current_node(h.parent)  # messages sent from the handler belong to this node
             if handler.wants_ctx or h.cls in _TASK_CODES:
