@@ -76,3 +76,6 @@ def add_parser(sub: Any) -> None:
     from . import bench_lifecycle
 
     bench_lifecycle.add_bench(b)
+    from . import bench_formats
+
+    bench_formats.add_bench(b)

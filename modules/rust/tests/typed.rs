@@ -152,3 +152,67 @@ fn validate_accepts_what_the_wire_does_and_builds_nothing() {
     zero = [0u32.to_le_bytes(), u32::MAX.to_le_bytes()].concat();
     e.validate(&zero).unwrap();
 }
+
+/// `tca bench formats --rust` (tools/bench_formats.py) runs this with `cargo test --release
+/// --test typed -- --ignored --exact rust_bench`; it prints one `TCA_BENCH {json}` line of
+/// per-operation medians in microseconds.
+#[test]
+#[ignore]
+fn rust_bench() {
+    let var = |k: &str, d: usize| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let (n, nj, ni, reps) = (var("TCA_BENCH_N", 100_000), var("TCA_BENCH_NJ", 100), var("TCA_BENCH_NI", 160), var("TCA_BENCH_REPS", 200));
+    fn median(reps: usize, mut f: impl FnMut()) -> f64 {
+        let mut t: Vec<f64> = (0..reps)
+            .map(|_| {
+                let s = Instant::now();
+                f();
+                s.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        t.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        (t[t.len() / 2] * 100.0).round() / 100.0
+    }
+    let mut out = serde_json::Map::new();
+    // floats
+    let f = compile("{n: int, a: <float:n>}").unwrap();
+    let a: Vec<f32> = (0..n).map(|k| (k as f32).sin()).collect();
+    let typed = Typed::Struct(vec![(None, Typed::Value(json!(n))), (None, NumArray::new(vec![n], a.clone()).into())]);
+    let plain = json!({"n": n, "a": a.iter().map(|x| *x as f64).collect::<Vec<_>>()});
+    let data = f.encode_typed(&typed).unwrap();
+    let mut r = serde_json::Map::new();
+    r.insert("typed_encode_us".into(), json!(median(reps, || drop(f.encode_typed(&typed).unwrap()))));
+    r.insert("typed_decode_us".into(), json!(median(reps, || drop(f.decode_typed(&data).unwrap()))));
+    r.insert("validate_us".into(), json!(median(reps, || f.validate(&data).unwrap())));
+    r.insert("check_us".into(), json!(median(reps, || f.check(&data).unwrap())));
+    let few = (reps / 10).max(5);
+    r.insert("json_encode_us".into(), json!(median(few, || drop(f.encode(&plain).unwrap()))));
+    r.insert("json_decode_us".into(), json!(median(few, || drop(f.decode(&data).unwrap()))));
+    out.insert("floats".into(), serde_json::Value::Object(r));
+    // the map window
+    let w = compile(
+        "{version: int, x0: double, y0: double, res: double, ny: int, nx: int, j0: int, i0: int, nj: int, ni: int, \
+         h: <float:nj,ni>, v: <float:nj,ni>, m: <float:nj,ni>}",
+    )
+    .unwrap();
+    let layer = |s: f32| -> Vec<f32> { (0..nj * ni).map(|k| if k % ni < ni / 3 { f32::NAN } else { k as f32 * s }).collect() };
+    let mut fields: Vec<(Option<String>, Typed)> = [
+        ("version", json!(7)), ("x0", json!(-1.0)), ("y0", json!(-4.0)), ("res", json!(0.05)), ("ny", json!(nj + 40)),
+        ("nx", json!(ni + 200)), ("j0", json!(20)), ("i0", json!(100)), ("nj", json!(nj)), ("ni", json!(ni)),
+    ]
+    .into_iter()
+    .map(|(k, v)| (Some(k.to_string()), Typed::Value(v)))
+    .collect();
+    for (k, s) in [("h", 0.5), ("v", 0.25), ("m", 0.75)] {
+        fields.push((Some(k.into()), NumArray::new(vec![nj, ni], layer(s)).into()));
+    }
+    let typed = Typed::Struct(fields);
+    let data = w.encode_typed(&typed).unwrap();
+    let mut r = serde_json::Map::new();
+    r.insert("typed_encode_us".into(), json!(median(reps, || drop(w.encode_typed(&typed).unwrap()))));
+    r.insert("typed_decode_us".into(), json!(median(reps, || drop(w.decode_typed(&data).unwrap()))));
+    r.insert("validate_us".into(), json!(median(reps, || w.validate(&data).unwrap())));
+    r.insert("check_us".into(), json!("NaN cells: not JSON, check and decode refuse them"));
+    out.insert("window".into(), serde_json::Value::Object(r));
+    out.insert("reps".into(), json!(reps));
+    println!("TCA_BENCH {}", serde_json::Value::Object(out));
+}
