@@ -21,8 +21,8 @@ from modules.sdk import Module
 from tools import procs
 
 REPO = procs.REPO
-# the tap's native path is built by another change; the Python session has it (PROTOCOL.md §16)
-CENTRAL_ENV = {"TCA_NATIVE": os.environ.get("TCA_SHELL_TEST_NATIVE", "0")}
+# central's session as `tca central` picks it (native when built; TCA_NATIVE=0 for zenoh-python)
+CENTRAL_ENV: dict[str, str] = {}
 
 
 class System:
@@ -361,22 +361,47 @@ def test_record_read_back_and_replay(system: System, tmp_path: Path) -> None:
 def test_record_ctrl_c_leaves_a_readable_file(system: System, tmp_path: Path) -> None:
     path = tmp_path / "cut.mcap"
     p = spawn("record", str(path), "--json", system=system)
+    progress: list[str] = []  # without a terminal: a line at the first message, then every 10 s
+    reader = threading.Thread(target=lambda: progress.extend(iter(p.stderr.readline, "")), daemon=True)  # type: ignore[union-attr]
     try:
         wait_tapping(system, p)
+        reader.start()
         with Module(f"noter-{os.getpid()}", connect=system.address) as m:
-            for i in range(10):
-                m.inform("shell.note", f"cut{i}")
-            procs.wait_for(lambda: "cut9" in system.received("shell.note"), 10, "the informs")
+            def recording() -> bool:
+                m.inform("shell.note", "cut")
+                return any(line.startswith("recorded ") for line in list(progress))
+            procs.wait_for(recording, 15, "tca record to record a message", interval=0.1)
         p.send_signal(signal.SIGINT)
-        code, out, err = finish(p)
+        code = p.wait(timeout=30)
+        reader.join(timeout=10)
+        out = p.stdout.read()  # type: ignore[union-attr]
     finally:
         procs.stop(p)
-    assert code == 0 and "Traceback" not in err, err
+    err = "".join(progress)
+    assert code == 0 and "Traceback" not in err, (code, out, err)
     report = json.loads(out)
     assert report["stopped"] == "interrupted" and report["messages"] >= 1
     _, msgs, meta = _read_mcap(path)
     assert len([1 for _, c, _ in msgs if c.metadata["role"] == "request"]) == report["messages"]
     assert "tca.recording" in meta
+
+
+def test_ctrl_c_at_once_is_clean(system: System, tmp_path: Path) -> None:
+    """Ctrl-C while a command still connects or opens its tap: exit 0, no traceback, and a
+    recording that was begun is a finished file."""
+    for args in (("echo", "**"), ("record", str(tmp_path / "early.mcap"))):
+        p = spawn(*args, system=system)
+        try:
+            procs.wait_for(lambda: p.poll() is not None or any(
+                m["name"] == f"tca-cli-{p.pid}" for m in system.module._ctl("modules", {})["modules"]), 20,
+                "the command to connect")
+            p.send_signal(signal.SIGINT)
+            code, out, err = finish(p)
+        finally:
+            procs.stop(p)
+        assert code == 0 and "Traceback" not in err, (args, code, out, err)
+    if (tmp_path / "early.mcap").exists():
+        _read_mcap(tmp_path / "early.mcap")
 
 
 def test_replay_errors(system: System, tmp_path: Path) -> None:

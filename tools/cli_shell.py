@@ -14,7 +14,6 @@ import re
 import signal
 import sys
 import time
-from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 from modules.errors import DataError, FormatError, MessageError, NotConnected, TcaError, UnknownMessage
@@ -189,21 +188,65 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
         return fail(EXIT_FAIL, "os_error", f"{e}")
 
 
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM ends a stream like Ctrl-C does (a recording is then finished, not cut)."""
-    def on_term(*_: object) -> None:
-        raise KeyboardInterrupt
+class StopFlag:
+    """Ctrl-C (SIGINT) and SIGTERM set a flag instead of raising KeyboardInterrupt, so that a
+    stream stops between two records (never inside zenoh or in the middle of writing a file)
+    and ends cleanly: `with StopFlag() as stop: ... if stop: break`. Only the main thread can
+    install it; elsewhere it is a flag nobody sets."""
 
-    try:
-        old = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    def __init__(self) -> None:
+        import threading
+
+        self.event = threading.Event()
+        self._old: dict[int, Any] = {}
+
+    def __bool__(self) -> bool:
+        return self.event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        """Sleep up to ``seconds``; True if stopped meanwhile."""
+        return self.event.wait(max(0.0, seconds))
+
+    def _set(self, *_: object) -> None:
+        self.event.set()
+
+    def __enter__(self) -> "StopFlag":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._set)
+            except ValueError:  # not the main thread
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class Progress:
+    """The progress of a stream on stderr: rewritten in place on a terminal (every 0.5 s),
+    else a line at the first record and then every 10 s."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self._last = 0.0
+        self._first = True
+        self._dirty = False
+
+    def show(self, n: int, text: Callable[[], str]) -> None:
+        now = time.monotonic()
+        if self.tty:
+            if now - self._last >= 0.5:
+                self._last = now
+                print("\r" + text() + " ", end="", file=sys.stderr, flush=True)
+                self._dirty = True
+        elif n and (self._first or now - self._last >= 10.0):
+            self._first, self._last = False, now
+            print(text(), file=sys.stderr, flush=True)
+
+    def end(self) -> None:
+        if self._dirty:
+            print("", file=sys.stderr, flush=True)
 
 
 # -- tca call / tca broadcast ------------------------------------------------------------------
@@ -395,36 +438,29 @@ def cmd_echo(args: argparse.Namespace) -> int:
         _positive(args, "count", "duration")
         n = 0
         end = time.monotonic() + args.duration if args.duration else None
-        with client(args) as m:
+        with StopFlag() as stop, client(args) as m:
             tap = _open_tap(m, args.pattern, args.replies)
             try:
-                with _sigterm_as_interrupt():
-                    if sys.stderr.isatty() and not args.json:
-                        print(f"echoing {args.pattern!r} from {m.address} (Ctrl-C ends it)", file=sys.stderr,
-                              flush=True)
-                    for rec in _records(tap):
-                        if end is not None and time.monotonic() >= end:
-                            break
-                        if rec is None:
-                            continue
-                        doc = echo_doc(rec, args.replies)
-                        print(json.dumps(doc, default=str) if args.json else echo_line(doc, None if args.full else 400),
-                              flush=True)
-                        n += 1
-                        if args.count and n >= args.count:
-                            break
-            except KeyboardInterrupt:
-                pass
+                if sys.stderr.isatty() and not args.json:
+                    print(f"echoing {args.pattern!r} from {m.address} (Ctrl-C ends it)", file=sys.stderr, flush=True)
+                for rec in _records(tap):
+                    if stop or (end is not None and time.monotonic() >= end):
+                        break
+                    if rec is None:
+                        continue
+                    doc = echo_doc(rec, args.replies)
+                    print(json.dumps(doc, default=str) if args.json else echo_line(doc, None if args.full else 400),
+                          flush=True)
+                    n += 1
+                    if args.count and n >= args.count:
+                        break
             finally:
                 tap.close()
             if tap.dropped:
                 print(f"tca echo: {tap.dropped} records were dropped (read too slowly)", file=sys.stderr)
         return EXIT_OK
 
-    try:
-        return _run("echo", args, body)
-    except KeyboardInterrupt:  # Ctrl-C while connecting or closing
-        return EXIT_OK
+    return _run("echo", args, body)
 
 
 # -- tca record / tca replay ------------------------------------------------------------------------
@@ -438,64 +474,61 @@ def cmd_record(args: argparse.Namespace) -> int:
         _positive(args, "count", "duration")
         if not args.file.endswith(".mcap"):
             raise Usage(f"FILE should end in .mcap, got {args.file!r}")
-        end = time.monotonic() + args.duration if args.duration else None
-        tty = sys.stderr.isatty()
         replies = not args.no_replies
-        with client(args) as m:
+        progress = Progress()
+        with StopFlag() as stop, client(args) as m:
             tap = _open_tap(m, args.msg, replies)
             try:
                 out = Recorder(args.file, source=m.address)
             except OSError as e:
                 tap.close()
                 raise Failed(f"cannot write {args.file}: {e}") from None
-            out.formats.update(_named_formats(m))
-            seen_bcast: OrderedDict[tuple[str, int], None] = OrderedDict()  # a broadcast: one record per handler
-            t0, last = time.monotonic(), 0.0
+            t0 = time.monotonic()
+            end = t0 + args.duration if args.duration else None
             stopped = "the duration passed"
+            seen_bcast: OrderedDict[tuple[str, int], None] = OrderedDict()  # a broadcast: a record per handler
             try:
-                with _sigterm_as_interrupt():
-                    if tty:
-                        print(f"recording {args.msg!r} from {m.address} to {args.file} (Ctrl-C ends it)",
-                              file=sys.stderr, flush=True)
-                    for rec in _records(tap):
-                        now = time.monotonic()
-                        if end is not None and now >= end:
-                            break
-                        if rec is not None:
-                            if rec.cls == "broadcast":
-                                k = (rec.sender, rec.id)
-                                if k in seen_bcast:
-                                    continue
-                                seen_bcast[k] = None
-                                if len(seen_bcast) > 10000:
-                                    seen_bcast.popitem(last=False)
-                            if rec.name not in out.names:
-                                out.formats.update(_named_formats(m))
-                            lat = rec.latency_ms
-                            out.add(ts=rec.ts, cls=rec.cls, name=rec.name, sender=rec.sender, handler=rec.handler,
-                                    data=bytes(rec.data), format=rec.format,
-                                    reply=rec.reply if replies and rec.cls == "query" else None,
-                                    reply_format=rec.reply_format,
-                                    reply_ts=rec.ts + lat / 1000.0 if lat is not None else None)
-                        if tty and now - last >= 0.5:
-                            last = now
-                            print(f"\rrecorded {out.count} messages ({len(out.names)} names), {now - t0:.1f} s ",
-                                  end="", file=sys.stderr, flush=True)
-                        if args.count and out.count >= args.count:
-                            stopped = "the count was reached"
-                            break
-            except KeyboardInterrupt:
-                stopped = "interrupted"
+                out.formats.update(_named_formats(m))
+                if progress.tty:
+                    print(f"recording {args.msg!r} from {m.address} to {args.file} (Ctrl-C ends it)",
+                          file=sys.stderr, flush=True)
+                for rec in _records(tap):
+                    now = time.monotonic()
+                    if stop:
+                        stopped = "interrupted"
+                        break
+                    if end is not None and now >= end:
+                        break
+                    if rec is not None:
+                        if rec.cls == "broadcast":
+                            k = (rec.sender, rec.id)
+                            if k in seen_bcast:
+                                continue
+                            seen_bcast[k] = None
+                            if len(seen_bcast) > 10000:
+                                seen_bcast.popitem(last=False)
+                        if rec.name not in out.names:
+                            out.formats.update(_named_formats(m))
+                        lat = rec.latency_ms
+                        out.add(ts=rec.ts, cls=rec.cls, name=rec.name, sender=rec.sender, handler=rec.handler,
+                                data=bytes(rec.data), format=rec.format,
+                                reply=rec.reply if replies and rec.cls == "query" else None,
+                                reply_format=rec.reply_format,
+                                reply_ts=rec.ts + lat / 1000.0 if lat is not None else None)
+                    progress.show(out.count, lambda: f"recorded {out.count} messages ({len(out.names)} names) "
+                                                     f"in {time.monotonic() - t0:.1f} s")
+                    if args.count and out.count >= args.count:
+                        stopped = "the count was reached"
+                        break
             finally:
                 tap.close()
                 out.formats.update(_named_formats(m))
                 out.finish()
+                progress.end()
             secs = time.monotonic() - t0
             dropped = tap.dropped
         doc = {"file": args.file, "messages": out.count, "replies": out.replies, "names": sorted(out.names),
                "seconds": round(secs, 3), "stopped": stopped, "dropped": dropped}
-        if tty:
-            print("", file=sys.stderr)
         if args.json:
             print(json.dumps(doc))
         else:
@@ -503,14 +536,12 @@ def cmd_record(args: argparse.Namespace) -> int:
                   f"to {args.file} ({stopped})" + (f"; {dropped} dropped (read too slowly)" if dropped else ""))
         return EXIT_OK
 
-    try:
-        return _run("record", args, body)
-    except KeyboardInterrupt:
-        return EXIT_OK
+    return _run("record", args, body)
 
 
 #: classes `tca replay` sends; goals and commands are not replayed (see cmd_replay's help).
 REPLAYED = ("query", "inform", "broadcast")
+IN_FLIGHT = 256  # messages `tca replay` has sent and central has not answered yet, at most
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -545,67 +576,68 @@ def cmd_replay(args: argparse.Namespace) -> int:
             skipped[why] = skipped.get(why, 0) + 1
 
         t_start = time.monotonic()
-        with client(args) as m:
+        with StopFlag() as stop, client(args) as m:
             infos: dict[str, Any] = {}
             s = m.session
             timeout = args.timeout
             ts0 = items[0].ts if items else 0.0
             wall0 = time.monotonic()
-            try:
-                with _sigterm_as_interrupt():
-                    for r in items:
-                        if r.cls not in REPLAYED:
-                            skip(f"{r.cls or 'unknown class'} not replayed")
-                            continue
-                        info = infos.get(r.name)
-                        if info is None:
-                            try:
-                                desc = m._ctl("describe", {"name": r.name})
-                                info = infos[r.name] = (desc, m._msginfo(r.name))
-                            except UnknownMessage:
-                                info = infos[r.name] = (None, None)
-                                print(f"tca replay: message {r.name!r} is unknown to this central; its records "
-                                      "are skipped", file=sys.stderr)
-                        desc, mi = info
-                        if desc is None:
-                            skip("unknown message")
-                            continue
-                        if desc["class"] != r.cls:
-                            skip(f"class changed ({r.cls} recorded, {desc['class']} now)")
-                            continue
-                        if (desc.get("format") or "") != (r.format or ""):
-                            skip("format changed")
-                            continue
-                        if args.rate > 0:
-                            delay = wall0 + (r.ts - ts0) / args.rate - time.monotonic()
-                            if delay > 0:
-                                time.sleep(delay)
-                        att = pack_fixed(mi.code, next(m._ids), 0, int(timeout * 1000)) + mi.tail
-                        cls = r.cls
+            for i, r in enumerate(items):
+                if stop:
+                    skipped["interrupted (not sent)"] = len(items) - i
+                    break
+                if r.cls not in REPLAYED:
+                    skip(f"{r.cls or 'unknown class'} not replayed")
+                    continue
+                info = infos.get(r.name)
+                if info is None:
+                    try:
+                        desc = m._ctl("describe", {"name": r.name})
+                        info = infos[r.name] = (desc, m._msginfo(r.name))
+                    except UnknownMessage:
+                        info = infos[r.name] = (None, None)
+                        print(f"tca replay: message {r.name!r} is unknown to this central; its records "
+                              "are skipped", file=sys.stderr)
+                desc, mi = info
+                if desc is None:
+                    skip("unknown message")
+                    continue
+                if desc["class"] != r.cls:
+                    skip(f"class changed ({r.cls} recorded, {desc['class']} now)")
+                    continue
+                if (desc.get("format") or "") != (r.format or ""):
+                    skip("format changed")
+                    continue
+                if args.rate > 0:
+                    delay = wall0 + (r.ts - ts0) / args.rate - time.monotonic()
+                    if delay > 0 and stop.wait(delay):
+                        skipped["interrupted (not sent)"] = len(items) - i
+                        break
+                att = pack_fixed(mi.code, next(m._ids), 0, int(timeout * 1000)) + mi.tail
+                cls = r.cls
 
-                        def on_reply(reply: zenoh.Reply, cls: str = cls) -> None:
-                            with lock:
-                                if reply.ok is not None:
-                                    ok[cls] = ok.get(cls, 0) + 1
-                                else:
-                                    kind = str(parse_error_payload(reply.err.payload.to_bytes()).get("kind", "error"))
-                                    errors[kind] = errors.get(kind, 0) + 1
+                def on_reply(reply: zenoh.Reply, cls: str = cls) -> None:
+                    with lock:
+                        if reply.ok is not None:
+                            ok[cls] = ok.get(cls, 0) + 1
+                        else:
+                            kind = str(parse_error_payload(reply.err.payload.to_bytes()).get("kind", "error"))
+                            errors[kind] = errors.get(kind, 0) + 1
 
-                        def on_end() -> None:
-                            with lock:
-                                outstanding[0] -= 1
-                                done.notify_all()
+                def on_end() -> None:
+                    with lock:
+                        outstanding[0] -= 1
+                        done.notify_all()
 
-                        with lock:
-                            outstanding[0] += 1
-                            sent[cls] = sent.get(cls, 0) + 1
-                        s.get(mi.key, zenoh.handlers.Callback(on_reply, on_end, indirect=False), payload=r.data,
-                              attachment=att, timeout=timeout + 1.0, consolidation=zenoh.ConsolidationMode.NONE)
-            except KeyboardInterrupt:
-                skip("interrupted")
+                with lock:  # at most IN_FLIGHT unanswered (central's queues have limits)
+                    while outstanding[0] >= IN_FLIGHT and not stop:
+                        done.wait(0.2)
+                    outstanding[0] += 1
+                    sent[cls] = sent.get(cls, 0) + 1
+                s.get(mi.key, zenoh.handlers.Callback(on_reply, on_end, indirect=False), payload=r.data,
+                      attachment=att, timeout=timeout + 1.0, consolidation=zenoh.ConsolidationMode.NONE)
             with lock:
                 done.wait_for(lambda: outstanding[0] <= 0, timeout=timeout + 2.0)
-                lost = outstanding[0]
         answered = sum(ok.values()) + sum(errors.values())
         unanswered = sum(sent.values()) - answered
         if unanswered > 0:
@@ -613,7 +645,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         secs = time.monotonic() - t_start
         doc = {"file": args.file, "records": len(items), "sent": sent, "ok": ok, "errors": errors,
                "skipped": skipped, "seconds": round(secs, 3), "rate": args.rate}
-        del lost
         if args.json:
             print(json.dumps(doc))
         else:
@@ -628,10 +659,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(line)
         return EXIT_FAIL if errors else EXIT_OK
 
-    try:
-        return _run("replay", args, body)
-    except KeyboardInterrupt:
-        return EXIT_OK
+    return _run("replay", args, body)
 
 
 # -- parsers -------------------------------------------------------------------------------------------
