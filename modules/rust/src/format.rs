@@ -2189,6 +2189,8 @@ pub trait LeNum: Copy {
     fn from_le(b: &[u8]) -> Self;
     /// Append its little-endian bytes.
     fn put_le(self, out: &mut Vec<u8>);
+    /// Write its little-endian bytes to `dst` (`SIZE` bytes long).
+    fn write_to(self, dst: &mut [u8]);
 }
 
 macro_rules! le_num {
@@ -2204,6 +2206,10 @@ macro_rules! le_num {
             fn put_le(self, out: &mut Vec<u8>) {
                 out.extend_from_slice(&self.to_le_bytes());
             }
+            #[inline]
+            fn write_to(self, dst: &mut [u8]) {
+                dst.copy_from_slice(&self.to_le_bytes());
+            }
         }
     )*};
 }
@@ -2212,9 +2218,10 @@ le_num!(i8 => Byte, u8 => UByte, i16 => Short, u16 => UShort, i32 => Int, u32 =>
 
 /// Append the wire bytes of `xs` (an array of `T::PRIM`, row-major) to `out`.
 pub fn write_le<T: LeNum>(xs: &[T], out: &mut Vec<u8>) {
-    out.reserve(xs.len() * T::SIZE);
-    for &x in xs {
-        x.put_le(out);
+    let start = out.len();
+    out.resize(start + xs.len() * T::SIZE, 0);
+    for (dst, &x) in out[start..].chunks_exact_mut(T::SIZE).zip(xs) {
+        x.write_to(dst);
     }
 }
 
