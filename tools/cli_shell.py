@@ -413,14 +413,20 @@ def _clock(ts: float) -> str:
 def echo_line(doc: dict[str, Any], limit: int | None = 400) -> str:
     """A tap record (as :func:`echo_doc`) as one human line."""
     lat = f"{doc['latency_ms']:.2f} ms" if isinstance(doc.get("latency_ms"), (int, float)) else "-"
-    data = show(doc["value"], limit) if "value" in doc else (f"0x{doc['data']}" if doc.get("data") else "-")
+    if not doc.get("format") and not doc.get("data"):
+        data = "-"  # a message without data
+    else:
+        data = show(doc["value"], limit) if "value" in doc else f"0x{doc['data']}"
     outcome = f"  {doc['outcome']}  {lat}" if doc.get("outcome") else ""
     line = (f"{_clock(float(doc['ts'] or 0))}  {str(doc['class']):<9} {doc['name']}  {doc['sender']} -> "
             f"{doc['handler'] or '-'}{outcome}  {data}")
     if doc.get("error") and doc.get("outcome") != "ok":
         line += f"  ({doc['error']})"
     if "reply" in doc:
-        line += "  => " + (show(doc["reply_value"], limit) if "reply_value" in doc else f"0x{doc['reply']}")
+        if not doc.get("reply_format") and not doc["reply"]:
+            line += "  => -"
+        else:
+            line += "  => " + (show(doc["reply_value"], limit) if "reply_value" in doc else f"0x{doc['reply']}")
     return line
 
 
