@@ -350,3 +350,35 @@ def test_a_tap_is_made_again_after_central_restarts(tmp_path: Path) -> None:
             del first
     finally:
         c.stop()
+
+
+def test_a_stalled_subscriber_never_holds_routing_up(central: Central) -> None:
+    """The tapper's subscriber blocks in its callback; central's records to it are dropped
+    (congestion control drop) while routing goes on at full speed."""
+    import time
+
+    srv = central.module("bigsrv")
+
+    @srv.handler("big.echo", cls="query", format="string", reply_format="int")
+    def echo(v: str) -> int:
+        return len(v)
+
+    srv.connect()
+    procs.wait_for(lambda: procs.central_has(central.address, "big.echo"), 20, "bigsrv to register")
+    cli = central.module("bigcli").connect()
+    watcher = central.module("tapwatch").connect()
+    release = threading.Event()
+    out = watcher._ctl("tap", {"pattern": "big.*", "replies": True})
+    got: list[int] = []
+    sub = watcher.session.declare_subscriber(out["key"], lambda sample: (got.append(1), release.wait(60)))
+    blob = "x" * 200_000
+    try:
+        t = time.monotonic()
+        for i in range(300):  # 60 MB through the tap, none of it read
+            assert cli.query("big.echo", blob) == len(blob)
+        took = time.monotonic() - t
+        assert took < 60, f"300 queries took {took:.1f} s with a stalled tap subscriber"
+        assert got, "no record reached the subscriber: the test stalled nothing"
+    finally:
+        release.set()
+        sub.undeclare()
