@@ -534,7 +534,8 @@ class Central:
                 else:  # a kind a handler may not send (§7): handler_failed, its text kept
                     why = "" if kind == "error" else (f" (it answered kind {kind!r}, which a handler may not "
                                                       "send: PROTOCOL.md §7)")
-                    kind, text = "handler_failed", f"message {job.mdef.name!r}: handler {job.module!r} failed: {said}{why}"
+                    kind = "handler_failed"
+                    text = f"message {job.mdef.name!r}: handler {job.module!r} failed: {said}{why}"
                 self._finish(job, kind, text, data=err.get("data"))
 
         def on_done(job: Job = job) -> None:
