@@ -43,6 +43,7 @@ from modules.sdk import Module
 from tools import procs
 
 from .audit import beats_of, priority_violations
+from .modules.wire import decode_records
 
 __all__ = ["run_on_tca", "write_outputs", "trace_records", "draw_paths", "beats_of", "priority_violations", "GROUPS",
            "STALL", "MAX_SIM"]
@@ -215,13 +216,13 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
         time.sleep(0.25)
         recs: list[dict[str, Any]] = []
         try:  # a query that times out on a loaded machine is asked again: only progress ends a run
-            recs = json.loads(m.query("hero.sim.records", json.dumps({"since": seen})))
+            recs = decode_records(m.query("hero.sim.records", {"since": seen}))
             seen += len(recs)
             for r in recs:
                 if r.get("beat"):
                     _say(progress, f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}")
-            status = json.loads(m.query("hero.task.status", "{}"))
-            pending = json.loads(m.query("hero.sim.pending", "{}"))
+            status = m.query("hero.task.status")
+            pending = m.query("hero.sim.pending")
             if status["complete"] and pending["pending"] == 0:
                 return True, "complete"
         except Timeout:
@@ -271,8 +272,8 @@ def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     chosen: list[int] = []
     try:
         m.inform("hero.task.stop")
-        procs.wait_for(lambda: json.loads(m.query("hero.task.status", "{}"))["stopped"], 10, "the task to stop")
-        chosen = [c for c in json.loads(m.query("hero.task.status", "{}")).get("chosen", []) if c]
+        procs.wait_for(lambda: m.query("hero.task.status")["stopped"], 10, "the task to stop")
+        chosen = [c for c in m.query("hero.task.status")["chosen"] if c]
     except Exception as e:  # a hung task module: the outputs are still written
         print(f"hero: the task module did not stop cleanly: {e}", flush=True)
     _kill_live(m)

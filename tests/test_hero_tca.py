@@ -252,5 +252,5 @@ def test_the_sonar_check_is_not_made_from_afar() -> None:
     asked: list[str] = []
     part = SimpleNamespace(state=lambda: {"pose": [0.6, 4.5, 0.0]}, ask=lambda name, data=None: asked.append(name))
     with pytest.raises(TaskFailed) as e:
-        Manipulation.verify(part, json.dumps({"cup": 2, "x": 5.0, "y": 1.2}))
+        Manipulation.verify(part, {"cup": 2, "x": 5.0, "y": 1.2})
     assert e.value.data == {"reach": True} and asked == []

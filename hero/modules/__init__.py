@@ -35,7 +35,8 @@ The files, one tca module each, and what they share:
   ``battery.py`` — ``hero.battery``;
 * ``task.py`` — ``hero.task``, built on ``agenda.py`` (its roots and their scheduling);
 * ``part.py`` — the base of the robot's modules (:class:`Part`, :class:`Tracer`);
-  ``wire.py`` — the messages' JSON text and the image and grid encodings;
+  ``wire.py`` — every message's format (named fields, arrays, enums; the camera image and
+  the occupancy grid as typed arrays) and the encoders and decoders beside them;
 * ``host.py`` — which module each process name is, and ``main`` (``__main__.py`` runs it).
 
 Every name this package had as a single file is still importable from ``hero.modules``.
@@ -61,7 +62,7 @@ from .part import RESERVE, STALE, Part, Tracer, in_lab, log  # noqa: F401
 from .sim import DT, IDLE_PACE, IDLE_STEP, REFLEX  # noqa: F401
 from .task import STAND_OFF  # noqa: F401
 from .vision import BIN_ZONE  # noqa: F401
-from .wire import S, decode_image, dumps  # noqa: F401
+from .wire import FORMATS, decode_image, dumps  # noqa: F401
 
 __all__ = ["Sim", "Vision", "Navigation", "Door", "Manipulation", "PrinterModule", "BatteryModule", "Task",
            "MODULES", "main"]

@@ -18,7 +18,7 @@ from typing import Any, Callable
 from modules.errors import TaskFailed, TcaError
 
 from .part import RESERVE, Part, log
-from .wire import dumps
+from . import wire as w
 
 __all__ = ["Root", "Agenda", "procs_wait", "DOOR_CLOSED", "GRIPPER_BUSY"]
 
@@ -120,24 +120,24 @@ class Agenda(Part):
         """Tell the sim an event that holds its clock has been dealt with (see hero.modules.sim)."""
         ack: dict[str, Any] | None = None
         if kind == "printer":
-            ack = {"kind": "printer"}
+            ack = {"kind": "printer", "value": None}
         elif kind == "battery":
-            ack = {"kind": "battery"}
+            ack = {"kind": "battery", "value": None}
         elif kind == "door":
             try:
                 ack = {"kind": "door", "value": self.ask("hero.door.check")["state"]}
             except TcaError:
-                ack = {"kind": "door"}
+                ack = {"kind": "door", "value": None}
         if ack is not None:
             try:
-                self.m.inform("hero.sim.ack", dumps(ack))
+                self.m.inform("hero.sim.ack", ack)
             except TcaError as e:
                 log.warning("could not acknowledge %s: %s", kind, e)
 
     def _make(self, kind: str, msg: str, data: dict[str, Any], cup: int | None = None) -> Root:
         label = f"{kind}{cup if cup is not None else next(self.labels)}"
         with self.lock:
-            rid = self.m.expand_goal(msg, dumps({**data, "root": label}), label=label, parent=0)
+            rid = self.m.expand_goal(msg, {**data, "root": label}, label=label, parent=0)
             r = self.roots[rid] = Root(rid, kind, label, cup)
         threading.Thread(target=self._wait_root, args=(rid,), daemon=True).start()
         return r
@@ -207,7 +207,7 @@ class Agenda(Part):
     def _printer_request(self, d: dict[str, Any]) -> None:
         self.printer_job = d
         self.m.bb.set("hero.printout.where", "tray")
-        r = self._make("printer", "hero.deliver_printout", {"job": d.get("job")})
+        r = self._make("printer", "hero.deliver_printout", {"job": d["job"]})
         self.trace("goal", f"printer request {d.get('job')!r}: goal {r.label} formed",
                    "a delivery to the workstation ranks above collecting cups", beat="printer_request")
 
@@ -232,7 +232,9 @@ class Agenda(Part):
 
     def _tour_length(self, pts: list[Any]) -> float:
         """Navigation's estimate of the tour through ``pts`` (m; 0 for a single point)."""
-        return self.ask("hero.nav.estimate", {"points": pts})["length"] if len(pts) > 1 else 0.0
+        if len(pts) < 2:
+            return 0.0
+        return self.ask("hero.nav.estimate", {"n": len(pts), "points": [w.xy(p) for p in pts]})["length"]
 
     def _reprioritize(self, why: str) -> None:
         """The door closed (or the charge fell short): set the printout down if held, and
@@ -251,7 +253,8 @@ class Agenda(Part):
             dl = self._tour_length(dock_pts)
             until = self.ask("hero.battery.required", {"length": dl, "arm_uses": arms})["fraction"]
             until = max(until, st["battery"] + 0.05)
-            self._make("recharge", "hero.recharge", {"until": round(until, 3), "reason": why})
+            self._make("recharge", "hero.recharge", {"until": round(until, 3), "hold": False, "max_s": 3600.0,
+                                                     "reason": why})
             steps.append(f"recharge to {until:.0%}")
         blocked = any(r.blocked for r in self.roots.values() if not r.final)
         steps.append("then the printer goal" + (" once the door opens" if blocked else "") + ", and the cups")
@@ -343,11 +346,12 @@ class Agenda(Part):
             return self.started and not any(not r.final and r.kind != "idle" for r in self.roots.values())
 
     def status(self) -> dict[str, Any]:
+        """The ``hero.task.status`` reply (:data:`hero.modules.wire.TASK_STATUS_REPLY`)."""
         with self.lock:
-            return {"started": self.started, "stopped": self.stopped, "complete": self._complete(),
-                    "roots": {r.label: {"id": r.id, "kind": r.kind, "final": r.final, "blocked": r.blocked}
-                              for r in self.roots.values()},
-                    "printer_requested": self.printer_job is not None, "chosen": self.chosen}
+            roots = [{"label": r.label, "id": r.id, "kind": r.kind, "final": r.final, "blocked": r.blocked}
+                     for r in self.roots.values()]
+            return w.task_status(self.started, self.stopped, self._complete(), roots,
+                                 self.printer_job is not None, self.chosen)
 
     def _stop(self) -> None:
         with self.lock:

@@ -4,13 +4,12 @@ tour requires, and the goal ``hero.recharge``. The battery model is :mod:`hero.b
 from __future__ import annotations
 
 import itertools
-import json
 from typing import Any
 
 from modules.errors import TaskFailed, TcaError
 
 from .part import RESERVE, Part
-from .wire import S, dumps
+from . import wire as w
 
 __all__ = ["BatteryModule", "LOW"]
 
@@ -30,11 +29,12 @@ class BatteryModule(Part):
         self.n = itertools.count()
         m = self.m
         m.handler("hero.battery.low", cls="inform")(self.low)
-        m.handler("hero.battery.suffices", format=S, reply_format=S)(
-            lambda text: dumps(self.suffices(**json.loads(text))))
-        m.handler("hero.battery.required", format=S, reply_format=S)(self.required)
-        m.handler("hero.recharge", cls="goal", format=S)(self.recharge)
-        m.handler("hero.battery.docked", cls="command", format=S)(self.docked)
+        m.handler("hero.battery.suffices", format=w.BATTERY_SUFFICES, reply_format=w.BATTERY_SUFFICES_REPLY)(
+            lambda d: w.energy(self.suffices(d["length"], d["arm_uses"])))
+        m.handler("hero.battery.required", format=w.BATTERY_REQUIRED, reply_format=w.BATTERY_REQUIRED_REPLY)(
+            self.required)
+        m.handler("hero.recharge", cls="goal", format=w.RECHARGE)(self.recharge)
+        m.handler("hero.battery.docked", cls="command", format=w.BATTERY_DOCKED)(self.docked)
 
     def start(self) -> None:
         self.m.expr_monitor(f"hero.battery < {LOW}", ("inform", "hero.battery.low"), max_fires=None, parent=0,
@@ -76,33 +76,28 @@ class BatteryModule(Part):
             self.trace("battery", f"battery low ({r['charge']:.0%}): the charge suffices, continue",
                        f"hero.plan.energy = {r['need']:.3f} for the {length:.1f} m left is accepted under "
                        f"hero.plan.energy + {RESERVE} <= hero.battery", beat="battery_low_continue", t=t, **r)
-            self.m.inform("hero.sim.ack", dumps({"kind": "battery"}))  # the clock may go on
+            self.m.inform("hero.sim.ack", {"kind": "battery", "value": None})  # the clock may go on
         else:
             self.trace("battery", f"battery low ({r['charge']:.0%}): the charge does not suffice",
                        f"the blackboard refused hero.plan.energy = {r['need']:.3f}: {r['conflict']}",
                        beat="battery_low_recharge", t=t, **r)
-            self.m.inform("hero.task.battery", dumps(r))  # the task acknowledges once it re-prioritized
+            self.m.inform("hero.task.battery", w.energy(r))  # the task acknowledges once it re-prioritized
 
-    def required(self, text: str) -> str:
-        d = json.loads(text)
-        return dumps({"fraction": min(1.0, self.need(d["length"], d.get("arm_uses", 2)) + RESERVE + 0.05)})
+    def required(self, d: dict[str, Any]) -> dict[str, Any]:
+        return {"fraction": float(min(1.0, self.need(d["length"], d["arm_uses"]) + RESERVE + 0.05))}
 
-    def recharge(self, text: str) -> None:
+    def recharge(self, d: dict[str, Any]) -> None:
         """Go to the charger, dock, charge until ``until``."""
         from ..world import PLACES
 
-        d = json.loads(text)
-        k = f"{d.get('root', 'dock')}x{next(self.n)}_dock"
-        self.m.expand_goal("hero.face", dumps({"to": list(PLACES["dock"]), "root": d.get("root")}))
-        self.m.expand_goal("hero.goto", dumps({"key": k, "root": d.get("root", ""), "to": list(PLACES["dock"]),
-                                               "name": "dock"}), label=k, delay_planning=True)
-        self.m.execute_command("hero.dock", "{}")
-        self.m.execute_command("hero.battery.docked", dumps(d))
-        self.m.execute_command("hero.charge", dumps({"until": d["until"], "max_s": d.get("max_s", 3600.0),
-                                                     "hold": bool(d.get("hold"))}))
+        k = f"{d['root']}x{next(self.n)}_dock"
+        self.m.expand_goal("hero.face", {"to": w.xy(PLACES["dock"]), "root": d["root"]})
+        self.m.expand_goal("hero.goto", w.goto(k, d["root"], "dock", PLACES["dock"]), label=k, delay_planning=True)
+        self.m.execute_command("hero.dock")
+        self.m.execute_command("hero.battery.docked", d)
+        self.m.execute_command("hero.charge", {"until": d["until"], "max_s": d["max_s"], "hold": d["hold"]})
 
-    def docked(self, text: str) -> None:
-        d = json.loads(text)
+    def docked(self, d: dict[str, Any]) -> None:
         st = self.state()
         if not st["docked"]:
             raise TaskFailed("not on the dock", {"dock": True})

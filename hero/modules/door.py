@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from .part import Part
-from .wire import S, dumps
+from . import wire as w
 
 __all__ = ["Door", "DOOR_BOX"]
 
@@ -21,8 +21,8 @@ class Door(Part):
     def setup(self) -> None:
         self.known: str | None = None
         self.polled: str | None = None
-        self.m.handler("hero.door.check", format=S, reply_format=S)(lambda _: dumps(self.check()))
-        self.m.handler("hero.door.changed", reply_format="boolean")(self.changed)
+        self.m.handler("hero.door.check", format=w.DOOR_CHECK, reply_format=w.DOOR_CHECK_REPLY)(lambda _: self.check())
+        self.m.handler("hero.door.changed", reply_format=w.DOOR_CHANGED_REPLY)(self.changed)
 
     def check(self) -> dict[str, Any]:
         r = self.ask("hero.vision.region", {"box": list(DOOR_BOX)})
@@ -39,7 +39,7 @@ class Door(Part):
                 else:
                     self.trace("perception", "the lab door is open" if first else "the lab door is open again",
                                "the doorway shows floor in the overhead image", t=r["t"])
-        return {"state": state, "t": r["t"]}
+        return {"state": state, "t": float(r["t"])}
 
     def changed(self, _: Any = None) -> bool:
         state = self.check()["state"]

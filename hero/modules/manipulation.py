@@ -3,13 +3,14 @@
 checked after each move (``hero.manip.done``, which records the beats and the facts)."""
 from __future__ import annotations
 
-import json
 import math
+from typing import Any
 
 from modules.errors import TaskFailed, TcaError
 
 from .part import Part, in_lab
-from .wire import S, decode_grid, dumps
+from . import wire as w
+from .wire import decode_grid, grid_request
 
 __all__ = ["Manipulation", "MEASURE_RANGE"]
 
@@ -26,77 +27,75 @@ class Manipulation(Part):
     def setup(self) -> None:
         self.dropped = False
         m = self.m
-        m.handler("hero.verify", cls="command", format=S)(self.verify)
-        m.handler("hero.pick", cls="goal", format=S)(self.pick)
-        m.handler("hero.place", cls="goal", format=S)(self.place)
-        m.handler("hero.manip.done", cls="command", format=S)(self.done)
+        m.handler("hero.verify", cls="command", format=w.VERIFY)(self.verify)
+        m.handler("hero.pick", cls="goal", format=w.PICK)(self.pick)
+        m.handler("hero.place", cls="goal", format=w.PLACE)(self.place)
+        m.handler("hero.manip.done", cls="command", format=w.MANIP_DONE)(self.done)
 
-    def verify(self, text: str) -> None:
+    def verify(self, d: dict[str, Any]) -> None:
         """Measure the object's height and width with the head sonar; compare with the cup model."""
         from ..sonar import CUP_MODEL, matches_cup_model
 
-        d = json.loads(text)
         x, y, _ = self.state()["pose"]
         far = math.dist((x, y), (d["x"], d["y"]))
         if far > MEASURE_RANGE:  # the goal waited (suspended) and the robot left: not a measure of the cup
             raise TaskFailed(f"object {d['cup']} is {far:.2f} m away, beyond the head sonar's {MEASURE_RANGE} m: "
                              "the robot is not where the plan left it", {"reach": True})
         r = self.ask("hero.sim.measure", {"x": d["x"], "y": d["y"]})
-        h, w = r["height"], r["width"]
-        if not matches_cup_model(h, w):
-            self.trace("perception", f"object {d['cup']} is not a cup: {h:.3f} m high, {w:.3f} m wide",
+        h, wd = r["height"], r["width"]
+        if not matches_cup_model(h, wd):
+            self.trace("perception", f"object {d['cup']} is not a cup: {h:.3f} m high, {wd:.3f} m wide",
                        f"the cup model is {CUP_MODEL.height} x {CUP_MODEL.width} m", t=r["t"], cup=d["cup"])
             try:  # what the sonar rejects stays an obstacle for planning (before the next goal plans)
                 self.ask("hero.vision.reject", {"cup": d["cup"], "x": d["x"], "y": d["y"], "height": h,
-                                                "width": w, "t": r["t"]})
+                                                "width": wd, "t": r["t"]})
             except TcaError as e:
                 self.trace("perception", f"object {d['cup']} could not be kept as an obstacle: {e}", "")
-            raise TaskFailed(f"object {d['cup']} is not a cup ({h:.3f} x {w:.3f} m)", {"not_cup": True})
-        self.trace("perception", f"cup {d['cup']} verified: {h:.3f} m high, {w:.3f} m wide",
+            raise TaskFailed(f"object {d['cup']} is not a cup ({h:.3f} x {wd:.3f} m)", {"not_cup": True})
+        self.trace("perception", f"cup {d['cup']} verified: {h:.3f} m high, {wd:.3f} m wide",
                    "the head sonar's measure matches the cup model", beat="cup_verified_by_sonar", t=r["t"],
                    cup=d["cup"])
 
-    def pick(self, text: str) -> None:
+    def pick(self, d: dict[str, Any]) -> None:
         """Plan a grasp: the gripper closes on the object of the right kind at (x, y)."""
-        d = json.loads(text)
         kinds = ["paper"] if d["what"] == "printout" else ["cup", "distractor"]
-        self.m.execute_command("hero.arm.grasp", dumps({"x": d["x"], "y": d["y"], "kinds": kinds,
-                                                        "root": d.get("root")}))
-        self.m.execute_command("hero.manip.done", dumps({**d, "event": "picked"}))
+        self.m.execute_command("hero.arm.grasp", {"x": d["x"], "y": d["y"], "nkinds": len(kinds), "kinds": kinds,
+                                                  "root": d["root"]})
+        self.m.execute_command("hero.manip.done", {"event": "picked", "what": d["what"], "cup": d["cup"],
+                                                   "where": None, "root": d["root"]})
 
-    def place(self, text: str) -> None:
+    def place(self, d: dict[str, Any]) -> None:
         """Plan a placement: into the bin, onto the desk, or a free spot of floor by the robot."""
         from ..world import DESK_Z, PLACES
 
-        d = json.loads(text)
         where = d["where"]
         if where == "bin":
-            rel = {"xy": list(PLACES["bin"]), "z": 0.02}
+            rel = {"xy": w.xy(PLACES["bin"]), "z": 0.02}
         elif where == "workstation":
-            rel = {"xy": list(PLACES["workstation"]), "z": DESK_Z}
+            rel = {"xy": w.xy(PLACES["workstation"]), "z": float(DESK_Z)}
         else:
             rel = {"xy": self._free_floor(), "z": 0.0}
-        self.m.execute_command("hero.arm.release", dumps({**rel, "root": d.get("root")}))
-        self.m.execute_command("hero.manip.done", dumps({**d, "event": "placed"}))
+        self.m.execute_command("hero.arm.release", {**rel, "root": d["root"]})
+        self.m.execute_command("hero.manip.done", {"event": "placed", "what": d["what"], "cup": d["cup"],
+                                                   "where": where, "root": d["root"]})
 
     def _free_floor(self) -> list[float] | None:
         """A spot 0.35 m from the base (ahead first) that the camera shows free."""
         st = self.state()
         x, y, th = st["pose"]
         try:
-            grid = decode_grid(self.ask("hero.vision.grid", {}))
+            grid = decode_grid(self.ask("hero.vision.grid", grid_request(), arrays="numpy"))
         except TcaError:
             return None
         for k in (0, 1, -1, 2, -2, 3, -3, 4):
             a = th + k * math.pi / 4
             p = (x + 0.35 * math.cos(a), y + 0.35 * math.sin(a))
             if in_lab(p) and grid.clearance(*p) > 0.15:
-                return [p[0], p[1]]
+                return [float(p[0]), float(p[1])]
         return None
 
-    def done(self, text: str) -> None:
+    def done(self, d: dict[str, Any]) -> None:
         """After the arm moved: check the gripper, record what happened, tell the timeline."""
-        d = json.loads(text)
         st = self.state()
         what, ev = d["what"], d["event"]
         if ev == "picked":
@@ -114,7 +113,7 @@ class Manipulation(Part):
             return
         if st["holding"] is not None:
             raise TaskFailed(f"the gripper still holds {st['holding']}", {"grasp": True})
-        rel = st.get("last_release") or {}
+        rel = st["last_release"] or {}
         if what == "cup":
             self.m.bb.set(f"hero.cup.{d['cup']}.status", "delivered")
             self.trace("manipulation", f"cup {d['cup']} dropped into the bin", "", beat="cup_delivered", cup=d["cup"])

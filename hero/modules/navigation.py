@@ -8,7 +8,6 @@ The planners themselves are :mod:`hero.planner`.
 from __future__ import annotations
 
 import itertools
-import json
 import math
 import threading
 import time
@@ -18,7 +17,8 @@ from typing import TYPE_CHECKING, Any
 from modules.errors import TaskFailed, TcaError
 
 from .part import STALE, Part, in_lab
-from .wire import S, decode_grid, dumps
+from . import wire as w
+from .wire import decode_grid, grid_request
 
 if TYPE_CHECKING:
     from ..planner import Path, Segment
@@ -101,18 +101,18 @@ class Navigation(Part):
         self.planned = threading.Condition(self.lock)
         self.felt: list[tuple[float, float, float]] = []   # obstacles found by the sonar reflex or the bumper
         m = self.m
-        m.handler("hero.goto", cls="goal", format=S)(self.goto)
-        m.handler("hero.segment", cls="goal", format=S)(self.segment)
-        m.handler("hero.face", cls="goal", format=S)(self.face)
-        m.handler("hero.nav.check", cls="command", format=S)(self.check)
-        m.handler("hero.nav.estimate", format=S, reply_format=S)(self.estimate)
+        m.handler("hero.goto", cls="goal", format=w.GOTO)(self.goto)
+        m.handler("hero.segment", cls="goal", format=w.SEGMENT)(self.segment)
+        m.handler("hero.face", cls="goal", format=w.FACE)(self.face)
+        m.handler("hero.nav.check", cls="command", format=w.NAV_CHECK)(self.check)
+        m.handler("hero.nav.estimate", format=w.NAV_ESTIMATE, reply_format=w.NAV_ESTIMATE_REPLY)(self.estimate)
         m.on_failure("hero.segment")(self.segment_failed)
         m.on_failure("hero.goto")(self.goto_failed)
 
     def grid(self, ignore: list[Any] | None = None) -> tuple[OccupancyGrid, float]:
         """The occupancy grid from vision now, with what the base has felt (sonar echoes that
         stopped it, bumps), and the time of its image."""
-        r = self.ask("hero.vision.grid", {"ignore": ignore or []})
+        r = self.ask("hero.vision.grid", grid_request(ignore or []), arrays="numpy")
         g = decode_grid(r)
         with self.lock:
             felt = list(self.felt)
@@ -143,9 +143,8 @@ class Navigation(Part):
         return None
 
     # -- goals ------------------------------------------------------------------------------
-    def goto(self, text: str, ctx: Any) -> None:
+    def goto(self, d: dict[str, Any], ctx: Any) -> None:
         """Plan the way to ``to`` (from the end of goto ``after`` when planning ahead)."""
-        d = json.loads(text)
         node = ctx.node
         with self.lock:
             st = self.gotos.get(node)
@@ -189,7 +188,7 @@ class Navigation(Part):
                                                               any(s.kind == 'sonar' for s in path.segments) else ""),
                        t=t_img, root=st.root)
         for i in range(len(path.segments)):
-            self.m.expand_goal("hero.segment", dumps({"goto": node, "seg": i}))
+            self.m.expand_goal("hero.segment", {"goto": node, "seg": i})
 
     def _ahead(self, node: int) -> bool:
         """Whether the goto is planned ahead of execution: an earlier step of its parent
@@ -204,10 +203,9 @@ class Navigation(Part):
         earlier = list(itertools.takewhile(lambda c: c["id"] != node, kids))
         return any(c["state"] not in ("achieved", "killed") and c["class"] != "monitor" for c in earlier)
 
-    def face(self, text: str) -> None:
+    def face(self, d: dict[str, Any]) -> None:
         """Turn the base toward a point (a root's first motion: it waits for the base)."""
-        d = json.loads(text)
-        self.m.execute_command("hero.drive", dumps({"turn": d["to"], "root": d.get("root")}))
+        self.m.execute_command("hero.drive", w.drive(d["root"], turn=d["to"]))
 
     def _planned_end(self, key: str | None) -> tuple[float, float] | None:
         if not key:
@@ -222,9 +220,8 @@ class Navigation(Part):
                     return None
                 self.planned.wait(0.2)
 
-    def segment(self, text: str, ctx: Any) -> None:
+    def segment(self, d: dict[str, Any], ctx: Any) -> None:
         """A segment as commands: look, then drive, leg by leg."""
-        d = json.loads(text)
         with self.lock:
             st = self.gotos[d["goto"]]
             i = d["seg"]
@@ -234,15 +231,12 @@ class Navigation(Part):
             self.seg_of[ctx.node] = (st.node, i)
         last = i == len(st.path.segments) - 1
         for k, leg in enumerate(legs):
-            self.m.execute_command("hero.nav.check", dumps({"goto": st.node, "seg": i, "leg": k}))
-            cmd: dict[str, Any] = {"root": st.root, "from": leg["pts"][0], "kind": seg.kind, "wall": seg.wall}
-            if leg["turn"] is not None:
-                cmd["turn"] = leg["turn"]
-            else:
-                cmd["waypoints"] = leg["pts"]
-            if last and k == len(legs) - 1 and st.face is not None:
-                cmd["face"] = st.face
-            self.m.execute_command("hero.drive", dumps(cmd))
+            self.m.execute_command("hero.nav.check", {"goto": st.node, "seg": i, "leg": k})
+            turn = leg["turn"]
+            face = st.face if last and k == len(legs) - 1 else None
+            self.m.execute_command("hero.drive", w.drive(st.root, start=leg["pts"][0], kind=seg.kind, wall=seg.wall,
+                                                         turn=turn, face=face,
+                                                         waypoints=leg["pts"] if turn is None else ()))
 
     # -- monitoring -------------------------------------------------------------------------
     def _remaining(self, st: GotoState, i: int, k: int) -> Path:
@@ -256,11 +250,10 @@ class Navigation(Part):
         first = Segment(seg.start, seg.end, tuple(pts), seg.kind, seg.wall, seg.revision)
         return Path((first,) + tuple(st.path.segments[i + 1:]))
 
-    def check(self, text: str) -> None:
+    def check(self, d: dict[str, Any]) -> None:
         """Before a leg: is the robot where the leg starts, and is the rest of the way clear?"""
         from ..planner import Path, path_blocked, replan_segment
 
-        d = json.loads(text)
         with self.lock:
             st = self.gotos[d["goto"]]
         i, k = d["seg"], d["leg"]
@@ -378,11 +371,11 @@ class Navigation(Part):
                    "the failure goes to the task", t=t_img)
         return {"action": "bypass"}
 
-    def estimate(self, text: str) -> str:
+    def estimate(self, d: dict[str, Any]) -> dict[str, Any]:
         """Length (m) of a tour through ``points`` on the current grid (straight lines if no path)."""
         from ..planner import nearest_free
 
-        pts = [tuple(p) for p in json.loads(text)["points"]]
+        pts = [tuple(p) for p in d["points"]]
         grid, _ = self.grid()
         total = 0.0
         for a, b in zip(pts[:-1], pts[1:]):
@@ -390,4 +383,4 @@ class Navigation(Part):
             b2 = nearest_free(grid, b, 0.7) if in_lab(b) else b
             p = plan_between(grid, a2 or a, b2 or b, "estimate") if a2 and b2 else None
             total += p.length if p is not None else 1.4 * math.dist(a, b)
-        return dumps({"length": total})
+        return {"length": float(total)}

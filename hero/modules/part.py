@@ -2,7 +2,6 @@
 and little helpers), and the few facts of the lab that several modules share."""
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -11,7 +10,7 @@ from typing import Any
 from modules.errors import TcaError
 from modules.sdk import Module
 
-from .wire import dumps
+from .wire import define_formats, trace_event
 
 __all__ = ["log", "RESERVE", "STALE", "in_lab", "Tracer", "Part"]
 
@@ -43,7 +42,7 @@ class Tracer:
         if data:
             rec["data"] = data
         try:
-            self.m.inform("hero.trace", dumps(rec))
+            self.m.inform("hero.trace", trace_event(rec))
         except TcaError as e:
             log.warning("trace lost: %s (%s)", what, e)
 
@@ -56,6 +55,7 @@ class Part:
 
     def __init__(self, connect: str | None = None) -> None:
         self.m = Module(self.name, connect, capacity=self.capacity, timeout=20.0)
+        define_formats(self.m)
         self.trace = Tracer(self.m)
         self.lock = threading.RLock()
         self.setup()
@@ -66,10 +66,10 @@ class Part:
     def start(self) -> None:
         """Runs once the module is connected (subclasses)."""
 
-    def ask(self, name: str, data: Any = None, timeout: float | None = None) -> Any:
-        """A query with JSON text in and out."""
-        out = self.m.query(name, dumps(data if data is not None else {}), timeout=timeout)
-        return json.loads(out) if isinstance(out, str) and out else out
+    def ask(self, name: str, data: Any = None, timeout: float | None = None, arrays: str = "list") -> Any:
+        """A query: ``data`` in the message's format (None for a message without data), the reply
+        decoded (``arrays="numpy"``: its arrays of numbers as read-only NumPy arrays)."""
+        return self.m.query(name, data, timeout=timeout, arrays=arrays)  # type: ignore[arg-type]
 
     def state(self) -> dict[str, Any]:
         """The robot's odometry, gripper and battery (the sim's ``hero.sim.state``)."""

@@ -39,7 +39,8 @@ from modules.errors import TaskFailed, TcaError
 from modules.sdk import Module
 
 from .part import STALE, log
-from .wire import S, dumps, encode_image, plain
+from . import wire as w
+from .wire import encode_image, encode_records, plain, record_from_trace
 
 __all__ = ["Sim", "DT", "IDLE_STEP", "IDLE_PACE", "REFLEX", "POSE_RATE", "HOLD_WALL"]
 
@@ -105,6 +106,7 @@ class Sim:
         self.held_s = 0.0
         self._hold_cv = threading.Condition()
         self.m = Module(self.name, connect, capacity=4, timeout=20.0)
+        w.define_formats(self.m)
         self.m.resource("hero.base", 1)
         self.m.resource("hero.trace", 1)
         self._setup()
@@ -198,7 +200,9 @@ class Sim:
                              "why": e.note or "the scenario's timeline", "data": ev})
                 if e.kind == "printer_request":
                     holds["printer"] = str(e.args.get("job", "job"))
-                    informs.append(("hero.task.printer_request", {**e.args, "t": self.world.time}))
+                    informs.append(("hero.task.printer_request",
+                                    {"job": str(e.args.get("job", "job")),
+                                     "duration": float(e.args.get("duration", 30.0)), "t": self.world.time}))
                 if e.kind == "door":
                     holds["door"] = "open" if e.args.get("open") else "closed"
                 if e.kind == "battery":
@@ -224,7 +228,7 @@ class Sim:
                 self.holds.update(holds)
         for name, data in informs:
             try:
-                self.m.inform(name, dumps(data))
+                self.m.inform(name, data)
             except TcaError as e:
                 log.warning("could not tell %s: %s", name, e)
         if holds:
@@ -247,9 +251,8 @@ class Sim:
             log.info("battery fact not written now: %s", e)
             return False
 
-    def ack(self, text: str) -> None:
+    def ack(self, d: dict[str, Any]) -> None:
         """A module has seen an event that holds the clock (``{kind, value}``)."""
-        d = json.loads(text or "{}")
         with self._hold_cv:
             k = d.get("kind")
             if k in self.holds and (self.holds[k] is None or d.get("value") in (None, self.holds[k])):
@@ -283,89 +286,81 @@ class Sim:
     # -- handlers ----------------------------------------------------------------------------
     def _setup(self) -> None:
         m = self.m
-        m.handler("hero.sim.state", format=S, reply_format=S)(lambda _: dumps(self.state()))
-        m.handler("hero.sim.image", format=S, reply_format=S)(self.image)
-        m.handler("hero.sim.sonar", format=S, reply_format=S)(self.sonar)
-        m.handler("hero.sim.measure", format=S, reply_format=S)(self.measure)
-        m.handler("hero.sim.printer", format=S, reply_format=S)(self.printer_status)
-        m.handler("hero.sim.pending", format=S, reply_format=S)(
-            lambda _: dumps({"pending": len(self.timeline.pending), "t": self.world.time}))
-        m.handler("hero.sim.records", format=S, reply_format=S)(self.records_since)
-        m.handler("hero.sim.report", format=S, reply_format=S)(self.report)
-        m.handler("hero.sim.milestone", format=S, reply_format=S)(self.milestone)
-        m.handler("hero.sim.ack", cls="inform", format=S)(self.ack)
-        m.handler("hero.trace", cls="inform", format=S, resource="hero.trace")(
-            lambda text: self.record(json.loads(text)))
-        for name, fn in (("hero.drive", self.drive), ("hero.arm.grasp", self.grasp),
-                         ("hero.arm.release", self.release), ("hero.dock", self.dock),
-                         ("hero.charge", self.charge), ("hero.dwell", self.dwell)):
-            m.handler(name, cls="command", format=S, resource="hero.base")(fn)
+        m.handler("hero.sim.state", format=w.SIM_STATE, reply_format=w.SIM_STATE_REPLY)(lambda _: self.state())
+        m.handler("hero.sim.image", format=w.SIM_IMAGE, reply_format=w.SIM_IMAGE_REPLY)(self.image)
+        m.handler("hero.sim.sonar", format=w.SIM_SONAR, reply_format=w.SIM_SONAR_REPLY)(self.sonar)
+        m.handler("hero.sim.measure", format=w.SIM_MEASURE, reply_format=w.SIM_MEASURE_REPLY)(self.measure)
+        m.handler("hero.sim.printer", format=w.SIM_PRINTER, reply_format=w.SIM_PRINTER_REPLY)(self.printer_status)
+        m.handler("hero.sim.pending", format=w.SIM_PENDING, reply_format=w.SIM_PENDING_REPLY)(
+            lambda _: {"pending": len(self.timeline.pending), "t": self.world.time})
+        m.handler("hero.sim.records", format=w.SIM_RECORDS, reply_format=w.SIM_RECORDS_REPLY)(self.records_since)
+        m.handler("hero.sim.report", format=w.SIM_REPORT, reply_format=w.SIM_REPORT_REPLY)(self.report)
+        m.handler("hero.sim.milestone", format=w.SIM_MILESTONE, reply_format=w.SIM_MILESTONE_REPLY)(self.milestone)
+        m.handler("hero.sim.ack", cls="inform", format=w.SIM_ACK)(self.ack)
+        m.handler("hero.trace", cls="inform", format=w.TRACE, resource="hero.trace")(
+            lambda d: self.record(record_from_trace(d)))
+        for name, fmt, fn in (("hero.drive", w.DRIVE, self.drive), ("hero.arm.grasp", w.ARM_GRASP, self.grasp),
+                              ("hero.arm.release", w.ARM_RELEASE, self.release), ("hero.dock", w.DOCK, self.dock),
+                              ("hero.charge", w.CHARGE, self.charge), ("hero.dwell", w.DWELL, self.dwell)):
+            m.handler(name, cls="command", format=fmt, resource="hero.base")(fn)
 
     def state(self) -> dict[str, Any]:
         with self.lock:
             held = self.world.kind(self.robot.holding) if self.robot.holding is not None else None
             x, y, th = self.robot.pose
-            return {"t": self.world.time, "pose": [x, y, th], "holding": held,
-                    "docked": self.world.at_dock(x, y), "battery": self.battery.fraction,
-                    "collisions": self.robot.collisions, "odometer": self.robot.odometer,
+            return {"t": float(self.world.time), "pose": [float(x), float(y), float(th)], "holding": held,
+                    "docked": bool(self.world.at_dock(x, y)), "battery": float(self.battery.fraction),
+                    "collisions": int(self.robot.collisions), "odometer": float(self.robot.odometer),
                     "last_release": self.last_release}
 
-    def image(self, text: str) -> str:
+    def image(self, _: Any) -> dict[str, Any]:
         with self.lock:
             img = self.camera.capture()
-        return dumps(encode_image(img))
+        return encode_image(img)
 
-    def sonar(self, text: str) -> str:
+    def sonar(self, _: Any) -> dict[str, Any]:
         with self.lock:
-            r = self.ring.sweep(self.robot)
-            return dumps({"t": self.world.time, "readings": [float(v) for v in r], "pose": list(self.robot.pose),
-                          "max_range": self.ring.max_range})
+            r = [float(v) for v in self.ring.sweep(self.robot)]
+            return {"t": float(self.world.time), "pose": [float(v) for v in self.robot.pose],
+                    "max_range": float(self.ring.max_range), "n": len(r), "readings": r}
 
-    def measure(self, text: str) -> str:
+    def measure(self, d: dict[str, Any]) -> dict[str, Any]:
         from ..sonar import measure_object
 
-        d = json.loads(text)
         with self.lock:
-            h, w = measure_object(self.robot, (d["x"], d["y"]), rng=self.rng)
+            h, wd = measure_object(self.robot, (d["x"], d["y"]), rng=self.rng)
         self.tick(2.0)  # the head's tilt and sweep take a while
-        return dumps({"height": h, "width": w, "t": self.world.time})
+        return {"height": float(h), "width": float(wd), "t": float(self.world.time)}
 
-    def printer_status(self, text: str) -> str:
+    def printer_status(self, _: Any) -> dict[str, Any]:
         with self.lock:
             self.printer.update()
             job = self.printer.job
-            return dumps({"status": self.printer.status, "job": job.name if job else None, "t": self.world.time})
+            return {"status": self.printer.status, "job": job.name if job else None, "t": float(self.world.time)}
 
-    def milestone(self, text: str) -> str:
-        """The task layer reached a milestone (``{name, t}``, or the bare name): the time it
-        gives (else now) is when the events tied to it count from. A query, so that the
-        base does not move on before the milestone is down."""
-        try:
-            d = json.loads(text)
-        except ValueError:
-            d = text
-        if not isinstance(d, dict):
-            d = {"name": str(d)}
+    def milestone(self, d: dict[str, Any]) -> dict[str, Any]:
+        """The task layer reached a milestone (``{name, t}``): the time it gives (else now) is
+        when the events tied to it count from. A query, so that the base does not move on
+        before the milestone is down."""
         with self.lock:
             t = float(d["t"]) if d.get("t") is not None else self.world.time
             self.timeline.milestone(d["name"], t)
         self.record({"module": self.name, "kind": "milestone", "what": f"milestone {d['name']}",
                      "why": "reported by the task layer", "t": round(t, 3)})
-        return dumps({"t": t})
+        return {"t": float(t)}
 
-    def records_since(self, text: str) -> str:
-        n = int(json.loads(text).get("since", 0))
+    def records_since(self, d: dict[str, Any]) -> dict[str, Any]:
+        n = int(d["since"])
         with self.lock:
-            return dumps(self.records[n:n + 200])
+            return encode_records(self.records[n:n + 200])
 
     # -- base commands ------------------------------------------------------------------------
-    def drive(self, text: str, ctx: Any) -> None:
-        """Drive one leg: ``{waypoints, kind, wall?, from?, turn?, face?, root}``."""
-        d = json.loads(text)
-        root = d.get("root")
+    def drive(self, d: dict[str, Any], ctx: Any) -> None:
+        """Drive one leg (:data:`hero.modules.wire.DRIVE`)."""
+        root = d["root"]
         with self.lock:
             xy = self.robot.xy
-        frm = d.get("from")
+        frm = d["start"]
         if frm is not None and math.dist(xy, frm) > STALE:
             raise TaskFailed(f"stale leg: the robot is at ({xy[0]:.2f}, {xy[1]:.2f}), the leg starts at "
                              f"({frm[0]:.2f}, {frm[1]:.2f})", {"stale": True})
@@ -461,11 +456,10 @@ class Sim:
             self.tick(DT, root)
         return "timeout", {"why": "the sonar leg took too long"}
 
-    def grasp(self, text: str) -> None:
+    def grasp(self, d: dict[str, Any]) -> None:
         """Grasp the nearest object of ``kinds`` near ``(x, y)``."""
         from ..robot import GraspError
 
-        d = json.loads(text)
         with self.lock:
             cands = [o for o in self.world.objects() if o.kind in d["kinds"]
                      and math.dist((o.x, o.y), (d["x"], d["y"])) < 0.3]
@@ -482,24 +476,24 @@ class Sim:
                          "why": "hero.arm.grasp", "data": {"op": "grasp", **self._body(body)}})
         self.tick(1.5, d.get("root"))
 
-    def release(self, text: str) -> None:
+    def release(self, d: dict[str, Any]) -> None:
         """Set the held object down at ``xy`` (default: in front) with its bottom at ``z``."""
         from ..robot import GraspError
 
-        d = json.loads(text)
         with self.lock:
             try:
-                obj = self.robot.release(d.get("xy"), float(d.get("z", 0.0)))
+                obj = self.robot.release(d["xy"], float(d["z"]))
             except GraspError as e:
                 raise TaskFailed(str(e), _grasp_failure(self.robot, e)) from None
         self.tick(1.5, d.get("root"))
         with self.lock:
             o = self.world.info(obj)
-            self.last_release = {"id": obj, "kind": o.kind, "x": o.x, "y": o.y, "z": o.z, "t": self.world.time}
+            self.last_release = {"id": int(obj), "kind": o.kind, "x": float(o.x), "y": float(o.y), "z": float(o.z),
+                                 "t": float(self.world.time)}
             self.record({"module": self.name, "kind": "arm", "what": f"released {o.kind} {o.id}",
                          "why": "hero.arm.release", "data": {"op": "release", **self._body(o)}})
 
-    def dock(self, text: str, ctx: Any) -> None:
+    def dock(self, _: Any, ctx: Any) -> None:
         """Settle onto the charger, facing the wall."""
         from ..world import DOCK_HEADING, PLACES
 
@@ -522,12 +516,11 @@ class Sim:
             if not (ok and self.world.at_dock(*self.robot.xy)):
                 raise TaskFailed(f"not on the dock at {self.robot.xy}", {"dock": True})
 
-    def charge(self, text: str, ctx: Any) -> None:
+    def charge(self, d: dict[str, Any], ctx: Any) -> None:
         """Charge on the dock until ``until`` (fraction) or ``max_s`` simulated seconds; with
         ``hold`` stay on the dock after that until killed (waiting for work)."""
-        d = json.loads(text)
-        until, t_end = float(d.get("until", 1.0)), self.world.time + float(d.get("max_s", 3600.0))
-        hold = bool(d.get("hold"))
+        until, t_end = float(d["until"]), self.world.time + float(d["max_s"])
+        hold = bool(d["hold"])
         with self.lock:
             if not self.world.at_dock(*self.robot.xy):
                 raise TaskFailed("charge: the robot is not on the dock", {"dock": True})
@@ -535,10 +528,9 @@ class Sim:
             self.tick(IDLE_STEP, "charge")
             time.sleep(IDLE_PACE)
 
-    def dwell(self, text: str, ctx: Any) -> None:
+    def dwell(self, d: dict[str, Any], ctx: Any) -> None:
         """Wait where the robot is (time passes) for ``max_s`` s or until killed."""
-        d = json.loads(text)
-        t_end = self.world.time + float(d.get("max_s", 600.0))
+        t_end = self.world.time + float(d["max_s"])
         while not ctx.killed.is_set() and self.world.time < t_end:
             if self.printer.done and not ctx.suspended.is_set():
                 # what it waits for: the clock stops until its monitor ends it (unless the goal

@@ -7,12 +7,11 @@ The scheduling itself (ranks, suspending and resuming, re-prioritizing) is the
 """
 from __future__ import annotations
 
-import json
 import threading
 from typing import Any
 
 from .agenda import DOOR_CLOSED, GRIPPER_BUSY, Agenda, Root
-from .wire import S, dumps
+from . import wire as w
 
 __all__ = ["Task", "STAND_OFF"]
 
@@ -32,14 +31,14 @@ class Task(Agenda):
         m = self.m
         m.handler("hero.task.start", cls="inform")(lambda _=None: self.q.put(("start", None)))
         m.handler("hero.task.stop", cls="inform")(lambda _=None: self.q.put(("stop", None)))
-        m.handler("hero.task.status", format=S, reply_format=S)(lambda _: dumps(self.status()))
-        m.handler("hero.task.printer_request", cls="inform", format=S)(
-            lambda text: self.q.put(("printer", json.loads(text))))
+        m.handler("hero.task.status", format=w.TASK_STATUS, reply_format=w.TASK_STATUS_REPLY)(lambda _: self.status())
+        m.handler("hero.task.printer_request", cls="inform", format=w.TASK_PRINTER_REQUEST)(
+            lambda d: self.q.put(("printer", d)))
         m.handler("hero.task.door_event", cls="inform")(lambda _=None: self.q.put(("door", None)))
-        m.handler("hero.task.battery", cls="inform", format=S)(lambda text: self.q.put(("battery", json.loads(text))))
-        m.handler("hero.collect_cup", cls="goal", format=S)(self.collect_cup)
-        m.handler("hero.deliver_printout", cls="goal", format=S)(self.deliver_printout)
-        m.handler("hero.park_printout", cls="goal", format=S)(self.park_printout)
+        m.handler("hero.task.battery", cls="inform", format=w.TASK_BATTERY)(lambda d: self.q.put(("battery", d)))
+        m.handler("hero.collect_cup", cls="goal", format=w.COLLECT_CUP)(self.collect_cup)
+        m.handler("hero.deliver_printout", cls="goal", format=w.DELIVER_PRINTOUT)(self.deliver_printout)
+        m.handler("hero.park_printout", cls="goal", format=w.PARK_PRINTOUT)(self.park_printout)
         m.decision("hero.base")(self.decide)
         for name in ("hero.collect_cup", "hero.deliver_printout", "hero.park_printout", "hero.recharge"):
             m.on_failure(name)(self.root_failed)
@@ -53,61 +52,56 @@ class Task(Agenda):
     def _first_goto(self, r: Root, k: str, goto: dict[str, Any]) -> None:
         """Turn toward the target (the base's first command: when the root gets the base),
         then plan the way there (delay planning: from where the robot really is then)."""
-        self.m.expand_goal("hero.face", dumps({"to": goto["to"], "root": r.label}), label=f"{k}_face")
-        self.m.expand_goal("hero.goto", dumps(goto), label=goto["key"], delay_planning=True)
+        self.m.expand_goal("hero.face", {"to": goto["to"], "root": r.label}, label=f"{k}_face")
+        self.m.expand_goal("hero.goto", goto, label=goto["key"], delay_planning=True)
 
     def _then_goto(self, goto: dict[str, Any], after: str, k: str) -> None:
         """A goto planned ahead, from the end of goto ``after``: once the root has the base
         (its first turn is done; a time point fixed once, so replanning ``after`` later
         cannot contradict it)."""
-        self.m.expand_goal("hero.goto", dumps({**goto, "after": after}), label=goto["key"],
+        self.m.expand_goal("hero.goto", {**goto, "after": after}, label=goto["key"],
                            constraints=[f"end({k}_face.achievement) <= start({goto['key']}.planning)"])
 
-    def collect_cup(self, text: str, ctx: Any) -> None:
+    def collect_cup(self, d: dict[str, Any], ctx: Any) -> None:
         """Go to the cup, verify it by sonar, pick it, take it to the bin (planned ahead)."""
-        d = json.loads(text)
         r = self._root_of(ctx.node)
         r.expansions += 1
         cup, k = self.cups[d["cup"]], f"{r.label}x{r.expansions}"
-        xy = [cup["x"], cup["y"]]
-        self._first_goto(r, k, {"key": f"{k}_cup", "root": r.label, "to": xy, "name": f"cup {d['cup']}",
-                                "stand_off": STAND_OFF, "face": xy})
-        self.m.execute_command("hero.verify", dumps({"cup": d["cup"], "x": xy[0], "y": xy[1]}))
-        self.m.expand_goal("hero.pick", dumps({"what": "cup", "cup": d["cup"], "x": xy[0], "y": xy[1],
-                                               "root": r.label}))
-        self._then_goto({"key": f"{k}_bin", "root": r.label, "name": "bin", "to": list(self.places["bin_approach"]),
-                         "face": list(self.places["bin"])}, f"{k}_cup", k)
-        self.m.expand_goal("hero.place", dumps({"what": "cup", "cup": d["cup"], "where": "bin", "root": r.label}))
+        xy = [float(cup["x"]), float(cup["y"])]
+        self._first_goto(r, k, w.goto(f"{k}_cup", r.label, f"cup {d['cup']}", xy, stand_off=STAND_OFF, face=xy))
+        self.m.execute_command("hero.verify", {"cup": d["cup"], "x": xy[0], "y": xy[1]})
+        self.m.expand_goal("hero.pick", {"what": "cup", "cup": d["cup"], "x": xy[0], "y": xy[1], "root": r.label})
+        self._then_goto(w.goto(f"{k}_bin", r.label, "bin", self.places["bin_approach"], face=self.places["bin"]),
+                        f"{k}_cup", k)
+        self.m.expand_goal("hero.place", {"what": "cup", "cup": d["cup"], "where": "bin", "root": r.label})
 
-    def deliver_printout(self, text: str, ctx: Any) -> None:
+    def deliver_printout(self, d: dict[str, Any], ctx: Any) -> None:
         """Expanded from where the printout is now: on the tray (or still printing), on the
         floor where it was set down, or in the gripper."""
         r = self._root_of(ctx.node)
         r.expansions += 1
         k = f"{r.label}x{r.expansions}"
         where = self.fact("hero.printout.where", "tray")
-        ws: dict[str, Any] = {"key": f"{k}_ws", "root": r.label, "name": "workstation",
-                              "to": list(self.places["workstation_approach"]), "face": list(self.places["workstation"])}
+        ws = w.goto(f"{k}_ws", r.label, "workstation", self.places["workstation_approach"],
+                    face=self.places["workstation"])
         if where == "held":
             self._first_goto(r, k, ws)
         elif where == "floor":
-            xy = [self.fact("hero.printout.x"), self.fact("hero.printout.y")]
-            self._first_goto(r, k, {"key": f"{k}_paper", "root": r.label, "to": xy, "name": "printout",
-                                    "stand_off": STAND_OFF, "face": xy})
-            self.m.expand_goal("hero.pick", dumps({"what": "printout", "x": xy[0], "y": xy[1], "root": r.label}))
+            xy = [float(self.fact("hero.printout.x")), float(self.fact("hero.printout.y"))]
+            self._first_goto(r, k, w.goto(f"{k}_paper", r.label, "printout", xy, stand_off=STAND_OFF, face=xy))
+            self.m.expand_goal("hero.pick", {"what": "printout", "cup": None, "x": xy[0], "y": xy[1],
+                                             "root": r.label})
             self._then_goto(ws, f"{k}_paper", k)
         else:
-            self._first_goto(r, k, {"key": f"{k}_printer", "root": r.label, "name": "printer",
-                                    "to": list(self.places["printer_approach"]),
-                                    "face": list(self.places["printer_tray"])})
-            self.m.expand_goal("hero.fetch_printout", dumps({"root": r.label}), label=f"{k}_fetch",
-                               delay_planning=True)
-            self.m.expand_goal("hero.goto", dumps({**ws, "after": f"{k}_printer"}), label=ws["key"],
+            self._first_goto(r, k, w.goto(f"{k}_printer", r.label, "printer", self.places["printer_approach"],
+                                          face=self.places["printer_tray"]))
+            self.m.expand_goal("hero.fetch_printout", {"root": r.label}, label=f"{k}_fetch", delay_planning=True)
+            self.m.expand_goal("hero.goto", {**ws, "after": f"{k}_printer"}, label=ws["key"],
                                constraints=[f"end({k}_fetch.planning) <= start({ws['key']}.planning)"])
-        self.m.expand_goal("hero.place", dumps({"what": "printout", "where": "workstation", "root": r.label}))
+        self.m.expand_goal("hero.place", {"what": "printout", "cup": None, "where": "workstation", "root": r.label})
 
-    def park_printout(self, text: str, ctx: Any) -> None:
-        self.m.expand_goal("hero.place", dumps({"what": "printout", "where": "floor"}))
+    def park_printout(self, d: dict[str, Any], ctx: Any) -> None:
+        self.m.expand_goal("hero.place", {"what": "printout", "cup": None, "where": "floor", "root": None})
 
     # -- decisions ------------------------------------------------------------------------------
     def decide(self, req: dict[str, Any]) -> tuple[int, str]:

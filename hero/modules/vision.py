@@ -6,12 +6,12 @@ The image processing itself is :mod:`hero.vision`; this module asks the sim for 
 """
 from __future__ import annotations
 
-import json
 import math
 from typing import TYPE_CHECKING, Any
 
 from .part import Part
-from .wire import S, decode_image, dumps, encode_grid
+from . import wire as w
+from .wire import decode_image, encode_grid
 
 if TYPE_CHECKING:
     from ..camera import PlanImage
@@ -39,14 +39,14 @@ class Vision(Part):
         self.map = SeenMap()                                 # what the camera has seen, for planning
         self.looked = False
         m = self.m
-        m.handler("hero.vision.look", format=S, reply_format=S)(self.look)
-        m.handler("hero.vision.grid", format=S, reply_format=S)(self.grid)
-        m.handler("hero.vision.region", format=S, reply_format=S)(self.region)
-        m.handler("hero.vision.reject", format=S, reply_format=S)(self.reject)
+        m.handler("hero.vision.look", format=w.VISION_LOOK, reply_format=w.VISION_LOOK_REPLY)(self.look)
+        m.handler("hero.vision.grid", format=w.VISION_GRID, reply_format=w.VISION_GRID_REPLY)(self.grid)
+        m.handler("hero.vision.region", format=w.VISION_REGION, reply_format=w.VISION_REGION_REPLY)(self.region)
+        m.handler("hero.vision.reject", format=w.VISION_REJECT, reply_format=w.VISION_REJECT_REPLY)(self.reject)
 
     def image(self) -> PlanImage:
         """The overhead camera's image now (from the sim)."""
-        return decode_image(self.ask("hero.sim.image"))
+        return decode_image(self.ask("hero.sim.image", arrays="numpy"))
 
     def _set_facts(self, prefix: str, values: dict[str, float]) -> None:
         """``prefix.key = value`` on the blackboard, each rounded to the millimetre."""
@@ -75,10 +75,10 @@ class Vision(Part):
                     self.trace("perception", f"new obstacle {k} at ({b.x:.2f}, {b.y:.2f}), {b.size:.2f} m across",
                                "a free-standing blob in the overhead image that was not there before",
                                beat="obstacle_detected", t=img.time, x=b.x, y=b.y, size=b.size)
-            out.append({"x": b.x, "y": b.y, "size": b.size})
+            out.append({"x": float(b.x), "y": float(b.y), "size": float(b.size)})
         return out
 
-    def look(self, text: str) -> str:
+    def look(self, _: Any) -> dict[str, Any]:
         from ..vision import find_blobs
 
         with self.lock:
@@ -93,35 +93,34 @@ class Vision(Part):
                     self.cups[cid] = (b.x, b.y)
                     self.extents[cid] = b.extent
                     self._set_facts(f"hero.cup.{cid}", {"x": b.x, "y": b.y, "size": b.size})
-                cups.append({"id": cid, "x": b.x, "y": b.y, "size": b.size})
+                cups.append({"id": cid, "x": float(b.x), "y": float(b.y), "size": float(b.size)})
             if not self.looked:
                 self.trace("perception", f"{len(cups)} cup-like objects and {len(obstacles)} obstacles in view: "
                            + ", ".join(f"cup {c['id']} at ({c['x']:.2f}, {c['y']:.2f})" for c in cups),
                            "red blobs of cup size in the overhead image (the sonar will check their shape)",
                            beat="cups_spotted" if cups else None, t=img.time, cups=cups, obstacles=obstacles)
             self.looked = True
-            return dumps({"t": img.time, "cups": cups, "obstacles": obstacles})
+            return {"t": float(img.time), "ncups": len(cups), "cups": cups, "nobstacles": len(obstacles),
+                    "obstacles": obstacles}
 
-    def grid(self, text: str) -> str:
+    def grid(self, req: dict[str, Any]) -> dict[str, Any]:
         """The planning grid: everything the camera has seen (:class:`hero.vision.SeenMap`:
         what the robot hides now as it was last seen, the footprints the sonar cannot see)."""
         from ..vision import find_blobs
 
-        req = json.loads(text or "{}")
         with self.lock:
             img = self.image()
             zones = self.zones()
             if self.looked:
                 self._obstacles(img, find_blobs(img, ignore=zones))
-            g = self.map.update(img, ignore=zones, transient=[tuple(z) for z in req.get("ignore", [])])
-        return dumps(encode_grid(g, img.time))
+            g = self.map.update(img, ignore=zones, transient=[tuple(z) for z in req["ignore"]])
+        return encode_grid(g, img.time)
 
-    def reject(self, text: str) -> str:
+    def reject(self, d: dict[str, Any]) -> dict[str, Any]:
         """The sonar says cup-like object ``cup`` is not a cup: from now on its footprint (as
         the camera saw it) plus :data:`REJECT_MARGIN` is an obstacle in every planning grid.
         It is below the sonar ring (``height``), so the base's sonar reflex would not stop
         it short of the object."""
-        d = json.loads(text)
         cid = int(d["cup"])
         with self.lock:
             x, y = self.cups.get(cid, (float(d["x"]), float(d["y"])))
@@ -136,16 +135,16 @@ class Vision(Part):
                    f"the sonar rejected it as a cup ({float(d.get('height', 0.0)):.3f} m high): too low for the "
                    "sonar ring to see, so only the planning grid keeps the base clear of it", t=d.get("t"),
                    cup=cid, box=list(box), margin=REJECT_MARGIN)
-        return dumps({"obstacle": k, "box": list(box), "margin": REJECT_MARGIN})
+        return {"obstacle": k, "box": [float(v) for v in box], "margin": REJECT_MARGIN}
 
-    def region(self, text: str) -> str:
+    def region(self, d: dict[str, Any]) -> dict[str, Any]:
         """Fraction of ``box = [x0, y0, x1, y1]`` that shows something (not floor, cup, robot)."""
         from ..vision import classify_pixels
 
-        x0, y0, x1, y1 = json.loads(text)["box"]
+        x0, y0, x1, y1 = d["box"]
         img = self.image()
         other = classify_pixels(img)["other"]
         u0, v0 = img.world_to_pixel(x0, y1)
         u1, v1 = img.world_to_pixel(x1, y0)
         sub = other[max(0, int(v0)):int(v1) + 1, max(0, int(u0)):int(u1) + 1]
-        return dumps({"t": img.time, "fraction": float(sub.mean()) if sub.size else 0.0})
+        return {"t": float(img.time), "fraction": float(sub.mean()) if sub.size else 0.0}
