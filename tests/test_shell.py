@@ -415,6 +415,14 @@ def test_replay_errors(system: System, tmp_path: Path) -> None:
     assert "--rate" in r.stderr
     r = tca("record", str(tmp_path / "x.bag"), system=system, check=2)
     assert ".mcap" in r.stderr
+    from tools.mcap_io import Recorder
+
+    with Recorder(str(tmp_path / "empty.mcap")):
+        pass
+    r = tca("replay", str(tmp_path / "empty.mcap"), "--msg", "a..b", system=system, check=2)
+    assert "bad pattern" in r.stderr
+    r = tca("replay", str(tmp_path / "empty.mcap"), "--json", system=system, check=0)
+    assert json.loads(r.stdout)["records"] == 0
 
 
 def test_replay_skips_what_it_must(system: System, tmp_path: Path) -> None:
@@ -479,3 +487,10 @@ def test_log_uses_the_format_in_force(tmp_path: Path) -> None:
     assert "value" not in rows[2] and "value" not in rows[3] and rows[3]["data"] == "01"
     human = tca("log", "--db", str(db), check=0).stdout.splitlines()
     assert human[0].endswith("  7") and '{"x": 1, "y": 2}' in human[1] and "0x010002" in human[2]
+
+
+def test_bad_pattern_is_usage(system: System) -> None:
+    r = tca("echo", "a..b", "--count", "1", system=system, check=2)   # an empty chunk
+    assert "pattern" in r.stderr
+    r = tca("echo", "--count", "0", system=system, check=2)
+    assert "--count" in r.stderr

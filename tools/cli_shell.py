@@ -40,36 +40,20 @@ class Failed(Exception):
 
 # -- helpers -------------------------------------------------------------------------------------
 def name_matches(pattern: str, name: str) -> bool:
-    """A message-name pattern as tca uses them (blackboard-style): ``.`` separates chunks,
-    ``*`` is any part of one chunk, ``**`` any number of chunks; no wildcard: the exact name."""
-    return _match(tuple(_chunk_re(c) for c in pattern.split(".")), tuple(name.split(".")))
+    """A message-name pattern as central's tap reads it (blackboard patterns,
+    blackboard.board.compile_pattern): ``.`` separates chunks, ``*`` is one chunk (or, inside
+    a chunk, any characters but a dot), ``**`` any number of chunks. Usage if malformed."""
+    return _matcher(pattern)(name)
 
 
-def _chunk_re(chunk: str) -> re.Pattern[str] | None:
-    """None for ``**``; else a regex for one chunk."""
-    if chunk == "**":
-        return None
-    return re.compile("[^.]*".join(re.escape(p) for p in chunk.split("*")))
+def _matcher(pattern: str) -> Callable[[str], bool]:
+    from blackboard.board import compile_pattern
 
-
-def _match(pat: tuple[re.Pattern[str] | None, ...], parts: tuple[str, ...]) -> bool:
-    seen: set[tuple[int, int]] = set()
-    todo = [(0, 0)]
-    while todo:
-        i, j = todo.pop()
-        if (i, j) in seen:
-            continue
-        seen.add((i, j))
-        if i == len(pat):
-            if j == len(parts):
-                return True
-            continue
-        p = pat[i]
-        if p is None:  # ** : zero or more chunks
-            todo.extend((i + 1, k) for k in range(j, len(parts) + 1))
-        elif j < len(parts) and p.fullmatch(parts[j]):
-            todo.append((i + 1, j + 1))
-    return False
+    try:
+        return compile_pattern(pattern)
+    except TcaError as e:
+        raise Usage(f"bad pattern {pattern!r}: {e} ('.' separates chunks, '*' matches within one, '**' any "
+                    "number of them)") from None
 
 
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
@@ -186,6 +170,8 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
         return fail(EXIT_FAIL, _kind(e), str(e))
     except OSError as e:
         return fail(EXIT_FAIL, "os_error", f"{e}")
+    except Exception as e:  # a bug: still one line, saying so
+        return fail(EXIT_FAIL, "internal", f"unexpected {type(e).__name__}: {e} (a bug in tca {cmd}; please report it)")
 
 
 class StopFlag:
@@ -322,14 +308,16 @@ def cmd_describe(args: argparse.Namespace) -> int:
         named = desc.get("formats") or {}
         used = used_formats(f"{desc.get('format') or ''} {desc.get('reply_format') or ''}", named)
         handlers = list(desc.get("handlers") or [])
-        res = desc.get("resource") or desc.get("resources")
+        res = desc.get("resource") or desc.get("resources")  # when central's describe says (it may not)
         by_mod = {x["name"]: x for x in mods}
         handler_res = {h: [{"name": r["name"], "capacity": r["capacity"], "in_use": r["in_use"],
                             "queued": r["queued"]} for r in by_mod.get(h, {}).get("resources", [])]
                        for h in handlers}
         doc = {"name": desc["name"], "class": desc["class"], "format": desc.get("format") or "",
                "reply_format": desc.get("reply_format") or "", "defined_by": desc.get("defined_by"),
-               "handlers": handlers, "resource": res, "handler_resources": handler_res, "formats": used}
+               "handlers": handlers, "handler_resources": handler_res, "formats": used}
+        if res:
+            doc["resource"] = res
         if args.json:
             print(json.dumps(doc, indent=2, default=str))
             return EXIT_OK
@@ -374,6 +362,8 @@ def _open_tap(m: Any, pattern: str, replies: bool) -> Any:
     except MessageError as e:
         if "unknown control operation" in str(e) and "tap" in str(e):
             raise Failed(NO_TAP, EXIT_FAIL, "no_tap") from None
+        if "bad tap pattern" in str(e):
+            raise Usage(f"{e} ('.' separates chunks, '*' matches within one, '**' any number of them)") from None
         raise Failed(f"central refused the tap on {pattern!r}: {_kind(e)}: {e}", EXIT_FAIL, _kind(e)) from None
 
 
@@ -562,9 +552,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
             raise Usage(f"--rate must be >= 0 (0: as fast as possible), got {args.rate:g}")
         if not os.path.exists(args.file):
             raise Failed(f"no file {args.file}", EXIT_NOT_FOUND, "not_found")
+        match = _matcher(args.msg) if args.msg is not None else None
         try:
             items = [r for r in read_recording(args.file) if r.role == "request"
-                     and (args.msg is None or name_matches(args.msg, r.name))]
+                     and (match is None or match(r.name))]
         except Exception as e:  # not an MCAP file, or a damaged one
             raise Usage(f"cannot read {args.file} as an MCAP recording: {type(e).__name__}: {e}") from None
         from modules.protocol import pack_fixed, parse_error_payload
