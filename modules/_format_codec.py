@@ -563,6 +563,8 @@ def flatten_checked(value: Any, dims: Sequence[int], text: str) -> list[Any]:
 
     def walk(item: Any, level: int, path: str) -> None:
         where = f"row {path} of " if path else ""
+        if is_ndarray(item):  # a row given as a NumPy array
+            item = item.tolist()
         want = dims[level]
         if not isinstance(item, (list, tuple)):
             raise DataError(f"expected a list of {want} for {where}{_short(text)}, got {show(item)}")
@@ -971,9 +973,22 @@ def _array_reader(code: str, size: int) -> Any:
     return read
 
 
+def _small_ndarray(value: Any, dims: Sequence[Any]) -> list[Any]:
+    """A NumPy array of shape ``dims`` as (nested) lists of Python numbers, for the arrays
+    packed item by item with the rest of a value; Reject for anything else (the reference
+    codec then says what is wrong)."""
+    np = sys.modules.get("numpy")
+    if np is None or value.__class__ is not np.ndarray or value.shape != tuple(dims):
+        raise Reject
+    return value.tolist()  # type: ignore[no-any-return]
+
+
 def _fast_flatten(value: Any, dims: tuple[Any, ...]) -> Any:
-    """Row-major elements of nested lists of shape ``dims``; Reject if the shape is off."""
-    if value.__class__ is not list and value.__class__ is not tuple or len(value) != dims[0]:
+    """Row-major elements of nested lists (or NumPy arrays) of shape ``dims``; Reject if
+    the shape is off."""
+    if value.__class__ is not list and value.__class__ is not tuple:
+        value = _small_ndarray(value, dims)
+    if len(value) != dims[0]:
         raise Reject
     if len(dims) == 1:
         return value
@@ -1153,6 +1168,7 @@ _BASE_NAMESPACE: dict[str, Any] = {
     "_CB": _check_booleans,
     "_EL": empty_lists,
     "_AE": _leaf_array,
+    "_SA": _small_ndarray,
     "_NV": ndarray_view,
     **{f"_R{code}": reader for code, reader in _READERS.items()},
 }
@@ -1405,8 +1421,9 @@ class _Enc:
             self.put(f"_AE({x}, {np_code(c.elem)!r}, {c.dims!r})")  # lists or a NumPy array
         elif isinstance(c, FixedArrayCodec):
             if len(c.dims) == 1:
-                self.line(f"if {x}.__class__ is not list and {x}.__class__ is not tuple "
-                          f"or len({x}) != {c.count}: raise _F")
+                self.line(f"if {x}.__class__ is not list and {x}.__class__ is not tuple: "
+                          f"{x} = _SA({x}, {c.dims!r})")  # a NumPy array: its Python numbers
+                self.line(f"if len({x}) != {c.count}: raise _F")
                 items = x
             else:
                 items = self.g.name("l")

@@ -144,12 +144,8 @@ def test_integer_overflow_is_refused(name: str) -> None:
         a = np.array([0, 0, wrong, 0], dtype=dtype)
         e = data_error(lambda: f.encode({"n": 4, "a": a}))
         assert "field 'a'" in e and "element [2]" in e and str(wrong) in e and "out of range" in e, e
-    edge = np.array([lo, hi], dtype=np.int64 if hi < 2**63 else np.uint64)
-    if lo < 0 and hi >= 2**63:  # pragma: no cover - no such type
-        return
-    if name != "ulong" or True:
-        ok = edge if edge.dtype.kind == "u" or lo < 0 or name != "ulong" else edge
-        f.encode({"n": 2, "a": ok})
+    edge = np.array([lo, hi], dtype=np.int64 if hi < 2**63 else np.uint64)  # the ends: fine
+    assert f.decode(f.encode({"n": 2, "a": edge}), arrays="numpy")["a"].tolist() == [lo, hi]
 
 
 def test_float_overflow_is_refused() -> None:
@@ -221,3 +217,26 @@ def test_module_handlers_and_replies_take_numpy(central: Any, module_factory: An
     assert seen[-1] == h.tolist()
     with pytest.raises(ValueError):
         srv.handler("npsrv.bad", format=win, arrays="arrays")  # type: ignore[arg-type]
+
+
+def test_small_arrays_and_rows_from_numpy() -> None:
+    """Short fixed arrays (packed with the rest of the value) and rows take NumPy arrays too."""
+    f = compile_format("{pose: [double:6], nlegs: int, soles: <[double:3]:nlegs>, com: [float:2], "
+                       "ids: [ubyte:3], grid: [int:2,2]}")
+    lists = {"pose": [0.0, 1.0, 2.0, 3.0, 4.0, 5.0], "nlegs": 2, "soles": [[1.0, 1.0, 1.0], [0.0, 0.0, 0.5]],
+             "com": [1.5, 2.0], "ids": [1, 2, 3], "grid": [[1, 2], [3, 4]]}
+    arrays = {"pose": np.arange(6.0), "nlegs": 2, "soles": [np.ones(3), np.array([0.0, 0.0, 0.5])],
+              "com": np.array([1.5, 2.0]), "ids": np.array([1, 2, 3]), "grid": np.array([[1, 2], [3, 4]])}
+    want = f.encode(lists)
+    assert f._fast_encode(arrays) == want, "the generated encoder takes them"
+    assert f._encode_reference(arrays) == want
+    assert f.encode({**arrays, "soles": np.array(lists["soles"])}) == want
+    e = data_error(lambda: f.encode({**arrays, "ids": np.array([1, 2, 256])}))
+    assert "field 'ids'" in e and "element [2]" in e and "256" in e, e
+    e = data_error(lambda: f.encode({**arrays, "pose": np.zeros(5)}))
+    assert "field 'pose'" in e and "(6,)" in e, e
+    e = data_error(lambda: f.encode({**arrays, "soles": [np.ones(3), np.ones(2)]}))
+    assert "field 'soles'" in e and "element [1]" in e and "(3,)" in e, e
+    back = f.decode(want, arrays="numpy")
+    assert back["pose"].dtype == np.float64 and back["grid"].shape == (2, 2)
+    assert isinstance(back["soles"], list) and back["soles"][1].tolist() == [0.0, 0.0, 0.5]
