@@ -26,6 +26,13 @@ The empty format ("" or None) means "no data": it encodes None as b"".
 The exact byte stream is in modules/vectors/README.md; the test vectors in
 modules/vectors/vectors.json are the cross-language contract.
 
+NumPy: an array of numbers or booleans (``[float:100000]``, ``<double:ny,nx>``) may be
+encoded from a NumPy array of its shape, and decodes to one with
+``fmt.decode(data, arrays="numpy")``: a read-only view into ``data`` (``np.frombuffer``,
+no copy), dtype ``<f4``, ``<f8``, ``u1``, ``<i4``, ``?``, ... (``Module.handler`` and
+``Module.query`` take ``arrays="numpy"`` too). The bytes are the same as with lists,
+which remain the default.
+
 Errors: malformed or unresolvable formats raise :class:`FormatError` (with
 ``.position``); values or bytes that do not fit raise :class:`DataError`,
 whose message names the path to the offending item.
