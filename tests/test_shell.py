@@ -99,10 +99,10 @@ def _env() -> dict[str, str]:
 
 
 def tca(*args: str, system: System | None = None, check: int | None = None,
-        timeout: float = 60) -> subprocess.CompletedProcess[str]:
+        timeout: float = 60, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
     conn = ["--connect", system.address] if system is not None else []
     r = subprocess.run([sys.executable, "-m", "tools.cli", *args, *conn], capture_output=True, text=True,
-                       env=_env(), cwd=str(REPO), timeout=timeout)
+                       env=_env(), cwd=str(REPO), timeout=timeout, input=stdin)
     if check is not None:
         assert r.returncode == check, (r.returncode, r.stdout, r.stderr)
     assert "Traceback" not in r.stderr, r.stderr
@@ -154,6 +154,7 @@ def feed_until_done(system: System, proc: subprocess.Popen[str], timeout: float 
 def test_call_query_human_and_json(system: System) -> None:
     r = tca("call", "shell.range", '{"x": 3, "y": 4}', system=system, check=0)
     assert r.stdout.strip() == "5.0"
+    assert tca("call", "shell.range", "-", system=system, check=0, stdin='{"x": 0, "y": 2}').stdout.strip() == "2.0"
     r = tca("call", "shell.range", '{"x": 6, "y": 8}', "--json", "--timeout", "5", system=system, check=0)
     doc = json.loads(r.stdout)
     assert doc["name"] == "shell.range" and doc["class"] == "query" and doc["reply"] == 10.0

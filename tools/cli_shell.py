@@ -94,7 +94,7 @@ def parse_data(name: str, text: str | None, fmt_text: str, fmt: Any) -> Any:
     """DATA (JSON text) as the value to send, checked against the format; Usage if it does not fit.
 
     For a ``string`` format, text that is not a JSON string is taken as the string itself
-    (``tca call hero.sim.state '{}'`` sends the two characters ``{}``)."""
+    (``tca call note 'hello there'`` sends those eleven characters)."""
     if fmt is None:
         if text not in (None, "", "null"):
             raise Usage(f"message {name!r} carries no data (it has no format); give no DATA")
@@ -672,7 +672,7 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
                     "enum its label, a pointer null or the value; for a `string` format any text that is not "
                     "a JSON string is the string itself. DATA '-' reads it from stdin. Goals and commands are "
                     "posted with `tca goal`, broadcasts sent with `tca broadcast`.",
-        epilog=codes + " Example: tca call hero.sim.state '{}'")
+        epilog=codes + " Example: tca call hero.battery.suffices '{\"length\": 3.0, \"arm_uses\": 1}'")
     common(p, json_flag=False)
     p.add_argument("name", metavar="MSG", help="the message name")
     p.add_argument("data", metavar="DATA", nargs="?", default=None, help="the data as JSON (none if the message "
