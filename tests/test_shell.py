@@ -495,3 +495,14 @@ def test_bad_pattern_is_usage(system: System) -> None:
     assert "pattern" in r.stderr
     r = tca("echo", "--count", "0", system=system, check=2)
     assert "--count" in r.stderr
+
+
+def test_duration_ends_quiet_streams(system: System, tmp_path: Path) -> None:
+    r = tca("echo", "nothing.here", "--duration", "1", "--json", system=system, check=0)
+    assert r.stdout == ""
+    path = tmp_path / "quiet.mcap"
+    doc = json.loads(tca("record", str(path), "--msg", "nothing.**", "--duration", "1", "--json", system=system,
+                         check=0).stdout)
+    assert doc["messages"] == 0 and doc["stopped"] == "the duration passed"
+    header, msgs, meta = _read_mcap(path)
+    assert header.profile == "tca" and msgs == [] and meta["tca.formats"]["Point"] == "{x: double, y: double}"
