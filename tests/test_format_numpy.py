@@ -240,3 +240,16 @@ def test_small_arrays_and_rows_from_numpy() -> None:
     back = f.decode(want, arrays="numpy")
     assert back["pose"].dtype == np.float64 and back["grid"].shape == (2, 2)
     assert isinstance(back["soles"], list) and back["soles"][1].tolist() == [0.0, 0.0, 0.5]
+
+
+def test_recursive_formats() -> None:
+    reg = FormatRegistry()
+    reg.define("L", "{v: [float:3], n: int, w: <double:n>, next: *L}")
+    f = reg.compile("L")
+    v = {"v": np.ones(3, np.float32), "n": 2, "w": np.arange(2.0),
+         "next": {"v": [1.0, 2.0, 3.0], "n": 0, "w": [], "next": None}}
+    data = f.encode(v)
+    out = f.decode(data, arrays="numpy")
+    assert out["next"]["v"].tolist() == [1.0, 2.0, 3.0] and out["next"]["w"].shape == (0,)
+    assert base(out["next"]["v"]) is data and out["next"]["next"] is None
+    assert f.decode(data)["w"] == [0.0, 1.0]
