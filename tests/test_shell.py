@@ -506,3 +506,40 @@ def test_duration_ends_quiet_streams(system: System, tmp_path: Path) -> None:
     assert doc["messages"] == 0 and doc["stopped"] == "the duration passed"
     header, msgs, meta = _read_mcap(path)
     assert header.profile == "tca" and msgs == [] and meta["tca.formats"]["Point"] == "{x: double, y: double}"
+
+
+def test_echo_outlives_a_central_restart(tmp_path: Path) -> None:
+    """Central forgets its taps when it stops; `tca echo` taps again once its module has
+    registered with the new central, and says so on stderr."""
+    s = System(tmp_path, "restarting")
+    p = spawn("echo", "shell.note", "--json", system=s)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
+    try:
+        wait_tapping(s, p)
+        reader.start()
+        with Module(f"before-{os.getpid()}", connect=s.address) as m:
+            def seen() -> bool:
+                m.inform("shell.note", "before")
+                return bool(lines)
+            procs.wait_for(seen, 15, "the first record", interval=0.1)
+        procs.stop(s.proc)
+        s.proc = procs.start_central(s.port, s.db, log=tmp_path / "restarting2.log", env=CENTRAL_ENV)
+        procs.wait_for(lambda: p.poll() is not None or any(t["module"] == f"tca-cli-{p.pid}" for t in s.taps()), 30,
+                       "tca echo to tap the new central")
+        with Module(f"after-{os.getpid()}", connect=s.address) as m:
+            def after() -> bool:
+                m.inform("shell.note", "after")
+                return any('"after"' in line for line in list(lines))
+            procs.wait_for(after, 15, "a record from the new central", interval=0.1)
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=30)
+        reader.join(timeout=10)
+        err = p.stderr.read()  # type: ignore[union-attr]
+    finally:
+        procs.stop(p)
+        s.close()
+    assert p.returncode == 0, err
+    values = [json.loads(line)["value"] for line in lines]
+    assert values[0] == "before" and "after" in values and set(values) == {"before", "after"}
+    assert "central is back" in err and "Traceback" not in err

@@ -367,6 +367,46 @@ def _open_tap(m: Any, pattern: str, replies: bool) -> Any:
         raise Failed(f"central refused the tap on {pattern!r}: {_kind(e)}: {e}", EXIT_FAIL, _kind(e)) from None
 
 
+class LiveTap:
+    """A tap that outlives a restart of central: central forgets its taps when it stops, so
+    once the module has registered again (``Module.reconnects``) the tap is opened anew;
+    what was routed meanwhile is missed, and stderr says so."""
+
+    def __init__(self, m: Any, pattern: str, replies: bool, cmd: str) -> None:
+        self.m, self.pattern, self.replies, self.cmd = m, pattern, replies, cmd
+        self.tap = _open_tap(m, pattern, replies)
+        self._reconnects = getattr(m, "reconnects", 0)
+        self._dropped = 0
+        self._lost_said = False
+        self.reopened = 0
+
+    @property
+    def dropped(self) -> int:
+        return self._dropped + int(self.tap.dropped)
+
+    def get(self, timeout: float) -> Any:
+        now = getattr(self.m, "reconnects", 0)
+        if now != self._reconnects:
+            self._reconnects = now
+            old = self.tap
+            self._dropped += int(old.dropped)
+            old.id = None  # its central is gone: no untap (the new central may reuse the id)
+            old.close()
+            self.tap = _open_tap(self.m, self.pattern, self.replies)
+            self.reopened += 1
+            self._lost_said = False
+            print(f"tca {self.cmd}: central is back; tapping {self.pattern!r} again (what was routed meanwhile "
+                  "is missed)", file=sys.stderr, flush=True)
+        elif getattr(self.m, "_central_lost", False) and not self._lost_said:
+            self._lost_said = True
+            print(f"tca {self.cmd}: lost central at {self.m.address}; waiting for it to come back (Ctrl-C ends)",
+                  file=sys.stderr, flush=True)
+        return self.tap.get(timeout=timeout)
+
+    def close(self) -> None:
+        self.tap.close()
+
+
 def _records(tap: Any, tick: float = 0.2) -> Iterator[Any]:
     """The tap's records, and ``None`` every ``tick`` seconds without one (so that a loop
     keeps its deadline); Ctrl-C interrupts the wait."""
@@ -435,7 +475,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
         n = 0
         end = time.monotonic() + args.duration if args.duration else None
         with StopFlag() as stop, client(args) as m:
-            tap = _open_tap(m, args.pattern, args.replies)
+            tap = LiveTap(m, args.pattern, args.replies, "echo")
             try:
                 if sys.stderr.isatty() and not args.json:
                     print(f"echoing {args.pattern!r} from {m.address} (Ctrl-C ends it)", file=sys.stderr, flush=True)
@@ -473,7 +513,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         replies = not args.no_replies
         progress = Progress()
         with StopFlag() as stop, client(args) as m:
-            tap = _open_tap(m, args.msg, replies)
+            tap = LiveTap(m, args.msg, replies, "record")
             try:
                 out = Recorder(args.file, source=m.address)
             except OSError as e:
