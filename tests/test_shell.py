@@ -532,6 +532,7 @@ def test_echo_outlives_a_central_restart(tmp_path: Path) -> None:
                 m.inform("shell.note", "after")
                 return any('"after"' in line for line in list(lines))
             procs.wait_for(after, 15, "a record from the new central", interval=0.1)
+        assert len([t for t in s.taps() if t["module"] == f"tca-cli-{p.pid}"]) == 1  # tapped again once
         p.send_signal(signal.SIGINT)
         p.wait(timeout=30)
         reader.join(timeout=10)

@@ -368,32 +368,24 @@ def _open_tap(m: Any, pattern: str, replies: bool) -> Any:
 
 
 class LiveTap:
-    """A tap that outlives a restart of central: central forgets its taps when it stops, so
-    once the module has registered again (``Module.reconnects``) the tap is opened anew;
-    what was routed meanwhile is missed, and stderr says so."""
+    """Central's tap with notices on stderr: central forgets its taps when it stops, and
+    :class:`modules.tap.Tap` makes its tap again once central is back (``Tap.retaps``); this
+    says when central was lost and when the tap is back (what was routed meanwhile is missed)."""
 
     def __init__(self, m: Any, pattern: str, replies: bool, cmd: str) -> None:
-        self.m, self.pattern, self.replies, self.cmd = m, pattern, replies, cmd
+        self.m, self.pattern, self.cmd = m, pattern, cmd
         self.tap = _open_tap(m, pattern, replies)
-        self._reconnects = getattr(m, "reconnects", 0)
-        self._dropped = 0
+        self._retaps = int(getattr(self.tap, "retaps", 0))
         self._lost_said = False
-        self.reopened = 0
 
     @property
     def dropped(self) -> int:
-        return self._dropped + int(self.tap.dropped)
+        return int(self.tap.dropped)
 
     def get(self, timeout: float) -> Any:
-        now = getattr(self.m, "reconnects", 0)
-        if now != self._reconnects:
-            self._reconnects = now
-            old = self.tap
-            self._dropped += int(old.dropped)
-            old.id = None  # its central is gone: no untap (the new central may reuse the id)
-            old.close()
-            self.tap = _open_tap(self.m, self.pattern, self.replies)
-            self.reopened += 1
+        retaps = int(getattr(self.tap, "retaps", 0))
+        if retaps != self._retaps:
+            self._retaps = retaps
             self._lost_said = False
             print(f"tca {self.cmd}: central is back; tapping {self.pattern!r} again (what was routed meanwhile "
                   "is missed)", file=sys.stderr, flush=True)
