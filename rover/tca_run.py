@@ -22,6 +22,7 @@ from typing import Any, Callable
 from modules.errors import TaskFailed, TcaError
 from modules.sdk import Module
 from rover.modules import apply_window
+from rover.modules.wire import recoveries_of
 from rover.run import terrain_for, write_outputs
 from rover.terrain import KINDS
 from tools import procs
@@ -168,7 +169,7 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
             _wait_ready(m, dict(zip(names, mods)), token, logs)
             if setup is not None:
                 setup(m)
-            x0 = float(json.loads(m.query("rover.summary"))["x0"])
+            x0 = float(m.query("rover.summary")["x0"])
             t_goal = time.perf_counter()
             root = m.expand_goal("rover.traverse", {"x": x0 + distance, "y": 0.0}, label=f"traverse_{token}")
             done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
@@ -181,10 +182,12 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
                 view_png = snapshot_view(address, out / "view.png",
                                          db=str(logs / "central.db") if connect is None else None)
             try:
-                sim = json.loads(m.query("rover.summary"))
-                plan = json.loads(m.query("rover.plan_summary"))
-                mapper = json.loads(m.query("rover.map_summary")) if testbed == "walker" else {}
-                emap = apply_window(None, m.query("rover.map_since", 0))
+                sim = m.query("rover.summary")
+                sim.update(sim.pop("rig") or {})  # the single-leg rig's own figures, beside the rest
+                plan = m.query("rover.plan_summary")
+                plan["recoveries"] = recoveries_of(plan)
+                mapper = m.query("rover.map_summary") if testbed == "walker" else {}
+                emap = apply_window(None, m.query("rover.map_since", 0, arrays="numpy"))
             except TcaError as e:  # a module died: the tree says which node it took down
                 (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
                 raise RuntimeError(f"the rover's modules did not answer after the traverse ({e}); "

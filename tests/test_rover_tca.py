@@ -63,7 +63,7 @@ def test_walk_through_central_recovers_from_guarded_stop(central, tmp_path) -> N
     from rover.tca_run import run_on_tca
 
     def setup(m: Module) -> None:
-        assert m.query("rover.obstacle_on_swing", json.dumps({"legs": [0, 3]})) is True
+        assert m.query("rover.obstacle_on_swing", {"nlegs": 2, "legs": [0, 3], "half": [0.08, 0.08, 0.1]}) is True
 
     out = tmp_path / "run"
     m = run_on_tca("flat", 0, 1.0, "walker", out, progress=False, connect=central.address, setup=setup)

@@ -40,10 +40,10 @@ from rover.modules.planner import GUARDED, Planner
 from rover.modules.remote import RemotePerception, RoverState, StateView
 from rover.modules.rig_planner import RigPlanner
 from rover.modules.sim import MIN_LIFT_MARGIN, Halted, Sim, SimWalker
-from rover.modules.wire import (BODY, POINTS, SCAN_REQ, STATE, WINDOW, apply_window, b64_to_floats, floats_to_b64,
-                                map_window, pose6)
+from rover.modules.wire import (BODY, POINTS, SCAN_REQ, STATE, WINDOW, apply_window, map_window, points_msg,
+                                points_of, pose6)
 
 __all__ = ["RunConfig", "Sim", "Mapper", "Planner", "map_window", "apply_window", "main",
            "RigPlanner", "RoverState", "StateView", "RemotePerception", "SimWalker", "Halted", "parse",
            "SCAN_REQ", "STATE", "POINTS", "WINDOW", "BODY", "TILT_LIMIT_DEG", "GUARDED", "MIN_LIFT_MARGIN",
-           "floats_to_b64", "b64_to_floats", "pose6"]
+           "points_msg", "points_of", "pose6"]

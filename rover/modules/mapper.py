@@ -8,7 +8,6 @@ records where a leg met what the laser did not show.
 
 from __future__ import annotations
 
-import json
 from types import SimpleNamespace
 from typing import Any, cast
 
@@ -18,7 +17,7 @@ from modules.sdk import Module
 from rover.elevation import ElevationMap
 from rover.gait import GaitParams, Perception
 from rover.modules.config import RunConfig
-from rover.modules.wire import WINDOW, b64_to_floats, map_window
+from rover.modules.wire import MAP_SUMMARY, WINDOW, map_window, points_of
 from rover.run import map_extent, terrain_for
 
 __all__ = ["Mapper"]
@@ -38,13 +37,13 @@ class Mapper:
         m.handler("rover.map", cls="command", format="int")(self.fuse)
         m.handler("rover.fuse", format="int", reply_format="int")(self.fuse)
         m.handler("rover.map_since", format="int", reply_format=WINDOW)(self.since)
-        m.handler("rover.map_summary", reply_format="string")(self.summary)
+        m.handler("rover.map_summary", reply_format=MAP_SUMMARY)(self.summary)
         m.handler("rover.contact", cls="inform")(self.contact)
 
     def fuse(self, sid: int) -> int:
         """Pull scan ``sid`` (<= 0: the latest) from the sim and fuse it; the new version."""
-        d = self.m.query("rover.scan_points", sid)
-        pts = b64_to_floats(d["pts"]).reshape(-1, 3)
+        d = self.m.query("rover.scan_points", sid, arrays="numpy")
+        pts = points_of(d)
         self.perception.fuse(SimpleNamespace(points=pts, origin=np.asarray(d["origin"])))  # type: ignore[arg-type]
         j, i = cast("tuple[np.ndarray, np.ndarray]", self.map.cell_of(pts[:, 0], pts[:, 1]))
         ok = self.map.in_bounds(j, i)
@@ -76,7 +75,8 @@ class Mapper:
         self.hazards.append(c.get("contact") or c.get("target"))
         self.m.bb.set("rover.map.hazards", self.hazards)
 
-    def summary(self, _: Any) -> str:
+    def summary(self, _: Any) -> dict[str, Any]:
         ms = self.perception.map_ms
-        return json.dumps({"ms_per_map": round(float(np.mean(ms)), 3) if ms else 0.0, "scans": len(ms),
-                           "version": self.version, "hazards": self.hazards})
+        hazards = [[float(v) for v in h] for h in self.hazards]
+        return {"ms_per_map": round(float(np.mean(ms)), 3) if ms else 0.0, "scans": len(ms),
+                "version": int(self.version), "nhazards": len(hazards), "hazards": hazards}

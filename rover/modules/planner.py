@@ -15,7 +15,6 @@ footfall (or puts the foot back).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -30,7 +29,7 @@ from rover.gait import Gait, GaitParams, clip_body_target, plan_leg_swing, plan_
 from rover.kinematics import WALKER_LEGS, BodyPose, leg_ik
 from rover.modules.config import TILT_LIMIT_DEG, RunConfig
 from rover.modules.remote import RemotePerception, RoverState, StateView
-from rover.modules.wire import TRAVERSE, pose6
+from rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary, pose6
 from rover.stability import stability_margin
 
 __all__ = ["Planner", "GUARDED"]
@@ -62,7 +61,7 @@ class Planner:
         m.handler("rover.survey", cls="goal")(self.survey)
         m.handler("rover.step", cls="goal", format="int")(self.step)
         m.handler("rover.body", cls="goal", format="int")(self.body)
-        m.handler("rover.plan_summary", reply_format="string")(self.summary)
+        m.handler("rover.plan_summary", reply_format=PLAN_SUMMARY)(self.summary)
         m.on_failure("rover.move_leg")(self.on_leg_failure)
 
     @property
@@ -182,7 +181,7 @@ class Planner:
         self.x_before[k] = state.pose.x
         m.execute_command("rover.scan", {"yaw": 0.0, "tilt": -1.0})
         m.execute_command("rover.map", -1)
-        m.execute_command("rover.move_leg", json.dumps(plan))
+        m.execute_command("rover.move_leg", plan)
         m.expand_goal("rover.body", k, label=f"{t}b{k}", delay_planning=True)
         m.expand_goal("rover.step", k + 1, label=f"{t}s{k + 1}", parent=self.root,
                       constraints=[f"end({t}b{k}.planning) <= start({t}s{k + 1}.planning)"])
@@ -269,9 +268,10 @@ class Planner:
                  "rover.swing.clearance": swing.min_clearance, **(extra or {})}
         if not put_back and not self._check(facts):
             return None
-        return {"step": step, "leg": k, "target": [ff.x, ff.y, ff.z], "score": ff.score, "put_back": put_back,
-                "swing": np.asarray(swing.xyz).tolist(), "shift": None, "plan_pose": pose6(state.pose),
-                "sole0": [float(v) for v in sole0]}
+        xyz = np.asarray(swing.xyz, dtype=float).reshape(-1, 3).tolist()
+        return {"step": int(step), "leg": int(k), "target": [float(ff.x), float(ff.y), float(ff.z)],
+                "score": float(ff.score), "put_back": bool(put_back), "margin": None, "shift": None,
+                "plan_pose": pose6(state.pose), "sole0": [float(v) for v in sole0], "nswing": len(xyz), "swing": xyz}
 
     # -- failures --------------------------------------------------------------------------
     def on_leg_failure(self, f: dict[str, Any]) -> dict[str, Any]:
@@ -303,20 +303,18 @@ class Planner:
                 self.recoveries["put_back"] += 1
             assert msg is not None
             why = "foot put back" if msg["put_back"] else "new footfall after a guarded stop"
-            return {"action": "retry", "data": json.dumps(msg), "reason": why}
+            return {"action": "retry", "data": msg, "reason": why}
         if reason in ("pose_changed", "out_of_reach", "unstable") and f["retries"] < 3:
             self.recoveries[reason] += 1
             state = self.actual()
             self._layers(state)
             plan = self.plan_leg(state, step, first=False)
             if plan is not None:
-                return {"action": "retry", "data": json.dumps(plan), "reason": f"replanned after {reason}"}
+                return {"action": "retry", "data": plan, "reason": f"replanned after {reason}"}
         self.ended = self.ended or reason or "leg move failed"
         return {"action": "bypass"}
 
-    def summary(self, _: Any) -> str:
+    def summary(self, _: Any) -> dict[str, Any]:
         ms = list(self.plan_ms.values())
-        return json.dumps({"ms_per_plan": round(float(np.mean(ms)), 3) if ms else 0.0, "steps_planned": len(ms),
-                           "recoveries": dict(self.recoveries), "refusals": len(self.refusals),
-                           "refused": self.refusals[-5:], "ended": self.ended,
-                           "hazards": len(self._gait.hazards) if self._gait else 0})
+        return plan_summary(round(float(np.mean(ms)), 3) if ms else 0.0, len(ms), dict(self.recoveries),
+                            self.refusals, self.ended, len(self._gait.hazards) if self._gait else 0)

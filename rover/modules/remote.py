@@ -55,13 +55,13 @@ class RemotePerception(Perception):
 
     def __init__(self, m: Module, params: GaitParams) -> None:
         self.m = m
-        w = m.query("rover.map_since", 0)
+        w = m.query("rover.map_since", 0, arrays="numpy")
         self.version = int(w["version"])
         super().__init__(None, apply_window(None, w), params)  # type: ignore[arg-type]
 
     def refresh(self) -> dict[str, np.ndarray]:
         """Bring the replica up to date; its layers."""
-        w = self.m.query("rover.map_since", self.version)
+        w = self.m.query("rover.map_since", self.version, arrays="numpy")
         apply_window(self.map, w)
         self.version = int(w["version"])
         return self.map.layers()

@@ -7,11 +7,10 @@ and watches the tilt and the distance.
 
 from __future__ import annotations
 
-import json
 
 from modules.sdk import Context, Module
 from rover.modules.config import TILT_LIMIT_DEG, RunConfig
-from rover.modules.wire import TRAVERSE
+from rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary
 
 __all__ = ["RigPlanner"]
 
@@ -25,8 +24,8 @@ class RigPlanner:
         self.root, self.goal, self.ended = 0, 0.0, ""
         m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
         m.handler("rover.step", cls="goal", format="int")(self.step)
-        m.handler("rover.plan_summary", reply_format="string")(
-            lambda _: json.dumps({"ms_per_plan": 0.0, "ended": self.ended, "recoveries": {}, "refusals": 0}))
+        m.handler("rover.plan_summary", reply_format=PLAN_SUMMARY)(
+            lambda _: plan_summary(0.0, 0, {}, [], self.ended, 0))
 
     def install(self) -> None:
         self.m.bb.set("rover.planner.ready", self.cfg.token)
@@ -37,7 +36,7 @@ class RigPlanner:
         self.m.expand_goal("rover.step", 1)
 
     def step(self, k: int) -> None:
-        s = json.loads(self.m.query("rover.summary"))
+        s = self.m.query("rover.summary")
         if s["final_pose"][0] >= self.goal:
             return
         if k > int(self.cfg.distance / 0.05) + 20:

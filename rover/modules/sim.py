@@ -30,7 +30,8 @@ from rover.footfall import Footfall
 from rover.gait import GaitParams, Hazard, Perception, execute_body_move, execute_swing, lift_leg
 from rover.kinematics import BodyPose, foot_in_reach
 from rover.modules.config import RunConfig
-from rover.modules.wire import BODY, POINTS, SCAN_REQ, STATE, WINDOW, floats_to_b64, map_window, pose6
+from rover.modules.wire import (BODY, LEG, POINTS, SCAN_REQ, SIM_SUMMARY, STATE, TRAP, WINDOW, map_window, points_msg,
+                                pose6)
 from rover.run import map_extent, terrain_for
 from rover.stability import stability_margin
 from rover.walker import Walker
@@ -132,12 +133,12 @@ class Sim:
         m.handler("rover.scan", cls="command", format=SCAN_REQ)(self.scan_cmd)
         m.handler("rover.look", format=SCAN_REQ, reply_format="int")(self.look)
         m.handler("rover.scan_points", format="int", reply_format=POINTS)(self.scan_points)
-        m.handler("rover.move_leg", cls="command", format="string")(self.move_leg)
+        m.handler("rover.move_leg", cls="command", format=LEG)(self.move_leg)
         m.handler("rover.move_body", cls="command", format=BODY)(self.move_body)
         m.handler("rover.halt", cls="command", format="string", resource="rover.sim.reflex",
                   inline=True)(self.halt_cmd)
-        m.handler("rover.summary", reply_format="string")(self.summary)
-        m.handler("rover.obstacle_on_swing", format="string", reply_format="boolean")(self.obstacle_on_swing)
+        m.handler("rover.summary", reply_format=SIM_SUMMARY)(self.summary)
+        m.handler("rover.obstacle_on_swing", format=TRAP, reply_format="boolean")(self.obstacle_on_swing)
         m.handler("rover.contact_watch", cls="inform", format="string")(self.contact_watch)
         m.handler("rover.contact_unwatch", cls="inform", format="string")(self.contact_watch)
         if self.cfg.testbed == "single-leg":
@@ -184,28 +185,29 @@ class Sim:
         """Scan ``sid``'s points (<= 0: the last rover.scan command's)."""
         sid = sid if sid > 0 else self.last_cmd_scan
         s = self.scans[sid]
-        pts = s.points.astype(np.float32).ravel()
-        return {"id": sid, "origin": [float(v) for v in s.origin], "n": int(pts.size), "pts": floats_to_b64(pts)}
+        return points_msg(sid, s.origin, s.points)
 
-    def summary(self, _: Any) -> str:
+    def summary(self, _: Any) -> dict[str, Any]:
         pose = self.robot.body_pose()
         ms = self.perception.scan_ms
         out = {"distance_m": round(self._x(pose) - self.x0, 4), "steps": self.steps, "falls": int(self.fell),
                "collisions": self.collisions, "guarded_stops": self.guarded_stops, "scans": len(ms),
                "ms_per_scan": round(float(np.mean(ms)), 3) if ms else 0.0, "sim_steps": int(self.robot.sim_steps),
                "sim_s": round(self.robot.sim_steps * self.robot.cfg.dt, 2), "max_tilt_deg": round(self.max_tilt, 3),
-               "final_pose": [round(self._x(pose), 4), round(pose.y, 4), round(pose.z, 4)], "halted": self.halted,
-               "path_xy": self.path, "footfalls": self.footfalls, "x0": self.x0}
+               "final_pose": [round(self._x(pose), 4), round(pose.y, 4), round(pose.z, 4)], "halted": self.halted or "",
+               "x0": float(self.x0), "npath": len(self.path), "path_xy": [[float(a), float(b)] for a, b in self.path],
+               "nfootfalls": len(self.footfalls), "footfalls": [[float(a), float(b)] for a, b in self.footfalls],
+               "rig": None}
         if self.cfg.testbed == "single-leg":
-            out.update(ms_per_map=round(float(np.mean(self.perception.map_ms)), 3),
-                       ms_per_plan=round(float(np.mean(self.plan_ms)), 3) if self.plan_ms else 0.0, idle=self.idle)
-        return json.dumps(out)
+            out["rig"] = {"ms_per_map": round(float(np.mean(self.perception.map_ms)), 3),
+                          "ms_per_plan": round(float(np.mean(self.plan_ms)), 3) if self.plan_ms else 0.0,
+                          "idle": int(self.idle)}
+        return out
 
-    def obstacle_on_swing(self, text: str) -> bool:
+    def obstacle_on_swing(self, d: dict[str, Any]) -> bool:
         """Test hook: before the next swing of one of ``legs`` put a box (not in any map) on
         its footfall, as tests/test_rover_walk.py does with ``Gait.before_swing``."""
-        d = json.loads(text or "{}")
-        self.trap = {"legs": d.get("legs", [0, 3]), "half": d.get("half", [0.08, 0.08, 0.1])}
+        self.trap = {"legs": list(d["legs"]), "half": list(d["half"])}
         return True
 
     def contact_watch(self, text: str, ctx: Context) -> None:
@@ -258,10 +260,9 @@ class Sim:
             return "unstable"
         return ""
 
-    def move_leg(self, text: str, ctx: Context) -> None:
+    def move_leg(self, d: dict[str, Any], ctx: Context) -> None:
         """Lift leg k (after an optional support shift), swing it along the planned path and
         lower it with the guarded-move reflex; a stop fails the command with the contact."""
-        d = json.loads(text)
         w, prm, k = self.robot, self.params, int(d["leg"])
         put_back = bool(d.get("put_back"))
         x, y, z = (float(v) for v in d["target"])
