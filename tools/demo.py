@@ -105,6 +105,11 @@ def main() -> int:
         tca(address, "bb", "set", "rover.speed", "0.7")
         tca(address, "modules")
 
+        say("the system from the shell: describe, call, echo, record to MCAP, replay")
+        from tools.demo_shell import shell
+
+        shell(address, out)
+
         from tools.demo_reliability import access, restart_central
 
         say("reliability: central killed with SIGKILL and restarted; the modules come back by themselves")
