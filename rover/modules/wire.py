@@ -3,8 +3,9 @@
 Bulk float arrays travel as typed arrays of ``float`` (float32): a scan's points as three
 columns ``x``, ``y``, ``z`` of ``<float:n>``, a map window's layers as ``<float:nj,ni>``.
 They are encoded straight from NumPy arrays and decoded into NumPy arrays
-(``arrays="numpy"``; see :mod:`modules.formats`), so they cost what base64 did and
-other languages read them as plain arrays. The mapper ships the cells changed since a
+(``arrays="numpy"``; see :mod:`modules.formats`): in the modules they cost less than the
+base64 strings they replace, and other languages read them as plain arrays. The wire
+carries only finite numbers (unknown cells are masked, not NaN), which every binding can hold. The mapper ships the cells changed since a
 version as a :func:`map_window`, which the planner writes into its replica with
 :func:`apply_window`.
 """
