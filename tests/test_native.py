@@ -360,3 +360,32 @@ def test_session_flag_picks_the_backend(tmp_path):
     finally:
         procs.stop(p)
         procs.close_probes()
+
+
+def test_lane_checks_arrays_of_numbers_without_values(central, module_factory):
+    """The lane checks a body's shape only (Format::validate): arrays of numbers with NaN
+    cells, as the rover's map windows have, stay in the fast lane both ways (before, the
+    lane built a JSON value per element, and JSON has no NaN: such bodies went to Python)."""
+    import numpy as np
+
+    from modules.errors import DataError
+
+    fmt = "{n: int, a: <float:n>}"
+    srv = module_factory("arrays")
+
+    @srv.handler("arrays.echo", format=fmt, reply_format=fmt, arrays="numpy")
+    def echo(x):
+        return {"n": x["n"], "a": x["a"]}
+
+    srv.connect()
+    procs.wait_for(lambda: procs.central_has(central.address, "arrays.echo"), 20, "arrays to register")
+    with module_factory("asker") as m:
+        before = stats(m)
+        a = np.arange(100_000, dtype=np.float32)
+        a[::7] = np.nan
+        back = m.query("arrays.echo", {"n": a.size, "a": a}, arrays="numpy")
+        assert np.array_equal(back["a"], a, equal_nan=True)
+        after = stats(m)
+        assert after["fast"] - before["fast"] == 1 and after["lane"]["slow"] == before["lane"]["slow"]
+        with pytest.raises(DataError):
+            m.query("arrays.echo", {"n": 3, "a": [1.0, 2.0]})  # the SDK refuses to send it

@@ -562,7 +562,7 @@ impl Lane {
         };
         let fits = match &route.fmt {
             None => payload.is_empty(),
-            Some(f) => f.decode(&payload.to_bytes()).is_ok(),
+            Some(f) => f.validate(&payload.to_bytes()).is_ok(),
         };
         if !fits {
             return Some(q);
@@ -683,7 +683,7 @@ impl Lane {
                 }
                 let wants = job.query.lock().unwrap().is_some();
                 if let (true, Some(rf)) = (wants, &job.route.rfmt) {
-                    if let Err(e) = rf.decode(&body.to_bytes()) {
+                    if let Err(e) = rf.validate(&body.to_bytes()) {
                         let text = format!("message {name}: the reply of {module} does not fit reply format {}: {e}",
                                            pyrepr(&job.route.rfmt_text));
                         self.finish(job, "handler_failed", Some(text), None, None);
