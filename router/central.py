@@ -987,7 +987,9 @@ class Central:
         if mdef is None:
             from modules.errors import UnknownMessage
             raise UnknownMessage(f"unknown message {req['name']!r}: no module defined it", msg=req["name"])
-        return dict(mdef.to_json(), handlers=list(self.registry.handlers.get(mdef.name, [])),
+        handlers = list(self.registry.handlers.get(mdef.name, []))
+        on = {h: r.name for h in handlers if (r := self.registry.resource_of(h, mdef.name)) is not None}
+        return dict(mdef.to_json(), handlers=handlers, resources=on,
                     formats={n: self.registry.formats.text(n) for n in self.registry.formats.names()})
 
     def _ctl_modules(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:

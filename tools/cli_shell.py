@@ -308,16 +308,18 @@ def cmd_describe(args: argparse.Namespace) -> int:
         named = desc.get("formats") or {}
         used = used_formats(f"{desc.get('format') or ''} {desc.get('reply_format') or ''}", named)
         handlers = list(desc.get("handlers") or [])
-        res = desc.get("resource") or desc.get("resources")  # when central's describe says (it may not)
+        on = desc.get("resources")  # handler module -> the resource it handles this message on
         by_mod = {x["name"]: x for x in mods}
         handler_res = {h: [{"name": r["name"], "capacity": r["capacity"], "in_use": r["in_use"],
-                            "queued": r["queued"]} for r in by_mod.get(h, {}).get("resources", [])]
+                            "queued": r["queued"]} for r in by_mod.get(h, {}).get("resources", [])
+                           if not isinstance(on, dict) or on.get(h) in (None, r["name"])]
                        for h in handlers}
         doc = {"name": desc["name"], "class": desc["class"], "format": desc.get("format") or "",
                "reply_format": desc.get("reply_format") or "", "defined_by": desc.get("defined_by"),
                "handlers": handlers, "handler_resources": handler_res, "formats": used}
+        res = sorted(set(on.values())) if isinstance(on, dict) else []
         if res:
-            doc["resource"] = res
+            doc["resource"] = res[0] if len(res) == 1 else res
         if args.json:
             print(json.dumps(doc, indent=2, default=str))
             return EXIT_OK
@@ -332,9 +334,7 @@ def cmd_describe(args: argparse.Namespace) -> int:
             rs = handler_res.get(h) or []
             rtxt = ", ".join(f"{r['name']} (capacity {r['capacity']}, in use {r['in_use']}, queued {r['queued']})"
                              for r in rs)
-            print(f"  handler:       {h}" + (f"; its resources: {rtxt}" if rtxt else ""))
-        if res:
-            print(f"  resource:      {res}")
+            print(f"  handler:       {h}" + (f"; on resource {rtxt}" if rtxt else ""))
         for n, t in used.items():
             print(f"  named format:  {n} = {t}")
         return EXIT_OK
