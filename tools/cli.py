@@ -12,6 +12,7 @@ import json
 import logging
 import os
 import signal
+import threading
 import sys
 import time
 from typing import Any, Callable, Sequence
@@ -308,12 +309,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminated(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from .cli_tree import rewrite_argv
 
     parser = build_parser()
     args = parser.parse_args(rewrite_argv(list(sys.argv[1:] if argv is None else argv)))
     fn: Callable[[argparse.Namespace], int] = args.fn
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and threading.current_thread() is threading.main_thread():
+        # SIGTERM unwinds like Ctrl-C, so that a command's `finally` stops what it started
+        # (`tca hero run` its module processes, a bench its central); commands that stop
+        # on their own terms (central, echo, record) install their own handler
+        signal.signal(signal.SIGTERM, _terminated)
     try:
         return fn(args)
     except NotConnected as e:
