@@ -428,6 +428,12 @@ class TaskLayer:
         key = self._key_for(parent, label, nid)
         label = label or f"n{nid}"
         old = self.nodes.get(self.keys.get(key, -1))
+        if (old is not None and not old.final and cls == "monitor" == old.cls and parent is None
+                and old.parent == 0 and old.sender == sender):
+            # the module made this top-level monitor before and makes it again: it started
+            # again (a crash, a restart), and its old monitor must not hold the label forever
+            self._end_monitor(old, f"replaced by monitor {old.label!r} made again by {sender!r} "
+                                   f"(node {nid})", state="killed")
         if old is not None and not old.final:
             raise Refused(f"{cls} {name!r}: label {label!r} is taken by a live node ({old.id}, {old.name}"
                           + (f", under {parent.label}" if parent is not None else ", top level") + ")")

@@ -429,3 +429,31 @@ def test_top_level_label_reused(central: Central) -> None:
     assert len(user.bb.history("end(job.planning)")) >= 3  # set, deleted, set again
     r = tca(central, "goal", "pair", '"cli"', "--label", "job", "--wait", "10", check=0)
     assert r.stdout.strip().endswith("achieved"), r.stdout
+
+
+def test_a_restarted_module_makes_its_monitor_again(central: Central) -> None:
+    """A module that made a top-level monitor and was killed makes it again when it starts
+    again, with the same label: its old monitor is killed, the new one watches; another
+    module's live label is still refused."""
+    from modules.errors import Refused
+
+    alarm = central.module("alarm")
+
+    @alarm.handler("room.hot", cls="inform")
+    def hot() -> None:
+        pass
+
+    alarm.connect()
+    procs.wait_for(lambda: procs.central_has(central.address, "room.hot"), 20, "alarm to register")
+    first = central.module("watcher").connect()
+    old = first.expr_monitor("room.temp > 30", ("inform", "room.hot"), max_fires=None, parent=0, label="temp_watch")
+    first.close()  # killed: its monitor stays (it is central's to run)
+    again = central.module("watcher").connect()
+    new = again.expr_monitor("room.temp > 30", ("inform", "room.hot"), max_fires=None, parent=0, label="temp_watch")
+    assert new != old
+    was = again.explain(old)["node"]
+    assert was["state"] == "killed", was
+    assert again.explain("temp_watch")["node"]["id"] == new
+    other = central.module("stranger").connect()
+    with pytest.raises(Refused, match="taken by a live node"):
+        other.expr_monitor("room.temp > 40", ("inform", "room.hot"), parent=0, label="temp_watch")
