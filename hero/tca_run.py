@@ -92,6 +92,9 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
                 _wait_started(lambda: procs.ping(address) is not None, started, stall, "central to answer")
             else:
                 address = connect
+                left = _kill_leftovers(address)
+                if left:
+                    _say(progress, f"hero: killed {left} live task tree(s) an earlier Hero run left on central")
             _say(progress, f"hero: central at {address}; starting the modules")
             started.append(procs.start_python(["-m", "hero.modules", "sim", "--scenario", scenario, "--seed",
                                                str(seed)], address=address, log=logs / "sim.log"))
@@ -285,6 +288,22 @@ def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         except Exception as e:
             explain[str(n)] = {"error": str(e)}
     return trees, explain
+
+
+def _kill_leftovers(address: str) -> int:
+    """On a shared central: kill the live trees an earlier Hero run left (its modules were
+    killed before it ended them), whose top-level labels this run's goals and monitors
+    would meet. Returns how many."""
+    n = 0
+    with Module("hero.run", connect=address, timeout=60.0) as m:
+        for t in _patient(lambda: m.tree(all=True)):
+            if t["state"] not in ("achieved", "failed", "killed") and str(t.get("sender", "")).startswith("hero."):
+                try:
+                    m.kill(t["id"])
+                    n += 1
+                except Exception:  # ended meanwhile
+                    pass
+    return n
 
 
 def _kill_live(m: Module) -> None:
