@@ -12,19 +12,20 @@ message (``lane_us``, on the way in plus on the way back).
 """
 from __future__ import annotations
 
+import contextlib
 import shutil
 import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import zenoh
 
 from modules.sdk import Module
 from tools import procs
 
-__all__ = ["run"]
+__all__ = ["run", "serving", "measure_qps", "pct", "DATA"]
 
 
 def _pct(xs: list[float], p: float) -> float:
@@ -32,9 +33,17 @@ def _pct(xs: list[float], p: float) -> float:
     return xs[min(len(xs) - 1, int(p * len(xs)))]
 
 
-def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str = "python",
-        progress: bool = False, backend: str = "auto") -> dict[str, Any]:
-    tmp = Path(tempfile.mkdtemp(prefix="tca-bench-route-"))
+pct = _pct  # sorted(xs)[min(n - 1, int(p * n))], as ipc_bench.c (tools/bench_peers.py)
+
+DATA = (7, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # bench.echo's body, {int, [double:6]}: 52 bytes
+
+
+@contextlib.contextmanager
+def serving(handler: str = "python", backend: str = "auto", prefix: str = "tca-bench-route-") -> Iterator[str]:
+    """A fresh central on a free loopback port and the bench handler module (``python``:
+    tools/bench_handler.py, ``rust``: tca-bench-handler) registered with it; yields
+    central's address and stops both on exit."""
+    tmp = Path(tempfile.mkdtemp(prefix=prefix))
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
     env = {"TCA_BENCH_FORWARDER": "1"}
@@ -52,9 +61,40 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
             raise ValueError(f"unknown handler {handler!r}: python or rust")
         procs_started.append(h)
         procs.wait_for(lambda: procs.central_has(address, "bench.echo"), 60, "the bench handler to register")
+        yield address
+    finally:
+        for p in reversed(procs_started):
+            procs.stop(p)
+        procs.close_probes()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def measure_qps(m: Module, window: int = 64, seconds: float = 3.0, data: Any = DATA) -> tuple[int, float]:
+    """``bench.echo`` queries from ``m`` with ``window`` in flight for ``seconds``:
+    (queries answered, elapsed seconds)."""
+    pc = time.perf_counter
+    done = 0
+    inflight: list[Any] = []
+    t_end = pc() + seconds
+    t0 = pc()
+    while pc() < t_end:
+        while len(inflight) < window:
+            inflight.append(m.query_async("bench.echo", data))
+        p = inflight.pop(0)
+        p.result(10.0)
+        done += 1
+    for p in inflight:
+        p.result(10.0)
+        done += 1
+    return done, pc() - t0
+
+
+def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str = "python",
+        progress: bool = False, backend: str = "auto") -> dict[str, Any]:
+    with serving(handler, backend) as address:
         with Module("bench-client", connect=address, timeout=5.0) as m:
             s = m.session
-            data = (7, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+            data = DATA
             body = m._msginfo("bench.echo").fmt.encode(data)
             procs.wait_for(lambda: any(r.ok for r in s.get("bench/raw", payload=body, timeout=1.0)), 10,
                            "the raw queryable")
@@ -91,20 +131,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                         r.ok
                     forwarded.append(pc() - t)
             # throughput with many in flight
-            done = 0
-            inflight: list[Any] = []
-            t_end = pc() + qps_seconds
-            t0 = pc()
-            while pc() < t_end:
-                while len(inflight) < window:
-                    inflight.append(m.query_async("bench.echo", data))
-                p = inflight.pop(0)
-                p.result(10.0)
-                done += 1
-            for p in inflight:
-                p.result(10.0)
-                done += 1
-            elapsed = pc() - t0
+            done, elapsed = measure_qps(m, window, qps_seconds, data)
             s1 = m._ctl("modules", {})["stats"]
         us = 1e6
         lane0, lane1 = s0.get("lane"), s1.get("lane")
@@ -132,8 +159,3 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
             if fast else None,
         }
         return out
-    finally:
-        for p in reversed(procs_started):
-            procs.stop(p)
-        procs.close_probes()
-        shutil.rmtree(tmp, ignore_errors=True)

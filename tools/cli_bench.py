@@ -79,3 +79,6 @@ def add_parser(sub: Any) -> None:
     from . import bench_formats
 
     bench_formats.add_bench(b)
+    from . import bench_peers
+
+    bench_peers.add_bench(b)
