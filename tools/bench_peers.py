@@ -36,6 +36,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import textwrap
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -364,11 +365,15 @@ def cmd(args: argparse.Namespace) -> int:
     return 0
 
 
+def _paragraphs(text: str) -> str:
+    return "\n\n".join(textwrap.fill(t, 92) for t in text.split("\n\n"))
+
+
 def add_bench(b: Any) -> None:
     q = b.add_parser(
         "peers", help="tca's routed query beside CMU IPC's (TCP and Unix socket), same run, same body",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Routed query round trip and throughput of CMU IPC 3.9.2 (TCA's successor: a central "
+        description=_paragraphs("Routed query round trip and throughput of CMU IPC 3.9.2 (TCA's successor: a central "
                     "that routes every message) and of tca, measured in one run.\n\n"
                     "Systems: IPC routed over TCP (run.sh routed), IPC routed over its Unix socket "
                     "(run.sh routed-unix), tca with a Python client and handler, tca with a Rust client and "
@@ -383,7 +388,7 @@ def add_bench(b: Any) -> None:
                     "IPC is built once from ../shared/peers/ipc (beside the repo; --ipc-dir) into $TCA_IPC_DIR "
                     "(default ~/.cache/tca/ipc) and reused; without the source, gcc or make it is skipped with "
                     "the reason (JSON: \"ipc\": {\"skipped\": why}) and tca is still measured. The Rust client "
-                    "is built with cargo next to modules/rust (skipped without cargo).")
+                    "is built with cargo next to modules/rust (skipped without cargo)."))
     q.add_argument("--rounds", type=int, default=3, help="rounds, systems interleaved (default 3)")
     q.add_argument("--n", type=int, default=2000, help="timed blocking round trips per system and round (default 2000)")
     q.add_argument("--window", type=int, default=64, help="queries in flight for queries/s (default 64)")
