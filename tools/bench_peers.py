@@ -241,7 +241,7 @@ def build_rust_client() -> Path:
         if not f.exists() or f.read_text() != text:
             f.write_text(text)
     lock = rust.CRATE / "Cargo.lock"
-    if lock.is_file() and not (d / "Cargo.lock").exists():
+    if lock.is_file():  # modules/rust's versions (cargo adds this package to it)
         shutil.copyfile(lock, d / "Cargo.lock")
     exe = rust.target_dir() / "release" / "tca-bench-peers-client"
     if not exe.exists():
