@@ -164,12 +164,14 @@ def build_ipc(src: Path, dest: Path | None = None) -> tuple[Path | None, str | N
     for f in ("build.sh", "run.sh", "ipc_bench.c", "ipc-3.9.2-src.tar.gz"):
         if not (src / f).is_file():
             return None, f"no IPC peer source: {src / f} is missing (expected the shared/ directory beside the repo)"
-    for tool in ("gcc", "make", "bash", "ss"):
+    bench = dest / "ipc_bench"
+    built = ((dest / "bin" / "central").exists() and bench.exists()
+             and bench.stat().st_mtime > (src / "ipc_bench.c").stat().st_mtime)  # build.sh's test
+    for tool in ("bash", "ss") if built else ("gcc", "make", "bash", "ss"):
         if not shutil.which(tool):
-            return None, f"{tool} is not installed: IPC cannot be built or run"
-    fresh = not (dest / "ipc_bench").exists()
-    if fresh:
-        print(f"tca: building CMU IPC from {src} into {dest} (about a minute)", file=sys.stderr, flush=True)
+            return None, f"{tool} is not installed: IPC cannot be {'run' if built else 'built'}"
+    if not built:
+        print(f"tca: building CMU IPC from {src} into {dest} (under a minute)", file=sys.stderr, flush=True)
     r = subprocess.run(["bash", str(src / "build.sh"), str(dest)], capture_output=True, text=True)
     if r.returncode != 0:
         tail = " | ".join((r.stderr or r.stdout).strip().splitlines()[-5:])
