@@ -41,8 +41,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from modules.formats import compile_format
 from modules.sdk import Module
 from tools import procs
+from tools.bench_handler import FORMAT
 from tools.bench_route import DATA, measure_qps, pct, serving
 
 __all__ = ["run", "add_bench", "IPC_SRC", "ipc_build_dir", "build_ipc", "build_rust_client", "RUST_CLIENT"]
@@ -318,9 +320,7 @@ def run(rounds: int = 3, n: int = 2000, window: int = 64, secs: float = 3.0, ipc
             med[s]["bad_replies"] = sum(r["bad_replies"] for r in results[s])
     if "tca_python" in med:
         med["tca_python"]["central"] = results["tca_python"][-1]["central"]
-        body_bytes = results["tca_python"][-1]["body_bytes"]
-    else:
-        body_bytes = None
+    body_bytes = len(compile_format(FORMAT).encode(DATA))  # IPC's {int, [double:6]} too: 4 + 6 * 8
     g = lambda s, k: med[s][k] if s in med else None  # noqa: E731
     out: dict[str, Any] = {
         "rounds": rounds, "n": n, "warmup": WARMUP, "in_flight": window, "qps_seconds": secs,
