@@ -264,7 +264,9 @@ def tca_rust_once(client: Path, n: int, window: int, secs: float) -> dict[str, A
                            capture_output=True, text=True, timeout=120 + secs)
     if r.returncode != 0:
         raise RuntimeError(f"{client.name} failed (exit {r.returncode}): {r.stderr.strip()[-800:]}")
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    out["qps"] = round(out["qps"])  # an integer, as the others
+    return out
 
 
 # ---------------------------------------------------------------- the run
