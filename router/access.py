@@ -77,6 +77,20 @@ class ConfigError(TcaError):
     """central's config file (tca.toml) is missing, unreadable or wrong."""
 
 
+def read_config(path: str | os.PathLike) -> dict[str, Any]:
+    """The parsed TOML document of central's config file; :class:`ConfigError` naming
+    the file when it is missing or unreadable. Each part of the config ([access], [tls],
+    [tasks.retention], [log.retention]) reads its own tables from it."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {p} does not exist") from None
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"config file {p}: {e}") from None
+
+
 NONCE_TTL = 30          # seconds a registration nonce stays good (PROTOCOL.md §14)
 NONCES_PER_NAME = 16    # outstanding nonces per module name; an older one is forgotten
 NONCE_NAMES = 4096      # module names with outstanding nonces; the stalest name is forgotten
@@ -160,15 +174,7 @@ class AccessPolicy:
     def load(cls, path: str | os.PathLike) -> "AccessPolicy":
         """Read a tca.toml; :class:`ConfigError` naming the file and the entry at fault.
         A file without an ``[access]`` table gives the open policy."""
-        p = Path(path)
-        try:
-            with open(p, "rb") as f:
-                doc = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} does not exist") from None
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"config file {p}: {e}") from None
-        return cls.from_dict(doc, source=str(p))
+        return cls.from_dict(read_config(path), source=str(path))
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "AccessPolicy":

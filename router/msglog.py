@@ -23,7 +23,6 @@ import os
 import sqlite3
 import threading
 import time
-import tomllib
 from dataclasses import dataclass
 from typing import Any, Iterator
 
@@ -92,14 +91,9 @@ class LogRetention:
     def load(cls, path: str | os.PathLike[str]) -> "LogRetention":
         """The ``[log.retention]`` table of a TOML file (defaults without one);
         :class:`router.access.ConfigError` if it is unreadable or wrong."""
-        from .access import ConfigError
+        from .access import read_config
 
-        try:
-            with open(path, "rb") as f:
-                doc = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"cannot read central's config {path}: {e}") from None
-        return cls.from_dict(doc, str(path))
+        return cls.from_dict(read_config(path), str(path))
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "LogRetention":

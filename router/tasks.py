@@ -77,7 +77,6 @@ import os
 import re
 import sqlite3
 import time
-import tomllib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
@@ -129,14 +128,9 @@ class Retention:
     def load(cls, path: str | os.PathLike[str]) -> "Retention":
         """The ``[tasks.retention]`` table of a TOML file (defaults without one);
         :class:`router.access.ConfigError` if it is unreadable or wrong."""
-        from .access import ConfigError
+        from .access import read_config
 
-        try:
-            with open(path, "rb") as f:
-                doc = tomllib.load(f)
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"cannot read central's config {path}: {e}") from None
-        return cls.from_dict(doc, str(path))
+        return cls.from_dict(read_config(path), str(path))
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Retention":

@@ -22,12 +22,11 @@ from __future__ import annotations
 import json
 import os
 import ssl
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .access import ConfigError
+from .access import ConfigError, read_config
 
 __all__ = ["TlsConfig", "check_listen", "TLS_KEYS"]
 
@@ -52,14 +51,7 @@ class TlsConfig:
         """The ``[tls]`` table of a tca.toml; None when it has none. :class:`ConfigError`
         naming the file, the key and what to do when something is wrong."""
         p = Path(path)
-        try:
-            with open(p, "rb") as f:
-                doc = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"config file {p} does not exist") from None
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ConfigError(f"config file {p}: {e}") from None
-        return cls.from_dict(doc, p.resolve().parent, source=str(p))
+        return cls.from_dict(read_config(p), p.resolve().parent, source=str(p))
 
     @classmethod
     def from_dict(cls, doc: dict[str, Any], base_dir: str | os.PathLike,
