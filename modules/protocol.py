@@ -32,6 +32,8 @@ __all__ = [
     "parse_error_payload",
     "central_address",
     "client_config",
+    "MODULE_RUNTIME",
+    "open_client",
     "router_config",
     "key_msg",
     "key_by",
@@ -308,6 +310,33 @@ def client_config(connect: str | None = None, user: str | None = None,
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user or ""))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return conf
+
+
+#: zenoh's threads in a module's process (zenoh's ``$ZENOH_RUNTIME`` syntax), unless that
+#: variable is set: receiving, timers and accepting on one worker, transmitting on a
+#: thread of its own. zenoh's default pools hand each message between several threads,
+#: and on a VM that halts idle vCPUs every hand-off is a wake-up through the host:
+#: measured on 2 cores (tca bench peers), this layout took a routed query's p99 from
+#: ~1.1-1.4 ms to ~0.5 ms and its p50 down 10-25%. Transmitting stays apart so that a
+#: handler on zenoh's thread sending a large reply never waits on its own thread for the
+#: transmitter to drain the link's queue.
+MODULE_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
+                  "app: (worker_threads: 1), tx: (worker_threads: 1))")
+_RUNTIME_ENV = "ZENOH_RUNTIME"
+
+
+def open_client(conf: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open(conf)`` with :data:`MODULE_RUNTIME`: zenoh reads ``$ZENOH_RUNTIME``
+    when its runtimes start, at the process's first session; the variable is set only for
+    that moment, so child processes and later sessions see the environment as it was.
+    A ``$ZENOH_RUNTIME`` set by the user decides instead."""
+    if os.environ.get(_RUNTIME_ENV, "").strip():
+        return zenoh.open(conf)
+    os.environ[_RUNTIME_ENV] = MODULE_RUNTIME
+    try:
+        return zenoh.open(conf)
+    finally:
+        os.environ.pop(_RUNTIME_ENV, None)
 
 
 def router_config(listen: str, conf: Any = None) -> Any:

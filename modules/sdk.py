@@ -56,7 +56,7 @@ from .errors import (DataError, Denied, MessageError, NotConnected, Refused, Tca
 from .formats import Arrays, Format, FormatRegistry
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
-                       header_tail, key_alive, key_central_alive, key_control, key_ctl, key_handle,
+                       header_tail, open_client, key_alive, key_central_alive, key_control, key_ctl, key_handle,
                        key_msg, pack_fixed, parse_error_payload, register_proof, unpack_header)
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
@@ -301,7 +301,7 @@ class Module(TaskAPI):
         last: Exception | None = None
         while True:
             try:
-                self._session = zenoh.open(client_config(self.address, self.user, self._password,
+                self._session = open_client(client_config(self.address, self.user, self._password,
                                                          tls_ca=self.tls_ca))
                 break
             except Exception as e:  # zenoh.ZError: nothing listens there (yet), or it refused us

@@ -83,7 +83,7 @@ from typing import Any, Callable, Iterable, Iterator
 import zenoh
 
 from modules.protocol import (CLASSES, FLAG_EXT, client_config, key_alive, key_bb, key_ctl, key_msg,
-                              key_task, pack_ext, pack_header, register_proof)
+                              key_task, open_client, pack_ext, pack_header, register_proof)
 from tools import procs
 
 __all__ = ["Harness", "Probe", "Window", "Obs", "Answer", "call", "call_all", "register", "SCENARIOS",
@@ -366,7 +366,7 @@ class Probe:
     """Pings central (``tca/central/ctl/ping``, a raw get, no module) from its own session."""
 
     def __init__(self, address: str, user: str | None = None, password: str | None = None) -> None:
-        self.session = zenoh.open(client_config(address, user, password))
+        self.session = open_client(client_config(address, user, password))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.samples: list[float] = []
@@ -661,7 +661,7 @@ class Harness:
     def raw(self, user: str | None = None) -> zenoh.Session:
         """A bare zenoh session logged in as ``user`` (to send what the SDK never would)."""
         u, p = self.creds(user)
-        s = zenoh.open(client_config(self.address, u, p))
+        s = open_client(client_config(self.address, u, p))
         self.sessions.append(s)
         return s
 

@@ -58,6 +58,9 @@ def module_writes(n: int = 20000, window: int = 256) -> dict[str, Any]:
 def run(quick: bool = False) -> dict[str, Any]:
     from blackboard import bench
 
-    out = dict(bench.run(quick=quick))
-    out.update(module_writes(n=5000 if quick else 20000))
+    # Module writes first: what a module process achieves, before this process holds the
+    # heap and the solver threads of the in-process benches (measured after them, the same
+    # writes ran ~20% slower: a bench's leftovers, not central's cost).
+    out = module_writes(n=5000 if quick else 20000)
+    out.update(bench.run(quick=quick))
     return out

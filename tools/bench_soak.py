@@ -43,7 +43,7 @@ from typing import Any
 
 import zenoh
 
-from modules.protocol import client_config, key_bb, key_ctl
+from modules.protocol import client_config, key_bb, key_ctl, open_client
 from modules.sdk import Module
 from tools import procs
 
@@ -241,7 +241,7 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
     central = procs.start_central(port, tmp / "soak.db", log=tmp / "central.log", env=central_env)
     started = [central]
     local: list[Worker] = []
-    probe = zenoh.open(client_config(address))
+    probe = open_client(client_config(address))
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if progress else (lambda *a: None)
     try:
         cproc = psutil.Process(central.pid)

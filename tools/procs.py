@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import zenoh
 
-from modules.protocol import client_config, key_ctl
+from modules.protocol import client_config, key_ctl, open_client
 
 __all__ = ["free_port", "start_central", "start_python", "wait_for", "ping", "central_has", "stop",
            "REPO"]
@@ -79,7 +79,7 @@ def _probe(address: str, tls_ca: str | None = None) -> zenoh.Session:
     s = _probe_sessions.get(address)
     if s is None:
         conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"), tls_ca=tls_ca)
-        s = _probe_sessions[address] = zenoh.open(conf)
+        s = _probe_sessions[address] = open_client(conf)
     return s
 
 

@@ -769,7 +769,7 @@ impl Module {
         };
         let config = client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref(), tls_ca)?;
         let session = loop {
-            match zenoh::open(config.clone()).wait() {
+            match crate::protocol::open_client(config.clone()) {
                 Ok(s) => break s,
                 Err(e) => {
                     if Instant::now() >= deadline {

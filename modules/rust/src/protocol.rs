@@ -338,6 +338,35 @@ pub fn client_config_with(
     Ok(c)
 }
 
+/// zenoh's threads in a module's process (zenoh's `$ZENOH_RUNTIME` syntax), unless that
+/// variable is set: receiving, timers and accepting on one worker, transmitting on a
+/// thread of its own. zenoh's default pools hand each message between several threads,
+/// and on a VM that halts idle vCPUs every hand-off is a wake-up through the host
+/// (measured with `tca bench peers`: a routed query's p99 roughly halves). Transmitting
+/// stays apart so that a handler on zenoh's thread sending a large reply never waits on
+/// its own thread for the transmitter to drain the link's queue. The same layout as the
+/// Python SDK's `modules.protocol.MODULE_RUNTIME`.
+pub const MODULE_RUNTIME: &str = "(rx: (handover: app), net: (handover: app), acc: (handover: app), \
+                                  app: (worker_threads: 1), tx: (worker_threads: 1))";
+
+/// `zenoh::open(config)` with [`MODULE_RUNTIME`]: zenoh reads `$ZENOH_RUNTIME` when its
+/// runtimes start, at the process's first session, so the variable is set only for that
+/// moment (a `$ZENOH_RUNTIME` set by the user decides instead). Setting the environment
+/// races with other threads reading it; it happens once, before the session's threads.
+pub fn open_client(config: zenoh::Config) -> zenoh::Result<zenoh::Session> {
+    use zenoh::Wait;
+    const VAR: &str = "ZENOH_RUNTIME";
+    let ours = std::env::var_os(VAR).is_none_or(|v| v.is_empty());
+    if ours {
+        std::env::set_var(VAR, MODULE_RUNTIME);
+    }
+    let s = zenoh::open(config).wait();
+    if ours {
+        std::env::remove_var(VAR);
+    }
+    s
+}
+
 /// The `auth` field of a register request to a secured central (§14): HMAC-SHA256 of
 /// `"<module>/<instance>/<nonce>/<epoch>"` keyed with the user's password, as lowercase
 /// hex. `nonce` and `epoch` come from central's `challenge` reply, so a proof is good once.
