@@ -739,52 +739,15 @@ class ElevationMap:
         scale: int = 3,
         hmin: float | None = None,
         hmax: float | None = None,
+        title: str | None = None,
     ) -> None:
-        """Write the coloured elevation (unknown grey, +x right, +y up) to ``path``.
+        """Write the elevation map to ``path`` (matplotlib, see :func:`rover.plots.elevation_png`).
 
-        ``footfalls``: (x, y[, ...]) points drawn as red dots; ``path_xy``: body path
-        drawn as a white polyline.  ``scale`` pixels per cell.
+        Axes in metres (+x right, +y up), a colour bar of height (m), unknown cells grey,
+        a scale bar; ``footfalls``: (x, y[, ...]) points drawn as red dots; ``path_xy``: the
+        body path as a white line; ``scale``: at least this many pixels per cell.
         """
-        from PIL import Image, ImageDraw
+        from rover.plots import elevation_png
 
-        h = self.height
-        known = np.isfinite(h)
-        lo = float(np.nanmin(h)) if hmin is None and known.any() else (hmin or 0.0)
-        hi = float(np.nanmax(h)) if hmax is None and known.any() else (hmax or 1.0)
-        if hi <= lo:
-            hi = lo + 1e-3
-        t = np.clip((np.where(known, h, lo) - lo) / (hi - lo), 0.0, 1.0)
-        rgb = _colormap(t)
-        rgb[~known] = (128, 128, 128)
-        img = Image.fromarray(rgb[::-1]).resize((self.shape[1] * scale, self.shape[0] * scale),
-                                                Image.NEAREST)
-        draw = ImageDraw.Draw(img)
-        ny = self.shape[0]
-
-        def px(x: float, y: float) -> tuple[float, float]:
-            u = ((x - self.origin[0]) / self.resolution + 0.5) * scale
-            v = (ny - 0.5 - (y - self.origin[1]) / self.resolution) * scale
-            return u, v
-
-        if path_xy is not None:
-            pts = [px(float(q[0]), float(q[1])) for q in path_xy]
-            if len(pts) >= 2:
-                draw.line(pts, fill=(255, 255, 255), width=max(1, scale // 2))
-        if footfalls is not None:
-            rad = max(2, scale)
-            for q in footfalls:
-                u, v = px(float(q[0]), float(q[1]))
-                draw.ellipse((u - rad, v - rad, u + rad, v + rad), fill=(230, 30, 30), outline=(0, 0, 0))
-        draw.text((4, 4), f"{lo:.2f} .. {hi:.2f} m", fill=(255, 255, 255))
-        img.save(path)
-
-
-def _colormap(t: np.ndarray) -> np.ndarray:
-    """Map values in [0, 1] to uint8 RGB (blue - cyan - green - yellow - brown)."""
-    stops = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
-    colours = np.array([[30, 60, 160], [40, 170, 200], [60, 170, 70], [230, 210, 80], [150, 80, 40]],
-                       dtype=np.float64)
-    out = np.empty(t.shape + (3,), dtype=np.uint8)
-    for c in range(3):
-        out[..., c] = np.interp(t, stops, colours[:, c]).astype(np.uint8)
-    return out
+        elevation_png(path, self.height, self.origin, self.resolution, footfalls=footfalls, path_xy=path_xy,
+                      scale=scale, hmin=hmin, hmax=hmax, title=title)

@@ -169,7 +169,9 @@ def write_outputs(out: Path, metrics: dict[str, Any], emap: ElevationMap,
     """Write metrics.json, map.png and report.md into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    emap.to_png(str(out / "map.png"), footfalls=footfalls_xy, path_xy=path_xy)
+    emap.to_png(str(out / "map.png"), footfalls=footfalls_xy, path_xy=path_xy,
+                title=f"{title}: terrain {metrics.get('terrain')}, seed {metrics.get('seed')}, "
+                      f"{metrics.get('distance_m')} m in {metrics.get('steps')} steps")
     rows = "\n".join(f"| {k} | {v} |" for k, v in metrics.items())
     text = (
         f"# {title}\n\n"

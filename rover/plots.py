@@ -1,0 +1,174 @@
+"""Pictures people can read: the rover's elevation map (and helpers the Hero picture uses).
+
+matplotlib is imported inside the drawing functions (Agg backend), so importing this
+module -- and starting ``tca`` -- stays fast.  Every picture has axes in metres, a scale
+bar, a legend and a title; labels are placed so they do not overlap (:func:`place_labels`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+__all__ = ["elevation_png", "scale_bar", "place_labels", "nice_length", "UNKNOWN_GREY"]
+
+UNKNOWN_GREY = (128, 128, 128)
+"""The colour of cells the map has not seen (exactly this RGB, so tests can find it)."""
+
+
+def _pyplot() -> Any:
+    """matplotlib's pyplot on the Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def nice_length(span: float) -> float:
+    """A round length (1, 2 or 5 times a power of ten) about a fifth of ``span``."""
+    target = max(span, 1e-9) / 5.0
+    power = 10.0 ** np.floor(np.log10(target))
+    for m in (5.0, 2.0, 1.0):
+        if m * power <= target:
+            return float(m * power)
+    return float(power)
+
+
+def scale_bar(ax: Any, span_m: float, loc: str = "lower left", color: str = "black") -> None:
+    """A labelled bar of a round length in metres (axes in metres, equal aspect)."""
+    from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
+
+    length = nice_length(span_m)
+    label = f"{length:g} m" if length >= 1 else f"{length * 100:g} cm"
+    bar = AnchoredSizeBar(ax.transData, length, label, loc, pad=0.4, borderpad=0.6, sep=3,
+                          color=color, frameon=True, size_vertical=span_m / 300.0)
+    bar.patch.set_alpha(0.75)
+    ax.add_artist(bar)
+
+
+def _overlaps(box: Any, placed: list[Any]) -> bool:
+    return any(box.overlaps(p) for p in placed)
+
+
+def place_labels(ax: Any, labels: Sequence[tuple[float, float, str, Any]], fontsize: float = 8.0,
+                 avoid: Iterable[Any] = ()) -> list[Any]:
+    """Put each ``(x, y, text, colour)`` label near its point where it overlaps no other label.
+
+    A greedy, adjustText-like placement: offsets in eight directions at growing
+    distances are tried in display space and the first free one is used; a thin leader
+    line joins a label moved far from its point.  ``avoid``: display-space boxes (e.g. the
+    legend's) labels keep off.  Returns the text artists.
+    """
+    fig = ax.figure
+    renderer = fig.canvas.get_renderer()
+    frame = ax.get_window_extent(renderer)
+    placed = list(avoid)
+    out = []
+    dirs = [(1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1), (0, -1)]
+    for x, y, text, colour in labels:
+        t = ax.annotate(text, (x, y), xytext=(6, 6), textcoords="offset points", fontsize=fontsize,
+                        color=colour, ha="left", va="bottom", zorder=6,
+                        bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.7})
+        chosen = None
+        for radius in (6, 14, 24, 36, 50, 66):
+            for dx, dy in dirs:
+                t.set_position((dx * radius, dy * radius))
+                t.set_ha("left" if dx > 0 else "right" if dx < 0 else "center")
+                t.set_va("bottom" if dy > 0 else "top" if dy < 0 else "center")
+                box = t.get_window_extent(renderer).expanded(1.05, 1.1)
+                inside = frame.contains(box.x0, box.y0) and frame.contains(box.x1, box.y1)
+                if inside and not _overlaps(box, placed):
+                    chosen = (radius, box)
+                    break
+            if chosen:
+                break
+        if chosen is None:  # nowhere free: keep the first spot rather than lose the label
+            t.set_position((6, 6))
+            t.set_ha("left")
+            t.set_va("bottom")
+            chosen = (6, t.get_window_extent(renderer))
+        if chosen[0] > 14:
+            ax.annotate("", (x, y), xytext=t.get_position(), textcoords="offset points",
+                        arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.6, "alpha": 0.8})
+        placed.append(chosen[1])
+        out.append(t)
+    return out
+
+
+def _height_rgb(height: np.ndarray, lo: float, hi: float, cmap: Any) -> np.ndarray:
+    """uint8 RGB of the heights (row 0 = lowest y), unknown cells exactly :data:`UNKNOWN_GREY`."""
+    known = np.isfinite(height)
+    t = np.clip((np.where(known, height, lo) - lo) / (hi - lo), 0.0, 1.0)
+    rgb = (cmap(t)[..., :3] * 255.0 + 0.5).astype(np.uint8)
+    rgb[~known] = UNKNOWN_GREY
+    return rgb
+
+
+def elevation_png(
+    path: str,
+    height: np.ndarray,
+    origin: tuple[float, float],
+    resolution: float,
+    footfalls: Iterable[Any] | None = None,
+    path_xy: Iterable[Any] | None = None,
+    scale: int = 3,
+    hmin: float | None = None,
+    hmax: float | None = None,
+    title: str | None = None,
+) -> None:
+    """Write the elevation map (+x right, +y up) with a height colour bar, scale bar, legend.
+
+    ``height``: (ny, nx) cell heights, NaN where unknown (drawn grey); ``origin``: the
+    centre of cell (0, 0) in metres; ``footfalls``: (x, y[, ...]) points (red dots);
+    ``path_xy``: the body path (white line).  ``scale``: at least this many pixels per cell.
+    """
+    plt = _pyplot()
+    from matplotlib import colors
+    from matplotlib import patheffects as pe
+
+    ny, nx = height.shape
+    known = np.isfinite(height)
+    lo = float(np.nanmin(height)) if hmin is None and known.any() else (hmin if hmin is not None else 0.0)
+    hi = float(np.nanmax(height)) if hmax is None and known.any() else (hmax if hmax is not None else 1.0)
+    if hi <= lo:
+        hi = lo + 1e-3
+    cmap = plt.get_cmap("viridis")
+    rgb = _height_rgb(height, lo, hi, cmap)
+    r = float(resolution)
+    x0, y0 = origin[0] - r / 2, origin[1] - r / 2
+    x1, y1 = x0 + nx * r, y0 + ny * r
+
+    dpi = 100
+    map_w = max(nx * scale, 900) / dpi
+    map_h = max(map_w * ny / nx, 1.6)
+    fig, ax = plt.subplots(figsize=(map_w + 2.0, map_h + 1.7), dpi=dpi)
+    ax.imshow(rgb, origin="lower", extent=(x0, x1, y0, y1), interpolation="nearest", aspect="equal")
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    stroke = [pe.Stroke(linewidth=3.2, foreground="black"), pe.Normal()]
+    pts = np.asarray([(float(q[0]), float(q[1])) for q in path_xy or []], dtype=float).reshape(-1, 2)
+    if len(pts) >= 2:
+        ax.plot(pts[:, 0], pts[:, 1], color="white", lw=1.8, path_effects=stroke, label="body path", zorder=3)
+    feet = np.asarray([(float(q[0]), float(q[1])) for q in footfalls or []], dtype=float).reshape(-1, 2)
+    if len(feet):
+        ax.scatter(feet[:, 0], feet[:, 1], s=max(12, 4 * scale * scale), c=[(230 / 255, 30 / 255, 30 / 255)],
+                   edgecolors="black", linewidths=0.6, label=f"footfalls ({len(feet)})", zorder=4)
+    ax.plot([], [], ls="none", marker="s", ms=8, color=tuple(c / 255 for c in UNKNOWN_GREY),
+            label="not mapped")
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.28 if map_h < 3 else -0.12), ncol=3, fontsize=8,
+              frameon=False)
+    scale_bar(ax, x1 - x0, loc="lower right")
+    from mpl_toolkits.axes_grid1 import make_axes_locatable
+
+    sm = plt.cm.ScalarMappable(norm=colors.Normalize(lo, hi), cmap=cmap)
+    cax = make_axes_locatable(ax).append_axes("right", size=0.18, pad=0.12)
+    bar = fig.colorbar(sm, cax=cax)
+    bar.set_label("height (m)")
+    ax.set_title(title or "elevation map", loc="left", fontsize=11)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight", pad_inches=0.15)
+    plt.close(fig)
