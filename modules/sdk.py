@@ -14,7 +14,9 @@
 Lifecycle: the constructor does no I/O; ``connect()`` opens the zenoh client session,
 declares the module's liveliness token and queryable and registers its messages;
 ``close()`` withdraws all of it. Handlers registered after connect() are registered
-with central at once.
+with central at once. ``connect()`` waits for central (start order does not matter):
+it retries with backoff until central answers, unless ``retry_for`` or
+$TCA_CONNECT_TIMEOUT bounds the wait; a central that refuses the login fails at once.
 
 Reconnection: zenoh reconnects a client session by itself when central restarts or a
 link comes back, and re-declares the module's token and queryable. The module watches
@@ -41,7 +43,10 @@ import json
 import logging
 import os
 import queue
+import random
+import re
 import signal
+import socket
 import threading
 import time
 import uuid
@@ -70,6 +75,53 @@ _GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central'
 # Oversized payloads (reliability limits): central refuses bodies over its limit (bad_data);
 # the SDK refuses to send them at all (DataError). Same default and env var as central's.
 DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
+
+# connect(): waiting for central (see Module.connect)
+_BACKOFF_START = 0.1   # seconds before the second try; doubles up to the cap
+_BACKOFF_CAP = 2.0
+_LOG_EVERY = 10.0      # seconds between "waiting for central" lines
+_REFUSALS = 3          # refusals in a row (something listens, zenoh fails) before giving up
+CONNECT_TIMEOUT_ENV = "TCA_CONNECT_TIMEOUT"
+_ZENOH_SOURCE = re.compile(r"\s+at /\S+?\.rs:\d+\.?(?=\s|$)")
+
+
+def _zenoh_reason(e: BaseException) -> str:
+    """A zenoh error's text without the Rust source path zenoh appends
+    (`` at /root/.cargo/git/checkouts/zenoh-…/orchestrator.rs:447.``)."""
+    return _ZENOH_SOURCE.sub("", str(e)).strip() or type(e).__name__
+
+
+def _connect_bound(retry_for: float | None) -> float | None:
+    """How long connect() waits for central: ``retry_for``, else $TCA_CONNECT_TIMEOUT
+    (seconds; empty, "inf" or "forever": no bound), else None (forever)."""
+    if retry_for is not None:
+        return max(0.0, float(retry_for))
+    text = os.environ.get(CONNECT_TIMEOUT_ENV, "").strip().lower()
+    if text in ("", "inf", "forever", "none"):
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise NotConnected(f"{CONNECT_TIMEOUT_ENV}={text!r} is not a number of seconds (or 'forever'); "
+                           "fix or unset it") from None
+    return None if v != v or v == float("inf") else max(0.0, v)
+
+
+def _something_listens(address: str) -> bool:
+    """True if a TCP connection to a ``tcp/`` or ``tls/`` address is accepted: zenoh then
+    refused the session itself (credentials, TLS) rather than finding nothing there.
+    False for other schemes, which cannot be told apart."""
+    scheme, _, rest = address.strip().partition("/")
+    if scheme.lower() not in ("tcp", "tls") or not rest:
+        return False
+    rest = re.split(r"[?#]", rest, maxsplit=1)[0]
+    host, _, port = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        with socket.create_connection((host, int(port)), timeout=0.5):
+            return True
+    except (OSError, ValueError):
+        return False
 
 
 # Modules still connected when the interpreter exits are closed first (atexit): a zenoh
@@ -293,39 +345,67 @@ class Module(TaskAPI):
         return spec
 
     # -- lifecycle ---------------------------------------------------------------------
-    def connect(self, retry_for: float = 5.0) -> "Module":
-        """Open the session, declare presence, register. Raises NotConnected."""
+    def connect(self, retry_for: float | None = None) -> "Module":
+        """Open the session, declare presence, register; returns the module.
+
+        Waits for central: while nothing answers at the address, retries with
+        exponential backoff (0.1 s doubling to 2 s, with a little jitter), logging one
+        line on logger ``tca.module`` when the wait starts and then every ~10 s, and
+        connects as soon as central is there. ``retry_for`` bounds the wait in seconds
+        (default: ``$TCA_CONNECT_TIMEOUT`` if set, else forever); past it, NotConnected.
+        A refusal fails fast with NotConnected, without waiting out the bound: when
+        zenoh's handshake fails although something accepts TCP connections at a
+        ``tcp/``/``tls/`` address (wrong credentials, a missing login, a certificate that
+        does not check), which zenoh's own error does not tell apart from "nothing
+        listens" (it says "Unable to connect" for both).
+
+        Runs on the calling thread and blocks it. Ctrl-C while waiting raises
+        KeyboardInterrupt there with nothing left open; :meth:`close` from another thread
+        ends the wait with NotConnected."""
         if self._session is not None:
             return self
-        deadline = time.monotonic() + retry_for
-        last: Exception | None = None
+        bound = _connect_bound(retry_for)
+        conf = client_config(self.address, self.user, self._password, tls_ca=self.tls_ca)  # NotConnected: bad TLS setup
+        start = time.monotonic()
+        deadline = None if bound is None else start + bound
+        delay, next_log, refusals, waited_logged = _BACKOFF_START, 0.0, 0, False
         while True:
+            if self._closed.is_set():
+                raise NotConnected(f"module {self.name!r}: closed while waiting for central at {self.address}")
             try:
-                self._session = open_client(client_config(self.address, self.user, self._password,
-                                                         tls_ca=self.tls_ca))
+                session = open_client(conf)
                 break
             except Exception as e:  # zenoh.ZError: nothing listens there (yet), or it refused us
-                last = e
-                if time.monotonic() >= deadline:
-                    who = (f"as user {self.user!r}: central refused the credentials or is not there"
-                           if self._password else "is `tca central` running? set --connect or TCA_CENTRAL; "
-                           "a central with an access policy also needs TCA_USER/TCA_PASSWORD")
-                    raise NotConnected(f"module {self.name!r}: cannot reach central at {self.address} "
-                                       f"({who}): {e}") from e
-                time.sleep(0.1)
-        s = self._session
-        self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
-        self._handle_key = s.declare_keyexpr(key_handle(self.name))  # replies: no key parsing each
-        # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
-        self._decls.append(s.declare_queryable(key_handle(self.name),
-                                               zenoh.handlers.Callback(self._on_handle, indirect=False)))
-        # Direct callbacks (they only set flags): an indirect one is a non-daemon thread that
-        # would keep the interpreter from exiting while the module is not closed.
-        self._decls.append(s.declare_subscriber(key_control(self.name),
-                                                zenoh.handlers.Callback(self._on_control, indirect=False)))
-        self._decls.append(s.liveliness().declare_subscriber(
-            key_central_alive("*"), zenoh.handlers.Callback(self._on_central, indirect=False), history=True))
-        try:
+                reason = _zenoh_reason(e)
+                refused = _something_listens(self.address)
+                refusals = refusals + 1 if refused else 0
+                now = time.monotonic()
+                if refusals >= _REFUSALS or (deadline is not None and now >= deadline):
+                    raise NotConnected(self._connect_failure(reason, refused, now - start)) from None
+                if now >= next_log and not refused:  # a refusal fails within a second: no waiting line
+                    log.warning("module %r: waiting for central at %s: %s", self.name, self.address, reason)
+                    next_log, waited_logged = now + _LOG_EVERY, True
+                pause = delay * random.uniform(0.9, 1.1)
+                if deadline is not None:
+                    pause = min(pause, max(0.0, deadline - now))
+                self._closed.wait(pause)  # a Ctrl-C here raises KeyboardInterrupt: nothing is open yet
+                delay = min(delay * 2, _BACKOFF_CAP)
+        self._session = s = session
+        if waited_logged:
+            log.warning("module %r: reached central at %s after %.1f s", self.name, self.address,
+                        time.monotonic() - start)
+        try:  # a failure (or Ctrl-C) from here on closes what was opened
+            self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
+            self._handle_key = s.declare_keyexpr(key_handle(self.name))  # replies: no key parsing each
+            # Direct (on zenoh's thread): _on_handle only queues, or runs an inline handler.
+            self._decls.append(s.declare_queryable(key_handle(self.name),
+                                                   zenoh.handlers.Callback(self._on_handle, indirect=False)))
+            # Direct callbacks (they only set flags): an indirect one is a non-daemon thread that
+            # would keep the interpreter from exiting while the module is not closed.
+            self._decls.append(s.declare_subscriber(key_control(self.name),
+                                                    zenoh.handlers.Callback(self._on_control, indirect=False)))
+            self._decls.append(s.liveliness().declare_subscriber(
+                key_central_alive("*"), zenoh.handlers.Callback(self._on_central, indirect=False), history=True))
             self._register_all()
         except BaseException:
             self.close()
@@ -333,8 +413,31 @@ class Module(TaskAPI):
         self._ensure_workers()
         threading.Thread(target=self._reregister_loop, name=f"{self.name}-reregister", daemon=True).start()
         _connected.add(self)
-        del last
         return self
+
+    def _connect_failure(self, reason: str, refused: bool, waited: float) -> str:
+        """The NotConnected message for a connect() that gives up: what to check."""
+        tls = self.address.strip().lower().startswith("tls/")
+        if refused:
+            if self._password:
+                who = (f"central refused the credentials of user {self.user!r}: check TCA_USER/TCA_PASSWORD "
+                       "(or user=/password=) against the [access] table of central's tca.toml")
+            else:
+                who = ("central has an access policy and this module gave no login: set TCA_USER/TCA_PASSWORD "
+                       "(or user=/password=)")
+            if tls:
+                who += "; or central's TLS certificate is not signed by the CA given (TCA_TLS_CA) or names another host"
+            return (f"module {self.name!r}: cannot reach central at {self.address}: something listens there "
+                    f"but refused the zenoh session ({who}): {reason}")
+        if self._password:
+            who = f"as user {self.user!r}: central refused the credentials or is not there"
+        else:
+            who = ("is `tca central` running? set --connect or TCA_CENTRAL; "
+                   "a central with an access policy also needs TCA_USER/TCA_PASSWORD")
+        if tls:
+            who += "; over TLS, central's certificate must be signed by the CA given (TCA_TLS_CA) and name the host"
+        return (f"module {self.name!r}: cannot reach central at {self.address} ({who}; waited {waited:.3g} s, "
+                f"TCA_CONNECT_TIMEOUT or connect(retry_for=...) sets how long): {reason}")
 
     def _register_all(self) -> Any:
         return self._register({
