@@ -92,7 +92,7 @@ def place_labels(ax: Any, labels: Sequence[tuple[float, float, str, Any]], fonts
             chosen = (6, t.get_window_extent(renderer))
         if chosen[0] > 14:
             ax.annotate("", (x, y), xytext=t.get_position(), textcoords="offset points",
-                        arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.6, "alpha": 0.8})
+                        arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.8, "alpha": 0.9}, zorder=6)
         placed.append(chosen[1])
         out.append(t)
     return out
