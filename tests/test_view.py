@@ -386,3 +386,47 @@ def test_page_in_headless_chromium(central, module_factory, viewer, tmp_path):
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
     other = screenshot(viewer.url, tmp_path / "view-standalone.png")
     assert other.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# -- served beyond loopback: a token; clients that go away ------------------------------------------
+def test_token_needed_beyond_loopback(central, tmp_path):
+    import re
+    import socket
+
+    port = procs.free_port()
+    log = tmp_path / "view.log"
+    p = procs.start_python(["-m", "tools.cli", "view", "--host", "0.0.0.0", "--port", str(port)],
+                           address=central.address, log=log)
+    try:
+        procs.wait_for(lambda: "?token=" in log.read_text(), 30, "tca view to print its URL with the token")
+        text = log.read_text()
+        assert "beyond this machine" in text and "needs the token" in text  # the warning on stderr
+        token = re.search(r"\?token=([A-Za-z0-9_\-%]+)", text).group(1)
+        base = f"http://127.0.0.1:{port}/"
+        assert http(base + "api/state")[0] == 401
+        status, doc = http(base + "api/state?token=wrong")
+        assert status == 401 and "token" in doc["message"]
+        assert http(base + "api/goal", {"name": "x"})[0] == 401
+        assert http(base + "api/state?token=" + token)[0] == 200
+        assert http(base + "api/state", headers={"X-TCA-Token": token})[0] == 200
+        with urllib.request.urlopen(base + "?token=" + token, timeout=15) as r:  # the page sets the cookie
+            cookie = r.headers["Set-Cookie"]
+        assert cookie.startswith(f"tca_view_token={token}") and "HttpOnly" in cookie
+        assert http(base + "api/state", headers={"Cookie": cookie.split(";")[0]})[0] == 200
+        # clients hanging up mid-response leave no traceback in the server's output
+        for _ in range(20):
+            s = socket.create_connection(("127.0.0.1", port), timeout=5)
+            s.sendall(f"GET /app.js?token={token} HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n".encode())
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+            s.close()  # RST: the server's write fails
+        assert http(base + "api/state?token=" + token)[0] == 200
+        time.sleep(0.3)
+        out = log.read_text()
+        assert "Traceback" not in out and "BrokenPipe" not in out and "ConnectionReset" not in out, out
+    finally:
+        procs.stop(p)
+
+
+def test_loopback_needs_no_token(viewer):
+    assert viewer.token is None and "token" not in viewer.url
+    assert http(viewer.url + "api/state")[0] == 200

@@ -21,12 +21,17 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     view = View(args.connect, db=args.db, timeout=args.timeout).connect(retry_for=2.0)
     try:
-        srv = ViewServer(view, args.host, args.port)
+        srv = ViewServer(view, args.host, args.port, token=args.token or None)
     except OSError as e:
         view.close()
         print(f"tca view: cannot listen on {args.host}:{args.port}: {e} (try --port 0 for a free one)",
               file=sys.stderr)
         return EXIT_FAIL
+    if srv.exposed:
+        print(f"tca view: listening on {args.host}:{srv.port}, beyond this machine: anyone who can reach it and "
+              f"has the token can steer the robot. Every request needs the token (the URL below carries it; "
+              f"requests without it get 401). Bind 127.0.0.1 to serve this machine only.",
+              file=sys.stderr, flush=True)
     print(f"tca view: {srv.url}  (central {view.m.address}; Ctrl-C stops)", flush=True)
 
     def stop(*_: object) -> None:
@@ -104,7 +109,11 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     common(p)
     p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"HTTP port (default {DEFAULT_PORT}; 0 = a free one)")
     p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1; anything else exposes control of the robot)")
+                   help="address to bind (default 127.0.0.1; anything else exposes control of the robot and "
+                        "needs a token: --token, or one is generated and printed in the URL)")
+    p.add_argument("--token", default=None,
+                   help="the token requests must carry when --host is not loopback (?token=..., then a cookie; "
+                        "or header X-TCA-Token); default: a random one, printed once in the URL")
     p.add_argument("--db", default=None, help="central's SQLite file for the message log (default: the path "
                                               "central reports; give it when central runs elsewhere)")
     p.set_defaults(fn=cmd_view)

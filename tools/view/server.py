@@ -21,13 +21,21 @@ POST /api/set              ``{"key", "value": JSON text}``
 POST /api/answer           ``{"id", "text"}`` answers a module's question (see ask.py)
 =========================  ==========================================================
 
+Bound to a loopback address the page needs no login. Bound to any other address (e.g.
+``--host 0.0.0.0``) every request must carry the server's token -- ``?token=T`` (the page's
+URL; the server then keeps it in an HttpOnly cookie), the ``tca_view_token`` cookie or an
+``X-TCA-Token`` header -- or it gets 401: the page can steer the robot.
+
 stdlib only (http.server); the page is vanilla JS and SVG from ``static/``.
 """
 from __future__ import annotations
 
+import hmac
+import ipaddress
 import json
 import logging
 import os
+import secrets
 import sqlite3
 import threading
 import time
@@ -35,13 +43,13 @@ from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any, Callable
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import parse_qs, quote, urlsplit
 
 from modules.errors import DataError, MessageError, NotConnected, Refused, TcaError, Timeout
 
 from . import ask as askmod
 
-__all__ = ["View", "ViewServer", "serve", "explain_conflict", "DEFAULT_PORT"]
+__all__ = ["View", "ViewServer", "serve", "explain_conflict", "is_loopback", "DEFAULT_PORT", "TOKEN_COOKIE"]
 
 log = logging.getLogger("tca.view")
 
@@ -51,6 +59,9 @@ _FILES = {"/": ("index.html", "text/html; charset=utf-8"),
           "/index.html": ("index.html", "text/html; charset=utf-8"),
           "/app.js": ("app.js", "text/javascript; charset=utf-8"),
           "/style.css": ("style.css", "text/css; charset=utf-8")}
+TOKEN_COOKIE = "tca_view_token"
+_QUIET_ERRORS = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError)
+"""A client (browser tab, screenshot) that went away mid-response: nothing to report."""
 _MAX_FACTS = 1000
 _MAX_LOG = 2000
 _MAX_BODY = 1 << 20
@@ -328,8 +339,22 @@ class _Handler(BaseHTTPRequestHandler):
         log.debug("%s " + format, self.address_string(), *args)
 
     # -- plumbing ------------------------------------------------------------------------------
-    def _send(self, status: int, body: bytes, ctype: str) -> None:
+    def handle(self) -> None:
+        try:
+            super().handle()
+        except _QUIET_ERRORS:
+            self.close_connection = True
+
+    def finish(self) -> None:
+        try:
+            super().finish()
+        except _QUIET_ERRORS:
+            pass
+
+    def _send(self, status: int, body: bytes, ctype: str, headers: dict[str, str] | None = None) -> None:
         self.send_response(status)
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
@@ -339,8 +364,42 @@ class _Handler(BaseHTTPRequestHandler):
         if self.command != "HEAD":
             self.wfile.write(body)
 
-    def _json(self, status: int, doc: Any) -> None:
-        self._send(status, json.dumps(doc, default=str).encode(), "application/json")
+    def _json(self, status: int, doc: Any, headers: dict[str, str] | None = None) -> None:
+        self._send(status, json.dumps(doc, default=str).encode(), "application/json", headers)
+
+    def _token_given(self) -> tuple[str | None, bool]:
+        """The token this request carries and whether it came in the URL (then set as a cookie)."""
+        q = parse_qs(urlsplit(self.path).query).get("token")
+        if q:
+            return q[-1], True
+        header = self.headers.get("X-TCA-Token")
+        if header:
+            return header, False
+        for part in (self.headers.get("Cookie") or "").split(";"):
+            k, _, v = part.strip().partition("=")
+            if k == TOKEN_COOKIE:
+                return v, False
+        return None, False
+
+    def _authorized(self) -> bool:
+        """True if no token is needed or the request has the right one; otherwise answers 401."""
+        token = self.server.token
+        if token is None:
+            return True
+        given, _ = self._token_given()
+        if given is not None and hmac.compare_digest(given.encode(), token.encode()):
+            return True
+        self._json(401, {"ok": False, "kind": "unauthorized",
+                         "message": "this viewer is served beyond this machine and needs its token: open the URL "
+                                    "`tca view` printed (it ends in ?token=...), or send the header X-TCA-Token"},
+                   headers={"WWW-Authenticate": 'Token realm="tca view"'})
+        return False
+
+    def _cookie_header(self) -> dict[str, str]:
+        given, in_url = self._token_given()
+        if self.server.token is None or not in_url:
+            return {}
+        return {"Set-Cookie": f"{TOKEN_COOKIE}={quote(given or '')}; Path=/; HttpOnly; SameSite=Strict"}
 
     def _host_ok(self) -> bool:
         allowed = self.server.allowed_hosts
@@ -361,12 +420,14 @@ class _Handler(BaseHTTPRequestHandler):
         if not self._host_ok():
             self._json(403, {"ok": False, "kind": "forbidden", "message": "unexpected Host header"})
             return
+        if not self._authorized():
+            return
         url = urlsplit(self.path)
         q = {k: v[-1] for k, v in parse_qs(url.query).items()}
         view = self.server.view
         if url.path in _FILES:
             name, ctype = _FILES[url.path]
-            self._send(200, (STATIC / name).read_bytes(), ctype)
+            self._send(200, (STATIC / name).read_bytes(), ctype, self._cookie_header())
         elif url.path == "/api/state":
             self._run(lambda: view.state(log_after=_int(q.get("log_after"), 0), pattern=q.get("pattern", "**"),
                                          timepoints=q.get("timepoints") in ("1", "true")))
@@ -386,6 +447,8 @@ class _Handler(BaseHTTPRequestHandler):
     def do_POST(self) -> None:
         if not self._host_ok():
             self._json(403, {"ok": False, "kind": "forbidden", "message": "unexpected Host header"})
+            return
+        if not self._authorized():
             return
         origin = self.headers.get("Origin")
         if origin and urlsplit(origin).netloc.lower() != (self.headers.get("Host") or "").lower():
@@ -429,8 +492,12 @@ class ViewServer(ThreadingHTTPServer):
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, view: View, host: str = "127.0.0.1", port: int = DEFAULT_PORT) -> None:
+    def __init__(self, view: View, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
+                 token: str | None = None) -> None:
+        """``token``: required of every request; a non-loopback ``host`` always needs one (generated
+        when not given), a loopback one only if given."""
         self.view = view
+        self.token: str | None = token or (None if is_loopback(host) else secrets.token_urlsafe(18))
         super().__init__((host, port), _Handler)
         self.host, self.port = self.server_address[0], self.server_address[1]
         if host in ("", "0.0.0.0", "::"):
@@ -441,9 +508,24 @@ class ViewServer(ThreadingHTTPServer):
         self._thread: threading.Thread | None = None
 
     @property
+    def exposed(self) -> bool:
+        """True when bound beyond loopback (other machines can reach the page)."""
+        return not is_loopback(self.host)
+
+    @property
     def url(self) -> str:
+        """The page's address (with ``?token=`` when one is needed)."""
         h = self.host if self.host not in ("0.0.0.0", "::", "") else "127.0.0.1"
-        return f"http://{h}:{self.port}/"
+        if ":" in h:
+            h = f"[{h}]"
+        return f"http://{h}:{self.port}/" + (f"?token={quote(self.token)}" if self.token else "")
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        import sys
+
+        if isinstance(sys.exc_info()[1], _QUIET_ERRORS):
+            return
+        super().handle_error(request, client_address)
 
     def start(self) -> "ViewServer":
         """Serve on a background thread (tests, reports); ``close()`` stops it."""
@@ -461,12 +543,23 @@ class ViewServer(ThreadingHTTPServer):
         self.view.close()
 
 
+def is_loopback(host: str) -> bool:
+    """True for addresses only this machine reaches (127.0.0.0/8, ::1, localhost)."""
+    if host.lower() in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def serve(connect: str | None = None, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
-          db: str | None = None, timeout: float = 10.0, *, background: bool = False) -> ViewServer:
+          db: str | None = None, timeout: float = 10.0, *, background: bool = False,
+          token: str | None = None) -> ViewServer:
     """Connect to central and serve the page; blocks unless ``background``."""
     view = View(connect, db=db, timeout=timeout).connect(retry_for=2.0)
     try:
-        srv = ViewServer(view, host, port)
+        srv = ViewServer(view, host, port, token=token)
     except BaseException:
         view.close()
         raise
