@@ -11,7 +11,9 @@
 //!   [`ModuleBuilder::password`], or `$TCA_USER` / `$TCA_PASSWORD`, PROTOCOL.md §14) and
 //!   prove the password on central's challenge at every registration; connect over TLS
 //!   (`tls/<host>:<port>` with [`ModuleBuilder::tls_ca`] or `$TCA_TLS_CA`); register again
-//!   by itself when central restarts ([`Module::reconnects`], §8);
+//!   by itself when central restarts ([`Module::reconnects`], §8); `connect()` waits for
+//!   central with backoff (bounded by [`ModuleBuilder::retry_for`] or `$TCA_CONNECT_TIMEOUT`);
+//!   run a callback at a fixed rate ([`Module::every`], a [`Timer`]);
 //! * [`Blackboard`]: the blackboard client (`module.bb()`);
 //! * [`task`]: the task layer — goal and command handlers ([`Module::handle_goal`],
 //!   [`Module::handle_command`]), [`Module::expand_goal`], [`Module::execute_command`],
@@ -33,7 +35,9 @@ pub mod task;
 pub use blackboard::{Blackboard, ConstraintOptions, Watch};
 pub use error::{Remote, Result, TcaError};
 pub use format::{DataError, Format, FormatError, NumArray, Nums, Registry, Typed};
-pub use module::{install_signal_handlers, signalled, Context, HandlerSpec, Module, ModuleBuilder, NodeFlags, Pending};
+pub use module::{
+    install_signal_handlers, signalled, Context, HandlerSpec, Module, ModuleBuilder, NodeFlags, Pending, Timer,
+};
 pub use protocol::{Class, Header};
 pub use task::{current_node, CommandOptions, GoalOptions, NodeRef};
 pub use serde_json::{json, Value};

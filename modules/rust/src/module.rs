@@ -295,7 +295,10 @@ pub(crate) struct Inner {
     reconnects: AtomicU64,
     rereg: Mutex<Option<Arc<ReReg>>>,
     lang: String,
-    retry_for: Duration,
+    /// How long `connect()` waits for central; None: until it answers.
+    retry_for: Option<Duration>,
+    /// The module's timers ([`Module::every`]), cancelled by `close()`.
+    timers: Mutex<Vec<Arc<TimerState>>>,
     formats: Mutex<Registry>,
     state: Mutex<State>,
     handlers: RwLock<HashMap<String, Arc<Handler>>>,
@@ -319,7 +322,7 @@ pub struct ModuleBuilder {
     capacity: u32,
     timeout: Duration,
     lang: String,
-    retry_for: Duration,
+    retry_for: Option<Duration>,
     user: Option<String>,
     password: Option<String>,
     tls_ca: Option<String>,
@@ -371,9 +374,11 @@ impl ModuleBuilder {
         self
     }
 
-    /// How long `connect()` keeps trying to reach central (default 5 s).
+    /// Bound how long `connect()` waits for central; past it, `NotConnected`. Default:
+    /// `$TCA_CONNECT_TIMEOUT` (seconds; empty, `inf` or `forever`: no bound), else no
+    /// bound (wait until central answers).
     pub fn retry_for(mut self, t: Duration) -> Self {
-        self.retry_for = t;
+        self.retry_for = Some(t);
         self
     }
 
@@ -403,6 +408,10 @@ impl ModuleBuilder {
                 _ => p,
             }
         });
+        let retry_for = match self.retry_for {
+            Some(t) => Some(t),
+            None => connect_timeout_env()?,
+        };
         let inner = Inner {
             user,
             password,
@@ -415,7 +424,8 @@ impl ModuleBuilder {
             instance: new_instance(),
             timeout: self.timeout,
             lang: self.lang,
-            retry_for: self.retry_for,
+            retry_for,
+            timers: Mutex::new(Vec::new()),
             formats: Mutex::new(Registry::new()),
             state: Mutex::new(State {
                 named_formats: Vec::new(),
@@ -437,6 +447,140 @@ impl ModuleBuilder {
         };
         Ok(Module { inner: Arc::new(inner) })
     }
+}
+
+/// What a [`Timer`] and its thread share.
+pub(crate) struct TimerState {
+    cancelled: Mutex<bool>,
+    cv: Condvar,
+    ticks: AtomicU64,
+    missed: AtomicU64,
+}
+
+impl TimerState {
+    fn cancel(&self) {
+        *self.cancelled.lock().unwrap() = true;
+        self.cv.notify_all();
+    }
+
+    /// Wait until `t` unless cancelled first; true if cancelled.
+    fn wait_until(&self, t: Instant) -> bool {
+        let mut c = self.cancelled.lock().unwrap();
+        while !*c {
+            let now = Instant::now();
+            if now >= t {
+                return false;
+            }
+            c = self.cv.wait_timeout(c, t - now).unwrap().0;
+        }
+        true
+    }
+}
+
+/// A periodic callback of a module ([`Module::every`]): runs until [`Timer::cancel`] or
+/// the module's `close()`. Dropping the handle does not cancel it.
+#[derive(Clone)]
+pub struct Timer {
+    state: Arc<TimerState>,
+    name: String,
+}
+
+impl Timer {
+    /// Stop the timer: no tick starts after this returns (one running now finishes).
+    /// Safe to call twice, and from the callback itself.
+    pub fn cancel(&self) {
+        self.state.cancel();
+    }
+
+    /// True once cancelled (or the module closed).
+    pub fn cancelled(&self) -> bool {
+        *self.state.cancelled.lock().unwrap()
+    }
+
+    /// Ticks run so far.
+    pub fn ticks(&self) -> u64 {
+        self.state.ticks.load(Ordering::Relaxed)
+    }
+
+    /// Ticks skipped because the callback (or the machine) was late.
+    pub fn missed(&self) -> u64 {
+        self.state.missed.load(Ordering::Relaxed)
+    }
+
+    /// The timer's (thread's) name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+// connect(): waiting for central (see Module::connect)
+const BACKOFF_START: Duration = Duration::from_millis(100);
+const BACKOFF_CAP: Duration = Duration::from_secs(2);
+const LOG_EVERY: Duration = Duration::from_secs(10);
+/// Refusals in a row (something listens, zenoh's handshake fails) before giving up.
+const REFUSALS: u32 = 3;
+
+/// `$TCA_CONNECT_TIMEOUT`: seconds `connect()` waits for central (unset, empty, `inf`
+/// or `forever`: no bound).
+fn connect_timeout_env() -> Result<Option<Duration>> {
+    let text = std::env::var("TCA_CONNECT_TIMEOUT").unwrap_or_default().trim().to_lowercase();
+    if matches!(text.as_str(), "" | "inf" | "forever" | "none") {
+        return Ok(None);
+    }
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(Some(Duration::from_secs_f64(v.max(0.0)))),
+        Ok(_) => Ok(None),
+        Err(_) => Err(TcaError::NotConnected(format!(
+            "TCA_CONNECT_TIMEOUT={text:?} is not a number of seconds (or 'forever'); fix or unset it"
+        ))),
+    }
+}
+
+/// A zenoh error's text without the Rust source path zenoh appends
+/// (` at /root/.cargo/git/checkouts/zenoh-…/orchestrator.rs:447.`).
+pub(crate) fn strip_source_paths(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    while let Some(i) = rest.find(" at /") {
+        let tail = &rest[i + 5..];
+        let end = tail.find(char::is_whitespace).unwrap_or(tail.len());
+        let word = tail[..end].trim_end_matches('.');
+        let is_src = word
+            .rsplit_once(".rs:")
+            .is_some_and(|(_, line)| !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit()));
+        if is_src {
+            out.push_str(rest[..i].trim_end());
+            rest = &tail[end..];
+        } else {
+            out.push_str(&rest[..i + 5]);
+            rest = tail;
+        }
+    }
+    out.push_str(rest);
+    out.trim().to_string()
+}
+
+/// True if a TCP connection to a `tcp/` or `tls/` address is accepted: zenoh then refused
+/// the session itself (credentials, TLS) rather than finding nothing there.
+fn something_listens(address: &str) -> bool {
+    use std::net::{TcpStream, ToSocketAddrs};
+    let Some((scheme, rest)) = address.trim().split_once('/') else { return false };
+    if !matches!(scheme.to_ascii_lowercase().as_str(), "tcp" | "tls") {
+        return false;
+    }
+    let rest = rest.split(['?', '#']).next().unwrap_or("");
+    let Some((host, port)) = rest.rsplit_once(':') else { return false };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    let Ok(port) = port.parse::<u16>() else { return false };
+    let Ok(addrs) = (host, port).to_socket_addrs() else { return false };
+    addrs.into_iter().take(2).any(|a| TcpStream::connect_timeout(&a, Duration::from_millis(500)).is_ok())
+}
+
+/// A number in [0, 1) for backoff jitter.
+fn jitter() -> f64 {
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0));
+    (h.finish() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 /// 12 random hex digits, unique per run.
@@ -542,7 +686,7 @@ impl Module {
             capacity: 1,
             timeout: DEFAULT_TIMEOUT,
             lang: "rust".into(),
-            retry_for: Duration::from_secs(5),
+            retry_for: None,
             user: None,
             password: None,
             tls_ca: None,
@@ -734,14 +878,27 @@ impl Module {
 
     // -- lifecycle ------------------------------------------------------------------------
 
-    /// Open the session, declare presence, register. `NotConnected` if central cannot
-    /// be reached within the builder's `retry_for`.
+    /// Open the session, declare presence, register.
+    ///
+    /// Waits for central: while nothing answers at the address it retries with
+    /// exponential backoff (100 ms doubling to 2 s, with a little jitter), printing one
+    /// line on stderr when the wait starts and then every ~10 s, and connects as soon as
+    /// central is there. [`ModuleBuilder::retry_for`] (or `$TCA_CONNECT_TIMEOUT`) bounds
+    /// the wait; past it, `NotConnected`. A refusal fails fast with `NotConnected`: when
+    /// zenoh's handshake fails although something accepts TCP connections at a `tcp/` or
+    /// `tls/` address (wrong or missing credentials, a certificate that does not check);
+    /// zenoh's own error says "Unable to connect" for both cases.
+    ///
+    /// Blocks the calling thread. SIGINT/SIGTERM while waiting: the process ends (the
+    /// default), or, after [`install_signal_handlers`], `connect()` returns
+    /// `NotConnected` at once with nothing left open.
     pub fn connect(&self) -> Result<&Module> {
         if self.is_connected() {
             return Ok(self);
         }
         let inner = &self.inner;
-        let deadline = Instant::now() + inner.retry_for;
+        let start = Instant::now();
+        let deadline = inner.retry_for.map(|t| start + t);
         let tls_ca = if is_tls(&inner.address) {
             // a tls/ endpoint: central's certificate is checked against this CA (§14)
             let ca = inner.tls_ca.as_deref().ok_or_else(|| {
@@ -768,32 +925,54 @@ impl Module {
             None
         };
         let config = client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref(), tls_ca)?;
+        let (mut delay, mut next_log, mut refusals, mut logged) = (BACKOFF_START, start, 0u32, false);
         let session = loop {
             match crate::protocol::open_client(config.clone()) {
                 Ok(s) => break s,
                 Err(e) => {
-                    if Instant::now() >= deadline {
-                        let mut who = if inner.password.is_some() {
-                            format!("as user {:?}: central refused the credentials or is not there", inner.user)
-                        } else {
-                            "is `tca central` running? set TCA_CENTRAL; a central with an access policy also \
-                             needs TCA_USER/TCA_PASSWORD"
-                                .to_string()
-                        };
-                        if let Some(ca) = tls_ca {
-                            who.push_str(&format!(
-                                "; over TLS, central's certificate must be signed by the CA {ca} and name the host"
-                            ));
-                        }
-                        return Err(TcaError::NotConnected(format!(
-                            "module {:?}: cannot reach central at {} ({who}): {e}",
-                            inner.name, inner.address
+                    let reason = strip_source_paths(&e.to_string());
+                    let refused = something_listens(&inner.address);
+                    refusals = if refused { refusals + 1 } else { 0 };
+                    let now = Instant::now();
+                    if refusals >= REFUSALS || deadline.is_some_and(|d| now >= d) {
+                        return Err(TcaError::NotConnected(self.connect_failure(
+                            &reason,
+                            refused,
+                            tls_ca,
+                            now - start,
                         )));
                     }
-                    std::thread::sleep(Duration::from_millis(100));
+                    if now >= next_log && !refused {
+                        eprintln!("tca: module {:?}: waiting for central at {}: {reason}", inner.name, inner.address);
+                        next_log = now + LOG_EVERY;
+                        logged = true;
+                    }
+                    let mut pause = delay.mul_f64(0.9 + 0.2 * jitter());
+                    if let Some(d) = deadline {
+                        pause = pause.min(d.saturating_duration_since(now));
+                    }
+                    let until = now + pause;
+                    while Instant::now() < until {
+                        if signalled() {
+                            return Err(TcaError::NotConnected(format!(
+                                "module {:?}: interrupted while waiting for central at {}",
+                                inner.name, inner.address
+                            )));
+                        }
+                        std::thread::sleep(until.saturating_duration_since(Instant::now()).min(Duration::from_millis(50)));
+                    }
+                    delay = (delay * 2).min(BACKOFF_CAP);
                 }
             }
         };
+        if logged {
+            eprintln!(
+                "tca: module {:?}: reached central at {} after {:.1} s",
+                inner.name,
+                inner.address,
+                start.elapsed().as_secs_f64()
+            );
+        }
         let token = session.liveliness().declare_token(key_alive(&inner.name, &inner.instance)).wait()?;
         let weak: Weak<Inner> = Arc::downgrade(&self.inner);
         let queryable = session
@@ -850,6 +1029,98 @@ impl Module {
         Ok(self)
     }
 
+    /// Run `f` every `period`, on a thread of its own, until [`Timer::cancel`] or
+    /// [`Module::close`]; the first tick is one period from now.
+    ///
+    /// Ticks keep to the schedule `start + k * period` (no drift): when a tick runs late
+    /// past the next ones, those are skipped (counted in [`Timer::missed`]), not run in a
+    /// burst. A panic in `f` is printed on stderr and the timer goes on. Works before
+    /// `connect()` too; `f` may send messages once the module is connected.
+    pub fn every<F>(&self, period: Duration, f: F) -> Timer
+    where
+        F: FnMut() + Send + 'static,
+    {
+        let n = self.inner.timers.lock().unwrap().len();
+        self.every_named(&format!("{}-timer-{n}", self.inner.name), period, f)
+    }
+
+    /// [`Module::every`] with a name for the timer's thread and its messages.
+    pub fn every_named<F>(&self, name: &str, period: Duration, mut f: F) -> Timer
+    where
+        F: FnMut() + Send + 'static,
+    {
+        let period = period.max(Duration::from_micros(100));
+        let state = Arc::new(TimerState {
+            cancelled: Mutex::new(false),
+            cv: Condvar::new(),
+            ticks: AtomicU64::new(0),
+            missed: AtomicU64::new(0),
+        });
+        {
+            let mut timers = self.inner.timers.lock().unwrap();
+            timers.retain(|t| !*t.cancelled.lock().unwrap());
+            timers.push(state.clone());
+        }
+        let (st, tname) = (state.clone(), name.to_string());
+        let _ = std::thread::Builder::new().name(name.chars().take(15).collect()).spawn(move || {
+            let mut next = Instant::now() + period;
+            loop {
+                if st.wait_until(next) {
+                    return;
+                }
+                if catch_unwind(AssertUnwindSafe(&mut f)).is_err() {
+                    eprintln!("tca: timer {tname} panicked; it goes on");
+                }
+                st.ticks.fetch_add(1, Ordering::Relaxed);
+                next += period;
+                let now = Instant::now();
+                if now >= next {
+                    let behind = ((now - next).as_nanos() / period.as_nanos()) as u32 + 1;
+                    st.missed.fetch_add(u64::from(behind), Ordering::Relaxed);
+                    next += period * behind;
+                }
+            }
+        });
+        Timer { state, name: name.to_string() }
+    }
+
+    /// The `NotConnected` message of a `connect()` that gives up: what to check.
+    fn connect_failure(&self, reason: &str, refused: bool, tls_ca: Option<&str>, waited: Duration) -> String {
+        let inner = &self.inner;
+        let mut who = match (refused, inner.password.is_some()) {
+            (true, true) => format!(
+                "central refused the credentials of user {:?}: check TCA_USER/TCA_PASSWORD (or the builder's \
+                 .credentials()) against the [access] table of central's tca.toml",
+                inner.user
+            ),
+            (true, false) => "central has an access policy and this module gave no login: set \
+                              TCA_USER/TCA_PASSWORD (or the builder's .credentials())"
+                .to_string(),
+            (false, true) => format!("as user {:?}: central refused the credentials or is not there", inner.user),
+            (false, false) => "is `tca central` running? set TCA_CENTRAL; a central with an access policy also \
+                               needs TCA_USER/TCA_PASSWORD"
+                .to_string(),
+        };
+        if let Some(ca) = tls_ca {
+            who.push_str(&format!("; over TLS, central's certificate must be signed by the CA {ca} and name the host"));
+        }
+        if refused {
+            format!(
+                "module {:?}: cannot reach central at {}: something listens there but refused the zenoh session \
+                 ({who}): {reason}",
+                inner.name, inner.address
+            )
+        } else {
+            format!(
+                "module {:?}: cannot reach central at {} ({who}; waited {:.3} s, TCA_CONNECT_TIMEOUT or the \
+                 builder's .retry_for() sets how long): {reason}",
+                inner.name,
+                inner.address,
+                waited.as_secs_f64()
+            )
+        }
+    }
+
     /// Register everything the module has: its formats, resources, handlers and defines.
     fn register_all(&self) -> Result<Value> {
         let inner = &self.inner;
@@ -899,6 +1170,9 @@ impl Module {
     /// Withdraw from central and close the session. Safe to call twice.
     pub fn close(&self) {
         let inner = &self.inner;
+        for t in std::mem::take(&mut *inner.timers.lock().unwrap()) {
+            t.cancel();
+        }
         if inner.closed.swap(true, Ordering::SeqCst) {
             return;
         }
@@ -1658,5 +1932,60 @@ mod tests {
         assert!(feed(SampleKind::Put, "e1")); // the same epoch after it was lost
         assert!(feed(SampleKind::Put, "e2")); // a new epoch
         assert!(!feed(SampleKind::Put, "e2"));
+    }
+
+    #[test]
+    fn zenoh_source_paths_are_stripped() {
+        let e = "Unable to connect to any of [Single(tcp/127.0.0.1:1)]!  at \
+                 /root/.cargo/git/checkouts/zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/orchestrator.rs:447.";
+        assert_eq!(strip_source_paths(e), "Unable to connect to any of [Single(tcp/127.0.0.1:1)]!");
+        assert_eq!(strip_source_paths("look at /tmp/x now"), "look at /tmp/x now");
+        assert_eq!(strip_source_paths("a at /x/y.rs:3. b at /z.rs:9"), "a b");
+    }
+
+    #[test]
+    fn connect_bounded_by_retry_for_says_why_without_zenoh_paths() {
+        let m = Module::builder("waiter").connect("tcp/127.0.0.1:1").retry_for(Duration::from_millis(400)).build().unwrap();
+        let t = Instant::now();
+        let err = m.connect().err().expect("nothing listens on port 1");
+        let text = err.to_string();
+        assert!(t.elapsed() >= Duration::from_millis(350) && t.elapsed() < Duration::from_secs(3), "{:?}", t.elapsed());
+        assert!(matches!(err, TcaError::NotConnected(_)), "{text}");
+        assert!(text.contains("cannot reach central at tcp/127.0.0.1:1") && text.contains("waited"), "{text}");
+        assert!(!text.contains(".rs:"), "{text}");
+    }
+
+    #[test]
+    fn every_ticks_at_its_rate_survives_a_panic_and_stops_on_cancel_and_close() {
+        let m = Module::builder("ticker").build().unwrap();
+        let n = Arc::new(AtomicU64::new(0));
+        let n2 = n.clone();
+        let t = m.every(Duration::from_millis(20), move || {
+            if n2.fetch_add(1, Ordering::SeqCst) == 2 {
+                panic!("third tick fails on purpose");
+            }
+        });
+        std::thread::sleep(Duration::from_millis(250));
+        let got = n.load(Ordering::SeqCst);
+        assert!((7..=13).contains(&got), "{got} ticks in 250 ms at 20 ms");
+        t.cancel();
+        std::thread::sleep(Duration::from_millis(40));
+        let after = n.load(Ordering::SeqCst);
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(n.load(Ordering::SeqCst), after, "ticks after cancel");
+        // a slow callback skips the ticks it overran instead of bursting
+        let k = Arc::new(AtomicU64::new(0));
+        let k2 = k.clone();
+        let slow = m.every(Duration::from_millis(10), move || {
+            k2.fetch_add(1, Ordering::SeqCst);
+            std::thread::sleep(Duration::from_millis(35));
+        });
+        std::thread::sleep(Duration::from_millis(300));
+        m.close();
+        assert!(slow.cancelled() && slow.missed() > 0, "missed {}", slow.missed());
+        let ran = k.load(Ordering::SeqCst);
+        assert!(ran <= 9, "{ran} slow ticks in 300 ms: a burst");
+        std::thread::sleep(Duration::from_millis(80));
+        assert!(k.load(Ordering::SeqCst) <= ran + 1, "ticks after close");
     }
 }
