@@ -52,7 +52,7 @@ import time
 import uuid
 import weakref
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import zenoh
 
@@ -63,6 +63,9 @@ from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, open_client, key_alive, key_central_alive, key_control, key_ctl, key_handle,
                        key_msg, pack_fixed, parse_error_payload, register_proof, unpack_header)
+
+if TYPE_CHECKING:
+    from .timers import Timer
 
 __all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
 
@@ -274,6 +277,8 @@ class Module(TaskAPI):
         self._name_b = name.encode()
         self._lock = threading.Lock()
         self._active: dict[int, Context] = {}  # task node -> context of its running handler
+        self._timers: set[Timer] = set()        # running timers (every()); close() cancels them
+        self._timer_ids = itertools.count()
         from .bbclient import BlackboardClient
         self.bb = BlackboardClient(self)
 
@@ -490,12 +495,17 @@ class Module(TaskAPI):
             self._workers.append(t)
 
     def close(self) -> None:
-        """Withdraw from central and close the session. Safe to call twice."""
+        """Cancel the module's timers, withdraw from central and close the session.
+        Safe to call twice, and from any thread."""
         if self._closed.is_set():
             return
         self._closed.set()
         self._stop.set()
         _connected.discard(self)
+        with self._lock:
+            timers = list(self._timers)
+        for t in timers:
+            t.cancel()
         for _ in self._workers:
             self._work.put(None)
         if self._session is not None:
@@ -535,6 +545,45 @@ class Module(TaskAPI):
     def stop(self) -> None:
         """Make run() return (from another thread or a handler)."""
         self._stop.set()
+
+    # -- timers and people ------------------------------------------------------------------
+    def every(self, period_s: float, fn: Callable[[], Any], *, name: str | None = None) -> "Timer":
+        """Call ``fn()`` every ``period_s`` seconds until the returned Timer's ``cancel()``
+        or :meth:`close`; the first call is one period from now. Like a ROS 2 timer.
+
+        ``fn`` runs on a thread of the timer's own (named ``name``, default
+        ``<module>-timer-<n>``), not on a handler worker nor zenoh's threads, so it may send
+        messages (once the module is connected) and block; one tick runs at a time. The
+        schedule is fixed (no drift); ticks that ``fn`` overran are skipped, not bursted,
+        and counted in ``Timer.missed``. An exception from ``fn`` is logged (logger
+        ``tca.module``) and the timer goes on."""
+        from .timers import Timer
+
+        if self._closed.is_set():
+            raise NotConnected(f"module {self.name!r} is closed: it runs no new timers")
+        with self._lock:
+            n = next(self._timer_ids)
+            t = Timer(period_s, fn, name=name or f"{self.name}-timer-{n}", on_end=self._timer_ended)
+            self._timers.add(t)
+        if self._closed.is_set():  # close() ran meanwhile
+            t.cancel(wait=None)
+        return t
+
+    def _timer_ended(self, t: "Timer") -> None:
+        with self._lock:
+            self._timers.discard(t)
+
+    def ask(self, question: str, choices: list[str] | None = None, timeout: float | None = None) -> str:
+        """Ask a person ``question`` (optionally to pick one of ``choices``) and block until
+        someone answers (the viewer's page, ``tca answer ID TEXT``): returns the answer's text.
+
+        The question is the blackboard fact ``tca.ask.<id>`` and the answer
+        ``tca.answer.<id>`` (see :mod:`modules.ask`). Raises :class:`Timeout` when nobody
+        answered within ``timeout`` seconds (None: wait forever), and marks the question
+        ``expired``. Runs on (and blocks) the calling thread; needs a connected module."""
+        from .ask import ask
+
+        return ask(self, question, choices, timeout)
 
     @property
     def session(self) -> zenoh.Session:
