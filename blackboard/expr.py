@@ -287,6 +287,18 @@ def _limit(text: str, position: int, what: str, limit: str, maximum: float, advi
                            limit=limit, maximum=maximum, value=value)
 
 
+#: operators people type for the ones the parser reads
+_TYPOS = (("=<", "<="), ("=>", ">="), ("=", "=="))
+
+
+def _typo_hint(text: str, i: int) -> str:
+    """`` (did you mean '<='?)`` for a misspelt operator at ``i`` (or "")."""
+    for typo, fix in _TYPOS:
+        if text.startswith(typo, i):
+            return f" (did you mean {fix!r}?)"
+    return ""
+
+
 def _tokenize(text: str, max_tokens: int = MAX_EXPR_TOKENS) -> list[_Tok]:
     """Split ``text`` into tokens, ending with an ``end`` token at ``len(text)``.
     :class:`ExpressionLimit` past ``max_tokens`` tokens (checked as they are read)."""
@@ -299,7 +311,7 @@ def _tokenize(text: str, max_tokens: int = MAX_EXPR_TOKENS) -> list[_Tok]:
                          max_tokens, "split it into several constraints")
         m = match(text, i)
         if m is None:
-            raise ParseError(f"unexpected character {text[i]!r}", text, i)
+            raise ParseError(f"unexpected character {text[i]!r}{_typo_hint(text, i)}", text, i)
         kind = m.lastgroup or ""
         if kind == "str":
             value, end = _read_string(text, i)

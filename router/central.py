@@ -61,7 +61,50 @@ from .registry import MessageDef, Registry, Resource
 from .routes import RouteSync
 from .transport import ConfigPairs, open_router
 
-__all__ = ["Central", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD"]
+__all__ = ["Central", "DbInUse", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD", "lock_path"]
+
+
+class DbInUse(RuntimeError):
+    """Another central owns this database file (its lock file is held), or the file's
+    directory does not exist: central refuses to start on it."""
+
+
+def lock_path(db: str) -> str:
+    """The lock file a central holds (fcntl.flock) for its whole life: ``<db>.central.lock``
+    beside the database. Not a POSIX lock on the SQLite file itself: closing any descriptor
+    of that file would drop SQLite's own locks."""
+    return os.path.abspath(db) + ".central.lock"
+
+
+def _lock_db(db: str) -> int | None:
+    """Take ``db``'s central lock; the descriptor to keep open (None for ":memory:").
+    :class:`DbInUse` if the directory is missing or another central holds the lock."""
+    if db == ":memory:" or db.startswith("file:"):
+        return None
+    import fcntl
+
+    folder = os.path.dirname(os.path.abspath(db))
+    if not os.path.isdir(folder):
+        raise DbInUse(f"cannot use the database {db}: its directory {folder} does not exist "
+                      "(create it, or give --db a path in an existing directory)")
+    path = lock_path(db)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        raise DbInUse(f"cannot create the lock file {path} for the database {db}: {e.strerror} "
+                      "(give --db a path in a writable directory)") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        try:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+        finally:
+            os.close(fd)
+        raise DbInUse(f"another central (pid {holder}) is using the database {os.path.abspath(db)} "
+                      f"(it holds {path}); stop it, or give this one another --db") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, str(os.getpid()).encode(), 0)
+    return fd
 
 log = logging.getLogger("tca.central")
 
@@ -162,6 +205,7 @@ class Central:
         self._bb = None  # router.bbservice.BlackboardService
         self.tasks = None  # router.tasks.TaskLayer
         self.started_at = 0.0
+        self._db_lock: int | None = None  # the descriptor holding <db>.central.lock (see lock_path)
         self.stats = {"received": 0, "forwarded": 0, "errors": 0, "refused_full": 0, "refused_large": 0}
         # taps (PROTOCOL.md §16): the hot path reads only _tapping while there is none
         self._taps: dict[int, Tap] = {}
@@ -171,9 +215,23 @@ class Central:
 
     # -- lifecycle ------------------------------------------------------------------
     def start(self) -> "Central":
+        self.started_at = time.time()
+        if self._db_lock is None:
+            self._db_lock = _lock_db(self.db_path)  # before the port: a second central fails fast
+        try:
+            return self._start()
+        except BaseException:
+            self._release_db()
+            raise
+
+    def _release_db(self) -> None:
+        fd, self._db_lock = self._db_lock, None
+        if fd is not None:
+            os.close(fd)  # closing the descriptor drops the flock
+
+    def _start(self) -> "Central":
         from .bbservice import BlackboardService
 
-        self.started_at = time.time()
         conf = router_config(self.listen, ConfigPairs())
         if self.tls is not None:
             self.tls.apply_router(conf)
@@ -274,6 +332,7 @@ class Central:
         if self._log is not None:
             self._log.flush()
         self._forget_users_file()
+        self._release_db()
 
     def __enter__(self) -> "Central":
         return self.start()
@@ -1006,6 +1065,7 @@ class Central:
         if self._log is not None:
             stats["log"] = {"written": self._log.written, "trimmed": self._log.trimmed,
                             "retention": self.log_retention.to_json()}
+        stats["db"] = os.path.abspath(self.db_path)  # `tca log` reads this file
         snap["stats"] = stats
         snap["taps"] = [t.to_json() for t in self._taps.values()]
         return snap

@@ -2,16 +2,21 @@
 
 Every command that talks to central finds it by --connect or $TCA_CENTRAL
 (default tcp/127.0.0.1:7447). Reading commands take --json and then print one JSON
-document. Exit codes: 0 ok; 1 refused or failed (a blackboard rejection, an error
-reply); 2 bad usage; 3 central unreachable; 4 not found.
+document; streams take --jsonl (one JSON object per line). Exit codes (tools/exit_codes.py):
+0 ok; 1 refused or failed (a blackboard rejection, an error reply); 2 bad usage; 3 central
+unreachable; 4 not found; 5 internal error; 130 interrupted. No command prints a traceback
+(TCA_DEBUG=1 prints it for an internal error).
 """
 from __future__ import annotations
 
 import argparse
+import getpass
 import json
 import logging
 import os
+import re
 import signal
+import socket
 import threading
 import sys
 import time
@@ -19,10 +24,15 @@ from typing import Any, Callable, Sequence
 
 from modules.errors import NotConnected, TcaError
 
-__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE",
-           "EXIT_NOT_FOUND"]
+from .exit_codes import (EPILOG, EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
+                         EXIT_UNREACHABLE, EXIT_USAGE, strip_source)
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND = 0, 1, 2, 3, 4
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE",
+           "EXIT_NOT_FOUND", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "cli_module_name", "is_helper_module",
+           "error", "positive_float", "parse_time"]
+
+#: the prefix of every CLI process's module name (access configs grant "tca-cli-*")
+CLI_PREFIX = "tca-cli-"
 
 
 def default_db() -> str:
@@ -33,17 +43,133 @@ def print_json(doc: Any) -> None:
     print(json.dumps(doc, indent=2, default=str))
 
 
+def error(cmd: str, text: object) -> None:
+    """One line on stderr: ``tca <cmd>: <text>``, without zenoh's Rust source paths."""
+    print(f"tca {cmd}: {strip_source(str(text))}", file=sys.stderr)
+
+
+def _chunk(text: str, fallback: str) -> str:
+    """``text`` as letters, digits, _ and - only (a module name allows . between them)."""
+    out = re.sub(r"[^A-Za-z0-9_-]+", "-", text).strip("-")
+    return out[:40] or fallback
+
+
+def cli_module_name(pid: int | None = None) -> str:
+    """The module a CLI process connects as: ``tca-cli-<user>.<host>.<pid>``: readable (who
+    wrote a fact, from where), unique per process (two commands at once do not collide),
+    and under the ``tca-cli-*`` name that access configs grant the operator. Central's
+    module names allow letters, digits, ``_ . -`` only (router/registry.py NAME_RE), so
+    ``cli:<user>@<host>`` is spelt with dots."""
+    try:
+        user = getpass.getuser()
+    except Exception:  # no passwd entry, no $USER
+        user = str(os.getuid()) if hasattr(os, "getuid") else "user"
+    host = socket.gethostname().split(".")[0]
+    return f"{CLI_PREFIX}{_chunk(user, 'user')}.{_chunk(host, 'host')}.{os.getpid() if pid is None else pid}"
+
+
+_HELPERS = re.compile(r"^(tca-cli-|tca-view-|tca\.)")  # tca.failure.fetch, tca.decide.arm, ...
+
+
+def is_helper_module(name: str) -> bool:
+    """A module of tca's own tooling (the CLI, the viewer, failure/decision helpers), hidden
+    from `tca modules` unless --all."""
+    return bool(_HELPERS.match(name))
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a number > 0 (a timeout, an interval)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
+def parse_time(text: str) -> float:
+    """argparse type for --as-of: seconds since the epoch, negative seconds meaning that long
+    ago (-60: a minute ago), or ISO 8601 (2026-12-22T05:00:00, local time unless it has an
+    offset or Z)."""
+    try:
+        v = float(text)
+    except ValueError:
+        pass
+    else:
+        if v != v or v in (float("inf"), float("-inf")):
+            raise argparse.ArgumentTypeError(f"must be a finite time, got {text!r}")
+        return time.time() + v if v < 0 else v
+    from datetime import datetime
+
+    try:
+        return datetime.fromisoformat(text.replace("Z", "+00:00") if text.endswith("Z") else text).timestamp()
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be seconds since the epoch, negative seconds (that long ago) or ISO 8601 "
+            f"(e.g. 2026-12-22T05:00:00), got {text!r}") from None
+
+
 def client(args: argparse.Namespace) -> Any:
-    """A short-lived module for a command: `tca-cli-<pid>`."""
+    """A short-lived module for a command (:func:`cli_module_name`)."""
     from modules.sdk import Module
 
-    return Module(f"tca-cli-{os.getpid()}", connect=args.connect, timeout=args.timeout,
+    return Module(cli_module_name(), connect=args.connect, timeout=args.timeout,
                   tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=1.0)
 
 
 # -- tca central ------------------------------------------------------------------------------
+def _check_listen(listen: str) -> str | None:
+    """What is wrong with a --listen endpoint (None if it looks right)."""
+    if "/" not in listen:
+        return (f"bad --listen {listen!r}: a zenoh endpoint is <protocol>/<address> "
+                f"(did you mean tcp/{listen}?)")
+    proto, _, addr = listen.partition("/")
+    if not proto or not addr:
+        return f"bad --listen {listen!r}: a zenoh endpoint is <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+    return None
+
+
+def _check_db(db: str) -> str | None:
+    """What is wrong with central's --db (None if it can be used)."""
+    folder = os.path.dirname(os.path.abspath(db))
+    if not os.path.isdir(folder):
+        return f"cannot use --db {db}: the directory {folder} does not exist (create it or choose another path)"
+    if os.path.isdir(db):
+        return f"cannot use --db {db}: it is a directory (give a file path, e.g. {os.path.join(db, 'tca.db')})"
+    if os.path.exists(db) and not _is_sqlite(db):
+        return f"cannot use --db {db}: it is not a tca database (not an SQLite file); give another path"
+    return None
+
+
+def _is_sqlite(path: str) -> bool:
+    """Empty, or starting with SQLite's header."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError:
+        return False
+    return head == b"" or head == b"SQLite format 3\x00"
+
+
+def _start_error(listen: str, e: BaseException) -> str:
+    """A failure of zenoh to open the router, in words."""
+    text = strip_source(str(e))
+    low = text.lower()
+    if "address already in use" in low or "addrinuse" in low or "os error 98" in low or "can not create a new" in low \
+            or "cannot bind" in low or "unable to bind" in low:
+        return (f"cannot listen on {listen}: the port is taken (another central, or another program, listens "
+                f"there; `tca modules --connect {listen}` tells if it is a central); stop it or choose another "
+                f"--listen ({text})")
+    return f"cannot listen on {listen}: {text}"
+
+
 def cmd_central(args: argparse.Namespace) -> int:
-    from router.central import Central
+    problem = _check_listen(args.listen) or _check_db(args.db)
+    if problem:
+        error("central", problem)
+        return EXIT_USAGE
+    from router.central import Central, DbInUse
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -61,8 +187,8 @@ def cmd_central(args: argparse.Namespace) -> int:
         retention = Retention.load(config) if config else Retention()
         log_retention = LogRetention.load(config) if config else LogRetention()
     except ConfigError as e:
-        print(f"tca central: {e}", file=sys.stderr)
-        return 2
+        error("central", e)
+        return EXIT_USAGE
     from router.transport import NativeMissing
 
     native = {"auto": None, "native": True, "python": False}[args.session]
@@ -70,20 +196,28 @@ def cmd_central(args: argparse.Namespace) -> int:
         c = Central(args.listen, args.db, log_data=args.log_data, access=access, native=native, tls=tls,
                     log_retention=log_retention)
     except ValueError as e:  # a limit from the environment ($TCA_MAX_*) that is not a number >= 1
-        print(f"tca central: {e} (PROTOCOL.md §15)", file=sys.stderr)
-        return 2
+        error("central", f"{e} (PROTOCOL.md §15)")
+        return EXIT_USAGE
     c.task_retention = retention  # read by the task layer (router/tasks.py) when central starts
     try:
         c.start()
+    except DbInUse as e:
+        error("central", e)
+        return EXIT_FAIL
     except NativeMissing as e:
-        print(f"tca central: {e}", file=sys.stderr)
-        return 2
+        error("central", e)
+        return EXIT_USAGE
+    except TcaError:
+        raise
     except Exception as e:  # zenoh could not open the router (port taken, TLS files zenoh refuses, ...)
-        if tls is None:
-            raise
-        print(f"tca central: cannot listen on {args.listen} with {tls.describe()}: {e}",
-              file=sys.stderr)
-        return 2
+        import sqlite3
+
+        if isinstance(e, sqlite3.DatabaseError):
+            error("central", f"cannot use --db {args.db}: {e} (is it a tca database?)")
+            return EXIT_USAGE
+        what = _start_error(args.listen, e)
+        error("central", what if tls is None else f"{what} (with {tls.describe()})")
+        return EXIT_FAIL
     mode = (f"access locked down by {config}" if access.enabled
             else f"access open (no [access] in {config})" if config else "access open (no --config)")
     link = (f"links encrypted by {tls.describe()}" if tls is not None
@@ -108,8 +242,13 @@ def cmd_central(args: argparse.Namespace) -> int:
 def cmd_modules(args: argparse.Namespace) -> int:
     with client(args) as m:
         snap = m._ctl("modules", {})
-    me = f"tca-cli-{os.getpid()}"
-    snap["modules"] = [x for x in snap["modules"] if x["name"] != me]
+    me = m.name
+    mods = [x for x in snap["modules"] if x["name"] != me]
+    hidden = [x for x in mods if is_helper_module(x["name"])]
+    if not args.all:
+        mods = [x for x in mods if not is_helper_module(x["name"])]
+    snap["modules"] = mods
+    snap["hidden"] = 0 if args.all else len(hidden)
     if args.json:
         print_json(snap)
         return EXIT_OK
@@ -120,6 +259,8 @@ def cmd_modules(args: argparse.Namespace) -> int:
         print(f"central: zenoh-python session; {st.get('received', 0)} messages")
     if not snap["modules"]:
         print("no modules connected")
+    if snap["hidden"]:
+        print(f"({snap['hidden']} helper module(s) of tca's own tools hidden; --all shows them)")
     for mod in snap["modules"]:
         print(f"{mod['name']}  pid {mod['pid']}  {mod['lang']}  in flight {mod['in_flight']}")
         for r in mod["resources"]:
@@ -210,27 +351,70 @@ class _LogDecoder:
         return r
 
 
+def _log_db(args: argparse.Namespace) -> tuple[str, str]:
+    """The database `tca log` reads, and why: --db / $TCA_DB if given, else the file the
+    running central uses (its ctl ping), else ./tca.db."""
+    if args.db:
+        return args.db, "--db"
+    if os.environ.get("TCA_DB"):
+        return os.environ["TCA_DB"], "$TCA_DB"
+    try:
+        from modules.sdk import Module
+
+        with Module(cli_module_name(), connect=args.connect, timeout=min(args.timeout, 3.0),
+                    tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=0.5) as m:
+            db = m._ctl("ping", {}).get("db")
+        if db:
+            return str(db), "central's database"
+    except TcaError:
+        pass
+    return "tca.db", "central not reachable"
+
+
 def cmd_log(args: argparse.Namespace) -> int:
     from router.msglog import follow_log, read_log
 
+    if args.follow and args.json:
+        error("log", "--follow prints a stream: use --jsonl (one JSON object per line), not --json")
+        return EXIT_USAGE
+    args.db, why = _log_db(args)
+    if why != "--db":
+        print(f"tca log: reading {os.path.abspath(args.db)} ({why})", file=sys.stderr)
     if not os.path.exists(args.db):
-        print(f"tca log: no database at {args.db} (give --db or set TCA_DB)", file=sys.stderr)
+        error("log", f"no database at {args.db} (give --db or set TCA_DB)")
         return EXIT_NOT_FOUND
+    from .cli_bb import check_database
+
+    problem = check_database(args.db)
+    if problem:
+        error("log", problem)
+        return EXIT_USAGE
     decode = _LogDecoder(args.db)
     if args.follow:
         try:
             for r in follow_log(args.db, module=args.module, msg=args.msg, start_last=args.limit or 20):
                 r = decode(r)
-                print(json.dumps(r, default=str) if args.json else _log_line(r), flush=True)
+                print(json.dumps(r, default=str) if args.jsonl else _log_line(r), flush=True)
         except KeyboardInterrupt:
             pass
         return EXIT_OK
     rows = [decode(r) for r in read_log(args.db, module=args.module, msg=args.msg, limit=args.limit)]
     if args.json:
         print_json(rows)
+    elif args.jsonl:
+        for r in rows:
+            print(json.dumps(r, default=str))
     else:
         for r in rows:
             print(_log_line(r))
+    return EXIT_OK
+
+
+# -- tca completion ----------------------------------------------------------------------------------
+def cmd_completion(args: argparse.Namespace) -> int:
+    import argcomplete
+
+    print(argcomplete.shellcode(["tca"], shell=args.shell))
     return EXIT_OK
 
 
@@ -238,11 +422,37 @@ def cmd_log(args: argparse.Namespace) -> int:
 def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="central's zenoh endpoint (default $TCA_CENTRAL or tcp/127.0.0.1:7447)")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer (default 10)")
+    p.add_argument("--timeout", type=positive_float, default=10.0,
+                   help="seconds to wait for an answer, a positive number (default 10)")
     p.add_argument("--tls-ca", default=None, metavar="PEM",
                    help="for a tls/ endpoint: the CA certificate that signed central's (default $TCA_TLS_CA)")
     if json_flag:
         p.add_argument("--json", action="store_true", help="print one JSON document")
+
+
+def version_text() -> str:
+    """``tca <version> (protocol <n>)``: the installed distribution's version and the wire protocol."""
+    from importlib import metadata
+
+    try:
+        v = metadata.version("tca")
+    except metadata.PackageNotFoundError:
+        v = "unknown (not installed; `pip install -e .`)"
+    from modules.protocol import PROTOCOL_VERSION
+
+    return f"tca {v} (protocol {PROTOCOL_VERSION})"
+
+
+class _Version(argparse.Action):
+    """--version, computed only when asked (start-up stays light)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kw: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print tca's version and protocol version, then exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: Any, **__: Any) -> None:
+        print(version_text())
+        parser.exit(EXIT_OK)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -251,13 +461,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tca", description="tca: a task control architecture for robots, with a global constraint "
                                 "database (the blackboard) at its hub.",
-        epilog="Exit codes: 0 ok, 1 refused/failed, 2 bad usage, 3 central unreachable, 4 not found.")
+        epilog=EPILOG + " Reading commands take --json (one JSON document), streams --jsonl (one object per "
+                        "line). TCA_DEBUG=1 prints the traceback of an internal error. Shell completion: "
+                        "eval \"$(tca completion bash)\" (or zsh).")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     p = sub.add_parser("central", help="run central control (the zenoh router, dispatcher and blackboard)",
                        description="Run central: a zenoh session in router mode that routes every message, "
-                                   "owns the blackboard and keeps the message log.")
+                                   "owns the blackboard and keeps the message log. It holds <db>.central.lock "
+                                   "while it runs: a second central on the same database is refused.",
+                       epilog=EPILOG)
     p.add_argument("--listen", default=os.environ.get("TCA_LISTEN", "tcp/127.0.0.1:7447"), metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (default $TCA_LISTEN or tcp/127.0.0.1:7447); "
                         "tls/<host>:<port> when the config has a [tls] table (it must then)")
@@ -277,19 +492,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("modules", help="list connected modules, their messages and queues",
                        description="List the modules connected to central, with their resources, queues "
-                                   "and handled messages.")
+                                   "and handled messages. The helper modules of tca's own tools (tca-cli-*, "
+                                   "tca-view-*, tca.*) are hidden unless --all.", epilog=EPILOG)
     _common(p, json_flag=True)
+    p.add_argument("--all", action="store_true", help="also list tca's own helper modules")
     p.set_defaults(fn=cmd_modules)
 
     p = sub.add_parser("log", help="read the message log (also when central is not running)",
-                       description="Read central's message log from the SQLite file. Rows with data (central "
+                       description="Read central's message log from the SQLite file: --db, else $TCA_DB, else "
+                                   "the file the running central uses (asked at --connect), else ./tca.db; it "
+                                   "says which file it read. Rows with data (central "
                                    "run with --log-data, or a sender that asked for it) show it decoded by the "
                                    "message's format in force at the row's time; --json gives it as \"value\" "
                                    "beside the raw \"data\" (hex), which alone stays when no format is known "
-                                   "or the bytes do not decode.")
-    p.add_argument("--db", default=default_db(), help="the database file (default $TCA_DB or tca.db)")
-    p.add_argument("--follow", "-f", action="store_true", help="keep printing new records")
-    p.add_argument("--json", action="store_true", help="print JSON (one document; one line per record with -f)")
+                                   "or the bytes do not decode.", epilog=EPILOG)
+    _common(p)
+    p.add_argument("--db", default=None, help="the database file (default $TCA_DB, else central's, else tca.db)")
+    p.add_argument("--follow", "-f", action="store_true", help="keep printing new records (a stream: --jsonl)")
+    p.add_argument("--json", action="store_true", help="print one JSON document (a list of records)")
+    p.add_argument("--jsonl", action="store_true", help="print one JSON object per line (with -f, as they come)")
     p.add_argument("--module", help="only messages sent or handled by this module")
     p.add_argument("--msg", help="only messages of this name")
     p.add_argument("--limit", type=int, default=None, help="only the newest N records")
@@ -306,6 +527,13 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_shell
 
     cli_shell.add_parsers(sub, _common)
+
+    p = sub.add_parser("completion", help="print the shell completion script (eval it in your shell's rc file)",
+                       description="Print the script that completes tca's commands and options in bash or "
+                                   "zsh. Add to ~/.bashrc:  eval \"$(tca completion bash)\"  (zsh: "
+                                   "eval \"$(tca completion zsh)\" in ~/.zshrc).", epilog=EPILOG)
+    p.add_argument("shell", choices=["bash", "zsh"], help="the shell")
+    p.set_defaults(fn=cmd_completion)
     return parser
 
 
@@ -313,32 +541,93 @@ def _terminated(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
+def command_name(args: argparse.Namespace) -> str:
+    """``bb get``, ``bench route``, ``tree prune``, ``central``: the command as typed."""
+    from .cli_tree import PRUNE_COMMAND
+
+    cmd = str(getattr(args, "command", "") or "")
+    if cmd == PRUNE_COMMAND:
+        return "tree prune"
+    for attr in ("bb_op", "bench", "rover_command", "hero_command"):
+        sub = getattr(args, attr, None)
+        if isinstance(sub, str) and sub:
+            return f"{cmd} {sub}"
+    return cmd
+
+
+def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a command; every failure is one line on stderr and an exit code of the table."""
+    from blackboard.errors import NotFound as BbNotFound
+    from blackboard.errors import ParseError
+
+    try:
+        return fn(args)
+    except NotConnected as e:
+        error(name, e)
+        return EXIT_UNREACHABLE
+    except ParseError as e:
+        from .cli_bb import describe_parse_error
+
+        print(describe_parse_error(name, e), file=sys.stderr)
+        return EXIT_USAGE
+    except BbNotFound as e:
+        error(name, e)
+        return EXIT_NOT_FOUND
+    except TcaError as e:
+        if getattr(e, "kind", "") == "not_found" or isinstance(e, KeyError):
+            error(name, e)
+            return EXIT_NOT_FOUND
+        error(name, e)
+        return EXIT_FAIL
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_OK
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except SystemExit:
+        raise
+    except Exception as e:  # a bug: one line, the traceback on demand
+        if os.environ.get("TCA_DEBUG"):
+            import traceback
+
+            traceback.print_exc()
+        print(f"tca {name}: internal error: {type(e).__name__}: {strip_source(str(e))} (please report; run "
+              f"with TCA_DEBUG=1 for the traceback)", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _quiet_stdout() -> None:
+    """After a closed pipe (`tca ... | head`): no second error when Python flushes stdout at exit."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from .cli_tree import rewrite_argv
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(rewrite_argv(list(sys.argv[1:] if argv is None else argv)))
+    if "_ARGCOMPLETE" in os.environ:  # the shell asks for completions (tca completion bash)
+        import argcomplete
+
+        argcomplete.autocomplete(parser)
+    if not argv:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        args = parser.parse_args(rewrite_argv(argv))
+    except SystemExit as e:  # --help, --version (0) or a usage error (2): argparse printed it
+        return e.code if isinstance(e.code, int) else EXIT_USAGE
     fn: Callable[[argparse.Namespace], int] = args.fn
     if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL and threading.current_thread() is threading.main_thread():
         # SIGTERM unwinds like Ctrl-C, so that a command's `finally` stops what it started
         # (`tca hero run` its module processes, a bench its central); commands that stop
         # on their own terms (central, echo, record) install their own handler
         signal.signal(signal.SIGTERM, _terminated)
-    try:
-        return fn(args)
-    except NotConnected as e:
-        print(f"tca {args.command}: {e}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except KeyError as e:  # NotFound is a KeyError too
-        print(f"tca {args.command}: {e}", file=sys.stderr)
-        return EXIT_NOT_FOUND
-    except TcaError as e:
-        print(f"tca {args.command}: {e}", file=sys.stderr)
-        return EXIT_FAIL
-    except BrokenPipeError:
-        return EXIT_OK
-    except KeyboardInterrupt:
-        return 130
+    return _run(command_name(args), fn, args)
 
 
 if __name__ == "__main__":

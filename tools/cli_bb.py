@@ -16,7 +16,7 @@ from modules.errors import TcaError
 
 __all__ = ["add_parser", "describe_conflict"]
 
-READS = {"get", "query", "constraints", "bounds", "history", "solve", "sql"}
+READS = {"get", "query", "constraints", "bounds", "history", "solve", "sql", "dump"}
 
 
 def describe_conflict(conflict: list[dict[str, Any]]) -> str:
@@ -33,6 +33,100 @@ def describe_conflict(conflict: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def check_database(path: str, table: str = "") -> str | None:
+    """What keeps ``path`` from being read as a tca database (None if it can be): not an
+    SQLite file, unreadable, or without ``table`` (``facts`` for the board, ``messages``
+    for the log)."""
+    import os
+    import sqlite3
+
+    if os.path.isdir(path):
+        return f"{path} is a directory, not a tca database (give the .db file, e.g. {os.path.join(path, 'tca.db')})"
+    try:
+        with open(path, "rb") as f:
+            head = f.read(16)
+    except OSError as e:
+        return f"cannot read {path}: {e.strerror}"
+    if head != b"SQLite format 3\x00":
+        return f"{path} is not a tca database (not an SQLite file); give --db the file central uses"
+    if not table:
+        return None
+    try:
+        conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5.0)
+        try:
+            found = conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name=?", (table,)).fetchone()
+        finally:
+            conn.close()
+    except sqlite3.Error as e:
+        return f"cannot read {path} as a tca database: {e}"
+    if found is None:
+        return f"{path} is an SQLite file but not a tca database (no {table} table); give --db the file central uses"
+    return None
+
+
+#: hints for parse errors, by what the text has at the error's position
+_HINTS = (("=<", "<="), ("=>", ">="), ("< =", "<="), ("> =", ">="), ("= =", "=="), ("!=", "a range or two "
+          "constraints (a != b is not linear)"), ("<>", "a range or two constraints"), ("&&", "and"), ("||", "or"))
+
+
+def _parse_hint(text: str, pos: int) -> str:
+    """``did you mean ...`` for a typo at ``pos`` (or "")."""
+    around = text[max(0, pos - 1):pos + 3]
+    for typo, fix in _HINTS:
+        if typo in around:
+            return f"did you mean {fix!r} instead of {typo!r}?" if fix[0] in "<>=ao" and len(fix) <= 3 else \
+                f"{typo!r} is not an operator here: use {fix}"
+    if text[pos:pos + 1] == "=" and text[pos:pos + 2] != "==":
+        return "did you mean '==' (or '<=', '>=')?"
+    return ""
+
+
+def describe_parse_error(cmd: str, e: Any) -> str:
+    """A blackboard parse error as a person reads it: the message, then the expression with a
+    caret under the position and a hint. Errors from central carry the position but not the
+    text; the text is then taken from the message (``... in '<text>'``)."""
+    from tools.exit_codes import strip_source
+
+    msg = strip_source(str(e))
+    text = getattr(e, "text", "") or ""
+    pos = int(getattr(e, "position", -1) if getattr(e, "position", None) is not None else -1)
+    head = msg
+    marker = " at position "
+    if marker in msg:
+        head, _, rest = msg.partition(marker)
+        if not text:
+            _, _, quoted = rest.partition(" in ")
+            try:
+                import ast
+
+                text = ast.literal_eval(quoted) if quoted[:1] in "'\"" else ""
+            except (ValueError, SyntaxError):
+                text = ""
+    lines = [f"tca {cmd}: bad expression: {head}"]
+    if text and 0 <= pos <= len(text) and len(text) <= 200 and "\n" not in text:
+        lines += [f"  {text}", "  " + " " * pos + "^"]
+        hint = "" if "did you mean" in head else _parse_hint(text, pos)
+        if hint:
+            lines.append(f"  hint: {hint}")
+    return "\n".join(lines)
+
+
+def _decode_json_columns(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """`bb sql` rows with the board's JSON-encoded columns (``value``: a fact's value as
+    stored) decoded, so that --json prints ``"open"``, not ``"\\"open\\""``."""
+    out = []
+    for r in rows:
+        d = dict(r)
+        for col, v in r.items():
+            if isinstance(v, str) and (col == "value" or col.endswith("_value")):
+                try:
+                    d[col] = json.loads(v)
+                except ValueError:
+                    pass
+        out.append(d)
+    return out
+
+
 class _Offline:
     """The read operations of module.bb, served from the file."""
 
@@ -41,7 +135,10 @@ class _Offline:
         import os
 
         if not os.path.exists(path):
-            raise FileNotFoundError(f"no blackboard file at {path}")
+            raise FileNotFoundError(f"no blackboard file at {path} (give --db the file central uses)")
+        problem = check_database(path, "facts")
+        if problem:
+            raise _NotADatabase(problem)
         self.bb = Blackboard(path, readonly=True)
 
     def get(self, key: str, as_of: float | None = None) -> Any:
@@ -50,6 +147,9 @@ class _Offline:
 
     def query(self, pattern: str, where: str | None = None) -> Any:
         return [f.to_json() for f in self.bb.query(pattern, where=where)]
+
+    def snapshot(self, as_of: float | None = None) -> Any:
+        return {k: f.to_json() for k, f in self.bb.snapshot(as_of=as_of).items()}
 
     def constraints(self) -> Any:
         return self.bb.constraints()
@@ -70,6 +170,10 @@ class _Offline:
         self.bb.close()
 
 
+class _NotADatabase(Exception):
+    """--db names a file that is not a tca database (bad usage)."""
+
+
 def _fmt_value(v: Any) -> str:
     return json.dumps(v) if not isinstance(v, str) else v
 
@@ -80,23 +184,29 @@ def _print_fact(f: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cli import EXIT_FAIL, EXIT_OK, EXIT_USAGE, client, print_json
+    from .cli import EXIT_FAIL, EXIT_NOT_FOUND, EXIT_USAGE, client, error, print_json
 
     op = args.bb_op
-    if args.db and op not in READS and op != "watch":
-        print(f"tca bb {op}: writes go through central (which owns the board); drop --db", file=sys.stderr)
+    cmd = f"bb {op}"
+    if args.db and op not in READS:
+        why = "needs a running central" if op == "watch" else "writes go through central (which owns the board)"
+        error(cmd, f"{why}; drop --db")
         return EXIT_USAGE
-    if args.db and op == "watch":
-        print("tca bb watch: needs a running central; drop --db", file=sys.stderr)
+    if op == "watch" and args.json:
+        error(cmd, "a watch is a stream: use --jsonl (one JSON object per line); --json prints one document")
         return EXIT_USAGE
     m = None
+    api: Any = None
     try:
         if args.db:
             try:
-                api: Any = _Offline(args.db)
+                api = _Offline(args.db)
             except FileNotFoundError as e:
-                print(f"tca bb {op}: {e}", file=sys.stderr)
-                return 4
+                error(cmd, e)
+                return EXIT_NOT_FOUND
+            except _NotADatabase as e:
+                error(cmd, e)
+                return EXIT_USAGE
         else:
             m = client(args)
             api = m.bb
@@ -109,7 +219,7 @@ def run(args: argparse.Namespace) -> int:
                 if getattr(args, "json", False):
                     print_json({"ok": False, "error": "inconsistent", "message": str(e), "conflict": e.conflict})
                 else:
-                    print(f"tca bb {op}: {e}", file=sys.stderr)
+                    error(cmd, e)
                     if e.conflict:
                         print("conflicting set:\n" + describe_conflict(e.conflict), file=sys.stderr)
                 return EXIT_FAIL
@@ -117,26 +227,66 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if m is not None:
             m.close()
-        elif args.db and "api" in locals() and hasattr(api, "close"):
+        elif api is not None and hasattr(api, "close"):
             api.close()
 
 
+def _load_value(text: str, cmd: str) -> tuple[bool, Any]:
+    """(ok, value) of a JSON argument; prints the usage error when it is not JSON."""
+    try:
+        return True, json.loads(text)
+    except ValueError:
+        print(f"tca {cmd}: VALUE must be JSON (e.g. 0.3, true, '\"open\"'), got {text!r}", file=sys.stderr)
+        return False, None
+
+
+def _mentioned(api: Any, key: str) -> bool:
+    """Whether a fact or a constraint mentions ``key``."""
+    from blackboard.errors import NotFound
+    from blackboard.expr import constraint_keys
+
+    try:
+        api.get(key)
+        return True
+    except NotFound:
+        pass
+    for c in api.constraints():
+        try:
+            if key in constraint_keys(c.get("expr", "")):
+                return True
+        except Exception:  # a constraint this checkout cannot parse: say it mentions the key
+            if key in str(c.get("expr", "")):
+                return True
+    return False
+
+
+def _query_as_of(api: Any, pattern: str, where: str | None, as_of: float) -> list[dict[str, Any]]:
+    """`bb query --as-of`: the board's snapshot at that time, matched here."""
+    from blackboard.board import _where, compile_pattern
+
+    match, keep = compile_pattern(pattern), _where(where)
+    facts = [f for k, f in sorted(api.snapshot(as_of=as_of).items()) if match(k) and not f.get("deleted")]
+    return [f for f in facts if keep is None or keep(f.get("value"))]
+
+
 def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[[Any], None]) -> int:
+    from blackboard.errors import NotFound
+
     j = getattr(args, "json", False)
     if op == "get":
-        f = api.get(args.key)
+        as_of = getattr(args, "as_of", None)
+        f = api.get(args.key, as_of=as_of) if as_of is not None else api.get(args.key)
         print_json(f) if j else _print_fact(f)
     elif op == "set":
-        try:
-            value = json.loads(args.value)
-        except ValueError:
-            print(f"tca bb set: VALUE must be JSON (e.g. 0.3, true, '\"open\"'), got {args.value!r}",
-                  file=sys.stderr)
+        ok, value = _load_value(args.value, "bb set")
+        if not ok:
             return 2
         f = api.set(args.key, value)
         print_json(f) if j else _print_fact(f)
     elif op == "query":
-        facts = api.query(args.pattern, where=args.where)
+        as_of = getattr(args, "as_of", None)
+        facts = (_query_as_of(api, args.pattern, args.where, as_of) if as_of is not None
+                 else api.query(args.pattern, where=args.where))
         if j:
             print_json(facts)
         else:
@@ -146,10 +296,10 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
                 print(f"no facts match {args.pattern}" + (f" where {args.where}" if args.where else ""))
     elif op == "constrain":
         cid = api.constrain(args.expr, soft=args.soft, id=args.id)
-        print_json({"id": cid}) if j else print(cid)
+        print_json({"ok": True, "id": cid, "expr": args.expr, "soft": args.soft}) if j else print(cid)
     elif op == "retract":
         api.retract(args.id)
-        print(f"retracted {args.id}")
+        print_json({"ok": True, "retracted": args.id}) if j else print(f"retracted {args.id}")
     elif op == "constraints":
         cs = api.constraints()
         if j:
@@ -162,12 +312,17 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
                 print("no constraints")
     elif op == "bounds":
         lo, hi = api.bounds(args.key)
+        if lo is None and hi is None and not _mentioned(api, args.key):
+            raise NotFound(f"no fact or constraint mentions {args.key} (its range is unknown, not [-inf, inf]); "
+                           "check the key (`tca bb query '**'`, `tca bb constraints`)")
         if j:
             print_json({"key": args.key, "lo": lo, "hi": hi})
         else:
             print(f"{args.key} in [{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]")
     elif op == "history":
         hs = api.history(args.key)
+        if not hs:
+            raise NotFound(f"no history for {args.key}: no fact was ever written under that key")
         if j:
             print_json(hs)
         else:
@@ -185,7 +340,7 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
                 print(f"  violated {v.get('id')}: {v.get('expr')} by {v.get('amount'):.6g} "
                       f"(weight {v.get('weight')})")
     elif op == "sql":
-        rows = api.sql(args.sql)
+        rows = _decode_json_columns(api.sql(args.sql))
         if j:
             print_json(rows)
         else:
@@ -193,14 +348,18 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
                 cols = list(rows[0])
                 print("\t".join(cols))
                 for r in rows:
-                    print("\t".join(str(r[c]) for c in cols))
+                    print("\t".join(_fmt_value(r[c]) for c in cols))
+    elif op == "dump":
+        return _dump(api, args)
+    elif op == "load":
+        return _load(api, args, print_json)
     elif op == "watch":
         import threading
 
         done = threading.Event()
 
         def show(ev: dict[str, Any]) -> None:
-            print(json.dumps(ev, default=str) if j else _event_line(ev), flush=True)
+            print(json.dumps(ev, default=str) if args.jsonl else _event_line(ev), flush=True)
 
         w = api.watch(args.pattern, show)
         try:
@@ -208,6 +367,87 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
         except KeyboardInterrupt:
             pass
         w.cancel()
+    return 0
+
+
+#: the format of `tca bb dump` files
+DUMP_VERSION = 1
+
+
+def dump_doc(api: Any) -> dict[str, Any]:
+    """The board as one JSON document: facts (value, format, writer) and constraints (expr,
+    soft, id, owner)."""
+    facts = [{"key": f["key"], "value": f["value"], "format": f.get("format"), "writer": f.get("writer"),
+              "version": f.get("version"), "ts": f.get("ts")}
+             for f in api.query("**") if not f.get("deleted")]
+    cons = [{"id": c["id"], "expr": c["expr"], "soft": None if c.get("hard", True) else c.get("weight"),
+             "owner": c.get("owner"), "expiry": c.get("expiry")} for c in api.constraints()]
+    return {"tca_blackboard_dump": DUMP_VERSION, "dumped_at": time.time(), "facts": facts, "constraints": cons}
+
+
+def _dump(api: Any, args: argparse.Namespace) -> int:
+    doc = dump_doc(api)
+    text = json.dumps(doc, indent=2, default=str)
+    if args.out and args.out != "-":
+        with open(args.out, "w", encoding="utf-8") as f:
+            f.write(text + "\n")
+        print(f"dumped {len(doc['facts'])} fact(s) and {len(doc['constraints'])} constraint(s) to {args.out}",
+              file=sys.stderr)
+    else:
+        print(text)
+    return 0
+
+
+def _read_dump(path: str) -> dict[str, Any]:
+    """A dump file, checked; ValueError says what is wrong."""
+    with open(path, encoding="utf-8") if path != "-" else sys.stdin as f:
+        doc = json.load(f)
+    if not isinstance(doc, dict) or not isinstance(doc.get("facts"), list) \
+            or not isinstance(doc.get("constraints"), list):
+        raise ValueError("not a `tca bb dump` file (want an object with \"facts\" and \"constraints\" lists)")
+    for f in doc["facts"]:
+        if not isinstance(f, dict) or not isinstance(f.get("key"), str) or "value" not in f:
+            raise ValueError(f"a fact without a string \"key\" and a \"value\": {str(f)[:80]}")
+    for c in doc["constraints"]:
+        if not isinstance(c, dict) or not isinstance(c.get("expr"), str):
+            raise ValueError(f"a constraint without a string \"expr\": {str(c)[:80]}")
+    return doc
+
+
+def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
+    """`bb load FILE`: the facts first (so that constraints on them find their values), then
+    the constraints under their ids (a constraint with that id already there is replaced)."""
+    from blackboard.errors import NotFound
+
+    from .cli import EXIT_NOT_FOUND, EXIT_USAGE, error
+
+    try:
+        doc = _read_dump(args.file)
+    except FileNotFoundError:
+        error("bb load", f"no file {args.file}")
+        return EXIT_NOT_FOUND
+    except OSError as e:
+        error("bb load", f"cannot read {args.file}: {e.strerror}")
+        return EXIT_USAGE
+    except ValueError as e:
+        error("bb load", f"{args.file}: {e}")
+        return EXIT_USAGE
+    for f in doc["facts"]:
+        api.set(f["key"], f["value"], format=f.get("format"))
+    ids = []
+    for c in doc["constraints"]:
+        cid = c.get("id")
+        if cid:
+            try:
+                api.retract(cid)
+            except NotFound:
+                pass
+        ids.append(api.constrain(c["expr"], soft=c.get("soft"), id=cid))
+    out = {"ok": True, "facts": len(doc["facts"]), "constraints": ids}
+    if args.json:
+        print_json(out)
+    else:
+        print(f"loaded {len(doc['facts'])} fact(s) and {len(ids)} constraint(s) from {args.file}")
     return 0
 
 
@@ -219,41 +459,62 @@ def _event_line(ev: dict[str, Any]) -> str:
 
 
 def add_parser(sub: Any, common: Callable[..., None]) -> None:
-    p = sub.add_parser("bb", help="read and write the blackboard", description=__doc__,
+    from .cli import parse_time
+    from .exit_codes import EPILOG
+
+    p = sub.add_parser("bb", help="read and write the blackboard", description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     ops = p.add_subparsers(dest="bb_op", metavar="OP")
     ops.required = True
 
-    def op(name: str, help: str, *, reads: bool = True, json_flag: bool = True) -> argparse.ArgumentParser:
-        q = ops.add_parser(name, help=help, description=help)
-        common(q, json_flag=json_flag)
+    def op(name: str, help: str, *, reads: bool = True, json_flag: bool = True,
+           json_help: str = "print one JSON document") -> argparse.ArgumentParser:
+        q = ops.add_parser(name, help=help, description=help, epilog=EPILOG)
+        common(q, json_flag=False)
+        if json_flag:
+            q.add_argument("--json", action="store_true", help=json_help)
         q.add_argument("--db", default=None, metavar="PATH",
                        help="read the SQLite file offline instead of asking central" if reads else argparse.SUPPRESS)
         q.set_defaults(fn=run)
         return q
 
+    as_of_help = ("the board as it was at TIME: seconds since the epoch, negative seconds for that long ago "
+                  "(-60: a minute ago), or ISO 8601 (2026-12-22T05:00:00)")
     q = op("get", "print one fact")
     q.add_argument("key", help="a dotted key, e.g. rover.speed")
-    q = op("set", "write a fact (VALUE is JSON); refused if it breaks a hard constraint", reads=False)
+    q.add_argument("--as-of", type=parse_time, default=None, metavar="TIME", help=as_of_help)
+    q = op("set", "write a fact (VALUE is JSON); refused if it breaks a hard constraint", reads=False,
+           json_help="print the written fact as one JSON document")
     q.add_argument("key")
     q.add_argument("value", help="JSON: 0.3, true, '\"open\"', '{\"x\": 1}'")
     q = op("query", "facts whose keys match a pattern (* one chunk, ** any)")
     q.add_argument("pattern", help="e.g. hero.cup.* or rover.**")
     q.add_argument("--where", help="filter on the value, e.g. 'value < 0.2'")
-    q = op("constrain", "add a constraint; refused if it conflicts with the hard ones", reads=False)
+    q.add_argument("--as-of", type=parse_time, default=None, metavar="TIME", help=as_of_help)
+    q = op("constrain", "add a constraint; refused if it conflicts with the hard ones", reads=False,
+           json_help='print {"ok", "id", "expr", "soft"} as one JSON document')
     q.add_argument("expr", help="e.g. 'rover.speed <= 0.5', 'end(g1) + 5 <= start(g2)', 'hero.door in {open, closed}'")
     q.add_argument("--soft", type=float, default=None, metavar="W", help="make it soft, with weight W")
     q.add_argument("--id", default=None, metavar="NAME", help="the constraint's id (default c1, c2, ...)")
-    q = op("retract", "remove a constraint", reads=False, json_flag=False)
+    q = op("retract", "remove a constraint", reads=False, json_help='print {"ok", "retracted"} as one JSON document')
     q.add_argument("id")
     op("constraints", "list the constraints")
-    q = op("bounds", "feasible range of a free variable (or a time point's earliest/latest)")
+    q = op("bounds", "feasible range of a free variable (or a time point's earliest/latest); exit 4 if no fact "
+                     "or constraint mentions it")
     q.add_argument("key")
-    q = op("history", "every change of a key, oldest first")
+    q = op("history", "every change of a key, oldest first; exit 4 if it was never written")
     q.add_argument("key")
-    q = op("watch", "print changes of keys matching a pattern until Ctrl-C", reads=False)
+    q = op("watch", "print changes of keys matching a pattern until Ctrl-C (a stream: --jsonl)", reads=False,
+           json_help="refused: a watch is a stream, use --jsonl")
     q.add_argument("pattern")
+    q.add_argument("--jsonl", action="store_true", help="one JSON object per change, one per line")
     q.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     op("solve", "values for the free variables that minimise the weighted violation of soft constraints")
     q = op("sql", "run a read-only SQL query on the board's database")
     q.add_argument("sql", help='e.g. "SELECT key, value FROM facts"')
+    q = op("dump", "print the board as one JSON document (facts with value/format/writer, constraints with "
+                   "expr/soft/id/owner); `tca bb load` writes it back", json_help="accepted: the dump is always one JSON document")
+    q.add_argument("--out", default=None, metavar="FILE", help="write it to FILE instead of stdout")
+    q = op("load", "write a `tca bb dump` file back: its facts, then its constraints (same ids)", reads=False,
+           json_help='print {"ok", "facts", "constraints"} as one JSON document')
+    q.add_argument("file", metavar="FILE", help="the dump (- for stdin)")
