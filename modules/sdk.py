@@ -94,6 +94,38 @@ def _zenoh_reason(e: BaseException) -> str:
     return _ZENOH_SOURCE.sub("", str(e)).strip() or type(e).__name__
 
 
+class _Backoff:
+    """connect()'s wait for central: exponential backoff with jitter up to a deadline,
+    and the "waiting" log line at most every _LOG_EVERY seconds. Used on connect()'s thread."""
+
+    def __init__(self, deadline: float | None) -> None:
+        self.start = time.monotonic()
+        self.deadline = deadline
+        self.delay = _BACKOFF_START
+        self.next_log = 0.0
+        self.logged = False
+
+    def waited(self) -> float:
+        return time.monotonic() - self.start
+
+    def expired(self) -> bool:
+        return self.deadline is not None and time.monotonic() >= self.deadline
+
+    def log(self, name: str, address: str, reason: str) -> None:
+        now = time.monotonic()
+        if now >= self.next_log:
+            log.warning("module %r: waiting for central at %s: %s", name, address, reason)
+            self.next_log, self.logged = now + _LOG_EVERY, True
+
+    def pause(self, cancel: threading.Event) -> None:
+        """Sleep the next backoff step (cut at the deadline, or when ``cancel`` is set)."""
+        pause = self.delay * random.uniform(0.9, 1.1)
+        if self.deadline is not None:
+            pause = min(pause, max(0.0, self.deadline - time.monotonic()))
+        cancel.wait(pause)
+        self.delay = min(self.delay * 2, _BACKOFF_CAP)
+
+
 def _connect_bound(retry_for: float | None) -> float | None:
     """How long connect() waits for central: ``retry_for``, else $TCA_CONNECT_TIMEOUT
     (seconds; empty, "inf" or "forever": no bound), else None (forever)."""
@@ -373,7 +405,8 @@ class Module(TaskAPI):
         conf = client_config(self.address, self.user, self._password, tls_ca=self.tls_ca)  # NotConnected: bad TLS setup
         start = time.monotonic()
         deadline = None if bound is None else start + bound
-        delay, next_log, refusals, waited_logged = _BACKOFF_START, 0.0, 0, False
+        wait = _Backoff(deadline)
+        refusals = 0
         while True:
             if self._closed.is_set():
                 raise NotConnected(f"module {self.name!r}: closed while waiting for central at {self.address}")
@@ -384,21 +417,12 @@ class Module(TaskAPI):
                 reason = _zenoh_reason(e)
                 refused = _something_listens(self.address)
                 refusals = refusals + 1 if refused else 0
-                now = time.monotonic()
-                if refusals >= _REFUSALS or (deadline is not None and now >= deadline):
-                    raise NotConnected(self._connect_failure(reason, refused, now - start)) from None
-                if now >= next_log and not refused:  # a refusal fails within a second: no waiting line
-                    log.warning("module %r: waiting for central at %s: %s", self.name, self.address, reason)
-                    next_log, waited_logged = now + _LOG_EVERY, True
-                pause = delay * random.uniform(0.9, 1.1)
-                if deadline is not None:
-                    pause = min(pause, max(0.0, deadline - now))
-                self._closed.wait(pause)  # a Ctrl-C here raises KeyboardInterrupt: nothing is open yet
-                delay = min(delay * 2, _BACKOFF_CAP)
+                if refusals >= _REFUSALS or wait.expired():
+                    raise NotConnected(self._connect_failure(reason, refused, wait.waited())) from None
+                if not refused:  # a refusal fails within a second: no waiting line
+                    wait.log(self.name, self.address, reason)
+                wait.pause(self._closed)  # a Ctrl-C here raises KeyboardInterrupt: nothing is open yet
         self._session = s = session
-        if waited_logged:
-            log.warning("module %r: reached central at %s after %.1f s", self.name, self.address,
-                        time.monotonic() - start)
         try:  # a failure (or Ctrl-C) from here on closes what was opened
             self._decls.append(s.liveliness().declare_token(key_alive(self.name, self.instance)))
             self._handle_key = s.declare_keyexpr(key_handle(self.name))  # replies: no key parsing each
@@ -411,10 +435,24 @@ class Module(TaskAPI):
                                                     zenoh.handlers.Callback(self._on_control, indirect=False)))
             self._decls.append(s.liveliness().declare_subscriber(
                 key_central_alive("*"), zenoh.handlers.Callback(self._on_central, indirect=False), history=True))
-            self._register_all()
+            while True:
+                try:
+                    self._register_all()
+                    break
+                except NotConnected as e:
+                    # central's zenoh router takes sessions a moment before central answers on
+                    # its keys (it is starting): keep waiting, within the same bound
+                    if self._closed.is_set() or wait.expired():
+                        raise NotConnected(f"module {self.name!r}: central's router at {self.address} took the "
+                                           f"session but central did not answer the registration within "
+                                           f"{wait.waited():.3g} s (is it starting, or stuck?): {e}") from None
+                    wait.log(self.name, self.address, "its router is up, central does not answer yet")
+                    wait.pause(self._closed)
         except BaseException:
             self.close()
             raise
+        if wait.logged:
+            log.warning("module %r: reached central at %s after %.1f s", self.name, self.address, wait.waited())
         self._ensure_workers()
         threading.Thread(target=self._reregister_loop, name=f"{self.name}-reregister", daemon=True).start()
         _connected.add(self)
