@@ -430,3 +430,73 @@ def test_token_needed_beyond_loopback(central, tmp_path):
 def test_loopback_needs_no_token(viewer):
     assert viewer.token is None and "token" not in viewer.url
     assert http(viewer.url + "api/state")[0] == 200
+
+
+def test_trees_collapse_and_readable_snapshot(central, module_factory, tmp_path):
+    missing = _browser_missing()
+    assert missing is None, f"no browser: {missing}"
+    from PIL import Image
+    from selenium.common.exceptions import StaleElementReferenceException, WebDriverException
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    from tools.view.report import snapshot_view
+    from tools.view.screenshot import browser
+    from tools.view.server import View, ViewServer
+
+    make_robot(module_factory, move_time=0.02)
+    user = module_factory("user").connect()
+    user.expand_goal("mission", "A", label="done1")
+    assert user.wait("done1", timeout=20)["state"] == "achieved"
+    slow = module_factory("slowbot")
+
+    @slow.handler("crawl", cls="command", format="string")
+    def crawl(where, ctx):
+        ctx.killed.wait(30)
+
+    @slow.handler("trip", cls="goal", format="string")
+    def trip(where):
+        slow.execute_command("crawl", where + "1")
+        slow.execute_command("crawl", where + "2")
+
+    slow.connect()
+    user.expand_goal("trip", "B", label="live1")
+    procs.wait_for(lambda: len(user.tree("live1")[0].get("children") or []) >= 1, 20, "live1's commands")
+
+    srv = ViewServer(View(central.address).connect(), "127.0.0.1", 0).start()
+    try:
+        with browser(1400, 900) as d:
+            wait = WebDriverWait(d, 15, poll_frequency=0.05, ignored_exceptions=(StaleElementReferenceException,))
+
+            def rows():
+                try:
+                    return [(e.get_attribute("data-label"), e.get_attribute("data-collapsed"))
+                            for e in d.find_elements(By.CSS_SELECTOR, "#trees tr[data-node]")]
+                except WebDriverException:
+                    return []
+
+            d.get(srv.url)
+            wait.until(lambda _: any(label == "live1" for label, _c in rows()), "the trees on the page")
+            got = dict(rows())
+            assert got["done1"] == "1" and got["live1"] == "0"        # ended collapsed, live expanded
+            n_live = len(rows())
+            assert not any(label.startswith("A") for label, _c in rows() if label)  # done1's moves hidden
+            d.find_element(By.CSS_SELECTOR, 'tr[data-label="done1"] button[data-toggle]').click()
+            wait.until(lambda _: dict(rows()).get("done1") == "0", "done1 expanded")
+            time.sleep(2.5)                                           # two polls: the choice holds
+            assert dict(rows())["done1"] == "0" and len(rows()) > n_live
+            b = d.find_element(By.CSS_SELECTOR, 'tr[data-label="live1"] button[data-toggle]')
+            assert b.get_attribute("aria-expanded") == "true"
+            b.send_keys(Keys.ENTER)                                   # the toggle works from the keyboard
+            wait.until(lambda _: dict(rows()).get("live1") == "1", "live1 collapsed by keyboard")
+            focused = d.switch_to.active_element.get_attribute("data-toggle")
+            assert focused == d.find_element(By.CSS_SELECTOR, 'tr[data-label="live1"]').get_attribute("data-node")
+    finally:
+        srv.close()
+
+    png = snapshot_view(central.address, tmp_path / "view.png")
+    assert png == tmp_path / "view.png"
+    assert Image.open(png).size == (1400, 900)
+    full = Image.open(tmp_path / "view-full.png")
+    assert full.size[0] == 1400 and full.size[1] >= 900

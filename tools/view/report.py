@@ -4,15 +4,20 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-__all__ = ["snapshot_view"]
+from .screenshot import full_name
+
+__all__ = ["snapshot_view", "full_name"]
 
 log = logging.getLogger("tca.view")
 
 
-def snapshot_view(address: str, path: str | Path, *, db: str | None = None) -> Path | None:
-    """Serve the viewer against central at ``address`` on a free loopback port, save a
-    full-page PNG of it at ``path`` and stop. Returns None (and logs why) if no browser is
-    installed or the capture fails: a report is still written without it."""
+def snapshot_view(address: str, path: str | Path, *, db: str | None = None, width: int = 1400,
+                  height: int = 900) -> Path | None:
+    """Serve the viewer against central at ``address`` on a free loopback port and stop after
+    two PNGs: at ``path`` the top ``width`` x ``height`` of the page, readable (ended task trees
+    collapsed, as the page shows them), and the whole page beside it (``view.png`` ->
+    ``view-full.png``, :func:`full_name`). Returns ``path``, or None (and logs why) if no
+    browser is installed or the capture fails: a report is still written without it."""
     from tools.procs import free_port
 
     from .screenshot import missing, screenshot
@@ -24,7 +29,8 @@ def snapshot_view(address: str, path: str | Path, *, db: str | None = None) -> P
         return None
     server = serve(address, port=free_port(), db=db, background=True)
     try:
-        return Path(screenshot(server.url, path))
+        return Path(screenshot(server.url, path, width=width, height=height, full_page=False,
+                               full_path=full_name(path)))
     except Exception as e:  # a report must not fail for its picture
         log.warning("no viewer screenshot: %s", e)
         return None

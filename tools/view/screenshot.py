@@ -7,6 +7,8 @@ back to ``chromium --headless --screenshot``.
 
     from tools.view.screenshot import screenshot
     screenshot("http://127.0.0.1:8765/", "view.png")          # the whole page, as PNG
+    screenshot(url, "view.png", height=900, full_page=False,  # the top 1400x900, readable ...
+               full_path="view-full.png")                     # ... and the whole page beside it
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-__all__ = ["screenshot", "browser", "capture", "find_chromium", "find_chromedriver", "missing",
+__all__ = ["screenshot", "browser", "capture", "full_name", "find_chromium", "find_chromedriver", "missing",
            "CHROMIUM_FLAGS"]
 
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -89,29 +91,41 @@ def browser(width: int = 1400, height: int = 1000) -> Iterator[Any]:
             shutil.rmtree(profile, ignore_errors=True)
 
 
-def capture(driver: Any, path: str | os.PathLike, full_page: bool = True) -> Path:
-    """Write what ``driver`` shows to ``path`` as PNG (the whole page, not just the window)."""
+def capture(driver: Any, path: str | os.PathLike, full_page: bool = True,
+            size: tuple[int, int] | None = None) -> Path:
+    """Write what ``driver`` shows to ``path`` as PNG: the whole page, or (``full_page=False``)
+    the top of the page, ``size`` = (width, height) px (default: the window's viewport)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not full_page:
-        driver.save_screenshot(str(path))
-        return path
-    m = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})
-    size = m.get("cssContentSize") or m.get("contentSize")
-    clip = {"x": 0, "y": 0, "width": max(1, int(size["width"])), "height": max(1, int(size["height"])), "scale": 1}
+    if full_page:
+        m = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})
+        size = m.get("cssContentSize") or m.get("contentSize")
+        w, h = size["width"], size["height"]
+    else:
+        w, h = size or driver.execute_script("return [window.innerWidth, window.innerHeight]")
+        driver.execute_script("window.scrollTo(0, 0)")
+    clip = {"x": 0, "y": 0, "width": max(1, int(w)), "height": max(1, int(h)), "scale": 1}
     shot = driver.execute_cdp_cmd("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True,
                                                              "clip": clip})
     path.write_bytes(base64.b64decode(shot["data"]))
     return path
 
 
+def full_name(path: str | os.PathLike) -> Path:
+    """Where the whole-page picture beside ``path`` goes: ``view.png`` -> ``view-full.png``."""
+    p = Path(path)
+    return p.with_name(f"{p.stem}-full{p.suffix or '.png'}")
+
+
 def screenshot(url: str, path: str | os.PathLike, *, width: int = 1400, height: int = 1000,
                wait_for: str = "body[data-ready='1']", settle: float = 1.5, timeout: float = 20.0,
-               full_page: bool = True) -> Path:
+               full_page: bool = True, full_path: str | os.PathLike | None = None) -> Path:
     """Load ``url`` in headless Chromium and save a PNG of the page to ``path``.
 
     Waits for the CSS selector ``wait_for`` (the viewer marks its body ready after its first
-    poll), then ``settle`` seconds more so live parts are drawn. Returns the path."""
+    poll), then ``settle`` seconds more so live parts are drawn. ``full_page=False``: only the
+    ``width`` x ``height`` viewport at the top; ``full_path``: also the whole page there.
+    Returns the path."""
     path = Path(path)
     try:
         import selenium  # noqa: F401
@@ -125,7 +139,10 @@ def screenshot(url: str, path: str | os.PathLike, *, width: int = 1400, height: 
         if wait_for:
             WebDriverWait(d, timeout).until(lambda drv: drv.find_elements(By.CSS_SELECTOR, wait_for))
         time.sleep(settle)
-        return capture(d, path, full_page=full_page)
+        out = capture(d, path, full_page=full_page, size=(width, height))
+        if full_path is not None:
+            capture(d, full_path, full_page=True)
+        return out
 
 
 def _screenshot_cli(url: str, path: Path, width: int, height: int, timeout: float) -> Path:

@@ -16,11 +16,17 @@ const IV_COLORS = { handling: "#2f6fdf", planning: "#8e44ad", achievement: "#2e9
 
 const S = {
   logAfter: 0, log: [], startedAt: null, html: {}, now: Date.now() / 1000,
-  treeEls: new Map(), selectedNode: null, historyKey: null, historyVersion: null,
+  treeEls: new Map(), collapsed: loadCollapsed(), lastTrees: null, selectedNode: null, historyKey: null, historyVersion: null,
   goalNames: null, messages: [], classes: new Set(), facts: [], polling: false, historyPts: null,
 };
 
 // -- helpers ------------------------------------------------------------------------------------
+function loadCollapsed() {                 // node id -> true (collapsed) / false (expanded), chosen by the person
+  try { return new Map(JSON.parse(sessionStorage.getItem("tca-view-collapsed") || "[]")); } catch (e) { return new Map(); }
+}
+function saveCollapsed() {
+  try { sessionStorage.setItem("tca-view-collapsed", JSON.stringify([...S.collapsed].slice(-2000))); } catch (e) { /* private mode */ }
+}
 function esc(v) {
   return String(v ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 }
@@ -200,9 +206,59 @@ async function sendAnswer(qid, text) {
 }
 
 // -- task trees ---------------------------------------------------------------------------------
+// A node with children can be collapsed: ended trees (achieved, failed, killed roots) start
+// collapsed, live ones expanded; what the person chose is kept in S.collapsed across polls.
+function isCollapsed(node, isRoot) {
+  const key = String(node.id);
+  if (S.collapsed.has(key)) return S.collapsed.get(key);
+  return isRoot && FINAL.has(node.state);
+}
+function countNodes(node) {
+  let k = 0;
+  for (const c of node.children || []) k += 1 + countNodes(c);
+  return k;
+}
 function flatten(node, depth, out) {
-  out.push({ n: node, depth });
-  for (const c of node.children || []) flatten(c, depth + 1, out);
+  const kids = node.children || [];
+  const folded = kids.length > 0 && isCollapsed(node, depth === 0);
+  out.push({ n: node, depth, kids: kids.length, folded, hidden: folded ? countNodes(node) : 0 });
+  if (!folded) for (const c of kids) flatten(c, depth + 1, out);
+  return out;
+}
+function toggleHtml(n, kids, folded, hidden) {
+  if (!kids) return `<span class="toggle-gap"></span>`;
+  const what = folded ? `expand ${n.label} (${hidden} nodes hidden)` : `collapse ${n.label}`;
+  return `<button type="button" class="toggle" data-toggle="${esc(n.id)}" aria-expanded="${folded ? "false" : "true"}" ` +
+    `aria-label="${esc(what)}" title="${esc(what)}">${folded ? "▸" : "▾"}</button>`;
+}
+function toggleNode(id) {
+  const root = (S.lastTrees || []).find((t) => String(t.id) === id);
+  const node = root || findNode(S.lastTrees || [], id);
+  if (!node) return;
+  S.collapsed.set(id, !isCollapsed(node, Boolean(root)));
+  saveCollapsed();
+  if (S.lastTrees) renderTrees(S.lastTrees);
+  const b = document.querySelector(`button[data-toggle="${CSS.escape(id)}"]`);
+  if (b) b.focus();                          // keyboard users stay on the toggle they pressed
+}
+function findNode(nodes, id) {
+  for (const n of nodes) {
+    if (String(n.id) === id) return n;
+    const f = findNode(n.children || [], id);
+    if (f) return f;
+  }
+  return null;
+}
+function setAllTrees(folded) {
+  for (const t of S.lastTrees || []) {
+    for (const { n, kids } of flattenAll(t, [])) if (kids) S.collapsed.set(String(n.id), folded);
+  }
+  saveCollapsed();
+  if (S.lastTrees) renderTrees(S.lastTrees);
+}
+function flattenAll(node, out) {
+  out.push({ n: node, kids: (node.children || []).length });
+  for (const c of node.children || []) flattenAll(c, out);
   return out;
 }
 function treeSpan(rows) {
@@ -221,7 +277,7 @@ function treeSpan(rows) {
   if (!(t1 > t0)) t1 = t0 + 0.001;
   return [t0, t1, Math.max(known, t0)];
 }
-function nodeRow(n, depth) {
+function nodeRow({ n, depth, kids, folded, hidden }) {
   const st = n.state;
   const live = !FINAL.has(st);
   const why = n.failure ? `<span class="why fail" title="${esc(n.failure.reason)}">${esc(n.failure.reason)}</span>`
@@ -230,12 +286,14 @@ function nodeRow(n, depth) {
     ? `<button type="button" class="small ghost" data-op="resume" data-node="${n.id}">resume</button>`
     : `<button type="button" class="small ghost" data-op="suspend" data-node="${n.id}">suspend</button>`) +
     ` <button type="button" class="small danger" data-op="kill" data-node="${n.id}">kill</button>` : "";
-  return `<tr data-node="${n.id}" data-label="${esc(n.label)}" data-state="${esc(st)}">` +
-    `<td><span class="indent" style="width:${depth * 16}px"></span>${depth ? "└ " : ""}<span class="node-label" data-node="${n.id}">${esc(n.label)}</span> <span class="muted">${esc(n.name)}</span></td>` +
+  return `<tr data-node="${n.id}" data-label="${esc(n.label)}" data-state="${esc(st)}"${kids ? ` data-collapsed="${folded ? "1" : "0"}"` : ""}>` +
+    `<td><span class="indent" style="width:${depth * 16}px"></span>${depth ? "└ " : ""}${toggleHtml(n, kids, folded, hidden)}<span class="node-label" data-node="${n.id}">${esc(n.label)}</span> <span class="muted">${esc(n.name)}</span>` +
+    `${folded ? ` <span class="muted folded">+${hidden} nodes</span>` : ""}</td>` +
     `<td><span class="state ${esc(st)}">${esc(st)}</span></td>` +
     `<td class="muted">${esc(n.class)} → ${esc(n.module || "?")}</td><td>${btns}</td><td>${why}</td></tr>`;
 }
 function renderTrees(trees) {
+  S.lastTrees = trees;
   const showEnded = $("trees-ended").checked;
   const shown = trees.filter((t) => showEnded || !FINAL.has(t.state));
   const box = $("trees");
@@ -269,7 +327,7 @@ function renderTrees(trees) {
     prev = el.div;
     const rows = flatten(t, 0, []);
     setHtml(el.tab, `<table class="nodes"><tr><th>node</th><th>state</th><th>handled by</th><th>control (subtree)</th><th>why</th></tr>` +
-      rows.map(({ n, depth }) => nodeRow(n, depth)).join("") + `</table>`);
+      rows.map(nodeRow).join("") + `</table>`);
     drawTimeline(el.tl, rows);
   }
   for (const [id, el] of S.treeEls) {
@@ -510,6 +568,8 @@ function wire() {
     refreshSoon();
   });
   $("trees").addEventListener("click", (ev) => {
+    const tg = ev.target.closest("button[data-toggle]");
+    if (tg) { toggleNode(tg.dataset.toggle); return; }
     const b = ev.target.closest("button[data-op]");
     if (b) { b.disabled = true; nodeOp(b.dataset.op, b.dataset.node); return; }
     const l = ev.target.closest(".node-label");
@@ -519,6 +579,8 @@ function wire() {
     if (ev.target.id === "explain-close") { S.selectedNode = null; $("explain").hidden = true; }
   });
   $("trees-ended").addEventListener("change", refreshSoon);
+  $("trees-collapse").addEventListener("click", () => setAllTrees(true));
+  $("trees-expand").addEventListener("click", () => setAllTrees(false));
   $("constraints-task").addEventListener("change", () => { S.html.constraints = null; refreshSoon(); });
   $("constraint-form").addEventListener("submit", async (ev) => {
     ev.preventDefault();
