@@ -3,7 +3,8 @@
 ``run_on_tca("rocky", seed=1, distance=5, testbed="walker", out="out/rover", progress=True)``
 starts central on a free loopback port (unless ``connect`` names one), starts
 ``rover.sim``, ``rover.mapper`` and ``rover.planner`` as separate processes
-(``python -m rover.modules NAME``), posts ``rover.traverse`` to (x0 + distance, 0) and
+(``python -m rover.modules NAME``) as ``rover/system.toml`` says, through the supervisor of
+:mod:`tools.system` (the one behind `tca up`), posts ``rover.traverse`` to (x0 + distance, 0) and
 waits for it.  It writes what :func:`rover.run.run` writes (metrics.json, map.png,
 report.md, with :func:`rover.run.write_outputs`) plus ``tree.json``, the task tree, and
 keeps central's database and the modules' logs in ``DIR/logs``.
@@ -25,11 +26,13 @@ from rover.modules import apply_window
 from rover.modules.wire import recoveries_of
 from rover.run import terrain_for, write_outputs
 from rover.terrain import KINDS
-from tools import procs
+from tools.system import ModuleFailed, Supervisor, SystemSpec, load_system
 
-__all__ = ["run_on_tca", "planning_overlap", "demo"]
+__all__ = ["run_on_tca", "planning_overlap", "demo", "system_spec", "SYSTEM"]
 
 NAMES = ("sim", "mapper", "planner")
+SYSTEM = Path(__file__).with_name("system.toml")
+"""The rover's system file: which processes a run starts, with which arguments."""
 
 
 def _walk(tree: dict[str, Any]) -> list[dict[str, Any]]:
@@ -61,9 +64,33 @@ def planning_overlap(tree: dict[str, Any]) -> dict[str, float]:
     return {"plan_overlap_s": round(total, 3), "steps_planned_ahead": ahead}
 
 
-def _start_modules(names: tuple[str, ...], address: str, args: list[str], logs: Path) -> list[subprocess.Popen]:
-    return [procs.start_python(["-m", "rover.modules", n, *args], address=address, log=logs / f"{n}.log")
-            for n in names]
+def system_spec(terrain: str, seed: int, distance: float, testbed: str, token: str, logs: Path,
+                connect: str | None = None) -> SystemSpec:
+    """The rover's system (:data:`SYSTEM`, ``rover/system.toml``) for one run: its variables
+    set, logs and central's database in ``logs``, central on a free port (or ``connect``);
+    without the mapper on the single-leg testbed."""
+    spec = load_system(SYSTEM, {"terrain": terrain, "seed": str(seed), "distance": str(distance),
+                                "testbed": testbed, "token": token}, run_dir=logs)
+    if testbed != "walker":
+        spec = spec.without("mapper")
+    if connect is None:
+        spec.central.listen = "tcp/127.0.0.1:0"
+    else:
+        spec.central.connect = connect
+    return spec
+
+
+def _start(sup: Supervisor, logs: Path, timeout: float = 90.0) -> str:
+    """Central (unless shared) and the modules, in the system file's order; returns central's
+    address. A module that dies raises at once, with the end of its log."""
+    address = sup.start_central()
+    try:
+        sup.wait_ready(timeout)
+    except ModuleFailed:
+        n, mod = next((n, m) for n, m in sup.mods.items() if m.state in ("failed", "exited"))
+        tail = (logs / f"{n}.log").read_text(errors="replace")[-2000:]
+        raise RuntimeError(f"rover.{n} exited with {mod.exit}:\n{tail}") from None
+    return address
 
 
 def _wait_ready(m: Module, started: dict[str, subprocess.Popen], token: str, logs: Path,
@@ -106,17 +133,17 @@ def _follow(m: Module, root: int, x0: float, distance: float, progress: bool, la
 
         bar = tqdm(total=round(distance, 2), unit="m", desc=label,
                    bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
-    shown = 0.0
     while th.is_alive():
         th.join(0.25)
         if bar is not None:
             try:
-                here = min(max(m.bb.get("rover.body.pose")["value"][0] - x0, 0.0), distance)
+                here = m.bb.get("rover.body.pose")["value"][0] - x0
             except Exception:
                 continue
-            if here > shown:
-                bar.update(round(here - shown, 4))
-                shown = here
+            here = min(max(round(here, 2), 0.0), bar.total)  # never past the total (tqdm would clamp and warn)
+            if here > bar.n:
+                bar.n = here
+                bar.refresh()
     if bar is not None:
         bar.close()
     return done
@@ -149,24 +176,14 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex[:12]
-    started: list[subprocess.Popen] = []
+    if connect is None:
+        for suffix in ("", "-wal", "-shm"):
+            Path(str(logs / "central.db") + suffix).unlink(missing_ok=True)
+    sup = Supervisor(system_spec(terrain, seed, distance, testbed, token, logs, connect), state_file=False)
     try:
-        if connect is None:
-            db = logs / "central.db"
-            for suffix in ("", "-wal", "-shm"):
-                Path(str(db) + suffix).unlink(missing_ok=True)
-            port = procs.free_port()
-            address = f"tcp/127.0.0.1:{port}"
-            started.append(procs.start_central(port, db, log=logs / "central.log"))
-        else:
-            address = connect
-        args = ["--terrain", terrain, "--seed", str(seed), "--distance", str(distance), "--testbed", testbed,
-                "--token", token]
-        names = NAMES if testbed == "walker" else ("sim", "planner")
-        mods = _start_modules(names, address, args, logs)
-        started.extend(mods)
+        address = _start(sup, logs)
         with Module(f"rover.run-{os.getpid()}", connect=address, timeout=30.0) as m:
-            _wait_ready(m, dict(zip(names, mods)), token, logs)
+            _wait_ready(m, {n: mod.proc for n, mod in sup.mods.items() if mod.proc is not None}, token, logs)
             if setup is not None:
                 setup(m)
             x0 = float(m.query("rover.summary")["x0"])
@@ -193,9 +210,7 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
                 raise RuntimeError(f"the rover's modules did not answer after the traverse ({e}); "
                                    f"see {out / 'tree.json'} and the logs in {logs}") from e
     finally:
-        for p in reversed(started):
-            procs.stop(p)
-        procs.close_probes()
+        sup.stop()
     (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
     dist = float(sim["distance_m"])
     ter = terrain_for(terrain, seed, distance)

@@ -569,8 +569,8 @@ class Supervisor:
     def _wait_central(self) -> None:
         deadline = time.monotonic() + self.spec.central.start_timeout
         while not self.check_central():
-            if self._stop_requested:
-                raise CentralFailed("stopped before central answered")
+            if self._stop_requested:  # Ctrl-C while central starts: run() stops at once
+                return
             if time.monotonic() > deadline:
                 what = "did not answer" if self.central else "cannot be reached"
                 raise CentralFailed(f"central at {self.address} {what} within "
