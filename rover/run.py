@@ -30,7 +30,7 @@ from rover.laser import LaserScanner
 from rover.terrain import KINDS, Terrain, make_terrain
 from rover.walker import Walker
 
-__all__ = ["WalkResult", "map_extent", "walk", "terrain_for", "run", "write_outputs", "main"]
+__all__ = ["WalkResult", "map_extent", "walk", "terrain_for", "run", "write_outputs", "main", "metre_bar", "bar_to"]
 
 
 @dataclass
@@ -40,6 +40,27 @@ class WalkResult:
     metrics: dict[str, Any]
     gait: Gait
     reports: list[StepReport] = field(default_factory=list)
+
+
+def metre_bar(total_m: float, desc: str) -> Any:
+    """A tqdm bar on stderr counting metres up to ``total_m``; move it with :func:`bar_to`."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=float(total_m), unit="m", desc=desc, file=sys.stderr,
+                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
+
+
+def bar_to(bar: Any, value: float) -> None:
+    """Move ``bar`` forward to ``value``, never past its total (tqdm warns "clamping frac"
+    when n > total, which sums of rounded increments reach) and never backwards."""
+    if bar is None:
+        return
+    value = min(float(value), float(bar.total))
+    if value > bar.n:
+        bar.n = value
+        bar.refresh()
 
 
 def terrain_for(kind: str, seed: int, distance: float, start_x: float = 1.0) -> Terrain:
@@ -100,13 +121,7 @@ def walk(
         x0 = walker.body_pose().x
         reports: list[StepReport] = []
         limit = max_steps if max_steps is not None else int(distance / 0.02) + 60
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=round(distance, 2), unit="m", desc=f"{terrain.kind} seed {seed}",
-                       bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
-        done = 0.0
+        bar = metre_bar(distance, f"{terrain.kind} seed {seed}") if progress else None
         ended = "distance reached"
         no_progress = 0
         while walker.body_pose().x - x0 < distance:
@@ -116,9 +131,7 @@ def walk(
             r = gait.step()
             reports.append(r)
             here = min(walker.body_pose().x - x0, distance)
-            if bar is not None and here > done:
-                bar.update(round(here - done, 4))
-            done = max(done, here)
+            bar_to(bar, here)
             if gait.fell:
                 ended = "fall"
                 break
@@ -226,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--distance", type=float, default=5.0)
     ap.add_argument("--testbed", default="walker", choices=("walker", "single-leg"))
     ap.add_argument("--out", default="out/rover")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     a = ap.parse_args(argv)
     m = run(a.terrain, a.seed, a.distance, a.testbed, a.out, progress=not a.quiet)
     print(json.dumps(m, indent=2))

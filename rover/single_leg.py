@@ -343,9 +343,9 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
         ended = "distance reached"
         bar = None
         if progress:
-            from tqdm import tqdm
+            from rover.run import metre_bar
 
-            bar = tqdm(total=round(distance, 2), unit="m", desc=f"single-leg {terrain}")
+            bar = metre_bar(distance, f"single-leg {terrain}")
         idle = 0
         while rig.carriage_x() - x0 < distance:
             if cycles > int(distance / 0.05) + 20:
@@ -359,7 +359,9 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
                 footfalls.append((cyc.footfall.x, cyc.footfall.y))
             path.append((rig.carriage_x(), 0.0))
             if bar is not None:
-                bar.update(round(max(cyc.advance, 0.0), 4))
+                from rover.run import bar_to
+
+                bar_to(bar, rig.carriage_x() - x0)
             idle = idle + 1 if cyc.advance < 0.01 else 0
             if idle >= 5:
                 ended = cyc.reason if not cyc.ok else "no progress"

@@ -16,9 +16,16 @@ __all__ = ["add_parsers", "cmd_run", "cmd_audit", "cmd_sweep", "parse_seeds", "s
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run the scenario; print where the outputs are and the headline figures."""
+    from .cli_rover import bad_input, unwritable
+
+    if args.seed < 0:
+        return bad_input("tca hero run", f"--seed must be >= 0, got {args.seed}")
+    out = args.out or (f"out/hero-{args.scenario}" + (f"-{args.seed}" if args.scenario == "random" else ""))
+    why = unwritable(out)
+    if why:
+        return bad_input("tca hero run", why)
     from hero.tca_run import run_on_tca
 
-    out = args.out or (f"out/hero-{args.scenario}" + (f"-{args.seed}" if args.scenario == "random" else ""))
     m = run_on_tca(args.scenario, seed=args.seed, out=out, progress=not args.json and not args.quiet,
                    connect=args.connect, timeout=args.timeout, stall=args.stall, max_sim=args.max_sim)
     if args.json:
@@ -70,20 +77,20 @@ def cmd_audit(args: argparse.Namespace) -> int:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"1-100"``, ``"5,17,36"``, ``"1-10,17"`` -> the seeds, in order, each once."""
+    """``"1-100"``, ``"5,17,36"``, ``"1-10,17"`` -> the seeds, in order, each once (all >= 0)."""
     out: list[int] = []
     for part in text.split(","):
         part = part.strip()
         if not part:
             continue
-        if "-" in part:
-            a, b = part.split("-", 1)
-            lo, hi = int(a), int(b)
-            if hi < lo:
-                raise ValueError(f"seed range {part!r} is empty")
-            out.extend(range(lo, hi + 1))
-        else:
-            out.append(int(part))
+        a, dash, b = part.partition("-")
+        try:
+            lo, hi = (int(a), int(b)) if dash else (int(part), int(part))
+        except ValueError:
+            raise ValueError(f"{part!r} is not a seed (N >= 0) or a range of seeds (A-B)") from None
+        if hi < lo:
+            raise ValueError(f"seed range {part!r} is empty")
+        out.extend(range(lo, hi + 1))
     seen: set[int] = set()
     return [s for s in out if not (s in seen or seen.add(s))]
 
@@ -146,17 +153,43 @@ def sweep(seeds: list[int], scenario: str = "random", out: str | Path = "out/her
     return doc
 
 
+def _progress(total: int, quiet: bool) -> tuple[Callable[[str], None], Callable[[], None]]:
+    """A tqdm bar on stderr over ``total`` seeds: (say a seed's line and advance, close)."""
+    if quiet:
+        return (lambda line: None), (lambda: None)
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, unit="seed", desc="hero sweep", file=sys.stderr)
+
+    def say(line: str) -> None:
+        bar.write(line, file=sys.stderr)
+        if bar.n < bar.total:  # never past the total (tqdm's "clamping frac")
+            bar.update(1)
+
+    return say, bar.close
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Run generated variants over a range of seeds, audit each; JSON on stdout."""
+    from .cli_rover import bad_input, unwritable
+
+    cmd = "tca hero sweep"
     try:
         seeds = parse_seeds(args.seeds)
     except ValueError as e:
-        print(f"tca hero sweep: bad --seeds: {e}", file=sys.stderr)
-        return 2
+        return bad_input(cmd, f"bad --seeds {args.seeds!r}: {e} (write e.g. 1-100, 5,17,36 or 1-10,17)")
     if not seeds:
-        print("tca hero sweep: no seeds", file=sys.stderr)
-        return 2
-    doc = sweep(seeds, args.scenario, args.out, args.jobs, args.keep, args.stall, args.max_sim)
+        return bad_input(cmd, f"--seeds {args.seeds!r} names no seeds (write e.g. 1-100)")
+    if args.jobs < 1:
+        return bad_input(cmd, f"--jobs must be >= 1, got {args.jobs}")
+    why = unwritable(args.out)
+    if why:
+        return bad_input(cmd, why)
+    say, close = _progress(len(seeds), args.quiet)
+    try:
+        doc = sweep(seeds, args.scenario, args.out, args.jobs, args.keep, args.stall, args.max_sim, say=say)
+    finally:
+        close()
     if args.json:
         print(json.dumps(doc, indent=1))
     else:
@@ -196,7 +229,8 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="also give up after S wall seconds in all (default: no such limit)")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--quiet", "-q", action="store_true", help="do not print the beats as they happen")
+    p.add_argument("--quiet", "-q", action="store_true",
+                   help="no progress on stderr (the bar and the beats as they happen)")
     p.set_defaults(fn=cmd_run)
 
     a = hsub.add_parser("audit", help="recompute a run's invariants from its trace.jsonl",
@@ -226,4 +260,5 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     s.add_argument("--stall", type=float, default=None, metavar="S", help="per run (default 120)")
     s.add_argument("--max-sim", type=float, default=None, metavar="S", help="per run (default 7200)")
     s.add_argument("--json", action="store_true", help="print the sweep's JSON document on stdout")
+    s.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no per-seed lines on stderr")
     s.set_defaults(fn=cmd_sweep)

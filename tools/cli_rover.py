@@ -8,29 +8,63 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
+import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-__all__ = ["add_parsers", "add_bench", "cmd_run", "cmd_sweep", "cmd_bench_terrain", "TERRAINS"]
+__all__ = ["add_parsers", "add_bench", "cmd_run", "cmd_sweep", "cmd_bench_terrain", "TERRAINS", "unwritable",
+           "bad_input", "EXIT_USAGE"]
+
+EXIT_USAGE = 2
+"""Exit status for bad input (as argparse's own errors)."""
 
 TERRAINS = ("flat", "rocky", "slope", "ditch", "steps")  # rover.terrain.KINDS, without importing numpy
 BENCH_TARGETS = {"fuse_100k_p50_ms": 5.0, "footfall_p50_ms": 20.0}
 
 
+def bad_input(cmd: str, message: str) -> int:
+    """Say what was wrong with the command line, in one line on stderr; the exit status for it."""
+    print(f"{cmd}: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def unwritable(out: str | os.PathLike) -> str | None:
+    """Why the output directory ``out`` cannot be written (made if missing), or None if it can."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        return f"cannot write the output directory {path}: {e.strerror or e} (give --out a directory you can write)"
+    return None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     """Run the rover's modules through central; print the figures and where the report is."""
+    cmd = "tca rover run"
+    if args.seed < 0:
+        return bad_input(cmd, f"--seed must be >= 0, got {args.seed}")
+    if not args.distance > 0:
+        return bad_input(cmd, f"--distance must be > 0 metres, got {args.distance:g}")
+    why = unwritable(args.out)
+    if why:
+        return bad_input(cmd, why)
     from rover.tca_run import run_on_tca
 
     m = run_on_tca(args.terrain, args.seed, args.distance, args.testbed, args.out, progress=not args.quiet,
                    connect=args.connect)
     out = Path(args.out)
-    if args.json:
-        print(json.dumps(m, indent=2))
+    report = out / "report.md"
+    if args.json:  # one JSON document on stdout, nothing else
+        print(json.dumps({**m, "report": str(report), "out": str(out)}, indent=2))
     else:
         print(f"{m['testbed']} on {m['terrain']} (seed {m['seed']}): {m['distance_m']} m in {m['steps']} steps, "
               f"{m['falls']} falls, {m['collisions']} collisions, {m['guarded_stops']} guarded stops; "
               f"ended: {m['ended']}; {m['wall_s']} s ({m['wall_s_per_m']} s/m), map RMSE {m['map_rmse_m']} m")
-    print(f"report: {out / 'report.md'}  (metrics.json, map.png, tree.json beside it; logs in {out / 'logs'})")
+        print(f"report: {report}  (metrics.json, map.png, tree.json beside it; logs in {out / 'logs'})")
     return 0 if m["falls"] == 0 and m["ended"] == "distance reached" else 1
 
 
@@ -40,13 +74,16 @@ def _seed_list(args: argparse.Namespace) -> list[int]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Walk each terrain over ``--seeds`` seeds; print the falls and failures per terrain."""
-    import sys
-
     from rover.sweep import failed, sweep
 
-    if args.seeds < 1 or args.distance <= 0 or args.jobs < 1:
-        print("tca: --seeds and --jobs must be >= 1 and --distance > 0", file=sys.stderr)
-        return 2
+    cmd = "tca rover sweep"
+    if args.seeds < 1 or args.first_seed < 0:
+        return bad_input(cmd, f"seeds must be --first-seed >= 0 and --seeds >= 1, got --first-seed "
+                              f"{args.first_seed} --seeds {args.seeds}")
+    if not args.distance > 0 or args.jobs < 1:
+        return bad_input(cmd, f"--distance must be > 0 and --jobs >= 1, got {args.distance:g} and {args.jobs}")
+    if args.out and (why := unwritable(args.out)):
+        return bad_input(cmd, why)
     terrains = list(dict.fromkeys(args.terrain or ["rocky", "steps"]))
     seeds = _seed_list(args)
     bar = None
@@ -66,7 +103,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if runs_file is not None:  # each run as it ends: a long sweep cut short keeps its figures
             with runs_file.open("a") as f:
                 f.write(json.dumps(m) + "\n")
-        if bar is not None:
+        if bar is not None and bar.n < bar.total:  # never past the total (tqdm's "clamping frac")
             bar.update(1)
             if failed(m):
                 bar.write(f"  {m['terrain']} seed {m['seed']}: {m.get('ended')} at {m.get('distance_m')} m",
@@ -109,7 +146,7 @@ def _sweep_args(q: Any, seeds: int, distance: float, terrain_default: str) -> No
                    help="walks run at once, each in its own process (default 1)")
     q.add_argument("--out", default=None, metavar="DIR",
                    help="also write DIR/sweep.json at the end and DIR/runs.jsonl as each run ends")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
+    q.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     q.add_argument("--json", action="store_true", help="print one JSON object (summary and every run)")
     q.set_defaults(fn=cmd_sweep)
 
@@ -142,8 +179,9 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     q.add_argument("--out", default="out/rover", metavar="DIR", help="output directory (default ./out/rover)")
     q.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="use this central instead of starting one (e.g. tcp/127.0.0.1:7447)")
-    q.add_argument("--quiet", action="store_true", help="no progress bar")
-    q.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    q.add_argument("--quiet", "-q", action="store_true", help="no progress bar (it goes to stderr)")
+    q.add_argument("--json", action="store_true",
+                   help="print one JSON document on stdout: the metrics, with report and out (the paths)")
     q.set_defaults(fn=cmd_run)
     q = r.add_parser("sweep", help="walk terrains over many seeds; falls and failures per terrain",
                      description=SWEEP_DESCRIPTION, epilog=SWEEP_EPILOG)
