@@ -520,6 +520,64 @@ const LOG_EVERY: Duration = Duration::from_secs(10);
 /// Refusals in a row (something listens, zenoh's handshake fails) before giving up.
 const REFUSALS: u32 = 3;
 
+/// `connect()`'s wait for central: exponential backoff with jitter up to a deadline, and
+/// the "waiting" line on stderr at most every [`LOG_EVERY`]. Used on connect()'s thread.
+struct Backoff {
+    start: Instant,
+    deadline: Option<Instant>,
+    delay: Duration,
+    next_log: Instant,
+    logged: bool,
+}
+
+impl Backoff {
+    fn new(start: Instant, deadline: Option<Instant>) -> Backoff {
+        Backoff { start, deadline, delay: BACKOFF_START, next_log: start, logged: false }
+    }
+
+    fn waited(&self) -> Duration {
+        self.start.elapsed()
+    }
+
+    fn expired(&self) -> bool {
+        self.deadline.is_some_and(|d| Instant::now() >= d)
+    }
+
+    fn log(&mut self, name: &str, address: &str, reason: &str) {
+        let now = Instant::now();
+        if now >= self.next_log {
+            eprintln!("tca: module {name:?}: waiting for central at {address}: {reason}");
+            self.next_log = now + LOG_EVERY;
+            self.logged = true;
+        }
+    }
+
+    /// Sleep the next backoff step (cut at the deadline); `NotConnected` at once on
+    /// SIGINT/SIGTERM (after [`install_signal_handlers`]).
+    fn pause(&mut self, name: &str, address: &str) -> Result<()> {
+        let now = Instant::now();
+        let mut pause = self.delay.mul_f64(0.9 + 0.2 * jitter());
+        if let Some(d) = self.deadline {
+            pause = pause.min(d.saturating_duration_since(now));
+        }
+        let until = now + pause;
+        loop {
+            if signalled() {
+                return Err(TcaError::NotConnected(format!(
+                    "module {name:?}: interrupted while waiting for central at {address}"
+                )));
+            }
+            let left = until.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            std::thread::sleep(left.min(Duration::from_millis(50)));
+        }
+        self.delay = (self.delay * 2).min(BACKOFF_CAP);
+        Ok(())
+    }
+}
+
 /// `$TCA_CONNECT_TIMEOUT`: seconds `connect()` waits for central (unset, empty, `inf`
 /// or `forever`: no bound).
 fn connect_timeout_env() -> Result<Option<Duration>> {
@@ -925,7 +983,8 @@ impl Module {
             None
         };
         let config = client_config_with(&inner.address, Some(&inner.user), inner.password.as_deref(), tls_ca)?;
-        let (mut delay, mut next_log, mut refusals, mut logged) = (BACKOFF_START, start, 0u32, false);
+        let mut wait = Backoff::new(start, deadline);
+        let mut refusals = 0u32;
         let session = loop {
             match crate::protocol::open_client(config.clone()) {
                 Ok(s) => break s,
@@ -933,46 +992,16 @@ impl Module {
                     let reason = strip_source_paths(&e.to_string());
                     let refused = something_listens(&inner.address);
                     refusals = if refused { refusals + 1 } else { 0 };
-                    let now = Instant::now();
-                    if refusals >= REFUSALS || deadline.is_some_and(|d| now >= d) {
-                        return Err(TcaError::NotConnected(self.connect_failure(
-                            &reason,
-                            refused,
-                            tls_ca,
-                            now - start,
-                        )));
+                    if refusals >= REFUSALS || wait.expired() {
+                        return Err(TcaError::NotConnected(self.connect_failure(&reason, refused, tls_ca, wait.waited())));
                     }
-                    if now >= next_log && !refused {
-                        eprintln!("tca: module {:?}: waiting for central at {}: {reason}", inner.name, inner.address);
-                        next_log = now + LOG_EVERY;
-                        logged = true;
+                    if !refused {
+                        wait.log(&inner.name, &inner.address, &reason);
                     }
-                    let mut pause = delay.mul_f64(0.9 + 0.2 * jitter());
-                    if let Some(d) = deadline {
-                        pause = pause.min(d.saturating_duration_since(now));
-                    }
-                    let until = now + pause;
-                    while Instant::now() < until {
-                        if signalled() {
-                            return Err(TcaError::NotConnected(format!(
-                                "module {:?}: interrupted while waiting for central at {}",
-                                inner.name, inner.address
-                            )));
-                        }
-                        std::thread::sleep(until.saturating_duration_since(Instant::now()).min(Duration::from_millis(50)));
-                    }
-                    delay = (delay * 2).min(BACKOFF_CAP);
+                    wait.pause(&inner.name, &inner.address)?;
                 }
             }
         };
-        if logged {
-            eprintln!(
-                "tca: module {:?}: reached central at {} after {:.1} s",
-                inner.name,
-                inner.address,
-                start.elapsed().as_secs_f64()
-            );
-        }
         let token = session.liveliness().declare_token(key_alive(&inner.name, &inner.instance)).wait()?;
         let weak: Weak<Inner> = Arc::downgrade(&self.inner);
         let queryable = session
@@ -1017,9 +1046,41 @@ impl Module {
         inner.closed.store(false, Ordering::SeqCst);
         *inner.stop.0.lock().unwrap() = false;
         *inner.rereg.lock().unwrap() = Some(rereg.clone());
-        if let Err(e) = self.register_all() {
-            self.close();
-            return Err(e);
+        loop {
+            match self.register_all() {
+                Ok(_) => break,
+                // central's zenoh router takes sessions a moment before central answers on its
+                // keys (it is starting): keep waiting, within the same bound
+                Err(TcaError::NotConnected(_)) if !wait.expired() && !signalled() => {
+                    wait.log(&inner.name, &inner.address, "its router is up, central does not answer yet");
+                    if let Err(e) = wait.pause(&inner.name, &inner.address) {
+                        self.close();
+                        return Err(e);
+                    }
+                }
+                Err(TcaError::NotConnected(m)) => {
+                    self.close();
+                    return Err(TcaError::NotConnected(format!(
+                        "module {:?}: central's router at {} took the session but central did not answer the \
+                         registration within {:.3} s (is it starting, or stuck?): {m}",
+                        inner.name,
+                        inner.address,
+                        wait.waited().as_secs_f64()
+                    )));
+                }
+                Err(e) => {
+                    self.close();
+                    return Err(e);
+                }
+            }
+        }
+        if wait.logged {
+            eprintln!(
+                "tca: module {:?}: reached central at {} after {:.1} s",
+                inner.name,
+                inner.address,
+                wait.waited().as_secs_f64()
+            );
         }
         self.ensure_workers();
         let weak = Arc::downgrade(&self.inner);
