@@ -160,7 +160,7 @@ def elevation_png(
                    edgecolors="black", linewidths=0.6, label=f"footfalls ({len(feet)})", zorder=4)
     ax.plot([], [], ls="none", marker="s", ms=8, color=tuple(c / 255 for c in UNKNOWN_GREY),
             label="not mapped")
-    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.28 if map_h < 3 else -0.12), ncol=3, fontsize=8,
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.55 / map_h), ncol=3, fontsize=8,  # below the x label
               frameon=False)
     scale_bar(ax, x1 - x0, loc="lower right")
     from mpl_toolkits.axes_grid1 import make_axes_locatable

@@ -184,7 +184,7 @@ def write_outputs(out: Path, metrics: dict[str, Any], emap: ElevationMap,
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     emap.to_png(str(out / "map.png"), footfalls=footfalls_xy, path_xy=path_xy,
                 title=f"{title}: terrain {metrics.get('terrain')}, seed {metrics.get('seed')}, "
-                      f"{metrics.get('distance_m')} m in {metrics.get('steps')} steps")
+                      f"{float(metrics.get('distance_m') or 0):.2f} m in {metrics.get('steps')} steps")
     rows = "\n".join(f"| {k} | {v} |" for k, v in metrics.items())
     text = (
         f"# {title}\n\n"
