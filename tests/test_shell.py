@@ -19,6 +19,7 @@ import pytest
 
 from modules.sdk import Module
 from tools import procs
+from tools.cli import cli_module_name
 
 REPO = procs.REPO
 # central's session as `tca central` picks it (native when built; TCA_NATIVE=0 for zenoh-python)
@@ -116,7 +117,7 @@ def spawn(*args: str, system: System) -> subprocess.Popen[str]:
 
 
 def wait_tapping(system: System, proc: subprocess.Popen[str], timeout: float = 20.0) -> None:
-    me = f"tca-cli-{proc.pid}"
+    me = cli_module_name(proc.pid)
     procs.wait_for(lambda: proc.poll() is not None or any(t["module"] == me for t in system.taps()), timeout,
                    f"{me} to tap central")
     assert proc.poll() is None, proc.communicate()
@@ -231,7 +232,7 @@ def test_describe(system: System) -> None:
 
 # -- echo ------------------------------------------------------------------------------------------
 def test_echo_count_json_lines(system: System) -> None:
-    p = spawn("echo", "shell.*", "--json", "--replies", "--count", "6", system=system)
+    p = spawn("echo", "shell.*", "--jsonl", "--replies", "--count", "6", system=system)
     try:
         wait_tapping(system, p)
         feed_until_done(system, p)
@@ -394,7 +395,7 @@ def test_ctrl_c_at_once_is_clean(system: System, tmp_path: Path) -> None:
         p = spawn(*args, system=system)
         try:
             procs.wait_for(lambda: p.poll() is not None or any(
-                m["name"] == f"tca-cli-{p.pid}" for m in system.module._ctl("modules", {})["modules"]), 20,
+                m["name"] == cli_module_name(p.pid) for m in system.module._ctl("modules", {})["modules"]), 20,
                 "the command to connect")
             p.send_signal(signal.SIGINT)
             code, out, err = finish(p)
@@ -498,7 +499,7 @@ def test_bad_pattern_is_usage(system: System) -> None:
 
 
 def test_duration_ends_quiet_streams(system: System, tmp_path: Path) -> None:
-    r = tca("echo", "nothing.here", "--duration", "1", "--json", system=system, check=0)
+    r = tca("echo", "nothing.here", "--duration", "1", "--jsonl", system=system, check=0)
     assert r.stdout == ""
     path = tmp_path / "quiet.mcap"
     doc = json.loads(tca("record", str(path), "--msg", "nothing.**", "--duration", "1", "--json", system=system,
@@ -512,7 +513,7 @@ def test_echo_outlives_a_central_restart(tmp_path: Path) -> None:
     """Central forgets its taps when it stops; `tca echo` taps again once its module has
     registered with the new central, and says so on stderr."""
     s = System(tmp_path, "restarting")
-    p = spawn("echo", "shell.note", "--json", system=s)
+    p = spawn("echo", "shell.note", "--jsonl", system=s)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
     try:
@@ -525,14 +526,14 @@ def test_echo_outlives_a_central_restart(tmp_path: Path) -> None:
             procs.wait_for(seen, 15, "the first record", interval=0.1)
         procs.stop(s.proc)
         s.proc = procs.start_central(s.port, s.db, log=tmp_path / "restarting2.log", env=CENTRAL_ENV)
-        procs.wait_for(lambda: p.poll() is not None or any(t["module"] == f"tca-cli-{p.pid}" for t in s.taps()), 30,
+        procs.wait_for(lambda: p.poll() is not None or any(t["module"] == cli_module_name(p.pid) for t in s.taps()), 30,
                        "tca echo to tap the new central")
         with Module(f"after-{os.getpid()}", connect=s.address) as m:
             def after() -> bool:
                 m.inform("shell.note", "after")
                 return any('"after"' in line for line in list(lines))
             procs.wait_for(after, 15, "a record from the new central", interval=0.1)
-        assert len([t for t in s.taps() if t["module"] == f"tca-cli-{p.pid}"]) == 1  # tapped again once
+        assert len([t for t in s.taps() if t["module"] == cli_module_name(p.pid)]) == 1  # tapped again once
         p.send_signal(signal.SIGINT)
         p.wait(timeout=30)
         reader.join(timeout=10)

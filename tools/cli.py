@@ -29,7 +29,7 @@ from .exit_codes import (EPILOG, EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXI
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE",
            "EXIT_NOT_FOUND", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "cli_module_name", "is_helper_module",
-           "error", "positive_float", "parse_time"]
+           "error", "positive_float", "positive_int", "parse_time"]
 
 #: the prefix of every CLI process's module name (access configs grant "tca-cli-*")
 CLI_PREFIX = "tca-cli-"
@@ -85,6 +85,17 @@ def positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
     if not v > 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
     return v
 
 
@@ -513,7 +524,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jsonl", action="store_true", help="print one JSON object per line (with -f, as they come)")
     p.add_argument("--module", help="only messages sent or handled by this module")
     p.add_argument("--msg", help="only messages of this name")
-    p.add_argument("--limit", type=int, default=None, help="only the newest N records")
+    p.add_argument("--limit", type=positive_int, default=None, help="only the newest N records")
     p.set_defaults(fn=cmd_log)
 
     cli_bb.add_parser(sub, _common)

@@ -37,15 +37,18 @@ def _out(r: dict[str, Any], as_json: bool, text: str) -> None:
 
 
 def add_parser(sub: Any) -> None:
+    from .cli import positive_int
+    from .exit_codes import EPILOG
+
     p = sub.add_parser("bench", help="run a benchmark and print its figures",
-                       description="Benchmarks. Each starts what it needs on free loopback ports.")
+                       description="Benchmarks. Each starts what it needs on free loopback ports.", epilog=EPILOG)
     b = p.add_subparsers(dest="bench", metavar="BENCH")
     b.required = True
     q = b.add_parser("route", help="routed query vs raw zenoh get: latency and throughput",
                      description="Routed query round trip through central vs a raw zenoh get through the same "
                                  "router, and routed queries per second with many in flight.")
-    q.add_argument("--n", type=int, default=5000, help="round trips per path (default 5000)")
-    q.add_argument("--window", type=int, default=64, help="queries in flight for the throughput part")
+    q.add_argument("--n", type=positive_int, default=5000, help="round trips per path (default 5000)")
+    q.add_argument("--window", type=positive_int, default=64, help="queries in flight for the throughput part")
     q.add_argument("--handler", choices=["python", "rust"], default="python", help="the handler module")
     q.add_argument("--backend", choices=["auto", "native", "python"], default="auto",
                    help="central's session: native (the Rust fast lane), python (zenoh-python), or auto: "
@@ -61,7 +64,7 @@ def add_parser(sub: Any) -> None:
     q = b.add_parser("tree", help="task layer: goals/s and commands/s on a 1,000-node tree, dispatch overhead",
                      description="A root goal expanding 10 sub-goals of 99 commands each: goal and command rates, "
                                  "and the latency the task layer adds per command over a plain routed query.")
-    q.add_argument("--rounds", type=int, default=3, help="trees to run (the median is reported)")
+    q.add_argument("--rounds", type=positive_int, default=3, help="trees to run (the median is reported)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_tree)
     from . import cli_rover

@@ -20,7 +20,8 @@ from modules.errors import DataError, FormatError, MessageError, NotConnected, T
 
 __all__ = ["add_parsers", "parse_data", "name_matches", "used_formats", "NO_TAP"]
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND = 0, 1, 2, 3, 4
+from .exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
+                         strip_source)
 
 NO_TAP = "central has no tap (ctl/tap unknown): it is older than `tca echo`/`tca record`; run a newer central"
 
@@ -149,6 +150,7 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
     """Run a command: every failure one line on stderr (and, with --json and ``err_doc``,
     a JSON document on stdout) with its exit code; never a traceback."""
     def fail(code: int, kind: str, text: str) -> int:
+        text = strip_source(text)
         print(f"tca {cmd}: {text}", file=sys.stderr)
         if getattr(args, "json", False) and err_doc is not None:
             print(json.dumps(dict(err_doc(), ok=False, error=kind, message=text), default=str), flush=True)
@@ -171,7 +173,14 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
     except OSError as e:
         return fail(EXIT_FAIL, "os_error", f"{e}")
     except Exception as e:  # a bug: still one line, saying so
-        return fail(EXIT_FAIL, "internal", f"unexpected {type(e).__name__}: {e} (a bug in tca {cmd}; please report it)")
+        import os
+
+        if os.environ.get("TCA_DEBUG"):
+            import traceback
+
+            traceback.print_exc()
+        return fail(EXIT_INTERNAL, "internal", f"internal error: {type(e).__name__}: {e} (please report; run with "
+                                               "TCA_DEBUG=1 for the traceback)")
 
 
 class StopFlag:
@@ -463,13 +472,15 @@ def cmd_echo(args: argparse.Namespace) -> int:
     from .cli import client
 
     def body() -> int:
+        if args.json:
+            raise Usage("echo prints a stream: use --jsonl (one JSON object per line); --json prints one document")
         _positive(args, "count", "duration")
         n = 0
         end = time.monotonic() + args.duration if args.duration else None
         with StopFlag() as stop, client(args) as m:
             tap = LiveTap(m, args.pattern, args.replies, "echo")
             try:
-                if sys.stderr.isatty() and not args.json:
+                if sys.stderr.isatty() and not args.jsonl:
                     print(f"echoing {args.pattern!r} from {m.address} (Ctrl-C ends it)", file=sys.stderr, flush=True)
                 for rec in _records(tap):
                     if stop or (end is not None and time.monotonic() >= end):
@@ -477,7 +488,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
                     if rec is None:
                         continue
                     doc = echo_doc(rec, args.replies)
-                    print(json.dumps(doc, default=str) if args.json else echo_line(doc, None if args.full else 400),
+                    print(json.dumps(doc, default=str) if args.jsonl else echo_line(doc, None if args.full else 400),
                           flush=True)
                     n += 1
                     if args.count and n >= args.count:
@@ -746,9 +757,10 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     common(p, json_flag=False)
     p.add_argument("pattern", metavar="PATTERN", nargs="?", default="**", help="message names to show "
                                                                                "(default '**': all)")
-    p.add_argument("--json", action="store_true",
+    p.add_argument("--jsonl", action="store_true",
                    help="one JSON object per line: ts, class, name, sender, handler, outcome, latency_ms, format, "
                         "data (hex) and value (decoded, when it decodes); with --replies also reply, reply_value")
+    p.add_argument("--json", action="store_true", help="refused: echo is a stream, use --jsonl")
     p.add_argument("--replies", action="store_true", help="also show each query's reply")
     p.add_argument("--count", type=int, default=None, metavar="N", help="stop after N messages")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")

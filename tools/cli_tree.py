@@ -55,13 +55,17 @@ def draw(trees: list[dict[str, Any]]) -> str:
 
 
 def cmd_tree(args: argparse.Namespace) -> int:
-    from .cli import client, print_json
+    from .cli import EXIT_USAGE, client, error
 
+    if args.follow and args.json:
+        error("tree", "--follow prints a stream: use --jsonl (one JSON document per redraw, one per line), "
+                      "not --json")
+        return EXIT_USAGE
     with client(args) as m:
         while True:
             trees = m.tree(args.node, all=args.all)
-            if args.json:
-                print(json.dumps(trees, default=str) if args.follow else json.dumps(trees, indent=2, default=str),
+            if args.json or args.jsonl:
+                print(json.dumps(trees, default=str) if args.jsonl else json.dumps(trees, indent=2, default=str),
                       flush=True)
             else:
                 if args.follow:
@@ -99,11 +103,23 @@ def cmd_goal(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the states a node ends in
+FINAL_STATES = frozenset({"achieved", "failed", "killed"})
+
+
 def _control(op: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
-        from .cli import client, print_json
+        from .cli import EXIT_FAIL, client, error, print_json
 
         with client(args) as m:
+            before = m.explain(args.node)["node"]
+            if before.get("state") in FINAL_STATES:
+                text = (f"node {before.get('label')} ({before.get('name')}) has already ended: "
+                        f"{before.get('state')}; there is nothing to {op}")
+                if args.json:
+                    print_json({"ok": False, "error": "ended", "message": text, "node": before})
+                error(op, text)
+                return EXIT_FAIL
             doc = getattr(m, op)(args.node)
         print_json(doc) if args.json else print(f"{doc['label']} ({doc['name']}): {doc['state']}")
         return 0
@@ -160,14 +176,17 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
+    from .cli import positive_float
+    from .exit_codes import EPILOG
     p = sub.add_parser("tree", help="draw the live task trees with states and times (also: tca tree prune)",
                        description="Draw the task trees central keeps: each node's state, handler and its planning "
                                    "and achievement intervals (seconds from the root's creation). "
                                    "`tca tree prune --help`: forget ended trees now.")
     common(p, json_flag=True)
     p.add_argument("node", nargs="?", default=None, help="only the tree under this node (id or label)")
-    p.add_argument("--follow", "-f", action="store_true", help="redraw until Ctrl-C")
-    p.add_argument("--interval", type=float, default=1.0, help="seconds between redraws with --follow")
+    p.add_argument("--follow", "-f", action="store_true", help="redraw until Ctrl-C (a stream: --jsonl)")
+    p.add_argument("--jsonl", action="store_true", help="one JSON document per line (with --follow, per redraw)")
+    p.add_argument("--interval", type=positive_float, default=1.0, help="seconds between redraws with --follow")
     p.add_argument("--all", action="store_true", help="include trees that ended long ago")
     p.set_defaults(fn=cmd_tree)
 
@@ -193,13 +212,15 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     p.add_argument("name")
     p.add_argument("data", nargs="?", default=None, help="the goal's data as JSON (per its format)")
     p.add_argument("--label", default=None, help="a name for the node (default n<id>)")
-    p.add_argument("--wait", type=float, default=None, metavar="S", help="wait up to S seconds for the outcome")
+    p.add_argument("--wait", type=positive_float, default=None, metavar="S",
+                   help="wait up to S seconds for the outcome")
     p.set_defaults(fn=cmd_goal)
 
     for op, text in (("suspend", "suspend a subtree: nothing in it is dispatched, running handlers are told"),
                      ("resume", "resume a suspended subtree where it stopped"),
                      ("kill", "kill a subtree: it ends, running handlers are told")):
-        p = sub.add_parser(op, help=text, description=text[0].upper() + text[1:] + ".")
+        p = sub.add_parser(op, help=text, description=text[0].upper() + text[1:] + ". A node that has already "
+                           "ended (achieved, failed, killed) is refused (exit 1, saying its state).", epilog=EPILOG)
         common(p, json_flag=True)
         p.add_argument("node", help="node id or label")
         p.set_defaults(fn=_control(op))

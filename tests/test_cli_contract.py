@@ -1,0 +1,438 @@
+"""The CLI contract (issue #18), over every `tca` command: no traceback ever reaches a user,
+--json prints one parseable document, streams take --jsonl, and one exit-code table
+(tools/exit_codes.py) holds everywhere.
+
+The command tree is walked from ``tools.cli.build_parser()``, so a new command is covered
+without editing this file. Commands that start long runs (central, bench, rover/hero run
+and sweep, up/down) are only invoked in ways that fail fast (bad arguments)."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+from tools import procs
+from tools.cli import build_parser, main
+from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
+                              strip_source)
+
+REPO = procs.REPO
+
+#: commands that start something long (or a server): only ever given bad arguments here
+LONG = {("central",), ("up",), ("down",), ("view",), ("rover", "run"), ("rover", "sweep"), ("hero", "run"),
+        ("hero", "sweep")}
+LONG_PREFIXES = {("bench",)}
+
+#: placeholder values for positionals, by dest (else "x.y")
+PLACEHOLDER = {"key": "a.b", "pattern": "a.*", "expr": "a.b <= 1", "value": "1", "data": "1", "node": "n1",
+               "id": "c1", "sql": "SELECT 1", "name": "x.y"}
+
+
+def run_tca(*args: str, central: str | None = None, timeout: float = 40, stdin: str | None = None,
+            env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    e = dict(os.environ, PYTHONPATH=str(REPO), **(env or {}))
+    e.pop("TCA_DB", None)
+    if central is not None:
+        e["TCA_CENTRAL"] = central
+    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=e,
+                          cwd=str(REPO), timeout=timeout, input=stdin)
+
+
+def no_traceback(r: subprocess.CompletedProcess[str]) -> None:
+    assert "Traceback" not in r.stdout + r.stderr, (r.args, r.stdout, r.stderr)
+
+
+# -- the command tree --------------------------------------------------------------------------------
+def leaves(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...],
+                                                                                             argparse.ArgumentParser]]:
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if not subs:
+        yield prefix, parser
+        return
+    for name, sub in subs[0].choices.items():
+        yield from leaves(sub, prefix + (name,))
+
+
+def is_long(cmd: tuple[str, ...]) -> bool:
+    return cmd in LONG or any(cmd[:len(p)] == p for p in LONG_PREFIXES)
+
+
+def options(p: argparse.ArgumentParser) -> set[str]:
+    return {o for a in p._actions for o in a.option_strings}
+
+
+def positionals(p: argparse.ArgumentParser, tmp: Path) -> list[str]:
+    out: list[str] = []
+    for a in p._actions:
+        if a.option_strings or isinstance(a, argparse._SubParsersAction) or a.nargs in ("?", "*"):
+            continue
+        if a.choices:
+            out.append(str(list(a.choices)[0]))
+        elif a.dest in ("file",) or "FILE" in str(a.metavar or ""):
+            out.append(str(tmp / "no-such-file.mcap"))
+        else:
+            out.append(PLACEHOLDER.get(a.dest, "x.y"))
+    return out
+
+
+def fast_argv(cmd: tuple[str, ...], p: argparse.ArgumentParser, port: int, tmp: Path) -> list[str]:
+    """Arguments that make ``cmd`` fail fast: no central at ``port``, a missing file."""
+    argv = [*cmd, *positionals(p, tmp)]
+    opts = options(p)
+    if "--connect" in opts:
+        argv += ["--connect", f"tcp/127.0.0.1:{port}"]
+    if "--timeout" in opts:
+        argv += ["--timeout", "1"]
+    if "--db" in opts and cmd[0] == "log":
+        argv += ["--db", str(tmp / "no-such.db")]
+    return argv
+
+
+ALL = list(leaves(build_parser()))
+
+
+def test_the_tree_is_walked() -> None:
+    names = {c for c, _ in ALL}
+    assert {("bb", "get"), ("bb", "dump"), ("bb", "load"), ("log",), ("completion",), ("central",)} <= names
+
+
+@pytest.mark.parametrize("cmd", [c for c, _ in ALL], ids=lambda c: " ".join(c))
+def test_bad_option_is_usage_everywhere(cmd: tuple[str, ...], capsys: pytest.CaptureFixture[str]) -> None:
+    """An unknown option: exit 2 with argparse's usage line, in-process (no process started)."""
+    assert main([*cmd, "--no-such-option-xyz"]) == EXIT_USAGE
+    err = capsys.readouterr().err
+    assert "unrecognized arguments" in err or "error:" in err
+    assert "Traceback" not in err
+
+
+def test_every_command_fails_cleanly_without_central(tmp_path: Path) -> None:
+    """Every command that does not start a long run, with placeholder arguments, no central
+    at a free port and missing files: an exit code of the table, one message, no traceback;
+    with --json, stdout (if any) is one JSON document."""
+    port = procs.free_port()
+    cases: list[list[str]] = []
+    for cmd, p in ALL:
+        if is_long(cmd):
+            continue
+        argv = fast_argv(cmd, p, port, tmp_path)
+        if cmd == ("completion",):
+            continue  # prints a script: tested below
+        # with --json where it exists: the same failure path, and stdout must then parse
+        cases.append([*argv, "--json"] if "--json" in options(p) else argv)
+
+    def one(argv: list[str]) -> tuple[list[str], subprocess.CompletedProcess[str]]:
+        return argv, run_tca(*argv, timeout=60)
+
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        results = list(pool.map(one, cases))
+    bad = []
+    for argv, r in results:
+        problems = []
+        if "Traceback" in r.stdout + r.stderr:
+            problems.append("traceback")
+        if r.returncode not in (EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND):
+            problems.append(f"exit {r.returncode}")
+        if r.returncode != EXIT_OK and not r.stderr.strip():
+            problems.append("no message on stderr")
+        if ".rs:" in r.stderr:
+            problems.append("a zenoh source path in the message")
+        if "--json" in argv and r.stdout.strip():
+            try:
+                json.loads(r.stdout)
+            except ValueError:
+                problems.append("--json output is not one JSON document")
+        if problems:
+            bad.append((" ".join(argv), problems, r.stderr[-300:]))
+    assert not bad, "\n".join(map(str, bad))
+
+
+@pytest.mark.parametrize("argv", [
+    ["central", "--session", "nope"],
+    ["central", "--listen", "127.0.0.1:46369"],
+    ["central", "--db", "/nonexistent/dir/x.db"],
+    ["central", "--db", "/etc/passwd"],
+    ["central", "--config", "/nonexistent/tca.toml"],
+    ["bench", "route", "--n", "0"],
+    ["bench", "tree", "--rounds", "zero"],
+    ["rover", "run", "--no-such-option"],
+    ["hero", "run", "--no-such-option"],
+], ids=" ".join)
+def test_long_commands_fail_fast_on_bad_arguments(argv: list[str]) -> None:
+    r = run_tca(*argv, timeout=30)
+    no_traceback(r)
+    assert r.returncode in (EXIT_USAGE, EXIT_FAIL), (r.returncode, r.stderr)
+    assert r.stderr.strip()
+
+
+def test_central_listen_hint() -> None:
+    r = run_tca("central", "--listen", "127.0.0.1:46369", timeout=30)
+    assert r.returncode == EXIT_USAGE and "did you mean tcp/127.0.0.1:46369" in r.stderr, r.stderr
+
+
+def test_central_missing_db_dir_is_usage() -> None:
+    r = run_tca("central", "--db", "/nonexistent/dir/x.db", "--listen", f"tcp/127.0.0.1:{procs.free_port()}",
+                timeout=30)
+    assert r.returncode == EXIT_USAGE and "/nonexistent/dir" in r.stderr and "does not exist" in r.stderr
+
+
+# -- top level --------------------------------------------------------------------------------------
+def test_version() -> None:
+    from importlib import metadata
+
+    from modules.protocol import PROTOCOL_VERSION
+
+    r = run_tca("--version", timeout=30)
+    assert r.returncode == EXIT_OK
+    assert metadata.version("tca") in r.stdout and f"protocol {PROTOCOL_VERSION}" in r.stdout
+
+
+def test_bare_tca_prints_help_and_exits_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([]) == EXIT_USAGE
+    out = capsys.readouterr()
+    assert "usage: tca" in out.out and "Exit codes:" in out.out and "error" not in out.err
+
+
+def test_help_documents_the_exit_codes(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--help"]) == EXIT_OK
+    out = capsys.readouterr().out
+    for code in ("0 ok", "1 refused", "2 bad usage", "3 central unreachable", "4 not found", "5 internal",
+                 "130 interrupted"):
+        assert code in " ".join(out.split()), code
+
+
+@pytest.mark.parametrize("shell", ["bash", "zsh"])
+def test_completion_script(shell: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["completion", shell]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "_ARGCOMPLETE" in out and "tca" in out
+
+
+def test_completion_completes_subcommands() -> None:
+    env = dict(os.environ, PYTHONPATH=str(REPO), _ARGCOMPLETE="1", COMP_LINE="tca bb ge", COMP_POINT="9",
+               _ARGCOMPLETE_IFS="\n")
+    r = subprocess.run([sys.executable, "-m", "tools.cli"], capture_output=True, text=True, env=env,
+                       cwd=str(REPO), timeout=30, pass_fds=(), stdin=subprocess.DEVNULL)
+    no_traceback(r)
+
+
+def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    import tools.cli as cli
+
+    def boom(args: argparse.Namespace) -> int:
+        raise ZeroDivisionError("1/0")
+
+    monkeypatch.setattr(cli, "cmd_completion", boom)
+    parser = cli.build_parser
+    monkeypatch.setattr(cli, "build_parser", lambda: _with_fn(parser(), "completion", boom))
+    monkeypatch.delenv("TCA_DEBUG", raising=False)
+    assert cli.main(["completion", "bash"]) == EXIT_INTERNAL
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "tca completion: internal error: ZeroDivisionError: 1/0" in err
+    assert "TCA_DEBUG=1" in err and "Traceback" not in err
+    monkeypatch.setenv("TCA_DEBUG", "1")
+    assert cli.main(["completion", "bash"]) == EXIT_INTERNAL
+    assert "Traceback" in capsys.readouterr().err
+
+
+def _with_fn(parser: argparse.ArgumentParser, cmd: str, fn: object) -> argparse.ArgumentParser:
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    sub.choices[cmd].set_defaults(fn=fn)
+    return parser
+
+
+def test_strip_source() -> None:
+    text = ("cannot reach central at tcp/127.0.0.1:7447: Unable to connect at "
+            "/root/.cargo/git/checkouts/zenoh-cc237f2570fab813/0e8f9d5/zenoh/src/net/runtime/orchestrator.rs:447.")
+    assert strip_source(text) == "cannot reach central at tcp/127.0.0.1:7447: Unable to connect"
+    assert strip_source("[x: in use (os error 98) at /a/b/tcp.rs:61.]") == "[x: in use (os error 98)]"
+
+
+def test_bad_timeout_is_usage(capsys: pytest.CaptureFixture[str]) -> None:
+    for bad in ("-1", "0", "nan", "soon"):
+        assert main(["bb", "get", "a.b", "--timeout", bad]) == EXIT_USAGE, bad
+    assert "positive number" in capsys.readouterr().err
+
+
+def test_parse_error_shows_caret_and_hint(capsys: pytest.CaptureFixture[str]) -> None:
+    from blackboard.errors import ParseError
+    from blackboard.expr import parse_constraint
+    from tools.cli_bb import describe_parse_error
+
+    with pytest.raises(ParseError) as e:
+        parse_constraint("rover.speed =< 1")
+    text = describe_parse_error("bb constrain", e.value)
+    lines = text.splitlines()
+    assert lines[1].strip() == "rover.speed =< 1"
+    assert lines[2].index("^") == lines[1].index("=<")
+    assert "'<='" in text
+    remote = ParseError("unexpected character '=' (did you mean '<='?) at position 12 in 'rover.speed =< 1'")
+    remote.position = 12
+    assert describe_parse_error("bb constrain", remote).splitlines()[2].index("^") == 14
+
+
+def test_cli_module_name() -> None:
+    from router.registry import NAME_RE
+    from tools.cli import cli_module_name, is_helper_module
+
+    name = cli_module_name(1234)
+    assert name.startswith("tca-cli-") and name.endswith(".1234") and NAME_RE.match(name)
+    assert cli_module_name(1) != cli_module_name(2)
+    assert is_helper_module(name) and is_helper_module("tca-view-9") and is_helper_module("tca.failure.fetch")
+    assert not is_helper_module("rover") and not is_helper_module("tcam")
+
+
+def test_as_of_times() -> None:
+    import time
+
+    from tools.cli import parse_time
+
+    assert parse_time("1700000000") == 1700000000.0
+    assert abs(parse_time("-60") - (time.time() - 60)) < 2
+    from datetime import datetime, timezone
+
+    assert parse_time("2026-12-22T05:00:00Z") == datetime(2026, 12, 22, 5, tzinfo=timezone.utc).timestamp()
+    assert parse_time("2026-12-22T05:00:00+01:00") == datetime(2026, 12, 22, 4, tzinfo=timezone.utc).timestamp()
+    with pytest.raises(argparse.ArgumentTypeError):
+        parse_time("yesterday")
+
+
+# -- offline files ------------------------------------------------------------------------------------
+def test_bb_db_not_a_database(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.db"
+    junk.write_text("hello\n")
+    for path in ("/etc/passwd", str(junk)):
+        r = run_tca("bb", "get", "a.b", "--db", path, timeout=30)
+        no_traceback(r)
+        assert r.returncode == EXIT_USAGE and "not a tca database" in r.stderr, r.stderr
+    r = run_tca("bb", "get", "a.b", "--db", str(tmp_path / "none.db"), timeout=30)
+    assert r.returncode == EXIT_NOT_FOUND
+    r = run_tca("log", "--db", "/etc/passwd", timeout=30)
+    assert r.returncode == EXIT_USAGE and "not a tca database" in r.stderr, r.stderr
+
+
+# -- against a central --------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
+    from tests.conftest import CentralProc
+
+    c = CentralProc(tmp_path_factory.mktemp("contract")).start()
+    try:
+        yield c
+    finally:
+        c.stop()
+
+
+def test_named_exit_codes(live) -> None:
+    a = live.address
+    r = run_tca("bb", "set", "rover.speed", "0.3", central=a)
+    assert r.returncode == EXIT_OK, r.stderr
+    assert "tca-cli-" in r.stdout  # the writer: tca-cli-<user>.<host>.<pid>
+
+    def check(code: int, *argv: str, says: str = "") -> subprocess.CompletedProcess[str]:
+        r = run_tca(*argv, central=a)
+        no_traceback(r)
+        assert r.returncode == code, (argv, r.returncode, r.stdout, r.stderr)
+        assert says in r.stderr, (argv, r.stderr)
+        return r
+
+    cases = [
+        (EXIT_USAGE, ("bb", "set", "a.b", "not json"), "JSON"),
+        (EXIT_USAGE, ("bb", "constrain", "rover.speed =< 1"), "^"),
+        (EXIT_USAGE, ("bb", "query", "**", "--where", "value =< 1"), "^"),
+        (EXIT_NOT_FOUND, ("bb", "history", "rover.nosuch"), "rover.nosuch"),
+        (EXIT_NOT_FOUND, ("bb", "bounds", "rover.sped"), "no fact or constraint mentions rover.sped"),
+        (EXIT_NOT_FOUND, ("bb", "get", "nope.nope"), "nope.nope"),
+        (EXIT_NOT_FOUND, ("explain", "nosuch"), ""),
+        (EXIT_USAGE, ("bb", "watch", "**", "--json"), "--jsonl"),
+        (EXIT_USAGE, ("echo", "**", "--json"), "--jsonl"),
+        (EXIT_USAGE, ("tree", "--follow", "--json"), "--jsonl"),
+        (EXIT_USAGE, ("bb", "get", "rover.speed", "--as-of", "yesterday"), "ISO 8601"),
+    ]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        list(pool.map(lambda c: check(c[0], *c[1], says=c[2]), cases))
+    assert "no fact" not in check(EXIT_OK, "bb", "bounds", "rover.speed").stderr
+
+
+def test_json_outputs_parse(live, tmp_path: Path) -> None:
+    a = live.address
+    assert run_tca("bb", "set", "hero.door", '"open"', central=a).returncode == 0
+    assert run_tca("bb", "constrain", "0 <= x.a <= 4", "--id", "xa", central=a).returncode == 0
+    docs = {}
+    for argv in (("bb", "get", "hero.door"), ("bb", "query", "**"), ("bb", "constraints"), ("bb", "bounds", "x.a"),
+                 ("bb", "history", "hero.door"), ("bb", "solve"), ("bb", "sql", "SELECT key, value FROM facts"),
+                 ("bb", "set", "hero.cup", "0.5"), ("bb", "constrain", "x.b <= 3", "--id", "xb"),
+                 ("bb", "retract", "xb"), ("bb", "dump"), ("modules",), ("tree",), ("bb", "get", "hero.door",
+                                                                                      "--as-of", "-0.001")):
+        r = run_tca(*argv, "--json", central=a)
+        no_traceback(r)
+        assert r.returncode == 0, (argv, r.stderr)
+        docs[argv[:2]] = json.loads(r.stdout)
+    rows = docs[("bb", "sql")]
+    assert {"key": "hero.door", "value": "open"} in rows  # decoded, not "\"open\""
+    assert docs[("bb", "retract")] == {"ok": True, "retracted": "xb"}
+    assert docs[("bb", "constrain")]["id"] == "xb"
+    assert docs[("bb", "set")]["value"] == 0.5
+    assert all(not m["name"].startswith("tca-cli-") for m in docs[("modules",)]["modules"])
+
+
+def test_bb_dump_load_round_trip(live, tmp_path: Path) -> None:
+    from tests.conftest import CentralProc
+
+    a = live.address
+    assert run_tca("bb", "set", "dump.x", '{"a": [1, 2]}', central=a).returncode == 0
+    assert run_tca("bb", "constrain", "dump.y <= 2", "--id", "dy", "--soft", "3", central=a).returncode == 0
+    out = tmp_path / "board.json"
+    r = run_tca("bb", "dump", "--out", str(out), central=a)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    fact = next(f for f in doc["facts"] if f["key"] == "dump.x")
+    assert fact["value"] == {"a": [1, 2]} and fact["writer"].startswith("tca-cli-")
+    con = next(c for c in doc["constraints"] if c["id"] == "dy")
+    assert con["expr"] == "dump.y <= 2" and con["soft"] == 3 and con["owner"].startswith("tca-cli-")
+    (tmp_path / "other").mkdir()
+    other = CentralProc(tmp_path / "other").start()
+    try:
+        r = run_tca("bb", "load", str(out), "--json", central=other.address)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["ok"] is True
+        again = json.loads(run_tca("bb", "dump", central=other.address).stdout)
+        strip = lambda d: ({(f["key"], json.dumps(f["value"])) for f in d["facts"]},  # noqa: E731
+                           {(c["id"], c["expr"], c["soft"]) for c in d["constraints"]})
+        assert strip(again) == strip(doc)
+    finally:
+        other.stop()
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert run_tca("bb", "load", str(bad), central=a).returncode == EXIT_USAGE
+    assert run_tca("bb", "load", str(tmp_path / "none.json"), central=a).returncode == EXIT_NOT_FOUND
+
+
+def test_log_asks_central_for_its_db(live, tmp_path: Path) -> None:
+    r = run_tca("log", "--json", "--limit", "5", "--connect", live.address, timeout=40, env={"TCA_DB": ""})
+    no_traceback(r)
+    assert r.returncode == 0, r.stderr
+    assert str(live.db) in r.stderr and "central's database" in r.stderr
+    assert isinstance(json.loads(r.stdout), list)
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--connect", f"tcp/127.0.0.1:{procs.free_port()}"],
+                       capture_output=True, text=True, cwd=str(tmp_path), timeout=40,
+                       env={k: v for k, v in dict(os.environ, PYTHONPATH=str(REPO)).items() if k != "TCA_DB"})
+    assert r.returncode == EXIT_NOT_FOUND and "central not reachable" in r.stderr, r.stderr
+
+
+def test_second_central_on_one_db_is_refused(live) -> None:
+    r = run_tca("central", "--db", str(live.db), "--listen", f"tcp/127.0.0.1:{procs.free_port()}", timeout=30)
+    no_traceback(r)
+    assert r.returncode == EXIT_FAIL and "another central" in r.stderr and ".central.lock" in r.stderr, r.stderr
+
+
+def test_busy_port_is_one_line(live, tmp_path: Path) -> None:
+    r = run_tca("central", "--db", str(tmp_path / "b.db"), "--listen", live.address, timeout=30)
+    no_traceback(r)
+    assert r.returncode == EXIT_FAIL and "port is taken" in r.stderr and ".rs:" not in r.stderr, r.stderr
