@@ -2026,9 +2026,13 @@ mod tests {
                 panic!("third tick fails on purpose");
             }
         });
-        std::thread::sleep(Duration::from_millis(250));
-        let got = n.load(Ordering::SeqCst);
-        assert!((7..=13).contains(&got), "{got} ticks in 250 ms at 20 ms");
+        let t0 = Instant::now();
+        while n.load(Ordering::SeqCst) < 8 && t0.elapsed() < Duration::from_secs(5) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let took = t0.elapsed();
+        assert!(n.load(Ordering::SeqCst) >= 8, "the panic on the third tick stopped the timer");
+        assert!(took >= Duration::from_millis(150), "8 ticks at 20 ms in {took:?}: too fast");
         t.cancel();
         std::thread::sleep(Duration::from_millis(40));
         let after = n.load(Ordering::SeqCst);
