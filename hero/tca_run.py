@@ -1,7 +1,9 @@
 """Run the Hero 2000 scenario on tca: central, the module processes, the outputs.
 
 ``run_on_tca("paper", out="out/hero")`` starts a central on a free loopback port (unless
-``connect`` names one), three module processes (see :mod:`hero.modules`), tells the task
+``connect`` names one), three module processes (see :mod:`hero.modules`) as
+``hero/system.toml`` says, through the supervisor of :mod:`tools.system` (the one behind
+`tca up`; progress goes to stderr, a tqdm line with the beats above it), tells the task
 module to start, waits until every goal is over and the scenario has nothing pending,
 and writes into ``out``. The run gives up when nothing moves on -- no new trace record
 and no simulated time passing -- for ``stall`` wall seconds, or past ``max_sim`` simulated
@@ -34,19 +36,24 @@ import math
 import os
 import shutil
 import subprocess
+import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from modules.errors import Timeout
 from modules.sdk import Module
 from tools import procs
+from tools.system import Supervisor, SystemSpec, load_system
 
 from .audit import beats_of, priority_violations
 from .modules.wire import decode_records
 
 __all__ = ["run_on_tca", "write_outputs", "trace_records", "draw_paths", "beats_of", "priority_violations", "GROUPS",
-           "STALL", "MAX_SIM"]
+           "STALL", "MAX_SIM", "SYSTEM", "system_spec"]
+
+SYSTEM = Path(__file__).with_name("system.toml")
+"""Hero's system file: which processes a run starts (central, the sim, the two groups of GROUPS)."""
 
 GROUPS: tuple[tuple[str, ...], ...] = (("vision", "navigation", "door"),
                                        ("task", "manipulation", "printer", "battery"))
@@ -62,8 +69,38 @@ NEEDED = ("hero.sim.state", "hero.drive", "hero.vision.grid", "hero.goto", "hero
 
 
 def _say(progress: bool, text: str) -> None:
+    """A progress line on stderr (above the progress bar, if one is drawn)."""
     if progress:
-        print(text, flush=True)
+        from tqdm import tqdm
+
+        tqdm.write(text, file=sys.stderr)
+
+
+class _Bar:
+    """The run's progress on stderr: simulated seconds so far and the last beat (tqdm), or
+    nothing when ``progress`` is false."""
+
+    def __init__(self, progress: bool, desc: str = "hero") -> None:
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=None, desc=desc, file=sys.stderr, unit="s",
+                            bar_format="{desc}: t={n:.0f} s simulated [{elapsed} wall] {postfix}")
+
+    def beat(self, r: dict[str, Any]) -> None:
+        if self.bar is not None:
+            self.bar.write(f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}", file=sys.stderr)
+            self.bar.set_postfix_str(r["beat"], refresh=False)
+
+    def at(self, t: float) -> None:
+        if self.bar is not None and t > self.bar.n:
+            self.bar.n = t
+            self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/hero", progress: bool = True,
@@ -80,29 +117,20 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
     if logs.exists():
         shutil.rmtree(logs)
     logs.mkdir(parents=True)
-    started: list[subprocess.Popen] = []
+    sup = Supervisor(system_spec(scenario, seed, logs, connect), state_file=False)
     t0 = time.monotonic()
     try:
         try:
+            address = sup.start_central(wait=False)
             if connect is None:
-                address = f"tcp/127.0.0.1:{procs.free_port()}"
-                started.append(procs.start_python(["-m", "tools.cli", "central", "--listen", address, "--db",
-                                                   str(logs / "central.db")], address=address,
-                                                  log=logs / "central.log"))
-                _wait_started(lambda: procs.ping(address) is not None, started, stall, "central to answer")
+                _wait_started(sup.check_central, sup.processes, stall, "central to answer")
             else:
-                address = connect
                 left = _kill_leftovers(address)
                 if left:
                     _say(progress, f"hero: killed {left} live task tree(s) an earlier Hero run left on central")
             _say(progress, f"hero: central at {address}; starting the modules")
-            started.append(procs.start_python(["-m", "hero.modules", "sim", "--scenario", scenario, "--seed",
-                                               str(seed)], address=address, log=logs / "sim.log"))
-            for group in GROUPS:
-                started.append(procs.start_python(["-m", "hero.modules", *group], address=address,
-                                                  log=logs / f"{'-'.join(group)}.log"))
-            _wait_started(lambda: all(procs.central_has(address, n) for n in NEEDED), started, stall,
-                          "the hero modules to register")
+            _wait_started(lambda: _stepped(sup) and all(procs.central_has(address, n) for n in NEEDED),
+                          sup.processes, stall, "the hero modules to register")
         except NotStarted as e:
             _say(progress, f"hero: the run could not start: {e}")
             return _not_started(out, scenario, seed, str(e), time.monotonic() - t0)
@@ -129,9 +157,27 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
         _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
         return metrics
     finally:
-        for p in reversed(started):
-            procs.stop(p)
-        procs.close_probes()
+        sup.stop()
+
+
+def system_spec(scenario: str, seed: int, logs: Path, connect: str | None = None) -> SystemSpec:
+    """Hero's system (:data:`SYSTEM`, ``hero/system.toml``) for one run: the scenario and
+    seed set, logs and central's database in ``logs``, central on a free port (or ``connect``)."""
+    spec = load_system(SYSTEM, {"scenario": scenario, "seed": str(seed)}, run_dir=logs)
+    if connect is None:
+        spec.central.listen = "tcp/127.0.0.1:0"
+    else:
+        spec.central.connect = connect
+    for m in spec.modules.values():  # no wall limit on starting: _wait_started's stall decides
+        m.ready_timeout = float("inf")
+    return spec
+
+
+def _stepped(sup: Supervisor) -> bool:
+    """One step of the supervisor (it starts the modules whose turn it is); True when all
+    are ready."""
+    sup.step()
+    return sup.all_ready()
 
 
 class NotStarted(Exception):
@@ -151,12 +197,14 @@ def _cpu_s(ps: list[subprocess.Popen]) -> float:
     return total
 
 
-def _wait_started(cond: Any, ps: list[subprocess.Popen], stall: float, what: str) -> None:
+def _wait_started(cond: Any, processes: Callable[[], list[subprocess.Popen]], stall: float, what: str) -> None:
     """Wait until ``cond()`` holds. Not a wall-clock limit: a loaded machine only makes it
-    slower. Gives up (:class:`NotStarted`) when a process has exited, or when the processes
-    used no CPU time for ``stall`` wall seconds (they are hung, not slow)."""
-    cpu, moved = _cpu_s(ps), time.monotonic()
+    slower. Gives up (:class:`NotStarted`) when a process (of ``processes()``, asked each
+    time: the supervisor starts them in turn) has exited, or when the processes used no CPU
+    time for ``stall`` wall seconds (they are hung, not slow)."""
+    cpu, moved = _cpu_s(processes()), time.monotonic()
     while True:
+        ps = processes()
         try:
             if cond():
                 return
@@ -211,6 +259,14 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
     """Start the mission; follow the trace until the task is complete and nothing is pending.
     Returns whether it was, and why the run ended: ``"complete"``, ``"stalled"`` (no new
     record and no simulated time for ``stall`` wall s), ``"simulated time limit"``, ``"timeout"``."""
+    bar = _Bar(progress)
+    try:
+        return _follow(m, bar, deadline, stall, max_sim)
+    finally:
+        bar.close()
+
+
+def _follow(m: Module, bar: _Bar, deadline: float | None, stall: float, max_sim: float) -> tuple[bool, str]:
     m.inform("hero.task.start")
     seen, last_t = 0, -1.0
     moved = time.monotonic()
@@ -223,9 +279,10 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
             seen += len(recs)
             for r in recs:
                 if r.get("beat"):
-                    _say(progress, f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}")
+                    bar.beat(r)
             status = m.query("hero.task.status")
             pending = m.query("hero.sim.pending")
+            bar.at(float(pending["t"]))
             if status["complete"] and pending["pending"] == 0:
                 return True, "complete"
         except Timeout:
@@ -236,7 +293,7 @@ def _drive(m: Module, progress: bool, deadline: float | None, stall: float = STA
         reason = ("stalled" if now - moved > stall else "simulated time limit" if pending["t"] > max_sim
                   else "timeout" if deadline is not None and now > deadline else "")
         if reason:
-            _say(progress, f"hero: the run did not finish ({reason}, at t={pending['t']:.1f} s)")
+            _say(bar.bar is not None, f"hero: the run did not finish ({reason}, at t={pending['t']:.1f} s)")
             return False, reason
 
 
@@ -278,7 +335,7 @@ def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         procs.wait_for(lambda: m.query("hero.task.status")["stopped"], 10, "the task to stop")
         chosen = [c for c in m.query("hero.task.status")["chosen"] if c]
     except Exception as e:  # a hung task module: the outputs are still written
-        print(f"hero: the task module did not stop cleanly: {e}", flush=True)
+        print(f"hero: the task module did not stop cleanly: {e}", file=sys.stderr, flush=True)
     _kill_live(m)
     trees = _patient(lambda: m.tree(all=True))
     explain: dict[str, Any] = {}

@@ -103,6 +103,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         print(f"tca up: system {spec.name!r} is already up (pid {st['pid']}, run directory {spec.run_dir}); "
               f"`tca down {args.file}` stops it", file=sys.stderr)
         return EXIT_FAIL
+    if getattr(args, "tls_ca", None):  # for the pings of a tls/ central, and the modules
+        os.environ["TCA_TLS_CA"] = args.tls_ca
     if args.detach:
         return _detach(args, spec)
     sup = Supervisor(spec, _printer(args.jsonl, args.quiet))
