@@ -245,3 +245,33 @@ def test_examples_are_valid() -> None:
         assert spec.modules and spec.order()
     rover = load_system(procs.REPO / "rover/system.toml", {"seed": "4"}, run_dir="/tmp/unused")
     assert "4" in rover.modules["sim"].command
+
+
+def test_detach_then_down(tmp_path: Path) -> None:
+    f = _system(tmp_path, '[modules.a]\ncommand = ["python", "mod.py", "a"]\nready = "registered"\n'
+                          '[modules.helper]\ncommand = "python -c \\"import time; time.sleep(600)\\""\n'
+                          'required = false\nstop_timeout = 1\n', name="bg")
+    run = [sys.executable, "-m", "tools.cli_up"]
+    pids: set[int] = set()
+    try:
+        r = subprocess.run([*run, "up", str(f), "--detach", "--wait", "40"], cwd=str(procs.REPO),
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert "is up" in r.stderr and r.stdout == ""
+        state = json.loads((tmp_path / "run" / "up.json").read_text())
+        pids = {state["pid"], state["central_pid"], *(m["pid"] for m in state["modules"].values())}
+        assert all(pid_alive(p) for p in pids)
+        again = subprocess.run([*run, "up", str(f)], cwd=str(procs.REPO), capture_output=True, text=True, timeout=60)
+        assert again.returncode == 1 and "already up" in again.stderr
+        down = subprocess.run([*run, "down", "--run-dir", str(tmp_path / "run")], cwd=str(procs.REPO),
+                              capture_output=True, text=True, timeout=60)
+        assert down.returncode == 0, down.stderr
+        procs.wait_for(lambda: not any(pid_alive(p) for p in pids), 10, f"pids {pids} to be gone")
+        log = (tmp_path / "run" / "up.log").read_text()
+        assert "helper" in log and "stopped" in log and "Traceback" not in log
+    finally:
+        for p in pids:
+            try:
+                os.killpg(p, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass

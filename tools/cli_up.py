@@ -23,13 +23,14 @@ from tools.system import (STATE_FILE, CentralFailed, ConfigError, Supervisor, lo
 
 __all__ = ["add_parsers", "cmd_up", "cmd_down", "main"]
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE = 0, 1, 2, 3
+from tools.exit_codes import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 
 UP_EPILOG = """examples:
   tca up rover/system.toml                      # central + sim, mapper, planner; Ctrl-C stops all
   tca up rover/system.toml --set terrain=rocky --set seed=2
   tca up hero/system.toml --jsonl > events.jsonl   # state changes as JSON lines on stdout
   tca up my.toml --connect tcp/10.0.0.2:7447    # modules only, on a running central
+  tca up my.toml --listen tcp/127.0.0.1:0       # central on any free port
   tca up my.toml --detach && tca down my.toml   # in the background, then stop it
   tca up my.toml --check                        # only check the file
 
@@ -85,10 +86,15 @@ def _load(args: argparse.Namespace) -> Any:
     spec = load_system(args.file, _overrides(args.set or []), args.run_dir)
     if args.connect:
         spec.central.connect = args.connect
+    elif args.listen:
+        spec.central.listen = args.listen
     return spec
 
 
 def cmd_up(args: argparse.Namespace) -> int:
+    if args.json:
+        print("tca up: prints a stream of state changes: use --jsonl (one JSON object per line)", file=sys.stderr)
+        return EXIT_USAGE
     try:
         spec = _load(args)
     except ConfigError as e:
@@ -130,6 +136,7 @@ def _detach(args: argparse.Namespace, spec: Any) -> int:
     spec.run_dir.mkdir(parents=True, exist_ok=True)
     argv = [sys.executable, "-m", "tools.cli_up", "up", str(args.file), "--run-dir", str(spec.run_dir)]
     argv += [f"--set={s}" for s in args.set or []] + (["--connect", args.connect] if args.connect else [])
+    argv += ["--listen", args.listen] if args.listen else []
     log = open(spec.run_dir / "up.log", "ab")
     env = dict(os.environ)
     env["PYTHONPATH"] = str(Path(__file__).resolve().parent.parent) + os.pathsep + env.get("PYTHONPATH", "")
@@ -145,8 +152,9 @@ def _detach(args: argparse.Namespace, spec: Any) -> int:
         st = read_state(spec.run_dir)
         if st and st.get("pid") == proc.pid and st.get("modules") and all(
                 m["state"] == "ready" for m in st["modules"].values()):
+            how = f"--run-dir {spec.run_dir}" if args.run_dir else str(args.file)
             print(f"tca up: system {spec.name!r} is up (pid {proc.pid}, central {st['central']}); "
-                  f"`tca down {args.file}` stops it", file=sys.stderr)
+                  f"`tca down {how}` stops it", file=sys.stderr)
             return EXIT_OK
         time.sleep(0.1)
     print(f"tca up: system {spec.name!r} not ready after {args.wait:g} s; it keeps trying (pid {proc.pid}, "
@@ -204,8 +212,11 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
     p.add_argument("--set", action="append", metavar="NAME=VALUE", help="set a [vars] variable (repeatable)")
     p.add_argument("--run-dir", default=None, metavar="DIR",
                    help="logs and state here (default: the file's run_dir, else .tca/up/<name>/)")
-    p.add_argument("--jsonl", "--json", action="store_true", dest="jsonl",
+    p.add_argument("--listen", default=None, metavar="ENDPOINT",
+                   help="central listens here instead of the file's [central] listen (port 0: a free port)")
+    p.add_argument("--jsonl", action="store_true",
                    help="state changes as JSON lines on stdout (t, module, state, pid, exit, restarts, detail)")
+    p.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # refused: a stream takes --jsonl
     p.add_argument("-q", "--quiet", action="store_true", help="only failures on stderr")
     p.add_argument("--check", action="store_true", help="check the file and exit (0 ok, 2 bad)")
     p.add_argument("--detach", "-d", action="store_true", help="run in the background; return once all are ready")
@@ -244,7 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tca {args.command}: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":
