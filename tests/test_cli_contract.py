@@ -103,54 +103,81 @@ def test_the_tree_is_walked() -> None:
     assert {("bb", "get"), ("bb", "dump"), ("bb", "load"), ("log",), ("completion",), ("central",)} <= names
 
 
-@pytest.mark.parametrize("cmd", [c for c, _ in ALL], ids=lambda c: " ".join(c))
-def test_bad_option_is_usage_everywhere(cmd: tuple[str, ...], capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_option_is_usage_everywhere(capsys: pytest.CaptureFixture[str]) -> None:
     """An unknown option: exit 2 with argparse's usage line, in-process (no process started)."""
-    assert main([*cmd, "--no-such-option-xyz"]) == EXIT_USAGE
-    err = capsys.readouterr().err
-    assert "unrecognized arguments" in err or "error:" in err
-    assert "Traceback" not in err
+    from tools.cli_tree import rewrite_argv
+
+    parser = build_parser()
+    for cmd, _ in ALL:
+        with pytest.raises(SystemExit) as e:
+            parser.parse_args(rewrite_argv([*cmd, "--no-such-option-xyz"]))
+        assert e.value.code == EXIT_USAGE, cmd
+        err = capsys.readouterr().err
+        assert "unrecognized arguments" in err or "error:" in err, cmd
+    assert main(["bb", "get", "--no-such-option-xyz"]) == EXIT_USAGE  # main returns argparse's code
 
 
-def test_every_command_fails_cleanly_without_central(tmp_path: Path) -> None:
+def fast_cases(tmp: Path) -> list[list[str]]:
     """Every command that does not start a long run, with placeholder arguments, no central
-    at a free port and missing files: an exit code of the table, one message, no traceback;
-    with --json, stdout (if any) is one JSON document."""
+    at a free port, missing files; with --json where it exists (the same failure path, and
+    stdout must then parse)."""
     port = procs.free_port()
-    cases: list[list[str]] = []
+    cases = []
     for cmd, p in ALL:
-        if is_long(cmd):
+        if is_long(cmd) or cmd == ("completion",):  # completion prints a script: tested below
             continue
-        argv = fast_argv(cmd, p, port, tmp_path)
-        if cmd == ("completion",):
-            continue  # prints a script: tested below
-        # with --json where it exists: the same failure path, and stdout must then parse
+        argv = fast_argv(cmd, p, port, tmp)
         cases.append([*argv, "--json"] if "--json" in options(p) else argv)
+    return cases
 
-    def one(argv: list[str]) -> tuple[list[str], subprocess.CompletedProcess[str]]:
-        return argv, run_tca(*argv, timeout=60)
 
-    with ThreadPoolExecutor(max_workers=4) as pool:
-        results = list(pool.map(one, cases))
+def contract_problems(argv: list[str], code: int, out: str, err: str) -> list[str]:
+    problems = []
+    if "Traceback" in out + err:
+        problems.append("traceback")
+    if code not in (EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND):
+        problems.append(f"exit {code}")
+    if code != EXIT_OK and not err.strip():
+        problems.append("no message on stderr")
+    if ".rs:" in err:
+        problems.append("a zenoh source path in the message")
+    if "--json" in argv and out.strip():
+        try:
+            json.loads(out)
+        except ValueError:
+            problems.append("--json output is not one JSON document")
+    return problems
+
+
+def test_every_command_fails_cleanly_without_central(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """In-process (main()), each with a 0.2 s wait for central: an exit code of the table,
+    one message, no traceback, parseable --json."""
+    import signal
+
+    monkeypatch.setenv("TCA_CONNECT_TIMEOUT", "0.2")
+    monkeypatch.delenv("TCA_DB", raising=False)
+    term = signal.getsignal(signal.SIGTERM)
     bad = []
-    for argv, r in results:
-        problems = []
-        if "Traceback" in r.stdout + r.stderr:
-            problems.append("traceback")
-        if r.returncode not in (EXIT_FAIL, EXIT_USAGE, EXIT_UNREACHABLE, EXIT_NOT_FOUND):
-            problems.append(f"exit {r.returncode}")
-        if r.returncode != EXIT_OK and not r.stderr.strip():
-            problems.append("no message on stderr")
-        if ".rs:" in r.stderr:
-            problems.append("a zenoh source path in the message")
-        if "--json" in argv and r.stdout.strip():
-            try:
-                json.loads(r.stdout)
-            except ValueError:
-                problems.append("--json output is not one JSON document")
-        if problems:
-            bad.append((" ".join(argv), problems, r.stderr[-300:]))
+    try:
+        for argv in fast_cases(tmp_path):
+            code = main(argv)
+            out = capsys.readouterr()
+            problems = contract_problems(argv, code, out.out, out.err)
+            if problems:
+                bad.append((" ".join(argv), problems, out.err[-300:]))
+    finally:
+        signal.signal(signal.SIGTERM, term)
     assert not bad, "\n".join(map(str, bad))
+
+
+@pytest.mark.parametrize("cmd", [("bb", "get"), ("bb", "set"), ("modules",), ("call",), ("echo",), ("tree",),
+                                 ("log",), ("replay",)], ids=" ".join)
+def test_real_processes_fail_cleanly_without_central(cmd: tuple[str, ...], tmp_path: Path) -> None:
+    """The same as real processes (what a user sees, threads and exit included)."""
+    argv = next(c for c in fast_cases(tmp_path) if tuple(c[:len(cmd)]) == cmd)
+    r = run_tca(*argv, timeout=40, env={"TCA_CONNECT_TIMEOUT": "0.3"})
+    assert not contract_problems(argv, r.returncode, r.stdout, r.stderr), (argv, r.returncode, r.stderr)
 
 
 @pytest.mark.parametrize("argv", [
@@ -317,7 +344,7 @@ def test_bb_db_not_a_database(tmp_path: Path) -> None:
     assert r.returncode == EXIT_USAGE and "not a tca database" in r.stderr, r.stderr
 
 
-# -- against a central --------------------------------------------------------------------------------
+# -- against a central (in-process: main() with capsys, a module name per call) ----------------------
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
     from tests.conftest import CentralProc
@@ -329,19 +356,34 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
         c.stop()
 
 
-def test_named_exit_codes(live) -> None:
-    a = live.address
-    r = run_tca("bb", "set", "rover.speed", "0.3", central=a)
-    assert r.returncode == EXIT_OK, r.stderr
-    assert "tca-cli-" in r.stdout  # the writer: tca-cli-<user>.<host>.<pid>
+@pytest.fixture
+def tca(live, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]):
+    """``tca(*argv) -> (code, stdout, stderr)`` in this process, against ``live``."""
+    import itertools
+    import signal
 
-    def check(code: int, *argv: str, says: str = "") -> subprocess.CompletedProcess[str]:
-        r = run_tca(*argv, central=a)
-        no_traceback(r)
-        assert r.returncode == code, (argv, r.returncode, r.stdout, r.stderr)
-        assert says in r.stderr, (argv, r.stderr)
-        return r
+    import tools.cli as cli
 
+    n = itertools.count()
+    real = cli.cli_module_name
+    monkeypatch.setattr(cli, "cli_module_name", lambda pid=None: f"{real(pid)}.t{next(n)}")
+    monkeypatch.setenv("TCA_CENTRAL", live.address)
+    monkeypatch.delenv("TCA_DB", raising=False)
+    term = signal.getsignal(signal.SIGTERM)
+
+    def run(*argv: str) -> tuple[int, str, str]:
+        code = main(list(argv))
+        out = capsys.readouterr()
+        assert "Traceback" not in out.out + out.err, (argv, out.err)
+        return code, out.out, out.err
+
+    yield run
+    signal.signal(signal.SIGTERM, term)
+
+
+def test_named_exit_codes(tca) -> None:
+    code, out, _ = tca("bb", "set", "rover.speed", "0.3")
+    assert code == EXIT_OK and "tca-cli-" in out  # the writer: tca-cli-<user>.<host>.<pid>
     cases = [
         (EXIT_USAGE, ("bb", "set", "a.b", "not json"), "JSON"),
         (EXIT_USAGE, ("bb", "constrain", "rover.speed =< 1"), "^"),
@@ -355,63 +397,59 @@ def test_named_exit_codes(live) -> None:
         (EXIT_USAGE, ("tree", "--follow", "--json"), "--jsonl"),
         (EXIT_USAGE, ("bb", "get", "rover.speed", "--as-of", "yesterday"), "ISO 8601"),
     ]
-    with ThreadPoolExecutor(max_workers=3) as pool:
-        list(pool.map(lambda c: check(c[0], *c[1], says=c[2]), cases))
-    assert "no fact" not in check(EXIT_OK, "bb", "bounds", "rover.speed").stderr
+    for want, argv, says in cases:
+        code, out, err = tca(*argv)
+        assert code == want and says in err, (argv, code, out, err)
+    code, out, err = tca("bb", "bounds", "rover.speed")
+    assert code == EXIT_OK and "[0.3, 0.3]" in out
 
 
-def test_json_outputs_parse(live, tmp_path: Path) -> None:
-    a = live.address
-    assert run_tca("bb", "set", "hero.door", '"open"', central=a).returncode == 0
-    assert run_tca("bb", "constrain", "0 <= x.a <= 4", "--id", "xa", central=a).returncode == 0
+def test_json_outputs_parse(tca) -> None:
+    assert tca("bb", "set", "hero.door", '"open"')[0] == 0
+    assert tca("bb", "constrain", "0 <= x.a <= 4", "--id", "xa")[0] == 0
     docs = {}
-    for argv in (("bb", "get", "hero.door"), ("bb", "query", "**"), ("bb", "constraints"), ("bb", "bounds", "x.a"),
+    for argv in (("bb", "constrain", "x.b <= 3", "--id", "xb"), ("bb", "retract", "xb"),
+                 ("bb", "get", "hero.door"), ("bb", "query", "**"), ("bb", "constraints"), ("bb", "bounds", "x.a"),
                  ("bb", "history", "hero.door"), ("bb", "solve"), ("bb", "sql", "SELECT key, value FROM facts"),
-                 ("bb", "set", "hero.cup", "0.5"), ("bb", "constrain", "x.b <= 3", "--id", "xb"),
-                 ("bb", "retract", "xb"), ("bb", "dump"), ("modules",), ("tree",), ("bb", "get", "hero.door",
-                                                                                      "--as-of", "-0.001")):
-        r = run_tca(*argv, "--json", central=a)
-        no_traceback(r)
-        assert r.returncode == 0, (argv, r.stderr)
-        docs[argv[:2]] = json.loads(r.stdout)
-    rows = docs[("bb", "sql")]
-    assert {"key": "hero.door", "value": "open"} in rows  # decoded, not "\"open\""
+                 ("bb", "set", "hero.cup", "0.5"), ("bb", "dump"), ("modules",), ("tree",),
+                 ("bb", "query", "hero.*", "--as-of", "-0.001")):
+        code, out, err = tca(*argv, "--json")
+        assert code == 0, (argv, err)
+        docs[argv[:2]] = json.loads(out)
+    assert {"key": "hero.door", "value": "open"} in docs[("bb", "sql")]  # decoded, not "\"open\""
     assert docs[("bb", "retract")] == {"ok": True, "retracted": "xb"}
     assert docs[("bb", "constrain")]["id"] == "xb"
     assert docs[("bb", "set")]["value"] == 0.5
     assert all(not m["name"].startswith("tca-cli-") for m in docs[("modules",)]["modules"])
+    assert {f["key"] for f in docs[("bb", "query")]} >= {"hero.door", "hero.cup"}
 
 
-def test_bb_dump_load_round_trip(live, tmp_path: Path) -> None:
-    from tests.conftest import CentralProc
-
-    a = live.address
-    assert run_tca("bb", "set", "dump.x", '{"a": [1, 2]}', central=a).returncode == 0
-    assert run_tca("bb", "constrain", "dump.y <= 2", "--id", "dy", "--soft", "3", central=a).returncode == 0
+def test_bb_dump_load_round_trip(tca, tmp_path: Path) -> None:
+    assert tca("bb", "set", "dump.x", '{"a": [1, 2]}')[0] == 0
+    assert tca("bb", "constrain", "dump.y <= 2", "--id", "dy", "--soft", "3")[0] == 0
     out = tmp_path / "board.json"
-    r = run_tca("bb", "dump", "--out", str(out), central=a)
-    assert r.returncode == 0, r.stderr
+    assert tca("bb", "dump", "--out", str(out))[0] == 0
     doc = json.loads(out.read_text())
     fact = next(f for f in doc["facts"] if f["key"] == "dump.x")
     assert fact["value"] == {"a": [1, 2]} and fact["writer"].startswith("tca-cli-")
     con = next(c for c in doc["constraints"] if c["id"] == "dy")
     assert con["expr"] == "dump.y <= 2" and con["soft"] == 3 and con["owner"].startswith("tca-cli-")
-    (tmp_path / "other").mkdir()
-    other = CentralProc(tmp_path / "other").start()
-    try:
-        r = run_tca("bb", "load", str(out), "--json", central=other.address)
-        assert r.returncode == 0, r.stderr
-        assert json.loads(r.stdout)["ok"] is True
-        again = json.loads(run_tca("bb", "dump", central=other.address).stdout)
-        strip = lambda d: ({(f["key"], json.dumps(f["value"])) for f in d["facts"]},  # noqa: E731
-                           {(c["id"], c["expr"], c["soft"]) for c in d["constraints"]})
-        assert strip(again) == strip(doc)
-    finally:
-        other.stop()
+    # load it back over changed values: the board returns to the dump
+    assert tca("bb", "set", "dump.x", "7")[0] == 0
+    assert tca("bb", "retract", "dy")[0] == 0
+    code, text, err = tca("bb", "load", str(out), "--json")
+    assert code == 0 and json.loads(text)["ok"] is True, err
+    again = json.loads(tca("bb", "dump")[1])
+
+    def board(d: dict) -> tuple[set, set]:
+        return ({(f["key"], json.dumps(f["value"])) for f in d["facts"]},
+                {(c["id"], c["expr"], c["soft"]) for c in d["constraints"]})
+
+    assert board(again) == board(doc)
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    assert run_tca("bb", "load", str(bad), central=a).returncode == EXIT_USAGE
-    assert run_tca("bb", "load", str(tmp_path / "none.json"), central=a).returncode == EXIT_NOT_FOUND
+    assert tca("bb", "load", str(bad))[0] == EXIT_USAGE
+    assert tca("bb", "load", str(tmp_path / "none.json"))[0] == EXIT_NOT_FOUND
 
 
 def test_log_asks_central_for_its_db(live, tmp_path: Path) -> None:

@@ -121,12 +121,22 @@ def parse_time(text: str) -> float:
             f"(e.g. 2026-12-22T05:00:00), got {text!r}") from None
 
 
+def connect_wait(default: float = 1.0) -> float:
+    """How long a command waits for central to answer: $TCA_CONNECT_TIMEOUT seconds if it is a
+    number >= 0, else ``default`` (a command should fail soon when central is not there)."""
+    try:
+        v = float(os.environ.get("TCA_CONNECT_TIMEOUT", ""))
+    except ValueError:
+        return default
+    return v if 0 <= v < float("inf") else default
+
+
 def client(args: argparse.Namespace) -> Any:
     """A short-lived module for a command (:func:`cli_module_name`)."""
     from modules.sdk import Module
 
     return Module(cli_module_name(), connect=args.connect, timeout=args.timeout,
-                  tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=1.0)
+                  tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=connect_wait())
 
 
 # -- tca central ------------------------------------------------------------------------------
@@ -373,7 +383,7 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
         from modules.sdk import Module
 
         with Module(cli_module_name(), connect=args.connect, timeout=min(args.timeout, 3.0),
-                    tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=0.5) as m:
+                    tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=min(0.5, connect_wait())) as m:
             db = m._ctl("ping", {}).get("db")
         if db:
             return str(db), "central's database"
