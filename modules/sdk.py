@@ -570,9 +570,18 @@ class Module(TaskAPI):
         self.close()
 
     def run(self, handle_signals: bool = True) -> None:
-        """Serve until close() or SIGINT/SIGTERM."""
+        """Serve until close() or SIGINT/SIGTERM, then close; runs on (and blocks) the
+        calling thread. Connects first if needed (waiting for central, see :meth:`connect`);
+        with ``handle_signals``, Ctrl-C during that wait also just ends run()."""
         if self._session is None:
-            self.connect()
+            try:
+                self.connect()
+            except KeyboardInterrupt:
+                if not handle_signals:
+                    raise
+                log.warning("module %r: interrupted while waiting for central at %s", self.name, self.address)
+                self.close()
+                return
         if handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self._stop.set())

@@ -153,11 +153,22 @@ except KeyboardInterrupt:
 """
 
 
-def test_ctrl_c_while_waiting_for_central_ends_cleanly(tmp_path: Path, cleanup: list[Any]) -> None:
+_RUNNER = """
+import sys
+from modules import Module
+Module("runner", connect=sys.argv[1]).run()   # serve until Ctrl-C
+print("returned", flush=True)
+"""
+
+
+@pytest.mark.parametrize("script, code, says", [(_WAITER, 3, "interrupted"), (_RUNNER, 0, "returned")],
+                         ids=["connect", "run"])
+def test_ctrl_c_while_waiting_for_central_ends_cleanly(tmp_path: Path, cleanup: list[Any], script: str,
+                                                       code: int, says: str) -> None:
     address = f"tcp/127.0.0.1:{procs.free_port()}"
     err = tmp_path / "waiter.err"
     with open(err, "wb") as e:
-        p = subprocess.Popen([sys.executable, "-c", _WAITER, address], cwd=str(REPO), stdout=subprocess.PIPE,
+        p = subprocess.Popen([sys.executable, "-c", script, address], cwd=str(REPO), stdout=subprocess.PIPE,
                              stderr=e, env={**os.environ, "PYTHONPATH": str(REPO)}, start_new_session=True)
     cleanup.append(p)
     procs.wait_for(lambda: "waiting for central" in err.read_text(errors="replace"), 15,
@@ -169,8 +180,33 @@ def test_ctrl_c_while_waiting_for_central_ends_cleanly(tmp_path: Path, cleanup: 
     out, _ = p.communicate(timeout=10)
     assert time.monotonic() - t0 < 2.0
     text = err.read_text(errors="replace")
-    assert p.returncode == 3 and out.decode().strip() == "interrupted", (p.returncode, out, text)
+    assert p.returncode == code and out.decode().strip() == says, (p.returncode, out, text)
     assert "Traceback" not in text and "Exception ignored" not in text, text
+
+
+def test_a_rust_module_started_before_central_connects_once_central_comes_up(tmp_path: Path,
+                                                                               cleanup: list[Any]) -> None:
+    from tools import rust
+
+    try:
+        rust.build(release=True)  # cached after the first build (which takes minutes)
+    except rust.CargoMissing as e:
+        pytest.skip(str(e))
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    log = tmp_path / "battery.log"
+    bat = rust.rust_battery(address, log)
+    cleanup.append(bat)
+    procs.wait_for(lambda: "waiting for central at" in log.read_text(errors="replace"), 15,
+                   "the Rust battery to say it waits for central")
+    time.sleep(0.5)
+    assert bat.poll() is None, log.read_text(errors="replace")
+    cleanup.append(procs.start_central(port, tmp_path / "central.db", log=tmp_path / "central.log"))
+    procs.wait_for(lambda: procs.central_has(address, "battery.level"), 15, "the Rust battery to register")
+    text = log.read_text(errors="replace")
+    assert f'module "battery": waiting for central at {address}: Unable to connect' in text, text
+    assert "reached central" in text, text
+    _no_zenoh_path(text)
 
 
 # -- Module.ask ----------------------------------------------------------------------------------
