@@ -79,8 +79,8 @@ def test_bb_commands_end_to_end(central):
     tca("bb", "constrain", "x.a >= 3", "--soft", "1", central=central, check=0)
     doc = json.loads(tca("bb", "solve", "--json", central=central, check=0).stdout)
     assert doc["status"] == "optimal" and doc["values"]["x.a"] >= 2.99
-    r = tca("bb", "constrain", "x.a <= ", central=central, check=1)
-    assert "position" in r.stderr
+    r = tca("bb", "constrain", "x.a <= ", central=central, check=2)  # a bad expression is bad usage (#18)
+    assert "x.a <= \n" in r.stderr and "^" in r.stderr  # the expression, a caret under the position
     rows = json.loads(tca("bb", "sql", "SELECT key FROM facts ORDER BY key", "--json", central=central,
                           check=0).stdout)
     assert {"key": "rover.speed"} in rows
