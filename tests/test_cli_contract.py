@@ -241,12 +241,14 @@ def test_completion_script(shell: str, capsys: pytest.CaptureFixture[str]) -> No
     assert "_ARGCOMPLETE" in out and "tca" in out
 
 
-def test_completion_completes_subcommands() -> None:
+def test_completion_completes_subcommands(tmp_path: Path) -> None:
+    out = tmp_path / "completions"
     env = dict(os.environ, PYTHONPATH=str(REPO), _ARGCOMPLETE="1", COMP_LINE="tca bb ge", COMP_POINT="9",
-               _ARGCOMPLETE_IFS="\n")
+               _ARGCOMPLETE_IFS="\n", _ARGCOMPLETE_STDOUT_FILENAME=str(out))
     r = subprocess.run([sys.executable, "-m", "tools.cli"], capture_output=True, text=True, env=env,
-                       cwd=str(REPO), timeout=30, pass_fds=(), stdin=subprocess.DEVNULL)
+                       cwd=str(REPO), timeout=30, stdin=subprocess.DEVNULL)
     no_traceback(r)
+    assert r.returncode == 0 and out.read_text().split() == ["get"], (r.stderr, out.read_text())
 
 
 def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:

@@ -195,6 +195,10 @@ def run(args: argparse.Namespace) -> int:
     if op == "watch" and args.json:
         error(cmd, "a watch is a stream: use --jsonl (one JSON object per line); --json prints one document")
         return EXIT_USAGE
+    if op == "load":  # the file is checked before central is asked
+        code = _check_load_file(args)
+        if code:
+            return code
     m = None
     api: Any = None
     try:
@@ -414,15 +418,12 @@ def _read_dump(path: str) -> dict[str, Any]:
     return doc
 
 
-def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
-    """`bb load FILE`: the facts first (so that constraints on them find their values), then
-    the constraints under their ids (a constraint with that id already there is replaced)."""
-    from blackboard.errors import NotFound
-
+def _check_load_file(args: argparse.Namespace) -> int:
+    """Read `bb load`'s FILE into ``args.dump``; an exit code (0 when it is a dump)."""
     from .cli import EXIT_NOT_FOUND, EXIT_USAGE, error
 
     try:
-        doc = _read_dump(args.file)
+        args.dump = _read_dump(args.file)
     except FileNotFoundError:
         error("bb load", f"no file {args.file}")
         return EXIT_NOT_FOUND
@@ -432,6 +433,15 @@ def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None])
     except ValueError as e:
         error("bb load", f"{args.file}: {e}")
         return EXIT_USAGE
+    return 0
+
+
+def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
+    """`bb load FILE`: the facts first (so that constraints on them find their values), then
+    the constraints under their ids (a constraint with that id already there is replaced)."""
+    from blackboard.errors import NotFound
+
+    doc = args.dump
     for f in doc["facts"]:
         api.set(f["key"], f["value"], format=f.get("format"))
     ids = []
