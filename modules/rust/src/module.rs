@@ -18,7 +18,11 @@
 //! zenoh client session, declares the liveliness token `tca/alive/<name>/<instance>`
 //! and the queryable `tca/handle/<name>`, and registers the module's formats,
 //! resources and messages; [`Module::close`] withdraws all of it. Handlers added after
-//! `connect()` are registered with central at once.
+//! `connect()` are registered with central at once. `connect()` waits for central (start
+//! order does not matter), retrying with backoff until it answers, unless
+//! [`ModuleBuilder::retry_for`] or `$TCA_CONNECT_TIMEOUT` bounds the wait; a central that
+//! refuses the login fails at once. [`Module::every`] runs a callback at a fixed rate on a
+//! thread of its own (a [`Timer`]); `close()` cancels the module's timers.
 //!
 //! Handlers run on the module's worker threads (as many as its largest resource
 //! capacity), never on zenoh's threads, so a handler may itself send queries. A
