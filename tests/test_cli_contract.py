@@ -283,6 +283,21 @@ def test_strip_source() -> None:
     assert strip_source("[x: in use (os error 98) at /a/b/tcp.rs:61.]") == "[x: in use (os error 98)]"
 
 
+def test_malformed_endpoint_is_usage_everywhere(monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """--connect or $TCA_CENTRAL without a protocol: exit 2 with the hint, before any command runs
+    (also the long ones: nothing is started)."""
+    for cmd, p in ALL:
+        if "--connect" not in options(p):
+            continue
+        code = main([*cmd, *positionals(p, Path("/nonexistent")), "--connect", "localhost:7447"])
+        err = capsys.readouterr().err
+        assert code == EXIT_USAGE and "did you mean tcp/localhost:7447" in err, (cmd, code, err)
+    monkeypatch.setenv("TCA_CENTRAL", "127.0.0.1:7447")
+    assert main(["bb", "get", "a.b"]) == EXIT_USAGE
+    assert "$TCA_CENTRAL" in capsys.readouterr().err
+
+
 def test_bad_timeout_is_usage(capsys: pytest.CaptureFixture[str]) -> None:
     for bad in ("-1", "0", "nan", "soon"):
         assert main(["bb", "get", "a.b", "--timeout", bad]) == EXIT_USAGE, bad
@@ -398,6 +413,11 @@ def test_named_exit_codes(tca) -> None:
         (EXIT_USAGE, ("echo", "**", "--json"), "--jsonl"),
         (EXIT_USAGE, ("tree", "--follow", "--json"), "--jsonl"),
         (EXIT_USAGE, ("bb", "get", "rover.speed", "--as-of", "yesterday"), "ISO 8601"),
+        (EXIT_USAGE, ("bb", "sql", "SELEC key FROM facts"), "syntax error"),
+        (EXIT_USAGE, ("bb", "constrain", "a.b <= 1", "--soft", "-1"), "positive number"),
+        (EXIT_NOT_FOUND, ("goal", "no.such.goal"), "no.such.goal"),
+        (EXIT_NOT_FOUND, ("bb", "retract", "nosuch"), "nosuch"),
+        (EXIT_NOT_FOUND, ("kill", "nosuch"), "nosuch"),
     ]
     for want, argv, says in cases:
         code, out, err = tca(*argv)

@@ -25,7 +25,7 @@ from typing import Any, Callable, Sequence
 from modules.errors import NotConnected, TcaError
 
 from .exit_codes import (EPILOG, EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
-                         EXIT_UNREACHABLE, EXIT_USAGE, strip_source)
+                         EXIT_UNREACHABLE, EXIT_USAGE, UsageError, strip_source)
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE",
            "EXIT_NOT_FOUND", "EXIT_INTERNAL", "EXIT_INTERRUPTED", "cli_module_name", "is_helper_module",
@@ -78,13 +78,13 @@ def is_helper_module(name: str) -> bool:
 
 
 def positive_float(text: str) -> float:
-    """argparse type: a number > 0 (a timeout, an interval)."""
+    """argparse type: a finite number > 0 (a timeout, an interval, a weight)."""
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}") from None
     if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return v
 
 
@@ -131,24 +131,42 @@ def connect_wait(default: float = 1.0) -> float:
     return v if 0 <= v < float("inf") else default
 
 
+def endpoint_problem(endpoint: str, what: str) -> str | None:
+    """What is wrong with a zenoh endpoint (None if it looks right): ``<protocol>/<address>``."""
+    proto, slash, addr = endpoint.partition("/")
+    if not slash:
+        return f"bad {what} {endpoint!r}: a zenoh endpoint is <protocol>/<address> (did you mean tcp/{endpoint}?)"
+    if not proto or not addr or not re.match(r"^[a-z][a-z0-9+-]*$", proto):
+        return f"bad {what} {endpoint!r}: a zenoh endpoint is <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+    return None
+
+
+def _central_endpoint(args: argparse.Namespace) -> str | None:
+    """--connect, else $TCA_CENTRAL (None: the SDK's default); UsageError if malformed."""
+    if getattr(args, "connect", None):
+        endpoint, what = args.connect, "--connect"
+    elif os.environ.get("TCA_CENTRAL"):
+        endpoint, what = os.environ["TCA_CENTRAL"], "$TCA_CENTRAL"
+    else:
+        return None
+    problem = endpoint_problem(endpoint, what)
+    if problem:
+        raise UsageError(problem)
+    return endpoint
+
+
 def client(args: argparse.Namespace) -> Any:
     """A short-lived module for a command (:func:`cli_module_name`)."""
     from modules.sdk import Module
 
-    return Module(cli_module_name(), connect=args.connect, timeout=args.timeout,
+    return Module(cli_module_name(), connect=_central_endpoint(args), timeout=args.timeout,
                   tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=connect_wait())
 
 
 # -- tca central ------------------------------------------------------------------------------
 def _check_listen(listen: str) -> str | None:
     """What is wrong with a --listen endpoint (None if it looks right)."""
-    if "/" not in listen:
-        return (f"bad --listen {listen!r}: a zenoh endpoint is <protocol>/<address> "
-                f"(did you mean tcp/{listen}?)")
-    proto, _, addr = listen.partition("/")
-    if not proto or not addr:
-        return f"bad --listen {listen!r}: a zenoh endpoint is <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
-    return None
+    return endpoint_problem(listen, "--listen")
 
 
 def _check_db(db: str) -> str | None:
@@ -382,7 +400,7 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
     try:
         from modules.sdk import Module
 
-        with Module(cli_module_name(), connect=args.connect, timeout=min(args.timeout, 3.0),
+        with Module(cli_module_name(), connect=_central_endpoint(args), timeout=min(args.timeout, 3.0),
                     tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=min(0.5, connect_wait())) as m:
             db = m._ctl("ping", {}).get("db")
         if db:
@@ -580,9 +598,15 @@ def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Name
     """Run a command; every failure is one line on stderr and an exit code of the table."""
     from blackboard.errors import NotFound as BbNotFound
     from blackboard.errors import ParseError
+    from modules.errors import UnknownMessage
 
     try:
+        if hasattr(args, "connect"):  # every command that talks to central: a malformed endpoint is usage
+            _central_endpoint(args)
         return fn(args)
+    except UsageError as e:
+        error(name, e)
+        return EXIT_USAGE
     except NotConnected as e:
         error(name, e)
         return EXIT_UNREACHABLE
@@ -591,7 +615,7 @@ def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Name
 
         print(describe_parse_error(name, e), file=sys.stderr)
         return EXIT_USAGE
-    except BbNotFound as e:
+    except (BbNotFound, UnknownMessage) as e:
         error(name, e)
         return EXIT_NOT_FOUND
     except TcaError as e:

@@ -344,7 +344,7 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
                 print(f"  violated {v.get('id')}: {v.get('expr')} by {v.get('amount'):.6g} "
                       f"(weight {v.get('weight')})")
     elif op == "sql":
-        rows = _decode_json_columns(api.sql(args.sql))
+        rows = _decode_json_columns(_sql(api, args.sql))
         if j:
             print_json(rows)
         else:
@@ -372,6 +372,24 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
             pass
         w.cancel()
     return 0
+
+
+#: SQLite's words for a query that cannot run as written (bad usage, not a refusal)
+_BAD_SQL = ("syntax error", "no such table", "no such column", "incomplete input", "unrecognized token")
+
+
+def _sql(api: Any, sql: str) -> list[dict[str, Any]]:
+    """`bb sql`: a query SQLite cannot read is bad usage (exit 2)."""
+    from blackboard.errors import BlackboardError
+
+    from .exit_codes import UsageError
+
+    try:
+        return api.sql(sql)
+    except BlackboardError as e:
+        if any(w in str(e) for w in _BAD_SQL):
+            raise UsageError(f"{e} (tables: facts, history, constraints, constraint_history)") from None
+        raise
 
 
 #: the format of `tca bb dump` files
@@ -469,7 +487,7 @@ def _event_line(ev: dict[str, Any]) -> str:
 
 
 def add_parser(sub: Any, common: Callable[..., None]) -> None:
-    from .cli import parse_time
+    from .cli import parse_time, positive_float
     from .exit_codes import EPILOG
 
     p = sub.add_parser("bb", help="read and write the blackboard", description=__doc__, epilog=EPILOG,
@@ -504,7 +522,8 @@ def add_parser(sub: Any, common: Callable[..., None]) -> None:
     q = op("constrain", "add a constraint; refused if it conflicts with the hard ones", reads=False,
            json_help='print {"ok", "id", "expr", "soft"} as one JSON document')
     q.add_argument("expr", help="e.g. 'rover.speed <= 0.5', 'end(g1) + 5 <= start(g2)', 'hero.door in {open, closed}'")
-    q.add_argument("--soft", type=float, default=None, metavar="W", help="make it soft, with weight W")
+    q.add_argument("--soft", type=positive_float, default=None, metavar="W",
+                   help="make it soft, with weight W (a positive number)")
     q.add_argument("--id", default=None, metavar="NAME", help="the constraint's id (default c1, c2, ...)")
     q = op("retract", "remove a constraint", reads=False, json_help='print {"ok", "retracted"} as one JSON document')
     q.add_argument("id")
@@ -518,7 +537,7 @@ def add_parser(sub: Any, common: Callable[..., None]) -> None:
            json_help="refused: a watch is a stream, use --jsonl")
     q.add_argument("pattern")
     q.add_argument("--jsonl", action="store_true", help="one JSON object per change, one per line")
-    q.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    q.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     op("solve", "values for the free variables that minimise the weighted violation of soft constraints")
     q = op("sql", "run a read-only SQL query on the board's database")
     q.add_argument("sql", help='e.g. "SELECT key, value FROM facts"')

@@ -21,7 +21,7 @@ from modules.errors import DataError, FormatError, MessageError, NotConnected, T
 __all__ = ["add_parsers", "parse_data", "name_matches", "used_formats", "NO_TAP"]
 
 from .exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
-                         strip_source)
+                         UsageError, strip_source)
 
 NO_TAP = "central has no tap (ctl/tap unknown): it is older than `tca echo`/`tca record`; run a newer central"
 
@@ -158,7 +158,7 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
 
     try:
         return body()
-    except Usage as e:
+    except (Usage, UsageError) as e:
         return fail(EXIT_USAGE, "usage", str(e))
     except Failed as e:
         return fail(e.code, e.kind, str(e))

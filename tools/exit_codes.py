@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 
 __all__ = ["EXIT_OK", "EXIT_FAIL", "EXIT_USAGE", "EXIT_UNREACHABLE", "EXIT_NOT_FOUND", "EXIT_INTERNAL",
-           "EXIT_INTERRUPTED", "TABLE", "EPILOG", "strip_source"]
+           "EXIT_INTERRUPTED", "TABLE", "EPILOG", "strip_source", "UsageError"]
 
 EXIT_OK = 0           #: done
 EXIT_FAIL = 1         #: refused or failed: a blackboard rejection, an error reply, a node in the wrong state
@@ -30,6 +30,12 @@ TABLE: tuple[tuple[int, str], ...] = (
 )
 
 EPILOG = "Exit codes: " + ", ".join(f"{code} {what}" for code, what in TABLE) + "."
+
+class UsageError(Exception):
+    """Bad usage found after parsing (exit 2), e.g. a malformed $TCA_CENTRAL; the text says
+    what is wrong and what to do. Here, not in tools/cli.py: `python -m tools.cli` runs that
+    file as __main__, a second copy whose classes would not match."""
+
 
 # zenoh's errors end in the Rust source line that raised them:
 # "... at /root/.cargo/git/checkouts/zenoh-0a1b/4c5d/zenoh/src/net/runtime/orchestrator.rs:447."
