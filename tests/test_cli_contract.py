@@ -496,3 +496,46 @@ def test_busy_port_is_one_line(live, tmp_path: Path) -> None:
     r = run_tca("central", "--db", str(tmp_path / "b.db"), "--listen", live.address, timeout=30)
     no_traceback(r)
     assert r.returncode == EXIT_FAIL and "port is taken" in r.stderr and ".rs:" not in r.stderr, r.stderr
+
+
+def test_control_of_an_ended_node_is_refused(tca, live) -> None:
+    from modules.sdk import Module
+
+    robot = Module("contract-robot", connect=live.address)
+
+    @robot.handler("contract.blink", cls="command", format="double")
+    def blink(d: float, ctx: object) -> None:
+        return None
+
+    robot.connect()
+    try:
+        code, out, err = tca("goal", "contract.blink", "0.01", "--label", "b1", "--wait", "20")
+        assert code == EXIT_OK and "achieved" in out, err
+        for op in ("resume", "kill", "suspend"):
+            code, out, err = tca(op, "b1")
+            assert code == EXIT_FAIL and "already ended" in err and "achieved" in err, (op, code, err)
+        code, out, err = tca("kill", "b1", "--json")
+        assert code == EXIT_FAIL and json.loads(out)["error"] == "ended"
+    finally:
+        robot.close()
+
+
+def test_watch_streams_jsonl(tca, live) -> None:
+    import threading
+    import time
+
+    from modules.sdk import Module
+
+    def write() -> None:
+        with Module("contract-writer", connect=live.address).connect() as m:
+            for i in range(20):
+                m.bb.set("w.x", i)
+                time.sleep(0.1)
+
+    t = threading.Thread(target=write, daemon=True)
+    t.start()
+    code, out, err = tca("bb", "watch", "w.*", "--jsonl", "--duration", "2.5")
+    t.join(10)
+    assert code == EXIT_OK, err
+    events = [json.loads(line) for line in out.splitlines()]
+    assert events and all(e["fact"]["key"] == "w.x" for e in events)
