@@ -428,6 +428,9 @@ def cmd_log(args: argparse.Namespace) -> int:
     if problem:
         error("log", problem)
         return EXIT_USAGE
+    if check_database(args.db, "messages"):
+        error("log", f"no message log in {args.db} (no central has run on it; give --db the file central uses)")
+        return EXIT_NOT_FOUND
     decode = _LogDecoder(args.db)
     if args.follow:
         try:
