@@ -20,7 +20,7 @@ import pytest
 
 from tools import procs
 from tools.cli import build_parser, main
-from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
+from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
                               strip_source)
 
 REPO = procs.REPO
@@ -268,6 +268,12 @@ def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pyt
     monkeypatch.setenv("TCA_DEBUG", "1")
     assert cli.main(["completion", "bash"]) == EXIT_INTERNAL
     assert "Traceback" in capsys.readouterr().err
+
+    def interrupted(args: argparse.Namespace) -> int:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", lambda: _with_fn(parser(), "completion", interrupted))
+    assert cli.main(["completion", "bash"]) == EXIT_INTERRUPTED
 
 
 def _with_fn(parser: argparse.ArgumentParser, cmd: str, fn: object) -> argparse.ArgumentParser:
