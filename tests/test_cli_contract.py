@@ -20,8 +20,8 @@ import pytest
 
 from tools import procs
 from tools.cli import build_parser, main
-from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE,
-                              strip_source)
+from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
+                              EXIT_UNREACHABLE, EXIT_USAGE, strip_source)
 
 REPO = procs.REPO
 

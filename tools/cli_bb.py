@@ -542,7 +542,8 @@ def add_parser(sub: Any, common: Callable[..., None]) -> None:
     q = op("sql", "run a read-only SQL query on the board's database")
     q.add_argument("sql", help='e.g. "SELECT key, value FROM facts"')
     q = op("dump", "print the board as one JSON document (facts with value/format/writer, constraints with "
-                   "expr/soft/id/owner); `tca bb load` writes it back", json_help="accepted: the dump is always one JSON document")
+                   "expr/soft/id/owner); `tca bb load` writes it back",
+           json_help="accepted: the dump is always one JSON document")
     q.add_argument("--out", default=None, metavar="FILE", help="write it to FILE instead of stdout")
     q = op("load", "write a `tca bb dump` file back: its facts, then its constraints (same ids)", reads=False,
            json_help='print {"ok", "facts", "constraints"} as one JSON document')
