@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -131,7 +132,7 @@ def _follow(m: Module, root: int, x0: float, distance: float, progress: bool, la
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=round(distance, 2), unit="m", desc=label,
+        bar = tqdm(total=round(distance, 2), unit="m", desc=label, file=sys.stderr,
                    bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
     while th.is_alive():
         th.join(0.25)

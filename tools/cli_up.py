@@ -112,7 +112,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     if getattr(args, "tls_ca", None):  # for the pings of a tls/ central, and the modules
         os.environ["TCA_TLS_CA"] = args.tls_ca
     if args.detach:
-        return _detach(args, spec)
+        try:
+            return _detach(args, spec)
+        except OSError as e:
+            print(f"tca up: cannot write in the run directory {spec.run_dir}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_FAIL
     sup = Supervisor(spec, _printer(args.jsonl, args.quiet))
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, sup.request_stop)
@@ -123,6 +127,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     except CentralFailed as e:
         _say(str(e))
         return EXIT_UNREACHABLE if not sup.central_ready else EXIT_FAIL
+    except OSError as e:  # the run directory or a log file cannot be written
+        _say(f"cannot write in the run directory {spec.run_dir}: {e.strerror or e} "
+             f"(choose another with --run-dir, or run_dir in {args.file})")
+        return EXIT_FAIL
     if sup.fatal:
         _say(f"stopped the system: {sup.fatal}")
     elif not args.jsonl:
