@@ -86,12 +86,12 @@ class _Bar:
             from tqdm import tqdm
 
             self.bar = tqdm(total=None, desc=desc, file=sys.stderr, unit="s",
-                            bar_format="{desc}: t={n:.0f} s simulated [{elapsed} wall] {postfix}")
+                            bar_format="{desc}: t={n:.0f} s simulated [{elapsed} wall]{postfix}")
 
     def beat(self, r: dict[str, Any]) -> None:
         if self.bar is not None:
             self.bar.write(f"  t={r['t']:7.1f}  {r['beat']:<28} {r['what']}", file=sys.stderr)
-            self.bar.set_postfix_str(r["beat"], refresh=False)
+            self.bar.set_postfix_str(f"last beat {r['beat']}", refresh=False)
 
     def at(self, t: float) -> None:
         if self.bar is not None and t > self.bar.n:
