@@ -275,3 +275,22 @@ def test_detach_then_down(tmp_path: Path) -> None:
                 os.killpg(p, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 pass
+
+
+def test_module_after_a_failed_one_fails(tmp_path: Path, ups: list[Up]) -> None:
+    f = _system(tmp_path, '''
+[modules.flaky]
+command = ["python", "-c", "raise SystemExit(5)"]
+ready = "registered"        # never: it exits first
+required = false
+[modules.user]
+command = ["python", "mod.py", "user"]
+after = ["flaky"]
+ready = "registered"
+''')
+    u = Up(f)
+    ups.append(u)
+    assert u.wait(40) == 1
+    assert u.states("flaky")[-1] == "failed" and u.states("user") == ["failed"]
+    assert "user cannot start: flaky failed" in u.stderr
+    _all_gone(u)

@@ -53,7 +53,8 @@ Built-in variables: ``${run_dir}`` (absolute), ``${here}`` (the file's directory
 literal ``$``. An unknown ``${X}`` is an error.
 
 Order: modules start when every module in their ``after`` is ready (a cycle or an unknown
-name is an error); each writes stdout+stderr to ``<run_dir>/<module>.log`` (central to
+name is an error); a module whose ``after`` names one that failed for good (or exited)
+does not start and counts as failed; each writes stdout+stderr to ``<run_dir>/<module>.log`` (central to
 ``central.log``). A restarted module does not restart the modules that came after it.
 ``<run_dir>/up.json`` records the supervising process (pid, file, central, modules' pids)
 for `tca down`. Stopping: modules in reverse start order get SIGTERM (to their process
@@ -678,8 +679,16 @@ class Supervisor:
         for m in self.mods.values():
             if self._stop_requested:
                 return
-            if m.state == "waiting" and all(self.mods[a].state == "ready" for a in m.spec.after):
-                self._launch(m)
+            if m.state == "waiting":
+                gone = [a for a in m.spec.after if self.mods[a].state in ("failed", "exited")]
+                if gone:
+                    m.state = "failed"
+                    self._emit(m.spec.name, "failed", detail=f"not started: {', '.join(gone)} (in its after) "
+                                                             f"{self.mods[gone[0]].state}")
+                    if m.spec.required and self.fatal is None:
+                        self.fatal = f"module {m.spec.name} cannot start: {gone[0]} {self.mods[gone[0]].state}"
+                elif all(self.mods[a].state == "ready" for a in m.spec.after):
+                    self._launch(m)
             elif m.state in ("starting", "ready"):
                 self._check_running(m, now)
             elif m.state == "backoff" and now >= m.retry_at:
