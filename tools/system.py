@@ -54,11 +54,17 @@ literal ``$``. An unknown ``${X}`` is an error.
 
 Order: modules start when every module in their ``after`` is ready (a cycle or an unknown
 name is an error); a module whose ``after`` names one that failed for good (or exited)
-does not start and counts as failed; each writes stdout+stderr to ``<run_dir>/<module>.log`` (central to
-``central.log``). A restarted module does not restart the modules that came after it.
+does not start and counts as failed. A module that exits with 0 under restart "no" or
+"on-failure" has *exited* (not a failure). A restarted module does not restart the
+modules that came after it. Each module writes stdout+stderr to
+``<run_dir>/<module>.log`` (central to ``central.log``), appended run after run.
 ``<run_dir>/up.json`` records the supervising process (pid, file, central, modules' pids)
 for `tca down`. Stopping: modules in reverse start order get SIGTERM (to their process
-group), SIGKILL after their ``stop_timeout``; then central.
+group), SIGKILL after their ``stop_timeout``; then central. (A `tca up` killed with
+SIGKILL cannot stop anything: its processes are left running.)
+
+``python -m PKG`` imports PKG from the module's ``cwd`` first: for tca's own packages
+set ``cwd`` to the repository (the example files say ``cwd = ".."``).
 """
 from __future__ import annotations
 
