@@ -141,11 +141,14 @@ def contract_problems(argv: list[str], code: int, out: str, err: str) -> list[st
         problems.append("no message on stderr")
     if ".rs:" in err:
         problems.append("a zenoh source path in the message")
-    if "--json" in argv and out.strip():
+    if "--json" in argv:
         try:
-            json.loads(out)
+            doc = json.loads(out)
         except ValueError:
             problems.append("--json output is not one JSON document")
+        else:
+            if code != EXIT_OK and not (isinstance(doc, dict) and doc.get("ok") is False and "error" in doc):
+                problems.append('--json failure without {"ok": false, "error": ...}')
     return problems
 
 

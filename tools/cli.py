@@ -597,36 +597,57 @@ def command_name(args: argparse.Namespace) -> str:
     return cmd
 
 
-def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
-    """Run a command; every failure is one line on stderr and an exit code of the table."""
-    from blackboard.errors import NotFound as BbNotFound
-    from blackboard.errors import ParseError
-    from modules.errors import UnknownMessage
+class _Watched:
+    """A stream that remembers whether anything was written (stdout) or what was written
+    last (stderr), delegating everything else; installed for --json commands only."""
 
+    def __init__(self, stream: Any) -> None:
+        self._stream = stream
+        self.written = False
+        self.last = ""
+
+    def write(self, text: str) -> int:
+        if text.strip():
+            self.written = True
+            self.last = text.strip()
+        return self._stream.write(text)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
+#: the error kind of a --json failure document, by exit code
+_KIND_OF_CODE = {EXIT_FAIL: "failed", EXIT_USAGE: "usage", EXIT_UNREACHABLE: "not_connected",
+                 EXIT_NOT_FOUND: "not_found", EXIT_INTERNAL: "internal", EXIT_INTERRUPTED: "interrupted"}
+
+
+def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """Run a command; every failure is one message on stderr and an exit code of the table.
+    With --json, a failure that printed nothing on stdout also prints one document there:
+    {"ok": false, "error": KIND, "message", "exit"}."""
+    if getattr(args, "json", False) is not True:
+        return _guarded(name, fn, args)
+    out, err = _Watched(sys.stdout), _Watched(sys.stderr)
+    sys.stdout, sys.stderr = out, err  # type: ignore[assignment]
+    try:
+        code = _guarded(name, fn, args)
+    finally:
+        sys.stdout, sys.stderr = out._stream, err._stream
+    if code != EXIT_OK and not out.written:
+        prefix = f"tca {name}: "
+        message = err.last.splitlines()[0] if err.last else ""
+        print(json.dumps({"ok": False, "error": getattr(args, "error_kind", None) or _KIND_OF_CODE.get(code, "failed"),
+                          "message": message[len(prefix):] if message.startswith(prefix) else message,
+                          "exit": code}))
+    return code
+
+
+def _guarded(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Namespace) -> int:
+    """``fn(args)`` with every exception turned into one message and an exit code."""
     try:
         if hasattr(args, "connect"):  # every command that talks to central: a malformed endpoint is usage
             _central_endpoint(args)
         return fn(args)
-    except UsageError as e:
-        error(name, e)
-        return EXIT_USAGE
-    except NotConnected as e:
-        error(name, e)
-        return EXIT_UNREACHABLE
-    except ParseError as e:
-        from .cli_bb import describe_parse_error
-
-        print(describe_parse_error(name, e), file=sys.stderr)
-        return EXIT_USAGE
-    except (BbNotFound, UnknownMessage) as e:
-        error(name, e)
-        return EXIT_NOT_FOUND
-    except TcaError as e:
-        if getattr(e, "kind", "") == "not_found" or isinstance(e, KeyError):
-            error(name, e)
-            return EXIT_NOT_FOUND
-        error(name, e)
-        return EXIT_FAIL
     except BrokenPipeError:
         _quiet_stdout()
         return EXIT_OK
@@ -634,14 +655,41 @@ def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Name
         return EXIT_INTERRUPTED
     except SystemExit:
         raise
-    except Exception as e:  # a bug: one line, the traceback on demand
-        if os.environ.get("TCA_DEBUG"):
-            import traceback
+    except Exception as e:
+        code, kind, text = _failure(name, e)
+        print(text, file=sys.stderr)
+        args.error_kind = kind
+        return code
 
-            traceback.print_exc()
-        print(f"tca {name}: internal error: {type(e).__name__}: {strip_source(str(e))} (please report; run "
-              f"with TCA_DEBUG=1 for the traceback)", file=sys.stderr)
-        return EXIT_INTERNAL
+
+def _failure(name: str, e: Exception) -> tuple[int, str, str]:
+    """(exit code, error kind, the stderr text) of a command's exception."""
+    from blackboard.errors import NotFound as BbNotFound
+    from blackboard.errors import ParseError
+    from modules.errors import UnknownMessage
+
+    def line(text: object) -> str:
+        return f"tca {name}: {strip_source(str(text))}"
+
+    if isinstance(e, UsageError):
+        return EXIT_USAGE, "usage", line(e)
+    if isinstance(e, NotConnected):
+        return EXIT_UNREACHABLE, "not_connected", line(e)
+    if isinstance(e, ParseError):
+        from .cli_bb import describe_parse_error
+
+        return EXIT_USAGE, "parse_error", describe_parse_error(name, e)
+    if isinstance(e, (BbNotFound, UnknownMessage)) or (isinstance(e, TcaError) and (
+            getattr(e, "kind", "") == "not_found" or isinstance(e, KeyError))):
+        return EXIT_NOT_FOUND, str(getattr(e, "kind", "") or "not_found"), line(e)
+    if isinstance(e, TcaError):
+        return EXIT_FAIL, str(getattr(e, "kind", "") or type(e).__name__), line(e)
+    if os.environ.get("TCA_DEBUG"):  # a bug: one line, the traceback on demand
+        import traceback
+
+        traceback.print_exception(e)
+    return EXIT_INTERNAL, "internal", (f"tca {name}: internal error: {type(e).__name__}: {strip_source(str(e))} "
+                                       "(please report; run with TCA_DEBUG=1 for the traceback)")
 
 
 def _quiet_stdout() -> None:
