@@ -397,6 +397,9 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
         return args.db, "--db"
     if os.environ.get("TCA_DB"):
         return os.environ["TCA_DB"], "$TCA_DB"
+    sdk_log = logging.getLogger("tca.module")
+    level = sdk_log.level
+    sdk_log.setLevel(logging.ERROR)  # no "waiting for central" line: no central is a normal case here
     try:
         from modules.sdk import Module
 
@@ -407,6 +410,8 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
             return str(db), "central's database"
     except TcaError:
         pass
+    finally:
+        sdk_log.setLevel(level)
     return "tca.db", "central not reachable"
 
 
