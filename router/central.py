@@ -79,6 +79,7 @@ def lock_path(db: str) -> str:
 def _lock_db(db: str) -> int | None:
     """Take ``db``'s central lock; the descriptor to keep open (None for ":memory:").
     :class:`DbInUse` if the directory is missing or another central holds the lock."""
+    db = os.fspath(db)
     if db == ":memory:" or db.startswith("file:"):
         return None
     import fcntl
