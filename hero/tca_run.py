@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import heapq
 import json
-import math
 import os
 import shutil
 import subprocess
@@ -47,6 +46,7 @@ from tools import procs
 from tools.system import Supervisor, SystemSpec, load_system
 
 from .audit import beats_of, priority_violations
+from .plots import draw_paths
 from .modules.wire import decode_records
 
 __all__ = ["run_on_tca", "write_outputs", "trace_records", "draw_paths", "beats_of", "priority_violations", "GROUPS",
@@ -432,100 +432,3 @@ def _count(trees: list[dict[str, Any]]) -> int:
         n += 1
         stack.extend(t.get("children") or [])
     return n
-
-
-# -- the picture ------------------------------------------------------------------------------------
-_COLORS = {"cup": (230, 120, 0), "printer": (130, 40, 170), "park": (130, 40, 170), "recharge": (20, 140, 60),
-           "idle": (20, 140, 60), "charge": (20, 140, 60)}
-
-
-def draw_paths(sim: dict[str, Any], path: Path, scale: float = 60.0) -> None:
-    """A top-down picture of the run (PIL): walls, door, fixtures, cups, obstacles, paths."""
-    from PIL import Image, ImageDraw
-
-    from .world import LAB_BOUNDS, PLACES
-
-    x0, y0, x1, y1 = -0.6, -0.6, 11.0, 10.6
-    W, H = int((x1 - x0) * scale), int((y1 - y0) * scale) + 60
-    img = Image.new("RGB", (W, H), (250, 250, 250))
-    d = ImageDraw.Draw(img)
-
-    def px(x: float, y: float) -> tuple[float, float]:
-        return ((x - x0) * scale, (y1 - y) * scale)
-
-    def box(xa: float, ya: float, xb: float, yb: float, fill: Any, outline: Any = None) -> None:
-        (u0, v0), (u1, v1) = px(xa, yb), px(xb, ya)
-        d.rectangle([u0, v0, u1, v1], fill=fill, outline=outline)
-
-    box(LAB_BOUNDS[0], LAB_BOUNDS[1], LAB_BOUNDS[2], LAB_BOUNDS[3], (225, 225, 225))
-    box(8.15, 0.0, 10.15, 10.0, (232, 232, 232))
-    wall = (70, 70, 70)
-    for a in ((-0.15, -0.15, 10.3, 0.0), (-0.15, 6.0, 8.0, 6.15), (-0.15, 0.0, 0.0, 6.0), (8.0, 0.0, 8.15, 2.5),
-              (8.0, 3.5, 8.15, 10.0), (10.15, 0.0, 10.3, 10.0), (8.0, 10.0, 10.3, 10.15)):
-        box(*a, wall)
-    door_events = [e for e in sim["applied"] if e["kind"] == "door"]
-    closed = [e["t"] for e in door_events if not e["args"].get("open")]
-    opened = [e["t"] for e in door_events if e["args"].get("open")]
-    box(8.03, 2.5, 8.12, 3.5, (170, 60, 40) if closed else (150, 110, 70))
-    label = "door"
-    if closed:
-        label += f" closed t={closed[0]:.0f}s" + (f", open t={opened[0]:.0f}s" if opened else "")
-    d.text(px(8.25, 3.35), label, fill=(120, 40, 20))
-    kinds = {"bin": (30, 140, 50), "printer": (60, 60, 90), "tray": (90, 90, 110), "dock": (20, 20, 20),
-             "desk": (140, 100, 60)}
-    for o in sim["objects"]:
-        sx, sy = o["size"][0] / 2, o["size"][1] / 2
-        if o["kind"] in kinds:
-            box(o["x"] - sx, o["y"] - sy, o["x"] + sx, o["y"] + sy, kinds[o["kind"]])
-            d.text(px(o["x"] - sx, o["y"] - sy - 0.05), o["kind"], fill=(40, 40, 40))
-    for e in sim["applied"]:
-        a = e["args"]
-        if e["kind"] == "add_obstacle":
-            s = float(a.get("size", 0.4)) / 2
-            box(a["x"] - s, a["y"] - s, a["x"] + s, a["y"] + s, (60, 90, 190))
-            if e["t"] > 0:
-                d.text(px(a["x"] + s + 0.05, a["y"]), f"appears t={e['t']:.0f}s", fill=(40, 60, 150))
-        elif e["kind"] == "add_distractor":
-            box(a["x"] - 0.12, a["y"] - 0.12, a["x"] + 0.12, a["y"] + 0.12, None, (220, 30, 30))
-            d.text(px(a["x"] + 0.15, a["y"]), "not a cup", fill=(200, 30, 30))
-        elif e["kind"] == "add_cup":
-            u, v = px(a["x"], a["y"])
-            r = 0.08 * scale
-            d.ellipse([u - r, v - r, u + r, v + r], outline=(220, 30, 30), width=2)
-    for o in sim["objects"]:
-        if o["kind"] in ("cup", "paper"):
-            u, v = px(o["x"], o["y"])
-            r = 0.06 * scale
-            d.ellipse([u - r, v - r, u + r, v + r], fill=(220, 30, 30) if o["kind"] == "cup" else (255, 255, 255),
-                      outline=(0, 0, 0))
-    for r in sim["records"]:
-        data = r.get("data") or {}
-        if r.get("beat") == "printout_set_down" and data.get("x") is not None:
-            u, v = px(data["x"], data["y"])
-            d.rectangle([u - 7, v - 5, u + 7, v + 5], outline=_COLORS["printer"], width=2)
-            d.text((u + 9, v - 6), f"printout set down t={r['t']:.0f}s", fill=_COLORS["printer"])
-        elif r.get("beat") == "cups_spotted":
-            for c in data.get("cups", []):
-                d.text(px(c["x"] + 0.12, c["y"] + 0.12), f"cup {c['id']}", fill=(200, 30, 30))
-    pts = sim["path"]
-    for a, b in zip(pts[:-1], pts[1:]):
-        if math.dist(a[1:3], b[1:3]) > 0.5:
-            continue
-        kind = "".join(ch for ch in (b[3] or "") if ch.isalpha())
-        d.line([px(a[1], a[2]), px(b[1], b[2])], fill=_COLORS.get(kind, (90, 90, 90)), width=2)
-    for name in ("start",):
-        u, v = px(*PLACES[name])
-        d.rectangle([u - 4, v - 4, u + 4, v + 4], fill=(0, 0, 0))
-        d.text((u + 6, v - 6), name, fill=(0, 0, 0))
-    legend = [("cups", _COLORS["cup"]), ("printout", _COLORS["printer"]), ("charging", _COLORS["recharge"]),
-              ("obstacle", (60, 90, 190)), ("cup (start: ring, end: dot)", (220, 30, 30))]
-    u = 10
-    for text, col in legend:
-        d.rectangle([u, H - 40, u + 14, H - 26], fill=col)
-        d.text((u + 18, H - 40), text, fill=(0, 0, 0))
-        u += 40 + 7 * len(text)
-    d.text((10, H - 20), f"{sim['scenario']} seed {sim['seed']}: {sim['cups_delivered']}/{sim['cups_total']} cups, "
-           f"printout {'delivered' if sim['printout_delivered'] else 'not delivered'}, "
-           f"{sim['collisions']} collisions, battery min {sim['battery_min']:.0%}, "
-           f"{sim['sim_time_s']:.0f} s simulated", fill=(0, 0, 0))
-    img.save(path)
