@@ -83,6 +83,8 @@ DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
 _BACKOFF_START = 0.1   # seconds before the second try; doubles up to the cap
 _BACKOFF_CAP = 2.0
 _LOG_EVERY = 10.0      # seconds between "waiting for central" lines
+_LOG_FIRST = 2.0       # ... the first after this long: a short wait (a CLI command's 1 s bound,
+                       # central coming up a moment later) says nothing
 _REFUSALS = 3          # refusals in a row (something listens, zenoh fails) before giving up
 CONNECT_TIMEOUT_ENV = "TCA_CONNECT_TIMEOUT"
 _ZENOH_SOURCE = re.compile(r"\s+at /\S+?\.rs:\d+\.?(?=\s|$)")
@@ -102,7 +104,7 @@ class _Backoff:
         self.start = time.monotonic()
         self.deadline = deadline
         self.delay = _BACKOFF_START
-        self.next_log = 0.0
+        self.next_log = self.start + _LOG_FIRST
         self.logged = False
 
     def waited(self) -> float:

@@ -262,7 +262,7 @@ def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pyt
 
     monkeypatch.setattr(cli, "cmd_completion", boom)
     parser = cli.build_parser
-    monkeypatch.setattr(cli, "build_parser", lambda: _with_fn(parser(), "completion", boom))
+    monkeypatch.setattr(cli, "build_parser", lambda command=None: _with_fn(parser(command), "completion", boom))
     monkeypatch.delenv("TCA_DEBUG", raising=False)
     assert cli.main(["completion", "bash"]) == EXIT_INTERNAL
     err = capsys.readouterr().err
@@ -275,7 +275,7 @@ def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pyt
     def interrupted(args: argparse.Namespace) -> int:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(cli, "build_parser", lambda: _with_fn(parser(), "completion", interrupted))
+    monkeypatch.setattr(cli, "build_parser", lambda command=None: _with_fn(parser(command), "completion", interrupted))
     assert cli.main(["completion", "bash"]) == EXIT_INTERRUPTED
 
 

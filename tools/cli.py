@@ -502,7 +502,7 @@ class _Version(argparse.Action):
         parser.exit(EXIT_OK)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     from . import cli_bb, cli_bench, cli_tree, cli_view
 
     parser = argparse.ArgumentParser(
@@ -566,7 +566,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_bb.add_parser(sub, _common)
     cli_tree.add_parsers(sub, _common)
     cli_view.add_parsers(sub, _common)
-    cli_bench.add_parser(sub)
+    cli_bench.add_parser(sub, full=command in (None, "bench"))
     from . import cli_hero, cli_rover
 
     cli_rover.add_parsers(sub, _common)
@@ -574,6 +574,9 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_shell
 
     cli_shell.add_parsers(sub, _common)
+    from . import cli_up
+
+    cli_up.add_parsers(sub, _common)
 
     p = sub.add_parser("completion", help="print the shell completion script (eval it in your shell's rc file)",
                        description="Print the script that completes tca's commands and options in bash or "
@@ -710,8 +713,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .cli_tree import rewrite_argv
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    if "_ARGCOMPLETE" in os.environ:  # the shell asks for completions (tca completion bash)
+    completing = "_ARGCOMPLETE" in os.environ
+    first = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(None if completing else (first or ""))
+    if completing:  # the shell asks for completions (tca completion bash)
         import argcomplete
 
         argcomplete.autocomplete(parser)

@@ -36,7 +36,10 @@ def _out(r: dict[str, Any], as_json: bool, text: str) -> None:
     print(json.dumps(r) if as_json else text)
 
 
-def add_parser(sub: Any) -> None:
+def add_parser(sub: Any, full: bool = True) -> None:
+    """Register `tca bench` and its benches. ``full=False``: only route, bb and tree, for a
+    command line that is not `tca bench ...` (the other benches import numpy, zenoh and the
+    SDK when registered, ~150 ms of start-up that `tca bb get` need not pay)."""
     from .cli import positive_int
     from .exit_codes import EPILOG
 
@@ -67,21 +70,9 @@ def add_parser(sub: Any) -> None:
     q.add_argument("--rounds", type=positive_int, default=3, help="trees to run (the median is reported)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_tree)
-    from . import cli_rover
+    if not full:  # `tca <another command>`: the benches' own modules are not imported
+        return
+    from . import bench_attack, bench_formats, bench_lifecycle, bench_peers, bench_soak, cli_rover
 
-    cli_rover.add_bench(b)
-    from . import bench_soak
-
-    bench_soak.add_bench(b)
-    from . import bench_attack
-
-    bench_attack.add_bench(b)
-    from . import bench_lifecycle
-
-    bench_lifecycle.add_bench(b)
-    from . import bench_formats
-
-    bench_formats.add_bench(b)
-    from . import bench_peers
-
-    bench_peers.add_bench(b)
+    for m in (cli_rover, bench_soak, bench_attack, bench_lifecycle, bench_formats, bench_peers):
+        m.add_bench(b)

@@ -98,7 +98,7 @@ def cmd_answer(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
-    from .view.server import DEFAULT_PORT
+    DEFAULT_PORT = 8765  # tools.view.server.DEFAULT_PORT (not imported here: it costs start-up)
 
     p = sub.add_parser("view", help="serve a live web page of central: modules, task trees, blackboard, log",
                        description="Serve a local web page that shows central live: the modules with their "

@@ -521,6 +521,8 @@ impl Timer {
 const BACKOFF_START: Duration = Duration::from_millis(100);
 const BACKOFF_CAP: Duration = Duration::from_secs(2);
 const LOG_EVERY: Duration = Duration::from_secs(10);
+/// The first "waiting" line only after this long: a short wait says nothing.
+const LOG_FIRST: Duration = Duration::from_secs(2);
 /// Refusals in a row (something listens, zenoh's handshake fails) before giving up.
 const REFUSALS: u32 = 3;
 
@@ -536,7 +538,7 @@ struct Backoff {
 
 impl Backoff {
     fn new(start: Instant, deadline: Option<Instant>) -> Backoff {
-        Backoff { start, deadline, delay: BACKOFF_START, next_log: start, logged: false }
+        Backoff { start, deadline, delay: BACKOFF_START, next_log: start + LOG_FIRST, logged: false }
     }
 
     fn waited(&self) -> Duration {
