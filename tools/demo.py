@@ -128,6 +128,12 @@ def main() -> int:
         tca(address, "tree", "prune", "--keep", "1", "--dry-run")
         tca(address, "tree", "prune", "--keep", "1")
 
+        say("a whole system from one file: tca up starts central and its modules in order, restarts, tca down")
+        from tools.demo_up import up_down
+
+        up_down(out / "up")
+        print("the testbeds start the same way: rover/system.toml, hero/system.toml (try `tca up rover/system.toml`)")
+
         say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
         from rover.tca_run import demo as rover_demo
 
