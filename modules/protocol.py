@@ -34,6 +34,7 @@ __all__ = [
     "client_config",
     "MODULE_RUNTIME",
     "open_client",
+    "low_latency",
     "router_config",
     "key_msg",
     "key_by",
@@ -312,25 +313,33 @@ def client_config(connect: str | None = None, user: str | None = None,
     return conf
 
 
-#: zenoh's threads in a module's process (zenoh's ``$ZENOH_RUNTIME`` syntax), unless that
-#: variable is set: receiving, timers and accepting on one worker, transmitting on a
-#: thread of its own. zenoh's default pools hand each message between several threads,
-#: and on a VM that halts idle vCPUs every hand-off is a wake-up through the host:
-#: measured on 2 cores (tca bench peers), this layout took a routed query's p99 from
-#: ~1.1-1.4 ms to ~0.5 ms and its p50 down 10-25%. Transmitting stays apart so that a
-#: handler on zenoh's thread sending a large reply never waits on its own thread for the
-#: transmitter to drain the link's queue.
+#: The low-latency layout of zenoh's threads for a module's process (zenoh's
+#: ``$ZENOH_RUNTIME`` syntax), used when ``$TCA_LOW_LATENCY=1``: receiving, timers and
+#: accepting on one worker, transmitting on a thread of its own. zenoh's default pools
+#: hand each message between several threads, and on a VM that halts idle vCPUs every
+#: hand-off is a wake-up through the host: measured on 2 cores (tca bench peers), this
+#: layout took a routed query's p99 from ~1.1-1.4 ms to ~0.5 ms and its p50 down 10-25%.
+#: The price, and why it is not the default: every zenoh session of the process then
+#: receives on that one thread, so a callback that blocks on zenoh's thread (a raw
+#: subscriber waiting on something) stalls every other session of the process, where
+#: zenoh's default pools keep the others going (tests/test_tap.py, a stalled subscriber).
+#: Use it for processes whose callbacks never block.
 MODULE_RUNTIME = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
                   "app: (worker_threads: 1), tx: (worker_threads: 1))")
 _RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
+def low_latency() -> bool:
+    """True when ``$TCA_LOW_LATENCY`` asks for :data:`MODULE_RUNTIME` (1, true, yes, on)."""
+    return os.environ.get("TCA_LOW_LATENCY", "").strip().lower() in ("1", "true", "yes", "on")
+
+
 def open_client(conf: zenoh.Config) -> zenoh.Session:
-    """``zenoh.open(conf)`` with :data:`MODULE_RUNTIME`: zenoh reads ``$ZENOH_RUNTIME``
-    when its runtimes start, at the process's first session; the variable is set only for
-    that moment, so child processes and later sessions see the environment as it was.
-    A ``$ZENOH_RUNTIME`` set by the user decides instead."""
-    if os.environ.get(_RUNTIME_ENV, "").strip():
+    """``zenoh.open(conf)``; with ``$TCA_LOW_LATENCY=1`` (and no ``$ZENOH_RUNTIME`` of the
+    user's), on :data:`MODULE_RUNTIME`. zenoh reads ``$ZENOH_RUNTIME`` when its runtimes
+    start, at the process's first session; the variable is set only for that moment, so
+    child processes and later sessions see the environment as it was."""
+    if not low_latency() or os.environ.get(_RUNTIME_ENV, "").strip():
         return zenoh.open(conf)
     os.environ[_RUNTIME_ENV] = MODULE_RUNTIME
     try:

@@ -338,25 +338,34 @@ pub fn client_config_with(
     Ok(c)
 }
 
-/// zenoh's threads in a module's process (zenoh's `$ZENOH_RUNTIME` syntax), unless that
-/// variable is set: receiving, timers and accepting on one worker, transmitting on a
-/// thread of its own. zenoh's default pools hand each message between several threads,
-/// and on a VM that halts idle vCPUs every hand-off is a wake-up through the host
-/// (measured with `tca bench peers`: a routed query's p99 roughly halves). Transmitting
-/// stays apart so that a handler on zenoh's thread sending a large reply never waits on
-/// its own thread for the transmitter to drain the link's queue. The same layout as the
-/// Python SDK's `modules.protocol.MODULE_RUNTIME`.
+/// The low-latency layout of zenoh's threads for a module's process (zenoh's
+/// `$ZENOH_RUNTIME` syntax), used when `$TCA_LOW_LATENCY=1`: receiving, timers and
+/// accepting on one worker, transmitting on a thread of its own. zenoh's default pools
+/// hand each message between several threads, and on a VM that halts idle vCPUs every
+/// hand-off is a wake-up through the host (measured with `tca bench peers`: a routed
+/// query's p99 roughly halves). Not the default: every zenoh session of the process then
+/// receives on that one thread, so a callback that blocks on zenoh's thread stalls every
+/// other session of the process. The same layout as the Python SDK's
+/// `modules.protocol.MODULE_RUNTIME`.
 pub const MODULE_RUNTIME: &str = "(rx: (handover: app), net: (handover: app), acc: (handover: app), \
                                   app: (worker_threads: 1), tx: (worker_threads: 1))";
 
-/// `zenoh::open(config)` with [`MODULE_RUNTIME`]: zenoh reads `$ZENOH_RUNTIME` when its
-/// runtimes start, at the process's first session, so the variable is set only for that
-/// moment (a `$ZENOH_RUNTIME` set by the user decides instead). Setting the environment
-/// races with other threads reading it; it happens once, before the session's threads.
+/// True when `$TCA_LOW_LATENCY` asks for [`MODULE_RUNTIME`] (1, true, yes, on).
+pub fn low_latency() -> bool {
+    std::env::var("TCA_LOW_LATENCY")
+        .map(|v| matches!(v.trim().to_ascii_lowercase().as_str(), "1" | "true" | "yes" | "on"))
+        .unwrap_or(false)
+}
+
+/// `zenoh::open(config)`; with `$TCA_LOW_LATENCY=1` (and no `$ZENOH_RUNTIME` of the
+/// user's), on [`MODULE_RUNTIME`]. zenoh reads `$ZENOH_RUNTIME` when its runtimes start,
+/// at the process's first session, so the variable is set only for that moment. Setting
+/// the environment races with other threads reading it; it happens before the session's
+/// threads exist, when the process opens its first session.
 pub fn open_client(config: zenoh::Config) -> zenoh::Result<zenoh::Session> {
     use zenoh::Wait;
     const VAR: &str = "ZENOH_RUNTIME";
-    let ours = std::env::var_os(VAR).is_none_or(|v| v.is_empty());
+    let ours = low_latency() && std::env::var_os(VAR).is_none_or(|v| v.is_empty());
     if ours {
         std::env::set_var(VAR, MODULE_RUNTIME);
     }
