@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 from tools import procs
-from tools.system import read_state
+from tools.system import pid_alive, read_state
 
 __all__ = ["up_down"]
 
@@ -79,18 +79,8 @@ def up_down(out: Path) -> None:
     finally:
         _run("down", "--run-dir", str(run_dir))
     st = _state(run_dir)
-    alive = [n for n, m in st.get("modules", {}).items() if m.get("pid") and procs_alive(m["pid"])]
+    alive = [n for n, m in st.get("modules", {}).items() if m.get("pid") and pid_alive(m["pid"])]
     print(f"after tca down: {', '.join(alive) if alive else 'no module'} running", flush=True)
-
-
-def procs_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 if __name__ == "__main__":
