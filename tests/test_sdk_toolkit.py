@@ -203,6 +203,9 @@ def test_a_rust_module_started_before_central_connects_once_central_comes_up(tmp
     assert bat.poll() is None, log.read_text(errors="replace")
     cleanup.append(procs.start_central(port, tmp_path / "central.db", log=tmp_path / "central.log"))
     procs.wait_for(lambda: procs.central_has(address, "battery.level"), 15, "the Rust battery to register")
+    # central sees the registration a moment before the module writes its line
+    procs.wait_for(lambda: "reached central" in log.read_text(errors="replace"), 10,
+                   "the Rust battery to say it reached central")
     text = log.read_text(errors="replace")
     assert f'module "battery": waiting for central at {address}: Unable to connect' in text, text
     assert "reached central" in text, text
