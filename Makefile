@@ -14,10 +14,10 @@ $(STAMP): requirements.lock pyproject.toml tools/setup.sh
 
 # central's native session (Rust, router/native); without cargo central runs on zenoh-python
 $(NATIVE): $(STAMP) $(NATIVE_SRC)
-	$(PY) -m tools.native
+	$(PY) -m tca.tools.native
 
 demo: $(STAMP) $(NATIVE)
-	$(PY) -m tools.demo
+	$(PY) -m tca.tools.demo
 
 test: $(STAMP) $(NATIVE)
 	$(PY) -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from blackboard.errors import (
+from tca.blackboard.errors import (
     BlackboardError,
     ExpressionLimit,
     Inconsistent,
@@ -21,8 +21,8 @@ from blackboard.errors import (
 )
 
 if TYPE_CHECKING:  # pragma: no cover
-    from blackboard.board import Blackboard
-    from blackboard.facts import Fact
+    from tca.blackboard.board import Blackboard
+    from tca.blackboard.facts import Fact
 
 __all__ = ["Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError", "LimitExceeded",
            "ExpressionLimit", "InvalidArgument", "SolverFailed"]
@@ -30,11 +30,11 @@ __all__ = ["Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "Blac
 
 def __getattr__(name: str) -> Any:
     if name == "Blackboard":
-        from blackboard.board import Blackboard
+        from tca.blackboard.board import Blackboard
 
         return Blackboard
     if name == "Fact":
-        from blackboard.facts import Fact
+        from tca.blackboard.facts import Fact
 
         return Fact
     raise AttributeError(f"module 'blackboard' has no attribute {name!r}")

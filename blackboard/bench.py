@@ -1,6 +1,6 @@
 """Benchmarks of the blackboard: write throughput and the consistency checks.
 
-``python -m blackboard.bench [--quick]`` prints the figures as JSON.
+``python -m tca.blackboard.bench [--quick]`` prints the figures as JSON.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ def bench_writes(n: int = 50_000, keys: int = 1000) -> dict:
     writes per second of this process's CPU time: what an idle machine would reach)
     and ``api_write_us``.
     """
-    from blackboard.board import Blackboard
+    from tca.blackboard.board import Blackboard
 
     with tempfile.TemporaryDirectory(prefix="tca-bb-bench-") as tmp:
         with Blackboard(str(Path(tmp) / "bench.db")) as bb:
@@ -45,8 +45,8 @@ def run(quick: bool = False) -> dict:
     """All the blackboard figures: api_writes_per_s, linear_check_p50_ms,
     linear_naive_p50_ms (and the other keys of :func:`blackboard.linear.bench_linear`),
     temporal_check_p50_ms, temporal_full_p50_ms."""
-    from blackboard.linear import bench_linear
-    from blackboard.temporal import bench_temporal
+    from tca.blackboard.linear import bench_linear
+    from tca.blackboard.temporal import bench_temporal
 
     out: dict = {}
     out.update(bench_writes(n=10_000 if quick else 50_000))

@@ -44,8 +44,8 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
-from blackboard.conflict import Conflict
-from blackboard.errors import (
+from tca.blackboard.conflict import Conflict
+from tca.blackboard.errors import (
     BlackboardError,
     ExpressionLimit,
     Inconsistent,
@@ -54,7 +54,7 @@ from blackboard.errors import (
     ParseError,
     SolverFailed,
 )
-from blackboard.expr import (
+from tca.blackboard.expr import (
     ORIGIN,
     Difference,
     Linear,
@@ -65,8 +65,8 @@ from blackboard.expr import (
     parse_constraint,
     parse_filter,
 )
-from blackboard.facts import NUMBER, STRING, Fact, normalise
-from blackboard.limits import (
+from tca.blackboard.facts import NUMBER, STRING, Fact, normalise
+from tca.blackboard.limits import (
     MAX_CONSTRAINTS,
     MAX_CONSTRAINTS_PER_OWNER,
     MAX_EXPIRIES_PER_REQUEST,
@@ -85,8 +85,8 @@ from blackboard.limits import (
     over,
     short,
 )
-from blackboard.store import UPSERT_FACT, Store
-from blackboard.temporal import TemporalNetwork
+from tca.blackboard.store import UPSERT_FACT, Store
+from tca.blackboard.temporal import TemporalNetwork
 
 __all__ = ["Blackboard", "Watch", "compile_pattern"]
 
@@ -854,7 +854,7 @@ class Blackboard:
             if skipped:
                 result["skipped"] = skipped
             return result
-        from blackboard.soft import solve as soft_solve  # cvxpy is slow to import
+        from tca.blackboard.soft import solve as soft_solve  # cvxpy is slow to import
 
         member_cost = sum(v["weight"] * v["amount"] for v in violations)  # squared amount 1
 
@@ -1037,7 +1037,7 @@ class Blackboard:
 
     def _linear(self) -> Any:
         if self._lin is None:
-            from blackboard.linear import LinearSystem  # imports HiGHS; only when needed
+            from tca.blackboard.linear import LinearSystem  # imports HiGHS; only when needed
 
             self._lin = LinearSystem()
         return self._lin

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from modules.errors import TcaError
+from tca.errors import TcaError
 
 __all__ = ["BlackboardError", "ParseError", "Inconsistent", "NotFound", "LimitExceeded", "InvalidArgument",
            "ExpressionLimit", "SolverFailed"]

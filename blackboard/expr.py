@@ -60,8 +60,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator, Mapping, NamedTuple
 
-from blackboard.errors import ExpressionLimit, ParseError
-from blackboard.limits import (
+from tca.blackboard.errors import ExpressionLimit, ParseError
+from tca.blackboard.limits import (
     MAX_COEFFICIENT,
     MAX_CONSTRAINT_ROWS,
     MAX_CONSTRAINT_VARS,

@@ -23,7 +23,7 @@ import numbers
 from dataclasses import dataclass
 from typing import Any
 
-from blackboard.errors import BlackboardError, InvalidArgument
+from tca.blackboard.errors import BlackboardError, InvalidArgument
 
 __all__ = ["Fact", "NUMBER", "BOOLEAN", "STRING", "STRUCTURED", "value_type", "normalise", "encode", "decode"]
 

@@ -83,7 +83,7 @@ import math
 import numbers
 from typing import Any
 
-from blackboard.errors import InvalidArgument, LimitExceeded
+from tca.blackboard.errors import InvalidArgument, LimitExceeded
 
 __all__ = [
     "MAX_KEY_LENGTH", "MAX_NAME_LENGTH", "MAX_PATTERN_LENGTH", "MAX_PATTERN_CHUNKS",

@@ -63,10 +63,10 @@ from typing import Iterable, Iterator, Mapping, Sequence
 import highspy
 import numpy as np
 
-from blackboard.conflict import Conflict
-from blackboard.errors import SolverFailed
-from blackboard.expr import Linear
-from blackboard.limits import CONFLICT_WORK_BUDGET, LP_TIME_LIMIT, MAX_COMPONENT_TERMS, over
+from tca.blackboard.conflict import Conflict
+from tca.blackboard.errors import SolverFailed
+from tca.blackboard.expr import Linear
+from tca.blackboard.limits import CONFLICT_WORK_BUDGET, LP_TIME_LIMIT, MAX_COMPONENT_TERMS, over
 
 __all__ = ["TOL", "LinearSystem", "solve_lp_feasible", "bench_linear"]
 

@@ -30,9 +30,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from blackboard.expr import ORIGIN, Difference, Linear, difference_to_linear
-from blackboard.limits import QP_TIME_LIMIT
-from blackboard.linear import solve_lp_feasible
+from tca.blackboard.expr import ORIGIN, Difference, Linear, difference_to_linear
+from tca.blackboard.limits import QP_TIME_LIMIT
+from tca.blackboard.linear import solve_lp_feasible
 
 __all__ = ["SoftSolution", "solve", "REGULARISATION", "VIOLATION_EPS"]
 

@@ -39,10 +39,10 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
 
-from blackboard import sqlworker
-from blackboard.errors import BlackboardError, InvalidArgument, LimitExceeded, NotFound
-from blackboard.facts import Fact, decode
-from blackboard.limits import (
+from tca.blackboard import sqlworker
+from tca.blackboard.errors import BlackboardError, InvalidArgument, LimitExceeded, NotFound
+from tca.blackboard.facts import Fact, decode
+from tca.blackboard.limits import (
     MAX_HISTORY_VERSIONS,
     READ_TIME_LIMIT,
     SQL_MAX_ANSWER_BYTES,
@@ -51,7 +51,7 @@ from blackboard.limits import (
     SQL_TIME_LIMIT,
     short,
 )
-from blackboard.sqlworker import Refused, read_only_authorizer
+from tca.blackboard.sqlworker import Refused, read_only_authorizer
 
 __all__ = ["Store", "migration", "migrate", "MIGRATIONS", "COMPONENT", "read_only_authorizer"]
 

@@ -29,12 +29,12 @@ import time
 from dataclasses import dataclass
 from typing import Mapping, Sequence
 
-from blackboard.conflict import Conflict
+from tca.blackboard.conflict import Conflict
 
 __all__ = ["TemporalNetwork", "bench_temporal", "ORIGIN"]
 
 try:  # the one name shared with the expression module; "@0" is its documented value
-    from blackboard.expr import ORIGIN
+    from tca.blackboard.expr import ORIGIN
 except ImportError:  # pragma: no cover - only while expr.py is being written
     ORIGIN = "@0"
 
@@ -356,7 +356,7 @@ class TemporalNetwork:
 # -- benchmark ---------------------------------------------------------------------
 def _random_network(n: int, rng: random.Random) -> tuple[TemporalNetwork, list[str], dict[str, float]]:
     """A plan-like consistent network: n/2 activities with durations, precedences, deadlines."""
-    from blackboard.expr import Difference
+    from tca.blackboard.expr import Difference
 
     net = TemporalNetwork()
     acts = max(1, n // 2)
@@ -409,7 +409,7 @@ def bench_temporal(n: int = 1000, trials: int = 200, seed: int = 0, full_trials:
     Returns ``{"temporal_check_p50_ms", "temporal_full_p50_ms", ...}``; also the share of
     trials that were rejected and the network size.
     """
-    from blackboard.expr import Difference
+    from tca.blackboard.expr import Difference
 
     rng = random.Random(seed)
     net, tps, times = _random_network(n, rng)

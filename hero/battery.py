@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from modules.errors import DataError
+from tca.errors import DataError
 
 __all__ = ["Battery"]
 

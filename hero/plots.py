@@ -120,7 +120,7 @@ def _legend(ax: Any) -> Any:
 
 def draw_paths(sim: dict[str, Any], path: Path, scale: float = 60.0) -> None:
     """Write the top-down picture of a run to ``path``; ``scale``: pixels per metre (about)."""
-    from rover.plots import _pyplot, place_labels, scale_bar
+    from tca.rover.plots import _pyplot, place_labels, scale_bar
 
     from .world import PLACES
 

@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 
 import pybullet as p
 
-from modules.errors import TcaError
+from tca.errors import TcaError
 
 from .world import GROUP_HELD, GROUP_SOLID, World
 

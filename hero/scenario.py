@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from modules.errors import DataError
+from tca.errors import DataError
 
 from .battery import Battery
 from .printer import Printer

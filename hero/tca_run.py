@@ -40,10 +40,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from modules.errors import Timeout
-from modules.sdk import Module
-from tools import procs
-from tools.system import Supervisor, SystemSpec, load_system
+from tca.errors import Timeout
+from tca.sdk import Module
+from tca.tools import procs
+from tca.tools.system import Supervisor, SystemSpec, load_system
 
 from .audit import beats_of, priority_violations
 from .plots import draw_paths
@@ -142,7 +142,7 @@ def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/he
             _patient(lambda: m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0))
             view_png = None
             if snapshot:  # what a person watching in `tca view` saw at the end
-                from tools.view.report import snapshot_view
+                from tca.tools.view.report import snapshot_view
 
                 view_png = snapshot_view(address, out / "view.png",
                                          db=str(logs / "central.db") if connect is None else None)

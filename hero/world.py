@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 import pybullet as p
 
-from modules.errors import DataError
+from tca.errors import DataError
 
 __all__ = [
     "World",

@@ -1,8 +1,8 @@
 """tca modules: the format language, the wire protocol and the Python module SDK.
 
-    from modules import Module            # the SDK (imports zenoh on first use)
-    from modules import Rate, Timer       # loops at a rate; Module.every(...) gives a Timer
-    from modules.formats import compile_format
+    from tca import Module            # the SDK (imports zenoh on first use)
+    from tca import Rate, Timer       # loops at a rate; Module.every(...) gives a Timer
+    from tca.formats import compile_format
 """
 from __future__ import annotations
 

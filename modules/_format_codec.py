@@ -24,8 +24,8 @@ from collections.abc import Mapping
 from math import prod
 from typing import Any, Sequence
 
-from modules.errors import DataError
-from modules.format_limits import EMPTY_LISTS_FREE
+from tca.errors import DataError
+from tca.format_limits import EMPTY_LISTS_FREE
 
 __all__ = [
     "Codec",

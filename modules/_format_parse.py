@@ -30,8 +30,8 @@ import re
 from dataclasses import dataclass
 from typing import Union
 
-from modules.errors import FormatError
-from modules.format_limits import (
+from tca.errors import FormatError
+from tca.format_limits import (
     MAX_ARRAY_ELEMENTS,
     MAX_DIMENSIONS,
     MAX_FIELDS,

@@ -12,7 +12,7 @@ its file, show in `tca bb query "tca.ask.*"`, and need nothing new at central.
   ``state`` to ``"answered"`` (with ``answer`` and ``by`` copied in).
 - A question whose asker gave up (its timeout passed) is set to ``"expired"``.
 
-    from modules import Module
+    from tca import Module
 
     with Module("planner") as m:
         door = m.ask("Is the lab door open?", choices=["open", "closed"], timeout=300)
@@ -74,7 +74,7 @@ def _answer_text(fact: dict[str, Any]) -> str | None:
 
 
 def _get_answer(module: Any, qid: str) -> str | None:
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     try:
         return _answer_text(module.bb.get(ANSWER_PREFIX + qid))
@@ -117,7 +117,7 @@ def wait_answer(module: Any, qid: str, timeout: float | None = None) -> str:
 
 
 def _expire(module: Any, qid: str) -> None:
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     try:
         f = module.bb.get(ASK_PREFIX + qid)
@@ -167,7 +167,7 @@ def answer(module: Any, qid: str, text: str, by: str | None = None) -> dict[str,
 
     Raises ``blackboard.NotFound`` for an unknown id and ``modules.errors.Refused`` when the
     question is no longer open or ``text`` is not one of its choices."""
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     _check_id(qid)
     text = str(text)

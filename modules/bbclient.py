@@ -26,7 +26,7 @@ _NONE = zenoh.ConsolidationMode.NONE
 
 def raise_bb_error(err: dict[str, Any]) -> TcaError:
     """The exception for a blackboard error reply."""
-    from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+    from tca.blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
 
     kind, text = err.get("kind", "error"), err.get("message", "")
     if kind == "inconsistent":

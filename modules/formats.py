@@ -50,8 +50,8 @@ import threading
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from modules import _format_codec as fc
-from modules._format_parse import (
+from tca import _format_codec as fc
+from tca._format_parse import (
     INTEGER_PRIMITIVES,
     PRIMITIVES,
     Enum,
@@ -66,8 +66,8 @@ from modules._format_parse import (
     is_identifier,
     parse,
 )
-from modules.errors import DataError, FormatError
-from modules.format_limits import (
+from tca.errors import DataError, FormatError
+from tca.format_limits import (
     EMPTY_LISTS_FREE,
     MAX_ARRAY_ELEMENTS,
     MAX_DIMENSIONS,

@@ -1,6 +1,6 @@
 """The Python module SDK: a tca module connects to central and sends and handles messages.
 
-    from modules import Module
+    from tca import Module
 
     with Module("ranger") as m:               # connects on enter, closes on exit
         @m.handler("range", format="{x: double, y: double}", reply_format="double")

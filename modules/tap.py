@@ -1,7 +1,7 @@
 """Watching routed messages: central's tap (PROTOCOL.md §16).
 
-    from modules.sdk import Module
-    from modules.tap import Tap
+    from tca.sdk import Module
+    from tca.tap import Tap
 
     with Module("watcher").connect() as m, Tap(m, "hero.**") as tap:
         for rec in tap:                      # TapRecord, as central routes them

@@ -1,6 +1,6 @@
 """Timers and rates for modules, as a ROS 2 user expects them.
 
-    from modules import Module, Rate
+    from tca import Module, Rate
 
     with Module("heartbeat") as m:
         t = m.every(0.5, lambda: m.broadcast("beat"))   # 2 Hz on a thread of the module

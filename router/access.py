@@ -55,10 +55,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from blackboard.board import compile_pattern
-from blackboard.errors import ParseError
-from modules.errors import Denied, TcaError
-from modules.protocol import register_proof
+from tca.blackboard.board import compile_pattern
+from tca.blackboard.errors import ParseError
+from tca.errors import Denied, TcaError
+from tca.protocol import register_proof
 
 __all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "Nonces", "NONCE_TTL", "register_proof", "OPEN"]
 

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Iterable
 
-from blackboard.expr import constraint_keys, is_timepoint
-from modules.errors import Denied
+from tca.blackboard.expr import constraint_keys, is_timepoint
+from tca.errors import Denied
 
 if TYPE_CHECKING:
     from .access import ModuleAccess

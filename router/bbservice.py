@@ -18,10 +18,10 @@ import threading
 import time
 from typing import TYPE_CHECKING, Any, Callable
 
-from blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
-from blackboard.expr import constraint_keys, is_timepoint
-from modules.errors import Denied, TcaError
-from modules.protocol import error_payload, key_change, module_of_key
+from tca.blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
+from tca.blackboard.expr import constraint_keys, is_timepoint
+from tca.errors import Denied, TcaError
+from tca.protocol import error_payload, key_change, module_of_key
 
 if TYPE_CHECKING:
     from .central import Central

@@ -42,13 +42,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from blackboard.board import compile_pattern
-from blackboard.errors import BlackboardError
-from modules.errors import DataError, Denied, Refused, TcaError
-from modules.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
+from tca.blackboard.board import compile_pattern
+from tca.blackboard.errors import BlackboardError
+from tca.errors import DataError, Denied, Refused, TcaError
+from tca.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, module_of_key, pack_fixed, parse_error_payload,
                               router_config, unpack_header)
-from modules.tap import key_tap, pack_record
+from tca.tap import key_tap, pack_record
 
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
 from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, DEFAULT_MAX_QUEUE,
@@ -1045,7 +1045,7 @@ class Central:
     def _ctl_describe(self, req: dict[str, Any], who: str | None) -> dict[str, Any]:
         mdef = self.registry.messages.get(req["name"])
         if mdef is None:
-            from modules.errors import UnknownMessage
+            from tca.errors import UnknownMessage
             raise UnknownMessage(f"unknown message {req['name']!r}: no module defined it", msg=req["name"])
         handlers = list(self.registry.handlers.get(mdef.name, []))
         on = {h: r.name for h in handlers if (r := self.registry.resource_of(h, mdef.name)) is not None}

@@ -11,9 +11,9 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from modules.errors import FormatError, Refused
-from modules.formats import Format, FormatRegistry
-from modules.protocol import CLASSES, key_handle
+from tca.errors import FormatError, Refused
+from tca.formats import Format, FormatRegistry
+from tca.protocol import CLASSES, key_handle
 
 from .transport import SlotCell
 

@@ -80,11 +80,11 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
-from blackboard import Inconsistent
-from blackboard.errors import BlackboardError
-from blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
-from modules.errors import Denied, Refused, TcaError
-from modules.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
+from tca.blackboard import Inconsistent
+from tca.blackboard.errors import BlackboardError
+from tca.blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
+from tca.errors import Denied, Refused, TcaError
+from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
                               pack_fixed)
 
 from .nodes import FINAL, INTERVALS, Node, tp

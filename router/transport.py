@@ -51,14 +51,14 @@ class NativeMissing(RuntimeError):
 
 def _load_native() -> Any:
     try:
-        from router import _native  # type: ignore[attr-defined]
+        from tca.router import _native  # type: ignore[attr-defined]
     except ImportError:
         return None
     return _native
 
 
 def native_available() -> bool:
-    """Whether the native extension is built (``python -m tools.native`` builds it)."""
+    """Whether the native extension is built (``python -m tca.tools.native`` builds it)."""
     return _load_native() is not None
 
 
@@ -270,7 +270,7 @@ def _close_native() -> None:
             s.close()
         except Exception:
             pass
-    native = _load_native() if "router._native" in sys.modules else None
+    native = _load_native() if "tca.router._native" in sys.modules else None
     if native is not None:
         native.python_exiting()
 
@@ -284,7 +284,7 @@ def open_router(pairs: ConfigPairs, native: bool | None = None) -> _PySession | 
     mod = _load_native() if native is not False else None
     if native is True and mod is None:
         raise NativeMissing("central's native session (router/_native) is not built: run "
-                            "`python -m tools.native` (needs cargo), or set TCA_NATIVE=0")
+                            "`python -m tca.tools.native` (needs cargo), or set TCA_NATIVE=0")
     if mod is not None:
         return _NativeSession(mod, pairs)
     return _PySession(pairs)

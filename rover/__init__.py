@@ -7,7 +7,7 @@ Perception side (no heavy imports here; import the submodules):
 * :mod:`rover.laser`     -- a Perceptron-like range scanner ray cast with open3d;
 * :mod:`rover.elevation` -- a world-fixed elevation map with per-cell Kalman fusion,
   Mahalanobis gating and traversability layers;
-* :mod:`rover.bench`     -- timing and accuracy figures (``python -m rover.bench``).
+* :mod:`rover.bench`     -- timing and accuracy figures (``python -m tca.rover.bench``).
 
 Locomotion side: :mod:`rover.walker`, :mod:`rover.kinematics`, :mod:`rover.footfall`,
 :mod:`rover.clearance`, :mod:`rover.stability`, :mod:`rover.gait` (a package: the step
@@ -15,5 +15,5 @@ cycle's stages and the :class:`~rover.gait.Gait` state machine), :mod:`rover.run
 :mod:`rover.sweep` (many seeds per terrain, one process per walk: ``tca rover sweep``).
 
 Through central: :mod:`rover.modules` (a package: the sim, mapper and planner modules,
-``python -m rover.modules NAME``) and :mod:`rover.tca_run` (``tca rover run``).
+``python -m tca.rover.modules NAME``) and :mod:`rover.tca_run` (``tca rover run``).
 """

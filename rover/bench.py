@@ -1,7 +1,7 @@
 """Rover perception benchmark: ray casting, map fusion, map accuracy and calibration
 (and footfall timing).
 
-``python -m rover.bench [--quick]`` prints the figures as JSON.
+``python -m tca.rover.bench [--quick]`` prints the figures as JSON.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rover.elevation import ElevationMap
-from rover.laser import LaserScanner, ScannerConfig, sensor_pose
-from rover.terrain import make_terrain
+from tca.rover.elevation import ElevationMap
+from tca.rover.laser import LaserScanner, ScannerConfig, sensor_pose
+from tca.rover.terrain import make_terrain
 
 BODY_HEIGHT = 0.6  # body above ground, metres
 
@@ -194,7 +194,7 @@ def run(quick: bool = False, seed: int = 0) -> dict[str, Any]:
 
     # --- footfall timing, from the locomotion side when present
     try:
-        footfall = importlib.import_module("rover.footfall")
+        footfall = importlib.import_module("tca.rover.footfall")
     except ImportError:
         footfall = None
     if footfall is not None and hasattr(footfall, "bench_footfall"):

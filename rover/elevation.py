@@ -63,7 +63,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter, minimum_filter, uniform_filter
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.terrain import Terrain
+    from tca.rover.terrain import Terrain
 
 #: Default range-noise model, matching :class:`rover.laser.ScannerConfig`.
 NOISE_SIGMA0 = 0.005
@@ -747,7 +747,7 @@ class ElevationMap:
         a scale bar; ``footfalls``: (x, y[, ...]) points drawn as red dots; ``path_xy``: the
         body path as a white line; ``scale``: at least this many pixels per cell.
         """
-        from rover.plots import elevation_png
+        from tca.rover.plots import elevation_png
 
         elevation_png(path, self.height, self.origin, self.resolution, footfalls=footfalls, path_xy=path_xy,
                       scale=scale, hmin=hmin, hmax=hmax, title=title)

@@ -25,10 +25,10 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 from scipy.ndimage import distance_transform_edt, maximum_filter, minimum_filter
 
-from rover.kinematics import BodyPose, LegGeometry
+from tca.rover.kinematics import BodyPose, LegGeometry
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
+    from tca.rover.elevation import ElevationMap
 
 __all__ = [
     "FootfallParams",
@@ -307,10 +307,10 @@ def bench_footfall(repeats: int = 60, seed: int = 0) -> float:
     would see it); layers are computed once (the map does that once per scan), then
     :func:`select_footfall` is timed for every leg in turn at a body pose on the rocks.
     """
-    from rover.elevation import ElevationMap
-    from rover.kinematics import WALKER_LEGS, neutral_foot_body
-    from rover.laser import LaserScanner, sensor_pose
-    from rover.terrain import make_terrain
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.kinematics import WALKER_LEGS, neutral_foot_body
+    from tca.rover.laser import LaserScanner, sensor_pose
+    from tca.rover.terrain import make_terrain
 
     terrain = make_terrain("rocky", seed=seed, length=10.0)
     scanner = LaserScanner(terrain, seed=seed)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 
-from rover.terrain import Terrain
+from tca.rover.terrain import Terrain
 
 
 @dataclass

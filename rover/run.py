@@ -10,7 +10,7 @@ along +x with the deliberate gait (:mod:`rover.gait`) and writes into ``out``:
 * ``report.md`` -- a short human report with those figures and the picture.
 
 ``testbed="single-leg"`` runs the seed's single-leg rig (:mod:`rover.single_leg`) instead.
-Also a command line: ``python -m rover.run rocky --seed 1 --distance 5``.
+Also a command line: ``python -m tca.rover.run rocky --seed 1 --distance 5``.
 """
 
 from __future__ import annotations
@@ -24,11 +24,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rover.elevation import ElevationMap
-from rover.gait import Gait, GaitParams, Perception, StepReport
-from rover.laser import LaserScanner
-from rover.terrain import KINDS, Terrain, make_terrain
-from rover.walker import Walker
+from tca.rover.elevation import ElevationMap
+from tca.rover.gait import Gait, GaitParams, Perception, StepReport
+from tca.rover.laser import LaserScanner
+from tca.rover.terrain import KINDS, Terrain, make_terrain
+from tca.rover.walker import Walker
 
 __all__ = ["WalkResult", "map_extent", "walk", "terrain_for", "run", "write_outputs", "main", "metre_bar", "bar_to"]
 
@@ -216,7 +216,7 @@ def run(
         raise ValueError(f"unknown terrain {terrain!r}; expected one of {KINDS}")
     out = Path(out)
     if testbed == "single-leg":
-        from rover.single_leg import run_rig
+        from tca.rover.single_leg import run_rig
 
         metrics, emap, footfalls, path_xy = run_rig(terrain, seed=seed, distance=distance, progress=progress)
         write_outputs(out, metrics, emap, footfalls, path_xy, "Single-leg rig run")
@@ -232,7 +232,7 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: ``python -m rover.run KIND [--seed N] [--distance M] [--testbed T] [--out DIR]``."""
+    """Command line: ``python -m tca.rover.run KIND [--seed N] [--distance M] [--testbed T] [--out DIR]``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("terrain", nargs="?", default="flat", choices=KINDS)
     ap.add_argument("--seed", type=int, default=0)

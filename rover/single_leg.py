@@ -28,14 +28,14 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 import pybullet as p
 
-from rover.gait import (GaitParams, Hazard, Perception, advance_limit, avoid_points, choose_footfall, execute_swing,
+from tca.rover.gait import (GaitParams, Hazard, Perception, advance_limit, avoid_points, choose_footfall, execute_swing,
                          lift_leg, nominal_foothold, plan_leg_swing)
-from rover.kinematics import BodyPose, LegGeometry, leg_fk, leg_ik
-from rover.walker import Contact, FollowResult, load_terrain_mesh
+from tca.rover.kinematics import BodyPose, LegGeometry, leg_fk, leg_ik
+from tca.rover.walker import Contact, FollowResult, load_terrain_mesh
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
-    from rover.terrain import Terrain
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.terrain import Terrain
 
 __all__ = ["RigConfig", "RIG_LEG", "SingleLegRig", "RigCycle", "rig_cycle", "run_rig"]
 
@@ -320,9 +320,9 @@ def rig_cycle(rig: SingleLegRig, perception: Perception, hazards: list[Hazard],
 def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progress: bool = False,
             start_x: float = 1.0) -> tuple[dict[str, Any], "ElevationMap", list[tuple[float, float]], list[tuple[float, float]]]:
     """Drive the rig ``distance`` metres along its rail; returns (metrics, map, footfalls, path)."""
-    from rover.elevation import ElevationMap
-    from rover.laser import LaserScanner
-    from rover.run import map_extent, terrain_for
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.laser import LaserScanner
+    from tca.rover.run import map_extent, terrain_for
 
     t_start = time.perf_counter()
     ter = terrain_for(terrain, seed, distance, start_x)
@@ -343,7 +343,7 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
         ended = "distance reached"
         bar = None
         if progress:
-            from rover.run import metre_bar
+            from tca.rover.run import metre_bar
 
             bar = metre_bar(distance, f"single-leg {terrain}")
         idle = 0
@@ -359,7 +359,7 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
                 footfalls.append((cyc.footfall.x, cyc.footfall.y))
             path.append((rig.carriage_x(), 0.0))
             if bar is not None:
-                from rover.run import bar_to
+                from tca.rover.run import bar_to
 
                 bar_to(bar, rig.carriage_x() - x0)
             idle = idle + 1 if cyc.advance < 0.01 else 0

@@ -29,7 +29,7 @@ from typing import Any, Sequence
 import cvxpy as cp
 import numpy as np
 
-from rover.kinematics import LegGeometry
+from tca.rover.kinematics import LegGeometry
 
 __all__ = [
     "convex_hull",

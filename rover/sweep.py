@@ -40,7 +40,7 @@ def walk_one(terrain: str, seed: int, distance: float) -> dict[str, Any]:
     """One standalone walk's metrics (an exception becomes ``ended: "error: ..."``)."""
     t0 = time.perf_counter()
     try:
-        from rover.run import terrain_for, walk
+        from tca.rover.run import terrain_for, walk
 
         ter = terrain_for(terrain, seed, distance)
         return walk(ter, distance, seed=seed).metrics

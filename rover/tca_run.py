@@ -3,7 +3,7 @@
 ``run_on_tca("rocky", seed=1, distance=5, testbed="walker", out="out/rover", progress=True)``
 starts central on a free loopback port (unless ``connect`` names one), starts
 ``rover.sim``, ``rover.mapper`` and ``rover.planner`` as separate processes
-(``python -m rover.modules NAME``) as ``rover/system.toml`` says, through the supervisor of
+(``python -m tca.rover.modules NAME``) as ``rover/system.toml`` says, through the supervisor of
 :mod:`tools.system` (the one behind `tca up`), posts ``rover.traverse`` to (x0 + distance, 0) and
 waits for it.  It writes what :func:`rover.run.run` writes (metrics.json, map.png,
 report.md, with :func:`rover.run.write_outputs`) plus ``tree.json``, the task tree, and
@@ -21,13 +21,13 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from modules.errors import TaskFailed, TcaError
-from modules.sdk import Module
-from rover.modules import apply_window
-from rover.modules.wire import recoveries_of
-from rover.run import terrain_for, write_outputs
-from rover.terrain import KINDS
-from tools.system import ModuleFailed, Supervisor, SystemSpec, load_system
+from tca.errors import TaskFailed, TcaError
+from tca.sdk import Module
+from tca.rover.modules import apply_window
+from tca.rover.modules.wire import recoveries_of
+from tca.rover.run import terrain_for, write_outputs
+from tca.rover.terrain import KINDS
+from tca.tools.system import ModuleFailed, Supervisor, SystemSpec, load_system
 
 __all__ = ["run_on_tca", "planning_overlap", "demo", "system_spec", "SYSTEM"]
 
@@ -195,7 +195,7 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
             tree = m.tree(root)[0]
             view_png = None
             if snapshot:  # the viewer, as a person watching the run would have seen it at the end
-                from tools.view.report import snapshot_view
+                from tca.tools.view.report import snapshot_view
 
                 view_png = snapshot_view(address, out / "view.png",
                                          db=str(logs / "central.db") if connect is None else None)

@@ -26,10 +26,10 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 import pybullet as p
 
-from rover.kinematics import WALKER_LEGS, BodyPose, LegGeometry, leg_fk, leg_ik
+from tca.rover.kinematics import WALKER_LEGS, BodyPose, LegGeometry, leg_fk, leg_ik
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.terrain import Terrain
+    from tca.rover.terrain import Terrain
 
 __all__ = [
     "WalkerConfig",

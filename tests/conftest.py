@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from tools import procs  # noqa: E402
+from tca.tools import procs  # noqa: E402
 
 
 class CentralProc:
@@ -59,9 +59,9 @@ def backend_env(backend: str) -> dict[str, str]:
     """The environment that makes central run on ``backend``: ``native`` (router/_native,
     the fast lane; skipped when not built) or ``python`` (zenoh-python only)."""
     if backend == "native":
-        from router.transport import native_available
+        from tca.router.transport import native_available
         if not native_available():
-            pytest.skip("router/_native is not built (python -m tools.native needs cargo)")
+            pytest.skip("router/_native is not built (python -m tca.tools.native needs cargo)")
         return {"TCA_NATIVE": "1"}
     return {"TCA_NATIVE": "0"}
 
@@ -80,7 +80,7 @@ def central_each(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Cen
 @pytest.fixture
 def module_factory(central: CentralProc):
     """Make connected in-process modules that are closed at the end of the test."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     made: list[Module] = []
 

@@ -14,11 +14,11 @@ from typing import Iterator
 import pytest
 import zenoh
 
-from modules.errors import Denied, NotConnected
-from modules.protocol import client_config, key_bb, key_ctl, key_handle, parse_error_payload
-from modules.sdk import Module
-from router.access import AccessPolicy, ConfigError
-from tools import procs
+from tca.errors import Denied, NotConnected
+from tca.protocol import client_config, key_bb, key_ctl, key_handle, parse_error_payload
+from tca.sdk import Module
+from tca.router.access import AccessPolicy, ConfigError
+from tca.tools import procs
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -142,11 +142,11 @@ def test_bad_config_names_the_problem(tmp_path: Path, text: str, says: str) -> N
 def test_central_refuses_to_start_on_a_bad_config(tmp_path: Path) -> None:
     p = tmp_path / "tca.toml"
     p.write_text("[access]\n")
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "central", "--listen",
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "central", "--listen",
                         f"tcp/127.0.0.1:{procs.free_port()}", "--db", str(tmp_path / "x.db"), "--config", str(p)],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "at least one" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "central", "--config", str(tmp_path / "none.toml"),
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "central", "--config", str(tmp_path / "none.toml"),
                         "--db", str(tmp_path / "x.db")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "does not exist" in r.stderr
 
@@ -193,7 +193,7 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
     denied: list[dict] = []
 
     def logged() -> bool:
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(secured.db), "--json"],
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "log", "--db", str(secured.db), "--json"],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
         denied[:] = [x for x in json.loads(r.stdout) if x.get("outcome") == "denied"]
@@ -204,7 +204,7 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
 
 
 def _denied_rows(db: Path) -> list[dict]:
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(db), "--json"],
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "log", "--db", str(db), "--json"],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     return [x for x in json.loads(r.stdout) if x.get("outcome") == "denied"]
@@ -213,7 +213,7 @@ def _denied_rows(db: Path) -> list[dict]:
 def test_zenohs_own_refusals_reach_the_message_log(secured: Secured) -> None:
     """A failed zenoh login and a put zenoh's ACL drops never reach central's Python code;
     on the native session they are logged all the same (router/native/src/zlog.rs)."""
-    from router.transport import native_available
+    from tca.router.transport import native_available
 
     if not native_available():
         pytest.skip("zenoh's own refusals are surfaced only by the native session")
@@ -316,14 +316,14 @@ def test_the_example_config_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                                   extra=["--config", str(REPO / "tca.example.toml")])
     try:
         env = dict(os.environ, TCA_CENTRAL=address)
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "bb", "set", "hero.battery.level", "0.5"],
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "bb", "set", "hero.battery.level", "0.5"],
                            cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         with Module("battery", connect=address, user="battery", password=pw["battery"]) as bat:
             with pytest.raises(Denied):
                 bat.bb.set("hero.plan.next", 1)
         env["TCA_PASSWORD"] = "wrong"
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "modules"], cwd=REPO, env=env,
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "modules"], cwd=REPO, env=env,
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 3, r.stdout + r.stderr  # central unreachable (refused the login)
     finally:

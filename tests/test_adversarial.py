@@ -26,7 +26,7 @@ from typing import Iterator
 
 import pytest
 
-from tools import bench_attack as ba
+from tca.tools import bench_attack as ba
 
 
 def _start(tmp: Path, secured: bool) -> Iterator[ba.Harness]:

@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-import blackboard.board as board_mod
-from blackboard import Blackboard, BlackboardError, Fact, Inconsistent, NotFound, ParseError
+import tca.blackboard.board as board_mod
+from tca.blackboard import Blackboard, BlackboardError, Fact, Inconsistent, NotFound, ParseError
 
 
 @pytest.fixture
@@ -419,13 +419,13 @@ def test_unconstrained_writes_are_fast(tmp_path: Path) -> None:
 
 
 def test_package_import_is_light() -> None:
-    code = ("import sys; import blackboard; from blackboard import Blackboard, Fact, Inconsistent, ParseError, "
+    code = ("import sys; from tca import blackboard; from tca.blackboard import Blackboard, Fact, Inconsistent, ParseError, "
             "NotFound, BlackboardError; b = Blackboard(); b.set('a.b', 1); b.constrain('end(x) <= 5'); "
             "print(sorted(m for m in ('cvxpy', 'highspy', 'osqp', 'scipy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=str(Path(__file__).resolve().parents[1]))
     assert out.stdout.strip() == "[]"
-    import blackboard
+    from tca import blackboard
 
     assert set(blackboard.__all__) == {"Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError",
                                        "LimitExceeded", "ExpressionLimit", "InvalidArgument", "SolverFailed"}

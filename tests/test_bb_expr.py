@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from blackboard.errors import ParseError
-from blackboard.expr import (
+from tca.blackboard.errors import ParseError
+from tca.blackboard.expr import (
     ORIGIN,
     Difference,
     Linear,

@@ -16,10 +16,10 @@ from typing import Any, Callable, Iterator
 
 import pytest
 
-import blackboard.board as board_mod
-import blackboard.linear as linear_mod
-import blackboard.soft as soft_mod
-from blackboard import (
+import tca.blackboard.board as board_mod
+import tca.blackboard.linear as linear_mod
+import tca.blackboard.soft as soft_mod
+from tca.blackboard import (
     Blackboard,
     BlackboardError,
     ExpressionLimit,
@@ -30,9 +30,9 @@ from blackboard import (
     ParseError,
     SolverFailed,
 )
-from blackboard import limits
-from blackboard.board import compile_pattern
-from blackboard.expr import parse_constraint, parse_filter
+from tca.blackboard import limits
+from tca.blackboard.board import compile_pattern
+from tca.blackboard.expr import parse_constraint, parse_filter
 
 QUICK = 0.5  # seconds: a refusal that costs nothing, on a busy 2-core machine
 

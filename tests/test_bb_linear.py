@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog
 
-import blackboard.linear as linear_mod
-from blackboard.conflict import Conflict
-from blackboard.expr import Linear, parse_constraint
-from blackboard.linear import LinearSystem, bench_linear, solve_lp_feasible
+import tca.blackboard.linear as linear_mod
+from tca.blackboard.conflict import Conflict
+from tca.blackboard.expr import Linear, parse_constraint
+from tca.blackboard.linear import LinearSystem, bench_linear, solve_lp_feasible
 
 VARS = ["a", "b", "c", "d", "e", "f", "g"]
 
@@ -497,9 +497,9 @@ def test_bench_linear_runs() -> None:
 
 
 def test_bounds_propagation_decides_small_components_without_lp():
-    from blackboard.expr import parse_constraint
-    from blackboard.linear import LinearSystem
-    from blackboard.conflict import Conflict
+    from tca.blackboard.expr import parse_constraint
+    from tca.blackboard.linear import LinearSystem
+    from tca.blackboard.conflict import Conflict
 
     ls = LinearSystem()
     ls._repair_enabled = False  # make the witness fail so propagation must decide

@@ -8,8 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize_scalar
 
-from blackboard.expr import ORIGIN, Difference, Linear, parse_constraint
-from blackboard.soft import SoftSolution, solve
+from tca.blackboard.expr import ORIGIN, Difference, Linear, parse_constraint
+from tca.blackboard.soft import SoftSolution, solve
 
 
 def P(text: str) -> list:

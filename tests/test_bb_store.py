@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from blackboard import BlackboardError, NotFound
-from blackboard import store as store_mod
-from blackboard.facts import Fact, normalise, value_type
-from blackboard.store import MIGRATIONS, Store, migration
+from tca.blackboard import BlackboardError, NotFound
+from tca.blackboard import store as store_mod
+from tca.blackboard.facts import Fact, normalise, value_type
+from tca.blackboard.store import MIGRATIONS, Store, migration
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -171,7 +171,7 @@ def test_acknowledged_writes_survive_kill_9(tmp_path: Path) -> None:
         f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from blackboard import Blackboard
+        from tca.blackboard import Blackboard
         bb = Blackboard({str(path)!r})
         i = 0
         while True:

@@ -6,9 +6,9 @@ import random
 
 import pytest
 
-from blackboard.conflict import Conflict
-from blackboard.expr import ORIGIN, Difference
-from blackboard.temporal import TemporalNetwork, bench_temporal
+from tca.blackboard.conflict import Conflict
+from tca.blackboard.expr import ORIGIN, Difference
+from tca.blackboard.temporal import TemporalNetwork, bench_temporal
 
 INF = math.inf
 

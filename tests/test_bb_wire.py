@@ -6,8 +6,8 @@ import threading
 
 import pytest
 
-from blackboard import Blackboard, Inconsistent, NotFound, ParseError
-from tools import procs
+from tca.blackboard import Blackboard, Inconsistent, NotFound, ParseError
+from tca.tools import procs
 
 
 def test_module_writes_reads_and_rejections(central, module_factory):

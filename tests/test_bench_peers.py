@@ -7,7 +7,7 @@ import json
 import subprocess
 import sys
 
-from tools import procs, rust
+from tca.tools import procs, rust
 
 TINY = ["--n", "50", "--window", "4", "--rounds", "1", "--secs", "0.3"]
 FIGURES = {"p50_us", "p99_us", "qps", "p99_over_p50", "rounds"}
@@ -16,7 +16,7 @@ RATIOS = {"python_p50_over_ipc_tcp", "rust_p50_over_ipc_tcp", "rust_qps_over_ipc
 
 
 def _peers(*args: str, timeout: float = 600) -> dict:
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "bench", "peers", "--json", *TINY, *args],
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "bench", "peers", "--json", *TINY, *args],
                        cwd=procs.REPO, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads(r.stdout)

@@ -8,10 +8,10 @@ import time
 
 import pytest
 
-from modules.errors import (BadData, DataError, HandlerFailed, ModuleDied, NoHandler, Refused,
+from tca.errors import (BadData, DataError, HandlerFailed, ModuleDied, NoHandler, Refused,
                             Timeout, UnknownMessage)
-from router.msglog import read_log
-from tools import procs
+from tca.router.msglog import read_log
+from tca.tools import procs
 
 
 @pytest.fixture
@@ -54,7 +54,7 @@ def test_errors_are_typed_replies(central, module_factory):
 
 def test_central_refuses_bad_bytes(central, module_factory):
     """A sender that bypasses the SDK's checks gets bad_data from central, which lives on."""
-    from modules.protocol import CLASSES, key_msg, pack_header
+    from tca.protocol import CLASSES, key_msg, pack_header
 
     start_adder(central)
     with module_factory("raw") as m:

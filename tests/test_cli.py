@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from tools import procs
-from tools.cli import build_parser
+from tca.tools import procs
+from tca.tools.cli import build_parser
 
 REPO = procs.REPO
 
@@ -19,7 +19,7 @@ def tca(*args, central=None, check=None, timeout=60):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     if central is not None:
         env["TCA_CENTRAL"] = central.address
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], capture_output=True, text=True, env=env,
                        cwd=str(REPO), timeout=timeout)
     if check is not None:
         assert r.returncode == check, (r.returncode, r.stdout, r.stderr)
@@ -162,7 +162,7 @@ def test_task_commands(central, module_factory):
 
 def test_bb_watch_prints_changes(central):
     env = dict(os.environ, PYTHONPATH=str(REPO), TCA_CENTRAL=central.address)
-    w = subprocess.Popen([sys.executable, "-m", "tools.cli", "bb", "watch", "hero.cup.*", "--duration", "20"],
+    w = subprocess.Popen([sys.executable, "-m", "tca.tools.cli", "bb", "watch", "hero.cup.*", "--duration", "20"],
                          stdout=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
     try:
         got: list[str] = []

@@ -18,9 +18,9 @@ from typing import Iterator
 
 import pytest
 
-from tools import procs
-from tools.cli import build_parser, main
-from tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
+from tca.tools import procs
+from tca.tools.cli import build_parser, main
+from tca.tools.exit_codes import (EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
                               EXIT_UNREACHABLE, EXIT_USAGE, strip_source)
 
 REPO = procs.REPO
@@ -41,7 +41,7 @@ def run_tca(*args: str, central: str | None = None, timeout: float = 40, stdin: 
     e.pop("TCA_DB", None)
     if central is not None:
         e["TCA_CENTRAL"] = central
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=e,
+    return subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], capture_output=True, text=True, env=e,
                           cwd=str(REPO), timeout=timeout, input=stdin)
 
 
@@ -105,7 +105,7 @@ def test_the_tree_is_walked() -> None:
 
 def test_bad_option_is_usage_everywhere(capsys: pytest.CaptureFixture[str]) -> None:
     """An unknown option: exit 2 with argparse's usage line, in-process (no process started)."""
-    from tools.cli_tree import rewrite_argv
+    from tca.tools.cli_tree import rewrite_argv
 
     parser = build_parser()
     for cmd, _ in ALL:
@@ -216,7 +216,7 @@ def test_central_missing_db_dir_is_usage() -> None:
 def test_version() -> None:
     from importlib import metadata
 
-    from modules.protocol import PROTOCOL_VERSION
+    from tca.protocol import PROTOCOL_VERSION
 
     r = run_tca("--version", timeout=30)
     assert r.returncode == EXIT_OK
@@ -248,14 +248,14 @@ def test_completion_completes_subcommands(tmp_path: Path) -> None:
     out = tmp_path / "completions"
     env = dict(os.environ, PYTHONPATH=str(REPO), _ARGCOMPLETE="1", COMP_LINE="tca bb ge", COMP_POINT="9",
                _ARGCOMPLETE_IFS="\n", _ARGCOMPLETE_STDOUT_FILENAME=str(out))
-    r = subprocess.run([sys.executable, "-m", "tools.cli"], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli"], capture_output=True, text=True, env=env,
                        cwd=str(REPO), timeout=30, stdin=subprocess.DEVNULL)
     no_traceback(r)
     assert r.returncode == 0 and out.read_text().split() == ["get"], (r.stderr, out.read_text())
 
 
 def test_internal_error_is_one_line(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    import tools.cli as cli
+    import tca.tools.cli as cli
 
     def boom(args: argparse.Namespace) -> int:
         raise ZeroDivisionError("1/0")
@@ -314,9 +314,9 @@ def test_bad_timeout_is_usage(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_parse_error_shows_caret_and_hint(capsys: pytest.CaptureFixture[str]) -> None:
-    from blackboard.errors import ParseError
-    from blackboard.expr import parse_constraint
-    from tools.cli_bb import describe_parse_error
+    from tca.blackboard.errors import ParseError
+    from tca.blackboard.expr import parse_constraint
+    from tca.tools.cli_bb import describe_parse_error
 
     with pytest.raises(ParseError) as e:
         parse_constraint("rover.speed =< 1")
@@ -331,8 +331,8 @@ def test_parse_error_shows_caret_and_hint(capsys: pytest.CaptureFixture[str]) ->
 
 
 def test_cli_module_name() -> None:
-    from router.registry import NAME_RE
-    from tools.cli import cli_module_name, is_helper_module
+    from tca.router.registry import NAME_RE
+    from tca.tools.cli import cli_module_name, is_helper_module
 
     name = cli_module_name(1234)
     assert name.startswith("tca-cli-") and name.endswith(".1234") and NAME_RE.match(name)
@@ -344,7 +344,7 @@ def test_cli_module_name() -> None:
 def test_as_of_times() -> None:
     import time
 
-    from tools.cli import parse_time
+    from tca.tools.cli import parse_time
 
     assert parse_time("1700000000") == 1700000000.0
     assert abs(parse_time("-60") - (time.time() - 60)) < 2
@@ -388,7 +388,7 @@ def tca(live, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str
     import itertools
     import signal
 
-    import tools.cli as cli
+    import tca.tools.cli as cli
 
     n = itertools.count()
     real = cli.cli_module_name
@@ -489,7 +489,7 @@ def test_log_asks_central_for_its_db(live, tmp_path: Path) -> None:
     assert r.returncode == 0, r.stderr
     assert str(live.db) in r.stderr and "central's database" in r.stderr
     assert isinstance(json.loads(r.stdout), list)
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--connect", f"tcp/127.0.0.1:{procs.free_port()}"],
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "log", "--connect", f"tcp/127.0.0.1:{procs.free_port()}"],
                        capture_output=True, text=True, cwd=str(tmp_path), timeout=40,
                        env={k: v for k, v in dict(os.environ, PYTHONPATH=str(REPO)).items() if k != "TCA_DB"})
     assert r.returncode == EXIT_NOT_FOUND and "central not reachable" in r.stderr, r.stderr
@@ -508,7 +508,7 @@ def test_busy_port_is_one_line(live, tmp_path: Path) -> None:
 
 
 def test_control_of_an_ended_node_is_refused(tca, live) -> None:
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     robot = Module("contract-robot", connect=live.address)
 
@@ -533,7 +533,7 @@ def test_watch_streams_jsonl(tca, live) -> None:
     import threading
     import time
 
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     def write() -> None:
         with Module("contract-writer", connect=live.address).connect() as m:

@@ -14,10 +14,10 @@ from typing import Any, Callable
 
 import pytest
 
-from modules import format_limits as lim
-from modules._format_codec import _PACK_N, _UNPACK_N
-from modules.errors import DataError, FormatError
-from modules.formats import FormatRegistry, compile_format
+from tca import format_limits as lim
+from tca._format_codec import _PACK_N, _UNPACK_N
+from tca.errors import DataError, FormatError
+from tca.formats import FormatRegistry, compile_format
 
 QUICK = 2.0  # seconds: generous, the machine is shared
 

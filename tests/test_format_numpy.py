@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from modules import _format_codec as fc
-from modules.errors import DataError
-from modules.formats import FormatRegistry, compile_format
+from tca import _format_codec as fc
+from tca.errors import DataError
+from tca.formats import FormatRegistry, compile_format
 
 DTYPES = {
     "byte": np.int8, "ubyte": np.uint8, "short": np.int16, "ushort": np.uint16,

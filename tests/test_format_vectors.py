@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 
-from modules.errors import DataError, FormatError
-from modules.formats import FormatRegistry
+from tca.errors import DataError, FormatError
+from tca.formats import FormatRegistry
 
 VECTOR_DIR = Path(__file__).resolve().parent.parent / "modules" / "vectors"
 DOC: dict[str, Any] = json.loads((VECTOR_DIR / "vectors.json").read_text(encoding="utf-8"))
@@ -122,7 +122,7 @@ def test_invalid_value(reg: FormatRegistry, vec: dict[str, Any]) -> None:
 def test_vectors_file_is_current() -> None:
     """vectors.json is what modules/vectors/generate.py writes (whose byte
     strings are assembled by hand, independently of the codec)."""
-    from modules.vectors import generate
+    from tca.vectors import generate
 
     current = (VECTOR_DIR / "vectors.json").read_text(encoding="utf-8")
-    assert generate.render(generate.build()) == current, "run: python -m modules.vectors.generate"
+    assert generate.render(generate.build()) == current, "run: python -m tca.vectors.generate"

@@ -10,9 +10,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from modules import _format_codec as fc
-from modules.errors import DataError, FormatError, TcaError
-from modules.formats import Format, FormatRegistry, compile_format
+from tca import _format_codec as fc
+from tca.errors import DataError, FormatError, TcaError
+from tca.formats import Format, FormatRegistry, compile_format
 
 
 def as_json(value: Any) -> Any:
@@ -603,8 +603,8 @@ def test_huge_empty_dimensions_are_refused_not_built():
     """(2**64 - 1, 0) holds no element, so no byte bounds it: decode must refuse, not hang."""
     import struct
 
-    from modules.errors import DataError
-    from modules.formats import compile_format
+    from tca.errors import DataError
+    from tca.formats import compile_format
 
     f = compile_format("{ulong, ulong, <int:1,2>}")
     with pytest.raises(DataError, match="nested lists"):

@@ -49,13 +49,13 @@ import zenoh
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from blackboard.errors import ParseError
-from blackboard.expr import Difference, Linear, Member, parse_constraint, parse_filter
-from modules._format_parse import canonical, parse
-from modules.errors import BadData, DataError, FormatError, TcaError
-from modules.formats import FormatRegistry
-from modules.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
-from tools import procs
+from tca.blackboard.errors import ParseError
+from tca.blackboard.expr import Difference, Linear, Member, parse_constraint, parse_filter
+from tca._format_parse import canonical, parse
+from tca.errors import BadData, DataError, FormatError, TcaError
+from tca.formats import FormatRegistry
+from tca.protocol import CLASSES, FLAG_EXT, client_config, pack_ext, pack_header, unpack_header
+from tca.tools import procs
 
 EXAMPLES = int(os.environ.get("TCA_FUZZ_EXAMPLES", "100"))
 STRICT = os.environ.get("TCA_FUZZ_STRICT", "") not in ("", "0")
@@ -774,7 +774,7 @@ def test_central_task_decoding(fuzz_central):
 # 5. oversized payloads and full queues (the limits of router/central.py)
 # =============================================================================================
 def test_oversized_payload_refused_by_central_and_sdk(tmp_path):
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
@@ -806,8 +806,8 @@ def test_oversized_payload_refused_by_central_and_sdk(tmp_path):
 
 
 def test_full_queue_refused_with_backpressure(tmp_path):
-    from modules.errors import Refused
-    from modules.sdk import Module
+    from tca.errors import Refused
+    from tca.sdk import Module
 
     port = procs.free_port()
     address = f"tcp/127.0.0.1:{port}"
@@ -926,7 +926,7 @@ def test_known_deep_expression_breaks_parser():
 @pytest.fixture(scope="module")
 def shared_central(tmp_path_factory):
     """One central (and the fuzz handler) for the known-bug tests that share it."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     tmp = tmp_path_factory.mktemp("fuzz-known")
     port = procs.free_port()
@@ -1038,7 +1038,7 @@ def test_known_sql_without_time_limit(central):
 
 # fixed (was K9): kept as a regression test
 def test_known_huge_parent_kills_log_writer(central, module_factory):
-    from router.msglog import read_log
+    from tca.router.msglog import read_log
 
     _fuzz_handler(module_factory)
     raw = Raw(central.address)
@@ -1062,8 +1062,8 @@ def test_known_huge_parent_kills_log_writer(central, module_factory):
 
 # fixed (was K11): kept as a regression test
 def test_known_sdk_header_fields_out_of_range():
-    from modules.protocol import header_tail, key_msg
-    from modules.sdk import Module, _MsgInfo
+    from tca.protocol import header_tail, key_msg
+    from tca.sdk import Module, _MsgInfo
 
     m = Module("fzsdk")  # never connected: the header is packed before anything is sent
     m._info["fz.e"] = _MsgInfo("query", None, None, key_msg("fzsdk", "fz.e"), header_tail(b"fzsdk", b"fz.e"),
@@ -1124,7 +1124,7 @@ class SecuredFuzz:
         self.raw: Raw | None = None
 
     def module(self, name: str, user: str = "fuzz", **kw: Any) -> Any:
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         m = Module(name, connect=self.address, user=user, password=self.pw[user], timeout=5.0, **kw)
         self.made.append(m)
@@ -1322,7 +1322,7 @@ def _challenge(raw: Raw, chunk: str) -> tuple[str | None, str | None]:
 def _id_register_property(fz, reqs):
     import secrets
 
-    from modules.protocol import register_proof
+    from tca.protocol import register_proof
 
     raw = fz.raw
     for r in reqs:
@@ -1380,7 +1380,7 @@ def test_identity_challenge_flood(secured_fuzz):
     """4,000 challenges at once over 200 names: each answered with a fresh nonce, central keeps
     answering; at most 16 nonces outstanding per name (an older one is forgotten: denied), the
     newest works; foreign names get no answer or denied; a nonce past ``expires_in``: denied."""
-    from modules.protocol import register_proof
+    from tca.protocol import register_proof
 
     fz = secured_fuzz
     raw = fz.raw

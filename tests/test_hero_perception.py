@@ -7,12 +7,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from hero.camera import OverheadCamera
-from hero.robot import Robot
-from hero.scenario import PAPER_CUPS, apply, paper_events
-from hero.sonar import SonarRing, matches_cup_model, measure_object
-from hero.vision import SeenMap, classify_pixels, find_blobs, find_cups, find_robot, occupancy_grid
-from hero.world import PLACES, World
+from tca.hero.camera import OverheadCamera
+from tca.hero.robot import Robot
+from tca.hero.scenario import PAPER_CUPS, apply, paper_events
+from tca.hero.sonar import SonarRing, matches_cup_model, measure_object
+from tca.hero.vision import SeenMap, classify_pixels, find_blobs, find_cups, find_robot, occupancy_grid
+from tca.hero.world import PLACES, World
 
 
 @pytest.fixture

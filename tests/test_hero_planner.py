@@ -7,9 +7,9 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
-from hero.battery import Battery
-from hero.camera import OverheadCamera
-from hero.planner import (
+from tca.hero.battery import Battery
+from tca.hero.camera import OverheadCamera
+from tca.hero.planner import (
     Node,
     Path,
     Segment,
@@ -26,12 +26,12 @@ from hero.planner import (
     route_from_workstation,
     route_to_workstation,
 )
-from hero.printer import Printer
-from hero.robot import RADIUS, Robot
-from hero.scenario import PAPER_OBSTACLE, Timeline, apply, paper_events, random_events
-from hero.sonar import SonarRing, matches_cup_model, measure_object
-from hero.vision import Blob, OccupancyGrid, find_cups, occupancy_grid
-from hero.world import DESK_Z, PLACES, World
+from tca.hero.printer import Printer
+from tca.hero.robot import RADIUS, Robot
+from tca.hero.scenario import PAPER_OBSTACLE, Timeline, apply, paper_events, random_events
+from tca.hero.sonar import SonarRing, matches_cup_model, measure_object
+from tca.hero.vision import Blob, OccupancyGrid, find_cups, occupancy_grid
+from tca.hero.world import DESK_Z, PLACES, World
 
 
 @pytest.fixture

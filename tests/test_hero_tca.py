@@ -10,9 +10,9 @@ from typing import Any
 
 import pytest
 
-from hero.audit import INVARIANTS, audit, audit_file
-from hero.tca_run import run_on_tca
-from tools.cli import main as tca_main
+from tca.hero.audit import INVARIANTS, audit, audit_file
+from tca.hero.tca_run import run_on_tca
+from tca.tools.cli import main as tca_main
 
 PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplanned", "cup_verified_by_sonar",
                "cup_picked", "cup_delivered", "printer_request", "cup_goal_suspended", "printer_monitored",
@@ -224,9 +224,9 @@ def test_a_grasp_out_of_reach_plans_the_goal_again() -> None:
     plans again from where the robot is, and only a full hand blocks it."""
     from types import SimpleNamespace
 
-    from hero.modules.sim import _grasp_failure
-    from hero.modules.task import Task
-    from hero.robot import GraspError
+    from tca.hero.modules.sim import _grasp_failure
+    from tca.hero.modules.task import Task
+    from tca.hero.robot import GraspError
 
     far = _grasp_failure(SimpleNamespace(holding=None), GraspError("robot: body 15 is 3.96 m away, beyond reach 0.6 m"))
     full = _grasp_failure(SimpleNamespace(holding=7), GraspError("robot: already holding body 7, cannot grasp 9"))
@@ -246,8 +246,8 @@ def test_the_sonar_check_is_not_made_from_afar() -> None:
     fails as out of reach (the goal plans again), not as 'not a cup'."""
     from types import SimpleNamespace
 
-    from hero.modules.manipulation import Manipulation
-    from modules.errors import TaskFailed
+    from tca.hero.modules.manipulation import Manipulation
+    from tca.errors import TaskFailed
 
     asked: list[str] = []
     part = SimpleNamespace(state=lambda: {"pose": [0.6, 4.5, 0.0]}, ask=lambda name, data=None: asked.append(name))

@@ -7,13 +7,13 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from hero.battery import Battery
-from hero.printer import DONE, IDLE, PRINTING, Printer
-from hero.robot import REACH, GraspError, Robot
-from hero.scenario import PAPER_CUPS, Event, Timeline, apply, paper_events, random_events
-from hero.sonar import cast_rays
-from hero.world import PLACES, World
-from modules.errors import DataError, TcaError
+from tca.hero.battery import Battery
+from tca.hero.printer import DONE, IDLE, PRINTING, Printer
+from tca.hero.robot import REACH, GraspError, Robot
+from tca.hero.scenario import PAPER_CUPS, Event, Timeline, apply, paper_events, random_events
+from tca.hero.sonar import cast_rays
+from tca.hero.world import PLACES, World
+from tca.errors import DataError, TcaError
 
 
 @pytest.fixture

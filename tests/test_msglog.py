@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from router.access import ConfigError
-from router.msglog import TRIM_CHUNK, LogRetention, MessageLog, read_log
-from tools import procs
+from tca.router.access import ConfigError
+from tca.router.msglog import TRIM_CHUNK, LogRetention, MessageLog, read_log
+from tca.tools import procs
 
 
 def _record(i: int, ts: float) -> tuple:
@@ -106,7 +106,7 @@ def test_config_defaults_and_example() -> None:
 def test_central_trims_its_log(tmp_path: Path) -> None:
     """A real central with keep_rows = 50: after 300 routed messages the log holds the
     newest 50, and ctl/modules reports what was written and trimmed."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     conf = tmp_path / "tca.toml"
     conf.write_text("[log.retention]\nkeep_rows = 50\nmax_age = 0\n")

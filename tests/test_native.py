@@ -12,10 +12,10 @@ import time
 
 import pytest
 
-from modules.errors import HandlerFailed, ModuleDied, Timeout
-from router.msglog import read_log
+from tca.errors import HandlerFailed, ModuleDied, Timeout
+from tca.router.msglog import read_log
 from tests.conftest import CentralProc, backend_env
-from tools import procs
+from tca.tools import procs
 
 
 @pytest.fixture
@@ -161,11 +161,11 @@ def test_lane_stays_off_a_reserved_resource(central, module_factory):
 
 
 def test_cells_count_slots():
-    from router import transport
+    from tca.router import transport
 
     if not transport.native_available():
         pytest.skip("router/_native is not built")
-    from modules.protocol import router_config
+    from tca.protocol import router_config
 
     port = procs.free_port()
     s = transport.open_router(router_config(f"tcp/127.0.0.1:{port}", transport.ConfigPairs()), native=True)
@@ -186,7 +186,7 @@ def raw_query(address, key, header, payload):
     """One query on ``key`` from a bare zenoh session (no SDK): ``(ok, body)``."""
     import zenoh
 
-    from modules.protocol import client_config, parse_error_payload
+    from tca.protocol import client_config, parse_error_payload
 
     with zenoh.open(client_config(address)) as s:
         replies = list(s.get(key, payload=payload, attachment=header, timeout=10))
@@ -203,7 +203,7 @@ def test_sender_other_than_the_key_goes_to_python(central, module_factory):
     lane's (it hands the query over untouched; Python denies it)."""
     import struct
 
-    from modules.protocol import CLASSES, key_msg, pack_header
+    from tca.protocol import CLASSES, key_msg, pack_header
 
     start_adder(central)
     body = struct.pack("<ii", 2, 3)
@@ -244,14 +244,14 @@ def test_route_sync_touch_matches_a_full_rebuild():
     the table a full rebuild (RouteSync.all) makes: broadcasts with several handlers, a
     message handled on another module's resource (gone with it, back with it), one whose
     resource is taken by a newcomer of that name, a registration refused half-way."""
-    from modules.errors import Refused
-    from router import transport
-    from router.registry import Registry
-    from router.routes import RouteSync
+    from tca.errors import Refused
+    from tca.router import transport
+    from tca.router.registry import Registry
+    from tca.router.routes import RouteSync
 
     if not transport.native_available():
         pytest.skip("router/_native is not built")
-    from modules.protocol import router_config
+    from tca.protocol import router_config
 
     port = procs.free_port()
     s = transport.open_router(router_config(f"tcp/127.0.0.1:{port}", transport.ConfigPairs()), native=True)
@@ -320,8 +320,8 @@ def test_reply_keys_are_the_senders_and_bounded(monkeypatch):
     """reply_key(sender, name) is tca/central/by/<sender>/msg/<name> on both backends; the
     zenoh-python one keeps its declared keys in a bounded LRU and undeclares those
     pushed out once their grace has passed."""
-    from modules.protocol import router_config
-    from router import transport
+    from tca.protocol import router_config
+    from tca.router import transport
 
     monkeypatch.setattr(transport, "REPLY_KEYS", 2)
     monkeypatch.setattr(transport, "KEY_GRACE", 0.0)
@@ -348,7 +348,7 @@ def test_reply_keys_are_the_senders_and_bounded(monkeypatch):
 
 
 def test_session_flag_picks_the_backend(tmp_path):
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     port = procs.free_port()
     p = procs.start_central(port, tmp_path / "c.db", extra=["--session", "python"], log=tmp_path / "c.log",
@@ -368,7 +368,7 @@ def test_lane_checks_arrays_of_numbers_without_values(central, module_factory):
     lane built a JSON value per element, and JSON has no NaN: such bodies went to Python)."""
     import numpy as np
 
-    from modules.errors import DataError
+    from tca.errors import DataError
 
     fmt = "{n: int, a: <float:n>}"
     srv = module_factory("arrays")

@@ -31,7 +31,7 @@ from typing import Any, Iterator
 
 import pytest
 
-from tools import netns, procs
+from tca.tools import netns, procs
 
 _OK, _WHY = netns.available()
 pytestmark = pytest.mark.skipif(not _OK, reason=f"multi-host tests need network namespaces: {_WHY}")
@@ -55,7 +55,7 @@ class Mesh:
         self.net = net
         self.tmp = tmp
         self.central_log = tmp / "central.log"
-        self.central = net.run_in(net.central_ns, [sys.executable, "-m", "tools.cli", "central",
+        self.central = net.run_in(net.central_ns, [sys.executable, "-m", "tca.tools.cli", "central",
                                                    "--listen", f"tcp/0.0.0.0:{PORT}",
                                                    "--db", str(tmp / "central.db")],
                                   log=self.central_log)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rover.elevation import ElevationMap
+from tca.rover.elevation import ElevationMap
 
 
 def _check_png(path: Path, min_w: int, min_h: int) -> np.ndarray:
@@ -40,7 +40,7 @@ def test_map_png_readable(tmp_path: Path) -> None:
 
 def test_paths_png_readable(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    from hero.plots import draw_paths
+    from tca.hero.plots import draw_paths
 
     path = [[t, 1.0 + 0.05 * t, 2.5 + 0.02 * t, "cup1" if t < 40 else "recharge"] for t in range(80)]
     sim = {"scenario": "test", "seed": 3, "cups_total": 1, "cups_delivered": 1, "printout_delivered": False,

@@ -16,12 +16,12 @@ from typing import Any, Iterator
 import pytest
 import zenoh
 
-from modules.errors import HandlerFailed, ModuleDied, NoHandler, TcaError, Timeout, UnknownMessage
-from modules.protocol import (HANDLER_KINDS, client_config, error_payload, key_alive, key_ctl, key_handle,
+from tca.errors import HandlerFailed, ModuleDied, NoHandler, TcaError, Timeout, UnknownMessage
+from tca.protocol import (HANDLER_KINDS, client_config, error_payload, key_alive, key_ctl, key_handle,
                               key_msg, pack_header)
-from modules.sdk import Module
-from router.transport import native_available
-from tools import procs
+from tca.sdk import Module
+from tca.router.transport import native_available
+from tca.tools import procs
 
 SESSIONS = ["python"] + (["native"] if native_available() else [])
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from modules.protocol import ERROR_KINDS, HANDLER_KINDS, pack_ext, pack_header, parse_error_payload, unpack_header
+from tca.protocol import ERROR_KINDS, HANDLER_KINDS, pack_ext, pack_header, parse_error_payload, unpack_header
 
 DOC: dict[str, Any] = json.loads((Path(__file__).resolve().parent.parent / "modules" / "vectors" /
                                   "vectors.json").read_text(encoding="utf-8"))

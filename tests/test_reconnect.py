@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from modules.errors import NotConnected, TcaError
-from modules.sdk import Module
-from tools import procs
+from tca.errors import NotConnected, TcaError
+from tca.sdk import Module
+from tca.tools import procs
 
 
 def _start(port: int, db: Path, log: Path, config: Path | None) -> subprocess.Popen:

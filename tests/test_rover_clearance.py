@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rover.clearance import path_stations, plan_swing
+from tca.rover.clearance import path_stations, plan_swing
 
 
 def _box_terrain(s: np.ndarray) -> np.ndarray:

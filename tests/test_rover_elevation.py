@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rover.elevation import ElevationMap, fuse_points_numpy
-from rover.terrain import Terrain, make_terrain
+from tca.rover.elevation import ElevationMap, fuse_points_numpy
+from tca.rover.terrain import Terrain, make_terrain
 
 EXTENT = (0.0, 4.0, -1.0, 1.0)
 SENSOR = np.array([0.0, 0.0, 1.0])
@@ -83,7 +83,7 @@ def test_flat_plane_and_unknown_cells_stay_unknown() -> None:
 def test_box_step_edge() -> None:
     """Scan a 0.2 m box with the laser: top and ground right, step layer at the edge."""
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     res = 0.05
     nx, ny = 161, 81
@@ -192,7 +192,7 @@ def test_layers_slope_roughness_and_cache() -> None:
 
 def test_rmse_small_on_rocky_terrain_scan() -> None:
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     t = make_terrain("rocky", seed=1, length=12.0, width=6.0)
     sc = LaserScanner(t, seed=1)
@@ -256,7 +256,7 @@ def test_noise_is_projected_along_the_ray() -> None:
 def test_point_variance_matches_the_laser_on_flat_ground() -> None:
     """The laser's height scatter on level ground, point by point, is what the map assumes."""
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     t = make_terrain("flat", seed=0, length=12.0, width=6.0)
     sc = LaserScanner(t, seed=2)
@@ -275,7 +275,7 @@ def test_point_variance_matches_the_laser_on_flat_ground() -> None:
 def test_calibrated_on_noisy_steps(seed: int) -> None:
     """On noisy scans of a terrain with steps, >= 90 % of known cells are within 2 sigma."""
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     t = make_terrain("steps", seed=seed, length=12.0, width=6.0)
     sc = LaserScanner(t, seed=seed + 1)
@@ -295,7 +295,7 @@ def test_sigma_keeps_up_with_the_error_on_repeated_scans(kind: str) -> None:
     """16 scans from ONE pose: the same sampling and the same smearing each time, so sigma
     must not shrink below the error (near the sensor, and anywhere)."""
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     t = make_terrain(kind, seed=0, length=12.0, width=6.0)
     sc = LaserScanner(t, seed=5)
@@ -334,7 +334,7 @@ def test_rock_placed_later_is_learned_and_so_is_its_removal() -> None:
     """A rock that appears is gated at first (the map does not jump on one scan), reported
     in doubt, and learned after ``reinit_after`` consistent scans; so is its removal."""
     pytest.importorskip("open3d")
-    from rover.laser import LaserScanner, sensor_pose
+    from tca.rover.laser import LaserScanner, sensor_pose
 
     t = make_terrain("flat", seed=0, length=12.0, width=6.0)
     sc = LaserScanner(t, seed=3)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from rover.elevation import ElevationMap
-from rover.footfall import (
+from tca.rover.elevation import ElevationMap
+from tca.rover.footfall import (
     REFUSALS,
     FootfallParams,
     LegReach,
@@ -13,7 +13,7 @@ from rover.footfall import (
     score_cells,
     select_footfall,
 )
-from rover.kinematics import WALKER_LEGS, BodyPose
+from tca.rover.kinematics import WALKER_LEGS, BodyPose
 
 
 def _quadrant_map() -> tuple[ElevationMap, dict[str, np.ndarray]]:
@@ -102,8 +102,8 @@ def test_avoid_points_and_reach_sector() -> None:
 
 def test_fused_map_footfall_is_truly_flat() -> None:
     """On a real scanned rocky map the chosen footholds are gentle in the ground truth."""
-    from rover.laser import LaserScanner, sensor_pose
-    from rover.terrain import make_terrain
+    from tca.rover.laser import LaserScanner, sensor_pose
+    from tca.rover.terrain import make_terrain
 
     terrain = make_terrain("rocky", seed=3, length=8.0)
     scanner = LaserScanner(terrain, seed=3)

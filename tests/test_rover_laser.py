@@ -7,8 +7,8 @@ import pytest
 
 pytest.importorskip("open3d")
 
-from rover.laser import LaserScanner, Scan, ScannerConfig, ray_directions, sensor_pose  # noqa: E402
-from rover.terrain import Terrain, make_terrain  # noqa: E402
+from tca.rover.laser import LaserScanner, Scan, ScannerConfig, ray_directions, sensor_pose  # noqa: E402
+from tca.rover.terrain import Terrain, make_terrain  # noqa: E402
 
 
 def _plane(h: float, length: float = 20.0, width: float = 12.0) -> Terrain:

@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def _tca(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], capture_output=True, text=True,
                           cwd=str(REPO), timeout=timeout)
 
 
@@ -43,8 +43,8 @@ def test_sweep_two_seeds_short_walk_json(tmp_path: Path) -> None:
 def test_sweep_failure_is_exit_1_and_listed(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
     """A run that falls (here a stand-in for the walk) makes the sweep fail: exit 1, and the
     seed is listed with how it ended."""
-    import rover.sweep as sw
-    from tools.cli_rover import cmd_sweep
+    import tca.rover.sweep as sw
+    from tca.tools.cli_rover import cmd_sweep
 
     def fake_walk(terrain: str, seed: int, distance: float) -> dict:
         fell = seed == 1

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from modules.sdk import Module
+from tca.sdk import Module
 
 KEYS = ("distance_m", "steps", "falls", "collisions", "map_rmse_m", "ms_per_scan", "ms_per_map",
         "ms_per_plan", "wall_s", "wall_s_per_m", "guarded_stops", "ended", "terrain", "seed")
@@ -24,8 +24,8 @@ def _nodes(tree: dict) -> list[dict]:
 
 def test_map_window_round_trip() -> None:
     """The mapper ships changed cells; a replica built from the windows equals the map."""
-    from rover.elevation import ElevationMap
-    from rover.modules import apply_window, map_window
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.modules import apply_window, map_window
 
     src = ElevationMap((0.0, 2.0, -1.0, 1.0), resolution=0.05)
     rng = np.random.default_rng(0)
@@ -41,7 +41,7 @@ def test_map_window_round_trip() -> None:
 
 
 def test_cli_parsers() -> None:
-    from tools import cli_rover
+    from tca.tools import cli_rover
 
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="command")
@@ -59,8 +59,8 @@ def test_walk_through_central_recovers_from_guarded_stop(central, tmp_path) -> N
     """1 m on flat through central, with a box (not in the map) put on a front leg's
     footfall: the guarded move stops, central hands the failure to the planner's
     on_failure handler, which retries the leg move with a new footfall."""
-    from blackboard import Inconsistent
-    from rover.tca_run import run_on_tca
+    from tca.blackboard import Inconsistent
+    from tca.rover.tca_run import run_on_tca
 
     def setup(m: Module) -> None:
         assert m.query("rover.obstacle_on_swing", {"nlegs": 2, "legs": [0, 3], "half": [0.08, 0.08, 0.1]}) is True

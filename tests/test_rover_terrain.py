@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rover.terrain import KINDS, Terrain, make_terrain
+from tca.rover.terrain import KINDS, Terrain, make_terrain
 
 
 def _profile(t: Terrain, x: np.ndarray, half_width: float = 1.0) -> np.ndarray:

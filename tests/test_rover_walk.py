@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rover.footfall import Footfall
-from rover.gait import Gait
-from rover.kinematics import WALKER_LEGS, BodyPose, joint_limits_ok, leg_fk, leg_ik
-from rover.run import walk
-from rover.stability import plan_body_move, stability_margin
-from rover.terrain import KINDS, make_terrain
+from tca.rover.footfall import Footfall
+from tca.rover.gait import Gait
+from tca.rover.kinematics import WALKER_LEGS, BodyPose, joint_limits_ok, leg_fk, leg_ik
+from tca.rover.run import walk
+from tca.rover.stability import plan_body_move, stability_margin
+from tca.rover.terrain import KINDS, make_terrain
 
 
 # ----------------------------------------------------------------------------- kinematics
@@ -71,7 +71,7 @@ def test_body_move_lp_keeps_margin_and_reach() -> None:
 def test_physics_is_real_unsupported_body_tips_over() -> None:
     """Retracting the left legs while extending the right ones: physics tips the body over
     (nothing but the feet holds it)."""
-    from rover.walker import Walker
+    from tca.rover.walker import Walker
 
     terrain = make_terrain("flat", seed=0, length=6.0)
     with Walker(terrain, x_range=(0.0, 4.0)) as w:
@@ -161,7 +161,7 @@ def test_guarded_move_stop_then_new_footfall() -> None:
 
 
 def test_single_leg_rig_advances_carriage() -> None:
-    from rover.single_leg import run_rig
+    from tca.rover.single_leg import run_rig
 
     m, emap, footfalls, path = run_rig("rocky", seed=0, distance=1.0)
     assert m["distance_m"] >= 1.0, m
@@ -175,7 +175,7 @@ def test_single_leg_rig_advances_carriage() -> None:
 def test_run_writes_metrics_map_and_report(tmp_path) -> None:
     import json
 
-    from rover.run import run
+    from tca.rover.run import run
 
     m = run("flat", seed=0, distance=0.3, out=tmp_path, progress=False)
     saved = json.loads((tmp_path / "metrics.json").read_text())

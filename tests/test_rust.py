@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from modules.errors import ModuleDied, NoHandler, TaskFailed, UnknownMessage
-from tools import procs, rust
+from tca.errors import ModuleDied, NoHandler, TaskFailed, UnknownMessage
+from tca.tools import procs, rust
 
 
 @pytest.fixture(scope="session")

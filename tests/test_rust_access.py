@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from modules.errors import NotConnected, TcaError
-from modules.sdk import Module
-from tools import procs, rust
+from tca.errors import NotConnected, TcaError
+from tca.sdk import Module
+from tca.tools import procs, rust
 
 from test_tls import make_ca, make_server  # a throw-away openssl PKI
 

@@ -18,9 +18,9 @@ from typing import Any, Iterator
 
 import pytest
 
-from modules import Module, Rate, Timer
-from modules.errors import NotConnected, Timeout
-from tools import procs
+from tca import Module, Rate, Timer
+from tca.errors import NotConnected, Timeout
+from tca.tools import procs
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -143,7 +143,7 @@ def test_a_refused_login_fails_fast_instead_of_waiting(tmp_path: Path, cleanup: 
 
 _WAITER = """
 import sys, time
-from modules import Module
+from tca import Module
 try:
     Module("waiter", connect=sys.argv[1]).connect()
     print("connected?!", flush=True)
@@ -155,7 +155,7 @@ except KeyboardInterrupt:
 
 _RUNNER = """
 import sys
-from modules import Module
+from tca import Module
 Module("runner", connect=sys.argv[1]).run()   # serve until Ctrl-C
 print("returned", flush=True)
 """
@@ -186,7 +186,7 @@ def test_ctrl_c_while_waiting_for_central_ends_cleanly(tmp_path: Path, cleanup: 
 
 def test_a_rust_module_started_before_central_connects_once_central_comes_up(tmp_path: Path,
                                                                                cleanup: list[Any]) -> None:
-    from tools import rust
+    from tca.tools import rust
 
     try:
         rust.build(release=True)  # cached after the first build (which takes minutes)
@@ -215,7 +215,7 @@ def test_a_rust_module_started_before_central_connects_once_central_comes_up(tmp
 # -- Module.ask ----------------------------------------------------------------------------------
 def test_module_ask_is_answered_through_the_blackboard_by_another_module(central: Any,
                                                                           module_factory: Any) -> None:
-    from modules.ask import answer, open_questions
+    from tca.ask import answer, open_questions
 
     asker = module_factory("asker").connect()
     person = module_factory("person").connect()
@@ -238,8 +238,8 @@ def test_module_ask_is_answered_through_the_blackboard_by_another_module(central
     with pytest.raises(Timeout, match="not answered within"):
         asker.ask("Anyone?", timeout=0.3)
     assert open_questions(person) == []  # the unanswered one expired
-    import tools.view.ask as view_ask  # the viewer's names are the SDK's
-    import modules.ask as sdk_ask
+    import tca.tools.view.ask as view_ask  # the viewer's names are the SDK's
+    import tca.ask as sdk_ask
     assert view_ask.ask is sdk_ask.ask and view_ask.answer is sdk_ask.answer
 
 

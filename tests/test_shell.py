@@ -17,9 +17,9 @@ from typing import Any, Iterator
 
 import pytest
 
-from modules.sdk import Module
-from tools import procs
-from tools.cli import cli_module_name
+from tca.sdk import Module
+from tca.tools import procs
+from tca.tools.cli import cli_module_name
 
 REPO = procs.REPO
 # central's session as `tca central` picks it (native when built; TCA_NATIVE=0 for zenoh-python)
@@ -102,7 +102,7 @@ def _env() -> dict[str, str]:
 def tca(*args: str, system: System | None = None, check: int | None = None,
         timeout: float = 60, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
     conn = ["--connect", system.address] if system is not None else []
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *args, *conn], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", *args, *conn], capture_output=True, text=True,
                        env=_env(), cwd=str(REPO), timeout=timeout, input=stdin)
     if check is not None:
         assert r.returncode == check, (r.returncode, r.stdout, r.stderr)
@@ -111,7 +111,7 @@ def tca(*args: str, system: System | None = None, check: int | None = None,
 
 
 def spawn(*args: str, system: System) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "tools.cli", *args, "--connect", system.address],
+    return subprocess.Popen([sys.executable, "-m", "tca.tools.cli", *args, "--connect", system.address],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=str(REPO),
                             start_new_session=True)
 
@@ -211,7 +211,7 @@ def test_failures_are_exit_1_with_kind(system: System) -> None:
 
 def test_unreachable_central_is_exit_3(tmp_path: Path) -> None:
     port = procs.free_port()
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "call", "shell.range", "{}", "--json", "--connect",
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "call", "shell.range", "{}", "--json", "--connect",
                         f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, env=_env(), cwd=str(REPO),
                        timeout=60)
     assert r.returncode == 3, (r.stdout, r.stderr)
@@ -277,8 +277,8 @@ def test_echo_human_lines_and_ctrl_c(system: System) -> None:
 def test_echo_without_tap_is_a_clean_error(tmp_path: Path) -> None:
     """An unknown control operation 'tap' (an older central) is said plainly (unit-level:
     the message of the error central gives then)."""
-    from modules.errors import Refused
-    from tools import cli_shell
+    from tca.errors import Refused
+    from tca.tools import cli_shell
 
     class OldCentral:
         def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
@@ -302,7 +302,7 @@ def _read_mcap(path: Path) -> tuple[Any, list[tuple[Any, Any, Any]], dict[str, d
 
 
 def test_record_read_back_and_replay(system: System, tmp_path: Path) -> None:
-    from modules.formats import FormatRegistry
+    from tca.formats import FormatRegistry
 
     path = tmp_path / "run.mcap"
     t0 = time.time()
@@ -417,7 +417,7 @@ def test_replay_errors(system: System, tmp_path: Path) -> None:
     assert "--rate" in r.stderr
     r = tca("record", str(tmp_path / "x.bag"), system=system, check=2)
     assert ".mcap" in r.stderr
-    from tools.mcap_io import Recorder
+    from tca.tools.mcap_io import Recorder
 
     with Recorder(str(tmp_path / "empty.mcap")):
         pass
@@ -430,7 +430,7 @@ def test_replay_errors(system: System, tmp_path: Path) -> None:
 def test_replay_skips_what_it_must(system: System, tmp_path: Path) -> None:
     """Goals are not replayed; messages unknown to the central, or known with another
     format, are skipped and counted (a file written by tools.mcap_io directly)."""
-    from tools.mcap_io import Recorder
+    from tca.tools.mcap_io import Recorder
 
     path = tmp_path / "mixed.mcap"
     now = time.time()
@@ -449,7 +449,7 @@ def test_replay_skips_what_it_must(system: System, tmp_path: Path) -> None:
 
 # -- tca log: data decoded by the format in force at each row's time ---------------------------------
 def test_log_decodes_data(system: System) -> None:
-    pytest.importorskip("router.msglog").read_formats  # noqa: B018 (the message_formats table)
+    pytest.importorskip("tca.router.msglog").read_formats  # noqa: B018 (the message_formats table)
     tca("call", "shell.range", '{"x": 5, "y": 12}', system=system, check=0)
 
     def rows() -> list[dict[str, Any]]:
@@ -466,7 +466,7 @@ def test_log_decodes_data(system: System) -> None:
 def test_log_uses_the_format_in_force(tmp_path: Path) -> None:
     """A message redefined with another format: each row decodes with the definition of
     its time; a row with no known format, or bytes that do not fit, keeps its hex only."""
-    msglog = pytest.importorskip("router.msglog")
+    msglog = pytest.importorskip("tca.router.msglog")
     if not hasattr(msglog, "read_formats"):
         pytest.skip("router.msglog has no read_formats yet")
     db = tmp_path / "log.db"

@@ -16,8 +16,8 @@ from typing import Any
 
 import pytest
 
-from tools import procs
-from tools.bench_soak import run
+from tca.tools import procs
+from tca.tools.bench_soak import run
 
 _raw = os.environ.get("TCA_SOAK_SCALE", "1").strip().lower()
 SCALE = 10.0 if _raw == "full" else float(_raw or 1)

@@ -14,13 +14,13 @@ from typing import Iterator
 import pytest
 import zenoh
 
-from modules.errors import Denied, Refused
-from modules.protocol import client_config, unpack_header
-from modules.sdk import Module
-from modules.tap import Tap, TapRecord, pack_record, unpack_record
-from router.limits import MAX_TAPS, MAX_TAPS_PER_MODULE
-from router.transport import native_available
-from tools import procs
+from tca.errors import Denied, Refused
+from tca.protocol import client_config, unpack_header
+from tca.sdk import Module
+from tca.tap import Tap, TapRecord, pack_record, unpack_record
+from tca.router.limits import MAX_TAPS, MAX_TAPS_PER_MODULE
+from tca.router.transport import native_available
+from tca.tools import procs
 
 SESSIONS = ["python"] + (["native"] if native_available() else [])
 
@@ -161,7 +161,7 @@ def test_nothing_is_published_without_a_tap(central: Central) -> None:
 def test_a_dead_tappers_taps_are_dropped(central: Central) -> None:
     _serve(central)
     cli = central.module("tapcli").connect()
-    script = ("import sys, time; from modules.sdk import Module; from modules.tap import Tap\n"
+    script = ("import sys, time; from tca.sdk import Module; from tca.tap import Tap\n"
               f"m = Module('deadtap', connect={central.address!r}).connect()\n"
               "t = Tap(m, '**').open(); print('tapping', flush=True); time.sleep(60)\n")
     proc = procs.start_python(["-c", script], address=central.address)
@@ -275,7 +275,7 @@ bb_write = ["hero.battery.*"]
 def test_message_formats_keep_history_and_dedupe(tmp_path: Path) -> None:
     import sqlite3
 
-    from router.msglog import MessageLog, format_at, read_formats
+    from tca.router.msglog import MessageLog, format_at, read_formats
 
     db = tmp_path / "log.db"
     conn = sqlite3.connect(db)
@@ -299,7 +299,7 @@ def test_message_formats_keep_history_and_dedupe(tmp_path: Path) -> None:
 
 
 def test_central_writes_definitions_to_the_log(tmp_path: Path) -> None:
-    from router.msglog import read_formats, read_log
+    from tca.router.msglog import read_formats, read_log
 
     c = Central(tmp_path, "python", ("--log-data",))
     try:
@@ -321,7 +321,7 @@ def test_central_writes_definitions_to_the_log(tmp_path: Path) -> None:
         ("query", "Pt", "double", "fmtsrv")
     assert row["named"] == {"Pt": "{x: double, y: double}"}
     (logged,) = [r for r in read_log(str(c.db)) if r["name"] == "fmt.range"]
-    from modules.formats import FormatRegistry
+    from tca.formats import FormatRegistry
 
     reg = FormatRegistry()
     for n, t in row["named"].items():

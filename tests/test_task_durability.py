@@ -18,7 +18,7 @@ from typing import Any, Iterator
 
 import pytest
 
-from tools import procs
+from tca.tools import procs
 
 ROBOT, PLANNER = "drobot", "dplanner"
 GRACE = "15"  # TCA_RESTORE_GRACE for the tests: longer than the tests take to start modules
@@ -28,7 +28,7 @@ GRACE = "15"  # TCA_RESTORE_GRACE for the tests: longer than the tests take to s
 def _robot(mode: str) -> None:
     """Commands and informs. mode "hang": ``block`` never returns (and the interval
     monitor's condition is false); mode "ok": it returns at once (the condition is true)."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     m = Module(ROBOT)
 
@@ -61,7 +61,7 @@ def _robot(mode: str) -> None:
 
 def _planner(mode: str) -> None:
     """Goals and the failure handler of ``dur.trip`` (records the failure, retries)."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     m = Module(PLANNER)
 
@@ -121,7 +121,7 @@ class Cluster:
             procs.stop(p, signal.SIGKILL)
 
     def user(self, name: str) -> Any:
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         u = Module(name, connect=self.address, timeout=10).connect()
         self.users.append(u)
@@ -273,7 +273,7 @@ def test_monitors_are_rearmed_after_a_restart(cluster: Cluster) -> None:
 
 
 def test_restart_without_trees_and_on_an_old_db(cluster: Cluster) -> None:
-    from blackboard import Blackboard
+    from tca.blackboard import Blackboard
 
     old = Blackboard(str(cluster.db))  # a file from before durable trees: no task tables, but the
     old.set("old.fact", 7, writer="test")  # time points of that central's nodes 1..4
@@ -305,9 +305,9 @@ def test_restart_without_trees_and_on_an_old_db(cluster: Cluster) -> None:
 
 def test_task_store_round_trip(tmp_path: Path) -> None:
     """Every persisted field comes back; children are rebuilt in id order."""
-    from blackboard import Blackboard
-    from router.nodes import Node
-    from router.task_store import TaskStore
+    from tca.blackboard import Blackboard
+    from tca.router.nodes import Node
+    from tca.router.task_store import TaskStore
 
     bb = Blackboard(str(tmp_path / "t.db"))
     store = TaskStore(bb._store.conn)

@@ -16,7 +16,7 @@ from typing import Any, Iterator
 
 import pytest
 
-from tools import procs
+from tca.tools import procs
 
 REPO = procs.REPO
 GAP = 0.05  # the "a before b" constraint's delay, seconds
@@ -47,7 +47,7 @@ class Central:
             procs.stop(self.proc, sig)
 
     def module(self, name: str, **kw: Any) -> Any:
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         m = Module(name, connect=self.address, timeout=10, **kw)
         self.modules.append(m)
@@ -90,7 +90,7 @@ def make_planner(c: Central, stamps: dict[str, list[tuple[str, float, float]]] |
 
 def tca(c: Central, *args: str, check: int | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO), TCA_CENTRAL=c.address)
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], capture_output=True, text=True, env=env,
                        cwd=str(REPO), timeout=60)
     if check is not None:
         assert r.returncode == check, (args, r.returncode, r.stdout, r.stderr)
@@ -225,7 +225,7 @@ def _rows(db: Path, sql: str, *params: Any) -> list[tuple]:
 
 
 def test_pruned_by_count(tmp_path: Path) -> None:
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     c = Central(tmp_path, "[tasks.retention]\nkeep_trees = 2\nmax_age = 0\n").start()
     try:
@@ -354,8 +354,8 @@ def test_tree_prune_command(central: Central) -> None:
 def test_board_purge_forgets_facts_and_constraint_log() -> None:
     """Blackboard.purge (retention): facts and their history go, a constrained key and a
     constraint in force stay; inside atomic() it is undone with the block."""
-    from blackboard import Blackboard
-    from blackboard.errors import NotFound
+    from tca.blackboard import Blackboard
+    from tca.blackboard.errors import NotFound
 
     bb = Blackboard(":memory:")
     bb.set("start(x.handling)", 10.0)
@@ -385,8 +385,8 @@ def test_prune_on_a_secured_central(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     module may not (Denied); the retention block of the example is read."""
     import tomllib
 
-    from modules.errors import Denied
-    from modules.sdk import Module
+    from tca.errors import Denied
+    from tca.sdk import Module
 
     doc = tomllib.loads((REPO / "tca.example.toml").read_text())
     pw = {u: e["password"] for u, e in doc["access"]["modules"].items()}
@@ -404,7 +404,7 @@ def test_prune_on_a_secured_central(tmp_path: Path, monkeypatch: pytest.MonkeyPa
             assert planner._task("stats", {})["retention"]["source"].endswith("tca.example.toml")
         env = dict(os.environ, PYTHONPATH=str(REPO), TCA_CENTRAL=address, TCA_USER="operator",
                    TCA_PASSWORD=pw["operator"])
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "tree", "prune", "--keep", "0", "--json"],
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "tree", "prune", "--keep", "0", "--json"],
                            cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stdout + r.stderr
         assert json.loads(r.stdout)["trees"] == 0
@@ -435,7 +435,7 @@ def test_a_restarted_module_makes_its_monitor_again(central: Central) -> None:
     """A module that made a top-level monitor and was killed makes it again when it starts
     again, with the same label: its old monitor is killed, the new one watches; another
     module's live label is still refused."""
-    from modules.errors import Refused
+    from tca.errors import Refused
 
     alarm = central.module("alarm")
 

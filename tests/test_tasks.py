@@ -7,8 +7,8 @@ import time
 
 import pytest
 
-from modules.errors import TaskFailed
-from tools import procs
+from tca.errors import TaskFailed
+from tca.tools import procs
 
 
 class Recorder:
@@ -135,7 +135,7 @@ def test_point_constraints_between_nodes(central, module_factory):
     t = {w: ts for ts, w in rec.events}
     assert t["move second start"] - t["move first end"] >= 0.28
     # an inconsistent constraint is refused with the conflict
-    from blackboard import Inconsistent
+    from tca.blackboard import Inconsistent
     with pytest.raises(Inconsistent):
         user.constrain_nodes(root, f"end(n{root}.achievement) - start(n{root}.achievement) in [-5, -1]")
 
@@ -387,7 +387,7 @@ def test_decision_prefers_higher_priority_and_suspends_lower(central, module_fac
     assert user.wait(roots["cup"], timeout=20)["state"] == "achieved"
     moves = [x for x in rec.names() if x.startswith("move")]
     assert moves == ["move warmup", "move printer0", "move printer1", "move cup0", "move cup1", "move cup2"]
-    from router.msglog import read_log
+    from tca.router.msglog import read_log
     procs.wait_for(lambda: any(r["class"] == "decision" and r["outcome"] == "chose"
                                for r in read_log(str(central.db))), 5, "the decision in the log")
 

@@ -9,12 +9,12 @@ import warnings
 
 import pytest
 
-from tools import procs
+from tca.tools import procs
 
 
 def _tca(*args: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, PYTHONPATH=str(procs.REPO))
-    return subprocess.run([sys.executable, "-m", "tools.cli", *args], capture_output=True, text=True, env=env,
+    return subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], capture_output=True, text=True, env=env,
                           cwd=str(procs.REPO), timeout=60)
 
 
@@ -44,7 +44,7 @@ def test_bad_terrain_is_a_usage_error() -> None:
 
 
 def test_quiet_both_spellings() -> None:
-    from tools.cli import build_parser
+    from tca.tools.cli import build_parser
 
     p = build_parser()
     for cmd in (["rover", "run"], ["rover", "sweep"], ["hero", "run"], ["hero", "sweep"], ["bench", "rover-sweep"]):
@@ -57,7 +57,7 @@ def test_bar_never_passes_its_total() -> None:
 
     from tqdm import tqdm
 
-    from rover.run import bar_to
+    from tca.rover.run import bar_to
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # TqdmWarning "clamping frac" would raise here

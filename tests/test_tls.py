@@ -15,13 +15,13 @@ from typing import Iterator
 import pytest
 import zenoh
 
-from modules.errors import NotConnected
-from modules.protocol import client_config
-from modules.sdk import Module
-from router.access import ConfigError
-from router.tls import TlsConfig, check_listen
-from router.transport import ConfigPairs
-from tools import procs
+from tca.errors import NotConnected
+from tca.protocol import client_config
+from tca.sdk import Module
+from tca.router.access import ConfigError
+from tca.router.tls import TlsConfig, check_listen
+from tca.router.transport import ConfigPairs
+from tca.tools import procs
 
 from conftest import backend_env
 
@@ -158,7 +158,7 @@ def test_router_and_client_zenoh_settings(pki: Pki, monkeypatch: pytest.MonkeyPa
                    "transport/link/tls/root_ca_certificate": str(pki.ca[0]),
                    "transport/link/protocols": ["tls"]}
     conf.to_zenoh()  # zenoh takes every key
-    from modules.protocol import router_config
+    from tca.protocol import router_config
 
     tls.apply_router(router_config("tls/127.0.0.1:7447", ConfigPairs()))
     with pytest.raises(ConfigError, match="not TLS"):  # Central(tls=...) on a tcp/ endpoint
@@ -177,7 +177,7 @@ def test_router_and_client_zenoh_settings(pki: Pki, monkeypatch: pytest.MonkeyPa
 
 
 def _central_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tools.cli", "central", *args], cwd=REPO,
+    return subprocess.run([sys.executable, "-m", "tca.tools.cli", "central", *args], cwd=REPO,
                           env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=60)
 
 
@@ -242,7 +242,7 @@ bb_write = ["hero.robot.**"]
         except TimeoutError:
             if "not supported for tls protocol" in self.output():
                 pytest.skip("router/_native was built without zenoh's transport_tls feature "
-                            "(router/native/Cargo.toml): rebuild it with `python -m tools.native`")
+                            "(router/native/Cargo.toml): rebuild it with `python -m tca.tools.native`")
             raise AssertionError(f"central did not start:\n{self.output()}") from None
         finally:
             procs.close_probes()
@@ -267,7 +267,7 @@ bb_write = ["hero.robot.**"]
         if ca:
             e["TCA_TLS_CA"] = self.ca
         e.update(env)
-        return subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=REPO, env=e,
+        return subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], cwd=REPO, env=e,
                               capture_output=True, text=True, timeout=60)
 
     def output(self) -> str:
@@ -367,7 +367,7 @@ def test_the_certificate_must_name_the_host(pki: Pki, tmp_path: Path) -> None:
     port = procs.free_port()
     log = tmp_path / "central.log"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "central", "--config", str(conf),
+        proc = subprocess.Popen([sys.executable, "-m", "tca.tools.cli", "central", "--config", str(conf),
                                  "--listen", f"tls/127.0.0.1:{port}", "--db", str(tmp_path / "c.db"),
                                  "--session", "python"],  # the module checks the name: any backend
                                 cwd=REPO, env=procs._env(), stdout=out, stderr=subprocess.STDOUT,

@@ -14,12 +14,12 @@ from typing import Any, Iterator
 
 import pytest
 
-from tools import procs
-from tools.system import ConfigError, load_system, pid_alive
+from tca.tools import procs
+from tca.tools.system import ConfigError, load_system, pid_alive
 
 MODULE = '''
 import sys
-from modules.sdk import Module
+from tca.sdk import Module
 
 name = sys.argv[1]
 m = Module(name)
@@ -36,7 +36,7 @@ class Up:
     """A `tca up` subprocess with its --jsonl events read on a thread."""
 
     def __init__(self, file: Path, *extra: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "tools.cli_up", "up", str(file), "--jsonl", *extra],
+        self.proc = subprocess.Popen([sys.executable, "-m", "tca.tools.cli_up", "up", str(file), "--jsonl", *extra],
                                      cwd=str(procs.REPO), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, start_new_session=True)
         self.events: list[dict[str, Any]] = []
@@ -174,13 +174,13 @@ def test_sigint_and_tca_down_stop_everything(tmp_path: Path, ups: list[Up]) -> N
     u = Up(f)
     ups.append(u)
     u.wait_state("a", "ready", 40)
-    down = subprocess.run([sys.executable, "-m", "tools.cli_up", "down", str(f)], cwd=str(procs.REPO),
+    down = subprocess.run([sys.executable, "-m", "tca.tools.cli_up", "down", str(f)], cwd=str(procs.REPO),
                           capture_output=True, text=True, timeout=60)
     assert down.returncode == 0, down.stderr
     assert "stopped system 'two'" in down.stderr
     assert u.wait(10) == 0
     _all_gone(u)
-    again = subprocess.run([sys.executable, "-m", "tools.cli_up", "down", str(f)], cwd=str(procs.REPO),
+    again = subprocess.run([sys.executable, "-m", "tca.tools.cli_up", "down", str(f)], cwd=str(procs.REPO),
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "nothing is running" in again.stderr
 
@@ -192,7 +192,7 @@ def test_busy_port_is_reported(tmp_path: Path) -> None:
         port = s.getsockname()[1]
         (tmp_path / "s.toml").write_text(f'[central]\nlisten = "tcp/127.0.0.1:{port}"\n'
                                          '[modules.a]\ncommand = "python -c pass"\n')
-        r = subprocess.run([sys.executable, "-m", "tools.cli_up", "up", str(tmp_path / "s.toml"), "--run-dir",
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli_up", "up", str(tmp_path / "s.toml"), "--run-dir",
                             str(tmp_path / "run")], cwd=str(procs.REPO), capture_output=True, text=True, timeout=60)
     assert r.returncode == 3
     assert "port is busy" in r.stderr and "Traceback" not in r.stderr
@@ -228,13 +228,13 @@ def test_bad_files_name_the_key(tmp_path: Path, text: str, key: str) -> None:
 def test_bad_file_exits_2_without_traceback(tmp_path: Path) -> None:
     f = tmp_path / "bad.toml"
     f.write_text('[modules.a]\ncommand = "x"\nmax_restarts = "many"\n')
-    r = subprocess.run([sys.executable, "-m", "tools.cli_up", "up", str(f)], cwd=str(procs.REPO),
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli_up", "up", str(f)], cwd=str(procs.REPO),
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "modules.a.max_restarts" in r.stderr and "integer" in r.stderr
     assert "Traceback" not in r.stderr + r.stdout
     assert not (tmp_path / ".tca").exists()
-    r = subprocess.run([sys.executable, "-m", "tools.cli_up", "up", str(tmp_path / "missing.toml")],
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli_up", "up", str(tmp_path / "missing.toml")],
                        cwd=str(procs.REPO), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
 
@@ -251,7 +251,7 @@ def test_detach_then_down(tmp_path: Path) -> None:
     f = _system(tmp_path, '[modules.a]\ncommand = ["python", "mod.py", "a"]\nready = "registered"\n'
                           '[modules.helper]\ncommand = "python -c \\"import time; time.sleep(600)\\""\n'
                           'required = false\nstop_timeout = 1\n', name="bg")
-    run = [sys.executable, "-m", "tools.cli_up"]
+    run = [sys.executable, "-m", "tca.tools.cli_up"]
     pids: set[int] = set()
     try:
         r = subprocess.run([*run, "up", str(f), "--detach", "--wait", "40"], cwd=str(procs.REPO),

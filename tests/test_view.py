@@ -16,7 +16,7 @@ from typing import Any
 
 import pytest
 
-from tools import procs
+from tca.tools import procs
 
 
 # -- toy modules ---------------------------------------------------------------------------------
@@ -51,7 +51,7 @@ class Answerer(threading.Thread):
         self.error: BaseException | None = None
 
     def run(self):
-        from tools.view.ask import ask
+        from tca.tools.view.ask import ask
 
         try:
             self.result = ask(self.m, self.q, **self.kw)
@@ -60,7 +60,7 @@ class Answerer(threading.Thread):
 
 
 def _one_open(m):
-    from tools.view.ask import open_questions
+    from tca.tools.view.ask import open_questions
 
     qs = open_questions(m)
     return qs[0] if len(qs) == 1 else None
@@ -68,9 +68,9 @@ def _one_open(m):
 
 # -- questions through the blackboard -------------------------------------------------------------
 def test_ask_and_answer_through_the_blackboard(central, module_factory):
-    from blackboard.errors import NotFound
-    from modules.errors import Refused
-    from tools.view.ask import answer, open_questions, questions
+    from tca.blackboard.errors import NotFound
+    from tca.errors import Refused
+    from tca.tools.view.ask import answer, open_questions, questions
 
     asker = module_factory("asker").connect()
     person = module_factory("person").connect()
@@ -99,8 +99,8 @@ def test_ask_and_answer_through_the_blackboard(central, module_factory):
 
 
 def test_unanswered_question_times_out_and_expires(central, module_factory):
-    from modules.errors import Timeout
-    from tools.view.ask import ask, open_questions, questions
+    from tca.errors import Timeout
+    from tca.tools.view.ask import ask, open_questions, questions
 
     asker = module_factory("asker").connect()
     t0 = time.monotonic()
@@ -112,7 +112,7 @@ def test_unanswered_question_times_out_and_expires(central, module_factory):
 
 
 def _parser():
-    from tools import cli, cli_view
+    from tca.tools import cli, cli_view
 
     parser = argparse.ArgumentParser(prog="tca")
     sub = parser.add_subparsers(dest="command")
@@ -121,7 +121,7 @@ def _parser():
 
 
 def test_cli_ask_and_answer(central, module_factory, capsys):
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     parser = _parser()
     for cmd in (["view"], ["ask"], ["answer"]):
@@ -159,7 +159,7 @@ def test_cli_ask_and_answer(central, module_factory, capsys):
 # -- the HTTP API --------------------------------------------------------------------------------
 @pytest.fixture
 def viewer(central):
-    from tools.view.server import View, ViewServer
+    from tca.tools.view.server import View, ViewServer
 
     srv = ViewServer(View(central.address).connect(), "127.0.0.1", 0).start()
     yield srv
@@ -241,7 +241,7 @@ def test_http_api(central, module_factory, viewer):
 
 # -- the page in a real browser -----------------------------------------------------------------------
 def _browser_missing() -> str | None:
-    from tools.view.screenshot import missing
+    from tca.tools.view.screenshot import missing
 
     return missing()
 
@@ -254,7 +254,7 @@ def test_page_in_headless_chromium(central, module_factory, viewer, tmp_path):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select, WebDriverWait
 
-    from tools.view.screenshot import browser, capture, screenshot
+    from tca.tools.view.screenshot import browser, capture, screenshot
 
     make_robot(module_factory, move_time=3.0)  # g1 (4 moves, after m0's) outlives the test's clicks
     user = module_factory("user").connect()
@@ -395,7 +395,7 @@ def test_token_needed_beyond_loopback(central, tmp_path):
 
     port = procs.free_port()
     log = tmp_path / "view.log"
-    p = procs.start_python(["-m", "tools.cli", "view", "--host", "0.0.0.0", "--port", str(port)],
+    p = procs.start_python(["-m", "tca.tools.cli", "view", "--host", "0.0.0.0", "--port", str(port)],
                            address=central.address, log=log)
     try:
         procs.wait_for(lambda: "?token=" in log.read_text(), 30, "tca view to print its URL with the token")
@@ -441,9 +441,9 @@ def test_trees_collapse_and_readable_snapshot(central, module_factory, tmp_path)
     from selenium.webdriver.common.keys import Keys
     from selenium.webdriver.support.ui import WebDriverWait
 
-    from tools.view.report import snapshot_view
-    from tools.view.screenshot import browser
-    from tools.view.server import View, ViewServer
+    from tca.tools.view.report import snapshot_view
+    from tca.tools.view.screenshot import browser
+    from tca.tools.view.server import View, ViewServer
 
     make_robot(module_factory, move_time=0.02)
     user = module_factory("user").connect()

@@ -82,9 +82,9 @@ from typing import Any, Callable, Iterable, Iterator
 
 import zenoh
 
-from modules.protocol import (CLASSES, FLAG_EXT, client_config, key_alive, key_bb, key_ctl, key_msg,
+from tca.protocol import (CLASSES, FLAG_EXT, client_config, key_alive, key_bb, key_ctl, key_msg,
                               key_task, open_client, pack_ext, pack_header, register_proof)
-from tools import procs
+from tca.tools import procs
 
 __all__ = ["Harness", "Probe", "Window", "Obs", "Answer", "call", "call_all", "register", "SCENARIOS",
            "run", "add_bench", "cmd_attack", "P99_FLOOR", "P99_FACTOR", "RSS_BOUND_MB"]
@@ -302,8 +302,8 @@ def reregister(m: Any, extra: dict[str, Any], timeout: float = 10.0) -> Answer:
 
 def kind_of(fn: Callable[[], Any]) -> str:
     """``ok``, or the wire kind of what ``fn`` raised."""
-    from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
-    from modules.errors import MessageError, NotConnected
+    from tca.blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+    from tca.errors import MessageError, NotConnected
 
     try:
         fn()
@@ -645,7 +645,7 @@ class Harness:
 
     def module(self, name: str, user: str | None = None, **kw: Any) -> Any:
         """An SDK module (not connected yet) logged in as ``user`` (default: its name)."""
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         u, p = self.creds(user or name)
         kw.setdefault("timeout", 10.0)
@@ -694,7 +694,7 @@ class Harness:
 
     def log(self) -> list[dict[str, Any]]:
         """The message log, read from the database file by `tca log --db ... --json`."""
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(self.db), "--json"],
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "log", "--db", str(self.db), "--json"],
                            cwd=str(procs.REPO), capture_output=True, text=True, timeout=60,
                            env={**os.environ, "PYTHONPATH": str(procs.REPO)})
         if r.returncode != 0:
@@ -1063,7 +1063,7 @@ def _goal_handlers(bat: Any) -> dict[str, int]:
     def flaky(x: int) -> None:
         tries["flaky"] += 1
         if tries["flaky"] == 1:
-            from modules.errors import TaskFailed
+            from tca.errors import TaskFailed
             raise TaskFailed("the first try fails on purpose")
 
     @bat.on_failure("battery.flaky")

@@ -14,8 +14,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from modules.sdk import Module
-from tools import procs
+from tca.sdk import Module
+from tca.tools import procs
 
 __all__ = ["run", "module_writes"]
 
@@ -56,7 +56,7 @@ def module_writes(n: int = 20000, window: int = 256) -> dict[str, Any]:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    from blackboard import bench
+    from tca.blackboard import bench
 
     # Module writes first: what a module process achieves, before this process holds the
     # heap and the solver threads of the in-process benches (measured after them, the same

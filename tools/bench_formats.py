@@ -44,7 +44,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from modules.formats import compile_format
+from tca.formats import compile_format
 
 __all__ = ["run", "add_bench", "FLOATS", "FLOATS_B64", "WINDOW", "WINDOW_B64"]
 
@@ -158,7 +158,7 @@ def bench_window(nj: int, ni: int, reps: int) -> dict[str, Any]:
 def bench_rust(n: int, nj: int, ni: int, reps: int) -> dict[str, Any]:
     """The Rust figures: modules/rust/tests/typed.rs ``rust_bench`` (ignored by default),
     built with ``cargo test --release`` in the shared target directory."""
-    from tools import rust
+    from tca.tools import rust
 
     env = {**os.environ, **rust.cargo_env(), "TCA_BENCH_N": str(n), "TCA_BENCH_NJ": str(nj),
            "TCA_BENCH_NI": str(ni), "TCA_BENCH_REPS": str(reps)}

@@ -1,10 +1,10 @@
 """The handler side of `tca bench route`: a module that echoes, and a raw zenoh
-queryable in the same process for the baseline. Run: python -m tools.bench_handler."""
+queryable in the same process for the baseline. Run: python -m tca.tools.bench_handler."""
 from __future__ import annotations
 
 import sys
 
-from modules.sdk import Module
+from tca.sdk import Module
 
 FORMAT = "{int, [double:6]}"   # 52 bytes of body
 

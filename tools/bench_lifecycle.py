@@ -50,8 +50,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from modules.sdk import Module
-from tools import procs
+from tca.sdk import Module
+from tca.tools import procs
 
 __all__ = ["run", "add_bench", "cmd_lifecycle"]
 

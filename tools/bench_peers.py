@@ -40,11 +40,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from modules.formats import compile_format
-from modules.sdk import Module
-from tools import procs
-from tools.bench_handler import FORMAT
-from tools.bench_route import DATA, measure_qps, pct, serving
+from tca.formats import compile_format
+from tca.sdk import Module
+from tca.tools import procs
+from tca.tools.bench_handler import FORMAT
+from tca.tools.bench_route import DATA, measure_qps, pct, serving
 
 __all__ = ["run", "add_bench", "IPC_SRC", "ipc_build_dir", "build_ipc", "build_rust_client"]
 
@@ -123,7 +123,7 @@ def tca_python_once(n: int, window: int, secs: float) -> dict[str, Any]:
 def build_rust_client() -> Path:
     """Build modules/rust (its binaries tca-bench-handler and tca-bench-peers-client);
     the client's path."""
-    from tools import rust
+    from tca.tools import rust
 
     return rust.build() / "tca-bench-peers-client"
 

@@ -22,8 +22,8 @@ from typing import Any, Iterator
 
 import zenoh
 
-from modules.sdk import Module
-from tools import procs
+from tca.sdk import Module
+from tca.tools import procs
 
 __all__ = ["run", "serving", "measure_qps", "pct", "DATA"]
 
@@ -53,9 +53,9 @@ def serving(handler: str = "python", backend: str = "auto", prefix: str = "tca-b
     procs_started = [central]
     try:
         if handler == "python":
-            h = procs.start_python(["-m", "tools.bench_handler"], address=address, log=tmp / "handler.log")
+            h = procs.start_python(["-m", "tca.tools.bench_handler"], address=address, log=tmp / "handler.log")
         elif handler == "rust":
-            from tools.rust import rust_bench_handler
+            from tca.tools.rust import rust_bench_handler
             h = rust_bench_handler(address, tmp / "handler.log")
         else:
             raise ValueError(f"unknown handler {handler!r}: python or rust")

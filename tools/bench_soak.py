@@ -3,7 +3,7 @@ while, with every answer checked; central's memory watched; module deaths timed.
 
 One run starts its own central on a free loopback port and ``modules`` (default 8) soak
 modules: ``processes`` (default 5) of them separate processes (``python -m
-tools.bench_soak --worker I``), the rest Module objects in this process. Module I handles
+tca.tools.bench_soak --worker I``), the rest Module objects in this process. Module I handles
 query ``soak<I>.echo`` (it answers its input and its own index) and, when asked by
 ``soak<I>.run``, sends its share of the queries round-robin to the others and its share of
 the blackboard writes (keys ``soak.m<I>.k<J>``, the value the write's sequence number),
@@ -43,9 +43,9 @@ from typing import Any
 
 import zenoh
 
-from modules.protocol import client_config, key_bb, key_ctl, open_client
-from modules.sdk import Module
-from tools import procs
+from tca.protocol import client_config, key_bb, key_ctl, open_client
+from tca.sdk import Module
+from tca.tools import procs
 
 __all__ = ["run", "add_bench", "cmd_soak"]
 
@@ -210,7 +210,7 @@ def _time_deaths(address: str, tmp: Path, deaths: int, probe: zenoh.Session) -> 
     out: list[float] = []
     for k in range(deaths):
         name = f"victim{k}"
-        p = procs.start_python(["-m", "tools.bench_soak", "--victim", name], address=address,
+        p = procs.start_python(["-m", "tca.tools.bench_soak", "--victim", name], address=address,
                                log=tmp / f"{name}.log")
         try:
             procs.wait_for(lambda: _listed(probe, name), 30, f"{name} to register")
@@ -246,7 +246,7 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
     try:
         cproc = psutil.Process(central.pid)
         for i in range(processes):
-            started.append(procs.start_python(["-m", "tools.bench_soak", "--worker", str(i), "--timeout",
+            started.append(procs.start_python(["-m", "tca.tools.bench_soak", "--worker", str(i), "--timeout",
                                                str(msg_timeout)], address=address, log=tmp / f"soak{i}.log"))
         for i in range(processes, modules):
             w = Worker(i, address, msg_timeout)

@@ -22,7 +22,7 @@ import sys
 import time
 from typing import Any, Callable, Sequence
 
-from modules.errors import NotConnected, TcaError
+from tca.errors import NotConnected, TcaError
 
 from .exit_codes import (EPILOG, EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
                          EXIT_UNREACHABLE, EXIT_USAGE, UsageError, strip_source)
@@ -157,7 +157,7 @@ def _central_endpoint(args: argparse.Namespace) -> str | None:
 
 def client(args: argparse.Namespace) -> Any:
     """A short-lived module for a command (:func:`cli_module_name`)."""
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     return Module(cli_module_name(), connect=_central_endpoint(args), timeout=args.timeout,
                   tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=connect_wait())
@@ -208,15 +208,15 @@ def cmd_central(args: argparse.Namespace) -> int:
     if problem:
         error("central", problem)
         return EXIT_USAGE
-    from router.central import Central, DbInUse
+    from tca.router.central import Central, DbInUse
 
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    from router.access import OPEN, AccessPolicy, ConfigError
-    from router.tls import TlsConfig, check_listen
+    from tca.router.access import OPEN, AccessPolicy, ConfigError
+    from tca.router.tls import TlsConfig, check_listen
 
-    from router.msglog import LogRetention
-    from router.tasks import Retention
+    from tca.router.msglog import LogRetention
+    from tca.router.tasks import Retention
 
     config = args.config or os.environ.get("TCA_CONFIG")
     try:
@@ -228,7 +228,7 @@ def cmd_central(args: argparse.Namespace) -> int:
     except ConfigError as e:
         error("central", e)
         return EXIT_USAGE
-    from router.transport import NativeMissing
+    from tca.router.transport import NativeMissing
 
     native = {"auto": None, "native": True, "python": False}[args.session]
     try:
@@ -342,7 +342,7 @@ class _LogDecoder:
     def _load(self) -> None:
         self._loaded = time.monotonic()
         try:
-            from router.msglog import read_formats
+            from tca.router.msglog import read_formats
         except ImportError:  # an older router: no message_formats table
             self._ok = False
             return
@@ -378,7 +378,7 @@ class _LogDecoder:
         try:
             fmt = self._cache.get(key)
             if fmt is None and text:
-                from modules.formats import FormatRegistry
+                from tca.formats import FormatRegistry
 
                 reg = FormatRegistry()
                 for n, t in named.items():
@@ -401,7 +401,7 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
     level = sdk_log.level
     sdk_log.setLevel(logging.ERROR)  # no "waiting for central" line: no central is a normal case here
     try:
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         with Module(cli_module_name(), connect=_central_endpoint(args), timeout=min(args.timeout, 3.0),
                     tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=min(0.5, connect_wait())) as m:
@@ -416,7 +416,7 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
 
 
 def cmd_log(args: argparse.Namespace) -> int:
-    from router.msglog import follow_log, read_log
+    from tca.router.msglog import follow_log, read_log
 
     if args.follow and args.json:
         error("log", "--follow prints a stream: use --jsonl (one JSON object per line), not --json")
@@ -485,7 +485,7 @@ def version_text() -> str:
         v = metadata.version("tca")
     except metadata.PackageNotFoundError:
         v = "unknown (not installed; `pip install -e .`)"
-    from modules.protocol import PROTOCOL_VERSION
+    from tca.protocol import PROTOCOL_VERSION
 
     return f"tca {v} (protocol {PROTOCOL_VERSION})"
 
@@ -532,7 +532,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    "none: open access, plain tcp). See tca.example.toml")
     p.add_argument("--session", choices=["auto", "native", "python"], default="auto",
                    help="the router session: native (Rust, with the fast lane; built by make, or "
-                        "`python -m tools.native`), python (zenoh-python), or auto: native when built, "
+                        "`python -m tca.tools.native`), python (zenoh-python), or auto: native when built, "
                         "unless $TCA_NATIVE=0 (default)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.set_defaults(fn=cmd_central)
@@ -672,9 +672,9 @@ def _guarded(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.
 
 def _failure(name: str, e: Exception) -> tuple[int, str, str]:
     """(exit code, error kind, the stderr text) of a command's exception."""
-    from blackboard.errors import NotFound as BbNotFound
-    from blackboard.errors import ParseError
-    from modules.errors import UnknownMessage
+    from tca.blackboard.errors import NotFound as BbNotFound
+    from tca.blackboard.errors import ParseError
+    from tca.errors import UnknownMessage
 
     def line(text: object) -> str:
         return f"tca {name}: {strip_source(str(text))}"

@@ -12,7 +12,7 @@ import sys
 import time
 from typing import Any, Callable
 
-from modules.errors import TcaError
+from tca.errors import TcaError
 
 __all__ = ["add_parser", "describe_conflict"]
 
@@ -85,7 +85,7 @@ def describe_parse_error(cmd: str, e: Any) -> str:
     """A blackboard parse error as a person reads it: the message, then the expression with a
     caret under the position and a hint. Errors from central carry the position but not the
     text; the text is then taken from the message (``... in '<text>'``)."""
-    from tools.exit_codes import strip_source
+    from tca.tools.exit_codes import strip_source
 
     msg = strip_source(str(e))
     text = getattr(e, "text", "") or ""
@@ -131,7 +131,7 @@ class _Offline:
     """The read operations of module.bb, served from the file."""
 
     def __init__(self, path: str) -> None:
-        from blackboard import Blackboard
+        from tca.blackboard import Blackboard
         import os
 
         if not os.path.exists(path):
@@ -217,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             return _dispatch(op, args, api, print_json)
         except TcaError as e:
-            from blackboard.errors import Inconsistent
+            from tca.blackboard.errors import Inconsistent
 
             if isinstance(e, Inconsistent):
                 if getattr(args, "json", False):
@@ -246,8 +246,8 @@ def _load_value(text: str, cmd: str) -> tuple[bool, Any]:
 
 def _mentioned(api: Any, key: str) -> bool:
     """Whether a fact or a constraint mentions ``key``."""
-    from blackboard.errors import NotFound
-    from blackboard.expr import constraint_keys
+    from tca.blackboard.errors import NotFound
+    from tca.blackboard.expr import constraint_keys
 
     try:
         api.get(key)
@@ -266,7 +266,7 @@ def _mentioned(api: Any, key: str) -> bool:
 
 def _query_as_of(api: Any, pattern: str, where: str | None, as_of: float) -> list[dict[str, Any]]:
     """`bb query --as-of`: the board's snapshot at that time, matched here."""
-    from blackboard.board import _where, compile_pattern
+    from tca.blackboard.board import _where, compile_pattern
 
     match, keep = compile_pattern(pattern), _where(where)
     facts = [f for k, f in sorted(api.snapshot(as_of=as_of).items()) if match(k) and not f.get("deleted")]
@@ -274,7 +274,7 @@ def _query_as_of(api: Any, pattern: str, where: str | None, as_of: float) -> lis
 
 
 def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[[Any], None]) -> int:
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     j = getattr(args, "json", False)
     if op == "get":
@@ -380,7 +380,7 @@ _BAD_SQL = ("syntax error", "no such table", "no such column", "incomplete input
 
 def _sql(api: Any, sql: str) -> list[dict[str, Any]]:
     """`bb sql`: a query SQLite cannot read is bad usage (exit 2)."""
-    from blackboard.errors import BlackboardError
+    from tca.blackboard.errors import BlackboardError
 
     from .exit_codes import UsageError
 
@@ -457,7 +457,7 @@ def _check_load_file(args: argparse.Namespace) -> int:
 def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
     """`bb load FILE`: the facts first (so that constraints on them find their values), then
     the constraints under their ids (a constraint with that id already there is replaced)."""
-    from blackboard.errors import NotFound
+    from tca.blackboard.errors import NotFound
 
     doc = args.dump
     for f in doc["facts"]:

@@ -58,7 +58,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
                         "native when built, as $TCA_NATIVE says (default)")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_route)
-    q = b.add_parser("bb", help="blackboard: write rates, consistency-check latencies",
+    q = b.add_parser("bb", help="tca.blackboard: write rates, consistency-check latencies",
                      description="Blackboard figures: API and module write rates, linear and temporal check "
                                  "latencies beside naive rechecks.")
     q.add_argument("--quick", action="store_true", help="fewer trials")

@@ -24,7 +24,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     why = unwritable(out)
     if why:
         return bad_input("tca hero run", why)
-    from hero.tca_run import run_on_tca
+    from tca.hero.tca_run import run_on_tca
 
     m = run_on_tca(args.scenario, seed=args.seed, out=out, progress=not args.json and not args.quiet,
                    connect=args.connect, timeout=args.timeout, stall=args.stall, max_sim=args.max_sim)
@@ -46,7 +46,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_audit(args: argparse.Namespace) -> int:
     """Recompute the invariants of a run from its trace.jsonl."""
-    from hero.audit import audit_file
+    from tca.hero.audit import audit_file
 
     path = Path(args.trace)
     if not path.exists():
@@ -98,7 +98,7 @@ def parse_seeds(text: str) -> list[int]:
 def _one(scenario: str, seed: int, out: Path, keep: str, stall: float | None,
          max_sim: float | None) -> dict[str, Any]:
     """Run and audit one seed; what the sweep reports of it."""
-    from hero.tca_run import run_on_tca
+    from tca.hero.tca_run import run_on_tca
 
     d = out / f"seed-{seed}"
     t0 = time.monotonic()

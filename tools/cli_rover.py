@@ -52,7 +52,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     why = unwritable(args.out)
     if why:
         return bad_input(cmd, why)
-    from rover.tca_run import run_on_tca
+    from tca.rover.tca_run import run_on_tca
 
     m = run_on_tca(args.terrain, args.seed, args.distance, args.testbed, args.out, progress=not args.quiet,
                    connect=args.connect)
@@ -74,7 +74,7 @@ def _seed_list(args: argparse.Namespace) -> list[int]:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """Walk each terrain over ``--seeds`` seeds; print the falls and failures per terrain."""
-    from rover.sweep import failed, sweep
+    from tca.rover.sweep import failed, sweep
 
     cmd = "tca rover sweep"
     if args.seeds < 1 or args.first_seed < 0:
@@ -190,11 +190,11 @@ def add_parsers(sub: Any, common: Callable[..., None]) -> None:
 
 def cmd_bench_terrain(args: argparse.Namespace) -> int:
     """rover.bench.run (ray casting, fusion, map accuracy) plus the footfall decision time."""
-    from rover.bench import run
+    from tca.rover.bench import run
 
     r = run(quick=args.quick)
     if "footfall_p50_ms" not in r:
-        from rover.footfall import bench_footfall
+        from tca.rover.footfall import bench_footfall
 
         r["footfall_p50_ms"] = float(bench_footfall())
     if args.json:
@@ -216,6 +216,6 @@ def add_bench(b: Any) -> None:
     q.add_argument("--quick", action="store_true", help="fewer trials")
     q.add_argument("--json", action="store_true", help="print one JSON object")
     q.set_defaults(fn=cmd_bench_terrain)
-    q = b.add_parser("rover-sweep", help="rover: 20 m on rocky and steps over 20 seeds each, falls per terrain",
+    q = b.add_parser("rover-sweep", help="tca.rover: 20 m on rocky and steps over 20 seeds each, falls per terrain",
                      description=SWEEP_DESCRIPTION + " The same as `tca rover sweep`.", epilog=SWEEP_EPILOG)
     _sweep_args(q, seeds=20, distance=20.0, terrain_default="rocky and steps")

@@ -16,7 +16,7 @@ import sys
 import time
 from typing import Any, Callable, Iterator
 
-from modules.errors import DataError, FormatError, MessageError, NotConnected, TcaError, UnknownMessage
+from tca.errors import DataError, FormatError, MessageError, NotConnected, TcaError, UnknownMessage
 
 __all__ = ["add_parsers", "parse_data", "name_matches", "used_formats", "NO_TAP"]
 
@@ -48,7 +48,7 @@ def name_matches(pattern: str, name: str) -> bool:
 
 
 def _matcher(pattern: str) -> Callable[[str], bool]:
-    from blackboard.board import compile_pattern
+    from tca.blackboard.board import compile_pattern
 
     try:
         return compile_pattern(pattern)
@@ -73,7 +73,7 @@ def used_formats(text: str, named: dict[str, str]) -> dict[str, str]:
 
 
 def _registry(named: dict[str, str]) -> Any:
-    from modules.formats import FormatRegistry
+    from tca.formats import FormatRegistry
 
     reg = FormatRegistry()
     for n, t in named.items():
@@ -363,7 +363,7 @@ def _named_formats(m: Any) -> dict[str, str]:
 def _open_tap(m: Any, pattern: str, replies: bool) -> Any:
     """Central's tap (modules.tap.Tap) on ``pattern``, open; Failed with NO_TAP when there is none."""
     try:
-        from modules.tap import Tap
+        from tca.tap import Tap
     except ImportError:
         raise Failed(NO_TAP + " (this checkout has no modules/tap.py)", EXIT_FAIL, "no_tap") from None
     try:
@@ -601,7 +601,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                      and (match is None or match(r.name))]
         except Exception as e:  # not an MCAP file, or a damaged one
             raise Usage(f"cannot read {args.file} as an MCAP recording: {type(e).__name__}: {e}") from None
-        from modules.protocol import pack_fixed, parse_error_payload
+        from tca.protocol import pack_fixed, parse_error_payload
         import zenoh
 
         lock = threading.Lock()

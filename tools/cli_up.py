@@ -18,12 +18,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from tools.system import (STATE_FILE, CentralFailed, ConfigError, Supervisor, load_system, pid_alive,
+from tca.tools.system import (STATE_FILE, CentralFailed, ConfigError, Supervisor, load_system, pid_alive,
                           read_state)
 
 __all__ = ["add_parsers", "cmd_up", "cmd_down", "main"]
 
-from tools.exit_codes import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
+from tca.tools.exit_codes import EXIT_FAIL, EXIT_INTERRUPTED, EXIT_OK, EXIT_UNREACHABLE, EXIT_USAGE
 
 UP_EPILOG = """examples:
   tca up rover/system.toml                      # central + sim, mapper, planner; Ctrl-C stops all
@@ -34,7 +34,7 @@ UP_EPILOG = """examples:
   tca up my.toml --detach && tca down my.toml   # in the background, then stop it
   tca up my.toml --check                        # only check the file
 
-The file format: `python -c "import tools.system; help(tools.system)"` (or tools/system.py).
+The file format: `python -c "import tca.tools.system; help(tools.system)"` (or tools/system.py).
 Exit codes: 0 stopped by Ctrl-C/SIGTERM/tca down, 1 a required module failed for good or
 central exited, 2 bad file or usage, 3 central could not start (e.g. port busy) or be reached."""
 
@@ -142,7 +142,7 @@ def _detach(args: argparse.Namespace, spec: Any) -> int:
     """Run `tca up` again in the background (its own session, output in up.log); wait until
     every module is ready or it has exited."""
     spec.run_dir.mkdir(parents=True, exist_ok=True)
-    argv = [sys.executable, "-m", "tools.cli_up", "up", str(args.file), "--run-dir", str(spec.run_dir)]
+    argv = [sys.executable, "-m", "tca.tools.cli_up", "up", str(args.file), "--run-dir", str(spec.run_dir)]
     argv += [f"--set={s}" for s in args.set or []] + (["--connect", args.connect] if args.connect else [])
     argv += ["--listen", args.listen] if args.listen else []
     log = open(spec.run_dir / "up.log", "ab")
@@ -251,7 +251,7 @@ def _common(p: argparse.ArgumentParser, *, json_flag: bool = False) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m tools.cli_up up|down ...` (until `tca` registers the commands)."""
+    """`python -m tca.tools.cli_up up|down ...` (until `tca` registers the commands)."""
     parser = argparse.ArgumentParser(prog="tca")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

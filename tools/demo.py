@@ -14,10 +14,10 @@ import sys
 import time
 from pathlib import Path
 
-from blackboard import Inconsistent
-from modules.errors import HandlerFailed, NoHandler
-from modules.sdk import Module
-from tools import procs
+from tca.blackboard import Inconsistent
+from tca.errors import HandlerFailed, NoHandler
+from tca.sdk import Module
+from tca.tools import procs
 
 REPO = procs.REPO
 
@@ -30,7 +30,7 @@ def tca(address: str, *args: str) -> None:
     cmd = ["tca", *args]
     print("$ " + " ".join(a if " " not in a else repr(a) for a in cmd), flush=True)
     env = dict(os.environ, TCA_CENTRAL=address, PYTHONPATH=str(REPO))
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], env=env, cwd=str(REPO), text=True,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], env=env, cwd=str(REPO), text=True,
                        capture_output=True)
     sys.stdout.write(r.stdout)
     sys.stdout.write(r.stderr)
@@ -50,7 +50,7 @@ def main() -> int:
         say(f"central: a zenoh router on {address}, blackboard and message log in {db.relative_to(REPO)}")
         started.append(procs.start_central(port, db, log=out / "central.log"))
         for name in ("ranger", "battery", "robot", "planner"):
-            started.append(procs.start_python(["-m", "tools.demo_modules", name], address=address,
+            started.append(procs.start_python(["-m", "tca.tools.demo_modules", name], address=address,
                                               log=out / f"{name}.log"))
         procs.wait_for(lambda: all(procs.central_has(address, n) for n in ("range", "battery.level", "move", "fetch")),
                        30, "the demo modules to register")
@@ -106,11 +106,11 @@ def main() -> int:
         tca(address, "modules")
 
         say("the system from the shell: describe, call, echo, record to MCAP, replay")
-        from tools.demo_shell import shell
+        from tca.tools.demo_shell import shell
 
         shell(address, out)
 
-        from tools.demo_reliability import access, restart_central
+        from tca.tools.demo_reliability import access, restart_central
 
         say("reliability: central killed with SIGKILL and restarted; the modules come back by themselves")
         started[0] = restart_central(address, port, db, out / "central.log", started[0])
@@ -129,18 +129,18 @@ def main() -> int:
         tca(address, "tree", "prune", "--keep", "1")
 
         say("a whole system from one file: tca up starts central and its modules in order, restarts, tca down")
-        from tools.demo_up import up_down
+        from tca.tools.demo_up import up_down
 
         up_down(out / "up")
         print("the testbeds start the same way: rover/system.toml, hero/system.toml (try `tca up rover/system.toml`)")
 
         say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
-        from rover.tca_run import demo as rover_demo
+        from tca.rover.tca_run import demo as rover_demo
 
         rover_demo(address, out / "rover")
 
         say("Hero 2000: the 1990 paper's scenario through central (task trees, decisions, monitors, blackboard)")
-        from hero.tca_run import run_on_tca as hero_run
+        from tca.hero.tca_run import run_on_tca as hero_run
 
         hero_out = out / "hero"
         hm = hero_run("paper", out=hero_out, progress=True)  # its own central: a clean board

@@ -1,11 +1,11 @@
-"""Small modules the demo starts as their own processes: `python -m tools.demo_modules NAME`."""
+"""Small modules the demo starts as their own processes: `python -m tca.tools.demo_modules NAME`."""
 from __future__ import annotations
 
 import math
 import sys
 import time
 
-from modules.sdk import Module
+from tca.sdk import Module
 
 
 def ranger() -> None:

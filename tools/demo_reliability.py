@@ -10,9 +10,9 @@ import sys
 import time
 from pathlib import Path
 
-from modules.errors import Denied, NotConnected, TcaError
-from modules.sdk import Module
-from tools import procs
+from tca.errors import Denied, NotConnected, TcaError
+from tca.sdk import Module
+from tca.tools import procs
 
 REPO = procs.REPO
 
@@ -45,8 +45,8 @@ def restart_central(address: str, port: int, db: Path, log: Path, central: subpr
 
 def identity(address: str, pw: dict[str, str], bat: Module) -> None:
     """The battery, logged in with the least privileges, tries to act as someone else."""
-    from modules.formats import FormatRegistry
-    from modules.protocol import CLASSES, key_msg, pack_header, parse_error_payload
+    from tca.formats import FormatRegistry
+    from tca.protocol import CLASSES, key_msg, pack_header, parse_error_payload
 
     robot = Module("robot", connect=address, password=pw["robot"])
 
@@ -116,7 +116,7 @@ def access(out: Path) -> None:
                 print(f"battery tries to run as robot -> DENIED: {e}")
             identity(address, pw, bat)
         time.sleep(0.3)  # the log is written in batches
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "log", "--db", str(db), "--limit", "5"],
+        r = subprocess.run([sys.executable, "-m", "tca.tools.cli", "log", "--db", str(db), "--limit", "5"],
                            cwd=str(REPO), text=True, capture_output=True)
         print("$ tca log --db " + str(db.relative_to(REPO)) + " --limit 5")
         print(r.stdout, end="")

@@ -9,14 +9,14 @@ import sys
 import time
 from pathlib import Path
 
-from modules.sdk import Module
-from tools import procs
+from tca.sdk import Module
+from tca.tools import procs
 
 REPO = procs.REPO
 
 
 def _cli(address: str, *args: str) -> list[str]:
-    return [sys.executable, "-m", "tools.cli", *args, "--connect", address]
+    return [sys.executable, "-m", "tca.tools.cli", *args, "--connect", address]
 
 
 def _show(cmd: list[str]) -> None:

@@ -11,8 +11,8 @@ import sys
 import textwrap
 from pathlib import Path
 
-from tools import procs
-from tools.system import pid_alive, read_state
+from tca.tools import procs
+from tca.tools.system import pid_alive, read_state
 
 __all__ = ["up_down"]
 
@@ -27,12 +27,12 @@ listen = "{address}"
 db = "${{run_dir}}/central.db"
 
 [modules.ranger]
-command = ["python", "-m", "tools.demo_modules", "ranger"]
+command = ["python", "-m", "tca.tools.demo_modules", "ranger"]
 cwd = "{repo}"
 ready = "registered"
 
 [modules.battery]
-command = ["python", "-m", "tools.demo_modules", "battery"]
+command = ["python", "-m", "tca.tools.demo_modules", "battery"]
 cwd = "{repo}"
 after = ["ranger"]          # starts once ranger is registered
 ready = "registered"
@@ -44,7 +44,7 @@ backoff = 0.5
 
 def _run(*args: str, timeout: float = 120) -> None:
     print("$ tca " + " ".join(a if " " not in a else repr(a) for a in args), flush=True)
-    r = subprocess.run([sys.executable, "-m", "tools.cli", *args], cwd=REPO, timeout=timeout,
+    r = subprocess.run([sys.executable, "-m", "tca.tools.cli", *args], cwd=REPO, timeout=timeout,
                        env=dict(os.environ, PYTHONPATH=str(REPO)))
     if r.returncode:
         print(f"(exit {r.returncode})", flush=True)

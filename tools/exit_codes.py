@@ -33,7 +33,7 @@ EPILOG = "Exit codes: " + ", ".join(f"{code} {what}" for code, what in TABLE) + 
 
 class UsageError(Exception):
     """Bad usage found after parsing (exit 2), e.g. a malformed $TCA_CENTRAL; the text says
-    what is wrong and what to do. Here, not in tools/cli.py: `python -m tools.cli` runs that
+    what is wrong and what to do. Here, not in tools/cli.py: `python -m tca.tools.cli` runs that
     file as __main__, a second copy whose classes would not match."""
 
 

@@ -1,6 +1,6 @@
 """Build central's native session, the Rust extension router/_native (router/native/).
 
-``python -m tools.native`` runs ``cargo build --release`` of router/native into the
+``python -m tca.tools.native`` runs ``cargo build --release`` of router/native into the
 shared target directory (tools/rust.py: ``$TCA_CARGO_TARGET``, default
 ``~/.cache/tca/rust-target``, where the module crate's zenoh build is reused) and copies
 the library to ``router/_native.abi3.so``. ``make demo`` and ``make test`` run it. Without
@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from tools import rust
+from tca.tools import rust
 
 __all__ = ["CRATE", "TARGET", "build", "stale"]
 
@@ -60,7 +60,7 @@ def build() -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.native", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tca.tools.native", description=__doc__.split("\n\n")[0])
     ap.add_argument("--require", action="store_true", help="fail (exit 1) when cargo is missing")
     ap.add_argument("--check", action="store_true", help="only say whether a build is needed (exit 1 if so)")
     ap.add_argument("--force", action="store_true", help="build even if the library is up to date")

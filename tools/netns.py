@@ -1,7 +1,7 @@
 """Network namespaces joined by veth pairs: more than one "host" on one machine, for tests.
 
     with netns.network(["handler", "asker"]) as net:
-        c = net.run_in(net.central_ns, [sys.executable, "-m", "tools.cli", "central",
+        c = net.run_in(net.central_ns, [sys.executable, "-m", "tca.tools.cli", "central",
                                         "--listen", f"tcp/0.0.0.0:{port}", "--db", db])
         h = net.run_in(net.ns("handler"), [...], env={"TCA_CENTRAL": net.central_endpoint("handler", port)})
         net.cut("handler"); ...; net.restore("handler")
@@ -385,7 +385,7 @@ def network(hosts: Sequence[str]) -> Iterator[Network]:
         net.close()
 
 
-if __name__ == "__main__":  # python -m tools.netns sweep: remove namespaces of killed runs
+if __name__ == "__main__":  # python -m tca.tools.netns sweep: remove namespaces of killed runs
     import sys
 
     if sys.argv[1:2] == ["sweep"]:
@@ -393,4 +393,4 @@ if __name__ == "__main__":  # python -m tools.netns sweep: remove namespaces of 
             print(f"deleted {name}")
     else:
         print(__doc__)
-        print("usage: python -m tools.netns sweep [MIN_AGE_S]")
+        print("usage: python -m tca.tools.netns sweep [MIN_AGE_S]")

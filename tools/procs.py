@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import zenoh
 
-from modules.protocol import client_config, key_ctl, open_client
+from tca.protocol import client_config, key_ctl, open_client
 
 __all__ = ["free_port", "start_central", "start_python", "wait_for", "ping", "central_has", "stop",
            "REPO"]
@@ -123,7 +123,7 @@ def start_central(port: int, db: str | os.PathLike, *, extra: Sequence[str] = ()
     address = f"{scheme}/127.0.0.1:{port}"
     ca = str(tls_ca) if tls_ca is not None else None
     out = open(log, "ab") if log else subprocess.DEVNULL
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "central", "--listen", address,
+    proc = subprocess.Popen([sys.executable, "-m", "tca.tools.cli", "central", "--listen", address,
                              "--db", str(db), *extra], env={**_env(), **(env or {})}, stdout=out, stderr=subprocess.STDOUT,
                             cwd=str(REPO), start_new_session=True)
     try:

@@ -1,6 +1,6 @@
 """The Rust module crate (modules/rust): build it and start its binaries.
 
-    from tools import rust
+    from tca.tools import rust
     bin_dir = rust.build()                               # cargo build --release, cached
     p = rust.rust_bench_handler("tcp/127.0.0.1:7447", "handler.log")
 
@@ -129,5 +129,5 @@ def rust_battery(address: str, log: str | os.PathLike | None = None, args: Seque
     return start("tca-battery", address, log, args, env=env)
 
 
-if __name__ == "__main__":  # python -m tools.rust: build and print the bin dir
+if __name__ == "__main__":  # python -m tca.tools.rust: build and print the bin dir
     print(build())

@@ -25,7 +25,7 @@ table and key, and what was expected (`tca up` exits 2 on it). The format::
                                     # log_data and args must not be given)
 
     [modules.sim]                   # one table per module; the name is the table's key
-    command = ["python", "-m", "rover.modules", "sim", "--seed", "${seed}"]
+    command = ["python", "-m", "tca.rover.modules", "sim", "--seed", "${seed}"]
                                     # argv list, or one string split like a shell would
                                     # (no shell runs); "python" means the Python running tca
     env = { ROVER_DEBUG = "1" }     # added to the environment (which always has
@@ -83,7 +83,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from modules.errors import TcaError
+from tca.errors import TcaError
 
 __all__ = ["ConfigError", "SystemError_", "CentralFailed", "ModuleFailed", "CentralSpec", "ModuleSpec",
            "SystemSpec", "load_system", "parse_system", "Supervisor", "STATE_FILE", "read_state", "pid_alive"]
@@ -558,7 +558,7 @@ class Supervisor:
                                 f"or port 0 for a free one)")
         self.address = listen
         Path(c.db).parent.mkdir(parents=True, exist_ok=True)
-        argv = [sys.executable, "-m", "tools.cli", "central", "--listen", listen, "--db", c.db]
+        argv = [sys.executable, "-m", "tca.tools.cli", "central", "--listen", listen, "--db", c.db]
         argv += (["--config", c.config] if c.config else []) + (["--log-data"] if c.log_data else []) + c.args
         self.central = subprocess.Popen(argv, env=_base_env(listen), stdout=self._open_log("central"),
                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=str(REPO),
@@ -569,7 +569,7 @@ class Supervisor:
         return self.address
 
     def _ping(self) -> bool:
-        from tools.procs import ping
+        from tca.tools.procs import ping
 
         return ping(self.address, timeout=0.5) is not None
 
@@ -623,15 +623,15 @@ class Supervisor:
             self._emit(s.name, "starting", pid=m.proc.pid, detail=f"waiting until {s.ready}")
 
     def _is_ready(self, m: _Mod) -> bool:
-        from tools.procs import central_has
+        from tca.tools.procs import central_has
 
         if m.spec.ready.startswith("handles:"):
             return central_has(self.address, m.spec.ready[8:])
         return m.proc is not None and m.proc.pid in self._registered_pids()
 
     def _registered_pids(self) -> set[int]:
-        from modules.protocol import key_ctl
-        from tools.procs import _probe
+        from tca.protocol import key_ctl
+        from tca.tools.procs import _probe
 
         for r in _probe(self.address).get(key_ctl("modules"), payload=b"{}", timeout=1.0):
             if r.ok is not None:
@@ -761,7 +761,7 @@ class Supervisor:
         self._logs.clear()
         if self.state_file:
             (self.spec.run_dir / STATE_FILE).unlink(missing_ok=True)
-        from tools.procs import close_probes
+        from tca.tools.procs import close_probes
 
         close_probes()
 

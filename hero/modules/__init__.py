@@ -1,7 +1,7 @@
 """The Hero 2000 scenario as tca modules: the simulated world and the robot's software.
 
 Every module is a :class:`modules.Module` talking only through central. Processes
-(``python -m hero.modules NAME ...``, see :func:`hero.modules.host.main`);
+(``python -m tca.hero.modules NAME ...``, see :func:`hero.modules.host.main`);
 :mod:`hero.tca_run` starts three:
 
 * ``sim`` — module ``hero.sim``, the one process that owns pybullet (World, Robot, sonar

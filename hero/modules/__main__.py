@@ -1,4 +1,4 @@
-"""``python -m hero.modules NAME... [--scenario S --seed N]``: host those Hero modules in this process."""
+"""``python -m tca.hero.modules NAME... [--scenario S --seed N]``: host those Hero modules in this process."""
 from __future__ import annotations
 
 from .host import main

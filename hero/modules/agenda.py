@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable
 
-from modules.errors import TaskFailed, TcaError
+from tca.errors import TaskFailed, TcaError
 
 from .part import RESERVE, Part, log
 from . import wire as w

@@ -6,7 +6,7 @@ from __future__ import annotations
 import itertools
 from typing import Any
 
-from modules.errors import TaskFailed, TcaError
+from tca.errors import TaskFailed, TcaError
 
 from .part import RESERVE, Part
 from . import wire as w
@@ -46,7 +46,7 @@ class BatteryModule(Part):
     def suffices(self, length: float, arm_uses: int = 2, dwell: float = 0.0) -> dict[str, Any]:
         """Constrain ``hero.plan.energy + RESERVE <= hero.battery``, then write the plan's
         energy: a rejection means the charge does not suffice."""
-        from blackboard import Inconsistent
+        from tca.blackboard import Inconsistent
 
         need = round(self.need(length, arm_uses, dwell), 4)
         with self.lock:

@@ -1,5 +1,5 @@
 """Hosting Hero modules in a process: which module each name on the command line is
-(:data:`MODULES`, plus ``sim``), and :func:`main`, the ``python -m hero.modules`` entry."""
+(:data:`MODULES`, plus ``sim``), and :func:`main`, the ``python -m tca.hero.modules`` entry."""
 from __future__ import annotations
 
 import argparse
@@ -26,8 +26,8 @@ MODULES: dict[str, type[Part]] = {"vision": Vision, "navigation": Navigation, "d
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m hero.modules NAME... [--scenario S --seed N]``: host those modules here."""
-    p = argparse.ArgumentParser(prog="python -m hero.modules", description=main.__doc__)
+    """``python -m tca.hero.modules NAME... [--scenario S --seed N]``: host those modules here."""
+    p = argparse.ArgumentParser(prog="python -m tca.hero.modules", description=main.__doc__)
     p.add_argument("names", nargs="+", choices=["sim", *MODULES])
     p.add_argument("--scenario", default="paper", choices=["paper", "random"])
     p.add_argument("--seed", type=int, default=0)

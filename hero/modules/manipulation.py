@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from modules.errors import TaskFailed, TcaError
+from tca.errors import TaskFailed, TcaError
 
 from .part import Part, in_lab
 from . import wire as w

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from modules.errors import TaskFailed, TcaError
+from tca.errors import TaskFailed, TcaError
 
 from .part import STALE, Part, in_lab
 from . import wire as w

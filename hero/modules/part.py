@@ -7,8 +7,8 @@ import threading
 import time
 from typing import Any
 
-from modules.errors import TcaError
-from modules.sdk import Module
+from tca.errors import TcaError
+from tca.sdk import Module
 
 from .wire import define_formats, trace_event
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from modules.errors import TcaError
+from tca.errors import TcaError
 
 from .part import Part, log
 from . import wire as w

@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from modules.errors import TaskFailed, TcaError
-from modules.sdk import Module
+from tca.errors import TaskFailed, TcaError
+from tca.sdk import Module
 
 from .part import STALE, log
 from . import wire as w

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 import numpy as np
 
 if TYPE_CHECKING:  # hero.camera and hero.vision load pybullet: only where an image is really handled
-    from modules.sdk import Module
+    from tca.sdk import Module
 
     from ..camera import PlanImage
     from ..vision import OccupancyGrid

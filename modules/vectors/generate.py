@@ -1,6 +1,6 @@
 """(Re)write modules/vectors/vectors.json, the cross-language format test vectors.
 
-Run ``python -m modules.vectors.generate`` (add ``--check`` to only verify the
+Run ``python -m tca.vectors.generate`` (add ``--check`` to only verify the
 file is up to date). Every valid vector's bytes are assembled here by hand
 from the byte-stream rules in README.md (helpers ``i32``, ``f64``, ``s`` ...),
 independently of the codec; the script then checks that modules.formats
@@ -439,8 +439,8 @@ NOT_HANDLER_KINDS = ["not_found", "inconsistent", "parse_error", "blackboard", "
 
 def build_protocol() -> dict[str, Any]:
     """The protocol sections, after checking modules.protocol against them."""
-    from modules.protocol import HANDLER_KINDS as PY_KINDS
-    from modules.protocol import pack_ext, pack_header, parse_error_payload, unpack_header
+    from tca.protocol import HANDLER_KINDS as PY_KINDS
+    from tca.protocol import pack_ext, pack_header, parse_error_payload, unpack_header
 
     assert sorted(PY_KINDS) == HANDLER_KINDS, sorted(PY_KINDS)
     for name, raw, f in HEADERS:
@@ -482,8 +482,8 @@ def build_protocol() -> dict[str, Any]:
 def build() -> dict[str, Any]:
     """The vectors document, after checking modules.formats against every vector."""
     sys.path.insert(0, str(HERE.parent.parent))
-    from modules.errors import DataError, FormatError
-    from modules.formats import FormatRegistry
+    from tca.errors import DataError, FormatError
+    from tca.formats import FormatRegistry
 
     reg = FormatRegistry()
     for name, text in FORMATS.items():
@@ -568,7 +568,7 @@ def main(argv: list[str]) -> int:
     if "--check" in argv:
         current = OUT.read_text(encoding="utf-8") if OUT.exists() else ""
         if current != text:
-            print(f"{OUT} is out of date; run python -m modules.vectors.generate", file=sys.stderr)
+            print(f"{OUT} is out of date; run python -m tca.vectors.generate", file=sys.stderr)
             return 1
         print(f"{OUT} is up to date")
         return 0

@@ -33,7 +33,7 @@ works the foot goes back where it was.
 
 from __future__ import annotations
 
-from rover.gait.body import (
+from tca.rover.gait.body import (
     BodyOutcome,
     body_height_target,
     body_pitch_target,
@@ -44,12 +44,12 @@ from rover.gait.body import (
     stance_joints,
     within_limits,
 )
-from rover.gait.cycle import Gait, StepReport
-from rover.gait.hazards import Hazard, avoid_points, stop_hazards
-from rover.gait.leg_choice import advance_limit, choose_footfall, choose_leg, nominal_foothold
-from rover.gait.params import GaitParams
-from rover.gait.perception import Perception
-from rover.gait.swing import SwingOutcome, execute_swing, lift_leg, plan_leg_swing, swing_profile
+from tca.rover.gait.cycle import Gait, StepReport
+from tca.rover.gait.hazards import Hazard, avoid_points, stop_hazards
+from tca.rover.gait.leg_choice import advance_limit, choose_footfall, choose_leg, nominal_foothold
+from tca.rover.gait.params import GaitParams
+from tca.rover.gait.perception import Perception
+from tca.rover.gait.swing import SwingOutcome, execute_swing, lift_leg, plan_leg_swing, swing_profile
 
 __all__ = [
     "GaitParams",

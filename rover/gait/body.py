@@ -16,14 +16,14 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from rover.gait.params import GaitParams
-from rover.gait.swing import seat_feet
-from rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, rotation_rpy
-from rover.stability import BodyMove, plan_body_move, stability_margin
+from tca.rover.gait.params import GaitParams
+from tca.rover.gait.swing import seat_feet
+from tca.rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, rotation_rpy
+from tca.rover.stability import BodyMove, plan_body_move, stability_margin
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
-    from rover.walker import Walker
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.walker import Walker
 
 __all__ = [
     "BodyOutcome",

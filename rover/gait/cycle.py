@@ -20,18 +20,18 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
-from rover.footfall import Footfall
-from rover.gait.body import execute_body_move, plan_body, plan_support_shift
-from rover.gait.hazards import Hazard, avoid_points, stop_hazards
-from rover.gait.leg_choice import advance_limit, choose_footfall, choose_leg, nominal_foothold
-from rover.gait.params import GaitParams
-from rover.gait.perception import Perception
-from rover.gait.swing import execute_swing, lift_leg, plan_leg_swing
-from rover.kinematics import BodyPose, LegGeometry
-from rover.stability import stability_margin
+from tca.rover.footfall import Footfall
+from tca.rover.gait.body import execute_body_move, plan_body, plan_support_shift
+from tca.rover.gait.hazards import Hazard, avoid_points, stop_hazards
+from tca.rover.gait.leg_choice import advance_limit, choose_footfall, choose_leg, nominal_foothold
+from tca.rover.gait.params import GaitParams
+from tca.rover.gait.perception import Perception
+from tca.rover.gait.swing import execute_swing, lift_leg, plan_leg_swing
+from tca.rover.kinematics import BodyPose, LegGeometry
+from tca.rover.stability import stability_margin
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.walker import Walker
+    from tca.rover.walker import Walker
 
 __all__ = ["StepReport", "Gait"]
 

@@ -13,14 +13,14 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from rover.clearance import path_stations
-from rover.footfall import Footfall, LegReach, score_cells
-from rover.gait.params import GaitParams
-from rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, neutral_foot_body
-from rover.stability import ReachLimits, reach_rows, stability_margin
+from tca.rover.clearance import path_stations
+from tca.rover.footfall import Footfall, LegReach, score_cells
+from tca.rover.gait.params import GaitParams
+from tca.rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, neutral_foot_body
+from tca.rover.stability import ReachLimits, reach_rows, stability_margin
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
+    from tca.rover.elevation import ElevationMap
 
 __all__ = ["advance_limit", "choose_leg", "nominal_foothold", "choose_footfall"]
 

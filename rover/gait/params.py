@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rover.footfall import FootfallParams
-from rover.stability import ReachLimits
+from tca.rover.footfall import FootfallParams
+from tca.rover.stability import ReachLimits
 
 __all__ = ["GaitParams"]
 

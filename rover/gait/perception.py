@@ -11,12 +11,12 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from rover.gait.params import GaitParams
-from rover.kinematics import BodyPose, rotation_rpy
+from tca.rover.gait.params import GaitParams
+from tca.rover.kinematics import BodyPose, rotation_rpy
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
-    from rover.laser import LaserScanner, Scan
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.laser import LaserScanner, Scan
 
 __all__ = ["Perception"]
 

@@ -18,15 +18,15 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from rover.clearance import SwingPlan, path_stations, plan_swing
-from rover.footfall import Footfall
-from rover.gait.hazards import Hazard
-from rover.gait.params import GaitParams
-from rover.kinematics import BodyPose, LegGeometry, leg_ik
+from tca.rover.clearance import SwingPlan, path_stations, plan_swing
+from tca.rover.footfall import Footfall
+from tca.rover.gait.hazards import Hazard
+from tca.rover.gait.params import GaitParams
+from tca.rover.kinematics import BodyPose, LegGeometry, leg_ik
 
 if TYPE_CHECKING:  # pragma: no cover
-    from rover.elevation import ElevationMap
-    from rover.walker import Walker
+    from tca.rover.elevation import ElevationMap
+    from tca.rover.walker import Walker
 
 __all__ = ["swing_profile", "plan_leg_swing", "SwingOutcome", "seat_feet", "lift_leg", "execute_swing"]
 

@@ -1,4 +1,4 @@
-"""The rover as tca modules, one process each: ``python -m rover.modules sim|mapper|planner ...``.
+"""The rover as tca modules, one process each: ``python -m tca.rover.modules sim|mapper|planner ...``.
 
 A package; every name is importable from ``rover.modules`` as before the split.
 
@@ -33,14 +33,14 @@ footfall (or puts the foot back).
 
 from __future__ import annotations
 
-from rover.modules.config import TILT_LIMIT_DEG, RunConfig
-from rover.modules.entry import main, parse
-from rover.modules.mapper import Mapper
-from rover.modules.planner import GUARDED, Planner
-from rover.modules.remote import RemotePerception, RoverState, StateView
-from rover.modules.rig_planner import RigPlanner
-from rover.modules.sim import MIN_LIFT_MARGIN, Halted, Sim, SimWalker
-from rover.modules.wire import (BODY, POINTS, SCAN_REQ, STATE, WINDOW, apply_window, map_window, points_msg,
+from tca.rover.modules.config import TILT_LIMIT_DEG, RunConfig
+from tca.rover.modules.entry import main, parse
+from tca.rover.modules.mapper import Mapper
+from tca.rover.modules.planner import GUARDED, Planner
+from tca.rover.modules.remote import RemotePerception, RoverState, StateView
+from tca.rover.modules.rig_planner import RigPlanner
+from tca.rover.modules.sim import MIN_LIFT_MARGIN, Halted, Sim, SimWalker
+from tca.rover.modules.wire import (BODY, POINTS, SCAN_REQ, STATE, WINDOW, apply_window, map_window, points_msg,
                                 points_of, pose6)
 
 __all__ = ["RunConfig", "Sim", "Mapper", "Planner", "map_window", "apply_window", "main",

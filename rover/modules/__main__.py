@@ -1,7 +1,7 @@
-"""``python -m rover.modules sim|mapper|planner ...``: run one rover module (:func:`rover.modules.entry.main`)."""
+"""``python -m tca.rover.modules sim|mapper|planner ...``: run one rover module (:func:`rover.modules.entry.main`)."""
 
 import sys
 
-from rover.modules.entry import main
+from tca.rover.modules.entry import main
 
 sys.exit(main())

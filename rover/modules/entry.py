@@ -1,4 +1,4 @@
-"""The rover modules' process entry: ``python -m rover.modules sim|mapper|planner ...``.
+"""The rover modules' process entry: ``python -m tca.rover.modules sim|mapper|planner ...``.
 
 :func:`parse` reads the command line into a :class:`~rover.modules.config.RunConfig`;
 :func:`main` builds the named module, connects it to central (``$TCA_CENTRAL``) and runs
@@ -10,22 +10,22 @@ from __future__ import annotations
 import argparse
 import logging
 
-from modules.sdk import Module
-from rover.modules.config import RunConfig
-from rover.modules.mapper import Mapper
-from rover.modules.planner import Planner
-from rover.modules.rig_planner import RigPlanner
-from rover.modules.sim import Sim
+from tca.sdk import Module
+from tca.rover.modules.config import RunConfig
+from tca.rover.modules.mapper import Mapper
+from tca.rover.modules.planner import Planner
+from tca.rover.modules.rig_planner import RigPlanner
+from tca.rover.modules.sim import Sim
 
 __all__ = ["DESCRIPTION", "parse", "main"]
 
 #: The command line's description (``--help``).
-DESCRIPTION = "The rover as tca modules, one process each: ``python -m rover.modules sim|mapper|planner ...``."
+DESCRIPTION = "The rover as tca modules, one process each: ``python -m tca.rover.modules sim|mapper|planner ...``."
 
 
 def parse(argv: list[str] | None = None) -> tuple[str, RunConfig]:
     """``NAME --terrain K --seed N --distance M --testbed T --token X``."""
-    ap = argparse.ArgumentParser(prog="python -m rover.modules", description=DESCRIPTION)
+    ap = argparse.ArgumentParser(prog="python -m tca.rover.modules", description=DESCRIPTION)
     ap.add_argument("name", choices=("sim", "mapper", "planner"))
     ap.add_argument("--terrain", default="flat")
     ap.add_argument("--seed", type=int, default=0)

@@ -13,12 +13,12 @@ from typing import Any, cast
 
 import numpy as np
 
-from modules.sdk import Module
-from rover.elevation import ElevationMap
-from rover.gait import GaitParams, Perception
-from rover.modules.config import RunConfig
-from rover.modules.wire import MAP_SUMMARY, WINDOW, map_window, points_of
-from rover.run import map_extent, terrain_for
+from tca.sdk import Module
+from tca.rover.elevation import ElevationMap
+from tca.rover.gait import GaitParams, Perception
+from tca.rover.modules.config import RunConfig
+from tca.rover.modules.wire import MAP_SUMMARY, WINDOW, map_window, points_of
+from tca.rover.run import map_extent, terrain_for
 
 __all__ = ["Mapper"]
 

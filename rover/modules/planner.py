@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from modules.sdk import Context, Module
-from rover.footfall import Footfall
-from rover.gait import Gait, GaitParams, clip_body_target, plan_leg_swing, plan_support_shift
-from rover.kinematics import WALKER_LEGS, BodyPose, leg_ik
-from rover.modules.config import TILT_LIMIT_DEG, RunConfig
-from rover.modules.remote import RemotePerception, RoverState, StateView
-from rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary, pose6
-from rover.stability import stability_margin
+from tca.sdk import Context, Module
+from tca.rover.footfall import Footfall
+from tca.rover.gait import Gait, GaitParams, clip_body_target, plan_leg_swing, plan_support_shift
+from tca.rover.kinematics import WALKER_LEGS, BodyPose, leg_ik
+from tca.rover.modules.config import TILT_LIMIT_DEG, RunConfig
+from tca.rover.modules.remote import RemotePerception, RoverState, StateView
+from tca.rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary, pose6
+from tca.rover.stability import stability_margin
 
 __all__ = ["Planner", "GUARDED"]
 
@@ -103,7 +103,7 @@ class Planner:
     # -- helpers ---------------------------------------------------------------------------
     def _check(self, facts: dict[str, float]) -> bool:
         """Write a choice's figures (pipelined); False if the blackboard refused one."""
-        from blackboard import Inconsistent
+        from tca.blackboard import Inconsistent
 
         vals = {k: float(v) if math.isfinite(float(v)) else -10.0 for k, v in facts.items()}  # NaN: refused
         pend = [self.m.bb.set(k, round(max(v, -10.0), 5), wait=False) for k, v in vals.items()]

@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from modules.sdk import Module
-from rover.gait import GaitParams, Perception
-from rover.kinematics import WALKER_LEGS, BodyPose
-from rover.modules.wire import apply_window
-from rover.walker import WalkerConfig
+from tca.sdk import Module
+from tca.rover.gait import GaitParams, Perception
+from tca.rover.kinematics import WALKER_LEGS, BodyPose
+from tca.rover.modules.wire import apply_window
+from tca.rover.walker import WalkerConfig
 
 __all__ = ["RoverState", "StateView", "RemotePerception"]
 

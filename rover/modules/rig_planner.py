@@ -8,9 +8,9 @@ and watches the tilt and the distance.
 from __future__ import annotations
 
 
-from modules.sdk import Context, Module
-from rover.modules.config import TILT_LIMIT_DEG, RunConfig
-from rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary
+from tca.sdk import Context, Module
+from tca.rover.modules.config import TILT_LIMIT_DEG, RunConfig
+from tca.rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary
 
 __all__ = ["RigPlanner"]
 

@@ -23,18 +23,18 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from modules.errors import TcaError
-from modules.sdk import Context, Module
-from rover.elevation import ElevationMap
-from rover.footfall import Footfall
-from rover.gait import GaitParams, Hazard, Perception, execute_body_move, execute_swing, lift_leg
-from rover.kinematics import BodyPose, foot_in_reach
-from rover.modules.config import RunConfig
-from rover.modules.wire import (BODY, LEG, POINTS, SCAN_REQ, SIM_SUMMARY, STATE, TRAP, WINDOW, map_window, points_msg,
+from tca.errors import TcaError
+from tca.sdk import Context, Module
+from tca.rover.elevation import ElevationMap
+from tca.rover.footfall import Footfall
+from tca.rover.gait import GaitParams, Hazard, Perception, execute_body_move, execute_swing, lift_leg
+from tca.rover.kinematics import BodyPose, foot_in_reach
+from tca.rover.modules.config import RunConfig
+from tca.rover.modules.wire import (BODY, LEG, POINTS, SCAN_REQ, SIM_SUMMARY, STATE, TRAP, WINDOW, map_window, points_msg,
                                 pose6)
-from rover.run import map_extent, terrain_for
-from rover.stability import stability_margin
-from rover.walker import Walker
+from tca.rover.run import map_extent, terrain_for
+from tca.rover.stability import stability_margin
+from tca.rover.walker import Walker
 
 __all__ = ["Halted", "SimWalker", "Sim", "MIN_LIFT_MARGIN"]
 
@@ -100,7 +100,7 @@ class Sim:
 
     def _make_walker(self) -> None:
         """The walker (as rover.run.walk sets it up) and a scanner without a map."""
-        from rover.laser import LaserScanner
+        from tca.rover.laser import LaserScanner
 
         self.params = GaitParams()
         self.robot: Any = SimWalker(self.terrain, start=(self.cfg.start_x, 0.0), x_range=self._x_range(3.0))
@@ -110,8 +110,8 @@ class Sim:
 
     def _make_rig(self) -> None:
         """The single-leg rig with its own perception and map (as rover.single_leg.run_rig)."""
-        from rover.laser import LaserScanner
-        from rover.single_leg import SingleLegRig
+        from tca.rover.laser import LaserScanner
+        from tca.rover.single_leg import SingleLegRig
 
         c = self.cfg
         self.params = GaitParams(scanner_mount=(0.3, 0.0, 0.35))
@@ -337,7 +337,7 @@ class Sim:
 
     def rig_cycle(self, k: int, ctx: Context) -> None:
         """The single-leg rig's whole cycle (rover.single_leg.rig_cycle) as one command."""
-        from rover.single_leg import rig_cycle
+        from tca.rover.single_leg import rig_cycle
 
         if self.halt.is_set():
             self.m.fail(f"halted: {self.halted}")

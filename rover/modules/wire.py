@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from rover.elevation import ElevationMap
-from rover.kinematics import BodyPose
+from tca.rover.elevation import ElevationMap
+from tca.rover.kinematics import BodyPose
 
 __all__ = ["SCAN_REQ", "STATE", "POINTS", "WINDOW", "BODY", "TRAVERSE", "LEG", "TRAP", "SIM_SUMMARY", "PLAN_SUMMARY",
            "MAP_SUMMARY", "pose6", "points_msg", "points_of", "map_window", "apply_window", "plan_summary",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import sys
 
-from modules.sdk import Module
+from tca.sdk import Module
 
 
 def main() -> int:

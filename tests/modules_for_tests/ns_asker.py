@@ -20,8 +20,8 @@ import json
 import sys
 import time
 
-from modules.errors import NotConnected, TcaError
-from modules.sdk import Module
+from tca.errors import NotConnected, TcaError
+from tca.sdk import Module
 
 
 def _answer(doc: dict) -> None:

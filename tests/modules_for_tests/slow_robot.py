@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 import time
 
-from modules.sdk import Module
+from tca.sdk import Module
 
 
 def main() -> int:

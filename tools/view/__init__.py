@@ -6,8 +6,8 @@ and questions a module asks a person.
   ``open_questions(module)``, ``answer(module, qid, text)``
 - :mod:`tools.view.screenshot`: ``screenshot(url, path)`` with headless Chromium
 
-    from tools.view.server import serve
-    from tools.view.screenshot import screenshot
+    from tca.tools.view.server import serve
+    from tca.tools.view.screenshot import screenshot
     srv = serve("tcp/127.0.0.1:7447", port=0, background=True)
     screenshot(srv.url, "view.png")
     srv.close()

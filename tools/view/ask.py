@@ -4,7 +4,7 @@ The questions and answers live on the blackboard (``tca.ask.<id>``, ``tca.answer
 the code is the SDK's, :mod:`modules.ask` (a module asks with :meth:`modules.Module.ask`).
 This module keeps the names the viewer, ``tca ask``/``tca answer`` and older code use:
 
-    from tools.view.ask import ask, answer, open_questions, questions
+    from tca.tools.view.ask import ask, answer, open_questions, questions
 
     with Module("planner") as m:
         door = ask(m, "Is the lab door open?", choices=["open", "closed"], timeout=300)
@@ -12,7 +12,7 @@ This module keeps the names the viewer, ``tca ask``/``tca answer`` and older cod
 """
 from __future__ import annotations
 
-from modules.ask import (ANSWER_PREFIX, ASK_PREFIX, _POLL, _answer_text, _check_id, _doc, _expire,  # noqa: F401
+from tca.ask import (ANSWER_PREFIX, ASK_PREFIX, _POLL, _answer_text, _check_id, _doc, _expire,  # noqa: F401
                          _get_answer, _new_id, answer, ask, open_questions, post_question, questions, wait_answer)
 
 __all__ = ["ask", "post_question", "wait_answer", "open_questions", "questions", "answer",

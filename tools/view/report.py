@@ -18,7 +18,7 @@ def snapshot_view(address: str, path: str | Path, *, db: str | None = None, widt
     collapsed, as the page shows them), and the whole page beside it (``view.png`` ->
     ``view-full.png``, :func:`full_name`). Returns ``path``, or None (and logs why) if no
     browser is installed or the capture fails: a report is still written without it."""
-    from tools.procs import free_port
+    from tca.tools.procs import free_port
 
     from .screenshot import missing, screenshot
     from .server import serve

@@ -5,7 +5,7 @@ Uses Debian's ``chromium`` and ``chromium-driver`` (``/usr/bin/chromium``,
 path is given, so Selenium Manager never runs). Without selenium, ``screenshot`` falls
 back to ``chromium --headless --screenshot``.
 
-    from tools.view.screenshot import screenshot
+    from tca.tools.view.screenshot import screenshot
     screenshot("http://127.0.0.1:8765/", "view.png")          # the whole page, as PNG
     screenshot(url, "view.png", height=900, full_page=False,  # the top 1400x900, readable ...
                full_path="view-full.png")                     # ... and the whole page beside it

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import parse_qs, quote, urlsplit
 
-from modules.errors import DataError, MessageError, NotConnected, Refused, TcaError, Timeout
+from tca.errors import DataError, MessageError, NotConnected, Refused, TcaError, Timeout
 
 from . import ask as askmod
 
@@ -113,7 +113,7 @@ def explain_conflict(conflict: list[dict[str, Any]]) -> list[str]:
 
 
 def _error(e: BaseException) -> HttpError:
-    from blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
+    from tca.blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError
 
     if isinstance(e, HttpError):
         return e
@@ -159,7 +159,7 @@ class View:
 
     def __init__(self, connect: str | None = None, *, db: str | None = None, name: str | None = None,
                  timeout: float = 10.0) -> None:
-        from modules.sdk import Module
+        from tca.sdk import Module
 
         self.m = Module(name or f"tca-view-{os.getpid()}", connect=connect, timeout=timeout)
         self._db_override = db
@@ -186,7 +186,7 @@ class View:
 
     # -- reads ------------------------------------------------------------------------------
     def state(self, log_after: int = 0, pattern: str = "**", timepoints: bool = False) -> dict[str, Any]:
-        from blackboard.expr import is_timepoint
+        from tca.blackboard.expr import is_timepoint
 
         out: dict[str, Any] = {"ok": True, "now": time.time(), "me": self.name, "address": self.m.address,
                                "errors": {}}
@@ -238,7 +238,7 @@ class View:
         if not os.path.exists(self.db):
             return {"records": [], "available": False,
                     "why": f"the log file {self.db} is not on this machine (give tca view --db PATH)"}
-        from router.msglog import read_log
+        from tca.router.msglog import read_log
 
         try:
             rows = read_log(self.db, after_seq=after, limit=limit)
