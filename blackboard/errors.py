@@ -1,7 +1,10 @@
-"""Errors of the blackboard; all are :class:`modules.errors.TcaError`.
+"""Errors of the blackboard, and the root of tca's one error tree, :class:`TcaError`.
 
-::
+``TcaError`` is defined here, in a module that imports nothing, so that the blackboard
+stays a library on its own (it imports nothing from the SDK); ``tca.errors`` re-exports
+it, and ``tca.errors.TcaError is tca.blackboard.errors.TcaError``. ::
 
+    TcaError                 base of every error tca raises on purpose (see tca.errors)
     BlackboardError          a refusal of the board (wire kind ``blackboard``)
     ├── ParseError           a malformed expression or pattern (``parse_error``, .position)
     │   └── ExpressionLimit  an expression over a limit (also a LimitExceeded)
@@ -15,10 +18,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from tca.errors import TcaError
-
-__all__ = ["BlackboardError", "ParseError", "Inconsistent", "NotFound", "LimitExceeded", "InvalidArgument",
+__all__ = ["TcaError", "BlackboardError", "ParseError", "Inconsistent", "NotFound", "LimitExceeded", "InvalidArgument",
            "ExpressionLimit", "SolverFailed"]
+
+
+class TcaError(Exception):
+    """Base of every error tca raises on purpose (the SDK's tree is in :mod:`tca.errors`)."""
+
+    __module__ = "tca.errors"  # where users meet it (and how tracebacks have always named it)
 
 
 class BlackboardError(TcaError):

@@ -29,6 +29,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from tca.blackboard.errors import TcaError  # the root, defined where the blackboard (a library on its own) needs it
+
 __all__ = [
     "TcaError",
     "FormatError",
@@ -47,10 +49,6 @@ __all__ = [
     "NotConnected",
     "error_from_kind",
 ]
-
-
-class TcaError(Exception):
-    """Base of every error tca raises on purpose."""
 
 
 class FormatError(TcaError):
