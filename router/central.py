@@ -56,6 +56,7 @@ from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, D
                      MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, MAX_TAPS, MAX_TAPS_PER_MODULE, ByteBudget,
                      env_limit)
 from .authority import DECIDE_PREFIX, Authority
+from .job import Job
 from .msglog import LogRetention, MessageLog
 from .registry import MessageDef, Registry, Resource
 from .routes import RouteSync
@@ -126,26 +127,6 @@ _limit = env_limit
 MAX_ALIVE_TOKENS = 100_000  # liveliness tokens remembered before their module registers
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # names a format text may refer to
 NO_REPLY_GRACE = 1.0  # s a delivery that ended without a reply waits for its module's token to go (§8)
-
-
-@dataclass(eq=False, slots=True)
-class Job:
-    """One delivery of a message to one handler module."""
-
-    query: Any                 # the sender's zenoh Query, None once answered (inform/broadcast: at once)
-    mdef: MessageDef
-    header: Header
-    module: str
-    resource: Resource
-    payload: bytes
-    received: float            # time.time() at central
-    t0: float                  # perf_counter at central
-    deadline: float            # perf_counter deadline
-    attachment: bytes = b""    # the sender's header, forwarded as is
-    id: int = 0
-    state: str = "new"         # new -> queued -> running -> done (or new/queued -> done)
-    reply_size: int = 0
-    extra: dict = field(default_factory=dict)  # task layer: "hook", "node"; "held" while suspended
 
 
 @dataclass(eq=False, slots=True)
@@ -656,7 +637,7 @@ class Central:
                        (time.perf_counter() - job.t0) * 1000.0, len(job.payload), job.reply_size,
                        job.header.parent, error,
                        job.payload if (self.log_data or job.header.flags & FLAG_LOG_DATA) else None))
-        hook = job.extra.get("hook") if job.extra else None
+        hook = job.hook
         if hook is not None:
             hook(outcome, body, error, data)
         for j in nxt or ():
@@ -732,7 +713,7 @@ class Central:
         out: list[Job] = []
         while res.queue and res.in_use < res.capacity:
             eligible = [j for j in res.queue if (res.reserved_by is None or j.header.sender == res.reserved_by)
-                        and not j.extra.get("held")]
+                        and not j.held]
             if not eligible:
                 break
             if chosen is not None and chosen in eligible:
@@ -759,13 +740,13 @@ class Central:
         cands = []
         for j in eligible:
             c: dict[str, Any] = {"id": j.id, "msg": j.mdef.name, "class": j.mdef.cls, "sender": j.header.sender,
-                                 "waited_s": round(now - j.t0, 4), "node": j.extra.get("node")}
+                                 "waited_s": round(now - j.t0, 4), "node": j.node or None}
             try:
                 c["data"] = j.mdef.format.decode(j.payload) if j.mdef.format is not None else None
             except DataError:
                 c["data"] = None
-            if j.extra.get("node") and self.tasks is not None:
-                n = self.tasks.nodes.get(j.extra["node"])
+            if j.node and self.tasks is not None:
+                n = self.tasks.nodes.get(j.node)
                 if n is not None:
                     root = n
                     while root.parent and root.parent in self.tasks.nodes:
@@ -778,7 +759,7 @@ class Central:
         att = pack_fixed(mdef.code, 0, 0, 10000) + header_tail(b"central", name.encode())
         job = Job(None, mdef, hdr, self.registry.handlers[name][0], None, payload, time.time(), now,  # type: ignore[arg-type]
                   now + 10.0, att)
-        job.extra["hook"] = lambda outcome, body, error, data, res=res, job=job: self._decided(res, job, outcome, body, error)
+        job.hook = lambda outcome, body, error, data, res=res, job=job: self._decided(res, job, outcome, body, error)
         return job
 
     def _decided(self, res: Resource, djob: Job, outcome: str, body: bytes, error: str | None) -> None:
@@ -801,8 +782,8 @@ class Central:
         if lg is not None:
             lg.append((time.time(), "decision", djob.mdef.name, "central", djob.module, "chose",
                        None, 0, 0, 0, f"resource {res.name}: chose {choice} ({reason})", None))
-        if chosen is not None and chosen.extra.get("node") and self.tasks is not None:
-            nid = chosen.extra["node"]
+        if chosen is not None and chosen.node and self.tasks is not None:
+            nid = chosen.node
             self._bb.submit(lambda: self.tasks.note_decision(nid, f"{djob.module} chose it for resource "
                                                                   f"{res.name!r}: {reason}"))
         for j in jobs:

@@ -19,7 +19,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .job import Job
 
 __all__ = ["Node", "STATES", "FINAL", "INTERVALS", "tp"]
 
@@ -68,6 +71,7 @@ class Node:
     # not persisted:
     restored: bool = False         # restored pending after a restart: waits until its handler is back
     changes: set[int] | None = field(default=None, repr=False)  # where to report a change
+    job: "Job | None" = field(default=None, repr=False)  # its latest dispatch (goal, command)
 
     def __post_init__(self) -> None:
         if not self.key:

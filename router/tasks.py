@@ -87,11 +87,12 @@ from tca.errors import Denied, Refused, TcaError
 from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
                               pack_fixed)
 
+from .job import Job
 from .nodes import FINAL, INTERVALS, Node, tp
 from .task_store import TaskStore
 
 if TYPE_CHECKING:
-    from .central import Central, Job
+    from .central import Central
     from .registry import MessageDef
 
 __all__ = ["TaskLayer", "TASK_CLASSES", "FAILURE_PREFIX", "Retention"]
@@ -693,8 +694,6 @@ class TaskLayer:
         self._send_to_handler(node)
 
     def _send_to_handler(self, node: Node) -> None:
-        from .central import Job
-
         reg = self.c.registry
         mdef = reg.messages.get(node.name)
         hs = reg.handlers.get(node.name)
@@ -713,11 +712,11 @@ class TaskLayer:
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
             self.svc.submit(lambda: self.handler_done(nid, retries, outcome, body, error, data))
 
-        job = Job(None, mdef, header, node.module, None, node.data, time.time(), t0,  # type: ignore[arg-type]
+        job = Job(None, mdef, header, node.module, None, node.data, time.time(), t0,
                   t0 + timeout, att)
-        job.extra["hook"] = hook
-        job.extra["node"] = node.id
-        node.job = job  # type: ignore[attr-defined]
+        job.hook = hook
+        job.node = node.id
+        node.job = job
         # Forwarded now, not after the batch commits (that would add the rest of the batch
         # and its commit, ~0.2 ms, to every dispatch): see "Durability" above for the window.
         self.c._submit(job)
@@ -921,8 +920,6 @@ class TaskLayer:
         self._notify_waiters(root)
 
     def _ask_failure_handler(self, failed: Node, at: Node, module: str) -> None:
-        from .central import Job
-
         name = FAILURE_PREFIX + at.name
         mdef = self.c.registry.messages[name]
         doc = {"failed": failed.id, "failed_label": failed.label, "failed_name": failed.name,
@@ -940,8 +937,8 @@ class TaskLayer:
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
             self.svc.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error, module))
 
-        job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)  # type: ignore[arg-type]
-        job.extra["hook"] = hook
+        job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)
+        job.hook = hook
         self.c._submit(job)
 
     @_step
@@ -1099,9 +1096,9 @@ class TaskLayer:
             if not n.final:
                 n.suspended = True
                 n.note("suspended")
-                job = getattr(n, "job", None)
+                job = n.job
                 if job is not None and job.state == "queued":
-                    job.extra["held"] = True  # stays in its resource queue, not started
+                    job.held = True  # stays in its resource queue, not started
                 self._tell(n, "suspend")
         return node.to_json()
 
@@ -1112,9 +1109,11 @@ class TaskLayer:
             if n.suspended:
                 n.suspended = False
                 n.note("resumed")
-                job = getattr(n, "job", None)
-                if job is not None and job.extra.pop("held", None) and job.resource is not None:
-                    resources.add(job.resource.name)
+                job = n.job
+                if job is not None and job.held:
+                    job.held = False
+                    if job.resource is not None:
+                        resources.add(job.resource.name)
                 self._tell(n, "resume")
         for r in resources:
             self.c.repump(r)
@@ -1185,7 +1184,7 @@ class TaskLayer:
         if node.state == "pending":
             interval = "planning" if node.cls == "goal" else "achievement"
             why = self._blocked(node, interval, time.time())
-            job = getattr(node, "job", None)
+            job = node.job
             if why:
                 lines.append(f"it waits: {why}")
             elif job is not None and job.state == "queued":
@@ -1197,7 +1196,7 @@ class TaskLayer:
             else:
                 lines.append("its constraints allow it: it will be dispatched")
         elif node.state == "active":
-            job = getattr(node, "job", None)
+            job = node.job
             if job is not None and job.state == "queued":
                 res = job.resource
                 lines.append(f"it waits in the queue of resource {res.name!r} ({len(res.queue)} waiting, "
@@ -1318,8 +1317,6 @@ class TaskLayer:
         if node.suspended:
             self.svc.call_later(spec["period"], lambda: self._poll(nid))
             return
-        from .central import Job
-
         cond = spec["condition"]
         name = cond["query"]
         mdef = self.c.registry.messages.get(name)
@@ -1336,8 +1333,8 @@ class TaskLayer:
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
             self.svc.submit(lambda: self._polled(nid, outcome, body, error))
 
-        job = Job(None, mdef, header, hs[0], None, payload, time.time(), t0, t0 + 10.0, att)  # type: ignore[arg-type]
-        job.extra["hook"] = hook
+        job = Job(None, mdef, header, hs[0], None, payload, time.time(), t0, t0 + 10.0, att)
+        job.hook = hook
         self.c._submit(job)
 
     @_step
@@ -1427,8 +1424,6 @@ class TaskLayer:
 
     def _inform(self, name: str, data: bytes, node: Node) -> bool:
         """Send inform ``name`` on behalf of ``node`` (monitor actions, demon hooks, clean-ups)."""
-        from .central import Job
-
         mdef = self.c.registry.messages.get(name)
         hs = self.c.registry.handlers.get(name)
         if mdef is None or not hs:
@@ -1437,7 +1432,7 @@ class TaskLayer:
         header = Header(mdef.code, node.id, node.sender, name, node.id, 10000)
         att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(node.sender.encode(), name.encode())
         t0 = time.perf_counter()
-        self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))  # type: ignore[arg-type]
+        self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))
         return True
 
     def _demon_hook(self, node: Node, which: str) -> None:
