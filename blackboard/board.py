@@ -787,6 +787,11 @@ class Blackboard:
                 return (fact.value, fact.value)
             return (None, None)
 
+    def counts(self) -> dict[str, int]:
+        """How much the board holds now: ``facts`` and ``temporal_points`` (central's task stats)."""
+        with self._lock:
+            return {"facts": len(self._facts), "temporal_points": len(self._tmp)}
+
     def windows(self) -> dict[str, tuple[float | None, float | None]]:
         """``(earliest, latest)`` of every time point (constrained or a fact)."""
         with self._lock:
