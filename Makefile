@@ -5,7 +5,7 @@ STAMP   := .venv/.installed
 NATIVE  := router/_native.abi3.so
 NATIVE_SRC := $(wildcard router/native/Cargo.* router/native/src/*.rs modules/rust/Cargo.toml modules/rust/src/*.rs)
 
-.PHONY: demo test setup clean bench
+.PHONY: demo test lint setup clean bench
 
 setup: $(STAMP)
 
@@ -19,7 +19,13 @@ $(NATIVE): $(STAMP) $(NATIVE_SRC)
 demo: $(STAMP) $(NATIVE)
 	$(PY) -m tca.tools.demo
 
-test: $(STAMP) $(NATIVE)
+# ruff (the [tool.ruff] of pyproject.toml) and mypy over the installed layout (tools/typecheck.py)
+lint: $(STAMP)
+	.venv/bin/ruff check .
+	$(PY) tools/typecheck.py
+
+# lint first: a lint or type error fails make test before pytest starts
+test: $(STAMP) $(NATIVE) lint
 	$(PY) -m pytest -q -p no:cacheprovider; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 1; fi; exit $$rc
 
 bench: $(STAMP) $(NATIVE)
