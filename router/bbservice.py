@@ -1,27 +1,22 @@
 """The blackboard at the hub: central owns the one Blackboard and serves it over zenoh.
 
 Requests arrive on ``tca/central/by/<module>/bb/<op>`` with a JSON body; the module of
-the key is the writer of every fact and the owner of every constraint it writes. They are handled by one
-database thread, in batches: each batch runs in one transaction (group commit), and
-every request in it is answered only after that commit, so an acknowledged write
-survives a kill -9 of central. Changes are published on ``tca/bb/change/<key path>``
-after the commit, for watchers.
+the key is the writer of every fact and the owner of every constraint it writes. They are
+handled on central's control thread (router/control.py), in batches: each batch runs in
+one transaction (group commit), and every request in it is answered only after that
+commit, so an acknowledged write survives a kill -9 of central. Changes are published on
+``tca/bb/change/<key path>`` after the commit, for watchers.
 """
 from __future__ import annotations
 
-import heapq
-import itertools
 import json
 import logging
-import queue
-import threading
-import time
 from typing import TYPE_CHECKING, Any, Callable
 
 from tca.blackboard import Blackboard, BlackboardError, Inconsistent, NotFound, ParseError
 from tca.blackboard.expr import constraint_keys, is_timepoint
 from tca.errors import Denied, TcaError
-from tca.protocol import error_payload, key_change, module_of_key
+from tca.protocol import error_payload, module_of_key
 
 if TYPE_CHECKING:
     from .central import Central
@@ -29,10 +24,6 @@ if TYPE_CHECKING:
 __all__ = ["BlackboardService", "fact_json", "OPS"]
 
 log = logging.getLogger("tca.central.bb")
-
-MAX_BATCH = 512
-_WAKE = object()  # a no-op item that wakes the database thread (a timer was added)
-
 
 def fact_json(fact: Any) -> dict[str, Any]:
     return fact.to_json() if hasattr(fact, "to_json") else dict(fact)
@@ -142,138 +133,12 @@ def error_of(e: Exception) -> bytes:
 
 
 class BlackboardService:
-    """Serves the board from one database thread; see the module docstring."""
+    """Answers blackboard requests for central (on its control thread, router/control.py):
+    who asks (the key's module, its token), whether the access policy lets it write,
+    then the operation; see the module docstring."""
 
-    def __init__(self, central: "Central", path: str) -> None:
+    def __init__(self, central: "Central") -> None:
         self.central = central
-        self.path = path
-        self.bb: Blackboard | None = None
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="central-blackboard", daemon=True)
-        self._events: list[dict[str, Any]] = []
-        self._late: list[tuple[Any, bytes | None, bytes | None]] = []
-        self._timers: list[tuple[float, int, Callable[[], Any]]] = []
-        self._timer_lock = threading.Lock()
-        self._timer_seq = itertools.count()
-        self.listeners: list[Callable[[list[dict[str, Any]]], Any]] = []  # run after each commit
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
-        self.batches = 0
-
-    def start(self) -> None:
-        self._thread.start()
-        self._ready.wait(30)
-        if self._error is not None:
-            raise self._error
-
-    def close(self) -> None:
-        self._q.put(None)
-        self._thread.join(timeout=5)
-
-    def on_query(self, query: Any) -> None:
-        """zenoh callback: queue the request for the database thread (never blocks)."""
-        self._q.put(query)
-
-    def submit(self, fn: Callable[[], Any]) -> None:
-        """Run ``fn()`` on the database thread, inside its next batch transaction. It may
-        return a list of (query, ok_bytes, err_bytes) to answer after the commit."""
-        self._q.put(fn)
-
-    def reply_later(self, query: Any, doc: Any) -> None:
-        """Answer a held query (JSON) after the current batch commits (database thread only)."""
-        self._late.append((query, json.dumps(doc, default=str).encode(), None))
-
-    def call_later(self, delay: float, fn: Callable[[], Any]) -> None:
-        """Run ``fn`` on the database thread after ``delay`` seconds (for monitors, timers)."""
-        with self._timer_lock:
-            heapq.heappush(self._timers, (time.monotonic() + delay, next(self._timer_seq), fn))
-        self._q.put(_WAKE)
-
-    # -- the database thread --------------------------------------------------------------
-    def _run(self) -> None:
-        try:
-            self.bb = Blackboard(self.path)
-            self.bb.watch("**", self._events.append)
-        except BaseException as e:  # reported by start()
-            self._error = e
-            self._ready.set()
-            return
-        self._ready.set()
-        bb = self.bb
-        session = self.central.session
-        while True:
-            timeout = None
-            with self._timer_lock:
-                if self._timers:
-                    timeout = max(0.0, self._timers[0][0] - time.monotonic())
-            try:
-                first = self._q.get(timeout=timeout) if timeout is None or timeout > 0 else _WAKE
-            except queue.Empty:
-                first = _WAKE
-            if first is None:
-                break
-            batch = [first]
-            now = time.monotonic()
-            with self._timer_lock:
-                while self._timers and self._timers[0][0] <= now:
-                    batch.append(heapq.heappop(self._timers)[2])
-            while len(batch) < MAX_BATCH:
-                try:
-                    nxt = self._q.get_nowait()
-                except queue.Empty:
-                    break
-                if nxt is None:
-                    self._q.put(None)
-                    break
-                batch.append(nxt)
-            answers: list[tuple[Any, bytes | None, bytes | None]] = []
-            try:
-                with bb.atomic():
-                    for item in batch:
-                        if item is _WAKE:
-                            continue
-                        if callable(item):
-                            try:
-                                more = item()
-                            except Exception:
-                                log.exception("task layer step failed")
-                                more = None
-                            if more:
-                                answers.extend(more)
-                        else:
-                            answers.append(self._handle(bb, item))
-            except Exception as e:  # the commit itself failed: nobody may be told "ok"
-                log.error("blackboard commit failed: %s", e)
-                answers = [(q, None, error_payload("error", f"blackboard commit failed: {e}"))
-                           for q, _, _ in answers]
-                self._events.clear()
-            self.batches += 1
-            if self._late:
-                answers.extend(self._late)
-                self._late.clear()
-            for q, ok, err in answers:
-                if q is None:
-                    continue
-                try:
-                    if err is None:
-                        q.reply(q.key_expr, ok or b"null")
-                    else:
-                        q.reply_err(err)
-                    q.drop()
-                except Exception:
-                    pass
-            if self._events:
-                events, self._events[:] = list(self._events), []
-                for listener in self.listeners:
-                    self.submit(lambda listener=listener, events=events: listener(events))
-                for ev in events:
-                    key = ev.get("key") or ev.get("fact", {}).get("key")
-                    if key:
-                        try:
-                            session.put(key_change(key), json.dumps(ev, default=str).encode())
-                        except Exception as e:
-                            log.warning("could not publish change of %s: %s", key, e)
-        bb.close()
 
     def _check_write(self, bb: Blackboard, op: str, req: dict[str, Any], who: str) -> None:
         """Denied unless the access policy lets ``who`` write every key the request writes.
@@ -299,7 +164,8 @@ class BlackboardService:
                         "central's access policy")
                 raise Denied(text, module=who)
 
-    def _handle(self, bb: Blackboard, q: Any) -> tuple[Any, bytes | None, bytes | None]:
+    def handle(self, bb: Blackboard, q: Any) -> tuple[Any, bytes | None, bytes | None]:
+        """Answer one request (a zenoh query on ``tca/central/by/<module>/bb/<op>``)."""
         self.central.bb_done(q)  # its bytes leave the queue (router/limits.py)
         op = str(q.key_expr).rsplit("/", 1)[-1]
         fn = OPS.get(op)

@@ -38,7 +38,7 @@ import sqlite3
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -46,8 +46,8 @@ from tca.blackboard.board import compile_pattern
 from tca.blackboard.errors import BlackboardError
 from tca.errors import DataError, Denied, Refused, TcaError
 from tca.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
-                              header_tail, key_central_alive, module_of_key, pack_fixed, parse_error_payload,
-                              router_config, unpack_header)
+                              header_tail, key_central_alive, key_control, module_of_key, pack_fixed,
+                              parse_error_payload, router_config, unpack_header)
 from tca.tap import key_tap, pack_record
 
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
@@ -56,10 +56,14 @@ from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, D
                      MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, MAX_TAPS, MAX_TAPS_PER_MODULE, ByteBudget,
                      env_limit)
 from .authority import DECIDE_PREFIX, Authority
+from .bbservice import BlackboardService
+from .control import ControlThread
 from .job import Job
 from .msglog import LogRetention, MessageLog
 from .registry import MessageDef, Registry, Resource
+from .retention import Retention
 from .routes import RouteSync
+from .tasks import TaskLayer
 from .transport import ConfigPairs, open_router
 
 __all__ = ["Central", "DbInUse", "DEFAULT_TIMEOUT", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_PAYLOAD", "lock_path"]
@@ -184,8 +188,10 @@ class Central:
         self._stop = threading.Event()
         self._later: queue.SimpleQueue = queue.SimpleQueue()  # jobs whose get ended without a reply
         self._threads: list[threading.Thread] = []
-        self._bb = None  # router.bbservice.BlackboardService
-        self.tasks = None  # router.tasks.TaskLayer
+        self._control: ControlThread | None = None  # the control thread: the board, task steps, timers
+        self.tasks: TaskLayer | None = None  # the task layer (router/tasks.py), started with central
+        self.task_retention: Retention | None = None  # [tasks.retention]; None: the defaults
+        self._closed = False
         self.started_at = 0.0
         self._db_lock: int | None = None  # the descriptor holding <db>.central.lock (see lock_path)
         self.stats = {"received": 0, "forwarded": 0, "errors": 0, "refused_full": 0, "refused_large": 0}
@@ -212,8 +218,6 @@ class Central:
             os.close(fd)  # closing the descriptor drops the flock
 
     def _start(self) -> "Central":
-        from .bbservice import BlackboardService
-
         conf = router_config(self.listen, ConfigPairs())
         if self.tls is not None:
             self.tls.apply_router(conf)
@@ -225,19 +229,17 @@ class Central:
         s = self._session
         self.registry.new_cell = s.new_cell
         self._routes = RouteSync(self.registry, s.lane)  # the fast lane's table, kept in step
-        self._bb = BlackboardService(self, self.db_path)
+        self._control = ControlThread(self.db_path, BlackboardService(self).handle, self._publish)
         log_conn = sqlite3.connect(self.db_path, check_same_thread=False, timeout=10.0)
         log_conn.execute("PRAGMA journal_mode=WAL")
         log_conn.execute("PRAGMA synchronous=NORMAL")
         self._log = MessageLog(log_conn, self.log_retention)
-        self._bb.start()
-        from .tasks import TaskLayer
-
-        self.tasks = TaskLayer(self)
+        self._control.start()
+        self.tasks = TaskLayer(self, self.task_retention)
         # Everything a registered module may use is declared before ctl (register, ping), so
         # that a module (or a readiness probe) that got an answer from ctl finds it all.
         self._decls += [
-            s.declare_queryable(_BY + "*/bb/*", self._gated(self._bb.on_query, True)),
+            s.declare_queryable(_BY + "*/bb/*", self._gated(self._control.on_query, True)),
             s.declare_queryable(_BY + "*/task/*", self._gated(self._on_task, True)),
             s.declare_queryable(_BY + "*/msg/*", self._on_message) if s.lane is None else
             s.lane.lane_start(self._on_message, self.repump, DEFAULT_TIMEOUT, self.max_payload, self.max_queue,
@@ -293,9 +295,22 @@ class Central:
         info = self.registry.modules.get(module)
         return info.user if info is not None else None
 
+    def stop(self) -> None:
+        """Ask central to stop: :meth:`wait` returns. Idempotent, and safe from a signal
+        handler or another thread; :meth:`close` (after ``wait``) releases everything."""
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        """Whether :meth:`stop` or :meth:`close` was called."""
+        return self._stop.is_set()
+
     def close(self) -> None:
-        if self._stop.is_set():
+        """Stop central and release everything (threads, session, database). Idempotent;
+        it may follow :meth:`stop`."""
+        if self._closed:
             return
+        self._closed = True
         self._stop.set()
         for t in self._threads:
             t.join(timeout=2.0)
@@ -305,8 +320,8 @@ class Central:
             except Exception:  # already gone with the session
                 pass
         self._decls.clear()
-        if self._bb is not None:
-            self._bb.close()
+        if self._control is not None:
+            self._control.close()
         if self._session is not None:
             self._session.close()
             self._drain_lane_log()
@@ -323,7 +338,7 @@ class Central:
         self.close()
 
     def wait(self) -> None:
-        """Block until close() is called from another thread or a signal handler."""
+        """Block until stop() or close() is called from another thread or a signal handler."""
         while not self._stop.wait(0.5):
             pass
 
@@ -332,6 +347,30 @@ class Central:
         """Central's router session (router/transport.py): ``put``, ``get``, ..."""
         assert self._session is not None, "central is not started"
         return self._session
+
+    @property
+    def control(self) -> ControlThread:
+        """Central's control thread (router/control.py): the board, task steps, timers."""
+        assert self._control is not None, "central is not started"
+        return self._control
+
+    # -- the task layer's dispatcher (router/dispatch.py) ---------------------------------------
+    def dispatch(self, job: Job) -> None:
+        """Send a job to its handler: queued at its resource, forwarded when it has room."""
+        self._submit(job)
+
+    def tell(self, module: str, doc: dict[str, Any]) -> None:
+        """Put a control message to a module (``{"op": "kill", "node": 12}``)."""
+        self.session.put(key_control(module), json.dumps(doc).encode())
+
+    def handled_messages(self) -> set[str]:
+        """The names of the messages some registered module handles now (registration binds
+        handlers under central's lock: a consistent view)."""
+        with self._lock:
+            return {name for name, hs in self.registry.handlers.items() if hs}
+
+    def _publish(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
 
     @property
     def _lane(self) -> Any:
@@ -402,7 +441,9 @@ class Central:
                 self._reply_error(query, "refused", f"message {mdef.name!r} from {header.sender!r}: {full}",
                                   msg=mdef.name)
                 return
-            self._bb.submit(lambda: self.tasks.new_message(query, mdef, header, payload))
+            tasks, control = self.tasks, self.control
+            assert tasks is not None
+            control.submit(lambda: tasks.new_message(query, mdef, header, payload))
             return
         if cls == "query":
             self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,  # type: ignore[arg-type]
@@ -472,7 +513,7 @@ class Central:
 
     def _bb_full(self) -> str | None:
         """The refusal text if the blackboard/task request queue is full, else None."""
-        n = self._bb._q.qsize() if self._bb is not None else 0
+        n = self._control.pending() if self._control is not None else 0
         if n < self.max_queue:
             return None
         self.stats["refused_full"] += 1
@@ -675,11 +716,14 @@ class Central:
             query.drop()
             return
 
+        tasks = self.tasks
+        assert tasks is not None
+
         def run() -> Any:
             self.bb_done(query)
-            return self.tasks.task_op(query, op, req)
+            return tasks.task_op(query, op, req)
 
-        self._bb.submit(run)
+        self.control.submit(run)
 
     def _reserve(self, req: dict[str, Any], reserve: bool) -> dict[str, Any]:
         """A module reserves a resource: messages from others wait until it releases it."""
@@ -746,12 +790,7 @@ class Central:
             except DataError:
                 c["data"] = None
             if j.node and self.tasks is not None:
-                n = self.tasks.nodes.get(j.node)
-                if n is not None:
-                    root = n
-                    while root.parent and root.parent in self.tasks.nodes:
-                        root = self.tasks.nodes[root.parent]
-                    c.update(label=n.label, root=root.id, root_name=root.name, root_label=root.label)
+                c.update(self.tasks.decision_context(j.node))
             cands.append(c)
         payload = mdef.format.encode(json.dumps({"resource": res.name, "candidates": cands}, default=str)) \
             if mdef.format is not None else b""
@@ -782,10 +821,11 @@ class Central:
         if lg is not None:
             lg.append((time.time(), "decision", djob.mdef.name, "central", djob.module, "chose",
                        None, 0, 0, 0, f"resource {res.name}: chose {choice} ({reason})", None))
-        if chosen is not None and chosen.node and self.tasks is not None:
+        tasks = self.tasks
+        if chosen is not None and chosen.node and tasks is not None:
             nid = chosen.node
-            self._bb.submit(lambda: self.tasks.note_decision(nid, f"{djob.module} chose it for resource "
-                                                                  f"{res.name!r}: {reason}"))
+            self.control.submit(lambda: tasks.note_decision(nid, f"{djob.module} chose it for resource "
+                                                                 f"{res.name!r}: {reason}"))
         for j in jobs:
             self._launch(j)
 
@@ -1148,13 +1188,7 @@ class Central:
         blocks routing (a slow subscriber loses records)."""
         try:
             lane = self._lane
-            if lane is not None:
-                lane.tap_put(key, payload, attachment)
-            else:
-                import zenoh
-
-                self._session._s.put(key, payload, attachment=attachment,
-                                     congestion_control=zenoh.CongestionControl.DROP)
+            (lane if lane is not None else self.session).tap_put(key, payload, attachment)
         except Exception as e:  # the session is closing: a record lost, never the routing
             log.debug("tap record on %s not published: %s", key, e)
 

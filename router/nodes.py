@@ -19,19 +19,66 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import TYPE_CHECKING, Any
+
+from .errors import BadTransition
 
 if TYPE_CHECKING:
     from .job import Job
 
-__all__ = ["Node", "STATES", "FINAL", "INTERVALS", "tp"]
+__all__ = ["Node", "NodeState", "STATES", "FINAL", "INTERVALS", "tp", "transition", "may_become"]
 
-# pending: waiting to be dispatched; active: its handler runs (or, for a monitor, it
-# watches); planned: a goal whose handler returned while its subtree still executes;
-# achieved / failed / killed: final. Suspension is a flag shown as state "suspended".
-STATES = ("pending", "active", "planned", "achieved", "failed", "suspended", "killed")
-FINAL = frozenset({"achieved", "failed", "killed"})
+
+class NodeState(StrEnum):
+    """A node's state; the values are the strings stored and sent (``"pending"``, ...).
+
+    pending: waiting to be dispatched; active: its handler runs (or, for a monitor, it
+    watches); planned: its handler returned while its subtree still executes; achieved,
+    failed, killed: final. Suspension is a flag (shown as state "suspended"), not a state.
+    Every change goes through :func:`transition`."""
+
+    PENDING = "pending"
+    ACTIVE = "active"
+    PLANNED = "planned"
+    ACHIEVED = "achieved"
+    FAILED = "failed"
+    KILLED = "killed"
+
+
+STATES = ("pending", "active", "planned", "achieved", "failed", "suspended", "killed")  # as shown
+FINAL = frozenset({NodeState.ACHIEVED, NodeState.FAILED, NodeState.KILLED})
 INTERVALS = ("handling", "planning", "achievement")
+
+_P, _A, _PL = NodeState.PENDING, NodeState.ACTIVE, NodeState.PLANNED
+# The state machine. A live node may end in any final state (achieved, failed, killed);
+# besides: dispatched (pending -> active), its handler returned (active -> planned); any node
+# may be reset to pending (a retry, a replan), and a failed ancestor of a replanned node
+# lives again (failed -> planned when its handler had returned).
+_MOVES: dict[NodeState, frozenset[NodeState]] = {
+    _P: frozenset({_P, _A, *FINAL}),
+    _A: frozenset({_P, _PL, *FINAL}),
+    _PL: frozenset({_P, *FINAL}),
+    NodeState.ACHIEVED: frozenset({_P}),
+    NodeState.FAILED: frozenset({_P, _PL}),
+    NodeState.KILLED: frozenset({_P}),
+}
+
+
+def may_become(old: str, new: str) -> bool:
+    """Whether a node in state ``old`` may change to ``new``."""
+    return NodeState(new) in _MOVES[NodeState(old)]
+
+
+def transition(node: "Node", new: NodeState, why: str = "") -> None:
+    """The one way a node's state changes: checks the change is allowed (a
+    :class:`router.errors.BadTransition` if not, a bug in central) and reports the
+    change for durability (:meth:`Node.mark`)."""
+    if new not in _MOVES[NodeState(node.state)]:
+        raise BadTransition(f"task node {node.id} ({node.label}): {node.state} -> {new} is not a state "
+                            "change the task layer allows" + (f" ({why})" if why else ""))
+    node.state = new
+    node.mark()
 
 
 def tp(label: str, which: str, interval: str) -> str:
@@ -50,7 +97,7 @@ class Node:
     parent: int                    # 0 for a top-level node
     data: bytes = b""
     children: list[int] = field(default_factory=list)
-    state: str = "pending"
+    state: NodeState = NodeState.PENDING  # changed by transition() only
     handled: bool = False          # its handler returned successfully
     suspended: bool = False
     flags: dict[str, Any] = field(default_factory=dict)  # plan_first, ...; "cleanup": {name, data}
@@ -74,6 +121,7 @@ class Node:
     job: "Job | None" = field(default=None, repr=False)  # its latest dispatch (goal, command)
 
     def __post_init__(self) -> None:
+        self.state = NodeState(self.state)  # (a stored row gives the string)
         if not self.key:
             self.key = self.label
 

@@ -169,7 +169,7 @@ class TaskStore:
             fields = json.loads(doc)
             node = Node(nid, label, name, cls, sender, module, parent, bytes(data or b""), state=state,
                         created=created, key=str(fields.get("key") or label))
-            for (which, iv), t in zip(_POINTS, row[10:-2]):
+            for (which, iv), t in zip(_POINTS, row[10:-2], strict=True):
                 if t is not None:
                     node.times[tp(node.key, which, iv)] = t
             for k, v in fields.items():
@@ -237,4 +237,4 @@ class TaskStore:
         else:
             row = self.conn.execute(q + " WHERE key = ? ORDER BY id DESC LIMIT 1", (str(ref),)).fetchone() or \
                 self.conn.execute(q + " WHERE label = ? ORDER BY id DESC LIMIT 1", (str(ref),)).fetchone()
-        return dict(zip(cols, row)) if row is not None else None
+        return dict(zip(cols, row, strict=True)) if row is not None else None

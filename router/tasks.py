@@ -77,22 +77,21 @@ import os
 import re
 import sqlite3
 import time
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, TypeVar
 
-from tca.blackboard import Inconsistent
+from tca.blackboard import Blackboard, Inconsistent
 from tca.blackboard.errors import BlackboardError
 from tca.blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
 from tca.errors import Denied, Refused, TcaError
-from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, key_control,
-                              pack_fixed)
+from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, pack_fixed)
 
 from .job import Job
-from .nodes import FINAL, INTERVALS, Node, tp
+from .retention import Retention
+from .nodes import INTERVALS, Node, NodeState, tp, transition
 from .task_store import TaskStore
 
 if TYPE_CHECKING:
-    from .central import Central
+    from .dispatch import Dispatcher
     from .registry import MessageDef
 
 __all__ = ["TaskLayer", "TASK_CLASSES", "FAILURE_PREFIX", "Retention"]
@@ -110,53 +109,6 @@ F = TypeVar("F", bound=Callable[..., Any])
 # a time point a constraint names: start(X.interval) / end(X.interval), X a label or key
 _POINT_REF = re.compile(r"\b(start|end)\(\s*([A-Za-z_][A-Za-z0-9_-]*(?:\.[A-Za-z0-9_-]+)*)\s*\)")
 _DEFAULT_LABEL = re.compile(r"n\d+\Z")
-
-
-@dataclass(frozen=True)
-class Retention:
-    """How long central keeps ended task trees (``[tasks.retention]`` in tca.toml).
-
-    An ended top-level tree (its root achieved, failed or killed) is pruned — from memory
-    and from the database, its time points and its constraints' log included, a tombstone
-    left for ``tca explain`` — once more than ``keep_trees`` ended trees are kept (the
-    oldest ended first), or ``max_age`` seconds after it ended (0: no age limit)."""
-
-    keep_trees: int = 1000
-    max_age: float = 86400.0
-    source: str = "defaults"
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> "Retention":
-        """The ``[tasks.retention]`` table of a TOML file (defaults without one);
-        :class:`router.access.ConfigError` if it is unreadable or wrong."""
-        from .access import read_config
-
-        return cls.from_dict(read_config(path), str(path))
-
-    @classmethod
-    def from_dict(cls, doc: dict[str, Any], source: str = "<dict>") -> "Retention":
-        """From a parsed config document (its ``tasks.retention`` table)."""
-        from .access import ConfigError
-
-        tasks = doc.get("tasks", {})
-        if not isinstance(tasks, dict) or set(tasks) - {"retention"}:
-            raise ConfigError(f"{source}: [tasks] may have only a [tasks.retention] table")
-        r = tasks.get("retention", {})
-        if not isinstance(r, dict) or set(r) - {"keep_trees", "max_age"}:
-            raise ConfigError(f"{source}: [tasks.retention] takes keep_trees and max_age, got {sorted(r)}")
-        keep, age = r.get("keep_trees", cls.keep_trees), r.get("max_age", cls.max_age)
-        if isinstance(keep, bool) or not isinstance(keep, int) or keep < 0:
-            raise ConfigError(f"{source}: [tasks.retention] keep_trees must be a whole number >= 0, got {keep!r}")
-        if isinstance(age, bool) or not isinstance(age, (int, float)) or not 0 <= age < 1e10:
-            raise ConfigError(f"{source}: [tasks.retention] max_age must be seconds >= 0 (0: no limit), got {age!r}")
-        return cls(int(keep), float(age), source if "retention" in tasks else "defaults")
-
-    def describe(self) -> str:
-        age = f"{self.max_age:g} s after it ended" if self.max_age else "no age limit"
-        return f"an ended tree is kept while among the newest {self.keep_trees} ended, {age} ({self.source})"
-
-    def to_json(self) -> dict[str, Any]:
-        return {"keep_trees": self.keep_trees, "max_age": self.max_age, "source": self.source}
 
 
 def _utc(t: float | None) -> str:
@@ -202,9 +154,9 @@ def _err(q: Any, kind: str, text: str, **ctx: Any) -> list[Answer]:
 
 
 class TaskLayer:
-    def __init__(self, central: "Central") -> None:
+    def __init__(self, central: "Dispatcher", retention: Retention | None = None) -> None:
         self.c = central
-        self.svc = central._bb
+        self.svc = central.control
         self.nodes: dict[int, Node] = {}
         self.keys: dict[str, int] = {}          # time point name (Node.key) -> the newest node with it
         self.labels: dict[str, set[int]] = {}   # label -> the nodes that have it (labels are scoped)
@@ -230,7 +182,7 @@ class TaskLayer:
         self._watching = False
         self.restore_grace = restore_grace()
         # retention (see Retention): ended trees pruned by count at the end of a step, by age on a timer
-        self.retention: Retention = getattr(central, "task_retention", None) or Retention()
+        self.retention: Retention = retention or Retention()
         self._depth = 0
         self._prune_due = False
         self.pruned = {"trees": 0, "nodes": 0}
@@ -238,8 +190,8 @@ class TaskLayer:
         self.svc.listeners.append(self.on_changes)
 
     @property
-    def board(self) -> Any:
-        return self.svc.bb
+    def board(self) -> Blackboard:
+        return self.svc.board
 
     # ------------------------------------------------------------------------------------------
     # entry points (control thread)
@@ -428,7 +380,7 @@ class TaskLayer:
             # the module made this top-level monitor before and makes it again: it started
             # again (a crash, a restart), and its old monitor must not hold the label forever
             self._end_monitor(old, f"replaced by monitor {old.label!r} made again by {sender!r} "
-                                   f"(node {nid})", state="killed")
+                                   f"(node {nid})", state=NodeState.KILLED)
         if old is not None and not old.final:
             raise Refused(f"{cls} {name!r}: label {label!r} is taken by a live node ({old.id}, {old.name}"
                           + (f", under {parent.label}" if parent is not None else ", top level") + ")")
@@ -508,7 +460,7 @@ class TaskLayer:
     def _prev_sibling(self, parent: Node, node: Node) -> Node | None:
         for cid in reversed(parent.children):
             c = self.nodes[cid]
-            if c.cls != "monitor" and c.state != "killed":
+            if c.cls != "monitor" and c.state != NodeState.KILLED:
                 return c
         return None
 
@@ -580,10 +532,10 @@ class TaskLayer:
         parent = self.nodes.get(node.parent)
         if parent is not None and node.cls != "monitor":
             earlier = [self.nodes[c] for c in parent.children[:parent.children.index(node.id)]]
-            earlier = [c for c in earlier if c.cls != "monitor" and c.state != "killed" and not c.patched]
+            earlier = [c for c in earlier if c.cls != "monitor" and c.state != NodeState.KILLED and not c.patched]
             if interval == "achievement" and not parent.flags.get("parallel"):
                 for c in earlier:
-                    if c.state != "achieved":
+                    if c.state != NodeState.ACHIEVED:
                         return f"sequential achievement: waits for {c.label} ({c.name}) to be achieved"
             if interval == "planning":
                 if parent.flags.get("sequential_planning"):
@@ -592,21 +544,20 @@ class TaskLayer:
                             return f"sequential planning: waits for {c.label} ({c.name}) to be planned"
                 if node.flags.get("delay_planning"):
                     for c in earlier:
-                        if c.state != "achieved":
+                        if c.state != NodeState.ACHIEVED:
                             return f"delay planning: waits for {c.label} ({c.name}) to be achieved"
         if interval == "achievement" and node.flags.get("plan_first") and \
                 node.point("end", "planning") not in node.times:
             return "plan first: its subtree is not fully planned yet"
         for (q, delay, cid) in self.prec.get(p, ()):
             owner = self.point_owner.get(q)
-            if owner is not None and self.nodes[owner].state == "killed":
+            if owner is not None and self.nodes[owner].state == NodeState.KILLED:
                 continue
             tq = self._time_of(q)
             if tq is None:
                 return f"constraint {cid}: waits for {q}"
             if now < tq + delay:
-                nid = node.id
-                self.svc.call_later(tq + delay - now + 0.001, lambda: self._wake(nid))
+                self.svc.call_later(tq + delay - now + 0.001, lambda nid=node.id: self._wake(nid))
                 return f"constraint {cid}: waits until {q} + {delay:g} s"
         if parent is not None and interval == "achievement" and parent.point("start", interval) not in parent.times:
             why = self._blocked(parent, interval, now)
@@ -640,13 +591,13 @@ class TaskLayer:
         self.advance()
 
     def _progress(self, node: Node, now: float) -> None:
-        if node.state == "pending" and node.cls in TASK_CLASSES:
+        if node.state == NodeState.PENDING and node.cls in TASK_CLASSES:
             interval = "planning" if node.cls == "goal" else "achievement"
             why = self._blocked(node, interval, now)
             node.waiting_on = why
             if not why:
                 self._dispatch(node, now)
-        elif node.state == "planned":
+        elif node.state == NodeState.PLANNED:
             self._try_finish(node, now)
 
     def touch(self, node: Node, *, subtree_of_next: bool = False) -> None:
@@ -687,7 +638,7 @@ class TaskLayer:
                     return
             if not (self._fix(node, "start", "achievement", now) and self._fix(node, "start", "handling", now)):
                 return
-        node.state = "active"
+        transition(node, NodeState.ACTIVE, "dispatched")
         node.waiting_on = ""
         node.restored = False
         node.note(f"dispatched to {node.module}")
@@ -719,13 +670,13 @@ class TaskLayer:
         node.job = job
         # Forwarded now, not after the batch commits (that would add the rest of the batch
         # and its commit, ~0.2 ms, to every dispatch): see "Durability" above for the window.
-        self.c._submit(job)
+        self.c.dispatch(job)
 
     @_step
     def handler_done(self, nid: int, retries: int, outcome: str, body: bytes, error: str | None,
                      data: Any) -> list[Answer] | None:
         node = self.nodes.get(nid)
-        if node is None or node.final or node.retries != retries or node.state != "active":
+        if node is None or node.final or node.retries != retries or node.state != NodeState.ACTIVE:
             return None  # a stale answer (killed, retried or failed meanwhile)
         now = time.time()
         if outcome == "ok":
@@ -733,10 +684,7 @@ class TaskLayer:
             node.note("handler returned")
             if not self._fix(node, "end", "handling", now):
                 return None
-            if node.cls == "goal":
-                node.state = "planned"
-            else:
-                node.state = "planned"
+            transition(node, NodeState.PLANNED, "its handler returned")
             self._try_finish(node, now)
         else:
             self.fail(node, error or outcome, kind=outcome, data=data)  # data: the handler's, as sent
@@ -751,7 +699,7 @@ class TaskLayer:
         if not node.handled or node.final or node.cls == "monitor":
             return False  # a monitor ends by _end_monitor only (its node ended, max fires, duration)
         moved = False
-        kids = [c for c in self._children(node) if c.state != "killed" and not c.patched]
+        kids = [c for c in self._children(node) if c.state != NodeState.KILLED and not c.patched]
         real = [c for c in kids if c.cls != "monitor"]
         if node.point("end", "planning") not in node.times:
             if all(c.point("end", "planning") in c.times for c in real):
@@ -762,7 +710,7 @@ class TaskLayer:
                 if parent is not None:
                     self._try_finish(parent, now)
         busy_monitor_kids = any(not g.final for m in kids if m.cls == "monitor" for g in self._children(m))
-        if all(c.state == "achieved" for c in real) and not busy_monitor_kids:
+        if all(c.state == NodeState.ACHIEVED for c in real) and not busy_monitor_kids:
             if node.point("start", "achievement") not in node.times:
                 why = self._blocked(node, "achievement", now)
                 node.waiting_on = why
@@ -780,15 +728,15 @@ class TaskLayer:
                     return True
             if not self._fix(node, "end", "achievement", now):
                 return True
-            self._finish(node, "achieved")
+            self._finish(node, NodeState.ACHIEVED)
             return True
         return moved
 
-    def _finish(self, node: Node, state: str) -> None:
-        node.state = state
+    def _finish(self, node: Node, state: NodeState) -> None:
+        transition(node, state)
         node.waiting_on = ""
         node.note(state)
-        if state == "achieved":
+        if state == NodeState.ACHIEVED:
             self._settle(node)
         self.touch(node, subtree_of_next=True)
         for m in self._children(node):
@@ -867,9 +815,9 @@ class TaskLayer:
         if node.final:
             return
         self.stats["failures"] += 1
-        if node.state == "active":
+        if node.state == NodeState.ACTIVE:
             self._tell(node, "kill")  # its handler may still run (a reflex reported the failure)
-        node.state = "failed"
+        transition(node, NodeState.FAILED, reason)
         node.failure = {"reason": reason, "kind": kind, "data": data, "time": time.time()}
         node.note(f"failed: {reason}")
         for c in self._subtree(node)[1:]:
@@ -904,7 +852,7 @@ class TaskLayer:
             if parent is None:
                 break
             if not parent.final:
-                parent.state = "failed"
+                transition(parent, NodeState.FAILED, f"child {failed.label} failed")
                 parent.failure = {"reason": f"child {failed.label} ({failed.name}) failed: "
                                             f"{failed.failure['reason'] if failed.failure else ''}",
                                   "kind": "child_failed", "data": None, "time": time.time()}
@@ -939,7 +887,7 @@ class TaskLayer:
 
         job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)
         job.hook = hook
-        self.c._submit(job)
+        self.c.dispatch(job)
 
     @_step
     def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None,
@@ -1010,7 +958,7 @@ class TaskLayer:
         for c in self._subtree(node)[1:]:
             if not c.final:
                 self._kill_one(c, why)
-            elif c.state == "failed":
+            elif c.state == NodeState.FAILED:
                 c.patched = True  # superseded: no longer holds its parent back
                 c.mark()
         for p in list(node.times):
@@ -1019,7 +967,7 @@ class TaskLayer:
             except BlackboardError:
                 pass
         node.times.clear()
-        node.state = "pending"
+        transition(node, NodeState.PENDING, why)
         node.handled = False
         node.failure = None
         node.retries += 1
@@ -1042,8 +990,8 @@ class TaskLayer:
         self._reset(target, why)
         n = self.nodes.get(target.parent)
         while n is not None:  # ancestors that had failed because of it live again
-            if n.state == "failed":
-                n.state = "planned" if n.handled else "pending"
+            if n.state == NodeState.FAILED:
+                transition(n, NodeState.PLANNED if n.handled else NodeState.PENDING, why)
                 n.failure = None
                 n.note(f"lives again: {why}")
                 self.live.add(n.id)
@@ -1054,14 +1002,14 @@ class TaskLayer:
     # tree control
     # ------------------------------------------------------------------------------------------
     def _tell(self, node: Node, op: str) -> None:
-        if node.state == "active":
+        if node.state == NodeState.ACTIVE:
             self._tell_module(node.module, op, node.id)
 
     def _tell_module(self, module: str, op: str, nid: int) -> None:
         if module == "central":
             return
         try:
-            self.c.session.put(key_control(module), json.dumps({"op": op, "node": nid}).encode())
+            self.c.tell(module, {"op": op, "node": nid})
         except Exception as e:
             log.warning("could not tell %s to %s node %s: %s", module, op, nid, e)
 
@@ -1075,9 +1023,9 @@ class TaskLayer:
             except (TcaError, KeyError) as e:
                 node.note(f"clean-up {cleanup!r} failed: {e}")
         if node.cls == "monitor":
-            self._end_monitor(node, why, state="killed")
+            self._end_monitor(node, why, state=NodeState.KILLED)
             return
-        node.state = "killed"
+        transition(node, NodeState.KILLED, why)
         node.waiting_on = ""
         node.note(f"killed: {why}")
         self.touch(node, subtree_of_next=True)
@@ -1119,6 +1067,17 @@ class TaskLayer:
             self.c.repump(r)
         self.dirty.update(n.id for n in self._subtree(node))
         return node.to_json()
+
+    def decision_context(self, nid: int) -> dict[str, Any]:
+        """What a resource's decision handler is told of the node a queued job dispatches:
+        its label and its tree's root ({} for an unknown node)."""
+        n = self.nodes.get(nid)
+        if n is None:
+            return {}
+        root = n
+        while root.parent and root.parent in self.nodes:
+            root = self.nodes[root.parent]
+        return {"label": n.label, "root": root.id, "root_name": root.name, "root_label": root.label}
 
     @_step
     def note_decision(self, nid: int, reason: str) -> None:
@@ -1166,11 +1125,12 @@ class TaskLayer:
         return self.node(req["node"]).to_json()
 
     def op_stats(self, req: dict[str, Any]) -> Any:
+        counts = self.board.counts()
         return dict(self.stats, nodes=len(self.nodes), live=sum(1 for n in self.nodes.values() if not n.final),
                     trees=len(self.roots),
                     ended_trees=len(self.ended), pruned_trees=self.pruned["trees"],
-                    pruned_nodes=self.pruned["nodes"], temporal_points=len(self.board._tmp),
-                    facts=len(self.board._facts), retention=self.retention.to_json())
+                    pruned_nodes=self.pruned["nodes"], temporal_points=counts["temporal_points"],
+                    facts=counts["facts"], retention=self.retention.to_json())
 
     def op_explain(self, req: dict[str, Any]) -> Any:
         try:
@@ -1181,7 +1141,7 @@ class TaskLayer:
                 raise
             return gone
         lines = [f"{node.label} ({node.cls} {node.name}, handled by {node.module}) is {node.shown_state}"]
-        if node.state == "pending":
+        if node.state == NodeState.PENDING:
             interval = "planning" if node.cls == "goal" else "achievement"
             why = self._blocked(node, interval, time.time())
             job = node.job
@@ -1195,7 +1155,7 @@ class TaskLayer:
                              + (f", reserved by {res.reserved_by}" if getattr(res, 'reserved_by', None) else "") + ")")
             else:
                 lines.append("its constraints allow it: it will be dispatched")
-        elif node.state == "active":
+        elif node.state == NodeState.ACTIVE:
             job = node.job
             if job is not None and job.state == "queued":
                 res = job.resource
@@ -1204,7 +1164,7 @@ class TaskLayer:
                              + (f", reserved by {res.reserved_by}" if getattr(res, 'reserved_by', None) else "") + ")")
             else:
                 lines.append(f"its handler in {node.module} is running")
-        elif node.state == "planned":
+        elif node.state == NodeState.PLANNED:
             kids = [c for c in self._children(node) if not c.final]
             lines.append("its handler returned; it waits for its subtree: "
                          + ", ".join(f"{c.label} ({c.shown_state})" for c in kids) if kids else
@@ -1262,7 +1222,7 @@ class TaskLayer:
             self._owned(req, "add a monitor under", key="parent")
         node = self.create(req.get("name") or f"monitor.{kind}", "monitor", req.get("_module", "?"),
                            int(req.get("parent") or 0), b"", label=req.get("label"), monitor=spec)
-        node.state = "active"
+        transition(node, NodeState.ACTIVE, "a monitor watches at once")
         node.handled = True
         now = time.time()
         self._fix(node, "start", "planning", now)
@@ -1335,7 +1295,7 @@ class TaskLayer:
 
         job = Job(None, mdef, header, hs[0], None, payload, time.time(), t0, t0 + 10.0, att)
         job.hook = hook
-        self.c._submit(job)
+        self.c.dispatch(job)
 
     @_step
     def _polled(self, nid: int, outcome: str, body: bytes, error: str | None) -> None:
@@ -1432,7 +1392,7 @@ class TaskLayer:
         header = Header(mdef.code, node.id, node.sender, name, node.id, 10000)
         att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(node.sender.encode(), name.encode())
         t0 = time.perf_counter()
-        self.c._submit(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))
+        self.c.dispatch(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))
         return True
 
     def _demon_hook(self, node: Node, which: str) -> None:
@@ -1448,7 +1408,7 @@ class TaskLayer:
             self._inform(name, mdef.format.encode(doc), node)
             node.note(f"demon {which}: sent {name}")
 
-    def _end_monitor(self, node: Node, why: str, state: str = "achieved") -> None:
+    def _end_monitor(self, node: Node, why: str, state: NodeState = NodeState.ACHIEVED) -> None:
         if node.final:
             return
         if (node.monitor or {}).get("kind") == "demon":
@@ -1456,7 +1416,7 @@ class TaskLayer:
         for k in (node.monitor or {}).get("keys", []):
             self.expr_watch.get(k, set()).discard(node.id)
         for c in self._children(node):
-            if not c.final and state == "killed":
+            if not c.final and state == NodeState.KILLED:
                 self._kill_one(c, why)
         now = time.time()
         try:
@@ -1464,10 +1424,10 @@ class TaskLayer:
             node.times[node.point("end", "achievement")] = now
         except BlackboardError:
             pass
-        node.state = state
+        transition(node, state, why)
         node.note(f"monitor ended: {why}")
         parent = self.nodes.get(node.parent)
-        if parent is not None and state != "killed":
+        if parent is not None and state != NodeState.KILLED:
             self._try_finish(parent, now)
         if node.parent == 0 and all(n.final for n in self._subtree(node)):
             self._tree_done(node)  # a top-level monitor is a tree of its own
@@ -1735,18 +1695,18 @@ class TaskLayer:
             n = self.nodes[nid]
             if n.final:  # possibly just now, as part of an ancestor's failure
                 handling = (n.failure or {}).get("handling")
-                if n.state == "failed" and handling:
+                if n.state == NodeState.FAILED and handling:
                     counts["failures"] += 1
                     self._defer_failure(n, self.nodes.get(handling.get("context_id", n.id)) or n)
             elif n.cls == "monitor":
                 counts["monitors"] += 1
                 self._rearm_monitor(n)
-            elif n.state == "active":
+            elif n.state == NodeState.ACTIVE:
                 counts["in flight"] += 1
                 self.fail(n, f"{n.cls} {n.name!r} (node {n.label}) to module {n.module!r}: central restarted "
                              "while it was in flight (dispatched, its handler queued or running); whether "
                              "the handler finished is unknown", kind=RESTART_KIND, defer=True)
-            elif n.state == "pending":
+            elif n.state == NodeState.PENDING:
                 counts["pending"] += 1
                 n.restored = True
                 self._awaiting.add(n.id)
@@ -1808,8 +1768,7 @@ class TaskLayer:
     @_step
     def _watch_step(self) -> None:
         self._watching = False
-        with self.c._lock:  # registration binds handlers under this lock: a consistent view
-            handlers = {name for name, hs in self.c.registry.handlers.items() if hs}
+        handlers = self.c.handled_messages()
         self._wake_awaiting(handlers)
         self._resend_demon_setups(handlers)
         self._start_deferred_failures(handlers, time.monotonic())
@@ -1841,7 +1800,7 @@ class TaskLayer:
             entry = self._deferred[fid]
             failed, at = self.nodes[fid], self.nodes.get(entry["at"])
             chain = self._task_chain(failed)
-            if failed.state != "failed" or at is None or any(a.final for a in chain[1:]):
+            if failed.state != NodeState.FAILED or at is None or any(a.final for a in chain[1:]):
                 del self._deferred[fid]  # retried, replanned or ended meanwhile
                 if failed.failure is not None:
                     failed.failure.pop("handling", None)

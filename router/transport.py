@@ -135,6 +135,10 @@ class _PySession:
     def put(self, key: str, payload: bytes) -> None:
         self._s.put(key, payload)
 
+    def tap_put(self, key: str, payload: bytes, attachment: bytes) -> None:
+        """A put that never blocks (congestion control drop): a tap record, PROTOCOL.md §16."""
+        self._s.put(key, payload, attachment=attachment, congestion_control=zenoh.CongestionControl.DROP)
+
     def alive_subscriber(self, key: str, fn: Callable[[str, bool], None]) -> Any:
         # Presence changes come with transport teardown: handled on a Python thread, not zenoh's.
         return self._s.liveliness().declare_subscriber(

@@ -265,14 +265,13 @@ def cmd_central(args: argparse.Namespace) -> int:
           f"{mode}, {link}, {c.backend} session (pid {os.getpid()})", flush=True)
 
     def stop(*_: object) -> None:
-        c._stop.set()
+        c.stop()
 
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)
     try:
         c.wait()
     finally:
-        c._stop.clear()
         c.close()
     return EXIT_OK
 
@@ -280,7 +279,7 @@ def cmd_central(args: argparse.Namespace) -> int:
 # -- tca modules --------------------------------------------------------------------------------
 def cmd_modules(args: argparse.Namespace) -> int:
     with client(args) as m:
-        snap = m._ctl("modules", {})
+        snap = m.modules()
     me = m.name
     mods = [x for x in snap["modules"] if x["name"] != me]
     hidden = [x for x in mods if is_helper_module(x["name"])]
@@ -405,7 +404,7 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
 
         with Module(cli_module_name(), connect=_central_endpoint(args), timeout=min(args.timeout, 3.0),
                     tls_ca=getattr(args, "tls_ca", None)).connect(retry_for=min(0.5, connect_wait())) as m:
-            db = m._ctl("ping", {}).get("db")
+            db = m.ping().get("db")
         if db:
             return str(db), "central's database"
     except TcaError:
