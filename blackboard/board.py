@@ -88,7 +88,7 @@ from tca.blackboard.limits import (
 from tca.blackboard.store import UPSERT_FACT, Store
 from tca.blackboard.temporal import TemporalNetwork
 
-__all__ = ["Blackboard", "Watch", "compile_pattern"]
+__all__ = ["Blackboard", "Watch", "compile_pattern", "value_filter"]
 
 log = logging.getLogger("blackboard")
 _time = time.time
@@ -240,8 +240,9 @@ def _filter(where: str) -> Callable[[Any], bool]:
     return parse_filter(where)
 
 
-def _where(where: Any) -> Callable[[Any], bool] | None:
-    """The compiled filter (None for none); the type is checked before the cache sees it."""
+def value_filter(where: Any) -> Callable[[Any], bool] | None:
+    """The compiled value filter of ``query(..., where=...)`` (None for none): a test of a
+    fact's value. The type is checked before the cache sees it."""
     if where is None:
         return None
     if not isinstance(where, str):
@@ -348,27 +349,31 @@ def _classify(expr: str, rows: Sequence) -> tuple[str, frozenset[str]]:
 
 
 class Watch:
-    """A subscription made by :meth:`Blackboard.watch`; :meth:`cancel` ends it."""
+    """A subscription made by :meth:`Blackboard.watch` (a :class:`~tca.blackboard.api.BoardWatch`);
+    :meth:`cancel` ends it. It holds the board's table of watchers, in which it is listed
+    under ``id`` while active."""
 
-    __slots__ = ("pattern", "callback", "match", "_board", "_id", "everything")
+    __slots__ = ("pattern", "callback", "match", "id", "everything", "_table")
 
-    def __init__(self, board: "Blackboard", wid: int, pattern: str, callback: Callable[[Event], Any]) -> None:
+    def __init__(self, table: dict[int, "Watch"], wid: int, pattern: str, callback: Callable[[Event], Any]) -> None:
         self.pattern = pattern
         self.callback = callback
         self.match = compile_pattern(pattern)
         self.everything = pattern == "**"
-        self._board = board
-        self._id = wid
+        self.id = wid
+        self._table = table
 
     @property
     def active(self) -> bool:
-        return self._id in self._board._watchers
+        """Whether the callbacks still come."""
+        return self.id in self._table
 
     def cancel(self) -> None:
         """Stop the callbacks (idempotent)."""
-        self._board._watchers.pop(self._id, None)
+        self._table.pop(self.id, None)
 
     def wants(self, names: frozenset[str] | tuple[str, ...]) -> bool:
+        """Whether a change of ``names`` concerns this watch."""
         return self.everything or any(self.match(n) for n in names)
 
     def __repr__(self) -> str:
@@ -522,7 +527,7 @@ class Blackboard:
             self._drop(rec, "expire", now, rec.owner, reason="expired")
 
     # -- facts -------------------------------------------------------------------
-    def set(self, key: str, value: Any, writer: str = "api", *, format: str | None = None,
+    def set(self, key: str, value: Any, *, format: str | None = None, writer: str = "api",
             ts: float | None = None) -> Fact:
         """Write fact ``key = value``; returns the new :class:`Fact`.
 
@@ -572,7 +577,7 @@ class Blackboard:
                 self._notify(("set", key, fact), (key,))
             return fact
 
-    def get(self, key: str, as_of: float | None = None) -> Fact:
+    def get(self, key: str, *, as_of: float | None = None) -> Fact:
         """The fact at ``key`` (as it was at time ``as_of`` if given); :class:`NotFound`."""
         _str_arg("a fact key", key)
         when_ts = None if as_of is None else _time_arg("as_of", as_of)
@@ -587,7 +592,7 @@ class Blackboard:
                 raise NotFound(f"no fact {key!r}{when}")
             return fact
 
-    def delete(self, key: str, writer: str = "api", *, ts: float | None = None) -> None:
+    def delete(self, key: str, *, writer: str = "api", ts: float | None = None) -> None:
         """Remove fact ``key`` (:class:`NotFound` if absent); the history keeps it and a
         numeric key becomes a free variable again."""
         with self._lock:
@@ -647,7 +652,7 @@ class Blackboard:
         value passes the filter ``where`` (e.g. ``"value < 0.2 and value > 0"``),
         sorted by key."""
         match = compile_pattern(pattern)
-        keep = _where(where)
+        keep = value_filter(where)
         with self._lock:
             self._tick()
             if "*" not in pattern:
@@ -676,7 +681,7 @@ class Blackboard:
             self._tick()
             return self._store.history(key, limit)
 
-    def snapshot(self, as_of: float | None = None) -> dict[str, Fact]:
+    def snapshot(self, *, as_of: float | None = None) -> dict[str, Fact]:
         """Every fact by key, now or as it was at time ``as_of``."""
         when_ts = None if as_of is None else _time_arg("as_of", as_of)
         with self._lock:
@@ -686,8 +691,8 @@ class Blackboard:
             return self._store.snapshot(when_ts)
 
     # -- constraints -------------------------------------------------------------
-    def constrain(self, expr: str, writer: str = "api", *, soft: float | None = None, id: str | None = None,
-                  expiry: float | None = None, ts: float | None = None) -> str:
+    def constrain(self, expr: str, *, soft: float | None = None, id: str | None = None,
+                  expiry: float | None = None, writer: str = "api", ts: float | None = None) -> str:
         """Add a constraint; returns its id (``c1``, ``c2``, ... unless ``id`` given).
 
         ``soft`` (a positive weight) makes it soft: it never refuses anything and is
@@ -735,7 +740,7 @@ class Blackboard:
                 self._notify(("constrain", rec, None), names)
             return cid
 
-    def retract(self, cid: str, writer: str = "api", *, ts: float | None = None) -> None:
+    def retract(self, cid: str, *, writer: str = "api", ts: float | None = None) -> None:
         """Remove constraint ``cid``; :class:`NotFound` if there is none."""
         with self._lock:
             if self._blocked:
@@ -910,8 +915,8 @@ class Blackboard:
         compile_pattern(pattern)  # a typed refusal of a bad pattern, before anything is registered
         with self._lock:
             self._check_open()
-            w = Watch(self, next(self._watch_ids), pattern, callback)
-            self._watchers[w._id] = w
+            w = Watch(self._watchers, next(self._watch_ids), pattern, callback)
+            self._watchers[w.id] = w
             return w
 
     def sql(self, query: str, params: Sequence[Any] | dict[str, Any] = ()) -> list[dict[str, Any]]:

@@ -57,6 +57,13 @@ class Fact:
         """The value's type name (``"number"``, ...); ``None`` for a tombstone."""
         return None if self.deleted else value_type(self.value)
 
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Fact":
+        """The fact back from :meth:`to_json`'s dict (as central sends it; ``type`` is
+        derived, so it is not read)."""
+        return cls(d["key"], d.get("value"), int(d.get("version", 0)), float(d.get("ts", 0.0)),
+                   str(d.get("writer", "")), d.get("format"), bool(d.get("deleted", False)))
+
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict of every field, plus ``type``."""
         return {

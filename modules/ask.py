@@ -66,8 +66,8 @@ def post_question(module: Any, question: str, choices: list[str] | None = None) 
     return qid
 
 
-def _answer_text(fact: dict[str, Any]) -> str | None:
-    v = fact.get("value") if isinstance(fact, dict) else None
+def _answer_text(v: Any) -> str | None:
+    """The text of an answer fact's value (None if it is not an answer)."""
     if isinstance(v, dict) and "text" in v:
         return str(v["text"])
     return None
@@ -77,7 +77,7 @@ def _get_answer(module: Any, qid: str) -> str | None:
     from tca.blackboard.errors import NotFound
 
     try:
-        return _answer_text(module.bb.get(ANSWER_PREFIX + qid))
+        return _answer_text(module.bb.get(ANSWER_PREFIX + qid).value)
     except NotFound:
         return None
 
@@ -93,7 +93,8 @@ def wait_answer(module: Any, qid: str, timeout: float | None = None) -> str:
 
     def on_change(event: dict[str, Any]) -> None:
         if event.get("op") == "set":
-            text = _answer_text(event.get("fact") or {})
+            fact = event.get("fact")
+            text = _answer_text(fact.get("value") if isinstance(fact, dict) else None)
             if text is not None and not ev.is_set():
                 got.append(text)
                 ev.set()
@@ -121,7 +122,7 @@ def _expire(module: Any, qid: str) -> None:
 
     try:
         f = module.bb.get(ASK_PREFIX + qid)
-        v = dict(f["value"]) if isinstance(f.get("value"), dict) else {}
+        v = dict(f.value) if isinstance(f.value, dict) else {}
         if v.get("state") == "open":
             v["state"] = "expired"
             module.bb.set(ASK_PREFIX + qid, v)
@@ -139,18 +140,18 @@ def ask(module: Any, question: str, choices: list[str] | None = None,
     return wait_answer(module, qid, timeout)
 
 
-def _doc(fact: dict[str, Any]) -> dict[str, Any] | None:
-    v = fact.get("value")
+def _doc(key: str, v: Any, ts: float | None = None) -> dict[str, Any] | None:
+    """The question stored at ``key`` with value ``v`` (None if it is not one)."""
     if not isinstance(v, dict) or "question" not in v:
         return None
-    return {"id": fact["key"][len(ASK_PREFIX):], "question": v.get("question"), "from": v.get("from"),
-            "choices": v.get("choices"), "state": v.get("state", "open"), "asked_at": v.get("asked_at", fact.get("ts")),
+    return {"id": key[len(ASK_PREFIX):], "question": v.get("question"), "from": v.get("from"),
+            "choices": v.get("choices"), "state": v.get("state", "open"), "asked_at": v.get("asked_at", ts),
             "answer": v.get("answer"), "by": v.get("by")}
 
 
 def questions(module: Any, state: str | None = None) -> list[dict[str, Any]]:
     """Every question on the blackboard (oldest first), or those in ``state``."""
-    out = [d for d in (_doc(f) for f in module.bb.query(ASK_PREFIX + "*")) if d is not None]
+    out = [d for d in (_doc(f.key, f.value, f.ts) for f in module.bb.query(ASK_PREFIX + "*")) if d is not None]
     if state is not None:
         out = [d for d in out if d["state"] == state]
     out.sort(key=lambda d: d.get("asked_at") or 0)
@@ -175,7 +176,7 @@ def answer(module: Any, qid: str, text: str, by: str | None = None) -> dict[str,
         f = module.bb.get(ASK_PREFIX + qid)
     except NotFound:
         raise NotFound(f"no question {qid!r} (see `tca ask` for the open ones)") from None
-    q = dict(f["value"]) if isinstance(f.get("value"), dict) else {}
+    q = dict(f.value) if isinstance(f.value, dict) else {}
     state = q.get("state", "open")
     if state != "open":
         raise Refused(f"question {qid} is {state}, not open" +
@@ -187,4 +188,4 @@ def answer(module: Any, qid: str, text: str, by: str | None = None) -> dict[str,
     module.bb.set(ANSWER_PREFIX + qid, {"text": text, "by": who, "at": time.time()})
     q.update(state="answered", answer=text, by=who)
     module.bb.set(ASK_PREFIX + qid, q)
-    return _doc({"key": ASK_PREFIX + qid, "value": q}) or q
+    return _doc(ASK_PREFIX + qid, q) or q

@@ -29,7 +29,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from tca.blackboard.errors import TcaError  # the root, defined where the blackboard (a library on its own) needs it
+# The root is defined where the blackboard (a library on its own, importing nothing of the SDK) needs it.
+from tca.blackboard.errors import BlackboardError, Inconsistent, NotFound, ParseError, TcaError
 
 __all__ = [
     "TcaError",
@@ -48,6 +49,7 @@ __all__ = [
     "TaskFailed",
     "NotConnected",
     "error_from_kind",
+    "error_from_reply",
 ]
 
 
@@ -147,3 +149,23 @@ _KINDS: dict[str, type[MessageError]] = {
 def error_from_kind(kind: str, message: str, **context: Any) -> MessageError:
     """Build the MessageError subclass for a wire error ``kind``."""
     return _KINDS.get(kind, MessageError)(message, **context)
+
+
+def error_from_reply(err: dict[str, Any]) -> TcaError:
+    """The exception for an error reply of central (a parsed PROTOCOL.md error payload):
+    a blackboard kind gives the blackboard's own error (``Inconsistent`` with
+    ``.conflict``, ``ParseError`` with ``.position``, ``NotFound``, ``BlackboardError``),
+    any other kind its :class:`MessageError` (see :func:`error_from_kind`)."""
+    kind, text = err.get("kind", "error"), err.get("message", "")
+    if kind == "inconsistent":
+        return Inconsistent(text, err.get("conflict") or [])
+    if kind == "parse_error":
+        e = ParseError(text)
+        e.position = int(err.get("position", -1))
+        return e
+    if kind == "not_found":
+        return NotFound(text)
+    if kind == "blackboard":
+        return BlackboardError(text)
+    return error_from_kind(kind, text, msg=err.get("msg", ""), module=err.get("module", ""),
+                           data=err.get("data"))

@@ -35,7 +35,6 @@ lowest latency, for short handlers that never block or send messages.
 """
 from __future__ import annotations
 
-import _thread
 import atexit
 import inspect
 import itertools
@@ -57,8 +56,10 @@ from typing import TYPE_CHECKING, Any, Callable
 import zenoh
 
 from .errors import (DataError, Denied, MessageError, NotConnected, Refused, TcaError, Timeout,
-                     error_from_kind)
+                     error_from_kind, error_from_reply)
 from .formats import Arrays, Format, FormatRegistry
+from .bbclient import BlackboardClient
+from .pending import Pending
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, open_client, key_alive, key_central_alive, key_control, key_ctl, key_handle,
@@ -67,7 +68,7 @@ from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config
 if TYPE_CHECKING:
     from .timers import Timer
 
-__all__ = ["Module", "Context", "Pending", "DEFAULT_TIMEOUT"]
+__all__ = ["Module", "Context", "Pending", "MessageInfo", "DEFAULT_TIMEOUT"]
 
 log = logging.getLogger("tca.module")
 
@@ -225,7 +226,10 @@ class _Handler:
 
 
 @dataclass
-class _MsgInfo:
+class MessageInfo:
+    """What a module knows of a message it sends, from central's ``ctl/describe``: its
+    class, formats, key, the constant tail of its header and its class code."""
+
     cls: str
     fmt: Format | None
     rfmt: Format | None
@@ -233,44 +237,6 @@ class _MsgInfo:
     tail: bytes            # the header's sender+name part, constant for this module and message
     code: int
     querier: Any = None    # a declared zenoh querier for sends with the module's default timeout
-
-
-class Pending:
-    """A message sent without waiting; ``result()`` waits for the answer.
-
-    A bare lock (held until the answer is set) instead of a threading.Event: setting and
-    waiting are one release and one acquire, which matters with many in flight."""
-
-    __slots__ = ("_lock", "_done", "_value", "_error", "_decode")
-
-    def __init__(self) -> None:
-        self._lock = _thread.allocate_lock()
-        self._lock.acquire()
-        self._done = False
-        self._value: Any = None
-        self._error: BaseException | None = None
-        self._decode: Callable[[bytes], Any] | None = None
-
-    def _set(self, value: Any = None, error: BaseException | None = None) -> None:
-        if self._done:
-            return
-        self._value, self._error, self._done = value, error, True
-        try:
-            self._lock.release()
-        except RuntimeError:  # set twice at once (reply and end of query): the first won
-            pass
-
-    def done(self) -> bool:
-        return self._done
-
-    def result(self, timeout: float | None = None) -> Any:
-        if not self._done:
-            if not self._lock.acquire(timeout=-1 if timeout is None else max(0.0, timeout)):
-                raise Timeout("no answer yet")
-            self._lock.release()  # others may wait too
-        if self._error is not None:
-            raise self._error
-        return self._value
 
 
 class Module(TaskAPI):
@@ -300,7 +266,7 @@ class Module(TaskAPI):
         self._handlers: dict[str, _Handler] = {}
         self._defines: dict[str, dict[str, Any]] = {}
         self._resources: dict[str, int] = {name: capacity}
-        self._info: dict[str, _MsgInfo] = {}
+        self._info: dict[str, MessageInfo] = {}
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._work: queue.SimpleQueue = queue.SimpleQueue()
@@ -313,8 +279,7 @@ class Module(TaskAPI):
         self._active: dict[int, Context] = {}  # task node -> context of its running handler
         self._timers: set[Timer] = set()        # running timers (every()); close() cancels them
         self._timer_ids = itertools.count()
-        from .bbclient import BlackboardClient
-        self.bb = BlackboardClient(self)
+        self.bb = BlackboardClient(self)  # the module is the client's BoardLink
 
     # -- declaring --------------------------------------------------------------------
     def define_format(self, name: str, text: str) -> None:
@@ -554,6 +519,7 @@ class Module(TaskAPI):
                                          "_token": self._token}, timeout=1.0)
             except TcaError:
                 pass
+            self.bb.close()
             for d in reversed(self._decls):
                 try:
                     d.undeclare()
@@ -636,9 +602,69 @@ class Module(TaskAPI):
 
     @property
     def session(self) -> zenoh.Session:
+        """The module's zenoh session; :class:`NotConnected` before :meth:`connect`."""
         if self._session is None:
             raise NotConnected(f"module {self.name!r} is not connected (call connect() or use `with`)")
         return self._session
+
+    @property
+    def token(self) -> str | None:
+        """Central's session token for this module (a secured central, PROTOCOL.md §14);
+        None on an open central or before registration. Requests that act as the module
+        carry it."""
+        return self._token
+
+    # -- central's control operations (PROTOCOL.md: tca/central/by/<module>/ctl/<op>) ---------
+    def ping(self, timeout: float = 5.0) -> dict[str, Any]:
+        """Central's ``ctl/ping`` answer: that it is there, and what it is (its ``db``
+        path, ``epoch``, version, ...). :class:`NotConnected` when it does not answer."""
+        out: dict[str, Any] = self._ctl("ping", {}, timeout=timeout)
+        return out
+
+    def modules(self, timeout: float = 5.0) -> dict[str, Any]:
+        """Central's ``ctl/modules`` snapshot of the system: ``modules``, ``messages``,
+        ``resources``, ``formats``, ``taps``, ``stats``, ... (the CLI's `tca status`)."""
+        out: dict[str, Any] = self._ctl("modules", {}, timeout=timeout)
+        return out
+
+    def describe(self, name: str, timeout: float = 5.0) -> dict[str, Any]:
+        """Central's ``ctl/describe`` of message ``name``: ``class``, ``format``,
+        ``reply_format``, the named ``formats`` they use, ``handlers``, ...
+        :class:`UnknownMessage` if nobody defined it."""
+        out: dict[str, Any] = self._ctl("describe", {"name": name}, timeout=timeout)
+        return out
+
+    def tap(self, pattern: str, *, replies: bool = False, timeout: float = 5.0) -> dict[str, Any]:
+        """Ask central for a tap on the messages matching ``pattern`` (``ctl/tap``,
+        PROTOCOL.md §16): ``{"tap": id, "key", "epoch"}``. :class:`tca.tap.Tap` is the
+        way to use one."""
+        req: dict[str, Any] = {"pattern": pattern, "replies": bool(replies)}
+        if self._token:
+            req["_token"] = self._token
+        out: dict[str, Any] = self._ctl("tap", req, timeout=timeout)
+        return out
+
+    def message_info(self, name: str) -> MessageInfo:
+        """What this module sends message ``name`` with (class, formats, key; described by
+        central on first use and kept). :class:`UnknownMessage` if nobody defined it."""
+        return self._msginfo(name)
+
+    def next_message_id(self) -> int:
+        """A fresh message id of this module (the ``id`` of a header, PROTOCOL.md §3), for
+        tools that send raw messages (``tca replay``)."""
+        return next(self._ids)
+
+    @property
+    def central_lost(self) -> bool:
+        """Whether central went away and the module has not registered again yet."""
+        return self._central_lost
+
+    def untap(self, tap_id: int, timeout: float = 2.0) -> None:
+        """End tap ``tap_id`` at central (``ctl/untap``)."""
+        req: dict[str, Any] = {"tap": tap_id}
+        if self._token:
+            req["_token"] = self._token
+        self._ctl("untap", req, timeout=timeout)
 
     # -- talking to central ---------------------------------------------------------------
     def _check_size(self, what: str, body: bytes, attachment: bytes | None = None) -> None:
@@ -655,9 +681,7 @@ class Module(TaskAPI):
         for r in replies:
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
-            from .bbclient import raise_bb_error
-
-            raise raise_bb_error(parse_error_payload(r.err.payload.to_bytes()))
+            raise error_from_reply(parse_error_payload(r.err.payload.to_bytes()))
         raise NotConnected(f"module {self.name!r}: central at {self.address} did not answer on {key}")
 
     def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
@@ -684,11 +708,11 @@ class Module(TaskAPI):
             self._token = out["token"]
         return out
 
-    def _msginfo(self, name: str) -> _MsgInfo:
+    def _msginfo(self, name: str) -> MessageInfo:
         info = self._info.get(name)
         if info is not None:
             return info
-        desc = self._ctl("describe", {"name": name})
+        desc = self.describe(name)
         for fname, text in desc.get("formats", {}).items():
             if fname not in self.formats.names():
                 try:
@@ -697,7 +721,7 @@ class Module(TaskAPI):
                     pass
         fmt = self.formats.compile(desc["format"]) if desc["format"] else None
         rfmt = self.formats.compile(desc["reply_format"]) if desc["reply_format"] else None
-        info = _MsgInfo(desc["class"], fmt, rfmt, key_msg(self.name, name), header_tail(self._name_b, name.encode()),
+        info = MessageInfo(desc["class"], fmt, rfmt, key_msg(self.name, name), header_tail(self._name_b, name.encode()),
                         CLASSES[desc["class"]])
         info.querier = self.session.declare_querier(info.key, consolidation=_NONE,
                                                     timeout=self.timeout + _GRACE)
@@ -706,7 +730,7 @@ class Module(TaskAPI):
         return info
 
     def _send(self, name: str, data: Any, timeout: float | None, parent: int,
-              want: str | None) -> tuple[_MsgInfo, zenoh.Session, bytes, bytes, float]:
+              want: str | None) -> tuple[MessageInfo, zenoh.Session, bytes, bytes, float]:
         info = self._msginfo(name)
         if want is not None and info.cls != want:
             raise Refused(f"message {name!r} is a {info.cls} message, not a {want}", msg=name)
@@ -763,19 +787,19 @@ class Module(TaskAPI):
             if r.ok is not None:
                 try:
                     raw = r.ok.payload.to_bytes()
-                    p._set(info.rfmt.decode(raw, arrays) if info.rfmt is not None else None)
+                    p.set_result(info.rfmt.decode(raw, arrays) if info.rfmt is not None else None)
                 except DataError as e:
-                    p._set(error=e)
+                    p.set_error(e)
             else:
                 err = parse_error_payload(r.err.payload.to_bytes())
-                p._set(error=error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
+                p.set_error(error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                              module=err.get("module", "")))
 
         t0 = time.monotonic()
 
         def on_done() -> None:
             if not p.done():
-                p._set(error=self._no_answer(name, t, time.monotonic() - t0))
+                p.set_error(self._no_answer(name, t, time.monotonic() - t0))
 
         cb = zenoh.handlers.Callback(on_reply, on_done, indirect=False)  # they only set an Event
         if timeout is None:

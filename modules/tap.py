@@ -220,10 +220,7 @@ class Tap:
         """Ask central for the tap and subscribe to its key (again, after a restart)."""
         import zenoh
 
-        req: dict[str, Any] = {"pattern": self.pattern, "replies": bool(self.replies)}
-        if getattr(self.module, "_token", None):
-            req["_token"] = self.module._token
-        out = self.module._ctl("tap", req, timeout=self.timeout)
+        out = self.module.tap(self.pattern, replies=bool(self.replies), timeout=self.timeout)
         sub = self.module.session.declare_subscriber(
             str(out["key"]), zenoh.handlers.Callback(self._on_sample, indirect=False))
         old, self._sub = self._sub, sub
@@ -271,11 +268,8 @@ class Tap:
                 pass
         self._watch = None
         if self.id is not None:
-            req: dict[str, Any] = {"tap": self.id}
-            if getattr(self.module, "_token", None):
-                req["_token"] = self.module._token
             try:
-                self.module._ctl("untap", req, timeout=2.0)
+                self.module.untap(self.id, timeout=2.0)
             except Exception:  # central gone, or the module: the tap went with it
                 pass
         try:
@@ -344,7 +338,7 @@ class Tap:
         if got is not None:
             return got
         try:
-            desc = self.module._ctl("describe", {"name": name}, timeout=self.timeout)
+            desc = self.module.describe(name, timeout=self.timeout)
         except TcaError:
             return None, None  # not cached: asked again next time
         for fname, text in (desc.get("formats") or {}).items():

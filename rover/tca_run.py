@@ -105,7 +105,7 @@ def _wait_ready(m: Module, started: dict[str, subprocess.Popen], token: str, log
                 tail = (logs / f"{n}.log").read_text(errors="replace")[-2000:]
                 raise RuntimeError(f"rover.{n} exited with {started[n].returncode}:\n{tail}")
             try:
-                if m.bb.get(f"rover.{n}.ready")["value"] == token:
+                if m.bb.get(f"rover.{n}.ready").value == token:
                     waiting.discard(n)
             except KeyError:
                 pass
@@ -138,7 +138,7 @@ def _follow(m: Module, root: int, x0: float, distance: float, progress: bool, la
         th.join(0.25)
         if bar is not None:
             try:
-                here = m.bb.get("rover.body.pose")["value"][0] - x0
+                here = m.bb.get("rover.body.pose").value[0] - x0
             except Exception:
                 continue
             here = min(max(round(here, 2), 0.0), bar.total)  # never past the total (tqdm would clamp and warn)

@@ -173,7 +173,7 @@ def test_a_user_runs_only_under_its_own_names(secured: Secured) -> None:
 # -- blackboard write permissions -------------------------------------------------------------
 def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secured) -> None:
     bat = secured.module("battery").connect()
-    assert bat.bb.set("hero.battery.level", 80)["value"] == 80
+    assert bat.bb.set("hero.battery.level", 80).value == 80
     assert bat.bb.constrain("hero.battery.level >= 10")
     with pytest.raises(Denied, match="may not write blackboard key 'hero.robot.x'.*hero.battery"):
         bat.bb.set("hero.robot.x", 1.0)
@@ -185,7 +185,7 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
         bat.bb.retract(cid)
     with pytest.raises(Denied):
         bat.bb.delete("hero.robot.x")
-    assert bat.bb.get("hero.battery.level")["value"] == 80  # reads are open
+    assert bat.bb.get("hero.battery.level").value == 80  # reads are open
     with pytest.raises(Exception):
         bat.bb.get("hero.robot.x")  # never written: the denied set changed nothing
     # the message log has every denial (read from the file, as `tca log` does without central;
@@ -257,7 +257,7 @@ def test_requests_act_for_the_key_and_token_not_the_claimed_name(secured: Secure
     out = _get(s, key_bb("set", "robot"), {"key": "hero.robot.x", "value": 9, "_token": bat._token})
     assert out == {}  # zenoh's ACL drops the query: no answer at all
     op = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()
-    assert "robot" in [m["name"] for m in op._ctl("modules", {})["modules"]]  # robot is still there
+    assert "robot" in [m["name"] for m in op.modules()["modules"]]  # robot is still there
 
 
 # -- the zenoh ACL ------------------------------------------------------------------------------
@@ -298,7 +298,7 @@ def test_no_module_can_take_another_modules_messages(secured: Secured) -> None:
 def test_open_central_needs_no_credentials(central) -> None:  # noqa: ANN001
     with Module("anyone", connect=central.address) as m:
         assert m._token is None
-        assert m.bb.set("any.key", 1)["value"] == 1
+        assert m.bb.set("any.key", 1).value == 1
 
 
 def test_the_example_config_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

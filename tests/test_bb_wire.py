@@ -13,14 +13,14 @@ from tca.tools import procs
 def test_module_writes_reads_and_rejections(central, module_factory):
     with module_factory("planner") as m:
         f = m.bb.set("rover.speed", 0.3)
-        assert f["value"] == 0.3 and f["writer"] == "planner" and f["version"] == 1
+        assert f.value == 0.3 and f.writer == "planner" and f.version == 1
         cid = m.bb.constrain("rover.speed <= 0.5")
         with pytest.raises(Inconsistent) as e:
             m.bb.set("rover.speed", 0.9)
         kinds = {c["type"] for c in e.value.conflict}
         assert kinds == {"fact", "constraint"}
         assert any(c.get("id") == cid and c.get("owner") == "planner" for c in e.value.conflict)
-        assert m.bb.get("rover.speed")["value"] == 0.3  # nothing changed
+        assert m.bb.get("rover.speed").value == 0.3  # nothing changed
         with pytest.raises(ParseError) as pe:
             m.bb.constrain("rover.speed <= <= 2")
         assert pe.value.position >= 0
@@ -33,10 +33,10 @@ def test_module_writes_reads_and_rejections(central, module_factory):
         m.bb.set("hero.cup.1", 0.1)
         m.bb.set("hero.cup.2", 0.5)
         got = m.bb.query("hero.cup.*", where="value < 0.2")
-        assert [x["key"] for x in got] == ["hero.cup.1"]
+        assert [x.key for x in got] == ["hero.cup.1"]
         assert len(m.bb.history("rover.speed")) == 1
         m.bb.retract(cid)
-        assert m.bb.set("rover.speed", 0.9)["version"] == 2
+        assert m.bb.set("rover.speed", 0.9).version == 2
         rows = m.bb.sql("SELECT count(*) AS n FROM facts")
         assert rows[0]["n"] >= 3
 
@@ -72,7 +72,7 @@ def _sub_ready(w, seen):
 def test_acknowledged_writes_survive_kill_9(central, module_factory):
     m = module_factory("writer").connect()
     pend = [m.bb.set(f"dur.k{i}", i, wait=False) for i in range(500)]
-    acked = [p.result(20)["key"] for p in pend]
+    acked = [p.result(20).key for p in pend]
     m.bb.constrain("dur.x <= 5", id="keep")
     central.proc.send_signal(signal.SIGKILL)
     central.proc.wait(10)

@@ -111,12 +111,12 @@ def test_sigkill_mid_query_fails_pending(central, module_factory):
 
 
 def _in_flight(m, name):
-    snap = m._ctl("modules", {})
+    snap = m.modules()
     return sum(x["in_flight"] for x in snap["modules"] if x["name"] == name)
 
 
 def _queued(m, name):
-    snap = m._ctl("modules", {})
+    snap = m.modules()
     return sum(r["queued"] for r in snap["resources"] if r["owner"] == name)
 
 
@@ -186,7 +186,7 @@ def test_modules_listing_and_log(central, module_factory):
         m.query("add", {"a": 1, "b": 2})
         with pytest.raises(HandlerFailed):
             m.query("boom", "y")
-        snap = m._ctl("modules", {})
+        snap = m.modules()
         adder = next(x for x in snap["modules"] if x["name"] == "adder")
         assert "add" in adder["handles"] and adder["resources"][0]["capacity"] == 1
 

@@ -827,8 +827,8 @@ def test_full_queue_refused_with_backpressure(tmp_path):
                 gate.wait(10)
 
             pend = [m.query_async("sp.wait", i, timeout=10) for i in range(6)]  # 1 running + 5 queued
-            procs.wait_for(lambda: m._ctl("modules", {})["resources"] and any(
-                r["queued"] == 5 for r in m._ctl("modules", {})["resources"]), 5, "5 queued")
+            procs.wait_for(lambda: m.modules()["resources"] and any(
+                r["queued"] == 5 for r in m.modules()["resources"]), 5, "5 queued")
             with pytest.raises(Refused, match=r"resource 'slowpoke' queue is full \(5 waiting\)"):
                 m.query("sp.wait", 99, timeout=5)
             with pytest.raises(Refused, match=r"queue is full \(5 waiting\)"):
@@ -836,18 +836,18 @@ def test_full_queue_refused_with_backpressure(tmp_path):
             gate.set()
             assert [p.result(10) for p in pend] == list(range(6))  # none lost
             assert m.query("sp.wait", 7) == 7  # room again
-            res = next(r for r in m._ctl("modules", {})["resources"] if r["name"] == "slowpoke")
+            res = next(r for r in m.modules()["resources"] if r["name"] == "slowpoke")
             assert res["refused"] >= 1 and res["queued"] == 0
             # the blackboard's request queue is bounded too: hold its thread with a slow read
             # (one that sql()'s own time limit, 0.5 s, stops if it is not done by then)
             slow = m.bb._req_async("sql", {"sql": "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x+1 "
                                                   "FROM c LIMIT 50000000) SELECT count(*) AS n FROM c"})
             time.sleep(0.05)
-            writes = [m.bb._req_async("set", {"key": f"bp.k{i}", "value": i}) for i in range(40)]
+            writes = [m.bb.set(f"bp.k{i}", i, wait=False) for i in range(40)]
             outcomes = []
             for p in writes:
                 try:
-                    outcomes.append(p.result(20)["value"])
+                    outcomes.append(p.result(20).value)
                 except Refused as e:
                     assert "the blackboard queue is full" in str(e), e
                     outcomes.append("refused")
@@ -856,7 +856,7 @@ def test_full_queue_refused_with_backpressure(tmp_path):
             assert "refused" in outcomes and any(o != "refused" for o in outcomes), outcomes
             for i, o in enumerate(outcomes):  # what was accepted was written
                 if o != "refused":
-                    assert o == i and m.bb.get(f"bp.k{i}")["value"] == i
+                    assert o == i and m.bb.get(f"bp.k{i}").value == i
     finally:
         procs.stop(c)
         procs.close_probes()
@@ -1177,7 +1177,7 @@ def secured_fuzz(tmp_path):
         client = fz.module("fzc").connect()
         x = {"n": 2, "xs": [1.5, -2.0], "s": "still here"}
         assert client.query("fz.q", x) == x
-        assert client.bb.set("fz.after", 1)["writer"] == "fzc"
+        assert client.bb.set("fz.after", 1).writer == "fzc"
         out = fz.raw.call("tca/central/ctl/ping", b"{}", deadline=2.0)
         assert out[0] == "ok", out
         assert fz.proc.poll() is None, "central exited"

@@ -128,7 +128,7 @@ def test_central_trims_its_log(tmp_path: Path) -> None:
                 assert cli.query("echo", i) == i + 1
 
             def stats() -> dict:
-                return cli._ctl("modules", {})["stats"]["log"]
+                return cli.modules()["stats"]["log"]
 
             procs.wait_for(lambda: stats()["written"] >= 300 and len(read_log(str(db))) <= 50, 20,
                            "central to write and trim its log")

@@ -34,11 +34,11 @@ def start_adder(central, name="adder", capacity=1):
 
 
 def stats(m):
-    return m._ctl("modules", {})["stats"]
+    return m.modules()["stats"]
 
 
 def resource(m, name):
-    return next(r for r in m._ctl("modules", {})["resources"] if r["name"] == name)
+    return next(r for r in m.modules()["resources"] if r["name"] == name)
 
 
 def test_plain_queries_take_the_fast_lane(central, module_factory):

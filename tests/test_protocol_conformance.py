@@ -148,7 +148,7 @@ def test_handler_kinds_pass_on_and_others_become_handler_failed(central: Central
         cli.query("raw.q", "bare")
     assert cli.query("raw.q", "ok") == "fine"
     if central.session == "native":
-        assert cli._ctl("modules", {})["stats"]["lane"]["fast"] >= 10  # these went through the fast lane
+        assert cli.modules()["stats"]["lane"]["fast"] >= 10  # these went through the fast lane
 
 
 def test_a_handlers_timeout_keeps_its_text(central: Central) -> None:
@@ -169,7 +169,7 @@ def test_a_delivery_ended_without_a_reply_is_handler_failed_and_the_module_stays
     with pytest.raises(HandlerFailed, match="ended the delivery without a reply"):
         cli.query("raw.q", "drop", timeout=8)
     assert time.monotonic() - t < 5
-    mods = {m["name"] for m in cli._ctl("modules", {})["modules"]}
+    mods = {m["name"] for m in cli.modules()["modules"]}
     assert "rawmod" in mods
     assert cli.query("raw.q", "ok") == "fine"  # and it still handles
 
@@ -217,10 +217,10 @@ def test_describe_and_modules_show_canonical_formats_and_the_entry_shape(central
 
     srv.connect()
     cli = central.module("asker").connect()
-    d = cli._ctl("describe", {"name": "shape.q"})
+    d = cli.describe("shape.q")
     assert d["format"] == "{p: Pt, n: [int:2,3]}" and d["reply_format"] == "Pt"
     assert d["formats"]["Pt"] == "{x: double, y: double}"
-    mods = cli._ctl("modules", {})
+    mods = cli.modules()
     (msg,) = [m for m in mods["messages"] if m["name"] == "shape.q"]
     assert msg["format"] == "{p: Pt, n: [int:2,3]}"
     assert set(msg) == {"name", "class", "format", "reply_format", "defined_by", "handlers"}
@@ -253,7 +253,7 @@ def test_unknown_operations_are_bad_request_everywhere(central: Central) -> None
 def test_set_format_is_a_label_and_a_fact_pins_bounds(central: Central) -> None:
     cli = central.module("asker").connect()
     fact = cli.bb.set("conf.label", "not a number", format="double")
-    assert fact["format"] == "double" and fact["value"] == "not a number"
+    assert fact.format == "double" and fact.value == "not a number"
     cli.bb.set("conf.speed", 0.3)
     cli.bb.constrain("conf.speed <= 0.5")
     b = cli.bb.bounds("conf.speed")

@@ -84,7 +84,7 @@ def test_central_restart_modules_come_back_by_themselves(tmp_path: Path, monkeyp
 
         procs.wait_for(works, 30, "queries through the restarted central")
         procs.wait_for(lambda: user.reconnects >= 1, 10, "the user module to register again")
-        assert user.bb.get("plan.step")["value"] == 7
+        assert user.bb.get("plan.step").value == 7
         user.bb.set("plan.step", 8)  # writes work again (secured: with the new token)
         if secured:
             assert user._token and user._token != token_before

@@ -97,7 +97,7 @@ def test_walk_through_central_recovers_from_guarded_stop(central, tmp_path) -> N
     with Module("probe", connect=central.address) as probe:
         why = probe.explain(retried[0]["id"])
         assert any("failure handler chose retry" in h["what"] for h in why["history"])
-        facts = {f["key"]: f["value"] for f in probe.bb.query("rover.**")}
+        facts = {f.key: f.value for f in probe.bb.query("rover.**")}
         for key in ("rover.body.pose", "rover.body.tilt_deg", "rover.step.margin", "rover.swing.clearance",
                     "rover.lift.margin", "rover.leg.contact", "rover.map.scans", "rover.map.hazards"):
             assert key in facts, key

@@ -54,12 +54,12 @@ def test_rust_and_python_modules_talk_both_ways(rust_bin, central, module_factor
 
     # Python -> Rust: a query and an inform; the Rust module writes the blackboard.
     assert m.query("battery.level") == 1.0
-    assert m.bb.get("hero.battery")["writer"] == "battery"
+    assert m.bb.get("hero.battery").writer == "battery"
     m.inform("battery.drain", 0.25)
     procs.wait_for(lambda: m.query("battery.level") == 0.75, 5, "the drain to be handled")
     fact = m.bb.get("hero.battery")
-    assert fact["value"] == 0.75 and fact["writer"] == "battery"
-    mods = {x["name"]: x for x in m._ctl("modules", {})["modules"]}
+    assert fact.value == 0.75 and fact.writer == "battery"
+    mods = {x["name"]: x for x in m.modules()["modules"]}
     assert mods["battery"]["lang"] == "rust" and mods["battery"]["pid"] == bat.pid
 
     # Rust -> Python: from inside a Rust handler (no deadlock), with describe-and-cache.
@@ -82,7 +82,7 @@ def test_rust_and_python_modules_talk_both_ways(rust_bin, central, module_factor
     assert {"type": "constraint", "id": cid, "expr": "0 <= hero.battery <= 1", "owner": "pyside"} in conflict
     proposed = [c for c in conflict if c.get("proposed")]
     assert proposed and proposed[0]["key"] == "hero.battery" and proposed[0]["value"] == 1.5
-    assert m.bb.get("hero.battery")["value"] == 0.75  # refused: unchanged
+    assert m.bb.get("hero.battery").value == 0.75  # refused: unchanged
     assert m.query("battery.level") == 0.75
     assert json.loads(m.query("battery.status"))["last_rejection"]["kind"] == "inconsistent"
     assert "the blackboard refused hero.battery = 1.5" in _log(central, "battery")
@@ -97,7 +97,7 @@ def test_rust_and_python_modules_talk_both_ways(rust_bin, central, module_factor
     pending = m.query_async("battery.slow", 30.0, timeout=20.0)
 
     def running() -> bool:
-        res = {r["name"]: r for r in m._ctl("modules", {})["resources"]}
+        res = {r["name"]: r for r in m.modules()["resources"]}
         return res["battery"]["in_use"] >= 1
     procs.wait_for(running, 5, "battery.slow to be running")
     t0 = time.monotonic()
@@ -125,9 +125,9 @@ def test_rust_bench_handler_echoes_and_stops_on_sigterm(rust_bin, central, modul
     assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"\x01\x02raw"]
     pend = [m.query_async("bench.echo_threaded", (i, [float(i)] * 6)) for i in range(64)]
     assert [x.result(10.0) for x in pend] == [(i, [float(i)] * 6) for i in range(64)]
-    desc = m._ctl("describe", {"name": "bench.echo"})
+    desc = m.describe("bench.echo")
     assert desc["format"] == desc["reply_format"] == "{int, [double:6]}"
-    res = {r["name"]: r for r in m._ctl("modules", {})["resources"]}
+    res = {r["name"]: r for r in m.modules()["resources"]}
     assert res["bench-handler"]["capacity"] == 64
     with pytest.raises(UnknownMessage):
         m.query("bench.nosuch")
@@ -172,7 +172,7 @@ def test_rust_goals_and_commands_in_python_task_trees(rust_bin, central, module_
     assert st["plans"] == [{"node": root, "children": [kids[0]["id"], kids[1]["id"]]}]  # ctx.node of the goal
     assert [(c["node"], c["outcome"]) for c in st["charges"]] == [(kids[0]["id"], "done"), (kids[1]["id"], "done")]
     assert abs(st["level"] - 0.4) < 1e-6
-    assert abs(user.bb.get("hero.battery")["value"] - 0.4) < 1e-6
+    assert abs(user.bb.get("hero.battery").value - 0.4) < 1e-6
 
     # A Rust command fails on purpose: its node fails, and so does the goal above it.
     cmd = user.execute_command("battery.charge", -1.0)

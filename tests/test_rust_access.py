@@ -170,19 +170,19 @@ def test_rust_module_logs_in_and_is_held_to_its_bb_write(rust_bin, system_factor
 
     # a query from a Python module, handled in Rust; the module is known by its login
     assert op.query("battery.level") == 1.0
-    mods = {x["name"]: x for x in op._ctl("modules", {})["modules"]}
+    mods = {x["name"]: x for x in op.modules()["modules"]}
     assert mods["battery"]["lang"] == "rust"
     st = _status(op)
     assert st["user"] == "battery" and st["has_token"] is True and st["reconnects"] == 0
     fact = op.bb.get("hero.battery")  # its first write at start, inside its bb_write
-    assert fact["value"] == 1.0 and fact["writer"] == "battery"
+    assert fact.value == 1.0 and fact.writer == "battery"
 
     # inside bb_write: allowed (the writer is the module the token names)
     out = json.loads(op.query("battery.set", 0.5))
     assert out["ok"] is True and out["fact"]["writer"] == "battery", out
     out = json.loads(op.query("battery.write", {"key": "hero.battery.temp", "value": "31.5"}))
     assert out["ok"] is True and out["fact"]["value"] == 31.5, out
-    assert op.bb.get("hero.battery")["value"] == 0.5
+    assert op.bb.get("hero.battery").value == 0.5
 
     # outside bb_write: denied, naming the module and the key; nothing changes
     out = json.loads(op.query("battery.write", {"key": "hero.robot.x", "value": "1"}))
@@ -200,7 +200,7 @@ def test_rust_module_logs_in_and_is_held_to_its_bb_write(rust_bin, system_factor
         except subprocess.TimeoutExpired:
             pytest.fail(f"the battery with {log} credentials did not give up: {s.log(log)[-2000:]}")
         assert code != 0 and "cannot reach central" in s.log(log) and says in s.log(log), s.log(log)
-    names = {x["name"] for x in op._ctl("modules", {})["modules"]}
+    names = {x["name"] for x in op.modules()["modules"]}
     assert "battery-wrong" not in names and "battery-bare" not in names
 
 
@@ -219,7 +219,7 @@ def test_rust_module_survives_a_central_restart(rust_bin, system_factory, secure
     pending = op.query_async("battery.relay", {"msg": "battery.slow", "data": "3.0"}, timeout=20.0)
 
     def both_running() -> bool:
-        res = {r["name"]: r for r in op._ctl("modules", {})["resources"]}
+        res = {r["name"]: r for r in op.modules()["resources"]}
         return res["battery"]["in_use"] >= 2
     procs.wait_for(both_running, 10, "battery.relay and battery.slow to be running")
     s.kill_central()
@@ -247,7 +247,7 @@ def test_rust_module_survives_a_central_restart(rust_bin, system_factory, secure
     # blackboard writes work again (secured: with the token of the new registration)
     out = json.loads(op.query("battery.set", 0.25))
     assert out["ok"] is True and out["fact"]["writer"] == "battery", out
-    assert op.bb.get("hero.battery")["value"] == 0.25
+    assert op.bb.get("hero.battery").value == 0.25
     assert "registered again with central" in s.log("battery")
     assert bat.poll() is None
 
@@ -261,7 +261,7 @@ def test_rust_module_cannot_run_as_a_name_its_login_does_not_grant(rust_bin, sys
     assert "denied" in out and "does not let user \"battery\" run as \"robot\"" in out, out
     assert "tca/central/by/robot/ctl/challenge" in out, out
     op = s.operator()
-    assert "robot" not in {x["name"] for x in op._ctl("modules", {})["modules"]}
+    assert "robot" not in {x["name"] for x in op.modules()["modules"]}
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command line (tools/setup.sh)")
@@ -280,11 +280,11 @@ def test_rust_module_over_tls(rust_bin, system_factory) -> None:
     assert st["user"] == "battery" and st["has_token"] is True
     out = json.loads(op.query("battery.set", 0.5))
     assert out["ok"] is True and out["fact"]["writer"] == "battery", out
-    assert op.bb.get("hero.battery")["value"] == 0.5
+    assert op.bb.get("hero.battery").value == 0.5
 
     out = _gives_up(s, none, "noca")
     assert "speaks TLS" in out and "TCA_TLS_CA" in out, out
     out = _gives_up(s, other, "otherca")
     assert "cannot reach central" in out and "other-ca.pem" in out, out
-    names = {x["name"] for x in op._ctl("modules", {})["modules"]}
+    names = {x["name"] for x in op.modules()["modules"]}
     assert "battery-noca" not in names and "battery-otherca" not in names

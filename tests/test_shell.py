@@ -80,7 +80,7 @@ class System:
             procs.close_probes()
 
     def taps(self) -> list[dict[str, Any]]:
-        snap = self.module._ctl("modules", {})
+        snap = self.module.modules()
         return list(snap.get("taps", []))
 
 
@@ -281,8 +281,8 @@ def test_echo_without_tap_is_a_clean_error(tmp_path: Path) -> None:
     from tca.tools import cli_shell
 
     class OldCentral:
-        def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
-            raise Refused(f"unknown control operation {op!r}; known: describe, modules, ping")
+        def tap(self, pattern: str, *, replies: bool = False, timeout: float = 5.0) -> Any:
+            raise Refused("unknown control operation 'tap'; known: describe, modules, ping")
 
     with pytest.raises(cli_shell.Failed) as e:
         cli_shell._open_tap(OldCentral(), "**", True)
@@ -395,7 +395,7 @@ def test_ctrl_c_at_once_is_clean(system: System, tmp_path: Path) -> None:
         p = spawn(*args, system=system)
         try:
             procs.wait_for(lambda: p.poll() is not None or any(
-                m["name"] == cli_module_name(p.pid) for m in system.module._ctl("modules", {})["modules"]), 20,
+                m["name"] == cli_module_name(p.pid) for m in system.module.modules()["modules"]), 20,
                 "the command to connect")
             p.send_signal(signal.SIGINT)
             code, out, err = finish(p)

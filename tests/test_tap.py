@@ -119,7 +119,7 @@ def test_tap_sees_queries_and_informs_with_replies(central: Central) -> None:
             cli.query("tp.echo", {"x": i, "s": ""})
         got = _records(tap, 50)
         assert sorted(r.decoded()["x"] for r in got) == list(range(50))
-    stats = cli._ctl("modules", {})
+    stats = cli.modules()
     assert stats["taps"] == []  # untapped on exit
     if central.proc.args and "native" in central.proc.args:
         assert stats["stats"]["lane"]["fast"] >= 50  # those went through the fast lane
@@ -166,18 +166,18 @@ def test_a_dead_tappers_taps_are_dropped(central: Central) -> None:
               "t = Tap(m, '**').open(); print('tapping', flush=True); time.sleep(60)\n")
     proc = procs.start_python(["-c", script], address=central.address)
     try:
-        procs.wait_for(lambda: len(cli._ctl("modules", {})["taps"]) == 1, 20, "the subprocess to tap")
-        assert cli._ctl("modules", {})["taps"][0]["module"] == "deadtap"
+        procs.wait_for(lambda: len(cli.modules()["taps"]) == 1, 20, "the subprocess to tap")
+        assert cli.modules()["taps"][0]["module"] == "deadtap"
         procs.stop(proc, sig=9)
-        procs.wait_for(lambda: cli._ctl("modules", {})["taps"] == [], 10, "the dead tapper's tap to go")
+        procs.wait_for(lambda: cli.modules()["taps"] == [], 10, "the dead tapper's tap to go")
     finally:
         procs.stop(proc, sig=9)
     # and one that unregisters (closes) takes its taps with it
     w = central.module("tapwatch").connect()
     Tap(w, "**").open()
-    assert len(cli._ctl("modules", {})["taps"]) == 1
+    assert len(cli.modules()["taps"]) == 1
     w.close()
-    procs.wait_for(lambda: cli._ctl("modules", {})["taps"] == [], 10, "the closed tapper's tap to go")
+    procs.wait_for(lambda: cli.modules()["taps"] == [], 10, "the closed tapper's tap to go")
 
 
 def test_tap_limits_and_errors(central: Central) -> None:
@@ -190,7 +190,7 @@ def test_tap_limits_and_errors(central: Central) -> None:
     with pytest.raises(Refused, match="bad tap pattern"):
         Tap(w, "a..b").open()
     with pytest.raises(Refused, match="has no tap"):
-        w._ctl("untap", {"tap": 10**6})
+        w.untap(10**6)
     # the tapper must be registered: a bare session's tap is refused
     s = zenoh.open(client_config(central.address))
     try:
@@ -368,7 +368,7 @@ def test_a_stalled_subscriber_never_holds_routing_up(central: Central) -> None:
     cli = central.module("bigcli").connect()
     watcher = central.module("tapwatch").connect()
     release = threading.Event()
-    out = watcher._ctl("tap", {"pattern": "big.*", "replies": True})
+    out = watcher.tap("big.*", replies=True)
     got: list[int] = []
     sub = watcher.session.declare_subscriber(out["key"], lambda sample: (got.append(1), release.wait(60)))
     blob = "x" * 200_000

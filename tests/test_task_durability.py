@@ -167,7 +167,7 @@ def _flat(trees: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
 
 def _bb_value(user: Any, key: str) -> Any:
     try:
-        return user.bb.get(key)["value"]
+        return user.bb.get(key).value
     except Exception:
         return None
 

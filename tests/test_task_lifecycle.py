@@ -111,8 +111,8 @@ def check_order(user: Any, tree: dict[str, Any]) -> None:
     assert (a["label"], b["label"]) == ("a", "b")
     assert a["key"] == f"n{tree['id']}.a" and b["key"] == f"n{tree['id']}.b"
     assert a["state"] == b["state"] == "achieved"
-    end_a = user.bb.get(f"end({a['key']}.achievement)")["value"]
-    start_b = user.bb.get(f"start({b['key']}.achievement)")["value"]
+    end_a = user.bb.get(f"end({a['key']}.achievement)").value
+    start_b = user.bb.get(f"start({b['key']}.achievement)").value
     assert start_b >= end_a + GAP - 1e-6
     assert a["intervals"]["achievement"][1] == end_a
 

@@ -80,8 +80,8 @@ def test_goals_planned_ahead_commands_in_order(central, module_factory):
     assert iv["achievement"][0] <= iv["achievement"][1]
     # the intervals are time points in the blackboard
     lbl = tree["children"][1]["label"]
-    assert user.bb.get(f"start({lbl}.achievement)")["value"] >= user.bb.get(
-        f"end({tree['children'][0]['label']}.achievement)")["value"]
+    assert user.bb.get(f"start({lbl}.achievement)").value >= user.bb.get(
+        f"end({tree['children'][0]['label']}.achievement)").value
 
 
 def test_plan_first_and_delay_planning(central, module_factory):

@@ -319,16 +319,16 @@ def test_a_module_with_the_ca_registers_queries_and_writes(tc: TlsCentral) -> No
     robot.connect()
     assert robot._token
     bat = tc.module("battery").connect()
-    assert bat.bb.set("hero.battery.level", 42)["value"] == 42
+    assert bat.bb.set("hero.battery.level", 42).value == 42
     op = tc.module("operator").connect()
     assert op.query("robot.move", 1.5) == "robot moved 1.5"
-    assert op.bb.get("hero.battery.level")["value"] == 42
+    assert op.bb.get("hero.battery.level").value == 42
 
 
 def test_the_ca_from_the_environment(tc: TlsCentral, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TCA_TLS_CA", tc.ca)
     m = tc.module("battery", tls_ca=None).connect()
-    assert m.bb.set("hero.battery.env", 1)["value"] == 1
+    assert m.bb.set("hero.battery.env", 1).value == 1
 
 
 def test_without_the_right_ca_a_module_cannot_connect(tc: TlsCentral) -> None:

@@ -82,13 +82,13 @@ def test_ask_and_answer_through_the_blackboard(central, module_factory):
     assert q["choices"] == ["red", "blue"] and q["id"].startswith("asker-")
     # the question is a plain fact on the blackboard
     fact = person.bb.get(f"tca.ask.{q['id']}")
-    assert fact["value"]["state"] == "open" and fact["writer"] == "asker"
+    assert fact.value["state"] == "open" and fact.writer == "asker"
     with pytest.raises(Refused, match="one of"):
         answer(person, q["id"], "green")
     answer(person, q["id"], "blue", by="tester")
     t.join(10)
     assert t.error is None and t.result == "blue"
-    assert person.bb.get(f"tca.answer.{q['id']}")["value"]["text"] == "blue"
+    assert person.bb.get(f"tca.answer.{q['id']}").value["text"] == "blue"
     done = questions(person)[0]
     assert (done["state"], done["answer"], done["by"]) == ("answered", "blue", "tester")
     assert open_questions(person) == []

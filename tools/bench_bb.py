@@ -46,7 +46,7 @@ def module_writes(n: int = 20000, window: int = 256) -> dict[str, Any]:
                 lat.append(time.perf_counter() - t)
             lat.sort()
             last = m.bb.get(f"bench.k{(n - 1) % 1000}")
-            assert last["value"] == (n - 1) * 0.5, last
+            assert last.value == (n - 1) * 0.5, last
         return {"module_writes_per_s": round(n / dt), "module_write_p50_ms": round(lat[len(lat) // 2] * 1e3, 3),
                 "module_writes": n, "module_window": window}
     finally:

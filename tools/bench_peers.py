@@ -101,7 +101,7 @@ def tca_python_once(n: int, window: int, secs: float) -> dict[str, Any]:
     """tca routed, Python client (this process) and Python handler, on a fresh central."""
     with serving("python", prefix="tca-bench-peers-") as address:
         with Module("bench-client", connect=address, timeout=5.0) as m:
-            body = m._msginfo("bench.echo").fmt.encode(DATA)
+            body = m.message_info("bench.echo").fmt.encode(DATA)
             for _ in range(WARMUP):
                 m.query("bench.echo", DATA)
             lat: list[float] = []
@@ -113,7 +113,7 @@ def tca_python_once(n: int, window: int, secs: float) -> dict[str, Any]:
                 lat.append(pc() - t)
                 bad += r[0] != 7 or r[1][5] != 6.0
             done, elapsed = measure_qps(m, window, secs, DATA)
-            central = m._ctl("modules", {})["stats"].get("backend", "python")
+            central = m.modules()["stats"].get("backend", "python")
     return {"system": "tca", "client": "python", "central": central, "n": n,
             "p50_us": round(pct(lat, 0.5) * 1e6, 1), "p99_us": round(pct(lat, 0.99) * 1e6, 1),
             "mean_us": round(statistics.fmean(lat) * 1e6, 1), "min_us": round(min(lat) * 1e6, 1),

@@ -95,7 +95,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
         with Module("bench-client", connect=address, timeout=5.0) as m:
             s = m.session
             data = DATA
-            body = m._msginfo("bench.echo").fmt.encode(data)
+            body = m.message_info("bench.echo").fmt.encode(data)
             procs.wait_for(lambda: any(r.ok for r in s.get("bench/raw", payload=body, timeout=1.0)), 10,
                            "the raw queryable")
             querier = s.declare_querier("bench/raw", consolidation=zenoh.ConsolidationMode.NONE)
@@ -104,7 +104,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                 m.query("bench.echo", data)
                 list(querier.get(payload=body))
                 list(floor.get(payload=body))
-            s0 = m._ctl("modules", {})["stats"]
+            s0 = m.modules()["stats"]
             routed: list[float] = []
             forwarded: list[float] = []
             raw: list[float] = []
@@ -132,7 +132,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                     forwarded.append(pc() - t)
             # throughput with many in flight
             done, elapsed = measure_qps(m, window, qps_seconds, data)
-            s1 = m._ctl("modules", {})["stats"]
+            s1 = m.modules()["stats"]
         us = 1e6
         lane0, lane1 = s0.get("lane"), s1.get("lane")
         fast = (lane1["fast"] - lane0["fast"]) if lane0 and lane1 else 0

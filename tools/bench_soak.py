@@ -315,8 +315,8 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
             bb_wrong: list[str] = []
             for key, want in last.items():
                 fact = coord.bb.get(key)
-                if fact["value"] != want or fact["version"] != count[key]:
-                    bb_wrong.append(f"{key}: value {fact['value']} version {fact['version']}, "
+                if fact.value != want or fact.version != count[key]:
+                    bb_wrong.append(f"{key}: value {fact.value} version {fact.version}, "
                                     f"want {want} after {count[key]} writes")
             handled = dup_handled = 0
             for i in range(modules):

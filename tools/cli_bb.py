@@ -10,11 +10,16 @@ import argparse
 import json
 import sys
 import time
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from tca.errors import TcaError
 
-__all__ = ["add_parser", "describe_conflict"]
+if TYPE_CHECKING:  # pragma: no cover
+    from tca.blackboard.api import BoardAPI, BoardWatch, Bounds, Event
+    from tca.blackboard.facts import Fact
+
+__all__ = ["add_parser", "describe_conflict", "describe_parse_error", "check_database", "OfflineBoard", "dump_doc",
+           "DUMP_VERSION"]
 
 READS = {"get", "query", "constraints", "bounds", "history", "solve", "sql", "dump"}
 
@@ -127,47 +132,88 @@ def _decode_json_columns(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-class _Offline:
-    """The read operations of module.bb, served from the file."""
+class OfflineBoard:
+    """The blackboard read from its file, offline (``--db``): a
+    :class:`tca.blackboard.api.BoardAPI` over a read-only
+    :class:`~tca.blackboard.board.Blackboard`, so that the commands read it exactly as they
+    read ``module.bb``. Writes are refused (:class:`BlackboardError`: central owns the board)."""
 
     def __init__(self, path: str) -> None:
-        from tca.blackboard import Blackboard
         import os
+
+        from tca.blackboard import Blackboard
 
         if not os.path.exists(path):
             raise FileNotFoundError(f"no blackboard file at {path} (give --db the file central uses)")
         problem = check_database(path, "facts")
         if problem:
             raise _NotADatabase(problem)
-        self.bb = Blackboard(path, readonly=True)
+        self.board = Blackboard(path, readonly=True)
 
-    def get(self, key: str, as_of: float | None = None) -> Any:
-        f = self.bb.get(key, as_of=as_of) if as_of is not None else self.bb.get(key)
-        return f.to_json()
+    # -- facts -------------------------------------------------------------------
+    def set(self, key: str, value: Any, *, format: str | None = None) -> Fact:
+        """Refused: the file is read-only here."""
+        return self.board.set(key, value, format=format)
 
-    def query(self, pattern: str, where: str | None = None) -> Any:
-        return [f.to_json() for f in self.bb.query(pattern, where=where)]
+    def get(self, key: str, *, as_of: float | None = None) -> Fact:
+        """The fact at ``key`` (as it was at time ``as_of`` if given); ``NotFound``."""
+        return self.board.get(key, as_of=as_of)
 
-    def snapshot(self, as_of: float | None = None) -> Any:
-        return {k: f.to_json() for k, f in self.bb.snapshot(as_of=as_of).items()}
+    def delete(self, key: str) -> None:
+        """Refused: the file is read-only here."""
+        self.board.delete(key)
 
-    def constraints(self) -> Any:
-        return self.bb.constraints()
+    def query(self, pattern: str = "**", where: str | None = None) -> list[Fact]:
+        """Facts whose key matches ``pattern`` and whose value passes ``where``, by key."""
+        return self.board.query(pattern, where=where)
 
-    def bounds(self, key: str) -> Any:
-        return self.bb.bounds(key)
+    def history(self, key: str, limit: int | None = None) -> list[Fact]:
+        """The versions of ``key``, oldest first."""
+        return self.board.history(key, limit)
 
-    def history(self, key: str) -> Any:
-        return [f.to_json() for f in self.bb.history(key)]
+    def snapshot(self, *, as_of: float | None = None) -> dict[str, Fact]:
+        """Every fact by key, now or as it was at time ``as_of``."""
+        return self.board.snapshot(as_of=as_of)
 
-    def solve(self) -> Any:
-        return self.bb.solve()
+    # -- constraints -------------------------------------------------------------
+    def constrain(self, expr: str, *, soft: float | None = None, id: str | None = None,
+                  expiry: float | None = None) -> str:
+        """Refused: the file is read-only here."""
+        return self.board.constrain(expr, soft=soft, id=id, expiry=expiry)
 
-    def sql(self, sql: str) -> Any:
-        return self.bb.sql(sql)
+    def retract(self, cid: str) -> None:
+        """Refused: the file is read-only here."""
+        self.board.retract(cid)
+
+    def constraints(self) -> list[dict[str, Any]]:
+        """Every constraint in force, as dicts."""
+        return self.board.constraints()
+
+    # -- reasoning ---------------------------------------------------------------
+    def bounds(self, key: str) -> Bounds:
+        """The feasible range of a numeric key, or a time point's ``(earliest, latest)``."""
+        return self.board.bounds(key)
+
+    def windows(self) -> dict[str, Bounds]:
+        """``(earliest, latest)`` of every time point."""
+        return self.board.windows()
+
+    def solve(self) -> dict[str, Any]:
+        """Best values under the constraints (see ``Blackboard.solve``)."""
+        return self.board.solve()
+
+    # -- SQL, watching -------------------------------------------------------------
+    def sql(self, query: str) -> list[dict[str, Any]]:
+        """One read-only SQL statement on the file; rows as dicts."""
+        return self.board.sql(query)
+
+    def watch(self, pattern: str, callback: Callable[[Event], Any]) -> BoardWatch:
+        """Changes of the file as this reader sees them (it refreshes when central writes)."""
+        return self.board.watch(pattern, callback)
 
     def close(self) -> None:
-        self.bb.close()
+        """Close the file."""
+        self.board.close()
 
 
 class _NotADatabase(Exception):
@@ -178,9 +224,9 @@ def _fmt_value(v: Any) -> str:
     return json.dumps(v) if not isinstance(v, str) else v
 
 
-def _print_fact(f: dict[str, Any]) -> None:
-    ts = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(f.get("ts", 0)))
-    print(f"{f['key']} = {_fmt_value(f['value'])}   (v{f.get('version')}, {ts}, by {f.get('writer')})")
+def _print_fact(f: "Fact") -> None:
+    ts = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(f.ts))
+    print(f"{f.key} = {_fmt_value(f.value)}   (v{f.version}, {ts}, by {f.writer})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -200,11 +246,12 @@ def run(args: argparse.Namespace) -> int:
         if code:
             return code
     m = None
-    api: Any = None
+    offline: OfflineBoard | None = None
+    api: BoardAPI
     try:
         if args.db:
             try:
-                api = _Offline(args.db)
+                api = offline = OfflineBoard(args.db)
             except FileNotFoundError as e:
                 error(cmd, e)
                 return EXIT_NOT_FOUND
@@ -231,8 +278,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if m is not None:
             m.close()
-        elif api is not None and hasattr(api, "close"):
-            api.close()
+        elif offline is not None:
+            offline.close()
 
 
 def _load_value(text: str, cmd: str) -> tuple[bool, Any]:
@@ -244,7 +291,7 @@ def _load_value(text: str, cmd: str) -> tuple[bool, Any]:
         return False, None
 
 
-def _mentioned(api: Any, key: str) -> bool:
+def _mentioned(api: "BoardAPI", key: str) -> bool:
     """Whether a fact or a constraint mentions ``key``."""
     from tca.blackboard.errors import NotFound
     from tca.blackboard.expr import constraint_keys
@@ -264,35 +311,35 @@ def _mentioned(api: Any, key: str) -> bool:
     return False
 
 
-def _query_as_of(api: Any, pattern: str, where: str | None, as_of: float) -> list[dict[str, Any]]:
+def _query_as_of(api: "BoardAPI", pattern: str, where: str | None, as_of: float) -> list["Fact"]:
     """`bb query --as-of`: the board's snapshot at that time, matched here."""
-    from tca.blackboard.board import _where, compile_pattern
+    from tca.blackboard.board import compile_pattern, value_filter
 
-    match, keep = compile_pattern(pattern), _where(where)
-    facts = [f for k, f in sorted(api.snapshot(as_of=as_of).items()) if match(k) and not f.get("deleted")]
-    return [f for f in facts if keep is None or keep(f.get("value"))]
+    match, keep = compile_pattern(pattern), value_filter(where)
+    facts = [f for k, f in sorted(api.snapshot(as_of=as_of).items()) if match(k) and not f.deleted]
+    return [f for f in facts if keep is None or keep(f.value)]
 
 
-def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[[Any], None]) -> int:
+def _dispatch(op: str, args: argparse.Namespace, api: "BoardAPI", print_json: Callable[[Any], None]) -> int:
     from tca.blackboard.errors import NotFound
 
     j = getattr(args, "json", False)
     if op == "get":
         as_of = getattr(args, "as_of", None)
-        f = api.get(args.key, as_of=as_of) if as_of is not None else api.get(args.key)
-        print_json(f) if j else _print_fact(f)
+        f = api.get(args.key, as_of=as_of)
+        print_json(f.to_json()) if j else _print_fact(f)
     elif op == "set":
         ok, value = _load_value(args.value, "bb set")
         if not ok:
             return 2
         f = api.set(args.key, value)
-        print_json(f) if j else _print_fact(f)
+        print_json(f.to_json()) if j else _print_fact(f)
     elif op == "query":
         as_of = getattr(args, "as_of", None)
         facts = (_query_as_of(api, args.pattern, args.where, as_of) if as_of is not None
                  else api.query(args.pattern, where=args.where))
         if j:
-            print_json(facts)
+            print_json([f.to_json() for f in facts])
         else:
             for f in facts:
                 _print_fact(f)
@@ -328,7 +375,7 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
         if not hs:
             raise NotFound(f"no history for {args.key}: no fact was ever written under that key")
         if j:
-            print_json(hs)
+            print_json([f.to_json() for f in hs])
         else:
             for f in hs:
                 _print_fact(f)
@@ -378,7 +425,7 @@ def _dispatch(op: str, args: argparse.Namespace, api: Any, print_json: Callable[
 _BAD_SQL = ("syntax error", "no such table", "no such column", "incomplete input", "unrecognized token")
 
 
-def _sql(api: Any, sql: str) -> list[dict[str, Any]]:
+def _sql(api: "BoardAPI", sql: str) -> list[dict[str, Any]]:
     """`bb sql`: a query SQLite cannot read is bad usage (exit 2)."""
     from tca.blackboard.errors import BlackboardError
 
@@ -396,18 +443,18 @@ def _sql(api: Any, sql: str) -> list[dict[str, Any]]:
 DUMP_VERSION = 1
 
 
-def dump_doc(api: Any) -> dict[str, Any]:
+def dump_doc(api: "BoardAPI") -> dict[str, Any]:
     """The board as one JSON document: facts (value, format, writer) and constraints (expr,
     soft, id, owner)."""
-    facts = [{"key": f["key"], "value": f["value"], "format": f.get("format"), "writer": f.get("writer"),
-              "version": f.get("version"), "ts": f.get("ts")}
-             for f in api.query("**") if not f.get("deleted")]
+    facts = [{"key": f.key, "value": f.value, "format": f.format, "writer": f.writer,
+              "version": f.version, "ts": f.ts}
+             for f in api.query("**") if not f.deleted]
     cons = [{"id": c["id"], "expr": c["expr"], "soft": None if c.get("hard", True) else c.get("weight"),
              "owner": c.get("owner"), "expiry": c.get("expiry")} for c in api.constraints()]
     return {"tca_blackboard_dump": DUMP_VERSION, "dumped_at": time.time(), "facts": facts, "constraints": cons}
 
 
-def _dump(api: Any, args: argparse.Namespace) -> int:
+def _dump(api: "BoardAPI", args: argparse.Namespace) -> int:
     doc = dump_doc(api)
     text = json.dumps(doc, indent=2, default=str)
     if args.out and args.out != "-":
@@ -454,7 +501,7 @@ def _check_load_file(args: argparse.Namespace) -> int:
     return 0
 
 
-def _load(api: Any, args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
+def _load(api: "BoardAPI", args: argparse.Namespace, print_json: Callable[[Any], None]) -> int:
     """`bb load FILE`: the facts first (so that constraints on them find their values), then
     the constraints under their ids (a constraint with that id already there is replaced)."""
     from tca.blackboard.errors import NotFound

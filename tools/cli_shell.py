@@ -134,7 +134,7 @@ def show(value: Any, limit: int | None = None) -> str:
 
 def _describe(m: Any, name: str) -> dict[str, Any]:
     try:
-        doc: dict[str, Any] = m._ctl("describe", {"name": name})
+        doc: dict[str, Any] = m.describe(name)
     except UnknownMessage:
         raise Failed(f"no message {name!r}: no module defined it (`tca modules` lists the messages)",
                      EXIT_NOT_FOUND, "unknown_message") from None
@@ -311,7 +311,7 @@ def cmd_describe(args: argparse.Namespace) -> int:
         with client(args) as m:
             desc = _describe(m, args.name)
             try:
-                mods = m._ctl("modules", {}).get("modules", [])
+                mods = m.modules().get("modules", [])
             except TcaError:
                 mods = []
         named = desc.get("formats") or {}
@@ -355,7 +355,7 @@ def cmd_describe(args: argparse.Namespace) -> int:
 def _named_formats(m: Any) -> dict[str, str]:
     """Every named format central knows ({} if it cannot say)."""
     try:
-        return dict(m._ctl("modules", {}).get("formats") or {})
+        return dict(m.modules().get("formats") or {})
     except TcaError:
         return {}
 
@@ -398,7 +398,7 @@ class LiveTap:
             self._lost_said = False
             print(f"tca {self.cmd}: central is back; tapping {self.pattern!r} again (what was routed meanwhile "
                   "is missed)", file=sys.stderr, flush=True)
-        elif getattr(self.m, "_central_lost", False) and not self._lost_said:
+        elif getattr(self.m, "central_lost", False) and not self._lost_said:
             self._lost_said = True
             print(f"tca {self.cmd}: lost central at {self.m.address}; waiting for it to come back (Ctrl-C ends)",
                   file=sys.stderr, flush=True)
@@ -632,8 +632,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 info = infos.get(r.name)
                 if info is None:
                     try:
-                        desc = m._ctl("describe", {"name": r.name})
-                        info = infos[r.name] = (desc, m._msginfo(r.name))
+                        desc = m.describe(r.name)
+                        info = infos[r.name] = (desc, m.message_info(r.name))
                     except UnknownMessage:
                         info = infos[r.name] = (None, None)
                         print(f"tca replay: message {r.name!r} is unknown to this central; its records "
@@ -653,7 +653,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     if delay > 0 and stop.wait(delay):
                         skipped["interrupted (not sent)"] = len(items) - i
                         break
-                att = pack_fixed(mi.code, next(m._ids), 0, int(timeout * 1000)) + mi.tail
+                att = pack_fixed(mi.code, m.next_message_id(), 0, int(timeout * 1000)) + mi.tail
                 cls = r.cls
 
                 def on_reply(reply: zenoh.Reply, cls: str = cls) -> None:

@@ -89,7 +89,7 @@ def cmd_goal(args: argparse.Namespace) -> int:
         print(f"tca goal: DATA must be JSON, got {args.data!r}", file=sys.stderr)
         return EXIT_USAGE
     with client(args) as m:
-        info = m._msginfo(args.name)
+        info = m.message_info(args.name)
         if info.fmt is not None and isinstance(data, list) and info.fmt.text.startswith("{") \
                 and ":" not in info.fmt.text.split(",")[0]:
             data = tuple(data)

@@ -70,8 +70,8 @@ def main() -> int:
                 m.query("grasp", None)
             except Exception as e:
                 print(f"an unknown message is a typed error: {type(e).__name__}: {e}")
-            procs.wait_for(lambda: m.bb.get("hero.battery")["value"] < 0.9, 5, "the drain to land")
-            st = m._ctl("modules", {})["stats"]
+            procs.wait_for(lambda: m.bb.get("hero.battery").value < 0.9, 5, "the drain to land")
+            st = m.modules()["stats"]
             if st.get("backend") == "native":
                 print(f"central's native session routed {st['fast']} of these {st['received']} messages in its "
                       "fast lane (Rust); the rest went through its Python rules")

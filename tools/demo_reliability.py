@@ -20,7 +20,7 @@ REPO = procs.REPO
 def restart_central(address: str, port: int, db: Path, log: Path, central: subprocess.Popen) -> subprocess.Popen:
     """SIGKILL central, start a new one on the same port and db; wait for the modules."""
     with Module("operator", connect=address) as m:
-        before = m.bb.get("hero.battery")["value"]
+        before = m.bb.get("hero.battery").value
         os.killpg(central.pid, signal.SIGKILL)
         central.wait(10)
         print(f"central (pid {central.pid}) killed with SIGKILL; hero.battery was {before}")
@@ -39,7 +39,7 @@ def restart_central(address: str, port: int, db: Path, log: Path, central: subpr
 
         procs.wait_for(answers, 20, "the operator's queries to work again")
         print(f"operator -> central -> ranger: range to (6, 8) = 10.0 (the operator registered again "
-              f"{m.reconnects} time(s)); hero.battery on the board: {m.bb.get('hero.battery')['value']}")
+              f"{m.reconnects} time(s)); hero.battery on the board: {m.bb.get('hero.battery').value}")
     return new
 
 

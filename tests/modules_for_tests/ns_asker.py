@@ -56,10 +56,10 @@ def main() -> int:
                 if op == "query":
                     value = m.query(req["name"], req.get("data"), timeout=req.get("timeout"))
                 elif op == "handlers":
-                    value = m._ctl("describe", {"name": req["name"]}, timeout=req.get("timeout", 2.0)).get(
+                    value = m.describe(req["name"], timeout=req.get("timeout", 2.0)).get(
                         "handlers", [])
                 elif op == "modules":
-                    value = m._ctl("modules", {}, timeout=req.get("timeout", 2.0))
+                    value = m.modules(timeout=req.get("timeout", 2.0))
                 elif op == "alive":
                     value = sorted(str(r.ok.key_expr) for r in m.session.liveliness().get(
                         "tca/alive/**", timeout=req.get("timeout", 2.0)) if r.ok is not None)

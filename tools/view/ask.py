@@ -12,8 +12,8 @@ This module keeps the names the viewer, ``tca ask``/``tca answer`` and older cod
 """
 from __future__ import annotations
 
-from tca.ask import (ANSWER_PREFIX, ASK_PREFIX, _POLL, _answer_text, _check_id, _doc, _expire,  # noqa: F401
-                         _get_answer, _new_id, answer, ask, open_questions, post_question, questions, wait_answer)
+from tca.ask import (ANSWER_PREFIX, ASK_PREFIX, answer, ask, open_questions, post_question, questions,
+                     wait_answer)
 
 __all__ = ["ask", "post_question", "wait_answer", "open_questions", "questions", "answer",
            "ASK_PREFIX", "ANSWER_PREFIX"]

@@ -39,11 +39,13 @@ import secrets
 import sqlite3
 import threading
 import time
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 from urllib.parse import parse_qs, quote, urlsplit
+
+if TYPE_CHECKING:  # pragma: no cover
+    from tca.blackboard.facts import Fact
 
 from tca.errors import DataError, MessageError, NotConnected, Refused, TcaError, Timeout
 
@@ -179,7 +181,7 @@ class View:
         self.m.close()
 
     def _ping(self) -> dict[str, Any]:
-        self.central = self.m._ctl("ping", {}, timeout=2.0)
+        self.central = self.m.ping(timeout=2.0)
         if not self._db_override:
             self.db = self.central.get("db")
         return self.central
@@ -207,7 +209,7 @@ class View:
             return out
 
         def modules() -> dict[str, Any]:
-            snap = self.m._ctl("modules", {})
+            snap = self.m.modules()
             snap["modules"] = [x for x in snap["modules"] if x["name"] != self.name]
             snap["resources"] = [r for r in snap.get("resources", []) if r.get("owner") != self.name]
             return snap
@@ -220,7 +222,7 @@ class View:
             fs = self.m.bb.query(pattern or "**")
             hidden = 0
             if not timepoints:
-                keep = [f for f in fs if not is_timepoint(f["key"])]
+                keep = [f for f in fs if not is_timepoint(f.key)]
                 hidden = len(fs) - len(keep)
                 fs = keep
             total = len(fs)
@@ -266,7 +268,7 @@ class View:
             raise HttpError(400, "bad_request", "choose the goal's message name")
         data = _json_arg(req.get("data"), "the goal's data")
         label = (str(req.get("label") or "").strip()) or None
-        info = self.m._msginfo(name)
+        info = self.m.message_info(name)
         if info.cls not in ("goal", "command"):
             raise Refused(f"message {name!r} is a {info.cls} message; only goals and commands make task trees",
                           msg=name)
@@ -306,7 +308,7 @@ class View:
         key = str(req.get("key") or "").strip()
         if not key:
             raise HttpError(400, "bad_request", "give the fact's key")
-        return self.m.bb.set(key, _json_arg(req.get("value"), "the value"))
+        return self.m.bb.set(key, _json_arg(req.get("value"), "the value")).to_json()
 
     def answer(self, req: dict[str, Any]) -> Any:
         text = req.get("text")
@@ -325,8 +327,9 @@ def _node_ref(node: Any) -> int | str:
     return int(s) if s.isdigit() else s
 
 
-def _short_fact(f: dict[str, Any]) -> dict[str, Any]:
-    return {k: f.get(k) for k in ("key", "value", "type", "version", "ts", "writer", "deleted") if k in f}
+def _short_fact(f: Fact) -> dict[str, Any]:
+    d = f.to_json()
+    return {k: d[k] for k in ("key", "value", "type", "version", "ts", "writer", "deleted")}
 
 
 # -- HTTP --------------------------------------------------------------------------------------
