@@ -82,12 +82,14 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 from tca.blackboard import Blackboard, Inconsistent
 from tca.blackboard.errors import BlackboardError
 from tca.blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
-from tca.errors import Denied, Refused, TcaError
+from tca.errors import BadRequest, Denied, Refused, TcaError
 from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, pack_fixed)
 
 from .job import Job
 from .retention import Retention
+from .errors import NoSuchNode
 from .nodes import INTERVALS, Node, NodeState, tp, transition
+from .task_request import need, number, optional_number, table, whole
 from .task_store import TaskStore
 
 if TYPE_CHECKING:
@@ -257,12 +259,9 @@ class TaskLayer:
             return _err(query, "denied", str(e))
         except Inconsistent as e:
             return _err(query, "inconsistent", str(e), conflict=e.conflict)
-        except (TcaError, KeyError, ValueError, TypeError) as e:
-            kind = getattr(e, "kind", "not_found" if isinstance(e, KeyError) else "refused")
-            return _err(query, kind, str(e).strip('"'))
-        except (AttributeError, OverflowError, RecursionError) as e:  # a request of the wrong shape
-            return _err(query, "bad_request", f"central: bad task request {op}: {e!r}"[:500])
-        except Exception as e:  # a bug is still answered
+        except TcaError as e:  # typed: NoSuchNode (not_found), Refused, BadRequest, the board's
+            return _err(query, getattr(e, "kind", "refused"), str(e))
+        except Exception as e:  # anything else is a bug in central: still answered, and logged
             log.exception("task operation %s failed", op)
             return _err(query, "internal", f"central: task operation {op!r} failed: {e!r}")
         answers = _ok(query, out)
@@ -291,7 +290,7 @@ class TaskLayer:
                                   + "): name one by id or by key")
                 n = self.nodes[live[0] if live else max(ids)]
         if n is None:
-            raise KeyError(f"no task node {ref!r}" + self._gone(ref))
+            raise NoSuchNode(f"no task node {ref!r}" + self._gone(ref))
         return n
 
     # -- labels and keys: scoped to the parent node's instance -------------------------------------
@@ -491,7 +490,9 @@ class TaskLayer:
         try:
             v = self.board.get(point).value
             return float(v)
-        except (BlackboardError, KeyError, TypeError, ValueError):
+        except BlackboardError:
+            return None
+        except (TypeError, ValueError):  # a fact that is not a number: no time
             return None
 
     def _fix(self, node: Node, which: str, interval: str, t: float) -> bool:
@@ -903,6 +904,8 @@ class TaskLayer:
                 action = {"action": "bypass"}
         else:
             failed.note(f"the failure handler itself failed ({error}); passing the failure up")
+        if not isinstance(action, dict):
+            action = {"action": "bypass"}
         act = action.get("action", "bypass")
         failed.note(f"failure handler chose {act}" + (f": {action.get('reason')}" if action.get("reason") else ""))
         if failed.failure is not None:
@@ -924,8 +927,9 @@ class TaskLayer:
                 parent = self.nodes.get(failed.parent)
                 failed.patched = True
                 self.touch(failed, subtree_of_next=True)
-                self.create(action["name"], action.get("class", "goal"), at.sender, parent.id if parent else 0,
-                            self._encode(action["name"], action.get("data")), label=action.get("label"))
+                name = str(need(action, "name", "a failure handler's patch"))
+                self.create(name, str(action.get("class", "goal")), at.sender, parent.id if parent else 0,
+                            self._encode(name, action.get("data")), label=action.get("label"))
                 if parent is not None:
                     self._try_finish(parent, time.time())
             elif act == "ignore":
@@ -936,7 +940,7 @@ class TaskLayer:
                     self._try_finish(parent, time.time())
             else:  # bypass: the failure passes to the parent of the context node
                 self._handle_failure(failed, self.nodes.get(at.parent))
-        except (TcaError, KeyError) as e:
+        except TcaError as e:
             failed.note(f"the failure handler's action {act!r} could not be done: {e}")
             self._handle_failure(failed, self.nodes.get(at.parent))
         if failed.parent == 0 and failed.final and failed.id not in self.ended:
@@ -1018,9 +1022,10 @@ class TaskLayer:
         cleanup = node.flags.get("cleanup") if isinstance(node.flags.get("cleanup"), dict) else None
         if cleanup:  # the clean-up message the sender attached to the node
             try:
-                self._inform(cleanup["name"], self._encode(cleanup["name"], cleanup.get("data")), node)
-                node.note(f"clean-up: sent {cleanup['name']}")
-            except (TcaError, KeyError) as e:
+                name = str(need(cleanup, "name", "a node's clean-up"))
+                self._inform(name, self._encode(name, cleanup.get("data")), node)
+                node.note(f"clean-up: sent {name}")
+            except TcaError as e:
                 node.note(f"clean-up {cleanup!r} failed: {e}")
         if node.cls == "monitor":
             self._end_monitor(node, why, state=NodeState.KILLED)
@@ -1034,7 +1039,7 @@ class TaskLayer:
 
     def _owned(self, req: dict[str, Any], action: str, key: str = "node") -> Node:
         """The node a request names, if its module may ``action`` it (router/authority.py)."""
-        node = self.node(req[key])
+        node = self.node(need(req, key))
         self.c.authority.check_node(str(req.get("_module")), node, self.nodes, action)
         return node
 
@@ -1109,8 +1114,8 @@ class TaskLayer:
         node = self._owned(req, "constrain")
         parent = self.nodes.get(node.parent) if node.parent else None
         self.c.authority.check_constraint(str(req.get("_module")),
-                                          self._scoped(str(req["expr"]), parent, node.label, node.key), self)
-        return {"id": self._constrain(node, str(req["expr"]))}
+                                          self._scoped(str(need(req, "expr")), parent, node.label, node.key), self)
+        return {"id": self._constrain(node, str(need(req, "expr")))}
 
     def op_tree(self, req: dict[str, Any]) -> Any:
         if req.get("node") is not None:
@@ -1122,7 +1127,7 @@ class TaskLayer:
         return [r.to_json(self.nodes, True) for r in roots]
 
     def op_node(self, req: dict[str, Any]) -> Any:
-        return self.node(req["node"]).to_json()
+        return self.node(need(req, "node")).to_json()
 
     def op_stats(self, req: dict[str, Any]) -> Any:
         counts = self.board.counts()
@@ -1134,8 +1139,8 @@ class TaskLayer:
 
     def op_explain(self, req: dict[str, Any]) -> Any:
         try:
-            node = self.node(req["node"])
-        except KeyError:
+            node = self.node(need(req, "node"))
+        except NoSuchNode:
             gone = self._tombstone(req["node"])
             if gone is None:
                 raise
@@ -1187,7 +1192,7 @@ class TaskLayer:
                 "history": [{"time": t, "what": w} for t, w in node.history]}
 
     def op_wait(self, req: dict[str, Any], query: Any) -> list[Answer]:
-        node = self.node(req["node"])
+        node = self.node(need(req, "node"))
         if node.final:
             return _ok(query, node.to_json())
         self.waiters.setdefault(node.id, []).append(query)
@@ -1200,28 +1205,35 @@ class TaskLayer:
         kind = req.get("kind", "point")
         if kind not in ("point", "interval", "demon", "expr"):
             raise Refused(f"unknown monitor kind {kind!r}: point, interval, demon or expr")
-        action = req.get("action") or {}
+        action = table(req, "action", "monitor")
         if action.get("class", "goal") not in ("goal", "command", "inform"):
             raise Refused("a monitor's action is a goal, command or inform message")
         if action.get("name") not in self.c.registry.messages:
             raise Refused(f"monitor action {action.get('name')!r}: unknown message")
-        cond = req.get("condition") or {}
+        cond = table(req, "condition", "monitor")
+        hooks = {h: table(req, h, "monitor") or None for h in ("setup", "cancel")}
+        for h, hook in hooks.items():
+            if hook is not None:
+                need(hook, "name", f"a monitor's {h}")
         spec = {"kind": kind, "condition": cond, "action": action, "fires": 0, "checks": 0,
-                "setup": req.get("setup"), "cancel": req.get("cancel"),
-                "period": float(req.get("period", 1.0)), "initial_wait": float(req.get("initial_wait", 0.0)),
-                "max_fires": req.get("max_fires"), "duration": req.get("duration"), "started": time.time(),
-                "last": None}
+                "setup": hooks["setup"], "cancel": hooks["cancel"],
+                "period": number(req, "period", 1.0, "monitor"),
+                "initial_wait": number(req, "initial_wait", 0.0, "monitor"),
+                "max_fires": whole(req, "max_fires", "monitor"), "duration": optional_number(req, "duration", "monitor"),
+                "started": time.time(), "last": None}
         if kind == "expr":
-            rows = parse_constraint(cond["expr"])
+            expr = need(cond, "expr", "an expr monitor's condition")
+            if not isinstance(expr, str):
+                raise BadRequest(f"an expr monitor's condition: expr must be a string, got {expr!r}"[:300])
+            rows = parse_constraint(expr)
             spec["keys"] = sorted({v for r in rows for v in (r.variables() if isinstance(r, Linear) else
                                                               ([r.key] if isinstance(r, Member) else []))})
         elif kind in ("point", "interval"):
             if cond.get("query") not in self.c.registry.messages:
                 raise Refused(f"monitor condition {cond.get('query')!r}: unknown message")
-        if req.get("parent"):
-            self._owned(req, "add a monitor under", key="parent")
-        node = self.create(req.get("name") or f"monitor.{kind}", "monitor", req.get("_module", "?"),
-                           int(req.get("parent") or 0), b"", label=req.get("label"), monitor=spec)
+        parent = self._owned(req, "add a monitor under", key="parent").id if req.get("parent") else 0
+        node = self.create(str(req.get("name") or f"monitor.{kind}"), "monitor", req.get("_module", "?"),
+                           parent, b"", label=req.get("label"), monitor=spec)
         transition(node, NodeState.ACTIVE, "a monitor watches at once")
         node.handled = True
         now = time.time()
@@ -1556,7 +1568,7 @@ class TaskLayer:
         keep, older = req.get("keep"), req.get("older_than")
         for name, v in (("keep", keep), ("older_than", older)):
             if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0):
-                raise ValueError(f"prune: {name} must be a number >= 0, got {v!r}")
+                raise Refused(f"prune: {name} must be a number >= 0, got {v!r}")
         if req.get("node") is not None:
             node = self.node(req["node"])
             root = node
