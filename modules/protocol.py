@@ -13,9 +13,14 @@ from typing import Any, NamedTuple
 
 import zenoh
 
+from . import settings
+from .settings import DEFAULT_MAX_PAYLOAD, DEFAULT_TIMEOUT
+
 __all__ = [
     "PROTOCOL_VERSION",
     "DEFAULT_CENTRAL",
+    "DEFAULT_TIMEOUT",
+    "DEFAULT_MAX_PAYLOAD",
     "CLASSES",
     "CLASS_CODES",
     "ERROR_KINDS",
@@ -274,7 +279,7 @@ def pattern_to_keyexpr(pattern: str) -> str:
 
 def central_address(connect: str | None = None) -> str:
     """--connect, else $TCA_CENTRAL, else the default tcp/127.0.0.1:7447."""
-    return connect or os.environ.get("TCA_CENTRAL") or DEFAULT_CENTRAL
+    return connect or settings.central() or DEFAULT_CENTRAL
 
 
 def _base_config(mode: str, conf: Any = None) -> Any:
@@ -295,7 +300,7 @@ def client_config(connect: str | None = None, user: str | None = None,
     conf = _base_config("client")
     conf.insert_json5("connect/endpoints", json.dumps([address]))
     if address.strip().lower().startswith("tls/"):
-        ca = tls_ca or os.environ.get("TCA_TLS_CA")
+        ca = tls_ca or settings.tls_ca()
         from .errors import NotConnected
 
         if not ca:
@@ -330,8 +335,9 @@ _RUNTIME_ENV = "ZENOH_RUNTIME"
 
 
 def low_latency() -> bool:
-    """True when ``$TCA_LOW_LATENCY`` asks for :data:`MODULE_RUNTIME` (1, true, yes, on)."""
-    return os.environ.get("TCA_LOW_LATENCY", "").strip().lower() in ("1", "true", "yes", "on")
+    """True when ``$TCA_LOW_LATENCY`` asks for :data:`MODULE_RUNTIME` (1, true, yes, on; see
+    :func:`tca.settings.low_latency`)."""
+    return settings.low_latency()
 
 
 def open_client(conf: zenoh.Config) -> zenoh.Session:

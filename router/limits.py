@@ -26,15 +26,16 @@ own limits on what one format or one constraint may cost.
 """
 from __future__ import annotations
 
-import os
 import threading
+
+from tca import settings
+from tca.settings import DEFAULT_MAX_PAYLOAD  # defined once, for central and the SDK
 
 __all__ = ["DEFAULT_MAX_PAYLOAD", "DEFAULT_MAX_REQUEST", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_QUEUE_BYTES",
            "DEFAULT_MAX_MODULES", "MAX_MESSAGES_PER_MODULE", "MAX_FORMATS_PER_MODULE",
            "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "MAX_TAPS_PER_MODULE", "MAX_TAPS",
            "env_limit", "ByteBudget"]
 
-DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
 DEFAULT_MAX_REQUEST = 1024 * 1024
 DEFAULT_MAX_QUEUE = 10_000
 DEFAULT_MAX_QUEUE_BYTES = 64 * 1024 * 1024
@@ -49,14 +50,11 @@ MAX_TAPS = 64             # taps in all: each tapped message costs one put per m
 
 
 def env_limit(value: int | None, env: str, default: int) -> int:
-    """``value``, else ``$env``, else ``default``; ValueError naming the setting if it is
-    not an integer >= 1."""
+    """``value``, else ``$env``, else ``default``: :class:`tca.settings.BadSetting` (a
+    ValueError) naming the variable if it is not an integer >= 1; ValueError for a ``value``
+    below 1."""
     if value is None:
-        raw = os.environ.get(env, "").strip()
-        try:
-            value = int(raw) if raw else default
-        except ValueError:
-            raise ValueError(f"${env} must be an integer, got {raw!r}") from None
+        return settings.positive_int(env, default)
     if value < 1:
         raise ValueError(f"{env.lower().removeprefix('tca_')} must be >= 1, got {value}")
     return value
