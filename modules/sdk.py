@@ -60,6 +60,8 @@ from .errors import (DataError, Denied, MessageError, NotConnected, Refused, Tca
 from .formats import Arrays, Format, FormatRegistry
 from .bbclient import BlackboardClient
 from .pending import Pending
+from . import settings
+from .settings import DEFAULT_MAX_PAYLOAD, DEFAULT_TIMEOUT
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, open_client, key_alive, key_central_alive, key_control, key_ctl, key_handle,
@@ -72,13 +74,12 @@ __all__ = ["Module", "Context", "Pending", "MessageInfo", "DEFAULT_TIMEOUT"]
 
 log = logging.getLogger("tca.module")
 
-DEFAULT_TIMEOUT = 10.0
 _NONE = zenoh.ConsolidationMode.NONE
 _TASK_CODES = frozenset({CLASSES["goal"], CLASSES["command"]})
 _GRACE = 1.0  # seconds the zenoh query outlives central's deadline, so central's typed error wins
 # Oversized payloads (reliability limits): central refuses bodies over its limit (bad_data);
-# the SDK refuses to send them at all (DataError). Same default and env var as central's.
-DEFAULT_MAX_PAYLOAD = 16 * 1024 * 1024
+# the SDK refuses to send them at all (DataError). Same default and env var as central's
+# (tca.settings.DEFAULT_MAX_PAYLOAD, $TCA_MAX_PAYLOAD).
 
 # connect(): waiting for central (see Module.connect)
 _BACKOFF_START = 0.1   # seconds before the second try; doubles up to the cap
@@ -131,18 +132,11 @@ class _Backoff:
 
 def _connect_bound(retry_for: float | None) -> float | None:
     """How long connect() waits for central: ``retry_for``, else $TCA_CONNECT_TIMEOUT
-    (seconds; empty, "inf" or "forever": no bound), else None (forever)."""
+    (seconds; empty, "inf" or "forever": no bound), else None (forever); a bad value:
+    :class:`tca.settings.BadSetting`."""
     if retry_for is not None:
         return max(0.0, float(retry_for))
-    text = os.environ.get(CONNECT_TIMEOUT_ENV, "").strip().lower()
-    if text in ("", "inf", "forever", "none"):
-        return None
-    try:
-        v = float(text)
-    except ValueError:
-        raise NotConnected(f"{CONNECT_TIMEOUT_ENV}={text!r} is not a number of seconds (or 'forever'); "
-                           "fix or unset it") from None
-    return None if v != v or v == float("inf") else max(0.0, v)
+    return settings.connect_timeout()
 
 
 def _something_listens(address: str) -> bool:
@@ -177,10 +171,8 @@ def _close_connected() -> None:
 
 
 def _max_payload() -> int:
-    try:
-        return int(os.environ.get("TCA_MAX_PAYLOAD", "") or DEFAULT_MAX_PAYLOAD)
-    except ValueError:
-        return DEFAULT_MAX_PAYLOAD
+    """$TCA_MAX_PAYLOAD, the same setting central reads (BadSetting if it is not an integer >= 1)."""
+    return settings.max_payload()
 
 
 @dataclass
@@ -248,8 +240,8 @@ class Module(TaskAPI):
                  password: str | None = None, tls_ca: str | None = None) -> None:
         self.name = name
         self.tls_ca = tls_ca  # a CA file for a tls/ endpoint (else $TCA_TLS_CA), PROTOCOL.md §14
-        self.user = user or os.environ.get("TCA_USER") or name       # access (see the module docstring)
-        self._password = password if password is not None else os.environ.get("TCA_PASSWORD") or None
+        self.user = user or settings.user() or name       # access (see the module docstring)
+        self._password = password if password is not None else settings.password()
         self._token: str | None = None       # central's session token for this module (secured central)
         self._central_epoch: str | None = None
         self._central_lost = False

@@ -20,6 +20,7 @@ import pytest
 
 from tca import Module, Rate, Timer
 from tca.errors import NotConnected, Timeout
+from tca.settings import BadSetting
 from tca.tools import procs
 
 REPO = Path(__file__).resolve().parent.parent
@@ -110,7 +111,7 @@ def test_retry_for_and_tca_connect_timeout_bound_the_wait(monkeypatch: pytest.Mo
         Module("bounded", connect=address).connect()
     assert time.monotonic() - t0 < 2.5
     monkeypatch.setenv("TCA_CONNECT_TIMEOUT", "soon")
-    with pytest.raises(NotConnected, match="TCA_CONNECT_TIMEOUT='soon' is not a number"):
+    with pytest.raises(BadSetting, match="TCA_CONNECT_TIMEOUT='soon' is not a number"):
         Module("bounded", connect=address).connect()
 
 
