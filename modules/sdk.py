@@ -61,7 +61,7 @@ from .formats import Arrays, Format, FormatRegistry
 from .bbclient import BlackboardClient
 from .pending import Pending
 from . import settings
-from .settings import DEFAULT_MAX_PAYLOAD, DEFAULT_TIMEOUT
+from .settings import DEFAULT_TIMEOUT
 from .task_api import TaskAPI, set_current_node
 from .protocol import (CLASSES, PROTOCOL_VERSION, central_address, client_config, error_payload,
                        header_tail, open_client, key_alive, key_central_alive, key_control, key_ctl, key_handle,

@@ -48,6 +48,7 @@ from tca.errors import DataError, Denied, Refused, TcaError
 from tca.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, key_control, module_of_key, pack_fixed,
                               parse_error_payload, router_config, unpack_header)
+from tca.settings import DEFAULT_TIMEOUT  # seconds, when a sender gives none (defined once, for the SDK too)
 from tca.tap import key_tap, pack_record
 
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
@@ -114,7 +115,6 @@ def _lock_db(db: str) -> int | None:
 
 log = logging.getLogger("tca.central")
 
-DEFAULT_TIMEOUT = 10.0  # seconds, when a sender gives none
 _BY = "tca/central/by/"          # + <module>/msg/<name>, /ctl/<op>, /bb/<op>, /task/<op> (PROTOCOL.md §2)
 _ANONYMOUS_CTL = frozenset({"ping", "describe", "modules"})  # tca/central/ctl/<op>: no identity needed
 _FORWARD_TIMEOUT = 3600.0  # the longest zenoh timeout of a forward (task handlers run up to an hour)
