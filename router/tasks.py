@@ -73,7 +73,6 @@ import functools
 import itertools
 import json
 import logging
-import os
 import re
 import sqlite3
 import time
@@ -82,6 +81,7 @@ from typing import TYPE_CHECKING, Any, Callable, TypeVar
 from tca.blackboard import Blackboard, Inconsistent
 from tca.blackboard.errors import BlackboardError
 from tca.blackboard.expr import ORIGIN, Difference, Linear, Member, parse_constraint
+from tca import settings
 from tca.errors import BadRequest, Denied, Refused, TcaError
 from tca.protocol import (TASK_FLAGS, Header, error_payload, header_tail, pack_fixed)
 
@@ -120,11 +120,7 @@ def _utc(t: float | None) -> str:
 def restore_grace() -> float:
     """Seconds the failure handling of restored in-flight nodes waits at most for their
     modules to register again ($TCA_RESTORE_GRACE, default 10)."""
-    raw = os.environ.get("TCA_RESTORE_GRACE", "").strip()
-    try:
-        return max(0.0, float(raw)) if raw else 10.0
-    except ValueError:
-        raise ValueError(f"$TCA_RESTORE_GRACE must be a number of seconds, got {raw!r}") from None
+    return settings.seconds("TCA_RESTORE_GRACE", 10.0)
 
 
 def _step(fn: F) -> F:

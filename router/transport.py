@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import atexit
 import logging
-import os
 import queue
 import sys
 import threading
@@ -31,6 +30,8 @@ from collections import OrderedDict, deque
 from typing import Any, Callable
 
 import zenoh
+
+from tca import settings
 
 __all__ = ["open_router", "native_available", "ConfigPairs", "SlotCell", "NativeMissing"]
 
@@ -188,14 +189,7 @@ class _PySession:
 def _workers() -> int:
     """$TCA_CENTRAL_WORKERS: the threads of the native session's zenoh runtime (default 2;
     $ZENOH_RUNTIME, when set, decides instead)."""
-    raw = os.environ.get("TCA_CENTRAL_WORKERS", "").strip()
-    try:
-        n = int(raw) if raw else DEFAULT_WORKERS
-    except ValueError:
-        raise ValueError(f"$TCA_CENTRAL_WORKERS must be an integer, got {raw!r}") from None
-    if not 1 <= n <= 64:
-        raise ValueError(f"$TCA_CENTRAL_WORKERS must be 1..64, got {n}")
-    return n
+    return settings.positive_int("TCA_CENTRAL_WORKERS", DEFAULT_WORKERS, maximum=64)
 
 
 class _NativeSession:
@@ -283,8 +277,7 @@ def open_router(pairs: ConfigPairs, native: bool | None = None) -> _PySession | 
     """Open central's router session. ``native``: None for $TCA_NATIVE (default: native
     when built), True to require it, False for zenoh-python."""
     if native is None:
-        env = os.environ.get("TCA_NATIVE", "").strip().lower()
-        native = None if env in ("", "auto") else env not in ("0", "false", "no", "off")
+        native = settings.native()
     mod = _load_native() if native is not False else None
     if native is True and mod is None:
         raise NativeMissing("central's native session (router/_native) is not built: run "
