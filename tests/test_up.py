@@ -15,7 +15,7 @@ from typing import Any, Iterator
 import pytest
 
 from tca.tools import procs
-from tca.tools.system import ConfigError, load_system, pid_alive
+from tca.router.system import ConfigError, load_system, pid_alive
 
 MODULE = '''
 import sys

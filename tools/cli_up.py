@@ -1,6 +1,6 @@
 """`tca up SYSTEM.toml` and `tca down`: a whole system (central and its modules) from one file.
 
-The file format is described in :mod:`tools.system`. `tca up` prints state changes as
+The file format is described in :mod:`tca.router.system`. `tca up` prints state changes as
 lines on stderr (``--jsonl``: one JSON object per state change on stdout instead); it
 stops everything on Ctrl-C or SIGTERM and exits 0; 1 when a required module fails for
 good or central exits; 2 for a bad file; 3 when central cannot start or be reached.
@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from tca.tools.system import (STATE_FILE, CentralFailed, ConfigError, Supervisor, load_system, pid_alive,
+from tca.router.system import (STATE_FILE, CentralFailed, ConfigError, Supervisor, load_system, pid_alive,
                           read_state)
 
 __all__ = ["add_parsers", "cmd_up", "cmd_down", "main"]
@@ -34,7 +34,7 @@ UP_EPILOG = """examples:
   tca up my.toml --detach && tca down my.toml   # in the background, then stop it
   tca up my.toml --check                        # only check the file
 
-The file format: `python -c "import tca.tools.system; help(tools.system)"` (or tools/system.py).
+The file format: `python -c "import tca.router.system; help(tca.router.system)"` (or router/system.py).
 Exit codes: 0 stopped by Ctrl-C/SIGTERM/tca down, 1 a required module failed for good or
 central exited, 2 bad file or usage, 3 central could not start (e.g. port busy) or be reached."""
 

@@ -12,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 from tca.tools import procs
-from tca.tools.system import pid_alive, read_state
+from tca.router.system import pid_alive, read_state
 
 __all__ = ["up_down"]
 

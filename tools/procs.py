@@ -1,27 +1,25 @@
 """Starting and stopping tca processes: used by benchmarks, the demo and the tests.
 
+The probes (:func:`ping`, :func:`central_has`, :func:`close_probes`) and :func:`wait_for`
+live in :mod:`tca.router.system` (the supervisor needs them too); they are re-exported here.
+
 Free loopback ports only (never a fixed port); waits are on conditions with deadlines.
 """
 from __future__ import annotations
 
-import atexit
 import contextlib
-import json
 import os
 import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
-import zenoh
-
-from tca.protocol import client_config, key_ctl, open_client
+from tca.router.system import central_has, close_probes, ping, wait_for
 
 __all__ = ["free_port", "start_central", "start_python", "wait_for", "ping", "central_has", "stop",
-           "REPO"]
+           "close_probes", "alarm", "REPO"]
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -54,63 +52,6 @@ def alarm(seconds: float, error: Callable[[], BaseException]) -> Iterator[None]:
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
-
-
-def wait_for(cond: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
-    """Poll ``cond`` until true; TimeoutError naming ``what`` after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            if cond():
-                return
-        except Exception:
-            pass
-        if time.monotonic() >= deadline:
-            raise TimeoutError(f"timed out after {timeout:.3g} s waiting for {what}")
-        time.sleep(interval)
-
-
-_probe_sessions: dict[str, zenoh.Session] = {}
-
-
-def _probe(address: str, tls_ca: str | None = None) -> zenoh.Session:
-    """A plain zenoh session to ``address`` (with $TCA_USER/$TCA_PASSWORD when set, for a
-    central with an access policy; for a tls/ address, the CA ``tls_ca`` or $TCA_TLS_CA)."""
-    s = _probe_sessions.get(address)
-    if s is None:
-        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"), tls_ca=tls_ca)
-        s = _probe_sessions[address] = open_client(conf)
-    return s
-
-
-def ping(address: str, timeout: float = 0.5, tls_ca: str | None = None) -> dict | None:
-    """Central's ping answer, or None if it does not answer."""
-    try:
-        for r in _probe(address, tls_ca).get(key_ctl("ping"), payload=b"{}", timeout=timeout):
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
-    except Exception:
-        _probe_sessions.pop(address, None)
-    return None
-
-
-def central_has(address: str, message: str, tls_ca: str | None = None) -> bool:
-    """True once some module handles ``message``."""
-    for r in _probe(address, tls_ca).get(key_ctl("describe"), payload=json.dumps({"name": message}).encode(),
-                                 timeout=0.5):
-        if r.ok is not None:
-            return bool(json.loads(r.ok.payload.to_bytes()).get("handlers"))
-    return False
-
-
-@atexit.register
-def close_probes() -> None:
-    for s in _probe_sessions.values():
-        try:
-            s.close()
-        except Exception:
-            pass
-    _probe_sessions.clear()
 
 
 def start_central(port: int, db: str | os.PathLike, *, extra: Sequence[str] = (),

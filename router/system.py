@@ -68,6 +68,7 @@ set ``cwd`` to the repository (the example files say ``cwd = ".."``).
 """
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import json
 import os
@@ -83,16 +84,88 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import zenoh
+
 from tca.errors import TcaError
+from tca.protocol import client_config, key_ctl, open_client
 
 __all__ = ["ConfigError", "SystemError_", "CentralFailed", "ModuleFailed", "CentralSpec", "ModuleSpec",
-           "SystemSpec", "load_system", "parse_system", "Supervisor", "STATE_FILE", "read_state", "pid_alive"]
+           "SystemSpec", "load_system", "parse_system", "Supervisor", "STATE_FILE", "read_state", "pid_alive",
+           "ping", "central_has", "registered_pids", "close_probes", "wait_for", "stop_process", "REPO"]
 
 REPO = Path(__file__).resolve().parent.parent
 STATE_FILE = "up.json"
 RESTARTS = ("no", "on-failure", "always")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _VAR = re.compile(r"\$(\$|\{([A-Za-z_][A-Za-z0-9_.-]*)\})")
+
+
+# -- probes: is central there, who is registered, who handles a message ----------------------------
+_probe_sessions: dict[str, zenoh.Session] = {}
+
+
+def _probe(address: str, tls_ca: str | None = None) -> zenoh.Session:
+    """A plain zenoh session to ``address`` (with $TCA_USER/$TCA_PASSWORD when set, for a
+    central with an access policy; for a tls/ address, the CA ``tls_ca`` or $TCA_TLS_CA)."""
+    s = _probe_sessions.get(address)
+    if s is None:
+        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"), tls_ca=tls_ca)
+        s = _probe_sessions[address] = open_client(conf)
+    return s
+
+
+def ping(address: str, timeout: float = 0.5, tls_ca: str | None = None) -> dict[str, Any] | None:
+    """Central's ping answer, or None if it does not answer."""
+    try:
+        for r in _probe(address, tls_ca).get(key_ctl("ping"), payload=b"{}", timeout=timeout):
+            if r.ok is not None:
+                doc: dict[str, Any] = json.loads(r.ok.payload.to_bytes())
+                return doc
+    except Exception:
+        _probe_sessions.pop(address, None)
+    return None
+
+
+def central_has(address: str, message: str, tls_ca: str | None = None) -> bool:
+    """True once some module handles ``message``."""
+    for r in _probe(address, tls_ca).get(key_ctl("describe"), payload=json.dumps({"name": message}).encode(),
+                                         timeout=0.5):
+        if r.ok is not None:
+            return bool(json.loads(r.ok.payload.to_bytes()).get("handlers"))
+    return False
+
+
+def registered_pids(address: str) -> set[int]:
+    """The process ids of the modules registered at central (empty if it does not answer)."""
+    for r in _probe(address).get(key_ctl("modules"), payload=b"{}", timeout=1.0):
+        if r.ok is not None:
+            return {int(x.get("pid") or 0) for x in json.loads(r.ok.payload.to_bytes()).get("modules", [])}
+    return set()
+
+
+@atexit.register
+def close_probes() -> None:
+    """Close the probe sessions (also at exit)."""
+    for s in _probe_sessions.values():
+        try:
+            s.close()
+        except Exception:
+            pass
+    _probe_sessions.clear()
+
+
+def wait_for(cond: Callable[[], bool], timeout: float, what: str, interval: float = 0.02) -> None:
+    """Poll ``cond`` until true; TimeoutError naming ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if cond():
+                return
+        except Exception:
+            pass
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f"timed out after {timeout:.3g} s waiting for {what}")
+        time.sleep(interval)
 
 
 class ConfigError(TcaError):
@@ -190,7 +263,7 @@ class _Reader:
             if k not in allowed:
                 raise self.error(k, f"one of the known keys {sorted(allowed)} (unknown key {k!r})")
 
-    def str(self, key: str, default: Any = None, *, choices: tuple[str, ...] = ()) -> Any:
+    def text(self, key: str, default: Any = None, *, choices: tuple[str, ...] = ()) -> Any:
         v = self.table.get(key, default)
         if v is default:
             return v
@@ -208,7 +281,7 @@ class _Reader:
             raise self.error(key, f"{what} >= {minimum:g}, got {_kind(v)}")
         return int(v) if integer else float(v)
 
-    def bool(self, key: str, default: bool) -> bool:
+    def flag(self, key: str, default: bool) -> bool:
         v = self.table.get(key, default)
         if not isinstance(v, bool):
             raise self.error(key, f"true or false, got {_kind(v)}")
@@ -295,12 +368,12 @@ def parse_system(doc: dict[str, Any], path: Path, overrides: dict[str, str] | No
     top = _Reader(path, "", doc)
     top.known(TOP_KEYS)
     here = path.resolve().parent
-    name = top.str("name", path.stem)
+    name = top.text("name", path.stem)
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise top.error("name", f"letters, digits, '.', '_' or '-' (it names the run directory), got {name!r}")
     rd = Path(run_dir) if run_dir is not None else None
     if rd is None:
-        given = top.str("run_dir", None)
+        given = top.text("run_dir", None)
         rd = here / given if given else Path(".tca") / "up" / name
     rd = rd.resolve()
     values = {**top.strtable("vars"), **(overrides or {})}
@@ -332,7 +405,7 @@ def _parse_central(r: _Reader, values: dict[str, str], here: Path) -> CentralSpe
     r.known(CENTRAL_KEYS)
     sub = lambda key, v: _subst(v, values, lambda: r.error(key, "a known variable"))  # noqa: E731
     c = CentralSpec()
-    connect = r.str("connect", None)
+    connect = r.text("connect", None)
     if connect is not None:
         for k in ("listen", "db", "config", "log_data", "args"):
             if k in r.table:
@@ -340,13 +413,13 @@ def _parse_central(r: _Reader, values: dict[str, str], here: Path) -> CentralSpe
         c.connect = sub("connect", connect)
         c.start_timeout = r.num("start_timeout", c.start_timeout)
         return c
-    c.listen = sub("listen", r.str("listen", DEFAULT_LISTEN))
+    c.listen = sub("listen", r.text("listen", DEFAULT_LISTEN))
     if "/" not in c.listen:
         raise r.error("listen", f"a zenoh endpoint like tcp/127.0.0.1:7447, got {c.listen!r}")
-    c.db = str(here / sub("db", r.str("db", c.db)))
-    cfg = r.str("config", None)
+    c.db = str(here / sub("db", r.text("db", c.db)))
+    cfg = r.text("config", None)
     c.config = str(here / sub("config", cfg)) if cfg else None
-    c.log_data = r.bool("log_data", False)
+    c.log_data = r.flag("log_data", False)
     c.args = [sub("args", a) for a in r.strlist("args")]
     c.start_timeout = r.num("start_timeout", c.start_timeout)
     return c
@@ -363,19 +436,19 @@ def _parse_module(name: str, r: _Reader, values: dict[str, str], here: Path) -> 
         raise r.error("command", "a non-empty command")
     m = ModuleSpec(name, command)
     m.env = {k: sub(f"env.{k}", v) for k, v in r.strtable("env").items()}
-    m.cwd = str((here / sub("cwd", r.str("cwd", "."))).resolve())
-    m.restart = r.str("restart", "no", choices=RESTARTS)
+    m.cwd = str((here / sub("cwd", r.text("cwd", "."))).resolve())
+    m.restart = r.text("restart", "no", choices=RESTARTS)
     m.max_restarts = r.num("max_restarts", 5, integer=True)
     m.backoff = r.num("backoff", 1.0)
     m.backoff_max = r.num("backoff_max", max(30.0, m.backoff))
     m.after = r.strlist("after")
-    ready = r.str("ready", "started")
+    ready = r.text("ready", "started")
     if ready not in ("started", "registered") and not (ready.startswith("handles:") and len(ready) > 8):
         raise r.error("ready", f"\"started\", \"registered\" or \"handles:MESSAGE\", got {ready!r}")
     m.ready = ready
     m.ready_timeout = r.num("ready_timeout", 60.0)
     m.stop_timeout = r.num("stop_timeout", 5.0)
-    m.required = r.bool("required", True)
+    m.required = r.flag("required", True)
     return m
 
 
@@ -569,8 +642,6 @@ class Supervisor:
         return self.address
 
     def _ping(self) -> bool:
-        from tca.tools.procs import ping
-
         return ping(self.address, timeout=0.5) is not None
 
     def _wait_central(self) -> None:
@@ -623,20 +694,12 @@ class Supervisor:
             self._emit(s.name, "starting", pid=m.proc.pid, detail=f"waiting until {s.ready}")
 
     def _is_ready(self, m: _Mod) -> bool:
-        from tca.tools.procs import central_has
-
         if m.spec.ready.startswith("handles:"):
             return central_has(self.address, m.spec.ready[8:])
         return m.proc is not None and m.proc.pid in self._registered_pids()
 
     def _registered_pids(self) -> set[int]:
-        from tca.protocol import key_ctl
-        from tca.tools.procs import _probe
-
-        for r in _probe(self.address).get(key_ctl("modules"), payload=b"{}", timeout=1.0):
-            if r.ok is not None:
-                return {int(x.get("pid") or 0) for x in json.loads(r.ok.payload.to_bytes()).get("modules", [])}
-        return set()
+        return registered_pids(self.address)
 
     def _failed(self, m: _Mod, why: str, exit: int | None) -> None:
         s = m.spec
@@ -761,8 +824,6 @@ class Supervisor:
         self._logs.clear()
         if self.state_file:
             (self.spec.run_dir / STATE_FILE).unlink(missing_ok=True)
-        from tca.tools.procs import close_probes
-
         close_probes()
 
     def __enter__(self) -> "Supervisor":
