@@ -44,6 +44,7 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
+from tca.blackboard.api import Bounds
 from tca.blackboard.conflict import Conflict
 from tca.blackboard.errors import (
     BlackboardError,
@@ -768,7 +769,7 @@ class Blackboard:
             return self._store.constraint_log()
 
     # -- reasoning ---------------------------------------------------------------
-    def bounds(self, key: str) -> tuple[float | None, float | None]:
+    def bounds(self, key: str) -> Bounds:
         """The feasible range of a numeric key under the hard constraints (``(v, v)`` if
         it has a fact), or a time point's ``(earliest, latest)``; ``None`` for an
         unbounded side. :class:`BlackboardError` if the key holds a non-number."""
@@ -797,7 +798,7 @@ class Blackboard:
         with self._lock:
             return {"facts": len(self._facts), "temporal_points": len(self._tmp)}
 
-    def windows(self) -> dict[str, tuple[float | None, float | None]]:
+    def windows(self) -> dict[str, Bounds]:
         """``(earliest, latest)`` of every time point (constrained or a fact)."""
         with self._lock:
             self._tick()

@@ -428,4 +428,5 @@ def test_package_import_is_light() -> None:
     from tca import blackboard
 
     assert set(blackboard.__all__) == {"Blackboard", "Fact", "Inconsistent", "ParseError", "NotFound", "BlackboardError",
-                                       "LimitExceeded", "ExpressionLimit", "InvalidArgument", "SolverFailed"}
+                                       "LimitExceeded", "ExpressionLimit", "InvalidArgument", "SolverFailed",
+                                       "BoardAPI", "BoardWatch"}

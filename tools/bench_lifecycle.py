@@ -224,7 +224,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
 
 # -- the CLI ----------------------------------------------------------------------------------
 def cmd_lifecycle(args: argparse.Namespace) -> int:
-    from .cli import EXIT_USAGE
+    from .exit_codes import EXIT_USAGE
 
     if (args.goals < 10 or args.window < 1 or args.keep_trees < 0 or args.max_age < 0 or not args.timeout > 0
             or args.log_keep_rows < 1):

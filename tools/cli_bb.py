@@ -230,7 +230,8 @@ def _print_fact(f: "Fact") -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cli import EXIT_FAIL, EXIT_NOT_FOUND, EXIT_USAGE, client, error, print_json
+    from .exit_codes import EXIT_FAIL, EXIT_NOT_FOUND, EXIT_USAGE
+    from .cli_common import client, error, print_json
 
     op = args.bb_op
     cmd = f"bb {op}"
@@ -485,7 +486,8 @@ def _read_dump(path: str) -> dict[str, Any]:
 
 def _check_load_file(args: argparse.Namespace) -> int:
     """Read `bb load`'s FILE into ``args.dump``; an exit code (0 when it is a dump)."""
-    from .cli import EXIT_NOT_FOUND, EXIT_USAGE, error
+    from .exit_codes import EXIT_NOT_FOUND, EXIT_USAGE
+    from .cli_common import error
 
     try:
         args.dump = _read_dump(args.file)
@@ -534,7 +536,7 @@ def _event_line(ev: dict[str, Any]) -> str:
 
 
 def add_parser(sub: Any, common: Callable[..., None]) -> None:
-    from .cli import parse_time, positive_float
+    from .cli_common import parse_time, positive_float
     from .exit_codes import EPILOG
 
     p = sub.add_parser("bb", help="read and write the blackboard", description=__doc__, epilog=EPILOG,

@@ -40,7 +40,7 @@ def add_parser(sub: Any, full: bool = True) -> None:
     """Register `tca bench` and its benches. ``full=False``: only route, bb and tree, for a
     command line that is not `tca bench ...` (the other benches import numpy, zenoh and the
     SDK when registered, ~150 ms of start-up that `tca bb get` need not pay)."""
-    from .cli import positive_int
+    from .cli_common import positive_int
     from .exit_codes import EPILOG
 
     p = sub.add_parser("bench", help="run a benchmark and print its figures",

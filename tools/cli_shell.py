@@ -246,7 +246,7 @@ class Progress:
 
 # -- tca call / tca broadcast ------------------------------------------------------------------
 def _send(args: argparse.Namespace, want: str | None) -> int:
-    from .cli import client
+    from .cli_common import client
 
     cmd = "call" if want is None else "broadcast"
     state: dict[str, Any] = {"name": args.name, "class": None}
@@ -305,7 +305,7 @@ def cmd_broadcast(args: argparse.Namespace) -> int:
 
 # -- tca describe ---------------------------------------------------------------------------------
 def cmd_describe(args: argparse.Namespace) -> int:
-    from .cli import client
+    from .cli_common import client
 
     def body() -> int:
         with client(args) as m:
@@ -469,7 +469,7 @@ def _positive(args: argparse.Namespace, *names: str) -> None:
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
-    from .cli import client
+    from .cli_common import client
 
     def body() -> int:
         if args.json:
@@ -506,7 +506,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
 def cmd_record(args: argparse.Namespace) -> int:
     from collections import OrderedDict
 
-    from .cli import client
+    from .cli_common import client
     from .mcap_io import Recorder
 
     def body() -> int:
@@ -587,7 +587,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     import os
     import threading
 
-    from .cli import client
+    from .cli_common import client
     from .mcap_io import read_recording
 
     def body() -> int:

@@ -55,7 +55,8 @@ def draw(trees: list[dict[str, Any]]) -> str:
 
 
 def cmd_tree(args: argparse.Namespace) -> int:
-    from .cli import EXIT_USAGE, client, error
+    from .exit_codes import EXIT_USAGE
+    from .cli_common import client, error
 
     if args.follow and args.json:
         error("tree", "--follow prints a stream: use --jsonl (one JSON document per redraw, one per line), "
@@ -81,7 +82,8 @@ def cmd_tree(args: argparse.Namespace) -> int:
 
 
 def cmd_goal(args: argparse.Namespace) -> int:
-    from .cli import EXIT_USAGE, client, print_json
+    from .exit_codes import EXIT_USAGE
+    from .cli_common import client, print_json
 
     try:
         data = json.loads(args.data) if args.data is not None else None
@@ -109,7 +111,8 @@ FINAL_STATES = frozenset({"achieved", "failed", "killed"})
 
 def _control(op: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
-        from .cli import EXIT_FAIL, client, error, print_json
+        from .exit_codes import EXIT_FAIL
+        from .cli_common import client, error, print_json
 
         with client(args) as m:
             before = m.explain(args.node)["node"]
@@ -127,7 +130,8 @@ def _control(op: str) -> Callable[[argparse.Namespace], int]:
 
 
 def cmd_prune(args: argparse.Namespace) -> int:
-    from .cli import EXIT_USAGE, client, print_json
+    from .exit_codes import EXIT_USAGE
+    from .cli_common import client, print_json
 
     for name in ("keep", "older_than"):
         v = getattr(args, name)
@@ -159,7 +163,7 @@ def cmd_prune(args: argparse.Namespace) -> int:
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
-    from .cli import client, print_json
+    from .cli_common import client, print_json
 
     with client(args) as m:
         doc = m.explain(args.node)
@@ -176,7 +180,7 @@ def cmd_explain(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub: Any, common: Callable[..., None]) -> None:
-    from .cli import positive_float
+    from .cli_common import positive_float
     from .exit_codes import EPILOG
     p = sub.add_parser("tree", help="draw the live task trees with states and times (also: tca tree prune)",
                        description="Draw the task trees central keeps: each node's state, handler and its planning "

@@ -16,7 +16,7 @@ __all__ = ["add_parsers"]
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from .cli import EXIT_FAIL
+    from .exit_codes import EXIT_FAIL
     from .view.server import View, ViewServer
 
     view = View(args.connect, db=args.db, timeout=args.timeout).connect(retry_for=2.0)
@@ -57,7 +57,7 @@ def _age(t: float | None) -> str:
 
 
 def cmd_ask(args: argparse.Namespace) -> int:
-    from .cli import client, print_json
+    from .cli_common import client, print_json
     from .view import ask as askmod
 
     with client(args) as m:
@@ -81,7 +81,7 @@ def cmd_ask(args: argparse.Namespace) -> int:
 def cmd_answer(args: argparse.Namespace) -> int:
     import getpass
 
-    from .cli import client, print_json
+    from .cli_common import client, print_json
     from .view import ask as askmod
 
     try:
