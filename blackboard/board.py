@@ -194,7 +194,7 @@ def _key_matcher(parts: list[ChunkTest | None]) -> Callable[[str], bool]:
             if len(key) > MAX_KEY_LENGTH:
                 return False
             cs = key.split(".")
-            return len(cs) == len(tests) and "" not in cs and all(t(c) for t, c in zip(tests, cs))
+            return len(cs) == len(tests) and "" not in cs and all(t(c) for t, c in zip(tests, cs, strict=False))
 
         return fixed
     runs: list[tuple[ChunkTest, ...]] = [()]
@@ -379,6 +379,10 @@ class Watch:
 
     def __repr__(self) -> str:
         return f"Watch({self.pattern!r}, active={self.active})"
+
+
+#: a set of keys (named outside the class, whose method ``set`` would shadow the builtin in annotations)
+_Keys = set[str]
 
 
 # -- the board ------------------------------------------------------------------------
@@ -873,8 +877,9 @@ class Blackboard:
             sol = soft_solve(hard, soft, fixed)
         for cid, amount in sorted(sol.violations.items()):
             if amount is not None and amount > 1e-9:
-                rec = exprs.get(cid)
-                violations.append({"id": cid, "expr": rec.expr if rec else "", "weight": rec.weight if rec else None,
+                soft_rec = exprs.get(cid)
+                violations.append({"id": cid, "expr": soft_rec.expr if soft_rec else "",
+                                   "weight": soft_rec.weight if soft_rec else None,
                                    "amount": float(amount)})
         values = {v: x for v, x in fixed.items() if v != ORIGIN}
         values.update((v, float(x)) for v, x in sol.values.items() if v != ORIGIN)
@@ -1155,7 +1160,7 @@ class Blackboard:
                     if not allowed:
                         del self._mem[v]
 
-    def _numeric_facts(self, rec: _Constraint, refs: dict[str, set[str]]) -> list[tuple[str, float]]:
+    def _numeric_facts(self, rec: _Constraint, refs: dict[str, _Keys]) -> list[tuple[str, float]]:
         """Facts on ``rec``'s keys that its engine does not hold yet; type-checked."""
         out: list[tuple[str, float]] = []
         for v in sorted(rec.vars):

@@ -304,7 +304,7 @@ def _tokenize(text: str, max_tokens: int = MAX_EXPR_TOKENS) -> list[_Tok]:
     :class:`ExpressionLimit` past ``max_tokens`` tokens (checked as they are read)."""
     toks: list[_Tok] = []
     append, match, n = toks.append, _TOKEN_RE.match, len(text)
-    i = _SPACE_RE.match(text).end()
+    i = _SPACE_RE.match(text).end()  # type: ignore[union-attr]  # \s* always matches
     while i < n:
         if len(toks) >= max_tokens:
             raise _limit(text, i, f"the expression has more than {max_tokens:,} tokens", "MAX_EXPR_TOKENS",
@@ -316,14 +316,14 @@ def _tokenize(text: str, max_tokens: int = MAX_EXPR_TOKENS) -> list[_Tok]:
         if kind == "str":
             value, end = _read_string(text, i)
             append(_Tok("str", text[i:end], i, value))
-            i = _SPACE_RE.match(text, end).end()
+            i = _SPACE_RE.match(text, end).end()  # type: ignore[union-attr]  # \s* always matches
             continue
         word = m.group(kind)
         if kind == "num":
-            value = float(word)
-            if math.isinf(value):
+            number = float(word)
+            if math.isinf(number):
                 raise ParseError("number out of range", text, i)
-            append(_Tok("num", word, i, value))
+            append(_Tok("num", word, i, number))
         else:
             append(_Tok(kind, word, i))
         i = m.end()
@@ -637,9 +637,9 @@ class _ConstraintParser(_Cursor):
             right = self.expr()
             self.spend(len(left.coeffs) + len(right.coeffs), op)
             diff = left.plus(right, -1.0)
-            lo = 0.0 if op.text in (">=", ">", "==") else None
-            hi = 0.0 if op.text in ("<=", "<", "==") else None
-            comparisons.append((diff, lo, hi, op))
+            lo_side = 0.0 if op.text in (">=", ">", "==") else None
+            hi_side = 0.0 if op.text in ("<=", "<", "==") else None
+            comparisons.append((diff, lo_side, hi_side, op))
             left = right
         if self.at("!="):
             raise self.error("'!=' is not a constraint (only <=, >=, ==, <, >)")

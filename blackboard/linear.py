@@ -122,7 +122,7 @@ def _row_ok(row: _Row, values: Mapping[str, float]) -> bool:
     """Whether ``row`` holds at ``values`` within the relative tolerance."""
     act = 0.0
     mag = 0.0
-    for v, c in zip(row.vars, row.coefs):
+    for v, c in zip(row.vars, row.coefs, strict=False):
         t = c * values[v]
         act += t
         mag += abs(t)
@@ -239,10 +239,10 @@ def _solve(
     n = len(col)
     lower = np.full(n, -_INF)
     upper = np.full(n, _INF)
-    for v, x in fixed.items():
+    for v, fx in fixed.items():
         j = col.get(v)
         if j is not None:
-            lower[j] = upper[j] = x
+            lower[j] = upper[j] = fx
     cost = np.zeros(n)
     for v, c in (objective or {}).items():
         cost[col[v]] = c
@@ -299,7 +299,7 @@ def _with_margin(
         index.extend(col[v] for v in r.vars)
         value.extend(r.coefs)
         if r.lo != r.hi:
-            s = math.sqrt(sum(c * c for v, c in zip(r.vars, r.coefs) if v not in fixed))
+            s = math.sqrt(sum(c * c for v, c in zip(r.vars, r.coefs, strict=False) if v not in fixed))
             if s > 0.0:
                 index.append(n)
                 value.append(s if r.hi < _INF else -s)
@@ -350,7 +350,7 @@ def _run(h: highspy.Highs, lp: highspy.HighsLp) -> str:
 def _fill_ray(h: highspy.Highs, res: _LPResult, rows: Sequence[_Row], fixed: Mapping[str, float]) -> None:
     """Store the support of HiGHS's Farkas dual ray in ``res`` (if there is one)."""
     try:
-        status, has, y = h.getDualRay()
+        status, has, y = h.getDualRay()  # type: ignore[attr-defined]  # not in highspy's stubs
     except Exception:
         return
     if not has or y is None or len(y) != len(rows):
@@ -364,7 +364,7 @@ def _fill_ray(h: highspy.Highs, res: _LPResult, rows: Sequence[_Row], fixed: Map
     red: dict[str, float] = {}
     mag: dict[str, float] = {}
     for i in res.ray_rows:
-        for v, c in zip(rows[i].vars, rows[i].coefs):
+        for v, c in zip(rows[i].vars, rows[i].coefs, strict=False):
             red[v] = red.get(v, 0.0) + y[i] * c
             mag[v] = mag.get(v, 0.0) + abs(y[i] * c)
     res.ray_cols = [v for v, r in red.items() if v in fixed and abs(r) > 1e-9 * mag[v]]
@@ -419,7 +419,7 @@ def _propagate(rows: Sequence[_Row], fixed: Mapping[str, float], *, sweeps: int 
             # min and max of the row's sum over the box, with the count of infinite parts
             mn = mx = 0.0
             n_mn = n_mx = 0
-            for v, a in zip(r.vars, r.coefs):
+            for v, a in zip(r.vars, r.coefs, strict=False):
                 lo, hi = box[v]
                 lo_t, hi_t = (a * lo, a * hi) if a > 0 else (a * hi, a * lo)
                 if lo_t == -_INF:
@@ -434,7 +434,7 @@ def _propagate(rows: Sequence[_Row], fixed: Mapping[str, float], *, sweeps: int 
                 return "infeasible", {}
             if n_mx == 0 and mx < r.lo - _tol(r.lo):
                 return "infeasible", {}
-            for v, a in zip(r.vars, r.coefs):
+            for v, a in zip(r.vars, r.coefs, strict=False):
                 work += 1
                 lo, hi = box[v]
                 lo_t, hi_t = (a * lo, a * hi) if a > 0 else (a * hi, a * lo)
@@ -458,8 +458,8 @@ def _propagate(rows: Sequence[_Row], fixed: Mapping[str, float], *, sweeps: int 
         if not changed or work > budget:
             break
     for r in rows:
-        mn = sum(min(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs))
-        mx = sum(max(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs))
+        mn = sum(min(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs, strict=False))
+        mx = sum(max(a * box[v][0], a * box[v][1]) for v, a in zip(r.vars, r.coefs, strict=False))
         if not (mn >= r.lo - _tol(r.lo) and mx <= r.hi + _tol(r.hi)):
             return "unknown", {v: (b[0], b[1]) for v, b in box.items()}
     return "entailed", {v: (b[0], b[1]) for v, b in box.items()}
@@ -823,7 +823,7 @@ class LinearSystem:
         lo, hi = -_INF, _INF
         for r in rows:
             a = r.coef[v]
-            rest = sum(c * values[u] for u, c in zip(r.vars, r.coefs) if u != v)
+            rest = sum(c * values[u] for u, c in zip(r.vars, r.coefs, strict=False) if u != v)
             lo_r, hi_r = (r.lo - rest) / a, (r.hi - rest) / a
             if a < 0:
                 lo_r, hi_r = hi_r, lo_r
@@ -918,8 +918,8 @@ def _blend(
     """
     lam = 1.0
     for r in violated:
-        at_v = sum(c * vertex[v] for v, c in zip(r.vars, r.coefs))
-        at_s = sum(c * start[v] for v, c in zip(r.vars, r.coefs))
+        at_v = sum(c * vertex[v] for v, c in zip(r.vars, r.coefs, strict=False))
+        at_s = sum(c * start[v] for v, c in zip(r.vars, r.coefs, strict=False))
         if at_s > r.hi:
             lam = min(lam, (r.hi - at_v) / (at_s - at_v))
         elif at_s < r.lo:
@@ -958,7 +958,7 @@ def _random_instance(n_vars: int, n_rows: int, rng: np.random.Generator) -> tupl
             idx = list(rng.choice(n_vars, int(rng.integers(2, 5)), replace=False))
         a = rng.normal(size=len(idx))
         act = float(a @ x0[idx])
-        coeffs = tuple(sorted((names[j], float(c)) for j, c in zip(idx, a)))
+        coeffs = tuple(sorted((names[j], float(c)) for j, c in zip(idx, a, strict=False)))
         if i % 20 == 7:
             rows.append(Linear(coeffs, "==", act))
         else:
@@ -971,7 +971,7 @@ def _random_row(names: list[str], rng: np.random.Generator) -> tuple[tuple[tuple
     idx = sorted(rng.choice(len(names), 3, replace=False))
     a = rng.normal(size=3)
     vs = [names[j] for j in idx]
-    return tuple(zip(vs, map(float, a))), a, vs
+    return tuple(zip(vs, map(float, a), strict=False)), a, vs
 
 
 def bench_linear(n_vars: int = 50, n_rows: int = 100, trials: int = 200, seed: int = 0) -> dict:
@@ -1011,30 +1011,30 @@ def bench_linear(n_vars: int = 50, n_rows: int = 100, trials: int = 200, seed: i
 
     def lp_min(coeffs: tuple[tuple[str, float], ...]) -> float | None:
         """The least value of the row's left side over the feasible set (None: -inf)."""
-        prows = [r for c in system._prep for r in system._prep[c]]
+        prows = [r for c in system._prep for r in system._prep[c]]  # noqa: SLF001 (a bench of this file's class)
         res = _solve(prows, dict(system.fixed()), objective=dict(coeffs))
         return sum(c * res.values[v] for v, c in coeffs) if res.status == "feasible" else None
 
     fast: list[float] = []
     for _ in range(trials):
         coeffs, a, vs = _random_row(names, rng)
-        act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator]
+        act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator, misc]
         fast.append(timed(Linear(coeffs, "<=", act + float(rng.uniform(0.1, 1.0))))[0])
 
     def violated_row() -> Linear:
         while True:
             coeffs, a, vs = _random_row(names, rng)
-            act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator]
+            act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator, misc]
             low = lp_min(coeffs)
             if low is None or act - low > 1e-3:
                 gap = 1.0 if low is None else act - low
                 return Linear(coeffs, "<=", act - float(rng.uniform(0.2, 0.8)) * gap)
 
     lp_times: list[float] = []
-    system._repair_enabled = False
+    system._repair_enabled = False  # noqa: SLF001 (the bench measures the LP path of this file's class)
     for _ in range(trials):
         lp_times.append(timed(violated_row())[0])
-    system._repair_enabled = True
+    system._repair_enabled = True  # noqa: SLF001 (as above)
     before = system.stats["repair"]
     mixed: list[float] = []
     for _ in range(trials):
@@ -1056,7 +1056,7 @@ def bench_linear(n_vars: int = 50, n_rows: int = 100, trials: int = 200, seed: i
     naive: list[float] = []
     for _ in range(trials):
         coeffs, a, vs = _random_row(names, rng)
-        act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator]
+        act = sum(c * system.witness(v) for v, c in coeffs)  # type: ignore[operator, misc]
         new = Linear(coeffs, "<=", act + 0.5)
         t0 = time.perf_counter()
         all_rows = list(rows) + [new]
@@ -1069,10 +1069,10 @@ def bench_linear(n_vars: int = 50, n_rows: int = 100, trials: int = 200, seed: i
             ci = [col[v] for r in rs for v, _ in r.coeffs]
             return sp.csr_matrix((data, (ri, ci)), shape=(len(rs), n_vars))
 
-        x = cp.Variable(n_vars)
-        cons = [matrix(le) @ x <= np.array([r.rhs for r in le]), matrix(eq) @ x == np.array([r.rhs for r in eq])]
+        xs = cp.Variable(n_vars)
+        cons = [matrix(le) @ xs <= np.array([r.rhs for r in le]), matrix(eq) @ xs == np.array([r.rhs for r in eq])]
         fidx = [col[v] for v in fixed]
-        cons.append(x[fidx] == np.array([fixed[v] for v in fixed]))
+        cons.append(xs[fidx] == np.array([fixed[v] for v in fixed]))
         prob = cp.Problem(cp.Minimize(0), cons)
         prob.solve(solver="HIGHS")
         naive.append((time.perf_counter() - t0) * 1e3)

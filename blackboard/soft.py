@@ -135,7 +135,7 @@ def solve(
     status, x = _qp(hard_rows, active, fixed_values, free, deadline)
     if x is None:
         return SoftSolution(status, {}, {}, math.nan)
-    values = dict(zip(free, map(float, x)))
+    values = dict(zip(free, map(float, x), strict=False))
     if status == "optimal":
         status, values = _harden(hard_rows, active, fixed_values, free, status, values, deadline)
     violations, objective = _evaluate(soft_rows, {**values, **fixed_values})
@@ -178,7 +178,7 @@ def _harden(
     status2, x2 = _qp(hardened, soft, fixed, free, deadline)
     if x2 is None or status2 != "optimal":
         return status, values
-    return status2, dict(zip(free, map(float, x2)))
+    return status2, dict(zip(free, map(float, x2), strict=False))
 
 
 def _matrix(rows: Sequence[Linear], col: Mapping[str, int], fixed: Mapping[str, float]) -> tuple[Any, np.ndarray]:

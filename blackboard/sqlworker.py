@@ -186,8 +186,12 @@ def main(argv: list[str]) -> int:
             return 0
         query, params, limits = request
         deadline = time.monotonic() + float(limits["time"])
+
+        def past(d: float = deadline) -> bool:
+            return time.monotonic() > d
+
         try:
-            names, rows = run_query(conn, query, params, limits, lambda: time.monotonic() > deadline)
+            names, rows = run_query(conn, query, params, limits, past)
         except Refused as exc:
             _send(out, ("error", exc.kind, str(exc)))
             continue

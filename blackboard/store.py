@@ -268,7 +268,7 @@ class Store:
                 names, rows = self._helper.query(query, params, limits)
         except Refused as exc:
             raise _sql_refusal(exc, query) from None
-        return [dict(zip(names, row)) for row in rows]
+        return [dict(zip(names, row, strict=False)) for row in rows]
 
     def _sql_here(self, query: str, params: Any, limits: dict[str, Any]) -> tuple[list[str], list[tuple]]:
         """A ``":memory:"`` board's query, on its own connection: the progress handler and a
@@ -471,7 +471,7 @@ class Store:
         names = _CFIELDS.split(", ")
         out = []
         for r in rows:
-            d = dict(zip(names, r))
+            d = dict(zip(names, r, strict=False))
             d["hard"] = bool(d["hard"])
             out.append(d)
         return out
@@ -480,7 +480,7 @@ class Store:
         """Every add, retraction and expiry, oldest first."""
         cur = self.conn.execute(f"SELECT seq, {_CFIELDS}, op, ts, writer FROM constraint_history ORDER BY seq")
         names = [d[0] for d in cur.description]
-        return [dict(zip(names, r)) for r in cur.fetchall()]
+        return [dict(zip(names, r, strict=False)) for r in cur.fetchall()]
 
     def used_ids(self) -> Iterator[str]:
         """Every constraint id ever used (so generated ids are never reused)."""

@@ -135,7 +135,7 @@ class TemporalNetwork:
         try:
             eids = self._insert_all([(ORIGIN, tp, value), (tp, ORIGIN, -value)], _FACT, tp)
         except Conflict:
-            if saved and tp not in self._p:
+            if saved and tp not in self._p and saved_p is not None:
                 self._new_node(tp, saved_p)
             for e in saved:  # the restored potential satisfied them before
                 self._link(e)
@@ -420,9 +420,9 @@ def bench_temporal(n: int = 1000, trials: int = 200, seed: int = 0, full_trials:
         a, b = rng.sample(tps, 2)
         # Make the trial demanding: a bound near the tightest feasible one, so that about
         # a quarter are rejected and most of the rest force a repair of the potential.
-        back = net._search(a, forward=False, target=b)  # reduced distance b -> a
+        back = net._search(a, forward=False, target=b)  # noqa: SLF001 (a bench of this file's class) reduced distance b -> a
         if b in back:
-            least = -(back[b] - net._p[b] + net._p[a])  # min feasible t_b - t_a
+            least = -(back[b] - net._p[b] + net._p[a])  # noqa: SLF001 (as above) min feasible t_b - t_a
             hi = least + rng.uniform(-10.0, 30.0)
         else:
             hi = sol[b] - sol[a] - rng.uniform(0.0, 30.0)

@@ -128,7 +128,7 @@ class BlackboardClient:
         for r in replies:
             if r.ok is not None:
                 return json.loads(r.ok.payload.to_bytes())
-            raise error_from_reply(parse_error_payload(r.err.payload.to_bytes()))
+            raise error_from_reply(parse_error_payload(r.result.payload.to_bytes()))
         raise NotConnected(f"blackboard {op}: central at {self._m.address} did not answer within {t:.3g} s")
 
     def _req_async(self, op: str, body: dict[str, Any], decode: Callable[[Any], Any]) -> Pending:
@@ -139,7 +139,7 @@ class BlackboardClient:
             if r.ok is not None:
                 p.set_result(decode(json.loads(r.ok.payload.to_bytes())))
             else:
-                p.set_error(error_from_reply(parse_error_payload(r.err.payload.to_bytes())))
+                p.set_error(error_from_reply(parse_error_payload(r.result.payload.to_bytes())))
 
         def on_done() -> None:
             p.set_error(NotConnected(f"blackboard {op}: central did not answer"))

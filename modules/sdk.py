@@ -501,8 +501,8 @@ class Module(TaskAPI):
         _connected.discard(self)
         with self._lock:
             timers = list(self._timers)
-        for t in timers:
-            t.cancel()
+        for timer in timers:
+            timer.cancel()
         for _ in self._workers:
             self._work.put(None)
         if self._session is not None:
@@ -518,8 +518,8 @@ class Module(TaskAPI):
                 except Exception:
                     pass
             self._decls.clear()
-            for t in self._workers:
-                t.join(timeout=2.0)
+            for worker in self._workers:
+                worker.join(timeout=2.0)
             self._session.close()
             self._session = None
 
@@ -673,7 +673,7 @@ class Module(TaskAPI):
         for r in replies:
             if r.ok is not None:
                 return r.ok.payload.to_bytes()
-            raise error_from_reply(parse_error_payload(r.err.payload.to_bytes()))
+            raise error_from_reply(parse_error_payload(r.result.payload.to_bytes()))
         raise NotConnected(f"module {self.name!r}: central at {self.address} did not answer on {key}")
 
     def _ctl(self, op: str, req: dict[str, Any], timeout: float = 5.0) -> Any:
@@ -753,7 +753,7 @@ class Module(TaskAPI):
             if r.ok is not None:
                 raw = r.ok.payload.to_bytes()
                 return info.rfmt.decode(raw, arrays) if info.rfmt is not None else None
-            err = parse_error_payload(r.err.payload.to_bytes())
+            err = parse_error_payload(r.result.payload.to_bytes())
             raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                   module=err.get("module", ""), data=err.get("data"))
         raise self._no_answer(name, t, time.monotonic() - t0)
@@ -783,7 +783,7 @@ class Module(TaskAPI):
                 except DataError as e:
                     p.set_error(e)
             else:
-                err = parse_error_payload(r.err.payload.to_bytes())
+                err = parse_error_payload(r.result.payload.to_bytes())
                 p.set_error(error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name,
                                              module=err.get("module", "")))
 
@@ -814,7 +814,7 @@ class Module(TaskAPI):
         for r in s.get(key, payload=body, attachment=att, timeout=5.0, consolidation=_NONE):
             if r.ok is not None:
                 return
-            err = parse_error_payload(r.err.payload.to_bytes())
+            err = parse_error_payload(r.result.payload.to_bytes())
             raise error_from_kind(err.get("kind", "error"), err.get("message", ""), msg=name)
         raise NotConnected(f"message {name!r}: central at {self.address} did not answer")
 

@@ -119,7 +119,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                 for _ in range(block):
                     t = pc()
                     for r in querier.get(payload=body):
-                        r.ok
+                        _ = r.ok
                     raw.append(pc() - t)
                 for _ in range(block // 5):
                     t = pc()
@@ -128,7 +128,7 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
                 for _ in range(block // 5):
                     t = pc()
                     for r in floor.get(payload=body):
-                        r.ok
+                        _ = r.ok
                     forwarded.append(pc() - t)
             # throughput with many in flight
             done, elapsed = measure_qps(m, window, qps_seconds, data)

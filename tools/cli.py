@@ -479,7 +479,7 @@ class _Watched:
     last (stderr), delegating everything else; installed for --json commands only."""
 
     def __init__(self, stream: Any) -> None:
-        self._stream = stream
+        self.stream = stream  # the stream it stands for
         self.written = False
         self.last = ""
 
@@ -487,10 +487,10 @@ class _Watched:
         if text.strip():
             self.written = True
             self.last = text.strip()
-        return self._stream.write(text)
+        return self.stream.write(text)
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._stream, name)
+        return getattr(self.stream, name)
 
 
 #: the error kind of a --json failure document, by exit code
@@ -505,11 +505,11 @@ def _run(name: str, fn: Callable[[argparse.Namespace], int], args: argparse.Name
     if getattr(args, "json", False) is not True:
         return _guarded(name, fn, args)
     out, err = _Watched(sys.stdout), _Watched(sys.stderr)
-    sys.stdout, sys.stderr = out, err  # type: ignore[assignment]
+    sys.stdout, sys.stderr = out, err
     try:
         code = _guarded(name, fn, args)
     finally:
-        sys.stdout, sys.stderr = out._stream, err._stream
+        sys.stdout, sys.stderr = out.stream, err.stream
     if code != EXIT_OK and not out.written:
         prefix = f"tca {name}: "
         message = err.last.splitlines()[0] if err.last else ""

@@ -639,7 +639,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                         print(f"tca replay: message {r.name!r} is unknown to this central; its records "
                               "are skipped", file=sys.stderr)
                 desc, mi = info
-                if desc is None:
+                if desc is None or mi is None:
                     skip("unknown message")
                     continue
                 if desc["class"] != r.cls:
@@ -661,7 +661,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
                         if reply.ok is not None:
                             ok[cls] = ok.get(cls, 0) + 1
                         else:
-                            kind = str(parse_error_payload(reply.err.payload.to_bytes()).get("kind", "error"))
+                            kind = str(parse_error_payload(reply.result.payload.to_bytes()).get("kind", "error"))
                             errors[kind] = errors.get(kind, 0) + 1
 
                 def on_end() -> None:

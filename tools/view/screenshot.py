@@ -99,8 +99,8 @@ def capture(driver: Any, path: str | os.PathLike, full_page: bool = True,
     path.parent.mkdir(parents=True, exist_ok=True)
     if full_page:
         m = driver.execute_cdp_cmd("Page.getLayoutMetrics", {})
-        size = m.get("cssContentSize") or m.get("contentSize")
-        w, h = size["width"], size["height"]
+        content = m.get("cssContentSize") or m.get("contentSize")
+        w, h = content["width"], content["height"]
     else:
         w, h = size or driver.execute_script("return [window.innerWidth, window.innerHeight]")
         driver.execute_script("window.scrollTo(0, 0)")

@@ -215,7 +215,7 @@ class View:
             return snap
 
         part("snapshot", modules)
-        part("trees", lambda: self.m.tree())
+        part("trees", lambda: [t.to_dict() for t in self.m.tree()])
         part("constraints", lambda: self.m.bb.constraints())
 
         def facts() -> dict[str, Any]:
@@ -502,7 +502,8 @@ class ViewServer(ThreadingHTTPServer):
         self.view = view
         self.token: str | None = token or (None if is_loopback(host) else secrets.token_urlsafe(18))
         super().__init__((host, port), _Handler)
-        self.host, self.port = self.server_address[0], self.server_address[1]
+        self.host: str = str(self.server_address[0])
+        self.port: int = int(self.server_address[1])
         if host in ("", "0.0.0.0", "::"):
             self.allowed_hosts: set[str] | None = None  # exposed on purpose: any Host
         else:
