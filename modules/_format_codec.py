@@ -394,7 +394,7 @@ def ndarray_bytes(elem: Codec, value: Any, dims: Sequence[int], text: str) -> by
     target = np.dtype(NP_DTYPES[code])
     dtype = value.dtype
     if dtype == target:
-        return value.tobytes()  # type: ignore[no-any-return]
+        return value.tobytes()
     kind = dtype.kind
     if code == "?":
         raise DataError(f"expected booleans for {_short(text)}, got {_np_kind(dtype)}")
@@ -410,7 +410,7 @@ def ndarray_bytes(elem: Codec, value: Any, dims: Sequence[int], text: str) -> by
                 at = int(np.argmax(value.reshape(-1) == bad))
                 raise DataError(f"element {_index_text(at, shape)} of {_short(text)}: {bad} is out of "
                                 f"range for {elem.text} ({elem.lo}..{elem.hi})")
-        return value.astype(target).tobytes()  # type: ignore[no-any-return]
+        return value.astype(target).tobytes()
     with np.errstate(over="ignore"):
         out = value.astype(target)
     if kind == "f" and target.itemsize < dtype.itemsize and value.size:
@@ -419,7 +419,7 @@ def ndarray_bytes(elem: Codec, value: Any, dims: Sequence[int], text: str) -> by
             at = int(np.argmax(over.reshape(-1)))
             raise DataError(f"element {_index_text(at, shape)} of {_short(text)}: "
                             f"{float(value.reshape(-1)[at])!r} is out of range for {elem.text}")
-    return out.tobytes()  # type: ignore[no-any-return]
+    return out.tobytes()
 
 
 def ndarray_view(code: str, data: bytes, pos: int, count: int, dims: Sequence[int]) -> Any:
@@ -720,7 +720,7 @@ def _bulk_values(elem: Codec, data: bytes, pos: int, count: int) -> list[Any]:
         return list(map(_CHARS.__getitem__, data[pos : pos + count]))
     if kind is EnumCodec:
         return list(map(elem.labels.__getitem__, _READERS["I"](data, pos, count)))  # type: ignore[attr-defined]
-    return _READERS[elem.code](data, pos, count)  # type: ignore[attr-defined,no-any-return]
+    return _READERS[elem.code](data, pos, count)  # type: ignore[attr-defined]
 
 
 def _columns(codec: Codec) -> tuple[tuple[int, int, int, int], ...]:
@@ -731,7 +731,7 @@ def _columns(codec: Codec) -> tuple[tuple[int, int, int, int], ...]:
         found: list[tuple[int, int, int, int]] = []
         _constrained_items(codec, 0, 0, found)
         codec.cols = cols = tuple(found)
-    return cols  # type: ignore[no-any-return]
+    return cols
 
 
 def _first_bad(elem: Codec, data: bytes, pos: int, count: int) -> int | None:
@@ -936,7 +936,7 @@ _SEQ_CODES = 1024  # struct codes of one Struct that packs/unpacks repeated mult
 _LITTLE_ENDIAN = sys.byteorder == "little"
 
 
-class _StructCache(dict):  # type: ignore[type-arg]
+class _StructCache(dict):
     """Struct methods keyed by (format chars, repeat count), made on first use."""
 
     def __init__(self, method: str) -> None:
@@ -980,7 +980,7 @@ def _small_ndarray(value: Any, dims: Sequence[Any]) -> list[Any]:
     np = sys.modules.get("numpy")
     if np is None or value.__class__ is not np.ndarray or value.shape != tuple(dims):
         raise Reject
-    return value.tolist()  # type: ignore[no-any-return]
+    return value.tolist()
 
 
 def _fast_flatten(value: Any, dims: tuple[Any, ...]) -> Any:
@@ -1014,7 +1014,7 @@ def _pack_seq(chars: str, n: int, args: Any) -> bytes:
     """Pack ``n`` repetitions of ``chars`` from the flat iterable ``args``, with
     Structs of at most _SEQ_CODES codes (a Struct costs memory per code)."""
     if len(chars) == 1 or len(chars) * n <= _SEQ_CODES:
-        return _PACK_N[chars, n](*args)  # type: ignore[no-any-return]
+        return _PACK_N[chars, n](*args)
     if args.__class__ is not list and args.__class__ is not tuple:
         args = list(args)
     k = len(chars)
@@ -1125,14 +1125,14 @@ def _leaf_array(value: Any, code: str, dims: tuple[Any, ...]) -> bytes:
             items = _fast_flatten(value, dims)
         if not (_ALL_BOOL if code == "?" else _NOT_BOOL)(map(type, items)):
             raise Reject
-        return _PACK_N[code, len(items)](*items)  # type: ignore[no-any-return]
+        return _PACK_N[code, len(items)](*items)
     np = sys.modules.get("numpy")
     if np is None or value.__class__ is not np.ndarray:
         raise Reject
     if value.shape != dims:
         raise Reject
     if value.dtype == NP_DTYPES[code]:
-        return value.tobytes()  # type: ignore[no-any-return]
+        return value.tobytes()
     try:
         raw = ndarray_bytes(_CODE_CODECS[code], value, dims, "")
     except DataError:
@@ -1143,7 +1143,7 @@ def _leaf_array(value: Any, code: str, dims: tuple[Any, ...]) -> bytes:
 
 
 _CODE_CODECS: dict[str, Codec] = {
-    **{c.code: c for c in _PRIMITIVE_CODECS.values() if isinstance(c, (IntCodec, FloatCodec))},  # type: ignore[attr-defined]
+    **{c.code: c for c in _PRIMITIVE_CODECS.values() if isinstance(c, (IntCodec, FloatCodec))},
     "?": _PRIMITIVE_CODECS["boolean"],
 }
 
@@ -1208,7 +1208,7 @@ class _Gen:
         if key not in self.memo:
             self.memo[key] = name = self.name("K")
             self.ns[name] = _columns(codec)
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
     def only_booleans(self, codec: Codec) -> bool:
         """True when the constrained items of small ``codec`` are all booleans."""
@@ -1229,7 +1229,7 @@ class _Gen:
         if key not in self.memo:
             self.memo[key] = name = self.name(prefix)
             self.ns[name] = value
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
     def packer(self, chars: str) -> str:
         return self.const(("P", chars), struct.Struct("<" + chars).pack, "P")
@@ -1268,7 +1268,7 @@ class _Gen:
             args = ", ".join(expr for _, expr in e.pending)
             self.add([f"def {fn}(v):", *e.lines, f"    return ({args},)"])
             self.memo[key] = (fn, "".join(chars for chars, _ in e.pending))
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
     def flat_decoder(self, codec: Codec) -> tuple[str, str, int]:
         """(function name, unpack chars, leaf count) of ``f(t, o) -> value``
@@ -1280,7 +1280,7 @@ class _Gen:
             expr = d.value(codec)
             self.add([f"def {fn}(t, o):", *d.lines, f"    return {expr}"])
             self.memo[key] = (fn, "".join(d.run), d.run_n)
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
     def named_encoder(self, codec: Codec) -> str:
         """``f(value, append)`` for a recursively used named format."""
@@ -1291,7 +1291,7 @@ class _Gen:
             e.emit(codec, "v")
             e.flush()
             self.add([f"def {fn}(v, _a):", *e.lines])
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
     def named_decoder(self, codec: Codec, check: bool) -> str:
         """``f(data, pos) -> (value, pos)`` (check: ``-> pos``) for a recursive named format."""
@@ -1303,7 +1303,7 @@ class _Gen:
             d.flush()
             tail = "    return p" if check else f"    return {expr}, p"
             self.add([f"def {fn}(b, p, E):", "    L = len(b)", *d.lines, tail])
-        return self.memo[key]  # type: ignore[no-any-return]
+        return self.memo[key]
 
 
 class _Enc:

@@ -132,7 +132,7 @@ class Format:
         booleans for numbers and numbers for booleans are refused. The bytes are those
         of the same value as lists."""
         try:
-            return self._fast_encode(value)  # type: ignore[misc]
+            return self._fast_encode(value)
         except DataError:
             raise
         except Exception:
@@ -155,7 +155,7 @@ class Format:
         if arrays != "list":
             return self._decode_numpy(data, arrays)
         try:
-            return self._fast_decode(data)  # type: ignore[misc]
+            return self._fast_decode(data)
         except DataError:
             raise
         except Exception:
@@ -193,7 +193,7 @@ class Format:
         if data.__class__ is not bytes:
             data = _as_bytes(data)
         try:
-            self._fast_check(data)  # type: ignore[misc]
+            self._fast_check(data)
         except DataError:
             raise
         except Exception:
@@ -326,8 +326,8 @@ class FormatRegistry:
             self._defs[name] = _Definition(text, canon, tree)
             try:
                 # as if compiled by its name: the name itself is one node and one level
-                _Expansion(self, text, name).walk(tree, 1, 1, name)
-                _Checker(self, allow_undefined=True).check_name(name)
+                _Expansion(self._defs, self._expanded, text, name).walk(tree, 1, 1, name)
+                _Checker(self._defs, self._valid, allow_undefined=True).check_name(name)
             except FormatError:
                 del self._defs[name]
                 raise
@@ -355,7 +355,7 @@ class FormatRegistry:
     def compile(self, text: str | None) -> Format:
         """The compiled :class:`Format` of ``text`` (cached by text)."""
         key = "" if text is None else text
-        f = self._cache.get(key)  # type: ignore[arg-type]
+        f = self._cache.get(key)
         if f is not None:
             return f
         try:
@@ -372,9 +372,9 @@ class FormatRegistry:
             if f is None:
                 codec = None
                 if tree is not None:
-                    _Expansion(self, key, None).walk(tree, 0, 0)
-                    _Checker(self, allow_undefined=False).check_tree(tree, key)
-                    codec = _Builder(self).build(tree)
+                    _Expansion(self._defs, self._expanded, key, None).walk(tree, 0, 0)
+                    _Checker(self._defs, self._valid, allow_undefined=False).check_tree(tree, key)
+                    codec = _Builder(self._defs, self._codecs).build(tree)
                 f = Format(canon, codec)
                 self._cache[canon] = f
             if isinstance(key, str):
@@ -413,9 +413,10 @@ class _Expansion:
 
     _NONE = 1 << 62  # "no cut": above every index of ``open``
 
-    def __init__(self, reg: FormatRegistry, text: str, owner: str | None) -> None:
-        self.defs = reg._defs
-        self.memo = reg._expanded
+    def __init__(self, defs: dict[str, _Definition], memo: dict[str, tuple[int, int, int]], text: str,
+                 owner: str | None) -> None:
+        self.defs = defs  # the registry's definitions and its expansion memo (FormatRegistry passes them)
+        self.memo = memo
         self.text = text
         self.owner = owner
         self.count = 0
@@ -475,10 +476,11 @@ class _Expansion:
                 if f.type.__class__ is not VarArray:
                     size += m
         elif kind is FixedArray:
+            fixed: FixedArray = node  # type: ignore[assignment]  # (kind is FixedArray: mypy does not narrow on it)
             n = 1
-            for d in node.dims:  # type: ignore[union-attr]
+            for d in fixed.dims:
                 n *= d
-            m, cut = self.visit(node.elem, here)  # type: ignore[union-attr]
+            m, cut = self.visit(fixed.elem, here)
             size = n * m
         elif kind is VarArray:
             return 0, self.visit(node.elem, here)[1]  # type: ignore[union-attr]
@@ -536,8 +538,9 @@ class _Checker:
     pointer start new searches, so every reachable name is checked once.
     """
 
-    def __init__(self, reg: FormatRegistry, allow_undefined: bool) -> None:
-        self.reg = reg
+    def __init__(self, defs: dict[str, _Definition], valid: set[str], allow_undefined: bool) -> None:
+        self.defs = defs    # the registry's definitions, and the names it knows are sound (added to)
+        self.valid = valid
         self.allow_undefined = allow_undefined
         self.color: dict[str, str] = {}  # "gray" on the path, "black" done
         self.path: list[str] = []
@@ -551,16 +554,16 @@ class _Checker:
         self._walk(tree, text, None, under_pointer=False)
         self._drain()
         if not self.allow_undefined:
-            self.reg._valid.update(self.color)
+            self.valid.update(self.color)
 
     def _drain(self) -> None:
         while self.later:
             name = self.later.pop()
-            if name not in self.color and name not in self.reg._valid:
+            if name not in self.color and name not in self.valid:
                 self._root(name)
 
     def _root(self, name: str) -> None:
-        d = self.reg._defs[name]
+        d = self.defs[name]
         self.color[name] = "gray"
         self.path.append(name)
         self._walk(d.tree, d.text, name, under_pointer=False)
@@ -576,7 +579,7 @@ class _Checker:
         """``node`` with named references followed; None if undefined or circular."""
         seen: set[str] = set()
         while isinstance(node, Ref):
-            d = self.reg._defs.get(node.name)
+            d = self.defs.get(node.name)
             if d is None or node.name in seen:
                 return None
             seen.add(node.name)
@@ -586,7 +589,7 @@ class _Checker:
     def _walk(self, node: Node, text: str, owner: str | None, under_pointer: bool) -> None:
         if isinstance(node, Ref):
             name = node.name
-            if name not in self.reg._defs:
+            if name not in self.defs:
                 if self.allow_undefined:
                     return
                 raise self._error(f"undefined format name {name!r}", text, owner, node.pos)
@@ -600,7 +603,7 @@ class _Checker:
                     f"format {name!r} contains itself without a pointer in between ({cycle})",
                     text, owner, node.pos,
                 )
-            if state is None and name not in self.reg._valid:
+            if state is None and name not in self.valid:
                 self._root(name)
         elif isinstance(node, Struct):
             for field in node.fields:
@@ -638,8 +641,9 @@ class _Builder:
     per registry and shared; a recursive use becomes a Forward patched when
     the named format is done."""
 
-    def __init__(self, reg: FormatRegistry) -> None:
-        self.reg = reg
+    def __init__(self, defs: dict[str, _Definition], codecs: dict[str, fc.Codec]) -> None:
+        self.defs = defs      # the registry's definitions, and its codecs of named formats (added to)
+        self.codecs = codecs
         self.open: dict[str, list[fc.Forward]] = {}
 
     def build(self, node: Node) -> fc.Codec:
@@ -670,7 +674,7 @@ class _Builder:
         raise TypeError(f"cannot build {node!r}")  # pragma: no cover - VarArray is handled above
 
     def _named(self, name: str) -> fc.Codec:
-        codec = self.reg._codecs.get(name)
+        codec = self.codecs.get(name)
         if codec is not None:
             return codec
         if name in self.open:  # recursion (through a pointer: the checker made sure)
@@ -678,10 +682,10 @@ class _Builder:
             self.open[name].append(forward)
             return forward
         self.open[name] = []
-        codec = self.build(self.reg._defs[name].tree)
+        codec = self.build(self.defs[name].tree)
         for forward in self.open.pop(name):
             forward.target = codec
-        self.reg._codecs[name] = codec
+        self.codecs[name] = codec
         return codec
 
 

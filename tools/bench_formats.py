@@ -167,7 +167,7 @@ def bench_rust(n: int, nj: int, ni: int, reps: int) -> dict[str, Any]:
     out = subprocess.run(cmd, cwd=ROOT / "modules" / "rust", env=env, capture_output=True, text=True)
     for line in out.stdout.splitlines() + out.stderr.splitlines():
         if line.startswith("TCA_BENCH "):
-            return json.loads(line[len("TCA_BENCH "):])  # type: ignore[no-any-return]
+            return json.loads(line[len("TCA_BENCH "):])
     return {"error": f"cargo test exited {out.returncode}: {out.stderr[-500:]}"}
 
 

@@ -42,7 +42,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 __all__ = ["Link", "Network", "network", "available", "sweep_stale", "IpError"]
 
@@ -248,7 +248,7 @@ class Network:
 
     # -- processes -----------------------------------------------------------------------
     def run_in(self, ns: str, argv: Sequence[str], *, env: dict[str, str] | None = None,
-               log: str | os.PathLike | None = None, **popen: object) -> subprocess.Popen:
+               log: str | os.PathLike | None = None, **popen: Any) -> subprocess.Popen:
         """Start ``argv`` inside namespace ``ns`` (``ip netns exec``) in a new session,
         so :meth:`close` (or :func:`tools.procs.stop`) can kill it as a group.
         The environment is ours plus the repository on PYTHONPATH plus ``env``; output
@@ -265,7 +265,7 @@ class Network:
             popen.setdefault("stderr", subprocess.STDOUT if out is not None else subprocess.DEVNULL)
             popen.setdefault("cwd", str(REPO))
             p = subprocess.Popen([_ip_binary() or "ip", "netns", "exec", ns, *argv], env=e,
-                                 start_new_session=True, **popen)  # type: ignore[arg-type]
+                                 start_new_session=True, **popen)
         finally:
             if out is not None:
                 out.close()  # the child has its own copy

@@ -114,7 +114,7 @@ def start(binary: str, address: str, log: str | os.PathLike | None = None, args:
                                 stdout=out, stderr=subprocess.STDOUT, cwd=str(CRATE),
                                 start_new_session=True)
     finally:
-        if out is not subprocess.DEVNULL:
+        if not isinstance(out, int):  # not subprocess.DEVNULL
             out.close()  # the child has its own copy
 
 
