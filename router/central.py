@@ -133,6 +133,11 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # names a format text may refer 
 NO_REPLY_GRACE = 1.0  # s a delivery that ended without a reply waits for its module's token to go (§8)
 
 
+def _names(specs: Any) -> list[str]:
+    """The string ``name`` fields of a registration's list of message or resource specs."""
+    return [x["name"] for x in specs or [] if isinstance(x, dict) and isinstance(x.get("name"), str)]
+
+
 @dataclass(eq=False, slots=True)
 class Tap:
     """A module's tap (PROTOCOL.md §16): copies of routed messages whose name matches
@@ -446,7 +451,7 @@ class Central:
             control.submit(lambda: tasks.new_message(query, mdef, header, payload))
             return
         if cls == "query":
-            self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,  # type: ignore[arg-type]
+            self._submit(Job(query, mdef, header, handlers[0], None, payload, received, t0,
                              t0 + timeout, raw_att))
             return
         # inform, broadcast (and the task classes until the task layer owns them): accepted now
@@ -460,7 +465,7 @@ class Central:
         query.reply(query.key_expr, b"")
         query.drop()
         for module in targets:
-            self._submit(Job(None, mdef, header, module, None, payload, received, t0,  # type: ignore[arg-type]
+            self._submit(Job(None, mdef, header, module, None, payload, received, t0,
                              t0 + timeout, raw_att))
 
     def _submit(self, job: Job) -> None:
@@ -528,7 +533,7 @@ class Central:
             return False
         self.stats["refused_large"] += 1
         key = str(query.key_expr)
-        ctx = {"msg": key.rsplit("/", 1)[-1]} if key.startswith(_BY) and "/msg/" in key else {}
+        ctx: dict[str, Any] = {"msg": key.rsplit("/", 1)[-1]} if key.startswith(_BY) and "/msg/" in key else {}
         setting = "TCA_MAX_PAYLOAD" if limit == self.max_payload else "TCA_MAX_REQUEST"
         self._reply_error(query, "bad_data", f"central: the request on {key} is {size} bytes, over the "
                                              f"limit of {limit} bytes ({setting}); refused unread", **ctx)
@@ -569,7 +574,7 @@ class Central:
             else:
                 self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out "
                                              "while waiting in the queue of resource "
-                                             f"{job.resource.name!r}")
+                                             f"{job.resource.name if job.resource else '?'!r}")
             return
         info.in_flight.add(job)
         att = job.attachment  # the sender's header goes on unchanged (see PROTOCOL.md)
@@ -796,7 +801,7 @@ class Central:
             if mdef.format is not None else b""
         hdr = Header(mdef.code, 0, "central", name)
         att = pack_fixed(mdef.code, 0, 0, 10000) + header_tail(b"central", name.encode())
-        job = Job(None, mdef, hdr, self.registry.handlers[name][0], None, payload, time.time(), now,  # type: ignore[arg-type]
+        job = Job(None, mdef, hdr, self.registry.handlers[name][0], None, payload, time.time(), now,
                   now + 10.0, att)
         job.hook = lambda outcome, body, error, data, res=res, job=job: self._decided(res, job, outcome, body, error)
         return job
@@ -913,7 +918,7 @@ class Central:
         fast = lane.module_gone(name, why) if lane is not None else 0
         log.info("module %s gone: %s; failing %d pending and %d queued", name, why, len(pending) + fast, len(queued))
         for job in pending + queued:
-            job.resource = None  # type: ignore[assignment]  # gone with the module: nothing to release
+            job.resource = None  # gone with the module: nothing to release
             self._finish(job, "module_died",
                          f"message {job.mdef.name!r} from {job.header.sender!r}: handler module {name!r} "
                          f"died before answering ({why})")
@@ -1014,8 +1019,7 @@ class Central:
                     reg.bind(name, mdef, spec.get("resource"))
                 out.append(mdef.name)
         finally:  # also after a refusal half-way: what was registered before it stays
-            self._routes.touch_module(name, (m.get("name") for m in req.get("messages") or [] if isinstance(m, dict)),
-                                      (r.get("name") for r in req.get("resources") or [] if isinstance(r, dict)))
+            self._routes.touch_module(name, _names(req.get("messages")), _names(req.get("resources")))
         log.info("module %s registered %d message(s)", name, len(out))
         doc: dict[str, Any] = {"ok": True, "module": info.name, "messages": out, "epoch": self.epoch}
         if info.token:
@@ -1226,7 +1230,7 @@ class Central:
             for job in expired:
                 self._finish(job, "timeout", f"message {job.mdef.name!r} to {job.module!r}: timed out after "
                                              f"{job.deadline - job.t0:.3g} s waiting in the queue of "
-                                             f"resource {job.resource.name!r}")
+                                             f"resource {job.resource.name if job.resource else '?'!r}")
 
     def _event_loop(self) -> None:
         """Fail jobs whose forward ended with no reply (PROTOCOL.md §8). A handler module

@@ -13,6 +13,7 @@ after the work already queued.
 """
 from __future__ import annotations
 
+import functools
 import heapq
 import itertools
 import json
@@ -197,7 +198,7 @@ class ControlThread:
         """Hand the batch's changes to the listeners (as steps) and publish them."""
         events, self._events[:] = list(self._events), []
         for listener in self.listeners:
-            self.submit(lambda listener=listener, events=events: listener(events))
+            self.submit(functools.partial(listener, events))
         for ev in events:
             key = ev.get("key") or ev.get("fact", {}).get("key")
             if key:

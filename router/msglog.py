@@ -242,7 +242,8 @@ def read_log(path: str, *, module: str | None = None, msg: str | None = None,
         has = conn.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name='messages'").fetchone()
         if not has:
             return []
-        where, args = ["seq > ?"], [after_seq]
+        where: list[str] = ["seq > ?"]
+        args: list[Any] = [after_seq]
         if module:
             where.append("(sender = ? OR handler = ?)")
             args += [module, module]

@@ -23,6 +23,13 @@ from .task_tree import (TaskTree, step)
 __all__ = ["Monitors"]
 
 
+def _spec(node: Node) -> dict[str, Any]:
+    """A monitor node's spec (its kind, condition, action and counters)."""
+    if node.monitor is None:
+        raise RuntimeError(f"task node {node.id} ({node.label}) is not a monitor")
+    return node.monitor
+
+
 class Monitors(TaskTree):
     """Arms, checks, fires and ends monitors."""
 
@@ -110,7 +117,7 @@ class Monitors(TaskTree):
         node = self.nodes.get(nid)
         if node is None or not self._monitor_live(node):
             return
-        spec = node.monitor
+        spec = _spec(node)
         if node.suspended:
             self.svc.call_later(spec["period"], lambda: self.poll(nid))
             return
@@ -139,7 +146,7 @@ class Monitors(TaskTree):
         node = self.nodes.get(nid)
         if node is None or node.final:
             return
-        spec = node.monitor
+        spec = _spec(node)
         spec["checks"] += 1
         node.mark()
         holds = False
@@ -181,7 +188,7 @@ class Monitors(TaskTree):
     def _eval_expr(self, node: Node) -> None:
         if not self._monitor_live(node) or node.suspended:
             return
-        spec = node.monitor
+        spec = _spec(node)
         values: dict[str, Any] = {}
         for k in spec["keys"]:
             try:
@@ -205,7 +212,7 @@ class Monitors(TaskTree):
             self._fire(node, values)
 
     def _fire(self, node: Node, value: Any) -> None:
-        spec = node.monitor
+        spec = _spec(node)
         spec["fires"] += 1
         act = spec["action"]
         node.note(f"condition holds ({value!r}): fires {act.get('class', 'goal')} {act['name']}")

@@ -134,7 +134,7 @@ class TreeOps(TaskTree):
             job = node.job
             if why:
                 lines.append(f"it waits: {why}")
-            elif job is not None and job.state == "queued":
+            elif job is not None and job.state == "queued" and job.resource is not None:
                 res = job.resource
                 pos = list(res.queue).index(job) + 1 if job in res.queue else 0
                 lines.append(f"it waits in the queue of resource {res.name!r} (position {pos} of "
@@ -144,7 +144,7 @@ class TreeOps(TaskTree):
                 lines.append("its constraints allow it: it will be dispatched")
         elif node.state == NodeState.ACTIVE:
             job = node.job
-            if job is not None and job.state == "queued":
+            if job is not None and job.state == "queued" and job.resource is not None:
                 res = job.resource
                 lines.append(f"it waits in the queue of resource {res.name!r} ({len(res.queue)} waiting, "
                              f"capacity {res.capacity}, in use {res.in_use}"

@@ -7,7 +7,6 @@ from __future__ import annotations
 import itertools
 import sqlite3
 import time
-from typing import TYPE_CHECKING
 
 from tca import settings
 

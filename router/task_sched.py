@@ -6,6 +6,7 @@ that send goals and commands to their handlers, and the end of a node and of its
 """
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
@@ -68,7 +69,7 @@ class Scheduling(TaskTree):
             if old is not None or (parent is None and key != f"n{nid}"):
                 self.clear_points(key)  # (a top-level label: an earlier tree may have used it)
             prev = self.prev_sibling(parent, node) if parent else None
-            if prev is not None and cls != "monitor":
+            if parent is not None and prev is not None and cls != "monitor":
                 if not parent.flags.get("parallel"):
                     self.constrain(node, f"{tp(prev.key, 'end', 'achievement')} <= "
                                           f"{tp(label, 'start', 'achievement')}", structural=True)
@@ -128,7 +129,7 @@ class Scheduling(TaskTree):
         p = node.point("start", interval)
         if p in node.times:
             return ""
-        anc = node
+        anc: Node | None = node
         while anc is not None:
             if anc.suspended:
                 return f"suspended (at {anc.label})"
@@ -161,7 +162,7 @@ class Scheduling(TaskTree):
             if tq is None:
                 return f"constraint {cid}: waits for {q}"
             if now < tq + delay:
-                self.svc.call_later(tq + delay - now + 0.001, lambda nid=node.id: self._wake(nid))
+                self.svc.call_later(tq + delay - now + 0.001, functools.partial(self._wake, node.id))
                 return f"constraint {cid}: waits until {q} + {delay:g} s"
         if parent is not None and interval == "achievement" and parent.point("start", interval) not in parent.times:
             why = self.blocked(parent, interval, now)

@@ -116,9 +116,9 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
                     not isinstance(ext.get("constraints", []), list):
                 return err_answer(query, "bad_request", f"message {mdef.name!r}: the header extension must be an "
                                                   "object with a string label and a list of constraints")
-        flags = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
+        flags: dict[str, Any] = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
         if isinstance(ext.get("cleanup"), dict):
-            flags["cleanup"] = ext["cleanup"]  # type: ignore[assignment]
+            flags["cleanup"] = ext["cleanup"]
         try:
             # the sender (checked against its key by central) must own the parent and what it constrains
             auth = self.c.authority

@@ -52,7 +52,7 @@ class NativeMissing(RuntimeError):
 
 def _load_native() -> Any:
     try:
-        from tca.router import _native  # type: ignore[attr-defined]
+        from tca.router import _native  # type: ignore[attr-defined,unused-ignore]  # (absent until built)
     except ImportError:
         return None
     return _native

@@ -1,0 +1,108 @@
+"""Task operations answer typed errors only: a node that is not there is not_found, a request
+without a field it needs is bad_request, and a bug inside an operation is internal (logged
+with its traceback on central's side), never not_found. Also: Central.stop() and close()
+together, and the node state machine."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+from tca.blackboard.errors import NotFound
+from tca.errors import BadRequest, MessageError
+from tca.protocol import key_task, parse_error_payload
+from tca.router.central import Central
+from tca.router.errors import BadTransition
+from tca.router.nodes import Node, NodeState, may_become, transition
+from tca.router.tasks import TaskLayer
+from tca.sdk import Module
+from tca.tools import procs
+
+
+def raw_task(m: Module, op: str, req: dict) -> dict:
+    """A task request as sent on the wire; its answer: {"ok": doc} or {"err": error payload}."""
+    for r in m.session.get(key_task(op, m.name), payload=json.dumps(req).encode(), timeout=5.0):
+        if r.ok is not None:
+            return {"ok": json.loads(r.ok.payload.to_bytes())}
+        return {"err": parse_error_payload(r.err.payload.to_bytes())}
+    return {}
+
+
+@pytest.fixture
+def inproc(tmp_path: Path) -> Iterator[tuple[Central, Module]]:
+    """A central in this process (so a test can patch it) and a module connected to it."""
+    port = procs.free_port()
+    c = Central(f"tcp/127.0.0.1:{port}", os.path.join(tmp_path, "central.db")).start()
+    m = Module("asker", connect=f"tcp/127.0.0.1:{port}")
+    try:
+        m.connect()
+        yield c, m
+    finally:
+        m.close()
+        c.close()
+
+
+def test_unknown_node_is_not_found_and_missing_field_is_bad_request(inproc: tuple[Central, Module]) -> None:
+    _, m = inproc
+    with pytest.raises(NotFound) as e:  # (the SDK's error for the kind not_found)
+        m.explain(4242)
+    assert "no task node 4242" in str(e.value)
+    with pytest.raises(BadRequest) as b:
+        m._task("node", {})
+    assert "'node'" in str(b.value)
+
+
+def test_a_bug_inside_an_op_is_internal_and_logged(inproc: tuple[Central, Module], monkeypatch: pytest.MonkeyPatch,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    _, m = inproc
+
+    def broken(self: TaskLayer, req: dict) -> None:
+        raise RuntimeError("a bug in the stats op")
+
+    def looks_missing(self: TaskLayer, req: dict) -> None:
+        raise KeyError("nodes")  # a genuine bug that once would have been answered not_found
+
+    assert raw_task(m, "node", {"node": 4242})["err"]["kind"] == "not_found"
+    monkeypatch.setattr(TaskLayer, "op_stats", broken)
+    with caplog.at_level(logging.ERROR, logger="tca.tasks"):
+        err = raw_task(m, "stats", {})["err"]
+    assert err["kind"] == "internal" and "a bug in the stats op" in err["message"], err
+    rec = [r for r in caplog.records if r.name == "tca.tasks" and "stats" in r.getMessage()]
+    assert rec and rec[0].exc_info is not None and rec[0].exc_info[0] is RuntimeError
+    monkeypatch.setattr(TaskLayer, "op_stats", looks_missing)
+    err = raw_task(m, "stats", {})["err"]
+    assert err["kind"] == "internal" and "KeyError" in err["message"], err
+    with pytest.raises(MessageError) as e:  # the SDK raises it, and not as NotFound
+        m._task("stats", {})
+    assert not isinstance(e.value, NotFound)
+
+
+def test_stop_makes_wait_return_and_close_still_releases(tmp_path: Path) -> None:
+    port = procs.free_port()
+    c = Central(f"tcp/127.0.0.1:{port}", os.path.join(tmp_path, "central.db")).start()
+    threading.Timer(0.2, c.stop).start()
+    c.wait()  # returns once stop() is called
+    c.stop()  # idempotent
+    assert c.stopping
+    c.close()
+    c.close()
+    again = Central(f"tcp/127.0.0.1:{port}", os.path.join(tmp_path, "central.db")).start()  # the file is free
+    again.close()
+
+
+def test_node_states_change_through_one_checked_transition() -> None:
+    n = Node(1, "n1", "g", "goal", "s", "m", 0)
+    assert n.state is NodeState.PENDING and n.state == "pending"
+    transition(n, NodeState.ACTIVE)
+    transition(n, NodeState.PLANNED)
+    transition(n, NodeState.ACHIEVED)
+    with pytest.raises(BadTransition):
+        transition(n, NodeState.ACTIVE)  # an achieved node is not dispatched again
+    transition(n, NodeState.PENDING)  # but it may be reset (a replan)
+    assert may_become("failed", "planned") and not may_become("killed", "achieved")
+    assert Node(2, "n2", "g", "goal", "s", "m", 0, state="failed").state is NodeState.FAILED  # (a stored row)
