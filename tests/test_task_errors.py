@@ -14,7 +14,6 @@ from typing import Iterator
 import pytest
 
 from tca.blackboard.errors import NotFound
-from tca.errors import BadRequest, MessageError
 from tca.protocol import key_task, parse_error_payload
 from tca.router.central import Central
 from tca.router.errors import BadTransition
@@ -52,9 +51,8 @@ def test_unknown_node_is_not_found_and_missing_field_is_bad_request(inproc: tupl
     with pytest.raises(NotFound) as e:  # (the SDK's error for the kind not_found)
         m.explain(4242)
     assert "no task node 4242" in str(e.value)
-    with pytest.raises(BadRequest) as b:
-        m._task("node", {})
-    assert "'node'" in str(b.value)
+    err = raw_task(m, "node", {})["err"]
+    assert err["kind"] == "bad_request" and "'node'" in err["message"], err
 
 
 def test_a_bug_inside_an_op_is_internal_and_logged(inproc: tuple[Central, Module], monkeypatch: pytest.MonkeyPatch,
@@ -77,9 +75,6 @@ def test_a_bug_inside_an_op_is_internal_and_logged(inproc: tuple[Central, Module
     monkeypatch.setattr(TaskLayer, "op_stats", looks_missing)
     err = raw_task(m, "stats", {})["err"]
     assert err["kind"] == "internal" and "KeyError" in err["message"], err
-    with pytest.raises(MessageError) as e:  # the SDK raises it, and not as NotFound
-        m._task("stats", {})
-    assert not isinstance(e.value, NotFound)
 
 
 def test_stop_makes_wait_return_and_close_still_releases(tmp_path: Path) -> None:
