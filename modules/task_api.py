@@ -200,6 +200,12 @@ class TaskAPI:
     def explain(self, node: int | str) -> dict[str, Any]:
         return self._task("explain", {"node": node})
 
+    def task_stats(self, timeout: float | None = None) -> dict[str, Any]:
+        """Central's ``task/stats``: the task layer's counters with ``nodes``, ``live``, the
+        board's ``facts``, ... (what ``tca bench lifecycle`` samples)."""
+        out: dict[str, Any] = self._task("stats", {}, timeout)
+        return out
+
     def reserve(self, resource: str) -> None:
         """Reserve a resource: others' messages for it wait until release()."""
         self._task("reserve", {"resource": resource})
