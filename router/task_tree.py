@@ -288,7 +288,21 @@ class TaskTree:
         return mdef.format.encode(value)
 
     if TYPE_CHECKING:  # offered by the concern classes (router/task_*.py) to one another
-        def create(self, name: str, cls: str, sender: str, parent_id: int, data: bytes, *, label: str | None=None, flags: dict[str, bool] | None=None, constraints: Any=(), timeout: float | None=None, monitor: dict[str, Any] | None=None) -> Node:
+
+        def create(
+            self,
+            name: str,
+            cls: str,
+            sender: str,
+            parent_id: int,
+            data: bytes,
+            *,
+            label: str | None = None,
+            flags: dict[str, bool] | None = None,
+            constraints: Any = (),
+            timeout: float | None = None,
+            monitor: dict[str, Any] | None = None,
+        ) -> Node:
             """(router/task_sched.py)"""
             ...
 
@@ -297,19 +311,19 @@ class TaskTree:
             ...
 
         def blocked(self, node: Node, interval: str, now: float) -> str:
-            """(router/task_sched.py) Why the start of ``interval`` of ``node`` may not happen now ('' if it may)."""
+            """Why the start of ``interval`` of ``node`` may not happen now (empty if it may). (router/task_sched.py)"""
             ...
 
         def advance(self) -> None:
-            """(router/task_sched.py) Dispatch and finish whatever the constraints now allow, looking only at the nodes something happened near (the dirty set), until nothing moves."""
+            """Dispatch and finish whatever the constraints now allow, looking only at the nodes something happened near (the dirty set), until nothing moves. (router/task_sched.py)"""
             ...
 
-        def touch(self, node: Node, *, subtree_of_next: bool=False) -> None:
-            """(router/task_sched.py) Something happened at ``node``: it, its parent and its next sibling may move now."""
+        def touch(self, node: Node, *, subtree_of_next: bool = False) -> None:
+            """Something happened at ``node``. (router/task_sched.py)"""
             ...
 
         def try_finish(self, node: Node, now: float) -> bool:
-            """(router/task_sched.py) Close the planning and achievement intervals of a handled node when its subtree allows."""
+            """Close the planning and achievement intervals of a handled node when its subtree allows. (router/task_sched.py)"""
             ...
 
         def notify_waiters(self, node: Node) -> None:
@@ -317,15 +331,17 @@ class TaskTree:
             ...
 
         def tree_done(self, root: Node) -> None:
-            """(router/task_sched.py) A top-level tree ended: drop its constraints from the board, so its time points leave the temporal network (their facts stay, in the board's history too, until the tree is pruned); it is now among the ended trees retention counts."""
+            """A top-level tree ended. (router/task_sched.py)"""
             ...
 
-        def fail(self, node: Node, reason: str, *, kind: str='failure', data: Any=None, defer: bool=False) -> None:
-            """(router/task_failure.py) Fail ``node`` and kill its subtree, then hand the failure to the failure handlers (``defer``: later, once the modules are back after a restart; see _defer_failure)."""
+        def fail(
+            self, node: Node, reason: str, *, kind: str = "failure", data: Any = None, defer: bool = False
+        ) -> None:
+            """Fail ``node`` and kill its subtree, then hand the failure to the failure handlers (``defer``. (router/task_failure.py)"""
             ...
 
         def handle_failure(self, failed: Node, at: Node | None) -> None:
-            """(router/task_failure.py) Look for a failure handler on ``at``, then its ancestors."""
+            """Look for a failure handler on ``at``, then its ancestors. (router/task_failure.py)"""
             ...
 
         def tell(self, node: Node, op: str) -> None:
@@ -340,8 +356,8 @@ class TaskTree:
             """(router/task_failure.py)"""
             ...
 
-        def owned(self, req: dict[str, Any], action: str, key: str='node') -> Node:
-            """(router/task_ops.py) The node a request names, if its module may ``action`` it (router/authority.py)."""
+        def owned(self, req: dict[str, Any], action: str, key: str = "node") -> Node:
+            """The node a request names, if its module may ``action`` it (router/authority.py). (router/task_ops.py)"""
             ...
 
         def expire_monitor(self, nid: int) -> None:
@@ -353,39 +369,39 @@ class TaskTree:
             ...
 
         def on_changes(self, events: list[dict[str, Any]]) -> None:
-            """(router/task_monitors.py) Blackboard changes: evaluate the expression monitors on the keys involved."""
+            """Blackboard changes. (router/task_monitors.py)"""
             ...
 
         def inform(self, name: str, data: bytes, node: Node) -> bool:
-            """(router/task_monitors.py) Send inform ``name`` on behalf of ``node`` (monitor actions, demon hooks, clean-ups)."""
+            """Send inform ``name`` on behalf of ``node`` (monitor actions, demon hooks, clean-ups). (router/task_monitors.py)"""
             ...
 
         def demon_hook(self, node: Node, which: str) -> None:
-            """(router/task_monitors.py) Tell a demon monitor's condition module to set up or cancel its watch. The hook message (format string) gets JSON {"monitor": id, "label", "data"}."""
+            """Tell a demon monitor's condition module to set up or cancel its watch. (router/task_monitors.py)"""
             ...
 
-        def end_monitor(self, node: Node, why: str, state: NodeState=NodeState.ACHIEVED) -> None:
+        def end_monitor(self, node: Node, why: str, state: NodeState = NodeState.ACHIEVED) -> None:
             """(router/task_monitors.py)"""
             ...
 
         def auto_prune(self) -> None:
-            """(router/task_prune.py) At the end of a step: prune the ended trees beyond the configured count and age, and keep a timer for the age limit while ended trees are kept."""
+            """At the end of a step. (router/task_prune.py)"""
             ...
 
         def gone(self, ref: Any) -> str:
-            """(router/task_prune.py) For a 'no task node' error: when it was pruned, if it was ('' otherwise)."""
+            """For a "no task node" error. (router/task_prune.py)"""
             ...
 
         def tombstone(self, ref: Any) -> dict[str, Any] | None:
-            """(router/task_prune.py) An explain answer for a pruned node (its tombstone), or None if none is known."""
+            """An explain answer for a pruned node (its tombstone), or None if none is known. (router/task_prune.py)"""
             ...
 
         def save(self) -> None:
-            """(router/task_restore.py) Write the nodes that changed in this step (inside the batch's transaction)."""
+            """Write the nodes that changed in this step (inside the batch's transaction). (router/task_restore.py)"""
             ...
 
         def restore_step(self) -> None:
-            """(router/task_restore.py) The first step on the control thread (the decorator restores)."""
+            """The first step on the control thread (the decorator restores). (router/task_restore.py)"""
             ...
 
         def restore_trees(self) -> None:
@@ -393,5 +409,5 @@ class TaskTree:
             ...
 
         def defer_failure(self, failed: Node, at: Node) -> None:
-            """(router/task_restore.py) Hand a restored failure to the failure handlers once their modules are back."""
+            """Hand a restored failure to the failure handlers once their modules are back. (router/task_restore.py)"""
             ...

@@ -22,7 +22,7 @@ constraints allow it.
 
 Labels are scoped to their parent node's instance: a labelled child's time points are
 named by its key ``n<parent id>.<label>`` (see router/nodes.py), and the labels in a
-sender's constraints are resolved to keys from the node's place (:meth:`TaskLayer._resolve`),
+sender's constraints are resolved to keys from the node's place (router/task_tree.py),
 so one goal with the same labels runs any number of times, concurrently too, and its time
 points never meet an earlier run's. An achieved node's settled constraints, and an ended
 tree's remaining ones, are retracted, so the temporal network holds the live part of the
@@ -66,6 +66,15 @@ before trees were durable), so an id is never reused:
 Waiters (``wait`` requests) do not survive (their senders got an error when central
 stopped), nor do a killed node's clean-up informs that could not be sent because their
 module was not back yet.
+
+Where it lives: :class:`TaskLayer` (here) is the entry central uses; it is made of one
+class per concern: router/task_tree.py (the trees' state and lookups), task_sched.py
+(making nodes, dispatch, sequencing, finishing), task_failure.py (failures, failure
+handlers, kills), task_monitors.py, task_ops.py (the task operations), task_prune.py
+(retention), task_restore.py (durability). Central hands it a
+:class:`router.dispatch.Dispatcher` and nothing else; node states change through
+:func:`router.nodes.transition` only; a task operation answers only typed errors
+(:class:`router.errors.NoSuchNode` is ``not_found``), anything else ``internal``, logged.
 """
 from __future__ import annotations
 
