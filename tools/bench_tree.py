@@ -77,7 +77,7 @@ def run(subgoals: int = 10, commands: int = 99, rounds: int = 3) -> dict[str, An
                 user.query("bench.q")
                 lat.append(time.perf_counter() - t)
             q_p50 = statistics.median(lat)
-            for r in range(rounds):
+            for _round in range(rounds):
                 stamps.clear()
                 t0 = time.perf_counter()
                 nid = user.expand_goal("bench.root", subgoals)
@@ -86,7 +86,7 @@ def run(subgoals: int = 10, commands: int = 99, rounds: int = 3) -> dict[str, An
                 tree = user.tree(nid)[0]
                 n_nodes = _count(tree)
                 pl, ach = doc["intervals"]["planning"], doc["intervals"]["achievement"]
-                gaps = [b - a for a, b in zip(stamps, stamps[1:])]
+                gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
                 t0 = time.perf_counter()
                 gid = user.expand_goal("bench.groot", subgoals)
                 user.wait(gid, timeout=600)
