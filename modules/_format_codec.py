@@ -527,7 +527,7 @@ class StructCodec(Codec):
                 raise DataError(f"field {field.label} of {_short(self.text)}: {e}") from None
             values.append(item)
         if self.named:
-            return dict(zip(self.names, values)), pos
+            return dict(zip(self.names, values, strict=False)), pos
         return tuple(values), pos
 
     def skip(self, data: bytes, pos: int) -> int:
@@ -783,7 +783,7 @@ class VarArrayCodec(Codec):
     @staticmethod
     def _dims(lengths: Sequence[Any], labels: Sequence[str]) -> list[int]:
         dims = []
-        for n, label in zip(lengths, labels):
+        for n, label in zip(lengths, labels, strict=False):
             n = operator.index(n)
             if n < 0:
                 raise DataError(f"length field {label} is {n}; a length cannot be negative")
@@ -803,7 +803,7 @@ class VarArrayCodec(Codec):
         except DataError as e:
             if str(e).startswith("element "):
                 raise
-            said = ", ".join(f"field {label} = {n}" for label, n in zip(labels, dims))
+            said = ", ".join(f"field {label} = {n}" for label, n in zip(labels, dims, strict=False))
             raise DataError(f"{e} (the length comes from {said})") from None
         _enc_elements(self.elem, items, dims, self.text, out)
 
@@ -1450,12 +1450,12 @@ class _Enc:
         names = [self.g.name("f") for _ in c.fields]
         if c.named:
             self.line(f"if {x}.__class__ is not dict or len({x}) != {len(names)}: raise _F")
-            for field, v in zip(c.fields, names):
+            for field, v in zip(c.fields, names, strict=False):
                 self.line(f"{v} = {x}[{field.name!r}]")
         else:
             self.line(f"if {x}.__class__ is not tuple and {x}.__class__ is not list: raise _F")
             self.line(f"{', '.join(names)}, = {x}")
-        for field, v in zip(c.fields, names):
+        for field, v in zip(c.fields, names, strict=False):
             if field.dims is None:
                 self.emit(field.codec, v)
                 continue
@@ -1586,7 +1586,7 @@ class _Dec:
                     self.flush()
                     exprs.append(self.var_array(field.codec.elem, [exprs[j] for j in field.dims]))  # type: ignore[attr-defined]
             if c.named:
-                return "{" + ", ".join(f"{f.name!r}: {e}" for f, e in zip(c.fields, exprs)) + "}"
+                return "{" + ", ".join(f"{f.name!r}: {e}" for f, e in zip(c.fields, exprs, strict=False)) + "}"
             return "(" + ", ".join(exprs) + ",)"
         if isinstance(c, FixedArrayCodec):
             return self.fixed_array(c)

@@ -64,6 +64,7 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
+import functools
 import json
 import os
 import secrets
@@ -76,6 +77,7 @@ import tempfile
 import threading
 import time
 import uuid
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -223,7 +225,8 @@ def call_async(session: zenoh.Session, key: str, body: Any = None, attachment: b
         session.get(key, zenoh.handlers.Callback(on_reply, on_done, indirect=False), payload=_payload(body),
                     attachment=attachment, timeout=timeout, consolidation=NONE)
     except Exception as e:  # noqa: BLE001
-        return lambda: Answer("exception", repr(e))
+        err = repr(e)  # (``e`` itself is gone after the except block: the lambda keeps the text)
+        return lambda: Answer("exception", err)
 
     def wait() -> Answer:
         done.wait(timeout + 5.0)
@@ -251,7 +254,7 @@ def call_all(calls: Iterable[tuple[Any, ...]]) -> list[Answer]:
 def _with_token(m: Any, body: dict[str, Any]) -> dict[str, Any]:
     body = dict(body)
     if getattr(m, "_token", None) and "_token" not in body:
-        body["_token"] = m._token
+        body["_token"] = m.token
     return body
 
 
@@ -276,6 +279,10 @@ def msg(m: Any, name: str, cls: str, body: bytes = b"", *, sender: str | None = 
     return call(m.session, key_msg(key_module or m.name, name), body, att, timeout=timeout + 1.0)
 
 
+# the password each harness module logs in with (None: an open central), for registering by hand
+_PASSWORDS: "weakref.WeakKeyDictionary[Any, str | None]" = weakref.WeakKeyDictionary()
+
+
 def register(session: zenoh.Session, module: str, user: str | None, password: str | None, *,
              instance: str | None = None, extra: dict[str, Any] | None = None,
              timeout: float = 5.0) -> tuple[Answer, bytes]:
@@ -297,7 +304,7 @@ def register(session: zenoh.Session, module: str, user: str | None, password: st
 
 def reregister(m: Any, extra: dict[str, Any], timeout: float = 10.0) -> Answer:
     """Module ``m`` registers more (same instance), by hand, so every answer is seen as is."""
-    return register(m.session, m.name, m.user, m._password, instance=m.instance, extra=extra, timeout=timeout)[0]
+    return register(m.session, m.name, m.user, _PASSWORDS.get(m), instance=m.instance, extra=extra, timeout=timeout)[0]
 
 
 def kind_of(fn: Callable[[], Any]) -> str:
@@ -649,9 +656,8 @@ class Harness:
 
         u, p = self.creds(user or name)
         kw.setdefault("timeout", 10.0)
-        m = Module(name, connect=self.address, user=u, password=p or "", **kw)
-        if not self.secured:
-            m._password = None
+        m = Module(name, connect=self.address, user=u, password=p or "", **kw)  # "": none ($TCA_PASSWORD unread)
+        _PASSWORDS[m] = p
         self.modules.append(m)
         return m
 
@@ -765,7 +771,7 @@ def scenario_formats(h: Harness) -> Obs:
     o = Obs("formats")
     bat = h.connect("battery")
     q = lambda name, fmt: {"messages": [{"name": name, "class": "query", "format": fmt}]}  # noqa: E731
-    cases = {
+    cases: dict[str, dict[str, Any]] = {
         "[int:20000000]": q("battery.big", "[int:20000000]"),
         "a 20k-field struct": q("battery.wide", "{" + ", ".join(f"f{i}: int" for i in range(20000)) + "}"),
         "a 20k-field positional struct": q("battery.wide2", "{" + ", ".join(["int"] * 20000) + "}"),
@@ -813,7 +819,7 @@ def scenario_numbers(h: Harness) -> Obs:
         o.add("soft weight 1e400 (JSON: infinity)",
               call(bat.session, key_bb("constrain", bat.name),
                    b'{"expr": "hero.battery.w <= 2", "soft": 1e400' +
-                   (b', "_token": "%s"}' % bat._token.encode() if bat._token else b"}")),
+                   (b', "_token": "%s"}' % bat.token.encode() if bat.token else b"}")),
               {"ok", "blackboard", "bad_request"})
         o.add("constrain level <= 100", bb(bat, "constrain", {"expr": "hero.battery.level <= 100"}), {"ok"})
         for label, v in (("10**300", 10 ** 300), ("10**400", 10 ** 400), ("-10**400", -(10 ** 400))):
@@ -836,7 +842,7 @@ def scenario_bad_keys(h: Harness) -> Obs:
     o = Obs("bad_keys")
     bat = h.connect("battery")
     d = {"a": 1}
-    bodies = {
+    bodies: dict[str, tuple[str, dict[str, Any]]] = {
         "history with a dict key": ("history", {"key": d}), "get with a dict key": ("get", {"key": d}),
         "get with as_of a dict": ("get", {"key": "hero.battery.level", "as_of": d}),
         "bounds with a list key": ("bounds", {"key": [1, 2]}), "set with a dict key": ("set", {"key": d, "value": 1}),
@@ -897,7 +903,7 @@ def scenario_queue_bytes(h: Harness, count: int = 300, size: int = MiB) -> Obs:
     gate.set()
     kinds: collections.Counter = collections.Counter()
     for p in [first] + pend:
-        kinds[kind_of(lambda p=p: p.result(150.0))] += 1
+        kinds[kind_of(functools.partial(p.result, 150.0))] += 1
     o.figures["kinds"] = dict(kinds)
     o.fact("kinds of the answers", dict(kinds), set(kinds) <= {"ok", "refused"} and kinds["refused"] > 0,
            f"want some refused (queued bytes over the limit) and the rest ok, got {dict(kinds)}")
@@ -1011,7 +1017,7 @@ def scenario_identity(h: Harness) -> Obs:
     op = h.connect("operator")
     bat = h.connect("battery")
     dbl = struct.pack("<d", 1.0)
-    tok = {"_token": bat._token} if bat._token else {}
+    tok = {"_token": bat.token} if bat.token else {}
     with h.window("identity", o):
         o.add("message on battery's key, header sender operator",
               msg(bat, "robot.move", "query", dbl, sender="operator"), DENIED)
@@ -1034,7 +1040,7 @@ def scenario_identity(h: Harness) -> Obs:
                                                {"protocol": 2, "module": "operator", "instance": "x"}),
         }
         answers = call_all((bat.session, k, b, None, 2.0) for k, b in foreign.values())
-        for label, a in zip(foreign, answers):
+        for label, a in zip(foreign, answers, strict=False):
             o.add(label, a, DENIED_OR_DROPPED)
         att = pack_header(CLASSES["query"], 7, b"robot", b"robot.move", timeout_ms=2000)
         o.add("message on robot's key with header sender robot",

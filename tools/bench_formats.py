@@ -147,7 +147,7 @@ def bench_window(nj: int, ni: int, reps: int) -> dict[str, Any]:
         nj_, ni_ = w["nj"], w["ni"]
         return [_floats(w[k]).reshape(nj_, ni_) for k in "hvm"]
 
-    for x, y in zip(typed_decode(), b64_decode()):
+    for x, y in zip(typed_decode(), b64_decode(), strict=False):
         assert np.array_equal(x, y, equal_nan=True)
     assert np.array_equal(typed_decode()[0], layers["h"][win], equal_nan=True)
     m = _medians({"t_enc": typed_encode, "t_dec": typed_decode, "b_enc": b64_encode, "b_dec": b64_decode}, reps)

@@ -131,7 +131,7 @@ def run(goals: int = 5000, window: int = 4, keep_trees: int = 200, max_age: floa
         marks = threading.Condition(lock)
 
         def sample(k: int) -> None:
-            st = user._task("stats", {})
+            st = user.task_stats()
             total, wal_mb, task_mb, log_mb, log_rows = _db_sizes(db)
             s_load.append(os.getloadavg()[0])
             samples.append({"tenth": k, "goals_done": done[0], "t": time.perf_counter(),

@@ -39,11 +39,11 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import zenoh
 
-from tca.protocol import client_config, key_bb, key_ctl, open_client
+from tca.protocol import client_config, key_bb, key_ctl, open_client, pack_fixed
 from tca.sdk import Module
 from tca.tools import procs
 
@@ -120,7 +120,9 @@ class Worker:
             data = {"src": idx, "seq": seq, "v": _value(idx, seq)}
             # The SDK's own send path (format, header), then a get whose replies we count
             # ourselves: Pending would hide a second reply.
-            info, _, body, att, _ = m._send(name, data, None, 0, "query")
+            info = m.message_info(name)  # what the SDK's send path does (format, header), by its public parts
+            body = info.fmt.encode(data) if info.fmt is not None else b""
+            att = pack_fixed(info.code, m.next_message_id(), 0, int(m.timeout * 1000)) + info.tail
             window.acquire()
 
             def on_reply(r: zenoh.Reply, seq: int = seq, data: dict = data, peer: int = peer,
@@ -142,10 +144,11 @@ class Worker:
                         with lock:
                             wrong.append(f"seq {seq}: sent {data} to soak{peer}, got {got}")
                 else:
+                    err = cast(zenoh.ReplyError, r.err)  # not ok: an error reply
                     try:
-                        kind = json.loads(r.err.payload.to_bytes()).get("kind", "?")
+                        kind = json.loads(err.payload.to_bytes()).get("kind", "?")
                     except ValueError:
-                        kind = r.err.payload.to_bytes().decode(errors="replace")[:40]
+                        kind = err.payload.to_bytes().decode(errors="replace")[:40]
                     with lock:
                         errors[kind] += 1
 
@@ -213,7 +216,10 @@ def _time_deaths(address: str, tmp: Path, deaths: int, probe: zenoh.Session) -> 
         p = procs.start_python(["-m", "tca.tools.bench_soak", "--victim", name], address=address,
                                log=tmp / f"{name}.log")
         try:
-            procs.wait_for(lambda: _listed(probe, name), 30, f"{name} to register")
+            def registered(name: str = name) -> bool:
+                return _listed(probe, name) is True
+
+            procs.wait_for(registered, 30, f"{name} to register")
             time.sleep(0.1)
             t0 = time.perf_counter()
             os.kill(p.pid, signal.SIGKILL)
@@ -304,7 +310,7 @@ def run(messages: int = 50000, writes: int = 20000, *, modules: int = 8, process
             say(f"soak: warm-up done ({warm_m} messages, {warm_w} writes); central RSS {rss0 / 2**20:.1f} MB")
             # the main load in ``chunks`` equal parts, RSS after each: flat, or growing per part?
             elapsed, series = 0.0, []
-            for n_m, n_w in zip(_split(messages - warm_m, chunks), _split(writes - warm_w, chunks)):
+            for n_m, n_w in zip(_split(messages - warm_m, chunks), _split(writes - warm_w, chunks), strict=False):
                 elapsed += phase(n_m, n_w)
                 series.append(round(cproc.memory_info().rss / 2**20, 1))
             sampling.set()

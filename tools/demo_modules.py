@@ -60,7 +60,7 @@ def robot() -> None:
     @m.handler("grasp", cls="command", format="string")
     def grasp(what):
         time.sleep(0.1)
-        m.bb.set(f"demo.holding", what)
+        m.bb.set("demo.holding", what)
 
     m.run()
 
