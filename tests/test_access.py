@@ -160,14 +160,14 @@ def test_only_listed_users_with_their_password_connect(secured: Secured) -> None
     with pytest.raises(NotConnected):
         secured.module("stranger", user="stranger", password="x").connect(retry_for=0.5)
     m = secured.module("battery").connect()
-    assert m._token
+    assert m.token
 
 
 def test_a_user_runs_only_under_its_own_names(secured: Secured) -> None:
     with pytest.raises(Denied, match="does not let user .battery. run as .robot."):
         secured.module("robot", user="battery").connect()
     cli = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()  # names = ["tca-cli-*"]
-    assert cli._token
+    assert cli.token
 
 
 # -- blackboard write permissions -------------------------------------------------------------
@@ -249,12 +249,12 @@ def test_requests_act_for_the_key_and_token_not_the_claimed_name(secured: Secure
     # the battery's own token with a lie about the name: it still acts as battery
     bat = secured.module("battery").connect()
     out = _get(s, key_bb("set", "battery"), {"key": "hero.robot.x", "value": 9, "_module": "operator",
-                                             "_token": bat._token})
+                                             "_token": bat.token})
     assert out["err"]["kind"] == "denied" and "'battery'" in out["err"]["message"]
-    out = _get(s, key_ctl("unregister", "battery"), {"module": "robot", "_token": bat._token})
+    out = _get(s, key_ctl("unregister", "battery"), {"module": "robot", "_token": bat.token})
     assert out["err"]["kind"] == "denied"
     # another module's key: zenoh's ACL does not even let the battery's login ask there
-    out = _get(s, key_bb("set", "robot"), {"key": "hero.robot.x", "value": 9, "_token": bat._token})
+    out = _get(s, key_bb("set", "robot"), {"key": "hero.robot.x", "value": 9, "_token": bat.token})
     assert out == {}  # zenoh's ACL drops the query: no answer at all
     op = secured.module(f"tca-cli-{os.getpid()}", user="operator").connect()
     assert "robot" in [m["name"] for m in op.modules()["modules"]]  # robot is still there
@@ -297,7 +297,7 @@ def test_no_module_can_take_another_modules_messages(secured: Secured) -> None:
 
 def test_open_central_needs_no_credentials(central) -> None:  # noqa: ANN001
     with Module("anyone", connect=central.address) as m:
-        assert m._token is None
+        assert m.token is None
         assert m.bb.set("any.key", 1).value == 1
 
 

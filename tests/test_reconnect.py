@@ -51,7 +51,7 @@ def test_central_restart_modules_come_back_by_themselves(tmp_path: Path, monkeyp
         user.connect()
         assert user.query("add", {"a": 2, "b": 3}) == 5
         user.bb.set("plan.step", 7)  # acknowledged: must survive the kill
-        token_before = user._token
+        token_before = user.token
 
         # a query in flight when central dies fails at once, clearly
         failed: list[BaseException] = []
@@ -87,7 +87,7 @@ def test_central_restart_modules_come_back_by_themselves(tmp_path: Path, monkeyp
         assert user.bb.get("plan.step").value == 7
         user.bb.set("plan.step", 8)  # writes work again (secured: with the new token)
         if secured:
-            assert user._token and user._token != token_before
+            assert user.token and user.token != token_before
     finally:
         user.close()
         procs.stop(handler)

@@ -317,7 +317,7 @@ def test_a_module_with_the_ca_registers_queries_and_writes(tc: TlsCentral) -> No
         return f"robot moved {x}"
 
     robot.connect()
-    assert robot._token
+    assert robot.token
     bat = tc.module("battery").connect()
     assert bat.bb.set("hero.battery.level", 42).value == 42
     op = tc.module("operator").connect()
