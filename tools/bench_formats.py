@@ -46,7 +46,7 @@ import numpy as np
 
 from tca.formats import compile_format
 
-__all__ = ["run", "add_bench", "FLOATS", "FLOATS_B64", "WINDOW", "WINDOW_B64"]
+__all__ = ["run", "cmd_formats", "FLOATS", "FLOATS_B64", "WINDOW", "WINDOW_B64"]
 
 FLOATS = "{n: int, a: <float:n>}"
 FLOATS_B64 = "{n: int, a: string}"
@@ -201,20 +201,3 @@ def cmd_formats(args: argparse.Namespace) -> int:
     r = run(n=args.n, nj=args.nj, ni=args.ni, reps=args.reps, with_rust=args.rust)
     print(json.dumps(r) if args.json else _text(r))
     return 0 if r["ok"] else 1
-
-
-def add_bench(b: Any) -> None:
-    """Register ``formats`` on the subparsers of ``tca bench`` (see tools/cli_bench.py)."""
-    q = b.add_parser("formats", help="typed arrays of numbers (<float:n>, NumPy) vs base64 strings + NumPy: "
-                                     "encode and decode medians",
-                     description="Encode and decode of a 100k-float <float:n> body and of the rover's map "
-                                 "window, typed (NumPy arrays in, read-only NumPy views out) against base64 "
-                                 "strings + NumPy (what the rover does today). Per-operation medians in "
-                                 "microseconds and the ratio typed / base64. Exit 1 if a ratio is over 1.5.")
-    q.add_argument("--n", type=int, default=100_000, help="floats in the first body (default 100000)")
-    q.add_argument("--nj", type=int, default=100, help="rows of the map window (default 100)")
-    q.add_argument("--ni", type=int, default=160, help="columns of the map window (default 160)")
-    q.add_argument("--reps", type=int, default=2000, help="repetitions of each operation (default 2000)")
-    q.add_argument("--rust", action="store_true", help="also the Rust crate's figures (cargo test --release)")
-    q.add_argument("--json", action="store_true", help="print one JSON object")
-    q.set_defaults(fn=cmd_formats)

@@ -72,7 +72,32 @@ def add_parser(sub: Any, full: bool = True) -> None:
     q.set_defaults(fn=cmd_tree)
     if not full:  # `tca <another command>`: the benches' own modules are not imported
         return
-    from . import bench_attack, bench_formats, bench_lifecycle, bench_peers, bench_soak, cli_rover
+    from . import bench_attack, bench_lifecycle, bench_peers, bench_soak, cli_rover
 
-    for m in (cli_rover, bench_soak, bench_attack, bench_lifecycle, bench_formats, bench_peers):
-        m.add_bench(b)
+    for add in (cli_rover.add_bench, bench_soak.add_bench, bench_attack.add_bench, bench_lifecycle.add_bench,
+                add_formats, bench_peers.add_bench):
+        add(b)
+
+
+def cmd_formats(args: argparse.Namespace) -> int:
+    from .bench_formats import cmd_formats as run  # NumPy: imported when the bench runs, not when it is listed
+
+    return run(args)
+
+
+def add_formats(b: Any) -> None:
+    """Register ``formats`` on the subparsers of ``tca bench`` (the bench is tools/bench_formats.py,
+    which needs NumPy: `pip install tca` alone lists it, `tca[central]` runs it)."""
+    q = b.add_parser("formats", help="typed arrays of numbers (<float:n>, NumPy) vs base64 strings + NumPy: "
+                                     "encode and decode medians",
+                     description="Encode and decode of a 100k-float <float:n> body and of the rover's map "
+                                 "window, typed (NumPy arrays in, read-only NumPy views out) against base64 "
+                                 "strings + NumPy (what the rover does today). Per-operation medians in "
+                                 "microseconds and the ratio typed / base64. Exit 1 if a ratio is over 1.5.")
+    q.add_argument("--n", type=int, default=100_000, help="floats in the first body (default 100000)")
+    q.add_argument("--nj", type=int, default=100, help="rows of the map window (default 100)")
+    q.add_argument("--ni", type=int, default=160, help="columns of the map window (default 160)")
+    q.add_argument("--reps", type=int, default=2000, help="repetitions of each operation (default 2000)")
+    q.add_argument("--rust", action="store_true", help="also the Rust crate's figures (cargo test --release)")
+    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q.set_defaults(fn=cmd_formats)
