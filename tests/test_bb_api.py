@@ -99,7 +99,8 @@ def test_runtime_checkable(tmp_path: Path) -> None:
 
 def test_module_client_returns_facts(central: Any, module_factory: Any) -> None:
     with module_factory("apiuser") as m:
-        assert isinstance(m.bb, BoardAPI)
+        client = m.bb
+        assert isinstance(client, BoardAPI)
         f = m.bb.set("api.x", 0.25)
         assert isinstance(f, Fact) and f.value == 0.25 and f.writer == "apiuser" and f.version == 1
         assert m.bb.get("api.x") == f

@@ -101,7 +101,9 @@ def tca_python_once(n: int, window: int, secs: float) -> dict[str, Any]:
     """tca routed, Python client (this process) and Python handler, on a fresh central."""
     with serving("python", prefix="tca-bench-peers-") as address:
         with Module("bench-client", connect=address, timeout=5.0) as m:
-            body = m.message_info("bench.echo").fmt.encode(DATA)
+            fmt = m.message_info("bench.echo").fmt
+            assert fmt is not None, "bench.echo has a format"
+            body = fmt.encode(DATA)
             for _ in range(WARMUP):
                 m.query("bench.echo", DATA)
             lat: list[float] = []

@@ -95,7 +95,9 @@ def run(n: int = 5000, window: int = 64, qps_seconds: float = 3.0, handler: str 
         with Module("bench-client", connect=address, timeout=5.0) as m:
             s = m.session
             data = DATA
-            body = m.message_info("bench.echo").fmt.encode(data)
+            fmt = m.message_info("bench.echo").fmt
+            assert fmt is not None, "bench.echo has a format"
+            body = fmt.encode(data)
             procs.wait_for(lambda: any(r.ok for r in s.get("bench/raw", payload=body, timeout=1.0)), 10,
                            "the raw queryable")
             querier = s.declare_querier("bench/raw", consolidation=zenoh.ConsolidationMode.NONE)

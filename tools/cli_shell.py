@@ -632,8 +632,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 info = infos.get(r.name)
                 if info is None:
                     try:
-                        desc = m.describe(r.name)
-                        info = infos[r.name] = (desc, m.message_info(r.name))
+                        described = m.describe(r.name)
+                        info = infos[r.name] = (described, m.message_info(r.name))
                     except UnknownMessage:
                         info = infos[r.name] = (None, None)
                         print(f"tca replay: message {r.name!r} is unknown to this central; its records "
