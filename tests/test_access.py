@@ -14,7 +14,7 @@ from typing import Iterator
 import pytest
 import zenoh
 
-from tca.errors import Denied, NotConnected
+from tca.errors import Denied, NotConnected, TcaError
 from tca.protocol import client_config, key_bb, key_ctl, key_handle, parse_error_payload
 from tca.sdk import Module
 from tca.router.access import AccessPolicy, ConfigError
@@ -186,7 +186,7 @@ def test_blackboard_writes_follow_bb_write_and_denials_are_logged(secured: Secur
     with pytest.raises(Denied):
         bat.bb.delete("hero.robot.x")
     assert bat.bb.get("hero.battery.level").value == 80  # reads are open
-    with pytest.raises(Exception):
+    with pytest.raises(TcaError):
         bat.bb.get("hero.robot.x")  # never written: the denied set changed nothing
     # the message log has every denial (read from the file, as `tca log` does without central;
     # central writes the log in batches, so wait for it)

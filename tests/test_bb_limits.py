@@ -267,7 +267,7 @@ def test_refusal_in_a_large_component_is_bounded(bb: Blackboard) -> None:
     rng = random.Random(4)
     names = [f"w.v{i}" for i in range(300)]
     with bb.atomic():
-        for i in range(6):
+        for _i in range(6):
             vs = rng.sample(names, 250)
             bb.constrain(" + ".join(f"{rng.uniform(0.5, 2):.3f}*{v}" for v in vs) + " <= 100")
         for v in names:

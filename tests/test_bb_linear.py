@@ -122,7 +122,7 @@ def check_minimal(conflict: Conflict, system: LinearSystem, proposed_cid: str | 
 
 def check_witness(system: LinearSystem) -> None:
     values = {}
-    for cid, rows in system.rows().items():
+    for rows in system.rows().values():
         for r in rows:
             for v in r.variables():
                 w = system.witness(v)

@@ -119,5 +119,5 @@ def test_one_dimensional_against_brute_force(lo: int, width: int, softs: list[tu
     assert sol.values["x"] == pytest.approx(best, abs=1e-3)
     # OSQP is approximate (eps 1e-7): allow a relative 1e-6 on the optimal cost
     assert cost(sol.values["x"]) <= cost(best) + 1e-5 + 1e-6 * abs(cost(best))
-    for sid, amount in sol.violations.items():
+    for _sid, amount in sol.violations.items():
         assert amount > 1e-6 and not math.isnan(amount)

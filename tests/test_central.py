@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from tca.errors import (BadData, DataError, HandlerFailed, ModuleDied, NoHandler, Refused,
+from tca.errors import (DataError, HandlerFailed, ModuleDied, NoHandler, Refused,
                             Timeout, UnknownMessage)
 from tca.router.msglog import read_log
 from tca.tools import procs

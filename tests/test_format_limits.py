@@ -266,7 +266,7 @@ def test_struct_caches_stay_small() -> None:
         value = (n, [(i, i % 2 == 0) for i in range(n)])
         assert f.decode(f.encode(value)) == value
     for cache in (_PACK_N, _UNPACK_N):
-        for (chars, n), fn in cache.items():
+        for (chars, n), _fn in cache.items():
             assert len(chars) == 1 or len(chars) * n <= 1024, (chars, n)
 
 

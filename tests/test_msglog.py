@@ -75,7 +75,7 @@ def test_file_stays_flat_once_full(tmp_path: Path) -> None:
     log, conn, db = _log(tmp_path, keep_rows=2000, max_age=0)
     now = time.time()
     sizes = []
-    for batch in range(40):
+    for _batch in range(40):
         for i in range(500):
             log.append(_record(i, now))
         log.flush()

@@ -129,7 +129,7 @@ def finish(proc: subprocess.Popen[str], timeout: float = 30.0) -> tuple[int, str
     except subprocess.TimeoutExpired:
         procs.stop(proc)
         out, err = proc.communicate()
-        raise AssertionError(f"the command did not end in {timeout} s: {out} {err}")
+        raise AssertionError(f"the command did not end in {timeout} s: {out} {err}") from None
     return proc.returncode, out, err
 
 

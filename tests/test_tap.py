@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import secrets
-import sys
 import threading
 from pathlib import Path
 from typing import Iterator
@@ -15,7 +14,7 @@ import pytest
 import zenoh
 
 from tca.errors import Denied, Refused
-from tca.protocol import client_config, unpack_header
+from tca.protocol import client_config
 from tca.sdk import Module
 from tca.tap import Tap, TapRecord, pack_record, unpack_record
 from tca.router.limits import MAX_TAPS, MAX_TAPS_PER_MODULE
@@ -374,7 +373,7 @@ def test_a_stalled_subscriber_never_holds_routing_up(central: Central) -> None:
     blob = "x" * 200_000
     try:
         t = time.monotonic()
-        for i in range(300):  # 60 MB through the tap, none of it read
+        for _i in range(300):  # 60 MB through the tap, none of it read
             assert cli.query("big.echo", blob) == len(blob)
         took = time.monotonic() - t
         assert took < 60, f"300 queries took {took:.1f} s with a stalled tap subscriber"

@@ -153,7 +153,7 @@ def test_labelled_goal_runs_again_and_twice_at_once(central: Central) -> None:
     for t in threads:
         t.join(10)
     assert not errors and len(roots) == 2
-    for tag, rid in roots.items():
+    for rid in roots.values():
         assert user.wait(rid, timeout=20)["state"] == "achieved"
         check_order(user, user.tree(rid)[0])
     # they did overlap: both a's ran before either b (each b waits GAP after its a)
