@@ -249,7 +249,7 @@ def audit(records: list[dict[str, Any]]) -> dict[str, Any]:
     # task nodes
     rows = tasks.get("nodes", [])
     cols = tasks.get("columns", ["id", "parent", "label", "name", "class", "state"])
-    nodes = {row[0]: dict(zip(cols, row)) for row in rows}
+    nodes = {row[0]: dict(zip(cols, row, strict=False)) for row in rows}
 
     def root_of(n: dict[str, Any]) -> dict[str, Any]:
         while n.get("parent") and n["parent"] in nodes:

@@ -7,6 +7,7 @@ suffices before committing to it (:meth:`Battery.suffices`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from tca.errors import DataError
 
@@ -92,7 +93,7 @@ class Battery:
         t = path_length / v + dwell
         return margin * (path_length * self.per_metre + t * self.idle_per_second + arm_uses * self.per_arm_use)
 
-    def suffices(self, path_length: float, **kwargs: float) -> bool:
+    def suffices(self, path_length: float, **kwargs: Any) -> bool:
         """Whether the charge covers :meth:`estimate_needed` and still keeps the reserve."""
         return self.charge - self.estimate_needed(path_length, **kwargs) >= self.reserve_fraction * self.capacity
 

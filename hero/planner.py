@@ -350,7 +350,7 @@ def path_blocked(path: Path, grid: OccupancyGrid, start_segment: int = 0,
     for i in range(start_segment, len(path.segments)):
         w = path.segments[i].waypoints
         ok = free | escape_cells(grid, w[0], layer) if i == start_segment and w else free
-        for a, b in zip(w[:-1], w[1:]):
+        for a, b in zip(w[:-1], w[1:], strict=False):
             if not line_free(grid, a, b, ok):
                 return i
     return None

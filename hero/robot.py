@@ -14,7 +14,7 @@ removes the constraint and sets the object down.
 from __future__ import annotations
 
 import math
-from typing import Iterable, Sequence
+from typing import Any, Iterable, Sequence
 
 import pybullet as p
 
@@ -63,7 +63,7 @@ class Robot:
         self.max_turn = float(max_turn)
         self.drive_cone = float(drive_cone)
         self.collisions = 0
-        self.contacts: list[dict[str, object]] = []
+        self.contacts: list[dict[str, Any]] = []
         """Every contact, in order: a step undone by the bumper (``collision`` True for the
         first of a blocked spell, the one counted in :attr:`collisions`), or something found
         on the base that it was let out of (``cause`` ``"appeared"``). Each: ``t`` (the

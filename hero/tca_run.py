@@ -2,8 +2,9 @@
 
 ``run_on_tca("paper", out="out/hero")`` starts a central on a free loopback port (unless
 ``connect`` names one), three module processes (see :mod:`hero.modules`) as
-``hero/system.toml`` says, through the supervisor of :mod:`tools.system` (the one behind
-`tca up`; progress goes to stderr, a tqdm line with the beats above it), tells the task
+``hero/system.toml`` says, through the testbed runner of :mod:`tca.router.testbed` (the
+supervisor behind `tca up`: a process is ready once it handles the message its table names;
+progress goes to stderr, a tqdm line with the beats above it), tells the task
 module to start, waits until every goal is over and the scenario has nothing pending,
 and writes into ``out``. The run gives up when nothing moves on -- no new trace record
 and no simulated time passing -- for ``stall`` wall seconds, or past ``max_sim`` simulated
@@ -32,25 +33,23 @@ from __future__ import annotations
 
 import heapq
 import json
-import os
-import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Sequence
 
 from tca.errors import Timeout
+from tca.router.system import SystemSpec, wait_for
+from tca.router.testbed import NotStarted, Snapshot, Testbed, fresh_logs, testbed_spec
 from tca.sdk import Module
-from tca.tools import procs
-from tca.tools.system import Supervisor, SystemSpec, load_system
+from tca.task_api import TreeNode, walk_trees
 
 from .audit import beats_of, priority_violations
 from .plots import draw_paths
 from .modules.wire import decode_records
 
 __all__ = ["run_on_tca", "write_outputs", "trace_records", "draw_paths", "beats_of", "priority_violations", "GROUPS",
-           "STALL", "MAX_SIM", "SYSTEM", "system_spec"]
+           "STALL", "MAX_SIM", "SYSTEM", "system_spec", "NotStarted"]
 
 SYSTEM = Path(__file__).with_name("system.toml")
 """Hero's system file: which processes a run starts (central, the sim, the two groups of GROUPS)."""
@@ -63,9 +62,6 @@ STALL = 120.0
 """Wall seconds without progress (no new trace record, no simulated time passing) before a run gives up."""
 MAX_SIM = 7200.0
 """Simulated seconds after which a run gives up."""
-
-NEEDED = ("hero.sim.state", "hero.drive", "hero.vision.grid", "hero.goto", "hero.door.check", "hero.task.start",
-          "hero.verify", "hero.fetch_printout", "hero.recharge", "hero.trace")
 
 
 def _say(progress: bool, text: str) -> None:
@@ -104,122 +100,57 @@ class _Bar:
 
 
 def run_on_tca(scenario: str = "paper", seed: int = 0, out: str | Path = "out/hero", progress: bool = True,
-               connect: str | None = None, timeout: float | None = None, snapshot: bool = True,
+               connect: str | None = None, timeout: float | None = None, snapshot: Snapshot | None = None,
                stall: float | None = None, max_sim: float | None = None) -> dict[str, Any]:
     """Run the scenario through central; returns the metrics (also in ``out/metrics.json``).
-    ``stall`` defaults to :data:`STALL`, ``max_sim`` to :data:`MAX_SIM`."""
+    ``stall`` defaults to :data:`STALL`, ``max_sim`` to :data:`MAX_SIM`; ``snapshot(address,
+    path, db=...)`` (:data:`tca.router.testbed.Snapshot`) takes the viewer's picture at the end."""
     stall = STALL if stall is None else float(stall)
     max_sim = MAX_SIM if max_sim is None else float(max_sim)
     if scenario not in ("paper", "random"):
         raise ValueError(f"unknown scenario {scenario!r} (paper or random)")
     out = Path(out)
-    logs = out / "logs"
-    if logs.exists():
-        shutil.rmtree(logs)
-    logs.mkdir(parents=True)
-    sup = Supervisor(system_spec(scenario, seed, logs, connect), state_file=False)
+    logs = fresh_logs(out, clear=True)
     t0 = time.monotonic()
-    try:
+
+    def leftovers(address: str) -> None:
+        if connect is not None:
+            left = _kill_leftovers(address)
+            if left:
+                _say(progress, f"hero: killed {left} live task tree(s) an earlier Hero run left on central")
+        _say(progress, f"hero: central at {address}; starting the modules")
+
+    with Testbed(system_spec(scenario, seed, logs, connect), out, client="hero.run", client_timeout=60.0,
+                 snapshot=snapshot) as tb:
         try:
-            address = sup.start_central(wait=False)
-            if connect is None:
-                _wait_started(sup.check_central, sup.processes, stall, "central to answer")
-            else:
-                left = _kill_leftovers(address)
-                if left:
-                    _say(progress, f"hero: killed {left} live task tree(s) an earlier Hero run left on central")
-            _say(progress, f"hero: central at {address}; starting the modules")
-            _wait_started(lambda: _stepped(sup) and all(procs.central_has(address, n) for n in NEEDED),
-                          sup.processes, stall, "the hero modules to register")
+            m = tb.start(stall, before_modules=leftovers)
         except NotStarted as e:
             _say(progress, f"hero: the run could not start: {e}")
             return _not_started(out, scenario, seed, str(e), time.monotonic() - t0)
-        with Module("hero.run", connect=address, timeout=60.0) as m:
-            deadline = None if timeout is None else t0 + timeout
-            done, reason = _drive(m, progress, deadline, stall, max_sim)
-            extra = [_tasks_record(m)]
-            trees, explain = _finish(m)
-            _patient(lambda: m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0))
-            view_png = None
-            if snapshot:  # what a person watching in `tca view` saw at the end
-                from tca.tools.view.report import snapshot_view
-
-                view_png = snapshot_view(address, out / "view.png",
-                                         db=str(logs / "central.db") if connect is None else None)
-        sim = json.loads((logs / "sim.json").read_text())
-        extra.append({"module": "hero.run", "kind": "end", "what": "the run " + ("finished" if done else
-                                                                              f"gave up: {reason}"),
-                      "why": reason, "data": {"done": done, "reason": reason,
-                                               "wall_s": round(time.monotonic() - t0, 1)}})
-        metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0, extra=extra,
-                                reason=reason)
-        _write_report(out, metrics, view_png is not None)
-        _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
-        return metrics
-    finally:
-        sup.stop()
+        deadline = None if timeout is None else t0 + timeout
+        done, reason = _drive(m, progress, deadline, stall, max_sim)
+        extra = [_tasks_record(m)]
+        trees, explain = _finish(m)
+        _patient(lambda: m.query("hero.sim.report", str((logs / "sim.json").resolve()), timeout=60.0))
+        view_png = tb.snapshot_view()  # what a person watching in `tca view` saw at the end
+    sim = json.loads((logs / "sim.json").read_text())
+    extra.append({"module": "hero.run", "kind": "end", "what": "the run " + ("finished" if done else
+                                                                          f"gave up: {reason}"),
+                  "why": reason, "data": {"done": done, "reason": reason,
+                                           "wall_s": round(time.monotonic() - t0, 1)}})
+    metrics = write_outputs(out, sim, trees, explain, done=done, wall_s=time.monotonic() - t0, extra=extra,
+                            reason=reason)
+    _write_report(out, metrics, view_png is not None)
+    _say(progress, f"hero: outputs in {out}/ (trace.jsonl, tree.json, paths.png, metrics.json)")
+    return metrics
 
 
 def system_spec(scenario: str, seed: int, logs: Path, connect: str | None = None) -> SystemSpec:
     """Hero's system (:data:`SYSTEM`, ``hero/system.toml``) for one run: the scenario and
-    seed set, logs and central's database in ``logs``, central on a free port (or ``connect``)."""
-    spec = load_system(SYSTEM, {"scenario": scenario, "seed": str(seed)}, run_dir=logs)
-    if connect is None:
-        spec.central.listen = "tcp/127.0.0.1:0"
-    else:
-        spec.central.connect = connect
-    for m in spec.modules.values():  # no wall limit on starting: _wait_started's stall decides
-        m.ready_timeout = float("inf")
-    return spec
-
-
-def _stepped(sup: Supervisor) -> bool:
-    """One step of the supervisor (it starts the modules whose turn it is); True when all
-    are ready."""
-    sup.step()
-    return sup.all_ready()
-
-
-class NotStarted(Exception):
-    """The processes of a run did not come up (one exited, or none made progress)."""
-
-
-def _cpu_s(ps: list[subprocess.Popen]) -> float:
-    """CPU seconds the processes have used so far (Linux /proc; 0 where it cannot be read)."""
-    total = 0.0
-    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    for p in ps:
-        try:
-            fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
-            total += (int(fields[11]) + int(fields[12])) / tick
-        except (OSError, IndexError, ValueError):
-            pass
-    return total
-
-
-def _wait_started(cond: Any, processes: Callable[[], list[subprocess.Popen]], stall: float, what: str) -> None:
-    """Wait until ``cond()`` holds. Not a wall-clock limit: a loaded machine only makes it
-    slower. Gives up (:class:`NotStarted`) when a process (of ``processes()``, asked each
-    time: the supervisor starts them in turn) has exited, or when the processes used no CPU
-    time for ``stall`` wall seconds (they are hung, not slow)."""
-    cpu, moved = _cpu_s(processes()), time.monotonic()
-    while True:
-        ps = processes()
-        try:
-            if cond():
-                return
-        except Exception:  # not up yet: a probe that could not connect
-            pass
-        dead = [p for p in ps if p.poll() is not None]
-        if dead:
-            raise NotStarted(f"waiting for {what}: {' '.join(str(a) for a in dead[0].args[1:4])} exited with "
-                             f"{dead[0].returncode} (see its log)")
-        now, c = time.monotonic(), _cpu_s(ps)
-        if c > cpu + 0.01:
-            cpu, moved = c, now
-        elif now - moved > stall:
-            raise NotStarted(f"waiting for {what}: no progress (no CPU time used) for {stall:.0f} s")
-        time.sleep(0.25)
+    seed set, logs and central's database in ``logs``, central on a free port (or ``connect``);
+    no wall limit on starting (the runner's ``stall`` decides)."""
+    return testbed_spec(SYSTEM, {"scenario": scenario, "seed": str(seed)}, logs, connect,
+                        ready_timeout=float("inf"))
 
 
 def _not_started(out: Path, scenario: str, seed: int, why: str, wall_s: float) -> dict[str, Any]:
@@ -311,35 +242,32 @@ def _tasks_record(m: Module) -> dict[str, Any]:
     """The task nodes as they are when the mission is over (before the run ends what still runs):
     a trace record, so that an audit finds a node left unfinished from the trace alone."""
     try:
-        trees = _patient(lambda: m.tree(all=True))
+        trees: list[TreeNode] = _patient(lambda: m.tree(all=True))
     except Exception as e:
         return {"module": "hero.run", "kind": "tasks", "what": f"task trees not read: {e}", "why": "",
                 "data": {"error": str(e), "nodes": []}}
-    rows: list[list[Any]] = []
-    stack = [(t, 0) for t in trees]
-    while stack:
-        n, parent = stack.pop()
-        rows.append([n["id"], parent, n.get("label"), n.get("name"), n.get("class"), n.get("state")])
-        stack.extend((c, n["id"]) for c in n.get("children") or [])
+    parent_of = {c.id: n.id for n in walk_trees(trees) for c in n.children}
+    rows: list[list[Any]] = [[n.id, parent_of.get(n.id, 0), n.get("label"), n.get("name"), n.get("class"),
+                              n.get("state")] for n in walk_trees(trees)]
     rows.sort(key=lambda r: r[0])
     return {"module": "hero.run", "kind": "tasks", "what": f"{len(rows)} task nodes when the mission was over",
             "why": "each node: id, parent, label, message, class, state",
             "data": {"columns": ["id", "parent", "label", "name", "class", "state"], "nodes": rows}}
 
 
-def _finish(m: Module) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def _finish(m: Module) -> tuple[list[TreeNode], dict[str, Any]]:
     """Stop the task module, end what still runs, collect the trees and explanations."""
     chosen: list[int] = []
     try:
         m.inform("hero.task.stop")
-        procs.wait_for(lambda: m.query("hero.task.status")["stopped"], 10, "the task to stop")
+        wait_for(lambda: m.query("hero.task.status")["stopped"], 10, "the task to stop")
         chosen = [c for c in m.query("hero.task.status")["chosen"] if c]
     except Exception as e:  # a hung task module: the outputs are still written
         print(f"hero: the task module did not stop cleanly: {e}", file=sys.stderr, flush=True)
     _kill_live(m)
-    trees = _patient(lambda: m.tree(all=True))
+    trees: list[TreeNode] = _patient(lambda: m.tree(all=True))
     explain: dict[str, Any] = {}
-    for n in [t["id"] for t in trees] + chosen:
+    for n in [t.id for t in trees] + chosen:
         try:
             explain[str(n)] = m.explain(n)
         except Exception as e:
@@ -354,9 +282,9 @@ def _kill_leftovers(address: str) -> int:
     n = 0
     with Module("hero.run", connect=address, timeout=60.0) as m:
         for t in _patient(lambda: m.tree(all=True)):
-            if t["state"] not in ("achieved", "failed", "killed") and str(t.get("sender", "")).startswith("hero."):
+            if t.state not in ("achieved", "failed", "killed") and t.sender.startswith("hero."):
                 try:
-                    m.kill(t["id"])
+                    m.kill(t.id)
                     n += 1
                 except Exception:  # ended meanwhile
                     pass
@@ -366,14 +294,14 @@ def _kill_leftovers(address: str) -> int:
 def _kill_live(m: Module) -> None:
     """End what still runs (the monitors) so the trees are final."""
     for t in _patient(lambda: m.tree(all=True)):
-        if t["state"] not in ("achieved", "failed", "killed"):
+        if t.state not in ("achieved", "failed", "killed"):
             try:
-                m.kill(t["id"])
+                m.kill(t.id)
             except Exception:
                 pass
 
 
-def trace_records(sim: dict[str, Any], extra: list[dict[str, Any]] = ()) -> list[dict[str, Any]]:
+def trace_records(sim: dict[str, Any], extra: Sequence[dict[str, Any]] = ()) -> list[dict[str, Any]]:
     """The run's trace: the sim's records and the robot's poses, in simulated-time order, then
     the world at the end and ``extra`` (the run's own records: task nodes, how it ended)."""
     recs = [{"time": r["t"], **{k: v for k, v in r.items() if k != "t"}} for r in sim["records"]]
@@ -392,8 +320,8 @@ def trace_records(sim: dict[str, Any], extra: list[dict[str, Any]] = ()) -> list
     return out + tail
 
 
-def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], explain: dict[str, Any], *,
-                  done: bool, wall_s: float, extra: list[dict[str, Any]] = (), reason: str = "") -> dict[str, Any]:
+def write_outputs(out: Path, sim: dict[str, Any], trees: list[TreeNode], explain: dict[str, Any], *,
+                  done: bool, wall_s: float, extra: Sequence[dict[str, Any]] = (), reason: str = "") -> dict[str, Any]:
     """trace.jsonl, tree.json, paths.png and metrics.json from the sim's report and central's trees."""
     from .audit import audit
 
@@ -401,9 +329,10 @@ def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], e
     with open(out / "trace.jsonl", "w") as f:
         for r in records:
             f.write(json.dumps(r, default=str) + "\n")
-    (out / "tree.json").write_text(json.dumps({"trees": trees, "explain": explain}, indent=1, default=str))
+    (out / "tree.json").write_text(json.dumps({"trees": [t.to_dict() for t in trees], "explain": explain}, indent=1,
+                                              default=str))
     draw_paths(sim, out / "paths.png")
-    nodes = _count(trees)
+    nodes = sum(t.count() for t in trees)
     report = audit(records)
     fig = report["figures"]
     metrics = {
@@ -423,12 +352,3 @@ def write_outputs(out: Path, sim: dict[str, Any], trees: list[dict[str, Any]], e
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     return metrics
-
-
-def _count(trees: list[dict[str, Any]]) -> int:
-    stack, n = list(trees), 0
-    while stack:
-        t = stack.pop()
-        n += 1
-        stack.extend(t.get("children") or [])
-    return n

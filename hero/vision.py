@@ -301,7 +301,7 @@ def _cell_masks(image: PlanImage, resolution: float, include_cups: bool, ignore:
     ny, nx = rows // k, cols // k
 
     def cells(m: np.ndarray) -> np.ndarray:
-        return m[::-1][: ny * k, : nx * k].reshape(ny, k, nx, k).any(axis=(1, 3))
+        return np.asarray(m[::-1][: ny * k, : nx * k].reshape(ny, k, nx, k).any(axis=(1, 3)))
 
     return cells(occ & ~(ignored | hidden)), cells(hidden), cells(ignored), k
 

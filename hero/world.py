@@ -155,8 +155,8 @@ class World:
     def _box(self, lo: Sequence[float], hi: Sequence[float], rgba: Sequence[float], kind: str,
              mass: float = 0.0) -> int:
         """A box body spanning ``lo``..``hi`` (world axis-aligned)."""
-        half = [(b - a) / 2.0 for a, b in zip(lo, hi)]
-        centre = [(a + b) / 2.0 for a, b in zip(lo, hi)]
+        half = [(b - a) / 2.0 for a, b in zip(lo, hi, strict=False)]
+        centre = [(a + b) / 2.0 for a, b in zip(lo, hi, strict=False)]
         c = self.client
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(rgba), physicsClientId=c)

@@ -1,18 +1,22 @@
 """The task layer's side of the module SDK: goals, commands, monitors, failures, tree control.
 
 :class:`TaskAPI` is a base of :class:`modules.sdk.Module`; its methods talk to central's
-task layer (PROTOCOL.md §12).
+task layer (PROTOCOL.md §12). :meth:`TaskAPI.tree` answers :class:`TreeNode` objects: typed
+task trees with :meth:`~TreeNode.walk`, :meth:`~TreeNode.find` and
+:meth:`~TreeNode.to_dict` (exactly the wire form, for JSON).
 """
 from __future__ import annotations
 
 import json
 import threading
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from .errors import DataError, Refused, TaskFailed
 from .protocol import FLAG_EXT, TASK_FLAGS, key_task, pack_ext, pack_fixed
 
-__all__ = ["TaskAPI", "current_node", "set_current_node"]
+__all__ = ["TaskAPI", "TreeNode", "walk_trees", "current_node", "set_current_node"]
 
 _current = threading.local()  # the task node whose handler runs on this thread
 
@@ -26,12 +30,100 @@ def set_current_node(node: int) -> None:
     _current.node = node
 
 
+@dataclass(frozen=True, eq=False)
+class TreeNode(Mapping[str, Any]):
+    """One task node and its subtree, as central's task layer reports it (PROTOCOL.md §12).
+
+    The typed fields are the ones code reads most; every key of the wire form is kept (in
+    its order) in ``fields``, so :meth:`to_dict` gives exactly the dict central sent. It is
+    also a read-only mapping over that form (``node["state"]``, ``node.get("failure")``,
+    ``node["children"]`` a list of TreeNode), for code written against the dicts.
+    """
+
+    id: int
+    name: str
+    state: str
+    label: str | None = None
+    cls: str = ""
+    """The node's class (the wire form's ``"class"``): goal, command, monitor ..."""
+    parent: int = 0
+    sender: str = ""
+    children: tuple["TreeNode", ...] = ()
+    fields: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    """Every key of the wire form but ``children``, in its order."""
+
+    @classmethod
+    def from_dict(cls, doc: Mapping[str, Any]) -> "TreeNode":
+        """The node (and its subtree) of one wire-form dict. Children given as ids (a
+        shallow answer) stay ids in ``fields["children"]``."""
+        kids = doc.get("children") or []
+        nodes = tuple(cls.from_dict(c) for c in kids if isinstance(c, Mapping))
+        fields = {k: v for k, v in doc.items() if k != "children" or not nodes and kids}
+        return cls(id=int(doc.get("id") or 0), name=str(doc.get("name") or ""), state=str(doc.get("state") or ""),
+                   label=doc.get("label"), cls=str(doc.get("class") or ""), parent=int(doc.get("parent") or 0),
+                   sender=str(doc.get("sender") or ""), children=nodes, fields=fields)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The wire form: the dict central sent for this node, children included."""
+        out = dict(self.fields)
+        if self.children or "children" not in out:
+            out["children"] = [c.to_dict() for c in self.children]
+        return out
+
+    def walk(self) -> Iterator["TreeNode"]:
+        """This node and every node below it, depth first, parents before children."""
+        stack = [self]
+        while stack:
+            n = stack.pop()
+            yield n
+            stack.extend(reversed(n.children))
+
+    def find(self, match: int | str | Callable[["TreeNode"], bool]) -> "TreeNode | None":
+        """The first node of :meth:`walk` with this id, this label, or for which ``match(node)``
+        is true; None if there is none."""
+        if callable(match):
+            pred = match
+        elif isinstance(match, int):
+            pred = lambda n: n.id == match  # noqa: E731
+        else:
+            pred = lambda n: n.label == match  # noqa: E731
+        return next((n for n in self.walk() if pred(n)), None)
+
+    def count(self) -> int:
+        """How many nodes the subtree has (this one included)."""
+        return sum(1 for _ in self.walk())
+
+    # -- the read-only mapping over the wire form ------------------------------------------
+    def __getitem__(self, key: str) -> Any:
+        if key == "children" and (self.children or "children" not in self.fields):
+            return list(self.children)
+        return self.fields[key]
+
+    def __iter__(self) -> Iterator[str]:
+        yield from self.fields
+        if "children" not in self.fields:
+            yield "children"
+
+    def __len__(self) -> int:
+        return len(self.fields) + (0 if "children" in self.fields else 1)
+
+
+def walk_trees(trees: "list[TreeNode]") -> Iterator[TreeNode]:
+    """Every node of ``trees`` (as :meth:`TaskAPI.tree` answers them), each tree in turn."""
+    for t in trees:
+        yield from t.walk()
+
+
 class TaskAPI:
     """Goals, commands, monitors and tree control (mixed into Module)."""
 
     name: str
     timeout: float
     _token: str | None
+    _ids: Iterator[int]
+    _call: Callable[..., bytes]
+    _msginfo: Callable[[str], Any]
+    handler: Callable[..., Callable[[Callable], Callable]]
 
     def _task(self, op: str, req: dict[str, Any], timeout: float | None = None) -> Any:
         req["_module"] = self.name
@@ -54,7 +146,7 @@ class TaskAPI:
         for k, v in flags.items():
             if v:
                 bits |= TASK_FLAGS[k]
-        ext = {}
+        ext: dict[str, Any] = {}
         if label:
             ext["label"] = label
         if constraints:
@@ -167,7 +259,7 @@ class TaskAPI:
                 if isinstance(out, tuple):
                     out = {"choice": out[0], "reason": out[1] if len(out) > 1 else ""}
                 return json.dumps(out)
-            self.handler(f"tca.decide.{resource}", cls="decision", format="string",  # type: ignore[attr-defined]
+            self.handler(f"tca.decide.{resource}", cls="decision", format="string",
                          reply_format="string")(wrapper)
             return fn
         return deco
@@ -194,8 +286,21 @@ class TaskAPI:
         """Add a point constraint between nodes' intervals after they exist."""
         return self._task("constrain", {"node": node, "expr": expr})["id"]
 
-    def tree(self, node: int | str | None = None, all: bool = False) -> list[dict[str, Any]]:
-        return self._task("tree", {"node": node, "all": all})
+    def tree(self, node: int | str | None = None, all: bool = False) -> list[TreeNode]:
+        """The task trees: of ``node`` (an id or a label), else the live top-level trees (with
+        ``all``, the ended ones too). ``[t.to_dict() for t in ...]`` is the wire form."""
+        return [TreeNode.from_dict(t) for t in self._task("tree", {"node": node, "all": all})]
+
+    def prune(self, node: int | str | None = None, *, keep: int | None = None, older_than: float | None = None,
+              dry_run: bool = False) -> dict[str, Any]:
+        """Remove ended trees from central's task layer: ``node``'s, or those past ``keep``
+        ended trees / older than ``older_than`` s (else central's retention). ``dry_run``:
+        only say what would go. Returns central's answer (trees, nodes, roots, retention ...)."""
+        req: dict[str, Any] = {"dry_run": dry_run}
+        for k, v in (("node", node), ("keep", keep), ("older_than", older_than)):
+            if v is not None:
+                req[k] = v
+        return self._task("prune", req)
 
     def explain(self, node: int | str) -> dict[str, Any]:
         return self._task("explain", {"node": node})

@@ -59,7 +59,7 @@ def _accuracy(kind: str, seed: int, xs: tuple[float, ...]) -> dict[str, Any]:
     for x in xs:
         pose = _body_pose(terrain, x, 0.0)
         c = clean.scan(pose)
-        j, i = emap.cell_of(c.points[:, 0], c.points[:, 1])
+        j, i = (np.asarray(a) for a in emap.cell_of(c.points[:, 0], c.points[:, 1]))
         ok = emap.in_bounds(j, i)
         seen[j[ok] * nx + i[ok]] = True
         s = scanner.scan(pose)

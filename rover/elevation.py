@@ -229,6 +229,7 @@ def fuse_points_numpy(
     zm = S[acc] / wt
     vm = 1.0 / wt
     if stats is not None:
+        assert Q is not None  # computed when stats are asked for
         mom = np.stack([wt, S[acc], Q[acc], N[acc].astype(np.float64), P[acc]], axis=1)
         vm += spread_scale * excess_variance(*mom.T)
     # One Kalman update per touched cell (float64 on the few touched cells).

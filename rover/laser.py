@@ -15,11 +15,17 @@ body front, and :meth:`LaserScanner.pose_on_body` uses the configured ``tilt_deg
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 
 from tca.rover.terrain import Terrain
+
+
+def _tensor(a: np.ndarray) -> Any:
+    """An open3d tensor holding a copy of ``a`` (its stubs know only Tensor(np_array, dtype, device))."""
+    return o3d.core.Tensor(a)  # type: ignore[call-overload]
 
 
 @dataclass
@@ -114,7 +120,7 @@ class LaserScanner:
         self.rng = np.random.default_rng(seed)
         self.scene = o3d.t.geometry.RaycastingScene()
         vertices, triangles = terrain.mesh()
-        self.scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(triangles))
+        self.scene.add_triangles(_tensor(vertices), _tensor(triangles))
         # Sensor-frame directions stored (3, N) so rotating them needs no BLAS call: a
         # multi-threaded OpenBLAS matmul leaves its threads spinning, which halves the
         # speed of open3d's ray casting right after it on a 2-core machine.
@@ -123,8 +129,8 @@ class LaserScanner:
 
     def add_obstacle_mesh(self, vertices: np.ndarray, triangles: np.ndarray) -> None:
         """Add more static geometry (world frame) that later scans will see."""
-        v = o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32))
-        t = o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32))
+        v = _tensor(np.ascontiguousarray(vertices, dtype=np.float32))
+        t = _tensor(np.ascontiguousarray(triangles, dtype=np.uint32))
         self.scene.add_triangles(v, t)
 
     def pose_on_body(self, body_x: float, body_y: float, body_z: float, yaw: float = 0.0,
@@ -139,7 +145,7 @@ class LaserScanner:
 
     def cast(self, rays: np.ndarray) -> np.ndarray:
         """Raw open3d cast: ``rays`` (N, 6) float32 origin+direction -> t_hit (N,) float32."""
-        out = self.scene.cast_rays(o3d.core.Tensor(rays))
+        out = self.scene.cast_rays(_tensor(rays))
         return out["t_hit"].numpy()
 
     def scan(self, pose: np.ndarray) -> Scan:

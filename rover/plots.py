@@ -1,4 +1,4 @@
-"""Pictures people can read: the rover's elevation map (and helpers the Hero picture uses).
+"""Pictures people can read: the rover's elevation map and the helpers it is drawn with.
 
 matplotlib is imported inside the drawing functions (Agg backend), so importing this
 module -- and starting ``tca`` -- stays fast.  Every picture has axes in metres, a scale

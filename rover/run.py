@@ -24,10 +24,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from tca.rover.course import bar_to, map_extent, metre_bar, terrain_for
 from tca.rover.elevation import ElevationMap
 from tca.rover.gait import Gait, GaitParams, Perception, StepReport
 from tca.rover.laser import LaserScanner
-from tca.rover.terrain import KINDS, Terrain, make_terrain
+from tca.rover.terrain import KINDS, Terrain
 from tca.rover.walker import Walker
 
 __all__ = ["WalkResult", "map_extent", "walk", "terrain_for", "run", "write_outputs", "main", "metre_bar", "bar_to"]
@@ -42,33 +43,6 @@ class WalkResult:
     reports: list[StepReport] = field(default_factory=list)
 
 
-def metre_bar(total_m: float, desc: str) -> Any:
-    """A tqdm bar on stderr counting metres up to ``total_m``; move it with :func:`bar_to`."""
-    import sys
-
-    from tqdm import tqdm
-
-    return tqdm(total=float(total_m), unit="m", desc=desc, file=sys.stderr,
-                bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} m [{elapsed}<{remaining}]")
-
-
-def bar_to(bar: Any, value: float) -> None:
-    """Move ``bar`` forward to ``value``, never past its total (tqdm warns "clamping frac"
-    when n > total, which sums of rounded increments reach) and never backwards."""
-    if bar is None:
-        return
-    value = min(float(value), float(bar.total))
-    if value > bar.n:
-        bar.n = value
-        bar.refresh()
-
-
-def terrain_for(kind: str, seed: int, distance: float, start_x: float = 1.0) -> Terrain:
-    """The standard terrain of a run: the default 30 m strip, longer if the walk needs it."""
-    length = max(30.0, float(np.ceil(start_x + distance + 5.0)))
-    return make_terrain(kind, seed=seed, length=length)
-
-
 def _two_sigma_share(emap: ElevationMap, terrain: Terrain) -> float:
     """Share of the map's known cells whose error is within 2 sigma (NaN if none)."""
     err = emap.errors_against(terrain)
@@ -76,19 +50,6 @@ def _two_sigma_share(emap: ElevationMap, terrain: Terrain) -> float:
         return float("nan")
     var = emap.variance[np.isfinite(emap.height)].astype(np.float64)
     return float(np.mean(np.abs(err) <= 2.0 * np.sqrt(var)))
-
-
-def map_extent(terrain: Terrain, start_x: float, distance: float,
-               half_width: float = 3.0) -> tuple[float, float, float, float]:
-    """The part of the terrain a walk maps: from behind the start to well past the goal,
-    ``half_width`` either side of the path (cells stay on the terrain grid points)."""
-    xmin, xmax, ymin, ymax = terrain.extent
-    r = terrain.resolution
-    x0 = max(xmin, np.floor((start_x - 2.0 - xmin) / r) * r + xmin)
-    x1 = min(xmax, np.ceil((start_x + distance + 6.0 - xmin) / r) * r + xmin)
-    y0 = max(ymin, np.floor((-half_width - ymin) / r) * r + ymin)
-    y1 = min(ymax, np.ceil((half_width - ymin) / r) * r + ymin)
-    return (float(x0), float(x1), float(y0), float(y1))
 
 
 def walk(

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any, Sequence
 import numpy as np
 import pybullet as p
 
+from tca.rover.gait.params import DEFAULT_PARAMS
 from tca.rover.gait import (GaitParams, Hazard, Perception, advance_limit, avoid_points, choose_footfall, execute_swing,
                          lift_leg, nominal_foothold, plan_leg_swing)
 from tca.rover.kinematics import BodyPose, LegGeometry, leg_fk, leg_ik
@@ -197,7 +198,7 @@ class SingleLegRig:
         """Disconnect."""
         if self.client is not None and p.isConnected(self.client):
             p.disconnect(self.client)
-        self.client = None  # type: ignore[assignment]
+        self.client = None
 
     # ------------------------------------------------------------------ control
     def brake(self, on: bool) -> None:
@@ -274,7 +275,7 @@ class RigCycle:
 
 
 def rig_cycle(rig: SingleLegRig, perception: Perception, hazards: list[Hazard],
-              params: GaitParams = GaitParams()) -> RigCycle:
+              params: GaitParams = DEFAULT_PARAMS) -> RigCycle:
     """Scan, choose a footfall, swing the leg there (guarded), pull the carriage."""
     leg = RIG_LEG
     pose = rig.body_pose()
@@ -322,7 +323,7 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
     """Drive the rig ``distance`` metres along its rail; returns (metrics, map, footfalls, path)."""
     from tca.rover.elevation import ElevationMap
     from tca.rover.laser import LaserScanner
-    from tca.rover.run import map_extent, terrain_for
+    from tca.rover.course import map_extent, terrain_for
 
     t_start = time.perf_counter()
     ter = terrain_for(terrain, seed, distance, start_x)
@@ -343,7 +344,7 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
         ended = "distance reached"
         bar = None
         if progress:
-            from tca.rover.run import metre_bar
+            from tca.rover.course import metre_bar
 
             bar = metre_bar(distance, f"single-leg {terrain}")
         idle = 0
@@ -359,7 +360,7 @@ def run_rig(terrain: str = "flat", seed: int = 0, distance: float = 2.0, progres
                 footfalls.append((cyc.footfall.x, cyc.footfall.y))
             path.append((rig.carriage_x(), 0.0))
             if bar is not None:
-                from tca.rover.run import bar_to
+                from tca.rover.course import bar_to
 
                 bar_to(bar, rig.carriage_x() - x0)
             idle = idle + 1 if cyc.advance < 0.01 else 0

@@ -3,17 +3,17 @@
 ``run_on_tca("rocky", seed=1, distance=5, testbed="walker", out="out/rover", progress=True)``
 starts central on a free loopback port (unless ``connect`` names one), starts
 ``rover.sim``, ``rover.mapper`` and ``rover.planner`` as separate processes
-(``python -m tca.rover.modules NAME``) as ``rover/system.toml`` says, through the supervisor of
-:mod:`tools.system` (the one behind `tca up`), posts ``rover.traverse`` to (x0 + distance, 0) and
-waits for it.  It writes what :func:`rover.run.run` writes (metrics.json, map.png,
-report.md, with :func:`rover.run.write_outputs`) plus ``tree.json``, the task tree, and
-keeps central's database and the modules' logs in ``DIR/logs``.
+(``python -m tca.rover.modules NAME``) as ``rover/system.toml`` says, through the testbed
+runner of :mod:`tca.router.testbed` (the supervisor behind `tca up`; a module is ready once it
+handles its last message), posts ``rover.traverse`` to (x0 + distance, 0) and waits for it.
+It writes what :func:`rover.run.run` writes (metrics.json, map.png, report.md, with
+:func:`rover.run.write_outputs`) plus ``tree.json``, the task tree, and keeps central's
+database and the modules' logs in ``DIR/logs``. ``snapshot`` (the CLI hands in the
+viewer's, ``tca.tools.view.report.snapshot_view``) adds ``view.png``.
 """
 from __future__ import annotations
 
-import json
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -22,12 +22,14 @@ from pathlib import Path
 from typing import Any, Callable
 
 from tca.errors import TaskFailed, TcaError
+from tca.router.system import SystemSpec
+from tca.router.testbed import NotStarted, Snapshot, Testbed, fresh_logs, testbed_spec, write_json
 from tca.sdk import Module
 from tca.rover.modules import apply_window
 from tca.rover.modules.wire import recoveries_of
 from tca.rover.run import terrain_for, write_outputs
 from tca.rover.terrain import KINDS
-from tca.tools.system import ModuleFailed, Supervisor, SystemSpec, load_system
+from tca.task_api import TreeNode
 
 __all__ = ["run_on_tca", "planning_overlap", "demo", "system_spec", "SYSTEM"]
 
@@ -36,21 +38,12 @@ SYSTEM = Path(__file__).with_name("system.toml")
 """The rover's system file: which processes a run starts, with which arguments."""
 
 
-def _walk(tree: dict[str, Any]) -> list[dict[str, Any]]:
-    out, stack = [], [tree]
-    while stack:
-        n = stack.pop()
-        out.append(n)
-        stack.extend(n.get("children") or [])
-    return out
-
-
-def planning_overlap(tree: dict[str, Any]) -> dict[str, float]:
+def planning_overlap(tree: TreeNode) -> dict[str, float]:
     """How much step planning ran while the body moved: seconds of overlap between the
     handling intervals of ``rover.step`` goals (their handlers choosing leg and footfall)
     and the achievement intervals of ``rover.move_body`` commands; and how many steps
     started planning before the previous step was achieved."""
-    nodes = _walk(tree)
+    nodes = list(tree.walk())
     plans = [n["intervals"]["handling"] for n in nodes if n["name"] == "rover.step"]
     moves = [n["intervals"]["achievement"] for n in nodes if n["name"] == "rover.move_body"]
     total = 0.0
@@ -58,60 +51,21 @@ def planning_overlap(tree: dict[str, Any]) -> dict[str, float]:
         for b0, b1 in moves:
             if None not in (a0, a1, b0, b1):
                 total += max(0.0, min(a1, b1) - max(a0, b0))
-    steps = sorted((n for n in tree.get("children", []) if n["name"] == "rover.step"), key=lambda n: n["id"])
-    ahead = sum(1 for p, n in zip(steps, steps[1:]) if n["intervals"]["planning"][0] is not None
+    steps = sorted((n for n in tree.children if n.name == "rover.step"), key=lambda n: n.id)
+    ahead = sum(1 for p, n in zip(steps, steps[1:], strict=False) if n["intervals"]["planning"][0] is not None
                 and p["intervals"]["achievement"][1] is not None
                 and n["intervals"]["planning"][0] < p["intervals"]["achievement"][1])
     return {"plan_overlap_s": round(total, 3), "steps_planned_ahead": ahead}
 
 
-def system_spec(terrain: str, seed: int, distance: float, testbed: str, token: str, logs: Path,
+def system_spec(terrain: str, seed: int, distance: float, testbed: str, logs: Path,
                 connect: str | None = None) -> SystemSpec:
     """The rover's system (:data:`SYSTEM`, ``rover/system.toml``) for one run: its variables
     set, logs and central's database in ``logs``, central on a free port (or ``connect``);
     without the mapper on the single-leg testbed."""
-    spec = load_system(SYSTEM, {"terrain": terrain, "seed": str(seed), "distance": str(distance),
-                                "testbed": testbed, "token": token}, run_dir=logs)
-    if testbed != "walker":
-        spec = spec.without("mapper")
-    if connect is None:
-        spec.central.listen = "tcp/127.0.0.1:0"
-    else:
-        spec.central.connect = connect
-    return spec
-
-
-def _start(sup: Supervisor, logs: Path, timeout: float = 90.0) -> str:
-    """Central (unless shared) and the modules, in the system file's order; returns central's
-    address. A module that dies raises at once, with the end of its log."""
-    address = sup.start_central()
-    try:
-        sup.wait_ready(timeout)
-    except ModuleFailed:
-        n, mod = next((n, m) for n, m in sup.mods.items() if m.state in ("failed", "exited"))
-        tail = (logs / f"{n}.log").read_text(errors="replace")[-2000:]
-        raise RuntimeError(f"rover.{n} exited with {mod.exit}:\n{tail}") from None
-    return address
-
-
-def _wait_ready(m: Module, started: dict[str, subprocess.Popen], token: str, logs: Path,
-                timeout: float = 90.0) -> None:
-    """Until every module has written its ready fact; a module that dies raises at once."""
-    deadline = time.monotonic() + timeout
-    waiting = set(started)
-    while waiting:
-        for n in list(waiting):
-            if started[n].poll() is not None:
-                tail = (logs / f"{n}.log").read_text(errors="replace")[-2000:]
-                raise RuntimeError(f"rover.{n} exited with {started[n].returncode}:\n{tail}")
-            try:
-                if m.bb.get(f"rover.{n}.ready").value == token:
-                    waiting.discard(n)
-            except KeyError:
-                pass
-        if time.monotonic() > deadline:
-            raise TimeoutError(f"rover modules not ready after {timeout:g} s: {sorted(waiting)} (logs in {logs})")
-        time.sleep(0.1)
+    return testbed_spec(SYSTEM, {"terrain": terrain, "seed": str(seed), "distance": str(distance),
+                                 "testbed": testbed}, logs, connect,
+                        without=("mapper",) if testbed != "walker" else ())
 
 
 def _follow(m: Module, root: int, x0: float, distance: float, progress: bool, label: str) -> dict[str, Any]:
@@ -162,11 +116,12 @@ def _ended(state: str, sim: dict[str, Any], plan: dict[str, Any], err: Exception
 
 def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, testbed: str = "walker",
                out: str | Path = "out/rover", progress: bool = True, connect: str | None = None, *,
-               setup: Callable[[Module], None] | None = None, snapshot: bool = True) -> dict[str, Any]:
+               setup: Callable[[Module], None] | None = None, snapshot: Snapshot | None = None) -> dict[str, Any]:
     """Walk through central and write the run's outputs to ``out``; returns the metrics.
 
     ``setup(module)`` is called once the rover's modules are ready, before the goal is
-    posted (tests use it to put an obstacle under a swing).
+    posted (tests use it to put an obstacle under a swing). ``snapshot(address, path, db=...)``
+    (:data:`tca.router.testbed.Snapshot`) takes the viewer's picture at the end.
     """
     if terrain not in KINDS:
         raise ValueError(f"unknown terrain {terrain!r}; expected one of {KINDS}")
@@ -174,59 +129,50 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
         raise ValueError(f"unknown testbed {testbed!r}; expected 'walker' or 'single-leg'")
     t_start = time.perf_counter()
     out = Path(out)
-    logs = out / "logs"
+    logs = fresh_logs(out, clear=False) if connect is None else (out / "logs")
     logs.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex[:12]
-    if connect is None:
-        for suffix in ("", "-wal", "-shm"):
-            Path(str(logs / "central.db") + suffix).unlink(missing_ok=True)
-    sup = Supervisor(system_spec(terrain, seed, distance, testbed, token, logs, connect), state_file=False)
-    try:
-        address = _start(sup, logs)
-        with Module(f"rover.run-{os.getpid()}", connect=address, timeout=30.0) as m:
-            _wait_ready(m, {n: mod.proc for n, mod in sup.mods.items() if mod.proc is not None}, token, logs)
-            if setup is not None:
-                setup(m)
-            x0 = float(m.query("rover.summary")["x0"])
-            t_goal = time.perf_counter()
-            root = m.expand_goal("rover.traverse", {"x": x0 + distance, "y": 0.0}, label=f"traverse_{token}")
-            done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
-            wall = time.perf_counter() - t_goal
-            tree = m.tree(root)[0]
-            view_png = None
-            if snapshot:  # the viewer, as a person watching the run would have seen it at the end
-                from tca.tools.view.report import snapshot_view
-
-                view_png = snapshot_view(address, out / "view.png",
-                                         db=str(logs / "central.db") if connect is None else None)
-            try:
-                sim = m.query("rover.summary")
-                sim.update(sim.pop("rig") or {})  # the single-leg rig's own figures, beside the rest
-                plan = m.query("rover.plan_summary")
-                plan["recoveries"] = recoveries_of(plan)
-                mapper = m.query("rover.map_summary") if testbed == "walker" else {}
-                emap = apply_window(None, m.query("rover.map_since", 0, arrays="numpy"))
-            except TcaError as e:  # a module died: the tree says which node it took down
-                (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
-                raise RuntimeError(f"the rover's modules did not answer after the traverse ({e}); "
-                                   f"see {out / 'tree.json'} and the logs in {logs}") from e
-    finally:
-        sup.stop()
-    (out / "tree.json").write_text(json.dumps(tree, indent=1, default=str) + "\n")
+    with Testbed(system_spec(terrain, seed, distance, testbed, logs, connect), out,
+                 client=f"rover.run-{os.getpid()}", snapshot=snapshot) as tb:
+        try:
+            m = tb.start(stall=90.0, timeout=90.0)
+        except NotStarted as e:
+            raise RuntimeError(f"rover: {e}") from None
+        if setup is not None:
+            setup(m)
+        x0 = float(m.query("rover.summary")["x0"])
+        t_goal = time.perf_counter()
+        root = m.expand_goal("rover.traverse", {"x": x0 + distance, "y": 0.0}, label=f"traverse_{token}")
+        done = _follow(m, root, x0, distance, progress, f"{terrain} seed {seed} via tca")
+        wall = time.perf_counter() - t_goal
+        tree = m.tree(root)[0]
+        view_png = tb.snapshot_view()  # the viewer, as a person watching the run would have seen it at the end
+        try:
+            sim = m.query("rover.summary")
+            sim.update(sim.pop("rig") or {})  # the single-leg rig's own figures, beside the rest
+            plan = m.query("rover.plan_summary")
+            plan["recoveries"] = recoveries_of(plan)
+            mapper = m.query("rover.map_summary") if testbed == "walker" else {}
+            emap = apply_window(None, m.query("rover.map_since", 0, arrays="numpy"))
+        except TcaError as e:  # a module died: the tree says which node it took down
+            write_json(out / "tree.json", tree.to_dict())
+            raise RuntimeError(f"the rover's modules did not answer after the traverse ({e}); "
+                               f"see {out / 'tree.json'} and the logs in {logs}") from e
+    write_json(out / "tree.json", tree.to_dict())
     dist = float(sim["distance_m"])
     ter = terrain_for(terrain, seed, distance)
     metrics: dict[str, Any] = {
         "testbed": testbed, "terrain": terrain, "seed": int(seed), "distance_goal_m": float(distance),
         "distance_m": dist, "steps": sim["steps"], "falls": sim["falls"], "collisions": sim["collisions"],
         "guarded_stops": sim["guarded_stops"],
-        "ended": _ended(tree["state"], sim, plan, done.get("error")),
+        "ended": _ended(tree.state, sim, plan, done.get("error")),
         "map_rmse_m": round(emap.rmse_against(ter), 5),
         "ms_per_scan": sim["ms_per_scan"], "ms_per_map": mapper.get("ms_per_map", sim.get("ms_per_map", 0.0)),
         "ms_per_plan": plan["ms_per_plan"] if testbed == "walker" else sim.get("ms_per_plan", 0.0),
         "scans": sim["scans"], "sim_steps": sim["sim_steps"], "sim_s": sim["sim_s"],
         "wall_s": round(wall, 3), "wall_s_per_m": round(wall / dist, 3) if dist > 0.05 else None,
         "max_tilt_deg": sim["max_tilt_deg"], "final_pose": sim["final_pose"],
-        "via": "tca central", "startup_s": round(t_goal - t_start, 3), "task_nodes": len(_walk(tree)),
+        "via": "tca central", "startup_s": round(t_goal - t_start, 3), "task_nodes": tree.count(),
         "recoveries": plan.get("recoveries", {}), "constraint_refusals": plan.get("refusals", 0),
         **planning_overlap(tree),
     }
@@ -242,9 +188,10 @@ def run_on_tca(terrain: str = "flat", seed: int = 0, distance: float = 5.0, test
     return metrics
 
 
-def demo(address: str | None, out: str | Path, distance: float = 1.0, terrain: str = "rocky") -> dict[str, Any]:
+def demo(address: str | None, out: str | Path, distance: float = 1.0, terrain: str = "rocky",
+         snapshot: Snapshot | None = None) -> dict[str, Any]:
     """A short run for `make demo`: prints a few figures and where the report is."""
-    m = run_on_tca(terrain, 0, distance, "walker", out, progress=False, connect=address)
+    m = run_on_tca(terrain, 0, distance, "walker", out, progress=False, connect=address, snapshot=snapshot)
     print(f"rover: {m['distance_m']} m on {terrain} in {m['steps']} steps, {m['falls']} falls, "
           f"{m['guarded_stops']} guarded stops, map RMSE {m['map_rmse_m']} m, {m['wall_s']} s "
           f"({m['task_nodes']} task nodes, {m['steps_planned_ahead']} steps planned ahead)")

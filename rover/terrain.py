@@ -47,7 +47,7 @@ class Terrain:
     @property
     def shape(self) -> tuple[int, int]:
         """Grid shape ``(ny, nx)``."""
-        return self.heights.shape  # type: ignore[return-value]
+        return self.heights.shape
 
     @property
     def extent(self) -> tuple[float, float, float, float]:

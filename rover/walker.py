@@ -269,7 +269,7 @@ class Walker:
         """Disconnect the physics client."""
         if self.client is not None and p.isConnected(self.client):
             p.disconnect(self.client)
-        self.client = None  # type: ignore[assignment]
+        self.client = None
 
     def __enter__(self) -> "Walker":
         return self

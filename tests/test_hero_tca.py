@@ -12,6 +12,7 @@ import pytest
 
 from tca.hero.audit import INVARIANTS, audit, audit_file
 from tca.hero.tca_run import run_on_tca
+from tca.task_api import TreeNode, walk_trees
 from tca.tools.cli import main as tca_main
 
 PAPER_BEATS = ["cups_spotted", "cup_goals_prioritized", "receptacle_path_preplanned", "cup_verified_by_sonar",
@@ -116,12 +117,7 @@ def test_paper_task_trees(paper: dict[str, Any]) -> None:
     chosen = [v for v in tree["explain"].values() if any("decision" in line for line in v.get("explanation", []))]
     assert chosen and any("closer cup first" in line for v in chosen for line in v["explanation"])
     # the printer was watched by an interval monitor, the battery by an expression monitor
-    names = set()
-    stack = list(tree["trees"])
-    while stack:
-        n = stack.pop()
-        names.add((n["name"], n["class"]))
-        stack.extend(n.get("children") or [])
+    names = {(n.name, n.cls) for n in walk_trees([TreeNode.from_dict(t) for t in tree["trees"]])}
     assert ("monitor.interval", "monitor") in names and ("monitor.expr", "monitor") in names
     assert ("hero.nav.check", "command") in names and ("hero.charge", "command") in names
 

@@ -8,18 +8,14 @@ import numpy as np
 import pytest
 
 from tca.sdk import Module
+from tca.task_api import TreeNode
 
 KEYS = ("distance_m", "steps", "falls", "collisions", "map_rmse_m", "ms_per_scan", "ms_per_map",
         "ms_per_plan", "wall_s", "wall_s_per_m", "guarded_stops", "ended", "terrain", "seed")
 
 
-def _nodes(tree: dict) -> list[dict]:
-    out, stack = [], [tree]
-    while stack:
-        n = stack.pop()
-        out.append(n)
-        stack.extend(n.get("children") or [])
-    return out
+def _nodes(tree: dict) -> list[TreeNode]:
+    return list(TreeNode.from_dict(tree).walk())
 
 
 def test_map_window_round_trip() -> None:
@@ -90,7 +86,7 @@ def test_walk_through_central_recovers_from_guarded_stop(central, tmp_path) -> N
             assert s["children"][0]["class"] == "command"
             assert [c["name"] for c in s["children"][3]["children"]] == ["rover.move_body"]
     # planning ran ahead: a step was expanded before the previous step was achieved
-    assert any(b["intervals"]["planning"][0] < a["intervals"]["achievement"][1] for a, b in zip(steps, steps[1:]))
+    assert any(b["intervals"]["planning"][0] < a["intervals"]["achievement"][1] for a, b in zip(steps, steps[1:], strict=False))
     retried = [n for n in _nodes(tree) if n["name"] == "rover.move_leg" and n["retries"] >= 1]
     assert retried and all(n["state"] == "achieved" for n in retried)
 

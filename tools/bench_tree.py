@@ -84,14 +84,14 @@ def run(subgoals: int = 10, commands: int = 99, rounds: int = 3) -> dict[str, An
                 doc = user.wait(nid, timeout=600)
                 wall = time.perf_counter() - t0
                 tree = user.tree(nid)[0]
-                n_nodes = _count(tree)
+                n_nodes = tree.count()
                 pl, ach = doc["intervals"]["planning"], doc["intervals"]["achievement"]
                 gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
                 t0 = time.perf_counter()
                 gid = user.expand_goal("bench.groot", subgoals)
                 user.wait(gid, timeout=600)
                 gwall = time.perf_counter() - t0
-                g_nodes = _count(user.tree(gid)[0])
+                g_nodes = user.tree(gid)[0].count()
                 results.append({"wall": wall, "nodes": n_nodes, "planning_s": pl[1] - pl[0],
                                 "achievement_s": ach[1] - ach[0], "gap_p50": statistics.median(gaps),
                                 "goal_wall": gwall, "goal_nodes": g_nodes})
@@ -115,6 +115,3 @@ def run(subgoals: int = 10, commands: int = 99, rounds: int = 3) -> dict[str, An
         procs.close_probes()
         shutil.rmtree(tmp, ignore_errors=True)
 
-
-def _count(n: dict[str, Any]) -> int:
-    return 1 + sum(_count(c) for c in n.get("children") or [])

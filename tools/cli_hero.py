@@ -25,9 +25,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if why:
         return bad_input("tca hero run", why)
     from tca.hero.tca_run import run_on_tca
+    from tca.tools.view.report import snapshot_view
 
     m = run_on_tca(args.scenario, seed=args.seed, out=out, progress=not args.json and not args.quiet,
-                   connect=args.connect, timeout=args.timeout, stall=args.stall, max_sim=args.max_sim)
+                   connect=args.connect, timeout=args.timeout, stall=args.stall, max_sim=args.max_sim,
+                   snapshot=snapshot_view)
     if args.json:
         print(json.dumps(m, indent=2))
     else:
@@ -91,8 +93,7 @@ def parse_seeds(text: str) -> list[int]:
         if hi < lo:
             raise ValueError(f"seed range {part!r} is empty")
         out.extend(range(lo, hi + 1))
-    seen: set[int] = set()
-    return [s for s in out if not (s in seen or seen.add(s))]
+    return list(dict.fromkeys(out))  # each seed once, in the order given
 
 
 def _one(scenario: str, seed: int, out: Path, keep: str, stall: float | None,
@@ -103,7 +104,7 @@ def _one(scenario: str, seed: int, out: Path, keep: str, stall: float | None,
     d = out / f"seed-{seed}"
     t0 = time.monotonic()
     try:
-        m = run_on_tca(scenario, seed=seed, out=d, progress=False, snapshot=False, stall=stall, max_sim=max_sim)
+        m = run_on_tca(scenario, seed=seed, out=d, progress=False, stall=stall, max_sim=max_sim)
     except Exception as e:  # a run that broke: a failure of this seed, the sweep goes on
         return {"seed": seed, "ok": False, "failures": [f"run: {type(e).__name__}: {e}"], "warnings": [],
                 "wall_s": round(time.monotonic() - t0, 1), "out": str(d)}
@@ -163,7 +164,7 @@ def _progress(total: int, quiet: bool) -> tuple[Callable[[str], None], Callable[
 
     def say(line: str) -> None:
         bar.write(line, file=sys.stderr)
-        if bar.n < bar.total:  # never past the total (tqdm's "clamping frac")
+        if bar.n < (bar.total or 0):  # never past the total (tqdm's "clamping frac")
             bar.update(1)
 
     return say, bar.close

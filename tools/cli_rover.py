@@ -53,9 +53,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if why:
         return bad_input(cmd, why)
     from tca.rover.tca_run import run_on_tca
+    from tca.tools.view.report import snapshot_view
 
     m = run_on_tca(args.terrain, args.seed, args.distance, args.testbed, args.out, progress=not args.quiet,
-                   connect=args.connect)
+                   connect=args.connect, snapshot=snapshot_view)
     out = Path(args.out)
     report = out / "report.md"
     if args.json:  # one JSON document on stdout, nothing else
@@ -103,7 +104,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if runs_file is not None:  # each run as it ends: a long sweep cut short keeps its figures
             with runs_file.open("a") as f:
                 f.write(json.dumps(m) + "\n")
-        if bar is not None and bar.n < bar.total:  # never past the total (tqdm's "clamping frac")
+        if bar is not None and bar.n < (bar.total or 0):  # never past the total (tqdm's "clamping frac")
             bar.update(1)
             if failed(m):
                 bar.write(f"  {m['terrain']} seed {m['seed']}: {m.get('ended')} at {m.get('distance_m')} m",

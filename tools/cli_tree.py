@@ -6,7 +6,10 @@ import argparse
 import json
 import sys
 import time
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:
+    from tca.task_api import TreeNode
 
 __all__ = ["add_parsers", "draw", "PRUNE_COMMAND", "rewrite_argv"]
 
@@ -29,13 +32,13 @@ def _span(iv: list[float | None], t0: float) -> str:
     return f"{a - t0:.2f}-{'...' if b is None else f'{b - t0:.2f}'}s"
 
 
-def draw(trees: list[dict[str, Any]]) -> str:
+def draw(trees: "list[TreeNode]") -> str:
     """Trees as indented text with states and interval times (relative to each root)."""
     lines: list[str] = []
 
-    def walk(n: dict[str, Any], prefix: str, last: bool, t0: float, top: bool) -> None:
+    def walk(n: "TreeNode", prefix: str, last: bool, t0: float, top: bool) -> None:
         branch = "" if top else ("`- " if last else "|- ")
-        who = f"{n['class']} -> {n['module']}"
+        who = f"{n.cls} -> {n['module']}"
         iv = n["intervals"]
         times = f"plan {_span(iv['planning'], t0)}  achieve {_span(iv['achievement'], t0)}"
         extra = ""
@@ -43,9 +46,9 @@ def draw(trees: list[dict[str, Any]]) -> str:
             extra = f"  !! {n['failure'].get('reason')}"
         elif n.get("waiting_on"):
             extra = f"  ({n['waiting_on']})"
-        lines.append(f"{prefix}{branch}[{_MARK.get(n['state'], '?')}] {n['label']} {n['name']} "
-                     f"{n['state']}  {who}  {times}{extra}")
-        kids = n.get("children") or []
+        lines.append(f"{prefix}{branch}[{_MARK.get(n.state, '?')}] {n.label} {n.name} "
+                     f"{n.state}  {who}  {times}{extra}")
+        kids = n.children
         for i, c in enumerate(kids):
             walk(c, prefix + ("" if top else ("   " if last else "|  ")), i == len(kids) - 1, t0, False)
 
@@ -66,7 +69,8 @@ def cmd_tree(args: argparse.Namespace) -> int:
         while True:
             trees = m.tree(args.node, all=args.all)
             if args.json or args.jsonl:
-                print(json.dumps(trees, default=str) if args.jsonl else json.dumps(trees, indent=2, default=str),
+                docs = [t.to_dict() for t in trees]  # the wire form, as central sent it
+                print(json.dumps(docs, default=str) if args.jsonl else json.dumps(docs, indent=2, default=str),
                       flush=True)
             else:
                 if args.follow:
@@ -141,15 +145,8 @@ def cmd_prune(args: argparse.Namespace) -> int:
     if args.node is not None and (args.keep is not None or args.older_than is not None):
         print("tca tree prune: give a NODE or --keep/--older-than, not both", file=sys.stderr)
         return EXIT_USAGE
-    req: dict[str, Any] = {"dry_run": args.dry_run}
-    if args.node is not None:
-        req["node"] = args.node
-    if args.keep is not None:
-        req["keep"] = args.keep
-    if args.older_than is not None:
-        req["older_than"] = args.older_than
     with client(args) as m:
-        doc = m._task("prune", req)
+        doc = m.prune(args.node, keep=args.keep, older_than=args.older_than, dry_run=args.dry_run)
     if args.json:
         print_json(doc)
         return 0

@@ -137,13 +137,15 @@ def main() -> int:
         say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
         from tca.rover.tca_run import demo as rover_demo
 
-        rover_demo(address, out / "rover")
+        from tca.tools.view.report import snapshot_view
+
+        rover_demo(address, out / "rover", snapshot=snapshot_view)
 
         say("Hero 2000: the 1990 paper's scenario through central (task trees, decisions, monitors, blackboard)")
         from tca.hero.tca_run import run_on_tca as hero_run
 
         hero_out = out / "hero"
-        hm = hero_run("paper", out=hero_out, progress=True)  # its own central: a clean board
+        hm = hero_run("paper", out=hero_out, progress=True, snapshot=snapshot_view)  # its own central: a clean board
         print(f"hero: {hm['cups_delivered']}/{hm['cups_total']} cups delivered, printout delivered: "
               f"{hm['printout_delivered']}, {hm['collisions']} collisions, battery min {hm['battery_min']:.0%}")
         print("hero beats: " + ", ".join(hm["beats"]))

@@ -174,15 +174,9 @@ class Agenda(Part):
     def _queued(self, rid: int) -> bool:
         """Whether the root's first drive waits at the base (or the root is over)."""
         doc = self.m.tree(rid)[0]
-        if doc["state"] in ("achieved", "failed", "killed"):
+        if doc.state in ("achieved", "failed", "killed"):
             return True
-        stack = [doc]
-        while stack:
-            n = stack.pop()
-            if n["name"] == "hero.drive" and n["state"] == "active":
-                return True
-            stack.extend(n.get("children", []))
-        return False
+        return doc.find(lambda n: n.name == "hero.drive" and n.state == "active") is not None
 
     def _ended(self, rid: int, state: str, reason: str) -> None:
         with self.lock:

@@ -1,12 +1,13 @@
 """Hosting Hero modules in a process: which module each name on the command line is
-(:data:`MODULES`, plus ``sim``), and :func:`main`, the ``python -m tca.hero.modules`` entry."""
+(:data:`MODULES`, plus ``sim``), and :func:`main`, the ``python -m tca.hero.modules`` entry
+(the SDK's :func:`tca.host.host` hosts them: each is connected, then installed, in order)."""
 from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import threading
-from typing import Any
+
+from tca.host import Part as HostedPart
+from tca.host import host
 
 from .battery import BatteryModule
 from .door import Door
@@ -34,20 +35,5 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", default=None)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    hosted: list[Any] = []
-    for n in args.names:
-        part = Sim(args.scenario, args.seed, args.connect) if n == "sim" else MODULES[n](args.connect)
-        part.m.connect(retry_for=20.0)
-        hosted.append(part)
-    for part in hosted:
-        part.start()
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
-    for part in reversed(hosted):
-        try:
-            part.m.close()
-        except Exception:
-            pass
-    return 0
+    parts: list[HostedPart] = [Sim(args.scenario, args.seed) if n == "sim" else MODULES[n]() for n in args.names]
+    return host(parts, args.connect, retry_for=20.0)

@@ -54,7 +54,7 @@ def split_legs(seg: Segment) -> list[dict[str, Any]]:
         return legs
     legs.append({"pts": [pts[0]], "turn": pts[1]})
     cur, acc = [pts[0]], 0.0
-    for a, b in zip(pts[:-1], pts[1:]):
+    for a, b in zip(pts[:-1], pts[1:], strict=False):
         d = math.dist(a, b)
         pos = 0.0
         while d - pos > 1e-9:
@@ -194,14 +194,14 @@ class Navigation(Part):
         """Whether the goto is planned ahead of execution: an earlier step of its parent
         (going somewhere, picking up) is not achieved yet."""
         try:
-            parent = self.m.tree(node)[0]["parent"]
+            parent = self.m.tree(node)[0].parent
             if not parent:
                 return False
-            kids = self.m.tree(parent)[0]["children"]
+            kids = self.m.tree(parent)[0].children
         except (TcaError, IndexError):
             return False
-        earlier = list(itertools.takewhile(lambda c: c["id"] != node, kids))
-        return any(c["state"] not in ("achieved", "killed") and c["class"] != "monitor" for c in earlier)
+        earlier = list(itertools.takewhile(lambda c: c.id != node, kids))
+        return any(c.state not in ("achieved", "killed") and c.cls != "monitor" for c in earlier)
 
     def face(self, d: dict[str, Any]) -> None:
         """Turn the base toward a point (a root's first motion: it waits for the base)."""
@@ -378,7 +378,7 @@ class Navigation(Part):
         pts = [tuple(p) for p in d["points"]]
         grid, _ = self.grid()
         total = 0.0
-        for a, b in zip(pts[:-1], pts[1:]):
+        for a, b in zip(pts[:-1], pts[1:], strict=False):
             a2 = nearest_free(grid, a, 0.7) if in_lab(a) else a
             b2 = nearest_free(grid, b, 0.7) if in_lab(b) else b
             p = plan_between(grid, a2 or a, b2 or b, "estimate") if a2 and b2 else None

@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from tca.errors import TcaError
+from tca.host import Part as HostedPart
 from tca.sdk import Module
 
 from .wire import define_formats, trace_event
@@ -47,17 +48,22 @@ class Tracer:
             log.warning("trace lost: %s (%s)", what, e)
 
 
-class Part:
-    """A robot-software module: a Module, a tracer, shared little helpers."""
+class Part(HostedPart):
+    """A robot-software module, hosted by :func:`tca.host.host`: its Module, a tracer,
+    shared little helpers. Subclasses declare their handlers in :meth:`setup`."""
 
     name = "hero.part"
     capacity = 2
+    timeout = 20.0
 
-    def __init__(self, connect: str | None = None) -> None:
-        self.m = Module(self.name, connect, capacity=self.capacity, timeout=20.0)
-        define_formats(self.m)
-        self.trace = Tracer(self.m)
+    def __init__(self) -> None:
         self.lock = threading.RLock()
+
+    def install(self, module: Module) -> None:
+        """The Hero formats, the tracer, then :meth:`setup` on ``module`` (before it connects)."""
+        self.m = module
+        define_formats(module)
+        self.trace = Tracer(module)
         self.setup()
 
     def setup(self) -> None:
@@ -78,6 +84,6 @@ class Part:
     def fact(self, key: str, default: Any = None) -> Any:
         """The blackboard's value of ``key`` (``default`` if it has none or cannot be read)."""
         try:
-            return self.m.bb.get(key)["value"]
+            return self.m.bb.get(key).value
         except (KeyError, TcaError):
             return default

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from tca.errors import TaskFailed, TcaError
+from tca.host import Part
 from tca.sdk import Module
 
 from .part import STALE, log
@@ -62,12 +63,15 @@ def _grasp_failure(robot: Any, e: Exception) -> dict[str, Any]:
     return {"grasp": True, "holding": robot.holding is not None}
 
 
-class Sim:
-    """Module ``hero.sim``: the pybullet world, the robot's hardware and the scenario."""
+class Sim(Part):
+    """Module ``hero.sim``: the pybullet world, the robot's hardware and the scenario
+    (hosted by :func:`tca.host.host`; its handlers are installed on the connected module)."""
 
     name = "hero.sim"
+    capacity = 4
+    timeout = 20.0
 
-    def __init__(self, scenario: str = "paper", seed: int = 0, connect: str | None = None) -> None:
+    def __init__(self, scenario: str = "paper", seed: int = 0) -> None:
         from ..battery import Battery
         from ..camera import OverheadCamera
         from ..printer import Printer
@@ -105,10 +109,13 @@ class Sim:
         self.holds: dict[str, Any] = {}
         self.held_s = 0.0
         self._hold_cv = threading.Condition()
-        self.m = Module(self.name, connect, capacity=4, timeout=20.0)
-        w.define_formats(self.m)
-        self.m.resource("hero.base", 1)
-        self.m.resource("hero.trace", 1)
+
+    def install(self, module: Module) -> None:
+        """The formats, the resources and the handlers, on ``module`` (before it connects)."""
+        self.m = module
+        w.define_formats(module)
+        module.resource("hero.base", 1)
+        module.resource("hero.trace", 1)
         self._setup()
 
     # -- time ------------------------------------------------------------------------------

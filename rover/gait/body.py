@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from tca.rover.gait.params import GaitParams
+from tca.rover.gait.params import DEFAULT_PARAMS, GaitParams
 from tca.rover.gait.swing import seat_feet
 from tca.rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, rotation_rpy
 from tca.rover.stability import BodyMove, plan_body_move, stability_margin
@@ -51,7 +51,7 @@ class BodyOutcome:
     steps: int = 0
 
 
-def body_pitch_target(soles: np.ndarray, yaw: float, params: GaitParams = GaitParams()) -> float:
+def body_pitch_target(soles: np.ndarray, yaw: float, params: GaitParams = DEFAULT_PARAMS) -> float:
     """Body pitch that follows the ground's inclination along the heading (a fraction
     ``pitch_gain`` of it, at most ``max_pitch``), from a plane fitted to the feet.
 
@@ -76,7 +76,7 @@ def body_height_target(
     soles: np.ndarray,
     legs: Sequence[LegGeometry],
     body_size: tuple[float, float, float],
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
     pitch: float = 0.0,
 ) -> tuple[float, float, float]:
     """(desired, lowest, highest) body height for the body at ``pose_xy`` with ``pitch``:
@@ -118,7 +118,7 @@ def plan_body(
     walker: "Walker",
     layers: dict[str, np.ndarray],
     emap: "ElevationMap",
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
     y_ref: float | None = 0.0,
 ) -> tuple[BodyPose, float, float] | None:
     """Target pose of the next body move, its stability margin and the LP's milliseconds.
@@ -153,7 +153,7 @@ def plan_body(
 
 
 def plan_support_shift(legs: Sequence[LegGeometry], pose: BodyPose, com_xy: np.ndarray, soles: np.ndarray,
-                       k: int, params: GaitParams = GaitParams()) -> tuple[float, BodyMove | None]:
+                       k: int, params: GaitParams = DEFAULT_PARAMS) -> tuple[float, BodyMove | None]:
     """Before lifting leg ``k``: the other feet's support margin and, when it is below
     ``margin_lift``, the body shift (LP) that restores it (None if none is needed or found)."""
     others = [j for j in range(len(legs)) if j != k]
@@ -189,7 +189,7 @@ def clip_body_target(legs: Sequence[LegGeometry], start: BodyPose, target: BodyP
     return None
 
 
-def execute_body_move(walker: "Walker", target: BodyPose, params: GaitParams = GaitParams()) -> BodyOutcome:
+def execute_body_move(walker: "Walker", target: BodyPose, params: GaitParams = DEFAULT_PARAMS) -> BodyOutcome:
     """Move the body to ``target`` with every foot planted (quasi-static: the stance legs'
     joints follow inverse kinematics of the interpolated body pose).  Feet that lost their
     contact are seated first (:func:`~rover.gait.swing.seat_feet`): a foot held in the air

@@ -24,7 +24,7 @@ from tca.rover.footfall import Footfall
 from tca.rover.gait.body import execute_body_move, plan_body, plan_support_shift
 from tca.rover.gait.hazards import Hazard, avoid_points, stop_hazards
 from tca.rover.gait.leg_choice import advance_limit, choose_footfall, choose_leg, nominal_foothold
-from tca.rover.gait.params import GaitParams
+from tca.rover.gait.params import DEFAULT_PARAMS, GaitParams
 from tca.rover.gait.perception import Perception
 from tca.rover.gait.swing import execute_swing, lift_leg, plan_leg_swing
 from tca.rover.kinematics import BodyPose, LegGeometry
@@ -62,7 +62,7 @@ class Gait:
     guarded move (re-choosing the footfall after a guarded stop), then move the body.
     """
 
-    def __init__(self, walker: "Walker", perception: Perception, params: GaitParams = GaitParams(),
+    def __init__(self, walker: "Walker", perception: Perception, params: GaitParams = DEFAULT_PARAMS,
                  y_ref: float | None = 0.0) -> None:
         self.walker = walker
         self.perception = perception

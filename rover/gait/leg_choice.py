@@ -15,7 +15,7 @@ import numpy as np
 
 from tca.rover.clearance import path_stations
 from tca.rover.footfall import Footfall, LegReach, score_cells
-from tca.rover.gait.params import GaitParams
+from tca.rover.gait.params import DEFAULT_PARAMS, GaitParams
 from tca.rover.kinematics import BodyPose, LegGeometry, joint_limits_ok, leg_ik, neutral_foot_body
 from tca.rover.stability import ReachLimits, reach_rows, stability_margin
 
@@ -42,7 +42,7 @@ def choose_leg(
     soles: np.ndarray,
     pose: BodyPose,
     com_xy: np.ndarray,
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
     exclude: Sequence[int] = (),
 ) -> list[int]:
     """Legs in the order they should swing: the one whose reach limits the advance most
@@ -60,7 +60,7 @@ def choose_leg(
     return [k for _, _, k in order]
 
 
-def nominal_foothold(leg: LegGeometry, pose: BodyPose, params: GaitParams = GaitParams(),
+def nominal_foothold(leg: LegGeometry, pose: BodyPose, params: GaitParams = DEFAULT_PARAMS,
                      forward: float | None = None) -> np.ndarray:
     """World x-y of the leg's nominal foothold: its neutral stance moved ``forward``."""
     f = params.step_forward if forward is None else forward
@@ -84,7 +84,7 @@ def choose_footfall(
     pose: BodyPose,
     sole_now: np.ndarray,
     avoid_xy: Sequence[Sequence[float]],
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
     forward: float | None = None,
     max_checked: int = 40,
 ) -> Footfall | None:

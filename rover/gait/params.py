@@ -9,7 +9,7 @@ import numpy as np
 from tca.rover.footfall import FootfallParams
 from tca.rover.stability import ReachLimits
 
-__all__ = ["GaitParams"]
+__all__ = ["GaitParams", "DEFAULT_PARAMS"]
 
 
 @dataclass(frozen=True)
@@ -77,3 +77,7 @@ class GaitParams:
         max_slope=float(np.radians(33.0)), max_roughness=0.035, max_step=0.08, edge_step=0.08,
         min_edge_distance=0.1, avoid_radius=0.18))
     reach: ReachLimits = field(default_factory=ReachLimits)
+
+
+DEFAULT_PARAMS = GaitParams()
+"""The default parameters (frozen, so one instance serves every default argument)."""

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from tca.rover.gait.params import GaitParams
+from tca.rover.gait.params import DEFAULT_PARAMS, GaitParams
 from tca.rover.kinematics import BodyPose, rotation_rpy
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -24,7 +24,7 @@ __all__ = ["Perception"]
 class Perception:
     """The laser scanner on its pan/tilt head and the elevation map it feeds."""
 
-    def __init__(self, scanner: "LaserScanner", emap: "ElevationMap", params: GaitParams = GaitParams()) -> None:
+    def __init__(self, scanner: "LaserScanner", emap: "ElevationMap", params: GaitParams = DEFAULT_PARAMS) -> None:
         self.scanner = scanner
         self.map = emap
         self.params = params

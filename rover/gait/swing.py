@@ -21,7 +21,7 @@ import numpy as np
 from tca.rover.clearance import SwingPlan, path_stations, plan_swing
 from tca.rover.footfall import Footfall
 from tca.rover.gait.hazards import Hazard
-from tca.rover.gait.params import GaitParams
+from tca.rover.gait.params import DEFAULT_PARAMS, GaitParams
 from tca.rover.kinematics import BodyPose, LegGeometry, leg_ik
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -39,7 +39,7 @@ def swing_profile(
     samples: int,
     foot_radius: float,
     hazards: Sequence[Hazard] = (),
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
 ) -> np.ndarray:
     """Highest terrain around each of ``samples`` stations of the straight path.
 
@@ -93,7 +93,7 @@ def plan_leg_swing(
     start: np.ndarray,
     target: Footfall,
     hazards: Sequence[Hazard] = (),
-    params: GaitParams = GaitParams(),
+    params: GaitParams = DEFAULT_PARAMS,
 ) -> SwingPlan:
     """Clearance QP from ``start`` (sole, already lifted) to hover above ``target``."""
     end = np.array([target.x, target.y, target.z + params.hover])
@@ -132,7 +132,7 @@ def _leg_path(leg: LegGeometry, pose: BodyPose, soles_world: np.ndarray) -> np.n
     return q[:, None, :]
 
 
-def seat_feet(walker: "Walker", legs: Sequence[int], params: GaitParams = GaitParams()) -> list[int]:
+def seat_feet(walker: "Walker", legs: Sequence[int], params: GaitParams = DEFAULT_PARAMS) -> list[int]:
     """Lower each of ``legs`` whose foot has no contact onto the ground; the legs seated.
 
     Every plan (support polygons, body moves) counts the stance feet as planted where
@@ -165,7 +165,7 @@ def seat_feet(walker: "Walker", legs: Sequence[int], params: GaitParams = GaitPa
     return seated
 
 
-def lift_leg(walker: "Walker", k: int, height: float, params: GaitParams = GaitParams()) -> SwingOutcome:
+def lift_leg(walker: "Walker", k: int, height: float, params: GaitParams = DEFAULT_PARAMS) -> SwingOutcome:
     """Raise leg ``k``'s foot vertically by ``height`` (not guarded: it leaves the ground),
     after :func:`seat_feet` of the other legs (lifting a leg must not leave the body on
     fewer feet than its support polygon counts)."""
@@ -181,7 +181,7 @@ def lift_leg(walker: "Walker", k: int, height: float, params: GaitParams = GaitP
 
 
 def execute_swing(walker: "Walker", k: int, plan: SwingPlan, target: Footfall,
-                  params: GaitParams = GaitParams()) -> SwingOutcome:
+                  params: GaitParams = DEFAULT_PARAMS) -> SwingOutcome:
     """Transfer leg ``k`` along ``plan`` and lower it onto ``target`` with the guarded-move
     reflex (see the module docstring).  The foot must already be lifted off the ground."""
     leg = walker.legs[k]

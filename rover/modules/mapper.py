@@ -13,27 +13,33 @@ from typing import Any, cast
 
 import numpy as np
 
+from tca.host import Part
 from tca.sdk import Module
 from tca.rover.elevation import ElevationMap
 from tca.rover.gait import GaitParams, Perception
 from tca.rover.modules.config import RunConfig
 from tca.rover.modules.wire import MAP_SUMMARY, WINDOW, map_window, points_of
-from tca.rover.run import map_extent, terrain_for
+from tca.rover.course import map_extent, terrain_for
 
 __all__ = ["Mapper"]
 
 
-class Mapper:
+class Mapper(Part):
     """``rover.mapper``: the elevation map, fused from the sim's scans."""
 
-    def __init__(self, m: Module, cfg: RunConfig) -> None:
-        self.m = m
+    name = "rover.mapper"
+
+    def __init__(self, cfg: RunConfig) -> None:
         ter = terrain_for(cfg.terrain, cfg.seed, cfg.distance, cfg.start_x)  # for the map's extent only
         self.map = ElevationMap(map_extent(ter, cfg.start_x, cfg.distance), resolution=ter.resolution)
         self.perception = Perception(None, self.map, GaitParams())  # type: ignore[arg-type]
         self.version = 0
         self.changes: list[tuple[int, int, int, int, int]] = []  # (version, j0, j1, i0, i1)
         self.hazards: list[Any] = []
+
+    def install(self, module: Module) -> None:
+        """The handlers (before the module connects; once they are registered, the mapper is ready)."""
+        self.m = m = module
         m.handler("rover.map", cls="command", format="int")(self.fuse)
         m.handler("rover.fuse", format="int", reply_format="int")(self.fuse)
         m.handler("rover.map_since", format="int", reply_format=WINDOW)(self.since)
@@ -71,7 +77,7 @@ class Mapper:
 
     def contact(self, _: Any) -> None:
         """A leg met something the laser did not show: keep it as a map fact."""
-        c = self.m.bb.get("rover.leg.contact")["value"]
+        c = self.m.bb.get("rover.leg.contact").value
         self.hazards.append(c.get("contact") or c.get("target"))
         self.m.bb.set("rover.map.hazards", self.hazards)
 

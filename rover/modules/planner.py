@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from tca.host import Part
 from tca.sdk import Context, Module
 from tca.rover.footfall import Footfall
 from tca.rover.gait import Gait, GaitParams, clip_body_target, plan_leg_swing, plan_support_shift
@@ -40,11 +41,13 @@ log = logging.getLogger("rover.modules")
 GUARDED = ("guarded_stop", "early_contact", "no_ground")
 
 
-class Planner:
+class Planner(Part):
     """``rover.planner``: see the module docstring."""
 
-    def __init__(self, m: Module, cfg: RunConfig) -> None:
-        self.m, self.cfg = m, cfg
+    name = "rover.planner"
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
         self.params = GaitParams()
         self.view = StateView()
         self._perception: RemotePerception | None = None
@@ -57,12 +60,6 @@ class Planner:
         self.recoveries: Counter[str] = Counter()
         self.refusals: list[str] = []
         self.ended = ""
-        m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
-        m.handler("rover.survey", cls="goal")(self.survey)
-        m.handler("rover.step", cls="goal", format="int")(self.step)
-        m.handler("rover.body", cls="goal", format="int")(self.body)
-        m.handler("rover.plan_summary", reply_format=PLAN_SUMMARY)(self.summary)
-        m.on_failure("rover.move_leg")(self.on_leg_failure)
 
     @property
     def gait(self) -> Gait:
@@ -89,8 +86,18 @@ class Planner:
         c["rover_step_margin"] = f"rover.step.margin >= {prm.margin_lift - 1e-3:g}"
         return c
 
-    def install(self) -> None:
-        """Post the constraints (once per central) and say the planner is ready."""
+    def install(self, module: Module) -> None:
+        """The handlers but ``rover.traverse`` (before the module connects)."""
+        self.m = m = module
+        m.on_failure("rover.move_leg")(self.on_leg_failure)
+        m.handler("rover.survey", cls="goal")(self.survey)
+        m.handler("rover.step", cls="goal", format="int")(self.step)
+        m.handler("rover.body", cls="goal", format="int")(self.body)
+        m.handler("rover.plan_summary", reply_format=PLAN_SUMMARY)(self.summary)
+
+    def start(self) -> None:
+        """Post the constraints (once per central), then ``rover.traverse``: once it is
+        handled the planner is ready."""
         have = {c["id"]: c["expr"] for c in self.m.bb.constraints()}
         for cid, expr in self.constraints().items():
             if have.get(cid) == expr:
@@ -98,7 +105,7 @@ class Planner:
             if cid in have:
                 self.m.bb.retract(cid)
             self.m.bb.constrain(expr, id=cid)
-        self.m.bb.set("rover.planner.ready", self.cfg.token)
+        self.m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
 
     # -- helpers ---------------------------------------------------------------------------
     def _check(self, facts: dict[str, float]) -> bool:

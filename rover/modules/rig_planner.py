@@ -8,6 +8,7 @@ and watches the tilt and the distance.
 from __future__ import annotations
 
 
+from tca.host import Part
 from tca.sdk import Context, Module
 from tca.rover.modules.config import TILT_LIMIT_DEG, RunConfig
 from tca.rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary
@@ -15,20 +16,24 @@ from tca.rover.modules.wire import PLAN_SUMMARY, TRAVERSE, plan_summary
 __all__ = ["RigPlanner"]
 
 
-class RigPlanner:
+class RigPlanner(Part):
     """``rover.planner`` for the single-leg rig: a step goal per rig cycle (the cycle is one
     command: rover.single_leg.rig_cycle does scan, footfall, guarded swing and pull at once)."""
 
-    def __init__(self, m: Module, cfg: RunConfig) -> None:
-        self.m, self.cfg = m, cfg
+    name = "rover.planner"
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
         self.root, self.goal, self.ended = 0, 0.0, ""
-        m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
+
+    def install(self, module: Module) -> None:
+        """The handlers (before the module connects; once ``rover.traverse`` is handled the
+        planner is ready)."""
+        self.m = m = module
         m.handler("rover.step", cls="goal", format="int")(self.step)
         m.handler("rover.plan_summary", reply_format=PLAN_SUMMARY)(
             lambda _: plan_summary(0.0, 0, {}, [], self.ended, 0))
-
-    def install(self) -> None:
-        self.m.bb.set("rover.planner.ready", self.cfg.token)
+        m.handler("rover.traverse", cls="goal", format=TRAVERSE)(self.traverse)
 
     def traverse(self, p: dict[str, float], ctx: Context) -> None:
         self.root, self.goal = ctx.node, p["x"]

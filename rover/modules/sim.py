@@ -24,6 +24,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from tca.errors import TcaError
+from tca.host import Part
 from tca.sdk import Context, Module
 from tca.rover.elevation import ElevationMap
 from tca.rover.footfall import Footfall
@@ -32,7 +33,7 @@ from tca.rover.kinematics import BodyPose, foot_in_reach
 from tca.rover.modules.config import RunConfig
 from tca.rover.modules.wire import (BODY, LEG, POINTS, SCAN_REQ, SIM_SUMMARY, STATE, TRAP, WINDOW, map_window, points_msg,
                                 pose6)
-from tca.rover.run import map_extent, terrain_for
+from tca.rover.course import map_extent, terrain_for
 from tca.rover.stability import stability_margin
 from tca.rover.walker import Walker
 
@@ -65,11 +66,15 @@ class SimWalker(Walker):
                 self.on_tick(self)
 
 
-class Sim:
-    """``rover.sim``: see the module docstring."""
+class Sim(Part):
+    """``rover.sim``: see the module docstring. Built from its :class:`RunConfig` (the world,
+    no I/O); :meth:`install` declares the handlers, :meth:`start` writes the start facts and
+    only then declares ``rover.summary``, the message its readiness waits for."""
 
-    def __init__(self, m: Module, cfg: RunConfig) -> None:
-        self.m, self.cfg = m, cfg
+    name = "rover.sim"
+
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cfg = cfg
         self.halt = threading.Event()
         self.halted = ""
         self.scans: dict[int, Any] = {}
@@ -91,7 +96,17 @@ class Sim:
         pose = self.robot.body_pose()
         self.x0 = self._x(pose)
         self.path: list[tuple[float, float]] = [(self.x0, float(pose.y))]
+
+    def install(self, module: Module) -> None:
+        """The handlers but ``rover.summary`` (before the module connects)."""
+        self.m = module
         self._register()
+
+    def start(self) -> None:
+        """Fresh facts first (a monitor must not see an old run's tilt), then ``rover.summary``:
+        once it is handled the sim is ready."""
+        self.publish_start()
+        self.m.handler("rover.summary", reply_format=SIM_SUMMARY)(self.summary)
 
     def _x_range(self, behind: float) -> tuple[float, float]:
         xmin, xmax, _, _ = self.terrain.extent
@@ -137,7 +152,6 @@ class Sim:
         m.handler("rover.move_body", cls="command", format=BODY)(self.move_body)
         m.handler("rover.halt", cls="command", format="string", resource="rover.sim.reflex",
                   inline=True)(self.halt_cmd)
-        m.handler("rover.summary", reply_format=SIM_SUMMARY)(self.summary)
         m.handler("rover.obstacle_on_swing", format=TRAP, reply_format="boolean")(self.obstacle_on_swing)
         m.handler("rover.contact_watch", cls="inform", format="string")(self.contact_watch)
         m.handler("rover.contact_unwatch", cls="inform", format="string")(self.contact_watch)
@@ -156,7 +170,6 @@ class Sim:
     def publish_start(self) -> None:
         """Fresh facts before anyone plans (a monitor must not see an old run's tilt)."""
         self._publish(self.robot.body_pose(), wait=True)
-        self.m.bb.set("rover.sim.ready", self.cfg.token)
 
     # -- queries ---------------------------------------------------------------------------
     def state(self, _: Any) -> dict[str, Any]:
