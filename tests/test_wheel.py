@@ -15,14 +15,13 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
 
 from tca.tools import procs
-
-pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parent.parent
 # the folders pyproject.toml maps onto tca (package-dir); what a build needs besides them
@@ -83,6 +82,28 @@ def build_wheel(dest: Path) -> Path:
     return wheels[0]
 
 
+def _pins(lines: list[str]) -> dict[str, str]:
+    out = {}
+    for line in lines:
+        req = line.split("#")[0].split(";")[0].strip()
+        if "==" in req and not req.startswith("tca["):
+            name, _, version = req.partition("==")
+            out[re.sub(r"[-_.]+", "-", name).lower()] = version.strip()
+    return out
+
+
+def test_every_pin_of_pyproject_is_the_locked_one() -> None:
+    """pyproject's dependencies and extras pin exactly what requirements.lock (what `make`
+    installs) pins; the base install is zenoh alone."""
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert project["dependencies"] == [f"{ZENOH}==1.10.2"], project["dependencies"]
+    locked = _pins((REPO / "requirements.lock").read_text().splitlines())
+    wanted = _pins(project["dependencies"] + [r for reqs in project["optional-dependencies"].values() for r in reqs])
+    wrong = {n: (v, locked.get(n)) for n, v in wanted.items() if locked.get(n) != v}
+    assert not wrong, f"pyproject pin != requirements.lock pin (or not locked): {wrong}"
+
+
+@pytest.mark.slow
 def test_the_wheel_alone_runs_the_readme_module(tmp_path: Path) -> None:
     code, client, answer = readme_module()
     wheel = build_wheel(tmp_path)
