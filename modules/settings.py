@@ -18,6 +18,8 @@ allowed: never a silent fallback.
 | ``TCA_NATIVE`` | central | a flag, or ``auto`` | auto: native when built |
 | ``TCA_CENTRAL_WORKERS`` | central (native session) | an integer 1..64 | 2 |
 | ``TCA_RESTORE_GRACE`` | central (task layer) | seconds >= 0 | 10 |
+| ``TCA_DB``, ``TCA_CONFIG``, ``TCA_LISTEN`` | ``tca`` | a path; a path; a zenoh endpoint | ``tca.db``; none; ``tcp/127.0.0.1:7447`` |
+| ``TCA_DEBUG`` | ``tca`` | set (any value) or not | not set |
 
 The defaults of the wire every part shares, :data:`DEFAULT_TIMEOUT` and
 :data:`DEFAULT_MAX_PAYLOAD`, are defined here once (``tca.protocol`` and ``tca.router.limits``
@@ -47,6 +49,10 @@ __all__ = [
     "low_latency",
     "max_payload",
     "native",
+    "db",
+    "config",
+    "listen",
+    "debug",
 ]
 
 DEFAULT_TIMEOUT = 10.0  # seconds a message waits for its handler when the sender gives no timeout
@@ -182,3 +188,24 @@ def native() -> bool | None:
     if value.lower() in _FALSE:
         return False
     raise BadSetting("TCA_NATIVE", value, "a flag (1, true, yes, on or 0, false, no, off) or 'auto'")
+
+
+def db() -> str | None:
+    """``$TCA_DB``: the database file of ``tca central`` and the offline commands (None: the
+    caller's default, ``tca.db``)."""
+    return text("TCA_DB")
+
+
+def config() -> str | None:
+    """``$TCA_CONFIG``: the tca.toml ``tca central`` reads (None: none)."""
+    return text("TCA_CONFIG")
+
+
+def listen(default: str) -> str:
+    """``$TCA_LISTEN``: where ``tca central`` listens (``default`` when unset)."""
+    return text("TCA_LISTEN", default) or default
+
+
+def debug() -> bool:
+    """``$TCA_DEBUG``: set to anything, ``tca`` prints the traceback of an internal error."""
+    return raw("TCA_DEBUG") is not None
