@@ -17,6 +17,8 @@ import sys
 import time
 from typing import TYPE_CHECKING, Any
 
+from tca import settings
+
 from .exit_codes import UsageError, strip_source
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -31,7 +33,7 @@ CLI_PREFIX = "tca-cli-"
 
 
 def default_db() -> str:
-    return os.environ.get("TCA_DB") or "tca.db"
+    return settings.db() or "tca.db"
 
 
 def print_json(doc: Any) -> None:
@@ -117,13 +119,14 @@ def parse_time(text: str) -> float:
 
 
 def connect_wait(default: float = 1.0) -> float:
-    """How long a command waits for central to answer: $TCA_CONNECT_TIMEOUT seconds if it is a
-    number >= 0, else ``default`` (a command should fail soon when central is not there)."""
+    """How long a command waits for central to answer: $TCA_CONNECT_TIMEOUT seconds, else
+    ``default`` (also for 'forever': a command should fail soon when central is not there);
+    UsageError naming the variable when it is not a number of seconds (tca.settings)."""
     try:
-        v = float(os.environ.get("TCA_CONNECT_TIMEOUT", ""))
-    except ValueError:
-        return default
-    return v if 0 <= v < float("inf") else default
+        v = settings.connect_timeout()
+    except settings.BadSetting as e:
+        raise UsageError(str(e)) from None
+    return default if v is None else v
 
 
 def endpoint_problem(endpoint: str, what: str) -> str | None:
@@ -140,8 +143,8 @@ def central_endpoint(args: argparse.Namespace) -> str | None:
     """--connect, else $TCA_CENTRAL (None: the SDK's default); UsageError if malformed."""
     if getattr(args, "connect", None):
         endpoint, what = args.connect, "--connect"
-    elif os.environ.get("TCA_CENTRAL"):
-        endpoint, what = os.environ["TCA_CENTRAL"], "$TCA_CENTRAL"
+    elif settings.central():
+        endpoint, what = settings.central() or "", "$TCA_CENTRAL"
     else:
         return None
     problem = endpoint_problem(endpoint, what)
