@@ -86,6 +86,7 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
+from tca import settings
 from tca.errors import TcaError
 from tca.protocol import client_config, key_ctl, open_client
 
@@ -109,7 +110,7 @@ def _probe(address: str, tls_ca: str | None = None) -> zenoh.Session:
     central with an access policy; for a tls/ address, the CA ``tls_ca`` or $TCA_TLS_CA)."""
     s = _probe_sessions.get(address)
     if s is None:
-        conf = client_config(address, os.environ.get("TCA_USER"), os.environ.get("TCA_PASSWORD"), tls_ca=tls_ca)
+        conf = client_config(address, settings.user(), settings.password(), tls_ca=tls_ca)
         s = _probe_sessions[address] = open_client(conf)
     return s
 
