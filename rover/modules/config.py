@@ -18,5 +18,4 @@ class RunConfig:
     seed: int = 0
     distance: float = 5.0
     testbed: str = "walker"
-    token: str = ""
     start_x: float = 1.0

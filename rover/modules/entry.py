@@ -31,11 +31,10 @@ def parse(argv: list[str] | None = None) -> tuple[str, RunConfig]:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--distance", type=float, default=5.0)
     ap.add_argument("--testbed", default="walker", choices=("walker", "single-leg"))
-    ap.add_argument("--token", default="", help="ignored (kept for old command lines): a module is ready "
-                    "once its handlers are registered")
+    ap.add_argument("--token", default="", help=argparse.SUPPRESS)  # ignored: old command lines still parse
     ap.add_argument("--start-x", type=float, default=1.0)
     a = ap.parse_args(argv)
-    return a.name, RunConfig(a.terrain, a.seed, a.distance, a.testbed, a.token, a.start_x)
+    return a.name, RunConfig(a.terrain, a.seed, a.distance, a.testbed, a.start_x)
 
 
 def part(name: str, cfg: RunConfig) -> Part:
