@@ -19,6 +19,7 @@ import sys
 import time
 from typing import Any, Callable, Sequence
 
+from tca import settings
 from tca.errors import NotConnected, TcaError
 
 from .exit_codes import (EPILOG, EXIT_FAIL, EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_NOT_FOUND, EXIT_OK,
@@ -88,7 +89,7 @@ def cmd_central(args: argparse.Namespace) -> int:
     from tca.router.msglog import LogRetention
     from tca.router.tasks import Retention
 
-    config = args.config or os.environ.get("TCA_CONFIG")
+    config = args.config or settings.config()
     try:
         access = AccessPolicy.load(config) if config else OPEN
         tls = TlsConfig.load(config) if config else None
@@ -264,8 +265,8 @@ def _log_db(args: argparse.Namespace) -> tuple[str, str]:
     running central uses (its ctl ping), else ./tca.db."""
     if args.db:
         return args.db, "--db"
-    if os.environ.get("TCA_DB"):
-        return os.environ["TCA_DB"], "$TCA_DB"
+    if settings.db():
+        return settings.db() or "", "$TCA_DB"
     sdk_log = logging.getLogger("tca.module")
     level = sdk_log.level
     sdk_log.setLevel(logging.ERROR)  # no "waiting for central" line: no central is a normal case here
@@ -389,7 +390,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                                    "owns the blackboard and keeps the message log. It holds <db>.central.lock "
                                    "while it runs: a second central on the same database is refused.",
                        epilog=EPILOG)
-    p.add_argument("--listen", default=os.environ.get("TCA_LISTEN", "tcp/127.0.0.1:7447"), metavar="ENDPOINT",
+    p.add_argument("--listen", default=settings.listen("tcp/127.0.0.1:7447"), metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (default $TCA_LISTEN or tcp/127.0.0.1:7447); "
                         "tls/<host>:<port> when the config has a [tls] table (it must then)")
     p.add_argument("--db", default=default_db(), help="SQLite file for the blackboard and the log "
@@ -561,7 +562,7 @@ def _failure(name: str, e: Exception) -> tuple[int, str, str]:
         return EXIT_NOT_FOUND, str(getattr(e, "kind", "") or "not_found"), line(e)
     if isinstance(e, TcaError):
         return EXIT_FAIL, str(getattr(e, "kind", "") or type(e).__name__), line(e)
-    if os.environ.get("TCA_DEBUG"):  # a bug: one line, the traceback on demand
+    if settings.debug():  # a bug: one line, the traceback on demand
         import traceback
 
         traceback.print_exception(e)

@@ -173,9 +173,9 @@ def _run(cmd: str, args: argparse.Namespace, body: Callable[[], int],
     except OSError as e:
         return fail(EXIT_FAIL, "os_error", f"{e}")
     except Exception as e:  # a bug: still one line, saying so
-        import os
+        from tca import settings
 
-        if os.environ.get("TCA_DEBUG"):
+        if settings.debug():
             import traceback
 
             traceback.print_exc()
