@@ -19,6 +19,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from tca import settings
+
 __all__ = ["CRATE", "CargoMissing", "target_dir", "cargo", "cargo_env", "build", "cargo_test", "start",
            "rust_bench_handler", "rust_battery"]
 
@@ -34,7 +36,7 @@ class CargoMissing(RuntimeError):
 
 def target_dir() -> Path:
     """Where cargo puts its builds: $TCA_CARGO_TARGET, else ~/.cache/tca/rust-target."""
-    env = os.environ.get("TCA_CARGO_TARGET")
+    env = settings.text("TCA_CARGO_TARGET")
     return Path(env).expanduser() if env else Path.home() / ".cache" / "tca" / "rust-target"
 
 
