@@ -48,6 +48,7 @@ from tca.errors import DataError, Denied, Refused, TcaError
 from tca.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, key_control, module_of_key, pack_fixed,
                               parse_error_payload, router_config, unpack_header)
+from tca import settings
 from tca.settings import DEFAULT_TIMEOUT  # seconds, when a sender gives none (defined once, for the SDK too)
 from tca.tap import key_tap, pack_record
 
@@ -253,7 +254,7 @@ class Central:
         ]
         # Protocol-1 keys: answered with the version-2 key to use, never served.
         self._decls += [s.declare_queryable(f"tca/central/{k}/*", self._on_v1) for k in ("msg", "bb", "task")]
-        if os.environ.get("TCA_BENCH_FORWARDER"):
+        if settings.raw("TCA_BENCH_FORWARDER"):
             self._decls.append(s.declare_queryable("tca/central/bench/forward", self._bench_forward))
         for target in (self._sweeper, self._log_writer, self._event_loop):
             t = threading.Thread(target=target, name=f"central-{target.__name__}", daemon=True)

@@ -40,6 +40,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from tca import settings
 from tca.formats import compile_format
 from tca.sdk import Module
 from tca.tools import procs
@@ -59,7 +60,7 @@ SYSTEMS = ("ipc_tcp", "ipc_unix", "tca_python", "tca_rust")
 
 def ipc_build_dir() -> Path:
     """Where IPC is built: $TCA_IPC_DIR, else ~/.cache/tca/ipc (as build.sh)."""
-    env = os.environ.get("TCA_IPC_DIR")
+    env = settings.text("TCA_IPC_DIR")
     return Path(env).expanduser() if env else Path.home() / ".cache" / "tca" / "ipc"
 
 

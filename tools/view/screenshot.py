@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from tca import settings
+
 __all__ = ["screenshot", "browser", "capture", "full_name", "find_chromium", "find_chromedriver", "missing",
            "CHROMIUM_FLAGS"]
 
@@ -39,13 +41,13 @@ def _first(paths: list[str | None]) -> str | None:
 
 def find_chromium() -> str | None:
     """The Chromium binary: $TCA_CHROMIUM, Debian's /usr/bin/chromium, or one on PATH."""
-    return _first([os.environ.get("TCA_CHROMIUM"), "/usr/bin/chromium", "/usr/lib/chromium/chromium",
+    return _first([settings.text("TCA_CHROMIUM"), "/usr/bin/chromium", "/usr/lib/chromium/chromium",
                    shutil.which("chromium"), shutil.which("chromium-browser")])
 
 
 def find_chromedriver() -> str | None:
     """chromedriver: $TCA_CHROMEDRIVER, Debian's /usr/bin/chromedriver, or one on PATH."""
-    return _first([os.environ.get("TCA_CHROMEDRIVER"), "/usr/bin/chromedriver", shutil.which("chromedriver")])
+    return _first([settings.text("TCA_CHROMEDRIVER"), "/usr/bin/chromedriver", shutil.which("chromedriver")])
 
 
 def missing() -> str | None:
