@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 from tca.blackboard import Inconsistent
-from tca.errors import HandlerFailed, NoHandler
 from tca.sdk import Module
 from tca.tools import procs
 
