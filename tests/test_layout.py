@@ -14,6 +14,7 @@ line) that breaks it:
 * what a module imports at module level, all the way down, is the standard library and zenoh
   (``pip install tca`` brings nothing else; numpy is optional inside the codecs);
 * nothing imports the old top-level names (``modules``, ``router``, ...);
+* only ``tca.settings`` reads the environment's ``TCA_*`` settings;
 * every folder that is a Python package is in pyproject's ``packages`` (else the wheel lacks
   it), and README's Layout table names the folders that exist.
 """
@@ -297,6 +298,42 @@ def test_nothing_imports_the_old_top_level_names() -> None:
         heads = [(n, line) for n, line, _, _ in v.found] + [(b, line) for b, _, line, _, level in v.names if not level]
         wrong += [f"  {f.relative_to(REPO)}:{line}: {n}" for n, line in heads if n.split(".")[0] in OLD_NAMES]
     assert not wrong, "imports of the old top-level names (use tca., tca.router, ...):\n" + "\n".join(wrong)
+
+
+def _environ_reads(tree: ast.AST) -> list[tuple[int, str]]:
+    """(line, variable) of every read of a ``TCA_*`` variable: ``os.environ.get("TCA_X")``,
+    ``os.environ["TCA_X"]``, ``os.getenv("TCA_X")``, ``"TCA_X" in os.environ``."""
+    def environ(n: ast.AST) -> bool:
+        return ast.unparse(n) in ("os.environ", "environ")
+
+    def tca_name(n: ast.AST) -> str | None:
+        if isinstance(n, ast.Constant) and isinstance(n.value, str) and n.value.startswith("TCA_"):
+            return n.value
+        return None
+
+    out = []
+    for n in ast.walk(tree):
+        name = None
+        if isinstance(n, ast.Call) and n.args:
+            f = n.func
+            if isinstance(f, ast.Attribute) and ((f.attr == "get" and environ(f.value)) or ast.unparse(f) == "os.getenv"):
+                name = tca_name(n.args[0])
+        elif isinstance(n, ast.Subscript) and isinstance(n.ctx, ast.Load) and environ(n.value):
+            name = tca_name(n.slice)
+        elif isinstance(n, ast.Compare) and any(environ(c) for c in n.comparators):
+            name = tca_name(n.left)
+        if name:
+            out.append((getattr(n, "lineno", 0), name))
+    return out
+
+
+def test_settings_are_read_in_one_place() -> None:
+    """tca.settings reads the environment (one parse, one error on a bad value); nothing else
+    reads a TCA_ variable itself (setting one, for a child process, is fine)."""
+    wrong = [f"  {m.path.relative_to(REPO)}:{line}: {name} (use tca.settings)"
+             for m in graph().values() if m.name != "tca.settings"
+             for line, name in _environ_reads(ast.parse(m.path.read_text()))]
+    assert not wrong, "environment settings read outside tca.settings:\n" + "\n".join(wrong)
 
 
 def test_every_package_folder_is_in_the_wheel() -> None:
