@@ -28,6 +28,11 @@ drops is not resent: it fails at once with :class:`NotConnected` saying so.
 Access: a central with an access policy (tca.toml) needs credentials: ``user`` and
 ``password`` (else $TCA_USER, default the module name, and $TCA_PASSWORD).
 
+Central's control operations are methods: ``ping()`` (central is there, and what it is),
+``modules()`` (the system's snapshot), ``describe(name)`` (a message), ``tap()``/``untap()``
+(see :mod:`tca.tap`). ``m.bb`` is the blackboard through central, a
+:class:`tca.blackboard.api.BoardAPI` like the library's own board.
+
 Handlers run on worker threads of the module (as many as the module's largest
 resource capacity), never on zenoh's own threads, so a handler may itself send
 queries. A handler declared ``inline=True`` runs directly in zenoh's callback: the
