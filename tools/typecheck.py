@@ -15,6 +15,7 @@ before anything of tca is importable.
 """
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import shutil
@@ -102,8 +103,16 @@ def to_repo(line: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Builds the tree, runs mypy (the [tool.mypy] of pyproject.toml) and prints repo paths."""
+    """Builds the tree, runs mypy (the [tool.mypy] of pyproject.toml) and prints repo paths.
+    Runs one at a time (a lock file): the tree and mypy's cache are shared by everyone's runs."""
     args = sys.argv[1:] if argv is None else argv
+    TREE.mkdir(parents=True, exist_ok=True)
+    with open(TREE.parent / "typecheck.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _check(args)
+
+
+def _check(args: list[str]) -> int:
     build_tree()
     cmd = [sys.executable, "-m", "mypy", "--config-file", str(ROOT / "pyproject.toml")]
     if args:
