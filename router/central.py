@@ -9,7 +9,10 @@ module's ``tca/handle/<module>`` queryable when the resource has capacity. The
 handler's answer goes back to the sender; every message is logged.
 
 Lifecycle: ``Central(...)`` does no I/O; ``start()`` opens the router session and the
-database; ``close()`` stops everything. It is a context manager. Central declares a
+database; ``wait()`` blocks until ``stop()`` (idempotent, safe from a signal handler);
+``close()`` stops everything (idempotent, also after ``stop()``). It is a context manager.
+The task layer (router/tasks.py) gets central as a :class:`router.dispatch.Dispatcher`
+and uses nothing else of it. Central declares a
 liveliness token ``tca/central/alive/<epoch>`` (a new epoch each start) once it is
 ready, so modules see it restart and register again.
 
