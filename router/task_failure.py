@@ -46,7 +46,7 @@ class FailureHandling(TaskTree):
             self.handle_failure(node, node)
 
     def _failure_handler(self, name: str) -> str | None:
-        hs = self.c.registry.handlers.get(FAILURE_PREFIX + name)
+        hs = self.dispatcher.registry.handlers.get(FAILURE_PREFIX + name)
         return hs[0] if hs else None
 
     def handle_failure(self, failed: Node, at: Node | None) -> None:
@@ -86,7 +86,7 @@ class FailureHandling(TaskTree):
 
     def _ask_failure_handler(self, failed: Node, at: Node, module: str) -> None:
         name = FAILURE_PREFIX + at.name
-        mdef = self.c.registry.messages[name]
+        mdef = self.dispatcher.registry.messages[name]
         doc = {"failed": failed.id, "failed_label": failed.label, "failed_name": failed.name,
                "reason": (failed.failure or {}).get("reason"), "kind": (failed.failure or {}).get("kind"),
                "data": (failed.failure or {}).get("data"), "context": at.id, "context_label": at.label,
@@ -100,11 +100,11 @@ class FailureHandling(TaskTree):
         failed.note(f"failure handed to {module} (handler for {at.name} at {at.label})")
 
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
-            self.svc.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error, module))
+            self.control.submit(lambda: self._failure_answer(failed.id, at.id, outcome, body, error, module))
 
         job = Job(None, mdef, header, module, None, payload, time.time(), t0, t0 + 30.0, att)
         job.hook = hook
-        self.c.dispatch(job)
+        self.dispatcher.dispatch(job)
 
     @step
     def _failure_answer(self, fid: int, at_id: int, outcome: str, body: bytes, error: str | None,
@@ -112,7 +112,7 @@ class FailureHandling(TaskTree):
         failed, at = self.nodes[fid], self.nodes[at_id]
         action: dict[str, Any] = {"action": "bypass"}
         if outcome == "ok":
-            mdef = self.c.registry.messages.get(FAILURE_PREFIX + at.name)
+            mdef = self.dispatcher.registry.messages.get(FAILURE_PREFIX + at.name)
             try:
                 text = mdef.reply_format.decode(body) if mdef and mdef.reply_format else "{}"
                 action = json.loads(text) if text else {"action": "bypass"}
@@ -131,9 +131,9 @@ class FailureHandling(TaskTree):
             if act == "retry":
                 for expr in action.get("constraints") or ():  # the handler's bb_write and ownership
                     try:
-                        self.c.authority.check_constraint(module, str(expr), self)
+                        self.dispatcher.authority.check_constraint(module, str(expr), self)
                     except Denied as e:
-                        self.c.log_denied(f"{FAILURE_PREFIX}{at.name}", module, str(e))
+                        self.dispatcher.log_denied(f"{FAILURE_PREFIX}{at.name}", module, str(e))
                         raise
                 self._retry(failed, action.get("data", None), action.get("constraints") or ())
             elif act == "replan":
@@ -216,7 +216,7 @@ class FailureHandling(TaskTree):
         if module == "central":
             return
         try:
-            self.c.tell(module, {"op": op, "node": nid})
+            self.dispatcher.tell(module, {"op": op, "node": nid})
         except Exception as e:
             log.warning("could not tell %s to %s node %s: %s", module, op, nid, e)
 

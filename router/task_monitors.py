@@ -40,7 +40,7 @@ class Monitors(TaskTree):
         action = table(req, "action", "monitor")
         if action.get("class", "goal") not in ("goal", "command", "inform"):
             raise Refused("a monitor's action is a goal, command or inform message")
-        if action.get("name") not in self.c.registry.messages:
+        if action.get("name") not in self.dispatcher.registry.messages:
             raise Refused(f"monitor action {action.get('name')!r}: unknown message")
         cond = table(req, "condition", "monitor")
         hooks = {h: table(req, h, "monitor") or None for h in ("setup", "cancel")}
@@ -61,7 +61,7 @@ class Monitors(TaskTree):
             spec["keys"] = sorted({v for r in rows for v in (r.variables() if isinstance(r, Linear) else
                                                               ([r.key] if isinstance(r, Member) else []))})
         elif kind in ("point", "interval"):
-            if cond.get("query") not in self.c.registry.messages:
+            if cond.get("query") not in self.dispatcher.registry.messages:
                 raise Refused(f"monitor condition {cond.get('query')!r}: unknown message")
         parent = self.owned(req, "add a monitor under", key="parent").id if req.get("parent") else 0
         node = self.create(str(req.get("name") or f"monitor.{kind}"), "monitor", req.get("_module", "?"),
@@ -77,12 +77,12 @@ class Monitors(TaskTree):
                 self.expr_watch.setdefault(k, set()).add(node.id)
             self._eval_expr(node)
         elif kind in ("point", "interval"):
-            self.svc.call_later(spec["initial_wait"], lambda: self.poll(node.id))
+            self.control.call_later(spec["initial_wait"], lambda: self.poll(node.id))
         elif kind == "demon":
             self.demon_hook(node, "setup")
         if spec.get("duration") is not None:  # end it on time even if nothing else happens
             nid = node.id
-            self.svc.call_later(float(spec["duration"]) + 0.001, lambda: self.expire_monitor(nid))
+            self.control.call_later(float(spec["duration"]) + 0.001, lambda: self.expire_monitor(nid))
         return node.to_json()
 
     @step
@@ -119,15 +119,15 @@ class Monitors(TaskTree):
             return
         spec = _spec(node)
         if node.suspended:
-            self.svc.call_later(spec["period"], lambda: self.poll(nid))
+            self.control.call_later(spec["period"], lambda: self.poll(nid))
             return
         cond = spec["condition"]
         name = cond["query"]
-        mdef = self.c.registry.messages.get(name)
-        hs = self.c.registry.handlers.get(name)
+        mdef = self.dispatcher.registry.messages.get(name)
+        hs = self.dispatcher.registry.handlers.get(name)
         if mdef is None or not hs:
             node.waiting_on = f"condition {name!r} has no handler now"
-            self.svc.call_later(spec["period"], lambda: self.poll(nid))
+            self.control.call_later(spec["period"], lambda: self.poll(nid))
             return
         payload = self.encode(name, cond.get("data"))
         header = Header(mdef.code, nid, "central", name, nid, 10000)
@@ -135,11 +135,11 @@ class Monitors(TaskTree):
         t0 = time.perf_counter()
 
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
-            self.svc.submit(lambda: self._polled(nid, outcome, body, error))
+            self.control.submit(lambda: self._polled(nid, outcome, body, error))
 
         job = Job(None, mdef, header, hs[0], None, payload, time.time(), t0, t0 + 10.0, att)
         job.hook = hook
-        self.c.dispatch(job)
+        self.dispatcher.dispatch(job)
 
     @step
     def _polled(self, nid: int, outcome: str, body: bytes, error: str | None) -> None:
@@ -151,7 +151,7 @@ class Monitors(TaskTree):
         node.mark()
         holds = False
         if outcome == "ok":
-            mdef = self.c.registry.messages.get(spec["condition"]["query"])
+            mdef = self.dispatcher.registry.messages.get(spec["condition"]["query"])
             try:
                 value = mdef.reply_format.decode(body) if mdef and mdef.reply_format else True
                 holds = bool(value)
@@ -165,7 +165,7 @@ class Monitors(TaskTree):
         if spec["kind"] == "point":
             self.end_monitor(node, "a point monitor checks once")
         elif self._monitor_live(node):
-            self.svc.call_later(spec["period"], lambda: self.poll(nid))
+            self.control.call_later(spec["period"], lambda: self.poll(nid))
         self.advance()
 
     @step
@@ -228,15 +228,15 @@ class Monitors(TaskTree):
 
     def inform(self, name: str, data: bytes, node: Node) -> bool:
         """Send inform ``name`` on behalf of ``node`` (monitor actions, demon hooks, clean-ups)."""
-        mdef = self.c.registry.messages.get(name)
-        hs = self.c.registry.handlers.get(name)
+        mdef = self.dispatcher.registry.messages.get(name)
+        hs = self.dispatcher.registry.handlers.get(name)
         if mdef is None or not hs:
             node.note(f"could not send {name!r}: no module handles it now")
             return False
         header = Header(mdef.code, node.id, node.sender, name, node.id, 10000)
         att = pack_fixed(mdef.code, node.id, node.id, 10000) + header_tail(node.sender.encode(), name.encode())
         t0 = time.perf_counter()
-        self.c.dispatch(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))
+        self.dispatcher.dispatch(Job(None, mdef, header, hs[0], None, data, time.time(), t0, t0 + 10.0, att))
         return True
 
     def demon_hook(self, node: Node, which: str) -> None:
@@ -247,7 +247,7 @@ class Monitors(TaskTree):
             return
         doc = json.dumps({"monitor": node.id, "label": node.label, "data": hook.get("data")}, default=str)
         name = hook["name"]
-        mdef = self.c.registry.messages.get(name)
+        mdef = self.dispatcher.registry.messages.get(name)
         if mdef is not None and mdef.format is not None:
             self.inform(name, mdef.format.encode(doc), node)
             node.note(f"demon {which}: sent {name}")

@@ -22,7 +22,7 @@ class TreeOps(TaskTree):
     def owned(self, req: dict[str, Any], action: str, key: str = "node") -> Node:
         """The node a request names, if its module may ``action`` it (router/authority.py)."""
         node = self.node(need(req, key))
-        self.c.authority.check_node(str(req.get("_module")), node, self.nodes, action)
+        self.dispatcher.authority.check_node(str(req.get("_module")), node, self.nodes, action)
         return node
 
     def op_suspend(self, req: dict[str, Any]) -> Any:
@@ -51,7 +51,7 @@ class TreeOps(TaskTree):
                         resources.add(job.resource.name)
                 self.tell(n, "resume")
         for r in resources:
-            self.c.repump(r)
+            self.dispatcher.repump(r)
         self.dirty.update(n.id for n in self.subtree(node))
         return node.to_json()
 
@@ -95,7 +95,7 @@ class TreeOps(TaskTree):
         """A point constraint between nodes added after they exist."""
         node = self.owned(req, "constrain")
         parent = self.nodes.get(node.parent) if node.parent else None
-        self.c.authority.check_constraint(str(req.get("_module")),
+        self.dispatcher.authority.check_constraint(str(req.get("_module")),
                                           self.scoped(str(need(req, "expr")), parent, node.label, node.key), self)
         return {"id": self.constrain(node, str(need(req, "expr")))}
 

@@ -32,7 +32,7 @@ class Pruning(TaskTree):
         self._prune(self._due(r.keep_trees, r.max_age or None, time.time()))
         if r.max_age and self.ended and not self._age_timer:
             self._age_timer = True
-            self.svc.call_later(min(60.0, max(0.25, r.max_age / 4)), self._age_tick)
+            self.control.call_later(min(60.0, max(0.25, r.max_age / 4)), self._age_tick)
 
     @step
     def _age_tick(self) -> None:
@@ -147,7 +147,7 @@ class Pruning(TaskTree):
             root = node
             while root.parent and root.parent in self.nodes:
                 root = self.nodes[root.parent]
-            self.c.authority.check_node(who, root, self.nodes, "prune")
+            self.dispatcher.authority.check_node(who, root, self.nodes, "prune")
             why = self._prunable(root) if root.final else f"its tree's root {root.label} is {root.shown_state}"
             if why:
                 raise Refused(f"cannot prune the tree of {node.label} (root {root.label}): {why}")
@@ -155,7 +155,7 @@ class Pruning(TaskTree):
                 self.ended[root.id] = time.time()
             due = [root.id]
         else:
-            auth = self.c.authority
+            auth = self.dispatcher.authority
             if auth.enforced and not auth.is_operator(who):
                 raise Denied(f"module {who!r} may not prune task trees: only operators may", module=who)
             if keep is None and older is None:

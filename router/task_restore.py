@@ -42,7 +42,7 @@ class Restoring(TaskTree):
         try:
             self.store.save(nodes)
         except sqlite3.Error as e:  # kept in the set: written with the next step
-            log.error("central: could not write %d task node(s) to %s: %s", len(nodes), self.c.db_path, e)
+            log.error("central: could not write %d task node(s) to %s: %s", len(nodes), self.dispatcher.db_path, e)
             return
         changed.clear()
 
@@ -62,7 +62,7 @@ class Restoring(TaskTree):
         except (sqlite3.Error, ValueError, TypeError, AttributeError) as e:
             self.store = None
             log.error("central: cannot restore the task trees from %s, and will not save them: %s",
-                      self.c.db_path, e)
+                      self.dispatcher.db_path, e)
             return
         self.ids = itertools.count(first_id)  # never an id the file has seen
         if not nodes:
@@ -71,7 +71,7 @@ class Restoring(TaskTree):
             self._rebuild(nodes)
             self._resume_restored()
         except Exception:  # a bug, or rows this code cannot read: go on with what was restored
-            log.exception("central: restoring the task trees from %s failed part way", self.c.db_path)
+            log.exception("central: restoring the task trees from %s failed part way", self.dispatcher.db_path)
 
     def _rebuild(self, nodes: list[Node]) -> None:
         """The in-memory indexes of restored nodes (id order: parents before children)."""
@@ -126,7 +126,7 @@ class Restoring(TaskTree):
             else:
                 n.note("central restarted: restored")
         log.info("central: restored %d task node(s) from %s: %s; new node ids go on after %d",
-                 len(self.nodes), self.c.db_path, ", ".join(f"{v} {k}" for k, v in counts.items()), max(self.nodes))
+                 len(self.nodes), self.dispatcher.db_path, ", ".join(f"{v} {k}" for k, v in counts.items()), max(self.nodes))
         self._watch()
         self.advance()
 
@@ -139,12 +139,12 @@ class Restoring(TaskTree):
         elif kind in ("point", "interval"):
             delay = float(spec.get("period", 1.0)) if spec.get("checks") else \
                 max(0.0, float(spec.get("started", now)) + float(spec.get("initial_wait", 0.0)) - now)
-            self.svc.call_later(delay, lambda: self.poll(nid))
+            self.control.call_later(delay, lambda: self.poll(nid))
         elif kind == "demon" and spec.get("setup"):
             self.demon_setups.add(nid)  # sent again once a module handles it
         if spec.get("duration") is not None:
             left = float(spec.get("started", now)) + float(spec["duration"]) - now
-            self.svc.call_later(max(0.0, left) + 0.001, lambda: self.expire_monitor(nid))
+            self.control.call_later(max(0.0, left) + 0.001, lambda: self.expire_monitor(nid))
         node.note(f"central restarted: the {kind} monitor is re-armed")
 
     def _task_chain(self, node: Node) -> list[Node]:
@@ -174,12 +174,12 @@ class Restoring(TaskTree):
         """Look at the registry again soon, while restored nodes wait for their modules."""
         if not self._watching and (self.awaiting or self.deferred or self.demon_setups):
             self._watching = True
-            self.svc.call_later(RESTORE_WATCH_PERIOD, self._watch_step)
+            self.control.call_later(RESTORE_WATCH_PERIOD, self._watch_step)
 
     @step
     def _watch_step(self) -> None:
         self._watching = False
-        handlers = self.c.handled_messages()
+        handlers = self.dispatcher.handled_messages()
         self._wake_awaiting(handlers)
         self._resend_demon_setups(handlers)
         self._start_deferred_failures(handlers, time.monotonic())

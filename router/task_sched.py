@@ -55,7 +55,7 @@ class Scheduling(TaskTree):
         if cls == "monitor":
             module = "central"
         else:
-            hs = self.c.registry.handlers.get(name)
+            hs = self.dispatcher.registry.handlers.get(name)
             if not hs:
                 raise Refused(f"{cls} {name!r} from {sender!r}: no module handles it now")
             module = hs[0]
@@ -162,13 +162,13 @@ class Scheduling(TaskTree):
             if tq is None:
                 return f"constraint {cid}: waits for {q}"
             if now < tq + delay:
-                self.svc.call_later(tq + delay - now + 0.001, functools.partial(self._wake, node.id))
+                self.control.call_later(tq + delay - now + 0.001, functools.partial(self._wake, node.id))
                 return f"constraint {cid}: waits until {q} + {delay:g} s"
         if parent is not None and interval == "achievement" and parent.point("start", interval) not in parent.times:
             why = self.blocked(parent, interval, now)
             if why:
                 return f"{why} (through {parent.label})"
-        if node.restored and not self.c.registry.handlers.get(node.name):
+        if node.restored and not self.dispatcher.registry.handlers.get(node.name):
             return f"central restarted: waits for a module handling {node.name!r} to register again"
         return ""
 
@@ -250,7 +250,7 @@ class Scheduling(TaskTree):
         self._send_to_handler(node)
 
     def _send_to_handler(self, node: Node) -> None:
-        reg = self.c.registry
+        reg = self.dispatcher.registry
         mdef = reg.messages.get(node.name)
         hs = reg.handlers.get(node.name)
         if mdef is None or not hs:
@@ -266,7 +266,7 @@ class Scheduling(TaskTree):
         nid, retries = node.id, node.retries
 
         def hook(outcome: str, body: bytes, error: str | None, data: Any) -> None:
-            self.svc.submit(lambda: self.handler_done(nid, retries, outcome, body, error, data))
+            self.control.submit(lambda: self.handler_done(nid, retries, outcome, body, error, data))
 
         job = Job(None, mdef, header, node.module, None, node.data, time.time(), t0,
                   t0 + timeout, att)
@@ -275,7 +275,7 @@ class Scheduling(TaskTree):
         node.job = job
         # Forwarded now, not after the batch commits (that would add the rest of the batch
         # and its commit, ~0.2 ms, to every dispatch): see "Durability" above for the window.
-        self.c.dispatch(job)
+        self.dispatcher.dispatch(job)
 
     @step
     def handler_done(self, nid: int, retries: int, outcome: str, body: bytes, error: str | None,
@@ -381,7 +381,7 @@ class Scheduling(TaskTree):
 
     def notify_waiters(self, node: Node) -> None:
         for q in self.waiters.pop(node.id, []):
-            self.svc.reply_later(q, node.to_json())
+            self.control.reply_later(q, node.to_json())
 
     def tree_done(self, root: Node) -> None:
         """A top-level tree ended: drop its constraints from the board, so its time points

@@ -85,8 +85,8 @@ class TaskTree:
     """The task trees' state and shared lookups; see the module docstring."""
 
     def __init__(self, central: "Dispatcher", retention: Retention | None = None) -> None:
-        self.c = central
-        self.svc = central.control
+        self.dispatcher = central
+        self.control = central.control
         self.nodes: dict[int, Node] = {}
         self.keys: dict[str, int] = {}          # time point name (Node.key) -> the newest node with it
         self.labels: dict[str, set[int]] = {}   # label -> the nodes that have it (labels are scoped)
@@ -116,7 +116,7 @@ class TaskTree:
 
     @property
     def board(self) -> Blackboard:
-        return self.svc.board
+        return self.control.board
 
     def node(self, ref: Any) -> Node:
         """A node by id (int or digits), key (``n12.a``) or label. A label several live nodes
@@ -278,7 +278,7 @@ class TaskTree:
         return out
 
     def encode(self, name: str, value: Any) -> bytes:
-        mdef = self.c.registry.messages.get(name)
+        mdef = self.dispatcher.registry.messages.get(name)
         if mdef is None:
             raise Refused(f"unknown message {name!r}")
         if mdef.format is None:

@@ -109,8 +109,8 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
     def __init__(self, central: "Dispatcher", retention: Retention | None = None) -> None:
         super().__init__(central, retention)
         self.restore_grace = restore_grace()
-        self.svc.submit(self.restore_step)  # the first step on the control thread: before any other
-        self.svc.listeners.append(self.on_changes)
+        self.control.submit(self.restore_step)  # the first step on the control thread: before any other
+        self.control.listeners.append(self.on_changes)
 
     @step
     def new_message(self, query: Any, mdef: "MessageDef", header: Header, payload: bytes) -> list[Answer]:
@@ -123,14 +123,14 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
                 return err_answer(query, "bad_request", f"message {mdef.name!r}: the header extension is not JSON")
             if not isinstance(ext, dict) or not isinstance(ext.get("label", ""), (str, type(None))) or \
                     not isinstance(ext.get("constraints", []), list):
-                return err_answer(query, "bad_request", f"message {mdef.name!r}: the header extension must be an "
-                                                  "object with a string label and a list of constraints")
+                return err_answer(query, "bad_request", f"message {mdef.name!r}: the header extension must be "
+                                                        "an object with a string label and a list of constraints")
         flags: dict[str, Any] = {k: bool(header.flags & bit) for k, bit in TASK_FLAGS.items() if header.flags & bit}
         if isinstance(ext.get("cleanup"), dict):
             flags["cleanup"] = ext["cleanup"]
         try:
             # the sender (checked against its key by central) must own the parent and what it constrains
-            auth = self.c.authority
+            auth = self.dispatcher.authority
             parent = self.nodes.get(header.parent) if header.parent else None
             if parent is not None:
                 auth.check_node(header.sender, parent, self.nodes, f"add {mdef.cls} {mdef.name!r} under")
@@ -140,7 +140,7 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
                 auth.check_constraint(header.sender, self.scoped(str(expr), parent, label, key), self,
                                       own_labels=[key] if label else [])
         except Denied as e:
-            self.c.log_denied(f"{mdef.cls}.{mdef.name}", header.sender, str(e))
+            self.dispatcher.log_denied(f"{mdef.cls}.{mdef.name}", header.sender, str(e))
             return err_answer(query, "denied", str(e), msg=mdef.name)
         try:
             node = self.create(mdef.name, mdef.cls, header.sender, header.parent, payload,
@@ -148,13 +148,13 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
                                timeout=header.timeout_ms / 1000.0 if header.timeout_ms else None)
         except Inconsistent as e:
             return err_answer(query, "inconsistent", f"{mdef.cls} {mdef.name!r} refused: {e}", conflict=e.conflict,
-                        msg=mdef.name)
+                              msg=mdef.name)
         except TcaError as e:
             return err_answer(query, getattr(e, "kind", "refused"), str(e), msg=mdef.name)
         except Exception as e:  # a bug must still be answered, never leave the sender waiting
             log.exception("task layer failed on %s %s", mdef.cls, mdef.name)
             return err_answer(query, "internal", f"central: the task layer failed on {mdef.cls} {mdef.name!r}: {e!r}",
-                        msg=mdef.name)
+                              msg=mdef.name)
         answers = ok_answer(query, {"node": node.id, "label": node.label, "key": node.key})
         self.advance()
         return answers
@@ -169,7 +169,7 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
                 return self.op_wait(req, query)
             out = fn(req)
         except Denied as e:  # logged once, under the key's module
-            self.c.log_denied(f"task.{op}", str(req.get("_module")), str(e))
+            self.dispatcher.log_denied(f"task.{op}", str(req.get("_module")), str(e))
             return err_answer(query, "denied", str(e))
         except Inconsistent as e:
             return err_answer(query, "inconsistent", str(e), conflict=e.conflict)
