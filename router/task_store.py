@@ -43,7 +43,7 @@ import sqlite3
 import time
 from typing import Any, Iterable
 
-from .nodes import INTERVALS, Node, tp
+from .nodes import INTERVALS, Node, NodeState, tp
 
 __all__ = ["TaskStore", "COMPONENT", "SCHEMA_VERSION"]
 
@@ -167,7 +167,7 @@ class TaskStore:
             nid, parent, label, name, cls, state, module, sender, created, _updated = row[:10]
             data, doc = row[-2:]
             fields = json.loads(doc)
-            node = Node(nid, label, name, cls, sender, module, parent, bytes(data or b""), state=state,
+            node = Node(nid, label, name, cls, sender, module, parent, bytes(data or b""), state=NodeState(state),
                         created=created, key=str(fields.get("key") or label))
             for (which, iv), t in zip(_POINTS, row[10:-2], strict=True):
                 if t is not None:

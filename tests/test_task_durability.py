@@ -306,18 +306,18 @@ def test_restart_without_trees_and_on_an_old_db(cluster: Cluster) -> None:
 def test_task_store_round_trip(tmp_path: Path) -> None:
     """Every persisted field comes back; children are rebuilt in id order."""
     from tca.blackboard import Blackboard
-    from tca.router.nodes import Node
+    from tca.router.nodes import Node, NodeState
     from tca.router.task_store import TaskStore
 
     bb = Blackboard(str(tmp_path / "t.db"))
-    store = TaskStore(bb._store.conn)
-    root = Node(1, "trip", "dur.trip", "goal", "user", "planner", 0, b"", state="planned", handled=True,
+    store = TaskStore(bb.connection)
+    root = Node(1, "trip", "dur.trip", "goal", "user", "planner", 0, b"", state=NodeState.PLANNED, handled=True,
                 flags={"parallel": True, "cleanup": {"name": "tidy", "data": None}}, timeout=5.0)
-    kid = Node(2, "n2", "dur.step", "command", "planner", "robot", 1, b"\x01\x02", state="failed",
+    kid = Node(2, "n2", "dur.step", "command", "planner", "robot", 1, b"\x01\x02", state=NodeState.FAILED,
                retries=2, failure={"reason": "x", "kind": "central_restarted", "data": {"a": [1]}, "time": 1.0},
                constraints=["c1"], user_constraints={"c1": "end(trip.planning) <= start(n2.achievement)"},
                times={"start(n2.handling)": 3.5}, suspended=True, decision="closer", patched=True)
-    mon = Node(3, "m", "monitor.expr", "monitor", "user", "central", 1, b"", state="active",
+    mon = Node(3, "m", "monitor.expr", "monitor", "user", "central", 1, b"", state=NodeState.ACTIVE,
                monitor={"kind": "expr", "keys": ["a.b"], "fires": 1, "holding": True})
     for n in (root, kid, mon):
         n.note("created")
@@ -325,7 +325,7 @@ def test_task_store_round_trip(tmp_path: Path) -> None:
         store.save([root, kid, mon])
         kid.note("failed: x")
         store.save([kid])
-    back = {n.id: n for n in TaskStore(bb._store.conn).load()}
+    back = {n.id: n for n in TaskStore(bb.connection).load()}
     for n in (root, kid, mon):
         b = back[n.id]
         assert b.to_json() == dict(n.to_json(), children=b.children)

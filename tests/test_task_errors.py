@@ -28,6 +28,7 @@ def raw_task(m: Module, op: str, req: dict) -> dict:
     for r in m.session.get(key_task(op, m.name), payload=json.dumps(req).encode(), timeout=5.0):
         if r.ok is not None:
             return {"ok": json.loads(r.ok.payload.to_bytes())}
+        assert r.err is not None
         return {"err": parse_error_payload(r.err.payload.to_bytes())}
     return {}
 
@@ -100,4 +101,4 @@ def test_node_states_change_through_one_checked_transition() -> None:
         transition(n, NodeState.ACTIVE)  # an achieved node is not dispatched again
     transition(n, NodeState.PENDING)  # but it may be reset (a replan)
     assert may_become("failed", "planned") and not may_become("killed", "achieved")
-    assert Node(2, "n2", "g", "goal", "s", "m", 0, state="failed").state is NodeState.FAILED  # (a stored row)
+    assert NodeState("failed") is NodeState.FAILED and f"{NodeState.FAILED}" == "failed"  # (stored, sent as is)
