@@ -841,7 +841,8 @@ def test_full_queue_refused_with_backpressure(tmp_path):
             # the blackboard's request queue is bounded too: hold its thread with a slow read
             # (one that sql()'s own time limit, 0.5 s, stops if it is not done by then)
             slow = m.bb._req_async("sql", {"sql": "WITH RECURSIVE c(x) AS (SELECT 1 UNION ALL SELECT x+1 "
-                                                  "FROM c LIMIT 50000000) SELECT count(*) AS n FROM c"})
+                                                  "FROM c LIMIT 50000000) SELECT count(*) AS n FROM c"},
+                                 lambda doc: doc)  # the reply as it comes
             time.sleep(0.05)
             writes = [m.bb.set(f"bp.k{i}", i, wait=False) for i in range(40)]
             outcomes = []
