@@ -23,7 +23,7 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence, cast
 
 import numpy as np
 import pybullet as p
@@ -291,19 +291,19 @@ def rig_cycle(rig: SingleLegRig, perception: Perception, hazards: list[Hazard],
     if ff is None:
         return RigCycle(False, "no_footfall", None, 0.0, 0, t_plan)
     rig.brake(True)
-    lift_leg(rig, 0, params.lift, params)  # type: ignore[arg-type]
+    lift_leg(cast(Any, rig), 0, params.lift, params)
     for _ in range(params.max_retries + 1):
         here = rig.soles_world()[0]
         t0 = time.perf_counter()
         plan = plan_leg_swing(layers, perception.map, leg, here, ff, hazards, params)
         t_plan += (time.perf_counter() - t0) * 1e3
-        out = execute_swing(rig, 0, plan, ff, params)  # type: ignore[arg-type]
+        out = execute_swing(cast(Any, rig), 0, plan, ff, params)
         if out.ok:
             break
         stops += 1
         cp = out.contact if out.contact is not None else (ff.x, ff.y, ff.z)
         hazards.append(Hazard(float(cp[0]), float(cp[1]), float(max(cp[2], out.sole[2]) + params.hazard_height)))
-        lift_leg(rig, 0, 0.06, params)  # type: ignore[arg-type]
+        lift_leg(cast(Any, rig), 0, 0.06, params)
         t0 = time.perf_counter()
         ff = choose_footfall(layers, perception.map, leg, pose, rig.soles_world()[0],
                              avoid_points(hazards, params.hazard_avoid_radius), params, forward)

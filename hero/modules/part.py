@@ -8,6 +8,7 @@ import time
 from typing import Any
 
 from tca.errors import TcaError
+from tca.formats import Arrays
 from tca.host import Part as HostedPart
 from tca.sdk import Module
 
@@ -72,10 +73,10 @@ class Part(HostedPart):
     def start(self) -> None:
         """Runs once the module is connected (subclasses)."""
 
-    def ask(self, name: str, data: Any = None, timeout: float | None = None, arrays: str = "list") -> Any:
+    def ask(self, name: str, data: Any = None, timeout: float | None = None, arrays: Arrays = "list") -> Any:
         """A query: ``data`` in the message's format (None for a message without data), the reply
         decoded (``arrays="numpy"``: its arrays of numbers as read-only NumPy arrays)."""
-        return self.m.query(name, data, timeout=timeout, arrays=arrays)  # type: ignore[arg-type]
+        return self.m.query(name, data, timeout=timeout, arrays=arrays)
 
     def state(self) -> dict[str, Any]:
         """The robot's odometry, gripper and battery (the sim's ``hero.sim.state``)."""

@@ -32,7 +32,7 @@ class Mapper(Part):
     def __init__(self, cfg: RunConfig) -> None:
         ter = terrain_for(cfg.terrain, cfg.seed, cfg.distance, cfg.start_x)  # for the map's extent only
         self.map = ElevationMap(map_extent(ter, cfg.start_x, cfg.distance), resolution=ter.resolution)
-        self.perception = Perception(None, self.map, GaitParams())  # type: ignore[arg-type]
+        self.perception = Perception(cast(Any, None), self.map, GaitParams())  # no scanner: the sim has it
         self.version = 0
         self.changes: list[tuple[int, int, int, int, int]] = []  # (version, j0, j1, i0, i1)
         self.hazards: list[Any] = []
@@ -50,7 +50,7 @@ class Mapper(Part):
         """Pull scan ``sid`` (<= 0: the latest) from the sim and fuse it; the new version."""
         d = self.m.query("rover.scan_points", sid, arrays="numpy")
         pts = points_of(d)
-        self.perception.fuse(SimpleNamespace(points=pts, origin=np.asarray(d["origin"])))  # type: ignore[arg-type]
+        self.perception.fuse(cast(Any, SimpleNamespace(points=pts, origin=np.asarray(d["origin"]))))
         j, i = cast("tuple[np.ndarray, np.ndarray]", self.map.cell_of(pts[:, 0], pts[:, 1]))
         ok = self.map.in_bounds(j, i)
         if np.any(ok):

@@ -19,7 +19,7 @@ import logging
 import math
 import time
 from collections import Counter
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -144,7 +144,7 @@ class Planner(Part):
         state = self.actual()
         self._perception = RemotePerception(self.m, self.params)
         self.view.s = state
-        self._gait = Gait(self.view, self._perception, self.params, y_ref=p["y"])  # type: ignore[arg-type]
+        self._gait = Gait(cast(Any, self.view), self._perception, self.params, y_ref=p["y"])  # the view walks like a Walker
         self.limit = int(max(p["x"] - state.pose.x, 0.0) / 0.02) + 60  # as rover.run.walk
         self.pred, self.no_progress, self.ended = None, 0, ""
         m, t = self.m, self.tag

@@ -9,6 +9,7 @@ sim, fuses through the mapper and keeps a local replica of the map.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -57,7 +58,7 @@ class RemotePerception(Perception):
         self.m = m
         w = m.query("rover.map_since", 0, arrays="numpy")
         self.version = int(w["version"])
-        super().__init__(None, apply_window(None, w), params)  # type: ignore[arg-type]
+        super().__init__(cast(Any, None), apply_window(None, w), params)  # no scanner: the sim has it
 
     def refresh(self) -> dict[str, np.ndarray]:
         """Bring the replica up to date; its layers."""

@@ -19,7 +19,7 @@ import math
 import threading
 from contextlib import contextmanager
 from types import SimpleNamespace
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, cast
 
 import numpy as np
 
@@ -120,7 +120,7 @@ class Sim(Part):
         self.params = GaitParams()
         self.robot: Any = SimWalker(self.terrain, start=(self.cfg.start_x, 0.0), x_range=self._x_range(3.0))
         self.robot.on_tick = lambda w: self._publish(w.body_pose())
-        self.perception = Perception(LaserScanner(self.terrain, seed=self.cfg.seed), None,  # type: ignore[arg-type]
+        self.perception = Perception(LaserScanner(self.terrain, seed=self.cfg.seed), cast(Any, None),  # no map here
                                      self.params)
 
     def _make_rig(self) -> None:
@@ -298,7 +298,7 @@ class Sim(Part):
             xyz = np.array(d["swing"], dtype=float)
             xyz[0] = here
             plan = SimpleNamespace(xyz=xyz)  # execute_swing reads only the waypoints
-            out = execute_swing(w, k, plan, target, prm)  # type: ignore[arg-type]
+            out = execute_swing(w, k, cast(Any, plan), target, prm)
             log.info("step %s leg %d -> (%.3f, %.3f, %.3f)%s: %s, tilt %.1f", d.get("step"), k, target.x, target.y,
                      target.z, " (put back)" if put_back else "", out.reason, w.body_pose().tilt_deg())
             if out.reason == "fall":
