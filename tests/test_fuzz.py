@@ -1064,11 +1064,11 @@ def test_known_huge_parent_kills_log_writer(central, module_factory):
 # fixed (was K11): kept as a regression test
 def test_known_sdk_header_fields_out_of_range():
     from tca.protocol import header_tail, key_msg
-    from tca.sdk import Module, _MsgInfo
+    from tca.sdk import MessageInfo, Module
 
     m = Module("fzsdk")  # never connected: the header is packed before anything is sent
-    m._info["fz.e"] = _MsgInfo("query", None, None, key_msg("fzsdk", "fz.e"), header_tail(b"fzsdk", b"fz.e"),
-                               CLASSES["query"])
+    m._info["fz.e"] = MessageInfo("query", None, None, key_msg("fzsdk", "fz.e"), header_tail(b"fzsdk", b"fz.e"),
+                                   CLASSES["query"])
     broken = []
     for what, kw in {"timeout 5e6 s": {"timeout": 5e6}, "parent -1": {"parent": -1},
                      "parent 2**64": {"parent": 2**64}}.items():
