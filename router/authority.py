@@ -33,6 +33,7 @@ if TYPE_CHECKING:
     from .access import ModuleAccess
     from .central import Central
     from .nodes import Node
+    from .task_tree import TaskTree
 
 __all__ = ["Authority", "FAILURE_PREFIX", "DECIDE_PREFIX"]
 
@@ -78,7 +79,8 @@ class Authority:
                      f"{_root(node, nodes).sender!r}): only the modules on its tree's path, the handlers of it "
                      "and its ancestors, and operators may", module=who)
 
-    def check_constraint(self, who: str, expr: str, tasks: Any, own_labels: Iterable[str] = ()) -> None:
+    def check_constraint(self, who: str, expr: str, tasks: "TaskTree | None",
+                         own_labels: Iterable[str] = ()) -> None:
         """Denied unless ``who`` may write every fact key ``expr`` mentions (its ``bb_write``)
         and owns every node whose time points it mentions (``own_labels``: nodes it is
         creating right now). A malformed ``expr`` passes here: the board refuses it."""
@@ -95,9 +97,8 @@ class Authority:
                 label = key[key.index("(") + 1:-1].rsplit(".", 1)[0]
                 if label in mine or self.is_operator(who):
                     continue
-                nid = tasks.point_owner.get(key) if tasks is not None else None
-                node = tasks.nodes.get(nid) if nid is not None else None
-                if node is None:
+                node = tasks.node_of_point(key) if tasks is not None else None
+                if node is None or tasks is None:
                     raise Denied(f"module {who!r} may not constrain time point {key!r}: no live task node "
                                  "owns it (constrain the time points of your own nodes)", module=who)
                 self.check_node(who, node, tasks.nodes, f"constrain time point {key!r} of")

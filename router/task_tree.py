@@ -114,6 +114,11 @@ class TaskTree:
         self.prune_due = False
         self.pruned = {"trees": 0, "nodes": 0}
 
+    def node_of_point(self, point: str) -> Node | None:
+        """The node whose time point ``point`` is (``start(n12.handling)``), if it is kept."""
+        nid = self.point_owner.get(point)
+        return self.nodes.get(nid) if nid is not None else None
+
     @property
     def board(self) -> Blackboard:
         return self.control.board
