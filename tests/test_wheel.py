@@ -147,6 +147,15 @@ def test_the_wheel_alone_runs_the_readme_module(tmp_path: Path) -> None:
         asker = f"from tca import Module\nprint(repr({client}))\n"
         r = _run([str(py), "-c", asker], timeout=60, cwd=str(tmp_path), env=_clean_env(TCA_CENTRAL=address))
         assert r.stdout.strip() == answer, (r.stdout, r.stderr)
+        # the command line comes with the SDK; a command that needs an extra names it in one line
+        r = subprocess.run([str(venv / "bin" / "tca"), "--version"], capture_output=True, text=True, timeout=60,
+                           cwd=str(tmp_path), env=_clean_env())
+        assert r.returncode == 0 and r.stdout.startswith("tca "), (r.stdout, r.stderr)
+        r = subprocess.run([str(venv / "bin" / "tca"), "hero", "run", "--json"], capture_output=True, text=True,
+                           timeout=60, cwd=str(tmp_path), env=_clean_env())
+        assert r.returncode == 1, (r.returncode, r.stdout, r.stderr)
+        assert "pip install 'tca[" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert json.loads(r.stdout)["error"] == "missing_extra", r.stdout
     finally:
         if module is not None:
             procs.stop(module)

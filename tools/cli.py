@@ -562,6 +562,12 @@ def _failure(name: str, e: Exception) -> tuple[int, str, str]:
         return EXIT_NOT_FOUND, str(getattr(e, "kind", "") or "not_found"), line(e)
     if isinstance(e, TcaError):
         return EXIT_FAIL, str(getattr(e, "kind", "") or type(e).__name__), line(e)
+    if isinstance(e, ModuleNotFoundError):  # `pip install tca` without the extra this command needs
+        from .extras import missing_extra
+
+        hint = missing_extra(e)
+        if hint:
+            return EXIT_FAIL, "missing_extra", line(hint)
     if settings.debug():  # a bug: one line, the traceback on demand
         import traceback
 
