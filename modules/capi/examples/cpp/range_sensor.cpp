@@ -1,0 +1,93 @@
+// An example tca module in C++17: a range sensor, like the README's Python "ranger".
+//
+// Messages it handles:
+//   query   range        {x: double, y: double}        -> double   distance to the origin
+//   query   scan         {n: int}                      -> {n: int, ranges: <double:n>}   n ranges, 1.0 .. n
+//   query   scan.sum     {n: int, ranges: <double:n>}  -> double   sum (read through a span, no copy)
+//   query   range.fail   string                        -> string   throws: the sender gets handler_failed
+//   query   range.slow   double (seconds)              -> double   sleeps, then answers
+//   query   range.ask    {msg: string, data: string, timeout: double} -> double
+//                                                      queries `msg` with `data` (JSON) and answers its reply:
+//                                                      the nested call's error (timeout, module_died, ...)
+//                                                      reaches the sender with its kind
+//   inform  range.note   string                                    counted; range.notes answers how many
+//   command range.calibrate double                                 writes ranger.offset; a negative offset
+//                                                                  fails the command on purpose (task_failed)
+// It handles two messages at once (Options::capacity) and writes the blackboard fact
+// `ranger.ready` = true once connected.
+//
+// Build against the installed library (see CMakeLists.txt), run:  range_sensor [ENDPOINT]
+// (default: $TCA_CENTRAL, else tcp/127.0.0.1:7447). Serves until SIGTERM/SIGINT.
+#include <tca.hpp>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <memory>
+#include <stdexcept>
+#include <string>
+#include <thread>
+#include <vector>
+
+int main(int argc, char** argv) {
+    try {
+        tca::Options opts;
+        if (argc > 1) opts.endpoint = argv[1];
+        opts.capacity = 2;  // range.slow must not hold up the others
+        tca::Module m("ranger", opts);
+
+        m.handle("range", tca::query, "{x: double, y: double}", "double", [](const tca::Value& p) {
+            return std::hypot(p["x"].as<double>(), p["y"].as<double>());
+        });
+
+        m.handle_query("scan", "{n: int}", "{n: int, ranges: <double:n>}", [](const tca::Value& p) {
+            const auto n = p["n"].as<std::int64_t>();
+            if (n < 0) throw std::invalid_argument("scan: n must be >= 0, not " + std::to_string(n));
+            std::vector<double> ranges(static_cast<std::size_t>(n));
+            for (std::size_t i = 0; i < ranges.size(); ++i) ranges[i] = 1.0 + static_cast<double>(i);
+            return tca::Value{{"n", n}, {"ranges", ranges}};
+        });
+
+        m.handle_query("scan.sum", "{n: int, ranges: <double:n>}", "double", [](const tca::Value& p) {
+            double sum = 0.0;
+            for (double r : p["ranges"].as_span<double>()) sum += r;  // borrowed from the value
+            return sum;
+        });
+
+        m.handle_query("range.fail", "string", "string", [](const tca::Value& p) -> tca::Value {
+            throw std::runtime_error("cannot range " + p.as<std::string>());
+        });
+
+        m.handle_query("range.slow", "double", "double", [](const tca::Value& p) {
+            const double s = p.as<double>();
+            std::this_thread::sleep_for(std::chrono::duration<double>(s));
+            return s;
+        });
+
+        // A handler that sends: the module may be used from inside its handlers.
+        m.handle_query("range.ask", "{msg: string, data: string, timeout: double}", "double", [&m](const tca::Value& p) {
+            tca::Value data = tca::Value::from_json(p["data"].as<std::string>());
+            return m.query(p["msg"].as<std::string>(), data, p["timeout"].as<double>()).as<double>();
+        });
+
+        auto notes = std::make_shared<std::atomic<int>>(0);
+        m.handle_inform("range.note", "string", [notes](const tca::Value&) { ++*notes; });
+        m.handle_query("range.notes", "", "int", [notes] { return notes->load(); });
+
+        m.handle_command("range.calibrate", "double", [&m](const tca::Value& offset) {
+            const double d = offset.as<double>();
+            if (d < 0) throw tca::TaskFailed("range.calibrate: a negative offset (" + std::to_string(d) + ")");
+            m.bb().set("ranger.offset", d);
+        });
+
+        m.connect();
+        m.bb().set("ranger.ready", true);
+        std::fprintf(stderr, "range_sensor: serving as %s on %s\n", m.name().c_str(), m.address().c_str());
+        m.run();  // until SIGTERM/SIGINT or m.stop()
+        return 0;
+    } catch (const tca::Error& e) {
+        std::fprintf(stderr, "range_sensor: %s: %s\n", e.kind(), e.what());
+        return 1;
+    }
+}
