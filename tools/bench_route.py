@@ -41,7 +41,8 @@ DATA = (7, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # bench.echo's body, {int, [double:6
 @contextlib.contextmanager
 def serving(handler: str = "python", backend: str = "auto", prefix: str = "tca-bench-route-") -> Iterator[str]:
     """A fresh central on a free loopback port and the bench handler module (``python``:
-    tools/bench_handler.py, ``rust``: tca-bench-handler) registered with it; yields
+    tools/bench_handler.py, ``rust``: tca-bench-handler, ``c``: modules/capi/examples/c/
+    bench_handler.c built by tools/capi.py with CMake) registered with it; yields
     central's address and stops both on exit."""
     tmp = Path(tempfile.mkdtemp(prefix=prefix))
     port = procs.free_port()
@@ -57,8 +58,11 @@ def serving(handler: str = "python", backend: str = "auto", prefix: str = "tca-b
         elif handler == "rust":
             from tca.tools.rust import rust_bench_handler
             h = rust_bench_handler(address, tmp / "handler.log")
+        elif handler == "c":
+            from tca.tools.capi import c_bench_handler
+            h = c_bench_handler(address, tmp / "handler.log")
         else:
-            raise ValueError(f"unknown handler {handler!r}: python or rust")
+            raise ValueError(f"unknown handler {handler!r}: python, rust or c")
         procs_started.append(h)
         procs.wait_for(lambda: procs.central_has(address, "bench.echo"), 60, "the bench handler to register")
         yield address

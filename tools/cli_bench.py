@@ -52,7 +52,8 @@ def add_parser(sub: Any, full: bool = True) -> None:
                                  "router, and routed queries per second with many in flight.")
     q.add_argument("--n", type=positive_int, default=5000, help="round trips per path (default 5000)")
     q.add_argument("--window", type=positive_int, default=64, help="queries in flight for the throughput part")
-    q.add_argument("--handler", choices=["python", "rust"], default="python", help="the handler module")
+    q.add_argument("--handler", choices=["python", "rust", "c"], default="python",
+                   help="the handler module: Python, Rust (modules/rust) or C (modules/capi)")
     q.add_argument("--backend", choices=["auto", "native", "python"], default="auto",
                    help="central's session: native (the Rust fast lane), python (zenoh-python), or auto: "
                         "native when built, as $TCA_NATIVE says (default)")

@@ -8,8 +8,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# libusb..libgomp1: what the open3d wheel loads; chromium(-driver): the viewer's browser test
-debs=(libusb-1.0-0 libgl1 libegl1 libgomp1 chromium chromium-driver)
+# libusb..libgomp1: what the open3d wheel loads; chromium(-driver): the viewer's browser test;
+# cmake pkg-config g++ valgrind: building the C/C++ examples against the C API (tools/capi.py)
+# as a user would, and checking them (tests/test_capi.py, tests/test_cpp.py)
+debs=(libusb-1.0-0 libgl1 libegl1 libgomp1 chromium chromium-driver cmake pkg-config g++ valgrind)
 missing=()
 for p in "${debs[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
