@@ -47,6 +47,13 @@
  *    reads (including the numeric-array readers) of a value nobody changes are safe.
  *  - tca_module_run blocks until tca_module_stop (from any thread, also a handler) or
  *    SIGINT/SIGTERM, then closes the module (withdraws it from central).
+ *  - tca_handler_sender / _node / _killed / _suspended read the context of the handler
+ *    running on the calling thread ("" / 0 / false elsewhere); tca_handler_sender's text
+ *    is borrowed until the callback returns or the next call on that thread.
+ *  - Goals and commands posted from inside a goal or command handler (tca_expand_goal /
+ *    tca_execute_command with parent -1) become children of the node being handled.
+ *  - A raw queryable's callback (tca_module_raw_queryable) runs on zenoh's network
+ *    thread, like a TCA_HANDLE_INLINE handler; its `reply` buffer belongs to the library.
  */
 
 #ifndef TCA_H

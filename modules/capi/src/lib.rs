@@ -469,10 +469,7 @@ pub unsafe extern "C" fn tca_value_struct_set(st: *mut tca_value, name: *const c
 pub unsafe extern "C" fn tca_value_clone(v: *const tca_value) -> *mut tca_value {
     quiet(std::ptr::null_mut(), || match v.as_ref() {
         None => std::ptr::null_mut(),
-        Some(v) => match v.to_json() {
-            Ok(j) => Box::into_raw(tca_value::from_json(&j)),
-            Err(_) => std::ptr::null_mut(),
-        },
+        Some(v) => Box::into_raw(v.deep_clone()),
     })
 }
 

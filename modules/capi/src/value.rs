@@ -83,6 +83,21 @@ impl tca_value {
         })
     }
 
+    /// A deep copy (non-finite doubles included, which a JSON round trip would refuse).
+    pub(crate) fn deep_clone(&self) -> Box<tca_value> {
+        tca_value::new(match &self.node {
+            Node::Null => Node::Null,
+            Node::Bool(b) => Node::Bool(*b),
+            Node::Int(i) => Node::Int(*i),
+            Node::UInt(u) => Node::UInt(*u),
+            Node::Double(d) => Node::Double(*d),
+            Node::Str(s) => Node::Str(s.clone()),
+            Node::Array(items) => Node::Array(items.iter().map(|x| x.deep_clone()).collect()),
+            Node::Nums(n) => Node::Nums(n.clone()),
+            Node::Struct(fields) => Node::Struct(fields.iter().map(|(k, v)| (k.clone(), v.deep_clone())).collect()),
+        })
+    }
+
     fn kind(&self) -> tca_type {
         match &self.node {
             Node::Null => tca_type::TCA_NULL,

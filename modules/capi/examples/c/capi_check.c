@@ -345,6 +345,10 @@ static int run_args(void) {
     tca_value_free(arr);
     CHECK(tca_value_len(c) == 2, "clone outlives its source");
     tca_value_free(c);
+    tca_value *nan2 = tca_value_new_double(NAN), *nan3 = tca_value_clone(nan2);
+    CHECK(nan3 && tca_value_as_double(nan3, &d) && isnan(d), "a NaN clones (it only fails when sent)");
+    tca_value_free(nan2);
+    tca_value_free(nan3);
     CHECK(tca_value_from_json(NULL, &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT, "NULL json");
     CHECK(tca_value_from_json("{bad", &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT, "bad json");
     CHECK(tca_value_from_json(bad, &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT, "bad UTF-8 json");
