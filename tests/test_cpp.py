@@ -8,7 +8,8 @@ as a user builds them (find_package(tca CONFIG), target tca::tca), with
 * the value API alone (builders, readers, spans, ownership, the codec): `asker --values`;
 * a Python client and a Rust client (the crate's battery relays) query the C++
   range sensor; a handler that throws is handler_failed for them; a C++ command handler
-  that throws tca::TaskFailed fails its node (task_failed);
+  that throws tca::TaskFailed fails its node (task_failed); a C++ goal handler expands
+  into C++ commands;
 * the C++ asker queries a Python handler, a Rust handler and the C++ one, and the
   blackboard, with typed exceptions (a nested call's error keeps its kind through a
   C++ handler);
@@ -183,6 +184,15 @@ def test_cpp_handlers_answer_python_and_rust_clients(cpp_bins, rust_bins, centra
         m.wait(bad, timeout=10)
     node = m.tree(bad)[0]
     assert node["state"] == "failed" and node["failure"]["kind"] == "task_failed", node
+    # A C++ goal handler expands into two C++ commands (children of its node, in sequence).
+    survey = m.expand_goal("range.survey", 0.5)
+    assert m.wait(survey, timeout=10)["state"] == "achieved"
+    tree = m.tree(survey)[0]
+    assert [(c["name"], c["state"]) for c in tree["children"]] == [("range.calibrate", "achieved")] * 2, tree
+    assert m.bb.get("ranger.offset").value == 0.25
+    assert m.query("range.whoami") == "pyside"  # tca::this_handler::sender()
+    m.broadcast("range.beacon", "hello")
+    procs.wait_for(lambda: m.query("range.beacons") == 1, 5, "the broadcast to reach the C++ module")
 
     # Rust -> C++: the crate's battery relays queries to whichever module handles them.
     _start_battery(central)
@@ -214,8 +224,8 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
     names = {x["check"] for x in lines if "check" in x}
     assert {"python add", "python boom is handler_failed", "python slow times out", "rust battery.level",
             "c++ range", "c++ scan span", "c++ scan.sum", "c++ handler that throws", "c++ relays to rust",
-            "c++ handler passes a nested timeout on", "bb refused write", "bb bounds", "bb missing key",
-            "closed"} <= names, names
+            "c++ handler passes a nested timeout on", "c++ sees the sender", "c++ goal achieved",
+            "c++ command fails on purpose", "c++ broadcast reached c++", "bb request", "bb refused write", "bb bounds", "bb missing key", "closed"} <= names, names
     assert lines[-1] == {"done": True, "failures": 0}
     assert r.returncode == 0, r.stderr[-4000:]
     _assert_clean(r.stderr, "asker")

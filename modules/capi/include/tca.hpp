@@ -41,6 +41,12 @@
  *   Module::resource(m.name(), n)); capture what they share safely.  The Module owns the
  *   handlers and keeps them until the module is freed.
  *
+ * Tasks.  m.expand_goal(name, data) and m.execute_command(name, data) post a goal or a
+ *   command (inside a goal's or command's handler: as a child of the node being handled)
+ *   and return its node; m.wait(node) blocks until it ends (tca::TaskFailed if it failed).
+ *   Inside a handler, tca::this_handler::sender(), node(), killed() and suspended() tell
+ *   about the message being handled.
+ *
  * Threads.  A tca::Module may be used from any thread at once (query, inform, broadcast,
  *   bb(), stop()), also from inside a handler; it must not be destroyed while another
  *   thread uses it.  A tca::Value is not synchronised (concurrent reads are safe).
@@ -65,32 +71,6 @@
 #include <type_traits>
 #include <utility>
 #include <vector>
-
-// The numeric-array calls of the C API (lib.rs defines them with a macro, which
-// cbindgen does not expand, so tca.h may lack them). Declaring them again here is
-// harmless when tca.h has them: the declarations are identical.
-extern "C" {
-tca_value *tca_value_new_doubles(const double *data, size_t len);
-tca_value *tca_value_new_floats(const float *data, size_t len);
-tca_value *tca_value_new_int8s(const int8_t *data, size_t len);
-tca_value *tca_value_new_uint8s(const uint8_t *data, size_t len);
-tca_value *tca_value_new_int16s(const int16_t *data, size_t len);
-tca_value *tca_value_new_uint16s(const uint16_t *data, size_t len);
-tca_value *tca_value_new_int32s(const int32_t *data, size_t len);
-tca_value *tca_value_new_uint32s(const uint32_t *data, size_t len);
-tca_value *tca_value_new_int64s(const int64_t *data, size_t len);
-tca_value *tca_value_new_uint64s(const uint64_t *data, size_t len);
-const double *tca_value_doubles(const tca_value *v, size_t *len);
-const float *tca_value_floats(const tca_value *v, size_t *len);
-const int8_t *tca_value_int8s(const tca_value *v, size_t *len);
-const uint8_t *tca_value_uint8s(const tca_value *v, size_t *len);
-const int16_t *tca_value_int16s(const tca_value *v, size_t *len);
-const uint16_t *tca_value_uint16s(const tca_value *v, size_t *len);
-const int32_t *tca_value_int32s(const tca_value *v, size_t *len);
-const uint32_t *tca_value_uint32s(const tca_value *v, size_t *len);
-const int64_t *tca_value_int64s(const tca_value *v, size_t *len);
-const uint64_t *tca_value_uint64s(const tca_value *v, size_t *len);
-}
 
 namespace tca {
 
@@ -884,6 +864,18 @@ private:
     tca_module *m_;
 };
 
+/// What a handler may ask about the message it handles (on the handler's own thread).
+namespace this_handler {
+/// The sending module's name ("" outside a handler).
+inline std::string sender() { return tca_handler_sender(); }
+/// The task node a goal's or command's handler handles (0 otherwise).
+inline std::uint64_t node() noexcept { return tca_handler_node(); }
+/// True once central killed the node being handled: stop soon.
+inline bool killed() noexcept { return tca_handler_killed(); }
+/// True while central holds the node being handled suspended.
+inline bool suspended() noexcept { return tca_handler_suspended(); }
+}  // namespace this_handler
+
 /// A tca module (RAII over tca_module): handlers, messages, the blackboard, the run loop.
 /// Move-only; the destructor withdraws it from central and frees it.
 class Module {
@@ -1037,6 +1029,42 @@ public:
 
     /// The blackboard, through central.
     Blackboard bb() { return Blackboard(live()); }
+
+    /// Where a goal or command is posted: `current` (the node being handled on this
+    /// thread, inside a goal's or command's handler; else a new tree), `new_tree`, or a node id.
+    static constexpr std::int64_t current = -1;
+    static constexpr std::int64_t new_tree = 0;
+
+    /// Post goal `name` (handled by whichever module); its task node id.
+    std::uint64_t expand_goal(detail::cstr name, const View &data = View(), std::int64_t parent = current) {
+        tca_error err;
+        std::uint64_t node = 0;
+        detail::check(tca_expand_goal(live(), name.c_str(), data.c_ptr(), parent, &node, &err), err);
+        return node;
+    }
+    template <class T, std::enable_if_t<!std::is_base_of_v<View, std::decay_t<T>>, int> = 0>
+    std::uint64_t expand_goal(detail::cstr name, T &&data, std::int64_t parent = current) {
+        return expand_goal(name, Value(std::forward<T>(data)), parent);
+    }
+    /// Post command `name`; its task node id.
+    std::uint64_t execute_command(detail::cstr name, const View &data = View(), std::int64_t parent = current) {
+        tca_error err;
+        std::uint64_t node = 0;
+        detail::check(tca_execute_command(live(), name.c_str(), data.c_ptr(), parent, &node, &err), err);
+        return node;
+    }
+    template <class T, std::enable_if_t<!std::is_base_of_v<View, std::decay_t<T>>, int> = 0>
+    std::uint64_t execute_command(detail::cstr name, T &&data, std::int64_t parent = current) {
+        return execute_command(name, Value(std::forward<T>(data)), parent);
+    }
+    /// Block until task node `node` ends (at most `timeout_s` s; <= 0: an hour); its node
+    /// document. tca::TaskFailed if it failed, tca::Timeout if it did not end in time.
+    Value wait(std::uint64_t node, double timeout_s = 0.0) {
+        tca_error err;
+        tca_value *doc = nullptr;
+        detail::check(tca_task_wait(live(), node, timeout_s, &doc, &err), err);
+        return doc ? Value::adopt_ptr(doc) : Value();
+    }
 
 private:
     // A handler the module owns: the user's callable behind one virtual call.

@@ -5,16 +5,19 @@
 //   asker --values        only the checks of the value API (no central)
 //
 // It expects the Python test module `adder` (add, slow, boom, note) and the Rust `battery`
-// (battery.level); with ASKER_RANGER=1 also the C++ range_sensor (range, scan, range.ask).
+// (battery.level); with ASKER_RANGER=1 also the C++ range_sensor (range, scan, range.ask,
+// range.survey, range.calibrate).
 // Exit 0 when every check passed, 1 otherwise.
 #include <tca.hpp>
 
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <exception>
 #include <string>
+#include <thread>
 #include <vector>
 
 namespace {
@@ -153,6 +156,22 @@ int main(int argc, char** argv) {
             expect_throw<tca::Timeout>("c++ handler passes a nested timeout on", [&] {
                 m.query("range.ask", {{"msg", "slow"}, {"data", "1.0"}, {"timeout", 0.2}}, 5.0);
             });
+            m.broadcast("range.beacon", "from c++");
+            const auto until = std::chrono::steady_clock::now() + std::chrono::seconds(5);
+            int beacons = 0;
+            while ((beacons = m.query("range.beacons").as<int>()) < 1 && std::chrono::steady_clock::now() < until)
+                std::this_thread::sleep_for(std::chrono::milliseconds(20));
+            check("c++ broadcast reached c++", beacons == 1, std::to_string(beacons));
+            check("c++ sees the sender", m.query("range.whoami").as<std::string>() == "cpp-asker");
+            // tasks: a C++ goal expanding into C++ commands; a command failing on purpose
+            std::uint64_t survey = m.expand_goal("range.survey", 0.5, tca::Module::new_tree);
+            tca::Value done = m.wait(survey, 10.0);
+            check("c++ goal achieved", done["state"].as<std::string>() == "achieved" &&
+                                           m.bb().get("ranger.offset").as<double>() == 0.25,
+                  done.to_json().substr(0, 300));
+            std::uint64_t bad = m.execute_command("range.calibrate", -2.0, tca::Module::new_tree);
+            expect_throw<tca::TaskFailed>("c++ command fails on purpose", [&] { m.wait(bad, 10.0); },
+                                          "negative offset");
         }
 
         // The blackboard: set, get, constrain, bounds, a refused write
@@ -160,6 +179,9 @@ int main(int argc, char** argv) {
         check("bb set", written.key == "asker.speed" && written.writer == "cpp-asker" && written.version >= 1,
               written.writer + " v" + std::to_string(written.version));
         check("bb get", m.bb().get("asker.speed").as<double>() == 0.3);
+        tca::Value found = m.bb().request("query", {{"pattern", "asker.**"}});
+        check("bb request", found.is_array() && found.size() == 1 && found[0]["key"].as<std::string>() == "asker.speed",
+              found.to_json().substr(0, 300));
         std::string cid = m.bb().constrain("asker.speed <= 0.5");
         check("bb constrain id", !cid.empty(), cid);
         tca::Bounds pinned = m.bb().bounds("asker.speed");  // a fact pins its key

@@ -11,8 +11,12 @@
 //                                                      the nested call's error (timeout, module_died, ...)
 //                                                      reaches the sender with its kind
 //   inform  range.note   string                                    counted; range.notes answers how many
+//   broadcast range.beacon string                                  counted; range.beacons answers how many
+//   query   range.whoami (none)                        -> string   the sender's module name
 //   command range.calibrate double                                 writes ranger.offset; a negative offset
 //                                                                  fails the command on purpose (task_failed)
+//   goal    range.survey double                                    expands into two range.calibrate commands
+//                                                                  (the offset, then half of it), in sequence
 // It handles two messages at once (Options::capacity) and writes the blackboard fact
 // `ranger.ready` = true once connected.
 //
@@ -75,10 +79,22 @@ int main(int argc, char** argv) {
         m.handle_inform("range.note", "string", [notes](const tca::Value&) { ++*notes; });
         m.handle_query("range.notes", "", "int", [notes] { return notes->load(); });
 
+        auto beacons = std::make_shared<std::atomic<int>>(0);
+        m.handle_broadcast("range.beacon", "string", [beacons](const tca::Value&) { ++*beacons; });
+        m.handle_query("range.beacons", "", "int", [beacons] { return beacons->load(); });
+
+        m.handle_query("range.whoami", "", "string", [] { return tca::this_handler::sender(); });
+
         m.handle_command("range.calibrate", "double", [&m](const tca::Value& offset) {
             const double d = offset.as<double>();
             if (d < 0) throw tca::TaskFailed("range.calibrate: a negative offset (" + std::to_string(d) + ")");
             m.bb().set("ranger.offset", d);
+        });
+
+        m.handle_goal("range.survey", "double", [&m](const tca::Value& offset) {
+            const double d = offset.as<double>();
+            m.execute_command("range.calibrate", d);  // children of this goal's node
+            m.execute_command("range.calibrate", d / 2);
         });
 
         m.connect();
