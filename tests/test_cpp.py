@@ -13,7 +13,8 @@ as a user builds them (find_package(tca CONFIG), target tca::tca), with
 * the C++ asker queries a Python handler, a Rust handler and the C++ one, and the
   blackboard, with typed exceptions (a nested call's error keeps its kind through a
   C++ handler);
-* the C++ module killed mid-query gives the Python requester ModuleDied;
+* the C++ module killed mid-query gives the Python requester ModuleDied, and a Rust
+  handler killed mid-query gives the C++ requester tca::ModuleDied;
 * the same sources build with `pkg-config --cflags --libs tca` alone (and -Werror).
 
 Every sanitized program must exit cleanly with no AddressSanitizer, LeakSanitizer or
@@ -255,6 +256,25 @@ def test_cpp_module_killed_mid_query_gives_module_died(cpp_bins, central, module
     procs.wait_for(lambda: not procs.central_has(central.address, "range"), 5, "ranger to be gone")
     with pytest.raises(NoHandler):
         m.query("range", {"x": 1.0, "y": 1.0})
+
+
+def test_cpp_requester_gets_module_died(cpp_bins, rust_bins, central, module_factory):
+    """The reverse: a C++ requester whose (Rust) handler is killed mid-query catches tca::ModuleDied."""
+    battery = _start_battery(central)
+    m = module_factory("watcher").connect()
+    asker = _start(cpp_bins, "asker", central, "--ask", "battery.slow", "30.0", "20.0")
+
+    def running() -> bool:
+        res = {r["name"]: r for r in m.modules()["resources"]}
+        return res["battery"]["in_use"] >= 1
+    procs.wait_for(lambda: asker.poll() is not None or running(), 10, "battery.slow to be running")
+    assert asker.poll() is None, _log(central, "asker")
+    os.killpg(battery.pid, signal.SIGKILL)
+    assert asker.wait(10) == 0, _log(central, "asker")
+    out = _log(central, "asker")
+    caught = [json.loads(x) for x in out.splitlines() if x.startswith('{"caught"')]
+    assert caught == [{"caught": "ModuleDied", "kind": "module_died", "module": "battery", "msg": "battery.slow"}], out
+    _assert_clean(out, "asker --ask")
 
 
 def test_cpp_examples_build_with_pkg_config_alone(prefix, tmp_path):

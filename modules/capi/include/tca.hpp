@@ -27,8 +27,8 @@
  *
  * Errors.  Every failure of the C API is thrown as a tca::Error (code(), kind(), msg(),
  *   module(), what()), of the subclass of its code: tca::Timeout, tca::ModuleDied,
- *   tca::Inconsistent, tca::NotFound, ... (the tree mirrors Python's tca.errors; see
- *   below).  A value read as the wrong type (as<double>() of a string, a missing field)
+ *   tca::Inconsistent, tca::NotFound, ... (the tree mirrors Python's tca.errors; it is
+ *   drawn below).  A value read as the wrong type (as<double>() of a string, a missing field)
  *   is tca::InvalidArgument.
  *
  * Handlers.  Any callable taking `const tca::Value&` (or nothing) and returning a value
@@ -110,6 +110,14 @@ private:
         using Base::Base;                                                                             \
     };
 
+// The tree (one class per tca_code; Python's tca.errors and tca.blackboard names):
+//   Error
+//     MessageError: Timeout, ModuleDied, Refused (Denied), BadData, UnknownMessage,
+//                   NoHandler, BadRequest, HandlerFailed, TaskFailed
+//     BlackboardError (TCA_E_BLACKBOARD itself): NotFound, Inconsistent, ParseError
+//     NotConnected, FormatError, DataError, ZenohError, InvalidArgument, InternalError,
+//     OtherError (a kind this library does not know: see kind())
+
 /// A message could not be delivered or answered (Python's tca.errors.MessageError).
 class MessageError : public Error {
 protected:
@@ -162,27 +170,27 @@ inline std::string field_text(const char *s, std::size_t cap) {
     if (kind.empty()) kind = tca_code_name(e.code);
     if (message.empty()) message = kind;
     switch (e.code) {
-    case TCA_E_TIMEOUT: throw Timeout(msg, module, message);
-    case TCA_E_NOT_FOUND: throw NotFound(msg, module, message);
-    case TCA_E_MODULE_DIED: throw ModuleDied(msg, module, message);
-    case TCA_E_INCONSISTENT: throw Inconsistent(msg, module, message);
-    case TCA_E_REFUSED: throw Refused(msg, module, message);
-    case TCA_E_BAD_DATA: throw BadData(msg, module, message);
-    case TCA_E_NOT_CONNECTED: throw NotConnected(msg, module, message);
-    case TCA_E_UNKNOWN_MESSAGE: throw UnknownMessage(msg, module, message);
-    case TCA_E_NO_HANDLER: throw NoHandler(msg, module, message);
-    case TCA_E_BAD_REQUEST: throw BadRequest(msg, module, message);
-    case TCA_E_HANDLER_FAILED: throw HandlerFailed(msg, module, message);
-    case TCA_E_DENIED: throw Denied(msg, module, message);
-    case TCA_E_PARSE_ERROR: throw ParseError(msg, module, message);
+    case TCA_E_TIMEOUT: throw Timeout(e.code, kind, msg, module, message);
+    case TCA_E_NOT_FOUND: throw NotFound(e.code, kind, msg, module, message);
+    case TCA_E_MODULE_DIED: throw ModuleDied(e.code, kind, msg, module, message);
+    case TCA_E_INCONSISTENT: throw Inconsistent(e.code, kind, msg, module, message);
+    case TCA_E_REFUSED: throw Refused(e.code, kind, msg, module, message);
+    case TCA_E_BAD_DATA: throw BadData(e.code, kind, msg, module, message);
+    case TCA_E_NOT_CONNECTED: throw NotConnected(e.code, kind, msg, module, message);
+    case TCA_E_UNKNOWN_MESSAGE: throw UnknownMessage(e.code, kind, msg, module, message);
+    case TCA_E_NO_HANDLER: throw NoHandler(e.code, kind, msg, module, message);
+    case TCA_E_BAD_REQUEST: throw BadRequest(e.code, kind, msg, module, message);
+    case TCA_E_HANDLER_FAILED: throw HandlerFailed(e.code, kind, msg, module, message);
+    case TCA_E_DENIED: throw Denied(e.code, kind, msg, module, message);
+    case TCA_E_PARSE_ERROR: throw ParseError(e.code, kind, msg, module, message);
     case TCA_E_BLACKBOARD: throw BlackboardError(e.code, kind, msg, module, message);
-    case TCA_E_TASK_FAILED: throw TaskFailed(msg, module, message);
-    case TCA_E_FORMAT: throw FormatError(msg, module, message);
-    case TCA_E_DATA: throw DataError(msg, module, message);
-    case TCA_E_ZENOH: throw ZenohError(msg, module, message);
-    case TCA_E_INVALID_ARGUMENT: throw InvalidArgument(msg, module, message);
-    case TCA_E_INTERNAL: throw InternalError(msg, module, message);
-    default: throw OtherError(msg, module, message);
+    case TCA_E_TASK_FAILED: throw TaskFailed(e.code, kind, msg, module, message);
+    case TCA_E_FORMAT: throw FormatError(e.code, kind, msg, module, message);
+    case TCA_E_DATA: throw DataError(e.code, kind, msg, module, message);
+    case TCA_E_ZENOH: throw ZenohError(e.code, kind, msg, module, message);
+    case TCA_E_INVALID_ARGUMENT: throw InvalidArgument(e.code, kind, msg, module, message);
+    case TCA_E_INTERNAL: throw InternalError(e.code, kind, msg, module, message);
+    default: throw OtherError(e.code, kind, msg, module, message);
     }
 }
 
@@ -566,7 +574,7 @@ public:
     }
     /// Parse JSON text.
     static Value from_json(detail::cstr json) {
-        tca_error err;
+        tca_error err{};
         tca_value *v = tca_value_from_json(json.c_str(), &err);
         if (v == nullptr) detail::check(err.code != TCA_OK ? err.code : TCA_E_INVALID_ARGUMENT, err);
         return Value(adopt, v);
@@ -577,7 +585,7 @@ public:
     /// Set field `name` of this struct (replacing one of that name, else appending).
     Value &set(detail::cstr name, Value v) {
         check_owned();
-        tca_error err;
+        tca_error err{};
         tca_error_clear(&err);
         detail::check(tca_value_struct_set(mut(), name.c_str(), v.release()), err);
         return *this;
@@ -585,7 +593,7 @@ public:
     /// Append an element to this array.
     Value &push(Value v) {
         check_owned();
-        tca_error err;
+        tca_error err{};
         tca_error_clear(&err);
         detail::check(tca_value_array_push(mut(), v.release()), err);
         return *this;
@@ -708,13 +716,13 @@ public:
 
     /// Define named format `name` as `text`.
     Formats &define(detail::cstr name, detail::cstr text) {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_formats_define(f_, name.c_str(), text.c_str(), &err), err);
         return *this;
     }
     /// The bytes of `v` by `format`.
     std::vector<std::uint8_t> encode(detail::cstr format, const View &v) const {
-        tca_error err;
+        tca_error err{};
         std::uint8_t *bytes = nullptr;
         std::size_t len = 0;
         detail::check(tca_formats_encode(f_, format.c_str(), v.c_ptr(), &bytes, &len, &err), err);
@@ -724,7 +732,7 @@ public:
     }
     /// The value of `len` bytes by `format`.
     Value decode(detail::cstr format, const std::uint8_t *bytes, std::size_t len) const {
-        tca_error err;
+        tca_error err{};
         tca_value *out = nullptr;
         detail::check(tca_formats_decode(f_, format.c_str(), bytes, len, &out, &err), err);
         return Value::adopt_ptr(out);
@@ -789,7 +797,7 @@ public:
     Value get(detail::cstr key) const { return fact(key).value; }
     /// The fact of `key` (value, version, time, writer); tca::NotFound if there is none.
     Fact fact(detail::cstr key) const {
-        tca_error err;
+        tca_error err{};
         tca_value *f = nullptr;
         detail::check(tca_bb_get(m_, key.c_str(), &f, &err), err);
         return to_fact(Value::adopt_ptr(f));
@@ -797,7 +805,7 @@ public:
     /// Write `key` = `v`; the written fact. tca::Inconsistent when the hard constraints
     /// refuse it (what() holds the conflict), tca::Denied outside the module's bb_write.
     Fact set(detail::cstr key, const View &v) const {
-        tca_error err;
+        tca_error err{};
         tca_value *f = nullptr;
         detail::check(tca_bb_set(m_, key.c_str(), v.c_ptr(), &f, &err), err);
         return to_fact(Value::adopt_ptr(f));
@@ -811,7 +819,7 @@ public:
     }
     /// Add a hard constraint ("rover.speed <= 0.5"); its id. tca::Inconsistent, tca::ParseError.
     std::string constrain(detail::cstr expr) const {
-        tca_error err;
+        tca_error err{};
         char *id = nullptr;
         detail::check(tca_bb_constrain(m_, expr.c_str(), &id, &err), err);
         std::string out = id ? id : "";
@@ -820,17 +828,17 @@ public:
     }
     /// Retract constraint `id`.
     void retract(detail::cstr id) const {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_bb_retract(m_, id.c_str(), &err), err);
     }
     /// Delete fact `key`.
     void erase(detail::cstr key) const {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_bb_delete(m_, key.c_str(), &err), err);
     }
     /// The feasible interval of `key` under the hard constraints.
     Bounds bounds(detail::cstr key) const {
-        tca_error err;
+        tca_error err{};
         double lo = 0, hi = 0;
         bool has_lo = false, has_hi = false;
         detail::check(tca_bb_bounds(m_, key.c_str(), &lo, &hi, &has_lo, &has_hi, &err), err);
@@ -841,7 +849,7 @@ public:
     }
     /// Any blackboard operation with a JSON object body (`query`, `history`, `solve`, ...).
     Value request(detail::cstr op, const View &body) const {
-        tca_error err;
+        tca_error err{};
         tca_value *out = nullptr;
         detail::check(tca_bb_request(m_, op.c_str(), body.c_ptr(), &out, &err), err);
         return Value::adopt_ptr(out);
@@ -882,7 +890,7 @@ class Module {
 public:
     /// A new module `name` (no I/O until connect() or run()).
     explicit Module(const std::string &name, const Options &opts = {}) {
-        tca_error err;
+        tca_error err{};
         auto opt = [](const std::optional<std::string> &s) { return s ? s->c_str() : nullptr; };
         m_ = tca_module_new(name.c_str(), opt(opts.endpoint), opt(opts.user), opt(opts.password), opt(opts.tls_ca),
                             &err);
@@ -921,13 +929,13 @@ public:
 
     /// Create or resize resource `name` (the module's own is named like the module).
     Module &resource(detail::cstr name, unsigned capacity) {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_module_resource(live(), name.c_str(), capacity, &err), err);
         return *this;
     }
     /// A named format its messages may refer to: define_format("Point", "{x: double, y: double}").
     Module &define_format(detail::cstr name, detail::cstr format) {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_module_define_format(live(), name.c_str(), format.c_str(), &err), err);
         return *this;
     }
@@ -942,7 +950,7 @@ public:
         static_assert(std::is_invocable_v<Fn &, const Value &> || std::is_invocable_v<Fn &>,
                       "tca::Module::handle: the handler must be callable with (const tca::Value&) or ()");
         std::unique_ptr<Handler> h = std::make_unique<HandlerOf<Fn>>(std::forward<F>(fn));
-        tca_error err;
+        tca_error err{};
         detail::check(tca_module_handle_ex(live(), name.c_str(), static_cast<int>(cls), format.c_str(),
                                            reply_format.c_str(), inline_handler ? TCA_HANDLE_INLINE : TCA_HANDLE_DEFAULT,
                                            &Module::trampoline, h.get(), &err),
@@ -973,13 +981,13 @@ public:
 
     /// Connect to central and register (waits for central up to $TCA_CONNECT_TIMEOUT s).
     Module &connect() {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_module_connect(live(), &err), err);
         return *this;
     }
     /// Serve until stop() (any thread, also a handler) or SIGINT/SIGTERM, then close.
     void run() {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_module_run(live(), &err), err);
     }
     /// Make run() return. Safe from any thread and from a handler.
@@ -989,7 +997,7 @@ public:
 
     /// Query `name` and wait at most `timeout_s` seconds (<= 0: the default, 10 s).
     Value query(detail::cstr name, const View &data, double timeout_s = 0.0) {
-        tca_error err;
+        tca_error err{};
         tca_value *reply = nullptr;
         detail::check(tca_query(live(), name.c_str(), data.c_ptr(), timeout_s, &reply, &err), err);
         return reply ? Value::adopt_ptr(reply) : Value();
@@ -1005,7 +1013,7 @@ public:
 
     /// Send inform `name` (returns once sent).
     void inform(detail::cstr name, const View &data = View()) {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_inform(live(), name.c_str(), data.c_ptr(), &err), err);
     }
     void inform(detail::cstr name, std::initializer_list<Value::Field> data) { inform(name, Value::object(data)); }
@@ -1016,7 +1024,7 @@ public:
 
     /// Broadcast `name` to every subscriber.
     void broadcast(detail::cstr name, const View &data = View()) {
-        tca_error err;
+        tca_error err{};
         detail::check(tca_broadcast(live(), name.c_str(), data.c_ptr(), &err), err);
     }
     void broadcast(detail::cstr name, std::initializer_list<Value::Field> data) {
@@ -1037,7 +1045,7 @@ public:
 
     /// Post goal `name` (handled by whichever module); its task node id.
     std::uint64_t expand_goal(detail::cstr name, const View &data = View(), std::int64_t parent = current) {
-        tca_error err;
+        tca_error err{};
         std::uint64_t node = 0;
         detail::check(tca_expand_goal(live(), name.c_str(), data.c_ptr(), parent, &node, &err), err);
         return node;
@@ -1048,7 +1056,7 @@ public:
     }
     /// Post command `name`; its task node id.
     std::uint64_t execute_command(detail::cstr name, const View &data = View(), std::int64_t parent = current) {
-        tca_error err;
+        tca_error err{};
         std::uint64_t node = 0;
         detail::check(tca_execute_command(live(), name.c_str(), data.c_ptr(), parent, &node, &err), err);
         return node;
@@ -1060,7 +1068,7 @@ public:
     /// Block until task node `node` ends (at most `timeout_s` s; <= 0: an hour); its node
     /// document. tca::TaskFailed if it failed, tca::Timeout if it did not end in time.
     Value wait(std::uint64_t node, double timeout_s = 0.0) {
-        tca_error err;
+        tca_error err{};
         tca_value *doc = nullptr;
         detail::check(tca_task_wait(live(), node, timeout_s, &doc, &err), err);
         return doc ? Value::adopt_ptr(doc) : Value();
@@ -1118,11 +1126,11 @@ private:
         }
     }
 
-    static void fail(tca_error *err, int code, const char *what) noexcept {
+    static void fail(tca_error *err, int code, std::string_view what) noexcept {
         if (err == nullptr) return;
         err->code = code;
         detail::copy_field(err->kind, sizeof err->kind, tca_code_name(code));
-        detail::copy_field(err->message, sizeof err->message, what ? what : "");
+        detail::copy_field(err->message, sizeof err->message, what);
     }
 
     // The C callback: no exception leaves it.
@@ -1134,7 +1142,12 @@ private:
             if (r && out != nullptr) *out = r->release();
             return 0;
         } catch (const Error &e) {
-            fail(err, e.code() == TCA_OK ? TCA_E_HANDLER_FAILED : e.code(), e.what());
+            // what() starts with the kind ("timeout: ..."): the library puts it back itself
+            std::string_view what = e.what(), kind = e.kind();
+            if (what.size() > kind.size() + 2 && what.substr(0, kind.size()) == kind &&
+                what.substr(kind.size(), 2) == ": ")
+                what.remove_prefix(kind.size() + 2);
+            fail(err, e.code() == TCA_OK ? TCA_E_HANDLER_FAILED : e.code(), what);
         } catch (const std::exception &e) {
             fail(err, TCA_E_HANDLER_FAILED, e.what());
         } catch (...) {

@@ -3,6 +3,7 @@
 //
 //   asker [ENDPOINT]      (default: $TCA_CENTRAL, else tcp/127.0.0.1:7447)
 //   asker --values        only the checks of the value API (no central)
+//   asker ENDPOINT --ask MSG JSON TIMEOUT   one query; prints the reply or the exception caught
 //
 // It expects the Python test module `adder` (add, slow, boom, note) and the Rust `battery`
 // (battery.level); with ASKER_RANGER=1 also the C++ range_sensor (range, scan, range.ask,
@@ -24,13 +25,19 @@ namespace {
 
 int failures = 0;
 
-void check(const char* what, bool ok, const std::string& detail = "") {
+// The text inside a JSON string (control characters dropped).
+std::string escaped(const std::string& text) {
     std::string d;
-    for (char c : detail) {
+    for (char c : text) {
         if (c == '"' || c == '\\') d += '\\';
         if (static_cast<unsigned char>(c) >= 0x20) d += c;
     }
-    std::printf("{\"check\": \"%s\", \"ok\": %s, \"detail\": \"%s\"}\n", what, ok ? "true" : "false", d.c_str());
+    return d;
+}
+
+void check(const char* what, bool ok, const std::string& detail = "") {
+    std::printf("{\"check\": \"%s\", \"ok\": %s, \"detail\": \"%s\"}\n", what, ok ? "true" : "false",
+                escaped(detail).c_str());
     std::fflush(stdout);
     if (!ok) ++failures;
 }
@@ -108,7 +115,36 @@ void value_checks() {
 
 }  // namespace
 
+// asker ENDPOINT --ask MSG JSON TIMEOUT: one query; prints one JSON line, the reply or what was caught.
+int ask_once(const char* endpoint, const char* msg, const char* json, double timeout) {
+    try {
+        tca::Options opts;
+        opts.endpoint = endpoint;
+        tca::Module m("cpp-waiter", opts);
+        m.connect();
+        std::printf("{\"asking\": \"%s\"}\n", escaped(msg).c_str());
+        std::fflush(stdout);
+        try {
+            tca::Value reply = m.query(msg, tca::Value::from_json(json), timeout);
+            std::printf("{\"reply\": %s}\n", reply.to_json().c_str());
+        } catch (const tca::ModuleDied& e) {
+            std::printf("{\"caught\": \"ModuleDied\", \"kind\": \"%s\", \"module\": \"%s\", \"msg\": \"%s\"}\n",
+                        e.kind(), escaped(e.module()).c_str(), escaped(e.msg()).c_str());
+        } catch (const tca::MessageError& e) {
+            std::printf("{\"caught\": \"MessageError\", \"kind\": \"%s\", \"message\": \"%s\"}\n", e.kind(),
+                        escaped(e.what()).c_str());
+        }
+        std::fflush(stdout);
+        return 0;
+    } catch (const tca::Error& e) {
+        std::printf("{\"caught\": \"Error\", \"kind\": \"%s\", \"message\": \"%s\"}\n", e.kind(),
+                    escaped(e.what()).c_str());
+        return 1;
+    }
+}
+
 int main(int argc, char** argv) {
+    if (argc == 6 && std::strcmp(argv[2], "--ask") == 0) return ask_once(argv[1], argv[3], argv[4], std::atof(argv[5]));
     value_checks();
     if (argc > 1 && std::strcmp(argv[1], "--values") == 0) {
         std::printf("{\"done\": true, \"failures\": %d}\n", failures);
