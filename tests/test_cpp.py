@@ -277,24 +277,30 @@ def test_cpp_requester_gets_module_died(cpp_bins, rust_bins, central, module_fac
     _assert_clean(out, "asker --ask")
 
 
-def test_cpp_examples_build_with_pkg_config_alone(prefix, tmp_path):
-    """A user without CMake: c++ -std=c++17 x.cpp $(pkg-config --cflags --libs tca)."""
+def _pkg_config_flags(prefix: Path) -> list[str]:
     if shutil.which("pkg-config") is None:
         pytest.skip("pkg-config is not installed")
-    cxx = shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
-    if cxx is None:
-        pytest.skip("no C++ compiler")
     env = {**os.environ, "PKG_CONFIG_PATH": str(prefix / "lib" / "pkgconfig")}
     flags = subprocess.run(["pkg-config", "--cflags", "--libs", "tca"], env=env, capture_output=True, text=True)
     assert flags.returncode == 0, flags.stderr
+    return flags.stdout.split()
+
+
+def _cxx() -> str:
+    cxx = shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    if cxx is None:
+        pytest.skip("no C++ compiler")
+    return cxx
+
+
+def test_cpp_examples_build_with_pkg_config_alone(prefix, tmp_path):
+    """A user without CMake: c++ -std=c++17 x.cpp $(pkg-config --cflags --libs tca)."""
     exe = tmp_path / "range_sensor"
-    # pkg-config's -I makes tca.h a user header here (CMake's imported target makes it a
-    # system one), so every warning in tca.h and tca.hpp counts: -Werror.
-    cmd = ["nice", "-n", "15", cxx, "-std=c++17", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
-           str(EXAMPLES / "range_sensor.cpp"), "-o", str(exe), *flags.stdout.split()]
+    cmd = ["nice", "-n", "15", _cxx(), "-std=c++17", "-Wall", str(EXAMPLES / "range_sensor.cpp"), "-o", str(exe),
+           *_pkg_config_flags(prefix)]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-4000:]}"
-    # it loads the installed library (rpath from tca.pc) and says why it cannot connect:
+    # it loads the installed library (the rpath of tca.pc) and says why it cannot connect:
     # nothing listens there
     port = procs.free_port()
     run_env = {**os.environ, "TCA_CONNECT_TIMEOUT": "0.5"}
@@ -302,3 +308,22 @@ def test_cpp_examples_build_with_pkg_config_alone(prefix, tmp_path):
     r = subprocess.run([str(exe), f"tcp/127.0.0.1:{port}"], env=run_env, capture_output=True, text=True, timeout=30)
     assert r.returncode == 1, (r.returncode, r.stderr)
     assert "not_connected" in r.stderr and f"127.0.0.1:{port}" in r.stderr, r.stderr
+
+
+def test_cpp_headers_compile_without_warnings(prefix, tmp_path):
+    """tca.h and tca.hpp under -Wall -Wextra -Wpedantic -Werror as pkg-config includes them.
+
+    pkg-config's -I makes the installed headers user headers (CMake's imported target makes
+    them system headers, which hides their warnings), so a user building with -Werror sees
+    every warning in them. Known failure (C API side, 2026-12-22): line 3 of tca.h, from the
+    `header` text of modules/capi/cbindgen.toml, says `modules/capi/src/*.rs` inside the
+    block comment, and `/*` within a comment is -Wcomment (in -Wall): a -Werror build of any
+    program including tca.h fails. The fix is in cbindgen.toml's header (no `/*` in it).
+    """
+    src = tmp_path / "headers.cpp"
+    src.write_text("#include <tca.hpp>\nint main() { tca::Value v{{\"x\", 1.0}}; return v[\"x\"].as<int>() - 1; }\n")
+    flags = [f for f in _pkg_config_flags(prefix) if f.startswith("-I")]
+    cmd = [_cxx(), "-std=c++17", "-Wall", "-Wextra", "-Wpedantic", "-Wshadow", "-Wconversion", "-Werror",
+           "-fsyntax-only", str(src), *flags]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-4000:]}"
