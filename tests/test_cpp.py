@@ -162,6 +162,10 @@ def test_cpp_handlers_answer_python_and_rust_clients(cpp_bins, rust_bins, centra
     assert m.query("scan", {"n": 3}) == {"n": 3, "ranges": [1.0, 2.0, 3.0]}
     assert m.query("scan", {"n": 0}) == {"n": 0, "ranges": []}
     assert m.query("scan.sum", {"n": 3, "ranges": [0.5, 1.5, 2.0]}) == 4.0
+    assert m.query("scan.first", {"n": 2, "ranges": [7.5, 1.0]}) == 7.5
+    with pytest.raises(HandlerFailed, match="out of range"):  # tca::InvalidArgument of an empty array
+        m.query("scan.first", {"n": 0, "ranges": []})
+    assert m.query("range.quick", {"x": 8.0, "y": 15.0}) == 17.0  # an inline handler
     with pytest.raises(HandlerFailed, match="cannot range wall") as ei:
         m.query("range.fail", "wall")
     assert "ranger" in str(ei.value) or getattr(ei.value, "module", "") == "ranger"
@@ -233,7 +237,8 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
     # the inform reached the Python handler (after `slow`, which the asker gave up on, ends)
     m = module_factory("pycheck").connect()
     assert m.query("notes", timeout=10) == (1, ["from c++"])
-    ranger.send_signal(signal.SIGTERM)
+    # m.stop() from inside a handler: the module answers, run() returns, main exits 0
+    assert m.query("range.shutdown") is True
     assert ranger.wait(10) == 0, _log(central, "range_sensor")
     _assert_clean(_log(central, "range_sensor"), "range_sensor")
 

@@ -4,6 +4,9 @@
 //   query   range        {x: double, y: double}        -> double   distance to the origin
 //   query   scan         {n: int}                      -> {n: int, ranges: <double:n>}   n ranges, 1.0 .. n
 //   query   scan.sum     {n: int, ranges: <double:n>}  -> double   sum (read through a span, no copy)
+//   query   range.quick  {x: double, y: double}        -> double   as range, run on zenoh's thread (inline)
+//   query   scan.first   {n: int, ranges: <double:n>}  -> double   the first range (a View, cloned into the reply)
+//   query   range.shutdown (none)                      -> boolean  stops the module (m.stop() from a handler)
 //   query   range.fail   string                        -> string   throws: the sender gets handler_failed
 //   query   range.slow   double (seconds)              -> double   sleeps, then answers
 //   query   range.ask    {msg: string, data: string, timeout: double} -> double
@@ -57,6 +60,19 @@ int main(int argc, char** argv) {
             double sum = 0.0;
             for (double r : p["ranges"].as_span<double>()) sum += r;  // borrowed from the value
             return sum;
+        });
+
+        m.handle("range.quick", tca::query, "{x: double, y: double}", "double", [](const tca::Value& p) {
+            return std::hypot(p["x"].as<double>(), p["y"].as<double>());
+        }, /*inline_handler=*/true);
+
+        m.handle_query("scan.first", "{n: int, ranges: <double:n>}", "double", [](const tca::Value& p) {
+            return p["ranges"][0];  // a tca::View into the input: the reply is a copy of it
+        });
+
+        m.handle_query("range.shutdown", "", "boolean", [&m] {
+            m.stop();  // run() returns once this handler has answered
+            return true;
         });
 
         m.handle_query("range.fail", "string", "string", [](const tca::Value& p) -> tca::Value {
