@@ -1,15 +1,21 @@
 # The C++ example modules, built as a user builds them: against the installed tca
-# library and headers (tools/capi.py installs them into a prefix, by default
-# ~/.cache/tca/capi/prefix):
+# library and headers (include/tca.h, the C API, and include/tca.hpp, the C++17 wrapper):
 #
-#   cmake -S modules/capi/examples/cpp -B build -DCMAKE_PREFIX_PATH=$HOME/.cache/tca/capi/prefix
+#   python -m tca.tools.capi                       # builds and installs; prints the prefix
+#   cmake -S modules/capi/examples/cpp -B build -DCMAKE_PREFIX_PATH="$(python -m tca.tools.capi)"
 #   cmake --build build
 #
+# range_sensor  a module: queries (struct and <double:n> replies, a throwing handler, an
+#               inline one, one that queries in turn), an inform, a broadcast, a goal
+#               expanding into commands, a command failing on purpose; SIGTERM/SIGINT stop it
+# asker         a client of Python, Rust and C++ handlers and of the blackboard, one JSON
+#               line per check (tests/test_cpp.py); `asker --values` checks the value API alone
+#
 # Without CMake:  c++ -std=c++17 range_sensor.cpp $(pkg-config --cflags --libs tca) -o range_sensor
-# (with PKG_CONFIG_PATH=<prefix>/lib/pkgconfig).
+# (with PKG_CONFIG_PATH=<prefix>/lib/pkgconfig; tca.pc sets the rpath).
 #
 # -DTCA_SANITIZE=ON builds with AddressSanitizer and UndefinedBehaviorSanitizer (what
-# tests/test_cpp.py runs).
+# tests/test_cpp.py runs, with lsan.supp).
 cmake_minimum_required(VERSION 3.16)
 project(tca_cpp_examples LANGUAGES CXX)
 
