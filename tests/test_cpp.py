@@ -121,8 +121,9 @@ def _assert_clean(text: str, what: str) -> None:
 
 def _start_ranger(cpp_bins: Path, central: Any) -> subprocess.Popen:
     p = _start(cpp_bins, "range_sensor", central)
-    procs.wait_for(lambda: p.poll() is not None or procs.central_has(central.address, "range.calibrate"), 30,
-                   "the C++ range sensor to register")
+    # it prints this once registered and ranger.ready is written
+    procs.wait_for(lambda: p.poll() is not None or "range_sensor: serving as ranger" in _log(central, "range_sensor"),
+                   30, "the C++ range sensor to register")
     assert p.poll() is None, f"range_sensor exited with {p.returncode}:\n{_log(central, 'range_sensor')}"
     return p
 
