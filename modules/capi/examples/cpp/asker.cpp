@@ -11,6 +11,7 @@
 // Exit 0 when every check passed, 1 otherwise.
 #include <tca.hpp>
 
+#include <atomic>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -177,6 +178,21 @@ int main(int argc, char** argv) {
         if (const char* r = std::getenv("ASKER_RANGER"); r && std::string(r) == "1") {
             double d = m.query("range", {{"x", 3.0}, {"y", 4.0}}).as<double>();
             check("c++ range", d == 5.0, std::to_string(d));
+            // one Module used from several threads at once
+            std::atomic<int> good{0};
+            std::vector<std::thread> threads;
+            for (int t = 1; t <= 4; ++t)
+                threads.emplace_back([&m, &good, t] {
+                    for (int i = 0; i < 10; ++i) {
+                        try {
+                            if (m.query("range", {{"x", 3.0 * t}, {"y", 4.0 * t}}).as<double>() == 5.0 * t) ++good;
+                        } catch (const tca::Error& e) {
+                            std::fprintf(stderr, "asker: thread %d: %s\n", t, e.what());
+                        }
+                    }
+                });
+            for (auto& th : threads) th.join();
+            check("c++ queries from 4 threads", good == 40, std::to_string(good.load()));
             tca::Value scan = m.query("scan", {{"n", 4}});
             auto ranges = scan["ranges"].as_span<double>();
             check("c++ scan span", ranges.size() == 4 && ranges[0] == 1.0 && ranges[3] == 4.0,
