@@ -229,9 +229,10 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
     assert not failed, f"asker checks failed: {failed}\n{r.stderr[-4000:]}"
     names = {x["check"] for x in lines if "check" in x}
     assert {"python add", "python boom is handler_failed", "python slow times out", "rust battery.level",
-            "c++ range", "c++ queries from 4 threads", "c++ scan span", "c++ scan.sum", "c++ handler that throws", "c++ relays to rust",
-            "c++ handler passes a nested timeout on", "c++ sees the sender", "c++ goal achieved",
-            "c++ command fails on purpose", "c++ broadcast reached c++", "bb request", "bb refused write", "bb bounds", "bb missing key", "closed"} <= names, names
+            "c++ range", "c++ queries from 4 threads", "c++ scan span", "c++ scan.sum", "c++ handler that throws",
+            "c++ relays to rust", "c++ handler passes a nested timeout on", "c++ sees the sender",
+            "c++ goal achieved", "c++ command fails on purpose", "c++ broadcast reached c++", "bb request",
+            "bb refused write", "bb bounds", "bb missing key", "closed"} <= names, names
     assert lines[-1] == {"done": True, "failures": 0}
     assert r.returncode == 0, r.stderr[-4000:]
     _assert_clean(r.stderr, "asker")
