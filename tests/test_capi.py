@@ -211,15 +211,48 @@ def test_bad_arguments_are_invalid_argument_never_a_crash(cbin: Path, asan: Path
         assert not any(m in r.stderr for m in SANITIZER_MARKS), r.stderr[-6000:]
 
 
-def test_valgrind_clean(cbin: Path) -> None:
-    """valgrind over the library's offline contract: no invalid access, no leak."""
+def _valgrind() -> list[str]:
     vg = shutil.which("valgrind")
     assert vg, "valgrind is not installed: bash tools/setup.sh (or apt-get install valgrind)"
+    return [vg, "-q", "--error-exitcode=99", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect,possible",
+            "--num-callers=40", f"--suppressions={EXAMPLES / 'valgrind.supp'}"]
+
+
+def test_valgrind_clean(cbin: Path, central: Any, module_factory: Any) -> None:
+    """valgrind over the C programs: the library's offline contract, a C client and a C
+    handler module against central. No invalid access, no leak (only zenoh's and tokio's
+    runtime, which lives until exit, is suppressed: examples/c/valgrind.supp)."""
     for args in (["args"], ["vectors", str(VECTORS)]):
-        r = subprocess.run([vg, "-q", "--error-exitcode=99", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect",
-                            f"--suppressions={EXAMPLES / 'valgrind.supp'}", str(cbin / "capi_check"), *args],
-                           capture_output=True, text=True, timeout=300)
+        r = subprocess.run([*_valgrind(), str(cbin / "capi_check"), *args], capture_output=True, text=True,
+                           timeout=300)
         assert r.returncode == 0, f"valgrind {args}: exit {r.returncode}\n{r.stdout}\n{r.stderr[-6000:]}"
+    central.spawn(["-m", "tests.modules_for_tests.adder", "adder"], name="adder")
+    procs.wait_for(lambda: procs.central_has(central.address, "add"), 20, "the Python adder")
+    session = "\n".join(["query\tadd\t" + json.dumps({"a": 1, "b": 2}), "query\tboom\t" + json.dumps("x"),
+                         "bb_set\trobot.v\t0.5", "bb_get\trobot.nosuch", "quit"]) + "\n"
+    r = subprocess.run([*_valgrind(), str(cbin / "capi_check"), "client", "vgclient"], input=session,
+                       capture_output=True, text=True, timeout=300, env={**os.environ, "TCA_CENTRAL": central.address})
+    assert r.returncode == 0, f"valgrind client: exit {r.returncode}\n{r.stdout}\n{r.stderr[-6000:]}"
+    outs = [json.loads(x) for x in r.stdout.splitlines()]
+    assert [o["ok"] for o in outs] == [True, True, False, True, False, True] and outs[1]["reply"] == 3, outs
+    log = central.db.parent / "vgbat.log"
+    vg = subprocess.Popen([*_valgrind(), f"--log-file={log}.vg", str(cbin / "battery"), "--name", "vgbat",
+                           "--key", "robot.vgbat", "--stdin-eof"], env={**os.environ, "TCA_CENTRAL": central.address},
+                          stdin=subprocess.PIPE, stdout=open(log, "ab"), stderr=subprocess.STDOUT,
+                          start_new_session=True)
+    central.children.append(vg)
+    procs.wait_for(lambda: procs.central_has(central.address, "vgbat.recharge"), 60, "the battery under valgrind")
+    m = module_factory("vgasker").connect()
+    assert m.query("vgbat.level", timeout=20) == 1.0
+    m.inform("vgbat.drain", 0.5)
+    procs.wait_for(lambda: m.query("vgbat.status", timeout=20)["drains"] == 1, 20, "the drain")
+    assert m.wait(m.expand_goal("vgbat.recharge", 0.2), timeout=30)["state"] == "achieved"
+    with pytest.raises(HandlerFailed):
+        m.query("vgbat.fail", "x", timeout=20)
+    vg.send_signal(signal.SIGTERM)
+    rc = vg.wait(60)
+    report = Path(f"{log}.vg").read_text(errors="replace")
+    assert rc == 0, f"valgrind battery: exit {rc}\n{report[-6000:]}\n{log.read_text(errors='replace')[-2000:]}"
 
 
 # -- through central ----------------------------------------------------------------------------
@@ -372,6 +405,25 @@ def test_c_module_killed_mid_query_gives_module_died(cbin: Path, central: Any, m
     assert time.monotonic() - t0 < 5.0
     bat.wait(5)
     procs.wait_for(lambda: not procs.central_has(central.address, "kbat.level"), 5, "kbat to be gone")
+
+
+def test_c_module_closes_promptly_with_a_handler_running(cbin: Path, central: Any, module_factory: Any) -> None:
+    """SIGTERM while a C handler runs: tca_module_run returns only after the callback did,
+    and the callback sees tca_handler_killed() and gives up, so the module exits at once
+    (clean, code 0) and the requester is told."""
+    bat = _battery(central, cbin / "battery", "tbat")
+    m = module_factory("asker").connect()
+    pending = m.query_async("tbat.slow", 30.0, timeout=20.0)
+    procs.wait_for(lambda: {r["name"]: r for r in m.modules()["resources"]}["tbat"]["in_use"] >= 1, 5,
+                   "tbat.slow to be running")
+    t0 = time.monotonic()
+    bat.send_signal(signal.SIGTERM)
+    assert bat.wait(10) == 0
+    assert time.monotonic() - t0 < 5.0
+    with pytest.raises((ModuleDied, HandlerFailed)):
+        pending.result(10.0)
+    log = (central.db.parent / "tbat.log").read_text(errors="replace")
+    assert "tbat stopped" in log and "still running" not in log, log
 
 
 def test_c_bench_handler_and_the_static_library(cbin: Path, central: Any, module_factory: Any) -> None:

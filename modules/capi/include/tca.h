@@ -447,8 +447,8 @@ tca_code tca_module_handle_ex(tca_module *m,
 // $TCA_CONNECT_TIMEOUT seconds).
 tca_code tca_module_connect(tca_module *m, tca_error *err);
 
-// Serve until tca_module_stop (any thread) or SIGINT/SIGTERM, then close the module.
-// Connects first if needed.
+// Serve until tca_module_stop (any thread) or SIGINT/SIGTERM, then close the module
+// (as tca_module_close: returns once running callbacks returned). Connects first if needed.
 tca_code tca_module_run(tca_module *m, tca_error *err);
 
 // Make tca_module_run return (from any thread, also a handler). NULL is ignored.
@@ -461,10 +461,15 @@ void tca_module_stop_on_stdin_eof(tca_module *m);
 bool tca_module_is_connected(const tca_module *m);
 
 // Withdraw from central and close the session (safe twice; the handle stays valid
-// until tca_module_free).
+// until tca_module_free). No callback starts after it began; it returns once the
+// callbacks that were running returned (at most 10 s; a long goal or command handler
+// sees tca_handler_killed() true meanwhile and should return). Called from inside a
+// callback, it does not wait for that callback.
 void tca_module_close(tca_module *m);
 
-// Close (if needed) and free the module. NULL is ignored. The last call on a module.
+// Close (as tca_module_close: waits for running callbacks) and free the module. NULL is
+// ignored. The last call on a module; afterwards no callback of it runs, so its
+// user_data may be freed.
 void tca_module_free(tca_module *m);
 
 // Send query `name` with `data` (borrowed; NULL: no data) and wait at most `timeout_s`
@@ -531,7 +536,8 @@ const char *tca_handler_sender(void);
 // Inside a goal or command handler: the task node being handled (0 otherwise).
 uint64_t tca_handler_node(void);
 
-// Inside a goal or command handler: true once central killed its node (stop soon).
+// Inside a goal or command handler: true once central killed its node, or once the
+// module is closing (SIGTERM, tca_module_stop): stop soon.
 bool tca_handler_killed(void);
 
 // Inside a goal or command handler: true while central holds its node suspended.

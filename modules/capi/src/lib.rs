@@ -12,8 +12,8 @@ pub mod value;
 use std::ffi::CStr;
 use std::os::raw::{c_char, c_int, c_uint, c_void};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::Mutex;
-use std::time::Duration;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 use tca::{Class, Context, GoalOptions, HandlerSpec, Module, Registry, TcaError};
@@ -65,6 +65,86 @@ pub struct tca_module {
     address: Vec<u8>,
     /// Raw zenoh queryables of tca_module_raw_queryable (undeclared at close).
     raw: Mutex<Vec<Queryable<()>>>,
+    /// The C callbacks running now, and whether the module is closing (no new ones).
+    gate: Arc<Gate>,
+}
+
+/// How long closing waits for the C callbacks that run to return.
+const QUIESCE: Duration = Duration::from_secs(10);
+
+/// Counts the C callbacks in flight so that closing can wait for them: after
+/// tca_module_close / tca_module_free / tca_module_run returned, no callback of the
+/// module runs or starts (the caller may free its user_data).
+#[derive(Default)]
+struct Gate {
+    state: Mutex<(bool, usize)>, // (closing, in flight)
+    cv: Condvar,
+}
+
+impl Gate {
+    /// Enter a callback; false once closing (the callback must not run).
+    fn enter(&self) -> bool {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if st.0 {
+            return false;
+        }
+        st.1 += 1;
+        true
+    }
+
+    fn leave(&self) {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        st.1 = st.1.saturating_sub(1);
+        if st.1 == 0 {
+            self.cv.notify_all();
+        }
+    }
+
+    fn closing(&self) -> bool {
+        self.state.lock().unwrap_or_else(|e| e.into_inner()).0
+    }
+
+    fn close(&self) {
+        self.state.lock().unwrap_or_else(|e| e.into_inner()).0 = true;
+    }
+
+    /// Wait (at most QUIESCE) until no callback runs, not counting the caller's own if it
+    /// is itself inside a callback of this module.
+    fn wait_idle(&self) {
+        let own = CONTEXT.with(|c| !c.get().is_null()) || RAW_DEPTH.with(|d| d.get() > 0);
+        let allowed = usize::from(own);
+        let end = Instant::now() + QUIESCE;
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        while st.1 > allowed {
+            let now = Instant::now();
+            if now >= end {
+                eprintln!("tca: {} C callback(s) still running after {QUIESCE:?} of closing; not waiting longer", st.1);
+                return;
+            }
+            st = self.cv.wait_timeout(st, end - now).unwrap_or_else(|e| e.into_inner()).0;
+        }
+    }
+}
+
+struct GateGuard<'a>(&'a Gate);
+
+impl Drop for GateGuard<'_> {
+    fn drop(&mut self) {
+        self.0.leave();
+    }
+}
+
+/// Close a module as the C API promises: no new callbacks, raw queryables undeclared,
+/// withdrawn from central, then wait for the callbacks that run.
+fn shut(m: &tca_module) {
+    m.gate.close();
+    if let Ok(mut raw) = m.raw.lock() {
+        for q in raw.drain(..) {
+            let _ = q.undeclare().wait();
+        }
+    }
+    m.m.close();
+    m.gate.wait_idle();
 }
 
 /// A reply buffer of a raw queryable callback (tca_buffer_append); owned by the library.
@@ -737,7 +817,7 @@ pub unsafe extern "C" fn tca_module_new(
         }
         let m = b.build().map_err(|e| Fail::from_tca(&e, "", name))?;
         let address = nul(m.address());
-        Ok(Box::into_raw(Box::new(tca_module { name: nul(name), address, m, raw: Mutex::new(Vec::new()) })))
+        Ok(Box::into_raw(Box::new(tca_module { name: nul(name), address, m, raw: Mutex::new(Vec::new()), gate: Arc::new(Gate::default()) })))
     })
 }
 
@@ -796,6 +876,10 @@ impl UserData {
 thread_local! {
     /// The context of the handler running on this thread (tca_handler_*), null outside.
     static CONTEXT: Cell<*const Context> = const { Cell::new(std::ptr::null()) };
+    /// The module gate of the handler running on this thread (tca_handler_killed).
+    static GATE: Cell<*const Gate> = const { Cell::new(std::ptr::null()) };
+    /// Raw queryable callbacks running on this thread.
+    static RAW_DEPTH: Cell<u32> = const { Cell::new(0) };
 }
 
 struct ContextScope(*const Context);
@@ -901,8 +985,16 @@ pub unsafe extern "C" fn tca_module_handle_ex(
         let spec = HandlerSpec::new(name, class, format, rf).inline(flags & 1 != 0);
         let ud = UserData(user_data);
         let msg = name.to_string();
+        let gate = m.gate.clone();
         m.m.handler(spec, move |data, ctx| {
-            match catch_unwind(AssertUnwindSafe(|| call_handler(cb, &ud, data, &msg, ctx))) {
+            if !gate.enter() {
+                return Err(TcaError::handler_failed(format!("the C module is closing: {msg} was not handled")));
+            }
+            let _in = GateGuard(&gate);
+            let prev = GATE.with(|g| g.replace(Arc::as_ptr(&gate)));
+            let r = catch_unwind(AssertUnwindSafe(|| call_handler(cb, &ud, data, &msg, ctx)));
+            GATE.with(|g| g.set(prev));
+            match r {
                 Ok(r) => r,
                 Err(_) => Err(TcaError::handler_failed(format!("the C handler of {msg} panicked inside tca"))),
             }
@@ -921,13 +1013,15 @@ pub unsafe extern "C" fn tca_module_connect(m: *mut tca_module, err: *mut tca_er
     })
 }
 
-/// Serve until tca_module_stop (any thread) or SIGINT/SIGTERM, then close the module.
-/// Connects first if needed.
+/// Serve until tca_module_stop (any thread) or SIGINT/SIGTERM, then close the module
+/// (as tca_module_close: returns once running callbacks returned). Connects first if needed.
 #[no_mangle]
 pub unsafe extern "C" fn tca_module_run(m: *mut tca_module, err: *mut tca_error) -> tca_code {
     guard(err, || {
         let m = module(m)?;
-        m.m.run().map_err(|e| Fail::from_tca(&e, "", m.m.name()))
+        let r = m.m.run().map_err(|e| Fail::from_tca(&e, "", m.m.name()));
+        shut(m);
+        r
     })
 }
 
@@ -958,33 +1052,28 @@ pub unsafe extern "C" fn tca_module_is_connected(m: *const tca_module) -> bool {
 }
 
 /// Withdraw from central and close the session (safe twice; the handle stays valid
-/// until tca_module_free).
+/// until tca_module_free). No callback starts after it began; it returns once the
+/// callbacks that were running returned (at most 10 s; a long goal or command handler
+/// sees tca_handler_killed() true meanwhile and should return). Called from inside a
+/// callback, it does not wait for that callback.
 #[no_mangle]
 pub unsafe extern "C" fn tca_module_close(m: *mut tca_module) {
     quiet((), || {
         if let Some(m) = m.as_ref() {
-            if let Ok(mut raw) = m.raw.lock() {
-                for q in raw.drain(..) {
-                    let _ = q.undeclare().wait();
-                }
-            }
-            m.m.close()
+            shut(m)
         }
     })
 }
 
-/// Close (if needed) and free the module. NULL is ignored. The last call on a module.
+/// Close (as tca_module_close: waits for running callbacks) and free the module. NULL is
+/// ignored. The last call on a module; afterwards no callback of it runs, so its
+/// user_data may be freed.
 #[no_mangle]
 pub unsafe extern "C" fn tca_module_free(m: *mut tca_module) {
     if !m.is_null() {
         quiet((), || {
             let b = Box::from_raw(m);
-            if let Ok(mut raw) = b.raw.lock() {
-                for q in raw.drain(..) {
-                    let _ = q.undeclare().wait();
-                }
-            }
-            b.m.close();
+            shut(&b);
             drop(b);
         });
     }
@@ -1180,10 +1269,18 @@ pub extern "C" fn tca_handler_node() -> u64 {
     quiet(0, || with_context(0, |c| c.node))
 }
 
-/// Inside a goal or command handler: true once central killed its node (stop soon).
+/// Inside a goal or command handler: true once central killed its node, or once the
+/// module is closing (SIGTERM, tca_module_stop): stop soon.
 #[no_mangle]
 pub extern "C" fn tca_handler_killed() -> bool {
-    quiet(false, || with_context(false, |c| c.killed()))
+    quiet(false, || {
+        let closing = GATE.with(|g| {
+            let p = g.get();
+            // SAFETY: set for the duration of the callback; the Arc outlives it.
+            !p.is_null() && unsafe { &*p }.closing()
+        });
+        closing || with_context(false, |c| c.killed())
+    })
 }
 
 /// Inside a goal or command handler: true while central holds its node suspended.
@@ -1277,9 +1374,15 @@ pub unsafe extern "C" fn tca_module_raw_queryable(m: *mut tca_module, keyexpr: *
         let cb = callback.ok_or_else(|| Fail::invalid("the callback is NULL"))?;
         let s = m.m.session().map_err(|e| Fail::from_tca(&e, "", m.m.name()))?;
         let ud = UserData(user_data);
+        let gate = m.gate.clone();
         let q = s
             .declare_queryable(key.clone())
             .callback(move |q: Query| {
+                if !gate.enter() {
+                    return;
+                }
+                let _in = GateGuard(&gate);
+                RAW_DEPTH.with(|d| d.set(d.get() + 1));
                 let _ = catch_unwind(AssertUnwindSafe(|| {
                     let body = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                     let mut out = tca_buffer { bytes: Vec::new() };
@@ -1290,6 +1393,7 @@ pub unsafe extern "C" fn tca_module_raw_queryable(m: *mut tca_module, keyexpr: *
                         let _ = q.reply_err(out.bytes).wait();
                     }
                 }));
+                RAW_DEPTH.with(|d| d.set(d.get() - 1));
             })
             .wait()
             .map_err(|e| Fail::from_tca(&TcaError::Zenoh(e.to_string()), "", m.m.name()))?;

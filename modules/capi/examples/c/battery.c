@@ -8,7 +8,8 @@
  *                                              sender (of the last drain), last_error
  *   inform    NAME.drain   double              level -= amount; written to the blackboard
  *   broadcast power.reset  double              every battery sets its level to it
- *   query     NAME.slow    double  -> double   sleep that many seconds, then answer
+ *   query     NAME.slow    double  -> double   sleep that many seconds, then answer (gives up,
+ *                                              handler_failed, when the module closes)
  *   query     NAME.fail    string  -> string   always fails (handler_failed, with the text)
  *   command   NAME.charge  double              level += amount (capped at 1); a negative
  *                                              amount fails the node on purpose (task_failed)
@@ -109,11 +110,12 @@ static int on_drain(const tca_value *in, tca_value **out, tca_error *err, void *
         snprintf(err->message, sizeof err->message, "drain wants a double");
         return 1;
     }
-    pthread_mutex_lock(&b->lock);
+    int rc = set_level(b, get_level(b) - amount, err);
+    pthread_mutex_lock(&b->lock); /* counted once the level is written: status is never half-way */
     b->drains++;
     snprintf(b->sender, sizeof b->sender, "%s", tca_handler_sender());
     pthread_mutex_unlock(&b->lock);
-    return set_level(b, get_level(b) - amount, err);
+    return rc;
 }
 
 /* broadcast power.reset double */
@@ -126,14 +128,23 @@ static int on_reset(const tca_value *in, tca_value **out, tca_error *err, void *
     return set_level(ud, level, err);
 }
 
-/* query NAME.slow double -> double */
+/* query NAME.slow double -> double: sleep in slices, giving up when the module closes
+ * (tca_handler_killed: SIGTERM or tca_module_stop), so that closing never waits long. */
 static int on_slow(const tca_value *in, tca_value **out, tca_error *err, void *ud) {
-    (void)err;
     (void)ud;
-    double secs = 0;
+    double secs = 0, slept = 0;
     tca_value_as_double(in, &secs);
-    struct timespec ts = {(time_t)secs, (long)((secs - (double)(time_t)secs) * 1e9)};
-    nanosleep(&ts, NULL);
+    const struct timespec slice = {0, 20 * 1000 * 1000};
+    while (slept < secs) {
+        if (tca_handler_killed()) {
+            err->code = TCA_E_HANDLER_FAILED;
+            snprintf(err->message, sizeof err->message, "stopped after %.2f of %.2f s: the battery is closing", slept,
+                     secs);
+            return 1;
+        }
+        nanosleep(&slice, NULL);
+        slept += 0.02;
+    }
     *out = tca_value_new_double(secs);
     return 0;
 }
