@@ -167,6 +167,7 @@ def test_cpp_handlers_answer_python_and_rust_clients(cpp_bins, rust_bins, centra
     with pytest.raises(HandlerFailed, match="out of range"):  # tca::InvalidArgument of an empty array
         m.query("scan.first", {"n": 0, "ranges": []})
     assert m.query("range.quick", {"x": 8.0, "y": 15.0}) == 17.0  # an inline handler
+    assert m.query("range.read", 0.0) == (1.0, 0.0)  # a tuple struct {float, float}
     with pytest.raises(HandlerFailed, match="cannot range wall") as ei:
         m.query("range.fail", "wall")
     assert "ranger" in str(ei.value) or getattr(ei.value, "module", "") == "ranger"

@@ -4,6 +4,7 @@
 //   query   range        {x: double, y: double}        -> double   distance to the origin
 //   query   scan         {n: int}                      -> {n: int, ranges: <double:n>}   n ranges, 1.0 .. n
 //   query   scan.sum     {n: int, ranges: <double:n>}  -> double   sum (read through a span, no copy)
+//   query   range.read   double (angle, rad)            -> {float, float}  the unit vector (a tuple struct)
 //   query   range.quick  {x: double, y: double}        -> double   as range, run on zenoh's thread (inline)
 //   query   scan.first   {n: int, ranges: <double:n>}  -> double   the first range (a View, cloned into the reply)
 //   query   range.shutdown (none)                      -> boolean  stops the module (m.stop() from a handler)
@@ -60,6 +61,11 @@ int main(int argc, char** argv) {
             double sum = 0.0;
             for (double r : p["ranges"].as_span<double>()) sum += r;  // borrowed from the value
             return sum;
+        });
+
+        m.handle("range.read", tca::query, "double", "{float, float}", [](const tca::Value& angle) {
+            const double a = angle.as<double>();
+            return tca::Value::array({static_cast<float>(std::cos(a)), static_cast<float>(std::sin(a))});
         });
 
         m.handle("range.quick", tca::query, "{x: double, y: double}", "double", [](const tca::Value& p) {
