@@ -335,3 +335,25 @@ def test_cpp_headers_compile_without_warnings(prefix, tmp_path):
            "-fsyntax-only", str(src), *flags]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-4000:]}"
+
+
+def test_cpp_module_stopped_while_a_handler_runs(cpp_bins, central, module_factory):
+    """SIGTERM while a C++ handler runs: the module closes once the handler returned (its
+    lambdas live until the module is freed), exits 0, and the sanitizers have nothing to say."""
+    ranger = _start_ranger(cpp_bins, central)
+    m = module_factory("stopper").connect()
+    pending = m.query_async("range.slow", 0.5, timeout=10.0)
+
+    def running() -> bool:
+        res = {r["name"]: r for r in m.modules()["resources"]}
+        return res["ranger"]["in_use"] >= 1
+    procs.wait_for(running, 5, "range.slow to be running")
+    ranger.send_signal(signal.SIGTERM)
+    assert ranger.wait(15) == 0, _log(central, "range_sensor")
+    _assert_clean(_log(central, "range_sensor"), "range_sensor")
+    # The requester hears of it at once either way: the reply if it was sent before the
+    # module withdrew, else module_died (what the C API does today: close withdraws first).
+    try:
+        assert pending.result(10.0) == 0.5
+    except ModuleDied:
+        pass
