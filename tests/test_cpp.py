@@ -14,8 +14,10 @@ as a user builds them (find_package(tca CONFIG), target tca::tca), with
   blackboard, with typed exceptions (a nested call's error keeps its kind through a
   C++ handler);
 * the C++ module killed mid-query gives the Python requester ModuleDied, and a Rust
-  handler killed mid-query gives the C++ requester tca::ModuleDied;
-* the same sources build with `pkg-config --cflags --libs tca` alone (and -Werror).
+  handler killed mid-query gives the C++ requester tca::ModuleDied; SIGTERM while a C++
+  handler runs is a clean exit;
+* the same sources build with `pkg-config --cflags --libs tca` alone, and the installed
+  headers compile under -Wall -Wextra -Wpedantic -Werror as pkg-config includes them.
 
 Every sanitized program must exit cleanly with no AddressSanitizer, LeakSanitizer or
 UndefinedBehaviorSanitizer report. Skipped only when cargo, cmake, pkg-config or a C++
