@@ -4,7 +4,7 @@ A local central (on a free loopback port) with its SQLite file in .tca/demo.db, 
 modules in their own processes talking through it, the blackboard refusing and
 explaining an inconsistent write, the CLI reading the board and the log, central killed
 and restarted under the modules, a locked-down central refusing what its policy does not
-allow, a task tree, a rover walk and the Hero scenario.
+allow, a task tree, a C battery and a C++ range sensor, a rover walk and the Hero scenario.
 """
 from __future__ import annotations
 
@@ -132,6 +132,11 @@ def main() -> int:
 
         up_down(out / "up")
         print("the testbeds start the same way: rover/system.toml, hero/system.toml (try `tca up rover/system.toml`)")
+
+        say("modules in C and C++: the C API over the Rust crate, examples built with CMake as a user would")
+        from tca.tools.demo_native import native_modules
+
+        native_modules(out / "native")
 
         say("rover: a short walk through central (rover.sim, rover.mapper, rover.planner as processes)")
         from tca.rover.tca_run import demo as rover_demo
