@@ -328,16 +328,20 @@ TCA_HPP_NUMS(std::uint64_t, tca_value_new_uint64s, tca_value_uint64s)
 #undef TCA_HPP_NUMS
 
 // The fixed-width type of the same size and signedness (long long -> int64_t, ...).
+template <class T, bool Signed = std::is_signed_v<T>>
+struct fixed_int {
+    using type = std::conditional_t<sizeof(T) == 1, std::int8_t,
+                                    std::conditional_t<sizeof(T) == 2, std::int16_t,
+                                                       std::conditional_t<sizeof(T) == 4, std::int32_t, std::int64_t>>>;
+};
 template <class T>
-using fixed_t = std::conditional_t<
-    std::is_floating_point_v<T>, std::conditional_t<sizeof(T) == sizeof(float), float, double>,
-    std::conditional_t<std::is_signed_v<T>,
-                       std::conditional_t<sizeof(T) == 1, std::int8_t,
-                                          std::conditional_t<sizeof(T) == 2, std::int16_t,
-                                                             std::conditional_t<sizeof(T) == 4, std::int32_t, std::int64_t>>>,
-                       std::conditional_t<sizeof(T) == 1, std::uint8_t,
-                                          std::conditional_t<sizeof(T) == 2, std::uint16_t,
-                                                             std::conditional_t<sizeof(T) == 4, std::uint32_t, std::uint64_t>>>>>;
+struct fixed_int<T, false> {
+    using type = std::make_unsigned_t<typename fixed_int<T, true>::type>;
+};
+template <class T>
+using fixed_t = std::conditional_t<std::is_floating_point_v<T>,
+                                   std::conditional_t<sizeof(T) == sizeof(float), float, double>,
+                                   typename fixed_int<T>::type>;
 
 template <class T>
 constexpr bool has_nums = is_number<T> && sizeof(T) <= 8 && sizeof(fixed_t<T>) == sizeof(T);
@@ -506,7 +510,8 @@ private:
     [[noreturn]] void wrong(const char *expected) const {
         std::string got = to_json();
         if (got.size() > 200) got = got.substr(0, 200) + "...";
-        throw InvalidArgument(std::string("tca: expected ") + expected + ", got " + detail::a_type(type()) + ": " + got);
+        throw InvalidArgument(std::string("tca: expected ") + expected + ", got " + detail::a_type(type()) + ": " +
+                              got);
     }
 
 protected:
@@ -532,7 +537,8 @@ public:
     Value(T i) : Value(adopt, detail::checked(make_int(i), "an integer")) {}  // NOLINT
     template <class T, std::enable_if_t<std::is_floating_point_v<T>, int> = 0>
     Value(T d) : Value(adopt, detail::checked(tca_value_new_double(static_cast<double>(d)), "a double")) {}  // NOLINT
-    Value(const char *s) : Value(adopt, detail::checked(s ? tca_value_new_string(s) : nullptr, "a string (not UTF-8?)")) {}  // NOLINT
+    Value(const char *s)  // NOLINT
+        : Value(adopt, detail::checked(s ? tca_value_new_string(s) : nullptr, "a string (not UTF-8?)")) {}
     Value(std::string_view s)  // NOLINT
         : Value(adopt, detail::checked(tca_value_new_string_n(s.data(), s.size()), "a string (not UTF-8?)")) {}
     Value(const std::string &s) : Value(std::string_view(s)) {}  // NOLINT
@@ -951,9 +957,9 @@ public:
                       "tca::Module::handle: the handler must be callable with (const tca::Value&) or ()");
         std::unique_ptr<Handler> h = std::make_unique<HandlerOf<Fn>>(std::forward<F>(fn));
         tca_error err{};
+        const unsigned flags = inline_handler ? TCA_HANDLE_INLINE : TCA_HANDLE_DEFAULT;
         detail::check(tca_module_handle_ex(live(), name.c_str(), static_cast<int>(cls), format.c_str(),
-                                           reply_format.c_str(), inline_handler ? TCA_HANDLE_INLINE : TCA_HANDLE_DEFAULT,
-                                           &Module::trampoline, h.get(), &err),
+                                           reply_format.c_str(), flags, &Module::trampoline, h.get(), &err),
                       err);
         handlers_.push_back(std::move(h));
         return *this;
@@ -1121,7 +1127,8 @@ private:
         } else if constexpr (std::is_same_v<std::decay_t<R>, Value>) {
             return std::optional<Value>(std::invoke(f, std::forward<A>(a)...));
         } else {
-            static_assert(std::is_constructible_v<Value, R>, "tca::Module::handle: the handler's result must make a tca::Value");
+            static_assert(std::is_constructible_v<Value, R>,
+                          "tca::Module::handle: the handler's result must make a tca::Value");
             return std::optional<Value>(Value(std::invoke(f, std::forward<A>(a)...)));
         }
     }
