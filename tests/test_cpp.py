@@ -320,25 +320,6 @@ def test_cpp_examples_build_with_pkg_config_alone(prefix, tmp_path):
     assert "not_connected" in r.stderr and f"127.0.0.1:{port}" in r.stderr, r.stderr
 
 
-def test_cpp_headers_compile_without_warnings(prefix, tmp_path):
-    """tca.h and tca.hpp under -Wall -Wextra -Wpedantic -Werror as pkg-config includes them.
-
-    pkg-config's -I makes the installed headers user headers (CMake's imported target makes
-    them system headers, which hides their warnings), so a user building with -Werror sees
-    every warning in them. Known failure (C API side, 2026-12-22): line 3 of tca.h, from the
-    `header` text of modules/capi/cbindgen.toml, says `modules/capi/src/*.rs` inside the
-    block comment, and `/*` within a comment is -Wcomment (in -Wall): a -Werror build of any
-    program including tca.h fails. The fix is in cbindgen.toml's header (no `/*` in it).
-    """
-    src = tmp_path / "headers.cpp"
-    src.write_text("#include <tca.hpp>\nint main() { tca::Value v{{\"x\", 1.0}}; return v[\"x\"].as<int>() - 1; }\n")
-    flags = [f for f in _pkg_config_flags(prefix) if f.startswith("-I")]
-    cmd = [_cxx(), "-std=c++17", "-Wall", "-Wextra", "-Wpedantic", "-Wshadow", "-Wconversion", "-Werror",
-           "-fsyntax-only", str(src), *flags]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-4000:]}"
-
-
 def test_cpp_module_stopped_while_a_handler_runs(cpp_bins, central, module_factory):
     """SIGTERM while a C++ handler runs: the module closes once the handler returned (its
     lambdas live until the module is freed), exits 0, and the sanitizers have nothing to say."""
@@ -359,3 +340,22 @@ def test_cpp_module_stopped_while_a_handler_runs(cpp_bins, central, module_facto
         assert pending.result(10.0) == 0.5
     except ModuleDied:
         pass
+
+
+def test_cpp_headers_compile_without_warnings(prefix, tmp_path):
+    """tca.h and tca.hpp under -Wall -Wextra -Wpedantic -Werror as pkg-config includes them.
+
+    pkg-config's -I makes the installed headers user headers (CMake's imported target makes
+    them system headers, which hides their warnings), so a user building with -Werror sees
+    every warning in them. Known failure (C API side, 2026-12-22): line 3 of tca.h, from the
+    `header` text of modules/capi/cbindgen.toml, says `modules/capi/src/*.rs` inside the
+    block comment, and `/*` within a comment is -Wcomment (in -Wall): a -Werror build of any
+    program including tca.h fails. The fix is in cbindgen.toml's header (no `/*` in it).
+    """
+    src = tmp_path / "headers.cpp"
+    src.write_text("#include <tca.hpp>\nint main() { tca::Value v{{\"x\", 1.0}}; return v[\"x\"].as<int>() - 1; }\n")
+    flags = [f for f in _pkg_config_flags(prefix) if f.startswith("-I")]
+    cmd = [_cxx(), "-std=c++17", "-Wall", "-Wextra", "-Wpedantic", "-Wshadow", "-Wconversion", "-Werror",
+           "-fsyntax-only", str(src), *flags]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-4000:]}"
