@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import secrets
 import shutil
 import signal
 import subprocess
@@ -35,6 +36,7 @@ from typing import Any
 import pytest
 
 from tca.errors import HandlerFailed, ModuleDied, NoHandler, TaskFailed, UnknownMessage
+from tca.sdk import Module
 from tca.tools import procs, rust
 
 EXAMPLES = procs.REPO / "modules" / "capi" / "examples" / "c"
@@ -456,3 +458,58 @@ def test_c_bench_handler_and_the_static_library(cbin: Path, central: Any, module
     assert sbat.wait(5) == 0
     procs.wait_for(lambda: not procs.central_has(central.address, "bench.echo"), 5, "bench-handler to be gone")
     procs.wait_for(lambda: not procs.central_has(central.address, "sbat.level"), 5, "sbat to be gone")
+
+
+def test_c_modules_log_in_at_a_secured_central(cbin: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Credentials (PROTOCOL.md §14) through the C API ($TCA_USER / $TCA_PASSWORD when
+    tca_module_new gets NULL): the C battery and the C client log in, register with their
+    password proof, are held to their bb_write patterns (TCA_E_DENIED, naming the module),
+    and a wrong password fails at connect, saying why."""
+    pw = {u: secrets.token_hex(8) for u in ("operator", "cmod")}
+    cfg = tmp_path / "tca.toml"
+    cfg.write_text(f"""
+[access]
+[access.modules.operator]
+password = "{pw['operator']}"
+names = ["operator", "tca-cli-*"]
+bb_write = ["**"]
+[access.modules.cmod]
+password = "{pw['cmod']}"
+names = ["cmod", "cmod-*"]
+bb_write = ["robot.c.**"]
+messages = ["power.reset"]
+""")
+    monkeypatch.setenv("TCA_USER", "operator")  # the probes of tools/procs and the Python module
+    monkeypatch.setenv("TCA_PASSWORD", pw["operator"])
+    port = procs.free_port()
+    address = f"tcp/127.0.0.1:{port}"
+    central = procs.start_central(port, tmp_path / "central.db", log=tmp_path / "central.log",
+                                  extra=["--config", str(cfg)])
+    started: list[subprocess.Popen] = [central]
+    try:
+        creds = {"TCA_USER": "cmod", "TCA_PASSWORD": pw["cmod"]}
+        bat = _start(cbin / "battery", address, tmp_path / "cmod.log", "--name", "cmod", "--key", "robot.c.level",
+                     "--stdin-eof", env=creds)
+        started.append(bat)
+        procs.wait_for(lambda: procs.central_has(address, "cmod.level"), 30, "the C battery to log in and register")
+        with Module("operator", connect=address) as m:
+            assert m.query("cmod.level") == 1.0
+            assert m.bb.get("robot.c.level").writer == "cmod"
+        c = CClient(cbin / "capi_check", address, tmp_path / "cclient.log", name="cmod-client", env=creds)
+        started.append(c.p)
+        assert c.ok("bb_set", "robot.c.speed", 0.5)["fact"]["writer"] == "cmod-client"
+        r = c.fails("TCA_E_DENIED", "bb_set", "robot.other", 0.5)
+        assert r["module"] == "cmod-client" and "robot.other" in r["message"], r
+        assert c.ok("query", "cmod.level", "")["reply"] == 1.0
+        assert c.quit() == 0
+        bad = subprocess.run([str(cbin / "capi_check"), "client", "cmod-x"], input="quit\n", capture_output=True,
+                             text=True, timeout=30, env={**os.environ, "TCA_CENTRAL": address, "TCA_USER": "cmod",
+                                                         "TCA_PASSWORD": "wrong", "TCA_CONNECT_TIMEOUT": "5"})
+        assert bad.returncode == 1 and "ready" not in bad.stdout, bad
+        assert "not_connected" in bad.stderr and 'refused the credentials of user "cmod"' in bad.stderr, bad.stderr
+        bat.send_signal(signal.SIGTERM)
+        assert bat.wait(10) == 0
+    finally:
+        for p in reversed(started):
+            procs.stop(p)
+        procs.close_probes()
