@@ -183,14 +183,25 @@ def test_header_declares_every_export_and_states_the_rules(prefix: Path) -> None
 
 
 def test_pkg_config_alone_builds_a_module(prefix: Path, tmp_path: Path) -> None:
-    if shutil.which("pkg-config") is None or shutil.which("cc") is None:
-        pytest.skip("pkg-config or cc is missing (bash tools/setup.sh installs them)")
+    """tca.h is clean under -Wall -Wextra -Wpedantic -Werror in C99 and C++11; a module
+    builds and runs from `pkg-config --cflags --libs tca` alone (the rpath finds the library)."""
+    if shutil.which("pkg-config") is None or shutil.which("cc") is None or shutil.which("c++") is None:
+        pytest.skip("pkg-config, cc or c++ is missing (bash tools/setup.sh installs them)")
     env = {**os.environ, "PKG_CONFIG_PATH": str(prefix / "lib" / "pkgconfig")}
     flags = subprocess.run(["pkg-config", "--cflags", "--libs", "tca"], env=env, capture_output=True, text=True,
                            check=True).stdout.split()
+    # pkg-config's -I makes tca.h a user header: a -Werror build sees every warning in it
+    strict = ["-Wall", "-Wextra", "-Wpedantic", "-Wshadow", "-Werror"]
+    hdr = tmp_path / "h.c"
+    hdr.write_text("#include <tca.h>\nint main(void) { return tca_value_type(NULL) == TCA_NULL ? 0 : 1; }\n")
+    incs = [f for f in flags if f.startswith("-I")]
+    for cmd in (["cc", "-std=c99", *strict, "-fsyntax-only", str(hdr), *incs],
+                ["c++", "-std=c++11", "-x", "c++", *strict, "-fsyntax-only", str(hdr), *incs]):
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        assert r.returncode == 0, f"{' '.join(cmd)}:\n{r.stderr[-3000:]}"
     exe = tmp_path / "battery"
-    r = subprocess.run(["cc", "-O1", "-Werror=implicit-function-declaration", str(EXAMPLES / "battery.c"), *flags,
-                        "-lpthread", "-o", str(exe)], capture_output=True, text=True)
+    r = subprocess.run(["cc", "-O1", *strict, str(EXAMPLES / "battery.c"), *flags, "-lpthread", "-o", str(exe)],
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     r = subprocess.run([str(exe), "--bogus"], capture_output=True, text=True, timeout=10)  # runs (rpath), says usage
     assert r.returncode == 2 and "usage: battery" in r.stderr

@@ -18,7 +18,7 @@ set(CMAKE_C_STANDARD_REQUIRED ON)
 find_package(tca CONFIG REQUIRED)
 find_package(Threads REQUIRED)
 
-add_compile_options(-Wall -Wextra -Werror=implicit-function-declaration)
+add_compile_options(-Wall -Wextra -Wpedantic -Werror=implicit-function-declaration)
 
 add_executable(battery battery.c)
 target_link_libraries(battery PRIVATE tca::tca Threads::Threads)
