@@ -421,9 +421,10 @@ def test_c_module_killed_mid_query_gives_module_died(cbin: Path, central: Any, m
 
 
 def test_c_module_closes_promptly_with_a_handler_running(cbin: Path, central: Any, module_factory: Any) -> None:
-    """SIGTERM while a C handler runs: tca_module_run returns only after the callback did,
-    and the callback sees tca_handler_killed() and gives up, so the module exits at once
-    (clean, code 0) and the requester is told."""
+    """SIGTERM while a C handler runs: tca_module_run returns only after the callback did
+    (no callback runs after it), and the callback sees tca_handler_killed() and gives up,
+    so the module exits at once (clean, code 0) and the requester gets the callback's
+    own answer (the module withdraws only then)."""
     bat = _battery(central, cbin / "battery", "tbat")
     m = module_factory("asker").connect()
     pending = m.query_async("tbat.slow", 30.0, timeout=20.0)
@@ -433,7 +434,8 @@ def test_c_module_closes_promptly_with_a_handler_running(cbin: Path, central: An
     bat.send_signal(signal.SIGTERM)
     assert bat.wait(10) == 0
     assert time.monotonic() - t0 < 5.0
-    with pytest.raises((ModuleDied, HandlerFailed)):
+    # the callback was waited for while the module was still connected: its own answer
+    with pytest.raises(HandlerFailed, match="the battery is closing"):
         pending.result(10.0)
     log = (central.db.parent / "tbat.log").read_text(errors="replace")
     assert "tbat stopped" in log and "still running" not in log, log

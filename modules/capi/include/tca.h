@@ -454,7 +454,9 @@ tca_code tca_module_run(tca_module *m, tca_error *err);
 // Make tca_module_run return (from any thread, also a handler). NULL is ignored.
 void tca_module_stop(tca_module *m);
 
-// Also stop when standard input reaches its end (the parent process is gone).
+// Also stop (make tca_module_run return) when standard input reaches its end: the
+// parent process is gone. A thread of the module reads and discards standard input
+// from then on; closing the module ends it.
 void tca_module_stop_on_stdin_eof(tca_module *m);
 
 // True while the module is connected.

@@ -67,6 +67,8 @@ pub struct tca_module {
     raw: Mutex<Vec<Queryable<()>>>,
     /// The C callbacks running now, and whether the module is closing (no new ones).
     gate: Arc<Gate>,
+    /// The thread of tca_module_stop_on_stdin_eof, joined at close.
+    stdin_watch: Mutex<Option<std::thread::JoinHandle<()>>>,
 }
 
 /// How long closing waits for the C callbacks that run to return.
@@ -79,9 +81,25 @@ const QUIESCE: Duration = Duration::from_secs(10);
 struct Gate {
     state: Mutex<(bool, usize)>, // (closing, in flight)
     cv: Condvar,
+    /// tca_module_stop (or stdin EOF) asked tca_module_run to return.
+    stop: Mutex<bool>,
+    stop_cv: Condvar,
 }
 
 impl Gate {
+    fn request_stop(&self) {
+        *self.stop.lock().unwrap_or_else(|e| e.into_inner()) = true;
+        self.stop_cv.notify_all();
+    }
+
+    /// Block until a stop was requested or SIGINT/SIGTERM arrived.
+    fn wait_stop(&self) {
+        let mut st = self.stop.lock().unwrap_or_else(|e| e.into_inner());
+        while !*st && !tca::signalled() {
+            st = self.stop_cv.wait_timeout(st, Duration::from_millis(100)).unwrap_or_else(|e| e.into_inner()).0;
+        }
+    }
+
     /// Enter a callback; false once closing (the callback must not run).
     fn enter(&self) -> bool {
         let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
@@ -136,15 +154,23 @@ impl Drop for GateGuard<'_> {
 
 /// Close a module as the C API promises: no new callbacks, raw queryables undeclared,
 /// withdrawn from central, then wait for the callbacks that run.
+///
+/// The callbacks that run are waited for while the module is still connected, so the
+/// queries they handle get their answers; requests arriving meanwhile are refused
+/// (handler_failed: the module is closing).
 fn shut(m: &tca_module) {
     m.gate.close();
+    m.gate.wait_idle();
     if let Ok(mut raw) = m.raw.lock() {
         for q in raw.drain(..) {
             let _ = q.undeclare().wait();
         }
     }
     m.m.close();
-    m.gate.wait_idle();
+    let watch = m.stdin_watch.lock().unwrap_or_else(|e| e.into_inner()).take();
+    if let Some(t) = watch {
+        let _ = t.join();
+    }
 }
 
 /// A reply buffer of a raw queryable callback (tca_buffer_append); owned by the library.
@@ -817,7 +843,7 @@ pub unsafe extern "C" fn tca_module_new(
         }
         let m = b.build().map_err(|e| Fail::from_tca(&e, "", name))?;
         let address = nul(m.address());
-        Ok(Box::into_raw(Box::new(tca_module { name: nul(name), address, m, raw: Mutex::new(Vec::new()), gate: Arc::new(Gate::default()) })))
+        Ok(Box::into_raw(Box::new(tca_module { name: nul(name), address, m, raw: Mutex::new(Vec::new()), gate: Arc::new(Gate::default()), stdin_watch: Mutex::new(None) })))
     })
 }
 
@@ -1019,9 +1045,11 @@ pub unsafe extern "C" fn tca_module_connect(m: *mut tca_module, err: *mut tca_er
 pub unsafe extern "C" fn tca_module_run(m: *mut tca_module, err: *mut tca_error) -> tca_code {
     guard(err, || {
         let m = module(m)?;
-        let r = m.m.run().map_err(|e| Fail::from_tca(&e, "", m.m.name()));
+        m.m.connect().map_err(|e| Fail::from_tca(&e, "", m.m.name()))?;
+        tca::install_signal_handlers();
+        m.gate.wait_stop();
         shut(m);
-        r
+        Ok(())
     })
 }
 
@@ -1030,17 +1058,54 @@ pub unsafe extern "C" fn tca_module_run(m: *mut tca_module, err: *mut tca_error)
 pub unsafe extern "C" fn tca_module_stop(m: *mut tca_module) {
     quiet((), || {
         if let Some(m) = m.as_ref() {
+            m.gate.request_stop();
             m.m.stop()
         }
     })
 }
 
-/// Also stop when standard input reaches its end (the parent process is gone).
+/// Also stop (make tca_module_run return) when standard input reaches its end: the
+/// parent process is gone. A thread of the module reads and discards standard input
+/// from then on; closing the module ends it.
 #[no_mangle]
 pub unsafe extern "C" fn tca_module_stop_on_stdin_eof(m: *mut tca_module) {
     quiet((), || {
         if let Some(m) = m.as_ref() {
-            m.m.stop_on_stdin_eof()
+            let mut slot = m.stdin_watch.lock().unwrap_or_else(|e| e.into_inner());
+            if slot.is_some() {
+                return;
+            }
+            let gate = m.gate.clone();
+            // poll(2) with a timeout, not a blocking read, so that closing can end and join it
+            *slot = std::thread::Builder::new()
+                .name("tca-c-stdin".into())
+                .spawn(move || {
+                    let mut buf = [0u8; 256];
+                    while !gate.closing() {
+                        let mut pfd = libc::pollfd { fd: 0, events: libc::POLLIN, revents: 0 };
+                        // SAFETY: one valid pollfd.
+                        let n = unsafe { libc::poll(&mut pfd, 1, 100) };
+                        if n < 0 {
+                            if std::io::Error::last_os_error().kind() == std::io::ErrorKind::Interrupted {
+                                continue;
+                            }
+                            break;
+                        }
+                        if n == 0 {
+                            continue;
+                        }
+                        if pfd.revents & libc::POLLNVAL != 0 {
+                            break;
+                        }
+                        // SAFETY: reading into our own buffer.
+                        let got = unsafe { libc::read(0, buf.as_mut_ptr() as *mut c_void, buf.len()) };
+                        if got == 0 || (got < 0 && std::io::Error::last_os_error().kind() != std::io::ErrorKind::Interrupted) {
+                            gate.request_stop(); // end of input: the parent is gone
+                            break;
+                        }
+                    }
+                })
+                .ok();
         }
     })
 }
