@@ -12,6 +12,7 @@ pub mod value;
 use std::ffi::CStr;
 use std::os::raw::{c_char, c_int, c_uint, c_void};
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -79,8 +80,11 @@ const QUIESCE: Duration = Duration::from_secs(10);
 /// module runs or starts (the caller may free its user_data).
 #[derive(Default)]
 struct Gate {
-    state: Mutex<(bool, usize)>, // (closing, in flight)
-    cv: Condvar,
+    closing: AtomicBool,
+    inflight: AtomicUsize,
+    /// Notified when the last callback leaves while closing.
+    idle: Mutex<()>,
+    idle_cv: Condvar,
     /// tca_module_stop (or stdin EOF) asked tca_module_run to return.
     stop: Mutex<bool>,
     stop_cv: Condvar,
@@ -100,30 +104,31 @@ impl Gate {
         }
     }
 
-    /// Enter a callback; false once closing (the callback must not run).
+    /// Enter a callback; false once closing (the callback must not run). Lock-free: the
+    /// count goes up first, so a closer that saw it at 0 after setting `closing` knows no
+    /// callback can start (SeqCst on both sides).
     fn enter(&self) -> bool {
-        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        if st.0 {
+        self.inflight.fetch_add(1, Ordering::SeqCst);
+        if self.closing.load(Ordering::SeqCst) {
+            self.leave();
             return false;
         }
-        st.1 += 1;
         true
     }
 
     fn leave(&self) {
-        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        st.1 = st.1.saturating_sub(1);
-        if st.1 == 0 {
-            self.cv.notify_all();
+        if self.inflight.fetch_sub(1, Ordering::SeqCst) == 1 && self.closing.load(Ordering::SeqCst) {
+            let _g = self.idle.lock().unwrap_or_else(|e| e.into_inner());
+            self.idle_cv.notify_all();
         }
     }
 
     fn closing(&self) -> bool {
-        self.state.lock().unwrap_or_else(|e| e.into_inner()).0
+        self.closing.load(Ordering::SeqCst)
     }
 
     fn close(&self) {
-        self.state.lock().unwrap_or_else(|e| e.into_inner()).0 = true;
+        self.closing.store(true, Ordering::SeqCst);
     }
 
     /// Wait (at most QUIESCE) until no callback runs, not counting the caller's own if it
@@ -132,14 +137,20 @@ impl Gate {
         let own = CONTEXT.with(|c| !c.get().is_null()) || RAW_DEPTH.with(|d| d.get() > 0);
         let allowed = usize::from(own);
         let end = Instant::now() + QUIESCE;
-        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        while st.1 > allowed {
-            let now = Instant::now();
-            if now >= end {
-                eprintln!("tca: {} C callback(s) still running after {QUIESCE:?} of closing; not waiting longer", st.1);
+        let mut g = self.idle.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            let n = self.inflight.load(Ordering::SeqCst);
+            if n <= allowed {
                 return;
             }
-            st = self.cv.wait_timeout(st, end - now).unwrap_or_else(|e| e.into_inner()).0;
+            let now = Instant::now();
+            if now >= end {
+                eprintln!("tca: {n} C callback(s) still running after {QUIESCE:?} of closing; not waiting longer");
+                return;
+            }
+            // a short step as well: a leave() between the load and the wait is not lost
+            let step = (end - now).min(Duration::from_millis(20));
+            g = self.idle_cv.wait_timeout(g, step).unwrap_or_else(|e| e.into_inner()).0;
         }
     }
 }
