@@ -167,7 +167,10 @@ class CClient:
 # -- no central: the contract of the library itself ------------------------------------------
 
 def test_header_declares_every_export_and_states_the_rules(prefix: Path) -> None:
+    from tca.tools import capi
+    assert capi.header_current(), "include/tca.h is stale: python -m tca.tools.capi --header"
     header = (prefix / "include" / "tca.h").read_text()
+    assert header == capi.HEADER.read_text()  # the installed one is the committed one
     for rule in ("Ownership.", "Threads.", "tca_value_free", "tca_string_free", "TAKE", "borrowed",
                  "worker threads", "TCA_E_INVALID_ARGUMENT"):
         assert rule in header, rule

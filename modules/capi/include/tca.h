@@ -65,6 +65,8 @@
  *    thread, like a TCA_HANDLE_INLINE handler; its `reply` buffer belongs to the library.
  */
 
+// tca-source-hash: 44a0b857a93b4547
+
 #ifndef TCA_H
 #define TCA_H
 
