@@ -20,7 +20,7 @@ allowed: never a silent fallback.
 | ``TCA_RESTORE_GRACE`` | central (task layer) | seconds >= 0 | 10 |
 | ``TCA_DB``, ``TCA_CONFIG``, ``TCA_LISTEN`` | ``tca`` | a path; a path; a zenoh endpoint | ``tca.db``; none; ``tcp/127.0.0.1:7447`` |
 | ``TCA_DEBUG`` | ``tca`` | set (any value) or not | not set |
-| ``TCA_CARGO_TARGET``, ``TCA_IPC_DIR``, ``TCA_CHROMIUM``, ``TCA_CHROMEDRIVER``, ``TCA_BENCH_FORWARDER`` | tools, benches, tests | a folder; a folder; a program; a program; set or not | see tca.tools |
+| ``TCA_CARGO_TARGET``, ``TCA_CAPI_PREFIX``, ``TCA_IPC_DIR``, ``TCA_CHROMIUM``, ``TCA_CHROMEDRIVER``, ``TCA_BENCH_FORWARDER`` | tools, benches, tests | a folder; a folder; a folder; a program; a program; set or not | see tca.tools |
 
 The development knobs of the last row are read with :func:`text` and :func:`raw` where they are used.
 

@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 from typing import Iterator, Sequence
 
+from tca import settings
 from tca.tools import rust
 
 __all__ = ["CRATE", "HEADER", "HEADER_CPP", "EXAMPLES_C", "VERSION", "SONAME", "STATIC_LIBS", "CMakeMissing",
@@ -76,7 +77,7 @@ class CMakeMissing(RuntimeError):
 
 def default_prefix() -> Path:
     """Where :func:`install` installs by default: $TCA_CAPI_PREFIX, else ~/.cache/tca/capi/prefix."""
-    env = os.environ.get("TCA_CAPI_PREFIX", "")
+    env = settings.text("TCA_CAPI_PREFIX")
     return Path(env).expanduser() if env else Path.home() / ".cache" / "tca" / "capi" / "prefix"
 
 
