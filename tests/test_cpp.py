@@ -84,7 +84,8 @@ def _cmake_build(src: Path, build: Path, prefix: Path, *defs: str) -> Path:
 @pytest.fixture(scope="session")
 def cpp_bins(prefix: Path) -> Path:
     """range_sensor and asker, built with CMake against the prefix, sanitized."""
-    out = _cmake_build(EXAMPLES, Path.home() / ".cache" / "tca" / "capi" / "examples-cpp-asan", prefix,
+    from tca.tools import capi
+    out = _cmake_build(EXAMPLES, capi.build_dir("examples-cpp-asan"), prefix,
                        "-DTCA_SANITIZE=ON")
     for prog in ("range_sensor", "asker"):
         assert b"__asan_init" in (out / prog).read_bytes(), f"{prog} was not built with AddressSanitizer"

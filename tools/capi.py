@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import fcntl
+import hashlib
 import os
 import re
 import shutil
@@ -47,7 +48,7 @@ from tca import settings
 from tca.tools import rust
 
 __all__ = ["CRATE", "HEADER", "HEADER_CPP", "EXAMPLES_C", "VERSION", "SONAME", "STATIC_LIBS", "CMakeMissing",
-           "default_prefix", "source_hash", "header_current", "header", "build", "install", "cmake", "cmake_build",
+           "default_prefix", "source_hash", "header_current", "header", "build", "install", "cmake", "build_dir", "cmake_build",
            "c_examples", "c_bench_handler", "main"]
 
 REPO = Path(__file__).resolve().parent.parent
@@ -284,6 +285,25 @@ def cmake() -> str:
     return found
 
 
+def build_dir(name: str) -> Path:
+    """A CMake build directory for this checkout's ``name`` (``~/.cache/tca/capi/<name>-<hash>``,
+    the hash of the checkout's path): kept between runs, so unchanged sources are not compiled
+    again, and never shared by two checkouts (CMake refuses a build directory configured for
+    another source directory)."""
+    tag = hashlib.sha256(str(REPO).encode()).hexdigest()[:10]
+    return Path.home() / ".cache" / "tca" / "capi" / f"{name}-{tag}"
+
+
+def _forget_other_source(bdir: Path, source: Path) -> None:
+    """Remove ``bdir`` if CMake configured it for another source directory (a moved checkout)."""
+    cache = bdir / "CMakeCache.txt"
+    if not cache.is_file():
+        return
+    m = re.search(r"^CMAKE_HOME_DIRECTORY:INTERNAL=(.*)$", cache.read_text(errors="replace"), re.M)
+    if m and Path(m.group(1)).resolve() != source.resolve():
+        shutil.rmtree(bdir, ignore_errors=True)
+
+
 def cmake_build(source: str | os.PathLike, build_dir: str | os.PathLike, prefix: str | os.PathLike | None = None,
                 *, build_type: str = "RelWithDebInfo", defines: Sequence[str] = (),
                 env: dict[str, str] | None = None) -> Path:
@@ -295,6 +315,7 @@ def cmake_build(source: str | os.PathLike, build_dir: str | os.PathLike, prefix:
     exe = cmake()
     pre = Path(prefix) if prefix is not None else install()
     bdir = Path(build_dir)
+    _forget_other_source(bdir, Path(source))
     bdir.mkdir(parents=True, exist_ok=True)
     conf = [exe, "-S", str(source), "-B", str(bdir), f"-DCMAKE_PREFIX_PATH={pre}", f"-DCMAKE_BUILD_TYPE={build_type}",
             *(f"-D{d}" for d in defines)]
@@ -321,7 +342,7 @@ def c_examples(variant: str = "release", prefix: str | os.PathLike | None = None
         defines = [f"CMAKE_C_FLAGS={flags}", f"CMAKE_EXE_LINKER_FLAGS={flags}"]
     elif variant != "release":
         raise ValueError(f"unknown variant {variant!r}: release or asan")
-    out = cmake_build(EXAMPLES_C, Path.home() / ".cache" / "tca" / "capi" / f"examples-c-{variant}", pre,
+    out = cmake_build(EXAMPLES_C, build_dir(f"examples-c-{variant}"), pre,
                       defines=defines)
     _examples[key] = out
     return out

@@ -36,8 +36,8 @@ def native_modules(out: Path) -> None:
     try:
         prefix = capi.install()
         c_bin = capi.c_examples("release", prefix)
-        cpp_bin = capi.cmake_build(CPP_EXAMPLES, Path.home() / ".cache" / "tca" / "capi" / "examples-cpp-release",
-                                   prefix, build_type="Release")
+        cpp_bin = capi.cmake_build(CPP_EXAMPLES, capi.build_dir("examples-cpp-release"), prefix,
+                                   build_type="Release")
     except (rust.CargoMissing, capi.CMakeMissing, RuntimeError) as e:
         print(f"skipped: the C API could not be built here: {str(e)[:300]}")
         return
