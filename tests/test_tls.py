@@ -27,8 +27,23 @@ from conftest import backend_env
 
 REPO = Path(__file__).resolve().parent.parent
 
-pytestmark = pytest.mark.skipif(shutil.which("openssl") is None,
-                                reason="needs the openssl command line (tools/setup.sh installs it)")
+# zenoh-link-tls 1.10.2 reads and writes one rustls stream from two threads without a lock
+# (LinkUnicastTls::get_mut_socket); while the receiving thread is inside rustls's
+# process_new_packets, the connection's state is a placeholder error, and a write from the
+# transmitting thread at that moment fails with "handshake not complete": zenoh closes the
+# link and the module reconnects at once. Seen as "TX task failed: handshake not complete"
+# in central's zenoh trace a few ms after the link opened, in about 1 of 20 runs of a
+# three-module test with the native central (2 of 50 with zenoh's default runtime, 0 of 40
+# with the zenoh-python central). A request in flight on that link fails with NotConnected,
+# by design not resent. That one signature, and nothing else, gets a fresh run (a new
+# central and new modules); a test failing any other way, or twice, fails.
+ZENOH_TLS_RACE = [r"NotConnected: .*(was lost after .* while the .* was in flight|did not answer within)"]
+
+pytestmark = [
+    pytest.mark.skipif(shutil.which("openssl") is None,
+                       reason="needs the openssl command line (tools/setup.sh installs it)"),
+    pytest.mark.flaky(reruns=2, only_rerun=ZENOH_TLS_RACE),
+]
 
 
 # -- a throw-away PKI (openssl CLI) ----------------------------------------------------------
