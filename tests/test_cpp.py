@@ -68,25 +68,11 @@ def rust_bins() -> Path:
     return rust.build(release=True)
 
 
-def _cmake_build(src: Path, build: Path, prefix: Path, *defs: str) -> Path:
-    """Configure and build as a user does; the build directory is kept between sessions
-    (under ~/.cache/tca/capi), so an unchanged example is not compiled again."""
-    env = dict(os.environ)
-    env.pop("CMAKE_PREFIX_PATH", None)
-    configure = ["cmake", "-S", str(src), "-B", str(build), f"-DCMAKE_PREFIX_PATH={prefix}",
-                 f"-Dtca_DIR={prefix / 'lib' / 'cmake' / 'tca'}", "-DCMAKE_BUILD_TYPE=RelWithDebInfo", *defs]
-    for cmd in (configure, ["nice", "-n", "15", "cmake", "--build", str(build), "-j", "2"]):
-        r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
-        assert r.returncode == 0, f"{' '.join(cmd)} failed:\n{r.stdout[-4000:]}\n{r.stderr[-4000:]}"
-    return build
-
-
 @pytest.fixture(scope="session")
 def cpp_bins(prefix: Path) -> Path:
     """range_sensor and asker, built with CMake against the prefix, sanitized."""
     from tca.tools import capi
-    out = _cmake_build(EXAMPLES, capi.build_dir("examples-cpp-asan"), prefix,
-                       "-DTCA_SANITIZE=ON")
+    out = capi.cmake_build(EXAMPLES, capi.build_dir("examples-cpp-asan"), prefix, defines=["TCA_SANITIZE=ON"])
     for prog in ("range_sensor", "asker"):
         assert b"__asan_init" in (out / prog).read_bytes(), f"{prog} was not built with AddressSanitizer"
     return out
