@@ -547,3 +547,20 @@ def test_watch_streams_jsonl(tca, live) -> None:
     assert code == EXIT_OK, err
     events = [json.loads(line) for line in out.splitlines()]
     assert events and all(e["fact"]["key"] == "w.x" for e in events)
+
+
+@pytest.mark.parametrize("tool", ["cmake", "cargo"])
+def test_a_missing_build_tool_is_said_not_an_internal_error(tool: str, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """`tca bench route --handler c|rust` needs cmake and cargo: without them the command says
+    which tool and how to install it (exit 1, error missing_tool), not "internal error, please report"."""
+    from tca.tools import bench_route, capi, rust
+
+    def missing(*_a: object, **_k: object) -> None:
+        raise (capi.CMakeMissing("cmake was not found on PATH") if tool == "cmake"
+               else rust.CargoMissing("cargo was not found on PATH"))
+
+    monkeypatch.setattr(bench_route, "run", missing)
+    assert main(["bench", "route", "--handler", "c", "--json"]) == EXIT_FAIL
+    out = json.loads(capsys.readouterr().out)
+    assert out["error"] == "missing_tool" and f"{tool} was not found" in out["message"], out

@@ -568,6 +568,11 @@ def _failure(name: str, e: Exception) -> tuple[int, str, str]:
         hint = missing_extra(e)
         if hint:
             return EXIT_FAIL, "missing_extra", line(hint)
+    from .capi import CMakeMissing
+    from .rust import CargoMissing
+
+    if isinstance(e, (CargoMissing, CMakeMissing)):  # a build tool this command needs is not installed
+        return EXIT_FAIL, "missing_tool", line(e)
     if settings.debug():  # a bug: one line, the traceback on demand
         import traceback
 
