@@ -656,7 +656,7 @@ class Module(TaskAPI):
         """Whether central went away and the module has not registered again yet."""
         return self._central_lost
 
-    def untap(self, tap_id: int, timeout: float = 2.0) -> None:
+    def untap(self, tap_id: int, timeout: float = 5.0) -> None:
         """End tap ``tap_id`` at central (``ctl/untap``)."""
         req: dict[str, Any] = {"tap": tap_id}
         if self._token:

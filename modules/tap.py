@@ -29,6 +29,7 @@ A record on the wire (:func:`pack_record` / :func:`unpack_record`):
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import struct
 import threading
@@ -44,6 +45,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .sdk import Module
 
 __all__ = ["Tap", "TapRecord", "TAP_VERSION", "pack_record", "unpack_record", "key_tap"]
+
+log = logging.getLogger("tca.tap")
 
 TAP_VERSION = 1
 _U32 = struct.Struct("<I")
@@ -269,9 +272,10 @@ class Tap:
         self._watch = None
         if self.id is not None:
             try:
-                self.module.untap(self.id, timeout=2.0)
-            except Exception:  # central gone, or the module: the tap went with it
-                pass
+                self.module.untap(self.id, timeout=self.timeout)
+            except Exception as e:  # central gone, or the module: the tap went with it
+                log.info("module %s: untapping %s (tap %s) failed: %s; central drops the tap with the "
+                         "module's registration", self.module.name, self.pattern, self.id, e)
         try:
             self._q.put_nowait(_CLOSED)
         except queue.Full:

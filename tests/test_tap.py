@@ -138,20 +138,28 @@ def test_nothing_is_published_without_a_tap(central: Central) -> None:
     _serve(central)
     cli = central.module("tapcli").connect()
     watcher = central.module("tapwatch").connect()
-    seen: list[str] = []
+    seen: list[tuple[str, str, int, bytes]] = []  # key, event, message id, data: a failure says which
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        _, meta, data, _ = unpack_record(bytes(sample.payload), bytes(sample.attachment or b""))
+        seen.append((str(sample.key_expr), meta["event"], meta["id"], data))
+
     s = zenoh.open(client_config(central.address))
     try:
-        sub = s.declare_subscriber("tca/tap/**", lambda sample: seen.append(str(sample.key_expr)))
+        sub = s.declare_subscriber("tca/tap/**", on_sample)
         for i in range(20):
             cli.query("tp.echo", {"x": i, "s": ""})
         with Tap(watcher, "tp.echo") as tap:
             cli.query("tp.echo", {"x": 1, "s": ""})
-            _records(tap, 1)
+            (tapped,) = _records(tap, 1)
+        assert cli.modules()["taps"] == []  # the untap landed before the next messages
         procs.wait_for(lambda: len(seen) >= 1, 5, "the raw subscriber to see the one record")
         for i in range(20):  # untapped again
             cli.query("tp.echo", {"x": i, "s": ""})
         threading.Event().wait(0.5)
-        assert len(seen) == 1, seen
+        # every record is the one tapped message (a transport may deliver one twice; no
+        # message routed while nothing tapped may be published at all)
+        assert {(k, ev, mid) for k, ev, mid, _ in seen} == {(tap.key, "done", tapped.id)}, seen
         sub.undeclare()
     finally:
         s.close()
