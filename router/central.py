@@ -58,8 +58,8 @@ from tca.tap import key_tap, pack_record
 from .access import NONCE_TTL, OPEN, AccessPolicy, Nonces
 from .limits import (ALIVE_DEADLINE, DEFAULT_MAX_MODULES, DEFAULT_MAX_PAYLOAD, DEFAULT_MAX_QUEUE,
                      DEFAULT_MAX_QUEUE_BYTES, DEFAULT_MAX_REQUEST, MAX_DEFINITIONS, MAX_FORMATS_PER_MODULE,
-                     MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE, MAX_TAPS, MAX_TAPS_PER_MODULE, ByteBudget,
-                     env_limit)
+                     MAX_INSTANCE_CHARS, MAX_LANG_CHARS, MAX_MESSAGES_PER_MODULE, MAX_RESOURCES_PER_MODULE,
+                     MAX_TAPS, MAX_TAPS_PER_MODULE, ByteBudget, env_limit)
 from .authority import DECIDE_PREFIX, Authority
 from .bbservice import BlackboardService
 from .control import ControlThread
@@ -118,6 +118,14 @@ def _lock_db(db: str) -> int | None:
     return fd
 
 log = logging.getLogger("tca.central")
+_INSTANCE = re.compile(rf"[A-Za-z0-9_.-]{{0,{MAX_INSTANCE_CHARS}}}")
+_LANG = re.compile(rf"[A-Za-z0-9+#._-]{{0,{MAX_LANG_CHARS}}}")
+
+
+def _clip(v: Any, n: int = 80) -> str:
+    """``repr(v)`` cut to ``n`` characters: an error names a bad value, never echoes a huge one."""
+    r = repr(v)
+    return r if len(r) <= n else r[:n] + f"... ({len(r)} characters)"
 
 _BY = "tca/central/by/"          # + <module>/msg/<name>, /ctl/<op>, /bb/<op>, /task/<op> (PROTOCOL.md §2)
 _ANONYMOUS_CTL = frozenset({"ping", "describe", "modules"})  # tca/central/ctl/<op>: no identity needed
@@ -998,8 +1006,7 @@ class Central:
             self.authority.check_names(name, str(req.get("user") or name), req, self.registry)
         reg = self.registry
         self._check_registration_limits(name, req)
-        info = reg.add_module(name, str(req.get("instance", "")), int(req.get("pid", 0)),
-                              str(req.get("lang", "")))
+        info = reg.add_module(name, req.get("instance", ""), req.get("pid", 0), req.get("lang", ""))
         info.seen_alive = info.seen_alive or (info.name, info.instance) in self._alive
         if self.access.enabled and not info.token:
             info.user = str(req.get("user") or name)
@@ -1052,6 +1059,16 @@ class Central:
         """Refused, before anything is registered, if the request would pass a registration
         limit (router/limits.py): modules, and what one module or everyone defines."""
         reg = self.registry
+        inst, lang, pid = req.get("instance", ""), req.get("lang", ""), req.get("pid", 0)
+        if not isinstance(inst, str) or not _INSTANCE.fullmatch(inst):
+            raise Refused(f"module {name!r}: instance {_clip(inst)} must be a string of at most "
+                          f"{MAX_INSTANCE_CHARS} letters, digits, '_', '-' or '.' (it is a key chunk of the "
+                          f"liveliness token tca/alive/{name}/<instance>, PROTOCOL.md §14.5)", module=name)
+        if not isinstance(lang, str) or not _LANG.fullmatch(lang):
+            raise Refused(f"module {name!r}: lang {_clip(lang)} must be a string of at most {MAX_LANG_CHARS} "
+                          "letters, digits or '+#._-' (like \"python\", \"c++\")", module=name)
+        if isinstance(pid, bool) or not isinstance(pid, int) or not 0 <= pid < 2**31:
+            raise Refused(f"module {name!r}: pid {_clip(pid)} must be an integer from 0 to 2^31 - 1", module=name)
         msgs, fmts, ress = req.get("messages") or [], req.get("formats") or {}, req.get("resources") or []
         if not isinstance(msgs, list) or not isinstance(fmts, dict) or not isinstance(ress, list):
             raise Refused(f"module {name!r}: messages and resources must be lists and formats an object",

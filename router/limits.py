@@ -20,6 +20,7 @@ is refused with a typed error before the work or the allocation it guards:
 | a registration's liveliness token seen | 5 s | — | the registration is dropped |
 | taps of one module (`ctl/tap`) | 8 | — | `refused` |
 | taps in all | 64 | — | `refused` |
+| a registration's `instance` / `lang` | 64 / 32 characters | — | `refused` |
 
 Formats (modules/format_limits.py) and the blackboard (blackboard/limits.py) have their
 own limits on what one format or one constraint may cost.
@@ -34,7 +35,7 @@ from tca.settings import DEFAULT_MAX_PAYLOAD  # defined once, for central and th
 __all__ = ["DEFAULT_MAX_PAYLOAD", "DEFAULT_MAX_REQUEST", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_QUEUE_BYTES",
            "DEFAULT_MAX_MODULES", "MAX_MESSAGES_PER_MODULE", "MAX_FORMATS_PER_MODULE",
            "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "MAX_TAPS_PER_MODULE", "MAX_TAPS",
-           "env_limit", "ByteBudget"]
+           "MAX_INSTANCE_CHARS", "MAX_LANG_CHARS", "env_limit", "ByteBudget"]
 
 DEFAULT_MAX_REQUEST = 1024 * 1024
 DEFAULT_MAX_QUEUE = 10_000
@@ -46,6 +47,8 @@ MAX_RESOURCES_PER_MODULE = 100
 MAX_DEFINITIONS = 100_000
 ALIVE_DEADLINE = 5.0
 MAX_TAPS_PER_MODULE = 8   # ctl/tap: taps one module holds (PROTOCOL.md §16)
+MAX_INSTANCE_CHARS = 64   # ctl/register's instance: a key chunk of tca/alive/<module>/<instance>
+MAX_LANG_CHARS = 32       # ctl/register's lang: a label shown by ctl/modules
 MAX_TAPS = 64             # taps in all: each tapped message costs one put per matching tap
 
 
