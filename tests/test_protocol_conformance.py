@@ -199,28 +199,29 @@ def test_unsupported_versions(central: Central) -> None:
 
 # -- §5: what a registration's instance, lang and pid may be ---------------------------------------
 
-@pytest.mark.parametrize("field,value,said", [
+BAD_REGISTRATION_FIELDS: list[tuple[str, Any, str]] = [
     ("instance", "a/b", "instance 'a/b' must be"), ("instance", "*", "key chunk"), ("instance", "x" * 65, "at most 64"),
     ("instance", 7, "must be a string"), ("lang", "l" * 10_000, "characters)"), ("lang", "c c", "lang 'c c'"),
     ("lang", ["python"], "lang ['python']"), ("pid", -1, "pid -1"), ("pid", 2**40, "2^31"), ("pid", "42", "pid '42'"),
-    ("pid", True, "pid True")])
-def test_a_registrations_instance_lang_and_pid_are_bounded(central: Central, field: str, value: Any,
-                                                          said: str) -> None:
-    body = {"protocol": 2, "module": "boundmod", "instance": "i1", field: value}
-    ok, err = central.get(key_ctl("register", "boundmod"), json.dumps(body).encode())
-    assert not ok and err["kind"] == "refused" and said in err["message"], err
-    assert len(err["message"]) < 400  # a huge value is named, never echoed whole
-    assert "boundmod" not in {m["name"] for m in central.module("asker").connect().modules()["modules"]}
+    ("pid", True, "pid True")]
 
 
-def test_a_registration_with_a_cpp_lang_and_a_dotted_instance_is_shown_as_sent(central: Central) -> None:
+def test_a_registrations_instance_lang_and_pid_are_checked(central: Central) -> None:
+    for field, value, said in BAD_REGISTRATION_FIELDS:
+        body = {"protocol": 2, "module": "boundmod", "instance": "i1", field: value}
+        ok, err = central.get(key_ctl("register", "boundmod"), json.dumps(body).encode())
+        assert not ok and err["kind"] == "refused" and said in err["message"], (field, value, err)
+        assert len(err["message"]) < 400, err  # a huge value is named, never echoed whole
+    asker = central.module("asker").connect()
+    assert "boundmod" not in {m["name"] for m in asker.modules()["modules"]}
+    # the good ones are kept as sent
     raw = zenoh.open(client_config(central.address))
     try:
         token = raw.liveliness().declare_token(key_alive("dotmod", "run.7-a_b"))
         ok, _ = central.get(key_ctl("register", "dotmod"), json.dumps(
             {"protocol": 2, "module": "dotmod", "instance": "run.7-a_b", "lang": "c++", "pid": 4242}).encode())
         assert ok
-        (entry,) = [m for m in central.module("asker").connect().modules()["modules"] if m["name"] == "dotmod"]
+        (entry,) = [m for m in asker.modules()["modules"] if m["name"] == "dotmod"]
         assert (entry["instance"], entry["lang"], entry["pid"]) == ("run.7-a_b", "c++", 4242)
         token.undeclare()
     finally:
