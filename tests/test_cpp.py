@@ -229,6 +229,8 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
     # the inform reached the Python handler (after `slow`, which the asker gave up on, ends)
     m = module_factory("pycheck").connect()
     assert m.query("notes", timeout=10) == (1, ["from c++"])
+    langs = {x["name"]: x["lang"] for x in m.modules()["modules"]}
+    assert langs["ranger"] == "c++" and langs["adder"] == "python", langs  # tca.hpp registers as C++, not C
     # m.stop() from inside a handler: the module answers, run() returns, main exits 0
     assert m.query("range.shutdown") is True
     assert ranger.wait(10) == 0, _log(central, "range_sensor")

@@ -65,7 +65,7 @@
  *    thread, like a TCA_HANDLE_INLINE handler; its `reply` buffer belongs to the library.
  */
 
-// tca-source-hash: 44a0b857a93b4547
+// tca-source-hash: 7a8505cda5faee78
 
 #ifndef TCA_H
 #define TCA_H
@@ -410,6 +410,17 @@ tca_module *tca_module_new(const char *name,
                            const char *password,
                            const char *tls_ca,
                            tca_error *err);
+
+// tca_module_new with the `lang` the module reports at registration (shown by `tca
+// modules`): at most 32 letters, digits or `+#._-`, like "c++" (tca.hpp's) or "ada";
+// NULL: "c". A bindings library over this C API names its own language here.
+tca_module *tca_module_new_lang(const char *name,
+                                const char *lang,
+                                const char *endpoint,
+                                const char *user,
+                                const char *password,
+                                const char *tls_ca,
+                                tca_error *err);
 
 // The module's name (borrowed until tca_module_free); "" for NULL.
 const char *tca_module_name(const tca_module *m);

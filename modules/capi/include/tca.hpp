@@ -3,7 +3,7 @@
  *
  *   #include <tca.hpp>
  *
- *   tca::Module m("ranger");                               // tca_module_new (no I/O yet)
+ *   tca::Module m("ranger");                               // tca_module_new_lang (no I/O yet)
  *   m.handle("range", tca::query, "{x: double, y: double}", "double",
  *            [](const tca::Value& p) { return std::hypot(p["x"].as<double>(), p["y"].as<double>()); });
  *   m.connect();
@@ -776,6 +776,8 @@ struct Options {
     unsigned capacity = 0;
     /// Also stop run() when standard input reaches its end (the parent process is gone).
     bool stop_on_stdin_eof = false;
+    /// The language the module reports at registration (`tca modules` shows it).
+    std::string lang = "c++";
 };
 
 /// A blackboard fact.
@@ -898,8 +900,8 @@ public:
     explicit Module(const std::string &name, const Options &opts = {}) {
         tca_error err{};
         auto opt = [](const std::optional<std::string> &s) { return s ? s->c_str() : nullptr; };
-        m_ = tca_module_new(name.c_str(), opt(opts.endpoint), opt(opts.user), opt(opts.password), opt(opts.tls_ca),
-                            &err);
+        m_ = tca_module_new_lang(name.c_str(), opts.lang.c_str(), opt(opts.endpoint), opt(opts.user),
+                                 opt(opts.password), opt(opts.tls_ca), &err);
         if (m_ == nullptr) detail::check(err.code != TCA_OK ? err.code : TCA_E_INTERNAL, err);
         if (opts.capacity > 0) {
             try {

@@ -837,9 +837,34 @@ pub unsafe extern "C" fn tca_module_new(
     tls_ca: *const c_char,
     err: *mut tca_error,
 ) -> *mut tca_module {
+    tca_module_new_lang(name, b"c\0".as_ptr() as *const c_char, endpoint, user, password, tls_ca, err)
+}
+
+/// tca_module_new with the `lang` the module reports at registration (shown by `tca
+/// modules`): at most 32 letters, digits or `+#._-`, like "c++" (tca.hpp's) or "ada";
+/// NULL: "c". A bindings library over this C API names its own language here.
+#[no_mangle]
+pub unsafe extern "C" fn tca_module_new_lang(
+    name: *const c_char,
+    lang: *const c_char,
+    endpoint: *const c_char,
+    user: *const c_char,
+    password: *const c_char,
+    tls_ca: *const c_char,
+    err: *mut tca_error,
+) -> *mut tca_module {
     guard_ptr(err, || {
         let name = text(name, "the module name")?;
-        let mut b = Module::builder(name).lang("c");
+        let lang = opt_text(lang, "the language")?.unwrap_or("c");
+        if lang.is_empty()
+            || lang.len() > 32
+            || !lang.bytes().all(|c| c.is_ascii_alphanumeric() || b"+#._-".contains(&c))
+        {
+            return Err(Fail::invalid(format!(
+                "module {name:?}: lang {lang:?} must be 1 to 32 letters, digits or '+#._-' (like \"c++\")"
+            )));
+        }
+        let mut b = Module::builder(name).lang(lang);
         if let Some(e) = opt_text(endpoint, "the endpoint")? {
             b = b.connect(e);
         }

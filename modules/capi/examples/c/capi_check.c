@@ -258,6 +258,16 @@ static int run_args(void) {
     CHECK(strstr(err.message, "UTF-8") != NULL, "message: %s", err.message);
     CHECK(tca_module_new("ok", bad, NULL, NULL, NULL, &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT,
           "bad endpoint: %d", err.code);
+    CHECK(tca_module_new_lang("ok", "c c", NULL, NULL, NULL, NULL, &err) == NULL &&
+              err.code == TCA_E_INVALID_ARGUMENT && strstr(err.message, "lang") != NULL,
+          "a lang with a space: %d %s", err.code, err.message);
+    CHECK(tca_module_new_lang("ok", "", NULL, NULL, NULL, NULL, &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT,
+          "an empty lang: %d", err.code);
+    CHECK(tca_module_new_lang("ok", bad, NULL, NULL, NULL, NULL, &err) == NULL && err.code == TCA_E_INVALID_ARGUMENT,
+          "a bad UTF-8 lang: %d", err.code);
+    tca_module *lm = tca_module_new_lang("langok", NULL, "tcp/127.0.0.1:9", NULL, NULL, NULL, &err);
+    CHECK(lm != NULL && err.code == TCA_OK, "a NULL lang is \"c\": %s", err.message);
+    tca_module_free(lm);
     tca_module *nul_err = tca_module_new(NULL, NULL, NULL, NULL, NULL, NULL); /* must not crash */
     CHECK(nul_err == NULL, "NULL name with NULL err");
     tca_module *m = tca_module_new("argcheck", "tcp/127.0.0.1:9", NULL, NULL, NULL, &err);
