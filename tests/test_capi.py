@@ -310,8 +310,9 @@ def test_c_handlers_answer_python_and_rust_clients(asan: Path, rust_bins: Path, 
     assert m.query("cbat.level") == 0.5 and m.query("cbat.status")["charges"] == 2
     # a C command failing on purpose: task_failed with its message
     cmd = m.execute_command("cbat.charge", -1.0)
-    with pytest.raises(TaskFailed, match="cannot charge a negative amount"):
+    with pytest.raises(TaskFailed, match="cannot charge a negative amount") as failed:
         m.wait(cmd, timeout=10)
+    assert failed.value.data == {"amount": -1.0, "level": 0.5}  # what the C handler left in *out
     # the blackboard refuses a C write: the level is kept and the C side reports it
     m.bb.constrain("robot.cbat <= 0.75")
     m.broadcast("power.reset", 0.9)
@@ -377,6 +378,10 @@ def test_c_client_queries_python_and_rust_and_uses_the_blackboard(asan: Path, ru
     cmd = c.ok("command", "battery.charge", -1.0)["node"]
     r = c.fails("TCA_E_TASK_FAILED", "wait", str(cmd), "20", timeout=30)
     assert "negative duration" in r["message"]
+    failed = c.ok("node", str(cmd))["doc"]  # tca_task_node: the failure with the Rust handler's data
+    assert failed["state"] == "failed" and failed["failure"]["data"]["seconds"] == -1.0, failed
+    r = c.fails("TCA_E_NOT_FOUND", "node", "987654321")
+    assert "987654321" in r["message"]
 
     # the blackboard, with typed errors that name the operation and the module
     fact = c.ok("bb_set", "robot.speed", 0.5)["fact"]

@@ -176,8 +176,9 @@ def test_cpp_handlers_answer_python_and_rust_clients(cpp_bins, rust_bins, centra
     assert m.wait(ok, timeout=10)["state"] == "achieved"
     assert m.bb.get("ranger.offset").value == 0.25
     bad = m.execute_command("range.calibrate", -1.0)
-    with pytest.raises(TaskFailed, match="negative offset"):
+    with pytest.raises(TaskFailed, match="negative offset") as failed:
         m.wait(bad, timeout=10)
+    assert failed.value.data == {"offset": -1.0}  # what the C++ handler's TaskFailed carried
     node = m.tree(bad)[0]
     assert node["state"] == "failed" and node["failure"]["kind"] == "task_failed", node
     # A C++ goal handler expands into two C++ commands (children of its node, in sequence).
@@ -221,7 +222,7 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
     assert {"python add", "python boom is handler_failed", "python slow times out", "rust battery.level",
             "c++ range", "c++ queries from 4 threads", "c++ scan span", "c++ scan.sum", "c++ handler that throws",
             "c++ relays to rust", "c++ handler passes a nested timeout on", "c++ sees the sender",
-            "c++ goal achieved", "c++ command fails on purpose", "c++ broadcast reached c++", "bb request",
+            "c++ goal achieved", "c++ command fails on purpose", "c++ failure carries data", "c++ broadcast reached c++", "bb request",
             "bb refused write", "bb bounds", "bb missing key", "closed"} <= names, names
     assert lines[-1] == {"done": True, "failures": 0}
     assert r.returncode == 0, r.stderr[-4000:]

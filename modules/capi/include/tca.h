@@ -65,7 +65,7 @@
  *    thread, like a TCA_HANDLE_INLINE handler; its `reply` buffer belongs to the library.
  */
 
-// tca-source-hash: 7a8505cda5faee78
+// tca-source-hash: 99e4cf0201d43b25
 
 #ifndef TCA_H
 #define TCA_H
@@ -193,7 +193,9 @@ typedef struct {
 // frees it; leave it NULL for no data, e.g. an inform, a goal or a command) and return
 // 0. To fail, fill `err->code` (and `err->message`) and return non-zero: the sender
 // gets `handler_failed` with that message, or, for TCA_E_TASK_FAILED, the goal or
-// command fails on purpose (`task_failed`); a message-error code (TCA_E_TIMEOUT,
+// command fails on purpose (`task_failed`; a value left in `*out` goes with it as the
+// failure's data, what tca_task_node shows as `failure.data`; on any other failure
+// `*out` is freed unread); a message-error code (TCA_E_TIMEOUT,
 // TCA_E_MODULE_DIED, ...) from a nested query is passed on with its kind. `err`
 // arrives blank (code 0). `user_data` is what was given to tca_module_handle.
 typedef int (*tca_handler_fn)(const tca_value *input,
@@ -587,12 +589,18 @@ tca_code tca_execute_command(tca_module *m,
 
 // Block until task node `node` is final (at most `timeout_s` seconds; <= 0: an hour);
 // its node document into `*doc` if not NULL (the caller owns it). A failed node is
-// TCA_E_TASK_FAILED with the failure's reason in the message.
+// TCA_E_TASK_FAILED with the failure's reason in the message (and `*doc` NULL:
+// tca_task_node gives the failed node's document).
 tca_code tca_task_wait(tca_module *m,
                        uint64_t node,
                        double timeout_s,
                        tca_value **doc,
                        tca_error *err);
+
+// The node document of task node `node` into `*doc` (the caller owns it): `state`,
+// `name`, `intervals`, ..., and for a failed node `failure` (`kind`, `reason`, `data`:
+// what the failing handler attached). TCA_E_NOT_FOUND if there is no such node.
+tca_code tca_task_node(tca_module *m, uint64_t node, tca_value **doc, tca_error *err);
 
 // Append `len` bytes to a raw queryable's reply buffer.
 tca_code tca_buffer_append(tca_buffer *b, const uint8_t *data, size_t len);

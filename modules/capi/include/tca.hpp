@@ -141,8 +141,26 @@ TCA_HPP_ERROR(UnknownMessage, MessageError, TCA_E_UNKNOWN_MESSAGE)
 TCA_HPP_ERROR(NoHandler, MessageError, TCA_E_NO_HANDLER)
 TCA_HPP_ERROR(BadRequest, MessageError, TCA_E_BAD_REQUEST)
 TCA_HPP_ERROR(HandlerFailed, MessageError, TCA_E_HANDLER_FAILED)
-/// Thrown in a goal's or command's handler, it fails the node on purpose (`task_failed`).
-TCA_HPP_ERROR(TaskFailed, MessageError, TCA_E_TASK_FAILED)
+class Value;
+/// Thrown in a goal's or command's handler, it fails the node on purpose (`task_failed`),
+/// with `data` (a tca::Value, or anything that makes one) as the failure's data: what a
+/// failure handler, Python's TaskFailed.data and Module::node's `failure.data` read.
+class TaskFailed : public MessageError {
+public:
+    explicit TaskFailed(const std::string &message) : MessageError(TCA_E_TASK_FAILED, message) {}
+    TaskFailed(const std::string &message, const Value &data);  // defined after Value
+    TaskFailed(std::string msg, std::string module, const std::string &message)
+        : MessageError(TCA_E_TASK_FAILED, tca_code_name(TCA_E_TASK_FAILED), std::move(msg), std::move(module),
+                       message) {}
+    /// The attached data (borrowed while the exception lives; NULL if none).
+    const tca_value *data() const noexcept { return data_.get(); }
+
+protected:
+    using MessageError::MessageError;
+
+private:
+    std::shared_ptr<tca_value> data_;  // a copy of the data, freed with tca_value_free
+};
 TCA_HPP_ERROR(NotFound, BlackboardError, TCA_E_NOT_FOUND)
 TCA_HPP_ERROR(Inconsistent, BlackboardError, TCA_E_INCONSISTENT)
 TCA_HPP_ERROR(ParseError, BlackboardError, TCA_E_PARSE_ERROR)
@@ -699,6 +717,9 @@ inline Value View::clone() const {
     return Value(Value::adopt, detail::checked(tca_value_clone(p_), "a copy"));
 }
 
+inline TaskFailed::TaskFailed(const std::string &message, const Value &data)
+    : MessageError(TCA_E_TASK_FAILED, message), data_(data.clone().release(), tca_value_free) {}
+
 /// Values compare by their JSON text (structs: field order counts).
 inline bool operator==(const View &a, const View &b) { return a.to_json() == b.to_json(); }
 inline bool operator!=(const View &a, const View &b) { return !(a == b); }
@@ -1074,12 +1095,31 @@ public:
         return execute_command(name, Value(std::forward<T>(data)), parent);
     }
     /// Block until task node `node` ends (at most `timeout_s` s; <= 0: an hour); its node
-    /// document. tca::TaskFailed if it failed, tca::Timeout if it did not end in time.
+    /// document. tca::TaskFailed if it failed (its data() is the failure's data, if the
+    /// failing handler attached some), tca::Timeout if it did not end in time.
     Value wait(std::uint64_t node, double timeout_s = 0.0) {
         tca_error err{};
         tca_value *doc = nullptr;
-        detail::check(tca_task_wait(live(), node, timeout_s, &doc, &err), err);
+        int rc = tca_task_wait(live(), node, timeout_s, &doc, &err);
+        if (rc == TCA_E_TASK_FAILED) {
+            tca_value *nd = nullptr;
+            tca_error nerr{};
+            if (tca_task_node(live(), node, &nd, &nerr) == TCA_OK) {
+                Value d = Value::adopt_ptr(nd);
+                if (d.contains("failure") && d["failure"].contains("data") && !d["failure"]["data"].is_null())
+                    throw TaskFailed(detail::field_text(err.message, sizeof err.message), d["failure"]["data"].clone());
+            }
+        }
+        detail::check(rc, err);
         return doc ? Value::adopt_ptr(doc) : Value();
+    }
+    /// The node document of task node `node` (`state`, `name`, `intervals`, ..., and for a
+    /// failed node `failure`: `kind`, `reason`, `data`). tca::NotFound if there is none.
+    Value node(std::uint64_t node_id) {
+        tca_error err{};
+        tca_value *doc = nullptr;
+        detail::check(tca_task_node(live(), node_id, &doc, &err), err);
+        return Value::adopt_ptr(doc);
     }
 
 private:
@@ -1142,6 +1182,14 @@ private:
         detail::copy_field(err->message, sizeof err->message, what);
     }
 
+    // what() may start with the kind ("timeout: ..."): the library puts it back itself
+    static std::string_view strip_kind(const Error &e) noexcept {
+        std::string_view what = e.what(), kind = e.kind();
+        if (what.size() > kind.size() + 2 && what.substr(0, kind.size()) == kind && what.substr(kind.size(), 2) == ": ")
+            what.remove_prefix(kind.size() + 2);
+        return what;
+    }
+
     // The C callback: no exception leaves it.
     static int trampoline(const tca_value *input, tca_value **out, tca_error *err, void *user_data) noexcept {
         try {
@@ -1150,13 +1198,12 @@ private:
             std::optional<Value> r = h->call(in);
             if (r && out != nullptr) *out = r->release();
             return 0;
+        } catch (const TaskFailed &e) {
+            // the node fails on purpose; its data goes in *out (the library takes a copy)
+            if (e.data() != nullptr && out != nullptr) *out = tca_value_clone(e.data());
+            fail(err, TCA_E_TASK_FAILED, strip_kind(e));
         } catch (const Error &e) {
-            // what() starts with the kind ("timeout: ..."): the library puts it back itself
-            std::string_view what = e.what(), kind = e.kind();
-            if (what.size() > kind.size() + 2 && what.substr(0, kind.size()) == kind &&
-                what.substr(kind.size(), 2) == ": ")
-                what.remove_prefix(kind.size() + 2);
-            fail(err, e.code() == TCA_OK ? TCA_E_HANDLER_FAILED : e.code(), what);
+            fail(err, e.code() == TCA_OK ? TCA_E_HANDLER_FAILED : e.code(), strip_kind(e));
         } catch (const std::exception &e) {
             fail(err, TCA_E_HANDLER_FAILED, e.what());
         } catch (...) {

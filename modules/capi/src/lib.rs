@@ -53,7 +53,9 @@ pub enum tca_handle_flags {
 /// frees it; leave it NULL for no data, e.g. an inform, a goal or a command) and return
 /// 0. To fail, fill `err->code` (and `err->message`) and return non-zero: the sender
 /// gets `handler_failed` with that message, or, for TCA_E_TASK_FAILED, the goal or
-/// command fails on purpose (`task_failed`); a message-error code (TCA_E_TIMEOUT,
+/// command fails on purpose (`task_failed`; a value left in `*out` goes with it as the
+/// failure's data, what tca_task_node shows as `failure.data`; on any other failure
+/// `*out` is freed unread); a message-error code (TCA_E_TIMEOUT,
 /// TCA_E_MODULE_DIED, ...) from a nested query is passed on with its kind. `err`
 /// arrives blank (code 0). `user_data` is what was given to tca_module_handle.
 pub type tca_handler_fn =
@@ -987,7 +989,12 @@ fn call_handler(cb: unsafe extern "C" fn(*const tca_value, *mut *mut tca_value, 
         let message = if message.is_empty() { format!("the C handler of {msg} failed (returned {rc})") } else { message };
         let kind = error::kind_of_code(code);
         return Err(match kind {
-            "task_failed" => TcaError::task_failed(message, Value::Null),
+            // a value left in *out goes with the failure as its data (the node's failure.data)
+            "task_failed" => TcaError::task_failed(message, match reply {
+                Some(v) => v.to_json().map_err(|f| TcaError::handler_failed(format!(
+                    "the C handler of {msg} failed its node with data that is not a value: {}", f.message)))?,
+                None => Value::Null,
+            }),
             "timeout" | "module_died" | "no_handler" | "unknown_message" | "bad_data" | "bad_request" | "handler_failed"
             | "refused" | "denied" => TcaError::from_payload(json!({"kind": kind, "message": message, "msg": msg})),
             _ => TcaError::handler_failed(format!("{kind}: {message}")),
@@ -1432,7 +1439,8 @@ pub unsafe extern "C" fn tca_execute_command(m: *mut tca_module, name: *const c_
 
 /// Block until task node `node` is final (at most `timeout_s` seconds; <= 0: an hour);
 /// its node document into `*doc` if not NULL (the caller owns it). A failed node is
-/// TCA_E_TASK_FAILED with the failure's reason in the message.
+/// TCA_E_TASK_FAILED with the failure's reason in the message (and `*doc` NULL:
+/// tca_task_node gives the failed node's document).
 #[no_mangle]
 pub unsafe extern "C" fn tca_task_wait(m: *mut tca_module, node: u64, timeout_s: f64, doc: *mut *mut tca_value,
                                        err: *mut tca_error) -> tca_code {
@@ -1441,6 +1449,24 @@ pub unsafe extern "C" fn tca_task_wait(m: *mut tca_module, node: u64, timeout_s:
         let m = module(m)?;
         let t = if timeout_s > 0.0 && timeout_s.is_finite() { Some(Duration::from_secs_f64(timeout_s)) } else { None };
         let r = m.m.wait(node, t).map_err(|e| Fail::from_tca(&e, "", m.m.name()))?;
+        put(doc, &r);
+        Ok(())
+    })
+}
+
+/// The node document of task node `node` into `*doc` (the caller owns it): `state`,
+/// `name`, `intervals`, ..., and for a failed node `failure` (`kind`, `reason`, `data`:
+/// what the failing handler attached). TCA_E_NOT_FOUND if there is no such node.
+#[no_mangle]
+pub unsafe extern "C" fn tca_task_node(m: *mut tca_module, node: u64, doc: *mut *mut tca_value,
+                                       err: *mut tca_error) -> tca_code {
+    clear(doc);
+    guard(err, || {
+        if doc.is_null() {
+            return Err(Fail::invalid("tca_task_node: `doc` is NULL (it receives the node document)"));
+        }
+        let m = module(m)?;
+        let r = m.m.node(node).map_err(|e| Fail::from_tca(&e, "", m.m.name()))?;
         put(doc, &r);
         Ok(())
     })

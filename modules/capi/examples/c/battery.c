@@ -12,7 +12,8 @@
  *                                              handler_failed, when the module closes)
  *   query     NAME.fail    string  -> string   always fails (handler_failed, with the text)
  *   command   NAME.charge  double              level += amount (capped at 1); a negative
- *                                              amount fails the node on purpose (task_failed)
+ *                                              amount fails the node on purpose (task_failed,
+ *                                              with data {amount, level})
  *   goal      NAME.recharge double             expands into two NAME.charge commands of
  *                                              half the amount each (children of its node)
  * Status = {level: double, writes: int, drains: int, charges: int, sender: string,
@@ -161,14 +162,18 @@ static int on_fail(const tca_value *in, tca_value **out, tca_error *err, void *u
 
 /* command NAME.charge double */
 static int on_charge(const tca_value *in, tca_value **out, tca_error *err, void *ud) {
-    (void)out;
     battery *b = ud;
     double amount = 0;
     tca_value_as_double(in, &amount);
     if (amount < 0) {
+        /* fail the node on purpose; the value left in *out is the failure's data */
         err->code = TCA_E_TASK_FAILED;
         snprintf(err->message, sizeof err->message, "cannot charge a negative amount (%g) at node %llu", amount,
                  (unsigned long long)tca_handler_node());
+        tca_value *why = tca_value_new_struct();
+        tca_value_struct_set(why, "amount", tca_value_new_double(amount));
+        tca_value_struct_set(why, "level", tca_value_new_double(get_level(b)));
+        *out = why;
         return 1;
     }
     if (tca_handler_killed()) {

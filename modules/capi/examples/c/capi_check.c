@@ -268,6 +268,8 @@ static int run_args(void) {
     tca_module *lm = tca_module_new_lang("langok", NULL, "tcp/127.0.0.1:9", NULL, NULL, NULL, &err);
     CHECK(lm != NULL && err.code == TCA_OK, "a NULL lang is \"c\": %s", err.message);
     tca_module_free(lm);
+    CHECK(tca_task_node(NULL, 1, NULL, &err) == TCA_E_INVALID_ARGUMENT && strstr(err.message, "doc") != NULL,
+          "tca_task_node without a doc: %d %s", err.code, err.message);
     tca_module *nul_err = tca_module_new(NULL, NULL, NULL, NULL, NULL, NULL); /* must not crash */
     CHECK(nul_err == NULL, "NULL name with NULL err");
     tca_module *m = tca_module_new("argcheck", "tcp/127.0.0.1:9", NULL, NULL, NULL, &err);
@@ -552,6 +554,15 @@ static int run_client(const char *name) {
         } else if (strcmp(op, "wait") == 0 && f[1]) {
             tca_value *doc = NULL;
             if (tca_task_wait(m, strtoull(f[1], NULL, 10), f[2] ? atof(f[2]) : 10.0, &doc, &err) == TCA_OK) {
+                tca_value *r = result(1);
+                tca_value_struct_set(r, "doc", doc);
+                emit(r);
+            } else {
+                emit_error(&err);
+            }
+        } else if (strcmp(op, "node") == 0 && f[1]) {
+            tca_value *doc = NULL;
+            if (tca_task_node(m, strtoull(f[1], NULL, 10), &doc, &err) == TCA_OK) {
                 tca_value *r = result(1);
                 tca_value_struct_set(r, "doc", doc);
                 emit(r);

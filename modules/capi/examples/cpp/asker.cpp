@@ -224,6 +224,18 @@ int main(int argc, char** argv) {
             std::uint64_t bad = m.execute_command("range.calibrate", -2.0, tca::Module::new_tree);
             expect_throw<tca::TaskFailed>("c++ command fails on purpose", [&] { m.wait(bad, 10.0); },
                                           "negative offset");
+            try {  // ... with the data its handler attached, also in the node's document
+                m.wait(bad, 10.0);
+                check("c++ failure carries data", false, "no TaskFailed");
+            } catch (const tca::TaskFailed& e) {
+                const tca::View data(e.data());
+                const tca::Value node = m.node(bad);
+                check("c++ failure carries data",
+                      e.data() != nullptr && data["offset"].as<double>() == -2.0 &&
+                          node["failure"]["data"]["offset"].as<double>() == -2.0 &&
+                          node["state"].as<std::string>() == "failed",
+                      node.to_json().substr(0, 300));
+            }
         }
 
         // The blackboard: set, get, constrain, bounds, a refused write

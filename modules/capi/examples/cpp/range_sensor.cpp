@@ -109,7 +109,9 @@ int main(int argc, char** argv) {
 
         m.handle_command("range.calibrate", "double", [&m](const tca::Value& offset) {
             const double d = offset.as<double>();
-            if (d < 0) throw tca::TaskFailed("range.calibrate: a negative offset (" + std::to_string(d) + ")");
+            if (d < 0)  // fails the node on purpose, with data for whoever handles the failure
+                throw tca::TaskFailed("range.calibrate: a negative offset (" + std::to_string(d) + ")",
+                                      tca::Value{{"offset", d}});
             m.bb().set("ranger.offset", d);
         });
 
