@@ -258,6 +258,24 @@ def test_cpp_module_killed_mid_query_gives_module_died(cpp_bins, central, module
         m.query("range", {"x": 1.0, "y": 1.0})
 
 
+def test_cpp_handlers_on_a_resource_of_their_own(cpp_bins, central, module_factory):
+    """tca::Module::handle_on: range.sweep runs on resource `laser` (capacity 1): a second
+    sweep waits in central's queue while the module's own resource goes on serving."""
+    ranger = _start_ranger(cpp_bins, central)
+    m = module_factory("sweeper").connect()
+    assert m.describe("range.sweep")["resources"] == {"ranger": "laser"}
+    first, second = (m.query_async("range.sweep", 0.6, timeout=20.0) for _ in range(2))
+
+    def laser() -> dict:
+        return {r["name"]: r for r in m.modules()["resources"]}["laser"]
+    procs.wait_for(lambda: laser()["in_use"] == 1 and laser()["queued"] == 1, 5, "one sweep running, one queued")
+    assert laser()["capacity"] == 1
+    assert m.query("range", {"x": 3.0, "y": 4.0}) == 5.0  # the module's own resource is free
+    assert (first.result(10.0), second.result(10.0)) == (0.6, 0.6)
+    ranger.send_signal(signal.SIGTERM)
+    assert ranger.wait(10) == 0, _log(central, "range_sensor")
+
+
 def test_cpp_requester_gets_module_died(cpp_bins, rust_bins, central, module_factory):
     """The reverse: a C++ requester whose (Rust) handler is killed mid-query catches tca::ModuleDied."""
     battery = _start_battery(central)

@@ -65,7 +65,7 @@
  *    thread, like a TCA_HANDLE_INLINE handler; its `reply` buffer belongs to the library.
  */
 
-// tca-source-hash: 99e4cf0201d43b25
+// tca-source-hash: b73c019e505105d7
 
 #ifndef TCA_H
 #define TCA_H
@@ -458,6 +458,20 @@ tca_code tca_module_handle(tca_module *m,
 
 // tca_module_handle with flags (a tca_handle_flags: TCA_HANDLE_INLINE).
 tca_code tca_module_handle_ex(tca_module *m,
+                              const char *name,
+                              int cls,
+                              const char *format,
+                              const char *reply_format,
+                              unsigned int flags,
+                              tca_handler_fn callback,
+                              void *user_data,
+                              tca_error *err);
+
+// tca_module_handle_ex on resource `resource` (made with tca_module_resource; NULL: the
+// module's own): at most its capacity of the messages of all handlers on it are handled
+// at once, the others wait in central's queue for it (PROTOCOL.md §4).
+tca_code tca_module_handle_on(tca_module *m,
+                              const char *resource,
                               const char *name,
                               int cls,
                               const char *format,

@@ -975,17 +975,15 @@ public:
     template <class F>
     Module &handle(detail::cstr name, Class cls, detail::cstr format, detail::cstr reply_format, F &&fn,
                    bool inline_handler = false) {
-        using Fn = std::decay_t<F>;
-        static_assert(std::is_invocable_v<Fn &, const Value &> || std::is_invocable_v<Fn &>,
-                      "tca::Module::handle: the handler must be callable with (const tca::Value&) or ()");
-        std::unique_ptr<Handler> h = std::make_unique<HandlerOf<Fn>>(std::forward<F>(fn));
-        tca_error err{};
-        const unsigned flags = inline_handler ? TCA_HANDLE_INLINE : TCA_HANDLE_DEFAULT;
-        detail::check(tca_module_handle_ex(live(), name.c_str(), static_cast<int>(cls), format.c_str(),
-                                           reply_format.c_str(), flags, &Module::trampoline, h.get(), &err),
-                      err);
-        handlers_.push_back(std::move(h));
-        return *this;
+        return add_handler(nullptr, name, cls, format, reply_format, std::forward<F>(fn), inline_handler);
+    }
+    /// handle() on resource `resource` (made with resource(); the module's own is named like
+    /// the module): at most its capacity of the messages of all handlers on it run at once,
+    /// the others wait in central's queue.
+    template <class F>
+    Module &handle_on(detail::cstr resource, detail::cstr name, Class cls, detail::cstr format,
+                      detail::cstr reply_format, F &&fn) {
+        return add_handler(resource.c_str(), name, cls, format, reply_format, std::forward<F>(fn), false);
     }
     template <class F>
     Module &handle_query(detail::cstr name, detail::cstr format, detail::cstr reply_format, F &&fn) {
@@ -1180,6 +1178,22 @@ private:
         err->code = code;
         detail::copy_field(err->kind, sizeof err->kind, tca_code_name(code));
         detail::copy_field(err->message, sizeof err->message, what);
+    }
+
+    template <class F>
+    Module &add_handler(const char *resource, detail::cstr name, Class cls, detail::cstr format,
+                        detail::cstr reply_format, F &&fn, bool inline_handler) {
+        using Fn = std::decay_t<F>;
+        static_assert(std::is_invocable_v<Fn &, const Value &> || std::is_invocable_v<Fn &>,
+                      "tca::Module::handle: the handler must be callable with (const tca::Value&) or ()");
+        std::unique_ptr<Handler> h = std::make_unique<HandlerOf<Fn>>(std::forward<F>(fn));
+        tca_error err{};
+        const unsigned flags = inline_handler ? TCA_HANDLE_INLINE : TCA_HANDLE_DEFAULT;
+        detail::check(tca_module_handle_on(live(), resource, name.c_str(), static_cast<int>(cls), format.c_str(),
+                                           reply_format.c_str(), flags, &Module::trampoline, h.get(), &err),
+                      err);
+        handlers_.push_back(std::move(h));
+        return *this;
     }
 
     // what() may start with the kind ("timeout: ..."): the library puts it back itself

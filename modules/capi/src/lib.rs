@@ -1036,8 +1036,28 @@ pub unsafe extern "C" fn tca_module_handle_ex(
     user_data: *mut c_void,
     err: *mut tca_error,
 ) -> tca_code {
+    tca_module_handle_on(m, std::ptr::null(), name, cls, format, reply_format, flags, callback, user_data, err)
+}
+
+/// tca_module_handle_ex on resource `resource` (made with tca_module_resource; NULL: the
+/// module's own): at most its capacity of the messages of all handlers on it are handled
+/// at once, the others wait in central's queue for it (PROTOCOL.md §4).
+#[no_mangle]
+pub unsafe extern "C" fn tca_module_handle_on(
+    m: *mut tca_module,
+    resource: *const c_char,
+    name: *const c_char,
+    cls: c_int,
+    format: *const c_char,
+    reply_format: *const c_char,
+    flags: c_uint,
+    callback: tca_handler_fn,
+    user_data: *mut c_void,
+    err: *mut tca_error,
+) -> tca_code {
     guard(err, || {
         let m = module(m)?;
+        let resource = opt_text(resource, "the resource name")?;
         let name = text(name, "the message name")?;
         let format = opt_text(format, "the format")?.unwrap_or("");
         let reply_format = opt_text(reply_format, "the reply format")?.unwrap_or("");
@@ -1051,7 +1071,10 @@ pub unsafe extern "C" fn tca_module_handle_ex(
             other => return Err(Fail::invalid(format!("unknown message class {other} (use TCA_QUERY .. TCA_COMMAND)"))),
         };
         let rf = if class == Class::Query { reply_format } else { "" };
-        let spec = HandlerSpec::new(name, class, format, rf).inline(flags & 1 != 0);
+        let mut spec = HandlerSpec::new(name, class, format, rf).inline(flags & 1 != 0);
+        if let Some(r) = resource {
+            spec = spec.resource(r);
+        }
         let ud = UserData(user_data);
         let msg = name.to_string();
         let gate = m.gate.clone();

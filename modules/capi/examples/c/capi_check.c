@@ -283,6 +283,9 @@ static int run_args(void) {
           "NULL message name");
     CHECK(tca_module_handle(m, bad, TCA_QUERY, NULL, NULL, handler_noop, NULL, &err) == TCA_E_INVALID_ARGUMENT,
           "bad UTF-8 message name");
+    CHECK(tca_module_handle_on(m, bad, "x", TCA_QUERY, NULL, NULL, 0, handler_noop, NULL, &err) ==
+              TCA_E_INVALID_ARGUMENT && strstr(err.message, "resource") != NULL,
+          "bad UTF-8 resource name: %s", err.message);
     CHECK(tca_module_handle(m, "x", TCA_QUERY, "{int", NULL, handler_noop, NULL, &err) == TCA_E_FORMAT,
           "a bad format: %d %s", err.code, err.message);
     CHECK(tca_module_handle(NULL, "x", TCA_QUERY, NULL, NULL, handler_noop, NULL, &err) == TCA_E_INVALID_ARGUMENT,

@@ -21,8 +21,10 @@
 //                                                                  fails the command on purpose (task_failed)
 //   goal    range.survey double                                    expands into two range.calibrate commands
 //                                                                  (the offset, then half of it), in sequence
-// It handles two messages at once (Options::capacity) and writes the blackboard fact
-// `ranger.ready` = true once connected.
+//   query   range.sweep  double (seconds)              -> double   on resource `laser` (capacity 1): sweeps,
+//                                                                  one at a time, then answers the seconds
+// It handles two messages at once (Options::capacity; the laser, one) and writes the
+// blackboard fact `ranger.ready` = true once connected.
 //
 // Build against the installed library (see CMakeLists.txt), run:  range_sensor [ENDPOINT]
 // (default: $TCA_CENTRAL, else tcp/127.0.0.1:7447). Serves until SIGTERM/SIGINT.
@@ -119,6 +121,14 @@ int main(int argc, char** argv) {
             const double d = offset.as<double>();
             m.execute_command("range.calibrate", d);  // children of this goal's node
             m.execute_command("range.calibrate", d / 2);
+        });
+
+        // The laser is a resource of its own: one sweep at a time, queued at central,
+        // while the module's other handlers go on.
+        m.resource("laser", 1);
+        m.handle_on("laser", "range.sweep", tca::query, "double", "double", [](const tca::Value& secs) {
+            std::this_thread::sleep_for(std::chrono::duration<double>(secs.as<double>()));
+            return secs.as<double>();
         });
 
         m.connect();
