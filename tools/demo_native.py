@@ -11,7 +11,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from tca.errors import HandlerFailed
+from tca.errors import HandlerFailed, TaskFailed
 from tca.sdk import Module
 from tca.tools import procs
 
@@ -72,6 +72,13 @@ def native_modules(out: Path) -> None:
                 m.query("range.fail", "no reason")
             except HandlerFailed as e:
                 print(f"a C++ handler that throws is a typed error for Python: HandlerFailed: {e}")
+            cmd = m.execute_command("battery.charge", -0.5)
+            try:
+                m.wait(cmd, timeout=10)
+            except TaskFailed as e:
+                print(f"a C command failing on purpose: TaskFailed {e.reason!r}, with the C handler's data {e.data}")
+            langs = {x["name"]: x["lang"] for x in m.modules()["modules"]}
+            print("central's module list, by language: " + ", ".join(f"{n} ({lang})" for n, lang in sorted(langs.items())))
     finally:
         for p in reversed(started):
             procs.stop(p)
