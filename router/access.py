@@ -62,8 +62,8 @@ from tca.protocol import register_proof
 
 __all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "Nonces", "NONCE_TTL", "register_proof", "OPEN"]
 
-_USER_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
-_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?$")
+_USER_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\Z")
+_NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?\Z")
 _ENTRY_KEYS = {"password", "bb_write", "names", "put", "query", "declare", "role", "reserve", "messages",
                "resources"}
 ROLES = ("", "operator")

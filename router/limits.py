@@ -16,6 +16,7 @@ is refused with a typed error before the work or the allocation it guards:
 | messages one module defines | 1,000 | — | `refused` |
 | named formats one module defines | 1,000 | — | `refused` |
 | resources one module creates | 100 | — | `refused` |
+| one resource's capacity | 100,000 | — | `refused` |
 | messages, named formats defined in all | 100,000 | — | `refused` |
 | a registration's liveliness token seen | 5 s | — | the registration is dropped |
 | taps of one module (`ctl/tap`) | 8 | — | `refused` |
@@ -34,7 +35,7 @@ from tca.settings import DEFAULT_MAX_PAYLOAD  # defined once, for central and th
 
 __all__ = ["DEFAULT_MAX_PAYLOAD", "DEFAULT_MAX_REQUEST", "DEFAULT_MAX_QUEUE", "DEFAULT_MAX_QUEUE_BYTES",
            "DEFAULT_MAX_MODULES", "MAX_MESSAGES_PER_MODULE", "MAX_FORMATS_PER_MODULE",
-           "MAX_RESOURCES_PER_MODULE", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "MAX_TAPS_PER_MODULE", "MAX_TAPS",
+           "MAX_RESOURCES_PER_MODULE", "MAX_CAPACITY", "MAX_DEFINITIONS", "ALIVE_DEADLINE", "MAX_TAPS_PER_MODULE", "MAX_TAPS",
            "MAX_INSTANCE_CHARS", "MAX_LANG_CHARS", "env_limit", "ByteBudget"]
 
 DEFAULT_MAX_REQUEST = 1024 * 1024
@@ -44,6 +45,7 @@ DEFAULT_MAX_MODULES = 10_000
 MAX_MESSAGES_PER_MODULE = 1_000
 MAX_FORMATS_PER_MODULE = 1_000
 MAX_RESOURCES_PER_MODULE = 100
+MAX_CAPACITY = 100_000    # messages one resource handles at once (a module runs that many handlers)
 MAX_DEFINITIONS = 100_000
 ALIVE_DEADLINE = 5.0
 MAX_TAPS_PER_MODULE = 8   # ctl/tap: taps one module holds (PROTOCOL.md §16)

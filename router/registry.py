@@ -15,11 +15,12 @@ from tca.errors import FormatError, Refused
 from tca.formats import Format, FormatRegistry
 from tca.protocol import CLASSES, key_handle
 
+from .limits import MAX_CAPACITY
 from .transport import SlotCell
 
 __all__ = ["MessageDef", "ModuleInfo", "Resource", "Registry", "NAME_RE"]
 
-NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.\-]{0,127}$")
+NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\Z")  # match(): the whole string (no newline at its end)
 
 
 @dataclass
@@ -214,9 +215,13 @@ class Registry:
         return info
 
     def set_resource(self, module: str, name: str, capacity: int) -> Resource:
-        if capacity < 1:
-            raise Refused(f"module {module!r}: resource {name!r} capacity must be >= 1, got {capacity}",
-                          module=module)
+        if not isinstance(name, str) or not NAME_RE.match(name):
+            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:80] + "..."
+            raise Refused(f"module {module!r}: bad resource name {shown} (at most 128 letters, digits, _ . -, "
+                          "not starting with a digit)", module=module)
+        if not 1 <= capacity <= MAX_CAPACITY:
+            raise Refused(f"module {module!r}: resource {name!r} capacity must be from 1 to {MAX_CAPACITY}, "
+                          f"got {capacity}", module=module)
         res = self.resources.get(name)
         if res is not None and res.owner != module:
             raise Refused(f"module {module!r}: resource {name!r} belongs to {res.owner!r}", module=module)

@@ -214,6 +214,15 @@ def test_a_registrations_instance_lang_and_pid_are_checked(central: Central) -> 
         assert len(err["message"]) < 400, err  # a huge value is named, never echoed whole
     asker = central.module("asker").connect()
     assert "boundmod" not in {m["name"] for m in asker.modules()["modules"]}
+    # what it defines: resource names and capacities, names without a newline at the end
+    for field, value, said in [("resources", [{"name": "a b", "capacity": 1}], "bad resource name 'a b'"),
+                               ("resources", [{"name": "x" * 200}], "bad resource name 'xxx"),
+                               ("resources", [{"name": "boundres", "capacity": 100_001}], "from 1 to 100000"),
+                               ("messages", [{"name": "bound.q\n", "class": "query"}], "bad message name")]:
+        body = {"protocol": 2, "module": "boundmod", "instance": "i1", field: value}
+        ok, err = central.get(key_ctl("register", "boundmod"), json.dumps(body).encode())
+        assert not ok and err["kind"] == "refused" and said in err["message"], (field, value, err)
+        assert len(err["message"]) < 400, err
     # the good ones are kept as sent
     raw = zenoh.open(client_config(central.address))
     try:
