@@ -17,6 +17,7 @@ is refused with a typed error before the work or the allocation it guards:
 | named formats one module defines | 1,000 | — | `refused` |
 | resources one module creates | 100 | — | `refused` |
 | one resource's capacity | 100,000 | — | `refused` |
+| a message's, resource's or named format's name | 128 characters | — | `refused` |
 | messages, named formats defined in all | 100,000 | — | `refused` |
 | a registration's liveliness token seen | 5 s | — | the registration is dropped |
 | taps of one module (`ctl/tap`) | 8 | — | `refused` |

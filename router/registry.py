@@ -187,6 +187,9 @@ class Registry:
         return mdef
 
     def define_format(self, name: str, text: str, definer: str) -> None:
+        if isinstance(name, str) and len(name) > 128:  # the format language has no bound on a name; central has
+            raise Refused(f"module {definer!r}: named format {name[:60]!r}... is {len(name)} characters long, "
+                          "over central's limit of 128", module=definer)
         try:
             self.formats.define(name, text)
         except FormatError as e:

@@ -218,7 +218,8 @@ def test_a_registrations_instance_lang_and_pid_are_checked(central: Central) -> 
     for field, value, said in [("resources", [{"name": "a b", "capacity": 1}], "bad resource name 'a b'"),
                                ("resources", [{"name": "x" * 200}], "bad resource name 'xxx"),
                                ("resources", [{"name": "boundres", "capacity": 100_001}], "from 1 to 100000"),
-                               ("messages", [{"name": "bound.q\n", "class": "query"}], "bad message name")]:
+                               ("messages", [{"name": "bound.q\n", "class": "query"}], "bad message name"),
+                               ("formats", {"F" * 129: "int"}, "over central's limit of 128")]:
         body = {"protocol": 2, "module": "boundmod", "instance": "i1", field: value}
         ok, err = central.get(key_ctl("register", "boundmod"), json.dumps(body).encode())
         assert not ok and err["kind"] == "refused" and said in err["message"], (field, value, err)
