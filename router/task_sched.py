@@ -17,7 +17,8 @@ from tca.protocol import Header, header_tail, pack_fixed
 
 from .job import Job
 from .nodes import INTERVALS, Node, NodeState, tp, transition
-from .task_tree import (DEFAULT_LABEL, DEFAULT_TASK_TIMEOUT, POINT_REF, TASK_CLASSES, Answer, TaskTree, step)
+from .task_tree import (DEFAULT_LABEL, DEFAULT_TASK_TIMEOUT, LABEL, MAX_LABEL, POINT_REF, TASK_CLASSES, Answer,
+                        TaskTree, log, step)
 
 __all__ = ["Scheduling"]
 
@@ -31,6 +32,12 @@ class Scheduling(TaskTree):
                label: str | None = None, flags: dict[str, bool] | None = None,
                constraints: Any = (), timeout: float | None = None,
                monitor: dict[str, Any] | None = None) -> Node:
+        if label is not None and label != "" and (not isinstance(label, str) or len(label) > MAX_LABEL
+                                                  or not LABEL.match(label)):
+            shown = repr(label) if len(repr(label)) <= 80 else repr(label)[:80] + f"... ({len(label)} characters)"
+            raise Refused(f"{cls} {name!r} from {sender!r}: label {shown} is not a label: at most {MAX_LABEL} "
+                          "characters, a letter or _ first, then letters, digits, _ and -, in chunks joined by "
+                          "'.' (it names the node's time points, like start(<label>.achievement))")
         parent = self.nodes.get(parent_id) if parent_id else None
         if parent_id and parent is None:
             raise Refused(f"{cls} {name!r} from {sender!r}: parent node {parent_id} is unknown")
@@ -186,9 +193,23 @@ class Scheduling(TaskTree):
                 for nid in batch:
                     node = self.nodes.get(nid)
                     if node is not None and not node.final:
-                        self._progress(node, now)
+                        try:
+                            self._progress(node, now)
+                        except Exception as e:  # a bug stays with its node: every other node moves on
+                            log.exception("task node %s (%s %s) could not move on", node.id, node.cls, node.name)
+                            self._fail_broken(node, e)
         finally:
             self._advancing = False
+
+    def _fail_broken(self, node: Node, e: Exception) -> None:
+        """Fail ``node``, which raised ``e`` while it moved on (a bug in central): it must not
+        be tried again at every step, nor stop the nodes after it."""
+        try:
+            if not node.final:
+                self.fail(node, f"central could not move node {node.id} on: {e!r}", kind="internal")
+        except Exception:
+            log.exception("task node %s could not be failed either; it is dropped from the live set", node.id)
+            self.live.discard(node.id)
 
     @step
     def _wake(self, nid: int) -> None:

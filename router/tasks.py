@@ -156,7 +156,7 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
             return err_answer(query, "internal", f"central: the task layer failed on {mdef.cls} {mdef.name!r}: {e!r}",
                               msg=mdef.name)
         answers = ok_answer(query, {"node": node.id, "label": node.label, "key": node.key})
-        self.advance()
+        self._advance_then(answers)
         return answers
 
     @step
@@ -179,5 +179,13 @@ class TaskLayer(TreeOps, Monitors, FailureHandling, Scheduling, Pruning, Restori
             log.exception("task operation %s failed", op)
             return err_answer(query, "internal", f"central: task operation {op!r} failed: {e!r}")
         answers = ok_answer(query, out)
-        self.advance()
+        self._advance_then(answers)
         return answers
+
+    def _advance_then(self, answers: list[Answer]) -> None:
+        """advance() after a request was handled: its answer goes out even if moving the
+        other nodes on fails (each node's own failure is its own: Scheduling.advance)."""
+        try:
+            self.advance()
+        except Exception:
+            log.exception("the task layer could not move on after a request; its answer still goes out")

@@ -14,10 +14,12 @@ from typing import Iterator
 import pytest
 
 from tca.blackboard.errors import NotFound
+from tca.errors import Refused, TaskFailed
 from tca.protocol import key_task, parse_error_payload
 from tca.router.central import Central
 from tca.router.errors import BadTransition
 from tca.router.nodes import Node, NodeState, may_become, transition
+from tca.router.task_sched import Scheduling
 from tca.router.tasks import TaskLayer
 from tca.sdk import Module
 from tca.tools import procs
@@ -102,3 +104,65 @@ def test_node_states_change_through_one_checked_transition() -> None:
     transition(n, NodeState.PENDING)  # but it may be reset (a replan)
     assert may_become("failed", "planned") and not may_become("killed", "achieved")
     assert NodeState("failed") is NodeState.FAILED and f"{NodeState.FAILED}" == "failed"  # (stored, sent as is)
+
+
+def _commander(c: Central, m: Module) -> Module:
+    """A module handling the commands do.it and do.other (both finish at once)."""
+    h = Module("doer", connect=m.address)
+
+    @h.handler("do.it", cls="command", format="int")
+    def it(v: int) -> None:
+        return None
+
+    @h.handler("do.other", cls="command", format="int")
+    def other(v: int) -> None:
+        return None
+
+    h.connect()
+    procs.wait_for(lambda: procs.central_has(m.address, "do.other"), 20, "the doer to register")
+    return h
+
+
+def test_a_bad_label_is_refused_alone(inproc: tuple[Central, Module]) -> None:
+    """A label names the node's time points on the blackboard: one that cannot is refused
+    before a node exists, and the next command (of anyone) is served as usual. (A command
+    with label 'a b' used to leave a half-made node that broke the next request.)"""
+    c, m = inproc
+    h = _commander(c, m)
+    try:
+        for label in ("a b", "x.achievement) <= 0 + end(y", "L" * 129, "ä", "a\nb", ".a", "a..b"):
+            with pytest.raises(Refused, match="is not a label") as e:
+                m.execute_command("do.it", 1, label=label)
+            assert len(str(e.value)) < 600
+            assert m.wait(m.execute_command("do.other", 2), timeout=10)["state"] == "achieved", label
+        for label in ("a.b", "leg-3", "_x", "L" * 128):
+            assert m.wait(m.execute_command("do.it", 3, label=label), timeout=10)["state"] == "achieved", label
+    finally:
+        h.close()
+
+
+def test_a_node_that_cannot_move_on_fails_alone(inproc: tuple[Central, Module], monkeypatch: pytest.MonkeyPatch,
+                                                caplog: pytest.LogCaptureFixture) -> None:
+    """A bug while one node moves on fails that node (kind internal, logged with its
+    traceback); the other nodes, and the requests after it, go on."""
+    c, m = inproc
+    h = _commander(c, m)
+    real = Scheduling._dispatch
+
+    def dispatch(self: Scheduling, node: Node, now: float) -> None:
+        if node.name == "do.it":
+            raise RuntimeError("a bug in dispatch")
+        real(self, node, now)
+
+    monkeypatch.setattr(Scheduling, "_dispatch", dispatch)
+    try:
+        with caplog.at_level(logging.ERROR, logger="tca.tasks"):
+            bad = m.execute_command("do.it", 1)
+            with pytest.raises(TaskFailed, match="a bug in dispatch"):
+                m.wait(bad, timeout=10)
+        assert m.tree(bad)[0]["failure"]["kind"] == "internal"
+        assert any(r.exc_info and r.exc_info[0] is RuntimeError for r in caplog.records if r.name == "tca.tasks")
+        for i in range(3):
+            assert m.wait(m.execute_command("do.other", i), timeout=10)["state"] == "achieved"
+    finally:
+        h.close()
