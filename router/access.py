@@ -44,7 +44,6 @@ from __future__ import annotations
 import hmac
 import json
 import os
-import re
 import secrets
 import stat
 import threading
@@ -60,13 +59,19 @@ from tca.blackboard.errors import ParseError
 from tca.errors import Denied, TcaError
 from tca.protocol import register_proof
 
+from .registry import NAME_RE
+
 __all__ = ["AccessPolicy", "ModuleAccess", "ConfigError", "Nonces", "NONCE_TTL", "register_proof", "OPEN"]
 
-_USER_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\Z")
-_NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\*?\Z")
 _ENTRY_KEYS = {"password", "bb_write", "names", "put", "query", "declare", "role", "reserve", "messages",
                "resources"}
 ROLES = ("", "operator")
+
+
+def _name_pattern(n: str) -> bool:
+    """A name of the policy's names/reserve/messages/resources: a module or message name,
+    optionally ending in ``*`` (a prefix)."""
+    return NAME_RE.match(n.removesuffix("*")) is not None
 
 # zenoh ACL message kinds (zenoh 1.x)
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
@@ -197,7 +202,7 @@ class AccessPolicy:
         out: dict[str, ModuleAccess] = {}
         for user, entry in mods.items():
             where = f"{source}: [access.modules.{user}]"
-            if not _USER_RE.match(user):
+            if not NAME_RE.match(user):
                 raise ConfigError(f"{where}: bad user name (letters, digits, _ . -)")
             if not isinstance(entry, dict):
                 raise ConfigError(f"{where} must be a table")
@@ -209,7 +214,7 @@ class AccessPolicy:
                 raise ConfigError(f"{where}: password must be a non-empty string without ':' or newlines")
             names = _str_list(entry.get("names", [user]), f"{where} names")
             for n in names:
-                if not _NAME_RE.match(n):
+                if not _name_pattern(n):
                     raise ConfigError(f"{where}: bad module name pattern {n!r} (a name, optionally ending in *)")
             writes = _str_list(entry.get("bb_write", default_write), f"{where} bb_write")
             for pat in writes:
@@ -224,7 +229,7 @@ class AccessPolicy:
             for k in ("reserve", "messages", "resources"):
                 grants[k] = _str_list(entry.get(k, []), f"{where} {k}")
                 for n in grants[k]:
-                    if not _NAME_RE.match(n):
+                    if not _name_pattern(n):
                         raise ConfigError(f"{where}: bad {k} name pattern {n!r} (a name, optionally ending in *)")
             out[user] = ModuleAccess(user, pw, writes, names,
                                      _str_list(entry.get("put", []), f"{where} put"),

@@ -47,6 +47,7 @@ from typing import Any, Callable
 
 from tca.blackboard.board import compile_pattern
 from tca.blackboard.errors import BlackboardError
+from tca.blackboard.limits import short
 from tca.errors import DataError, Denied, Refused, TcaError
 from tca.protocol import (FLAG_LOG_DATA, HANDLER_KINDS, PROTOCOL_VERSION, Header, error_payload,
                               header_tail, key_central_alive, key_control, module_of_key, pack_fixed,
@@ -120,12 +121,6 @@ def _lock_db(db: str) -> int | None:
 log = logging.getLogger("tca.central")
 _INSTANCE = re.compile(rf"[A-Za-z0-9_.-]{{0,{MAX_INSTANCE_CHARS}}}")
 _LANG = re.compile(rf"[A-Za-z0-9+#._-]{{0,{MAX_LANG_CHARS}}}")
-
-
-def _clip(v: Any, n: int = 80) -> str:
-    """``repr(v)`` cut to ``n`` characters: an error names a bad value, never echoes a huge one."""
-    r = repr(v)
-    return r if len(r) <= n else r[:n] + f"... ({len(r)} characters)"
 
 _BY = "tca/central/by/"          # + <module>/msg/<name>, /ctl/<op>, /bb/<op>, /task/<op> (PROTOCOL.md §2)
 _ANONYMOUS_CTL = frozenset({"ping", "describe", "modules"})  # tca/central/ctl/<op>: no identity needed
@@ -1061,14 +1056,15 @@ class Central:
         reg = self.registry
         inst, lang, pid = req.get("instance", ""), req.get("lang", ""), req.get("pid", 0)
         if not isinstance(inst, str) or not _INSTANCE.fullmatch(inst):
-            raise Refused(f"module {name!r}: instance {_clip(inst)} must be a string of at most "
+            raise Refused(f"module {name!r}: instance {short(inst)} must be a string of at most "
                           f"{MAX_INSTANCE_CHARS} letters, digits, '_', '-' or '.' (it is a key chunk of the "
                           f"liveliness token tca/alive/{name}/<instance>, PROTOCOL.md §14.5)", module=name)
         if not isinstance(lang, str) or not _LANG.fullmatch(lang):
-            raise Refused(f"module {name!r}: lang {_clip(lang)} must be a string of at most {MAX_LANG_CHARS} "
+            size = f" ({len(lang):,} characters)" if isinstance(lang, str) else ""
+            raise Refused(f"module {name!r}: lang {short(lang)}{size} must be a string of at most {MAX_LANG_CHARS} "
                           "letters, digits or '+#._-' (like \"python\", \"c++\")", module=name)
         if isinstance(pid, bool) or not isinstance(pid, int) or not 0 <= pid < 2**31:
-            raise Refused(f"module {name!r}: pid {_clip(pid)} must be an integer from 0 to 2^31 - 1", module=name)
+            raise Refused(f"module {name!r}: pid {short(pid)} must be an integer from 0 to 2^31 - 1", module=name)
         msgs, fmts, ress = req.get("messages") or [], req.get("formats") or {}, req.get("resources") or []
         if not isinstance(msgs, list) or not isinstance(fmts, dict) or not isinstance(ress, list):
             raise Refused(f"module {name!r}: messages and resources must be lists and formats an object",

@@ -11,16 +11,18 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from tca.blackboard.limits import short
 from tca.errors import FormatError, Refused
 from tca.formats import Format, FormatRegistry
 from tca.protocol import CLASSES, key_handle
 
-from .limits import MAX_CAPACITY
+from .limits import MAX_CAPACITY, MAX_NAME_CHARS
 from .transport import SlotCell
 
 __all__ = ["MessageDef", "ModuleInfo", "Resource", "Registry", "NAME_RE"]
 
-NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_.\-]{0,127}\Z")  # match(): the whole string (no newline at its end)
+# a module's, message's or resource's name; \Z, not $: a newline at the end is not part of a name
+NAME_RE = re.compile(rf"[A-Za-z_][A-Za-z0-9_.\-]{{0,{MAX_NAME_CHARS - 1}}}\Z")
 
 
 @dataclass
@@ -187,9 +189,9 @@ class Registry:
         return mdef
 
     def define_format(self, name: str, text: str, definer: str) -> None:
-        if isinstance(name, str) and len(name) > 128:  # the format language has no bound on a name; central has
-            raise Refused(f"module {definer!r}: named format {name[:60]!r}... is {len(name)} characters long, "
-                          "over central's limit of 128", module=definer)
+        if isinstance(name, str) and len(name) > MAX_NAME_CHARS:  # the format language has no bound on a name
+            raise Refused(f"module {definer!r}: named format {short(name)} is {len(name):,} characters long, "
+                          f"over central's limit of {MAX_NAME_CHARS}", module=definer)
         try:
             self.formats.define(name, text)
         except FormatError as e:
@@ -219,9 +221,8 @@ class Registry:
 
     def set_resource(self, module: str, name: str, capacity: int) -> Resource:
         if not isinstance(name, str) or not NAME_RE.match(name):
-            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:80] + "..."
-            raise Refused(f"module {module!r}: bad resource name {shown} (at most 128 letters, digits, _ . -, "
-                          "not starting with a digit)", module=module)
+            raise Refused(f"module {module!r}: bad resource name {short(name)} (at most {MAX_NAME_CHARS} letters, "
+                          "digits, _ . -, not starting with a digit)", module=module)
         if not 1 <= capacity <= MAX_CAPACITY:
             raise Refused(f"module {module!r}: resource {name!r} capacity must be from 1 to {MAX_CAPACITY}, "
                           f"got {capacity}", module=module)

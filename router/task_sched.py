@@ -12,13 +12,15 @@ from typing import Any
 
 from tca.blackboard import Inconsistent
 from tca.blackboard.errors import BlackboardError
+from tca.blackboard.expr import is_key
+from tca.blackboard.limits import short
 from tca.errors import Refused
 from tca.protocol import Header, header_tail, pack_fixed
 
 from .job import Job
 from .nodes import INTERVALS, Node, NodeState, tp, transition
-from .task_tree import (DEFAULT_LABEL, DEFAULT_TASK_TIMEOUT, LABEL, MAX_LABEL, POINT_REF, TASK_CLASSES, Answer,
-                        TaskTree, log, step)
+from .task_tree import (DEFAULT_LABEL, DEFAULT_TASK_TIMEOUT, MAX_LABEL, POINT_REF, TASK_CLASSES, Answer, TaskTree,
+                        log, step)
 
 __all__ = ["Scheduling"]
 
@@ -33,9 +35,9 @@ class Scheduling(TaskTree):
                constraints: Any = (), timeout: float | None = None,
                monitor: dict[str, Any] | None = None) -> Node:
         if label is not None and label != "" and (not isinstance(label, str) or len(label) > MAX_LABEL
-                                                  or not LABEL.match(label)):
-            shown = repr(label) if len(repr(label)) <= 80 else repr(label)[:80] + f"... ({len(label)} characters)"
-            raise Refused(f"{cls} {name!r} from {sender!r}: label {shown} is not a label: at most {MAX_LABEL} "
+                                                  or not is_key(label)):
+            size = f" ({len(label):,} characters)" if isinstance(label, str) else ""
+            raise Refused(f"{cls} {name!r} from {sender!r}: label {short(label)}{size} is not a label: at most {MAX_LABEL} "
                           "characters, a letter or _ first, then letters, digits, _ and -, in chunks joined by "
                           "'.' (it names the node's time points, like start(<label>.achievement))")
         parent = self.nodes.get(parent_id) if parent_id else None

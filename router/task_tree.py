@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     from .tasks import TaskLayer
 
 __all__ = ["TaskTree", "step", "ok_answer", "err_answer", "Answer", "TASK_CLASSES", "FAILURE_PREFIX",
-           "DEFAULT_TASK_TIMEOUT", "POINT_REF", "DEFAULT_LABEL", "LABEL", "MAX_LABEL"]
+           "DEFAULT_TASK_TIMEOUT", "POINT_REF", "DEFAULT_LABEL", "MAX_LABEL"]
 
 log = logging.getLogger("tca.tasks")
 
@@ -49,10 +49,9 @@ F = TypeVar("F", bound=Callable[..., Any])
 # a time point a constraint names: start(X.interval) / end(X.interval), X a label or key
 POINT_REF = re.compile(r"\b(start|end)\(\s*([A-Za-z_][A-Za-z0-9_-]*(?:\.[A-Za-z0-9_-]+)*)\s*\)")
 DEFAULT_LABEL = re.compile(r"n\d+\Z")
-# a node's label: a dotted name of the blackboard's key grammar, as it names the node's time
-# points (start(<label>.achievement), ...), at most MAX_LABEL characters
+# a node's label names its time points (start(<label>.achievement), ...): a fact key of
+# the blackboard (is_key) of at most MAX_LABEL characters
 MAX_LABEL = 128
-LABEL = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*(?:\.[A-Za-z0-9_-]+)*\Z")
 
 
 def step(fn: F) -> F:

@@ -35,9 +35,11 @@ from typing import Any
 
 import pytest
 
-from tca.errors import HandlerFailed, ModuleDied, NoHandler, TaskFailed, UnknownMessage
+from tca.errors import HandlerFailed, NoHandler, TaskFailed
 from tca.sdk import Module
 from tca.tools import procs, rust
+
+from handler_checks import check_bench_handler, kill_mid_query, resources
 
 EXAMPLES = procs.REPO / "modules" / "capi" / "examples" / "c"
 VECTORS = procs.REPO / "modules" / "vectors" / "vectors.json"
@@ -413,19 +415,7 @@ def test_c_client_queries_python_and_rust_and_uses_the_blackboard(asan: Path, ru
 def test_c_module_killed_mid_query_gives_module_died(cbin: Path, central: Any, module_factory: Any) -> None:
     bat = _battery(central, cbin / "battery", "kbat")
     m = module_factory("asker").connect()
-    pending = m.query_async("kbat.slow", 30.0, timeout=20.0)
-
-    def running() -> bool:
-        res = {r["name"]: r for r in m.modules()["resources"]}
-        return res["kbat"]["in_use"] >= 1
-    procs.wait_for(running, 5, "kbat.slow to be running")
-    t0 = time.monotonic()
-    os.killpg(bat.pid, signal.SIGKILL)
-    with pytest.raises(ModuleDied, match="kbat"):
-        pending.result(10.0)
-    assert time.monotonic() - t0 < 5.0
-    bat.wait(5)
-    procs.wait_for(lambda: not procs.central_has(central.address, "kbat.level"), 5, "kbat to be gone")
+    kill_mid_query(m, bat, central.address, slow="kbat.slow", resource="kbat", handled="kbat.level")
 
 
 def test_c_module_closes_promptly_with_a_handler_running(cbin: Path, central: Any, module_factory: Any) -> None:
@@ -436,8 +426,7 @@ def test_c_module_closes_promptly_with_a_handler_running(cbin: Path, central: An
     bat = _battery(central, cbin / "battery", "tbat")
     m = module_factory("asker").connect()
     pending = m.query_async("tbat.slow", 30.0, timeout=20.0)
-    procs.wait_for(lambda: {r["name"]: r for r in m.modules()["resources"]}["tbat"]["in_use"] >= 1, 5,
-                   "tbat.slow to be running")
+    procs.wait_for(lambda: resources(m)["tbat"]["in_use"] >= 1, 5, "tbat.slow to be running")
     t0 = time.monotonic()
     bat.send_signal(signal.SIGTERM)
     assert bat.wait(10) == 0
@@ -456,19 +445,7 @@ def test_c_bench_handler_and_the_static_library(cbin: Path, central: Any, module
     sbat = _battery(central, cbin / "battery_static", "sbat")
     procs.wait_for(lambda: procs.central_has(central.address, "bench.echo"), 20, "the C bench handler")
     m = module_factory("bench-client").connect()
-    data = (7, [1.0, 2.0, 3.0, 4.0, 5.0, -6.5])
-    assert m.query("bench.echo", data) == data
-    assert m.query("bench.echo_threaded", data) == data
-    replies = list(m.session.get("bench/raw", payload=b"\x01\x02raw", timeout=3))
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"\x01\x02raw"]
-    pend = [m.query_async("bench.echo_threaded", (i, [float(i)] * 6)) for i in range(64)]
-    assert [x.result(10.0) for x in pend] == [(i, [float(i)] * 6) for i in range(64)]
-    desc = m.describe("bench.echo")
-    assert desc["format"] == desc["reply_format"] == "{int, [double:6]}"
-    res = {r["name"]: r for r in m.modules()["resources"]}
-    assert res["bench-handler"]["capacity"] == 64
-    with pytest.raises(UnknownMessage):
-        m.query("bench.nosuch")
+    check_bench_handler(m)
     # the statically linked battery works the same
     assert m.query("sbat.level") == 1.0
     # SIGTERM and stdin EOF: clean exits that unregister.

@@ -30,7 +30,6 @@ import os
 import shutil
 import signal
 import subprocess
-import time
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +37,8 @@ import pytest
 
 from tca.errors import HandlerFailed, ModuleDied, NoHandler, TaskFailed
 from tca.tools import procs, rust
+
+from handler_checks import kill_mid_query, resources
 
 EXAMPLES = procs.REPO / "modules" / "capi" / "examples" / "cpp"
 SUPPRESSIONS = EXAMPLES / "lsan.supp"
@@ -241,19 +242,7 @@ def test_cpp_client_asks_python_rust_and_cpp(cpp_bins, rust_bins, central, modul
 def test_cpp_module_killed_mid_query_gives_module_died(cpp_bins, central, module_factory):
     ranger = _start_ranger(cpp_bins, central)
     m = module_factory("waiter").connect()
-    pending = m.query_async("range.slow", 30.0, timeout=20.0)
-
-    def running() -> bool:
-        res = {r["name"]: r for r in m.modules()["resources"]}
-        return res["ranger"]["in_use"] >= 1
-    procs.wait_for(running, 5, "range.slow to be running")
-    t0 = time.monotonic()
-    os.killpg(ranger.pid, signal.SIGKILL)
-    with pytest.raises(ModuleDied, match="ranger"):
-        pending.result(10.0)
-    assert time.monotonic() - t0 < 5.0
-    ranger.wait(5)
-    procs.wait_for(lambda: not procs.central_has(central.address, "range"), 5, "ranger to be gone")
+    kill_mid_query(m, ranger, central.address, slow="range.slow", resource="ranger", handled="range")
     with pytest.raises(NoHandler):
         m.query("range", {"x": 1.0, "y": 1.0})
 
@@ -266,10 +255,9 @@ def test_cpp_handlers_on_a_resource_of_their_own(cpp_bins, central, module_facto
     assert m.describe("range.sweep")["resources"] == {"ranger": "laser"}
     first, second = (m.query_async("range.sweep", 0.6, timeout=20.0) for _ in range(2))
 
-    def laser() -> dict:
-        return {r["name"]: r for r in m.modules()["resources"]}["laser"]
-    procs.wait_for(lambda: laser()["in_use"] == 1 and laser()["queued"] == 1, 5, "one sweep running, one queued")
-    assert laser()["capacity"] == 1
+    procs.wait_for(lambda: resources(m)["laser"]["in_use"] == 1 and resources(m)["laser"]["queued"] == 1, 5,
+                   "one sweep running, one queued")
+    assert resources(m)["laser"]["capacity"] == 1
     assert m.query("range", {"x": 3.0, "y": 4.0}) == 5.0  # the module's own resource is free
     assert (first.result(10.0), second.result(10.0)) == (0.6, 0.6)
     ranger.send_signal(signal.SIGTERM)
@@ -282,10 +270,8 @@ def test_cpp_requester_gets_module_died(cpp_bins, rust_bins, central, module_fac
     m = module_factory("watcher").connect()
     asker = _start(cpp_bins, "asker", central, "--ask", "battery.slow", "30.0", "20.0")
 
-    def running() -> bool:
-        res = {r["name"]: r for r in m.modules()["resources"]}
-        return res["battery"]["in_use"] >= 1
-    procs.wait_for(lambda: asker.poll() is not None or running(), 10, "battery.slow to be running")
+    procs.wait_for(lambda: asker.poll() is not None or resources(m)["battery"]["in_use"] >= 1, 10,
+                   "battery.slow to be running")
     assert asker.poll() is None, _log(central, "asker")
     os.killpg(battery.pid, signal.SIGKILL)
     assert asker.wait(10) == 0, _log(central, "asker")
@@ -335,10 +321,7 @@ def test_cpp_module_stopped_while_a_handler_runs(cpp_bins, central, module_facto
     m = module_factory("stopper").connect()
     pending = m.query_async("range.slow", 0.5, timeout=10.0)
 
-    def running() -> bool:
-        res = {r["name"]: r for r in m.modules()["resources"]}
-        return res["ranger"]["in_use"] >= 1
-    procs.wait_for(running, 5, "range.slow to be running")
+    procs.wait_for(lambda: resources(m)["ranger"]["in_use"] >= 1, 5, "range.slow to be running")
     ranger.send_signal(signal.SIGTERM)
     assert ranger.wait(15) == 0, _log(central, "range_sensor")
     _assert_clean(_log(central, "range_sensor"), "range_sensor")

@@ -6,14 +6,15 @@ here is skipped: without cargo the build fixture fails, saying how to install it
 from __future__ import annotations
 
 import json
-import os
 import signal
 import time
 
 import pytest
 
-from tca.errors import ModuleDied, NoHandler, TaskFailed, UnknownMessage
+from tca.errors import NoHandler, TaskFailed
 from tca.tools import procs, rust
+
+from handler_checks import check_bench_handler, kill_mid_query
 
 
 @pytest.fixture(scope="session")
@@ -94,19 +95,7 @@ def test_rust_and_python_modules_talk_both_ways(rust_bin, central, module_factor
     assert m.query("battery.level") == 0.5
 
     # SIGKILL while the Rust module handles a slow query: central answers module_died.
-    pending = m.query_async("battery.slow", 30.0, timeout=20.0)
-
-    def running() -> bool:
-        res = {r["name"]: r for r in m.modules()["resources"]}
-        return res["battery"]["in_use"] >= 1
-    procs.wait_for(running, 5, "battery.slow to be running")
-    t0 = time.monotonic()
-    os.killpg(bat.pid, signal.SIGKILL)
-    with pytest.raises(ModuleDied, match="battery"):
-        pending.result(10.0)
-    assert time.monotonic() - t0 < 5.0
-    bat.wait(5)
-    procs.wait_for(lambda: not procs.central_has(central.address, "battery.level"), 5, "battery to be gone")
+    kill_mid_query(m, bat, central.address, slow="battery.slow", resource="battery", handled="battery.level")
     with pytest.raises(NoHandler):
         m.query("battery.level")
     assert m.query("add", {"a": 1, "b": 1}) == 2  # the rest of the system lives on
@@ -118,19 +107,7 @@ def test_rust_bench_handler_echoes_and_stops_on_sigterm(rust_bin, central, modul
     central.children.append(p)
     procs.wait_for(lambda: procs.central_has(central.address, "bench.echo"), 20, "the Rust bench handler")
     m = module_factory("bench-client").connect()
-    data = (7, [1.0, 2.0, 3.0, 4.0, 5.0, -6.5])
-    assert m.query("bench.echo", data) == data
-    assert m.query("bench.echo_threaded", data) == data
-    replies = list(m.session.get("bench/raw", payload=b"\x01\x02raw", timeout=3))
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok] == [b"\x01\x02raw"]
-    pend = [m.query_async("bench.echo_threaded", (i, [float(i)] * 6)) for i in range(64)]
-    assert [x.result(10.0) for x in pend] == [(i, [float(i)] * 6) for i in range(64)]
-    desc = m.describe("bench.echo")
-    assert desc["format"] == desc["reply_format"] == "{int, [double:6]}"
-    res = {r["name"]: r for r in m.modules()["resources"]}
-    assert res["bench-handler"]["capacity"] == 64
-    with pytest.raises(UnknownMessage):
-        m.query("bench.nosuch")
+    check_bench_handler(m)
     # SIGTERM: a clean exit that unregisters.
     p.send_signal(signal.SIGTERM)
     assert p.wait(5) == 0, _log(central, "bench-handler")

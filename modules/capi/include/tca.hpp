@@ -1099,14 +1099,16 @@ public:
         tca_error err{};
         tca_value *doc = nullptr;
         int rc = tca_task_wait(live(), node, timeout_s, &doc, &err);
-        if (rc == TCA_E_TASK_FAILED) {
-            tca_value *nd = nullptr;
-            tca_error nerr{};
-            if (tca_task_node(live(), node, &nd, &nerr) == TCA_OK) {
-                Value d = Value::adopt_ptr(nd);
-                if (d.contains("failure") && d["failure"].contains("data") && !d["failure"]["data"].is_null())
-                    throw TaskFailed(detail::field_text(err.message, sizeof err.message), d["failure"]["data"].clone());
+        if (rc == TCA_E_TASK_FAILED) {  // the failure's data is in the node's document
+            std::optional<Value> failed;
+            try {
+                failed = this->node(node);
+            } catch (const Error &) {  // gone already (pruned): the failure without its data
             }
+            if (failed && failed->contains("failure") && (*failed)["failure"].contains("data") &&
+                !(*failed)["failure"]["data"].is_null())
+                throw TaskFailed(detail::field_text(err.message, sizeof err.message),
+                                 (*failed)["failure"]["data"].clone());
         }
         detail::check(rc, err);
         return doc ? Value::adopt_ptr(doc) : Value();
