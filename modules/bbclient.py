@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from typing import Any, Callable, Literal, Protocol, overload
 
 import zenoh
@@ -121,14 +122,18 @@ class BlackboardClient:
     def _req(self, op: str, body: dict[str, Any], timeout: float | None = None) -> Any:
         t = timeout if timeout is not None else self._m.timeout
         payload = self._body(body)
+        t0 = time.monotonic()
         if timeout is None:
             replies = self._querier(op).get(payload=payload)
         else:
             replies = self._m.session.get(key_bb(op, self._m.name), payload=payload, timeout=t, consolidation=_NONE)
         for r in replies:
-            if r.ok is not None:
-                return json.loads(r.ok.payload.to_bytes())
-            raise error_from_reply(parse_error_payload(r.result.payload.to_bytes()))
+            return _answer(r)
+        if timeout is None and time.monotonic() - t0 < t / 2:
+            # no reply long before the timeout: the request found no route and never left (a
+            # querier just declared may not know central's queryable yet); sent once more
+            for r in self._m.session.get(key_bb(op, self._m.name), payload=payload, timeout=t, consolidation=_NONE):
+                return _answer(r)
         raise NotConnected(f"blackboard {op}: central at {self._m.address} did not answer within {t:.3g} s")
 
     def _req_async(self, op: str, body: dict[str, Any], decode: Callable[[Any], Any]) -> Pending:
@@ -237,3 +242,10 @@ class BlackboardClient:
 
         sub = self._m.session.declare_subscriber(pattern_to_keyexpr(pattern), on_sample)
         return Watch(pattern, sub)
+
+
+def _answer(r: Any) -> Any:
+    """A blackboard reply's document, or its typed error raised."""
+    if r.ok is not None:
+        return json.loads(r.ok.payload.to_bytes())
+    raise error_from_reply(parse_error_payload(r.result.payload.to_bytes()))
